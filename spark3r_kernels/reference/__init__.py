@@ -1,0 +1,19 @@
+"""PyTorch ground truth for every operator (``backend="torch"``); differentiable, any device."""
+
+from .ablations import kv_merge_attention, kv_random_sampling_attention, uniform_reduction_attention
+from .attention import frame_stride_attention, kept_frames, sdpa_fp32
+from .matching import cosine_matches, metric_from_q
+from .merge import merge, unmerge
+
+__all__ = [
+    "cosine_matches",
+    "frame_stride_attention",
+    "kept_frames",
+    "kv_merge_attention",
+    "kv_random_sampling_attention",
+    "merge",
+    "metric_from_q",
+    "sdpa_fp32",
+    "uniform_reduction_attention",
+    "unmerge",
+]
