@@ -108,8 +108,10 @@ def _reject_sdpa_extras(attn_mask, dropout_p, is_causal, enable_gqa) -> None:
 
 
 def _no_autocast(device: torch.device):
-    return torch.autocast(device.type, enabled=False) if torch.is_autocast_enabled(device.type) else (
-        contextlib.nullcontext()
+    return (
+        torch.autocast(device.type, enabled=False)
+        if torch.is_autocast_enabled(device.type)
+        else (contextlib.nullcontext())
     )
 
 
@@ -162,8 +164,14 @@ def plan_merge(
     if r_q == 1:
         return identity_plan(x.shape[0], N, x.device)
     layout = merge_layout(
-        num_frames=S, tokens_per_frame=N // S, patch_hw=hw, num_special=num_special, r_q=r_q,
-        group_size=group_size, protect_first_frame=protect_first_frame, device=x.device,
+        num_frames=S,
+        tokens_per_frame=N // S,
+        patch_hw=hw,
+        num_special=num_special,
+        r_q=r_q,
+        group_size=group_size,
+        protect_first_frame=protect_first_frame,
+        device=x.device,
     )
     name = resolve_backend(backend, "match", x.detach())
     with torch.no_grad(), _no_autocast(x.device):
@@ -329,8 +337,14 @@ def asym_sdpa(
     scale = 1.0 / math.sqrt(D) if scale is None else float(scale)
 
     plan = plan_merge(
-        q if metric is None else metric, num_frames=S, r_q=r_q, patch_hw=patch_hw, num_special=num_special,
-        group_size=group_size, protect_first_frame=protect_first_frame, backend=backend,
+        q if metric is None else metric,
+        num_frames=S,
+        r_q=r_q,
+        patch_hw=patch_hw,
+        num_special=num_special,
+        group_size=group_size,
+        protect_first_frame=protect_first_frame,
+        backend=backend,
     )
     with _no_autocast(q.device):
         if plan.is_identity:

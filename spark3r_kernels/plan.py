@@ -126,9 +126,7 @@ def _frame_roles(h: int, w: int, num_special: int, cell: int, frame: int) -> tup
     """In-frame offsets of (sources, destinations) of one mergeable frame."""
     o = frame % (cell * cell)
     oy, ox = divmod(o, cell)
-    dst = [
-        num_special + (cell * cy + oy) * w + (cell * cx + ox) for cy in range(h // cell) for cx in range(w // cell)
-    ]
+    dst = [num_special + (cell * cy + oy) * w + (cell * cx + ox) for cy in range(h // cell) for cx in range(w // cell)]
     dst_set = set(dst)
     src = [num_special + i for i in range(h * w) if num_special + i not in dst_set]
     return src, dst
@@ -201,7 +199,13 @@ def merge_layout(
     """
     hw = resolve_patch_hw(tokens_per_frame, num_special, patch_hw)
     return _layout_on_device(
-        num_frames, tokens_per_frame, hw, num_special, int(r_q), int(group_size), bool(protect_first_frame),
+        num_frames,
+        tokens_per_frame,
+        hw,
+        num_special,
+        int(r_q),
+        int(group_size),
+        bool(protect_first_frame),
         torch.device(device),
     )
 
@@ -315,8 +319,14 @@ class MergePlan:
         layout = self.layout
         if layout is not None:
             layout = _layout_on_device(
-                layout.num_frames, layout.tokens_per_frame, layout.patch_hw, layout.num_special, layout.r_q,
-                layout.group_size, layout.protect_first_frame, torch.device(device),
+                layout.num_frames,
+                layout.tokens_per_frame,
+                layout.patch_hw,
+                layout.num_special,
+                layout.r_q,
+                layout.group_size,
+                layout.protect_first_frame,
+                torch.device(device),
             )
         return MergePlan(self.token_to_row.to(device), self.num_rows, layout)
 

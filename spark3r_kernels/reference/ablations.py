@@ -111,8 +111,14 @@ def uniform_reduction_attention(
     """
     B, H, N, D = q.shape
     layout = merge_layout(
-        num_frames=num_frames, tokens_per_frame=N // num_frames, patch_hw=patch_hw, num_special=num_special,
-        r_q=r, group_size=group_size, protect_first_frame=protect_first_frame, device=q.device,
+        num_frames=num_frames,
+        tokens_per_frame=N // num_frames,
+        patch_hw=patch_hw,
+        num_special=num_special,
+        r_q=r,
+        group_size=group_size,
+        protect_first_frame=protect_first_frame,
+        device=q.device,
     )
     plan = plan_from_matches(*cosine_matches(q if metric is None else metric, layout), layout)
     q_m, k_m, v_m = merge(q, plan), merge(k, plan), merge(v, plan)
