@@ -1,0 +1,19 @@
+"""Test session set-up: on a machine without CUDA, Triton kernels run under its interpreter.
+
+``@triton.jit`` reads TRITON_INTERPRET when a kernel is decorated, i.e. when the kernel module is
+first imported, so it is set here, before any test imports spark3r_kernels.
+"""
+
+import os
+
+import torch
+
+if not torch.cuda.is_available():
+    os.environ.setdefault("TRITON_INTERPRET", "1")
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -1,0 +1,30 @@
+"""Tolerances and checks shared by the test modules (one place for every dtype's yardstick)."""
+
+from __future__ import annotations
+
+import torch
+
+# Absolute slack added to the 2x rule, per dtype: covers rounding of the final cast.
+ATOL = {torch.float32: 2e-5, torch.float16: 2e-3, torch.bfloat16: 1.6e-2}
+
+POISON = float("nan")
+
+
+def poison_like(x: torch.Tensor) -> torch.Tensor:
+    """A tensor like ``x`` filled with NaN: an element a kernel forgets to write fails every check."""
+    return torch.full_like(x, POISON)
+
+
+def assert_within_2x(out: torch.Tensor, ref_hi: torch.Tensor, ref_lo: torch.Tensor, what: str = "output") -> None:
+    """flash-attention's rule: the kernel's error vs the fp32 reference is at most twice PyTorch's own
+    low-precision error (``ref_lo``: the reference run in the kernel's dtype) plus a small ``ATOL``."""
+    assert out.shape == ref_hi.shape, f"{what}: shape {tuple(out.shape)} != {tuple(ref_hi.shape)}"
+    assert torch.isfinite(out).all(), f"{what}: non-finite values (unwritten output?)"
+    err = (out.float() - ref_hi.float()).abs().max().item()
+    base = (ref_lo.float() - ref_hi.float()).abs().max().item()
+    tol = 2 * base + ATOL[out.dtype]
+    assert err <= tol, f"{what}: max error {err:.3e} > 2 * {base:.3e} + {ATOL[out.dtype]:.1e}"
+
+
+def rel_error(out: torch.Tensor, ref: torch.Tensor) -> float:
+    return ((out.double() - ref.double()).norm() / ref.double().norm().clamp_min(1e-30)).item()
