@@ -77,6 +77,8 @@ class MergeLayout:
     dst_index : (n_dst,) int64   token index of each destination
     dst_offsets : (G+1,) int64   destinations of group g, as for sources
     merge_counts : (G,) int64    ``m_g``, sources merged in group g
+    frame_offset : int           global index of this sequence's first frame (0 unless the sequence is
+                                 one chunk of a longer video, as in ``spark3r_kernels.distributed``)
     """
 
     num_frames: int
@@ -99,6 +101,7 @@ class MergeLayout:
     src_offsets_host: tuple[int, ...] = field(repr=False)
     dst_offsets_host: tuple[int, ...] = field(repr=False)
     merge_counts_host: tuple[int, ...] = field(repr=False)
+    frame_offset: int = 0
 
     @property
     def num_tokens(self) -> int:
@@ -141,23 +144,30 @@ def _layout_host(
     r_q: int,
     group_size: int,
     protect_first_frame: bool,
+    frame_offset: int = 0,
 ) -> tuple:
     h, w = patch_hw
     P = tokens_per_frame
     cell = cell_size(r_q)
-    num_groups = -(-num_frames // group_size)
+    # Groups are global ([g*G, (g+1)*G) of the whole video) clipped to this chunk's frames
+    # [frame_offset, frame_offset + num_frames); with frame_offset = 0 that is the plain grouping.
+    first_group = frame_offset // group_size
+    num_groups = -(-(frame_offset + num_frames) // group_size) - first_group
     src_parts, dst_parts = [], []
     src_off, dst_off, counts = [0], [0], []
     cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
     for g in range(num_groups):
-        f0, f1 = g * group_size, min((g + 1) * group_size, num_frames)
+        g0 = (first_group + g) * group_size
+        f0 = max(g0, frame_offset) - frame_offset
+        f1 = min(g0 + group_size, frame_offset + num_frames) - frame_offset
         g_src, g_dst = [], []
         for f in range(f0, f1):
-            if protect_first_frame and f == 0:
+            f_global = f + frame_offset  # cyclic offsets and frame-0 protection use global indices
+            if protect_first_frame and f_global == 0:
                 continue
-            o = f % (cell * cell)
+            o = f_global % (cell * cell)
             if o not in cache:
-                s, d = _frame_roles(h, w, num_special, cell, f)
+                s, d = _frame_roles(h, w, num_special, cell, f_global)
                 cache[o] = (torch.tensor(s, dtype=torch.int64), torch.tensor(d, dtype=torch.int64))
             s, d = cache[o]
             g_src.append(s + f * P)
@@ -191,11 +201,16 @@ def merge_layout(
     group_size: int = 20,
     protect_first_frame: bool = True,
     device: torch.device | str = "cpu",
+    frame_offset: int = 0,
 ) -> MergeLayout:
     """Build (or fetch from cache) the shapes-only layout of SPEC section 1.
 
     Arguments are assumed validated by the caller (see ``spark3r_kernels.api``) except the grid,
-    which is resolved here.
+    which is resolved here. ``frame_offset > 0`` describes frames ``[frame_offset, frame_offset +
+    num_frames)`` of a longer video (token indices stay local): groups, the cyclic destination offset
+    ``f % s^2`` and frame-0 protection use global frame indices, and a group straddling either end of
+    the chunk is clipped to it. The result is the global layout restricted to the chunk whenever the
+    chunk's ends are multiples of ``group_size`` (or the video's end).
     """
     hw = resolve_patch_hw(tokens_per_frame, num_special, patch_hw)
     return _layout_on_device(
@@ -207,6 +222,7 @@ def merge_layout(
         int(group_size),
         bool(protect_first_frame),
         torch.device(device),
+        int(frame_offset),
     )
 
 
@@ -220,9 +236,10 @@ def _layout_on_device(
     group_size: int,
     protect_first_frame: bool,
     device: torch.device,
+    frame_offset: int = 0,
 ) -> MergeLayout:
     cell, num_groups, num_rows, src_index, src_group, src_off, dst_index, dst_off, counts = _layout_host(
-        num_frames, tokens_per_frame, patch_hw, num_special, r_q, group_size, protect_first_frame
+        num_frames, tokens_per_frame, patch_hw, num_special, r_q, group_size, protect_first_frame, frame_offset
     )
 
     def dev(x):
@@ -248,6 +265,7 @@ def _layout_on_device(
         src_offsets_host=tuple(src_off),
         dst_offsets_host=tuple(dst_off),
         merge_counts_host=tuple(counts),
+        frame_offset=frame_offset,
     )
 
 
@@ -327,6 +345,7 @@ class MergePlan:
                 layout.group_size,
                 layout.protect_first_frame,
                 torch.device(device),
+                layout.frame_offset,
             )
         return MergePlan(self.token_to_row.to(device), self.num_rows, layout)
 
@@ -374,7 +393,8 @@ def plan_from_matches(scores: torch.Tensor, best_dst: torch.Tensor, layout: Merg
     is_merged_token = torch.zeros(B, N, dtype=torch.bool, device=device)
     is_merged_token[:, layout.src_index] = merged
     row_of_kept = torch.cumsum((~is_merged_token).to(torch.int64), dim=1) - 1
-    src_row = torch.gather(row_of_kept, 1, best_dst.to(torch.int64).expand(B, n_src))
+    # best_dst is -1 in groups without destinations; those sources never merge, any index will do
+    src_row = torch.gather(row_of_kept, 1, best_dst.to(torch.int64).clamp_min(0).expand(B, n_src))
     token_to_row = row_of_kept
     src_rows_now = token_to_row[:, layout.src_index]
     token_to_row[:, layout.src_index] = torch.where(merged, src_row, src_rows_now)

@@ -18,9 +18,10 @@ def merge(x: torch.Tensor, plan: MergePlan) -> torch.Tensor:
     xs = x if heads_first else x.unsqueeze(1)
     B, H, N, D = xs.shape
     t2r = plan.token_to_row.view(B, 1, N, 1).expand(B, H, N, D)
-    acc = torch.zeros(B, H, plan.num_rows, D, dtype=torch.float32, device=x.device)
-    acc = acc.scatter_add(2, t2r, xs.float())
-    counts = plan.row_counts.to(torch.float32).view(B, 1, plan.num_rows, 1)
+    acc_dtype = torch.promote_types(x.dtype, torch.float32)
+    acc = torch.zeros(B, H, plan.num_rows, D, dtype=acc_dtype, device=x.device)
+    acc = acc.scatter_add(2, t2r, xs.to(acc_dtype))
+    counts = plan.row_counts.to(acc_dtype).view(B, 1, plan.num_rows, 1)
     out = (acc / counts).to(x.dtype)
     return out if heads_first else out.squeeze(1)
 
