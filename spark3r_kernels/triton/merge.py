@@ -1,0 +1,257 @@
+"""Merge (deterministic segment mean) and unmerge (row gather), Triton (SPEC section 1).
+
+Both view their tensor as (B, H, L, D) with its own strides ((B, L, C) is H = 1, D = C) and put
+``D``-chunks of every head on grid axis 1, so each program moves a (rows x chunk) tile whose rows are
+contiguous ``D``-vectors: 16-byte vector loads whenever the last stride is 1.
+
+``merge`` reads the plan's CSR (``plan.row_offsets``, ``plan.members_by_row``, built once per plan and
+cached on it) and sums each row's members in their CSR order in fp32: the same order every run, so the
+result is bitwise reproducible (no atomics). A program handles ``BLOCK_R`` consecutive rows and loops
+up to the largest member count among them; rows with fewer members mask their tail.
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+import triton.language as tl
+
+from ..plan import MergePlan
+
+__all__ = ["merge", "unmerge"]
+
+
+@triton.jit
+def _merge_kernel(
+    x_ptr,
+    out_ptr,
+    members_ptr,
+    offsets_ptr,
+    N,
+    R,
+    D,
+    NUM_CHUNKS: tl.constexpr,
+    xs_b,
+    xs_h,
+    xs_n,
+    xs_d,
+    os_b,
+    os_h,
+    os_r,
+    os_d,
+    BLOCK_R: tl.constexpr,
+    BLOCK_D: tl.constexpr,
+):
+    pid_r = tl.program_id(0)
+    pid_c = tl.program_id(1)
+    b = tl.program_id(2).to(tl.int64)
+    h = pid_c // NUM_CHUNKS
+    offs_d = (pid_c % NUM_CHUNKS) * BLOCK_D + tl.arange(0, BLOCK_D)
+    d_ok = offs_d < D
+    rows = pid_r * BLOCK_R + tl.arange(0, BLOCK_R)
+    row_ok = rows < R
+    off_b = offsets_ptr + b * (R + 1)
+    start = tl.load(off_b + rows, mask=row_ok, other=0)
+    count = tl.load(off_b + rows + 1, mask=row_ok, other=0) - start
+    max_count = tl.max(count, axis=0)
+    mem_b = members_ptr + b * N
+    x_bh = x_ptr + b * xs_b + h.to(tl.int64) * xs_h + offs_d[None, :] * xs_d
+    acc = tl.zeros([BLOCK_R, BLOCK_D], dtype=tl.float32)
+    # while, not range(): runtime bounds in range() break the Triton interpreter under numpy >= 2.4.
+    j = 0
+    while j < max_count:
+        m_ok = row_ok & (j < count)
+        tok = tl.load(mem_b + start + j, mask=m_ok, other=0)
+        x = tl.load(x_bh + tok[:, None] * xs_n, mask=m_ok[:, None] & d_ok[None, :], other=0.0)
+        acc += x.to(tl.float32)
+        j += 1
+    mean = acc / tl.maximum(count, 1).to(tl.float32)[:, None]
+    o_ptrs = out_ptr + b * os_b + h.to(tl.int64) * os_h + rows.to(tl.int64)[:, None] * os_r + offs_d[None, :] * os_d
+    tl.store(o_ptrs, mean.to(out_ptr.dtype.element_ty), mask=row_ok[:, None] & d_ok[None, :])
+
+
+@triton.jit
+def _unmerge_kernel(
+    y_ptr,
+    out_ptr,
+    t2r_ptr,
+    N,
+    D,
+    NUM_CHUNKS: tl.constexpr,
+    ys_b,
+    ys_h,
+    ys_r,
+    ys_d,
+    os_b,
+    os_h,
+    os_n,
+    os_d,
+    BLOCK_T: tl.constexpr,
+    BLOCK_D: tl.constexpr,
+):
+    pid_t = tl.program_id(0)
+    pid_c = tl.program_id(1)
+    b = tl.program_id(2).to(tl.int64)
+    h = (pid_c // NUM_CHUNKS).to(tl.int64)
+    offs_d = (pid_c % NUM_CHUNKS) * BLOCK_D + tl.arange(0, BLOCK_D)
+    d_ok = offs_d < D
+    tok = pid_t * BLOCK_T + tl.arange(0, BLOCK_T)
+    tok_ok = tok < N
+    row = tl.load(t2r_ptr + b * N + tok, mask=tok_ok, other=0)
+    mask = tok_ok[:, None] & d_ok[None, :]
+    v = tl.load(y_ptr + b * ys_b + h * ys_h + row[:, None] * ys_r + offs_d[None, :] * ys_d, mask=mask)
+    o_ptrs = out_ptr + b * os_b + h * os_h + tok.to(tl.int64)[:, None] * os_n + offs_d[None, :] * os_d
+    tl.store(o_ptrs, v, mask=mask)
+
+
+def _heads_view(t: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int, int]]:
+    """(B, H, L, D) strides of a 4-D tensor, or of a (B, L, C) tensor seen as H = 1."""
+    if t.dim() == 4:
+        return t, t.stride()
+    sb, sl, sc = t.stride()
+    return t, (sb, 0, sl, sc)
+
+
+def _chunking(D: int) -> tuple[int, int]:
+    """(BLOCK_D, chunks per head): chunks of at most 128 channels keep a tile's registers bounded."""
+    block_d = min(128, triton.next_power_of_2(max(D, 1)))
+    return block_d, triton.cdiv(D, block_d)
+
+
+def _check_out(out: torch.Tensor, shape: tuple[int, ...], like: torch.Tensor) -> None:
+    if out.shape != shape or out.dtype != like.dtype or out.device != like.device:
+        raise ValueError(
+            f"out must be {shape} {like.dtype} on {like.device}, got {tuple(out.shape)} {out.dtype} on {out.device}"
+        )
+
+
+def _csr(plan: MergePlan) -> tuple[torch.Tensor, torch.Tensor]:
+    # The plan caches both, so a plan merged several times (q of every layer) builds them once.
+    return plan.row_offsets, plan.members_by_row
+
+
+@torch.no_grad()
+def merge(
+    x: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None, block_r: int | None = None
+) -> torch.Tensor:
+    """Mean of every row's member tokens, fp32 accumulation, deterministic.
+
+    Parameters
+    ----------
+    x : (B, H, N, D) or (B, N, C), float32/float16/bfloat16, any strides
+    plan : MergePlan
+    out : (B, H, R, D) or (B, R, C) in x's dtype, optional
+        Preallocated output (any strides); every element is written.
+    block_r : int, optional
+        Rows per program (tuning override).
+
+    Returns
+    -------
+    (B, H, R, D) or (B, R, C) in x's dtype.
+    """
+    B = x.shape[0]
+    R, N = plan.num_rows, plan.num_tokens
+    if x.dim() == 4:
+        H, D = x.shape[1], x.shape[3]
+        shape = (B, H, R, D)
+    else:
+        H, D = 1, x.shape[2]
+        shape = (B, R, D)
+    if out is None:
+        out = torch.empty(shape, dtype=x.dtype, device=x.device)
+    else:
+        _check_out(out, shape, x)
+    if out.numel() == 0:
+        return out
+    offsets, members = _csr(plan)
+    offsets, members = offsets.contiguous(), members.contiguous()
+    _, (xs_b, xs_h, xs_n, xs_d) = _heads_view(x)
+    _, (os_b, os_h, os_r, os_d) = _heads_view(out)
+    block_d, chunks = _chunking(D)
+    if block_r is None:
+        block_r = 32 if x.device.type != "cuda" else max(16, min(128, 4096 // block_d))
+    grid = (triton.cdiv(R, block_r), H * chunks, B)
+    _merge_kernel[grid](
+        x,
+        out,
+        members,
+        offsets,
+        N,
+        R,
+        D,
+        chunks,
+        xs_b,
+        xs_h,
+        xs_n,
+        xs_d,
+        os_b,
+        os_h,
+        os_r,
+        os_d,
+        BLOCK_R=block_r,
+        BLOCK_D=block_d,
+        num_warps=4,
+    )
+    return out
+
+
+@torch.no_grad()
+def unmerge(
+    y: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None, block_t: int | None = None
+) -> torch.Tensor:
+    """Copy each row back to all its tokens: ``out[b, :, n] = y[b, :, token_to_row[b, n]]``.
+
+    Parameters
+    ----------
+    y : (B, H, R, D) or (B, R, C), any strides
+    plan : MergePlan
+    out : (B, H, N, D) or (B, N, C) in y's dtype, optional
+        Preallocated output (any strides); every element is written.
+    block_t : int, optional
+        Tokens per program (tuning override).
+
+    Returns
+    -------
+    (B, H, N, D) or (B, N, C) in y's dtype.
+    """
+    B = y.shape[0]
+    N = plan.num_tokens
+    if y.dim() == 4:
+        H, D = y.shape[1], y.shape[3]
+        shape = (B, H, N, D)
+    else:
+        H, D = 1, y.shape[2]
+        shape = (B, N, D)
+    if out is None:
+        out = torch.empty(shape, dtype=y.dtype, device=y.device)
+    else:
+        _check_out(out, shape, y)
+    if out.numel() == 0:
+        return out
+    t2r = plan.token_to_row.contiguous()
+    _, (ys_b, ys_h, ys_r, ys_d) = _heads_view(y)
+    _, (os_b, os_h, os_n, os_d) = _heads_view(out)
+    block_d, chunks = _chunking(D)
+    if block_t is None:
+        block_t = 32 if y.device.type != "cuda" else max(16, min(256, 8192 // block_d))
+    grid = (triton.cdiv(N, block_t), H * chunks, B)
+    _unmerge_kernel[grid](
+        y,
+        out,
+        t2r,
+        N,
+        D,
+        chunks,
+        ys_b,
+        ys_h,
+        ys_r,
+        ys_d,
+        os_b,
+        os_h,
+        os_n,
+        os_d,
+        BLOCK_T=block_t,
+        BLOCK_D=block_d,
+        num_warps=4,
+    )
+    return out
