@@ -126,6 +126,7 @@ def plan_merge(
     group_size: int = 20,
     protect_first_frame: bool = True,
     backend: str = "auto",
+    frame_offset: int = 0,
 ) -> MergePlan:
     """Intra-group cosine bipartite matching of queries (SPEC section 1).
 
@@ -146,6 +147,10 @@ def plan_merge(
     protect_first_frame : bool
         Never merge frame 0 (the reference frame of VGGT-like models).
     backend : {"auto", "torch", "triton", "cuda"}
+    frame_offset : int
+        Global index of the first frame when the tokens are one chunk of a longer video (frame-parallel
+        use, see ``spark3r_kernels.distributed``): groups, destination offsets and frame-0 protection
+        then use global frame indices, and groups straddling the chunk's ends are clipped to it.
 
     Returns
     -------
@@ -158,6 +163,7 @@ def plan_merge(
     r_q = reduction_factors(S)[0] if r_q is None else _check_factor(r_q, "r_q")
     _check_int(num_special, "num_special", 0)
     _check_int(group_size, "group_size", 1)
+    _check_int(frame_offset, "frame_offset", 0)
     if not isinstance(protect_first_frame, bool):
         raise TypeError(f"protect_first_frame must be a bool, got {protect_first_frame!r}")
     hw = resolve_patch_hw(N // S, num_special, patch_hw)
@@ -172,6 +178,7 @@ def plan_merge(
         group_size=group_size,
         protect_first_frame=protect_first_frame,
         device=x.device,
+        frame_offset=frame_offset,
     )
     name = resolve_backend(backend, "match", x.detach())
     with torch.no_grad(), _no_autocast(x.device):
@@ -179,9 +186,10 @@ def plan_merge(
         return plan_from_matches(scores, best, layout)
 
 
-def _check_plan_input(x: torch.Tensor, plan: MergePlan, name: str, length: int, length_name: str) -> None:
+def _check_plan_input(x: torch.Tensor, plan: MergePlan, name: str, rows: bool) -> None:
     if not isinstance(plan, MergePlan):
         raise TypeError(f"plan must be a spark3r_kernels.MergePlan (from plan_merge), got {type(plan).__name__}")
+    length, length_name = (plan.num_rows, "rows (R)") if rows else (plan.num_tokens, "tokens (N)")
     B = x.shape[0]
     L = x.shape[2] if x.dim() == 4 else x.shape[1]
     if plan.batch_size != B or length != L:
@@ -199,7 +207,7 @@ def merge(x: torch.Tensor, plan: MergePlan, *, backend: str = "auto") -> torch.T
     x: (B, H, N, D) -> (B, H, R, D), or (B, N, C) -> (B, R, C).
     """
     x = _check_tensor(x, "x", (3, 4))
-    _check_plan_input(x, plan, "x", plan.num_tokens, "tokens (N)")
+    _check_plan_input(x, plan, "x", rows=False)
     if plan.is_identity:
         return x
     name = resolve_backend(backend, "merge", x)
@@ -210,7 +218,7 @@ def merge(x: torch.Tensor, plan: MergePlan, *, backend: str = "auto") -> torch.T
 def unmerge(y: torch.Tensor, plan: MergePlan, *, backend: str = "auto") -> torch.Tensor:
     """Copy each row back to all its tokens: (B, H, R, D) -> (B, H, N, D), or (B, R, C) -> (B, N, C)."""
     y = _check_tensor(y, "y", (3, 4))
-    _check_plan_input(y, plan, "y", plan.num_rows, "rows (R)")
+    _check_plan_input(y, plan, "y", rows=True)
     if plan.is_identity:
         return y
     name = resolve_backend(backend, "unmerge", y)

@@ -68,7 +68,7 @@ def clear_winner_metric(S, P, h, w, num_special, r_q, protect, C=48, seed=0):
         toks = range(g0 * P, min(g0 + 20, S) * P)
         dst = [n for n in toks if roles[n] == "dst"]
         src = [n for n in toks if roles[n] == "src"]
-        for rank, n in enumerate(src):
+        for n in src:
             d = dst[perm[n].item() % len(dst)] if dst else n
             noise = torch.randn(C, generator=gen)
             level = 0.02 + 0.9 * perm[n].item() / (S * P)  # distinct per source: a clear top-m cut
@@ -94,7 +94,12 @@ def test_plan_exact_on_clear_winners(S, h, w, num_special, r_q, protect):
     P = num_special + h * w
     metric = torch.stack([clear_winner_metric(S, P, h, w, num_special, r_q, protect, seed=b) for b in range(2)])
     plan = sk.plan_merge(
-        metric, num_frames=S, r_q=r_q, patch_hw=(h, w), num_special=num_special, protect_first_frame=protect,
+        metric,
+        num_frames=S,
+        r_q=r_q,
+        patch_hw=(h, w),
+        num_special=num_special,
+        protect_first_frame=protect,
         backend="torch",
     )
     for b in range(2):
@@ -109,7 +114,11 @@ def test_plan_exact_on_clear_winners(S, h, w, num_special, r_q, protect):
 def test_layout_roles_and_counts(S, h, w, num_special, r_q, protect):
     P = num_special + h * w
     layout = merge_layout(
-        num_frames=S, tokens_per_frame=P, patch_hw=(h, w), num_special=num_special, r_q=r_q,
+        num_frames=S,
+        tokens_per_frame=P,
+        patch_hw=(h, w),
+        num_special=num_special,
+        r_q=r_q,
         protect_first_frame=protect,
     )
     roles = spec_roles(S, P, h, w, num_special, r_q, protect)

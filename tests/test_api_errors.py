@@ -1,0 +1,191 @@
+"""Bad input gets a clear ValueError/TypeError naming the argument, the value and what is allowed."""
+
+import pytest
+import torch
+
+import spark3r_kernels as sk
+
+
+def qkv(B=1, H=2, S=4, P=5 + 9, D=8):
+    gen = torch.Generator().manual_seed(0)
+    return tuple(torch.randn(B, H, S * P, D, generator=gen) for _ in range(3))
+
+
+Q, K, V = qkv()
+
+
+def test_wrong_rank():
+    with pytest.raises(ValueError, match=r"q must be \(B, H, N, D\), got a 3-D tensor of shape \(2, 56, 8\)"):
+        sk.asym_sdpa(Q[0], K, V, num_frames=4)
+    with pytest.raises(ValueError, match=r"metric_or_q must be \(B, N, C\) or \(B, H, N, D\), got a 2-D"):
+        sk.plan_merge(Q[0, 0], num_frames=4, r_q=2)
+
+
+def test_not_a_tensor():
+    with pytest.raises(TypeError, match="k must be a torch.Tensor, got list"):
+        sk.asym_sdpa(Q, [1], V, num_frames=4)
+
+
+def test_bad_dtype():
+    with pytest.raises(TypeError, match="q.dtype must be float32, float16 or bfloat16, got torch.int64"):
+        sk.asym_sdpa(Q.long(), K, V, num_frames=4)
+
+
+def test_tokens_not_multiple_of_frames():
+    with pytest.raises(ValueError, match=r"q has N=56 tokens, not a multiple of num_frames=3"):
+        sk.asym_sdpa(Q, K, V, num_frames=3)
+    with pytest.raises(ValueError, match=r"k has N=56 tokens, not a multiple of num_frames=5"):
+        sk.frame_stride_attention(Q, K, V, num_frames=5, r_kv=2)
+
+
+@pytest.mark.parametrize("bad", [0, -1])
+def test_bad_num_frames(bad):
+    with pytest.raises(ValueError, match=f"num_frames must be >= 1, got {bad}"):
+        sk.asym_sdpa(Q, K, V, num_frames=bad)
+
+
+def test_num_frames_type():
+    with pytest.raises(TypeError, match="num_frames must be an int, got float"):
+        sk.asym_sdpa(Q, K, V, num_frames=4.0)
+
+
+def test_grid_does_not_fit_frame():
+    with pytest.raises(ValueError, match=r"patch_hw=\(2, 4\) does not fit the frame: P = num_special \+ h\*w"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, patch_hw=(2, 4))
+
+
+def test_non_square_grid_needs_patch_hw():
+    with pytest.raises(ValueError, match=r"P - num_special = 14 - 2 = 12 is not a square; pass patch_hw"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, num_special=2)
+
+
+def test_too_many_special_tokens():
+    with pytest.raises(ValueError, match="num_special=20 is larger than the tokens per frame P=14"):
+        sk.plan_merge(Q, num_frames=4, r_q=2, num_special=20)
+
+
+def test_patch_hw_type():
+    with pytest.raises(TypeError, match="patch_hw must be a pair of ints"):
+        sk.plan_merge(Q, num_frames=4, r_q=2, patch_hw=(3.0, 3.0))
+
+
+@pytest.mark.parametrize("name", ["r_q", "r_kv"])
+@pytest.mark.parametrize("bad", [0, 0.5, 2.5, -4])
+def test_bad_reduction_factors(name, bad):
+    with pytest.raises(ValueError, match=f"{name} must be an integer >= 1, got {bad}"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, **{name: bad})
+
+
+def test_integral_float_factor_accepted():
+    out = sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2.0, r_kv=2.0)
+    torch.testing.assert_close(out, sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, r_kv=2))
+
+
+def test_mismatched_shapes():
+    with pytest.raises(ValueError, match=r"k and v must have the same shape"):
+        sk.asym_sdpa(Q, K, V[:, :, :28], num_frames=4)
+    with pytest.raises(ValueError, match=r"q and k must have the same number of tokens N, got q: 28, k: 56"):
+        sk.asym_sdpa(Q[:, :, :28], K, V, num_frames=4)
+
+
+def test_mismatched_heads_batch_head_dim():
+    with pytest.raises(ValueError, match=r"q and k disagree in heads.*grouped-query attention is not supported"):
+        sk.asym_sdpa(Q[:, :1], K, V, num_frames=4)
+    with pytest.raises(ValueError, match=r"q and k disagree in batch"):
+        sk.asym_sdpa(Q.expand(2, -1, -1, -1), K, V, num_frames=4)
+    with pytest.raises(ValueError, match=r"q and k disagree in head dim"):
+        sk.frame_stride_attention(Q[..., :4], K, V, num_frames=4, r_kv=1)
+
+
+def test_mismatched_devices():
+    with pytest.raises(ValueError, match=r"tensors must be on one device, got q: cpu, k: meta, v: cpu"):
+        sk.asym_sdpa(Q, K.to("meta"), V, num_frames=4)
+
+
+def test_unknown_preset_and_layer_range():
+    with pytest.raises(ValueError, match=r"unknown preset='mast3r'; allowed: \['da3', 'pi3', 'vggt', 'vggt_omega'\]"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, preset="mast3r", layer=0)
+    with pytest.raises(ValueError, match=r"layer=14 is out of range for preset 'da3': allowed 0..13"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, preset="da3", layer=14)
+    with pytest.raises(TypeError, match="preset must be a str or spark3r_kernels.Preset, got int"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, preset=3, layer=0)
+
+
+def test_preset_and_layer_go_together():
+    with pytest.raises(ValueError, match="preset and layer go together"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, preset="vggt")
+    with pytest.raises(ValueError, match="preset and layer go together"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, layer=3)
+
+
+def test_unknown_backend():
+    with pytest.raises(ValueError, match=r"unknown backend='flash'; allowed: 'auto', 'torch', 'triton', 'cuda'"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, backend="flash")
+
+
+def test_backend_not_available_for_device():
+    with pytest.raises(ValueError, match=r"backend='cuda' needs CUDA tensors, got tensors on cpu"):
+        sk.frame_stride_attention(Q, K, V, num_frames=4, r_kv=2, backend="cuda")
+
+
+def test_triton_on_cpu_without_interpreter(monkeypatch):
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    with pytest.raises(ValueError, match=r"backend='triton' needs CUDA tensors \(or CPU tensors with TRITON_INTERPRET"):
+        sk.frame_stride_attention(Q, K, V, num_frames=4, r_kv=2, backend="triton")
+
+
+def test_environment_override(monkeypatch):
+    monkeypatch.setenv("SPARK3R_BACKEND", "nonsense")
+    with pytest.raises(ValueError, match=r"unknown SPARK3R_BACKEND \(environment variable\)='nonsense'"):
+        sk.asym_sdpa(Q, K, V, num_frames=4)
+    monkeypatch.setenv("SPARK3R_BACKEND", "torch")
+    sk.asym_sdpa(Q, K, V, num_frames=4)  # explicit and valid: works
+
+
+def test_fused_backend_refuses_grad():
+    q = Q.clone().requires_grad_()
+    with pytest.raises(ValueError, match=r"backend='triton' is inference-only but an input requires grad"):
+        sk.frame_stride_attention(q, K, V, num_frames=4, r_kv=2, backend="triton")
+    with torch.no_grad(), pytest.raises(ValueError, match="backend='cuda' needs CUDA tensors"):
+        # under no_grad the grad check passes and the next check (the device) speaks
+        sk.frame_stride_attention(q, K, V, num_frames=4, r_kv=2, backend="cuda")
+    out = sk.frame_stride_attention(q, K, V, num_frames=4, r_kv=2)  # auto: the differentiable reference
+    assert out.requires_grad
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "text"),
+    [
+        ({"attn_mask": torch.ones(1)}, "attn_mask"),
+        ({"dropout_p": 0.1}, "dropout_p=0.1"),
+        ({"is_causal": True}, "is_causal=True"),
+        ({"enable_gqa": True}, "enable_gqa=True"),
+    ],
+)
+def test_sdpa_extras_are_not_part_of_the_method(kwargs, text):
+    with pytest.raises(ValueError, match=f"asym_sdpa does not support {text}: Spark3R reduces plain"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, **kwargs)
+
+
+def test_metric_shape():
+    with pytest.raises(ValueError, match=r"metric must be \(B, N, C\) = \(1, 56, C\), got \(1, 55, 3\)"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, metric=torch.randn(1, 55, 3))
+
+
+def test_plan_mismatch():
+    plan = sk.plan_merge(Q, num_frames=4, r_q=2)
+    with pytest.raises(ValueError, match=r"x of shape \(1, 2, 28, 8\) does not fit the plan"):
+        sk.merge(Q[:, :, :28], plan)
+    with pytest.raises(ValueError, match=r"y of shape .* does not fit the plan: expected batch 1 and \d+ rows"):
+        sk.unmerge(Q, plan)
+    with pytest.raises(TypeError, match="plan must be a spark3r_kernels.MergePlan"):
+        sk.merge(Q, "plan")
+
+
+def test_bad_group_size_and_special():
+    with pytest.raises(ValueError, match="group_size must be >= 1, got 0"):
+        sk.plan_merge(Q, num_frames=4, r_q=2, group_size=0)
+    with pytest.raises(ValueError, match="num_special must be >= 0, got -1"):
+        sk.plan_merge(Q, num_frames=4, r_q=2, num_special=-1)
+    with pytest.raises(TypeError, match="protect_first_frame must be a bool"):
+        sk.plan_merge(Q, num_frames=4, r_q=2, protect_first_frame=1)
