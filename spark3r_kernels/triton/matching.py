@@ -215,6 +215,7 @@ def cosine_matches(
     block_n: int | None = None,
     num_warps: int | None = None,
     num_stages: int | None = None,
+    out: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Each source's best destination inside its group, computed tile by tile on chip.
 
@@ -226,6 +227,8 @@ def cosine_matches(
         Shapes-only roles; ``layout.src_offsets_host`` sizes the grid without a device sync.
     block_m, block_n, num_warps, num_stages : int, optional
         Tuning overrides (sources per tile, destinations per tile, Triton launch options).
+    out : (scores, best_dst), optional
+        Preallocated contiguous (B, n_src) float32 and int64 outputs; every element is written.
 
     Returns
     -------
@@ -239,8 +242,14 @@ def cosine_matches(
     N = metric.shape[2] if metric.dim() == 4 else metric.shape[1]
     device = metric.device
     n_src = layout.num_sources
-    scores = torch.empty(B, n_src, dtype=torch.float32, device=device)
-    best = torch.empty(B, n_src, dtype=torch.int64, device=device)
+    if out is None:
+        scores = torch.empty(B, n_src, dtype=torch.float32, device=device)
+        best = torch.empty(B, n_src, dtype=torch.int64, device=device)
+    else:
+        scores, best = out
+        for t, dt in ((scores, torch.float32), (best, torch.int64)):
+            if t.shape != (B, n_src) or t.dtype != dt or t.device != device or not t.is_contiguous():
+                raise ValueError(f"out tensors must be contiguous ({B}, {n_src}) {dt} on {device}")
     if n_src == 0 or B == 0:
         return scores, best
     cfg = _default_config(device)

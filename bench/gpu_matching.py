@@ -1,0 +1,357 @@
+"""One-call GPU parity + timing of the Triton matching / plan / merge / unmerge against the PyTorch reference.
+
+Usage (device machine): ``PYTHONPATH=$PWD PYTHONUNBUFFERED=1 python bench/gpu_matching.py --out $OUT``
+
+VGGT shapes: B=1, H=16, D=64, P=1374 (5 special + 37x37), bf16; S=200 r_q=2 and S=1000 r_q=4.
+Prints the parity checks, then one table per case (ms, TF/s against a measured 8192^3 bf16 matmul,
+GB/s against a measured device-to-device copy, peak extra memory); writes the same as JSON under --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import torch
+import triton
+import triton.testing
+
+from spark3r_kernels import reference as ref
+from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
+from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
+from spark3r_kernels.triton import matching as tmatch
+from spark3r_kernels.triton import merge as tmerge
+
+B, H, D, P, NS, HW = 1, 16, 64, 1374, 5, (37, 37)
+C = H * D
+GIB = 1024**3
+DEV = "cuda"
+DTYPE = torch.bfloat16
+CPU_DRY_RUN = False  # --cpu-dry-run: tiny shapes under TRITON_INTERPRET, to check this script before a GPU call
+
+
+def ms_bench(fn, reps: int | None = None) -> float:
+    """Median ms: do_bench for fast ops; a fixed count of CUDA-event-timed calls for slow ones."""
+    if CPU_DRY_RUN:
+        t = time.perf_counter()
+        fn()
+        return (time.perf_counter() - t) * 1e3
+    if reps is None:
+        return triton.testing.do_bench(fn, warmup=25, rep=200, return_mode="median")
+    fn()
+    torch.cuda.synchronize()
+    times = []
+    for _ in range(reps):
+        s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        s.record()
+        fn()
+        e.record()
+        torch.cuda.synchronize()
+        times.append(s.elapsed_time(e))
+    times.sort()
+    return times[len(times) // 2]
+
+
+def ceilings() -> dict:
+    if CPU_DRY_RUN:
+        return {"matmul_tflops": 1.0, "copy_gbs": 1.0}
+    a = torch.randn(8192, 8192, device=DEV, dtype=DTYPE)
+    b = torch.randn(8192, 8192, device=DEV, dtype=DTYPE)
+    t_mm = ms_bench(lambda: a @ b)
+    src = torch.randn(GIB // 2, device=DEV, dtype=torch.float32)  # 2 GiB
+    dst = torch.empty_like(src)
+    t_cp = ms_bench(lambda: dst.copy_(src))
+    _empty_cache()
+    return {"matmul_tflops": 2 * 8192**3 / t_mm * 1e-9, "copy_gbs": 2 * 2 * GIB / t_cp * 1e-6}
+
+
+def _empty_cache() -> None:
+    if not CPU_DRY_RUN:
+        torch.cuda.empty_cache()
+
+
+def make_q(S: int) -> torch.Tensor:
+    """(1, H, N, D) bf16 contiguous video-like queries, built in chunks of frames to bound memory."""
+    gen = torch.Generator(device=DEV).manual_seed(1)
+    w = torch.randn(C, C, generator=gen, device=DEV) / math.sqrt(C)
+    q = torch.empty(B, H, S * P, D, device=DEV, dtype=DTYPE)
+    x = video_like_tokens(B, S, P, C, device=DEV, dtype=DTYPE)
+    step = min(50, S) * P
+    for n0 in range(0, S * P, step):
+        y = (x[:, n0 : n0 + step].float() @ w).to(DTYPE)
+        q[:, :, n0 : n0 + step] = y.view(B, -1, H, D).permute(0, 2, 1, 3)
+    del x
+    _empty_cache()
+    return q
+
+
+def parity(q: torch.Tensor, layout, name: str, log: list) -> dict:
+    """Optimality-within-tolerance of our matches under the reference similarities, plan agreement, merge."""
+    tol = 1e-4
+    n_src = layout.num_sources
+    poison_s = torch.full((B, n_src), float("nan"), device=DEV)
+    poison_b = torch.full((B, n_src), -7, dtype=torch.int64, device=DEV)
+    s, bd = tmatch.cosine_matches(q, layout, out=(poison_s, poison_b))
+    rs, rb = ref.cosine_matches(q, layout)
+    assert torch.isfinite(s).all() and (bd >= 0).all(), "unwritten or missing matches"
+    metric = ref.metric_from_q(q)
+    so = layout.src_offsets_host
+    sim_ours = torch.empty(B, n_src, device=DEV)
+    for g in range(layout.num_groups):
+        a, e = so[g], so[g + 1]
+        xs = metric[:, layout.src_index[a:e]].float()
+        xd = torch.gather(metric, 1, bd[:, a:e, None].expand(-1, -1, C)).float()
+        xs = xs / xs.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        xd = xd / xd.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        sim_ours[:, a:e] = (xs * xd).sum(-1)
+    del metric
+    gap_best = (rs - sim_ours).max().item()  # > 0 where our choice is worse than the reference best
+    score_err = (s - sim_ours).abs().max().item()
+    same_dst = (bd == rb).float().mean().item()
+    plan = plan_from_matches(s, bd, layout)
+    rplan = plan_from_matches(rs, rb, layout)
+    same_row = (plan.token_to_row == rplan.token_to_row).float().mean().item()
+    # merged set vs cut, under the reference similarity of our choices: a merged source shares its
+    # destination's row; a kept source has a row of its own.
+    t2r = plan.token_to_row
+    is_src_merged = t2r[:, layout.src_index] == torch.gather(t2r, 1, bd)
+    grp = layout.src_group.expand(B, -1)
+    g_min = torch.full((B, layout.num_groups), float("inf"), device=DEV).scatter_reduce(
+        1, grp, torch.where(is_src_merged, sim_ours, float("inf")), "amin"
+    )
+    g_max = torch.full((B, layout.num_groups), float("-inf"), device=DEV).scatter_reduce(
+        1, grp, torch.where(is_src_merged, float("-inf"), sim_ours), "amax"
+    )
+    cut_gap = (g_max - g_min).max().item()
+    # merge / unmerge against the reference on our plan, poisoned outputs
+    R = plan.num_rows
+    out_m = torch.full((B, H, R, D), float("nan"), device=DEV, dtype=q.dtype)
+    ym = tmerge.merge(q, plan, out=out_m)
+    yr = ref.merge(q, plan)
+    merge_err = (ym.float() - yr.float()).abs().max().item()
+    merge_ulp = ((ym.float() - yr.float()).abs() / yr.float().abs().clamp_min(1e-3)).max().item()
+    out_u = torch.full_like(q, float("nan"))
+    yu = tmerge.unmerge(ym, plan, out=out_u)
+    unmerge_exact = bool(torch.equal(yu, ref.unmerge(ym, plan)))
+    res = {
+        "case": name,
+        "same_dst_frac": same_dst,
+        "max(ref_best - ref_sim(our choice))": gap_best,
+        "max|our score - ref_sim(our choice)|": score_err,
+        "max_score_diff_vs_ref": (s - rs).abs().max().item(),
+        "same_token_to_row_frac": same_row,
+        "max(unmerged - merged) per group": cut_gap,
+        "merge_max_abs_err": merge_err,
+        "merge_max_rel_err": merge_ulp,
+        "unmerge_exact": unmerge_exact,
+        "max_members_per_row": int(plan.row_counts.max().item()),
+        "mean_members_per_dst_row": float(plan.row_counts[plan.row_counts > 1].float().mean().item()),
+        "ok": gap_best <= tol and score_err <= tol and cut_gap <= 2 * tol and unmerge_exact and merge_ulp < 1e-2,
+    }
+    log.append(res)
+    print(json.dumps(res), flush=True)
+    return res
+
+
+def packed_parity(S: int, r_q: int, log: list) -> None:
+    q, k, v = video_like_qkv(B, H, S, P, D, device=DEV, dtype=DTYPE, packed=True)
+    del k, v
+    layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, device=DEV)
+    s1, b1 = tmatch.cosine_matches(q, layout)
+    s2, b2 = tmatch.cosine_matches(q.contiguous(), layout)
+    res = {"case": f"packed S={S}", "same_as_contiguous": bool(torch.equal(b1, b2) and torch.equal(s1, s2))}
+    m3 = ref.metric_from_q(q)
+    s3, b3 = tmatch.cosine_matches(m3, layout)
+    res["bnc_metric_same_dst_frac"] = (b3 == b1).float().mean().item()
+    res["bnc_metric_max_score_diff"] = (s3 - s1).abs().max().item()
+    log.append(res)
+    print(json.dumps(res), flush=True)
+    del q, m3
+    _empty_cache()
+
+
+def peak_extra(fn, keep_bytes: int = 0) -> float:
+    """GiB allocated at peak during fn beyond what was allocated before it (minus kept outputs)."""
+    if CPU_DRY_RUN:
+        fn()
+        return float("nan")
+    torch.cuda.synchronize()
+    _empty_cache()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    out = fn()
+    torch.cuda.synchronize()
+    peak = torch.cuda.max_memory_allocated() - base
+    del out
+    return (peak - keep_bytes) / GIB
+
+
+def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list, log: list, slow_reps: int) -> None:
+    N = S * P
+    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    flops = 2 * B * C * sum((so[g + 1] - so[g]) * (do[g + 1] - do[g]) for g in range(layout.num_groups))
+    q_bytes = q.numel() * q.element_size()
+    R = layout.num_rows
+    rows = []
+
+    def row(name, ms, tflops=None, gbs=None, mem=None):
+        r = {"case": f"S={S} r_q={r_q}", "op": name, "ms": ms}
+        if tflops is not None:
+            r["TF/s"] = tflops
+            r["% matmul"] = 100 * tflops / ceil["matmul_tflops"]
+        if gbs is not None:
+            r["GB/s"] = gbs
+            r["% copy"] = 100 * gbs / ceil["copy_gbs"]
+        if mem is not None:
+            r["extra GiB"] = mem
+            r["% of q"] = 100 * mem * GIB / q_bytes
+        rows.append(r)
+        log.append(r)
+        print(json.dumps(r), flush=True)
+
+    # --- reference ("plain PyTorch pipeline")
+    rs, rb = ref.cosine_matches(q, layout)
+    t_rm = ms_bench(lambda: ref.cosine_matches(q, layout), slow_reps)
+    row("ref match", t_rm, tflops=flops / t_rm * 1e-9)
+    t_rp = ms_bench(lambda: plan_from_matches(rs, rb, layout), slow_reps)
+    row("ref plan", t_rp)
+    rplan = plan_from_matches(rs, rb, layout)
+    t_rmg = ms_bench(lambda: ref.merge(q, MergePlan(rplan.token_to_row, R, layout)), slow_reps)
+    row("ref merge", t_rmg)
+    yr = ref.merge(q, rplan)
+    t_ru = ms_bench(lambda: ref.unmerge(yr, rplan), slow_reps)
+    row("ref unmerge", t_ru)
+
+    def ref_pipeline():
+        s_, b_ = ref.cosine_matches(q, layout)
+        p_ = plan_from_matches(s_, b_, layout)
+        return ref.merge(q, p_)
+
+    t_ref_total = ms_bench(ref_pipeline, slow_reps)
+    mem_ref = peak_extra(ref_pipeline, keep_bytes=B * H * R * D * 2)
+    row("ref match+plan+merge", t_ref_total, mem=mem_ref)
+    _empty_cache()
+
+    # --- ours: match variants
+    best_cfg, best_t = None, float("inf")
+    for cfg in variants:
+        try:
+            fn = lambda cfg=cfg: tmatch.cosine_matches(q, layout, **cfg)  # noqa: E731
+            fn()
+            t = ms_bench(fn)
+        except Exception as exc:  # a config that does not compile (shared memory) is skipped, not fatal
+            print(f"variant {cfg} failed: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
+            continue
+        row(f"match {cfg['block_m']}x{cfg['block_n']} w{cfg['num_warps']} s{cfg['num_stages']}", t, flops / t * 1e-9)
+        if t < best_t:
+            best_cfg, best_t = cfg, t
+    t_inv = ms_bench(lambda: tmatch.inverse_norms(q))
+    row("  of which inverse norms", t_inv, gbs=q_bytes / t_inv * 1e-6)
+    s, bd = tmatch.cosine_matches(q, layout, **best_cfg)
+    t_p = ms_bench(lambda: plan_from_matches(s, bd, layout))
+    row("plan_from_matches", t_p)
+    plan = plan_from_matches(s, bd, layout)
+
+    def csr_build():
+        p_ = MergePlan(plan.token_to_row, R, layout)
+        return p_.row_offsets, p_.members_by_row
+
+    t_csr = ms_bench(csr_build)
+    row("CSR (row_offsets + members_by_row)", t_csr)
+    merge_bytes = q_bytes + B * H * R * D * 2 + B * N * 8 + B * (R + 1) * 8
+    unmerge_bytes = q_bytes + B * H * R * D * 2 + B * N * 8
+    for br in (16, 32, 64):
+        t_m = ms_bench(lambda br=br: tmerge.merge(q, plan, block_r=br))
+        row(f"merge (CSR cached) block_r={br}", t_m, gbs=merge_bytes / t_m * 1e-6)
+    t_mf = ms_bench(lambda: tmerge.merge(q, MergePlan(plan.token_to_row, R, layout)))
+    row("merge incl. CSR build", t_mf, gbs=merge_bytes / t_mf * 1e-6)
+    y = tmerge.merge(q, plan)
+    for bt in (64, 128, 256):
+        t_u = ms_bench(lambda bt=bt: tmerge.unmerge(y, plan, block_t=bt))
+        row(f"unmerge block_t={bt}", t_u, gbs=unmerge_bytes / t_u * 1e-6)
+
+    def ours_pipeline():
+        s_, b_ = tmatch.cosine_matches(q, layout, **best_cfg)
+        p_ = plan_from_matches(s_, b_, layout)
+        return tmerge.merge(q, p_)
+
+    t_total = ms_bench(ours_pipeline)
+    mem = peak_extra(ours_pipeline, keep_bytes=B * H * R * D * 2)
+    row(f"OURS match+plan+merge (cfg {best_cfg})", t_total, mem=mem)
+    mem_match = peak_extra(lambda: tmatch.cosine_matches(q, layout, **best_cfg))
+    row("ours match alone (extra mem incl. outputs)", best_t, mem=mem_match)
+    print(
+        f"SUMMARY S={S}: ours match+plan+merge {t_total:.2f} ms vs ref {t_ref_total:.2f} ms "
+        f"(x{t_ref_total / t_total:.1f}); target <= {t_ref_total / 5:.1f} (1/5 of ref) / 38 ms",
+        flush=True,
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
+    ap.add_argument("--quick", action="store_true", help="S=200 only")
+    ap.add_argument("--cpu-dry-run", action="store_true", help="tiny shapes on CPU (TRITON_INTERPRET=1)")
+    args = ap.parse_args()
+    global CPU_DRY_RUN, DEV, DTYPE, B, H, D, P, NS, HW, C
+    if args.cpu_dry_run:
+        # float16: the interpreter's bf16 tl.dot returns garbage
+        CPU_DRY_RUN, DEV, DTYPE = True, "cpu", torch.float16
+        B, H, D, P, NS, HW = 1, 2, 16, 5 + 6 * 6, 5, (6, 6)
+        C = H * D
+    os.makedirs(args.out, exist_ok=True)
+    name = "cpu dry run" if CPU_DRY_RUN else torch.cuda.get_device_name()
+    print(f"device: {name}; torch {torch.__version__}; triton {triton.__version__}", flush=True)
+    log: list = [{"device": name}]
+    t0 = time.time()
+    ceil = ceilings()
+    log.append(ceil)
+    print(json.dumps(ceil), flush=True)
+    variants = [
+        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 3},
+        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 4},
+        {"block_m": 128, "block_n": 64, "num_warps": 4, "num_stages": 4},
+        {"block_m": 64, "block_n": 128, "num_warps": 4, "num_stages": 4},
+        {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 3},
+    ]
+    all_ok = True
+    cases = [(200, 2)] if args.quick else [(200, 2), (1000, 4)]
+    if CPU_DRY_RUN:
+        cases = [(6, 2), (25, 4)]
+        variants = [{"block_m": 32, "block_n": 32, "num_warps": 4, "num_stages": 1}]
+    for S, r_q in cases:
+        q = make_q(S)
+        layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, device=DEV)
+        print(
+            f"--- S={S} r_q={r_q}: N={S * P}, n_src={layout.num_sources}, n_dst={layout.num_destinations}, "
+            f"R={layout.num_rows} (factor {layout.factor:.2f}), "
+            f"q {q.numel() * 2 / GIB:.2f} GiB  [{time.time() - t0:.0f}s]",
+            flush=True,
+        )
+        all_ok &= parity(q, layout, f"S={S} r_q={r_q}", log)["ok"]
+        if S == cases[0][0]:
+            packed_parity(S, r_q, log)
+        timing(q, layout, S, r_q, ceil, variants, log, slow_reps=3 if S >= 1000 else 5)
+        print(f"  [{time.time() - t0:.0f}s]", flush=True)
+        del q
+        _empty_cache()
+        with open(os.path.join(args.out, "gpu_matching.json"), "w") as f:
+            json.dump(log, f, indent=1)
+    print(f"\n=== {name} === ({time.time() - t0:.0f}s) parity ok: {all_ok}")
+    print(f"{'case':<16} {'op':<58} {'ms':>9} {'TF/s':>7} {'GB/s':>7} {'GiB+':>6}")
+    for r in log:
+        if "op" in r:
+            print(
+                f"{r['case']:<16} {r['op'][:58]:<58} {r['ms']:>9.3f} {r.get('TF/s', float('nan')):>7.1f} "
+                f"{r.get('GB/s', float('nan')):>7.0f} {r.get('extra GiB', float('nan')):>6.2f}"
+            )
+    print(f"ceilings: matmul {ceil['matmul_tflops']:.0f} TF/s, copy {ceil['copy_gbs']:.0f} GB/s")
+    sys.exit(0 if all_ok else 1)
+
+
+if __name__ == "__main__":
+    main()
