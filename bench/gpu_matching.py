@@ -333,7 +333,7 @@ def main() -> None:
             flush=True,
         )
         all_ok &= parity(q, layout, f"S={S} r_q={r_q}", log)["ok"]
-        if S == cases[0][0]:
+        if cases[0][0] == S:
             packed_parity(S, r_q, log)
         timing(q, layout, S, r_q, ceil, variants, log, slow_reps=3 if S >= 1000 else 5)
         print(f"  [{time.time() - t0:.0f}s]", flush=True)
