@@ -8,14 +8,19 @@ from .api import asym_sdpa, frame_stride_attention, merge, plan_merge, unmerge
 from .plan import MergeLayout, MergePlan
 from .schedule import PRESETS, Preset, get_preset, layer_r_kv, reduction_factors
 
+# After the names above: the integrations import them from the package (public API only).
+from .integrations import AccelerationHandle, accelerate  # noqa: E402
+
 __version__ = "0.1.0"
 
 __all__ = [
     "PRESETS",
+    "AccelerationHandle",
     "MergeLayout",
     "MergePlan",
     "Preset",
     "__version__",
+    "accelerate",
     "asym_sdpa",
     "frame_stride_attention",
     "get_preset",

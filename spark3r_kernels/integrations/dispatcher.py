@@ -1,0 +1,505 @@
+"""The SDPA switch: hooks set a context on the model's global-attention modules, a patched
+``scaled_dot_product_attention`` reads it.
+
+How one call flows::
+
+    model(images)
+      input_module pre-hook        -> records (B, S, (H, W)) of this forward
+      global attn module pre-hook  -> pushes a GlobalAttentionContext (layer, S, P, patch grid, ...)
+        model calls scaled_dot_product_attention(q, k, v)   # the patched symbol
+          dispatcher: context on top of the stack -> handle.dispatch(...) -> asym_sdpa
+                      no context (frame attention, heads, ...) -> the original SDPA, untouched
+      global attn module post-hook -> pops its context (also when the forward raises)
+
+Patches are reference-counted per symbol: the first active handle installs a dispatcher in place of the
+original object, the last one to go puts the very same object back. Several handles (on several models, or
+nested on one model: the most recent wins) are safe in any order. Contexts live on a per-thread stack.
+
+Only the public API of the package is used here.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+import warnings
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from .. import Preset, get_preset, layer_r_kv, reduction_factors
+from ..api import asym_sdpa, frame_stride_attention, merge, plan_merge, unmerge
+from .base import ModelLayout, frames_and_size
+
+__all__ = [
+    "AccelerationHandle",
+    "AccelerationSettings",
+    "DispatchStats",
+    "GlobalAttentionContext",
+    "current_context",
+    "passthrough_calls",
+]
+
+_SDPA_ARGS = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")
+
+
+# ----------------------------------------------------------------------------- the context
+@dataclass(frozen=True, eq=False)
+class GlobalAttentionContext:
+    """Everything the dispatcher knows about the global-attention call in progress.
+
+    It is built by the pre-hook of one global-attention module, from the model input of the current forward
+    and the adapter's facts, and is what an extension (e.g. a frame-parallel mode that shards frames over
+    GPUs) reads to compute the attention differently: override :meth:`AccelerationHandle.compute`.
+
+    Attributes
+    ----------
+    handle : AccelerationHandle
+        The handle whose hooks pushed this context (settings, stats, plan cache).
+    module : nn.Module
+        The global-attention module being run.
+    layer : int
+        Its index in the model's list of cross-frame blocks (SPEC section 4).
+    batch_size, num_frames : int
+        ``B`` and ``S`` of the model input.
+    image_hw : (int, int)
+        ``(H, W)`` of the input images.
+    patch_hw : (int, int)
+        Patch grid ``(h, w) = (H // patch, W // patch)``.
+    num_special : int
+        Special tokens at the start of every frame.
+    tokens_per_frame : int
+        ``P = num_special + h * w``; the attention must see ``N = S * P`` tokens (checked).
+    """
+
+    handle: AccelerationHandle
+    module: nn.Module
+    layer: int
+    batch_size: int
+    num_frames: int
+    image_hw: tuple[int, int]
+    patch_hw: tuple[int, int]
+    num_special: int
+    tokens_per_frame: int
+
+    @property
+    def num_tokens(self) -> int:
+        return self.num_frames * self.tokens_per_frame
+
+
+class _State(threading.local):
+    def __init__(self) -> None:
+        # (handle, module, context or None) per active global-attention forward, innermost last.
+        self.stack: list[tuple[object, nn.Module, GlobalAttentionContext | None]] = []
+        # True while the asym path runs: SDPA calls made by our own backends go to the original.
+        self.busy = False
+
+
+_STATE = _State()
+_LOCK = threading.Lock()
+_PASSTHROUGH = Counter()
+
+
+def current_context() -> GlobalAttentionContext | None:
+    """The context of the innermost global-attention module running on this thread, if any."""
+    if not _STATE.stack or _STATE.busy:
+        return None
+    return _STATE.stack[-1][2]
+
+
+def passthrough_calls() -> int:
+    """How many of the models' patched-SDPA calls went straight to the original (no global context)."""
+    return _PASSTHROUGH["calls"]
+
+
+# ----------------------------------------------------------------------------- symbol patching
+class _Patch:
+    def __init__(self, owner: object, name: str) -> None:
+        self.owner, self.name = owner, name
+        self.original = getattr(owner, name)
+        self.refs = 0
+        original = self.original
+
+        def scaled_dot_product_attention(*args, **kwargs):
+            ctx = current_context()
+            if ctx is None:
+                if not _STATE.busy:  # calls made by our own backends are not the model's
+                    _PASSTHROUGH["calls"] += 1
+                return original(*args, **kwargs)
+            return ctx.handle.dispatch(original, ctx, args, kwargs)
+
+        scaled_dot_product_attention.__doc__ = (
+            "spark3r_kernels dispatcher in place of scaled_dot_product_attention: global-attention calls of "
+            "an accelerated model run asym_sdpa, every other call runs the original.\n\n"
+            + (getattr(original, "__doc__", None) or "")
+        )
+        scaled_dot_product_attention.__wrapped__ = original
+        scaled_dot_product_attention._spark3r_original = original
+        self.dispatcher = scaled_dot_product_attention
+
+
+_PATCHES: dict[tuple[int, str], _Patch] = {}
+
+
+def _acquire(owner: object, name: str) -> tuple[int, str]:
+    key = (id(owner), name)
+    with _LOCK:
+        patch = _PATCHES.get(key)
+        if patch is None:
+            patch = _PATCHES[key] = _Patch(owner, name)
+            setattr(owner, name, patch.dispatcher)
+        patch.refs += 1
+    return key
+
+
+def _release(key: tuple[int, str]) -> None:
+    with _LOCK:
+        patch = _PATCHES[key]
+        patch.refs -= 1
+        if patch.refs:
+            return
+        del _PATCHES[key]
+        if getattr(patch.owner, patch.name) is patch.dispatcher:
+            setattr(patch.owner, patch.name, patch.original)
+        else:
+            warnings.warn(
+                f"{getattr(patch.owner, '__name__', patch.owner)}.{patch.name} was replaced by someone else while "
+                "spark3r_kernels had it patched; leaving the newer object in place (it falls back to the "
+                "original SDPA whenever no accelerated model is running)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+
+
+# ----------------------------------------------------------------------------- settings and stats
+@dataclass(frozen=True)
+class AccelerationSettings:
+    """What :func:`spark3r_kernels.accelerate` was asked for (the ``overrides``).
+
+    Attributes
+    ----------
+    preset : Preset
+        Layer-adaptive schedule over the model's cross-frame blocks.
+    r_q, r_kv : int or None
+        Base reduction factors; ``None`` takes the length rule ``reduction_factors(S)`` of each input.
+    multiplier : int or None
+        ``l`` of the layer rule (``None``: the preset's, 3).
+    group_size : int
+        Frames per query-matching group (20).
+    backend : str
+        ``"auto"``, ``"torch"``, ``"triton"`` or ``"cuda"``.
+    protect_first_frame : bool
+        Never merge frame 0 (the adapter's default: ``True`` except for pi3, which has no reference frame).
+    reuse_plan : int
+        Speed option: one merge plan serves this many adjacent layers (layers ``k*n .. k*n + n - 1``); 1 builds
+        a plan per layer, as the method does.
+    """
+
+    preset: Preset
+    r_q: int | None = None
+    r_kv: int | None = None
+    multiplier: int | None = None
+    group_size: int = 20
+    backend: str = "auto"
+    protect_first_frame: bool = True
+    reuse_plan: int = 1
+
+
+@dataclass
+class DispatchStats:
+    """Counters of a handle (host integers: counting never syncs the GPU).
+
+    Attributes
+    ----------
+    asym_calls : Counter[int]
+        Layer -> calls that ran the asymmetric path.
+    skipped_calls : Counter[int]
+        Layer -> calls of layers the preset leaves alone (plain SDPA).
+    fallbacks : Counter[str]
+        Reason -> calls handed to the original SDPA because they carry what the method does not cover.
+    plans_built, plans_reused : int
+        Merge plans computed, and layers served by an earlier layer's plan (``reuse_plan > 1``).
+    """
+
+    asym_calls: Counter = field(default_factory=Counter)
+    skipped_calls: Counter = field(default_factory=Counter)
+    fallbacks: Counter = field(default_factory=Counter)
+    plans_built: int = 0
+    plans_reused: int = 0
+
+    @property
+    def total_asym(self) -> int:
+        return sum(self.asym_calls.values())
+
+    @property
+    def total_fallbacks(self) -> int:
+        return sum(self.fallbacks.values())
+
+    def reset(self) -> None:
+        self.asym_calls.clear()
+        self.skipped_calls.clear()
+        self.fallbacks.clear()
+        self.plans_built = self.plans_reused = 0
+
+
+def _bind_sdpa(args: tuple, kwargs: dict) -> dict:
+    bound = dict(zip(_SDPA_ARGS, args, strict=False))
+    bound.update(kwargs)
+    return bound
+
+
+def _autocast_cast(q, k, v):
+    """The autocast rule of SDPA (and asym_sdpa): inside autocast all three take the autocast dtype."""
+    device_type = q.device.type
+    if torch.is_autocast_enabled(device_type):
+        dtype = torch.get_autocast_dtype(device_type)
+        return q.to(dtype), k.to(dtype), v.to(dtype)
+    return q, k, v
+
+
+# ----------------------------------------------------------------------------- the handle
+class AccelerationHandle:
+    """Spark3R acceleration of one model; returned by :func:`spark3r_kernels.accelerate`.
+
+    While active, the model's global attention runs ``asym_sdpa``; :meth:`remove` (or leaving the ``with``
+    block) takes every hook off and puts every patched symbol back, leaving the model exactly as before.
+
+    Attributes
+    ----------
+    model : nn.Module
+    layout : ModelLayout
+        The adapter's facts about the model.
+    settings : AccelerationSettings
+    stats : DispatchStats
+        Call counters (reset with ``stats.reset()``).
+    """
+
+    def __init__(self, model: nn.Module, layout: ModelLayout, settings: AccelerationSettings) -> None:
+        self.model = model
+        self.layout = layout
+        self.settings = settings
+        self.stats = DispatchStats()
+        self._frames: list[tuple[int, int, tuple[int, int]] | None] = []
+        self._plans: dict = {}
+        self._hooks: list = []
+        self._patch_keys: list[tuple[int, str]] = []
+        self._install()
+
+    # -- lifecycle
+    @property
+    def active(self) -> bool:
+        return bool(self._hooks)
+
+    def _install(self) -> None:
+        lay = self.layout
+        try:
+            self._hooks.append(lay.input_module.register_forward_pre_hook(self._input_pre_hook, with_kwargs=True))
+            self._hooks.append(lay.input_module.register_forward_hook(self._input_post_hook, always_call=True))
+            for layer, module in sorted(lay.attention.items()):
+                self._hooks.append(module.register_forward_pre_hook(self._attention_pre_hook(layer)))
+                self._hooks.append(module.register_forward_hook(self._attention_post_hook, always_call=True))
+            for owner, name in lay.sdpa_sites:
+                self._patch_keys.append(_acquire(owner, name))
+        except Exception:
+            self.remove()
+            raise
+
+    def remove(self) -> None:
+        """Take the hooks off and restore the patched SDPA symbols (idempotent)."""
+        while self._hooks:
+            self._hooks.pop().remove()
+        while self._patch_keys:
+            _release(self._patch_keys.pop())
+        self._plans.clear()
+        self._frames.clear()
+
+    def __enter__(self) -> AccelerationHandle:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.remove()
+
+    def __repr__(self) -> str:
+        s = self.settings
+        return (
+            f"AccelerationHandle({self.layout.family}, preset={s.preset.name!r}, global layers="
+            f"{len(self.layout.attention)}/{self.layout.num_layers}, r_q={s.r_q}, r_kv={s.r_kv}, "
+            f"backend={s.backend!r}, active={self.active})"
+        )
+
+    # -- hooks
+    def _input_pre_hook(self, module, args, kwargs):
+        self._frames.append(frames_and_size(args, kwargs, type(module).__name__))
+        self._plans.clear()
+
+    def _input_post_hook(self, module, args, output):
+        if self._frames:
+            self._frames.pop()
+        if not self._frames:
+            self._plans.clear()
+
+    def _attention_pre_hook(self, layer: int):
+        def hook(module, args):
+            ctx = None
+            if self._frames:
+                B, S, image_hw = self._frames[-1]
+                lay = self.layout
+                ctx = GlobalAttentionContext(
+                    handle=self,
+                    module=module,
+                    layer=layer,
+                    batch_size=B,
+                    num_frames=S,
+                    image_hw=image_hw,
+                    patch_hw=lay.patch_grid(image_hw),
+                    num_special=lay.num_special,
+                    tokens_per_frame=lay.tokens_per_frame(image_hw),
+                )
+            else:
+                # The block runs outside the model's forward (called directly): no frame count to go by.
+                self.stats.fallbacks["no model input seen"] += 1
+            _STATE.stack.append((self, module, ctx))
+
+        return hook
+
+    def _attention_post_hook(self, module, args, output):
+        stack = _STATE.stack
+        for i in range(len(stack) - 1, -1, -1):
+            if stack[i][0] is self and stack[i][1] is module:
+                del stack[i]
+                break
+
+    # -- dispatch
+    def _fallback_reason(self, bound: dict) -> str | None:
+        q, k, v = bound.get("query"), bound.get("key"), bound.get("value")
+        if not all(isinstance(t, torch.Tensor) and t.dim() == 4 for t in (q, k, v)):
+            return "not (B, H, N, D) tensors"
+        if bound.get("attn_mask") is not None:
+            return "attn_mask"
+        if bound.get("dropout_p", 0.0):
+            return "dropout_p > 0"
+        if bound.get("is_causal", False):
+            return "is_causal"
+        if bound.get("enable_gqa", False) or q.shape[1] != k.shape[1]:
+            return "enable_gqa"
+        if q.shape[2] != k.shape[2]:
+            return "cross-attention (q and k lengths differ)"
+        backend = self.settings.backend
+        if backend == "auto":
+            backend = os.environ.get("SPARK3R_BACKEND") or "auto"
+        if backend in ("triton", "cuda") and torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)):
+            return "requires grad with a fused backend"
+        return None
+
+    def dispatch(self, original: Callable, ctx: GlobalAttentionContext, args: tuple, kwargs: dict):
+        """Run one global SDPA call: the asym path, or ``original(*args, **kwargs)`` (counted) when the call
+        is outside the method or the preset leaves the layer alone."""
+        bound = _bind_sdpa(args, kwargs)
+        reason = self._fallback_reason(bound)
+        if reason is not None:
+            self.stats.fallbacks[reason] += 1
+            return original(*args, **kwargs)
+        q, k, v = bound["query"], bound["key"], bound["value"]
+        S, P = ctx.num_frames, ctx.tokens_per_frame
+        if q.shape[2] != S * P:
+            raise ValueError(
+                f"{self.layout.family} global attention layer {ctx.layer} sees N={q.shape[2]} tokens, but the "
+                f"input has S={S} frames of P = {ctx.num_special} special + {ctx.patch_hw[0]}x{ctx.patch_hw[1]} "
+                f"patches = {P} tokens (N should be S*P = {S * P}); images must be (B, S, 3, H, W) with H and W "
+                f"multiples of the patch size {self.layout.patch_size}"
+            )
+        s = self.settings
+        auto_rq, auto_rkv = reduction_factors(S)
+        r_q = auto_rq if s.r_q is None else s.r_q
+        base_kv = auto_rkv if s.r_kv is None else s.r_kv
+        r_kv = layer_r_kv(s.preset, ctx.layer, base_kv, s.multiplier)
+        if r_kv is None:
+            self.stats.skipped_calls[ctx.layer] += 1
+            return original(*args, **kwargs)
+        q, k, v = _autocast_cast(q, k, v)
+        scale = bound.get("scale")
+        _STATE.busy = True
+        try:
+            out = self.compute(ctx, q, k, v, r_q=r_q, r_kv=r_kv, scale=scale)
+        finally:
+            _STATE.busy = False
+        self.stats.asym_calls[ctx.layer] += 1
+        return out
+
+    def compute(
+        self,
+        ctx: GlobalAttentionContext,
+        q: torch.Tensor,
+        k: torch.Tensor,
+        v: torch.Tensor,
+        *,
+        r_q: int,
+        r_kv: int,
+        scale: float | None,
+    ) -> torch.Tensor:
+        """The reduced attention of one global layer: (B, H, N, D) q, k, v (one dtype) -> (B, H, N, D).
+
+        Override this in a subclass to compute it another way (e.g. frames sharded over GPUs); ``ctx`` has
+        the layer, the frame count and the token layout, ``r_kv`` is already the layer-adaptive factor.
+        """
+        s = self.settings
+        common = dict(num_frames=ctx.num_frames, patch_hw=ctx.patch_hw, num_special=ctx.num_special)
+        if s.reuse_plan <= 1 or r_q == 1:
+            return asym_sdpa(
+                q,
+                k,
+                v,
+                r_q=r_q,
+                r_kv=r_kv,
+                group_size=s.group_size,
+                protect_first_frame=s.protect_first_frame,
+                scale=scale,
+                backend=s.backend,
+                **common,
+            )
+        key = (ctx.layer // s.reuse_plan, tuple(q.shape), q.device, r_q)
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = plan_merge(
+                q,
+                r_q=r_q,
+                group_size=s.group_size,
+                protect_first_frame=s.protect_first_frame,
+                backend=s.backend,
+                **common,
+            )
+            self._plans[key] = plan
+            self.stats.plans_built += 1
+        else:
+            self.stats.plans_reused += 1
+        scale = 1.0 / math.sqrt(q.shape[-1]) if scale is None else scale
+        q_merged = merge(q, plan, backend=s.backend)
+        y = frame_stride_attention(q_merged, k, v, num_frames=ctx.num_frames, r_kv=r_kv, scale=scale, backend=s.backend)
+        return unmerge(y, plan, backend=s.backend)
+
+
+def make_settings(preset: str | Preset, overrides: dict, default_protect: bool) -> AccelerationSettings:
+    """Validate ``accelerate``'s overrides into :class:`AccelerationSettings` (clear errors for typos)."""
+    allowed = {f for f in AccelerationSettings.__dataclass_fields__ if f != "preset"}
+    unknown = sorted(set(overrides) - allowed)
+    if unknown:
+        raise TypeError(f"unknown accelerate() option(s) {unknown}; allowed: {sorted(allowed)}")
+    values = dict(overrides)
+    values.setdefault("protect_first_frame", default_protect)
+    for name in ("r_q", "r_kv", "multiplier"):
+        value = values.get(name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"{name} must be an integer >= 1 or None, got {value!r}")
+    for name in ("group_size", "reuse_plan"):
+        value = values.get(name, 1)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if values.get("backend", "auto") not in ("auto", "torch", "triton", "cuda"):
+        raise ValueError(f"backend must be 'auto', 'torch', 'triton' or 'cuda', got {values['backend']!r}")
+    if not isinstance(values["protect_first_frame"], bool):
+        raise TypeError(f"protect_first_frame must be a bool, got {values['protect_first_frame']!r}")
+    return AccelerationSettings(preset=get_preset(preset), **values)

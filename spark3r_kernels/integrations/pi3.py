@@ -1,0 +1,44 @@
+"""pi3 adapter: ``decoder[i].attn`` for odd ``i`` (18 global layers of 36 blocks), 5 register tokens, patch 14.
+
+The register tokens are shared by all frames and there is no reference frame, so frame 0 is merged like
+any other (``protect_first_frame=False`` by default). pi3 imports ``scaled_dot_product_attention`` by name
+into ``pi3.models.layers.attention``: that module attribute is patched (found from the attention class's
+module), as well as ``torch.nn.functional``'s. pi3 casts q and k to v's dtype itself. Pi3X's
+cross-attention modules are not hooked and keep the original SDPA.
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+from .base import ModelLayout, by_name_sdpa_sites, iter_candidates
+
+NAME = "pi3"
+DESCRIPTION = "a module with .decoder (a ModuleList, odd blocks attend across frames), .register_token, .encoder"
+PATCH_SIZE = 14
+NUM_SPECIAL = 5
+
+
+def find_layout(model: nn.Module) -> ModelLayout | None:
+    for root in iter_candidates(model):
+        decoder = getattr(root, "decoder", None)
+        if not isinstance(decoder, nn.ModuleList) or len(decoder) < 2:
+            continue
+        if not (hasattr(root, "register_token") and hasattr(root, "encoder")):
+            continue
+        if not all(hasattr(b, "attn") for b in decoder):
+            continue
+        attention = {i // 2: decoder[i].attn for i in range(1, len(decoder), 2)}
+        patch = getattr(root, "patch_size", PATCH_SIZE)
+        special = getattr(root, "patch_start_idx", NUM_SPECIAL)
+        return ModelLayout(
+            family=NAME,
+            num_layers=len(attention),
+            attention=attention,
+            input_module=root,
+            patch_size=patch if isinstance(patch, int) else PATCH_SIZE,
+            num_special=special if isinstance(special, int) else NUM_SPECIAL,
+            protect_first_frame=False,
+            sdpa_sites=by_name_sdpa_sites(attention.values()),
+        )
+    return None

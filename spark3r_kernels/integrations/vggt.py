@@ -1,0 +1,46 @@
+"""VGGT adapter: ``aggregator.global_blocks[i].attn`` (24 global layers), 5 special tokens, patch 14.
+
+VGGT's attention calls ``F.scaled_dot_product_attention``; under bf16 autocast it hands fp32 q, k (after its
+q/k norm and RoPE) and a bf16 v, which the dispatcher casts as autocast does. Frame 0 is the reference frame.
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+from .base import ModelLayout, by_name_sdpa_sites, iter_candidates
+
+NAME = "vggt"
+DESCRIPTION = "a module with .aggregator.global_blocks (VGGT: 24 blocks, each with .attn)"
+PATCH_SIZE = 14
+NUM_SPECIAL = 5  # 1 camera + 4 register tokens per frame
+
+
+def _int_attr(module: nn.Module, name: str, default: int) -> int:
+    value = getattr(module, name, default)
+    return value if isinstance(value, int) and not isinstance(value, bool) else default
+
+
+def find_layout(model: nn.Module) -> ModelLayout | None:
+    for root in iter_candidates(model):
+        agg = getattr(root, "aggregator", None)
+        blocks = getattr(agg, "global_blocks", None)
+        if not isinstance(blocks, nn.ModuleList) or not hasattr(agg, "frame_blocks"):
+            continue
+        # VGGT-Omega's aggregator also has global_blocks in old releases, with per-block attention modes.
+        if hasattr(agg, "global_attn_modes") or hasattr(agg, "inter_frame_blocks"):
+            continue
+        if not all(hasattr(b, "attn") for b in blocks):
+            continue
+        attention = {i: b.attn for i, b in enumerate(blocks)}
+        return ModelLayout(
+            family=NAME,
+            num_layers=len(blocks),
+            attention=attention,
+            input_module=agg,
+            patch_size=_int_attr(agg, "patch_size", PATCH_SIZE),
+            num_special=_int_attr(agg, "patch_start_idx", NUM_SPECIAL),
+            protect_first_frame=True,
+            sdpa_sites=by_name_sdpa_sites(attention.values()),
+        )
+    return None

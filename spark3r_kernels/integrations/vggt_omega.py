@@ -1,0 +1,61 @@
+"""VGGT-Omega adapter: ``aggregator.inter_frame_blocks`` (24), of which the ``"global"`` ones (19) are hooked.
+
+The register-attention blocks (2, 6, 9, 14, 20; ``inter_frame_attention_types[i] == "register"``) attend
+only over the per-frame camera and register tokens: they are left alone and keep the original SDPA. Layer
+indices are positions in the 24-block list (the ``"vggt_omega"`` preset skips the five). 17 special tokens
+(1 camera + 16 register), patch 16; frame 0 is the reference frame. Early releases named the list
+``global_blocks`` with modes ``"all"`` / ``"specials"`` in ``global_attn_modes``: both are recognised.
+
+Note: with random weights the model outputs NaN until its ViT initialisation is applied.
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+from .base import ModelLayout, by_name_sdpa_sites, iter_candidates
+
+NAME = "vggt_omega"
+DESCRIPTION = (
+    "a module with .aggregator.inter_frame_blocks and .inter_frame_attention_types "
+    "(or .global_blocks and .global_attn_modes)"
+)
+PATCH_SIZE = 16
+NUM_SPECIAL = 17  # 1 camera + 16 register tokens per frame
+_GLOBAL_MODES = ("global", "all")
+
+
+def _blocks_and_modes(agg: nn.Module):
+    names = (("inter_frame_blocks", "inter_frame_attention_types"), ("global_blocks", "global_attn_modes"))
+    for blocks_name, modes_name in names:
+        blocks = getattr(agg, blocks_name, None)
+        modes = getattr(agg, modes_name, None)
+        if isinstance(blocks, nn.ModuleList) and modes is not None and len(modes) == len(blocks):
+            return blocks, list(modes)
+    return None, None
+
+
+def find_layout(model: nn.Module) -> ModelLayout | None:
+    for root in iter_candidates(model):
+        agg = getattr(root, "aggregator", None)
+        if agg is None:
+            continue
+        blocks, modes = _blocks_and_modes(agg)
+        if blocks is None or not all(hasattr(b, "attn") for b in blocks):
+            continue
+        attention = {i: b.attn for i, b in enumerate(blocks) if modes[i] in _GLOBAL_MODES}
+        skipped = tuple(i for i in range(len(blocks)) if modes[i] not in _GLOBAL_MODES)
+        patch = getattr(agg, "patch_size", PATCH_SIZE)
+        special = getattr(agg, "patch_token_start", getattr(agg, "patch_start_idx", NUM_SPECIAL))
+        return ModelLayout(
+            family=NAME,
+            num_layers=len(blocks),
+            attention=attention,
+            input_module=agg,
+            patch_size=patch if isinstance(patch, int) else PATCH_SIZE,
+            num_special=special if isinstance(special, int) else NUM_SPECIAL,
+            protect_first_frame=True,
+            sdpa_sites=by_name_sdpa_sites(attention.values()),
+            skipped=skipped,
+        )
+    return None

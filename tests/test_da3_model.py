@@ -1,0 +1,185 @@
+"""accelerate() on a real Depth-Anything-3 network (PyPI ``depth-anything-3``, random weights, CPU-sized).
+
+DA3-Small (ViT-S, 12 blocks, ``alt_start = 4``) has 4 global layers (blocks 5, 7, 9, 11) and 8 blocks of
+frame attention; 4 frames of 56 x 70 pixels give a 4 x 5 patch grid, P = 1 + 20 tokens per frame.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import spark3r_kernels as sk
+from spark3r_kernels.integrations import find_layout, passthrough_calls
+
+pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.sh")
+
+NUM_FRAMES, IMAGE_HW = 4, (56, 70)
+PRESET = sk.Preset(4, high=(1, 2))  # DA3-Small: 4 global layers
+OUTPUT_KEYS = ("depth", "depth_conf", "extrinsics", "intrinsics")
+
+
+@pytest.fixture(scope="module")
+def model() -> torch.nn.Module:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from depth_anything_3.cfg import create_object, load_config
+        from depth_anything_3.registry import MODEL_REGISTRY
+
+        cfg = load_config(MODEL_REGISTRY["da3-small"])
+    torch.manual_seed(0)
+    return create_object(cfg).eval()
+
+
+@pytest.fixture(scope="module")
+def images() -> torch.Tensor:
+    gen = torch.Generator().manual_seed(1)
+    # Smoothly changing frames (a moving gradient plus texture): neighbouring views are redundant, as in video.
+    base = torch.rand(1, 1, 3, *IMAGE_HW, generator=gen)
+    shift = torch.linspace(0, 0.3, NUM_FRAMES).view(1, NUM_FRAMES, 1, 1, 1)
+    return (base + shift * torch.linspace(0, 1, IMAGE_HW[1])).clamp(0, 1)
+
+
+@pytest.fixture(scope="module")
+def reference(model, images) -> dict:
+    with torch.no_grad():
+        out = model(images)
+    return {k: out[k].clone() for k in OUTPUT_KEYS}
+
+
+def _run(model, images) -> dict:
+    with torch.no_grad():
+        out = model(images)
+    return {k: out[k] for k in OUTPUT_KEYS}
+
+
+def _hook_counts(model) -> list[int]:
+    return [len(m._forward_pre_hooks) + len(m._forward_hooks) for m in model.modules()]
+
+
+def test_layout_of_da3_small(model):
+    layout = find_layout(model)
+    assert layout.family == "da3"
+    assert layout.num_layers == 4
+    blocks = model.backbone.pretrained.blocks
+    assert [layout.attention[i] for i in range(4)] == [blocks[i].attn for i in (5, 7, 9, 11)]
+    assert (layout.num_special, layout.patch_size, layout.input_module) == (1, 14, model.backbone)
+
+
+def test_preset_mismatch_is_a_clear_error(model):
+    before = _hook_counts(model)
+    with pytest.raises(ValueError, match=r"14 global layers.*4 cross-frame blocks.*sk\.Preset\(4"):
+        sk.accelerate(model, preset="da3")
+    assert _hook_counts(model) == before
+    assert F.scaled_dot_product_attention is torch._C._nn.scaled_dot_product_attention
+
+
+def test_unit_factors_equal_the_original(model, images, reference):
+    with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=1, r_kv=1, multiplier=1) as handle:
+        out = _run(model, images)
+    assert dict(handle.stats.asym_calls) == {0: 1, 1: 1, 2: 1, 3: 1}
+    for key in OUTPUT_KEYS:
+        torch.testing.assert_close(out[key], reference[key], msg=key)
+
+
+def test_reductions_take_the_asym_path_on_global_layers_only(model, images, reference):
+    passthrough_before = passthrough_calls()
+    with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2) as handle:
+        out = _run(model, images)
+    assert dict(handle.stats.asym_calls) == {0: 1, 1: 1, 2: 1, 3: 1}
+    assert handle.stats.total_fallbacks == 0
+    # Every other SDPA call of the network (its 8 frame-attention blocks) ran the original.
+    assert passthrough_calls() - passthrough_before == 12 - 4
+    for key in OUTPUT_KEYS:
+        assert torch.isfinite(out[key]).all(), key
+    assert not torch.equal(out["depth"], reference["depth"]), "the reduction changed nothing"
+
+
+def test_remove_restores_the_model_exactly(model, images, reference):
+    hooks_before = _hook_counts(model)
+    state_before = {k: v.clone() for k, v in model.state_dict().items()}
+    original = F.scaled_dot_product_attention
+    handle = sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2)
+    assert F.scaled_dot_product_attention is not original
+    assert _hook_counts(model) != hooks_before
+    _run(model, images)
+    handle.remove()
+    handle.remove()  # idempotent
+    assert F.scaled_dot_product_attention is original
+    assert _hook_counts(model) == hooks_before
+    assert all(torch.equal(v, state_before[k]) for k, v in model.state_dict().items())
+    out = _run(model, images)
+    for key in OUTPUT_KEYS:
+        assert torch.equal(out[key], reference[key]), key
+
+
+def test_bf16_autocast_mixed_dtypes(model, images, reference):
+    seen = []
+
+    class Recording(sk.AccelerationHandle):
+        def compute(self, ctx, q, k, v, **kw):
+            seen.append((q.dtype, k.dtype, v.dtype))
+            return super().compute(ctx, q, k, v, **kw)
+
+    from spark3r_kernels.integrations.dispatcher import make_settings
+
+    layout = find_layout(model, "da3")
+    handle = Recording(model, layout, make_settings(PRESET, {"r_q": 2, "r_kv": 2}, True))
+    try:
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(images)
+    finally:
+        handle.remove()
+    assert seen == [(torch.bfloat16,) * 3] * 4
+    depth = out["depth"].float()
+    assert torch.isfinite(depth).all()
+    # bf16 plus reduction stays near the fp32 original on this tiny random network.
+    assert (depth - reference["depth"]).abs().max() < 0.1 * reference["depth"].abs().max()
+
+
+def test_attn_mask_falls_back_to_the_original(model, images):
+    N = NUM_FRAMES * (1 + (IMAGE_HW[0] // 14) * (IMAGE_HW[1] // 14))
+    mask = torch.ones(1, N, N, dtype=torch.bool)
+    with torch.no_grad():
+        want = model.backbone(images, attn_mask=mask)[0][0][0]
+        with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2) as handle:
+            got = model.backbone(images, attn_mask=mask)[0][0][0]
+    assert handle.stats.fallbacks == {"attn_mask": 4}
+    assert handle.stats.total_asym == 0
+    assert torch.equal(got, want)
+
+
+def test_grad_with_a_fused_backend_falls_back(model, images):
+    with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2, backend="triton") as handle:
+        out = model(images)  # parameters require grad, autograd is on
+    assert handle.stats.fallbacks == {"requires grad with a fused backend": 4}
+    assert out["depth"].requires_grad
+
+
+def test_reused_plans_across_adjacent_layers(model, images):
+    with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2, reuse_plan=2) as handle:
+        out = _run(model, images)
+    assert (handle.stats.plans_built, handle.stats.plans_reused) == (2, 2)
+    assert handle.stats.total_asym == 4
+    assert torch.isfinite(out["depth"]).all()
+
+
+def test_nested_handles_newest_wins_and_any_removal_order(model, images, reference):
+    original = F.scaled_dot_product_attention
+    outer = sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2)
+    inner = sk.accelerate(model, preset=PRESET, adapter="da3", r_q=1, r_kv=1, multiplier=1)
+    out = _run(model, images)
+    assert inner.stats.total_asym == 4 and outer.stats.total_asym == 0
+    for key in OUTPUT_KEYS:
+        torch.testing.assert_close(out[key], reference[key])
+    inner.remove()
+    assert F.scaled_dot_product_attention is not original  # outer still active
+    _run(model, images)
+    assert outer.stats.total_asym == 4
+    outer.remove()
+    assert F.scaled_dot_product_attention is original
+    out = _run(model, images)
+    assert torch.equal(out["depth"], reference["depth"])
