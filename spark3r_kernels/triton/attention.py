@@ -1,0 +1,434 @@
+"""Frame-stride flash attention in Triton (SPEC sections 2 and 3; KERNEL_NOTES "Frame-stride attention").
+
+``softmax(q k_kept^T * scale) v_kept`` where ``k_kept``/``v_kept`` are the rows of the frames ``f % r_kv == 0``
+of the full ``k``, ``v``. The kept rows are read in place: the kernel walks the kept frames and, inside each
+frame, tiles of ``BLOCK_N`` rows starting at physical row ``f * P + j0``. The last tile of a frame runs past
+``P`` into the next frame's rows (valid memory, or past the end of the tensor, where the load is bounded):
+those columns get a score of ``-inf``. No gathered copy of K/V is ever made.
+
+Design choices (why, not what):
+
+- One program per ``(query tile, b*H + h)``: query tiles on grid axis 0 so that programs running at the same
+  time walk the same K/V tiles of one head and share them in L2.
+- ``scale * log2(e)`` is folded into ``q`` once (in fp32, then rounded to q's dtype), so the inner loop uses
+  ``exp2`` and a plain subtraction; the running max and sum stay in fp32.
+- Only the last tile of each frame is masked (when ``P`` is not a multiple of ``BLOCK_N``); full tiles run
+  without any mask. ``FLAT=True`` is the alternative single loop over (frame, tile) that adds a per-column
+  bias on every tile (one FADD per score, but one software-pipelined loop instead of a loop nest).
+- ``USE_TMA=True`` (Hopper and newer, 16-byte aligned bases and strides) reads tiles through device-side
+  tensor descriptors (``tl.make_tensor_descriptor``, TMA); otherwise plain pointer loads with 64-bit row
+  offsets (``B*H*N*D`` passes 2^31 at 1,000 frames of 1,374 tokens, and VGGT's packed ``v`` has a token
+  stride of ``3*H*D``).
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import triton
+import triton.language as tl
+
+__all__ = ["SUPPORTED_HEAD_DIMS", "frame_stride_attention"]
+
+SUPPORTED_HEAD_DIMS = (32, 64, 128)
+_LOG2E = 1.4426950408889634
+
+
+def _interpreting() -> bool:
+    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
+
+
+# ----------------------------------------------------------------------------- kernel
+@triton.jit
+def _tile_update(
+    acc,
+    l_i,
+    m_i,
+    q,
+    k,
+    v,
+    j0,
+    offs_n,
+    P: tl.constexpr,
+    MASK: tl.constexpr,
+    DOT_PRECISION: tl.constexpr,
+):
+    """One online-softmax step over a (BLOCK_N, D) tile of k and v whose first row is in-frame row ``j0``."""
+    qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
+    if MASK:
+        # Rows past the frame's end belong to the next frame (or lie past the tensor): no weight.
+        qk = qk + tl.where(j0 + offs_n < P, 0.0, float("-inf"))[None, :]
+    # Every tile has at least one in-frame column, so m_ij is finite and exp2(m_i - m_ij) never sees inf - inf.
+    m_ij = tl.maximum(m_i, tl.max(qk, 1))
+    p = tl.math.exp2(qk - m_ij[:, None])
+    alpha = tl.math.exp2(m_i - m_ij)
+    l_i = l_i * alpha + tl.sum(p, 1)
+    acc = acc * alpha[:, None]
+    acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
+    return acc, l_i, m_ij
+
+
+@triton.jit
+def _load_kv(
+    k_desc,
+    v_desc,
+    k_base,
+    v_base,
+    stride_kn,
+    stride_vn,
+    row,
+    offs_n,
+    offs_d,
+    N,
+    USE_TMA: tl.constexpr,
+    BOUNDED: tl.constexpr,
+):
+    """The (BLOCK_N, D) tiles of k and v starting at physical row ``row``; ``BOUNDED`` masks rows >= N."""
+    if USE_TMA:
+        # TMA zero-fills rows past the descriptor's shape: no explicit bound needed.
+        k = k_desc.load([row, 0])
+        v = v_desc.load([row, 0])
+    else:
+        row64 = row.to(tl.int64)
+        k_ptrs = k_base + row64 * stride_kn + (offs_n[:, None] * stride_kn + offs_d[None, :])
+        v_ptrs = v_base + row64 * stride_vn + (offs_n[:, None] * stride_vn + offs_d[None, :])
+        if BOUNDED:
+            inside = (row + offs_n)[:, None] < N
+            k = tl.load(k_ptrs, mask=inside, other=0.0)
+            v = tl.load(v_ptrs, mask=inside, other=0.0)
+        else:
+            k = tl.load(k_ptrs)
+            v = tl.load(v_ptrs)
+    return k, v
+
+
+@triton.jit
+def _frame_stride_fwd(
+    Q,
+    K,
+    V,
+    O,
+    stride_qb,
+    stride_qh,
+    stride_qm,
+    stride_kb,
+    stride_kh,
+    stride_kn,
+    stride_vb,
+    stride_vh,
+    stride_vn,
+    stride_ob,
+    stride_oh,
+    stride_om,
+    H,
+    LQ,
+    N,
+    NUM_KEPT,
+    FRAME_STEP,
+    QK_SCALE,
+    L_KV,
+    P: tl.constexpr,
+    HEAD_DIM: tl.constexpr,
+    BLOCK_M: tl.constexpr,
+    BLOCK_N: tl.constexpr,
+    USE_TMA: tl.constexpr,
+    FLAT: tl.constexpr,
+    WARP_SPECIALIZE: tl.constexpr,
+    DOT_PRECISION: tl.constexpr,
+    NUM_KEPT_STATIC: tl.constexpr = 0,
+):
+    # L_KV (= NUM_KEPT * P) is only an autotuning key.
+    # NUM_KEPT_STATIC > 0 only under the interpreter: it turns scalar arguments (and every assigned value) into
+    # 1-element arrays, which NumPy >= 2.3 refuses as a range() bound. On the GPU the bound stays a run-time
+    # value (no recompilation per frame count). Written inline because the interpreter rewrites assignments.
+    pid_m = tl.program_id(0)
+    bh = tl.program_id(1)
+    b = (bh // H).to(tl.int64)
+    h = (bh % H).to(tl.int64)
+    q_base = Q + b * stride_qb + h * stride_qh
+    k_base = K + b * stride_kb + h * stride_kh
+    v_base = V + b * stride_vb + h * stride_vh
+    o_base = O + b * stride_ob + h * stride_oh
+
+    start_m = pid_m * BLOCK_M
+    offs_m = start_m + tl.arange(0, BLOCK_M)
+    offs_n = tl.arange(0, BLOCK_N)
+    offs_d = tl.arange(0, HEAD_DIM)
+
+    if USE_TMA:
+        q_desc = tl.make_tensor_descriptor(q_base, [LQ, HEAD_DIM], [stride_qm, 1], [BLOCK_M, HEAD_DIM])
+        o_desc = tl.make_tensor_descriptor(o_base, [LQ, HEAD_DIM], [stride_om, 1], [BLOCK_M, HEAD_DIM])
+        k_desc = tl.make_tensor_descriptor(k_base, [N, HEAD_DIM], [stride_kn, 1], [BLOCK_N, HEAD_DIM])
+        v_desc = tl.make_tensor_descriptor(v_base, [N, HEAD_DIM], [stride_vn, 1], [BLOCK_N, HEAD_DIM])
+        q = q_desc.load([start_m, 0])
+    else:
+        q_desc = None
+        o_desc = None
+        k_desc = None
+        v_desc = None
+        q_ptrs = q_base + offs_m[:, None].to(tl.int64) * stride_qm + offs_d[None, :]
+        q = tl.load(q_ptrs, mask=offs_m[:, None] < LQ, other=0.0)
+    # Fold scale*log2(e) into q once (fp32 product, one rounding to q's dtype): the loop then needs exp2 only.
+    q = (q.to(tl.float32) * QK_SCALE).to(q.dtype)
+
+    m_i = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
+    l_i = tl.zeros([BLOCK_M], dtype=tl.float32)
+    acc = tl.zeros([BLOCK_M, HEAD_DIM], dtype=tl.float32)
+
+    TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
+    FULL: tl.constexpr = P // BLOCK_N
+    if FLAT:
+        # One loop over every (kept frame, tile) pair; the in-frame bias is added on every tile.
+        for t in tl.range(0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES, warp_specialize=WARP_SPECIALIZE):
+            f = t // TILES
+            j0 = (t - f * TILES) * BLOCK_N
+            row = f * FRAME_STEP + j0
+            k, v = _load_kv(
+                k_desc, v_desc, k_base, v_base, stride_kn, stride_vn, row, offs_n, offs_d, N, USE_TMA, True
+            )
+            acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION)
+    else:
+        for f in range(0, NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT):
+            frame_row = f * FRAME_STEP
+            for jt in tl.range(0, FULL, warp_specialize=WARP_SPECIALIZE):
+                j0 = jt * BLOCK_N
+                k, v = _load_kv(
+                    k_desc,
+                    v_desc,
+                    k_base,
+                    v_base,
+                    stride_kn,
+                    stride_vn,
+                    frame_row + j0,
+                    offs_n,
+                    offs_d,
+                    N,
+                    USE_TMA,
+                    False,
+                )
+                acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, False, DOT_PRECISION)
+            if P % BLOCK_N != 0:
+                j0 = FULL * BLOCK_N
+                k, v = _load_kv(
+                    k_desc,
+                    v_desc,
+                    k_base,
+                    v_base,
+                    stride_kn,
+                    stride_vn,
+                    frame_row + j0,
+                    offs_n,
+                    offs_d,
+                    N,
+                    USE_TMA,
+                    True,
+                )
+                acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, True, DOT_PRECISION)
+
+    out = (acc / l_i[:, None]).to(O.dtype.element_ty)
+    if USE_TMA:
+        o_desc.store([start_m, 0], out)
+    else:
+        o_ptrs = o_base + offs_m[:, None].to(tl.int64) * stride_om + offs_d[None, :]
+        tl.store(o_ptrs, out, mask=offs_m[:, None] < LQ)
+
+
+# ----------------------------------------------------------------------------- configs
+def _config(block_m: int, block_n: int, warps: int, stages: int, flat: bool = False) -> triton.Config:
+    return triton.Config({"BLOCK_M": block_m, "BLOCK_N": block_n, "FLAT": flat}, num_warps=warps, num_stages=stages)
+
+
+# Hopper-oriented search space: 128-row query tiles (one or two warpgroups), 64/128-row K/V tiles, 2-4 stages.
+_GPU_CONFIGS = [
+    _config(128, 128, 8, 2),
+    _config(128, 128, 8, 3),
+    _config(128, 64, 4, 3),
+    _config(128, 64, 8, 3),
+    _config(128, 64, 4, 4),
+    _config(128, 128, 8, 3, flat=True),
+    _config(64, 64, 4, 3),
+]
+# The interpreter runs one program at a time in NumPy: one small config keeps the tests fast.
+_INTERPRETER_CONFIGS = [_config(32, 32, 4, 1)]
+
+
+def _prune(configs, named_args, **kwargs):
+    """Drop configs whose shared memory cannot fit (D=128 with deep 128-row K/V pipelines)."""
+    D = kwargs.get("HEAD_DIM", named_args.get("HEAD_DIM"))
+    kept = [
+        c
+        for c in configs
+        if not (D == 128 and c.kwargs["BLOCK_N"] * c.num_stages > 256) and not (D == 32 and c.kwargs["BLOCK_M"] > 128)
+    ]
+    return kept or configs[:1]
+
+
+_frame_stride_fwd_tuned = triton.autotune(
+    configs=_INTERPRETER_CONFIGS if _interpreting() else _GPU_CONFIGS,
+    key=["P", "HEAD_DIM", "L_KV", "USE_TMA", "DOT_PRECISION"],
+    prune_configs_by={"early_config_prune": _prune},
+)(_frame_stride_fwd)
+
+
+# ----------------------------------------------------------------------------- launcher
+def _tma_allocator(size: int, alignment: int, stream: int | None) -> torch.Tensor:
+    return torch.empty(size, dtype=torch.int8, device="cuda")
+
+
+def _ensure_allocator() -> None:
+    """Device-side tensor descriptors need a scratch allocator; install one unless the user set their own."""
+    try:
+        from triton.runtime._allocation import NullAllocator, _allocator
+    except ImportError:  # layout of a future Triton: set ours unconditionally
+        triton.set_allocator(_tma_allocator)
+        return
+    if isinstance(_allocator.get(), NullAllocator):
+        triton.set_allocator(_tma_allocator)
+
+
+def _tma_ok(*tensors: torch.Tensor) -> bool:
+    """TMA needs 16-byte aligned bases and 16-byte multiples for every stride but the last (which is 1)."""
+    for t in tensors:
+        es = t.element_size()
+        if t.data_ptr() % 16 or any((s * es) % 16 for s in t.stride()[:-1]):
+            return False
+    return True
+
+
+def _tma_available(device: torch.device) -> bool:
+    if _interpreting() or device.type != "cuda":
+        return False
+    return torch.cuda.get_device_capability(device)[0] >= 9 and hasattr(tl, "make_tensor_descriptor")
+
+
+def _last_dim_contiguous(x: torch.Tensor) -> torch.Tensor:
+    # Copy only when the head dimension itself is strided: any other stride is handled in the kernel.
+    return x if x.stride(-1) == 1 or x.shape[-1] == 1 else x.contiguous()
+
+
+def frame_stride_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    num_frames: int,
+    r_kv: int,
+    scale: float,
+    out: torch.Tensor | None = None,
+    use_tma: bool | None = None,
+    _config: dict | None = None,
+) -> torch.Tensor:
+    """Attention of ``q`` over the kept frames (``f % r_kv == 0``) of the full ``k``, ``v``, fused.
+
+    Parameters
+    ----------
+    q : (B, H, Lq, D) tensor
+        Queries, any ``Lq`` (e.g. merged queries), any strides.
+    k, v : (B, H, N, D) tensors
+        Full keys and values, ``N = num_frames * P``, any strides (VGGT's packed qkv views included); a copy
+        is made only when ``stride(-1) != 1``.
+    num_frames : int
+        ``S``, the number of frames of ``k`` and ``v``.
+    r_kv : int
+        Keep frames ``0, r_kv, 2*r_kv, ...``; 1 is plain attention, ``r_kv >= num_frames`` keeps frame 0 only.
+    scale : float
+        Logit scale (the API passes ``1/sqrt(D)`` by default).
+    out : (B, H, Lq, D) tensor, optional
+        Written in place (q's dtype, ``stride(-1) == 1``) and returned.
+    use_tma : bool, optional
+        Force tensor-descriptor (TMA) loads on or off; default: on for Hopper and newer when bases and
+        strides are 16-byte aligned.
+
+    Returns
+    -------
+    (B, H, Lq, D) tensor in q's dtype.
+
+    Notes
+    -----
+    float16/bfloat16: tensor-core dots in the input dtype with fp32 accumulation; probabilities are rounded
+    to the input dtype for the ``P @ V`` dot, as in FlashAttention. float32: both dots run as 3xTF32
+    (``input_precision="tf32x3"``: each operand split into a TF32 high and low part, error close to fp32's)
+    with fp32 probabilities. Head dims 32, 64 and 128 only. Inference only (no autograd).
+    """
+    B, H, Lq, D = q.shape
+    N = k.shape[2]
+    if D not in SUPPORTED_HEAD_DIMS:
+        raise ValueError(
+            f"q.shape[-1] (head dim D) = {D} is not supported by the Triton frame-stride attention; "
+            f"supported: {SUPPORTED_HEAD_DIMS} (use backend='torch' for other head dims)"
+        )
+    if num_frames < 1 or N % num_frames:
+        raise ValueError(f"k has N={N} tokens, not a positive multiple of num_frames={num_frames}")
+    if r_kv < 1:
+        raise ValueError(f"r_kv must be >= 1, got {r_kv}")
+    P = N // num_frames
+    if P == 0:
+        raise ValueError("k and v have no tokens (N = 0): attention over an empty key set is undefined")
+    if q.dtype not in (torch.float16, torch.bfloat16, torch.float32):
+        raise TypeError(f"q.dtype must be float16, bfloat16 or float32, got {q.dtype}")
+    if out is None:
+        out = torch.empty((B, H, Lq, D), dtype=q.dtype, device=q.device)
+    elif out.shape != (B, H, Lq, D) or out.dtype != q.dtype or out.device != q.device or out.stride(-1) != 1:
+        raise ValueError(
+            f"out must be a (B, H, Lq, D) = {(B, H, Lq, D)} tensor of q's dtype {q.dtype} on {q.device} with "
+            f"stride(-1) == 1, got {tuple(out.shape)}, {out.dtype}, {out.device}, strides {out.stride()}"
+        )
+    if Lq == 0 or B * H == 0:
+        return out
+    q, k, v = _last_dim_contiguous(q), _last_dim_contiguous(k), _last_dim_contiguous(v)
+
+    num_kept = (num_frames + r_kv - 1) // r_kv
+    if use_tma is None:
+        use_tma = _tma_available(q.device) and _tma_ok(q, k, v, out)
+    if use_tma:
+        _ensure_allocator()
+    precision = "tf32x3" if q.dtype == torch.float32 else "tf32"
+
+    args = (
+        q,
+        k,
+        v,
+        out,
+        q.stride(0),
+        q.stride(1),
+        q.stride(2),
+        k.stride(0),
+        k.stride(1),
+        k.stride(2),
+        v.stride(0),
+        v.stride(1),
+        v.stride(2),
+        out.stride(0),
+        out.stride(1),
+        out.stride(2),
+        H,
+        Lq,
+        N,
+        num_kept,
+        r_kv * P,
+        float(scale) * _LOG2E,
+        num_kept * P,
+    )
+    common = {
+        "P": P,
+        "HEAD_DIM": D,
+        "USE_TMA": bool(use_tma),
+        "DOT_PRECISION": precision,
+        "NUM_KEPT_STATIC": num_kept if _interpreting() else 0,
+    }
+    if _config is None:
+
+        def grid(meta):
+            return (triton.cdiv(Lq, meta["BLOCK_M"]), B * H)
+
+        _frame_stride_fwd_tuned[grid](*args, WARP_SPECIALIZE=False, **common)
+    else:
+        # Explicit block sizes (tests and benchmarks): bypass the autotuner.
+        cfg = dict(_config)
+        launch = {"num_warps": cfg.pop("num_warps", 4), "num_stages": cfg.pop("num_stages", 2)}
+        cfg.setdefault("FLAT", False)
+        cfg.setdefault("WARP_SPECIALIZE", False)
+        grid = (triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)
+        _frame_stride_fwd[grid](*args, **common, **cfg, **launch)
+    return out
