@@ -1,0 +1,353 @@
+"""Adapters' shape logic and the dispatcher's switching, on small module trees with the same paths as VGGT,
+pi3 and VGGT-Omega (those models are not on PyPI; the real-model path is tested on DA3 in test_da3_model.py).
+
+The skeletons are tiny alternating-attention networks (frame attention, then attention over all frames)
+whose attention modules call SDPA the way each model does: ``F.scaled_dot_product_attention`` (VGGT,
+VGGT-Omega) or a module-level name imported from ``torch.nn.functional`` (pi3).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.nn.functional import scaled_dot_product_attention  # pi3 style: a by-name import
+
+import spark3r_kernels as sk
+from spark3r_kernels.integrations import current_context, find_layout, passthrough_calls
+from spark3r_kernels.integrations.base import frames_and_size
+
+TORCH_SDPA = torch._C._nn.scaled_dot_product_attention
+THIS_MODULE = sys.modules[__name__]
+DIM, HEADS = 16, 2
+
+
+class Attention(nn.Module):
+    """q, k, v of shape (B, H, N, D) from one packed linear, then ``F.scaled_dot_product_attention``."""
+
+    def __init__(self, causal: bool = False, dropout: float = 0.0) -> None:
+        super().__init__()
+        self.qkv = nn.Linear(DIM, 3 * DIM)
+        self.proj = nn.Linear(DIM, DIM)
+        self.causal, self.dropout = causal, dropout
+
+    def sdpa(self, q, k, v):
+        return F.scaled_dot_product_attention(q, k, v, is_causal=self.causal, dropout_p=self.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, N, C = x.shape
+        q, k, v = self.qkv(x).view(B, N, 3, HEADS, C // HEADS).permute(2, 0, 3, 1, 4).unbind(0)
+        return self.proj(self.sdpa(q, k, v).transpose(1, 2).reshape(B, N, C))
+
+
+class ByNameAttention(Attention):
+    def sdpa(self, q, k, v):
+        return scaled_dot_product_attention(q, k, v)
+
+
+class Block(nn.Module):
+    def __init__(self, attn_cls=Attention, **kw) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(DIM)
+        self.attn = attn_cls(**kw)
+
+    def forward(self, x):
+        return x + self.attn(self.norm(x))
+
+
+def _tokens(images, patch_embed, special):
+    B, S, _, H, W = images.shape
+    x = patch_embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+    return torch.cat([special.expand(B * S, -1, -1), x], dim=1), B, S
+
+
+class VGGTAggregator(nn.Module):
+    def __init__(self, depth=24, patch=14, special=5, global_kw=None) -> None:
+        super().__init__()
+        self.patch_size, self.patch_start_idx = patch, special
+        self.patch_embed = nn.Conv2d(3, DIM, patch, patch)
+        self.special = nn.Parameter(torch.randn(1, special, DIM))
+        self.frame_blocks = nn.ModuleList(Block() for _ in range(depth))
+        self.global_blocks = nn.ModuleList(Block(**(global_kw or {})) for _ in range(depth))
+
+    def forward(self, images):
+        x, B, S = _tokens(images, self.patch_embed, self.special)
+        P = x.shape[1]
+        for frame, glob in zip(self.frame_blocks, self.global_blocks, strict=True):
+            x = glob(frame(x).reshape(B, S * P, DIM)).reshape(B * S, P, DIM)
+        return x.reshape(B, S, P, DIM)
+
+
+class VGGTLike(nn.Module):
+    def __init__(self, **kw) -> None:
+        super().__init__()
+        self.aggregator = VGGTAggregator(**kw)
+
+    def forward(self, images):
+        return self.aggregator(images if images.dim() == 5 else images[None])
+
+
+class Pi3Like(nn.Module):
+    def __init__(self, global_layers=18) -> None:
+        super().__init__()
+        self.patch_size, self.patch_start_idx = 14, 5
+        self.encoder = nn.Conv2d(3, DIM, 14, 14)
+        self.register_token = nn.Parameter(torch.randn(1, 5, DIM))
+        self.decoder = nn.ModuleList(Block(ByNameAttention) for _ in range(2 * global_layers))
+
+    def forward(self, imgs):
+        x, B, S = _tokens(imgs, self.encoder, self.register_token)
+        P = x.shape[1]
+        for i, blk in enumerate(self.decoder):
+            x = blk(x.reshape(B * S, P, DIM) if i % 2 == 0 else x.reshape(B, S * P, DIM))
+        return x.reshape(B, S, P, DIM)
+
+
+REGISTER_BLOCKS = (2, 6, 9, 14, 20)
+
+
+class OmegaAggregator(nn.Module):
+    def __init__(self, old_names: bool = False) -> None:
+        super().__init__()
+        self.patch_size, self.patch_token_start = 16, 17
+        self.patch_embed = nn.Conv2d(3, DIM, 16, 16)
+        self.special = nn.Parameter(torch.randn(1, 17, DIM))
+        self.frame_blocks = nn.ModuleList(Block() for _ in range(24))
+        blocks = nn.ModuleList(Block() for _ in range(24))
+        modes = [("specials" if old_names else "register") if i in REGISTER_BLOCKS else "x" for i in range(24)]
+        modes = [m if m != "x" else ("all" if old_names else "global") for m in modes]
+        if old_names:
+            self.global_blocks, self.global_attn_modes = blocks, modes
+        else:
+            self.inter_frame_blocks, self.inter_frame_attention_types = blocks, modes
+        self._blocks, self._modes = blocks, modes
+
+    def forward(self, images):
+        x, B, S = _tokens(images, self.patch_embed, self.special)
+        P = x.shape[1]
+        for frame, blk, mode in zip(self.frame_blocks, self._blocks, self._modes, strict=True):
+            x = frame(x).reshape(B, S, P, DIM)
+            if mode in ("global", "all"):
+                x = blk(x.reshape(B, S * P, DIM)).reshape(B, S, P, DIM)
+            else:  # register attention: only the 17 special tokens of every frame attend across frames
+                specials = blk(x[:, :, :17].reshape(B, S * 17, DIM)).reshape(B, S, 17, DIM)
+                x = torch.cat([specials, x[:, :, 17:]], dim=2)
+            x = x.reshape(B * S, P, DIM)
+        return x.reshape(B, S, P, DIM)
+
+
+class OmegaLike(nn.Module):
+    def __init__(self, old_names: bool = False) -> None:
+        super().__init__()
+        self.aggregator = OmegaAggregator(old_names)
+
+    def forward(self, images):
+        return self.aggregator(images["images"] if isinstance(images, dict) else images)
+
+
+def _video(B, S, H, W, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    base = torch.rand(B, 1, 3, H, W, generator=gen)
+    return base + 0.05 * torch.arange(S).view(1, S, 1, 1, 1) * torch.rand(B, 1, 3, H, W, generator=gen)
+
+
+def _record_contexts(module: nn.Module, seen: list):
+    # Registered after accelerate's own pre-hook, so it sees the context that hook pushed.
+    return module.register_forward_pre_hook(lambda m, args: seen.append(current_context()))
+
+
+@pytest.fixture(autouse=True)
+def _no_leaks():
+    yield
+    assert F.scaled_dot_product_attention is TORCH_SDPA, "a test left torch's SDPA patched"
+    assert THIS_MODULE.scaled_dot_product_attention is TORCH_SDPA
+    assert current_context() is None
+
+
+# ----------------------------------------------------------------------------- VGGT
+def test_vggt_layout_context_and_unbatched_input():
+    torch.manual_seed(0)
+    model = VGGTLike().eval()
+    layout = find_layout(model)
+    assert (layout.family, layout.num_layers, layout.patch_size, layout.num_special) == ("vggt", 24, 14, 5)
+    assert layout.attention[3] is model.aggregator.global_blocks[3].attn
+    images = _video(1, 3, 28, 42)[0]  # (S, 3, H, W): VGGT accepts unbatched input
+    with torch.no_grad():
+        want = model(images)
+    seen: list = []
+    with sk.accelerate(model, preset="vggt", r_q=1, r_kv=1, multiplier=1) as handle:
+        hook = _record_contexts(model.aggregator.global_blocks[5].attn, seen)
+        with torch.no_grad():
+            got = model(images)
+        hook.remove()
+    ctx = seen[0]
+    assert (ctx.layer, ctx.batch_size, ctx.num_frames, ctx.image_hw) == (5, 1, 3, (28, 42))
+    assert (ctx.patch_hw, ctx.num_special, ctx.tokens_per_frame, ctx.num_tokens) == ((2, 3), 5, 11, 33)
+    assert ctx.handle is handle and ctx.module is model.aggregator.global_blocks[5].attn
+    assert dict(handle.stats.asym_calls) == dict.fromkeys(range(24), 1)
+    torch.testing.assert_close(got, want)
+
+
+def test_vggt_reduced_and_skipped_layers():
+    torch.manual_seed(0)
+    model = VGGTLike().eval()
+    images = _video(2, 6, 28, 28)
+    with torch.no_grad():
+        want = model(images)
+    preset = sk.Preset(24, high=range(11, 17), skip=(0, 23))
+    before = passthrough_calls()
+    with sk.accelerate(model, preset=preset, adapter="vggt", r_q=2, r_kv=2) as handle, torch.no_grad():
+        got = model(images)
+    assert dict(handle.stats.skipped_calls) == {0: 1, 23: 1}
+    assert sorted(handle.stats.asym_calls) == list(range(1, 23))
+    assert passthrough_calls() - before == 24  # the frame blocks
+    assert torch.isfinite(got).all() and not torch.equal(got, want)
+
+
+def test_token_count_mismatch_is_a_clear_error():
+    model = VGGTLike()
+    model.aggregator.patch_start_idx = 4  # the adapter now believes in 4 special tokens, the model has 5
+    with sk.accelerate(model, preset="vggt") as handle, pytest.raises(ValueError, match=r"N=14 tokens.*S\*P = 12"):
+        model(_video(1, 2, 28, 14))
+    assert handle.stats.total_asym == 0
+
+
+def test_autograd_through_the_reference_backend():
+    torch.manual_seed(0)
+    model = VGGTLike(depth=24)
+    with sk.accelerate(model, preset="vggt", r_q=2, r_kv=2) as handle:
+        model(_video(1, 4, 28, 28)).square().mean().backward()
+    assert handle.stats.total_asym == 24 and handle.stats.total_fallbacks == 0
+    grad = model.aggregator.global_blocks[0].attn.qkv.weight.grad
+    assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize(
+    ("kw", "reason"), [({"causal": True}, "is_causal"), ({"dropout": 0.5}, "dropout_p > 0")], ids=["causal", "dropout"]
+)
+def test_calls_outside_the_method_fall_back(kw, reason):
+    model = VGGTLike(global_kw=kw).eval()
+    torch.manual_seed(0)
+    images = _video(1, 2, 28, 28)
+    with sk.accelerate(model, preset="vggt", r_q=2, r_kv=2) as handle, torch.no_grad():
+        model(images)
+    assert handle.stats.fallbacks == {reason: 24}
+    assert handle.stats.total_asym == 0
+
+
+def test_block_called_outside_the_model_forward_is_left_alone():
+    model = VGGTLike().eval()
+    with sk.accelerate(model, preset="vggt") as handle, torch.no_grad():
+        model.aggregator.global_blocks[0](torch.randn(1, 20, DIM))
+    assert handle.stats.fallbacks == {"no model input seen": 1}
+
+
+def test_an_exception_inside_the_model_leaves_no_context_behind():
+    model = VGGTLike().eval()
+
+    def boom(module, args):
+        raise RuntimeError("boom")
+
+    with sk.accelerate(model, preset="vggt") as handle:
+        # Fails inside global block 3, while layer 3's attention has not started: layers 0-2 have run.
+        hook = model.aggregator.global_blocks[3].attn.qkv.register_forward_pre_hook(boom)
+        with pytest.raises(RuntimeError, match="boom"), torch.no_grad():
+            model(_video(1, 2, 28, 28))
+        hook.remove()
+        assert current_context() is None
+        with torch.no_grad():
+            model(_video(1, 2, 28, 28))
+    assert handle.stats.asym_calls[2] == 2 and handle.stats.asym_calls[3] == 1  # still works after the failure
+
+
+# ----------------------------------------------------------------------------- pi3
+def test_pi3_patches_its_by_name_import_and_restores_it():
+    torch.manual_seed(0)
+    model = Pi3Like().eval()
+    layout = find_layout(model, "pi3")
+    assert layout.num_layers == 18 and layout.attention[0] is model.decoder[1].attn
+    assert layout.attention[17] is model.decoder[35].attn
+    assert (THIS_MODULE, "scaled_dot_product_attention") in layout.sdpa_sites
+    images = _video(1, 3, 28, 28)
+    with torch.no_grad():
+        want = model(images)
+    handle = sk.accelerate(model, preset="pi3", r_q=2, r_kv=2)
+    try:
+        assert THIS_MODULE.scaled_dot_product_attention is not TORCH_SDPA
+        assert handle.settings.protect_first_frame is False  # pi3 has no reference frame
+        with torch.no_grad():
+            got = model(images)
+    finally:
+        handle.remove()
+    assert THIS_MODULE.scaled_dot_product_attention is TORCH_SDPA
+    assert dict(handle.stats.asym_calls) == dict.fromkeys(range(18), 1)
+    assert torch.isfinite(got).all() and not torch.equal(got, want)
+
+
+# ----------------------------------------------------------------------------- VGGT-Omega
+@pytest.mark.parametrize("old_names", [False, True], ids=["inter_frame_blocks", "global_blocks"])
+def test_vggt_omega_leaves_register_attention_alone(old_names):
+    torch.manual_seed(0)
+    model = OmegaLike(old_names).eval()
+    layout = find_layout(model)
+    assert layout.family == "vggt_omega"
+    assert (layout.num_layers, layout.skipped, layout.patch_size, layout.num_special) == (24, REGISTER_BLOCKS, 16, 17)
+    assert sorted(layout.attention) == [i for i in range(24) if i not in REGISTER_BLOCKS]
+    images = {"images": _video(2, 3, 32, 48)}
+    before = passthrough_calls()
+    seen: list = []
+    with sk.accelerate(model, preset="vggt_omega", r_q=2, r_kv=2) as handle, torch.no_grad():
+        _record_contexts(layout.attention[0], seen)
+        out = model(images)
+    assert sorted(handle.stats.asym_calls) == sorted(layout.attention)
+    assert not handle.stats.skipped_calls and not handle.stats.fallbacks
+    assert passthrough_calls() - before == 24 + len(REGISTER_BLOCKS)  # frame blocks + register attention
+    assert (seen[0].batch_size, seen[0].patch_hw, seen[0].tokens_per_frame) == (2, (2, 3), 23)
+    assert torch.isfinite(out).all()
+
+
+# ----------------------------------------------------------------------------- handles and options
+def test_handles_on_two_models_any_removal_order():
+    a, b = VGGTLike().eval(), Pi3Like().eval()
+    ha = sk.accelerate(a, preset="vggt", r_q=2, r_kv=2)
+    hb = sk.accelerate(b, preset="pi3", r_q=2, r_kv=2)
+    with torch.no_grad():
+        a(_video(1, 2, 28, 28))
+        b(_video(1, 2, 28, 28))
+    assert ha.stats.total_asym == 24 and hb.stats.total_asym == 18
+    ha.remove()
+    assert F.scaled_dot_product_attention is not TORCH_SDPA  # still needed by hb
+    with torch.no_grad():
+        b(_video(1, 2, 28, 28))
+    assert hb.stats.total_asym == 36
+    hb.remove()
+
+
+def test_option_errors():
+    model = VGGTLike()
+    with pytest.raises(TypeError, match="unknown accelerate.. option.*r_qq"):
+        sk.accelerate(model, preset="vggt", r_qq=2)
+    with pytest.raises(ValueError, match="r_kv must be an integer"):
+        sk.accelerate(model, preset="vggt", r_kv=0)
+    with pytest.raises(ValueError, match="backend must be"):
+        sk.accelerate(model, preset="vggt", backend="tpu")
+    with pytest.raises(ValueError, match="does not look like a supported model"):
+        sk.accelerate(nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="does not look like"):
+        sk.accelerate(model, preset="pi3")
+    with pytest.raises(ValueError, match=r"24 global layers.*18 cross-frame blocks.*sk\.Preset\(18"):
+        sk.accelerate(Pi3Like(), preset="vggt", adapter="pi3")
+    assert all(not m._forward_pre_hooks for m in model.modules())
+
+
+def test_frames_and_size_reads_every_input_form():
+    x5, x4 = torch.zeros(2, 3, 3, 28, 42), torch.zeros(3, 3, 28, 42)
+    assert frames_and_size((x5,), {}, "m") == (2, 3, (28, 42))
+    assert frames_and_size((x4,), {}, "m") == (1, 3, (28, 42))
+    assert frames_and_size((), {"images": x5}, "m") == (2, 3, (28, 42))
+    assert frames_and_size(({"images": x4},), {}, "m") == (1, 3, (28, 42))
+    with pytest.raises(ValueError, match=r"expected \(B, S, 3, H, W\).*shape \(3, 4\)"):
+        frames_and_size((torch.zeros(3, 4),), {}, "m")
