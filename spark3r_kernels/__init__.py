@@ -4,6 +4,7 @@
 layer: queries are merged inside groups of frames, keys/values are pruned to every ``r_kv``-th frame.
 """
 
+from . import distributed
 from .api import asym_sdpa, frame_stride_attention, merge, plan_merge, unmerge
 from .plan import MergeLayout, MergePlan
 from .schedule import PRESETS, Preset, get_preset, layer_r_kv, reduction_factors
@@ -22,6 +23,7 @@ __all__ = [
     "__version__",
     "accelerate",
     "asym_sdpa",
+    "distributed",
     "frame_stride_attention",
     "get_preset",
     "layer_r_kv",

@@ -1,0 +1,478 @@
+"""Frame-parallel Spark3R attention over a ``torch.distributed`` process group (NCCL on GPUs, gloo on CPU).
+
+Each rank holds a contiguous chunk of frames of one video: frames ``[frame_offset, frame_offset +
+num_frames)``, all tokens of each (``N_local = num_frames * P``). Everything a global layer needs from
+other frames is the pruned K/V (frames ``f % r_kv == 0`` in GLOBAL indices), so that is all that crosses
+the wire: one all-gather of every rank's kept frames. Queries are merged rank-locally, which reproduces the
+single-process plan exactly when every chunk boundary is a multiple of ``group_size`` (or the video's end):
+matching groups, the cyclic destination offset ``f % s^2`` and frame-0 protection all use global frame
+indices (``plan_merge(..., frame_offset=...)``).
+
+``num_frames`` is the rank's LOCAL frame count, so that ``N = num_frames * P`` holds for the tensors a rank
+passes, as in the single-process :func:`spark3r_kernels.asym_sdpa`; the global count is the sum over ranks.
+The chunk layout is checked once per call by a small all-gather (a few ints per rank, one host sync), or
+once per forward pass by :func:`frame_chunks`, whose result passed as ``chunks=`` skips that exchange.
+
+Inference only: the all-gather carries no gradient.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+import torch.distributed as dist
+
+from . import api
+from .api import _check_int, _check_qkv, _check_tensor, _reject_sdpa_extras
+from .plan import resolve_patch_hw
+from .schedule import _check_factor, get_preset, layer_r_kv, reduction_factors
+
+__all__ = ["FrameChunks", "asym_sdpa", "frame_chunks", "gather_kept_kv", "kept_frame_count"]
+
+_DTYPE_CODE = {torch.float32: 0, torch.float16: 1, torch.bfloat16: 2}
+_NONE = -1  # stands for an option left at None in the exchanged metadata
+
+
+# ----------------------------------------------------------------------------- chunk layout
+def kept_frame_count(frame_offset: int, num_frames: int, r_kv: int) -> int:
+    """Number of frames ``f`` in ``[frame_offset, frame_offset + num_frames)`` with ``f % r_kv == 0``."""
+    return -(-(frame_offset + num_frames) // r_kv) - -(-frame_offset // r_kv)
+
+
+@dataclass(frozen=True)
+class FrameChunks:
+    """Which frames each rank of a process group holds (from :func:`frame_chunks`).
+
+    Attributes
+    ----------
+    offsets : tuple of int
+        First global frame of each rank, in rank order.
+    counts : tuple of int
+        Number of frames of each rank, in rank order.
+    rank : int
+        This process's rank in the group.
+    """
+
+    offsets: tuple[int, ...]
+    counts: tuple[int, ...]
+    rank: int
+
+    @property
+    def world_size(self) -> int:
+        return len(self.offsets)
+
+    @property
+    def num_frames(self) -> int:
+        """Global frame count ``S`` (the sum over ranks)."""
+        return sum(self.counts)
+
+    @property
+    def frame_offset(self) -> int:
+        return self.offsets[self.rank]
+
+    @property
+    def local_frames(self) -> int:
+        return self.counts[self.rank]
+
+    def kept_counts(self, r_kv: int) -> tuple[int, ...]:
+        """Kept frames (``f % r_kv == 0``) of each rank, in rank order."""
+        return tuple(kept_frame_count(o, n, r_kv) for o, n in zip(self.offsets, self.counts, strict=True))
+
+    def split_group_ranks(self, group_size: int) -> list[int]:
+        """Ranks whose chunk starts or ends inside a merge group of ``group_size`` frames."""
+        S = self.num_frames
+        return [
+            r
+            for r, (o, n) in enumerate(zip(self.offsets, self.counts, strict=True))
+            if o % group_size or ((o + n) % group_size and o + n != S)
+        ]
+
+    def describe(self) -> str:
+        return ", ".join(
+            f"rank {r}: frames [{o}, {o + n})" for r, (o, n) in enumerate(zip(self.offsets, self.counts, strict=True))
+        )
+
+
+def _group_info(group) -> tuple[int, int, str]:
+    if not dist.is_available() or not dist.is_initialized():
+        raise RuntimeError(
+            "spark3r_kernels.distributed needs an initialized torch.distributed process group: call "
+            "torch.distributed.init_process_group('nccl' on GPUs, 'gloo' on CPU) on every rank first"
+        )
+    return dist.get_rank(group), dist.get_world_size(group), str(dist.get_backend(group))
+
+
+def _exchange_device(backend: str, like: torch.Tensor | None) -> torch.device:
+    if "nccl" in backend:
+        if like is not None and like.is_cuda:
+            return like.device
+        return torch.device("cuda", torch.cuda.current_device())
+    return torch.device("cpu")
+
+
+def _all_gather_ints(values: list[int], group, device: torch.device, world: int) -> list[list[int]]:
+    """All-gather a short list of ints from every rank (one host sync)."""
+    mine = torch.tensor(values, dtype=torch.int64, device=device)
+    out = torch.empty(world * len(values), dtype=torch.int64, device=device)
+    _all_gather_flat(out, mine, group)
+    flat = out.tolist()
+    return [flat[r * len(values) : (r + 1) * len(values)] for r in range(world)]
+
+
+def _all_gather_flat(out: torch.Tensor, inp: torch.Tensor, group, async_op: bool = False):
+    # all_gather_single is the name torch >= 2.12 prefers; older versions only have all_gather_into_tensor.
+    fn = getattr(dist, "all_gather_single", None) or dist.all_gather_into_tensor
+    return fn(out, inp, group=group, async_op=async_op)
+
+
+def _chunks_from_rows(rows: list[list[int]], rank: int) -> FrameChunks:
+    chunks = FrameChunks(tuple(r[0] for r in rows), tuple(r[1] for r in rows), rank)
+    order = sorted(range(chunks.world_size), key=lambda r: chunks.offsets[r])
+    expected = 0
+    for r in order:
+        if chunks.offsets[r] != expected:
+            hint = (
+                " (num_frames is each rank's LOCAL frame count, frame_offset its first GLOBAL frame)"
+                if chunks.offsets[r] < expected
+                else ""
+            )
+            raise ValueError(
+                f"the ranks' frame chunks must tile frames [0, S) without gaps or overlaps, got "
+                f"{chunks.describe()}{hint}"
+            )
+        expected += chunks.counts[r]
+    return chunks
+
+
+def frame_chunks(num_frames: int, frame_offset: int, *, group=None) -> FrameChunks:
+    """Collect every rank's chunk of frames (a collective: every rank of ``group`` must call it).
+
+    Parameters
+    ----------
+    num_frames : int
+        This rank's LOCAL frame count (>= 1).
+    frame_offset : int
+        Global index of this rank's first frame.
+    group : ProcessGroup, optional
+        Default: the default (world) group.
+
+    Returns
+    -------
+    FrameChunks, identical on every rank. Raises ``ValueError`` on every rank when the chunks do not tile
+    ``[0, S)`` (gaps, overlaps, or a rank passing the global count as ``num_frames``).
+    Pass the result as ``chunks=`` to :func:`asym_sdpa` to skip the per-call check (no host sync).
+    """
+    rank, world, backend = _group_info(group)
+    error = None
+    try:
+        _check_int(num_frames, "num_frames", 1)
+        _check_int(frame_offset, "frame_offset", 0)
+    except (TypeError, ValueError) as exc:
+        error = exc
+    ok = error is None
+    rows = _all_gather_ints(
+        [int(ok), frame_offset if ok else 0, num_frames if ok else 0], group, _exchange_device(backend, None), world
+    )
+    _raise_if_any_failed(rows, rank, error)
+    return _chunks_from_rows([row[1:] for row in rows], rank)
+
+
+def _raise_if_any_failed(rows: list[list[int]], rank: int, error: Exception | None) -> None:
+    # Every rank takes part in the exchange before raising, so a bad argument on one rank gives an
+    # error on all of them instead of a hang in the next collective.
+    if error is not None:
+        raise error
+    failed = [r for r, row in enumerate(rows) if not row[0]]
+    if failed:
+        raise ValueError(
+            f"rank(s) {failed} failed their local argument checks (see their error); rank {rank} stops too"
+        )
+
+
+# ----------------------------------------------------------------------------- the K/V exchange
+@lru_cache(maxsize=32)
+def _compaction_index(world: int, n_max: int, kept: tuple[int, ...], order: tuple[int, ...], device: torch.device):
+    idx = [r * n_max + i for r in order for i in range(kept[r])]
+    return torch.tensor(idx, dtype=torch.int64, device=device)
+
+
+def gather_kept_kv(
+    k: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    chunks: FrameChunks,
+    r_kv: int,
+    group=None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """All-gather every rank's kept frames (``f % r_kv == 0``, global ``f``) of ``k`` and ``v``.
+
+    A collective. One all-gather moves k and v together; ranks with fewer kept frames pad up to the
+    largest count, and the padding is dropped afterwards (one copy, only when counts differ or ranks are
+    not in frame order).
+
+    Parameters
+    ----------
+    k, v : (B, H, N_local, D), ``N_local = chunks.local_frames * P``, any strides, same dtype
+    chunks : FrameChunks
+    r_kv : int
+    group : ProcessGroup, optional
+
+    Returns
+    -------
+    k_kept, v_kept : (B, H, K * P, D) with ``K = ceil(S / r_kv)`` kept frames in global frame order; views
+    of one token-major buffer (token stride ``2 * B * H * D``, last-dim stride 1).
+    """
+    B, H, N, D = k.shape
+    n_loc = chunks.local_frames
+    P = N // n_loc
+    world = chunks.world_size
+    kept = chunks.kept_counts(r_kv)
+    n_max = max(kept)
+    first = -(-chunks.frame_offset // r_kv) * r_kv - chunks.frame_offset  # first kept local frame
+    send = torch.empty(n_max * P, 2, B, H, D, dtype=k.dtype, device=k.device)
+    mine = kept[chunks.rank]
+    if mine:
+        dst = send[: mine * P].view(mine, P, 2, B, H, D)
+        for i, x in enumerate((k, v)):
+            dst[:, :, i].copy_(x.unflatten(2, (n_loc, P))[:, :, first::r_kv].permute(2, 3, 0, 1, 4))
+    recv = torch.empty(world * n_max * P, 2, B, H, D, dtype=k.dtype, device=k.device)
+    _all_gather_flat(recv, send, group)
+    order = tuple(sorted(range(world), key=lambda r: chunks.offsets[r]))
+    if any(c != n_max for c in kept) or order != tuple(range(world)):
+        idx = _compaction_index(world, n_max, kept, order, recv.device)
+        recv = recv.view(world * n_max, P * 2 * B * H * D).index_select(0, idx).view(-1, 2, B, H, D)
+    return recv[:, 0].permute(1, 2, 0, 3), recv[:, 1].permute(1, 2, 0, 3)
+
+
+# ----------------------------------------------------------------------------- the operator
+def _scale_bits(scale: float | None) -> int:
+    return _NONE if scale is None else struct.unpack("<q", struct.pack("<d", float(scale)))[0]
+
+
+_FIELDS = (
+    "ok",
+    "frame_offset",
+    "num_frames",
+    "tokens per frame P",
+    "batch B",
+    "heads H",
+    "head dim D",
+    "dtype",
+    "r_q",
+    "r_kv",
+    "group_size",
+    "num_special",
+    "patch h",
+    "patch w",
+    "protect_first_frame",
+    "layer",
+    "multiplier",
+    "scale",
+    "allow_split_groups",
+    "metric given",
+)
+
+
+def asym_sdpa(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    num_frames: int,
+    frame_offset: int,
+    group=None,
+    chunks: FrameChunks | None = None,
+    allow_split_groups: bool = False,
+    patch_hw: tuple[int, int] | None = None,
+    num_special: int = 5,
+    r_q: int | None = None,
+    r_kv: int | None = None,
+    preset: str | object | None = None,
+    layer: int | None = None,
+    multiplier: int | None = None,
+    group_size: int = 20,
+    protect_first_frame: bool = True,
+    metric: torch.Tensor | None = None,
+    scale: float | None = None,
+    backend: str = "auto",
+    attn_mask: torch.Tensor | None = None,
+    dropout_p: float = 0.0,
+    is_causal: bool = False,
+    enable_gqa: bool = False,
+) -> torch.Tensor:
+    """Frame-parallel :func:`spark3r_kernels.asym_sdpa`: this rank's frames attend to every rank's kept K/V.
+
+    A collective: every rank of ``group`` calls it with its own chunk. The result on each rank equals the
+    single-process ``asym_sdpa`` of the whole video restricted to the rank's tokens (same plan, same kept
+    K/V) when every chunk boundary is a multiple of ``group_size``.
+
+    Parameters
+    ----------
+    q, k, v : (B, H, N_local, D), ``N_local = num_frames * P``; any strides. Mixed dtypes only inside autocast.
+    num_frames : int
+        This rank's LOCAL frame count; the global count ``S`` is the sum over the ranks.
+    frame_offset : int
+        Global index of this rank's first frame. The chunks must tile ``[0, S)``; rank order need not
+        follow frame order.
+    group : ProcessGroup, optional
+        Default: the default (world) group. NCCL for CUDA tensors, gloo for CPU tensors.
+    chunks : FrameChunks, optional
+        From :func:`frame_chunks`, computed once per forward pass: skips the per-call check of chunk layout,
+        shapes and options across ranks (which costs a small all-gather and a host sync). The caller then
+        guarantees that every rank passes the same B, H, P, D, dtype and options.
+    allow_split_groups : bool
+        A chunk boundary inside a merge group is an error unless this is True: then that group is matched
+        separately on each side of the boundary, a plan that differs from the single-process one.
+    patch_hw, num_special, group_size, protect_first_frame, metric, scale, backend :
+        As in :func:`spark3r_kernels.asym_sdpa`; ``metric`` is this rank's (B, N_local, C).
+    r_q, r_kv, preset, layer, multiplier :
+        As in :func:`spark3r_kernels.asym_sdpa`; ``None`` factors come from the GLOBAL frame count. A layer
+        the preset skips runs plain attention, which gathers every frame's K/V (the full cost).
+    attn_mask, dropout_p, is_causal, enable_gqa :
+        Accepted only at their defaults.
+
+    Returns
+    -------
+    (B, H, N_local, D) in q's dtype (after the autocast rule). Inference only (raises when an input
+    requires grad): the all-gather carries no gradient.
+    """
+    rank, world, pg_backend = _group_info(group)
+    error: Exception | None = None
+    meta = [0] * len(_FIELDS)
+    try:
+        _reject_sdpa_extras(attn_mask, dropout_p, is_causal, enable_gqa)
+        q, k, v = _check_qkv(q, k, v, query_length_free=False)
+        if torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)):
+            raise ValueError(
+                "spark3r_kernels.distributed.asym_sdpa is inference-only (its K/V all-gather carries no "
+                "gradient): run it under torch.no_grad() / torch.inference_mode()"
+            )
+        B, H, N, D = q.shape
+        try:
+            n_loc = api._check_frames(N, num_frames)
+            h, w = resolve_patch_hw(N // n_loc, num_special, patch_hw)
+        except ValueError as exc:
+            raise ValueError(f"{exc} (num_frames is this rank's LOCAL frame count: N_local = num_frames * P)") from None
+        _check_int(frame_offset, "frame_offset", 0)
+        _check_int(num_special, "num_special", 0)
+        _check_int(group_size, "group_size", 1)
+        if not isinstance(protect_first_frame, bool):
+            raise TypeError(f"protect_first_frame must be a bool, got {protect_first_frame!r}")
+        if not isinstance(allow_split_groups, bool):
+            raise TypeError(f"allow_split_groups must be a bool, got {allow_split_groups!r}")
+        if (preset is None) != (layer is None):
+            raise ValueError(
+                f"preset and layer go together (got preset={preset!r}, layer={layer!r}): the layer-adaptive "
+                "rule needs the layer's index among the preset's global layers"
+            )
+        if preset is not None:
+            get_preset(preset)
+        r_q = None if r_q is None else _check_factor(r_q, "r_q")
+        r_kv = None if r_kv is None else _check_factor(r_kv, "r_kv")
+        P = N // n_loc
+        if metric is not None:
+            metric = _check_tensor(metric, "metric", (3,))
+            if metric.shape[:2] != (B, N):
+                raise ValueError(f"metric must be (B, N_local, C) = ({B}, {N}, C), got {tuple(metric.shape)}")
+            api._same_device({"q": q, "metric": metric})
+        if chunks is not None:
+            if not isinstance(chunks, FrameChunks):
+                raise TypeError(f"chunks must be a FrameChunks (from frame_chunks), got {type(chunks).__name__}")
+            if (chunks.rank, chunks.world_size) != (rank, world) or (chunks.frame_offset, chunks.local_frames) != (
+                frame_offset,
+                n_loc,
+            ):
+                raise ValueError(
+                    f"chunks ({chunks.describe()}) do not describe this call on rank {rank} of {world}: "
+                    f"frame_offset={frame_offset}, num_frames={n_loc}"
+                )
+        meta = [
+            1,
+            frame_offset,
+            n_loc,
+            P,
+            B,
+            H,
+            D,
+            _DTYPE_CODE[q.dtype],
+            _NONE if r_q is None else r_q,
+            _NONE if r_kv is None else r_kv,
+            group_size,
+            num_special,
+            h,
+            w,
+            int(protect_first_frame),
+            _NONE if layer is None else int(layer),
+            _NONE if multiplier is None else int(multiplier),
+            _scale_bits(scale),
+            int(allow_split_groups),
+            int(metric is not None),
+        ]
+    except (TypeError, ValueError) as exc:
+        if chunks is not None:
+            raise  # no exchange happens with chunks given, so nobody waits on this rank
+        error = exc
+
+    if chunks is None:
+        rows = _all_gather_ints(meta, group, _exchange_device(pg_backend, q if error is None else None), world)
+        _raise_if_any_failed(rows, rank, error)
+        for i, name in enumerate(_FIELDS[3:], start=3):
+            values = [row[i] for row in rows]
+            if len(set(values)) > 1:
+                shown = ", ".join(f"rank {r}: {_show(name, x)}" for r, x in enumerate(values))
+                raise ValueError(f"the ranks disagree on {name} ({shown}); every rank must pass the same")
+        chunks = _chunks_from_rows([row[1:3] for row in rows], rank)
+
+    S = chunks.num_frames
+    auto_rq, auto_rkv = reduction_factors(S)
+    r_q = auto_rq if r_q is None else r_q
+    r_kv = auto_rkv if r_kv is None else r_kv
+    if preset is not None:
+        layer_kv = layer_r_kv(get_preset(preset), layer, r_kv, multiplier)
+        if layer_kv is None:  # a layer left unaccelerated: plain attention over every frame
+            r_q, r_kv = 1, 1
+        else:
+            r_kv = layer_kv
+    if r_q > 1 and not allow_split_groups:
+        split = chunks.split_group_ranks(group_size)
+        if split:
+            raise ValueError(
+                f"frame chunks split merge groups of group_size={group_size} frames at rank(s) {split} "
+                f"({chunks.describe()}): query merging is then no longer rank-local. Make every chunk boundary "
+                f"a multiple of {group_size}, or pass allow_split_groups=True to match each side of a split "
+                "group separately (a plan that differs from the single-process one)"
+            )
+    scale = 1.0 / math.sqrt(D) if scale is None else float(scale)
+
+    k_kept, v_kept = gather_kept_kv(k, v, chunks=chunks, r_kv=r_kv, group=group)
+    n_kept = math.ceil(S / r_kv)
+    if r_q == 1:
+        return api.frame_stride_attention(q, k_kept, v_kept, num_frames=n_kept, r_kv=1, scale=scale, backend=backend)
+    plan = api.plan_merge(
+        q if metric is None else metric,
+        num_frames=n_loc,
+        r_q=r_q,
+        patch_hw=(h, w),
+        num_special=num_special,
+        group_size=group_size,
+        protect_first_frame=protect_first_frame,
+        backend=backend,
+        frame_offset=chunks.frame_offset,
+    )
+    q_merged = api.merge(q, plan, backend=backend)
+    y = api.frame_stride_attention(q_merged, k_kept, v_kept, num_frames=n_kept, r_kv=1, scale=scale, backend=backend)
+    return api.unmerge(y, plan, backend=backend)
+
+
+def _show(name: str, value: int) -> str:
+    if name == "dtype":
+        return {c: str(d) for d, c in _DTYPE_CODE.items()}[value]
+    if value == _NONE:
+        return "None"
+    if name == "scale":
+        return repr(struct.unpack("<d", struct.pack("<q", value))[0])
+    return str(value)
