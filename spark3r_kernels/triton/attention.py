@@ -108,7 +108,7 @@ def _frame_stride_fwd(
     Q,
     K,
     V,
-    O,
+    Out,
     stride_qb,
     stride_qh,
     stride_qm,
@@ -149,7 +149,7 @@ def _frame_stride_fwd(
     q_base = Q + b * stride_qb + h * stride_qh
     k_base = K + b * stride_kb + h * stride_kh
     v_base = V + b * stride_vb + h * stride_vh
-    o_base = O + b * stride_ob + h * stride_oh
+    o_base = Out + b * stride_ob + h * stride_oh
 
     start_m = pid_m * BLOCK_M
     offs_m = start_m + tl.arange(0, BLOCK_M)
@@ -180,13 +180,13 @@ def _frame_stride_fwd(
     FULL: tl.constexpr = P // BLOCK_N
     if FLAT:
         # One loop over every (kept frame, tile) pair; the in-frame bias is added on every tile.
-        for t in tl.range(0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES, warp_specialize=WARP_SPECIALIZE):
+        for t in tl.range(
+            0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES, warp_specialize=WARP_SPECIALIZE
+        ):
             f = t // TILES
             j0 = (t - f * TILES) * BLOCK_N
             row = f * FRAME_STEP + j0
-            k, v = _load_kv(
-                k_desc, v_desc, k_base, v_base, stride_kn, stride_vn, row, offs_n, offs_d, N, USE_TMA, True
-            )
+            k, v = _load_kv(k_desc, v_desc, k_base, v_base, stride_kn, stride_vn, row, offs_n, offs_d, N, USE_TMA, True)
             acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION)
     else:
         for f in range(0, NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT):
@@ -226,7 +226,7 @@ def _frame_stride_fwd(
                 )
                 acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, True, DOT_PRECISION)
 
-    out = (acc / l_i[:, None]).to(O.dtype.element_ty)
+    out = (acc / l_i[:, None]).to(Out.dtype.element_ty)
     if USE_TMA:
         o_desc.store([start_m, 0], out)
     else:
@@ -235,18 +235,24 @@ def _frame_stride_fwd(
 
 
 # ----------------------------------------------------------------------------- configs
-def _config(block_m: int, block_n: int, warps: int, stages: int, flat: bool = False) -> triton.Config:
-    return triton.Config({"BLOCK_M": block_m, "BLOCK_N": block_n, "FLAT": flat}, num_warps=warps, num_stages=stages)
+def _config(
+    block_m: int, block_n: int, warps: int, stages: int, flat: bool = False, maxnreg: int | None = None
+) -> triton.Config:
+    return triton.Config(
+        {"BLOCK_M": block_m, "BLOCK_N": block_n, "FLAT": flat}, num_warps=warps, num_stages=stages, maxnreg=maxnreg
+    )
 
 
-# Hopper-oriented search space: 128-row query tiles (one or two warpgroups), 64/128-row K/V tiles, 2-4 stages.
+# Hopper-oriented search space: 128-row query tiles (one or two warpgroups), 64/128-row K/V tiles, 2-3 stages.
+# maxnreg=128 with 8 warps and 2 stages lets two programs share an SM (65,536 registers, ~82 KB of shared
+# memory each), so one program's softmax can overlap the other's tensor-core work.
 _GPU_CONFIGS = [
     _config(128, 128, 8, 2),
     _config(128, 128, 8, 3),
-    _config(128, 64, 4, 3),
-    _config(128, 64, 8, 3),
-    _config(128, 64, 4, 4),
     _config(128, 128, 8, 3, flat=True),
+    _config(128, 128, 8, 2, flat=True, maxnreg=128),
+    _config(128, 64, 4, 3),
+    _config(128, 64, 4, 3, flat=True),
     _config(64, 64, 4, 3),
 ]
 # The interpreter runs one program at a time in NumPy: one small config keeps the tests fast.
@@ -427,6 +433,9 @@ def frame_stride_attention(
         # Explicit block sizes (tests and benchmarks): bypass the autotuner.
         cfg = dict(_config)
         launch = {"num_warps": cfg.pop("num_warps", 4), "num_stages": cfg.pop("num_stages", 2)}
+        if cfg.get("maxnreg") is not None:
+            launch["maxnreg"] = cfg.pop("maxnreg")
+        cfg.pop("maxnreg", None)
         cfg.setdefault("FLAT", False)
         cfg.setdefault("WARP_SPECIALIZE", False)
         grid = (triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)
