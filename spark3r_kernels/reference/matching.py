@@ -34,13 +34,14 @@ def cosine_matches(metric: torch.Tensor, layout: MergeLayout) -> tuple[torch.Ten
     n_src = layout.num_sources
     scores = torch.full((B, n_src), float("-inf"), dtype=torch.float32, device=device)
     best = torch.full((B, n_src), -1, dtype=torch.int64, device=device)
+    unit = _normalized(metric)
     so, do = layout.src_offsets_host, layout.dst_offsets_host
     for g in range(layout.num_groups):
         if so[g] == so[g + 1] or do[g] == do[g + 1]:
             continue
         src_tok = layout.src_index[so[g] : so[g + 1]]
         dst_tok = layout.dst_index[do[g] : do[g + 1]]
-        sim = _normalized(metric[:, src_tok]) @ _normalized(metric[:, dst_tok]).transpose(1, 2)
+        sim = unit[:, src_tok] @ unit[:, dst_tok].transpose(1, 2)
         val, arg = sim.max(dim=-1)  # first maximal index on ties: the smallest destination
         scores[:, so[g] : so[g + 1]] = val
         best[:, so[g] : so[g + 1]] = dst_tok[arg]

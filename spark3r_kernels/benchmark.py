@@ -1,0 +1,174 @@
+"""One benchmark harness: timing, FLOP and byte counts, measured ceilings, CSV rows and a PNG plot.
+
+Used by ``python -m spark3r_kernels bench``, the scripts in ``bench/`` and the demo. Times are medians
+of CUDA-event timings on GPUs (``triton.testing.do_bench``) and of wall-clock loops on CPUs.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import math
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+__all__ = [
+    "Ceilings",
+    "ResultRow",
+    "append_csv",
+    "attention_flops",
+    "device_name",
+    "environment",
+    "matching_flops",
+    "measure_ceilings",
+    "plot_time_vs_frames",
+    "time_ms",
+]
+
+
+def device_name(device: torch.device | str) -> str:
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU ({platform.processor() or platform.machine()}, {os.cpu_count()} threads)"
+
+
+def environment(device: torch.device | str) -> dict[str, str]:
+    """Card, versions and date: written next to every number."""
+    env = {
+        "card": device_name(device),
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda or "-",
+        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+    }
+    try:
+        import triton
+
+        env["triton"] = triton.__version__
+    except ImportError:  # pragma: no cover - triton is a dependency
+        env["triton"] = "-"
+    return env
+
+
+def time_ms(fn: Callable[[], object], *, device: torch.device | str, warmup: int = 3, rep: int = 10) -> float:
+    """Median time of ``fn()`` in milliseconds (after warm-up)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        import triton.testing
+
+        return float(triton.testing.do_bench(fn, warmup=25, rep=100, return_mode="median"))
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(rep):
+        t0 = time.perf_counter()
+        fn()
+        samples.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(samples)
+
+
+def attention_flops(batch: int, heads: int, q_len: int, kv_len: int, head_dim: int) -> float:
+    """Two matmuls of ``2 * Lq * Lkv * D`` each, per (batch, head)."""
+    return 4.0 * batch * heads * q_len * kv_len * head_dim
+
+
+def matching_flops(layout, batch: int, channels: int) -> float:
+    """``2 * sum_g n_src_g * n_dst_g * C``: the similarity products of grouped matching."""
+    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    pairs = sum((so[g + 1] - so[g]) * (do[g + 1] - do[g]) for g in range(layout.num_groups))
+    return 2.0 * batch * pairs * channels
+
+
+@dataclass
+class Ceilings:
+    matmul_tflops: float
+    copy_gbps: float
+
+
+def measure_ceilings(device: torch.device | str, dtype: torch.dtype = torch.bfloat16) -> Ceilings:
+    """Measured matmul rate (TF/s, random data) and device-to-device copy bandwidth (GB/s, read+write)."""
+    device = torch.device(device)
+    n = 8192 if device.type == "cuda" else 1024
+    dt = dtype if device.type == "cuda" else torch.float32
+    a = torch.randn(n, n, device=device, dtype=dt)
+    b = torch.randn(n, n, device=device, dtype=dt)
+    t = time_ms(lambda: a @ b, device=device)
+    numel = (1 << 30) // 2 if device.type == "cuda" else 1 << 24
+    src = torch.randn(numel, device=device, dtype=torch.float16)
+    dst = torch.empty_like(src)
+    t_copy = time_ms(lambda: dst.copy_(src), device=device)
+    return Ceilings(2 * n**3 / t / 1e9, 2 * src.numel() * src.element_size() / t_copy / 1e6)
+
+
+@dataclass
+class ResultRow:
+    """One timed thing; ``extra`` holds free-form columns."""
+
+    op: str
+    impl: str
+    frames: int
+    r_q: int
+    r_kv: int
+    ms: float
+    tflops: float = float("nan")
+    gbps: float = float("nan")
+    peak_extra_gib: float = float("nan")
+    note: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+def append_csv(path: str | Path, rows: list[ResultRow], env: dict[str, str]) -> None:
+    """Append rows (with the environment columns) to a CSV, writing the header once."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    records = []
+    for r in rows:
+        d = asdict(r)
+        d.update(d.pop("extra"))
+        d.update(env)
+        records.append(d)
+    if not records:
+        return
+    keys = list(dict.fromkeys(k for rec in records for k in rec))
+    exists = path.exists() and path.stat().st_size > 0
+    if exists:
+        with path.open() as f:
+            header = next(csv.reader(f), [])
+        keys = header + [k for k in keys if k not in header]
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+        if not exists:
+            writer.writeheader()
+        writer.writerows(records)
+
+
+def plot_time_vs_frames(rows: list[ResultRow], path: str | Path, title: str) -> None:
+    """Log-log time vs frames, one line per ``impl`` of the end-to-end op."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for impl in dict.fromkeys(r.impl for r in rows):
+        pts = sorted((r.frames, r.ms) for r in rows if r.impl == impl and math.isfinite(r.ms))
+        if pts:
+            ax.plot(*zip(*pts, strict=True), marker="o", label=impl)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("frames S")
+    ax.set_ylabel("time per global-attention layer (ms)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
