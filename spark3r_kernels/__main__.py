@@ -24,7 +24,7 @@ def _demo_parser() -> argparse.ArgumentParser:
         prog="python -m spark3r_kernels demo",
         description="Dense SDPA vs Spark3R asym_sdpa on synthetic video-like tokens (VGGT-shaped).",
     )
-    p.add_argument("--frames", type=int, default=None, help="S (default: 120 on CPU, 1000 on CUDA)")
+    p.add_argument("--frames", type=int, default=None, help="S (default: 120 on CPU, 500 on CUDA)")
     p.add_argument("--grid", type=int, default=None, help="patch grid side h = w (default: 8 on CPU, 37 on CUDA)")
     p.add_argument("--special", type=int, default=5, help="special tokens per frame (VGGT: 5)")
     p.add_argument("--heads", type=int, default=None, help="default: 4 on CPU, 16 (VGGT) on CUDA")
@@ -43,7 +43,7 @@ def demo(argv: list[str]) -> int:
         print("error: --device cuda but no CUDA device is available", file=sys.stderr)
         return 2
     on_gpu = device.type == "cuda"
-    S = args.frames or (1000 if on_gpu else 120)
+    S = args.frames or (500 if on_gpu else 120)
     grid = args.grid or (37 if on_gpu else 8)
     heads = args.heads or (16 if on_gpu else 4)
     dtype = _DTYPES[args.dtype or ("bfloat16" if on_gpu else "float32")]

@@ -58,9 +58,31 @@ def environment(device: torch.device | str) -> dict[str, str]:
 
 
 def time_ms(fn: Callable[[], object], *, device: torch.device | str, warmup: int = 3, rep: int = 10) -> float:
-    """Median time of ``fn()`` in milliseconds (after warm-up)."""
+    """Median time of ``fn()`` in milliseconds (after warm-up).
+
+    On CUDA: ``triton.testing.do_bench`` (CUDA events, L2 flushed) for ordinary ops; ops slower than
+    50 ms (dense attention over long videos) are timed as the median of 3 event-timed calls after one
+    warm-up call instead, so a 20 s call is not repeated for seconds of "rep" budget.
+    """
     device = torch.device(device)
     if device.type == "cuda":
+        fn()
+        torch.cuda.synchronize(device)
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        first = start.elapsed_time(end)
+        if first > 50.0:
+            samples = [first]
+            for _ in range(2):
+                start.record()
+                fn()
+                end.record()
+                end.synchronize()
+                samples.append(start.elapsed_time(end))
+            return statistics.median(samples)
         import triton.testing
 
         return float(triton.testing.do_bench(fn, warmup=25, rep=100, return_mode="median"))
