@@ -226,6 +226,15 @@ def gather_kept_kv(
     k_kept, v_kept : (B, H, K * P, D) with ``K = ceil(S / r_kv)`` kept frames in global frame order; views
     of one token-major buffer (token stride ``2 * B * H * D``, last-dim stride 1).
     """
+    return _start_gather(k, v, chunks, r_kv, group, async_op=False)()
+
+
+def _start_gather(k, v, chunks: FrameChunks, r_kv: int, group, async_op: bool):
+    """Pack this rank's kept frames and start the all-gather; returns ``finish() -> (k_kept, v_kept)``.
+
+    With ``async_op`` the collective runs while the caller does other work (NCCL: on its own stream;
+    ``finish`` makes the current stream wait for it, without a host sync).
+    """
     B, H, N, D = k.shape
     n_loc = chunks.local_frames
     P = N // n_loc
@@ -233,6 +242,8 @@ def gather_kept_kv(
     kept = chunks.kept_counts(r_kv)
     n_max = max(kept)
     first = -(-chunks.frame_offset // r_kv) * r_kv - chunks.frame_offset  # first kept local frame
+    # Token-major (token, k|v, B, H, D): the gathered buffer is then already (B, H, tokens, D) through a
+    # strided view, so no copy is needed after the collective when every rank sends the same count.
     send = torch.empty(n_max * P, 2, B, H, D, dtype=k.dtype, device=k.device)
     mine = kept[chunks.rank]
     if mine:
@@ -240,12 +251,21 @@ def gather_kept_kv(
         for i, x in enumerate((k, v)):
             dst[:, :, i].copy_(x.unflatten(2, (n_loc, P))[:, :, first::r_kv].permute(2, 3, 0, 1, 4))
     recv = torch.empty(world * n_max * P, 2, B, H, D, dtype=k.dtype, device=k.device)
-    _all_gather_flat(recv, send, group)
+    work = _all_gather_flat(recv, send, group, async_op=async_op)
     order = tuple(sorted(range(world), key=lambda r: chunks.offsets[r]))
-    if any(c != n_max for c in kept) or order != tuple(range(world)):
-        idx = _compaction_index(world, n_max, kept, order, recv.device)
-        recv = recv.view(world * n_max, P * 2 * B * H * D).index_select(0, idx).view(-1, 2, B, H, D)
-    return recv[:, 0].permute(1, 2, 0, 3), recv[:, 1].permute(1, 2, 0, 3)
+
+    def finish() -> tuple[torch.Tensor, torch.Tensor]:
+        out = recv
+        if work is not None:
+            work.wait()
+        del send_alive[:]
+        if any(c != n_max for c in kept) or order != tuple(range(world)):
+            idx = _compaction_index(world, n_max, kept, order, recv.device)
+            out = recv.view(world * n_max, P * 2 * B * H * D).index_select(0, idx).view(-1, 2, B, H, D)
+        return out[:, 0].permute(1, 2, 0, 3), out[:, 1].permute(1, 2, 0, 3)
+
+    send_alive = [send]  # the send buffer must outlive the collective
+    return finish
 
 
 # ----------------------------------------------------------------------------- the operator
@@ -448,9 +468,11 @@ def asym_sdpa(
             )
     scale = 1.0 / math.sqrt(D) if scale is None else float(scale)
 
-    k_kept, v_kept = gather_kept_kv(k, v, chunks=chunks, r_kv=r_kv, group=group)
+    # The all-gather runs while this rank matches and merges its queries, which need no other rank.
+    finish_gather = _start_gather(k, v, chunks, r_kv, group, async_op=True)
     n_kept = math.ceil(S / r_kv)
     if r_q == 1:
+        k_kept, v_kept = finish_gather()
         return api.frame_stride_attention(q, k_kept, v_kept, num_frames=n_kept, r_kv=1, scale=scale, backend=backend)
     plan = api.plan_merge(
         q if metric is None else metric,
@@ -464,6 +486,7 @@ def asym_sdpa(
         frame_offset=chunks.frame_offset,
     )
     q_merged = api.merge(q, plan, backend=backend)
+    k_kept, v_kept = finish_gather()
     y = api.frame_stride_attention(q_merged, k_kept, v_kept, num_frames=n_kept, r_kv=1, scale=scale, backend=backend)
     return api.unmerge(y, plan, backend=backend)
 
