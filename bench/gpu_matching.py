@@ -10,6 +10,7 @@ GB/s against a measured device-to-device copy, peak extra memory); writes the sa
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import os
@@ -23,8 +24,9 @@ import triton.testing
 from spark3r_kernels import reference as ref
 from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
-from spark3r_kernels.triton import matching as tmatch
-from spark3r_kernels.triton import merge as tmerge
+
+tmatch = importlib.import_module("spark3r_kernels.triton.matching")
+tmerge = importlib.import_module("spark3r_kernels.triton.merge")  # the module, not the function
 
 B, H, D, P, NS, HW = 1, 16, 64, 1374, 5, (37, 37)
 C = H * D

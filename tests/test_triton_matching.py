@@ -1,0 +1,233 @@
+"""Triton grouped cosine matching vs the reference (CPU: TRITON_INTERPRET=1, float32/float16, small shapes).
+
+Two kinds of checks (SPEC, "Testing parity without flaky ties"):
+(a) inputs built with clear winners (each source a noisy copy of one chosen destination, merged and
+    unmerged sources separated by a wide score gap): exact plans;
+(b) video-like inputs: optimality within tolerance under the reference similarities.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from spark3r_kernels import api
+from spark3r_kernels import reference as ref
+from spark3r_kernels.plan import merge_layout, plan_from_matches
+from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
+
+tmatch = pytest.importorskip("spark3r_kernels.triton.matching")
+
+# (name, num_frames, patch_hw, num_special, r_q, group_size, protect_first_frame, batch)
+CASES = [
+    ("short_last_group_b2", 5, (6, 6), 5, 2, 3, True, 2),
+    ("one_frame", 1, (6, 6), 0, 4, 20, False, 1),
+    ("S_lt_group", 3, (4, 4), 1, 3, 20, True, 1),
+    ("odd_nonsquare_cell3", 4, (5, 7), 17, 5, 2, False, 1),
+    ("nonsquare_ns17", 3, (4, 6), 17, 2, 20, False, 2),
+    ("no_destinations", 3, (1, 6), 5, 2, 2, False, 1),
+    ("frame0_alone", 4, (4, 4), 5, 4, 1, True, 1),
+]
+
+
+def _layout(case, device="cpu"):
+    _, S, hw, ns, r_q, G, protect, _ = case
+    return merge_layout(
+        num_frames=S,
+        tokens_per_frame=ns + hw[0] * hw[1],
+        patch_hw=hw,
+        num_special=ns,
+        r_q=r_q,
+        group_size=G,
+        protect_first_frame=protect,
+        device=device,
+    )
+
+
+def _normalized64(metric: torch.Tensor) -> torch.Tensor:
+    m = ref.metric_from_q(metric) if metric.dim() == 4 else metric
+    m = m.double()
+    return m / m.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+
+
+def _clear_winner_metric(layout, batch: int, channels: int, seed: int) -> torch.Tensor:
+    """(B, N, C) float32: each source = its destination + eps * noise; merged sources (by construction)
+    have eps in [0.05, 0.3], the others eps in [0.7, 1.0], so both the argmax and the top-m cut are clear."""
+    gen = torch.Generator().manual_seed(seed)
+    N = layout.num_tokens
+    x = torch.randn(batch, N, channels, generator=gen)
+    so, do, mc = layout.src_offsets_host, layout.dst_offsets_host, layout.merge_counts_host
+    for b in range(batch):
+        for g in range(layout.num_groups):
+            n_s, n_d = so[g + 1] - so[g], do[g + 1] - do[g]
+            if n_s == 0 or n_d == 0:
+                continue
+            src = layout.src_index[so[g] : so[g + 1]]
+            dst = layout.dst_index[do[g] : do[g + 1]]
+            pick = dst[torch.randint(n_d, (n_s,), generator=gen)]
+            perm = torch.randperm(n_s, generator=gen)
+            m = mc[g]
+            eps = torch.empty(n_s)
+            eps[perm[:m]] = torch.linspace(0.05, 0.3, m)
+            eps[perm[m:]] = torch.linspace(0.7, 1.0, n_s - m)
+            noise = torch.randn(n_s, channels, generator=gen)
+            noise = noise / noise.norm(dim=-1, keepdim=True) * x[b, pick].norm(dim=-1, keepdim=True)
+            x[b, src] = x[b, pick] + eps[:, None] * noise
+    return x
+
+
+def _check_optimal(metric, layout, scores, best, tol):
+    """Each choice is optimal within tol under float64 similarities; the top-m cut holds within tol."""
+    B = scores.shape[0]
+    nm = _normalized64(metric)
+    n_src = layout.num_sources
+    has_dst = best >= 0
+    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    for g in range(layout.num_groups):
+        a, e = so[g], so[g + 1]
+        if a == e:
+            continue
+        if do[g] == do[g + 1]:
+            assert torch.isneginf(scores[:, a:e]).all() and (best[:, a:e] == -1).all()
+            continue
+        dst = layout.dst_index[do[g] : do[g + 1]]
+        assert torch.isin(best[:, a:e], dst).all(), "a chosen destination is not in the source's group"
+    src = layout.src_index
+    sim_all = torch.full((B, n_src), float("-inf"), dtype=torch.float64)
+    best_ref = torch.full((B, n_src), float("-inf"), dtype=torch.float64)
+    for g in range(layout.num_groups):
+        a, e = so[g], so[g + 1]
+        if a == e or do[g] == do[g + 1]:
+            continue
+        dst = layout.dst_index[do[g] : do[g + 1]]
+        sim = nm[:, src[a:e]] @ nm[:, dst].transpose(1, 2)
+        best_ref[:, a:e] = sim.max(-1).values
+        chosen = torch.searchsorted(dst, best[:, a:e])
+        sim_all[:, a:e] = torch.gather(sim, 2, chosen[..., None])[..., 0]
+    valid = torch.isfinite(best_ref)
+    assert (sim_all[valid] >= best_ref[valid] - tol).all(), "a source's choice is not optimal within tol"
+    assert (scores.double()[valid] - sim_all[valid]).abs().max().item() <= tol if valid.any() else True
+    plan = plan_from_matches(scores, best, layout)
+    t2r = plan.token_to_row
+    merged = t2r[:, src] == torch.gather(t2r, 1, best.clamp_min(0))
+    merged &= has_dst
+    for b in range(B):
+        for g in range(layout.num_groups):
+            a, e = so[g], so[g + 1]
+            mg, s = merged[b, a:e], sim_all[b, a:e]
+            assert int(mg.sum()) == layout.merge_counts_host[g]
+            if mg.any() and (~mg).any():
+                assert s[mg].min() >= s[~mg].max() - tol, "the merged set is not the top-m within tol"
+
+
+def _to_q(metric: torch.Tensor, heads: int) -> torch.Tensor:
+    """(B, N, C) -> (B, H, N, D) non-contiguous view (heads concatenated = the metric)."""
+    B, N, C = metric.shape
+    return metric.view(B, N, heads, C // heads).permute(0, 2, 1, 3)
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_clear_winners_exact_plan(case, dtype):
+    layout = _layout(case)
+    batch = case[-1]
+    metric = _clear_winner_metric(layout, batch, 64, seed=hash(case[0]) % 1000).to(dtype)
+    q = _to_q(metric, heads=4)
+    rs, rb = ref.cosine_matches(metric, layout)
+    for x in (q, metric):
+        s, b = tmatch.cosine_matches(x, layout)
+        assert s.dtype == torch.float32 and b.dtype == torch.int64
+        assert s.shape == b.shape == (batch, layout.num_sources)
+        assert torch.equal(b, rb)
+        finite = torch.isfinite(rs)
+        assert torch.equal(torch.isneginf(s), ~finite)
+        assert (s[finite] - rs[finite]).abs().max().item() <= 1e-5 if finite.any() else True
+        plan, rplan = plan_from_matches(s, b, layout), plan_from_matches(rs, rb, layout)
+        assert torch.equal(plan.token_to_row, rplan.token_to_row)
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_video_like_optimal_within_tol(case, dtype):
+    layout = _layout(case)
+    batch = case[-1]
+    P = layout.tokens_per_frame
+    q, _, _ = video_like_qkv(batch, 2, layout.num_frames, P, 16, dtype=dtype, packed=True, seed=3)
+    assert q.stride(-2) == 3 * 2 * 16  # a strided view of packed qkv, as VGGT passes it
+    s, b = tmatch.cosine_matches(q, layout)
+    _check_optimal(q, layout, s, b, tol=1e-5 if dtype == torch.float32 else 1e-4)
+
+
+@pytest.mark.parametrize("channels", [40, 96])
+def test_bnc_metric_unaligned_channels(channels):
+    """(B, N, C) metrics with C not a multiple of the 64-wide chunk (masked last chunk)."""
+    layout = _layout(CASES[0])
+    x = video_like_tokens(2, layout.num_frames, layout.tokens_per_frame, channels, seed=5)
+    s, b = tmatch.cosine_matches(x, layout)
+    _check_optimal(x, layout, s, b, tol=1e-5)
+    # non-contiguous token stride: the same metric inside a wider buffer
+    wide = torch.randn(2, layout.num_tokens, channels + 8)
+    wide[..., :channels] = x
+    s2, b2 = tmatch.cosine_matches(wide[..., :channels], layout)
+    assert torch.equal(b2, b) and torch.allclose(s2, s, atol=1e-6)
+
+
+def test_head_dim_not_power_of_two():
+    layout = _layout(CASES[3])
+    q, _, _ = video_like_qkv(1, 3, layout.num_frames, layout.tokens_per_frame, 24, seed=7)
+    s, b = tmatch.cosine_matches(q, layout)
+    _check_optimal(q, layout, s, b, tol=1e-5)
+
+
+def test_ties_go_to_smallest_destination():
+    """All destinations of a group identical: every source must pick the group's first destination."""
+    layout = _layout(CASES[0])
+    x = torch.randn(2, layout.num_tokens, 32)
+    do = layout.dst_offsets_host
+    for g in range(layout.num_groups):
+        dst = layout.dst_index[do[g] : do[g + 1]]
+        x[:, dst] = x[:, dst[:1]]
+    s, b = tmatch.cosine_matches(x, layout)
+    rs, rb = ref.cosine_matches(x, layout)
+    assert torch.equal(b, rb)
+    first = layout.dst_index[layout.dst_offsets[layout.src_group]]
+    assert torch.equal(b, first.expand_as(b))
+
+
+def test_poisoned_outputs_fully_written():
+    layout = _layout(CASES[0])
+    q, _, _ = video_like_qkv(2, 2, layout.num_frames, layout.tokens_per_frame, 16, seed=1)
+    shape = (2, layout.num_sources)
+    out = (torch.full(shape, float("nan")), torch.full(shape, -7, dtype=torch.int64))
+    s, b = tmatch.cosine_matches(q, layout, out=out)
+    assert s.data_ptr() == out[0].data_ptr() and b.data_ptr() == out[1].data_ptr()
+    assert not torch.isnan(s).any() and (b >= 0).all()
+    rs, rb = ref.cosine_matches(q, layout)
+    assert (s - rs).abs().max() < 1e-5
+
+
+def test_zero_vectors_use_eps():
+    """An all-zero token has inverse norm 1e6 and similarity 0 (x / max(|x|, 1e-6)), as the reference."""
+    layout = _layout(CASES[2])
+    x = torch.randn(1, layout.num_tokens, 32)
+    x[:, layout.src_index[:3]] = 0
+    s, b = tmatch.cosine_matches(x, layout)
+    rs, _ = ref.cosine_matches(x, layout)
+    assert torch.equal(s[:, :3], torch.zeros(1, 3)) and torch.allclose(s, rs, atol=1e-6)
+    inv = tmatch.inverse_norms(x)
+    assert torch.allclose(inv, 1 / x.norm(dim=-1).clamp_min(1e-6), rtol=1e-6)
+
+
+def test_public_api_triton_backend():
+    case = CASES[0]
+    layout = _layout(case)
+    metric = _clear_winner_metric(layout, 2, 64, seed=11)
+    q = _to_q(metric, heads=4)
+    kwargs = dict(num_frames=case[1], r_q=case[4], patch_hw=case[2], num_special=case[3], group_size=case[5])
+    plan_t = api.plan_merge(q, backend="triton", **kwargs)
+    plan_r = api.plan_merge(q, backend="torch", **kwargs)
+    assert torch.equal(plan_t.token_to_row, plan_r.token_to_row)
+    y = api.merge(q, plan_t, backend="triton")
+    assert torch.allclose(y, api.merge(q, plan_r, backend="torch"), atol=1e-6)
+    out = api.unmerge(y, plan_t, backend="triton")
+    assert torch.equal(out, ref.unmerge(y, plan_r))

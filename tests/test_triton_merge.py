@@ -1,0 +1,142 @@
+"""Triton merge (CSR segment mean) and unmerge (row gather) vs the reference (CPU: TRITON_INTERPRET=1)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import ATOL, assert_within_2x, poison_like
+
+from spark3r_kernels import api
+from spark3r_kernels import reference as ref
+from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
+from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
+
+tmerge = pytest.importorskip("spark3r_kernels.triton.merge")
+
+
+def _layout(S=5, hw=(6, 6), ns=5, r_q=4, G=3):
+    return merge_layout(
+        num_frames=S, tokens_per_frame=ns + hw[0] * hw[1], patch_hw=hw, num_special=ns, r_q=r_q, group_size=G
+    )
+
+
+def _plan(layout, batch: int, kind: str) -> MergePlan:
+    """A real plan (reference matching on video-like tokens) or a skewed one (every merged source of a
+    group into its first destination: one row with many members, the rest with one)."""
+    x = video_like_tokens(batch, layout.num_frames, layout.tokens_per_frame, 32, seed=2)
+    scores, best = ref.cosine_matches(x, layout)
+    if kind == "skewed":
+        best = layout.dst_index[layout.dst_offsets[layout.src_group]].expand_as(best).clone()
+    plan = plan_from_matches(scores, best, layout)
+    if kind == "skewed":
+        assert plan.row_counts.max() > 10
+    return plan
+
+
+def _exact_mean64(x: torch.Tensor, plan: MergePlan) -> torch.Tensor:
+    """Float64 member mean, independent of the reference's code path."""
+    xs = x if x.dim() == 4 else x.unsqueeze(1)
+    B, H, N, D = xs.shape
+    out = torch.zeros(B, H, plan.num_rows, D, dtype=torch.float64)
+    for b in range(B):
+        out[b].index_add_(1, plan.token_to_row[b], xs[b].double())
+    out /= plan.row_counts.double().view(B, 1, -1, 1)
+    return out if x.dim() == 4 else out.squeeze(1)
+
+
+def _inputs(plan: MergePlan, form: str, dtype: torch.dtype) -> torch.Tensor:
+    B = plan.batch_size
+    S = plan.layout.num_frames
+    P = plan.layout.tokens_per_frame
+    if form == "packed":  # (B, H, N, D) view of packed qkv: token stride 3*H*D
+        q, _, _ = video_like_qkv(B, 2, S, P, 16, dtype=dtype, packed=True, seed=4)
+        return q
+    if form == "head_dim_24":
+        q, _, _ = video_like_qkv(B, 3, S, P, 24, dtype=dtype, seed=4)
+        return q
+    if form == "bnc_40":
+        return video_like_tokens(B, S, P, 40, dtype=dtype, seed=4)
+    if form == "bnc_200":  # wider than one 128-channel chunk, non-contiguous channel view
+        return video_like_tokens(B, S, P, 256, dtype=dtype, seed=4)[..., 16:216]
+    raise ValueError(form)
+
+
+FORMS = ["packed", "head_dim_24", "bnc_40", "bnc_200"]
+
+
+@pytest.mark.parametrize(("form", "kind"), [(f, "real") for f in FORMS] + [("packed", "skewed"), ("bnc_200", "skewed")])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_merge_is_member_mean(form, kind, dtype):
+    plan = _plan(_layout(), 2, kind)
+    x = _inputs(plan, form, dtype)
+    y = tmerge.merge(x, plan)
+    assert y.dtype == dtype and y.shape == ref.merge(x, plan).shape
+    exact = _exact_mean64(x, plan)
+    if dtype == torch.float32:
+        torch.testing.assert_close(y.double(), exact, rtol=1e-6, atol=1e-6)
+    else:
+        assert_within_2x(y, exact, ref.merge(x, plan), what="fp16 merge")
+    # deterministic: a second run is bitwise identical
+    assert torch.equal(tmerge.merge(x, plan), y)
+
+
+@pytest.mark.parametrize("form", FORMS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_unmerge_is_exact_gather(form, dtype):
+    plan = _plan(_layout(), 2, "real")
+    y = tmerge.merge(_inputs(plan, form, dtype), plan)
+    if form == "packed":  # a non-contiguous y too
+        y = y.transpose(1, 2).contiguous().transpose(1, 2)
+    out = tmerge.unmerge(y, plan)
+    assert torch.equal(out, ref.unmerge(y, plan))
+
+
+def test_unmerge_of_merge_keeps_row_constants():
+    """Tokens of one row carrying the same (exactly representable) value come back unchanged."""
+    plan = _plan(_layout(S=4, hw=(4, 6), ns=1, r_q=2, G=2), 2, "real")
+    B, N, R = plan.batch_size, plan.num_tokens, plan.num_rows
+    per_row = torch.randint(-16, 16, (B, 3, R, 16)).float() / 4
+    x = torch.gather(per_row, 2, plan.token_to_row.view(B, 1, N, 1).expand(B, 3, N, 16))
+    for dtype in (torch.float32, torch.float16):
+        xd = x.to(dtype)
+        assert torch.equal(tmerge.unmerge(tmerge.merge(xd, plan), plan), xd)
+
+
+def test_poisoned_preallocated_outputs():
+    plan = _plan(_layout(), 2, "skewed")
+    x = _inputs(plan, "packed", torch.float16)
+    B, H, N, D = x.shape
+    R = plan.num_rows
+    # outputs with non-contiguous strides: (B, R, H, D) storage seen as (B, H, R, D)
+    out_m = poison_like(torch.empty(B, R, H, D, dtype=x.dtype)).transpose(1, 2)
+    y = tmerge.merge(x, plan, out=out_m)
+    assert y is out_m and torch.isfinite(y).all()
+    assert_within_2x(y, _exact_mean64(x, plan), ref.merge(x, plan), what="merge into out=")
+    out_u = poison_like(torch.empty(B, N, H, D, dtype=x.dtype)).transpose(1, 2)
+    z = tmerge.unmerge(y, plan, out=out_u)
+    assert z is out_u and torch.equal(z, ref.unmerge(y, plan))
+    with pytest.raises(ValueError):
+        tmerge.merge(x, plan, out=torch.empty(B, H, R + 1, D, dtype=x.dtype))
+
+
+def test_block_sizes_do_not_change_results():
+    plan = _plan(_layout(), 1, "skewed")
+    x = _inputs(plan, "bnc_200", torch.float32)
+    y = tmerge.merge(x, plan)
+    for br in (16, 64):
+        assert torch.equal(tmerge.merge(x, plan, block_r=br), y)
+    z = tmerge.unmerge(y, plan)
+    for bt in (16, 128):
+        assert torch.equal(tmerge.unmerge(y, plan, block_t=bt), z)
+
+
+def test_public_api_merge_unmerge_triton():
+    layout = _layout()
+    plan = _plan(layout, 2, "real")
+    q = _inputs(plan, "packed", torch.float32)
+    y = api.merge(q, plan, backend="triton")
+    torch.testing.assert_close(y, api.merge(q, plan, backend="torch"), rtol=1e-6, atol=ATOL[torch.float32])
+    assert torch.equal(api.unmerge(y, plan, backend="triton"), api.unmerge(y, plan, backend="torch"))
+    plan2 = api.plan_merge(q, num_frames=5, r_q=4, patch_hw=(6, 6), group_size=3, backend="triton")
+    assert plan2.num_rows == layout.num_rows
+    assert api.unmerge(api.merge(q, plan2, backend="triton"), plan2, backend="triton").shape == q.shape
