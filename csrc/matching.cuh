@@ -1,0 +1,328 @@
+// Grouped cosine matching (SPEC section 1) as a tensor-core GEMM with a running max / argmax epilogue.
+//
+// For each source of a group: the destination (of the same group) with the highest cosine similarity,
+// ties to the smallest destination index. Sources and destinations are gathered rows of the metric
+// (their token lists come from the shapes-only layout); channel c of token n is read at
+// x[b, c / D, n, c % D] (a (B, H, N, D) query with heads concatenated; a (B, N, C) metric is H = 1, D = C).
+//
+// CTA tile = BM sources x BN destinations, K loop over channels in BK chunks (cp.async, STAGES deep);
+// after the last chunk of a destination tile the fp32 dot products are scaled by the precomputed inverse
+// norms and folded into each source's running (max, argmax). The similarity matrix never exists in memory.
+#pragma once
+
+#include <climits>
+#include <cmath>
+
+#include "common.cuh"
+
+namespace spark3r {
+
+struct MatchParams {
+  const void* x;
+  int64_t sb, sh, sn;  // element strides of batch, head, token (a head's channels are contiguous)
+  int head_dim;        // D (multiple of 8)
+  int channels;        // C = H * D
+  const int64_t* src_index;
+  int64_t n_src;
+  const int64_t* dst_index;
+  int64_t n_dst;
+  const int64_t* tiles;  // [num_tiles][4]: src_begin, src_end, dst_begin, dst_end (group of each source tile)
+  const float* inv_src;  // (B, n_src) 1 / max(|x|, 1e-6)
+  const float* inv_dst;  // (B, n_dst)
+  float* scores;         // (B, n_src)
+  int64_t* best;         // (B, n_src) destination token index, -1 when the group has no destination
+};
+
+// ---------------------------------------------------------------------------------------------- norms
+// One warp per listed token: inv[b, i] = 1 / max(|x[b, index[i]]|, 1e-6), fp32 accumulation.
+template <typename T>
+__global__ void inverse_norm_kernel(const void* x_, int64_t sb, int64_t sh, int64_t sn, int head_dim, int channels,
+                                    const int64_t* index, int64_t count, float* out) {
+  const int lane = threadIdx.x % 32;
+  const int64_t i = static_cast<int64_t>(blockIdx.x) * (blockDim.x / 32) + threadIdx.x / 32;
+  const int b = blockIdx.y;
+  if (i >= count) return;
+  const T* base = static_cast<const T*>(x_) + b * sb + index[i] * sn;
+  float acc = 0.f;
+  for (int c = lane * 8; c < channels; c += 256) {
+    const int h = c / head_dim;
+    const uint4 raw = *reinterpret_cast<const uint4*>(base + h * sh + (c - h * head_dim));
+    const T* e = reinterpret_cast<const T*>(&raw);
+#pragma unroll
+    for (int j = 0; j < 8; ++j) {
+      const float f = to_float<T>(e[j]);
+      acc = fmaf(f, f, acc);
+    }
+  }
+#pragma unroll
+  for (int off = 16; off > 0; off /= 2) acc += __shfl_xor_sync(0xffffffffu, acc, off);
+  if (lane == 0) out[b * count + i] = 1.f / fmaxf(sqrtf(acc), 1e-6f);
+}
+
+// ---------------------------------------------------------------------------------------------- GEMM
+template <int BM, int BN, int WM, int WN, int BK, int STAGES>
+struct MatchConfig {
+  static constexpr int kThreads = WM * WN * 32;
+  static constexpr int kWarpM = BM / WM;  // 64
+  static constexpr int kWarpN = BN / WN;  // 64
+  static constexpr int kMT = kWarpM / 16;
+  static constexpr int kNT = kWarpN / 8;
+  static constexpr int kStride = BK + 8;  // +16 B per row against bank conflicts
+  static constexpr int kChunks = BK / 8;  // 16-byte pieces per row and chunk
+  static constexpr int kAElems = BM * kStride;
+  static constexpr int kBElems = BN * kStride;
+  static constexpr size_t kPipeBytes = static_cast<size_t>(STAGES) * (kAElems + kBElems) * 2;
+  static constexpr size_t kSmemBytes = kPipeBytes + static_cast<size_t>(WN) * BM * (sizeof(float) + sizeof(int));
+};
+
+__device__ __forceinline__ void better_of(float& v, int& i, float ov, int oi) {
+  if (ov > v || (ov == v && oi < i)) {
+    v = ov;
+    i = oi;
+  }
+}
+
+template <typename T, int BM, int BN, int WM, int WN, int BK, int STAGES>
+__global__ void __launch_bounds__(WM* WN * 32) cosine_match_kernel(const MatchParams p) {
+  using Cfg = MatchConfig<BM, BN, WM, WN, BK, STAGES>;
+  constexpr int kThreads = Cfg::kThreads;
+  constexpr int kStride = Cfg::kStride;
+  constexpr int kChunks = Cfg::kChunks;
+  constexpr int kMT = Cfg::kMT;
+  constexpr int kNT = Cfg::kNT;
+  constexpr int kRowsPerPass = kThreads / kChunks;
+  constexpr int kARows = BM / kRowsPerPass;  // A rows loaded per thread
+  constexpr int kBRows = BN / kRowsPerPass;
+  static_assert(BM % kRowsPerPass == 0 && BN % kRowsPerPass == 0, "loader shape");
+  static_assert(kNT % 2 == 0 && BK % 16 == 0, "fragment shape");
+  static_assert(BM <= kThreads, "final reduction: one thread per source row");
+
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  T* s_a = reinterpret_cast<T*>(smem_raw);      // [STAGES][BM][kStride]
+  T* s_b = s_a + STAGES * Cfg::kAElems;         // [STAGES][BN][kStride]
+  float* s_red_v = reinterpret_cast<float*>(smem_raw + Cfg::kPipeBytes);  // [WN][BM]
+  int* s_red_i = reinterpret_cast<int*>(s_red_v + WN * BM);               // [WN][BM]
+
+  const int tid = threadIdx.x;
+  const int warp = tid / 32;
+  const int lane = tid % 32;
+  const int wm = warp / WN;
+  const int wn = warp % WN;
+  const int b = blockIdx.y;
+  const int64_t* tile = p.tiles + 4 * static_cast<int64_t>(blockIdx.x);
+  const int64_t s_begin = tile[0], s_end = tile[1], d_begin = tile[2], d_end = tile[3];
+  const int n_dst_g = static_cast<int>(d_end - d_begin);
+  const int n_dt = (n_dst_g + BN - 1) / BN;
+  const int num_k = (p.channels + BK - 1) / BK;
+  const int total = n_dt * num_k;
+
+  const T* xb = static_cast<const T*>(p.x) + b * p.sb;
+  const int piece = tid % kChunks;
+  const int lrow = tid / kChunks;
+
+  int64_t a_off[kARows];
+  bool a_ok[kARows];
+#pragma unroll
+  for (int i = 0; i < kARows; ++i) {
+    const int64_t s = s_begin + lrow + i * kRowsPerPass;
+    a_ok[i] = s < s_end;
+    a_off[i] = a_ok[i] ? p.src_index[s] * p.sn : 0;
+  }
+  int64_t b_off[kBRows];
+  bool b_ok[kBRows];
+  int b_tile = -1;
+
+  auto load = [&](int it, int stage) {
+    const int dt = it / num_k;
+    const int kc = it - dt * num_k;
+    if (dt != b_tile) {
+      b_tile = dt;
+#pragma unroll
+      for (int i = 0; i < kBRows; ++i) {
+        const int64_t j = d_begin + static_cast<int64_t>(dt) * BN + lrow + i * kRowsPerPass;
+        b_ok[i] = j < d_end;
+        b_off[i] = b_ok[i] ? p.dst_index[j] * p.sn : 0;
+      }
+    }
+    const int c = kc * BK + piece * 8;
+    const bool c_ok = c < p.channels;
+    const int h = c / p.head_dim;
+    const int64_t c_off = c_ok ? h * p.sh + (c - h * p.head_dim) : 0;
+    T* da = s_a + stage * Cfg::kAElems;
+    T* db = s_b + stage * Cfg::kBElems;
+#pragma unroll
+    for (int i = 0; i < kARows; ++i) {
+      const int r = lrow + i * kRowsPerPass;
+      const bool ok = a_ok[i] && c_ok;
+      cp_async_16(smem_addr(da + r * kStride + piece * 8), ok ? xb + a_off[i] + c_off : xb, ok);
+    }
+#pragma unroll
+    for (int i = 0; i < kBRows; ++i) {
+      const int r = lrow + i * kRowsPerPass;
+      const bool ok = b_ok[i] && c_ok;
+      cp_async_16(smem_addr(db + r * kStride + piece * 8), ok ? xb + b_off[i] + c_off : xb, ok);
+    }
+  };
+
+#pragma unroll
+  for (int s = 0; s < STAGES - 1; ++s) {
+    if (s < total) load(s, s);
+    cp_async_commit();
+  }
+
+  float acc[kMT][kNT][4];
+  float best_v[kMT][2];
+  int best_i[kMT][2];
+  float inv_a[kMT][2];
+#pragma unroll
+  for (int mt = 0; mt < kMT; ++mt) {
+#pragma unroll
+    for (int nt = 0; nt < kNT; ++nt) {
+#pragma unroll
+      for (int e = 0; e < 4; ++e) acc[mt][nt][e] = 0.f;
+    }
+#pragma unroll
+    for (int rh = 0; rh < 2; ++rh) {
+      best_v[mt][rh] = -INFINITY;
+      best_i[mt][rh] = INT_MAX;
+      const int64_t s = s_begin + wm * Cfg::kWarpM + mt * 16 + lane / 4 + rh * 8;
+      inv_a[mt][rh] = s < s_end ? p.inv_src[b * p.n_src + s] : 0.f;
+    }
+  }
+
+  for (int it = 0; it < total; ++it) {
+    cp_async_wait<STAGES - 2>();
+    __syncthreads();  // chunk `it` landed everywhere; every warp is done with the stage refilled below
+    const int nxt = it + STAGES - 1;
+    if (nxt < total) load(nxt, nxt % STAGES);
+    cp_async_commit();
+
+    const int stage = it % STAGES;
+    const T* sa = s_a + stage * Cfg::kAElems;
+    const T* sb = s_b + stage * Cfg::kBElems;
+#pragma unroll
+    for (int kk = 0; kk < BK / 16; ++kk) {
+      uint32_t af[kMT][4];
+#pragma unroll
+      for (int mt = 0; mt < kMT; ++mt) {
+        const int row = wm * Cfg::kWarpM + mt * 16 + (lane % 8) + ((lane / 8) % 2) * 8;
+        const int col = kk * 16 + (lane / 16) * 8;
+        ldmatrix_x4(af[mt], smem_addr(sa + row * kStride + col));
+      }
+#pragma unroll
+      for (int np = 0; np < kNT / 2; ++np) {
+        uint32_t bf[4];
+        const int row = wn * Cfg::kWarpN + np * 16 + (lane % 8) + (lane / 16) * 8;
+        const int col = kk * 16 + ((lane / 8) % 2) * 8;
+        ldmatrix_x4(bf, smem_addr(sb + row * kStride + col));
+#pragma unroll
+        for (int mt = 0; mt < kMT; ++mt) {
+          mma_16816<T>(acc[mt][2 * np], af[mt], bf[0], bf[1]);
+          mma_16816<T>(acc[mt][2 * np + 1], af[mt], bf[2], bf[3]);
+        }
+      }
+    }
+
+    const int dt = it / num_k;
+    if (it - dt * num_k == num_k - 1) {
+      // Epilogue of destination tile dt: columns are visited in ascending order and only a strictly larger
+      // value replaces the running best, so ties keep the smallest destination inside each thread.
+#pragma unroll
+      for (int nt = 0; nt < kNT; ++nt) {
+#pragma unroll
+        for (int e = 0; e < 2; ++e) {
+          const int j = dt * BN + wn * Cfg::kWarpN + nt * 8 + (lane % 4) * 2 + e;
+          const bool valid = j < n_dst_g;
+          const float inv_b = valid ? p.inv_dst[b * p.n_dst + d_begin + j] : 0.f;
+#pragma unroll
+          for (int mt = 0; mt < kMT; ++mt) {
+#pragma unroll
+            for (int rh = 0; rh < 2; ++rh) {
+              const float v = acc[mt][nt][2 * rh + e] * inv_a[mt][rh] * inv_b;
+              if (valid && v > best_v[mt][rh]) {
+                best_v[mt][rh] = v;
+                best_i[mt][rh] = j;
+              }
+            }
+          }
+        }
+      }
+#pragma unroll
+      for (int mt = 0; mt < kMT; ++mt) {
+#pragma unroll
+        for (int nt = 0; nt < kNT; ++nt) {
+#pragma unroll
+          for (int e = 0; e < 4; ++e) acc[mt][nt][e] = 0.f;
+        }
+      }
+    }
+  }
+  cp_async_wait<0>();
+
+  // ---- reduce the running bests: over the 4 lanes sharing a row, then over the WN warps sharing it
+#pragma unroll
+  for (int mt = 0; mt < kMT; ++mt) {
+#pragma unroll
+    for (int rh = 0; rh < 2; ++rh) {
+      float v = best_v[mt][rh];
+      int i = best_i[mt][rh];
+#pragma unroll
+      for (int off = 1; off <= 2; off *= 2) {
+        const float ov = __shfl_xor_sync(0xffffffffu, v, off);
+        const int oi = __shfl_xor_sync(0xffffffffu, i, off);
+        better_of(v, i, ov, oi);
+      }
+      if (lane % 4 == 0) {
+        const int row = wm * Cfg::kWarpM + mt * 16 + lane / 4 + rh * 8;
+        s_red_v[wn * BM + row] = v;
+        s_red_i[wn * BM + row] = i;
+      }
+    }
+  }
+  __syncthreads();
+  if (tid < BM) {
+    float v = s_red_v[tid];
+    int i = s_red_i[tid];
+#pragma unroll
+    for (int w = 1; w < WN; ++w) better_of(v, i, s_red_v[w * BM + tid], s_red_i[w * BM + tid]);
+    const int64_t s = s_begin + tid;
+    if (s < s_end) {
+      const bool found = i != INT_MAX;
+      p.scores[b * p.n_src + s] = found ? v : -INFINITY;
+      p.best[b * p.n_src + s] = found ? p.dst_index[d_begin + i] : -1;
+    }
+  }
+}
+
+// Tile shape of the matching GEMM; the host builds the per-tile table with this many sources per tile.
+inline constexpr int kMatchBlockM = 128;
+
+template <typename T>
+cudaError_t cosine_matches(const MatchParams& p, int batch, int64_t num_tiles, cudaStream_t stream) {
+  constexpr int BM = kMatchBlockM, BN = 256, WM = 2, WN = 4, BK = 32, STAGES = 4;
+  using Cfg = MatchConfig<BM, BN, WM, WN, BK, STAGES>;
+  const int warps_per_block = 8;
+  if (p.n_src > 0) {
+    const dim3 grid_n((p.n_src + warps_per_block - 1) / warps_per_block, batch);
+    inverse_norm_kernel<T><<<grid_n, warps_per_block * 32, 0, stream>>>(
+        p.x, p.sb, p.sh, p.sn, p.head_dim, p.channels, p.src_index, p.n_src, const_cast<float*>(p.inv_src));
+    cudaError_t err = cudaGetLastError();
+    if (err != cudaSuccess) return err;
+  }
+  if (p.n_dst > 0) {
+    const dim3 grid_n((p.n_dst + warps_per_block - 1) / warps_per_block, batch);
+    inverse_norm_kernel<T><<<grid_n, warps_per_block * 32, 0, stream>>>(
+        p.x, p.sb, p.sh, p.sn, p.head_dim, p.channels, p.dst_index, p.n_dst, const_cast<float*>(p.inv_dst));
+    cudaError_t err = cudaGetLastError();
+    if (err != cudaSuccess) return err;
+  }
+  if (num_tiles == 0) return cudaSuccess;
+  auto kernel = cosine_match_kernel<T, BM, BN, WM, WN, BK, STAGES>;
+  cudaError_t err =
+      cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
+  if (err != cudaSuccess) return err;
+  kernel<<<dim3(static_cast<unsigned>(num_tiles), batch), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
+  return cudaGetLastError();
+}
+
+}  // namespace spark3r
