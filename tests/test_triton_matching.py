@@ -179,15 +179,17 @@ def test_head_dim_not_power_of_two():
     _check_optimal(q, layout, s, b, tol=1e-5)
 
 
-def test_ties_go_to_smallest_destination():
-    """All destinations of a group identical: every source must pick the group's first destination."""
+@pytest.mark.parametrize("block_n", [16, 32])
+def test_ties_go_to_smallest_destination(block_n):
+    """All destinations of a group identical: every source must pick the group's first destination,
+    inside one destination tile and across tiles (27 destinations per group: two tiles of 16)."""
     layout = _layout(CASES[0])
     x = torch.randn(2, layout.num_tokens, 32)
     do = layout.dst_offsets_host
     for g in range(layout.num_groups):
         dst = layout.dst_index[do[g] : do[g + 1]]
         x[:, dst] = x[:, dst[:1]]
-    s, b = tmatch.cosine_matches(x, layout)
+    s, b = tmatch.cosine_matches(x, layout, block_n=block_n)
     rs, rb = ref.cosine_matches(x, layout)
     assert torch.equal(b, rb)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]
