@@ -248,7 +248,8 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
         except Exception as exc:  # a config that does not compile (shared memory) is skipped, not fatal
             print(f"variant {cfg} failed: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
             continue
-        row(f"match {cfg['block_m']}x{cfg['block_n']} w{cfg['num_warps']} s{cfg['num_stages']}", t, flops / t * 1e-9)
+        name = f"match {cfg['block_m']}x{cfg['block_n']} w{cfg['num_warps']} s{cfg['num_stages']}"
+        row(name + (" flat" if cfg.get("flat") else " nested"), t, flops / t * 1e-9)
         if t < best_t:
             best_cfg, best_t = cfg, t
     t_inv = ms_bench(lambda: tmatch.inverse_norms(q))
@@ -314,17 +315,19 @@ def main() -> None:
     log.append(ceil)
     print(json.dumps(ceil), flush=True)
     variants = [
-        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 3},
-        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 4},
-        {"block_m": 128, "block_n": 64, "num_warps": 4, "num_stages": 4},
-        {"block_m": 64, "block_n": 128, "num_warps": 4, "num_stages": 4},
-        {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 3},
+        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 3, "flat": False},
+        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 3, "flat": True},
+        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 4, "flat": True},
+        {"block_m": 128, "block_n": 64, "num_warps": 4, "num_stages": 4, "flat": True},
+        {"block_m": 64, "block_n": 128, "num_warps": 4, "num_stages": 4, "flat": True},
+        {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 3, "flat": True},
+        {"block_m": 256, "block_n": 128, "num_warps": 8, "num_stages": 3, "flat": True},
     ]
     all_ok = True
     cases = [(200, 2)] if args.quick else [(200, 2), (1000, 4)]
     if CPU_DRY_RUN:
         cases = [(6, 2), (25, 4)]
-        variants = [{"block_m": 32, "block_n": 32, "num_warps": 4, "num_stages": 1}]
+        variants = [{"block_m": 32, "block_n": 32, "num_warps": 4, "num_stages": 1, "flat": f} for f in (0, 1)]
     for S, r_q in cases:
         q = make_q(S)
         layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, device=DEV)

@@ -179,8 +179,9 @@ def test_head_dim_not_power_of_two():
     _check_optimal(q, layout, s, b, tol=1e-5)
 
 
+@pytest.mark.parametrize("flat", [False, True])
 @pytest.mark.parametrize("block_n", [16, 32])
-def test_ties_go_to_smallest_destination(block_n):
+def test_ties_go_to_smallest_destination(block_n, flat):
     """All destinations of a group identical: every source must pick the group's first destination,
     inside one destination tile and across tiles (27 destinations per group: two tiles of 16)."""
     layout = _layout(CASES[0])
@@ -189,7 +190,7 @@ def test_ties_go_to_smallest_destination(block_n):
     for g in range(layout.num_groups):
         dst = layout.dst_index[do[g] : do[g + 1]]
         x[:, dst] = x[:, dst[:1]]
-    s, b = tmatch.cosine_matches(x, layout, block_n=block_n)
+    s, b = tmatch.cosine_matches(x, layout, block_n=block_n, flat=flat)
     rs, rb = ref.cosine_matches(x, layout)
     assert torch.equal(b, rb)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]
@@ -233,3 +234,13 @@ def test_public_api_triton_backend():
     assert torch.allclose(y, api.merge(q, plan_r, backend="torch"), atol=1e-6)
     out = api.unmerge(y, plan_t, backend="triton")
     assert torch.equal(out, ref.unmerge(y, plan_r))
+
+
+@pytest.mark.parametrize("case", [CASES[0], CASES[3], CASES[5]], ids=[CASES[i][0] for i in (0, 3, 5)])
+def test_flat_loop_equals_nested_loop(case):
+    """The flattened (tile, head) loop accumulates in the same order as the nested one: same bits."""
+    layout = _layout(case)
+    q, _, _ = video_like_qkv(case[-1], 3, layout.num_frames, layout.tokens_per_frame, 16, packed=True, seed=9)
+    s0, b0 = tmatch.cosine_matches(q, layout, flat=False, block_n=16)
+    s1, b1 = tmatch.cosine_matches(q, layout, flat=True, block_n=16)
+    assert torch.equal(b0, b1) and torch.equal(s0, s1)

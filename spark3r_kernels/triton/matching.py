@@ -62,6 +62,58 @@ def _inv_norm_kernel(
 
 
 @triton.jit
+def _flat_step(
+    it,
+    acc,
+    best_val,
+    best_pos,
+    x_b,
+    inv_b,
+    dst_idx_ptr,
+    src_base,
+    inv_src,
+    row_ok,
+    offs_d,
+    d_begin,
+    d_end,
+    D,
+    C,
+    stride_h,
+    stride_n,
+    stride_d,
+    H: tl.constexpr,
+    BLOCK_N: tl.constexpr,
+    PRECISION: tl.constexpr,
+):
+    jt = it // H
+    h = it - jt * H
+    j0 = d_begin + jt * BLOCK_N
+    cols = j0 + tl.arange(0, BLOCK_N)
+    col_ok = cols < d_end
+    dst_tok = tl.load(dst_idx_ptr + cols, mask=col_ok, other=0)
+    d_ok = (offs_d < D) & (h * D + offs_d < C)
+    h_off = h.to(tl.int64) * stride_h
+    a = tl.load(src_base + h_off, mask=row_ok[:, None] & d_ok[None, :], other=0.0)
+    bt = tl.load(
+        x_b + h_off + dst_tok[:, None] * stride_n + offs_d[None, :] * stride_d,
+        mask=col_ok[:, None] & d_ok[None, :],
+        other=0.0,
+    )
+    acc = tl.dot(a, tl.trans(bt), acc, input_precision=PRECISION)
+    if h == H - 1:
+        inv_dst = tl.load(inv_b + dst_tok, mask=col_ok, other=0.0)
+        sim = acc * inv_src[:, None] * inv_dst[None, :]
+        sim = tl.where(col_ok[None, :], sim, float("-inf"))
+        tile_max = tl.max(sim, axis=1)
+        tile_arg = tl.argmax(sim, axis=1, tie_break_left=True)
+        better = tile_max > best_val
+        best_val = tl.where(better, tile_max, best_val)
+        best_pos = tl.where(better, j0 + tile_arg.to(tl.int64), best_pos)
+        acc = tl.zeros_like(acc)
+    return acc, best_val, best_pos
+
+
+@triton.jit
 def _match_kernel(
     x_ptr,
     inv_ptr,
@@ -86,6 +138,8 @@ def _match_kernel(
     BLOCK_N: tl.constexpr,
     BLOCK_D: tl.constexpr,
     PRECISION: tl.constexpr,
+    FLAT: tl.constexpr,
+    WHILE_LOOP: tl.constexpr,
 ):
     t = tl.program_id(0)
     b = tl.program_id(1)
@@ -106,32 +160,90 @@ def _match_kernel(
 
     best_val = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
     best_pos = tl.full([BLOCK_M], -1, dtype=tl.int64)
-    # A while loop, not range(): runtime bounds in range() break the Triton interpreter under numpy >= 2.4
-    # (int() of a 1-element array); the head loop inside has a constexpr trip count and is pipelined.
-    j0 = d_begin
-    while j0 < d_end:
-        cols = j0 + tl.arange(0, BLOCK_N)
-        col_ok = cols < d_end
-        dst_tok = tl.load(dst_idx_ptr + cols, mask=col_ok, other=0)
-        a_ptrs = src_base
-        b_ptrs = x_b + dst_tok[:, None] * stride_n + offs_d[None, :] * stride_d
+    if FLAT:
+        # One loop over every (destination tile, head) pair, the epilogue on each tile's last head: the
+        # software pipeline then runs across tile boundaries instead of draining every H steps.
+        total = tl.cdiv(d_end - d_begin, BLOCK_N) * H
         acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
-        for h in range(H):
-            d_ok = (offs_d < D) & (h * D + offs_d < C)
-            a = tl.load(a_ptrs, mask=row_ok[:, None] & d_ok[None, :], other=0.0)
-            bt = tl.load(b_ptrs, mask=col_ok[:, None] & d_ok[None, :], other=0.0)
-            acc = tl.dot(a, tl.trans(bt), acc, input_precision=PRECISION)
-            a_ptrs += stride_h
-            b_ptrs += stride_h
-        inv_dst = tl.load(inv_b + dst_tok, mask=col_ok, other=0.0)
-        sim = acc * inv_src[:, None] * inv_dst[None, :]
-        sim = tl.where(col_ok[None, :], sim, float("-inf"))
-        tile_max = tl.max(sim, axis=1)
-        tile_arg = tl.argmax(sim, axis=1, tie_break_left=True)
-        better = tile_max > best_val
-        best_val = tl.where(better, tile_max, best_val)
-        best_pos = tl.where(better, j0 + tile_arg.to(tl.int64), best_pos)
-        j0 += BLOCK_N
+        if WHILE_LOOP:
+            it = total * 0
+            while it < total:
+                acc, best_val, best_pos = _flat_step(
+                    it,
+                    acc,
+                    best_val,
+                    best_pos,
+                    x_b,
+                    inv_b,
+                    dst_idx_ptr,
+                    src_base,
+                    inv_src,
+                    row_ok,
+                    offs_d,
+                    d_begin,
+                    d_end,
+                    D,
+                    C,
+                    stride_h,
+                    stride_n,
+                    stride_d,
+                    H,
+                    BLOCK_N,
+                    PRECISION,
+                )
+                it += 1
+        else:
+            for it in range(0, total):
+                acc, best_val, best_pos = _flat_step(
+                    it,
+                    acc,
+                    best_val,
+                    best_pos,
+                    x_b,
+                    inv_b,
+                    dst_idx_ptr,
+                    src_base,
+                    inv_src,
+                    row_ok,
+                    offs_d,
+                    d_begin,
+                    d_end,
+                    D,
+                    C,
+                    stride_h,
+                    stride_n,
+                    stride_d,
+                    H,
+                    BLOCK_N,
+                    PRECISION,
+                )
+    else:
+        # A while loop, not range(): runtime bounds in range() break the Triton interpreter under numpy >= 2.4
+        # (int() of a 1-element array); the head loop inside has a constexpr trip count and is pipelined.
+        j0 = d_begin
+        while j0 < d_end:
+            cols = j0 + tl.arange(0, BLOCK_N)
+            col_ok = cols < d_end
+            dst_tok = tl.load(dst_idx_ptr + cols, mask=col_ok, other=0)
+            a_ptrs = src_base
+            b_ptrs = x_b + dst_tok[:, None] * stride_n + offs_d[None, :] * stride_d
+            acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
+            for h in range(H):
+                d_ok = (offs_d < D) & (h * D + offs_d < C)
+                a = tl.load(a_ptrs, mask=row_ok[:, None] & d_ok[None, :], other=0.0)
+                bt = tl.load(b_ptrs, mask=col_ok[:, None] & d_ok[None, :], other=0.0)
+                acc = tl.dot(a, tl.trans(bt), acc, input_precision=PRECISION)
+                a_ptrs += stride_h
+                b_ptrs += stride_h
+            inv_dst = tl.load(inv_b + dst_tok, mask=col_ok, other=0.0)
+            sim = acc * inv_src[:, None] * inv_dst[None, :]
+            sim = tl.where(col_ok[None, :], sim, float("-inf"))
+            tile_max = tl.max(sim, axis=1)
+            tile_arg = tl.argmax(sim, axis=1, tie_break_left=True)
+            better = tile_max > best_val
+            best_val = tl.where(better, tile_max, best_val)
+            best_pos = tl.where(better, j0 + tile_arg.to(tl.int64), best_pos)
+            j0 += BLOCK_N
 
     found = best_pos >= 0
     best_tok = tl.load(dst_idx_ptr + best_pos, mask=row_ok & found, other=-1)
@@ -202,8 +314,8 @@ def inverse_norms(metric: torch.Tensor) -> torch.Tensor:
 def _default_config(device: torch.device) -> dict:
     if device.type != "cuda":
         # Interpreter: small tiles keep numpy fast and make tests cross several tiles.
-        return {"block_m": 32, "block_n": 32, "num_warps": 4, "num_stages": 1}
-    return {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 3}
+        return {"block_m": 32, "block_n": 32, "num_warps": 4, "num_stages": 1, "flat": False}
+    return {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 3, "flat": False}
 
 
 @torch.no_grad()
@@ -215,6 +327,7 @@ def cosine_matches(
     block_n: int | None = None,
     num_warps: int | None = None,
     num_stages: int | None = None,
+    flat: bool | None = None,
     out: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Each source's best destination inside its group, computed tile by tile on chip.
@@ -227,6 +340,8 @@ def cosine_matches(
         Shapes-only roles; ``layout.src_offsets_host`` sizes the grid without a device sync.
     block_m, block_n, num_warps, num_stages : int, optional
         Tuning overrides (sources per tile, destinations per tile, Triton launch options).
+    flat : bool, optional
+        One flattened (destination tile, head) loop instead of two nested loops (tuning override).
     out : (scores, best_dst), optional
         Preallocated contiguous (B, n_src) float32 and int64 outputs; every element is written.
 
@@ -253,7 +368,13 @@ def cosine_matches(
     if n_src == 0 or B == 0:
         return scores, best
     cfg = _default_config(device)
-    for key, val in (("block_m", block_m), ("block_n", block_n), ("num_warps", num_warps), ("num_stages", num_stages)):
+    for key, val in (
+        ("block_m", block_m),
+        ("block_n", block_n),
+        ("num_warps", num_warps),
+        ("num_stages", num_stages),
+        ("flat", flat),
+    ):
         if val is not None:
             cfg[key] = val
     inv = inverse_norms(metric)
@@ -286,6 +407,9 @@ def cosine_matches(
         BLOCK_N=cfg["block_n"],
         BLOCK_D=block_d,
         PRECISION=precision,
+        FLAT=bool(cfg["flat"]),
+        # Runtime-bounded range() breaks the interpreter under numpy >= 2.4; compiled code wants range()
+        WHILE_LOOP=device.type != "cuda",
         num_warps=cfg["num_warps"],
         num_stages=cfg["num_stages"],
     )
