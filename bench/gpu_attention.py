@@ -142,28 +142,29 @@ def parity_int64() -> None:
 
 
 # ----------------------------------------------------------------------------- timing
+def _v(name: str, bm: int, bn: int, w: int, st: int, flat: int = 0, maxnreg: int | None = None, tma: bool = True):
+    cfg = {"BLOCK_M": bm, "BLOCK_N": bn, "num_warps": w, "num_stages": st, "FLAT": flat, "maxnreg": maxnreg}
+    return (name, cfg, tma)
+
+
+# FLAT: 0 loop nest (frames, tiles), 1 one flat loop, 2 flat with the next QK issued early. r128 = maxnreg 128
+# (two 8-warp programs per SM). 256-row query tiles halve the K/V traffic from L2 per FLOP.
 VARIANTS = [
-    # name, _config, use_tma
-    ("nested tma 128x128 w8 s2", {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2}, True),
-    ("nested tma 128x128 w8 s3", {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 3}, True),
-    ("flat tma 128x128 w8 s3", {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 3, "FLAT": True}, True),
-    (
-        "flat tma 128x128 w8 s2 r128",
-        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": True, "maxnreg": 128},
-        True,
-    ),
-    (
-        "flat tma 128x128 w8 s3 r128",
-        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 3, "FLAT": True, "maxnreg": 128},
-        True,
-    ),
-    ("nested tma 128x64 w4 s3", {"BLOCK_M": 128, "BLOCK_N": 64, "num_warps": 4, "num_stages": 3}, True),
-    ("flat tma 128x64 w4 s3", {"BLOCK_M": 128, "BLOCK_N": 64, "num_warps": 4, "num_stages": 3, "FLAT": True}, True),
-    ("nested tma 128x64 w8 s3", {"BLOCK_M": 128, "BLOCK_N": 64, "num_warps": 8, "num_stages": 3}, True),
-    ("flat tma 64x128 w4 s3", {"BLOCK_M": 64, "BLOCK_N": 128, "num_warps": 4, "num_stages": 3, "FLAT": True}, True),
-    ("nested tma 256x64 w8 s2", {"BLOCK_M": 256, "BLOCK_N": 64, "num_warps": 8, "num_stages": 2}, True),
-    ("nested ptr 128x128 w8 s3", {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 3}, False),
-    ("flat ptr 128x64 w4 s3", {"BLOCK_M": 128, "BLOCK_N": 64, "num_warps": 4, "num_stages": 3, "FLAT": True}, False),
+    _v("nested tma 128x128 w8 s2", 128, 128, 8, 2),
+    _v("nested tma 128x128 w8 s3", 128, 128, 8, 3),
+    _v("flat tma 128x128 w8 s3", 128, 128, 8, 3, flat=1),
+    _v("flat tma 128x128 w8 s2 r128", 128, 128, 8, 2, flat=1, maxnreg=128),
+    _v("flat tma 128x128 w8 s3 r128", 128, 128, 8, 3, flat=1, maxnreg=128),
+    _v("flat2 tma 128x128 w8 s2", 128, 128, 8, 2, flat=2),
+    _v("nested tma 128x64 w4 s3", 128, 64, 4, 3),
+    _v("flat tma 128x64 w4 s3", 128, 64, 4, 3, flat=1),
+    _v("flat tma 64x128 w4 s2 r168", 64, 128, 4, 2, flat=1, maxnreg=168),
+    _v("nested tma 256x64 w8 s3", 256, 64, 8, 3),
+    _v("flat tma 256x64 w8 s2", 256, 64, 8, 2, flat=1),
+    _v("flat tma 256x64 w8 s3", 256, 64, 8, 3, flat=1),
+    _v("flat tma 256x128 w8 s2", 256, 128, 8, 2, flat=1),
+    _v("nested ptr 128x128 w8 s3", 128, 128, 8, 3, tma=False),
+    _v("flat ptr 128x64 w4 s3", 128, 64, 4, 3, flat=1, tma=False),
 ]
 
 SHAPES = [(200, 2, 5), (1000, 4, 25), (1000, 4, 75)]

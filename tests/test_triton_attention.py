@@ -54,6 +54,15 @@ def test_every_r_kv_odd_shapes(device, dtype, r_kv):
 def test_single_frame(device, dtype, r_kv):
     q, k, v = _qkv(1, 2, 1, 45, 32, dtype, device)
     _check(q, k, v, num_frames=1, r_kv=r_kv)
+    # The software-pipelined flat loop peels its last tile: one frame of one tile is its edge case.
+    _check(
+        q[:, :, :20],
+        k[:, :, :20],
+        v[:, :, :20],
+        num_frames=1,
+        r_kv=r_kv,
+        _config={"BLOCK_M": 16, "BLOCK_N": 32, "FLAT": 2},
+    )
 
 
 @pytest.mark.parametrize("P", [20, 64])  # shorter than one tile; an exact multiple of the tile (no tail)
@@ -105,15 +114,16 @@ def test_scale_given(device, scale):
         {"BLOCK_M": 16, "BLOCK_N": 16, "FLAT": True},
         {"BLOCK_M": 16, "BLOCK_N": 64, "FLAT": False},
         {"BLOCK_M": 64, "BLOCK_N": 16, "FLAT": False},
+        {"BLOCK_M": 16, "BLOCK_N": 32, "FLAT": 2},
     ],
-    ids=["flat-16x16", "nested-16x64", "nested-64x16"],
+    ids=["flat-16x16", "nested-16x64", "nested-64x16", "flat2-16x32"],
 )
 def test_explicit_configs(device, config):
     q, k, v = _qkv(1, 2, 5, 45, 32, torch.float32, device, seed=11)
     _check(q[:, :, :70], k, v, num_frames=5, r_kv=2, _config=config)
 
 
-@pytest.mark.parametrize("flat", [False, True])
+@pytest.mark.parametrize("flat", [0, 1, 2])
 def test_tensor_descriptor_path(device, flat):
     # The TMA path (tl.make_tensor_descriptor) is the default on Hopper; the interpreter can run it too.
     q, k, v = _qkv(2, 1, 5, 45, 32, torch.float16, device, packed=True, seed=13)

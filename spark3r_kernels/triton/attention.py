@@ -12,9 +12,10 @@ Design choices (why, not what):
   time walk the same K/V tiles of one head and share them in L2.
 - ``scale * log2(e)`` is folded into ``q`` once (in fp32, then rounded to q's dtype), so the inner loop uses
   ``exp2`` and a plain subtraction; the running max and sum stay in fp32.
-- Only the last tile of each frame is masked (when ``P`` is not a multiple of ``BLOCK_N``); full tiles run
-  without any mask. ``FLAT=True`` is the alternative single loop over (frame, tile) that adds a per-column
-  bias on every tile (one FADD per score, but one software-pipelined loop instead of a loop nest).
+- ``FLAT=0``: a loop nest (kept frames, tiles); only the last tile of each frame is masked (when ``P`` is not
+  a multiple of ``BLOCK_N``), full tiles run without any mask. ``FLAT=1``: one loop over (frame, tile) pairs
+  that adds a per-column bias on every tile (one FADD per score, but one software-pipelined loop instead of
+  a nest). ``FLAT=2``: as 1, with the QK^T dot of the next tile issued before the current softmax.
 - ``USE_TMA=True`` (Hopper and newer, 16-byte aligned bases and strides) reads tiles through device-side
   tensor descriptors (``tl.make_tensor_descriptor``, TMA); otherwise plain pointer loads with 64-bit row
   offsets (``B*H*N*D`` passes 2^31 at 1,000 frames of 1,374 tokens, and VGGT's packed ``v`` has a token
@@ -41,6 +42,33 @@ def _interpreting() -> bool:
 
 # ----------------------------------------------------------------------------- kernel
 @triton.jit
+def _softmax_pv(
+    acc,
+    l_i,
+    m_i,
+    qk,
+    v,
+    j0,
+    offs_n,
+    P: tl.constexpr,
+    MASK: tl.constexpr,
+    DOT_PRECISION: tl.constexpr,
+):
+    """Online-softmax step for the scores ``qk`` of a (BLOCK_N, D) tile whose first row is in-frame row ``j0``."""
+    if MASK:
+        # Rows past the frame's end belong to the next frame (or lie past the tensor): no weight.
+        qk = qk + tl.where(j0 + offs_n < P, 0.0, float("-inf"))[None, :]
+    # Every tile has at least one in-frame column, so m_ij is finite and exp2(m_i - m_ij) never sees inf - inf.
+    m_ij = tl.maximum(m_i, tl.max(qk, 1))
+    p = tl.math.exp2(qk - m_ij[:, None])
+    alpha = tl.math.exp2(m_i - m_ij)
+    l_i = l_i * alpha + tl.sum(p, 1)
+    acc = acc * alpha[:, None]
+    acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
+    return acc, l_i, m_ij
+
+
+@triton.jit
 def _tile_update(
     acc,
     l_i,
@@ -56,17 +84,22 @@ def _tile_update(
 ):
     """One online-softmax step over a (BLOCK_N, D) tile of k and v whose first row is in-frame row ``j0``."""
     qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-    if MASK:
-        # Rows past the frame's end belong to the next frame (or lie past the tensor): no weight.
-        qk = qk + tl.where(j0 + offs_n < P, 0.0, float("-inf"))[None, :]
-    # Every tile has at least one in-frame column, so m_ij is finite and exp2(m_i - m_ij) never sees inf - inf.
-    m_ij = tl.maximum(m_i, tl.max(qk, 1))
-    p = tl.math.exp2(qk - m_ij[:, None])
-    alpha = tl.math.exp2(m_i - m_ij)
-    l_i = l_i * alpha + tl.sum(p, 1)
-    acc = acc * alpha[:, None]
-    acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
-    return acc, l_i, m_ij
+    return _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, MASK, DOT_PRECISION)
+
+
+@triton.jit
+def _load_rows(desc, base, stride_n, row, offs_n, offs_d, N, USE_TMA: tl.constexpr, BOUNDED: tl.constexpr):
+    """The (BLOCK_N, D) tile starting at physical row ``row``; ``BOUNDED`` masks rows >= N (pointer path)."""
+    if USE_TMA:
+        # TMA zero-fills rows past the descriptor's shape: no explicit bound needed.
+        x = desc.load([row, 0])
+    else:
+        ptrs = base + row.to(tl.int64) * stride_n + (offs_n[:, None] * stride_n + offs_d[None, :])
+        if BOUNDED:  # noqa: SIM108 (a constexpr branch: only the taken side is compiled)
+            x = tl.load(ptrs, mask=(row + offs_n)[:, None] < N, other=0.0)
+        else:
+            x = tl.load(ptrs)
+    return x
 
 
 @triton.jit
@@ -84,22 +117,9 @@ def _load_kv(
     USE_TMA: tl.constexpr,
     BOUNDED: tl.constexpr,
 ):
-    """The (BLOCK_N, D) tiles of k and v starting at physical row ``row``; ``BOUNDED`` masks rows >= N."""
-    if USE_TMA:
-        # TMA zero-fills rows past the descriptor's shape: no explicit bound needed.
-        k = k_desc.load([row, 0])
-        v = v_desc.load([row, 0])
-    else:
-        row64 = row.to(tl.int64)
-        k_ptrs = k_base + row64 * stride_kn + (offs_n[:, None] * stride_kn + offs_d[None, :])
-        v_ptrs = v_base + row64 * stride_vn + (offs_n[:, None] * stride_vn + offs_d[None, :])
-        if BOUNDED:
-            inside = (row + offs_n)[:, None] < N
-            k = tl.load(k_ptrs, mask=inside, other=0.0)
-            v = tl.load(v_ptrs, mask=inside, other=0.0)
-        else:
-            k = tl.load(k_ptrs)
-            v = tl.load(v_ptrs)
+    """The (BLOCK_N, D) tiles of k and v starting at physical row ``row``."""
+    k = _load_rows(k_desc, k_base, stride_kn, row, offs_n, offs_d, N, USE_TMA, BOUNDED)
+    v = _load_rows(v_desc, v_base, stride_vn, row, offs_n, offs_d, N, USE_TMA, BOUNDED)
     return k, v
 
 
@@ -133,7 +153,7 @@ def _frame_stride_fwd(
     BLOCK_M: tl.constexpr,
     BLOCK_N: tl.constexpr,
     USE_TMA: tl.constexpr,
-    FLAT: tl.constexpr,
+    FLAT: tl.constexpr,  # 0: loop nest (frames, tiles); 1: one flat loop; 2: flat, next QK issued early
     WARP_SPECIALIZE: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
     NUM_KEPT_STATIC: tl.constexpr = 0,
@@ -178,7 +198,27 @@ def _frame_stride_fwd(
 
     TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
     FULL: tl.constexpr = P // BLOCK_N
-    if FLAT:
+    if FLAT == 2:
+        # Flat loop, software-pipelined by hand: the QK^T dot of tile t+1 is issued before the softmax of
+        # tile t, so the tensor cores have work while the exp2/FMA units run the softmax.
+        k = _load_rows(k_desc, k_base, stride_kn, pid_m * 0, offs_n, offs_d, N, USE_TMA, True)
+        qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
+        for t in tl.range(0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES - 1):
+            f1 = (t + 1) // TILES
+            row1 = f1 * FRAME_STEP + (t + 1 - f1 * TILES) * BLOCK_N
+            k_next = _load_rows(k_desc, k_base, stride_kn, row1, offs_n, offs_d, N, USE_TMA, True)
+            qk_next = tl.dot(q, tl.trans(k_next), input_precision=DOT_PRECISION)
+            f = t // TILES
+            j0 = (t - f * TILES) * BLOCK_N
+            v = _load_rows(v_desc, v_base, stride_vn, f * FRAME_STEP + j0, offs_n, offs_d, N, USE_TMA, True)
+            acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION)
+            qk = qk_next
+        # The last tile is the last kept frame's last tile.
+        j0 = (TILES - 1) * BLOCK_N
+        row = ((NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) - 1) * FRAME_STEP + j0
+        v = _load_rows(v_desc, v_base, stride_vn, row, offs_n, offs_d, N, USE_TMA, True)
+        acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION)
+    elif FLAT:
         # One loop over every (kept frame, tile) pair; the in-frame bias is added on every tile.
         for t in tl.range(
             0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES, warp_specialize=WARP_SPECIALIZE
@@ -236,10 +276,10 @@ def _frame_stride_fwd(
 
 # ----------------------------------------------------------------------------- configs
 def _config(
-    block_m: int, block_n: int, warps: int, stages: int, flat: bool = False, maxnreg: int | None = None
+    block_m: int, block_n: int, warps: int, stages: int, flat: int = 0, maxnreg: int | None = None
 ) -> triton.Config:
     return triton.Config(
-        {"BLOCK_M": block_m, "BLOCK_N": block_n, "FLAT": flat}, num_warps=warps, num_stages=stages, maxnreg=maxnreg
+        {"BLOCK_M": block_m, "BLOCK_N": block_n, "FLAT": int(flat)}, num_warps=warps, num_stages=stages, maxnreg=maxnreg
     )
 
 
@@ -249,10 +289,11 @@ def _config(
 _GPU_CONFIGS = [
     _config(128, 128, 8, 2),
     _config(128, 128, 8, 3),
-    _config(128, 128, 8, 3, flat=True),
-    _config(128, 128, 8, 2, flat=True, maxnreg=128),
+    _config(128, 128, 8, 3, flat=1),
+    _config(128, 128, 8, 2, flat=1, maxnreg=128),
     _config(128, 64, 4, 3),
-    _config(128, 64, 4, 3, flat=True),
+    _config(256, 64, 8, 2, flat=1),
+    _config(256, 128, 8, 2, flat=1),
     _config(64, 64, 4, 3),
 ]
 # The interpreter runs one program at a time in NumPy: one small config keeps the tests fast.
@@ -436,7 +477,7 @@ def frame_stride_attention(
         if cfg.get("maxnreg") is not None:
             launch["maxnreg"] = cfg.pop("maxnreg")
         cfg.pop("maxnreg", None)
-        cfg.setdefault("FLAT", False)
+        cfg["FLAT"] = int(cfg.get("FLAT", 0))
         cfg.setdefault("WARP_SPECIALIZE", False)
         grid = (triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)
         _frame_stride_fwd[grid](*args, **common, **cfg, **launch)
