@@ -183,3 +183,27 @@ def test_nested_handles_newest_wins_and_any_removal_order(model, images, referen
     assert F.scaled_dot_product_attention is original
     out = _run(model, images)
     assert torch.equal(out["depth"], reference["depth"])
+
+
+def test_da3_giant_structure_fits_the_da3_preset(monkeypatch):
+    # The Giant's module tree on the meta device (no weights allocated); its init calls .item() on a
+    # linspace, which must stay on the CPU. The 3DGS branch is dropped: it imports evo.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from depth_anything_3.cfg import create_object, load_config
+        from depth_anything_3.registry import MODEL_REGISTRY
+
+        cfg = load_config(MODEL_REGISTRY["da3-giant"])
+    for key in ("gs_head", "gs_adapter"):
+        cfg.pop(key, None)
+    linspace = torch.linspace
+    monkeypatch.setattr(torch, "linspace", lambda *a, **k: linspace(*a, **{**k, "device": "cpu"}))
+    with torch.device("meta"):
+        giant = create_object(cfg)
+    monkeypatch.undo()
+    layout = find_layout(giant)
+    blocks = giant.backbone.pretrained.blocks
+    assert layout.num_layers == 14 == sk.get_preset("da3").num_layers
+    assert [layout.attention[i] for i in range(14)] == [blocks[i].attn for i in range(13, 40, 2)]
+    with sk.accelerate(giant, preset="da3") as handle:
+        assert handle.active and handle.settings.preset.name == "da3"
