@@ -238,6 +238,17 @@ def test_calls_outside_the_method_fall_back(kw, reason):
     assert handle.stats.total_asym == 0
 
 
+def test_float64_falls_back():
+    model = VGGTLike().double().eval()
+    images = _video(1, 2, 28, 28).double()
+    with torch.no_grad():
+        want = model(images)
+        with sk.accelerate(model, preset="vggt", r_q=2, r_kv=2) as handle:
+            got = model(images)
+    assert handle.stats.fallbacks == {"dtype torch.float64": 24}
+    assert torch.equal(got, want)
+
+
 def test_block_called_outside_the_model_forward_is_left_alone():
     model = VGGTLike().eval()
     with sk.accelerate(model, preset="vggt") as handle, torch.no_grad():

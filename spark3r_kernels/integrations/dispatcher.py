@@ -44,6 +44,7 @@ __all__ = [
     "passthrough_calls",
 ]
 
+_FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 _SDPA_ARGS = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")
 
 
@@ -388,6 +389,9 @@ class AccelerationHandle:
             return "enable_gqa"
         if q.shape[2] != k.shape[2]:
             return "cross-attention (q and k lengths differ)"
+        dtype = torch.get_autocast_dtype(q.device.type) if torch.is_autocast_enabled(q.device.type) else q.dtype
+        if dtype not in _FLOAT_DTYPES:
+            return f"dtype {dtype}"
         backend = self.settings.backend
         if backend == "auto":
             backend = os.environ.get("SPARK3R_BACKEND") or "auto"
