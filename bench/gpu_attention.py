@@ -142,8 +142,20 @@ def parity_int64() -> None:
 
 
 # ----------------------------------------------------------------------------- timing
-def _v(name: str, bm: int, bn: int, w: int, st: int, flat: int = 0, maxnreg: int | None = None, tma: bool = True):
+def _v(
+    name: str,
+    bm: int,
+    bn: int,
+    w: int,
+    st: int,
+    flat: int = 0,
+    maxnreg: int | None = None,
+    tma: bool = True,
+    fast=False,
+):
     cfg = {"BLOCK_M": bm, "BLOCK_N": bn, "num_warps": w, "num_stages": st, "FLAT": flat, "maxnreg": maxnreg}
+    if fast:
+        cfg["FAST_EXP"] = True
     return (name, cfg, tma)
 
 
@@ -156,6 +168,8 @@ VARIANTS = [
     _v("flat tma 128x128 w8 s2 r128", 128, 128, 8, 2, flat=1, maxnreg=128),
     _v("flat tma 128x128 w8 s3 r128", 128, 128, 8, 3, flat=1, maxnreg=128),
     _v("flat2 tma 128x128 w8 s2", 128, 128, 8, 2, flat=2),
+    _v("flat tma 128x128 w8 s3 ex2-half2", 128, 128, 8, 3, flat=1, fast=True),
+    _v("flat tma 128x128 w8 s2 r128 ex2-half2", 128, 128, 8, 2, flat=1, maxnreg=128, fast=True),
     _v("nested tma 128x64 w4 s3", 128, 64, 4, 3),
     _v("flat tma 128x64 w4 s3", 128, 64, 4, 3, flat=1),
     _v("flat tma 64x128 w4 s2 r168", 64, 128, 4, 2, flat=1, maxnreg=168),
@@ -163,6 +177,7 @@ VARIANTS = [
     _v("flat tma 256x64 w8 s2", 256, 64, 8, 2, flat=1),
     _v("flat tma 256x64 w8 s3", 256, 64, 8, 3, flat=1),
     _v("flat tma 256x128 w8 s2", 256, 128, 8, 2, flat=1),
+    _v("flat tma 256x128 w8 s2 ex2-half2", 256, 128, 8, 2, flat=1, fast=True),
     _v("nested ptr 128x128 w8 s3", 128, 128, 8, 3, tma=False),
     _v("flat ptr 128x64 w4 s3", 128, 64, 4, 3, flat=1, tma=False),
 ]

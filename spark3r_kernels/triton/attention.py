@@ -42,6 +42,19 @@ def _interpreting() -> bool:
 
 # ----------------------------------------------------------------------------- kernel
 @triton.jit
+def _exp2_half2(x):
+    """exp2 of a float16/bfloat16 tensor, two lanes per MUFU op (``ex2.approx.{f16x2, ftz.bf16x2}``, sm_90)."""
+    if x.dtype == tl.bfloat16:
+        return tl.inline_asm_elementwise(
+            "ex2.approx.ftz.bf16x2 $0, $1;", "=r,r", [x], dtype=tl.bfloat16, is_pure=True, pack=2
+        )
+    else:
+        return tl.inline_asm_elementwise(
+            "ex2.approx.f16x2 $0, $1;", "=r,r", [x], dtype=tl.float16, is_pure=True, pack=2
+        )
+
+
+@triton.jit
 def _softmax_pv(
     acc,
     l_i,
@@ -53,6 +66,7 @@ def _softmax_pv(
     P: tl.constexpr,
     MASK: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
+    FAST_EXP: tl.constexpr = False,
 ):
     """Online-softmax step for the scores ``qk`` of a (BLOCK_N, D) tile whose first row is in-frame row ``j0``."""
     if MASK:
@@ -60,11 +74,18 @@ def _softmax_pv(
         qk = qk + tl.where(j0 + offs_n < P, 0.0, float("-inf"))[None, :]
     # Every tile has at least one in-frame column, so m_ij is finite and exp2(m_i - m_ij) never sees inf - inf.
     m_ij = tl.maximum(m_i, tl.max(qk, 1))
-    p = tl.math.exp2(qk - m_ij[:, None])
     alpha = tl.math.exp2(m_i - m_ij)
-    l_i = l_i * alpha + tl.sum(p, 1)
+    if FAST_EXP:
+        # At D=64 the exp2 unit is as busy as the tensor cores: half-precision pairs halve its work. p is
+        # rounded to v's dtype for the P @ V dot anyway; rounding its argument too costs ~10% more error.
+        p = _exp2_half2((qk - m_ij[:, None]).to(v.dtype))
+        l_i = l_i * alpha + tl.sum(p.to(tl.float32), 1)
+    else:
+        p = tl.math.exp2(qk - m_ij[:, None])
+        l_i = l_i * alpha + tl.sum(p, 1)
+        p = p.to(v.dtype)
     acc = acc * alpha[:, None]
-    acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
+    acc = tl.dot(p, v, acc, input_precision=DOT_PRECISION)
     return acc, l_i, m_ij
 
 
@@ -81,10 +102,11 @@ def _tile_update(
     P: tl.constexpr,
     MASK: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
+    FAST_EXP: tl.constexpr,
 ):
     """One online-softmax step over a (BLOCK_N, D) tile of k and v whose first row is in-frame row ``j0``."""
     qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-    return _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, MASK, DOT_PRECISION)
+    return _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, MASK, DOT_PRECISION, FAST_EXP)
 
 
 @triton.jit
@@ -156,6 +178,7 @@ def _frame_stride_fwd(
     FLAT: tl.constexpr,  # 0: loop nest (frames, tiles); 1: one flat loop; 2: flat, next QK issued early
     WARP_SPECIALIZE: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
+    FAST_EXP: tl.constexpr = False,
     NUM_KEPT_STATIC: tl.constexpr = 0,
 ):
     # L_KV (= NUM_KEPT * P) is only an autotuning key.
@@ -211,13 +234,13 @@ def _frame_stride_fwd(
             f = t // TILES
             j0 = (t - f * TILES) * BLOCK_N
             v = _load_rows(v_desc, v_base, stride_vn, f * FRAME_STEP + j0, offs_n, offs_d, N, USE_TMA, True)
-            acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION)
+            acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION, FAST_EXP)
             qk = qk_next
         # The last tile is the last kept frame's last tile.
         j0 = (TILES - 1) * BLOCK_N
         row = ((NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) - 1) * FRAME_STEP + j0
         v = _load_rows(v_desc, v_base, stride_vn, row, offs_n, offs_d, N, USE_TMA, True)
-        acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION)
+        acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION, FAST_EXP)
     elif FLAT:
         # One loop over every (kept frame, tile) pair; the in-frame bias is added on every tile.
         for t in tl.range(
@@ -227,7 +250,9 @@ def _frame_stride_fwd(
             j0 = (t - f * TILES) * BLOCK_N
             row = f * FRAME_STEP + j0
             k, v = _load_kv(k_desc, v_desc, k_base, v_base, stride_kn, stride_vn, row, offs_n, offs_d, N, USE_TMA, True)
-            acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION)
+            acc, l_i, m_i = _tile_update(
+                acc, l_i, m_i, q, k, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION, FAST_EXP
+            )
     else:
         for f in range(0, NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT):
             frame_row = f * FRAME_STEP
@@ -247,7 +272,7 @@ def _frame_stride_fwd(
                     USE_TMA,
                     False,
                 )
-                acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, False, DOT_PRECISION)
+                acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, False, DOT_PRECISION, FAST_EXP)
             if P % BLOCK_N != 0:
                 j0 = FULL * BLOCK_N
                 k, v = _load_kv(
@@ -264,7 +289,7 @@ def _frame_stride_fwd(
                     USE_TMA,
                     True,
                 )
-                acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, True, DOT_PRECISION)
+                acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, True, DOT_PRECISION, FAST_EXP)
 
     out = (acc / l_i[:, None]).to(Out.dtype.element_ty)
     if USE_TMA:
