@@ -31,7 +31,7 @@ from .api import _check_int, _check_qkv, _check_tensor, _reject_sdpa_extras
 from .plan import resolve_patch_hw
 from .schedule import _check_factor, get_preset, layer_r_kv, reduction_factors
 
-__all__ = ["FrameChunks", "asym_sdpa", "frame_chunks", "gather_kept_kv", "kept_frame_count"]
+__all__ = ["FrameChunks", "all_gather_frames", "asym_sdpa", "frame_chunks", "gather_kept_kv", "kept_frame_count"]
 
 _DTYPE_CODE = {torch.float32: 0, torch.float16: 1, torch.bfloat16: 2}
 _NONE = -1  # stands for an option left at None in the exchanged metadata
@@ -266,6 +266,38 @@ def _start_gather(k, v, chunks: FrameChunks, r_kv: int, group, async_op: bool):
 
     send_alive = [send]  # the send buffer must outlive the collective
     return finish
+
+
+def all_gather_frames(x: torch.Tensor, *, chunks: FrameChunks, dim: int = 1, group=None) -> torch.Tensor:
+    """All-gather a per-frame tensor (this rank's frames along ``dim``) into all S frames in global order.
+
+    For the small cross-frame parts of a model that frame-parallel mode does not run rank-locally (e.g.
+    VGGT's camera head over the camera tokens): gather their inputs, then run them on the whole video.
+    A collective; uneven chunks are padded to the largest and the padding dropped.
+
+    Parameters
+    ----------
+    x : tensor with ``x.shape[dim] == chunks.local_frames``, same shape elsewhere on every rank
+    chunks : FrameChunks
+    dim : int
+        The frame axis.
+    group : ProcessGroup, optional
+
+    Returns
+    -------
+    Tensor like ``x`` with ``chunks.num_frames`` frames along ``dim``.
+    """
+    if x.shape[dim] != chunks.local_frames:
+        raise ValueError(f"x has {x.shape[dim]} frames along dim {dim}, but this rank holds {chunks.local_frames}")
+    n_max = max(chunks.counts)
+    xf = x.movedim(dim, 0)
+    send = torch.zeros((n_max, *xf.shape[1:]), dtype=x.dtype, device=x.device)
+    send[: xf.shape[0]] = xf
+    recv = torch.empty((chunks.world_size * n_max, *xf.shape[1:]), dtype=x.dtype, device=x.device)
+    _all_gather_flat(recv, send, group)
+    order = sorted(range(chunks.world_size), key=lambda r: chunks.offsets[r])
+    parts = [recv[r * n_max : r * n_max + chunks.counts[r]] for r in order]
+    return torch.cat(parts, 0).movedim(0, dim)
 
 
 # ----------------------------------------------------------------------------- the operator

@@ -19,6 +19,8 @@ import traceback
 import pytest
 import torch
 import torch.multiprocessing as mp
+import torch.nn.functional as F
+from torch import nn
 
 import spark3r_kernels as sk
 from spark3r_kernels.distributed import FrameChunks, kept_frame_count
@@ -99,6 +101,36 @@ def test_needs_a_process_group():
     q, k, v = video_like_qkv(1, 1, 2, 5, 4)
     with pytest.raises(RuntimeError, match="init_process_group"):
         sk.distributed.asym_sdpa(q, k, v, num_frames=2, frame_offset=0)
+
+
+def test_frame_parallel_refusals_before_any_collective():
+    from spark3r_kernels.integrations.frame_parallel import accelerate_frame_parallel
+
+    model = TinyVGGT(camera_head=True).eval()
+    handle = accelerate_frame_parallel(model, sk.Preset(3, high=(0,)), adapter="vggt", frame_offset=4)
+    with handle, pytest.raises(ValueError, match="camera_head rank-locally.*all_gather_frames"):
+        model(_video(1, 4, 28, 28))
+    assert model.aggregator.camera_token.shape == (1, 2, 1, DIM)
+    with pytest.raises(ValueError, match="skipped layers|leaves layers"):
+        accelerate_frame_parallel(model, sk.Preset(3, skip=(1,)), adapter="vggt", frame_offset=0)
+    with pytest.raises(ValueError, match="reuse_plan"):
+        accelerate_frame_parallel(model, sk.Preset(3), adapter="vggt", frame_offset=0, reuse_plan=2)
+    with pytest.raises(ValueError, match="frame_offset must be an int"):
+        accelerate_frame_parallel(model, sk.Preset(3), adapter="vggt", frame_offset=-1)
+    # no hook is left behind by a refused construction or by the handle
+    assert all(not m._forward_pre_hooks and not m._forward_hooks for m in model.modules())
+
+
+def test_frame_parallel_refuses_vggt_omega():
+    from spark3r_kernels.integrations.frame_parallel import accelerate_frame_parallel
+
+    agg = nn.Module()
+    agg.inter_frame_blocks = nn.ModuleList(_Block() for _ in range(24))
+    agg.inter_frame_attention_types = ["register" if i in (2, 6, 9, 14, 20) else "global" for i in range(24)]
+    model = nn.Module()
+    model.aggregator = agg
+    with pytest.raises(ValueError, match="refused for vggt_omega: .*register-attention"):
+        accelerate_frame_parallel(model, frame_offset=0)
 
 
 # ----------------------------------------------------------------------------- the spawned cases
@@ -206,9 +238,28 @@ CASES: dict[int, list[dict]] = {
             expect="error",
             error={0: "LOCAL frame count", 1: "LOCAL frame count"},
         ),
+        # frame-parallel model mode (spark3r_kernels.integrations.frame_parallel), chunks [0, 4) and [4, 8)
+        dict(name="vggt_tree_frame_parallel", kind="model", model="vggt", expect="equal"),
+        dict(
+            name="vggt_tree_causal_global_refused",
+            kind="model",
+            model="vggt_causal",
+            expect="error",
+            error={0: "cannot run frame-parallel.*is_causal", 1: "cannot run frame-parallel"},
+        ),
+        dict(name="da3_small_frame_parallel", kind="model", model="da3", expect="equal"),
+        dict(
+            name="da3_reference_choice_refused",
+            kind="model",
+            model="da3",
+            strategy="saddle_balanced",
+            expect="error",
+            error={0: "ref_view_strategy='first'", 1: "reference view from all frames"},
+        ),
     ],
     3: [
         _case("three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
+        dict(name="all_gather_frames_uneven", kind="gather", chunks=[(5, 3), (0, 5), (8, 1)], expect="gathered"),
     ],
     4: [
         _case(
@@ -317,6 +368,159 @@ def _run_case(case, rank):
     return result
 
 
+# ----------------------------------------------------------------------------- model trees
+DIM, HEADS = 16, 2
+
+
+class _Attention(nn.Module):
+    def __init__(self, causal: bool = False) -> None:
+        super().__init__()
+        self.qkv, self.proj, self.causal = nn.Linear(DIM, 3 * DIM), nn.Linear(DIM, DIM), causal
+
+    def forward(self, x):
+        B, N, C = x.shape
+        q, k, v = self.qkv(x).view(B, N, 3, HEADS, C // HEADS).permute(2, 0, 3, 1, 4).unbind(0)
+        y = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal)
+        return self.proj(y.transpose(1, 2).reshape(B, N, C))
+
+
+class _Block(nn.Module):
+    def __init__(self, causal: bool = False) -> None:
+        super().__init__()
+        self.norm, self.attn = nn.LayerNorm(DIM), _Attention(causal)
+
+    def forward(self, x):
+        return x + self.attn(self.norm(x))
+
+
+class TinyVGGTAggregator(nn.Module):
+    """VGGT's aggregator in miniature: frame 0 takes camera/register tokens [:, 0], other frames [:, 1]."""
+
+    def __init__(self, depth: int = 3, causal_global: bool = False) -> None:
+        super().__init__()
+        self.patch_size, self.patch_start_idx = 14, 5
+        self.patch_embed = nn.Conv2d(3, DIM, 14, 14)
+        self.camera_token = nn.Parameter(torch.randn(1, 2, 1, DIM))
+        self.register_token = nn.Parameter(torch.randn(1, 2, 4, DIM))
+        self.frame_blocks = nn.ModuleList(_Block() for _ in range(depth))
+        self.global_blocks = nn.ModuleList(_Block(causal_global) for _ in range(depth))
+
+    @staticmethod
+    def _first_and_rest(tok, B, S):
+        first, rest = tok[:, :1].expand(B, 1, *tok.shape[2:]), tok[:, 1:].expand(B, S - 1, *tok.shape[2:])
+        return torch.cat([first, rest], dim=1).flatten(0, 1)
+
+    def forward(self, images):
+        B, S = images.shape[:2]
+        x = self.patch_embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+        special = [self._first_and_rest(t, B, S) for t in (self.camera_token, self.register_token)]
+        x = torch.cat([*special, x], dim=1)
+        P = x.shape[1]
+        for frame, glob in zip(self.frame_blocks, self.global_blocks, strict=True):
+            x = glob(frame(x).reshape(B, S * P, DIM)).reshape(B * S, P, DIM)
+        return x.reshape(B, S, P, DIM)
+
+
+class TinyVGGT(nn.Module):
+    def __init__(self, camera_head: bool = False, **kw) -> None:
+        super().__init__()
+        self.aggregator = TinyVGGTAggregator(**kw)
+        self.camera_head = nn.Linear(DIM, 9) if camera_head else None
+        self.track_head = None
+
+    def forward(self, images):
+        tokens = self.aggregator(images)
+        return tokens if self.camera_head is None else self.camera_head(tokens[:, :, 0])
+
+
+def _video(B, S, H, W, seed=1):
+    gen = torch.Generator().manual_seed(seed)
+    base = torch.rand(B, 1, 3, H, W, generator=gen)
+    return (base + torch.linspace(0, 0.3, S).view(1, S, 1, 1, 1) * torch.linspace(0, 1, W)).clamp(0, 1)
+
+
+def _build(name):
+    torch.manual_seed(0)
+    if name.startswith("vggt"):
+        model = TinyVGGT(causal_global=name == "vggt_causal").eval()
+        return model, _video(1, 8, 56, 56), sk.Preset(3, high=(0, 1)), [(0, 4), (4, 4)], dict(group_size=4), {}
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from depth_anything_3.cfg import create_object, load_config
+        from depth_anything_3.registry import MODEL_REGISTRY
+
+        model = create_object(load_config(MODEL_REGISTRY["da3-small"])).eval()
+    return model, _video(1, 4, 56, 70), sk.Preset(4, high=(1, 2)), [(0, 2), (2, 2)], dict(group_size=2), {}
+
+
+def _outputs(out) -> list[torch.Tensor]:
+    if isinstance(out, torch.Tensor):
+        return [out]
+    return [out[k] for k in ("depth", "depth_conf", "extrinsics", "intrinsics")]
+
+
+def _rel(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
+    return max(((x - y).abs().max() / y.abs().max()).item() for x, y in zip(a, b, strict=True))
+
+
+def _run_model_case(case, rank):
+    from spark3r_kernels.integrations import accelerate, find_layout
+    from spark3r_kernels.integrations.dispatcher import make_settings
+    from spark3r_kernels.integrations.frame_parallel import (
+        POLICIES,
+        FrameParallelHandle,
+        accelerate_frame_parallel,
+    )
+
+    if case["model"] == "da3":
+        try:
+            import depth_anything_3  # noqa: F401
+        except ImportError:
+            return {"status": "skipped", "reason": "depth_anything_3 not installed (.ci/install_models.sh)"}
+    family = "da3" if case["model"] == "da3" else "vggt"
+    model, images, preset, chunks, opts, _ = _build(case["model"])
+    opts = dict(opts, r_q=2, r_kv=2, backend="torch")
+    call = {} if case["model"].startswith("vggt") else {"ref_view_strategy": case.get("strategy", "first")}
+    offset, count = chunks[rank]
+    local = images[:, offset : offset + count]
+    with torch.no_grad():
+        try:
+            with accelerate_frame_parallel(model, preset, adapter=family, frame_offset=offset,
+                                           **opts) as handle:  # fmt: skip
+                out = _outputs(model(local, **call))
+                layers = handle.stats.total_asym
+        except ValueError as exc:
+            return {"status": "raised", "type": type(exc).__name__, "message": str(exc)}
+        # the same frame-parallel run without the adapter's policy (pi3's: nothing handled)
+        layout = find_layout(model, family)
+        settings = make_settings(preset, opts, layout.protect_first_frame)
+        with FrameParallelHandle(model, layout, settings, frame_offset=offset, policy=POLICIES["pi3"]):
+            bare = _outputs(model(local, **call))
+        with accelerate(model, preset, adapter=family, **opts):
+            ref = [t[:, offset : offset + count] for t in _outputs(model(images, **call))]
+    return {
+        "status": "ok",
+        "shape_ok": all(a.shape == b.shape for a, b in zip(out, ref, strict=True)),
+        "finite": all(bool(torch.isfinite(t).all()) for t in out),
+        "rel_err": _rel(out, ref),
+        "rel_err_without_policy": _rel(bare, ref),
+        "asym_layers": layers,
+    }
+
+
+def _run_gather_case(case, rank):
+    """all_gather_frames of (B, S_local, 2) tensors whose entries name (global frame, rank)."""
+    offset, count = case["chunks"][rank]
+    chunks = sk.distributed.frame_chunks(count, offset)
+    x = torch.stack([torch.arange(offset, offset + count).float(), torch.full((count,), float(rank))], -1)
+    out = sk.distributed.all_gather_frames(x.expand(2, count, 2), chunks=chunks)
+    owner = [r for f in range(chunks.num_frames) for r, (o, n) in enumerate(case["chunks"]) if o <= f < o + n]
+    want = torch.stack([torch.arange(chunks.num_frames).float(), torch.tensor(owner).float()], -1).expand(2, -1, 2)
+    return {"status": "ok", "equal": bool(torch.equal(out, want)), "shape": list(out.shape)}
+
+
 def _worker(rank, world, port, cases, outdir):
     import torch.distributed as dist
 
@@ -333,7 +537,8 @@ def _worker(rank, world, port, cases, outdir):
     try:
         for case in cases:
             try:
-                results[case["name"]] = _run_case(case, rank)
+                run = {"model": _run_model_case, "gather": _run_gather_case}.get(case.get("kind"), _run_case)
+                results[case["name"]] = run(case, rank)
             except Exception:  # recorded, so that one broken case does not hide the others
                 results[case["name"]] = {"status": "crashed", "traceback": traceback.format_exc()}
     finally:
@@ -391,13 +596,24 @@ def test_distributed_case(spawned, world, case):
     for rank in range(world):
         res = results[rank][case["name"]]
         assert res["status"] != "crashed", f"rank {rank}:\n{res.get('traceback')}"
+        if res["status"] == "skipped":
+            pytest.skip(res["reason"])
         if case["expect"] == "error":
             assert res["status"] == "raised", f"rank {rank} did not raise: {res}"
             pattern = case["error"][rank]
             assert re.search(pattern, res["message"]), f"rank {rank}: {res['message']!r} !~ {pattern!r}"
             continue
         assert res["status"] == "ok", f"rank {rank} raised {res.get('type')}: {res.get('message')}"
+        if case["expect"] == "gathered":
+            assert res["equal"], f"rank {rank}: {res}"
+            continue
         assert res["shape_ok"] and res["finite"], f"rank {rank}: {res}"
+        if case.get("kind") == "model":
+            # frame-wise layers run on fewer frames than in the single-process model: GEMM rounding differs
+            assert res["rel_err"] <= 1e-4, f"rank {rank}: {res}"
+            if rank > 0:  # where frame 0 is elsewhere, the adapter's policy matters
+                assert res["rel_err_without_policy"] > 1e-2, f"rank {rank}: the case does not test the policy"
+            continue
         assert res["max_err"] <= _ATOL[case["dtype"]], f"rank {rank}: max error {res['max_err']:.3e}"
         if case.get("differs_from_local"):
             assert res["local_defaults_err"] > 100 * _ATOL[case["dtype"]], "the case does not tell global from local"
