@@ -58,3 +58,10 @@ def test_merge_distances_match_the_reference_matching():
     want = ((src[merged] // P) - (best[merged] // P)).abs()
     assert got.numel() == layout.merge_counts_host[0] > 0
     assert torch.equal(torch.sort(got).values, torch.sort(want).values)
+
+
+def test_the_study_subcommand_runs_through_the_package_main(tmp_path):
+    from spark3r_kernels.__main__ import main as package_main
+
+    assert package_main(["study", *ARGS, "--factors", "1,2", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "merge_distance.csv").exists()

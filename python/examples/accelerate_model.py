@@ -6,7 +6,8 @@
     python python/examples/accelerate_model.py --model pi3 --weights yyfz233/Pi3 --device cuda
     python python/examples/accelerate_model.py --model vggt_omega --weights /path/to/vggt_omega.pt --device cuda
 
-Depth-Anything-3 installs from PyPI (``bash .ci/install_models.sh``) and builds offline from its configs;
+Depth-Anything-3 installs from PyPI (``bash .ci/install_models.sh``) and builds offline from its configs
+(``--weights`` for DA3 also needs ``huggingface_hub`` and ``safetensors``);
 VGGT, pi3 and VGGT-Omega install from their repositories (``pip install -e .`` in a clone). Without
 ``--weights`` the network has random weights: fine for timing, meaningless for accuracy. VGGT-Omega with
 random weights outputs NaN until its ViT initialisation is applied (load a checkpoint).
