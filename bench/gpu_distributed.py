@@ -152,6 +152,15 @@ def equality(rank, world, device, cfg, log):
     return rows
 
 
+def bare_all_gather(numel: int, world: int, dtype, device, cfg) -> tuple[float, int]:
+    """Median ms of one all-gather of ``numel`` elements per rank, and the gathered bytes."""
+    send = torch.empty(numel, dtype=dtype, device=device)
+    recv = torch.empty(world * numel, dtype=dtype, device=device)
+    fn = getattr(dist, "all_gather_single", None) or dist.all_gather_into_tensor
+    ms = timed(lambda: fn(recv, send), device, cfg["iters"], cfg["warmup"], True)
+    return ms, recv.numel() * recv.element_size()
+
+
 def time_frames(S, rank, world, device, cfg, log) -> dict:
     """One row: the distributed layer, its all-gather and its local part at S frames (and the baseline at W=1)."""
     H, D, P, dtype, backend, special = cfg["H"], cfg["D"], cfg["P"], cfg["dtype"], cfg["backend"], cfg["special"]
@@ -179,6 +188,10 @@ def time_frames(S, rank, world, device, cfg, log) -> dict:
             row["single_ms"] = timed(single, device, iters, warmup, False)
         row["total_ms"] = max_over_ranks(timed(total, device, iters, warmup, True), device)
         row["gather_ms"] = max_over_ranks(timed(gather, device, iters, warmup, True), device)
+        # The collective alone (same bytes per rank, no packing of kept frames, no compaction).
+        ms, nbytes = bare_all_gather(max(chunks.kept_counts(r_kv)) * P * 2 * H * D, world, dtype, device, cfg)
+        row["nccl_ms"] = max_over_ranks(ms, device)
+        row["busbw_GBs"] = nbytes * (world - 1) / world / row["nccl_ms"] / 1e6
         k_kept, v_kept = gather()
         n_kept = k_kept.shape[2] // P
 
@@ -316,7 +329,7 @@ def main() -> int:
     print("\ntime per global layer (ms, median per rank, max over ranks)")
     print(
         f"  {'card':22s} {'S':>5s} {'W':>2s} {'total':>9s} {'gather':>8s} {'local':>9s} {'single':>9s} "
-        f"{'speedup':>8s} {'effic.':>7s} {'KV MB':>7s} {'GiB':>5s}"
+        f"{'speedup':>8s} {'effic.':>7s} {'KV MB':>7s} {'nccl':>7s} {'GB/s':>6s} {'GiB':>5s}"
     )
     for res in results:
         for row in res.get("timing", []):
@@ -325,8 +338,17 @@ def main() -> int:
             print(
                 f"  {res['device'][:22]:22s} {row['S']:5d} {row['world']:2d} {row['total_ms']:9.2f} "
                 f"{row['gather_ms']:8.2f} {row['local_ms']:9.2f} {base or float('nan'):9.2f} {sp:8.2f} "
-                f"{sp / row['world']:7.2f} {row['gathered_MB']:7.1f} {row['peak_GiB']:5.1f}"
+                f"{sp / row['world']:7.2f} {row['gathered_MB']:7.1f} {row['nccl_ms']:7.2f} {row['busbw_GBs']:6.0f} "
+                f"{row['peak_GiB']:5.1f}"
             )
+    print("  (gather = sk.distributed.gather_kept_kv: packing + all-gather + compaction; nccl = the bare collective)")
+    for res in results:
+        for row in res.get("timing", []):
+            base = single.get(row["S"])
+            if base and row["world"] > 1 and row["S"] == max(cfg["frames"]):
+                eff = base / row["total_ms"] / row["world"]
+                verdict = "met" if eff >= 0.85 else "NOT met"
+                print(f"  target >= 0.85x linear at S={row['S']}, W={row['world']}: {eff:.2f} ({verdict})")
     if bad:
         print("EQUALITY FAILED:", ", ".join(bad))
         return 1

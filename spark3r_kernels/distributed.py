@@ -375,7 +375,8 @@ def asym_sdpa(
     chunks : FrameChunks, optional
         From :func:`frame_chunks`, computed once per forward pass: skips the per-call check of chunk layout,
         shapes and options across ranks (which costs a small all-gather and a host sync). The caller then
-        guarantees that every rank passes the same B, H, P, D, dtype and options.
+        guarantees that every rank passes the same B, H, P, D, dtype and options; a bad argument on one rank
+        then raises there only, and the others wait in the all-gather until the process group's timeout.
     allow_split_groups : bool
         A chunk boundary inside a merge group is an error unless this is True: then that group is matched
         separately on each side of the boundary, a plan that differs from the single-process one.
@@ -466,7 +467,9 @@ def asym_sdpa(
         ]
     except (TypeError, ValueError) as exc:
         if chunks is not None:
-            raise  # no exchange happens with chunks given, so nobody waits on this rank
+            # No metadata exchange to carry the failure: the other ranks wait in the K/V all-gather until
+            # the process group's timeout. The price of skipping the per-call check (see ``chunks``).
+            raise
         error = exc
 
     if chunks is None:
