@@ -172,6 +172,17 @@ CASES: dict[int, list[dict]] = {
             opts=dict(r_q=2, r_kv=2, group_size=4, preset="vggt_omega", layer=2),
         ),
         _case("identity_rq1", 12, [(0, 4), (4, 8)], opts=dict(r_q=1, r_kv=4, group_size=4)),
+        # the fused kernels (Triton interpreter on CPU) on the gathered, token-major strided K/V
+        _case(
+            "triton_backend",
+            8,
+            [(0, 4), (4, 4)],
+            H=1,
+            D=32,
+            opts=dict(r_q=2, r_kv=3, group_size=4),
+            backend="triton",
+            tol=1e-4,
+        ),
         _case(
             "float16_with_metric",
             16,
@@ -337,7 +348,7 @@ def _run_case(case, rank):
             patch_hw=case["hw"] if case.get("pass_patch_hw", True) else None,
             num_special=case["special"],
             metric=None if metric is None else metric[:, sl],
-            backend="torch",
+            backend=case.get("backend", "torch"),
             **opts,
         )
     except (ValueError, TypeError) as exc:
@@ -614,6 +625,7 @@ def test_distributed_case(spawned, world, case):
             if rank > 0:  # where frame 0 is elsewhere, the adapter's policy matters
                 assert res["rel_err_without_policy"] > 1e-2, f"rank {rank}: the case does not test the policy"
             continue
-        assert res["max_err"] <= _ATOL[case["dtype"]], f"rank {rank}: max error {res['max_err']:.3e}"
+        tol = case.get("tol", _ATOL[case["dtype"]])
+        assert res["max_err"] <= tol, f"rank {rank}: max error {res['max_err']:.3e}"
         if case.get("differs_from_local"):
             assert res["local_defaults_err"] > 100 * _ATOL[case["dtype"]], "the case does not tell global from local"
