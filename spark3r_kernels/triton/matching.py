@@ -44,6 +44,7 @@ def _inv_norm_kernel(
     stride_d,
     BLOCK_T: tl.constexpr,
     BLOCK_D: tl.constexpr,
+    EVEN_D: tl.constexpr,
 ):
     pid = tl.program_id(0)
     b = tl.program_id(1)
@@ -53,7 +54,7 @@ def _inv_norm_kernel(
     ptrs = x_ptr + b.to(tl.int64) * stride_b + tok.to(tl.int64)[:, None] * stride_n + offs_d[None, :] * stride_d
     ssq = tl.zeros([BLOCK_T], dtype=tl.float32)
     for h in range(H):
-        d_ok = (offs_d < D) & (h * D + offs_d < C)
+        d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
         x = tl.load(ptrs, mask=tok_ok[:, None] & d_ok[None, :], other=0.0).to(tl.float32)
         ssq += tl.sum(x * x, axis=1)
         ptrs += stride_h
@@ -84,6 +85,7 @@ def _flat_step(
     H: tl.constexpr,
     BLOCK_N: tl.constexpr,
     PRECISION: tl.constexpr,
+    EVEN_D: tl.constexpr,
 ):
     jt = it // H
     h = it - jt * H
@@ -91,7 +93,7 @@ def _flat_step(
     cols = j0 + tl.arange(0, BLOCK_N)
     col_ok = cols < d_end
     dst_tok = tl.load(dst_idx_ptr + cols, mask=col_ok, other=0)
-    d_ok = (offs_d < D) & (h * D + offs_d < C)
+    d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
     h_off = h.to(tl.int64) * stride_h
     a = tl.load(src_base + h_off, mask=row_ok[:, None] & d_ok[None, :], other=0.0)
     bt = tl.load(
@@ -140,6 +142,7 @@ def _match_kernel(
     PRECISION: tl.constexpr,
     FLAT: tl.constexpr,
     WHILE_LOOP: tl.constexpr,
+    EVEN_D: tl.constexpr,
 ):
     t = tl.program_id(0)
     b = tl.program_id(1)
@@ -190,6 +193,7 @@ def _match_kernel(
                     H,
                     BLOCK_N,
                     PRECISION,
+                    EVEN_D,
                 )
                 it += 1
         else:
@@ -216,6 +220,7 @@ def _match_kernel(
                     H,
                     BLOCK_N,
                     PRECISION,
+                    EVEN_D,
                 )
     else:
         # A while loop, not range(): runtime bounds in range() break the Triton interpreter under numpy >= 2.4
@@ -229,7 +234,7 @@ def _match_kernel(
             b_ptrs = x_b + dst_tok[:, None] * stride_n + offs_d[None, :] * stride_d
             acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
             for h in range(H):
-                d_ok = (offs_d < D) & (h * D + offs_d < C)
+                d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
                 a = tl.load(a_ptrs, mask=row_ok[:, None] & d_ok[None, :], other=0.0)
                 bt = tl.load(b_ptrs, mask=col_ok[:, None] & d_ok[None, :], other=0.0)
                 acc = tl.dot(a, tl.trans(bt), acc, input_precision=PRECISION)
@@ -307,7 +312,10 @@ def inverse_norms(metric: torch.Tensor) -> torch.Tensor:
     block_d = max(16, triton.next_power_of_2(D))
     block_t = max(16, min(128, 8192 // block_d))
     grid = (triton.cdiv(N, block_t), B)
-    _inv_norm_kernel[grid](metric, inv, N, H, D, C, sb, sh, sn, sd, BLOCK_T=block_t, BLOCK_D=block_d, num_warps=4)
+    even = block_d == D and C == H * D
+    _inv_norm_kernel[grid](
+        metric, inv, N, H, D, C, sb, sh, sn, sd, BLOCK_T=block_t, BLOCK_D=block_d, EVEN_D=even, num_warps=4
+    )
     return inv
 
 
@@ -407,6 +415,8 @@ def cosine_matches(
         BLOCK_N=cfg["block_n"],
         BLOCK_D=block_d,
         PRECISION=precision,
+        # No channel mask when every slice is full: a mask varying along D would split the 16-byte loads.
+        EVEN_D=block_d == D and C == H * D,
         FLAT=bool(cfg["flat"]),
         # Runtime-bounded range() breaks the interpreter under numpy >= 2.4; compiled code wants range()
         WHILE_LOOP=device.type != "cuda",

@@ -22,6 +22,16 @@ __all__ = ["merge", "unmerge"]
 
 
 @triton.jit
+def _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n):
+    m_ok = j < count  # rows past R have count 0 (and start 0)
+    # An unmasked load of a clamped, always valid index: a masked one trips Triton 3.6's layout pass
+    # ("'tt.load' op failed to verify that mask type matches ptr type").
+    tok = tl.load(m_ptrs + tl.maximum(tl.minimum(j, count - 1), 0))
+    x = tl.load(x_bh + tok[:, None] * xs_n, mask=m_ok[:, None] & d_ok[None, :], other=0.0)
+    return acc + x.to(tl.float32)
+
+
+@triton.jit
 def _merge_kernel(
     x_ptr,
     out_ptr,
@@ -41,30 +51,35 @@ def _merge_kernel(
     os_d,
     BLOCK_R: tl.constexpr,
     BLOCK_D: tl.constexpr,
+    EVEN_D: tl.constexpr,
+    WHILE_LOOP: tl.constexpr,
 ):
     pid_r = tl.program_id(0)
     pid_c = tl.program_id(1)
     b = tl.program_id(2).to(tl.int64)
     h = pid_c // NUM_CHUNKS
     offs_d = (pid_c % NUM_CHUNKS) * BLOCK_D + tl.arange(0, BLOCK_D)
-    d_ok = offs_d < D
+    # constant along D when chunks tile it exactly: a mask varying along D would split 16-byte accesses
+    d_ok = (offs_d < D) | EVEN_D
     rows = pid_r * BLOCK_R + tl.arange(0, BLOCK_R)
     row_ok = rows < R
     off_b = offsets_ptr + b * (R + 1)
     start = tl.load(off_b + rows, mask=row_ok, other=0)
     count = tl.load(off_b + rows + 1, mask=row_ok, other=0) - start
     max_count = tl.max(count, axis=0)
-    mem_b = members_ptr + b * N
+    m_ptrs = members_ptr + b * N + start
     x_bh = x_ptr + b * xs_b + h.to(tl.int64) * xs_h + offs_d[None, :] * xs_d
     acc = tl.zeros([BLOCK_R, BLOCK_D], dtype=tl.float32)
-    # while, not range(): runtime bounds in range() break the Triton interpreter under numpy >= 2.4.
-    j = 0
-    while j < max_count:
-        m_ok = row_ok & (j < count)
-        tok = tl.load(mem_b + start + j, mask=m_ok, other=0)
-        x = tl.load(x_bh + tok[:, None] * xs_n, mask=m_ok[:, None] & d_ok[None, :], other=0.0)
-        acc += x.to(tl.float32)
-        j += 1
+    if WHILE_LOOP:
+        # Runtime bounds in range() break the Triton interpreter under numpy >= 2.4 (int() of a 1-element array)
+        j = max_count * 0
+        while j < max_count:
+            acc = _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n)
+            j += 1
+    else:
+        # (and a while loop here trips Triton 3.6's layout pass: "mask type matches ptr type")
+        for j in range(0, max_count):
+            acc = _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n)
     mean = acc / tl.maximum(count, 1).to(tl.float32)[:, None]
     o_ptrs = out_ptr + b * os_b + h.to(tl.int64) * os_h + rows.to(tl.int64)[:, None] * os_r + offs_d[None, :] * os_d
     tl.store(o_ptrs, mean.to(out_ptr.dtype.element_ty), mask=row_ok[:, None] & d_ok[None, :])
@@ -88,13 +103,15 @@ def _unmerge_kernel(
     os_d,
     BLOCK_T: tl.constexpr,
     BLOCK_D: tl.constexpr,
+    EVEN_D: tl.constexpr,
 ):
     pid_t = tl.program_id(0)
     pid_c = tl.program_id(1)
     b = tl.program_id(2).to(tl.int64)
     h = (pid_c // NUM_CHUNKS).to(tl.int64)
     offs_d = (pid_c % NUM_CHUNKS) * BLOCK_D + tl.arange(0, BLOCK_D)
-    d_ok = offs_d < D
+    # constant along D when chunks tile it exactly: a mask varying along D would split 16-byte accesses
+    d_ok = (offs_d < D) | EVEN_D
     tok = pid_t * BLOCK_T + tl.arange(0, BLOCK_T)
     tok_ok = tok < N
     row = tl.load(t2r_ptr + b * N + tok, mask=tok_ok, other=0)
@@ -190,6 +207,8 @@ def merge(
         os_d,
         BLOCK_R=block_r,
         BLOCK_D=block_d,
+        EVEN_D=D % block_d == 0,
+        WHILE_LOOP=x.device.type != "cuda",
         num_warps=4,
     )
     return out
@@ -252,6 +271,7 @@ def unmerge(
         os_d,
         BLOCK_T=block_t,
         BLOCK_D=block_d,
+        EVEN_D=D % block_d == 0,
         num_warps=4,
     )
     return out
