@@ -16,6 +16,7 @@ import math
 import os
 import sys
 import time
+import traceback
 
 import torch
 import triton
@@ -337,10 +338,23 @@ def main() -> None:
             f"q {q.numel() * 2 / GIB:.2f} GiB  [{time.time() - t0:.0f}s]",
             flush=True,
         )
-        all_ok &= parity(q, layout, f"S={S} r_q={r_q}", log)["ok"]
+        # each stage guarded: a failure is reported and the run goes on to the next measurement
+        try:
+            all_ok &= parity(q, layout, f"S={S} r_q={r_q}", log)["ok"]
+        except Exception:
+            traceback.print_exc()
+            all_ok = False
         if cases[0][0] == S:
-            packed_parity(S, r_q, log)
-        timing(q, layout, S, r_q, ceil, variants, log, slow_reps=3 if S >= 1000 else 5)
+            try:
+                packed_parity(S, r_q, log)
+            except Exception:
+                traceback.print_exc()
+                all_ok = False
+        try:
+            timing(q, layout, S, r_q, ceil, variants, log, slow_reps=3 if S >= 1000 else 5)
+        except Exception:
+            traceback.print_exc()
+            all_ok = False
         print(f"  [{time.time() - t0:.0f}s]", flush=True)
         del q
         _empty_cache()
