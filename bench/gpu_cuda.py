@@ -36,6 +36,8 @@ from spark3r_kernels.synthetic import video_like_qkv  # noqa: E402
 
 H, D, P = 16, 64, 1374
 ROWS: list[dict] = []
+MATCH_VARIANTS = [0, 1, 2]
+QUICK = False  # --quick: skip the ceilings and the slow reference timings at S=1000
 
 
 def bench_ms(fn, warmup: int = 100, rep: int = 500) -> float:
@@ -106,16 +108,21 @@ def matching(S: int, r_q: int, q) -> object:
     shape = f"S={S} r_q={r_q} n_src={layout.num_sources} n_dst={layout.num_destinations}"
     scores, best = cu.cosine_matches(q, layout)
     torch.cuda.synchronize()
-    ms = bench_ms(lambda: cu.cosine_matches(q, layout), 20, 300)
-    row("match CUDA", shape, ms, 2 * macs / ms / 1e9)
+    for var in MATCH_VARIANTS:
+        s_v, b_v = cu.cosine_matches(q, layout, variant=var)
+        agree = (b_v == best).float().mean().item()
+        ms = bench_ms(lambda var=var: cu.cosine_matches(q, layout, variant=var), 20, 300)
+        row(f"match CUDA variant {var}", shape, ms, 2 * macs / ms / 1e9, note=f"argmax = variant 0 on {agree:.4%}")
+        del s_v, b_v
     note = ""
     if S <= 200:
         r_scores, r_best = ref.cosine_matches(q, layout)
         agree = (best == r_best).float().mean().item()
         note = f"argmax agrees with ref on {agree:.4%}, max|score diff| {(scores - r_scores).abs().max().item():.2e}"
         del r_scores, r_best
-    ms = bench_ms(lambda: ref.cosine_matches(q, layout), 2, 50 if S <= 200 else 1)
-    row("match reference (torch)", shape, ms, 2 * macs / ms / 1e9, note=note)
+    if S <= 200 or not QUICK:
+        ms = bench_ms(lambda: ref.cosine_matches(q, layout), 2, 50 if S <= 200 else 1)
+        row("match reference (torch)", shape, ms, 2 * macs / ms / 1e9, note=note)
     try:
         from spark3r_kernels.triton import matching as tm
 
@@ -149,7 +156,7 @@ def merge_unmerge(S: int, r_q: int, q, plan) -> None:
     ms = bench_ms(lambda: ref.unmerge(y, plan), 5, 100)
     row("unmerge reference (torch)", shape, ms, gbs=unmerge_bytes / ms / 1e6)
     try:
-        from spark3r_kernels.triton import merge as tmg
+        import spark3r_kernels.triton as tmg  # its merge / unmerge functions (the submodule shares the name)
 
         tmg.merge(q, plan)
         ms = bench_ms(lambda: tmg.merge(q, plan))
@@ -165,13 +172,19 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--skip-tests", action="store_true")
-    ap.add_argument("--variants", default="0,1,2,3,4")
+    ap.add_argument("--test-timeout", type=float, default=150.0)
+    ap.add_argument("--variants", default="0,1,2,3,4,5,6,7,8")
+    ap.add_argument("--match-variants", default="0,1,2")
+    ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="attention,matching,merge")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     only = set(args.only.split(","))
     variants = [int(x) for x in args.variants.split(",") if x]
+    global QUICK
+    QUICK = args.quick
+    MATCH_VARIANTS[:] = [int(x) for x in args.match_variants.split(",") if x]
     name = torch.cuda.get_device_name()
     print(f"device: {name}, torch {torch.__version__}, CUDA {torch.version.cuda}", flush=True)
 
@@ -182,12 +195,17 @@ def main() -> None:
     summary = "skipped"
     if not args.skip_tests:
         t0 = time.perf_counter()
-        res = subprocess.run(
-            [sys.executable, "-m", "pytest", "-q", "-rs", str(ROOT / "tests" / "test_cuda_backend.py")],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-        )
+        try:
+            res = subprocess.run(
+                [sys.executable, "-m", "pytest", "-q", "-rs", str(ROOT / "tests" / "test_cuda_backend.py")],
+                cwd=ROOT,
+                env={**os.environ, "SPARK3R_SKIP_CSRC_COMPILE": "1"},  # CI compiles csrc/; GPU time is for GPU tests
+                capture_output=True,
+                text=True,
+                timeout=args.test_timeout,
+            )
+        except subprocess.TimeoutExpired as exc:
+            res = subprocess.CompletedProcess(exc.cmd, -1, str(exc.stdout or "") + "\nTIMEOUT", str(exc.stderr or ""))
         (out / "pytest_cuda.log").write_text(res.stdout + res.stderr)
         lines = [ln for ln in res.stdout.splitlines() if ln.strip()]
         summary = lines[-1] if lines else f"rc={res.returncode}"
@@ -195,7 +213,8 @@ def main() -> None:
         print("\n".join(fails[:30]), flush=True)
         print(f"pytest ({time.perf_counter() - t0:.0f} s): {summary}", flush=True)
 
-    ceilings()
+    if not QUICK:
+        ceilings()
     for S, r_q, r_kv_list in ((200, 2, [5]), (1000, 4, [25, 75])):
         q, k, v = video_like_qkv(1, H, S, P, D, dtype=torch.bfloat16, device="cuda", seed=S)
         torch.cuda.empty_cache()

@@ -4,6 +4,7 @@
 #include <c10/cuda/CUDAStream.h>
 #include <c10/util/Exception.h>
 
+#include <algorithm>
 #include <cmath>
 
 #include "attention.cuh"
@@ -75,7 +76,9 @@ at::Tensor& frame_stride_attention_out(const at::Tensor& q, const at::Tensor& k,
   p.tokens_per_frame = static_cast<int>(N / num_frames);
   p.kept_frames = static_cast<int>((num_frames + r_kv - 1) / r_kv);
   p.r_kv = static_cast<int>(r_kv);
-  p.scale_log2 = static_cast<float>(std::fabs(scale) * 1.4426950408889634);
+  // scale == 0 (uniform attention) becomes 1e-30: every finite score times it is ~0, exp2 gives 1 to fp32
+  // precision, and masked keys (-inf) still get probability 0 instead of -inf * 0 = NaN.
+  p.scale_log2 = std::max(static_cast<float>(std::fabs(scale) * 1.4426950408889634), 1e-30f);
   p.negate_q = scale < 0;
 
   const c10::cuda::CUDAGuard guard(q.device());

@@ -32,7 +32,7 @@ struct AttnParams {
   int tokens_per_frame; // P
   int kept_frames;      // ceil(S / r_kv)
   int r_kv;
-  float scale_log2;     // |scale| * log2(e)
+  float scale_log2;     // |scale| * log2(e), at least 1e-30 (> 0, so that masked -inf scores stay -inf)
   bool negate_q;        // scale < 0: softmax(s * scale) == softmax((-s) * |scale|), sign flip is exact
 };
 
@@ -49,7 +49,10 @@ struct AttnConfig {
   static constexpr size_t kSmemBytes = static_cast<size_t>(kQElems + 4 * kKVElems) * sizeof(T);
 };
 
-template <typename T, int D, int BM, int BN, int NWARPS>
+// SPLIT = false: one cp.async group per K/V tile, one barrier per tile.
+// SPLIT = true (FlashAttention-2's order): K and V of a tile are separate groups; V(t) lands while S = Q K(t)^T
+// and the softmax run, K(t+1) while P V(t) runs; two barriers per tile.
+template <typename T, int D, int BM, int BN, int NWARPS, bool SPLIT>
 __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(const AttnParams p) {
   using Cfg = AttnConfig<T, D, BM, BN, NWARPS>;
   constexpr int kMT = Cfg::kMT;
@@ -90,26 +93,35 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
     cp_async_16(smem_addr(s_q + r * kStride + c * 8), src, ok);
   }
 
-  auto load_kv = [&](int t, int stage) {
+  // Rows j0 + r >= P belong to the next frame (or past the tensor): zero-filled, never read.
+  auto load_tile = [&](int t, const T* src_base, int64_t sn, T* dst) {
     const int frame = t / tiles_per_frame;
     const int j0 = (t - frame * tiles_per_frame) * BN;
     const int64_t row0 = static_cast<int64_t>(frame) * p.r_kv * P + j0;
-    T* dk = s_k + stage * Cfg::kKVElems;
-    T* dv = s_v + stage * Cfg::kKVElems;
 #pragma unroll
     for (int it = 0; it < BN * kChunks / Cfg::kThreads; ++it) {
       const int i = tid + it * Cfg::kThreads;
       const int r = i / kChunks, c = i % kChunks;
       const bool ok = j0 + r < P;
       const int64_t row = row0 + (ok ? r : 0);
-      cp_async_16(smem_addr(dk + r * kStride + c * 8), kb + row * p.k_sn + c * 8, ok);
-      cp_async_16(smem_addr(dv + r * kStride + c * 8), vb + row * p.v_sn + c * 8, ok);
+      cp_async_16(smem_addr(dst + r * kStride + c * 8), src_base + row * sn + c * 8, ok);
     }
   };
+  auto load_k = [&](int t, int stage) { load_tile(t, kb, p.k_sn, s_k + stage * Cfg::kKVElems); };
+  auto load_v = [&](int t, int stage) { load_tile(t, vb, p.v_sn, s_v + stage * Cfg::kKVElems); };
 
-  load_kv(0, 0);
-  cp_async_commit();
-  cp_async_wait<0>();
+  if constexpr (SPLIT) {
+    load_k(0, 0);
+    cp_async_commit();  // group: Q + K(0)
+    load_v(0, 0);
+    cp_async_commit();  // group: V(0)
+    cp_async_wait<1>();
+  } else {
+    load_k(0, 0);
+    load_v(0, 0);
+    cp_async_commit();
+    cp_async_wait<0>();
+  }
   __syncthreads();
 
   // ---- Q fragments (A operand, row-major), kept in registers for the whole KV loop
@@ -145,12 +157,24 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
 
   for (int t = 0; t < num_tiles; ++t) {
     const int stage = t & 1;
-    if (t > 0) {
-      cp_async_wait<0>();
-      __syncthreads();  // tile t landed for every thread; every warp is done with stage (t+1)&1
+    if constexpr (SPLIT) {
+      if (t > 0) {
+        cp_async_wait<1>();  // K(t) landed (V(t) may still be in flight)
+        __syncthreads();     // ... for every thread; every warp is done with S(t-1), i.e. with K stage (t+1)&1
+      }
+      if (t + 1 < num_tiles) load_k(t + 1, stage ^ 1);
+      cp_async_commit();
+    } else {
+      if (t > 0) {
+        cp_async_wait<0>();
+        __syncthreads();  // tile t landed for every thread; every warp is done with stage (t+1)&1
+      }
+      if (t + 1 < num_tiles) {
+        load_k(t + 1, stage ^ 1);
+        load_v(t + 1, stage ^ 1);
+      }
+      cp_async_commit();
     }
-    if (t + 1 < num_tiles) load_kv(t + 1, stage ^ 1);
-    cp_async_commit();
 
     const T* sk = s_k + stage * Cfg::kKVElems;
     const T* sv = s_v + stage * Cfg::kKVElems;
@@ -217,9 +241,8 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
         for (int nt = 0; nt < kNT; ++nt) {
 #pragma unroll
           for (int e = 0; e < 2; ++e) {
-            float pe = fast_exp2(fmaf(s[mt][nt][2 * rh + e], sl2, -m_new));
-            // -inf * 0 is NaN when scale == 0: masked keys get an explicit zero.
-            if (partial && j0 + nt * 8 + (lane % 4) * 2 + e >= P) pe = 0.f;
+            // Masked keys hold -inf: exp2(-inf) = 0 since sl2 > 0 (the adapter keeps it positive).
+            const float pe = fast_exp2(fmaf(s[mt][nt][2 * rh + e], sl2, -m_new));
             s[mt][nt][2 * rh + e] = pe;
             sum += pe;
           }
@@ -231,6 +254,13 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
           acc_o[mt][nt][2 * rh + 1] *= corr;
         }
       }
+    }
+
+    if constexpr (SPLIT) {
+      cp_async_wait<1>();  // V(t) landed (K(t+1) may still be in flight)
+      __syncthreads();     // ... for every thread; every warp is done with P V(t-1), i.e. with V stage (t+1)&1
+      if (t + 1 < num_tiles) load_v(t + 1, stage ^ 1);
+      cp_async_commit();
     }
 
     // ---- O += P V (P re-packed from the score accumulators: the m16n8 C layout is the A layout)
@@ -281,10 +311,10 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
   }
 }
 
-template <typename T, int D, int BM, int BN, int NWARPS>
+template <typename T, int D, int BM, int BN, int NWARPS, bool SPLIT = false>
 cudaError_t launch_frame_stride_attention(const AttnParams& p, int batch, cudaStream_t stream) {
   using Cfg = AttnConfig<T, D, BM, BN, NWARPS>;
-  auto kernel = frame_stride_attention_kernel<T, D, BM, BN, NWARPS>;
+  auto kernel = frame_stride_attention_kernel<T, D, BM, BN, NWARPS, SPLIT>;
   cudaError_t err =
       cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
   if (err != cudaSuccess) return err;
@@ -294,7 +324,9 @@ cudaError_t launch_frame_stride_attention(const AttnParams& p, int batch, cudaSt
 }
 
 // Tile shapes selectable at run time (the benchmark compares them); 0 = the default for the head dim.
-inline constexpr int kAttnVariants = 5;
+// D = 64: 0 and 2: 128x64, 4 warps; 1: 64x64, 4 warps; 3: 128x128, 4 warps (spills); 4: 128x64, 8 warps;
+// 5, 6: 0 / 4 with split K/V waits; 7, 8: 128x128, 8 warps, split / not.
+inline constexpr int kAttnVariants = 9;
 
 template <typename T>
 cudaError_t frame_stride_attention(const AttnParams& p, int batch, int head_dim, int variant, cudaStream_t stream) {
@@ -311,6 +343,14 @@ cudaError_t frame_stride_attention(const AttnParams& p, int batch, int head_dim,
           return launch_frame_stride_attention<T, 64, 128, 128, 4>(p, batch, stream);
         case 4:
           return launch_frame_stride_attention<T, 64, 128, 64, 8>(p, batch, stream);
+        case 5:
+          return launch_frame_stride_attention<T, 64, 128, 64, 4, true>(p, batch, stream);
+        case 6:
+          return launch_frame_stride_attention<T, 64, 128, 64, 8, true>(p, batch, stream);
+        case 7:
+          return launch_frame_stride_attention<T, 64, 128, 128, 8, true>(p, batch, stream);
+        case 8:
+          return launch_frame_stride_attention<T, 64, 128, 128, 8>(p, batch, stream);
         default:
           return launch_frame_stride_attention<T, 64, 128, 64, 4>(p, batch, stream);
       }

@@ -15,7 +15,8 @@ at::Tensor frame_stride_attention_meta(const at::Tensor& q, const at::Tensor& /*
 }
 
 std::tuple<at::Tensor, at::Tensor> cosine_matches_meta(const at::Tensor& metric, const at::Tensor& src_index,
-                                                       const at::Tensor& /*dst_index*/, const at::Tensor& /*tiles*/) {
+                                                       const at::Tensor& /*dst_index*/, const at::Tensor& /*tiles*/,
+                                                       int64_t /*variant*/) {
   const c10::SymInt B = metric.sym_size(0);
   const c10::SymInt n = src_index.sym_size(0);
   return {at::empty_symint({B, n}, metric.options().dtype(at::kFloat)),
@@ -39,8 +40,9 @@ TORCH_LIBRARY(spark3r_cuda, m) {
         "int variant=0) -> Tensor");
   m.def("frame_stride_attention.out(Tensor q, Tensor k, Tensor v, int num_frames, int r_kv, float scale, "
         "int variant, *, Tensor(a!) out) -> Tensor(a!)");
-  m.def("cosine_matches(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles) -> (Tensor, Tensor)");
-  m.def("cosine_matches.out(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles, *, "
+  m.def("cosine_matches(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles, int variant=0) "
+        "-> (Tensor, Tensor)");
+  m.def("cosine_matches.out(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles, int variant, *, "
         "Tensor(a!) scores, Tensor(b!) best) -> (Tensor(a!), Tensor(b!))");
   m.def("merge(Tensor x, Tensor members, Tensor offsets, int num_rows) -> Tensor");
   m.def("merge.out(Tensor x, Tensor members, Tensor offsets, int num_rows, *, Tensor(a!) out) -> Tensor(a!)");

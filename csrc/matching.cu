@@ -22,7 +22,7 @@ void check_index(const at::Tensor& t, const char* name) {
 
 std::tuple<at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric, const at::Tensor& src_index,
                                                         const at::Tensor& dst_index, const at::Tensor& tiles,
-                                                        at::Tensor& scores, at::Tensor& best) {
+                                                        int64_t variant, at::Tensor& scores, at::Tensor& best) {
   check_cuda_tensor(metric, "cosine_matches", "metric");
   const auto dtype = metric.scalar_type();
   TORCH_CHECK(dtype == at::kHalf || dtype == at::kBFloat16,
@@ -61,6 +61,8 @@ std::tuple<at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric
   check_cuda_tensor(best, "cosine_matches", "best");
   if (B == 0 || n_src == 0) return {scores, best};
   TORCH_CHECK(tiles.size(0) <= 0x7fffffff, "spark3r_cuda.cosine_matches: too many tiles");
+  TORCH_CHECK(variant >= 0 && variant < kMatchVariants, "spark3r_cuda.cosine_matches: variant must be in [0, ",
+              kMatchVariants, "), got ", variant);
 
   const c10::cuda::CUDAGuard guard(metric.device());
   at::Tensor inv_src = at::empty({B, n_src}, metric.options().dtype(at::kFloat));
@@ -81,18 +83,20 @@ std::tuple<at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric
   p.best = best.data_ptr<int64_t>();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
   const cudaError_t err = dtype == at::kHalf
-                              ? spark3r::cosine_matches<__half>(p, static_cast<int>(B), tiles.size(0), stream)
-                              : spark3r::cosine_matches<__nv_bfloat16>(p, static_cast<int>(B), tiles.size(0), stream);
+                              ? spark3r::cosine_matches<__half>(p, static_cast<int>(B), tiles.size(0), variant, stream)
+                              : spark3r::cosine_matches<__nv_bfloat16>(p, static_cast<int>(B), tiles.size(0), variant,
+                                                                        stream);
   TORCH_CHECK(err == cudaSuccess, "spark3r_cuda.cosine_matches: CUDA error: ", cudaGetErrorString(err));
   return {scores, best};
 }
 
 std::tuple<at::Tensor, at::Tensor> cosine_matches(const at::Tensor& metric, const at::Tensor& src_index,
-                                                  const at::Tensor& dst_index, const at::Tensor& tiles) {
+                                                  const at::Tensor& dst_index, const at::Tensor& tiles,
+                                                  int64_t variant) {
   const int64_t B = metric.size(0), n_src = src_index.size(0);
   at::Tensor scores = at::empty({B, n_src}, metric.options().dtype(at::kFloat));
   at::Tensor best = at::empty({B, n_src}, metric.options().dtype(at::kLong));
-  cosine_matches_out(metric, src_index, dst_index, tiles, scores, best);
+  cosine_matches_out(metric, src_index, dst_index, tiles, variant, scores, best);
   return {scores, best};
 }
 

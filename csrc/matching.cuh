@@ -294,13 +294,25 @@ __global__ void __launch_bounds__(WM* WN * 32) cosine_match_kernel(const MatchPa
   }
 }
 
-// Tile shape of the matching GEMM; the host builds the per-tile table with this many sources per tile.
+// Sources per CTA for every variant: the host builds the per-tile table with this many sources per tile.
 inline constexpr int kMatchBlockM = 128;
+inline constexpr int kMatchVariants = 3;
 
+template <typename T, int BN, int WM, int WN, int BK, int STAGES>
+cudaError_t launch_cosine_match(const MatchParams& p, int batch, int64_t num_tiles, cudaStream_t stream) {
+  using Cfg = MatchConfig<kMatchBlockM, BN, WM, WN, BK, STAGES>;
+  auto kernel = cosine_match_kernel<T, kMatchBlockM, BN, WM, WN, BK, STAGES>;
+  cudaError_t err =
+      cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
+  if (err != cudaSuccess) return err;
+  kernel<<<dim3(static_cast<unsigned>(num_tiles), batch), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
+  return cudaGetLastError();
+}
+
+// variant 0: 128 x 256 tile, 8 warps, BK = 32, 4 stages; 1: same with BK = 64, 3 stages (half the barriers);
+// 2: 128 x 128 tile, 4 warps, BK = 32, 4 stages (two CTAs per SM).
 template <typename T>
-cudaError_t cosine_matches(const MatchParams& p, int batch, int64_t num_tiles, cudaStream_t stream) {
-  constexpr int BM = kMatchBlockM, BN = 256, WM = 2, WN = 4, BK = 32, STAGES = 4;
-  using Cfg = MatchConfig<BM, BN, WM, WN, BK, STAGES>;
+cudaError_t cosine_matches(const MatchParams& p, int batch, int64_t num_tiles, int variant, cudaStream_t stream) {
   const int warps_per_block = 8;
   if (p.n_src > 0) {
     const dim3 grid_n((p.n_src + warps_per_block - 1) / warps_per_block, batch);
@@ -317,12 +329,14 @@ cudaError_t cosine_matches(const MatchParams& p, int batch, int64_t num_tiles, c
     if (err != cudaSuccess) return err;
   }
   if (num_tiles == 0) return cudaSuccess;
-  auto kernel = cosine_match_kernel<T, BM, BN, WM, WN, BK, STAGES>;
-  cudaError_t err =
-      cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
-  if (err != cudaSuccess) return err;
-  kernel<<<dim3(static_cast<unsigned>(num_tiles), batch), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
-  return cudaGetLastError();
+  switch (variant) {
+    case 1:
+      return launch_cosine_match<T, 256, 2, 4, 64, 3>(p, batch, num_tiles, stream);
+    case 2:
+      return launch_cosine_match<T, 128, 2, 2, 32, 4>(p, batch, num_tiles, stream);
+    default:
+      return launch_cosine_match<T, 256, 2, 4, 32, 4>(p, batch, num_tiles, stream);
+  }
 }
 
 }  // namespace spark3r

@@ -17,9 +17,10 @@ at::Tensor frame_stride_attention(const at::Tensor& q, const at::Tensor& k, cons
 
 std::tuple<at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric, const at::Tensor& src_index,
                                                         const at::Tensor& dst_index, const at::Tensor& tiles,
-                                                        at::Tensor& scores, at::Tensor& best);
+                                                        int64_t variant, at::Tensor& scores, at::Tensor& best);
 std::tuple<at::Tensor, at::Tensor> cosine_matches(const at::Tensor& metric, const at::Tensor& src_index,
-                                                  const at::Tensor& dst_index, const at::Tensor& tiles);
+                                                  const at::Tensor& dst_index, const at::Tensor& tiles,
+                                                  int64_t variant);
 
 at::Tensor& merge_out(const at::Tensor& x, const at::Tensor& members, const at::Tensor& offsets, int64_t num_rows,
                       at::Tensor& out);

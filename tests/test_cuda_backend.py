@@ -10,6 +10,7 @@ present (skip it with ``SPARK3R_SKIP_CSRC_COMPILE=1``).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -19,6 +20,7 @@ from pathlib import Path
 import pytest
 import torch
 from helpers import assert_within_2x, poison_like
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
@@ -144,7 +146,10 @@ def _check_attention(q, k, v, *, num_frames, r_kv, scale=None, what="output", va
     got = cu.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, out=out, variant=variant)
     assert got.data_ptr() == out.data_ptr()
     hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=num_frames, r_kv=r_kv, scale=s)
-    lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
+    # Seen on an H100 (torch 2.11): the fused fp16 SDPA kernels return NaN for scale <= 0, so the low-precision
+    # yardstick uses the math backend there.
+    with sdpa_kernel(SDPBackend.MATH) if s <= 0 else contextlib.nullcontext():
+        lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
     assert_within_2x(out, hi, lo, what)
 
 
@@ -173,7 +178,7 @@ def test_attention_head_dims(dtype, D):
 
 
 @gpu
-@pytest.mark.parametrize("variant", range(5))
+@pytest.mark.parametrize("variant", range(9))
 def test_attention_every_tile_variant(variant):
     q, k, v = _qkv(1, 4, 9, 137, 64, torch.bfloat16, seed=variant)
     _check_attention(q[:, :, 5:600], k, v, num_frames=9, r_kv=3, variant=variant, what=f"variant={variant}")
@@ -280,6 +285,17 @@ def test_matching_optimal_within_tolerance(dtype, heads_first):
     assert got[0].data_ptr() == scores.data_ptr() and got[1].data_ptr() == best.data_ptr()
     assert torch.isfinite(scores).all() and (best >= 0).all()
     _check_optimal(metric, layout, scores, best)
+
+
+@gpu
+@pytest.mark.parametrize("variant", range(3))
+def test_matching_every_tile_variant(variant):
+    import spark3r_kernels.cuda as cu
+
+    q, _, _ = _qkv(1, 8, 13, 5 + 16 * 16, 64, torch.bfloat16, seed=20 + variant)
+    layout = _layout(13, 5 + 256, 4, group_size=6)
+    scores, best = cu.cosine_matches(q, layout, variant=variant)
+    _check_optimal(q, layout, scores, best)
 
 
 @gpu

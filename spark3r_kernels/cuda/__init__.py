@@ -87,7 +87,7 @@ def frame_stride_attention(
         ``1/sqrt(D)`` when ``None``.
     out : (B, H, Lq, D) contiguous tensor to write into, optional
     variant : int
-        Tile shape (0 = default for the head dim; the benchmark compares 1..4 at D = 64).
+        Tile shape (0 = default for the head dim; the benchmark compares 1..6 at D = 64, see csrc/attention.cuh).
 
     Returns
     -------
@@ -127,6 +127,7 @@ def cosine_matches(
     layout: MergeLayout,
     *,
     out: tuple[torch.Tensor, torch.Tensor] | None = None,
+    variant: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Each source's best destination in its group, as a tensor-core GEMM with a max/argmax epilogue.
 
@@ -135,6 +136,8 @@ def cosine_matches(
     metric : (B, N, C) or (B, H, N, D) (heads concatenated: channel ``h*D + d``), float16 / bfloat16
     layout : MergeLayout
     out : (scores, best) to write into, optional
+    variant : int
+        GEMM tile shape (0 = default; see csrc/matching.cuh).
 
     Returns
     -------
@@ -157,8 +160,8 @@ def cosine_matches(
     if tiles.device != device:
         tiles = tiles.to(device)
     if out is None:
-        return ops.cosine_matches(metric, src, dst, tiles)
-    return ops.cosine_matches.out(metric, src, dst, tiles, scores=out[0], best=out[1])
+        return ops.cosine_matches(metric, src, dst, tiles, variant)
+    return ops.cosine_matches.out(metric, src, dst, tiles, variant, scores=out[0], best=out[1])
 
 
 def _heads_first(x: torch.Tensor) -> torch.Tensor:
