@@ -244,3 +244,23 @@ def test_flat_loop_equals_nested_loop(case):
     s0, b0 = tmatch.cosine_matches(q, layout, flat=False, block_n=16)
     s1, b1 = tmatch.cosine_matches(q, layout, flat=True, block_n=16)
     assert torch.equal(b0, b1) and torch.equal(s0, s1)
+
+
+@pytest.mark.parametrize("flat", [False, True])
+def test_match_kernel_compiles_for_sm90_on_tensor_cores(flat):
+    """The compiled path (never run by the interpreter): wgmma, cp.async pipelined 16-byte loads."""
+    from test_triton_merge import _compile_sm90
+
+    names = ["x_ptr", "inv_ptr", "src_idx_ptr", "dst_idx_ptr", "tile_group_ptr", "tile_start_ptr", "src_off_ptr"]
+    names += ["dst_off_ptr", "score_ptr", "best_ptr"]
+    types = ["*bf16", "*fp32", "*i64", "*i64", "*i32", "*i64", "*i64", "*i64", "*fp32", "*i64"]
+    sig = dict(zip(names, types, strict=True))
+    sig.update(N="i32", n_src="i32", H="constexpr", D="i32", C="i32", stride_b="i64", stride_h="i32")
+    sig.update(stride_n="i32", stride_d="constexpr")
+    const = dict(H=16, stride_d=1, BLOCK_M=128, BLOCK_N=128, BLOCK_D=64, PRECISION="tf32")
+    const.update(FLAT=flat, WHILE_LOOP=False, EVEN_D=True)
+    sig.update({k: "constexpr" for k in const if k not in sig})
+    aligned = names + ["stride_b", "stride_h", "stride_n", "D", "C"]
+    ptx = _compile_sm90("spark3r_kernels.triton.matching", "_match_kernel", sig, const, aligned, 8, 3)
+    assert "wgmma.mma_async" in ptx and "cp.async.cg.shared.global" in ptx
+    assert "ld.local" not in ptx and "st.local" not in ptx

@@ -140,3 +140,61 @@ def test_public_api_merge_unmerge_triton():
     plan2 = api.plan_merge(q, num_frames=5, r_q=4, patch_hw=(6, 6), group_size=3, backend="triton")
     assert plan2.num_rows == layout.num_rows
     assert api.unmerge(api.merge(q, plan2, backend="triton"), plan2, backend="triton").shape == q.shape
+
+
+_COMPILE_SM90 = """
+import importlib, json, sys
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.compiler import ASTSource
+mod, kernel, signature, constexprs, aligned, num_warps, num_stages = json.loads(sys.argv[1])
+fn = getattr(importlib.import_module(mod), kernel)
+attrs = {(fn.arg_names.index(k),): [["tt.divisibility", 16]] for k in aligned}
+src = ASTSource(fn=fn, signature=signature, constexprs=constexprs, attrs=attrs)
+opts = {"num_warps": num_warps, "num_stages": num_stages}
+sys.stdout.write(triton.compile(src, target=GPUTarget("cuda", 90, 32), options=opts).asm["ptx"])
+"""
+
+
+def _compile_sm90(
+    mod: str, kernel: str, signature: dict, constexprs: dict, aligned: list, num_warps: int = 4, num_stages: int = 3
+) -> str:
+    """PTX of a kernel compiled for Hopper on this GPU-less machine, in a subprocess without
+    TRITON_INTERPRET (under the interpreter the kernels are not compilable objects)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("triton.backends.nvidia")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    args = json.dumps([mod, kernel, signature, constexprs, aligned, num_warps, num_stages])
+    res = subprocess.run([sys.executable, "-c", _COMPILE_SM90, args], env=env, capture_output=True, text=True)
+    if res.returncode != 0 and "No module named" in res.stderr and "ASTSource" in res.stderr:
+        pytest.skip("this Triton cannot compile ahead of time")
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res.stdout
+
+
+def test_merge_kernels_compile_for_sm90_with_vector_accesses():
+    """The compiled (non-interpreter) path: Triton 3.6 once failed on a masked index load in the merge
+    loop, and a channel mask would split 16-byte accesses. Catch both without a GPU."""
+    sig = dict(
+        x_ptr="*bf16", out_ptr="*bf16", members_ptr="*i64", offsets_ptr="*i64", N="i32", R="i32", D="i32",
+        NUM_CHUNKS="constexpr", xs_b="i64", xs_h="i32", xs_n="i32", xs_d="constexpr", os_b="i64", os_h="i32",
+        os_r="i32", os_d="constexpr", BLOCK_R="constexpr", BLOCK_D="constexpr", EVEN_D="constexpr",
+        WHILE_LOOP="constexpr",
+    )  # fmt: skip
+    const = dict(NUM_CHUNKS=1, xs_d=1, os_d=1, BLOCK_R=64, BLOCK_D=64, EVEN_D=True, WHILE_LOOP=False)
+    aligned = ["x_ptr", "out_ptr", "members_ptr", "offsets_ptr", "xs_b", "xs_h", "xs_n", "os_b", "os_h", "os_r", "D"]
+    ptx = _compile_sm90("spark3r_kernels.triton.merge", "_merge_kernel", sig, const, aligned)
+    assert "ld.global.v4" in ptx and "st.global.v4" in ptx
+    sig = dict(
+        y_ptr="*bf16", out_ptr="*bf16", t2r_ptr="*i64", N="i32", D="i32", NUM_CHUNKS="constexpr", ys_b="i64",
+        ys_h="i32", ys_r="i32", ys_d="constexpr", os_b="i64", os_h="i32", os_n="i32", os_d="constexpr",
+        BLOCK_T="constexpr", BLOCK_D="constexpr", EVEN_D="constexpr",
+    )  # fmt: skip
+    const = dict(NUM_CHUNKS=1, ys_d=1, os_d=1, BLOCK_T=128, BLOCK_D=64, EVEN_D=True)
+    aligned = ["y_ptr", "out_ptr", "t2r_ptr", "ys_b", "ys_h", "ys_r", "os_b", "os_h", "os_n", "D"]
+    ptx = _compile_sm90("spark3r_kernels.triton.merge", "_unmerge_kernel", sig, const, aligned)
+    assert "ld.global.v4" in ptx and "st.global.v4" in ptx
