@@ -175,11 +175,9 @@ VARIANTS = [
     _v("flat tma 64x128 w4 s2 r168", 64, 128, 4, 2, flat=1, maxnreg=168),
     _v("nested tma 256x64 w8 s3", 256, 64, 8, 3),
     _v("flat tma 256x64 w8 s2", 256, 64, 8, 2, flat=1),
-    _v("flat tma 256x64 w8 s3", 256, 64, 8, 3, flat=1),
     _v("flat tma 256x128 w8 s2", 256, 128, 8, 2, flat=1),
     _v("flat tma 256x128 w8 s2 ex2-half2", 256, 128, 8, 2, flat=1, fast=True),
     _v("nested ptr 128x128 w8 s3", 128, 128, 8, 3, tma=False),
-    _v("flat ptr 128x64 w4 s3", 128, 64, 4, 3, flat=1, tma=False),
 ]
 
 SHAPES = [(200, 2, 5), (1000, 4, 25), (1000, 4, 75)]

@@ -204,3 +204,17 @@ def test_asym_sdpa_backend_triton_full(device):
     qm = sk.merge(q, plan, backend="torch")
     expected = sk.unmerge(sk.frame_stride_attention(qm, k, v, num_frames=S, r_kv=2, backend="torch"), plan)
     torch.testing.assert_close(got, expected, atol=1e-4, rtol=1e-4)
+
+
+# ----------------------------------------------------------------------------- GPU autotune space (no GPU needed)
+@pytest.mark.parametrize("D", [32, 64, 128])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_autotune_pruning_keeps_fitting_configs_of_the_dtype(D, dtype):
+    kept = tfa._prune(tfa._GPU_CONFIGS, {"Q": torch.empty(1, dtype=dtype)}, HEAD_DIM=D)
+    assert kept
+    fp32_ids = {id(c) for c in tfa._FP32_CONFIGS}
+    assert all((id(c) in fp32_ids) == (dtype == torch.float32) for c in kept)
+    es = torch.empty(0, dtype=dtype).element_size()
+    for c in kept:
+        bm, bn = c.kwargs["BLOCK_M"], c.kwargs["BLOCK_N"]
+        assert es * D * (bm + 2 * bn * c.num_stages) <= 227 * 1024

@@ -24,6 +24,7 @@ Design choices (why, not what):
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 import torch
@@ -308,10 +309,11 @@ def _config(
     )
 
 
-# Hopper-oriented search space: 128-row query tiles (one or two warpgroups), 64/128-row K/V tiles, 2-3 stages.
-# maxnreg=128 with 8 warps and 2 stages lets two programs share an SM (65,536 registers, ~82 KB of shared
-# memory each), so one program's softmax can overlap the other's tensor-core work.
-_GPU_CONFIGS = [
+# Hopper-oriented search space for fp16/bf16: 128- or 256-row query tiles (one or two warpgroups), 64/128-row
+# K/V tiles, 2-3 stages. maxnreg=128 with 8 warps and 2 stages lets two programs share an SM (65,536
+# registers, ~82 KB of shared memory each), so one program's softmax can overlap the other's MMAs. Larger
+# query tiles cut the K/V bytes each SM pulls from L2 per FLOP (at D=64 a 128-row tile needs ~32 B/clk/SM).
+_HALF_CONFIGS = [
     _config(128, 128, 8, 2),
     _config(128, 128, 8, 3),
     _config(128, 128, 8, 3, flat=1),
@@ -321,19 +323,49 @@ _GPU_CONFIGS = [
     _config(256, 128, 8, 2, flat=1),
     _config(64, 64, 4, 3),
 ]
+# fp32 (3xTF32 dots) needs about three times the operand registers: smaller tiles, flat loop (sm_90 compile
+# reports: 64x32 and 128x64 do not spill at D <= 64; at D=128 every tile spills a little).
+_FP32_CONFIGS = [
+    _config(128, 64, 8, 2, flat=1),
+    _config(64, 32, 4, 2, flat=1),
+    _config(32, 32, 4, 2, flat=1),
+]
+_GPU_CONFIGS = _HALF_CONFIGS + _FP32_CONFIGS
 # The interpreter runs one program at a time in NumPy: one small config keeps the tests fast.
 _INTERPRETER_CONFIGS = [_config(32, 32, 4, 1)]
 
+_SMEM_BYTES = 227 * 1024  # the most shared memory one program may use on sm_90
+
+
+def _fits(config: triton.Config, head_dim: int, elem_size: int) -> bool:
+    """Rough resource model calibrated on sm_90 compile reports (fp16/bf16): shared memory holds the q tile
+    and ``num_stages`` K and V tiles; the fp32 output accumulator plus score tile per thread must stay
+    under ~160 registers with 4 warps and ~192 with 8 (beyond that ptxas spills)."""
+    bm, bn = config.kwargs["BLOCK_M"], config.kwargs["BLOCK_N"]
+    smem = elem_size * head_dim * (bm + 2 * bn * config.num_stages)
+    regs = (bm * head_dim + bm * bn) // (32 * config.num_warps)
+    if config.maxnreg is not None:
+        regs = regs * 256 // config.maxnreg  # a register cap leaves less room: scale the need up
+    return smem <= _SMEM_BYTES and regs <= (192 if config.num_warps >= 8 else 160)
+
 
 def _prune(configs, named_args, **kwargs):
-    """Drop configs whose shared memory cannot fit (D=128 with deep 128-row K/V pipelines)."""
+    """Keep the configs of the input's dtype family that fit its head dim (each other one would cost a
+    compile and a failed or spilling run while tuning)."""
     D = kwargs.get("HEAD_DIM", named_args.get("HEAD_DIM"))
-    kept = [
-        c
-        for c in configs
-        if not (D == 128 and c.kwargs["BLOCK_N"] * c.num_stages > 256) and not (D == 32 and c.kwargs["BLOCK_M"] > 128)
-    ]
-    return kept or configs[:1]
+    q = named_args.get("Q")
+    es = q.element_size() if hasattr(q, "element_size") else 2
+    if es == 4:
+        kept = [c for c in configs if any(c is f for f in _FP32_CONFIGS)]
+        kept = [c for c in kept if _fits_smem(c, D, es)] or kept[-1:]
+    else:
+        kept = [c for c in configs if not any(c is f for f in _FP32_CONFIGS) and _fits(c, D, es)]
+    return kept or configs[-1:]
+
+
+def _fits_smem(config: triton.Config, head_dim: int, elem_size: int) -> bool:
+    bm, bn = config.kwargs["BLOCK_M"], config.kwargs["BLOCK_N"]
+    return elem_size * head_dim * (bm + 2 * bn * config.num_stages) <= _SMEM_BYTES
 
 
 _frame_stride_fwd_tuned = triton.autotune(
@@ -345,6 +377,7 @@ _frame_stride_fwd_tuned = triton.autotune(
 
 # ----------------------------------------------------------------------------- launcher
 def _tma_allocator(size: int, alignment: int, stream: int | None) -> torch.Tensor:
+    # Called inside the launch, under the launcher's torch.cuda.device(q.device): "cuda" is q's device.
     return torch.empty(size, dtype=torch.int8, device="cuda")
 
 
@@ -448,6 +481,8 @@ def frame_stride_attention(
         )
     if Lq == 0 or B * H == 0:
         return out
+    if B * H > 65535:
+        raise ValueError(f"B * H = {B * H} exceeds the 65,535 programs of grid axis 1; split the batch")
     q, k, v = _last_dim_contiguous(q), _last_dim_contiguous(k), _last_dim_contiguous(v)
 
     num_kept = (num_frames + r_kv - 1) // r_kv
@@ -489,10 +524,17 @@ def frame_stride_attention(
         "DOT_PRECISION": precision,
         "NUM_KEPT_STATIC": num_kept if _interpreting() else 0,
     }
+    # Triton launches on the current device and the TMA scratch is allocated there: make it q's device.
+    with torch.cuda.device(q.device) if q.is_cuda else contextlib.nullcontext():
+        _launch(args, common, Lq, B * H, _config)
+    return out
+
+
+def _launch(args: tuple, common: dict, Lq: int, programs_bh: int, _config: dict | None) -> None:
     if _config is None:
 
         def grid(meta):
-            return (triton.cdiv(Lq, meta["BLOCK_M"]), B * H)
+            return (triton.cdiv(Lq, meta["BLOCK_M"]), programs_bh)
 
         _frame_stride_fwd_tuned[grid](*args, WARP_SPECIALIZE=False, **common)
     else:
@@ -504,6 +546,5 @@ def frame_stride_attention(
         cfg.pop("maxnreg", None)
         cfg["FLAT"] = int(cfg.get("FLAT", 0))
         cfg.setdefault("WARP_SPECIALIZE", False)
-        grid = (triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)
+        grid = (triton.cdiv(Lq, cfg["BLOCK_M"]), programs_bh)
         _frame_stride_fwd[grid](*args, **common, **cfg, **launch)
-    return out
