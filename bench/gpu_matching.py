@@ -34,6 +34,7 @@ C = H * D
 GIB = 1024**3
 DEV = "cuda"
 DTYPE = torch.bfloat16
+DEADLINE = 0.0  # --time-budget: wall-clock time after which optional variants are skipped
 CPU_DRY_RUN = False  # --cpu-dry-run: tiny shapes under TRITON_INTERPRET, to check this script before a GPU call
 
 
@@ -201,8 +202,8 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
     R = layout.num_rows
     rows = []
 
-    def row(name, ms, tflops=None, gbs=None, mem=None):
-        r = {"case": f"S={S} r_q={r_q}", "op": name, "ms": ms}
+    def row(name, ms, tflops=None, gbs=None, mem=None, key=False):
+        r = {"case": f"S={S} r_q={r_q}", "op": name, "ms": ms, "key": key}
         if tflops is not None:
             r["TF/s"] = tflops
             r["% matmul"] = 100 * tflops / ceil["matmul_tflops"]
@@ -219,12 +220,12 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
     # --- reference ("plain PyTorch pipeline")
     rs, rb = ref.cosine_matches(q, layout)
     t_rm = ms_bench(lambda: ref.cosine_matches(q, layout), slow_reps)
-    row("ref match", t_rm, tflops=flops / t_rm * 1e-9)
+    row("ref match", t_rm, tflops=flops / t_rm * 1e-9, key=True)
     t_rp = ms_bench(lambda: plan_from_matches(rs, rb, layout), slow_reps)
     row("ref plan", t_rp)
     rplan = plan_from_matches(rs, rb, layout)
     t_rmg = ms_bench(lambda: ref.merge(q, MergePlan(rplan.token_to_row, R, layout)), slow_reps)
-    row("ref merge", t_rmg)
+    row("ref merge", t_rmg, key=True)
     yr = ref.merge(q, rplan)
     t_ru = ms_bench(lambda: ref.unmerge(yr, rplan), slow_reps)
     row("ref unmerge", t_ru)
@@ -236,12 +237,15 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
 
     t_ref_total = ms_bench(ref_pipeline, slow_reps)
     mem_ref = peak_extra(ref_pipeline, keep_bytes=B * H * R * D * 2)
-    row("ref match+plan+merge", t_ref_total, mem=mem_ref)
+    row("ref match+plan+merge", t_ref_total, mem=mem_ref, key=True)
     _empty_cache()
 
     # --- ours: match variants
     best_cfg, best_t = None, float("inf")
-    for cfg in variants:
+    for i, cfg in enumerate(variants):
+        if i > 0 and DEADLINE and time.time() > DEADLINE:
+            print(f"time budget reached: variants {variants[i:]} skipped", flush=True)
+            break
         try:
             fn = lambda cfg=cfg: tmatch.cosine_matches(q, layout, **cfg)  # noqa: E731
             fn()
@@ -253,11 +257,13 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
         row(name + (" flat" if cfg.get("flat") else " nested"), t, flops / t * 1e-9)
         if t < best_t:
             best_cfg, best_t = cfg, t
+    short = f"{best_cfg['block_m']}x{best_cfg['block_n']} w{best_cfg['num_warps']} s{best_cfg['num_stages']}"
+    row(f"match, best: {short}{' flat' if best_cfg.get('flat') else ''}", best_t, flops / best_t * 1e-9, key=True)
     t_inv = ms_bench(lambda: tmatch.inverse_norms(q))
-    row("  of which inverse norms", t_inv, gbs=q_bytes / t_inv * 1e-6)
+    row("  of which inverse norms", t_inv, gbs=q_bytes / t_inv * 1e-6, key=True)
     s, bd = tmatch.cosine_matches(q, layout, **best_cfg)
     t_p = ms_bench(lambda: plan_from_matches(s, bd, layout))
-    row("plan_from_matches", t_p)
+    row("plan_from_matches", t_p, key=True)
     plan = plan_from_matches(s, bd, layout)
 
     def csr_build():
@@ -265,18 +271,27 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
         return p_.row_offsets, p_.members_by_row
 
     t_csr = ms_bench(csr_build)
-    row("CSR (row_offsets + members_by_row)", t_csr)
+    row("CSR (row_offsets + members_by_row)", t_csr, key=True)
     merge_bytes = q_bytes + B * H * R * D * 2 + B * N * 8 + B * (R + 1) * 8
     unmerge_bytes = q_bytes + B * H * R * D * 2 + B * N * 8
-    for br in (16, 32, 64):
+    for br in (32, 64):
         t_m = ms_bench(lambda br=br: tmerge.merge(q, plan, block_r=br))
         row(f"merge (CSR cached) block_r={br}", t_m, gbs=merge_bytes / t_m * 1e-6)
     t_mf = ms_bench(lambda: tmerge.merge(q, MergePlan(plan.token_to_row, R, layout)))
-    row("merge incl. CSR build", t_mf, gbs=merge_bytes / t_mf * 1e-6)
+    row("merge incl. CSR build", t_mf, gbs=merge_bytes / t_mf * 1e-6, key=True)
     y = tmerge.merge(q, plan)
-    for bt in (64, 128, 256):
-        t_u = ms_bench(lambda bt=bt: tmerge.unmerge(y, plan, block_t=bt))
-        row(f"unmerge block_t={bt}", t_u, gbs=unmerge_bytes / t_u * 1e-6)
+    t_ub = {}
+    for bt in (128, 256):
+        t_ub[bt] = ms_bench(lambda bt=bt: tmerge.unmerge(y, plan, block_t=bt))
+        row(f"unmerge block_t={bt}", t_ub[bt], gbs=unmerge_bytes / t_ub[bt] * 1e-6)
+    bt = min(t_ub, key=t_ub.get)
+    floor_ms = unmerge_bytes / (ceil["copy_gbs"] * 1e6)
+    row(
+        f"unmerge, best: block_t={bt} ({t_ub[bt] / floor_ms:.2f}x floor)",
+        t_ub[bt],
+        gbs=unmerge_bytes / t_ub[bt] * 1e-6,
+        key=True,
+    )
 
     def ours_pipeline():
         s_, b_ = tmatch.cosine_matches(q, layout, **best_cfg)
@@ -285,7 +300,7 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
 
     t_total = ms_bench(ours_pipeline)
     mem = peak_extra(ours_pipeline, keep_bytes=B * H * R * D * 2)
-    row(f"OURS match+plan+merge (cfg {best_cfg})", t_total, mem=mem)
+    row("OURS match+plan+merge", t_total, mem=mem, key=True)
     mem_match = peak_extra(lambda: tmatch.cosine_matches(q, layout, **best_cfg))
     row("ours match alone (extra mem incl. outputs)", best_t, mem=mem_match)
     print(
@@ -299,9 +314,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--quick", action="store_true", help="S=200 only")
+    ap.add_argument("--time-budget", type=float, default=35.0, help="s; then only the first match variant")
     ap.add_argument("--cpu-dry-run", action="store_true", help="tiny shapes on CPU (TRITON_INTERPRET=1)")
     args = ap.parse_args()
-    global CPU_DRY_RUN, DEV, DTYPE, B, H, D, P, NS, HW, C
+    global DEADLINE, CPU_DRY_RUN, DEV, DTYPE, B, H, D, P, NS, HW, C
     if args.cpu_dry_run:
         # float16: the interpreter's bf16 tl.dot returns garbage
         CPU_DRY_RUN, DEV, DTYPE = True, "cpu", torch.float16
@@ -312,6 +328,7 @@ def main() -> None:
     print(f"device: {name}; torch {torch.__version__}; triton {triton.__version__}", flush=True)
     log: list = [{"device": name}]
     t0 = time.time()
+    DEADLINE = t0 + args.time_budget if args.time_budget > 0 else 0.0
     ceil = ceilings()
     log.append(ceil)
     print(json.dumps(ceil), flush=True)
@@ -325,9 +342,10 @@ def main() -> None:
         {"block_m": 256, "block_n": 128, "num_warps": 8, "num_stages": 3, "flat": True},
     ]
     all_ok = True
-    cases = [(200, 2)] if args.quick else [(200, 2), (1000, 4)]
+    # S=1000 first: its targets matter most if the time limit cuts the run short
+    cases = [(200, 2)] if args.quick else [(1000, 4), (200, 2)]
     if CPU_DRY_RUN:
-        cases = [(6, 2), (25, 4)]
+        cases = [(25, 4), (6, 2)]
         variants = [{"block_m": 32, "block_n": 32, "num_warps": 4, "num_stages": 1, "flat": f} for f in (0, 1)]
     for S, r_q in cases:
         q = make_q(S)
@@ -360,15 +378,25 @@ def main() -> None:
         _empty_cache()
         with open(os.path.join(args.out, "gpu_matching.json"), "w") as f:
             json.dump(log, f, indent=1)
-    print(f"\n=== {name} === ({time.time() - t0:.0f}s) parity ok: {all_ok}")
-    print(f"{'case':<16} {'op':<58} {'ms':>9} {'TF/s':>7} {'GB/s':>7} {'GiB+':>6}")
+    print(f"\n=== {name} === ({time.time() - t0:.0f}s) parity ok: {all_ok}; all rows: {args.out}/gpu_matching.json")
     for r in log:
-        if "op" in r:
+        if "same_dst_frac" in r:
             print(
-                f"{r['case']:<16} {r['op'][:58]:<58} {r['ms']:>9.3f} {r.get('TF/s', float('nan')):>7.1f} "
-                f"{r.get('GB/s', float('nan')):>7.0f} {r.get('extra GiB', float('nan')):>6.2f}"
+                f"parity {r['case']}: same dst {100 * r['same_dst_frac']:.3f}%, worst gap to ref best "
+                f"{r['max(ref_best - ref_sim(our choice))']:.1e}, "
+                f"score err {r['max|our score - ref_sim(our choice)|']:.1e}"
+                f", cut gap {r['max(unmerged - merged) per group']:.1e}, merge rel err {r['merge_max_rel_err']:.1e}, "
+                f"unmerge exact {r['unmerge_exact']}, max members/row {r['max_members_per_row']}"
             )
-    print(f"ceilings: matmul {ceil['matmul_tflops']:.0f} TF/s, copy {ceil['copy_gbs']:.0f} GB/s")
+    print(f"{'case':<13} {'op':<44} {'ms':>8} {'TF/s':>6} {'GB/s':>6} {'GiB+':>5}")
+    for S_, _ in sorted(cases):
+        for r in log:
+            if r.get("key") and r["case"].startswith(f"S={S_} "):
+                print(
+                    f"{r['case']:<13} {r['op'][:44]:<44} {r['ms']:>8.2f} {r.get('TF/s', float('nan')):>6.0f} "
+                    f"{r.get('GB/s', float('nan')):>6.0f} {r.get('extra GiB', float('nan')):>5.2f}"
+                )
+    print(f"ceilings ({name}): matmul {ceil['matmul_tflops']:.0f} TF/s, copy {ceil['copy_gbs']:.0f} GB/s")
     sys.exit(0 if all_ok else 1)
 
 

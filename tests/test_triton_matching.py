@@ -44,6 +44,37 @@ def _layout(case, device="cpu"):
     )
 
 
+def _dev(x: torch.Tensor, device) -> torch.Tensor:
+    """A copy of ``x`` on ``device`` with exactly the same strides (a view of packed qkv stays one)."""
+    if torch.device(device) == x.device:
+        return x
+    return torch.empty_strided(x.size(), x.stride(), dtype=x.dtype, device=device).copy_(x)
+
+
+def _match(x: torch.Tensor, layout, device, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
+    """Run the kernel on ``device`` (CPU: the interpreter) and bring the results back to the CPU."""
+    lay = merge_layout(
+        num_frames=layout.num_frames,
+        tokens_per_frame=layout.tokens_per_frame,
+        patch_hw=layout.patch_hw,
+        num_special=layout.num_special,
+        r_q=layout.r_q,
+        group_size=layout.group_size,
+        protect_first_frame=layout.protect_first_frame,
+        device=device,
+    )
+    s, b = tmatch.cosine_matches(_dev(x, device), lay, **kwargs)
+    return s.cpu(), b.cpu()
+
+
+def _skip_bf16_on_cpu(dtype, device) -> None:
+    if dtype == torch.bfloat16 and torch.device(device).type == "cpu":
+        pytest.skip("the Triton interpreter's bf16 tl.dot returns garbage (upstream bug)")
+
+
+DTYPES = [torch.float32, torch.float16, torch.bfloat16]
+
+
 def _normalized64(metric: torch.Tensor) -> torch.Tensor:
     m = ref.metric_from_q(metric) if metric.dim() == 4 else metric
     m = m.double()
@@ -127,15 +158,16 @@ def _to_q(metric: torch.Tensor, heads: int) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
-def test_clear_winners_exact_plan(case, dtype):
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_clear_winners_exact_plan(case, dtype, device):
+    _skip_bf16_on_cpu(dtype, device)
     layout = _layout(case)
     batch = case[-1]
     metric = _clear_winner_metric(layout, batch, 64, seed=hash(case[0]) % 1000).to(dtype)
     q = _to_q(metric, heads=4)
     rs, rb = ref.cosine_matches(metric, layout)
     for x in (q, metric):
-        s, b = tmatch.cosine_matches(x, layout)
+        s, b = _match(x, layout, device)
         assert s.dtype == torch.float32 and b.dtype == torch.int64
         assert s.shape == b.shape == (batch, layout.num_sources)
         assert torch.equal(b, rb)
@@ -147,41 +179,42 @@ def test_clear_winners_exact_plan(case, dtype):
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
-def test_video_like_optimal_within_tol(case, dtype):
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_video_like_optimal_within_tol(case, dtype, device):
+    _skip_bf16_on_cpu(dtype, device)
     layout = _layout(case)
     batch = case[-1]
     P = layout.tokens_per_frame
     q, _, _ = video_like_qkv(batch, 2, layout.num_frames, P, 16, dtype=dtype, packed=True, seed=3)
     assert q.stride(-2) == 3 * 2 * 16  # a strided view of packed qkv, as VGGT passes it
-    s, b = tmatch.cosine_matches(q, layout)
+    s, b = _match(q, layout, device)
     _check_optimal(q, layout, s, b, tol=1e-5 if dtype == torch.float32 else 1e-4)
 
 
 @pytest.mark.parametrize("channels", [40, 96])
-def test_bnc_metric_unaligned_channels(channels):
+def test_bnc_metric_unaligned_channels(channels, device):
     """(B, N, C) metrics with C not a multiple of the 64-wide chunk (masked last chunk)."""
     layout = _layout(CASES[0])
     x = video_like_tokens(2, layout.num_frames, layout.tokens_per_frame, channels, seed=5)
-    s, b = tmatch.cosine_matches(x, layout)
+    s, b = _match(x, layout, device)
     _check_optimal(x, layout, s, b, tol=1e-5)
     # non-contiguous token stride: the same metric inside a wider buffer
     wide = torch.randn(2, layout.num_tokens, channels + 8)
     wide[..., :channels] = x
-    s2, b2 = tmatch.cosine_matches(wide[..., :channels], layout)
+    s2, b2 = _match(wide[..., :channels], layout, device)
     assert torch.equal(b2, b) and torch.allclose(s2, s, atol=1e-6)
 
 
-def test_head_dim_not_power_of_two():
+def test_head_dim_not_power_of_two(device):
     layout = _layout(CASES[3])
     q, _, _ = video_like_qkv(1, 3, layout.num_frames, layout.tokens_per_frame, 24, seed=7)
-    s, b = tmatch.cosine_matches(q, layout)
+    s, b = _match(q, layout, device)
     _check_optimal(q, layout, s, b, tol=1e-5)
 
 
 @pytest.mark.parametrize("flat", [False, True])
 @pytest.mark.parametrize("block_n", [16, 32])
-def test_ties_go_to_smallest_destination(block_n, flat):
+def test_ties_go_to_smallest_destination(block_n, flat, device):
     """All destinations of a group identical: every source must pick the group's first destination,
     inside one destination tile and across tiles (27 destinations per group: two tiles of 16)."""
     layout = _layout(CASES[0])
@@ -190,18 +223,18 @@ def test_ties_go_to_smallest_destination(block_n, flat):
     for g in range(layout.num_groups):
         dst = layout.dst_index[do[g] : do[g + 1]]
         x[:, dst] = x[:, dst[:1]]
-    s, b = tmatch.cosine_matches(x, layout, block_n=block_n, flat=flat)
+    s, b = _match(x, layout, device, block_n=block_n, flat=flat)
     rs, rb = ref.cosine_matches(x, layout)
     assert torch.equal(b, rb)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]
     assert torch.equal(b, first.expand_as(b))
 
 
-def test_poisoned_outputs_fully_written():
-    layout = _layout(CASES[0])
-    q, _, _ = video_like_qkv(2, 2, layout.num_frames, layout.tokens_per_frame, 16, seed=1)
+def test_poisoned_outputs_fully_written(device):
+    layout = _layout(CASES[0], device)
+    q, _, _ = video_like_qkv(2, 2, layout.num_frames, layout.tokens_per_frame, 16, seed=1, device=device)
     shape = (2, layout.num_sources)
-    out = (torch.full(shape, float("nan")), torch.full(shape, -7, dtype=torch.int64))
+    out = (torch.full(shape, float("nan"), device=device), torch.full(shape, -7, dtype=torch.int64, device=device))
     s, b = tmatch.cosine_matches(q, layout, out=out)
     assert s.data_ptr() == out[0].data_ptr() and b.data_ptr() == out[1].data_ptr()
     assert not torch.isnan(s).any() and (b >= 0).all()
@@ -209,22 +242,22 @@ def test_poisoned_outputs_fully_written():
     assert (s - rs).abs().max() < 1e-5
 
 
-def test_zero_vectors_use_eps():
+def test_zero_vectors_use_eps(device):
     """An all-zero token has inverse norm 1e6 and similarity 0 (x / max(|x|, 1e-6)), as the reference."""
     layout = _layout(CASES[2])
     x = torch.randn(1, layout.num_tokens, 32)
     x[:, layout.src_index[:3]] = 0
-    s, b = tmatch.cosine_matches(x, layout)
+    s, b = _match(x, layout, device)
     rs, _ = ref.cosine_matches(x, layout)
     assert torch.equal(s[:, :3], torch.zeros(1, 3)) and torch.allclose(s, rs, atol=1e-6)
-    inv = tmatch.inverse_norms(x)
+    inv = tmatch.inverse_norms(_dev(x, device)).cpu()
     assert torch.allclose(inv, 1 / x.norm(dim=-1).clamp_min(1e-6), rtol=1e-6)
 
 
-def test_public_api_triton_backend():
+def test_public_api_triton_backend(device):
     case = CASES[0]
     layout = _layout(case)
-    metric = _clear_winner_metric(layout, 2, 64, seed=11)
+    metric = _clear_winner_metric(layout, 2, 64, seed=11).to(device)
     q = _to_q(metric, heads=4)
     kwargs = dict(num_frames=case[1], r_q=case[4], patch_hw=case[2], num_special=case[3], group_size=case[5])
     plan_t = api.plan_merge(q, backend="triton", **kwargs)
@@ -237,12 +270,12 @@ def test_public_api_triton_backend():
 
 
 @pytest.mark.parametrize("case", [CASES[0], CASES[3], CASES[5]], ids=[CASES[i][0] for i in (0, 3, 5)])
-def test_flat_loop_equals_nested_loop(case):
+def test_flat_loop_equals_nested_loop(case, device):
     """The flattened (tile, head) loop accumulates in the same order as the nested one: same bits."""
     layout = _layout(case)
     q, _, _ = video_like_qkv(case[-1], 3, layout.num_frames, layout.tokens_per_frame, 16, packed=True, seed=9)
-    s0, b0 = tmatch.cosine_matches(q, layout, flat=False, block_n=16)
-    s1, b1 = tmatch.cosine_matches(q, layout, flat=True, block_n=16)
+    s0, b0 = _match(q, layout, device, flat=False, block_n=16)
+    s1, b1 = _match(q, layout, device, flat=True, block_n=16)
     assert torch.equal(b0, b1) and torch.equal(s0, s1)
 
 

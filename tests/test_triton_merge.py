@@ -20,6 +20,22 @@ def _layout(S=5, hw=(6, 6), ns=5, r_q=4, G=3):
     )
 
 
+def _dev(x: torch.Tensor, device) -> torch.Tensor:
+    """A copy of ``x`` on ``device`` with exactly the same strides (a view of packed qkv stays one)."""
+    if torch.device(device) == x.device:
+        return x
+    return torch.empty_strided(x.size(), x.stride(), dtype=x.dtype, device=device).copy_(x)
+
+
+def _merge(x: torch.Tensor, plan: MergePlan, device, **kwargs) -> torch.Tensor:
+    """The kernel on ``device`` (CPU: the interpreter), result back on the CPU."""
+    return tmerge.merge(_dev(x, device), plan.to(device), **kwargs).cpu()
+
+
+def _unmerge(y: torch.Tensor, plan: MergePlan, device, **kwargs) -> torch.Tensor:
+    return tmerge.unmerge(_dev(y, device), plan.to(device), **kwargs).cpu()
+
+
 def _plan(layout, batch: int, kind: str) -> MergePlan:
     """A real plan (reference matching on video-like tokens) or a skewed one (every merged source of a
     group into its first destination: one row with many members, the rest with one)."""
@@ -65,33 +81,33 @@ FORMS = ["packed", "head_dim_24", "bnc_40", "bnc_200"]
 
 
 @pytest.mark.parametrize(("form", "kind"), [(f, "real") for f in FORMS] + [("packed", "skewed"), ("bnc_200", "skewed")])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
-def test_merge_is_member_mean(form, kind, dtype):
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_merge_is_member_mean(form, kind, dtype, device):
     plan = _plan(_layout(), 2, kind)
     x = _inputs(plan, form, dtype)
-    y = tmerge.merge(x, plan)
+    y = _merge(x, plan, device)
     assert y.dtype == dtype and y.shape == ref.merge(x, plan).shape
     exact = _exact_mean64(x, plan)
     if dtype == torch.float32:
         torch.testing.assert_close(y.double(), exact, rtol=1e-6, atol=1e-6)
     else:
-        assert_within_2x(y, exact, ref.merge(x, plan), what="fp16 merge")
+        assert_within_2x(y, exact, ref.merge(x, plan), what=f"{dtype} merge")
     # deterministic: a second run is bitwise identical
-    assert torch.equal(tmerge.merge(x, plan), y)
+    assert torch.equal(_merge(x, plan, device), y)
 
 
 @pytest.mark.parametrize("form", FORMS)
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
-def test_unmerge_is_exact_gather(form, dtype):
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_unmerge_is_exact_gather(form, dtype, device):
     plan = _plan(_layout(), 2, "real")
-    y = tmerge.merge(_inputs(plan, form, dtype), plan)
+    y = _merge(_inputs(plan, form, dtype), plan, device)
     if form == "packed":  # a non-contiguous y too
         y = y.transpose(1, 2).contiguous().transpose(1, 2)
-    out = tmerge.unmerge(y, plan)
+    out = _unmerge(y, plan, device)
     assert torch.equal(out, ref.unmerge(y, plan))
 
 
-def test_unmerge_of_merge_keeps_row_constants():
+def test_unmerge_of_merge_keeps_row_constants(device):
     """Tokens of one row carrying the same (exactly representable) value come back unchanged."""
     plan = _plan(_layout(S=4, hw=(4, 6), ns=1, r_q=2, G=2), 2, "real")
     B, N, R = plan.batch_size, plan.num_tokens, plan.num_rows
@@ -99,41 +115,43 @@ def test_unmerge_of_merge_keeps_row_constants():
     x = torch.gather(per_row, 2, plan.token_to_row.view(B, 1, N, 1).expand(B, 3, N, 16))
     for dtype in (torch.float32, torch.float16):
         xd = x.to(dtype)
-        assert torch.equal(tmerge.unmerge(tmerge.merge(xd, plan), plan), xd)
+        assert torch.equal(_unmerge(_merge(xd, plan, device), plan, device), xd)
 
 
-def test_poisoned_preallocated_outputs():
-    plan = _plan(_layout(), 2, "skewed")
-    x = _inputs(plan, "packed", torch.float16)
+def test_poisoned_preallocated_outputs(device):
+    plan_cpu = _plan(_layout(), 2, "skewed")
+    x_cpu = _inputs(plan_cpu, "packed", torch.float16)
+    plan, x = plan_cpu.to(device), _dev(x_cpu, device)
     B, H, N, D = x.shape
     R = plan.num_rows
     # outputs with non-contiguous strides: (B, R, H, D) storage seen as (B, H, R, D)
-    out_m = poison_like(torch.empty(B, R, H, D, dtype=x.dtype)).transpose(1, 2)
+    out_m = poison_like(torch.empty(B, R, H, D, dtype=x.dtype, device=device)).transpose(1, 2)
     y = tmerge.merge(x, plan, out=out_m)
     assert y is out_m and torch.isfinite(y).all()
-    assert_within_2x(y, _exact_mean64(x, plan), ref.merge(x, plan), what="merge into out=")
-    out_u = poison_like(torch.empty(B, N, H, D, dtype=x.dtype)).transpose(1, 2)
+    assert_within_2x(y.cpu(), _exact_mean64(x_cpu, plan_cpu), ref.merge(x_cpu, plan_cpu), what="merge into out=")
+    out_u = poison_like(torch.empty(B, N, H, D, dtype=x.dtype, device=device)).transpose(1, 2)
     z = tmerge.unmerge(y, plan, out=out_u)
     assert z is out_u and torch.equal(z, ref.unmerge(y, plan))
     with pytest.raises(ValueError):
-        tmerge.merge(x, plan, out=torch.empty(B, H, R + 1, D, dtype=x.dtype))
+        tmerge.merge(x, plan, out=torch.empty(B, H, R + 1, D, dtype=x.dtype, device=device))
 
 
-def test_block_sizes_do_not_change_results():
+def test_block_sizes_do_not_change_results(device):
     plan = _plan(_layout(), 1, "skewed")
     x = _inputs(plan, "bnc_200", torch.float32)
-    y = tmerge.merge(x, plan)
+    y = _merge(x, plan, device)
     for br in (16, 64):
-        assert torch.equal(tmerge.merge(x, plan, block_r=br), y)
-    z = tmerge.unmerge(y, plan)
+        assert torch.equal(_merge(x, plan, device, block_r=br), y)
+    z = _unmerge(y, plan, device)
     for bt in (16, 128):
-        assert torch.equal(tmerge.unmerge(y, plan, block_t=bt), z)
+        assert torch.equal(_unmerge(y, plan, device, block_t=bt), z)
 
 
-def test_public_api_merge_unmerge_triton():
+def test_public_api_merge_unmerge_triton(device):
     layout = _layout()
     plan = _plan(layout, 2, "real")
-    q = _inputs(plan, "packed", torch.float32)
+    q = _dev(_inputs(plan, "packed", torch.float32), device)
+    plan = plan.to(device)
     y = api.merge(q, plan, backend="triton")
     torch.testing.assert_close(y, api.merge(q, plan, backend="torch"), rtol=1e-6, atol=ATOL[torch.float32])
     assert torch.equal(api.unmerge(y, plan, backend="triton"), api.unmerge(y, plan, backend="torch"))
