@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# One device call: GPU parity suite, the benchmark table (Triton and CUDA columns), then each kernel's own
+# bench script. Every stage has its own time limit so a slow one cannot take the rest down; logs go to $OUT
+# (at most 8 files come back: keep it so).
+#   usage (device machine): bash bench/gpu_all.sh          stages: STAGES="tests table cuda attn match"
+set -uo pipefail
+export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
+OUT=${OUT:-bench/out}
+mkdir -p "$OUT" /tmp/spark3r_bench
+STAGES=${STAGES:-"tests table cuda attn match"}
+t0=$(date +%s)
+stamp() { echo "[gpu_all +$(( $(date +%s) - t0 ))s] $*"; }
+
+{ nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv
+  python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)"
+  nvcc --version | tail -1; } >"$OUT/env.txt" 2>&1
+cat "$OUT/env.txt"
+
+# The CUDA extension compiles on the CPUs while the GPU runs the Triton stages.
+( python -c "import torch; from spark3r_kernels.cuda import _build; _build.load(torch.device('cuda')); print('cuda extension built')" \
+  >/tmp/spark3r_bench/cuda_build.log 2>&1 ) &
+build_pid=$!
+
+if [[ $STAGES == *tests* ]]; then
+  stamp "GPU parity tests (Triton)"
+  timeout 120 python -m pytest -q -p no:cacheprovider tests/test_triton_attention.py tests/test_triton_matching.py \
+    tests/test_triton_merge.py 2>&1 | tail -40 >"$OUT/pytest_triton.log"
+  tail -5 "$OUT/pytest_triton.log"
+fi
+stamp "waiting for the CUDA build"
+wait $build_pid; cat /tmp/spark3r_bench/cuda_build.log | tail -5
+if [[ $STAGES == *table* ]]; then
+  stamp "benchmark table"
+  backends="triton"; grep -q "cuda extension built" /tmp/spark3r_bench/cuda_build.log && backends="triton cuda"
+  timeout 180 python -m spark3r_kernels bench --backends $backends --out "$OUT" 2>&1 | tee "$OUT/table.log" | tail -45
+fi
+if [[ $STAGES == *cuda* ]]; then
+  stamp "CUDA backend script (parity tests + timing)"
+  timeout 120 python bench/gpu_cuda.py --out /tmp/spark3r_bench --test-timeout 60 2>&1 | tail -70 >"$OUT/gpu_cuda.log"
+  tail -30 "$OUT/gpu_cuda.log"
+fi
+if [[ $STAGES == *attn* ]]; then
+  stamp "Triton attention script"
+  timeout 100 python bench/gpu_attention.py --out /tmp/spark3r_bench 2>&1 | tail -60 >"$OUT/gpu_attention.log"
+  tail -25 "$OUT/gpu_attention.log"
+fi
+if [[ $STAGES == *match* ]]; then
+  stamp "Triton matching script"
+  timeout 70 python bench/gpu_matching.py --out /tmp/spark3r_bench 2>&1 | tail -60 >"$OUT/gpu_matching.log"
+  tail -25 "$OUT/gpu_matching.log"
+fi
+stamp "done"
