@@ -180,6 +180,13 @@ VARIANTS = [
     _v("nested ptr 128x128 w8 s3", 128, 128, 8, 3, tma=False),
 ]
 
+QUICK_VARIANTS = {
+    "nested tma 128x128 w8 s2",
+    "flat tma 128x128 w8 s2 r128",
+    "flat tma 256x128 w8 s2",
+    "flat tma 256x64 w8 s2",
+    "nested ptr 128x128 w8 s3",
+}
 SHAPES = [(200, 2, 5), (1000, 4, 25), (1000, 4, 75)]
 
 
@@ -273,6 +280,9 @@ def main() -> None:
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--cpu-dry-run", action="store_true")
     ap.add_argument("--skip-parity", action="store_true")
+    ap.add_argument(
+        "--quick", action="store_true", help="fewer variants, no S=1000 r_kv=75 shape (about half the device time)"
+    )
     args = ap.parse_args()
     CPU = args.cpu_dry_run
     os.makedirs(args.out, exist_ok=True)
@@ -305,8 +315,9 @@ def main() -> None:
         parity_small()
         parity_int64()
         print(f"[parity] done in {time.time() - t0:.0f}s")
-    for i, (S, r_q, r_kv) in enumerate(SHAPES):
-        time_shape(S, r_q, r_kv, VARIANTS if i == 0 else [])
+    variants = [v for v in VARIANTS if v[0] in QUICK_VARIANTS] if args.quick else VARIANTS
+    for i, (S, r_q, r_kv) in enumerate(SHAPES[:2] if args.quick else SHAPES):
+        time_shape(S, r_q, r_kv, variants if i == 0 else [])
     with open(os.path.join(args.out, "gpu_attention.json"), "w") as f:
         json.dump({"device": name, "rows": ROWS, "fails": FAILS}, f, indent=1)
     print(f"\n== {name} == total {time.time() - t0:.0f}s; failures: {len(FAILS)}")

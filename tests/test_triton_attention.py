@@ -218,3 +218,74 @@ def test_autotune_pruning_keeps_fitting_configs_of_the_dtype(D, dtype):
     for c in kept:
         bm, bn = c.kwargs["BLOCK_M"], c.kwargs["BLOCK_N"]
         assert es * D * (bm + 2 * bn * c.num_stages) <= 227 * 1024
+
+
+# ----------------------------------------------------------------------------- compiled path (no GPU needed)
+_COMPILE_SCRIPT = r"""
+import json, os, subprocess, sys, tempfile
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.compiler import ASTSource
+from spark3r_kernels.triton import attention as A
+
+cfg = json.loads(sys.argv[1])
+sig = {n: "*bf16" for n in ("Q", "K", "V", "Out")}
+for n in ("qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "ob", "oh", "om"):
+    sig["stride_" + n] = "i64" if n.endswith("b") else "i32"
+sig.update(H="i32", LQ="i32", N="i32", NUM_KEPT="i32", FRAME_STEP="i32", QK_SCALE="fp32", L_KV="i32")
+const = dict(P=1374, HEAD_DIM=64, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=cfg["USE_TMA"],
+             FLAT=cfg["FLAT"], WARP_SPECIALIZE=False, DOT_PRECISION="tf32", FAST_EXP=False, NUM_KEPT_STATIC=0)
+sig.update({k: "constexpr" for k in const})
+attrs = {(i,): [["tt.divisibility", 16]] for i in range(4)}
+src = ASTSource(fn=A._frame_stride_fwd, signature=sig, constexprs=const, attrs=attrs)
+opts = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
+if cfg.get("maxnreg"):
+    opts["maxnreg"] = cfg["maxnreg"]
+k = triton.compile(src, target=GPUTarget("cuda", 90, 64), options=opts)
+tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
+with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
+    f.write(k.asm["cubin"])
+res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
+sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
+usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
+print(json.dumps({"regs": int(usage["REG"]), "stack": int(usage["STACK"]), "hgmma": sass.count("HGMMA"),
+                  "tma_loads": sass.count("UTMALDG"), "smem": k.metadata.shared}))
+"""
+
+
+def _compile_sm90(config: dict) -> dict:
+    """Register/stack use and key instructions of the kernel compiled for sm_90 on this GPU-less machine, in a
+    subprocess without TRITON_INTERPRET (under the interpreter the kernel is not a compilable object)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("triton.backends.nvidia")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    res = subprocess.run(
+        [sys.executable, "-c", _COMPILE_SCRIPT, json.dumps(config)], env=env, capture_output=True, text=True
+    )
+    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
+        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 0, "USE_TMA": True},
+        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 1, "USE_TMA": True, "maxnreg": 128},
+        {"BLOCK_M": 256, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 1, "USE_TMA": True},
+    ],
+    ids=["nested-128x128", "flat-128x128-r128", "flat-256x128"],
+)
+def test_vggt_configs_compile_for_sm90_on_tensor_cores_without_spills(config):
+    """bf16, D=64, P=1374 (VGGT): wgmma and TMA tile loads, no local-memory spills; the two-programs-per-SM
+    config must fit 128 registers and half the shared memory."""
+    r = _compile_sm90(config)
+    assert r["hgmma"] > 0 and r["tma_loads"] > 0, r
+    assert r["stack"] == 0, f"spills: {r}"
+    if config.get("maxnreg"):
+        assert r["regs"] <= 128 and r["smem"] <= 227 * 1024 // 2, r

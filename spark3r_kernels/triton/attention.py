@@ -372,6 +372,8 @@ _frame_stride_fwd_tuned = triton.autotune(
     configs=_INTERPRETER_CONFIGS if _interpreting() else _GPU_CONFIGS,
     key=["P", "HEAD_DIM", "L_KV", "USE_TMA", "DOT_PRECISION"],
     prune_configs_by={"early_config_prune": _prune},
+    # Tuning a 1,000-frame shape costs ~30 s (8 compiles + timed runs): keep the winner in Triton's cache dir.
+    cache_results=True,
 )(_frame_stride_fwd)
 
 
