@@ -159,7 +159,8 @@ def _v(
     return (name, cfg, tma)
 
 
-# FLAT: 0 loop nest (frames, tiles), 1 one flat loop, 2 flat with the next QK issued early. r128 = maxnreg 128
+# FLAT: 0 loop nest (frames, tiles), 1 one flat loop, 2 flat with the next QK issued early, 3 flat with the
+# mask behind a branch. r128 = maxnreg 128
 # (two 8-warp programs per SM). 256-row query tiles halve the K/V traffic from L2 per FLOP.
 VARIANTS = [
     _v("nested tma 128x128 w8 s2", 128, 128, 8, 2),
@@ -168,6 +169,9 @@ VARIANTS = [
     _v("flat tma 128x128 w8 s2 r128", 128, 128, 8, 2, flat=1, maxnreg=128),
     _v("flat tma 128x128 w8 s3 r128", 128, 128, 8, 3, flat=1, maxnreg=128),
     _v("flat2 tma 128x128 w8 s2", 128, 128, 8, 2, flat=2),
+    _v("flat3 tma 128x128 w8 s2 r128", 128, 128, 8, 2, flat=3, maxnreg=128),
+    _v("flat3 tma 128x128 w8 s3", 128, 128, 8, 3, flat=3),
+    _v("flat3 tma 256x128 w8 s2", 256, 128, 8, 2, flat=3),
     _v("flat tma 128x128 w8 s3 ex2-half2", 128, 128, 8, 3, flat=1, fast=True),
     _v("flat tma 128x128 w8 s2 r128 ex2-half2", 128, 128, 8, 2, flat=1, maxnreg=128, fast=True),
     _v("nested tma 128x64 w4 s3", 128, 64, 4, 3),
@@ -183,7 +187,8 @@ VARIANTS = [
 QUICK_VARIANTS = {
     "nested tma 128x128 w8 s2",
     "flat tma 128x128 w8 s2 r128",
-    "flat tma 256x128 w8 s2",
+    "flat3 tma 128x128 w8 s2 r128",
+    "flat3 tma 256x128 w8 s2",
     "flat tma 256x64 w8 s2",
     "nested ptr 128x128 w8 s3",
 }

@@ -115,15 +115,16 @@ def test_scale_given(device, scale):
         {"BLOCK_M": 16, "BLOCK_N": 64, "FLAT": False},
         {"BLOCK_M": 64, "BLOCK_N": 16, "FLAT": False},
         {"BLOCK_M": 16, "BLOCK_N": 32, "FLAT": 2},
+        {"BLOCK_M": 16, "BLOCK_N": 16, "FLAT": 3},
     ],
-    ids=["flat-16x16", "nested-16x64", "nested-64x16", "flat2-16x32"],
+    ids=["flat-16x16", "nested-16x64", "nested-64x16", "flat2-16x32", "flat3-16x16"],
 )
 def test_explicit_configs(device, config):
     q, k, v = _qkv(1, 2, 5, 45, 32, torch.float32, device, seed=11)
     _check(q[:, :, :70], k, v, num_frames=5, r_kv=2, _config=config)
 
 
-@pytest.mark.parametrize("flat", [0, 1, 2])
+@pytest.mark.parametrize("flat", [0, 1, 2, 3])
 def test_tensor_descriptor_path(device, flat):
     # The TMA path (tl.make_tensor_descriptor) is the default on Hopper; the interpreter can run it too.
     q, k, v = _qkv(2, 1, 5, 45, 32, torch.float16, device, packed=True, seed=13)
@@ -277,9 +278,10 @@ def _compile_sm90(config: dict) -> dict:
     [
         {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 0, "USE_TMA": True},
         {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 1, "USE_TMA": True, "maxnreg": 128},
-        {"BLOCK_M": 256, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 1, "USE_TMA": True},
+        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 3, "USE_TMA": True, "maxnreg": 128},
+        {"BLOCK_M": 256, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 3, "USE_TMA": True},
     ],
-    ids=["nested-128x128", "flat-128x128-r128", "flat-256x128"],
+    ids=["nested-128x128", "flat-128x128-r128", "flat3-128x128-r128", "flat3-256x128"],
 )
 def test_vggt_configs_compile_for_sm90_on_tensor_cores_without_spills(config):
     """bf16, D=64, P=1374 (VGGT): wgmma and TMA tile loads, no local-memory spills; the two-programs-per-SM

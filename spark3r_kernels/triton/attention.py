@@ -14,8 +14,11 @@ Design choices (why, not what):
   ``exp2`` and a plain subtraction; the running max and sum stay in fp32.
 - ``FLAT=0``: a loop nest (kept frames, tiles); only the last tile of each frame is masked (when ``P`` is not
   a multiple of ``BLOCK_N``), full tiles run without any mask. ``FLAT=1``: one loop over (frame, tile) pairs
-  that adds a per-column bias on every tile (one FADD per score, but one software-pipelined loop instead of
-  a nest). ``FLAT=2``: as 1, with the QK^T dot of the next tile issued before the current softmax.
+  that masks every tile (one software-pipelined loop instead of a nest, whose pipeline drains every frame).
+  ``FLAT=2``: as 1, with the QK^T dot of the next tile issued before the current softmax. ``FLAT=3``: as 1,
+  the mask behind a uniform branch that only each frame's last tile takes. sm_90 SASS of the bf16 D=64
+  128x128 loop: 6.9 instructions per score for the nest, 8.8 for FLAT=1 (index and mask arithmetic), 1.03
+  MUFU.EX2 per score for all: at D=64 the exp2 unit and the issue slots are as busy as the tensor cores.
 - ``USE_TMA=True`` (Hopper and newer, 16-byte aligned bases and strides) reads tiles through device-side
   tensor descriptors (``tl.make_tensor_descriptor``, TMA); otherwise plain pointer loads with 64-bit row
   offsets (``B*H*N*D`` passes 2^31 at 1,000 frames of 1,374 tokens, and VGGT's packed ``v`` has a token
@@ -176,7 +179,7 @@ def _frame_stride_fwd(
     BLOCK_M: tl.constexpr,
     BLOCK_N: tl.constexpr,
     USE_TMA: tl.constexpr,
-    FLAT: tl.constexpr,  # 0: loop nest (frames, tiles); 1: one flat loop; 2: flat, next QK issued early
+    FLAT: tl.constexpr,  # 0: loop nest (frames, tiles); 1: flat loop; 2: flat, next QK early; 3: flat, branch mask
     WARP_SPECIALIZE: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
     FAST_EXP: tl.constexpr = False,
@@ -242,6 +245,31 @@ def _frame_stride_fwd(
         row = ((NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) - 1) * FRAME_STEP + j0
         v = _load_rows(v_desc, v_base, stride_vn, row, offs_n, offs_d, N, USE_TMA, True)
         acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION, FAST_EXP)
+    elif FLAT == 3:
+        # Flat loop; the in-frame mask sits behind a uniform run-time branch taken by each frame's last tile only.
+        for t in tl.range(
+            0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES, warp_specialize=WARP_SPECIALIZE
+        ):
+            f = t // TILES
+            j0 = (t - f * TILES) * BLOCK_N
+            k, v = _load_kv(
+                k_desc,
+                v_desc,
+                k_base,
+                v_base,
+                stride_kn,
+                stride_vn,
+                f * FRAME_STEP + j0,
+                offs_n,
+                offs_d,
+                N,
+                USE_TMA,
+                True,
+            )
+            qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
+            if j0 + BLOCK_N > P:
+                qk = qk + tl.where(j0 + offs_n < P, 0.0, float("-inf"))[None, :]
+            acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, False, DOT_PRECISION, FAST_EXP)
     elif FLAT:
         # One loop over every (kept frame, tile) pair; the in-frame bias is added on every tile.
         for t in tl.range(
@@ -292,7 +320,8 @@ def _frame_stride_fwd(
                 )
                 acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, True, DOT_PRECISION, FAST_EXP)
 
-    out = (acc / l_i[:, None]).to(Out.dtype.element_ty)
+    # One reciprocal per row instead of a full-precision division per element.
+    out = (acc * (1.0 / l_i)[:, None]).to(Out.dtype.element_ty)
     if USE_TMA:
         o_desc.store([start_m, 0], out)
     else:
@@ -316,11 +345,11 @@ def _config(
 _HALF_CONFIGS = [
     _config(128, 128, 8, 2),
     _config(128, 128, 8, 3),
-    _config(128, 128, 8, 3, flat=1),
     _config(128, 128, 8, 2, flat=1, maxnreg=128),
+    _config(128, 128, 8, 2, flat=3, maxnreg=128),
     _config(128, 64, 4, 3),
     _config(256, 64, 8, 2, flat=1),
-    _config(256, 128, 8, 2, flat=1),
+    _config(256, 128, 8, 2, flat=3),
     _config(64, 64, 4, 3),
 ]
 # fp32 (3xTF32 dots) needs about three times the operand registers: smaller tiles, flat loop (sm_90 compile
