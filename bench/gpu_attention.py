@@ -172,7 +172,6 @@ VARIANTS = [
     _v("flat3 tma 128x128 w8 s2 r128", 128, 128, 8, 2, flat=3, maxnreg=128),
     _v("flat3 tma 128x128 w8 s3", 128, 128, 8, 3, flat=3),
     _v("flat3 tma 256x128 w8 s2", 256, 128, 8, 2, flat=3),
-    _v("flat tma 128x128 w8 s3 ex2-half2", 128, 128, 8, 3, flat=1, fast=True),
     _v("flat tma 128x128 w8 s2 r128 ex2-half2", 128, 128, 8, 2, flat=1, maxnreg=128, fast=True),
     _v("nested tma 128x64 w4 s3", 128, 64, 4, 3),
     _v("flat tma 128x64 w4 s3", 128, 64, 4, 3, flat=1),
@@ -180,7 +179,6 @@ VARIANTS = [
     _v("nested tma 256x64 w8 s3", 256, 64, 8, 3),
     _v("flat tma 256x64 w8 s2", 256, 64, 8, 2, flat=1),
     _v("flat tma 256x128 w8 s2", 256, 128, 8, 2, flat=1),
-    _v("flat tma 256x128 w8 s2 ex2-half2", 256, 128, 8, 2, flat=1, fast=True),
     _v("nested ptr 128x128 w8 s3", 128, 128, 8, 3, tma=False),
 ]
 
@@ -265,6 +263,8 @@ def time_shape(S: int, r_q: int, r_kv: int, variants: list, dtype=torch.bfloat16
     add_row(shape, "ours autotuned (packed qkv K/V)", ms_bench(ours(kk=k, vv=v)), flops, f"ok={ok}")
 
     for name, cfg, tma in variants:
+        if CPU and cfg.get("FAST_EXP"):
+            continue  # inline PTX: GPU only
         out.fill_(float("nan"))
         try:
             ours(_config=cfg, use_tma=tma)()
