@@ -31,6 +31,15 @@ ATOL = {torch.float32: 2e-5, torch.float16: 2e-3, torch.bfloat16: 1.6e-2}
 CPU = False  # --cpu-dry-run
 ROWS: list[dict] = []
 FAILS: list[str] = []
+T_START = time.time()
+BUDGET_S = 270.0  # --budget-s: stop starting new work after this many seconds, so the table always prints
+
+
+def out_of_time(what: str) -> bool:
+    late = time.time() - T_START > BUDGET_S
+    if late:
+        print(f"[time] skipped (past the {BUDGET_S:.0f}s budget): {what}")
+    return late
 
 
 def dev() -> str:
@@ -265,6 +274,8 @@ def time_shape(S: int, r_q: int, r_kv: int, variants: list, dtype=torch.bfloat16
     for name, cfg, tma in variants:
         if CPU and cfg.get("FAST_EXP"):
             continue  # inline PTX: GPU only
+        if out_of_time(f"{shape} {name}"):
+            continue
         out.fill_(float("nan"))
         try:
             ours(_config=cfg, use_tma=tma)()
@@ -288,8 +299,10 @@ def main() -> None:
     ap.add_argument(
         "--quick", action="store_true", help="fewer variants, no S=1000 r_kv=75 shape (about half the device time)"
     )
+    ap.add_argument("--budget-s", type=float, default=BUDGET_S)
     args = ap.parse_args()
     CPU = args.cpu_dry_run
+    globals()["BUDGET_S"] = args.budget_s
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
     if not CPU:
@@ -322,7 +335,8 @@ def main() -> None:
         print(f"[parity] done in {time.time() - t0:.0f}s")
     variants = [v for v in VARIANTS if v[0] in QUICK_VARIANTS] if args.quick else VARIANTS
     for i, (S, r_q, r_kv) in enumerate(SHAPES[:2] if args.quick else SHAPES):
-        time_shape(S, r_q, r_kv, variants if i == 0 else [])
+        if not out_of_time(f"S={S} r_q={r_q} r_kv={r_kv}"):
+            time_shape(S, r_q, r_kv, variants if i == 0 else [])
     with open(os.path.join(args.out, "gpu_attention.json"), "w") as f:
         json.dump({"device": name, "rows": ROWS, "fails": FAILS}, f, indent=1)
     print(f"\n== {name} == total {time.time() - t0:.0f}s; failures: {len(FAILS)}")
