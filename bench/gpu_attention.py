@@ -334,9 +334,11 @@ def main() -> None:
         parity_int64()
         print(f"[parity] done in {time.time() - t0:.0f}s")
     variants = [v for v in VARIANTS if v[0] in QUICK_VARIANTS] if args.quick else VARIANTS
-    for i, (S, r_q, r_kv) in enumerate(SHAPES[:2] if args.quick else SHAPES):
+    # The explicit variants run last, at the first shape, so a tight budget drops them before any shape.
+    shapes = SHAPES[:2] if args.quick else SHAPES
+    for S, r_q, r_kv in shapes[1:] + shapes[:1]:
         if not out_of_time(f"S={S} r_q={r_q} r_kv={r_kv}"):
-            time_shape(S, r_q, r_kv, variants if i == 0 else [])
+            time_shape(S, r_q, r_kv, variants if (S, r_q, r_kv) == shapes[0] else [])
     with open(os.path.join(args.out, "gpu_attention.json"), "w") as f:
         json.dump({"device": name, "rows": ROWS, "fails": FAILS}, f, indent=1)
     print(f"\n== {name} == total {time.time() - t0:.0f}s; failures: {len(FAILS)}")
