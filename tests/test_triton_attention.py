@@ -237,7 +237,7 @@ sig.update(H="i32", LQ="i32", N="i32", NUM_KEPT="i32", FRAME_STEP="i32", QK_SCAL
 const = dict(P=1374, HEAD_DIM=64, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=cfg["USE_TMA"],
              FLAT=cfg["FLAT"], WARP_SPECIALIZE=False, DOT_PRECISION="tf32", FAST_EXP=False, NUM_KEPT_STATIC=0)
 sig.update({k: "constexpr" for k in const})
-attrs = {(i,): [["tt.divisibility", 16]] for i in range(4)}
+attrs = {(i,): [["tt.divisibility", 16]] for i in range(16)}  # pointers and strides, as the JIT specializes them
 src = ASTSource(fn=A._frame_stride_fwd, signature=sig, constexprs=const, attrs=attrs)
 opts = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
 if cfg.get("maxnreg"):
@@ -250,7 +250,8 @@ res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=Tru
 sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
 usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
 print(json.dumps({"regs": int(usage["REG"]), "stack": int(usage["STACK"]), "hgmma": sass.count("HGMMA"),
-                  "tma_loads": sass.count("UTMALDG"), "smem": k.metadata.shared}))
+                  "tma_loads": sass.count("UTMALDG"), "cp_async": k.asm["ptx"].count("cp.async.cg"),
+                  "smem": k.metadata.shared}))
 """
 
 
@@ -280,14 +281,18 @@ def _compile_sm90(config: dict) -> dict:
         {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 1, "USE_TMA": True, "maxnreg": 128},
         {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 3, "USE_TMA": True, "maxnreg": 128},
         {"BLOCK_M": 256, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 3, "USE_TMA": True},
+        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 0, "USE_TMA": False},
     ],
-    ids=["nested-128x128", "flat-128x128-r128", "flat3-128x128-r128", "flat3-256x128"],
+    ids=["nested-128x128", "flat-128x128-r128", "flat3-128x128-r128", "flat3-256x128", "pointers-nested-128x128"],
 )
 def test_vggt_configs_compile_for_sm90_on_tensor_cores_without_spills(config):
     """bf16, D=64, P=1374 (VGGT): wgmma and TMA tile loads, no local-memory spills; the two-programs-per-SM
     config must fit 128 registers and half the shared memory."""
     r = _compile_sm90(config)
-    assert r["hgmma"] > 0 and r["tma_loads"] > 0, r
+    if config["USE_TMA"]:
+        assert r["hgmma"] > 0 and r["tma_loads"] > 0, r
+    else:  # the fallback for unaligned strides: pipelined cp.async 16-byte copies instead of TMA
+        assert r["hgmma"] > 0 and r["cp_async"] > 0, r
     assert r["stack"] == 0, f"spills: {r}"
     if config.get("maxnreg"):
         assert r["regs"] <= 128 and r["smem"] <= 227 * 1024 // 2, r
