@@ -1,6 +1,8 @@
 """One-call GPU parity + timing of the Triton frame-stride attention against cuDNN and flash SDPA.
 
 Usage (device machine): ``PYTHONPATH=$PWD PYTHONUNBUFFERED=1 python bench/gpu_attention.py --out $OUT``
+(estimated ~200 s of command time on an H100/H200, plus the machine's start; ``--quick``: ~120 s; a
+``--budget-s`` guard, 270 by default, stops starting new work so that the final table always prints).
 Check the script itself on a CPU first: ``TRITON_INTERPRET=1 python bench/gpu_attention.py --cpu-dry-run``.
 
 1. Parity (NaN-poisoned ``out=``): bf16/fp16 at VGGT shapes (B=1, H=16, D=64, P=1374, S=200, r_kv=5, Lq=N/2),
