@@ -6,11 +6,9 @@ layer: queries are merged inside groups of frames, keys/values are pruned to eve
 
 from . import distributed
 from .api import asym_sdpa, frame_stride_attention, merge, plan_merge, unmerge
+from .integrations import AccelerationHandle, accelerate
 from .plan import MergeLayout, MergePlan
 from .schedule import PRESETS, Preset, get_preset, layer_r_kv, reduction_factors
-
-# After the names above: the integrations import them from the package (public API only).
-from .integrations import AccelerationHandle, accelerate  # noqa: E402
 
 __version__ = "0.1.0"
 

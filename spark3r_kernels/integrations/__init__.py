@@ -14,7 +14,7 @@ from types import ModuleType
 
 from torch import nn
 
-from .. import Preset, get_preset
+from ..schedule import Preset, get_preset
 from . import da3, pi3, vggt, vggt_omega
 from .base import ModelLayout
 from .dispatcher import (

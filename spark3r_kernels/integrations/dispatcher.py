@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from .. import Preset, get_preset, layer_r_kv, reduction_factors
 from ..api import asym_sdpa, frame_stride_attention, merge, plan_merge, unmerge
+from ..schedule import Preset, get_preset, layer_r_kv, reduction_factors
 from .base import ModelLayout, frames_and_size
 
 __all__ = [

@@ -40,8 +40,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .. import Preset, get_preset, layer_r_kv, reduction_factors
 from .. import distributed as skd
+from ..schedule import Preset, get_preset, layer_r_kv, reduction_factors
 from . import find_layout
 from .base import ModelLayout, iter_candidates
 from .dispatcher import AccelerationHandle, AccelerationSettings, GlobalAttentionContext, make_settings
