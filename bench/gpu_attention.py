@@ -1,8 +1,10 @@
 """One-call GPU parity + timing of the Triton frame-stride attention against cuDNN and flash SDPA.
 
 Usage (device machine): ``PYTHONPATH=$PWD PYTHONUNBUFFERED=1 python bench/gpu_attention.py --out $OUT``
-(estimated ~200 s of command time on an H100/H200, plus the machine's start; ``--quick``: ~120 s; a
-``--budget-s`` guard, 270 by default, stops starting new work so that the final table always prints).
+Default (fits bench/gpu_all.sh's 100 s stage): the main parity cases, 7 variants at S=200, the fastest of
+them at both S=1000 shapes, budget 85 s. ``--full``: every parity case and variant plus the autotuned entry
+point at every shape (~200 s, budget 270 s). The budget guard stops starting new work so that the final
+table always prints.
 Check the script itself on a CPU first: ``TRITON_INTERPRET=1 python bench/gpu_attention.py --cpu-dry-run``.
 
 1. Parity (NaN-poisoned ``out=``): bf16/fp16 at VGGT shapes (B=1, H=16, D=64, P=1374, S=200, r_kv=5, Lq=N/2),
@@ -34,7 +36,7 @@ CPU = False  # --cpu-dry-run
 ROWS: list[dict] = []
 FAILS: list[str] = []
 T_START = time.time()
-BUDGET_S = 270.0  # --budget-s: stop starting new work after this many seconds, so the table always prints
+BUDGET_S = 85.0  # --budget-s: stop starting new work after this many seconds, so the table always prints
 
 
 def out_of_time(what: str) -> bool:
@@ -113,7 +115,7 @@ def check(tag: str, q, k, v, S: int, r_kv: int, *, scale=None, hi64: bool = Fals
     del out, hi, lo, kk, vv
 
 
-def parity_small() -> None:
+def parity_small(full: bool = True) -> None:
     g = torch.Generator(device="cpu").manual_seed(0)
     cases = [
         # (B, Hh, S, Pp, Dd, r_kv, Lq, dtype, packed, launch)
@@ -127,7 +129,8 @@ def parity_small() -> None:
         (1, 2, 4, 256, 64, 3, 300, torch.float32, True, {}),
         (1, 2, 1, 1374, 64, 1, 1374, torch.bfloat16, False, {}),
     ]
-    for B, Hh, S, Pp, Dd, r, Lq, dt, packed, launch in cases:
+    # Without --full: the cases that differ most (pointer path, fp16, D=128, D=32, fp32, one frame).
+    for B, Hh, S, Pp, Dd, r, Lq, dt, packed, launch in cases if full else [cases[i] for i in (0, 1, 2, 3, 5, 6, 8)]:
         if CPU:
             S, Pp, Lq = min(S, 3), min(Pp, 40), min(Lq, 37)
         q, k, v = video_like_qkv(B, Hh, S, Pp, Dd, dtype=lowp(dt), device=dev(), packed=packed, seed=Dd + r)
@@ -195,6 +198,7 @@ VARIANTS = [
 
 QUICK_VARIANTS = {
     "nested tma 128x128 w8 s2",
+    "nested tma 128x128 w8 s3",
     "flat tma 128x128 w8 s2 r128",
     "flat3 tma 128x128 w8 s2 r128",
     "flat3 tma 256x128 w8 s2",
@@ -207,10 +211,12 @@ SHAPES = [(200, 2, 5), (1000, 4, 25), (1000, 4, 75)]
 def add_row(shape: str, impl: str, ms: float, flops: float, note: str = "") -> None:
     tf = flops / (ms * 1e-3) / 1e12
     ROWS.append({"shape": shape, "impl": impl, "ms": ms, "tflops": tf, "note": note})
-    print(f"[time] {shape:28s} {impl:34s} {ms:9.3f} ms {tf:7.1f} TF/s {note}")
+    print(f"[time] {shape:28s} {impl:44s} {ms:9.3f} ms {tf:7.1f} TF/s {note}")
 
 
-def time_shape(S: int, r_q: int, r_kv: int, variants: list, dtype=torch.bfloat16) -> None:
+def time_shape(S: int, r_q: int, r_kv: int, variants: list, *, autotune: bool, dtype=torch.bfloat16) -> dict:
+    """Baselines, then (optionally) the autotuned entry point, then each explicit variant; returns variant -> ms."""
+    timed: dict[str, float] = {}
     Pp = 40 if CPU else P
     S_eff = 6 if CPU else S
     t0 = time.time()
@@ -247,7 +253,7 @@ def time_shape(S: int, r_q: int, r_kv: int, variants: list, dtype=torch.bfloat16
             print(f"[time] {shape} {name}: unavailable ({type(e).__name__}: {str(e)[:200]})")
     gather_ms = ms_bench(lambda: (kept_frames(kc, S_eff, r_kv).contiguous(), kept_frames(vc, S_eff, r_kv).contiguous()))
     ROWS.append({"shape": shape, "impl": "gather kept K/V (copy)", "ms": gather_ms, "tflops": 0.0, "note": ""})
-    print(f"[time] {shape:28s} {'gather kept K/V (copy)':34s} {gather_ms:9.3f} ms")
+    print(f"[time] {shape:28s} {'gather kept K/V (copy)':44s} {gather_ms:9.3f} ms")
     if ref_lo is None:
         ref_lo = F.scaled_dot_product_attention(qm, kg, vg, scale=scale)
 
@@ -258,20 +264,21 @@ def time_shape(S: int, r_q: int, r_kv: int, variants: list, dtype=torch.bfloat16
             FAILS.append(f"{shape} {tag}: max |ours - SDPA bf16| = {err:.3e}")
         return ok
 
-    # Autotuned public entry (what users get): the first call tunes, then time it.
-    t1 = time.time()
-    out.fill_(float("nan"))
-    ours()()
-    sync()
-    tune_s = time.time() - t1
-    ok = verify("autotuned")
-    best_cfg = getattr(tfa._frame_stride_fwd_tuned, "best_config", None)
-    add_row(shape, "ours autotuned (full K/V)", ms_bench(ours()), flops, f"tune {tune_s:.0f}s ok={ok} {best_cfg}")
-    out.fill_(float("nan"))
-    ours(kk=k, vv=v)()
-    sync()
-    ok = verify("autotuned packed")
-    add_row(shape, "ours autotuned (packed qkv K/V)", ms_bench(ours(kk=k, vv=v)), flops, f"ok={ok}")
+    if autotune and not out_of_time(f"{shape} autotuned"):
+        # Autotuned public entry (what users get): the first call tunes, then time it.
+        t1 = time.time()
+        out.fill_(float("nan"))
+        ours()()
+        sync()
+        tune_s = time.time() - t1
+        ok = verify("autotuned")
+        best_cfg = getattr(tfa._frame_stride_fwd_tuned, "best_config", None)
+        add_row(shape, "ours autotuned (full K/V)", ms_bench(ours()), flops, f"tune {tune_s:.0f}s ok={ok} {best_cfg}")
+        out.fill_(float("nan"))
+        ours(kk=k, vv=v)()
+        sync()
+        ok = verify("autotuned packed")
+        add_row(shape, "ours autotuned (packed qkv K/V)", ms_bench(ours(kk=k, vv=v)), flops, f"ok={ok}")
 
     for name, cfg, tma in variants:
         if CPU and cfg.get("FAST_EXP"):
@@ -287,9 +294,23 @@ def time_shape(S: int, r_q: int, r_kv: int, variants: list, dtype=torch.bfloat16
             print(f"[time] {shape} {name}: ERROR {type(e).__name__}: {str(e)[:200]}")
             continue
         ok = verify(name)
-        add_row(shape, name, ms_bench(ours(_config=cfg, use_tma=tma)), flops, f"ok={ok}")
+        ms = ms_bench(ours(_config=cfg, use_tma=tma))
+        add_row(shape, name, ms, flops, f"ok={ok}")
+        if ok:
+            timed[name] = ms
+    if variants and not out_of_time(f"{shape} packed-qkv K/V"):
+        # The layout VGGT hands over (v a strided view of packed qkv), with the fastest variant.
+        name, cfg, tma = min((v for v in variants if v[0] in timed), key=lambda v: timed[v[0]], default=variants[0])
+        out.fill_(float("nan"))
+        ours(kk=k, vv=v, _config=cfg, use_tma=tma)()
+        sync()
+        ok = verify(name + " packed")
+        add_row(
+            shape, name + " (packed qkv K/V)", ms_bench(ours(kk=k, vv=v, _config=cfg, use_tma=tma)), flops, f"ok={ok}"
+        )
     if not CPU:
         torch.cuda.empty_cache()
+    return timed
 
 
 def main() -> None:
@@ -299,12 +320,14 @@ def main() -> None:
     ap.add_argument("--cpu-dry-run", action="store_true")
     ap.add_argument("--skip-parity", action="store_true")
     ap.add_argument(
-        "--quick", action="store_true", help="fewer variants, no S=1000 r_kv=75 shape (about half the device time)"
+        "--full",
+        action="store_true",
+        help="every parity case and variant, the autotuned entry point at every shape (~200 s; default ~80 s)",
     )
-    ap.add_argument("--budget-s", type=float, default=BUDGET_S)
+    ap.add_argument("--budget-s", type=float, default=None, help="default: 270 with --full, else 85")
     args = ap.parse_args()
     CPU = args.cpu_dry_run
-    globals()["BUDGET_S"] = args.budget_s
+    globals()["BUDGET_S"] = args.budget_s if args.budget_s is not None else (270.0 if args.full else 85.0)
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
     if not CPU:
@@ -323,32 +346,30 @@ def main() -> None:
         for dt in (torch.bfloat16, torch.float16):
             q, k, v = video_like_qkv(1, H, Sv, Pv, D, dtype=lowp(dt), device=dev(), packed=True, seed=1)
             check(f"VGGT S={Sv} r_kv=5 Lq=N/2 {str(dt)[6:]} packed", q[:, :, ::2], k, v, Sv, 5)
-            check(
-                f"VGGT S={Sv} r_kv=5 Lq=N/2 {str(dt)[6:]} contiguous",
-                q[:, :, ::2].contiguous(),
-                k.contiguous(),
-                v.contiguous(),
-                Sv,
-                5,
-            )
+            if args.full or dt == torch.bfloat16:
+                qc, kc, vc = q[:, :, ::2].contiguous(), k.contiguous(), v.contiguous()
+                check(f"VGGT S={Sv} r_kv=5 Lq=N/2 {str(dt)[6:]} contiguous", qc, kc, vc, Sv, 5)
             del q, k, v
-        parity_small()
+        parity_small(full=args.full)
         parity_int64()
         print(f"[parity] done in {time.time() - t0:.0f}s")
-    variants = [v for v in VARIANTS if v[0] in QUICK_VARIANTS] if args.quick else VARIANTS
-    # The explicit variants run last, at the first shape, so a tight budget drops them before any shape.
-    shapes = SHAPES[:2] if args.quick else SHAPES
-    for S, r_q, r_kv in shapes[1:] + shapes[:1]:
+    # Explicit variants at S=200 first (they pick the variant timed at S=1000), then the 1,000-frame shapes.
+    variants = VARIANTS if args.full else [v for v in VARIANTS if v[0] in QUICK_VARIANTS]
+    timed = {}
+    if not out_of_time("S=200 variants"):
+        timed = time_shape(*SHAPES[0], variants, autotune=args.full)
+    best = [v for v in variants if v[0] == min(timed, key=timed.get)] if timed else variants[:1]
+    for S, r_q, r_kv in SHAPES[1:]:
         if not out_of_time(f"S={S} r_q={r_q} r_kv={r_kv}"):
-            time_shape(S, r_q, r_kv, variants if (S, r_q, r_kv) == shapes[0] else [])
+            time_shape(S, r_q, r_kv, best, autotune=args.full)
     with open(os.path.join(args.out, "gpu_attention.json"), "w") as f:
         json.dump({"device": name, "rows": ROWS, "fails": FAILS}, f, indent=1)
     print(f"\n== {name} == total {time.time() - t0:.0f}s; failures: {len(FAILS)}")
     for fl in FAILS:
         print("FAIL", fl)
-    print(f"{'shape':26s} {'impl':34s} {'ms':>9s} {'TF/s':>7s}")
+    print(f"{'shape':26s} {'impl':44s} {'ms':>9s} {'TF/s':>7s}")
     for r in ROWS:
-        print(f"{r['shape']:26s} {r['impl']:34s} {r['ms']:9.3f} {r['tflops']:7.1f}")
+        print(f"{r['shape']:26s} {r['impl']:44s} {r['ms']:9.3f} {r['tflops']:7.1f}")
     if FAILS:
         raise SystemExit(1)
 

@@ -1,5 +1,7 @@
 """Triton frame-stride attention vs the PyTorch reference (CPU: Triton interpreter, float32 and float16).
 
+On a GPU the same tests compile each (P, D, dtype, config) once: most use P = 45 to keep that count low.
+
 Every launch writes into a NaN-poisoned ``out=``: an element the kernel forgets fails ``assert_within_2x``.
 The yardstick is flash-attention's: error vs the fp32 reference at most twice the reference's own error
 when it runs in the kernel's dtype, plus a small per-dtype ATOL.
@@ -74,7 +76,7 @@ def test_frame_length_vs_tile(device, P):
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_packed_strided_kv_and_noncontiguous_q(device, dtype):
     # VGGT layout: q, k, v are views of one (B, N, 3, H, D) buffer (token stride 3*H*D); q is also subsampled.
-    B, H, S, P, D = 2, 2, 4, 37, 32
+    B, H, S, P, D = 2, 2, 4, 45, 32
     q, k, v = _qkv(B, H, S, P, D, dtype, device, packed=True, seed=1)
     assert k.stride(2) == 3 * H * D and v.stride(2) == 3 * H * D
     q_sub = q[:, :, ::3]
@@ -84,7 +86,7 @@ def test_packed_strided_kv_and_noncontiguous_q(device, dtype):
 
 def test_head_dim_not_unit_stride_is_copied(device):
     # stride(-1) != 1 (a transposed view) is the one case the launcher copies.
-    q, k, v = _qkv(1, 2, 3, 40, 32, torch.float32, device, seed=2)
+    q, k, v = _qkv(1, 2, 3, 45, 32, torch.float32, device, seed=2)
     kt = k.transpose(-1, -2).contiguous().transpose(-1, -2)
     assert kt.stride(-1) != 1
     _check(q, kt, v, num_frames=3, r_kv=2)
@@ -92,7 +94,7 @@ def test_head_dim_not_unit_stride_is_copied(device):
 
 @pytest.mark.parametrize("D", [32, 64])
 def test_head_dims(device, D):
-    q, k, v = _qkv(1, 2, 4, 30, D, torch.float16, device, seed=D)
+    q, k, v = _qkv(1, 2, 4, 45, D, torch.float16, device, seed=D)
     _check(q[:, :, :41], k, v, num_frames=4, r_kv=3, what=f"D={D}")
 
 
@@ -104,7 +106,7 @@ def test_head_dim_128_once(device):
 @pytest.mark.parametrize("scale", [0.3, -0.2])
 def test_scale_given(device, scale):
     # A negative scale checks that the scale is folded into q (a max taken before scaling would be wrong).
-    q, k, v = _qkv(1, 2, 4, 25, 32, torch.float32, device, seed=7)
+    q, k, v = _qkv(1, 2, 4, 45, 32, torch.float32, device, seed=7)
     _check(q, k, v, num_frames=4, r_kv=2, scale=scale)
 
 
@@ -133,7 +135,7 @@ def test_tensor_descriptor_path(device, flat):
 
 def test_matches_gathered_sdpa_exactly_enough_in_fp32(device):
     # Independent of the reference's gather: build kept rows by hand.
-    S, P, r = 6, 19, 4
+    S, P, r = 6, 45, 4
     q, k, v = _qkv(1, 2, S, P, 32, torch.float32, device, seed=17)
     rows = torch.cat([torch.arange(f * P, (f + 1) * P) for f in range(0, S, r)]).to(k.device)
     expected = torch.nn.functional.scaled_dot_product_attention(q, k[:, :, rows], v[:, :, rows])
@@ -164,7 +166,7 @@ def test_empty_query_set(device):
 # ----------------------------------------------------------------------------- public API
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_public_frame_stride_attention_backend_triton(device, dtype):
-    q, k, v = _qkv(2, 2, 6, 33, 32, dtype, device, packed=True, seed=19)
+    q, k, v = _qkv(2, 2, 6, 45, 32, dtype, device, packed=True, seed=19)
     qm = q[:, :, 5:70]
     got = sk.frame_stride_attention(qm, k, v, num_frames=6, r_kv=2, backend="triton")
     hi = ref.frame_stride_attention(qm.float(), k.float(), v.float(), num_frames=6, r_kv=2)

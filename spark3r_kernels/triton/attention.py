@@ -364,6 +364,10 @@ _GPU_CONFIGS = _HALF_CONFIGS + _FP32_CONFIGS
 _INTERPRETER_CONFIGS = [_config(32, 32, 4, 1)]
 
 _SMEM_BYTES = 227 * 1024  # the most shared memory one program may use on sm_90
+# Below this many scores (B*H*Lq*Lkv, ~0.3 TFLOP at D=64: well under a millisecond) a fixed config runs.
+_TUNE_MIN_SCORES = 1 << 30
+_HALF_DEFAULT = {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 0}
+_FP32_DEFAULT = {"BLOCK_M": 64, "BLOCK_N": 32, "num_warps": 4, "num_stages": 2, "FLAT": 1}
 
 
 def _fits(config: triton.Config, head_dim: int, elem_size: int) -> bool:
@@ -486,6 +490,8 @@ def frame_stride_attention(
     to the input dtype for the ``P @ V`` dot, as in FlashAttention. float32: both dots run as 3xTF32
     (``input_precision="tf32x3"``: each operand split into a TF32 high and low part, error close to fp32's)
     with fp32 probabilities. Head dims 32, 64 and 128 only. Inference only (no autograd).
+    Problems of at least 2^30 scores (``B*H*Lq*Lkv``) are autotuned on first use per (P, D, Lkv, dtype, TMA)
+    and the choice is cached on disk; smaller ones run a fixed config. ``P`` is a compile-time constant.
     """
     B, H, Lq, D = q.shape
     N = k.shape[2]
@@ -555,6 +561,9 @@ def frame_stride_attention(
         "DOT_PRECISION": precision,
         "NUM_KEPT_STATIC": num_kept if _interpreting() else 0,
     }
+    if _config is None and not _interpreting() and B * H * Lq * num_kept * P < _TUNE_MIN_SCORES:
+        # Small problems: tuning (8 compiles and timed runs) would cost more than it could save.
+        _config = _FP32_DEFAULT if q.dtype == torch.float32 else _HALF_DEFAULT
     # Triton launches on the current device and the TMA scratch is allocated there: make it q's device.
     with torch.cuda.device(q.device) if q.is_cuda else contextlib.nullcontext():
         _launch(args, common, Lq, B * H, _config)
