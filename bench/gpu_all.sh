@@ -23,7 +23,7 @@ build_pid=$!
 
 if [[ $STAGES == *tests* ]]; then
   stamp "GPU parity tests (Triton)"
-  timeout 120 python -m pytest -q -p no:cacheprovider tests/test_triton_attention.py tests/test_triton_matching.py \
+  timeout 100 python -m pytest -q -p no:cacheprovider tests/test_triton_attention.py tests/test_triton_matching.py \
     tests/test_triton_merge.py 2>&1 | tail -40 >"$OUT/pytest_triton.log"
   tail -5 "$OUT/pytest_triton.log"
 fi
@@ -32,21 +32,21 @@ wait $build_pid; cat /tmp/spark3r_bench/cuda_build.log | tail -5
 if [[ $STAGES == *table* ]]; then
   stamp "benchmark table"
   backends="triton"; grep -q "cuda extension built" /tmp/spark3r_bench/cuda_build.log && backends="triton cuda"
-  timeout 180 python -m spark3r_kernels bench --backends $backends --out "$OUT" 2>&1 | tee "$OUT/table.log" | tail -45
+  timeout 150 python -m spark3r_kernels bench --backends $backends --dense-frames 100 200 --out "$OUT" 2>&1 | tee "$OUT/table.log" | tail -45
 fi
 if [[ $STAGES == *cuda* ]]; then
   stamp "CUDA backend script (parity tests + timing)"
-  timeout 120 python bench/gpu_cuda.py --out /tmp/spark3r_bench --test-timeout 60 2>&1 | tail -70 >"$OUT/gpu_cuda.log"
+  timeout 100 python bench/gpu_cuda.py --quick --out /tmp/spark3r_bench --test-timeout 50 2>&1 | tail -70 >"$OUT/gpu_cuda.log"
   tail -30 "$OUT/gpu_cuda.log"
 fi
 if [[ $STAGES == *attn* ]]; then
   stamp "Triton attention script"
-  timeout 100 python bench/gpu_attention.py --out /tmp/spark3r_bench 2>&1 | tail -60 >"$OUT/gpu_attention.log"
+  timeout 80 python bench/gpu_attention.py --out /tmp/spark3r_bench 2>&1 | tail -60 >"$OUT/gpu_attention.log"
   tail -25 "$OUT/gpu_attention.log"
 fi
 if [[ $STAGES == *match* ]]; then
   stamp "Triton matching script"
-  timeout 70 python bench/gpu_matching.py --out /tmp/spark3r_bench 2>&1 | tail -60 >"$OUT/gpu_matching.log"
+  timeout 60 python bench/gpu_matching.py --out /tmp/spark3r_bench 2>&1 | tail -60 >"$OUT/gpu_matching.log"
   tail -25 "$OUT/gpu_matching.log"
 fi
 stamp "done"
