@@ -86,6 +86,10 @@ def sdpa_with(backend_name: str | None):
 
 
 # ----------------------------------------------------------------------------- parity
+# Large parity cases without --full run one fixed config (the autotuner would spend ~25 s per dtype).
+BIG_PARITY_LAUNCH: dict = {}
+
+
 def check(tag: str, q, k, v, S: int, r_kv: int, *, scale=None, hi64: bool = False, **launch) -> None:
     """Kernel into a NaN-poisoned out, vs fp32 (or fp64) SDPA on gathered K/V and SDPA in q's dtype."""
     s = q.shape[-1] ** -0.5 if scale is None else scale
@@ -149,7 +153,7 @@ def parity_int64() -> None:
     step = 7 if CPU else 167
     qv = q[:, :, ::step]
     print(f"[parity] int64 case: max element offset of v = {v.storage_offset() + v.stride(2) * (v.shape[2] - 1):,}")
-    check(f"packed S={S} r_kv=25 q[:, :, ::{step}] (offsets past 2^31)", qv, k, v, S, 25)
+    check(f"packed S={S} r_kv=25 q[:, :, ::{step}] (offsets past 2^31)", qv, k, v, S, 25, **BIG_PARITY_LAUNCH)
     del q, k, v, qv
     if not CPU:
         torch.cuda.empty_cache()
@@ -339,16 +343,18 @@ def main() -> None:
     else:
         name = "cpu (dry run)"
     torch.manual_seed(0)
+    if not args.full:
+        BIG_PARITY_LAUNCH["_config"] = dict(tfa._HALF_DEFAULT)
     if not args.skip_parity:
         # VGGT parity: S=200, r_kv=5, Lq=N/2 (every other token), bf16 and fp16.
         Sv = 4 if CPU else 200
         Pv = 40 if CPU else P
         for dt in (torch.bfloat16, torch.float16):
             q, k, v = video_like_qkv(1, H, Sv, Pv, D, dtype=lowp(dt), device=dev(), packed=True, seed=1)
-            check(f"VGGT S={Sv} r_kv=5 Lq=N/2 {str(dt)[6:]} packed", q[:, :, ::2], k, v, Sv, 5)
+            check(f"VGGT S={Sv} r_kv=5 Lq=N/2 {str(dt)[6:]} packed", q[:, :, ::2], k, v, Sv, 5, **BIG_PARITY_LAUNCH)
             if args.full or dt == torch.bfloat16:
                 qc, kc, vc = q[:, :, ::2].contiguous(), k.contiguous(), v.contiguous()
-                check(f"VGGT S={Sv} r_kv=5 Lq=N/2 {str(dt)[6:]} contiguous", qc, kc, vc, Sv, 5)
+                check(f"VGGT S={Sv} r_kv=5 Lq=N/2 {str(dt)[6:]} contiguous", qc, kc, vc, Sv, 5, **BIG_PARITY_LAUNCH)
             del q, k, v
         parity_small(full=args.full)
         parity_int64()
