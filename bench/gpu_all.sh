@@ -2,12 +2,12 @@
 # One device call: GPU parity suite, the benchmark table (Triton and CUDA columns), then each kernel's own
 # bench script. Every stage has its own time limit so a slow one cannot take the rest down; logs go to $OUT
 # (at most 8 files come back: keep it so).
-#   usage (device machine): bash bench/gpu_all.sh          stages: STAGES="tests table cuda attn match"
+#   usage (device machine): bash bench/gpu_all.sh          stages: STAGES="tests cudatests table cudabench attn match"
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/out}
 mkdir -p "$OUT" /tmp/spark3r_bench
-STAGES=${STAGES:-"tests table cuda attn match"}
+STAGES=${STAGES:-"tests cudatests table cudabench attn match"}
 t0=$(date +%s)
 stamp() { echo "[gpu_all +$(( $(date +%s) - t0 ))s] $*"; }
 
@@ -29,12 +29,18 @@ if [[ $STAGES == *tests* ]]; then
 fi
 stamp "waiting for the CUDA build"
 wait $build_pid; cat /tmp/spark3r_bench/cuda_build.log | tail -5
+if [[ $STAGES == *cudatests* ]]; then
+  stamp "GPU parity tests (CUDA backend)"
+  SPARK3R_SKIP_CSRC_COMPILE=1 timeout 90 python -m pytest -q -p no:cacheprovider tests/test_cuda_backend.py 2>&1 \
+    | tail -30 >"$OUT/pytest_cuda.log"
+  tail -5 "$OUT/pytest_cuda.log"
+fi
 if [[ $STAGES == *table* ]]; then
   stamp "benchmark table"
   backends="triton"; grep -q "cuda extension built" /tmp/spark3r_bench/cuda_build.log && backends="triton cuda"
   timeout 150 python -m spark3r_kernels bench --backends $backends --dense-frames 100 200 --out "$OUT" 2>&1 | tee "$OUT/table.log" | tail -45
 fi
-if [[ $STAGES == *cuda* ]]; then
+if [[ $STAGES == *cudabench* ]]; then
   stamp "CUDA backend script (parity tests + timing)"
   timeout 100 python bench/gpu_cuda.py --quick --out /tmp/spark3r_bench --test-timeout 50 2>&1 | tail -70 >"$OUT/gpu_cuda.log"
   tail -30 "$OUT/gpu_cuda.log"
