@@ -10,18 +10,18 @@ mkdir -p "$OUT" /tmp/spark3r_bench
 STAGES=${STAGES:-"tests cudatests table cudabench attn match"}
 t0=$(date +%s)
 stamp() { echo "[gpu_all +$(( $(date +%s) - t0 ))s] $*"; }
+want() { [[ " $STAGES " == *" $1 "* ]]; }
 
 { nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm --format=csv
   python -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)"
-  nvcc --version | tail -1; } >"$OUT/env.txt" 2>&1
-cat "$OUT/env.txt"
+  nvcc --version | tail -1; } 2>&1
 
 # The CUDA extension compiles on the CPUs while the GPU runs the Triton stages.
 ( python -c "import torch; from spark3r_kernels.cuda import _build; _build.load(torch.device('cuda')); print('cuda extension built')" \
   >/tmp/spark3r_bench/cuda_build.log 2>&1 ) &
 build_pid=$!
 
-if [[ $STAGES == *tests* ]]; then
+if want tests; then
   stamp "GPU parity tests (Triton)"
   timeout 100 python -m pytest -q -p no:cacheprovider tests/test_triton_attention.py tests/test_triton_matching.py \
     tests/test_triton_merge.py 2>&1 | tail -40 >"$OUT/pytest_triton.log"
@@ -29,28 +29,28 @@ if [[ $STAGES == *tests* ]]; then
 fi
 stamp "waiting for the CUDA build"
 wait $build_pid; cat /tmp/spark3r_bench/cuda_build.log | tail -5
-if [[ $STAGES == *cudatests* ]]; then
+if want cudatests; then
   stamp "GPU parity tests (CUDA backend)"
   SPARK3R_SKIP_CSRC_COMPILE=1 timeout 90 python -m pytest -q -p no:cacheprovider tests/test_cuda_backend.py 2>&1 \
     | tail -30 >"$OUT/pytest_cuda.log"
   tail -5 "$OUT/pytest_cuda.log"
 fi
-if [[ $STAGES == *table* ]]; then
+if want table; then
   stamp "benchmark table"
   backends="triton"; grep -q "cuda extension built" /tmp/spark3r_bench/cuda_build.log && backends="triton cuda"
   timeout 150 python -m spark3r_kernels bench --backends $backends --dense-frames 100 200 --out "$OUT" 2>&1 | tee "$OUT/table.log" | tail -45
 fi
-if [[ $STAGES == *cudabench* ]]; then
+if want cudabench; then
   stamp "CUDA backend script (parity tests + timing)"
   timeout 100 python bench/gpu_cuda.py --quick --out /tmp/spark3r_bench --test-timeout 50 2>&1 | tail -70 >"$OUT/gpu_cuda.log"
   tail -30 "$OUT/gpu_cuda.log"
 fi
-if [[ $STAGES == *attn* ]]; then
+if want attn; then
   stamp "Triton attention script"
   timeout 80 python bench/gpu_attention.py --out /tmp/spark3r_bench 2>&1 | tail -60 >"$OUT/gpu_attention.log"
   tail -25 "$OUT/gpu_attention.log"
 fi
-if [[ $STAGES == *match* ]]; then
+if want match; then
   stamp "Triton matching script"
   timeout 60 python bench/gpu_matching.py --out /tmp/spark3r_bench 2>&1 | tail -60 >"$OUT/gpu_matching.log"
   tail -25 "$OUT/gpu_matching.log"
