@@ -28,3 +28,18 @@ def assert_within_2x(out: torch.Tensor, ref_hi: torch.Tensor, ref_lo: torch.Tens
 
 def rel_error(out: torch.Tensor, ref: torch.Tensor) -> float:
     return ((out.double() - ref.double()).norm() / ref.double().norm().clamp_min(1e-30)).item()
+
+
+def build_da3_small() -> torch.nn.Module:
+    """Depth-Anything-3 Small with random weights (seed 0), built offline from its config (needs the
+    package from .ci/install_models.sh; callers skip with ``pytest.importorskip`` first)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from depth_anything_3.cfg import create_object, load_config
+        from depth_anything_3.registry import MODEL_REGISTRY
+
+        cfg = load_config(MODEL_REGISTRY["da3-small"])
+    torch.manual_seed(0)
+    return create_object(cfg).eval()

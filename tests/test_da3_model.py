@@ -11,6 +11,7 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import build_da3_small
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import find_layout, passthrough_calls
@@ -24,14 +25,7 @@ OUTPUT_KEYS = ("depth", "depth_conf", "extrinsics", "intrinsics")
 
 @pytest.fixture(scope="module")
 def model() -> torch.nn.Module:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from depth_anything_3.cfg import create_object, load_config
-        from depth_anything_3.registry import MODEL_REGISTRY
-
-        cfg = load_config(MODEL_REGISTRY["da3-small"])
-    torch.manual_seed(0)
-    return create_object(cfg).eval()
+    return build_da3_small()
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,10 @@
 from __future__ import annotations
 
 import csv
-import warnings
 
 import pytest
 import torch
+from helpers import build_da3_small
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import current_context, find_layout
@@ -21,14 +21,7 @@ pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.
 
 @pytest.fixture(scope="module")
 def model() -> torch.nn.Module:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from depth_anything_3.cfg import create_object, load_config
-        from depth_anything_3.registry import MODEL_REGISTRY
-
-        cfg = load_config(MODEL_REGISTRY["da3-small"])
-    torch.manual_seed(0)
-    return create_object(cfg).eval()
+    return build_da3_small()
 
 
 @pytest.fixture(scope="module")
