@@ -561,8 +561,10 @@ def frame_stride_attention(
         "DOT_PRECISION": precision,
         "NUM_KEPT_STATIC": num_kept if _interpreting() else 0,
     }
-    if _config is None and not _interpreting() and B * H * Lq * num_kept * P < _TUNE_MIN_SCORES:
+    small = B * H * Lq * num_kept * P < _TUNE_MIN_SCORES
+    if _config is None and not _interpreting() and (small or os.environ.get("SPARK3R_TRITON_AUTOTUNE") == "0"):
         # Small problems: tuning (8 compiles and timed runs) would cost more than it could save.
+        # SPARK3R_TRITON_AUTOTUNE=0 skips tuning everywhere (time-boxed benchmark runs on a fresh machine).
         _config = _FP32_DEFAULT if q.dtype == torch.float32 else _HALF_DEFAULT
     # Triton launches on the current device and the TMA scratch is allocated there: make it q's device.
     with torch.cuda.device(q.device) if q.is_cuda else contextlib.nullcontext():
