@@ -17,9 +17,11 @@ want() { [[ " $STAGES " == *" $1 "* ]]; }
   nvcc --version | tail -1; } 2>&1
 
 # The CUDA extension compiles on the CPUs while the GPU runs the Triton stages.
-( python -c "import torch; from spark3r_kernels.cuda import _build; _build.load(torch.device('cuda')); print('cuda extension built')" \
+if [[ ${SKIP_CUDA_BUILD:-0} == 1 ]]; then echo "CUDA build skipped" >/tmp/spark3r_bench/cuda_build.log; build_pid=$BASHPID
+else ( python -c "import torch; from spark3r_kernels.cuda import _build; _build.load(torch.device('cuda')); print('cuda extension built')" \
   >/tmp/spark3r_bench/cuda_build.log 2>&1 ) &
 build_pid=$!
+fi
 
 if want tests; then
   stamp "GPU parity tests (Triton)"
@@ -28,7 +30,7 @@ if want tests; then
   tail -5 "$OUT/pytest_triton.log"
 fi
 stamp "waiting for the CUDA build"
-wait $build_pid; cat /tmp/spark3r_bench/cuda_build.log | tail -5
+[[ $build_pid != "$BASHPID" ]] && wait $build_pid; cat /tmp/spark3r_bench/cuda_build.log | tail -5
 if want cudatests; then
   stamp "GPU parity tests (CUDA backend)"
   SPARK3R_SKIP_CSRC_COMPILE=1 timeout 90 python -m pytest -q -p no:cacheprovider tests/test_cuda_backend.py 2>&1 \
