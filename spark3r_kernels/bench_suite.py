@@ -27,6 +27,7 @@ from .benchmark import (
     time_ms,
 )
 from .reference import kept_frames
+from .schedule import reduction_factors
 from .synthetic import video_like_qkv
 
 GPU_CASES = [(200, 2, 5), (1000, 4, 25), (1000, 4, 75)]
@@ -215,10 +216,9 @@ def main(argv: list[str] | None = None) -> int:
             backends=backends,
             dense=S in dense_frames,
         )
-        torch.cuda.empty_cache() if on_gpu else None
+        if on_gpu:
+            torch.cuda.empty_cache()
     for S in sorted(dense_frames - {c[0] for c in cases}):
-        from .schedule import reduction_factors
-
         r_q, r_kv = reduction_factors(S)
         rows += run_case(
             S,
