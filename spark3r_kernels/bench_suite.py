@@ -103,6 +103,8 @@ def run_case(
         if mem_base is not None:
             row.peak_extra_gib = _peak_extra_gib(fn, mem_base, device)
         rows.append(row)
+        # One line as soon as a row is measured: a time-boxed run that is cut short still reports it.
+        print(f"  {op:<11} {impl:<34} {ms:9.2f} ms", flush=True)
         return row
 
     # anchors: SDPA on the pre-gathered reduced problem
