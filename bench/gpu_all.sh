@@ -41,7 +41,7 @@ if want table; then
   stamp "benchmark table"
   backends="triton"; grep -q "cuda extension built" /tmp/spark3r_bench/cuda_build.log && backends="triton cuda"
   # fixed Triton attention config (128x128, 8 warps, 2 stages): autotuning every shape would not fit here
-  SPARK3R_TRITON_AUTOTUNE=0 timeout 150 python -m spark3r_kernels bench --backends $backends --dense-frames 100 200 --out "$OUT" 2>&1 | tee "$OUT/table.log" | tail -45
+  SPARK3R_TRITON_AUTOTUNE=0 timeout ${TABLE_TIMEOUT:-150} python -m spark3r_kernels bench --backends $backends --dense-frames 100 200 --out "$OUT" 2>&1 | tee "$OUT/table.log" | tail -45
 fi
 if want cudabench; then
   stamp "CUDA backend script (parity tests + timing)"
