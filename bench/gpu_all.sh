@@ -3,6 +3,7 @@
 # bench script. Every stage has its own time limit so a slow one cannot take the rest down; logs go to $OUT
 # (at most 8 files come back: keep it so).
 #   usage (device machine): bash bench/gpu_all.sh          stages: STAGES="tests cudatests table cudabench attn match"
+#   SKIP_CUDA_BUILD=1: no CUDA extension (Triton only); TABLE_TIMEOUT=s: the table stage's limit (default 150)
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/out}
