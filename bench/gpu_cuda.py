@@ -92,7 +92,12 @@ def attention(S: int, r_q: int, r_kv_list: list[int], q_full, k, v, variants: li
         del kk, vv
         for var in variants:
             out = torch.full_like(q, float("nan"))
-            cu.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, out=out, variant=var)
+            try:
+                cu.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, out=out, variant=var)
+                torch.cuda.synchronize()
+            except RuntimeError as exc:  # e.g. the wgmma variants off compute capability 9.0
+                print(f"attn CUDA variant {var}: {str(exc).splitlines()[0][:200]}", flush=True)
+                continue
             err = (out.float() - ref_out.float()).abs().max().item()
             ms = bench_ms(
                 lambda var=var, r_kv=r_kv: cu.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, variant=var)
@@ -173,7 +178,8 @@ def main() -> None:
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--skip-tests", action="store_true")
     ap.add_argument("--test-timeout", type=float, default=150.0)
-    ap.add_argument("--variants", default="0,1,2,3,4,5,6,7,8")
+    # 0-8: mma.sync tiles; 9-11: wgmma (sm_90a), see csrc/attention.cuh and attention_wgmma.cuh
+    ap.add_argument("--variants", default="0,1,2,3,4,5,6,7,8,9,10,11")
     ap.add_argument("--match-variants", default="0,1,2")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="attention,matching,merge")

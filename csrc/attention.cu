@@ -8,6 +8,7 @@
 #include <cmath>
 
 #include "attention.cuh"
+#include "attention_wgmma.cuh"
 #include "ops.h"
 
 namespace spark3r {
@@ -57,8 +58,23 @@ at::Tensor& frame_stride_attention_out(const at::Tensor& q, const at::Tensor& k,
   TORCH_CHECK(Lq < (int64_t{1} << 31) && N / num_frames < (int64_t{1} << 30),
               "spark3r_cuda.frame_stride_attention: sequence too long");
   TORCH_CHECK(std::isfinite(scale), "spark3r_cuda.frame_stride_attention: scale must be finite, got ", scale);
-  TORCH_CHECK(variant >= 0 && variant < kAttnVariants, "spark3r_cuda.frame_stride_attention: variant must be in [0, ",
-              kAttnVariants, "), got ", variant);
+  TORCH_CHECK(variant >= 0 && variant < kAttnVariants + kWgmmaAttnVariants,
+              "spark3r_cuda.frame_stride_attention: variant must be in [0, ", kAttnVariants + kWgmmaAttnVariants,
+              "), got ", variant);
+  const bool wgmma = variant >= kAttnVariants;
+  if (wgmma) {
+    TORCH_CHECK(wgmma_attention_built(), "spark3r_cuda.frame_stride_attention: variants ", kAttnVariants, "-",
+                kAttnVariants + kWgmmaAttnVariants - 1, " (wgmma) need the extension built for sm_90a; this build has "
+                "no sm_90a code");
+    int major = 0, minor = 0;
+    cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, q.get_device());
+    cudaDeviceGetAttribute(&minor, cudaDevAttrComputeCapabilityMinor, q.get_device());
+    TORCH_CHECK(major == 9 && minor == 0, "spark3r_cuda.frame_stride_attention: variants ", kAttnVariants, "-",
+                kAttnVariants + kWgmmaAttnVariants - 1, " (wgmma) run on compute capability 9.0 only, got ", major,
+                ".", minor);
+    TORCH_CHECK(D == 64 || D == 128, "spark3r_cuda.frame_stride_attention: the wgmma variants cover head dims 64 "
+                "and 128, got ", D);
+  }
   if (B == 0 || H == 0 || Lq == 0) return out;
   TORCH_CHECK(N > 0, "spark3r_cuda.frame_stride_attention: k and v hold no token");
 
@@ -83,12 +99,16 @@ at::Tensor& frame_stride_attention_out(const at::Tensor& q, const at::Tensor& k,
 
   const c10::cuda::CUDAGuard guard(q.device());
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
-  const cudaError_t err =
-      dtype == at::kHalf
-          ? spark3r::frame_stride_attention<__half>(p, static_cast<int>(B), static_cast<int>(D), static_cast<int>(variant),
-                                                    stream)
-          : spark3r::frame_stride_attention<__nv_bfloat16>(p, static_cast<int>(B), static_cast<int>(D),
-                                                           static_cast<int>(variant), stream);
+  const int batch = static_cast<int>(B), head_dim = static_cast<int>(D), var = static_cast<int>(variant);
+  cudaError_t err;
+  if (wgmma) {
+    err = dtype == at::kHalf
+              ? frame_stride_attention_wgmma<__half>(p, batch, head_dim, var - kAttnVariants, stream)
+              : frame_stride_attention_wgmma<__nv_bfloat16>(p, batch, head_dim, var - kAttnVariants, stream);
+  } else {
+    err = dtype == at::kHalf ? frame_stride_attention<__half>(p, batch, head_dim, var, stream)
+                             : frame_stride_attention<__nv_bfloat16>(p, batch, head_dim, var, stream);
+  }
   TORCH_CHECK(err == cudaSuccess, "spark3r_cuda.frame_stride_attention: CUDA error: ", cudaGetErrorString(err));
   return out;
 }

@@ -184,6 +184,44 @@ def test_attention_every_tile_variant(variant):
     _check_attention(q[:, :, 5:600], k, v, num_frames=9, r_kv=3, variant=variant, what=f"variant={variant}")
 
 
+WGMMA_VARIANTS = (9, 10, 11)  # csrc/attention_wgmma.cuh, after the 9 mma.sync tile variants
+hopper = pytest.mark.skipif(
+    not (HAS_CUDA and torch.cuda.get_device_capability() == (9, 0)),
+    reason="the wgmma attention variants run on compute capability 9.0 (H100/H200) only",
+)
+
+
+@gpu
+@hopper
+@pytest.mark.parametrize("variant", WGMMA_VARIANTS)
+@pytest.mark.parametrize("dtype", LOWP)
+@pytest.mark.parametrize("D", [64, 128])
+def test_attention_wgmma_variants(variant, dtype, D):
+    # P = 137: every frame ends in a partial K/V tile; Lq = 595 is not a multiple of 128 or 192 query rows.
+    q, k, v = _qkv(2, 3, 9, 137, D, dtype, seed=variant + D)
+    _check_attention(q[:, :, 5:600], k, v, num_frames=9, r_kv=3, variant=variant, what=f"variant={variant} D={D}")
+
+
+@gpu
+@hopper
+@pytest.mark.parametrize("variant", WGMMA_VARIANTS)
+@pytest.mark.parametrize("scale", [-0.2, 0.0, 0.31])
+def test_attention_wgmma_packed_kv_scales_one_frame(variant, scale):
+    q, k, v = _qkv(1, 2, 4, 45, 64, torch.bfloat16, packed=True, seed=3)
+    _check_attention(q[:, :, ::3], k, v, num_frames=4, r_kv=2, scale=scale, variant=variant, what=f"scale={scale}")
+    q1, k1, v1 = _qkv(1, 2, 1, 20, 64, torch.float16, seed=4)  # one frame shorter than a K/V tile
+    _check_attention(q1, k1, v1, num_frames=1, r_kv=1, variant=variant, what="one frame")
+
+
+@gpu
+def test_attention_wgmma_rejects_unsupported_head_dim_or_arch():
+    import spark3r_kernels.cuda as cu
+
+    q, k, v = _qkv(1, 1, 2, 16, 32, torch.bfloat16)
+    with pytest.raises(RuntimeError, match="wgmma"):
+        cu.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, variant=9)
+
+
 @gpu
 @pytest.mark.parametrize("dtype", LOWP)
 def test_attention_packed_strided_kv_and_noncontiguous_q(dtype):

@@ -108,7 +108,8 @@ def _load_jit(device: torch.device) -> str:
             f"the cuda backend needs compute capability 8.0 or newer (mma.sync bf16, cp.async); {device} is "
             f"{major}.{minor}. Use backend='triton' or 'torch'"
         )
-    arch = f"{major}{minor}"
+    # sm_90a (not sm_90): the wgmma attention variants need the arch-specific target, which runs on 9.0 only.
+    arch = f"{major}{minor}" + ("a" if (major, minor) == (9, 0) else "")
     root = csrc_dir()
     digest = source_hash(root)
     build = cache_dir(arch, digest)
@@ -120,7 +121,12 @@ def _load_jit(device: torch.device) -> str:
             name=f"{LIBRARY}_{digest}",
             sources=[str(p) for p in compiled],
             extra_cflags=flags,
-            extra_cuda_cflags=[*flags, f"-gencode=arch=compute_{arch},code=sm_{arch}", "-lineinfo"],
+            extra_cuda_cflags=[
+                *flags,
+                f"-gencode=arch=compute_{arch},code=sm_{arch}",
+                "-lineinfo",
+                *(["-DSPARK3R_SM90A=1"] if arch == "90a" else []),
+            ],
             extra_include_paths=[str(root)],
             build_directory=str(build),
             is_python_module=False,

@@ -1,0 +1,326 @@
+// Frame-stride attention on Hopper warpgroup MMA (wgmma.mma_async, sm_90a), same contract as attention.cuh.
+//
+// Why a second kernel: mma.sync tops out near FlashAttention-2's ~300 TF/s on H100 at head dim 64; wgmma
+// issues a 64xNx16 MMA per warpgroup asynchronously, so the tensor cores run while the same warps do the
+// softmax bookkeeping of the previous instruction group.
+//
+// Layout: one CTA = NWG warpgroups x 64 query rows of one (b, h). Q fragments stay in registers (the wgmma
+// A operand may come from registers, which also keeps the exact sign flip of negative scales); K and V tiles
+// of BN kept rows are staged by cp.async into 128-byte-swizzled shared memory (the canonical wgmma layout:
+// 16-byte chunk c of row r sits at chunk c ^ (r % 8) of its 128-byte row), read by wgmma through matrix
+// descriptors: K K-major for S = Q K^T, V MN-major (transposed read) for O += P V. P goes from the S
+// accumulators to A fragments in registers, never through shared memory.
+//
+// Pipeline (per tile t, two K/V buffers): wait for tile t, barrier, start the loads of tile t+1 into the
+// other buffer (retired: every warpgroup waited for its MMAs of tile t-1 before the barrier), S(t) = Q K^T,
+// softmax, O += P V(t). The loads run under the MMAs and the softmax; the warpgroups of a CTA (and the CTAs
+// of an SM) interleave one's softmax with another's MMAs. Not waiting for P V(t) until S(t+1) would let one
+// warpgroup overlap itself, but ptxas (CUDA 13.0) then serializes every wgmma (C7515): the loop-carried
+// accumulators get register moves inside the open pipeline stage.
+#pragma once
+
+#include <cmath>
+
+#include "attention.cuh"
+#include "common.cuh"
+#include "wgmma.cuh"
+
+namespace spark3r {
+
+#if defined(__CUDA_ARCH_FEAT_SM90_ALL)
+__device__ __forceinline__ void wgmma_fence() { asm volatile("wgmma.fence.sync.aligned;\n" ::: "memory"); }
+__device__ __forceinline__ void wgmma_commit() { asm volatile("wgmma.commit_group.sync.aligned;\n" ::: "memory"); }
+template <int N>
+__device__ __forceinline__ void wgmma_wait() {
+  asm volatile("wgmma.wait_group.sync.aligned %0;\n" ::"n"(N) : "memory");
+}
+// cp.async writes shared memory through the generic proxy, wgmma reads it through the async proxy.
+__device__ __forceinline__ void fence_proxy_async() { asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory"); }
+// Keeps the compiler from moving accumulator reads/writes across the asynchronous MMA that owns them.
+template <int N>
+__device__ __forceinline__ void fence_operands(float (&x)[N]) {
+#pragma unroll
+  for (int i = 0; i < N; ++i) asm volatile("" : "+f"(x[i])::"memory");
+}
+#endif
+
+// Shared-memory matrix descriptor, 128-byte swizzle: start address, leading and stride byte offsets (in 16-byte
+// units, 14 bits each), swizzle mode 1 in bits 62-63. Tile bases are 1024-byte aligned (base offset 0).
+__device__ __forceinline__ uint64_t smem_desc_sw128(uint32_t addr, uint32_t lead_bytes, uint32_t stride_bytes) {
+  return static_cast<uint64_t>((addr & 0x3FFFF) >> 4) | (static_cast<uint64_t>((lead_bytes >> 4) & 0x3FFF) << 16) |
+         (static_cast<uint64_t>((stride_bytes >> 4) & 0x3FFF) << 32) | (uint64_t{1} << 62);
+}
+
+template <int D, int BN, int NWG, int STAGES = 2>
+struct WgmmaAttnConfig {
+  static_assert(D == 64 || D == 128, "the wgmma kernel covers head dims 64 and 128");
+  static_assert(BN == 64 || BN == 128, "BLOCK_N must be 64 or 128 (wgmma N of the score tile)");
+  static constexpr int kStages = STAGES;
+  static constexpr int kBM = 64 * NWG;
+  static constexpr int kThreads = 128 * NWG;
+  static constexpr int kChunks = D / 8;               // 16-byte chunks per row
+  static constexpr int kTileBytes = BN * D * 2;       // one K or V tile, swizzled, no padding
+  static constexpr int kColBlockBytes = BN * 128;     // 64 columns of every row of a tile
+  static constexpr int kQStride = D + 8;              // Q staging rows padded (ldmatrix, read once)
+  static constexpr size_t kSmemBytes = 1024 + static_cast<size_t>(2 * STAGES * kTileBytes) + kBM * kQStride * 2;
+};
+
+// Byte offset of 16-byte chunk `chunk` of row `row` in a swizzled tile of `rows` rows: 64-column blocks of
+// 128-byte rows, each block a stack of 1024-byte atoms of 8 rows.
+__device__ __forceinline__ uint32_t sw128_offset(int row, int chunk, int rows) {
+  return static_cast<uint32_t>((chunk >> 3) * rows * 128 + row * 128 + (((chunk & 7) ^ (row & 7)) << 4));
+}
+
+template <typename T, int D, int BN, int NWG>
+__global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_kernel(const AttnParams p) {
+#if defined(__CUDA_ARCH_FEAT_SM90_ALL)
+  using Cfg = WgmmaAttnConfig<D, BN, NWG>;
+  constexpr int kStages = Cfg::kStages;
+  constexpr int kNT = BN / 8;  // n8 tiles of scores
+  constexpr int kDT = D / 8;   // n8 tiles of the output
+  constexpr float kNegInf = -INFINITY;
+
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  // Swizzle atoms must start on 1024-byte boundaries (the descriptors' base offset is 0).
+  const uint32_t raw_addr = smem_addr(smem_raw);
+  unsigned char* smem = smem_raw + ((1024 - (raw_addr & 1023)) & 1023);
+  unsigned char* s_k = smem;                                // [kStages][tile]
+  unsigned char* s_v = smem + kStages * Cfg::kTileBytes;    // [kStages][tile]
+  T* s_q = reinterpret_cast<T*>(smem + 2 * kStages * Cfg::kTileBytes);
+  const uint32_t k_addr = smem_addr(s_k);
+  const uint32_t v_addr = smem_addr(s_v);
+
+  const int tid = threadIdx.x;
+  const int wg = tid / 128;
+  const int warp_in_wg = (tid % 128) / 32;
+  const int lane = tid % 32;
+  const int m0 = blockIdx.x * Cfg::kBM;
+  const int b = blockIdx.y / p.heads;
+  const int h = blockIdx.y % p.heads;
+  const int P = p.tokens_per_frame;
+  const int tiles_per_frame = (P + BN - 1) / BN;
+  const int num_tiles = p.kept_frames * tiles_per_frame;
+
+  const T* qb = static_cast<const T*>(p.q) + b * p.q_sb + h * p.q_sh;
+  const T* kb = static_cast<const T*>(p.k) + b * p.k_sb + h * p.k_sh;
+  const T* vb = static_cast<const T*>(p.v) + b * p.v_sb + h * p.v_sh;
+  T* ob = static_cast<T*>(p.o) + b * p.o_sb + h * p.o_sh;
+
+  // 3 warpgroups (384 threads) do not divide the 16-byte chunks of a tile evenly: guarded round-robin loops.
+  constexpr int kQCopies = Cfg::kBM * Cfg::kChunks, kTileCopies = BN * Cfg::kChunks;
+#pragma unroll
+  for (int it = 0; it < (kQCopies + Cfg::kThreads - 1) / Cfg::kThreads; ++it) {
+    const int i = tid + it * Cfg::kThreads;
+    if (kQCopies % Cfg::kThreads != 0 && i >= kQCopies) break;
+    const int r = i / Cfg::kChunks, c = i % Cfg::kChunks;
+    const bool ok = m0 + r < p.lq;
+    cp_async_16(smem_addr(s_q + r * Cfg::kQStride + c * 8), qb + static_cast<int64_t>(ok ? m0 + r : 0) * p.q_sn + c * 8,
+                ok);
+  }
+
+  // Rows j0 + r >= P belong to the next frame (or lie past the tensor): zero-filled, their scores masked.
+  auto load_tile = [&](int t, int stage) {
+    const int frame = t / tiles_per_frame;
+    const int j0 = (t - frame * tiles_per_frame) * BN;
+    const int64_t row0 = static_cast<int64_t>(frame) * p.r_kv * P + j0;
+#pragma unroll
+    for (int it = 0; it < (kTileCopies + Cfg::kThreads - 1) / Cfg::kThreads; ++it) {
+      const int i = tid + it * Cfg::kThreads;
+      if (kTileCopies % Cfg::kThreads != 0 && i >= kTileCopies) break;
+      const int r = i / Cfg::kChunks, c = i % Cfg::kChunks;
+      const bool ok = j0 + r < P;
+      const int64_t row = row0 + (ok ? r : 0);
+      const uint32_t off = stage * Cfg::kTileBytes + sw128_offset(r, c, BN);
+      cp_async_16(k_addr + off, kb + row * p.k_sn + c * 8, ok);
+      cp_async_16(v_addr + off, vb + row * p.v_sn + c * 8, ok);
+    }
+  };
+
+  load_tile(0, 0);
+  cp_async_commit();  // group: Q + tile 0
+  cp_async_wait<0>();
+  __syncthreads();
+
+  // Q fragments of this warp's 16 rows (the A layout of wgmma per warp equals mma.sync m16n8k16's).
+  uint32_t qf[D / 16][4];
+#pragma unroll
+  for (int kk = 0; kk < D / 16; ++kk) {
+    const int row = wg * 64 + warp_in_wg * 16 + (lane % 8) + ((lane / 8) % 2) * 8;
+    const int col = kk * 16 + (lane / 16) * 8;
+    ldmatrix_x4(qf[kk], smem_addr(s_q + row * Cfg::kQStride + col));
+    if (p.negate_q) {
+#pragma unroll
+      for (int e = 0; e < 4; ++e) qf[kk][e] ^= 0x80008000u;
+    }
+  }
+
+  float acc_o[kDT * 4];
+  float s[kNT * 4];
+#pragma unroll
+  for (int i = 0; i < kDT * 4; ++i) acc_o[i] = 0.f;
+#pragma unroll
+  for (int i = 0; i < kNT * 4; ++i) s[i] = 0.f;
+  float row_max[2] = {kNegInf, kNegInf};
+  float row_sum[2] = {0.f, 0.f};
+  const float sl2 = p.scale_log2;
+  uint32_t pa[BN / 16][4];
+
+  for (int t = 0; t < num_tiles; ++t) {
+    const int stage = t % kStages;
+    if (t > 0) cp_async_wait<0>();  // tile t (issued last iteration) landed for this thread
+    fence_proxy_async();
+    __syncthreads();  // ... for every thread; every warpgroup retired its MMAs of tile t-1 (see header)
+    if (t + 1 < num_tiles) load_tile(t + 1, (t + 1) % kStages);
+    cp_async_commit();
+
+    // ---- S = Q K^T: B = K^T, K-major (rows of K are keys, head dim contiguous); 16 head-dim columns per step
+    const uint32_t k_stage = k_addr + stage * Cfg::kTileBytes;
+    wgmma_fence();
+#pragma unroll
+    for (int kk = 0; kk < D / 16; ++kk) {
+      const uint32_t addr = k_stage + (kk / 4) * Cfg::kColBlockBytes + (kk % 4) * 32;
+      WgmmaRS<BN, T>::template run<0>(s, qf[kk], smem_desc_sw128(addr, 16, 1024), kk > 0 ? 1 : 0);
+    }
+    wgmma_commit();
+    wgmma_wait<0>();
+    fence_operands(s);
+
+    const int frame = t / tiles_per_frame;
+    const int j0 = (t - frame * tiles_per_frame) * BN;
+    if (j0 + BN > P) {
+#pragma unroll
+      for (int nt = 0; nt < kNT; ++nt) {
+#pragma unroll
+        for (int e = 0; e < 4; ++e) {
+          const int col = nt * 8 + (lane % 4) * 2 + (e % 2);
+          if (j0 + col >= P) s[nt * 4 + e] = kNegInf;
+        }
+      }
+    }
+
+    // ---- online softmax (base 2); every tile has at least one in-frame key, so the maxima are finite
+#pragma unroll
+    for (int rh = 0; rh < 2; ++rh) {
+      float mx = kNegInf;
+#pragma unroll
+      for (int nt = 0; nt < kNT; ++nt) mx = fmaxf(mx, fmaxf(s[nt * 4 + 2 * rh], s[nt * 4 + 2 * rh + 1]));
+      mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 1));
+      mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 2));
+      const float m_new = fmaxf(row_max[rh], mx * sl2);
+      const float corr = fast_exp2(row_max[rh] - m_new);
+      row_max[rh] = m_new;
+      float sum = 0.f;
+#pragma unroll
+      for (int nt = 0; nt < kNT; ++nt) {
+#pragma unroll
+        for (int e = 0; e < 2; ++e) {
+          const float pe = fast_exp2(fmaf(s[nt * 4 + 2 * rh + e], sl2, -m_new));
+          s[nt * 4 + 2 * rh + e] = pe;
+          sum += pe;
+        }
+      }
+      row_sum[rh] = row_sum[rh] * corr + sum;
+#pragma unroll
+      for (int nt = 0; nt < kDT; ++nt) {
+        acc_o[nt * 4 + 2 * rh] *= corr;
+        acc_o[nt * 4 + 2 * rh + 1] *= corr;
+      }
+    }
+#pragma unroll
+    for (int kk = 0; kk < BN / 16; ++kk) {
+      pa[kk][0] = pack2<T>(s[(2 * kk) * 4 + 0], s[(2 * kk) * 4 + 1]);
+      pa[kk][1] = pack2<T>(s[(2 * kk) * 4 + 2], s[(2 * kk) * 4 + 3]);
+      pa[kk][2] = pack2<T>(s[(2 * kk + 1) * 4 + 0], s[(2 * kk + 1) * 4 + 1]);
+      pa[kk][3] = pack2<T>(s[(2 * kk + 1) * 4 + 2], s[(2 * kk + 1) * 4 + 3]);
+    }
+
+    // ---- O += P V: B = V, MN-major (head dim contiguous) read transposed; 16 keys (2 swizzle atoms) per step
+    const uint32_t v_stage = v_addr + stage * Cfg::kTileBytes;
+    fence_operands(acc_o);
+    wgmma_fence();
+#pragma unroll
+    for (int kk = 0; kk < BN / 16; ++kk) {
+      WgmmaRS<D, T>::template run<1>(acc_o, pa[kk], smem_desc_sw128(v_stage + kk * 16 * 128, Cfg::kColBlockBytes, 1024),
+                                     1);
+    }
+    wgmma_commit();
+    wgmma_wait<0>();
+    fence_operands(acc_o);
+  }
+
+  // ---- normalise and store
+#pragma unroll
+  for (int rh = 0; rh < 2; ++rh) {
+    float l = row_sum[rh];
+    l += __shfl_xor_sync(0xffffffffu, l, 1);
+    l += __shfl_xor_sync(0xffffffffu, l, 2);
+    const float inv = 1.f / l;
+    const int row = m0 + wg * 64 + warp_in_wg * 16 + lane / 4 + rh * 8;
+    if (row < p.lq) {
+      T* dst = ob + static_cast<int64_t>(row) * p.o_sn + (lane % 4) * 2;
+#pragma unroll
+      for (int nt = 0; nt < kDT; ++nt) {
+        *reinterpret_cast<uint32_t*>(dst + nt * 8) = pack2<T>(acc_o[nt * 4 + 2 * rh] * inv, acc_o[nt * 4 + 2 * rh + 1] * inv);
+      }
+    }
+  }
+#else
+  // Built without sm_90a code: the host side never launches this (wgmma_attention_available() is false).
+  __trap();
+#endif
+}
+
+// True when this translation unit carries sm_90a code (the JIT build and setup.py add -DSPARK3R_SM90A=1 with
+// the compute_90a target); the kernel then runs on compute capability 9.0 devices only.
+inline bool wgmma_attention_built() {
+#if defined(SPARK3R_SM90A)
+  return true;
+#else
+  return false;
+#endif
+}
+
+template <typename T, int D, int BN, int NWG>
+cudaError_t launch_frame_stride_attention_wgmma(const AttnParams& p, int batch, cudaStream_t stream) {
+  using Cfg = WgmmaAttnConfig<D, BN, NWG>;
+  auto kernel = frame_stride_attention_wgmma_kernel<T, D, BN, NWG>;
+  cudaError_t err =
+      cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
+  if (err != cudaSuccess) return err;
+  const dim3 grid((p.lq + Cfg::kBM - 1) / Cfg::kBM, batch * p.heads);
+  kernel<<<grid, Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
+  return cudaGetLastError();
+}
+
+// Variants after the kAttnVariants mma.sync ones (index here = variant - kAttnVariants):
+// D = 64:  0: 2 warpgroups (128 query rows) x 128 keys; 1: 3 warpgroups (192 rows) x 128 keys; 2: 2 x 64 keys.
+// D = 128: 0: 2 warpgroups x 64 keys; 1: 3 x 64; 2: 1 x 64 (128 keys would need 192+ registers per thread).
+inline constexpr int kWgmmaAttnVariants = 3;
+
+template <typename T>
+cudaError_t frame_stride_attention_wgmma(const AttnParams& p, int batch, int head_dim, int variant,
+                                         cudaStream_t stream) {
+  if (head_dim == 64) {
+    switch (variant) {
+      case 1:
+        return launch_frame_stride_attention_wgmma<T, 64, 128, 3>(p, batch, stream);
+      case 2:
+        return launch_frame_stride_attention_wgmma<T, 64, 64, 2>(p, batch, stream);
+      default:
+        return launch_frame_stride_attention_wgmma<T, 64, 128, 2>(p, batch, stream);
+    }
+  }
+  if (head_dim == 128) {
+    switch (variant) {
+      case 1:
+        return launch_frame_stride_attention_wgmma<T, 128, 64, 3>(p, batch, stream);
+      case 2:
+        return launch_frame_stride_attention_wgmma<T, 128, 64, 1>(p, batch, stream);
+      default:
+        return launch_frame_stride_attention_wgmma<T, 128, 64, 2>(p, batch, stream);
+    }
+  }
+  return cudaErrorInvalidValue;
+}
+
+}  // namespace spark3r
