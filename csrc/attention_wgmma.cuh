@@ -172,6 +172,7 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
     __syncthreads();  // ... for every thread; every warpgroup retired its MMAs of tile t-1 (see header)
     if (t + 1 < num_tiles) load_tile(t + 1, (t + 1) % kStages);
     cp_async_commit();
+    __syncwarp();  // the 3-warpgroup copy loop exits unevenly; .aligned wgmma needs the warp converged
 
     // ---- S = Q K^T: B = K^T, K-major (rows of K are keys, head dim contiguous); 16 head-dim columns per step
     const uint32_t k_stage = k_addr + stage * Cfg::kTileBytes;
