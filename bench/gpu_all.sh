@@ -38,6 +38,8 @@ if want cudatests; then
   SPARK3R_SKIP_CSRC_COMPILE=1 timeout 90 python -m pytest -q -p no:cacheprovider tests/test_cuda_backend.py 2>&1 \
     | tail -30 >"$OUT/pytest_cuda.log"
   tail -5 "$OUT/pytest_cuda.log"
+  stamp "wgmma attention diagnosis"  # appended to pytest_cuda.log: at most 8 files come back
+  timeout 40 python bench/gpu_wgmma_check.py 2>&1 | tail -20 | tee -a "$OUT/pytest_cuda.log"
 fi
 if want table; then
   stamp "benchmark table"
