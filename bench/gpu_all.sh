@@ -4,7 +4,7 @@
 # (at most 8 files come back: keep it so).
 #   usage (device machine): bash bench/gpu_all.sh          stages: STAGES="tests cudatests table cudabench attn match"
 #   SKIP_CUDA_BUILD=1: no CUDA extension (Triton only); TABLE_TIMEOUT=s: the table stage's limit (default 150);
-#   CUDA_VARIANTS=0,9,10,11: the attention variants bench/gpu_cuda.py times
+#   CUDA_VARIANTS=0,9,10,11,12,13: the attention variants bench/gpu_cuda.py times
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/out}
@@ -49,7 +49,7 @@ if want table; then
 fi
 if want cudabench; then
   stamp "CUDA backend script (parity tests + timing)"
-  timeout 100 python bench/gpu_cuda.py --quick --out /tmp/spark3r_bench --test-timeout 50 --variants ${CUDA_VARIANTS:-0,9,10,11} \
+  timeout 100 python bench/gpu_cuda.py --quick --out /tmp/spark3r_bench --test-timeout 50 --variants ${CUDA_VARIANTS:-0,9,10,11,12,13} \
     2>&1 | tail -70 >"$OUT/gpu_cuda.log"
   tail -30 "$OUT/gpu_cuda.log"
 fi

@@ -178,8 +178,8 @@ def main() -> None:
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--skip-tests", action="store_true")
     ap.add_argument("--test-timeout", type=float, default=150.0)
-    # 0-8: mma.sync tiles; 9-11: wgmma (sm_90a), see csrc/attention.cuh and attention_wgmma.cuh
-    ap.add_argument("--variants", default="0,1,2,3,4,5,6,7,8,9,10,11")
+    # 0-8: mma.sync tiles; 9-13: wgmma (sm_90a), see csrc/attention.cuh and attention_wgmma.cuh
+    ap.add_argument("--variants", default="0,1,2,3,4,5,6,7,8,9,10,11,12,13")
     ap.add_argument("--match-variants", default="0,1,2")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="attention,matching,merge")

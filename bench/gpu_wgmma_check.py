@@ -41,7 +41,7 @@ def _report(name: str, got: torch.Tensor, want: torch.Tensor, tol: float) -> Non
 def main() -> None:
     torch.manual_seed(0)
     print(f"device: {torch.cuda.get_device_name()}, torch {torch.__version__}", flush=True)
-    for variant in (9, 10, 11):
+    for variant in (9, 10, 11, 12, 13):
         for D in (64, 128):
             S, P, r_kv = 3, 128, 1  # whole K/V tiles: no masking in the first cases
             q, k, v = video_like_qkv(1, 2, S, P, D, dtype=torch.bfloat16, device="cuda", seed=D)

@@ -13,7 +13,9 @@
 //
 // Pipeline (per tile t, two K/V buffers): wait for tile t, barrier, start the loads of tile t+1 into the
 // other buffer (retired: every warpgroup waited for its MMAs of tile t-1 before the barrier), S(t) = Q K^T,
-// softmax, O += P V(t). The loads run under the MMAs and the softmax; the warpgroups of a CTA (and the CTAs
+// softmax, O += P V(t). HALVES = 2 splits the key tile in two sub-tiles with their own commit groups: the
+// softmax of sub-tile 0 runs while S of sub-tile 1 is on the tensor cores, and the exponentials of sub-tile 1
+// while P V of sub-tile 0 is (O is rescaled only after that MMA retires). The loads run under the MMAs and the softmax; the warpgroups of a CTA (and the CTAs
 // of an SM) interleave one's softmax with another's MMAs. Not waiting for P V(t) until S(t+1) would let one
 // warpgroup overlap itself, but ptxas (CUDA 13.0) then serializes every wgmma (C7515): the loop-carried
 // accumulators get register moves inside the open pipeline stage.
@@ -33,6 +35,16 @@ __device__ __forceinline__ void wgmma_commit() { asm volatile("wgmma.commit_grou
 template <int N>
 __device__ __forceinline__ void wgmma_wait() {
   asm volatile("wgmma.wait_group.sync.aligned %0;\n" ::"n"(N) : "memory");
+}
+// n is a constant once the loops around it are unrolled: the branches fold away.
+__device__ __forceinline__ void wgmma_wait_at_most(int n) {
+  if (n <= 0) {
+    wgmma_wait<0>();
+  } else if (n == 1) {
+    wgmma_wait<1>();
+  } else {
+    wgmma_wait<2>();
+  }
 }
 // cp.async writes shared memory through the generic proxy, wgmma reads it through the async proxy.
 __device__ __forceinline__ void fence_proxy_async() { asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory"); }
@@ -71,12 +83,13 @@ __device__ __forceinline__ uint32_t sw128_offset(int row, int chunk, int rows) {
   return static_cast<uint32_t>((chunk >> 3) * rows * 128 + row * 128 + (((chunk & 7) ^ (row & 7)) << 4));
 }
 
-template <typename T, int D, int BN, int NWG>
+template <typename T, int D, int BN, int NWG, int HALVES>
 __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_kernel(const AttnParams p) {
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
   using Cfg = WgmmaAttnConfig<D, BN, NWG>;
   constexpr int kStages = Cfg::kStages;
-  constexpr int kNT = BN / 8;  // n8 tiles of scores
+  constexpr int kBH = BN / HALVES;  // keys per score sub-tile (one wgmma N)
+  constexpr int kHT = kBH / 8;      // n8 tiles of scores per sub-tile
   constexpr int kDT = D / 8;   // n8 tiles of the output
   constexpr float kNegInf = -INFINITY;
 
@@ -155,15 +168,18 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
   }
 
   float acc_o[kDT * 4];
-  float s[kNT * 4];
 #pragma unroll
   for (int i = 0; i < kDT * 4; ++i) acc_o[i] = 0.f;
+  float s[HALVES][kHT * 4];  // scores, then probabilities, of each key sub-tile
 #pragma unroll
-  for (int i = 0; i < kNT * 4; ++i) s[i] = 0.f;
+  for (int h = 0; h < HALVES; ++h) {
+#pragma unroll
+    for (int i = 0; i < kHT * 4; ++i) s[h][i] = 0.f;
+  }
   float row_max[2] = {kNegInf, kNegInf};
   float row_sum[2] = {0.f, 0.f};
   const float sl2 = p.scale_log2;
-  uint32_t pa[BN / 16][4];
+  uint32_t pa[HALVES][kBH / 16][4];
 
   for (int t = 0; t < num_tiles; ++t) {
     const int stage = t % kStages;
@@ -174,78 +190,93 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
     cp_async_commit();
     __syncwarp();  // the 3-warpgroup copy loop exits unevenly; .aligned wgmma needs the warp converged
 
-    // ---- S = Q K^T: B = K^T, K-major (rows of K are keys, head dim contiguous); 16 head-dim columns per step
+    // ---- S = Q K^T per key sub-tile (one commit group each): B = K^T, K-major (rows of K are keys, head dim
+    // contiguous), 16 head-dim columns per instruction
     const uint32_t k_stage = k_addr + stage * Cfg::kTileBytes;
     wgmma_fence();
 #pragma unroll
-    for (int kk = 0; kk < D / 16; ++kk) {
-      const uint32_t addr = k_stage + (kk / 4) * Cfg::kColBlockBytes + (kk % 4) * 32;
-      WgmmaRS<BN, T>::template run<0>(s, qf[kk], smem_desc_sw128(addr, 16, 1024), kk > 0 ? 1 : 0);
+    for (int h = 0; h < HALVES; ++h) {
+#pragma unroll
+      for (int kk = 0; kk < D / 16; ++kk) {
+        const uint32_t addr = k_stage + (kk / 4) * Cfg::kColBlockBytes + h * kBH * 128 + (kk % 4) * 32;
+        WgmmaRS<kBH, T>::template run<0>(s[h], qf[kk], smem_desc_sw128(addr, 16, 1024), kk > 0 ? 1 : 0);
+      }
+      wgmma_commit();
     }
-    wgmma_commit();
-    wgmma_wait<0>();
-    fence_operands(s);
 
     const int frame = t / tiles_per_frame;
     const int j0 = (t - frame * tiles_per_frame) * BN;
-    if (j0 + BN > P) {
-#pragma unroll
-      for (int nt = 0; nt < kNT; ++nt) {
-#pragma unroll
-        for (int e = 0; e < 4; ++e) {
-          const int col = nt * 8 + (lane % 4) * 2 + (e % 2);
-          if (j0 + col >= P) s[nt * 4 + e] = kNegInf;
-        }
-      }
-    }
-
-    // ---- online softmax (base 2); every tile has at least one in-frame key, so the maxima are finite
-#pragma unroll
-    for (int rh = 0; rh < 2; ++rh) {
-      float mx = kNegInf;
-#pragma unroll
-      for (int nt = 0; nt < kNT; ++nt) mx = fmaxf(mx, fmaxf(s[nt * 4 + 2 * rh], s[nt * 4 + 2 * rh + 1]));
-      mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 1));
-      mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 2));
-      const float m_new = fmaxf(row_max[rh], mx * sl2);
-      const float corr = fast_exp2(row_max[rh] - m_new);
-      row_max[rh] = m_new;
-      float sum = 0.f;
-#pragma unroll
-      for (int nt = 0; nt < kNT; ++nt) {
-#pragma unroll
-        for (int e = 0; e < 2; ++e) {
-          const float pe = fast_exp2(fmaf(s[nt * 4 + 2 * rh + e], sl2, -m_new));
-          s[nt * 4 + 2 * rh + e] = pe;
-          sum += pe;
-        }
-      }
-      row_sum[rh] = row_sum[rh] * corr + sum;
-#pragma unroll
-      for (int nt = 0; nt < kDT; ++nt) {
-        acc_o[nt * 4 + 2 * rh] *= corr;
-        acc_o[nt * 4 + 2 * rh + 1] *= corr;
-      }
-    }
-#pragma unroll
-    for (int kk = 0; kk < BN / 16; ++kk) {
-      pa[kk][0] = pack2<T>(s[(2 * kk) * 4 + 0], s[(2 * kk) * 4 + 1]);
-      pa[kk][1] = pack2<T>(s[(2 * kk) * 4 + 2], s[(2 * kk) * 4 + 3]);
-      pa[kk][2] = pack2<T>(s[(2 * kk + 1) * 4 + 0], s[(2 * kk + 1) * 4 + 1]);
-      pa[kk][3] = pack2<T>(s[(2 * kk + 1) * 4 + 2], s[(2 * kk + 1) * 4 + 3]);
-    }
-
-    // ---- O += P V: B = V, MN-major (head dim contiguous) read transposed; 16 keys (2 swizzle atoms) per step
     const uint32_t v_stage = v_addr + stage * Cfg::kTileBytes;
-    fence_operands(acc_o);
-    wgmma_fence();
 #pragma unroll
-    for (int kk = 0; kk < BN / 16; ++kk) {
-      WgmmaRS<D, T>::template run<1>(acc_o, pa[kk], smem_desc_sw128(v_stage + kk * 16 * 128, Cfg::kColBlockBytes, 1024),
-                                     1);
+    for (int h = 0; h < HALVES; ++h) {
+      // Groups still allowed in flight once S(h) is done: the later sub-tiles' S, and P V(h-1).
+      wgmma_wait_at_most(HALVES - 1 - h + (h > 0 ? 1 : 0));
+      fence_operands(s[h]);
+      const int jh = j0 + h * kBH;
+      if (jh + kBH > P) {
+#pragma unroll
+        for (int nt = 0; nt < kHT; ++nt) {
+#pragma unroll
+          for (int e = 0; e < 4; ++e) {
+            const int col = nt * 8 + (lane % 4) * 2 + (e % 2);
+            if (jh + col >= P) s[h][nt * 4 + e] = kNegInf;
+          }
+        }
+      }
+
+      // ---- online softmax (base 2). The first sub-tile of a tile always holds an in-frame key, so the
+      // running maxima are finite from the first tile on; a later sub-tile may be all -inf (p = 0, corr = 1).
+      float corr[2];
+#pragma unroll
+      for (int rh = 0; rh < 2; ++rh) {
+        float mx = kNegInf;
+#pragma unroll
+        for (int nt = 0; nt < kHT; ++nt) mx = fmaxf(mx, fmaxf(s[h][nt * 4 + 2 * rh], s[h][nt * 4 + 2 * rh + 1]));
+        mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 1));
+        mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 2));
+        const float m_new = fmaxf(row_max[rh], mx * sl2);
+        corr[rh] = fast_exp2(row_max[rh] - m_new);
+        row_max[rh] = m_new;
+        float sum = 0.f;
+#pragma unroll
+        for (int nt = 0; nt < kHT; ++nt) {
+#pragma unroll
+          for (int e = 0; e < 2; ++e) {
+            const float pe = fast_exp2(fmaf(s[h][nt * 4 + 2 * rh + e], sl2, -m_new));
+            s[h][nt * 4 + 2 * rh + e] = pe;
+            sum += pe;
+          }
+        }
+        row_sum[rh] = row_sum[rh] * corr[rh] + sum;
+      }
+#pragma unroll
+      for (int kk = 0; kk < kBH / 16; ++kk) {
+        pa[h][kk][0] = pack2<T>(s[h][(2 * kk) * 4 + 0], s[h][(2 * kk) * 4 + 1]);
+        pa[h][kk][1] = pack2<T>(s[h][(2 * kk) * 4 + 2], s[h][(2 * kk) * 4 + 3]);
+        pa[h][kk][2] = pack2<T>(s[h][(2 * kk + 1) * 4 + 0], s[h][(2 * kk + 1) * 4 + 1]);
+        pa[h][kk][3] = pack2<T>(s[h][(2 * kk + 1) * 4 + 2], s[h][(2 * kk + 1) * 4 + 3]);
+      }
+      if (h > 0) wgmma_wait_at_most(0);  // P V(h-1) retired: O may be rescaled
+      fence_operands(acc_o);
+#pragma unroll
+      for (int rh = 0; rh < 2; ++rh) {
+#pragma unroll
+        for (int nt = 0; nt < kDT; ++nt) {
+          acc_o[nt * 4 + 2 * rh] *= corr[rh];
+          acc_o[nt * 4 + 2 * rh + 1] *= corr[rh];
+        }
+      }
+
+      // ---- O += P V: B = V, MN-major (head dim contiguous) read transposed; 16 keys (2 swizzle atoms) each
+      wgmma_fence();
+#pragma unroll
+      for (int kk = 0; kk < kBH / 16; ++kk) {
+        const uint32_t addr = v_stage + (h * kBH / 16 + kk) * 16 * 128;
+        WgmmaRS<D, T>::template run<1>(acc_o, pa[h][kk], smem_desc_sw128(addr, Cfg::kColBlockBytes, 1024), 1);
+      }
+      wgmma_commit();
     }
-    wgmma_commit();
-    wgmma_wait<0>();
+    wgmma_wait_at_most(0);
     fence_operands(acc_o);
   }
 
@@ -281,10 +312,10 @@ inline bool wgmma_attention_built() {
 #endif
 }
 
-template <typename T, int D, int BN, int NWG>
+template <typename T, int D, int BN, int NWG, int HALVES = 1>
 cudaError_t launch_frame_stride_attention_wgmma(const AttnParams& p, int batch, cudaStream_t stream) {
   using Cfg = WgmmaAttnConfig<D, BN, NWG>;
-  auto kernel = frame_stride_attention_wgmma_kernel<T, D, BN, NWG>;
+  auto kernel = frame_stride_attention_wgmma_kernel<T, D, BN, NWG, HALVES>;
   cudaError_t err =
       cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
   if (err != cudaSuccess) return err;
@@ -294,9 +325,12 @@ cudaError_t launch_frame_stride_attention_wgmma(const AttnParams& p, int batch, 
 }
 
 // Variants after the kAttnVariants mma.sync ones (index here = variant - kAttnVariants):
-// D = 64:  0: 2 warpgroups (128 query rows) x 128 keys; 1: 3 warpgroups (192 rows) x 128 keys; 2: 2 x 64 keys.
-// D = 128: 0: 2 warpgroups x 64 keys; 1: 3 x 64; 2: 1 x 64 (128 keys would need 192+ registers per thread).
-inline constexpr int kWgmmaAttnVariants = 3;
+// D = 64:  0: 2 warpgroups (128 query rows) x 128 keys; 1: 3 warpgroups (192 rows) x 128 keys; 2: 2 x 64 keys;
+//          3, 4: as 0, 1 with the key tile split in two sub-tiles of 64 (the softmax of one overlaps the MMAs
+//          of the other within a warpgroup).
+// D = 128: 0: 2 warpgroups x 64 keys; 1: 3 x 64; 2: 1 x 64 (128 keys would need 192+ registers per thread);
+//          3, 4: as 0, 1 with sub-tiles of 32 keys.
+inline constexpr int kWgmmaAttnVariants = 5;
 
 template <typename T>
 cudaError_t frame_stride_attention_wgmma(const AttnParams& p, int batch, int head_dim, int variant,
@@ -307,6 +341,10 @@ cudaError_t frame_stride_attention_wgmma(const AttnParams& p, int batch, int hea
         return launch_frame_stride_attention_wgmma<T, 64, 128, 3>(p, batch, stream);
       case 2:
         return launch_frame_stride_attention_wgmma<T, 64, 64, 2>(p, batch, stream);
+      case 3:
+        return launch_frame_stride_attention_wgmma<T, 64, 128, 2, 2>(p, batch, stream);
+      case 4:
+        return launch_frame_stride_attention_wgmma<T, 64, 128, 3, 2>(p, batch, stream);
       default:
         return launch_frame_stride_attention_wgmma<T, 64, 128, 2>(p, batch, stream);
     }
@@ -317,6 +355,10 @@ cudaError_t frame_stride_attention_wgmma(const AttnParams& p, int batch, int hea
         return launch_frame_stride_attention_wgmma<T, 128, 64, 3>(p, batch, stream);
       case 2:
         return launch_frame_stride_attention_wgmma<T, 128, 64, 1>(p, batch, stream);
+      case 3:
+        return launch_frame_stride_attention_wgmma<T, 128, 64, 2, 2>(p, batch, stream);
+      case 4:
+        return launch_frame_stride_attention_wgmma<T, 128, 64, 3, 2>(p, batch, stream);
       default:
         return launch_frame_stride_attention_wgmma<T, 128, 64, 2>(p, batch, stream);
     }

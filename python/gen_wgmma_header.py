@@ -9,7 +9,7 @@ from __future__ import annotations
 import textwrap
 from pathlib import Path
 
-SHAPES = (64, 128)
+SHAPES = (32, 64, 128)
 TYPES = (("__nv_bfloat16", "bf16"), ("__half", "f16"))
 
 

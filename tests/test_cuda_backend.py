@@ -184,7 +184,7 @@ def test_attention_every_tile_variant(variant):
     _check_attention(q[:, :, 5:600], k, v, num_frames=9, r_kv=3, variant=variant, what=f"variant={variant}")
 
 
-WGMMA_VARIANTS = (9, 10, 11)  # csrc/attention_wgmma.cuh, after the 9 mma.sync tile variants
+WGMMA_VARIANTS = (9, 10, 11, 12, 13)  # csrc/attention_wgmma.cuh, after the 9 mma.sync tile variants
 hopper = pytest.mark.skipif(
     not (HAS_CUDA and torch.cuda.get_device_capability() == (9, 0)),
     reason="the wgmma attention variants run on compute capability 9.0 (H100/H200) only",

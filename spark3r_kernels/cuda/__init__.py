@@ -88,7 +88,7 @@ def frame_stride_attention(
     out : (B, H, Lq, D) contiguous tensor to write into, optional
     variant : int
         Kernel and tile shape: 0 = the default for the head dim; 1-8: other mma.sync tiles at D = 64
-        (csrc/attention.cuh); 9-11: Hopper wgmma kernels for D = 64 / 128 (csrc/attention_wgmma.cuh; compute
+        (csrc/attention.cuh); 9-13: Hopper wgmma kernels for D = 64 / 128 (csrc/attention_wgmma.cuh; compute
         capability 9.0 and an sm_90a build, which the JIT build of a 9.0 GPU is). ``bench/gpu_cuda.py`` times them.
 
     Returns
