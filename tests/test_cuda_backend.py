@@ -117,6 +117,16 @@ print(len(seen.get("ext_modules", [])))
 
 
 @pytest.mark.slow
+def test_generated_wgmma_header_is_current():
+    """csrc/wgmma.cuh is generated: a hand edit or a generator change without regenerating fails here."""
+    res = _run_python(
+        "import runpy, sys; sys.argv = ['x']; ns = runpy.run_path('python/gen_wgmma_header.py', run_name='lib'); "
+        "print(ns['header'](), end='')"
+    )
+    assert res.returncode == 0, res.stderr
+    assert res.stdout == (ROOT / "csrc" / "wgmma.cuh").read_text(), "run: python python/gen_wgmma_header.py"
+
+
 @pytest.mark.skipif(shutil.which("nvcc") is None, reason="nvcc not on PATH: cannot compile csrc/")
 @pytest.mark.skipif(os.environ.get("SPARK3R_SKIP_CSRC_COMPILE") == "1", reason="SPARK3R_SKIP_CSRC_COMPILE=1")
 def test_csrc_compiles_for_sm90a_sm90_sm80():
