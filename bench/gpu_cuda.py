@@ -36,7 +36,7 @@ from spark3r_kernels.synthetic import video_like_qkv  # noqa: E402
 
 H, D, P = 16, 64, 1374
 ROWS: list[dict] = []
-MATCH_VARIANTS = [0, 1, 2]
+MATCH_VARIANTS = [0, 1, 2, 3, 4]  # 3, 4: wgmma (sm_90a)
 QUICK = False  # --quick: skip the ceilings and the slow reference timings at S=1000
 
 
@@ -114,10 +114,22 @@ def matching(S: int, r_q: int, q) -> object:
     scores, best = cu.cosine_matches(q, layout)
     torch.cuda.synchronize()
     for var in MATCH_VARIANTS:
-        s_v, b_v = cu.cosine_matches(q, layout, variant=var)
+        try:
+            s_v, b_v = cu.cosine_matches(q, layout, variant=var)
+            torch.cuda.synchronize()
+        except RuntimeError as exc:  # e.g. the wgmma variants off compute capability 9.0
+            print(f"match CUDA variant {var}: {str(exc).splitlines()[0][:200]}", flush=True)
+            continue
         agree = (b_v == best).float().mean().item()
+        gap = (s_v - scores).abs().max().item()
         ms = bench_ms(lambda var=var: cu.cosine_matches(q, layout, variant=var), 20, 300)
-        row(f"match CUDA variant {var}", shape, ms, 2 * macs / ms / 1e9, note=f"argmax = variant 0 on {agree:.4%}")
+        row(
+            f"match CUDA variant {var}",
+            shape,
+            ms,
+            2 * macs / ms / 1e9,
+            note=f"argmax = variant 0 on {agree:.4%}, max|score diff| {gap:.1e}",
+        )
         del s_v, b_v
     note = ""
     if S <= 200:
@@ -180,7 +192,7 @@ def main() -> None:
     ap.add_argument("--test-timeout", type=float, default=150.0)
     # 0-8: mma.sync tiles; 9-13: wgmma (sm_90a), see csrc/attention.cuh and attention_wgmma.cuh
     ap.add_argument("--variants", default="0,1,2,3,4,5,6,7,8,9,10,11,12,13")
-    ap.add_argument("--match-variants", default="0,1,2")
+    ap.add_argument("--match-variants", default="0,1,2,3,4")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="attention,matching,merge")
     args = ap.parse_args()

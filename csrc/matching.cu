@@ -6,6 +6,7 @@
 #include <c10/util/Exception.h>
 
 #include "matching.cuh"
+#include "matching_wgmma.cuh"
 #include "ops.h"
 
 namespace spark3r {
@@ -61,8 +62,20 @@ std::tuple<at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric
   check_cuda_tensor(best, "cosine_matches", "best");
   if (B == 0 || n_src == 0) return {scores, best};
   TORCH_CHECK(tiles.size(0) <= 0x7fffffff, "spark3r_cuda.cosine_matches: too many tiles");
-  TORCH_CHECK(variant >= 0 && variant < kMatchVariants, "spark3r_cuda.cosine_matches: variant must be in [0, ",
-              kMatchVariants, "), got ", variant);
+  TORCH_CHECK(variant >= 0 && variant < kMatchVariants + kWgmmaMatchVariants,
+              "spark3r_cuda.cosine_matches: variant must be in [0, ", kMatchVariants + kWgmmaMatchVariants, "), got ",
+              variant);
+  const bool wgmma = variant >= kMatchVariants;
+  if (wgmma) {
+    TORCH_CHECK(wgmma_matching_built(), "spark3r_cuda.cosine_matches: variants ", kMatchVariants, "-",
+                kMatchVariants + kWgmmaMatchVariants - 1, " (wgmma) need the extension built for sm_90a");
+    int major = 0, minor = 0;
+    cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, metric.get_device());
+    cudaDeviceGetAttribute(&minor, cudaDevAttrComputeCapabilityMinor, metric.get_device());
+    TORCH_CHECK(major == 9 && minor == 0, "spark3r_cuda.cosine_matches: variants ", kMatchVariants, "-",
+                kMatchVariants + kWgmmaMatchVariants - 1, " (wgmma) run on compute capability 9.0 only, got ", major,
+                ".", minor);
+  }
 
   const c10::cuda::CUDAGuard guard(metric.device());
   at::Tensor inv_src = at::empty({B, n_src}, metric.options().dtype(at::kFloat));
@@ -82,10 +95,16 @@ std::tuple<at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric
   p.scores = scores.data_ptr<float>();
   p.best = best.data_ptr<int64_t>();
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
-  const cudaError_t err = dtype == at::kHalf
-                              ? spark3r::cosine_matches<__half>(p, static_cast<int>(B), tiles.size(0), variant, stream)
-                              : spark3r::cosine_matches<__nv_bfloat16>(p, static_cast<int>(B), tiles.size(0), variant,
-                                                                        stream);
+  const int batch = static_cast<int>(B), var = static_cast<int>(variant);
+  cudaError_t err;
+  if (wgmma) {
+    err = dtype == at::kHalf
+              ? cosine_matches_wgmma<__half>(p, batch, tiles.size(0), var - kMatchVariants, stream)
+              : cosine_matches_wgmma<__nv_bfloat16>(p, batch, tiles.size(0), var - kMatchVariants, stream);
+  } else {
+    err = dtype == at::kHalf ? cosine_matches<__half>(p, batch, tiles.size(0), var, stream)
+                             : cosine_matches<__nv_bfloat16>(p, batch, tiles.size(0), var, stream);
+  }
   TORCH_CHECK(err == cudaSuccess, "spark3r_cuda.cosine_matches: CUDA error: ", cudaGetErrorString(err));
   return {scores, best};
 }

@@ -311,8 +311,9 @@ cudaError_t launch_cosine_match(const MatchParams& p, int batch, int64_t num_til
 
 // variant 0: 128 x 256 tile, 8 warps, BK = 32, 4 stages; 1: same with BK = 64, 3 stages (half the barriers);
 // 2: 128 x 128 tile, 4 warps, BK = 32, 4 stages (two CTAs per SM).
+// The fp32 inverse norms of every listed source and destination (p.inv_src, p.inv_dst).
 template <typename T>
-cudaError_t cosine_matches(const MatchParams& p, int batch, int64_t num_tiles, int variant, cudaStream_t stream) {
+cudaError_t inverse_norms(const MatchParams& p, int batch, cudaStream_t stream) {
   const int warps_per_block = 8;
   if (p.n_src > 0) {
     const dim3 grid_n((p.n_src + warps_per_block - 1) / warps_per_block, batch);
@@ -325,10 +326,15 @@ cudaError_t cosine_matches(const MatchParams& p, int batch, int64_t num_tiles, i
     const dim3 grid_n((p.n_dst + warps_per_block - 1) / warps_per_block, batch);
     inverse_norm_kernel<T><<<grid_n, warps_per_block * 32, 0, stream>>>(
         p.x, p.sb, p.sh, p.sn, p.head_dim, p.channels, p.dst_index, p.n_dst, const_cast<float*>(p.inv_dst));
-    cudaError_t err = cudaGetLastError();
-    if (err != cudaSuccess) return err;
+    return cudaGetLastError();
   }
-  if (num_tiles == 0) return cudaSuccess;
+  return cudaSuccess;
+}
+
+template <typename T>
+cudaError_t cosine_matches(const MatchParams& p, int batch, int64_t num_tiles, int variant, cudaStream_t stream) {
+  cudaError_t err = inverse_norms<T>(p, batch, stream);
+  if (err != cudaSuccess || num_tiles == 0) return err;
   switch (variant) {
     case 1:
       return launch_cosine_match<T, 256, 2, 4, 64, 3>(p, batch, num_tiles, stream);

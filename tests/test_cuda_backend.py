@@ -335,8 +335,12 @@ def test_matching_optimal_within_tolerance(dtype, heads_first):
     _check_optimal(metric, layout, scores, best)
 
 
+# The mma.sync tiles, then the wgmma kernels (csrc/matching_wgmma.cuh) on compute capability 9.0.
+MATCH_WGMMA = [pytest.param(3, marks=hopper), pytest.param(4, marks=hopper)]
+
+
 @gpu
-@pytest.mark.parametrize("variant", range(3))
+@pytest.mark.parametrize("variant", [0, 1, 2, *MATCH_WGMMA])
 def test_matching_every_tile_variant(variant):
     import spark3r_kernels.cuda as cu
 
@@ -347,13 +351,14 @@ def test_matching_every_tile_variant(variant):
 
 
 @gpu
+@pytest.mark.parametrize("variant", [0, *MATCH_WGMMA])
 @pytest.mark.parametrize("D", [32, 40, 128])  # 40: a head's channels are not a multiple of the K chunk
-def test_matching_head_dims_and_strided_q(D):
+def test_matching_head_dims_and_strided_q(D, variant):
     import spark3r_kernels.cuda as cu
 
     q, _, _ = _qkv(1, 3, 8, 5 + 10 * 10, D, torch.bfloat16, packed=True, seed=D)
     layout = _layout(8, 5 + 100, 9, group_size=3)  # cell 3x3, leftover row/col sources
-    scores, best = cu.cosine_matches(q, layout)
+    scores, best = cu.cosine_matches(q, layout, variant=variant)
     _check_optimal(q, layout, scores, best)
 
 
@@ -368,7 +373,8 @@ def test_matching_odd_channel_count_is_padded():
 
 
 @gpu
-def test_matching_exact_plan_on_clear_winners():
+@pytest.mark.parametrize("variant", [0, *MATCH_WGMMA])
+def test_matching_exact_plan_on_clear_winners(variant):
     import spark3r_kernels.cuda as cu
 
     S, P, C = 12, 5 + 8 * 8, 64
@@ -385,7 +391,7 @@ def test_matching_exact_plan_on_clear_winners():
             2, so[g + 1] - so[g], C, device="cuda", generator=gen
         )
     x = x.to(torch.bfloat16)
-    scores, best = cu.cosine_matches(x, layout)
+    scores, best = cu.cosine_matches(x, layout, variant=variant)
     r_scores, r_best = ref.cosine_matches(x, layout)
     assert torch.equal(best, r_best)
     torch.testing.assert_close(scores, r_scores, atol=1e-4, rtol=0)
@@ -395,26 +401,28 @@ def test_matching_exact_plan_on_clear_winners():
 
 
 @gpu
-def test_matching_ties_go_to_the_smallest_destination():
+@pytest.mark.parametrize("variant", [0, *MATCH_WGMMA])
+def test_matching_ties_go_to_the_smallest_destination(variant):
     import spark3r_kernels.cuda as cu
 
     S, P, C = 4, 5 + 16 * 16, 96
     layout = _layout(S, P, 4, group_size=2, protect=False)
     x = torch.randn(1, 1, C, device="cuda").expand(1, S * P, C).to(torch.float16).contiguous()
-    scores, best = cu.cosine_matches(x, layout)  # every similarity is exactly equal
+    scores, best = cu.cosine_matches(x, layout, variant=variant)  # every similarity is exactly equal
     group_first_dst = layout.dst_index[torch.tensor(layout.dst_offsets_host[:-1], device="cuda")]
     assert torch.equal(best[0], group_first_dst[layout.src_group])
 
 
 @gpu
-def test_matching_groups_without_destinations():
+@pytest.mark.parametrize("variant", [0, *MATCH_WGMMA])
+def test_matching_groups_without_destinations(variant):
     import spark3r_kernels.cuda as cu
 
     # A 1 x 7 patch grid has no 2 x 2 cell: no destinations anywhere, every patch token is a source.
     layout = _layout(3, 5 + 7, 4, patch_hw=(1, 7), protect=False)
     assert layout.num_destinations == 0 and layout.num_sources > 0
     x = video_like_tokens(1, 3, 12, 64, device="cuda", dtype=torch.bfloat16)
-    scores, best = cu.cosine_matches(x, layout)
+    scores, best = cu.cosine_matches(x, layout, variant=variant)
     assert (best == -1).all() and torch.isneginf(scores).all()
 
 
