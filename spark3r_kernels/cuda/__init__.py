@@ -139,7 +139,8 @@ def cosine_matches(
     layout : MergeLayout
     out : (scores, best) to write into, optional
     variant : int
-        GEMM tile shape (0 = default; see csrc/matching.cuh).
+        GEMM kernel and tile: 0 = default, 1-2: other mma.sync tiles (csrc/matching.cuh); 3-4: Hopper wgmma
+        GEMMs (csrc/matching_wgmma.cuh; compute capability 9.0 and an sm_90a build).
 
     Returns
     -------
