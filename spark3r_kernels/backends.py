@@ -26,7 +26,11 @@ OPS = ("attention", "match", "merge", "unmerge")
 
 # Per op and GPU architecture (compute capability major); the None entry serves every other arch.
 # Keep in step with bench/RESULTS.md.
+# Hopper (9), NVIDIA H200, 2026-12-15, one run: attention Triton 436-439 TF/s vs CUDA 356-363; matching CUDA
+# (wgmma) 30.9 ms vs Triton 41.0 ms at S=1000; merge equal (1.37 ms); unmerge Triton 0.92 vs CUDA 1.04 ms.
+# A "cuda" entry falls back to "triton" where the extension can neither load nor be built (no nvcc / ninja).
 AUTO_CUDA_BACKEND: dict[int | None, dict[str, str]] = {
+    9: {"attention": "triton", "match": "cuda", "merge": "triton", "unmerge": "triton"},
     None: {"attention": "triton", "match": "triton", "merge": "triton", "unmerge": "triton"},
 }
 
@@ -48,6 +52,12 @@ def _check_name(backend: object, argument: str = "backend") -> str:
     return backend
 
 
+def _cuda_loadable() -> bool:
+    from spark3r_kernels.cuda import _build
+
+    return _build.loadable()
+
+
 def _triton_interpreter_on() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
@@ -66,7 +76,10 @@ def resolve_backend(backend: str, op: str, *tensors: torch.Tensor | None) -> str
         if device.type != "cuda" or needs_grad:
             return "torch"
         major = torch.cuda.get_device_capability(device)[0]
-        return AUTO_CUDA_BACKEND.get(major, AUTO_CUDA_BACKEND[None])[op]
+        choice = AUTO_CUDA_BACKEND.get(major, AUTO_CUDA_BACKEND[None])[op]
+        if choice == "cuda" and not _cuda_loadable():
+            choice = "triton"
+        return choice
     if backend == "torch":
         return backend
     if needs_grad:

@@ -189,3 +189,24 @@ def test_bad_group_size_and_special():
         sk.plan_merge(Q, num_frames=4, r_q=2, num_special=-1)
     with pytest.raises(TypeError, match="protect_first_frame must be a bool"):
         sk.plan_merge(Q, num_frames=4, r_q=2, protect_first_frame=1)
+
+
+class _FakeCudaTensor:
+    """Just what resolve_backend reads: a CUDA device and requires_grad (no GPU needed)."""
+
+    device = torch.device("cuda", 0)
+    requires_grad = False
+
+
+@pytest.mark.parametrize(
+    ("capability", "loadable", "want"),
+    [((9, 0), True, "cuda"), ((9, 0), False, "triton"), ((8, 0), True, "triton")],
+)
+def test_auto_table_per_arch_and_cuda_fallback(monkeypatch, capability, loadable, want):
+    from spark3r_kernels import backends
+
+    monkeypatch.delenv("SPARK3R_BACKEND", raising=False)
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
+    monkeypatch.setattr(backends, "_cuda_loadable", lambda: loadable)
+    assert backends.resolve_backend("auto", "match", _FakeCudaTensor()) == want
+    assert backends.resolve_backend("auto", "attention", _FakeCudaTensor()) == "triton"

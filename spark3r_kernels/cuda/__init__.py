@@ -59,6 +59,32 @@ def _check_half(op: str, **named: torch.Tensor) -> None:
             )
 
 
+# Default kernels per (compute capability, head dim), from bench/gpu_cuda.py on an NVIDIA H200 (2026-12-15):
+# attention variant 10 (wgmma, 3 warpgroups) 356-363 TF/s against 283-294 for the mma.sync variant 0;
+# matching variant 3 (wgmma 128x256) 30.9 ms / 448 TF/s at S=1000 against 68.0 ms for variant 0.
+_DEFAULT_ATTENTION_VARIANT = {((9, 0), 64): 10}
+_DEFAULT_MATCH_VARIANT = {(9, 0): 3}
+_NO_SM90A = "built for sm_90a"  # in the op's error when the loaded build has no wgmma code
+_wgmma_unavailable = False  # set once an ahead-of-time build without sm_90a code said so
+
+
+def _with_wgmma_fallback(call, variant: int | None, default: int, fallback: int = 0):
+    """Run ``call(variant)``; the per-arch default falls back to the mma.sync kernel when the loaded build
+    lacks sm_90a code (an ahead-of-time build for 9.0 rather than 9.0a). An explicit variant never does."""
+    global _wgmma_unavailable
+    if variant is not None:
+        return call(variant)
+    if default == fallback or _wgmma_unavailable:
+        return call(fallback)
+    try:
+        return call(default)
+    except RuntimeError as exc:
+        if _NO_SM90A not in str(exc):
+            raise
+        _wgmma_unavailable = True
+        return call(fallback)
+
+
 def _tile_ready(t: torch.Tensor) -> torch.Tensor:
     """``t`` itself when the kernels can read it in place (stride(-1) == 1, 16-byte aligned rows), else a copy."""
     aligned = t.stride(-1) == 1 and t.data_ptr() % 16 == 0 and all(s % 8 == 0 for s in t.stride()[:-1])
@@ -74,7 +100,7 @@ def frame_stride_attention(
     r_kv: int,
     scale: float | None = None,
     out: torch.Tensor | None = None,
-    variant: int = 0,
+    variant: int | None = None,
 ) -> torch.Tensor:
     """``softmax(q k_kept^T * scale) v_kept`` over frames ``f % r_kv == 0``, read in place from the full k, v.
 
@@ -86,8 +112,9 @@ def frame_stride_attention(
     scale : float or None
         ``1/sqrt(D)`` when ``None``.
     out : (B, H, Lq, D) contiguous tensor to write into, optional
-    variant : int
-        Kernel and tile shape: 0 = the default for the head dim; 1-8: other mma.sync tiles at D = 64
+    variant : int, optional
+        Kernel and tile shape. ``None``: the fastest measured for the GPU and head dim (wgmma variant 10 on
+        compute capability 9.0 at D = 64, else 0). 0: the mma.sync default; 1-8: other mma.sync tiles at D = 64
         (csrc/attention.cuh); 9-13: Hopper wgmma kernels for D = 64 / 128 (csrc/attention_wgmma.cuh; compute
         capability 9.0 and an sm_90a build, which the JIT build of a 9.0 GPU is). ``bench/gpu_cuda.py`` times them.
 
@@ -101,9 +128,14 @@ def frame_stride_attention(
     ops = _ops(q, k, v)
     scale = 1.0 / math.sqrt(q.shape[-1]) if scale is None else float(scale)
     q, k, v = _tile_ready(q), _tile_ready(k), _tile_ready(v)
-    if out is None:
-        return ops.frame_stride_attention(q, k, v, num_frames, r_kv, scale, variant)
-    return ops.frame_stride_attention.out(q, k, v, num_frames, r_kv, scale, variant, out=out)
+    default = _DEFAULT_ATTENTION_VARIANT.get((torch.cuda.get_device_capability(q.device), q.shape[-1]), 0)
+
+    def call(var: int) -> torch.Tensor:
+        if out is None:
+            return ops.frame_stride_attention(q, k, v, num_frames, r_kv, scale, var)
+        return ops.frame_stride_attention.out(q, k, v, num_frames, r_kv, scale, var, out=out)
+
+    return _with_wgmma_fallback(call, variant, default)
 
 
 def match_tiles(layout: MergeLayout) -> torch.Tensor:
@@ -129,7 +161,7 @@ def cosine_matches(
     layout: MergeLayout,
     *,
     out: tuple[torch.Tensor, torch.Tensor] | None = None,
-    variant: int = 0,
+    variant: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Each source's best destination in its group, as a tensor-core GEMM with a max/argmax epilogue.
 
@@ -138,8 +170,9 @@ def cosine_matches(
     metric : (B, N, C) or (B, H, N, D) (heads concatenated: channel ``h*D + d``), float16 / bfloat16
     layout : MergeLayout
     out : (scores, best) to write into, optional
-    variant : int
-        GEMM kernel and tile: 0 = default, 1-2: other mma.sync tiles (csrc/matching.cuh); 3-4: Hopper wgmma
+    variant : int, optional
+        GEMM kernel and tile. ``None``: the fastest measured for the GPU (wgmma variant 3 on compute capability
+        9.0, else 0). 0: the mma.sync default, 1-2: other mma.sync tiles (csrc/matching.cuh); 3-4: Hopper wgmma
         GEMMs (csrc/matching_wgmma.cuh; compute capability 9.0 and an sm_90a build).
 
     Returns
@@ -162,9 +195,14 @@ def cosine_matches(
     tiles = match_tiles(layout)
     if tiles.device != device:
         tiles = tiles.to(device)
-    if out is None:
-        return ops.cosine_matches(metric, src, dst, tiles, variant)
-    return ops.cosine_matches.out(metric, src, dst, tiles, variant, scores=out[0], best=out[1])
+    default = _DEFAULT_MATCH_VARIANT.get(torch.cuda.get_device_capability(device), 0)
+
+    def call(var: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if out is None:
+            return ops.cosine_matches(metric, src, dst, tiles, var)
+        return ops.cosine_matches.out(metric, src, dst, tiles, var, scores=out[0], best=out[1])
+
+    return _with_wgmma_fallback(call, variant, default)
 
 
 def _heads_first(x: torch.Tensor) -> torch.Tensor:

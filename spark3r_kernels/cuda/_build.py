@@ -88,6 +88,19 @@ def _load_aot() -> str | None:
     return spec.origin
 
 
+def loadable() -> bool:
+    """Whether :func:`load` can succeed without a GPU query: already loaded, an ahead-of-time module, or the
+    toolchain for a JIT build (nvcc via CUDA_HOME, and ninja). Used by ``backend="auto"`` to keep a machine
+    without a toolchain on the Triton kernels instead of failing."""
+    if _loaded_from is not None or importlib.util.find_spec(AOT_MODULE) is not None:
+        return True
+    if os.environ.get("SPARK3R_CUDA_JIT", "1") == "0":
+        return False
+    from torch.utils import cpp_extension
+
+    return cpp_extension.CUDA_HOME is not None and cpp_extension.is_ninja_available()
+
+
 def _load_jit(device: torch.device) -> str:
     if os.environ.get("SPARK3R_CUDA_JIT", "1") == "0":
         raise BuildError(

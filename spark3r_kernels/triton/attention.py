@@ -343,10 +343,10 @@ def _config(
 # registers, ~82 KB of shared memory each), so one program's softmax can overlap the other's MMAs. Larger
 # query tiles cut the K/V bytes each SM pulls from L2 per FLOP (at D=64 a 128-row tile needs ~32 B/clk/SM).
 _HALF_CONFIGS = [
-    _config(128, 128, 8, 2),
-    _config(128, 128, 8, 3),
-    _config(128, 128, 8, 2, flat=1, maxnreg=128),
     _config(128, 128, 8, 2, flat=3, maxnreg=128),
+    _config(128, 128, 8, 2, flat=1, maxnreg=128),
+    _config(128, 128, 8, 3),
+    _config(128, 128, 8, 2),
     _config(128, 64, 4, 3),
     _config(256, 64, 8, 2, flat=1),
     _config(256, 128, 8, 2, flat=3),
@@ -366,7 +366,12 @@ _INTERPRETER_CONFIGS = [_config(32, 32, 4, 1)]
 _SMEM_BYTES = 227 * 1024  # the most shared memory one program may use on sm_90
 # Below this many scores (B*H*Lq*Lkv, ~0.3 TFLOP at D=64: well under a millisecond) a fixed config runs.
 _TUNE_MIN_SCORES = 1 << 30
-_HALF_DEFAULT = {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 0}
+# Fastest of bench/gpu_attention.py's sweep (NVIDIA H200, 2026-12-15, bf16 D=64 P=1374): the flat loop with the
+# in-frame mask behind a uniform branch, 128x128, 8 warps, 2 stages, 128 registers: 436-439 TF/s against
+# cuDNN's 405-411 on the pre-gathered K/V in the same run (the loop nest at the same tile: 301 TF/s).
+_HALF_DEFAULT = {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 3, "maxnreg": 128}
+# D = 128 was never timed: the previous default (loop nest, no register cap, which would spill at D = 128).
+_HALF_DEFAULT_D128 = {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 0}
 _FP32_DEFAULT = {"BLOCK_M": 64, "BLOCK_N": 32, "num_warps": 4, "num_stages": 2, "FLAT": 1}
 
 
@@ -565,7 +570,10 @@ def frame_stride_attention(
     if _config is None and not _interpreting() and (small or os.environ.get("SPARK3R_TRITON_AUTOTUNE") == "0"):
         # Small problems: tuning (8 compiles and timed runs) would cost more than it could save.
         # SPARK3R_TRITON_AUTOTUNE=0 skips tuning everywhere (time-boxed benchmark runs on a fresh machine).
-        _config = _FP32_DEFAULT if q.dtype == torch.float32 else _HALF_DEFAULT
+        if q.dtype == torch.float32:
+            _config = _FP32_DEFAULT
+        else:
+            _config = _HALF_DEFAULT_D128 if D > 64 else _HALF_DEFAULT
     # Triton launches on the current device and the TMA scratch is allocated there: make it q's device.
     with torch.cuda.device(q.device) if q.is_cuda else contextlib.nullcontext():
         _launch(args, common, Lq, B * H, _config)

@@ -323,7 +323,9 @@ def _default_config(device: torch.device) -> dict:
     if device.type != "cuda":
         # Interpreter: small tiles keep numpy fast and make tests cross several tiles.
         return {"block_m": 32, "block_n": 32, "num_warps": 4, "num_stages": 1, "flat": False}
-    return {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 3, "flat": False}
+    # Fastest of bench/gpu_matching.py's sweep (NVIDIA H200, 2026-12-15): 41.0 ms / 338 TF/s at S=1000, against
+    # 52.6 ms for the 128x128 nested loop. The 128x256 tile reads 85 FLOP per byte from L2 instead of 64.
+    return {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 3, "flat": True}
 
 
 @torch.no_grad()
