@@ -570,10 +570,8 @@ def frame_stride_attention(
     if _config is None and not _interpreting() and (small or os.environ.get("SPARK3R_TRITON_AUTOTUNE") == "0"):
         # Small problems: tuning (8 compiles and timed runs) would cost more than it could save.
         # SPARK3R_TRITON_AUTOTUNE=0 skips tuning everywhere (time-boxed benchmark runs on a fresh machine).
-        if q.dtype == torch.float32:
-            _config = _FP32_DEFAULT
-        else:
-            _config = _HALF_DEFAULT_D128 if D > 64 else _HALF_DEFAULT
+        half_default = _HALF_DEFAULT_D128 if D > 64 else _HALF_DEFAULT
+        _config = _FP32_DEFAULT if q.dtype == torch.float32 else half_default
     # Triton launches on the current device and the TMA scratch is allocated there: make it q's device.
     with torch.cuda.device(q.device) if q.is_cuda else contextlib.nullcontext():
         _launch(args, common, Lq, B * H, _config)
