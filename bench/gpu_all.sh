@@ -4,7 +4,8 @@
 # (at most 8 files come back: keep it so).
 #   usage (device machine): bash bench/gpu_all.sh          stages: STAGES="tests cudatests table cudabench attn match"
 #   SKIP_CUDA_BUILD=1: no CUDA extension (Triton only); TABLE_TIMEOUT=s: the table stage's limit (default 150);
-#   CUDA_VARIANTS=0,9,10,11,12,13: the attention variants bench/gpu_cuda.py times
+#   CUDA_VARIANTS=0,9,10,11,12,13: the attention variants bench/gpu_cuda.py times;
+#   TRITON_TESTS_TIMEOUT=s (default 170: on an H200 the suite had not finished at 100 s)
 set -uo pipefail
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/out}
@@ -27,7 +28,7 @@ fi
 
 if want tests; then
   stamp "GPU parity tests (Triton)"
-  timeout 100 python -m pytest -q -p no:cacheprovider tests/test_triton_attention.py tests/test_triton_matching.py \
+  timeout ${TRITON_TESTS_TIMEOUT:-170} python -m pytest -q -p no:cacheprovider tests/test_triton_attention.py tests/test_triton_matching.py \
     tests/test_triton_merge.py 2>&1 | tail -40 >"$OUT/pytest_triton.log"
   tail -5 "$OUT/pytest_triton.log"
 fi
