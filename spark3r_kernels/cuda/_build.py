@@ -9,6 +9,7 @@ Environment: ``SPARK3R_CUDA_JIT=0`` forbids the JIT (only the ahead-of-time modu
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.util
 import os
@@ -96,6 +97,12 @@ def loadable() -> bool:
         return True
     if os.environ.get("SPARK3R_CUDA_JIT", "1") == "0":
         return False
+    return _toolchain_present()
+
+
+@functools.lru_cache(maxsize=1)
+def _toolchain_present() -> bool:
+    # Probed once per process: is_ninja_available() starts a subprocess.
     from torch.utils import cpp_extension
 
     return cpp_extension.CUDA_HOME is not None and cpp_extension.is_ninja_available()
