@@ -63,15 +63,8 @@ at::Tensor& frame_stride_attention_out(const at::Tensor& q, const at::Tensor& k,
               "), got ", variant);
   const bool wgmma = variant >= kAttnVariants;
   if (wgmma) {
-    TORCH_CHECK(wgmma_attention_built(), "spark3r_cuda.frame_stride_attention: variants ", kAttnVariants, "-",
-                kAttnVariants + kWgmmaAttnVariants - 1, " (wgmma) need the extension built for sm_90a; this build has "
-                "no sm_90a code");
-    int major = 0, minor = 0;
-    cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, q.get_device());
-    cudaDeviceGetAttribute(&minor, cudaDevAttrComputeCapabilityMinor, q.get_device());
-    TORCH_CHECK(major == 9 && minor == 0, "spark3r_cuda.frame_stride_attention: variants ", kAttnVariants, "-",
-                kAttnVariants + kWgmmaAttnVariants - 1, " (wgmma) run on compute capability 9.0 only, got ", major,
-                ".", minor);
+    check_wgmma_variant(wgmma_attention_built(), q.get_device(), "frame_stride_attention", kAttnVariants,
+                        kAttnVariants + kWgmmaAttnVariants - 1);
     TORCH_CHECK(D == 64 || D == 128, "spark3r_cuda.frame_stride_attention: the wgmma variants cover head dims 64 "
                 "and 128, got ", D);
   }

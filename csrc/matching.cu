@@ -67,14 +67,8 @@ std::tuple<at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric
               variant);
   const bool wgmma = variant >= kMatchVariants;
   if (wgmma) {
-    TORCH_CHECK(wgmma_matching_built(), "spark3r_cuda.cosine_matches: variants ", kMatchVariants, "-",
-                kMatchVariants + kWgmmaMatchVariants - 1, " (wgmma) need the extension built for sm_90a");
-    int major = 0, minor = 0;
-    cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, metric.get_device());
-    cudaDeviceGetAttribute(&minor, cudaDevAttrComputeCapabilityMinor, metric.get_device());
-    TORCH_CHECK(major == 9 && minor == 0, "spark3r_cuda.cosine_matches: variants ", kMatchVariants, "-",
-                kMatchVariants + kWgmmaMatchVariants - 1, " (wgmma) run on compute capability 9.0 only, got ", major,
-                ".", minor);
+    check_wgmma_variant(wgmma_matching_built(), metric.get_device(), "cosine_matches", kMatchVariants,
+                        kMatchVariants + kWgmmaMatchVariants - 1);
   }
 
   const c10::cuda::CUDAGuard guard(metric.device());

@@ -17,6 +17,16 @@ void check_cuda_tensor(const at::Tensor& t, const char* op, const char* name) {
   TORCH_CHECK(t.is_cuda(), "spark3r_cuda.", op, ": ", name, " must be a CUDA tensor, got one on ", t.device());
 }
 
+void check_wgmma_variant(bool built, int device, const char* op, int first_variant, int last_variant) {
+  TORCH_CHECK(built, "spark3r_cuda.", op, ": variants ", first_variant, "-", last_variant,
+              " (wgmma) need the extension built for sm_90a; this build has no sm_90a code");
+  int major = 0, minor = 0;
+  cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device);
+  cudaDeviceGetAttribute(&minor, cudaDevAttrComputeCapabilityMinor, device);
+  TORCH_CHECK(major == 9 && minor == 0, "spark3r_cuda.", op, ": variants ", first_variant, "-", last_variant,
+              " (wgmma) run on compute capability 9.0 only, got ", major, ".", minor);
+}
+
 int multiprocessor_count(int device) {
   static std::mutex mutex;
   static std::vector<int> counts;

@@ -31,6 +31,8 @@ at::Tensor unmerge(const at::Tensor& y, const at::Tensor& token_to_row);
 
 // Shared argument checks (defined in merge.cu).
 void check_cuda_tensor(const at::Tensor& t, const char* op, const char* name);
+// The wgmma kernels' preconditions: the build carries sm_90a code and `device` has compute capability 9.0.
+void check_wgmma_variant(bool built, int device, const char* op, int first_variant, int last_variant);
 int multiprocessor_count(int device);
 
 }  // namespace spark3r
