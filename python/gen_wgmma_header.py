@@ -18,11 +18,17 @@ def _wrap(items: list[str], indent: str, width: int = 110) -> str:
     return textwrap.fill(", ".join(items), width=width, initial_indent=indent, subsequent_indent=indent)
 
 
-def specialization(n: int, ctype: str, ptx: str) -> str:
+def _accumulator_operands(n: int) -> tuple[int, str, str]:
+    """The N/2 fp32 accumulators of an m64nNk16 wgmma: their count, asm placeholders and output constraints."""
     acc = n // 2
     regs = ", ".join(f"%{i}" for i in range(acc))
     regs = "\n".join(f'      "{line} "' for line in textwrap.wrap(regs, width=96))
     outs = _wrap([f'"+f"(d[{i}])' for i in range(acc)], "        ")
+    return acc, regs, outs
+
+
+def specialization(n: int, ctype: str, ptx: str) -> str:
+    acc, regs, outs = _accumulator_operands(n)
     return f"""template <>
 struct WgmmaRS<{n}, {ctype}> {{
   template <int TRANS_B>
@@ -41,10 +47,7 @@ struct WgmmaRS<{n}, {ctype}> {{
 
 
 def ss_specialization(n: int, ctype: str, ptx: str) -> str:
-    acc = n // 2
-    regs = ", ".join(f"%{i}" for i in range(acc))
-    regs = "\n".join(f'      "{line} "' for line in textwrap.wrap(regs, width=96))
-    outs = _wrap([f'"+f"(d[{i}])' for i in range(acc)], "        ")
+    acc, regs, outs = _accumulator_operands(n)
     return f"""template <>
 struct WgmmaSS<{n}, {ctype}> {{
   static __device__ __forceinline__ void run(float (&d)[{acc}], uint64_t desc_a, uint64_t desc_b, int scale_d) {{
