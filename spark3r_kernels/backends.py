@@ -1,52 +1,74 @@
-"""Backend choice: ``"torch"`` (reference), ``"triton"``, ``"cuda"`` and the static ``"auto"`` rule.
+"""Backends: their names, what each can run, the static ``"auto"`` rule, and their modules.
 
-Every backend is a module exposing the same four functions, already-validated inputs in:
+Every backend is a module exposing the same four functions, validated inputs in (SPEC, contract 1):
 
 - ``frame_stride_attention(q, k, v, *, num_frames, r_kv, scale) -> (B, H, Lq, D)``
-- ``cosine_matches(metric, layout) -> (scores (B, n_src) fp32, best_dst (B, n_src) int64)``
-- ``merge(x, plan)`` and ``unmerge(y, plan)``
+- ``cosine_matches(metric, layout) -> (scores (B, n_src) fp32, best_dst (B, n_src) int64, finite (B, N) bool)``
+- ``merge(x, plan)`` (0 in a row without members) and ``unmerge(y, plan)``
 
-``"auto"`` never times anything at run time: CPU tensors (and inputs that require grad) get
-``"torch"``; CUDA tensors get the per-op entry of :data:`AUTO_CUDA_BACKEND`, which records what
-``bench/RESULTS.md`` measured fastest. ``SPARK3R_BACKEND`` overrides ``"auto"``.
+What a backend cannot run is decided here, once, before any kernel starts (:func:`unsupported`): kernels
+assume their inputs fit. ``"auto"`` never times anything at run time: CPU tensors get ``"torch"``; CUDA
+tensors get the per-op entry of :data:`AUTO_CUDA_BACKEND`, which records what ``bench/RESULTS.md`` measured
+fastest, or the next backend that can run the inputs. ``SPARK3R_BACKEND`` overrides ``"auto"``.
+Inputs that require grad need a backend with a backward for the op (:data:`BACKWARD`; the reference has one
+for every op, see :mod:`spark3r_kernels.ops`).
 """
 
 from __future__ import annotations
 
 import importlib
 import os
-from types import ModuleType
+from collections.abc import Callable
 
 import torch
 
-__all__ = ["AUTO_CUDA_BACKEND", "BACKENDS", "OPS", "backend_module", "resolve_backend"]
+__all__ = [
+    "AUTO_CUDA_BACKEND",
+    "BACKENDS",
+    "BACKWARD",
+    "OPS",
+    "check_name",
+    "function",
+    "has_backward",
+    "requested",
+    "resolve",
+    "unsupported",
+]
 
 BACKENDS = ("auto", "torch", "triton", "cuda")
-OPS = ("attention", "match", "merge", "unmerge")
+OPS = ("plan", "merge", "unmerge", "attention")
 
 # Per op and GPU architecture (compute capability major); the None entry serves every other arch.
-# Keep in step with bench/RESULTS.md.
-# Hopper (9), NVIDIA H200, 2026-12-15, one run: attention Triton 436-439 TF/s vs CUDA 356-363; matching CUDA
-# (wgmma) 30.9 ms vs Triton 41.0 ms at S=1000; merge equal (1.37 ms); unmerge Triton 0.92 vs CUDA 1.04 ms.
-# A "cuda" entry falls back to "triton" where the extension can neither load nor be built (no nvcc / ninja).
+# Keep in step with bench/RESULTS.md. A "cuda" entry falls back to "triton" where the extension can neither
+# load nor be built (no nvcc / ninja), and any entry to the next backend that can run the inputs.
 AUTO_CUDA_BACKEND: dict[int | None, dict[str, str]] = {
-    9: {"attention": "triton", "match": "cuda", "merge": "triton", "unmerge": "triton"},
-    None: {"attention": "triton", "match": "triton", "merge": "triton", "unmerge": "triton"},
+    9: {"attention": "triton", "plan": "cuda", "merge": "triton", "unmerge": "triton"},
+    None: {"attention": "triton", "plan": "triton", "merge": "triton", "unmerge": "triton"},
 }
 
-_MODULES = {
-    "torch": "spark3r_kernels.reference",
-    "triton": "spark3r_kernels.triton",
-    "cuda": "spark3r_kernels.cuda",
-}
+# Head dims the fused attention kernels are built for; the reference takes any.
+FUSED_HEAD_DIMS = (32, 64, 128)
+_HALF = (torch.float16, torch.bfloat16)
+# Triton attention puts b*H on grid axis 1, which CUDA caps at 65,535 programs.
+_MAX_GRID_Y = 65535
+
+# (op, backend) -> backward formula; see spark3r_kernels.ops.register_backward for each op's signature.
+BACKWARD: dict[tuple[str, str], Callable] = {}
+
+_MODULES = {"torch": "spark3r_kernels.reference", "triton": "spark3r_kernels.triton", "cuda": "spark3r_kernels.cuda"}
+_FUNCTIONS: dict[tuple[str, str], Callable] = {}
 
 
-def backend_module(name: str) -> ModuleType:
-    """Import (lazily) the module implementing backend ``name``."""
-    return importlib.import_module(_MODULES[name])
+def function(backend: str, name: str) -> Callable:
+    """Backend ``backend``'s ``name`` (e.g. ``"merge"``): its module is imported on first use, once."""
+    fn = _FUNCTIONS.get((backend, name))
+    if fn is None:
+        fn = _FUNCTIONS[(backend, name)] = getattr(importlib.import_module(_MODULES[backend]), name)
+    return fn
 
 
-def _check_name(backend: object, argument: str = "backend") -> str:
+def check_name(backend: object, argument: str = "backend") -> str:
+    """``backend`` itself when it is one of :data:`BACKENDS`, else a ``ValueError`` naming ``argument``."""
     if not isinstance(backend, str) or backend not in BACKENDS:
         raise ValueError(f"unknown {argument}={backend!r}; allowed: {', '.join(map(repr, BACKENDS))}")
     return backend
@@ -62,36 +84,83 @@ def _triton_interpreter_on() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
-def resolve_backend(backend: str, op: str, *tensors: torch.Tensor | None) -> str:
-    """Concrete backend for ``op`` on ``tensors`` (raises ``ValueError`` when it cannot run them)."""
-    _check_name(backend)
-    present = [t for t in tensors if t is not None]
-    device = present[0].device
-    needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in present)
-    if backend == "auto":
-        env = os.environ.get("SPARK3R_BACKEND")
-        if env:
-            backend = _check_name(env, "SPARK3R_BACKEND (environment variable)")
-    if backend == "auto":
-        if device.type != "cuda" or needs_grad:
-            return "torch"
-        major = torch.cuda.get_device_capability(device)[0]
-        choice = AUTO_CUDA_BACKEND.get(major, AUTO_CUDA_BACKEND[None])[op]
-        if choice == "cuda" and not _cuda_loadable():
-            choice = "triton"
-        return choice
+def unsupported(
+    backend: str,
+    op: str,
+    device: torch.device,
+    dtype: torch.dtype,
+    *,
+    head_dim: int = 0,
+    batch_heads: int = 0,
+    needs_grad: bool = False,
+) -> str | None:
+    """Why ``backend`` cannot run ``op`` on such inputs, or ``None`` when it can."""
     if backend == "torch":
-        return backend
-    if needs_grad:
-        raise ValueError(
+        return None
+    if needs_grad and not has_backward(backend, op):
+        return (
             f"backend={backend!r} is inference-only but an input requires grad; use backend='torch' "
             "(differentiable) or backend='auto' (which picks it), or run under torch.no_grad()"
         )
     if backend == "cuda" and device.type != "cuda":
-        raise ValueError(f"backend='cuda' needs CUDA tensors, got tensors on {device}; use backend='torch' on CPU")
+        return f"backend='cuda' needs CUDA tensors, got tensors on {device}; use backend='torch' on CPU"
     if backend == "triton" and device.type != "cuda" and not (device.type == "cpu" and _triton_interpreter_on()):
-        raise ValueError(
+        return (
             f"backend='triton' needs CUDA tensors (or CPU tensors with TRITON_INTERPRET=1 set before "
             f"import), got tensors on {device}; use backend='torch' on CPU"
         )
-    return backend
+    if op == "attention" and head_dim not in FUSED_HEAD_DIMS:
+        return (
+            f"backend={backend!r} runs attention for head dims {FUSED_HEAD_DIMS}, got D={head_dim}; "
+            "use backend='torch' (any head dim)"
+        )
+    if backend == "triton" and op == "attention" and batch_heads > _MAX_GRID_Y:
+        return f"backend='triton' runs attention for B * H <= {_MAX_GRID_Y}, got {batch_heads}; split the batch"
+    if backend == "cuda" and op in ("attention", "plan") and dtype not in _HALF:
+        return (
+            f"backend='cuda' runs {op} in float16 or bfloat16 on tensor cores, got {dtype}; cast (e.g. under "
+            "torch.autocast) or use backend='triton' / 'torch'"
+        )
+    return None
+
+
+def requested(backend: str) -> str:
+    """``backend`` after the ``SPARK3R_BACKEND`` override of ``"auto"`` (``backend`` passed :func:`check_name`)."""
+    env = os.environ.get("SPARK3R_BACKEND") if backend == "auto" else None
+    return check_name(env, "SPARK3R_BACKEND (environment variable)") if env else backend
+
+
+def has_backward(backend: str, *ops: str) -> bool:
+    """Whether ``backend`` can run these ops on inputs that require grad."""
+    return backend in ("auto", "torch") or all((op, backend) in BACKWARD for op in ops)
+
+
+def resolve(
+    backend: str,
+    op: str,
+    device: torch.device,
+    dtype: torch.dtype,
+    *,
+    head_dim: int = 0,
+    batch_heads: int = 0,
+    needs_grad: bool = False,
+) -> str:
+    """The concrete backend for ``op`` (``"torch"``, ``"triton"`` or ``"cuda"``); ``ValueError`` when the
+    requested one cannot run the inputs. ``backend`` must have passed :func:`check_name`."""
+    limits = dict(head_dim=head_dim, batch_heads=batch_heads, needs_grad=needs_grad)
+    backend = requested(backend)
+    if backend != "auto":
+        reason = unsupported(backend, op, device, dtype, **limits)
+        if reason is not None:
+            raise ValueError(reason)
+        return backend
+    if device.type != "cuda":
+        return "torch"
+    major = torch.cuda.get_device_capability(device)[0]
+    choice = AUTO_CUDA_BACKEND.get(major, AUTO_CUDA_BACKEND[None])[op]
+    for name in dict.fromkeys((choice, "triton", "torch")):
+        if name == "cuda" and not _cuda_loadable():
+            continue
+        if unsupported(name, op, device, dtype, **limits) is None:
+            return name
+    return "torch"

@@ -20,16 +20,15 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import torch
 import torch.distributed as dist
 
-from . import api
-from .api import _check_int, _check_qkv, _check_tensor, _reject_sdpa_extras
-from .plan import resolve_patch_hw
-from .schedule import _check_factor, get_preset, layer_r_kv, reduction_factors
+from . import api, ops
+from .problem import asym_problem, check_int, needs_grad
+from .schedule import check_factor, resolve_factors
 
 __all__ = ["FrameChunks", "all_gather_frames", "asym_sdpa", "frame_chunks", "gather_kept_kv", "kept_frame_count"]
 
@@ -169,8 +168,8 @@ def frame_chunks(num_frames: int, frame_offset: int, *, group=None) -> FrameChun
     rank, world, backend = _group_info(group)
     error = None
     try:
-        _check_int(num_frames, "num_frames", 1)
-        _check_int(frame_offset, "frame_offset", 0)
+        check_int(num_frames, "num_frames", 1)
+        check_int(frame_offset, "frame_offset", 0)
     except (TypeError, ValueError) as exc:
         error = exc
     ok = error is None
@@ -397,63 +396,58 @@ def asym_sdpa(
     error: Exception | None = None
     meta = [0] * len(_FIELDS)
     try:
-        _reject_sdpa_extras(attn_mask, dropout_p, is_causal, enable_gqa)
-        q, k, v = _check_qkv(q, k, v, query_length_free=False)
-        if torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)):
+        p, q, k, v, metric = asym_problem(
+            q,
+            k,
+            v,
+            num_frames=num_frames,
+            patch_hw=patch_hw,
+            num_special=num_special,
+            r_q=r_q,
+            r_kv=r_kv,
+            preset=preset,
+            layer=layer,
+            multiplier=multiplier,
+            group_size=group_size,
+            protect_first_frame=protect_first_frame,
+            metric=metric,
+            scale=scale,
+            backend=backend,
+            attn_mask=attn_mask,
+            dropout_p=dropout_p,
+            is_causal=is_causal,
+            enable_gqa=enable_gqa,
+            frame_offset=frame_offset,
+            frames_note=" (num_frames is this rank's LOCAL frame count: N_local = num_frames * P)",
+        )
+        if needs_grad(q, k, v):
             raise ValueError(
                 "spark3r_kernels.distributed.asym_sdpa is inference-only (its K/V all-gather carries no "
                 "gradient): run it under torch.no_grad() / torch.inference_mode()"
             )
-        B, H, N, D = q.shape
-        try:
-            n_loc = api._check_frames(N, num_frames)
-            h, w = resolve_patch_hw(N // n_loc, num_special, patch_hw)
-        except ValueError as exc:
-            raise ValueError(f"{exc} (num_frames is this rank's LOCAL frame count: N_local = num_frames * P)") from None
-        _check_int(frame_offset, "frame_offset", 0)
-        _check_int(num_special, "num_special", 0)
-        _check_int(group_size, "group_size", 1)
-        if not isinstance(protect_first_frame, bool):
-            raise TypeError(f"protect_first_frame must be a bool, got {protect_first_frame!r}")
         if not isinstance(allow_split_groups, bool):
             raise TypeError(f"allow_split_groups must be a bool, got {allow_split_groups!r}")
-        if (preset is None) != (layer is None):
-            raise ValueError(
-                f"preset and layer go together (got preset={preset!r}, layer={layer!r}): the layer-adaptive "
-                "rule needs the layer's index among the preset's global layers"
-            )
-        if preset is not None:
-            get_preset(preset)
-        r_q = None if r_q is None else _check_factor(r_q, "r_q")
-        r_kv = None if r_kv is None else _check_factor(r_kv, "r_kv")
-        P = N // n_loc
-        if metric is not None:
-            metric = _check_tensor(metric, "metric", (3,))
-            if metric.shape[:2] != (B, N):
-                raise ValueError(f"metric must be (B, N_local, C) = ({B}, {N}, C), got {tuple(metric.shape)}")
-            api._same_device({"q": q, "metric": metric})
         if chunks is not None:
             if not isinstance(chunks, FrameChunks):
                 raise TypeError(f"chunks must be a FrameChunks (from frame_chunks), got {type(chunks).__name__}")
-            if (chunks.rank, chunks.world_size) != (rank, world) or (chunks.frame_offset, chunks.local_frames) != (
-                frame_offset,
-                n_loc,
-            ):
+            here = (rank, world, frame_offset, p.num_frames)
+            if (chunks.rank, chunks.world_size, chunks.frame_offset, chunks.local_frames) != here:
                 raise ValueError(
                     f"chunks ({chunks.describe()}) do not describe this call on rank {rank} of {world}: "
-                    f"frame_offset={frame_offset}, num_frames={n_loc}"
+                    f"frame_offset={frame_offset}, num_frames={p.num_frames}"
                 )
+        h, w = p.patch_hw or (0, 0)
         meta = [
             1,
             frame_offset,
-            n_loc,
-            P,
-            B,
-            H,
-            D,
-            _DTYPE_CODE[q.dtype],
-            _NONE if r_q is None else r_q,
-            _NONE if r_kv is None else r_kv,
+            p.num_frames,
+            p.tokens_per_frame,
+            p.batch,
+            p.heads,
+            p.head_dim,
+            _DTYPE_CODE[p.dtype],
+            _NONE if r_q is None else check_factor(r_q, "r_q"),
+            _NONE if r_kv is None else check_factor(r_kv, "r_kv"),
             group_size,
             num_special,
             h,
@@ -483,16 +477,10 @@ def asym_sdpa(
         chunks = _chunks_from_rows([row[1:3] for row in rows], rank)
 
     S = chunks.num_frames
-    auto_rq, auto_rkv = reduction_factors(S)
-    r_q = auto_rq if r_q is None else r_q
-    r_kv = auto_rkv if r_kv is None else r_kv
-    if preset is not None:
-        layer_kv = layer_r_kv(get_preset(preset), layer, r_kv, multiplier)
-        if layer_kv is None:  # a layer left unaccelerated: plain attention over every frame
-            r_q, r_kv = 1, 1
-        else:
-            r_kv = layer_kv
-    if r_q > 1 and not allow_split_groups:
+    # The factors follow the whole video's frame count; a layer left unaccelerated attends to every frame.
+    r_q, r_kv, accelerated = resolve_factors(S, r_q, r_kv, preset=preset, layer=layer, multiplier=multiplier)
+    p = p.with_factors(r_q, r_kv, True) if accelerated else p.with_factors(1, 1, True)
+    if p.r_q > 1 and not allow_split_groups:
         split = chunks.split_group_ranks(group_size)
         if split:
             raise ValueError(
@@ -501,29 +489,18 @@ def asym_sdpa(
                 f"a multiple of {group_size}, or pass allow_split_groups=True to match each side of a split "
                 "group separately (a plan that differs from the single-process one)"
             )
-    scale = 1.0 / math.sqrt(D) if scale is None else float(scale)
 
     # The all-gather runs while this rank matches and merges its queries, which need no other rank.
-    finish_gather = _start_gather(k, v, chunks, r_kv, group, async_op=True)
-    n_kept = math.ceil(S / r_kv)
-    if r_q == 1:
-        k_kept, v_kept = finish_gather()
-        return api.frame_stride_attention(q, k_kept, v_kept, num_frames=n_kept, r_kv=1, scale=scale, backend=backend)
-    plan = api.plan_merge(
-        q if metric is None else metric,
-        num_frames=n_loc,
-        r_q=r_q,
-        patch_hw=(h, w),
-        num_special=num_special,
-        group_size=group_size,
-        protect_first_frame=protect_first_frame,
-        backend=backend,
-        frame_offset=chunks.frame_offset,
-    )
-    q_merged = api.merge(q, plan, backend=backend)
-    k_kept, v_kept = finish_gather()
-    y = api.frame_stride_attention(q_merged, k_kept, v_kept, num_frames=n_kept, r_kv=1, scale=scale, backend=backend)
-    return api.unmerge(y, plan, backend=backend)
+    finish_gather = _start_gather(k, v, chunks, p.r_kv, group, async_op=True)
+    # Attention over the gathered kept frames: every one of them is kept.
+    kept = replace(p, num_frames=math.ceil(S / p.r_kv), r_kv=1)
+    with api._no_autocast(q.device):
+        if p.r_q == 1:
+            return api._attention(kept, q, *finish_gather())
+        plan = api._plan(p, q if metric is None else metric)
+        q_merged = ops.merge(q, plan.token_to_row, plan.row_counts, p.backends["merge"])
+        y = api._attention(kept, q_merged, *finish_gather())
+        return ops.unmerge(y, plan.token_to_row, p.backends["unmerge"])
 
 
 def _show(name: str, value: int) -> str:

@@ -1,7 +1,8 @@
 """Shapes-only structure of intra-group query merging (SPEC section 1), and the merge plan.
 
 Nothing here looks at token values except :func:`plan_from_matches`, which turns each source's
-(best score, best destination) into the plan with vectorised torch ops (no host sync, any device).
+(best score, best destination) and each token's finiteness into the plan with vectorised torch ops (any
+device; one host sync reads the row count).
 
 Layout of a sequence: ``N = S * P`` tokens, frame-major; each frame holds ``num_special`` special
 tokens, then an ``h x w`` patch grid in row-major order.
@@ -20,6 +21,7 @@ __all__ = [
     "MergePlan",
     "cell_size",
     "identity_plan",
+    "layout_num_rows",
     "merge_layout",
     "plan_from_matches",
     "resolve_patch_hw",
@@ -76,7 +78,9 @@ class MergeLayout:
     src_offsets : (G+1,) int64   sources of group g are ``src_index[src_offsets[g]:src_offsets[g+1]]``
     dst_index : (n_dst,) int64   token index of each destination
     dst_offsets : (G+1,) int64   destinations of group g, as for sources
-    merge_counts : (G,) int64    ``m_g``, sources merged in group g
+    merge_counts : (G,) int64    ``m_g``, sources merged in group g when every metric row is finite
+    frame_group : (S,) int64     group of each frame
+    group_tokens : (G,) int64    ``n_g``, tokens of group g (all tokens of its frames)
     frame_offset : int           global index of this sequence's first frame (0 unless the sequence is
                                  one chunk of a longer video, as in ``spark3r_kernels.distributed``)
     """
@@ -97,6 +101,8 @@ class MergeLayout:
     dst_index: torch.Tensor
     dst_offsets: torch.Tensor
     merge_counts: torch.Tensor
+    frame_group: torch.Tensor
+    group_tokens: torch.Tensor
     # Host copies of the offsets, for launchers that size grids without a device sync.
     src_offsets_host: tuple[int, ...] = field(repr=False)
     dst_offsets_host: tuple[int, ...] = field(repr=False)
@@ -135,6 +141,23 @@ def _frame_roles(h: int, w: int, num_special: int, cell: int, frame: int) -> tup
     return src, dst
 
 
+@dataclass(frozen=True)
+class _HostLayout:
+    """The layout as Python ints only: safe to build while tracing (no tensor is created)."""
+
+    cell: int
+    num_groups: int
+    num_rows: int
+    src_index: list[int]
+    src_group: list[int]
+    src_offsets: tuple[int, ...]
+    dst_index: list[int]
+    dst_offsets: tuple[int, ...]
+    merge_counts: tuple[int, ...]
+    frame_group: list[int]
+    group_tokens: list[int]
+
+
 @lru_cache(maxsize=64)
 def _layout_host(
     num_frames: int,
@@ -145,7 +168,7 @@ def _layout_host(
     group_size: int,
     protect_first_frame: bool,
     frame_offset: int = 0,
-) -> tuple:
+) -> _HostLayout:
     h, w = patch_hw
     P = tokens_per_frame
     cell = cell_size(r_q)
@@ -153,42 +176,63 @@ def _layout_host(
     # [frame_offset, frame_offset + num_frames); with frame_offset = 0 that is the plain grouping.
     first_group = frame_offset // group_size
     num_groups = -(-(frame_offset + num_frames) // group_size) - first_group
-    src_parts, dst_parts = [], []
+    src_index, src_group, dst_index, frame_group, group_tokens = [], [], [], [], []
     src_off, dst_off, counts = [0], [0], []
-    cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    roles: dict[int, tuple[list[int], list[int]]] = {}
     for g in range(num_groups):
         g0 = (first_group + g) * group_size
         f0 = max(g0, frame_offset) - frame_offset
         f1 = min(g0 + group_size, frame_offset + num_frames) - frame_offset
-        g_src, g_dst = [], []
+        n_src0, n_dst0 = len(src_index), len(dst_index)
         for f in range(f0, f1):
+            frame_group.append(g)
             f_global = f + frame_offset  # cyclic offsets and frame-0 protection use global indices
             if protect_first_frame and f_global == 0:
                 continue
             o = f_global % (cell * cell)
-            if o not in cache:
-                s, d = _frame_roles(h, w, num_special, cell, f_global)
-                cache[o] = (torch.tensor(s, dtype=torch.int64), torch.tensor(d, dtype=torch.int64))
-            s, d = cache[o]
-            g_src.append(s + f * P)
-            g_dst.append(d + f * P)
-        s_cat = torch.cat(g_src) if g_src else torch.empty(0, dtype=torch.int64)
-        d_cat = torch.cat(g_dst) if g_dst else torch.empty(0, dtype=torch.int64)
+            if o not in roles:
+                roles[o] = _frame_roles(h, w, num_special, cell, f_global)
+            s, d = roles[o]
+            src_index.extend(i + f * P for i in s)
+            dst_index.extend(i + f * P for i in d)
+        n_src, n_dst = len(src_index) - n_src0, len(dst_index) - n_dst0
         n_g = (f1 - f0) * P
         t_g = -(-n_g // r_q)
-        m_g = 0 if d_cat.numel() == 0 else min(max(n_g - t_g, 0), s_cat.numel())
-        src_parts.append(s_cat)
-        dst_parts.append(d_cat)
-        src_off.append(src_off[-1] + s_cat.numel())
-        dst_off.append(dst_off[-1] + d_cat.numel())
-        counts.append(m_g)
-    src_index = torch.cat(src_parts) if src_parts else torch.empty(0, dtype=torch.int64)
-    dst_index = torch.cat(dst_parts) if dst_parts else torch.empty(0, dtype=torch.int64)
-    src_group = torch.repeat_interleave(
-        torch.arange(num_groups, dtype=torch.int64), torch.tensor(src_off[1:]) - torch.tensor(src_off[:-1])
+        counts.append(0 if n_dst == 0 else min(max(n_g - t_g, 0), n_src))
+        src_group.extend([g] * n_src)
+        src_off.append(len(src_index))
+        dst_off.append(len(dst_index))
+        group_tokens.append(n_g)
+    return _HostLayout(
+        cell=cell,
+        num_groups=num_groups,
+        num_rows=num_frames * P - sum(counts),
+        src_index=src_index,
+        src_group=src_group,
+        src_offsets=tuple(src_off),
+        dst_index=dst_index,
+        dst_offsets=tuple(dst_off),
+        merge_counts=tuple(counts),
+        frame_group=frame_group,
+        group_tokens=group_tokens,
     )
-    num_rows = num_frames * P - sum(counts)
-    return cell, num_groups, num_rows, src_index, src_group, src_off, dst_index, dst_off, counts
+
+
+def layout_num_rows(
+    *,
+    num_frames: int,
+    tokens_per_frame: int,
+    patch_hw: tuple[int, int],
+    num_special: int,
+    r_q: int,
+    group_size: int,
+    protect_first_frame: bool,
+    frame_offset: int = 0,
+) -> int:
+    """``R`` of a plan whose metric rows are all finite (the smallest ``R`` any input can give); no tensors."""
+    return _layout_host(
+        num_frames, tokens_per_frame, patch_hw, num_special, r_q, group_size, protect_first_frame, frame_offset
+    ).num_rows
 
 
 def merge_layout(
@@ -205,7 +249,7 @@ def merge_layout(
 ) -> MergeLayout:
     """Build (or fetch from cache) the shapes-only layout of SPEC section 1.
 
-    Arguments are assumed validated by the caller (see ``spark3r_kernels.api``) except the grid,
+    Arguments are assumed validated by the caller (see ``spark3r_kernels.problem``) except the grid,
     which is resolved here. ``frame_offset > 0`` describes frames ``[frame_offset, frame_offset +
     num_frames)`` of a longer video (token indices stay local): groups, the cyclic destination offset
     ``f % s^2`` and frame-0 protection use global frame indices, and a group straddling either end of
@@ -238,12 +282,12 @@ def _layout_on_device(
     device: torch.device,
     frame_offset: int = 0,
 ) -> MergeLayout:
-    cell, num_groups, num_rows, src_index, src_group, src_off, dst_index, dst_off, counts = _layout_host(
+    host = _layout_host(
         num_frames, tokens_per_frame, patch_hw, num_special, r_q, group_size, protect_first_frame, frame_offset
     )
 
     def dev(x):
-        return x.to(device) if isinstance(x, torch.Tensor) else torch.tensor(x, dtype=torch.int64, device=device)
+        return torch.tensor(x, dtype=torch.int64, device=device)
 
     return MergeLayout(
         num_frames=num_frames,
@@ -253,18 +297,20 @@ def _layout_on_device(
         r_q=r_q,
         group_size=group_size,
         protect_first_frame=protect_first_frame,
-        cell=cell,
-        num_groups=num_groups,
-        num_rows=num_rows,
-        src_index=dev(src_index),
-        src_group=dev(src_group),
-        src_offsets=dev(src_off),
-        dst_index=dev(dst_index),
-        dst_offsets=dev(dst_off),
-        merge_counts=dev(counts),
-        src_offsets_host=tuple(src_off),
-        dst_offsets_host=tuple(dst_off),
-        merge_counts_host=tuple(counts),
+        cell=host.cell,
+        num_groups=host.num_groups,
+        num_rows=host.num_rows,
+        src_index=dev(host.src_index),
+        src_group=dev(host.src_group),
+        src_offsets=dev(host.src_offsets),
+        dst_index=dev(host.dst_index),
+        dst_offsets=dev(host.dst_offsets),
+        merge_counts=dev(host.merge_counts),
+        frame_group=dev(host.frame_group),
+        group_tokens=dev(host.group_tokens),
+        src_offsets_host=host.src_offsets,
+        dst_offsets_host=host.dst_offsets,
+        merge_counts_host=host.merge_counts,
         frame_offset=frame_offset,
     )
 
@@ -279,9 +325,13 @@ class MergePlan:
         Row of token ``n`` in the merged sequence (a merged source maps to its destination's row).
         Rows keep the original order of their representative tokens (SPEC: canonical order).
     num_rows : int
-        ``R``, the same for every batch element.
+        ``R``, the largest row count over the batch. It is the layout's ``num_rows`` when every metric row
+        is finite; a token with a non-finite metric row keeps a row of its own and its group merges fewer,
+        so a batch element may need fewer rows than ``R``: its trailing rows are empty (no member; merge
+        writes 0 there, unmerge never reads them).
     layout : MergeLayout or None
-        The shapes-only structure it was built from (``None`` for the identity plan).
+        The shapes-only structure it was built from (``None`` for the identity plan, and inside
+        ``torch.compile``, where the plan is the output of the ``spark3r::plan`` operator).
     """
 
     token_to_row: torch.Tensor
@@ -299,21 +349,20 @@ class MergePlan:
 
     @property
     def factor(self) -> float:
-        """Achieved reduction factor ``N / R``."""
-        return self.num_tokens / self.num_rows
+        """Achieved reduction factor ``N / R`` (1.0 for an empty sequence)."""
+        return self.num_tokens / self.num_rows if self.num_rows else 1.0
 
     @property
     def is_identity(self) -> bool:
-        return self.num_rows == self.num_tokens
+        """Every token is its own row. Only a plan whose ``num_rows`` is a Python int can tell (inside
+        ``torch.compile`` the row count of a computed plan is a symbolic size): otherwise False."""
+        return isinstance(self.num_rows, int) and isinstance(self.num_tokens, int) and self.num_rows == self.num_tokens
 
     @property
     def row_counts(self) -> torch.Tensor:
-        """(B, R) int64: number of tokens averaged into each row."""
+        """(B, R) int64: number of tokens averaged into each row (0 for an empty trailing row)."""
         if "row_counts" not in self._cache:
-            t2r = self.token_to_row
-            counts = torch.zeros(t2r.shape[0], self.num_rows, dtype=torch.int64, device=t2r.device)
-            counts.scatter_add_(1, t2r, torch.ones_like(t2r))
-            self._cache["row_counts"] = counts
+            self._cache["row_counts"] = _row_counts(self.token_to_row, self.num_rows)
         return self._cache["row_counts"]
 
     @property
@@ -356,46 +405,75 @@ class MergePlan:
         )
 
 
+def _row_counts(token_to_row: torch.Tensor, num_rows: int) -> torch.Tensor:
+    counts = torch.zeros(token_to_row.shape[0], num_rows, dtype=torch.int64, device=token_to_row.device)
+    return counts.scatter_add_(1, token_to_row, torch.ones_like(token_to_row))
+
+
 def identity_plan(batch_size: int, num_tokens: int, device: torch.device | str = "cpu") -> MergePlan:
     """The plan of ``r_q == 1``: every token is its own row."""
     t2r = torch.arange(num_tokens, device=device, dtype=torch.int64).expand(batch_size, num_tokens).contiguous()
     return MergePlan(t2r, num_tokens, None)
 
 
-def plan_from_matches(scores: torch.Tensor, best_dst: torch.Tensor, layout: MergeLayout) -> MergePlan:
-    """Pick the top-``m_g`` sources of every group and build ``token_to_row``.
+def plan_from_matches(
+    scores: torch.Tensor, best_dst: torch.Tensor, finite: torch.Tensor, layout: MergeLayout
+) -> MergePlan:
+    """Pick the top-``m_g`` sources of every group and build ``token_to_row`` (SPEC sections 1 and 3b).
 
     Parameters
     ----------
     scores : (B, n_src) float32
-        Each source's best cosine similarity, sources in ``layout.src_index`` order.
+        Each source's best cosine similarity, sources in ``layout.src_index`` order; ``-inf`` for a source
+        that cannot merge (its metric row is not finite, or its group has no finite destination).
     best_dst : (B, n_src) int64 (or int32)
-        Token index of each source's best destination (inside its group).
+        Token index of each source's best destination (inside its group, never a non-finite one).
+    finite : (B, N) bool
+        Whether each token's metric row holds only finite values.
     layout : MergeLayout
 
-    Ties in the score go to the smaller token index first (SPEC). Vectorised, no host sync.
+    Returns
+    -------
+    MergePlan with ``num_rows`` the largest row count over the batch.
+
+    A token whose metric row is not finite is planned as if absent: its group's ``n_g`` does not count
+    it, so ``t_g = ceil(n_g / r_q)`` and ``m_g = clamp(n_g - t_g, 0, sources with a finite score)``; it
+    keeps a row of its own. Ties in the score go to the smaller token index first (SPEC). Vectorised;
+    the one host sync reads ``R`` (the merged tensor's size depends on the data once a row is not finite).
     """
     B = scores.shape[0]
     device = scores.device
     N = layout.num_tokens
     n_src = layout.num_sources
     src_group = layout.src_group
+    # Per (batch, group): tokens present (finite rows) and sources able to merge (a finite score).
+    absent = (~finite).view(B, layout.num_frames, layout.tokens_per_frame).sum(-1)
+    n_g = layout.group_tokens - torch.zeros(B, layout.num_groups, dtype=torch.int64, device=device).index_add_(
+        1, layout.frame_group, absent
+    )
+    eligible = torch.zeros(B, layout.num_groups, dtype=torch.int64, device=device).index_add_(
+        1, src_group, (scores > float("-inf")).to(torch.int64)
+    )
+    t_g = torch.div(n_g + layout.r_q - 1, layout.r_q, rounding_mode="floor")
+    merge_counts = torch.minimum((n_g - t_g).clamp_min(0), eligible)  # (B, G)
     # Rank sources inside their group by descending score: a stable sort by score, then a stable
     # sort by group, keeps ascending token order among equal scores (sources are listed ascending).
+    # Sources that cannot merge (-inf) rank last, and m_g never exceeds the ones that can.
     order = torch.sort(scores.float(), dim=1, descending=True, stable=True).indices
     order = torch.gather(order, 1, torch.sort(src_group[order], dim=1, stable=True).indices)
     position = torch.arange(n_src, device=device, dtype=torch.int64)
     rank_in_group = position - layout.src_offsets[src_group]  # sorted order is group-major again
-    merged_sorted = rank_in_group < layout.merge_counts[src_group]
+    merged_sorted = rank_in_group < torch.gather(merge_counts, 1, src_group.expand(B, n_src))
     merged = torch.zeros(B, n_src, dtype=torch.bool, device=device)
-    merged.scatter_(1, order, merged_sorted.expand(B, n_src))
+    merged.scatter_(1, order, merged_sorted)
 
     is_merged_token = torch.zeros(B, N, dtype=torch.bool, device=device)
     is_merged_token[:, layout.src_index] = merged
     row_of_kept = torch.cumsum((~is_merged_token).to(torch.int64), dim=1) - 1
-    # best_dst is -1 in groups without destinations; those sources never merge, any index will do
+    # best_dst is -1 for sources that cannot merge; those never do, any index will do
     src_row = torch.gather(row_of_kept, 1, best_dst.to(torch.int64).clamp_min(0).expand(B, n_src))
     token_to_row = row_of_kept
     src_rows_now = token_to_row[:, layout.src_index]
     token_to_row[:, layout.src_index] = torch.where(merged, src_row, src_rows_now)
-    return MergePlan(token_to_row, layout.num_rows, layout)
+    num_rows = layout.num_rows if B == 0 else N - int(merge_counts.sum(1).min())
+    return MergePlan(token_to_row, num_rows, layout)

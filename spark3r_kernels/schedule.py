@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["PRESETS", "Preset", "get_preset", "layer_r_kv", "reduction_factors"]
+__all__ = ["PRESETS", "Preset", "check_factor", "get_preset", "layer_r_kv", "reduction_factors", "resolve_factors"]
 
 
 def _check_num_frames(num_frames: int, name: str = "num_frames") -> int:
@@ -16,7 +16,8 @@ def _check_num_frames(num_frames: int, name: str = "num_frames") -> int:
     return num_frames
 
 
-def _check_factor(value, name: str) -> int:
+def check_factor(value: object, name: str) -> int:
+    """A reduction factor (or multiplier): an int >= 1; an integral float is accepted as its int."""
     if isinstance(value, bool) or not isinstance(value, int):
         if isinstance(value, float) and value.is_integer() and value >= 1:
             return int(value)
@@ -73,7 +74,7 @@ class Preset:
                 raise ValueError(f"Preset {label} layers {bad} are outside 0..{num_layers - 1}")
         if high_set & skip_set:
             raise ValueError(f"Preset layers {sorted(high_set & skip_set)} are both high-sensitivity and skipped")
-        _check_factor(multiplier, "multiplier")
+        check_factor(multiplier, "multiplier")
         object.__setattr__(self, "num_layers", num_layers)
         object.__setattr__(self, "high", high_set)
         object.__setattr__(self, "skip", skip_set)
@@ -117,10 +118,44 @@ def layer_r_kv(preset: str | Preset, layer: int, r_kv: int, multiplier: int | No
         raise TypeError(f"layer must be an int, got {type(layer).__name__} ({layer!r})")
     if not 0 <= layer < p.num_layers:
         raise ValueError(f"layer={layer} is out of range for preset {p.name!r}: allowed 0..{p.num_layers - 1}")
-    r_kv = _check_factor(r_kv, "r_kv")
-    mult = p.multiplier if multiplier is None else _check_factor(multiplier, "multiplier")
+    r_kv = check_factor(r_kv, "r_kv")
+    mult = p.multiplier if multiplier is None else check_factor(multiplier, "multiplier")
     if layer in p.skip:
         return None
     if layer in p.high:
         return r_kv
     return mult * r_kv
+
+
+def resolve_factors(
+    num_frames: int,
+    r_q: object = None,
+    r_kv: object = None,
+    *,
+    preset: object = None,
+    layer: object = None,
+    multiplier: object = None,
+) -> tuple[int, int, bool]:
+    """The factors one global layer runs with: ``(r_q, r_kv, accelerated)``.
+
+    ``r_q``/``r_kv`` left at ``None`` follow the length rule of ``num_frames`` (the whole video's count);
+    with ``preset`` and ``layer`` they are base values and ``r_kv`` becomes the layer-adaptive one.
+    ``accelerated`` is False for a layer the preset leaves alone (plain attention there). Every argument
+    is checked, whatever the layer.
+    """
+    r_q = None if r_q is None else check_factor(r_q, "r_q")
+    r_kv = None if r_kv is None else check_factor(r_kv, "r_kv")
+    if multiplier is not None:
+        check_factor(multiplier, "multiplier")
+    if (preset is None) != (layer is None):
+        raise ValueError(
+            f"preset and layer go together (got preset={preset!r}, layer={layer!r}): the layer-adaptive "
+            "rule needs the layer's index among the preset's global layers"
+        )
+    auto_rq, auto_rkv = reduction_factors(num_frames)
+    r_q = auto_rq if r_q is None else r_q
+    r_kv = auto_rkv if r_kv is None else r_kv
+    if preset is None:
+        return r_q, r_kv, True
+    layer_kv = layer_r_kv(preset, layer, r_kv, multiplier)
+    return (r_q, r_kv, False) if layer_kv is None else (r_q, layer_kv, True)

@@ -191,13 +191,6 @@ def test_bad_group_size_and_special():
         sk.plan_merge(Q, num_frames=4, r_q=2, protect_first_frame=1)
 
 
-class _FakeCudaTensor:
-    """Just what resolve_backend reads: a CUDA device and requires_grad (no GPU needed)."""
-
-    device = torch.device("cuda", 0)
-    requires_grad = False
-
-
 @pytest.mark.parametrize(
     ("capability", "loadable", "want"),
     [((9, 0), True, "cuda"), ((9, 0), False, "triton"), ((8, 0), True, "triton")],
@@ -208,5 +201,10 @@ def test_auto_table_per_arch_and_cuda_fallback(monkeypatch, capability, loadable
     monkeypatch.delenv("SPARK3R_BACKEND", raising=False)
     monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
     monkeypatch.setattr(backends, "_cuda_loadable", lambda: loadable)
-    assert backends.resolve_backend("auto", "match", _FakeCudaTensor()) == want
-    assert backends.resolve_backend("auto", "attention", _FakeCudaTensor()) == "triton"
+    cuda = torch.device("cuda", 0)  # resolve reads only the device, dtype and limits: no GPU needed
+    assert backends.resolve("auto", "plan", cuda, torch.float16) == want
+    assert backends.resolve("auto", "attention", cuda, torch.float16, head_dim=64) == "triton"
+    # what the first choice cannot run goes to the next backend that can
+    assert backends.resolve("auto", "plan", cuda, torch.float32) == "triton"
+    assert backends.resolve("auto", "attention", cuda, torch.float16, head_dim=80) == "torch"
+    assert backends.resolve("auto", "attention", cuda, torch.float16, head_dim=64, needs_grad=True) == "torch"

@@ -226,7 +226,7 @@ def test_autograd_through_the_reference_backend():
 
 
 @pytest.mark.parametrize(
-    ("kw", "reason"), [({"causal": True}, "is_causal"), ({"dropout": 0.5}, "dropout_p > 0")], ids=["causal", "dropout"]
+    ("kw", "reason"), [({"causal": True}, "is_causal"), ({"dropout": 0.5}, "dropout_p")], ids=["causal", "dropout"]
 )
 def test_calls_outside_the_method_fall_back(kw, reason):
     model = VGGTLike(global_kw=kw).eval()
@@ -343,7 +343,7 @@ def test_option_errors():
         sk.accelerate(model, preset="vggt", r_qq=2)
     with pytest.raises(ValueError, match="r_kv must be an integer"):
         sk.accelerate(model, preset="vggt", r_kv=0)
-    with pytest.raises(ValueError, match="backend must be"):
+    with pytest.raises(ValueError, match="unknown backend=.tpu.; allowed"):
         sk.accelerate(model, preset="vggt", backend="tpu")
     with pytest.raises(ValueError, match="does not look like a supported model"):
         sk.accelerate(nn.Linear(2, 2))

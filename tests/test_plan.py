@@ -179,7 +179,8 @@ def test_random_inputs_choices_optimal_within_tolerance():
     P = ns + h * w
     metric = random_metric(2, S * P, 32, 1).half()
     layout = merge_layout(num_frames=S, tokens_per_frame=P, num_special=ns, r_q=3)
-    scores, best = cosine_matches(metric, layout)
+    scores, best, finite = cosine_matches(metric, layout)
+    assert finite.all()
     x = metric.double()
     x = x / x.norm(dim=-1, keepdim=True)
     tol = 1e-5
@@ -199,7 +200,7 @@ def test_merged_set_scores_above_cut():
     metric = random_metric(1, S * P, 16, 2)
     plan = sk.plan_merge(metric, num_frames=S, r_q=2, backend="torch")
     layout = plan.layout
-    scores, _ = cosine_matches(metric, layout)
+    scores, _, _ = cosine_matches(metric, layout)
     src = layout.src_index
     # a merged source shares its row with its destination; an unmerged one is alone in its row
     merged = plan.row_counts[0, plan.token_to_row[0, src]] >= 2

@@ -20,8 +20,6 @@ Only the public API of the package is used here.
 
 from __future__ import annotations
 
-import math
-import os
 import threading
 import warnings
 from collections import Counter
@@ -31,8 +29,9 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from ..api import asym_sdpa, frame_stride_attention, merge, plan_merge, unmerge
-from ..schedule import Preset, get_preset, layer_r_kv, reduction_factors
+from .. import api, backends
+from ..problem import FLOAT_DTYPES, asym_problem, autocast_dtype, autocast_qkv, check_bool, check_int, sdpa_extras
+from ..schedule import Preset, check_factor, get_preset, resolve_factors
 from .base import ModelLayout, frames_and_size
 
 __all__ = [
@@ -44,7 +43,6 @@ __all__ = [
     "passthrough_calls",
 ]
 
-_FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 _SDPA_ARGS = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")
 
 
@@ -253,15 +251,6 @@ def _bind_sdpa(args: tuple, kwargs: dict) -> dict:
     return bound
 
 
-def _autocast_cast(q, k, v):
-    """The autocast rule of SDPA (and asym_sdpa): inside autocast all three take the autocast dtype."""
-    device_type = q.device.type
-    if torch.is_autocast_enabled(device_type):
-        dtype = torch.get_autocast_dtype(device_type)
-        return q.to(dtype), k.to(dtype), v.to(dtype)
-    return q, k, v
-
-
 # ----------------------------------------------------------------------------- the handle
 class AccelerationHandle:
     """Spark3R acceleration of one model; returned by :func:`spark3r_kernels.accelerate`.
@@ -379,23 +368,20 @@ class AccelerationHandle:
         q, k, v = bound.get("query"), bound.get("key"), bound.get("value")
         if not all(isinstance(t, torch.Tensor) and t.dim() == 4 for t in (q, k, v)):
             return "not (B, H, N, D) tensors"
-        if bound.get("attn_mask") is not None:
-            return "attn_mask"
-        if bound.get("dropout_p", 0.0):
-            return "dropout_p > 0"
-        if bound.get("is_causal", False):
-            return "is_causal"
+        extras = sdpa_extras(
+            bound.get("attn_mask"), bound.get("dropout_p", 0.0), bound.get("is_causal", False), False
+        )
+        if extras:
+            return next(iter(extras))
         if bound.get("enable_gqa", False) or q.shape[1] != k.shape[1]:
             return "enable_gqa"
         if q.shape[2] != k.shape[2]:
             return "cross-attention (q and k lengths differ)"
-        dtype = torch.get_autocast_dtype(q.device.type) if torch.is_autocast_enabled(q.device.type) else q.dtype
-        if dtype not in _FLOAT_DTYPES:
+        dtype = autocast_dtype(q.device.type, q.dtype)
+        if dtype not in FLOAT_DTYPES:
             return f"dtype {dtype}"
-        backend = self.settings.backend
-        if backend == "auto":
-            backend = os.environ.get("SPARK3R_BACKEND") or "auto"
-        if backend in ("triton", "cuda") and torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v)):
+        needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v))
+        if needs_grad and not backends.has_backward(backends.requested(self.settings.backend), "merge", "attention", "unmerge"):
             return "requires grad with a fused backend"
         return None
 
@@ -417,14 +403,13 @@ class AccelerationHandle:
                 f"multiples of the patch size {self.layout.patch_size}"
             )
         s = self.settings
-        auto_rq, auto_rkv = reduction_factors(S)
-        r_q = auto_rq if s.r_q is None else s.r_q
-        base_kv = auto_rkv if s.r_kv is None else s.r_kv
-        r_kv = layer_r_kv(s.preset, ctx.layer, base_kv, s.multiplier)
-        if r_kv is None:
+        r_q, r_kv, accelerated = resolve_factors(
+            S, s.r_q, s.r_kv, preset=s.preset, layer=ctx.layer, multiplier=s.multiplier
+        )
+        if not accelerated:
             self.stats.skipped_calls[ctx.layer] += 1
             return original(*args, **kwargs)
-        q, k, v = _autocast_cast(q, k, v)
+        q, k, v = autocast_qkv(q, k, v)
         scale = bound.get("scale")
         _STATE.busy = True
         try:
@@ -451,39 +436,30 @@ class AccelerationHandle:
         the layer, the frame count and the token layout, ``r_kv`` is already the layer-adaptive factor.
         """
         s = self.settings
-        common = dict(num_frames=ctx.num_frames, patch_hw=ctx.patch_hw, num_special=ctx.num_special)
-        if s.reuse_plan <= 1 or r_q == 1:
-            return asym_sdpa(
-                q,
-                k,
-                v,
-                r_q=r_q,
-                r_kv=r_kv,
-                group_size=s.group_size,
-                protect_first_frame=s.protect_first_frame,
-                scale=scale,
-                backend=s.backend,
-                **common,
-            )
-        key = (ctx.layer // s.reuse_plan, tuple(q.shape), q.device, r_q)
-        plan = self._plans.get(key)
-        if plan is None:
-            plan = plan_merge(
-                q,
-                r_q=r_q,
-                group_size=s.group_size,
-                protect_first_frame=s.protect_first_frame,
-                backend=s.backend,
-                **common,
-            )
-            self._plans[key] = plan
-            self.stats.plans_built += 1
-        else:
-            self.stats.plans_reused += 1
-        scale = 1.0 / math.sqrt(q.shape[-1]) if scale is None else scale
-        q_merged = merge(q, plan, backend=s.backend)
-        y = frame_stride_attention(q_merged, k, v, num_frames=ctx.num_frames, r_kv=r_kv, scale=scale, backend=s.backend)
-        return unmerge(y, plan, backend=s.backend)
+        p, q, k, v, _ = asym_problem(
+            q,
+            k,
+            v,
+            num_frames=ctx.num_frames,
+            patch_hw=ctx.patch_hw,
+            num_special=ctx.num_special,
+            r_q=r_q,
+            r_kv=r_kv,
+            group_size=s.group_size,
+            protect_first_frame=s.protect_first_frame,
+            scale=scale,
+            backend=s.backend,
+        )
+        plan = None
+        if s.reuse_plan > 1 and p.r_q > 1 and not p.empty:
+            key = (ctx.layer // s.reuse_plan, tuple(q.shape), q.device, p.r_q)
+            plan = self._plans.get(key)
+            if plan is None:
+                plan = self._plans[key] = api._plan(p, q)
+                self.stats.plans_built += 1
+            else:
+                self.stats.plans_reused += 1
+        return api.run_asym(p, q, k, v, plan=plan)
 
 
 def make_settings(preset: str | Preset, overrides: dict, default_protect: bool) -> AccelerationSettings:
@@ -495,15 +471,10 @@ def make_settings(preset: str | Preset, overrides: dict, default_protect: bool) 
     values = dict(overrides)
     values.setdefault("protect_first_frame", default_protect)
     for name in ("r_q", "r_kv", "multiplier"):
-        value = values.get(name)
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-            raise ValueError(f"{name} must be an integer >= 1 or None, got {value!r}")
+        if values.get(name) is not None:
+            values[name] = check_factor(values[name], name)
     for name in ("group_size", "reuse_plan"):
-        value = values.get(name, 1)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    if values.get("backend", "auto") not in ("auto", "torch", "triton", "cuda"):
-        raise ValueError(f"backend must be 'auto', 'torch', 'triton' or 'cuda', got {values['backend']!r}")
-    if not isinstance(values["protect_first_frame"], bool):
-        raise TypeError(f"protect_first_frame must be a bool, got {values['protect_first_frame']!r}")
+        check_int(values.get(name, 1), name, 1)
+    backends.check_name(values.get("backend", "auto"))
+    check_bool(values["protect_first_frame"], "protect_first_frame")
     return AccelerationSettings(preset=get_preset(preset), **values)

@@ -41,14 +41,12 @@ import torch
 from torch import nn
 
 from .. import distributed as skd
-from ..schedule import Preset, get_preset, layer_r_kv, reduction_factors
+from ..schedule import Preset, get_preset, resolve_factors
 from . import find_layout
 from .base import ModelLayout, iter_candidates
-from .dispatcher import AccelerationHandle, AccelerationSettings, GlobalAttentionContext, make_settings
+from .dispatcher import AccelerationHandle, AccelerationSettings, GlobalAttentionContext, _bind_sdpa, make_settings
 
 __all__ = ["POLICIES", "FrameParallelHandle", "FrameParallelPolicy", "accelerate_frame_parallel"]
-
-_SDPA_ARGS = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")
 
 
 @dataclass(frozen=True)
@@ -118,9 +116,7 @@ class FrameParallelHandle(AccelerationHandle):
         self.chunks = skd.frame_chunks(S, self.frame_offset, group=self.group)
 
     def dispatch(self, original: Callable, ctx: GlobalAttentionContext, args: tuple, kwargs: dict):
-        bound = dict(zip(_SDPA_ARGS, args, strict=False))
-        bound.update(kwargs)
-        reason = self._fallback_reason(bound)
+        reason = self._fallback_reason(_bind_sdpa(args, kwargs))
         if reason is not None:
             # The original SDPA would see this rank's frames only: a silently different model.
             raise ValueError(
@@ -135,9 +131,10 @@ class FrameParallelHandle(AccelerationHandle):
             raise RuntimeError("frame-parallel layer ran without this forward's chunk layout (model input not seen)")
         s = self.settings
         # The dispatcher derived r_q, r_kv from this rank's frame count; the method's defaults use the video's.
-        auto_rq, auto_rkv = reduction_factors(chunks.num_frames)
-        r_q = auto_rq if s.r_q is None else s.r_q
-        r_kv = layer_r_kv(s.preset, ctx.layer, auto_rkv if s.r_kv is None else s.r_kv, s.multiplier)
+        # (The preset has no skipped layer here: accelerate_frame_parallel refuses those.)
+        r_q, r_kv, _ = resolve_factors(
+            chunks.num_frames, s.r_q, s.r_kv, preset=s.preset, layer=ctx.layer, multiplier=s.multiplier
+        )
         return skd.asym_sdpa(
             q,
             k,

@@ -1,19 +1,22 @@
 """PyTorch ground truth for every operator (``backend="torch"``); differentiable, any device."""
 
 from .ablations import kv_merge_attention, kv_random_sampling_attention, uniform_reduction_attention
-from .attention import frame_stride_attention, kept_frames, sdpa_fp32
+from .attention import frame_stride_attention, frame_stride_attention_backward, kept_frames, sdpa_fp32
 from .matching import cosine_matches, metric_from_q
-from .merge import merge, unmerge
+from .merge_unmerge import merge, merge_backward, unmerge, unmerge_backward
 
 __all__ = [
     "cosine_matches",
     "frame_stride_attention",
+    "frame_stride_attention_backward",
     "kept_frames",
     "kv_merge_attention",
     "kv_random_sampling_attention",
     "merge",
+    "merge_backward",
     "metric_from_q",
     "sdpa_fp32",
     "uniform_reduction_attention",
     "unmerge",
+    "unmerge_backward",
 ]

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 
 from ..plan import MergePlan, merge_layout, plan_from_matches
 from .matching import cosine_matches, metric_from_q
-from .merge import merge, unmerge
+from .merge_unmerge import merge, unmerge
 
 
 def kv_random_indices(num_tokens: int, r_kv: int, generator: torch.Generator | None = None) -> torch.Tensor:

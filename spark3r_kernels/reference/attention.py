@@ -1,4 +1,4 @@
-"""Frame-stride attention, reference: gather the kept frames, then SDPA (SPEC sections 2, 3)."""
+"""Frame-stride attention, reference: gather the kept frames, then SDPA (SPEC sections 2, 3); its backward."""
 
 from __future__ import annotations
 
@@ -33,3 +33,41 @@ def frame_stride_attention(
     if q.device.type == "cpu" and q.dtype in (torch.float16, torch.bfloat16):
         return sdpa_fp32(q, k_kept, v_kept, scale)
     return F.scaled_dot_product_attention(q, k_kept, v_kept, scale=scale)
+
+
+def frame_stride_attention_backward(
+    grad: torch.Tensor,
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    out: torch.Tensor,
+    *,
+    num_frames: int,
+    r_kv: int,
+    scale: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of :func:`frame_stride_attention` w.r.t. ``q, k, v`` (pruned frames get zero), in fp32.
+
+    grad, out: (B, H, Lq, D); q: (B, H, Lq, D); k, v: (B, H, N, D). Recomputes the probabilities
+    ``p = softmax(q k_kept^T * scale)``; with ``delta = rowsum(grad * out)``: ``dv = p^T grad``,
+    ``ds = p * (grad v^T - delta)``, ``dq = scale * ds k``, ``dk = scale * ds^T q``. Materializes the
+    (B, H, Lq, N_kept) scores, as the reference forward does; returns each gradient in its input's dtype.
+    """
+    acc = torch.promote_types(q.dtype, torch.float32)
+    qf, gf, of = q.to(acc), grad.to(acc), out.to(acc)
+    k_kept, v_kept = kept_frames(k, num_frames, r_kv).to(acc), kept_frames(v, num_frames, r_kv).to(acc)
+    p = torch.softmax((qf @ k_kept.transpose(-1, -2)) * scale, dim=-1)
+    dv_kept = p.transpose(-1, -2) @ gf
+    ds = p * (gf @ v_kept.transpose(-1, -2) - (gf * of).sum(-1, keepdim=True))
+    dq = (ds @ k_kept) * scale
+    dk_kept = (ds.transpose(-1, -2) @ qf) * scale
+
+    def scatter_kept(kept: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        if r_kv == 1:
+            return kept.to(like.dtype)
+        B, H, N, D = like.shape
+        full = torch.zeros(B, H, num_frames, N // num_frames, D, dtype=like.dtype, device=like.device)
+        full[:, :, ::r_kv] = kept.view(B, H, -1, N // num_frames, D).to(like.dtype)
+        return full.flatten(2, 3)
+
+    return dq.to(q.dtype), scatter_kept(dk_kept, k), scatter_kept(dv_kept, v)

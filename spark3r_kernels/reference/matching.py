@@ -1,4 +1,4 @@
-"""Grouped cosine bipartite matching, reference (SPEC section 1)."""
+"""Grouped cosine bipartite matching, reference (SPEC sections 1 and 3b)."""
 
 from __future__ import annotations
 
@@ -13,19 +13,16 @@ def metric_from_q(q: torch.Tensor) -> torch.Tensor:
     return q.permute(0, 2, 1, 3).reshape(B, N, H * D)
 
 
-def _normalized(x: torch.Tensor) -> torch.Tensor:
-    x = x.float()
-    return x / x.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-
-
 @torch.no_grad()
-def cosine_matches(metric: torch.Tensor, layout: MergeLayout) -> tuple[torch.Tensor, torch.Tensor]:
+def cosine_matches(metric: torch.Tensor, layout: MergeLayout) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Each source's best destination inside its group.
 
     metric: (B, N, C) any float dtype (fp32 accumulation), or (B, H, N, D) with heads concatenated.
     Returns ``scores`` (B, n_src) float32 and ``best_dst`` (B, n_src) int64 token indices, sources in
-    ``layout.src_index`` order. Ties go to the smallest destination token index. Sources of a group
-    without destinations get score ``-inf`` and destination ``-1`` (they never merge: ``m_g == 0``).
+    ``layout.src_index`` order, and ``finite`` (B, N) bool: whether each token's metric row is finite.
+    Ties go to the smallest destination token index. A destination whose row is not finite is never
+    chosen; a source whose row is not finite, or whose group has no (finite) destination, gets score
+    ``-inf`` and destination ``-1``.
     """
     if metric.dim() == 4:
         metric = metric_from_q(metric)
@@ -34,7 +31,10 @@ def cosine_matches(metric: torch.Tensor, layout: MergeLayout) -> tuple[torch.Ten
     n_src = layout.num_sources
     scores = torch.full((B, n_src), float("-inf"), dtype=torch.float32, device=device)
     best = torch.full((B, n_src), -1, dtype=torch.int64, device=device)
-    unit = _normalized(metric)
+    x = metric.float()
+    finite = torch.isfinite(x).all(dim=-1)
+    # Non-finite rows are zeroed so that they cannot spread NaN; they are masked out below.
+    unit = torch.where(finite[..., None], x / x.norm(dim=-1, keepdim=True).clamp_min(1e-6), 0.0)
     so, do = layout.src_offsets_host, layout.dst_offsets_host
     for g in range(layout.num_groups):
         if so[g] == so[g + 1] or do[g] == do[g + 1]:
@@ -42,7 +42,9 @@ def cosine_matches(metric: torch.Tensor, layout: MergeLayout) -> tuple[torch.Ten
         src_tok = layout.src_index[so[g] : so[g + 1]]
         dst_tok = layout.dst_index[do[g] : do[g + 1]]
         sim = unit[:, src_tok] @ unit[:, dst_tok].transpose(1, 2)
+        sim = sim.masked_fill(~finite[:, None, dst_tok], float("-inf"))
         val, arg = sim.max(dim=-1)  # first maximal index on ties: the smallest destination
-        scores[:, so[g] : so[g + 1]] = val
-        best[:, so[g] : so[g + 1]] = dst_tok[arg]
-    return scores, best
+        ok = finite[:, src_tok] & (val > float("-inf"))
+        scores[:, so[g] : so[g + 1]] = torch.where(ok, val, float("-inf"))
+        best[:, so[g] : so[g + 1]] = torch.where(ok, dst_tok[arg], -1)
+    return scores, best, finite

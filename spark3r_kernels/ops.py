@@ -1,0 +1,243 @@
+"""The four operators, registered in ``torch.library`` (namespace ``spark3r``):
+
+- ``spark3r::plan(metric, num_frames, patch_h, patch_w, num_special, r_q, group_size, protect_first_frame,
+  frame_offset, backend) -> (token_to_row (B, N) int64, row_counts (B, R) int64)``
+- ``spark3r::merge(x, token_to_row, row_counts, backend) -> (B, H, R, D) or (B, R, C)``
+- ``spark3r::unmerge(y, token_to_row, backend) -> (B, H, N, D) or (B, N, C)``
+- ``spark3r::frame_stride_attention(q, k, v, num_frames, r_kv, scale, backend) -> (B, H, Lq, D)``
+
+Each has a fake (meta) implementation, so ``torch.compile`` traces through them without a graph break,
+and kernels per device type: CPU runs the reference, or the Triton kernels under ``TRITON_INTERPRET=1``
+when ``backend="triton"``; CUDA runs the Triton or CUDA modules (or the reference for ``"torch"``); any
+other device runs the reference. ``backend`` is always a concrete name ("torch", "triton", "cuda") chosen
+by :mod:`spark3r_kernels.problem`, which also checked that it can run the inputs: nothing here re-checks.
+The ops hold no tuning knobs: each backend picks its own tiles.
+
+Autograd: merge, unmerge and frame_stride_attention are differentiable through the formulas registered
+below with ``register_autograd``. Each backward looks up :data:`spark3r_kernels.backends.BACKWARD` for the
+(op, backend) of the forward and falls back to the reference formula; a fused backward plugs in with
+:func:`register_backward`, and from then on the API lets that backend run inputs that require grad.
+The plan is not differentiable (integer outputs; the API passes a detached metric).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from . import backends, reference
+from .plan import MergePlan, layout_num_rows, merge_layout, plan_from_matches
+
+__all__ = ["frame_stride_attention", "merge", "plan", "register_backward", "unmerge"]
+
+# Device types with kernels of their own; others run the reference (the default kernel).
+_DEVICE_TYPES = ("cpu", "cuda")
+
+
+def _fn(backend: str, name: str) -> Callable:
+    return backends.function(backend, name)
+
+
+def _fresh(out: Tensor, source: Tensor) -> Tensor:
+    # An operator's output may neither alias its inputs nor differ in layout from its fake (dense): a backend
+    # that returns its input (a merge where every token is alone) or a strided result gets a dense copy.
+    return out.clone(memory_format=torch.contiguous_format) if out is source else out.contiguous()
+
+
+def _register_kernels(op, kernel: Callable) -> None:
+    """The default kernel runs the reference; CPU and CUDA run the backend the problem chose."""
+    op.register_kernel(_DEVICE_TYPES)(kernel)
+
+
+# ----------------------------------------------------------------------------- plan
+@torch.library.custom_op("spark3r::plan", mutates_args=())
+def plan(
+    metric: Tensor,
+    num_frames: int,
+    patch_h: int,
+    patch_w: int,
+    num_special: int,
+    r_q: int,
+    group_size: int,
+    protect_first_frame: bool,
+    frame_offset: int,
+    backend: str,
+) -> tuple[Tensor, Tensor]:
+    """Merge plan of ``metric`` ((B, N, C), or (B, H, N, D) with heads concatenated): ``token_to_row``
+    (B, N) int64 and ``row_counts`` (B, R) int64 (``R`` from the data, see ``plan_from_matches``)."""
+    args = (num_frames, patch_h, patch_w, num_special, r_q, group_size, protect_first_frame, frame_offset)
+    return _plan(metric, *args, "torch")
+
+
+def _plan(metric, num_frames, patch_h, patch_w, num_special, r_q, group_size, protect, frame_offset, backend):
+    N = metric.shape[-2]
+    layout = merge_layout(
+        num_frames=num_frames,
+        tokens_per_frame=N // num_frames,
+        patch_hw=(patch_h, patch_w),
+        num_special=num_special,
+        r_q=r_q,
+        group_size=group_size,
+        protect_first_frame=protect,
+        device=metric.device,
+        frame_offset=frame_offset,
+    )
+    p = plan_from_matches(*_fn(backend, "cosine_matches")(metric, layout), layout)
+    return p.token_to_row, p.row_counts
+
+
+@plan.register_fake
+def _(metric, num_frames, patch_h, patch_w, num_special, r_q, group_size, protect_first_frame, frame_offset, backend):
+    B, N = metric.shape[0], metric.shape[-2]
+    if metric.device.type == "meta":
+        # Meta tensors carry no data, and no shape environment for a data-dependent size: a plan of finite
+        # rows (the fewest rows any input can give) stands in. Its row count never reaches an output.
+        R = layout_num_rows(
+            num_frames=num_frames,
+            tokens_per_frame=N // num_frames,
+            patch_hw=(patch_h, patch_w),
+            num_special=num_special,
+            r_q=r_q,
+            group_size=group_size,
+            protect_first_frame=protect_first_frame,
+            frame_offset=frame_offset,
+        )
+    else:
+        # R depends on the data: a token whose metric row is not finite keeps a row of its own and its group
+        # merges fewer (SPEC 3b). An unbacked size keeps torch.compile honest about it, at no cost: nothing
+        # downstream branches on R (merge, attention and unmerge take their sizes from their inputs).
+        ctx = torch.library.get_ctx()
+        R = ctx.new_dynamic_size(max=N) if isinstance(N, int) else ctx.new_dynamic_size()
+    return metric.new_empty((B, N), dtype=torch.int64), metric.new_empty((B, R), dtype=torch.int64)
+
+
+_register_kernels(plan, _plan)
+
+
+# ----------------------------------------------------------------------------- merge / unmerge
+@torch.library.custom_op("spark3r::merge", mutates_args=())
+def merge(x: Tensor, token_to_row: Tensor, row_counts: Tensor, backend: str) -> Tensor:
+    """Mean of every row's members: x (B, H, N, D) or (B, N, C) -> (B, H, R, D) or (B, R, C),
+    ``R = row_counts.shape[1]``; 0 in rows without members."""
+    return _merge(x, token_to_row, row_counts, "torch")
+
+
+def _merge(x: Tensor, token_to_row: Tensor, row_counts: Tensor, backend: str) -> Tensor:
+    p = MergePlan(token_to_row, row_counts.shape[1], None, {"row_counts": row_counts})
+    return _fresh(_fn(backend, "merge")(x, p), x)
+
+
+@merge.register_fake
+def _(x, token_to_row, row_counts, backend):
+    R = row_counts.shape[1]
+    return x.new_empty((*x.shape[:-2], R, x.shape[-1]))
+
+
+_register_kernels(merge, _merge)
+
+
+@torch.library.custom_op("spark3r::unmerge", mutates_args=())
+def unmerge(y: Tensor, token_to_row: Tensor, backend: str) -> Tensor:
+    """Copy rows back to tokens: y (B, H, R, D) or (B, R, C) -> (B, H, N, D) or (B, N, C)."""
+    return _unmerge(y, token_to_row, "torch")
+
+
+def _unmerge(y: Tensor, token_to_row: Tensor, backend: str) -> Tensor:
+    return _fresh(_fn(backend, "unmerge")(y, MergePlan(token_to_row, y.shape[-2])), y)
+
+
+@unmerge.register_fake
+def _(y, token_to_row, backend):
+    return y.new_empty((*y.shape[:-2], token_to_row.shape[1], y.shape[-1]))
+
+
+_register_kernels(unmerge, _unmerge)
+
+
+# ----------------------------------------------------------------------------- attention
+@torch.library.custom_op("spark3r::frame_stride_attention", mutates_args=())
+def frame_stride_attention(
+    q: Tensor, k: Tensor, v: Tensor, num_frames: int, r_kv: int, scale: float, backend: str
+) -> Tensor:
+    """``softmax(q k_kept^T * scale) v_kept`` over frames ``f % r_kv == 0`` of k, v (B, H, N, D)."""
+    return _attention(q, k, v, num_frames, r_kv, scale, "torch")
+
+
+def _attention(q, k, v, num_frames, r_kv, scale, backend):
+    out = _fn(backend, "frame_stride_attention")(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale)
+    return _fresh(out, q)
+
+
+@frame_stride_attention.register_fake
+def _(q, k, v, num_frames, r_kv, scale, backend):
+    return q.new_empty(q.shape)
+
+
+_register_kernels(frame_stride_attention, _attention)
+
+
+# ----------------------------------------------------------------------------- autograd
+def register_backward(op: str, backend: str, fn: Callable) -> None:
+    """Give ``backend`` a backward for ``op``; the API then lets it run inputs that require grad.
+
+    Signatures (gradients in the inputs' dtypes; ``grad`` is the output's gradient):
+
+    - ``"attention"``: ``fn(grad, q, k, v, out, *, num_frames, r_kv, scale) -> (dq, dk, dv)``
+    - ``"merge"``: ``fn(grad, token_to_row, row_counts) -> dx``
+    - ``"unmerge"``: ``fn(grad, token_to_row, num_rows) -> dy``
+
+    The reference formulas (``spark3r_kernels.reference``: ``frame_stride_attention_backward``,
+    ``merge_backward``, ``unmerge_backward``) are the registered ``"torch"`` entries and the ground truth.
+    """
+    if op not in ("attention", "merge", "unmerge") or backend not in backends.BACKENDS[1:]:
+        raise ValueError(f"register_backward: unknown op={op!r} or backend={backend!r}")
+    backends.BACKWARD[(op, backend)] = fn
+
+
+def _backward_of(op: str, backend: str) -> Callable:
+    return backends.BACKWARD.get((op, backend), backends.BACKWARD[(op, "torch")])
+
+
+register_backward("attention", "torch", reference.frame_stride_attention_backward)
+register_backward("merge", "torch", reference.merge_backward)
+register_backward("unmerge", "torch", reference.unmerge_backward)
+
+
+def _merge_setup(ctx, inputs, output):
+    _, token_to_row, row_counts, ctx.backend = inputs
+    ctx.save_for_backward(token_to_row, row_counts)
+
+
+def _merge_backward(ctx, grad):
+    token_to_row, row_counts = ctx.saved_tensors
+    return _backward_of("merge", ctx.backend)(grad, token_to_row, row_counts), None, None, None
+
+
+def _unmerge_setup(ctx, inputs, output):
+    y, token_to_row, ctx.backend = inputs
+    ctx.num_rows = y.shape[-2]
+    ctx.save_for_backward(token_to_row)
+
+
+def _unmerge_backward(ctx, grad):
+    (token_to_row,) = ctx.saved_tensors
+    return _backward_of("unmerge", ctx.backend)(grad, token_to_row, ctx.num_rows), None, None
+
+
+def _attention_setup(ctx, inputs, output):
+    q, k, v, ctx.num_frames, ctx.r_kv, ctx.scale, ctx.backend = inputs
+    ctx.save_for_backward(q, k, v, output)
+
+
+def _attention_backward(ctx, grad):
+    q, k, v, out = ctx.saved_tensors
+    fn = _backward_of("attention", ctx.backend)
+    dq, dk, dv = fn(grad, q, k, v, out, num_frames=ctx.num_frames, r_kv=ctx.r_kv, scale=ctx.scale)
+    return dq, dk, dv, None, None, None, None
+
+
+merge.register_autograd(_merge_backward, setup_context=_merge_setup)
+unmerge.register_autograd(_unmerge_backward, setup_context=_unmerge_setup)
+frame_stride_attention.register_autograd(_attention_backward, setup_context=_attention_setup)

@@ -1,0 +1,434 @@
+"""Validate once: the public arguments become a frozen :class:`Problem` in SPEC's terms.
+
+Every entry point (``asym_sdpa``, ``plan_merge``, ``merge``/``unmerge``, ``frame_stride_attention``,
+``distributed.asym_sdpa``, the model dispatcher) builds its problem here; the operators and the backends
+below them receive only inputs that passed. Each rule has one home: the argument checks, the autocast
+dtype rule (:func:`autocast_dtype`), the refusal of SDPA's extras (:func:`sdpa_extras`), the factor
+resolution (:func:`spark3r_kernels.schedule.resolve_factors`) and the backend choice per op
+(:func:`spark3r_kernels.backends.resolve`).
+
+Degenerate inputs: an empty q, k or v (``B``, ``H``, ``N`` or ``D`` zero) gets SDPA's own behaviour (the
+API calls SDPA, or runs the reference, which is SDPA on the kept frames), and a metric with no channels
+(``C == 0``) is an error, since cosine similarity needs at least one.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass, replace
+
+import torch
+
+from . import backends
+from .plan import MergePlan, resolve_patch_hw
+from .schedule import check_factor, resolve_factors
+
+__all__ = [
+    "Problem",
+    "asym_problem",
+    "attention_problem",
+    "autocast_dtype",
+    "merge_backend",
+    "plan_problem",
+    "sdpa_extras",
+]
+
+FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+
+
+# ----------------------------------------------------------------------------- single arguments
+def check_tensor(x: object, name: str, ranks: tuple[int, ...]) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.dim() not in ranks:
+        shapes = " or ".join({3: "(B, N, C)", 4: "(B, H, N, D)"}[r] for r in ranks)
+        raise ValueError(f"{name} must be {shapes}, got a {x.dim()}-D tensor of shape {tuple(x.shape)}")
+    if x.dtype not in FLOAT_DTYPES:
+        raise TypeError(f"{name}.dtype must be float32, float16 or bfloat16, got {x.dtype}")
+    return x
+
+
+def check_int(value: object, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__} ({value!r})")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return value
+
+
+def check_bool(value: object, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be a bool, got {value!r}")
+    return value
+
+
+def check_frames(num_tokens: int, num_frames: object, name: str = "q") -> int:
+    S = check_int(num_frames, "num_frames", 1)
+    if num_tokens % S:
+        raise ValueError(
+            f"{name} has N={num_tokens} tokens, not a multiple of num_frames={S}; tokens must be "
+            "frame-major with the same count P per frame (N = num_frames * P)"
+        )
+    return S
+
+
+def check_scale(scale: object, head_dim: int) -> float | None:
+    """The logit scale: ``1/sqrt(D)`` for ``None`` (``None`` stays when ``D == 0``: SDPA's own default)."""
+    if scale is None:
+        return 1.0 / math.sqrt(head_dim) if head_dim else None
+    if isinstance(scale, bool) or not isinstance(scale, numbers.Real):
+        raise TypeError(f"scale must be a real number or None, got {type(scale).__name__} ({scale!r})")
+    return float(scale)
+
+
+def same_device(named: dict[str, torch.Tensor]) -> None:
+    devices = {n: t.device for n, t in named.items()}
+    if len(set(devices.values())) > 1:
+        raise ValueError(f"tensors must be on one device, got {', '.join(f'{n}: {d}' for n, d in devices.items())}")
+
+
+def needs_grad(*tensors: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+# ----------------------------------------------------------------------------- the SDPA rules
+def autocast_dtype(device_type: str, dtype: torch.dtype) -> torch.dtype:
+    """The dtype SDPA computes in for inputs of ``dtype``: the autocast dtype inside ``torch.autocast``."""
+    return torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else dtype
+
+
+def autocast_qkv(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor):
+    """Cast the way autocast casts SDPA; outside autocast, mixed dtypes are an error."""
+    if torch.is_autocast_enabled(q.device.type):
+        dtype = autocast_dtype(q.device.type, q.dtype)
+        return q.to(dtype), k.to(dtype), v.to(dtype)
+    if not (q.dtype == k.dtype == v.dtype):
+        raise TypeError(
+            f"q, k, v must share one dtype outside torch.autocast, got q: {q.dtype}, k: {k.dtype}, "
+            f"v: {v.dtype}; cast them, or call inside torch.autocast as models do"
+        )
+    return q, k, v
+
+
+def sdpa_extras(attn_mask: object, dropout_p: float, is_causal: bool, enable_gqa: bool) -> dict[str, str]:
+    """The SDPA options a call sets away from their defaults (Spark3R covers none of them): name -> shown."""
+    extras = {}
+    if attn_mask is not None:
+        extras["attn_mask"] = "attn_mask"
+    if dropout_p:
+        extras["dropout_p"] = f"dropout_p={dropout_p}"
+    if is_causal:
+        extras["is_causal"] = "is_causal=True"
+    if enable_gqa:
+        extras["enable_gqa"] = "enable_gqa=True"
+    return extras
+
+
+def reject_sdpa_extras(attn_mask: object, dropout_p: float, is_causal: bool, enable_gqa: bool) -> None:
+    extras = sdpa_extras(attn_mask, dropout_p, is_causal, enable_gqa)
+    if extras:
+        raise ValueError(
+            f"asym_sdpa does not support {', '.join(extras.values())}: Spark3R reduces plain bidirectional global "
+            "attention without masks or dropout; call torch.nn.functional.scaled_dot_product_attention for these"
+        )
+
+
+def check_qkv(q: object, k: object, v: object, *, query_length_free: bool):
+    """Shapes, dtypes and device of q, k, v; returns them after the autocast rule."""
+    q = check_tensor(q, "q", (4,))
+    k = check_tensor(k, "k", (4,))
+    v = check_tensor(v, "v", (4,))
+    same_device({"q": q, "k": k, "v": v})
+    if k.shape != v.shape:
+        raise ValueError(f"k and v must have the same shape (B, H, N, D), got k: {tuple(k.shape)}, v: {tuple(v.shape)}")
+    Bq, Hq, Lq, Dq = q.shape
+    B, H, N, D = k.shape
+    for label, got, want in (("batch", Bq, B), ("heads", Hq, H), ("head dim", Dq, D)):
+        if got != want:
+            raise ValueError(
+                f"q and k disagree in {label}: q: {tuple(q.shape)}, k: {tuple(k.shape)} "
+                "(grouped-query attention is not supported: repeat k and v to q's heads)"
+            )
+    if not query_length_free and Lq != N:
+        raise ValueError(f"q and k must have the same number of tokens N, got q: {Lq}, k: {N}")
+    return autocast_qkv(q, k, v)
+
+
+# ----------------------------------------------------------------------------- the problem
+@dataclass(frozen=True)
+class Problem:
+    """One validated call, in SPEC's terms.
+
+    Attributes
+    ----------
+    batch, heads, num_tokens, head_dim : int
+        ``B, H, N, D`` of k (``heads = head_dim = 0`` for a plan of a (B, N, C) metric).
+    num_frames, tokens_per_frame : int
+        ``S`` (this sequence's frames) and ``P``.
+    patch_hw : (int, int) or None
+        The patch grid (``None`` where no plan can run: attention alone, or no tokens).
+    num_special, group_size, frame_offset : int
+    protect_first_frame : bool
+    r_q, r_kv : int
+        Factors after the length rule, the preset and the layer rule.
+    accelerated : bool
+        False for a layer the preset leaves alone: plain SDPA runs.
+    empty : bool
+        Some input has no elements: SDPA's own behaviour, no kernel runs.
+    scale : float or None
+        The logit scale (``None`` only where SDPA's default applies: ``D == 0``).
+    dtype : torch.dtype
+        The compute dtype after the autocast rule.
+    backends : dict
+        Op (``"plan"``, ``"merge"``, ``"attention"``, ``"unmerge"``) -> concrete backend, for the ops this
+        problem runs.
+    """
+
+    batch: int
+    heads: int
+    num_tokens: int
+    head_dim: int
+    num_frames: int
+    tokens_per_frame: int
+    patch_hw: tuple[int, int] | None
+    num_special: int
+    group_size: int
+    frame_offset: int
+    protect_first_frame: bool
+    r_q: int
+    r_kv: int
+    accelerated: bool
+    empty: bool
+    scale: float | None
+    dtype: torch.dtype
+    backends: dict
+
+    @property
+    def plan_args(self) -> tuple:
+        """The shape arguments of the ``spark3r::plan`` operator (after the metric)."""
+        h, w = self.patch_hw
+        return (
+            self.num_frames,
+            h,
+            w,
+            self.num_special,
+            self.r_q,
+            self.group_size,
+            self.protect_first_frame,
+            self.frame_offset,
+        )
+
+    def with_factors(self, r_q: int, r_kv: int, accelerated: bool) -> Problem:
+        return replace(self, r_q=r_q, r_kv=r_kv, accelerated=accelerated)
+
+
+def _grid(num_tokens: int, S: int, num_special: object, patch_hw: object) -> tuple[int, tuple | None]:
+    P = num_tokens // S
+    check_int(num_special, "num_special", 0)
+    # A sequence without tokens has no frame to check the grid against (SDPA's behaviour follows).
+    return P, (resolve_patch_hw(P, num_special, patch_hw) if num_tokens else None)
+
+
+def _check_metric(metric: object, B: int, N: int, q: torch.Tensor) -> torch.Tensor:
+    metric = check_tensor(metric, "metric", (3,))
+    if metric.shape[:2] != (B, N):
+        raise ValueError(f"metric must be (B, N, C) = ({B}, {N}, C), got {tuple(metric.shape)}")
+    same_device({"q": q, "metric": metric})
+    return metric
+
+
+def _check_channels(x: torch.Tensor, name: str) -> None:
+    C = x.shape[-1] * (x.shape[1] if x.dim() == 4 else 1)
+    if C == 0:
+        raise ValueError(f"{name} of shape {tuple(x.shape)} has C = 0 channels: cosine matching needs at least one")
+
+
+def asym_problem(
+    q: object,
+    k: object,
+    v: object,
+    *,
+    num_frames: object,
+    patch_hw: object = None,
+    num_special: object = 5,
+    r_q: object = None,
+    r_kv: object = None,
+    preset: object = None,
+    layer: object = None,
+    multiplier: object = None,
+    group_size: object = 20,
+    protect_first_frame: object = True,
+    metric: object = None,
+    scale: object = None,
+    backend: object = "auto",
+    attn_mask: object = None,
+    dropout_p: float = 0.0,
+    is_causal: bool = False,
+    enable_gqa: bool = False,
+    frame_offset: object = 0,
+    frames_note: str = "",
+) -> tuple[Problem, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Validate ``asym_sdpa``'s arguments: ``(problem, q, k, v, metric)`` with q, k, v after the autocast
+    rule. Every argument is checked, also for a layer the preset leaves alone, and the backend of every op
+    is resolved whenever the inputs are not empty. ``frame_offset`` places the sequence in a longer video
+    (its factors then come from :meth:`Problem.with_factors` of the whole video's); ``frames_note`` is added
+    to errors about the frame count or grid."""
+    reject_sdpa_extras(attn_mask, dropout_p, is_causal, enable_gqa)
+    q, k, v = check_qkv(q, k, v, query_length_free=False)
+    B, H, N, D = k.shape
+    try:
+        S = check_frames(N, num_frames)
+        P, hw = _grid(N, S, num_special, patch_hw)
+    except ValueError as exc:
+        raise ValueError(f"{exc}{frames_note}") from None
+    check_int(group_size, "group_size", 1)
+    check_int(frame_offset, "frame_offset", 0)
+    check_bool(protect_first_frame, "protect_first_frame")
+    backend = backends.check_name(backend)
+    r_q, r_kv, accelerated = resolve_factors(S, r_q, r_kv, preset=preset, layer=layer, multiplier=multiplier)
+    if metric is not None:
+        metric = _check_metric(metric, B, N, q)
+        _check_channels(metric, "metric")
+    scale = check_scale(scale, D)
+    empty = q.numel() == 0 or k.numel() == 0
+    chosen = {}
+    if not empty:
+        grad_qkv = needs_grad(q, k, v)
+        device, dtype = q.device, q.dtype
+        chosen["attention"] = backends.resolve(
+            backend, "attention", device, dtype, head_dim=D, batch_heads=B * H, needs_grad=grad_qkv
+        )
+        chosen["plan"] = backends.resolve(backend, "plan", device, dtype if metric is None else metric.dtype)
+        chosen["merge"] = backends.resolve(backend, "merge", device, dtype, needs_grad=needs_grad(q))
+        chosen["unmerge"] = backends.resolve(backend, "unmerge", device, dtype, needs_grad=grad_qkv)
+    problem = Problem(
+        batch=B,
+        heads=H,
+        num_tokens=N,
+        head_dim=D,
+        num_frames=S,
+        tokens_per_frame=P,
+        patch_hw=hw,
+        num_special=num_special,
+        group_size=group_size,
+        frame_offset=frame_offset,
+        protect_first_frame=protect_first_frame,
+        r_q=r_q,
+        r_kv=r_kv,
+        accelerated=accelerated,
+        empty=empty,
+        scale=scale,
+        dtype=q.dtype,
+        backends=chosen,
+    )
+    return problem, q, k, v, metric
+
+
+def attention_problem(
+    q: object, k: object, v: object, *, num_frames: object, r_kv: object, scale: object, backend: object
+) -> tuple[Problem, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Validate ``frame_stride_attention``'s arguments (any query length)."""
+    q, k, v = check_qkv(q, k, v, query_length_free=True)
+    B, H, N, D = k.shape
+    S = check_frames(N, num_frames, "k")
+    r_kv = check_factor(r_kv, "r_kv")
+    backend = backends.check_name(backend)
+    scale = check_scale(scale, D)
+    empty = q.numel() == 0 or k.numel() == 0
+    name = "torch"  # empty inputs: the reference, i.e. SDPA on the kept frames
+    if not empty:
+        name = backends.resolve(
+            backend, "attention", q.device, q.dtype, head_dim=D, batch_heads=B * H, needs_grad=needs_grad(q, k, v)
+        )
+    problem = Problem(
+        batch=B,
+        heads=H,
+        num_tokens=N,
+        head_dim=D,
+        num_frames=S,
+        tokens_per_frame=N // S,
+        patch_hw=None,
+        num_special=0,
+        group_size=1,
+        frame_offset=0,
+        protect_first_frame=False,
+        r_q=1,
+        r_kv=r_kv,
+        accelerated=True,
+        empty=empty,
+        scale=scale,
+        dtype=q.dtype,
+        backends={"attention": name},
+    )
+    return problem, q, k, v
+
+
+def plan_problem(
+    metric_or_q: object,
+    *,
+    num_frames: object,
+    r_q: object,
+    patch_hw: object,
+    num_special: object,
+    group_size: object,
+    protect_first_frame: object,
+    backend: object,
+    frame_offset: object,
+) -> tuple[Problem, torch.Tensor]:
+    """Validate ``plan_merge``'s arguments; ``r_q=None`` takes the length rule of ``num_frames``."""
+    x = check_tensor(metric_or_q, "metric_or_q", (3, 4))
+    N = x.shape[2] if x.dim() == 4 else x.shape[1]
+    S = check_frames(N, num_frames, "metric_or_q")
+    r_q, _, _ = resolve_factors(S, r_q, None)
+    P, hw = _grid(N, S, num_special, patch_hw)
+    check_int(group_size, "group_size", 1)
+    check_int(frame_offset, "frame_offset", 0)
+    check_bool(protect_first_frame, "protect_first_frame")
+    backend = backends.check_name(backend)
+    _check_channels(x, "metric_or_q")
+    chosen = {}
+    if r_q > 1 and N > 0:
+        chosen["plan"] = "torch" if x.shape[0] == 0 else backends.resolve(backend, "plan", x.device, x.dtype)
+    problem = Problem(
+        batch=x.shape[0],
+        heads=x.shape[1] if x.dim() == 4 else 0,
+        num_tokens=N,
+        head_dim=x.shape[3] if x.dim() == 4 else 0,
+        num_frames=S,
+        tokens_per_frame=P,
+        patch_hw=hw,
+        num_special=num_special,
+        group_size=group_size,
+        frame_offset=frame_offset,
+        protect_first_frame=protect_first_frame,
+        r_q=r_q,
+        r_kv=1,
+        accelerated=True,
+        empty=N == 0,
+        scale=None,
+        dtype=x.dtype,
+        backends=chosen,
+    )
+    return problem, x
+
+
+def merge_backend(x: object, plan: object, backend: object, name: str) -> str:
+    """Validate ``merge(x, plan)`` (``name="x"``) or ``unmerge(y, plan)`` (``name="y"``); the concrete backend."""
+    x = check_tensor(x, name, (3, 4))
+    if not isinstance(plan, MergePlan):
+        raise TypeError(f"plan must be a spark3r_kernels.MergePlan (from plan_merge), got {type(plan).__name__}")
+    rows = name == "y"
+    length, length_name = (plan.num_rows, "rows (R)") if rows else (plan.num_tokens, "tokens (N)")
+    L = x.shape[2] if x.dim() == 4 else x.shape[1]
+    if plan.batch_size != x.shape[0] or length != L:
+        raise ValueError(
+            f"{name} of shape {tuple(x.shape)} does not fit the plan: expected batch {plan.batch_size} and "
+            f"{length} {length_name} on the token axis"
+        )
+    if x.device != plan.token_to_row.device:
+        raise ValueError(f"{name} is on {x.device} but the plan is on {plan.token_to_row.device}; use plan.to()")
+    backend = backends.check_name(backend)
+    if x.numel() == 0:
+        return "torch"
+    return backends.resolve(backend, "unmerge" if rows else "merge", x.device, x.dtype, needs_grad=needs_grad(x))
