@@ -19,7 +19,9 @@ __all__ = ["asym_sdpa", "frame_stride_attention", "merge", "plan_merge", "unmerg
 
 def _no_autocast(device: torch.device):
     # The operators compute in the dtype the problem fixed; autocast would recast inside the reference.
-    return torch.autocast(device.type, enabled=False) if torch.is_autocast_enabled(device.type) else contextlib.nullcontext()
+    if torch.is_autocast_enabled(device.type):
+        return torch.autocast(device.type, enabled=False)
+    return contextlib.nullcontext()
 
 
 # ----------------------------------------------------------------------------- the validated pipeline

@@ -146,9 +146,8 @@ def resolve(
     needs_grad: bool = False,
 ) -> str:
     """The concrete backend for ``op`` (``"torch"``, ``"triton"`` or ``"cuda"``); ``ValueError`` when the
-    requested one cannot run the inputs. ``backend`` must have passed :func:`check_name`."""
+    requested one cannot run the inputs. ``backend`` is what :func:`requested` returned."""
     limits = dict(head_dim=head_dim, batch_heads=batch_heads, needs_grad=needs_grad)
-    backend = requested(backend)
     if backend != "auto":
         reason = unsupported(backend, op, device, dtype, **limits)
         if reason is not None:

@@ -91,10 +91,9 @@ def _plan(metric, num_frames, patch_h, patch_w, num_special, r_q, group_size, pr
 @plan.register_fake
 def _(metric, num_frames, patch_h, patch_w, num_special, r_q, group_size, protect_first_frame, frame_offset, backend):
     B, N = metric.shape[0], metric.shape[-2]
-    if metric.device.type == "meta":
-        # Meta tensors carry no data, and no shape environment for a data-dependent size: a plan of finite
-        # rows (the fewest rows any input can give) stands in. Its row count never reaches an output.
-        R = layout_num_rows(
+    rows = None  # R of all-finite rows: the fewest any input gives (computable from static shapes only)
+    if all(isinstance(x, int) for x in (num_frames, patch_h, patch_w, N)):
+        rows = layout_num_rows(
             num_frames=num_frames,
             tokens_per_frame=N // num_frames,
             patch_hw=(patch_h, patch_w),
@@ -104,12 +103,16 @@ def _(metric, num_frames, patch_h, patch_w, num_special, r_q, group_size, protec
             protect_first_frame=protect_first_frame,
             frame_offset=frame_offset,
         )
+    if metric.device.type == "meta":
+        # Meta tensors carry no data, and no shape environment for a data-dependent size: the plan of
+        # all-finite rows stands in (its row count never reaches an output of asym_sdpa).
+        R = rows
     else:
         # R depends on the data: a token whose metric row is not finite keeps a row of its own and its group
-        # merges fewer (SPEC 3b). An unbacked size keeps torch.compile honest about it, at no cost: nothing
-        # downstream branches on R (merge, attention and unmerge take their sizes from their inputs).
+        # merges fewer (SPEC 3b). An unbacked size keeps torch.compile honest about it at no cost, since
+        # nothing downstream branches on R (merge, attention and unmerge take their sizes from their inputs).
         ctx = torch.library.get_ctx()
-        R = ctx.new_dynamic_size(max=N) if isinstance(N, int) else ctx.new_dynamic_size()
+        R = ctx.new_dynamic_size() if rows is None else ctx.new_dynamic_size(min=rows, max=N)
     return metric.new_empty((B, N), dtype=torch.int64), metric.new_empty((B, R), dtype=torch.int64)
 
 
@@ -233,9 +236,25 @@ def _attention_setup(ctx, inputs, output):
 
 def _attention_backward(ctx, grad):
     q, k, v, out = ctx.saved_tensors
-    fn = _backward_of("attention", ctx.backend)
-    dq, dk, dv = fn(grad, q, k, v, out, num_frames=ctx.num_frames, r_kv=ctx.r_kv, scale=ctx.scale)
+    dq, dk, dv = frame_stride_attention_backward(grad, q, k, v, out, ctx.num_frames, ctx.r_kv, ctx.scale, ctx.backend)
     return dq, dk, dv, None, None, None, None
+
+
+# The attention's backward is an operator of its own: compiled graphs keep it opaque, as they keep the forward
+# (inductor would otherwise lower the reference's matmuls over the data-dependent row count R, and guard on it).
+@torch.library.custom_op("spark3r::frame_stride_attention_backward", mutates_args=())
+def frame_stride_attention_backward(
+    grad: Tensor, q: Tensor, k: Tensor, v: Tensor, out: Tensor, num_frames: int, r_kv: int, scale: float, backend: str
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``(dq, dk, dv)`` of ``spark3r::frame_stride_attention`` (the backward registered for ``backend``)."""
+    fn = _backward_of("attention", backend)
+    dq, dk, dv = fn(grad, q, k, v, out, num_frames=num_frames, r_kv=r_kv, scale=scale)
+    return dq.contiguous(), dk.contiguous(), dv.contiguous()
+
+
+@frame_stride_attention_backward.register_fake
+def _(grad, q, k, v, out, num_frames, r_kv, scale, backend):
+    return q.new_empty(q.shape), k.new_empty(k.shape), v.new_empty(v.shape)
 
 
 merge.register_autograd(_merge_backward, setup_context=_merge_setup)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import torch
+from torch.fx.experimental.symbolic_shapes import guard_or_false
 
 __all__ = [
     "MergeLayout",
@@ -42,7 +43,7 @@ def resolve_patch_hw(tokens_per_frame: int, num_special: int, patch_hw: tuple[in
             "allowed: 0 <= num_special <= P"
         )
     if patch_hw is None:
-        side = math.isqrt(num_patches)
+        side = round(num_patches**0.5)  # exact for any grid (< 2^52 patches); traceable with symbolic sizes
         if side * side != num_patches:
             raise ValueError(
                 f"patch_hw=None means a square grid, but P - num_special = {tokens_per_frame} - {num_special} "
@@ -354,9 +355,9 @@ class MergePlan:
 
     @property
     def is_identity(self) -> bool:
-        """Every token is its own row. Only a plan whose ``num_rows`` is a Python int can tell (inside
-        ``torch.compile`` the row count of a computed plan is a symbolic size): otherwise False."""
-        return isinstance(self.num_rows, int) and isinstance(self.num_tokens, int) and self.num_rows == self.num_tokens
+        """Every token is its own row. False where that cannot be told without the data: inside
+        ``torch.compile`` the row count of a computed plan is a data-dependent size."""
+        return guard_or_false(self.num_rows == self.num_tokens)
 
     @property
     def row_counts(self) -> torch.Tensor:

@@ -19,6 +19,7 @@ import numbers
 from dataclasses import dataclass, replace
 
 import torch
+from torch.fx.experimental.symbolic_shapes import guard_or_false
 
 from . import backends
 from .plan import MergePlan, resolve_patch_hw
@@ -86,6 +87,11 @@ def same_device(named: dict[str, torch.Tensor]) -> None:
     devices = {n: t.device for n, t in named.items()}
     if len(set(devices.values())) > 1:
         raise ValueError(f"tensors must be on one device, got {', '.join(f'{n}: {d}' for n, d in devices.items())}")
+
+
+def is_empty(*tensors: torch.Tensor) -> bool:
+    # guard_or_false: a data-dependent size (the merged rows inside torch.compile) is taken as non-empty.
+    return any(guard_or_false(t.numel() == 0) for t in tensors)
 
 
 def needs_grad(*tensors: torch.Tensor) -> bool:
@@ -285,13 +291,13 @@ def asym_problem(
     check_int(group_size, "group_size", 1)
     check_int(frame_offset, "frame_offset", 0)
     check_bool(protect_first_frame, "protect_first_frame")
-    backend = backends.check_name(backend)
+    backend = backends.requested(backends.check_name(backend))
     r_q, r_kv, accelerated = resolve_factors(S, r_q, r_kv, preset=preset, layer=layer, multiplier=multiplier)
     if metric is not None:
         metric = _check_metric(metric, B, N, q)
         _check_channels(metric, "metric")
     scale = check_scale(scale, D)
-    empty = q.numel() == 0 or k.numel() == 0
+    empty = is_empty(q, k)
     chosen = {}
     if not empty:
         grad_qkv = needs_grad(q, k, v)
@@ -333,9 +339,9 @@ def attention_problem(
     B, H, N, D = k.shape
     S = check_frames(N, num_frames, "k")
     r_kv = check_factor(r_kv, "r_kv")
-    backend = backends.check_name(backend)
+    backend = backends.requested(backends.check_name(backend))
     scale = check_scale(scale, D)
-    empty = q.numel() == 0 or k.numel() == 0
+    empty = is_empty(q, k)
     name = "torch"  # empty inputs: the reference, i.e. SDPA on the kept frames
     if not empty:
         name = backends.resolve(
@@ -385,7 +391,7 @@ def plan_problem(
     check_int(group_size, "group_size", 1)
     check_int(frame_offset, "frame_offset", 0)
     check_bool(protect_first_frame, "protect_first_frame")
-    backend = backends.check_name(backend)
+    backend = backends.requested(backends.check_name(backend))
     _check_channels(x, "metric_or_q")
     chosen = {}
     if r_q > 1 and N > 0:
@@ -428,7 +434,7 @@ def merge_backend(x: object, plan: object, backend: object, name: str) -> str:
         )
     if x.device != plan.token_to_row.device:
         raise ValueError(f"{name} is on {x.device} but the plan is on {plan.token_to_row.device}; use plan.to()")
-    backend = backends.check_name(backend)
-    if x.numel() == 0:
+    backend = backends.requested(backends.check_name(backend))
+    if is_empty(x):
         return "torch"
     return backends.resolve(backend, "unmerge" if rows else "merge", x.device, x.dtype, needs_grad=needs_grad(x))

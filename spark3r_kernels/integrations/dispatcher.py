@@ -30,7 +30,16 @@ import torch
 from torch import nn
 
 from .. import api, backends
-from ..problem import FLOAT_DTYPES, asym_problem, autocast_dtype, autocast_qkv, check_bool, check_int, sdpa_extras
+from ..problem import (
+    FLOAT_DTYPES,
+    asym_problem,
+    autocast_dtype,
+    autocast_qkv,
+    check_bool,
+    check_int,
+    needs_grad,
+    sdpa_extras,
+)
 from ..schedule import Preset, check_factor, get_preset, resolve_factors
 from .base import ModelLayout, frames_and_size
 
@@ -368,9 +377,7 @@ class AccelerationHandle:
         q, k, v = bound.get("query"), bound.get("key"), bound.get("value")
         if not all(isinstance(t, torch.Tensor) and t.dim() == 4 for t in (q, k, v)):
             return "not (B, H, N, D) tensors"
-        extras = sdpa_extras(
-            bound.get("attn_mask"), bound.get("dropout_p", 0.0), bound.get("is_causal", False), False
-        )
+        extras = sdpa_extras(bound.get("attn_mask"), bound.get("dropout_p", 0.0), bound.get("is_causal", False), False)
         if extras:
             return next(iter(extras))
         if bound.get("enable_gqa", False) or q.shape[1] != k.shape[1]:
@@ -380,8 +387,8 @@ class AccelerationHandle:
         dtype = autocast_dtype(q.device.type, q.dtype)
         if dtype not in FLOAT_DTYPES:
             return f"dtype {dtype}"
-        needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (q, k, v))
-        if needs_grad and not backends.has_backward(backends.requested(self.settings.backend), "merge", "attention", "unmerge"):
+        fused = backends.requested(self.settings.backend)
+        if needs_grad(q, k, v) and not backends.has_backward(fused, "merge", "attention", "unmerge"):
             return "requires grad with a fused backend"
         return None
 
