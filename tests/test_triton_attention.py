@@ -9,11 +9,10 @@ when it runs in the kernel's dtype, plus a small per-dtype ATOL.
 
 from __future__ import annotations
 
-import importlib.util
-
 import pytest
 import torch
 from helpers import assert_within_2x, poison_like
+from test_triton_matching import needs_contract_plan
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
@@ -29,11 +28,15 @@ def _qkv(B, H, S, P, D, dtype, device, *, packed=False, seed=0):
 
 
 def _check(q, k, v, *, num_frames, r_kv, scale=None, what="output", **launch):
-    """Run the kernel into a poisoned out= and compare with the reference (fp32 and in q's dtype)."""
+    """Run the kernel into a poisoned out= and compare with the reference (fp32 and in q's dtype).
+
+    ``launch``: ``config=`` (tile sizes) and/or ``use_tma=`` for the private launcher; none: the public entry.
+    """
     D = q.shape[-1]
     s = D**-0.5 if scale is None else scale
     out = poison_like(torch.empty(q.shape, dtype=q.dtype, device=q.device))
-    got = tfa.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, out=out, **launch)
+    entry = tfa._launch if launch else tfa.frame_stride_attention
+    got = entry(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, out=out, **launch)
     assert got is out
     hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=num_frames, r_kv=r_kv, scale=s)
     lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
@@ -56,15 +59,8 @@ def test_every_r_kv_odd_shapes(device, dtype, r_kv):
 def test_single_frame(device, dtype, r_kv):
     q, k, v = _qkv(1, 2, 1, 45, 32, dtype, device)
     _check(q, k, v, num_frames=1, r_kv=r_kv)
-    # The software-pipelined flat loop peels its last tile: one frame of one tile is its edge case.
-    _check(
-        q[:, :, :20],
-        k[:, :, :20],
-        v[:, :, :20],
-        num_frames=1,
-        r_kv=r_kv,
-        _config={"BLOCK_M": 16, "BLOCK_N": 32, "FLAT": 2},
-    )
+    # One frame of one (partial) tile: the loop runs once, through the frame-tail branch.
+    _check(q[:, :, :20], k[:, :, :20], v[:, :, :20], num_frames=1, r_kv=r_kv, config=_tiles(16, 32))
 
 
 @pytest.mark.parametrize("P", [20, 64])  # shorter than one tile; an exact multiple of the tile (no tail)
@@ -103,34 +99,106 @@ def test_head_dim_128_once(device):
     _check(q, k, v, num_frames=3, r_kv=2, what="D=128")
 
 
-@pytest.mark.parametrize("scale", [0.3, -0.2])
-def test_scale_given(device, scale):
-    # A negative scale checks that the scale is folded into q (a max taken before scaling would be wrong).
-    q, k, v = _qkv(1, 2, 4, 45, 32, torch.float32, device, seed=7)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("scale", [0.3, -0.2, 0.0])
+def test_scale_given(device, dtype, scale):
+    # Negative: the max of the scaled scores is the scaled min (the kernel flips q). Zero: uniform weights.
+    q, k, v = _qkv(1, 2, 4, 45, 32, dtype, device, seed=7)
     _check(q, k, v, num_frames=4, r_kv=2, scale=scale)
 
 
-@pytest.mark.parametrize(
-    "config",
-    [
-        {"BLOCK_M": 16, "BLOCK_N": 16, "FLAT": True},
-        {"BLOCK_M": 16, "BLOCK_N": 64, "FLAT": False},
-        {"BLOCK_M": 64, "BLOCK_N": 16, "FLAT": False},
-        {"BLOCK_M": 16, "BLOCK_N": 32, "FLAT": 2},
-        {"BLOCK_M": 16, "BLOCK_N": 16, "FLAT": 3},
-    ],
-    ids=["flat-16x16", "nested-16x64", "nested-64x16", "flat2-16x32", "flat3-16x16"],
-)
-def test_explicit_configs(device, config):
+def _tiles(block_m: int, block_n: int) -> dict:
+    return {"BLOCK_M": block_m, "BLOCK_N": block_n, "num_warps": 4, "num_stages": 1}
+
+
+@pytest.mark.parametrize("use_tma", [True, False], ids=["tma", "pointers"])
+@pytest.mark.parametrize("tiles", [(16, 16), (16, 64), (64, 16)], ids=["16x16", "16x64", "64x16"])
+def test_tile_sizes(device, tiles, use_tma):
+    # BLOCK_N = 64 > P = 45: every tile is a frame tail; 16: three tiles per frame, the last one partial.
     q, k, v = _qkv(1, 2, 5, 45, 32, torch.float32, device, seed=11)
-    _check(q[:, :, :70], k, v, num_frames=5, r_kv=2, _config=config)
+    _check(q[:, :, :70], k, v, num_frames=5, r_kv=2, config=_tiles(*tiles), use_tma=use_tma)
 
 
-@pytest.mark.parametrize("flat", [0, 1, 2, 3])
-def test_tensor_descriptor_path(device, flat):
-    # The TMA path (tl.make_tensor_descriptor) is the default on Hopper; the interpreter can run it too.
+@pytest.mark.parametrize("use_tma", [True, False], ids=["tma", "pointers"])
+def test_both_load_paths_packed(device, use_tma):
+    # Tensor descriptors (TMA) are the default on Hopper, pointer loads the fallback; the interpreter runs both.
     q, k, v = _qkv(2, 1, 5, 45, 32, torch.float16, device, packed=True, seed=13)
-    _check(q[:, :, :60], k, v, num_frames=5, r_kv=2, use_tma=True, _config={"BLOCK_M": 32, "BLOCK_N": 32, "FLAT": flat})
+    _check(q[:, :, :60], k, v, num_frames=5, r_kv=2, use_tma=use_tma)
+
+
+def test_default_path_is_tensor_descriptors_when_aligned(device):
+    # The interpreter takes the Hopper default: TMA for 16-byte aligned strides, pointers otherwise.
+    q, k, v = _qkv(1, 1, 2, 20, 32, torch.float16, device)
+    assert tfa._tma_available(q.device) and tfa._tma_ok(q, k, v)
+    odd = torch.empty(1, 1, 40, 33, dtype=torch.float16, device=device)[..., :32]  # token stride 33 * 2 bytes
+    assert not tfa._tma_ok(odd)
+    _check(q, odd.copy_(k), v, num_frames=2, r_kv=1)
+
+
+# ----------------------------------------------------------------------------- non-finite values, precision
+@pytest.mark.parametrize("use_tma", [True, False], ids=["tma", "pointers"])
+@pytest.mark.parametrize("where", ["k", "v"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")], ids=["nan", "inf", "-inf"])
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_non_finite_in_pruned_frame_never_reaches_the_output(device, dtype, value, where, use_tma):
+    # P = 21 is not a multiple of the 32-row key tile: frame 0's tile also covers rows 21..31, the first rows of
+    # the pruned frame 1. A value there must not matter at all: same bits as with clean inputs.
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(1, 1, 42, 32, generator=g).to(dtype).to(device) for _ in range(3))
+    clean = tfa._launch(q, k, v, num_frames=2, r_kv=2, scale=32**-0.5, use_tma=use_tma)
+    bad = {"k": k.clone(), "v": v.clone()}
+    bad[where][0, 0, 21] = value
+    bad[where][0, 0, 30, 5] = value
+    out = poison_like(q)
+    tfa._launch(q, bad["k"], bad["v"], num_frames=2, r_kv=2, scale=32**-0.5, out=out, use_tma=use_tma)
+    assert torch.equal(out, clean)
+    hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=2, r_kv=2)
+    assert_within_2x(out, hi, ref.frame_stride_attention(q, k, v, num_frames=2, r_kv=2), "pruned frame NaN/Inf")
+
+
+def test_nan_in_a_kept_frame_reaches_the_outputs_as_in_sdpa(device):
+    q, k, v = _qkv(1, 1, 2, 21, 32, torch.float32, device, seed=4)
+    k = k.clone()
+    k[0, 0, 3] = float("nan")  # frame 0 is kept
+    out = tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=2, scale=0.2)
+    expected = ref.frame_stride_attention(q, k, v, num_frames=2, r_kv=2, scale=0.2)
+    assert torch.isnan(out).all() and torch.isnan(expected).all()
+
+
+@pytest.mark.parametrize("logit", [700.0, 7700.0])
+def test_fp16_large_logits_within_2x(device, logit):
+    # The scale is applied in fp32 to the fp32 scores: rounding q * scale * log2(e) to fp16 instead puts an
+    # error of ~|logit| * 2^-11 on every logit (an error of 0.11 at |logit| ~ 7,700 against a bound of 4e-3).
+    D = 32
+    g = torch.Generator().manual_seed(1)
+    q = torch.randn(1, 2, 64, D, generator=g)
+    k = torch.randn(1, 2, 3 * 40, D, generator=g)
+    v = torch.randn(1, 2, 3 * 40, D, generator=g)
+    logits = (q @ k.transpose(-1, -2)) * D**-0.5
+    q = (q * (logit / logits.abs().amax())).half()  # max |logit| ~ 700 or ~7,700; fp16 holds q exactly
+    k, v = k.half(), v.half()
+    for use_tma in (True, False):
+        _check(q.to(device), k.to(device), v.to(device), num_frames=3, r_kv=2, use_tma=use_tma, what=f"{logit}")
+
+
+# ----------------------------------------------------------------------------- log-sum-exp (for the backward)
+@pytest.mark.parametrize("use_tma", [True, False], ids=["tma", "pointers"])
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("scale", [0.17, -0.3])
+def test_return_lse(device, dtype, scale, use_tma):
+    B, H, S, P, D = 2, 2, 5, 45, 32
+    q, k, v = _qkv(B, H, S, P, D, dtype, device, seed=31)
+    qm = q[:, :, 7:70]
+    out, lse = tfa._launch(qm, k, v, num_frames=S, r_kv=2, scale=scale, return_lse=True, use_tma=use_tma)
+    assert lse.shape == (B, H, 63) and lse.dtype == torch.float32
+    kk = ref.kept_frames(k.float(), S, 2)
+    expected = torch.logsumexp(scale * qm.float() @ kk.transpose(-1, -2), dim=-1)
+    torch.testing.assert_close(lse, expected, atol=1e-4, rtol=1e-5)
+    # The LSE costs no accuracy of the output: the same bits as without it.
+    assert torch.equal(tfa._launch(qm, k, v, num_frames=S, r_kv=2, scale=scale, use_tma=use_tma), out)
+    if use_tma:  # the interpreter's default path for these aligned inputs
+        got = tfa.frame_stride_attention(qm, k, v, num_frames=S, r_kv=2, scale=scale, return_lse=True)
+        assert isinstance(got, tuple) and torch.equal(got[0], out) and torch.equal(got[1], lse)
 
 
 def test_matches_gathered_sdpa_exactly_enough_in_fp32(device):
@@ -144,12 +212,6 @@ def test_matches_gathered_sdpa_exactly_enough_in_fp32(device):
 
 
 # ----------------------------------------------------------------------------- errors
-def test_unsupported_head_dim_names_the_argument(device):
-    q, k, v = _qkv(1, 1, 2, 10, 48, torch.float32, device)
-    with pytest.raises(ValueError, match=r"head dim"):
-        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1)
-
-
 def test_bad_out_is_refused(device):
     q, k, v = _qkv(1, 1, 2, 10, 32, torch.float32, device)
     with pytest.raises(ValueError, match=r"out must be"):
@@ -191,12 +253,7 @@ def test_asym_sdpa_backend_triton_attention_only(device, dtype):
     assert_within_2x(got, hi, lo)
 
 
-_HAS_OTHER_TRITON_OPS = all(
-    importlib.util.find_spec(f"spark3r_kernels.triton.{m}") is not None for m in ("matching", "merge")
-)
-
-
-@pytest.mark.skipif(not _HAS_OTHER_TRITON_OPS, reason="Triton matching/merge kernels not in this checkout yet")
+@needs_contract_plan
 def test_asym_sdpa_backend_triton_full(device):
     # Full pipeline: merged queries (r_q = 2) into the fused attention; compared with the same plan's
     # reference attention so that near-tie differences in matching cannot flake the test.
@@ -209,18 +266,119 @@ def test_asym_sdpa_backend_triton_full(device):
     torch.testing.assert_close(got, expected, atol=1e-4, rtol=1e-4)
 
 
-# ----------------------------------------------------------------------------- GPU autotune space (no GPU needed)
-@pytest.mark.parametrize("D", [32, 64, 128])
+# ----------------------------------------------------------------------------- tiles and cold start (no GPU needed)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
-def test_autotune_pruning_keeps_fitting_configs_of_the_dtype(D, dtype):
-    kept = tfa._prune(tfa._GPU_CONFIGS, {"Q": torch.empty(1, dtype=dtype)}, HEAD_DIM=D)
-    assert kept
-    fp32_ids = {id(c) for c in tfa._FP32_CONFIGS}
-    assert all((id(c) in fp32_ids) == (dtype == torch.float32) for c in kept)
-    es = torch.empty(0, dtype=dtype).element_size()
-    for c in kept:
-        bm, bn = c.kwargs["BLOCK_M"], c.kwargs["BLOCK_N"]
-        assert es * D * (bm + 2 * bn * c.num_stages) <= 227 * 1024
+@pytest.mark.parametrize("D", tfa.SUPPORTED_HEAD_DIMS)
+@pytest.mark.parametrize("arch", [80, 89, 90, 100])
+def test_tile_table_fits_shared_memory(D, dtype, arch):
+    for tma in (True, False):
+        c = tfa.tile_config(D, dtype, arch, tma=tma)
+        es = torch.empty(0, dtype=dtype).element_size()
+        smem = es * D * (c["BLOCK_M"] + 2 * c["BLOCK_N"] * c["num_stages"])
+        assert smem <= (227 if arch >= 90 else 163) * 1024, c
+        assert c["maxnreg"] is None or (tma and arch >= 90), c  # the cap only where the compile report shows it fits
+
+
+def test_interpreter_runs_the_gpu_table_with_smaller_tiles():
+    for dtype in (torch.float32, torch.float16):
+        for D in tfa.SUPPORTED_HEAD_DIMS:
+            gpu = tfa.tile_config(D, dtype, 90)
+            small = tfa._interpreter_tiles(gpu)
+            assert small["BLOCK_M"] <= gpu["BLOCK_M"] and small["BLOCK_N"] <= gpu["BLOCK_N"]
+            assert {k: v for k, v in small.items() if not k.startswith("BLOCK_") and k != "num_stages"} == {
+                k: v for k, v in gpu.items() if not k.startswith("BLOCK_") and k != "num_stages"
+            }
+
+
+_COLD_START_SCRIPT = r"""
+import json
+import torch
+from triton.backends.compiler import GPUTarget
+from triton.compiler import make_backend
+from triton.runtime.jit import compute_cache_key, create_function_from_signature
+from spark3r_kernels.plan import merge_layout, plan_from_matches
+from spark3r_kernels.triton import attention as A, matching as M, merge_unmerge as MU
+
+backend = make_backend(GPUTarget("cuda", 90, 64))
+
+
+def key(fn, args, kwargs):
+    # What JITFunction.run looks its compiled kernels up by (Triton's own binder; meta tensors, no GPU).
+    binder = create_function_from_signature(fn.signature, fn.params, backend)
+    _, specialization, options = binder(*args, **kwargs)
+    return str(compute_cache_key({}, specialization, options))
+
+
+def attention(S, P=1374, H=16, D=64, dtype=torch.bfloat16, packed=True, tma=True):
+    # VGGT-like: packed qkv (token stride 3*H*D), merged contiguous queries, schedule r_q(S), r_kv = ceil(S/40)
+    r_q, r_kv = (1 if S <= 100 else 2 if S <= 300 else 3 if S <= 500 else 4), max(1, -(-S // 40))
+    N = S * P
+    qkv = torch.empty(1, N, 3, H, D, dtype=dtype, device="meta")
+    k = qkv[:, :, 1].transpose(1, 2) if packed else torch.empty(1, H, N, D, dtype=dtype, device="meta")
+    q = torch.empty(1, H, -(-N // r_q), D, dtype=dtype, device="meta")
+    out = torch.empty_like(q)
+    lse = torch.empty(q.shape[:3], dtype=torch.float32, device="meta")
+    cfg = A.tile_config(D, dtype, 90, tma=tma)
+    grid, args, kwargs = A._launch_args(q, k, k, out, lse, num_frames=S, r_kv=r_kv, scale=D**-0.5, config=cfg,
+                                        use_tma=tma)
+    return key(A._frame_stride_fwd, args, kwargs)
+
+
+def match_and_merge(S, P=1374, H=16, D=64):
+    # VGGT's q (meta: only strides and dtype matter), a real layout and plan on the CPU.
+    layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=(37, 37), num_special=5, r_q=4)
+    q = torch.empty(1, S * P, 3, H, D, dtype=torch.bfloat16, device="meta")[:, :, 0].transpose(1, 2)
+    inv = torch.empty(1, S * P, device="meta")
+    finite = torch.empty(1, S * P, dtype=torch.bool, device="meta")
+    scores = torch.zeros(1, layout.num_sources)
+    best = layout.dst_index[layout.dst_offsets[layout.src_group]][None].clone()
+    try:  # the plan of contract (scores, best, finite, layout) or the older (scores, best, layout)
+        plan = plan_from_matches(scores, best, torch.ones(1, S * P, dtype=torch.bool), layout)
+    except TypeError:
+        plan = plan_from_matches(scores, best, layout)
+    y = torch.empty(1, H, plan.num_rows, D, dtype=q.dtype, device="meta")
+    launches = [
+        (M._inv_norm_kernel, M._inv_norm_launch(q, inv, finite)),
+        (M._match_kernel, M._match_launch(q, layout, inv, scores, best, M.match_config(q.dtype, 90))),
+        (MU._merge_kernel, MU._merge_launch(q, plan, y)),
+        (MU._unmerge_kernel, MU._unmerge_launch(y, plan, torch.empty_like(q))),
+    ]
+    return [key(fn, args, kwargs) for fn, (_, args, kwargs) in launches]
+
+
+frames = [200, 333, 500, 1000, 1001]
+res = {
+    "attention": [attention(S) for S in frames],
+    "attention_pointers_unpacked": [attention(S, packed=False, tma=False) for S in frames],
+    "attention_d128_fp16": [attention(S, D=128, dtype=torch.float16) for S in frames],
+    "other_P": attention(200, P=1025),
+    "match_merge": [match_and_merge(S) for S in (200, 333, 1000, 1001)],
+}
+print(json.dumps(res))
+"""
+
+
+def test_new_frame_count_reuses_the_compiled_kernels():
+    """Cold start: a video of a new length (same P, D, dtype) must not compile again. Triton's own binder computes
+    the compiled-kernel cache key of each launch for several frame counts (sm_90 target, no GPU): the keys of
+    the attention, matching, inverse-norm, merge and unmerge kernels must not change with S, while a new P
+    (a compile-time constant, one compile per resolution) must."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    res = subprocess.run([sys.executable, "-c", _COLD_START_SCRIPT], env=env, capture_output=True, text=True)
+    if res.returncode != 0 and "make_backend" in res.stderr:
+        pytest.skip(f"this Triton cannot bind launches ahead of time: {res.stderr[-300:]}")
+    assert res.returncode == 0, res.stderr[-3000:]
+    keys = json.loads(res.stdout.strip().splitlines()[-1])
+    for name in ("attention", "attention_pointers_unpacked", "attention_d128_fp16"):
+        assert len(set(keys[name])) == 1, f"{name}: the compiled-kernel key changes with the frame count"
+    assert keys["other_P"] != keys["attention"][0]
+    for i, kernel in enumerate(("inverse norms", "match", "merge", "unmerge")):
+        assert len({k[i] for k in keys["match_merge"]}) == 1, f"{kernel}: the key changes with the frame count"
 
 
 # ----------------------------------------------------------------------------- compiled path (no GPU needed)
@@ -231,35 +389,61 @@ from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
 from spark3r_kernels.triton import attention as A
 
-cfg = json.loads(sys.argv[1])
-sig = {n: "*bf16" for n in ("Q", "K", "V", "Out")}
-for n in ("qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "ob", "oh", "om"):
-    sig["stride_" + n] = "i64" if n.endswith("b") else "i32"
-sig.update(H="i32", LQ="i32", N="i32", NUM_KEPT="i32", FRAME_STEP="i32", QK_SCALE="fp32", L_KV="i32")
-const = dict(P=1374, HEAD_DIM=64, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=cfg["USE_TMA"],
-             FLAT=cfg["FLAT"], WARP_SPECIALIZE=False, DOT_PRECISION="tf32", FAST_EXP=False, NUM_KEPT_STATIC=0)
-sig.update({k: "constexpr" for k in const})
-attrs = {(i,): [["tt.divisibility", 16]] for i in range(16)}  # pointers and strides, as the JIT specializes them
-src = ASTSource(fn=A._frame_stride_fwd, signature=sig, constexprs=const, attrs=attrs)
-opts = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
-if cfg.get("maxnreg"):
-    opts["maxnreg"] = cfg["maxnreg"]
-k = triton.compile(src, target=GPUTarget("cuda", 90, 64), options=opts)
 tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
-with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-    f.write(k.asm["cubin"])
-res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
-sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
-usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
-print(json.dumps({"regs": int(usage["REG"]), "stack": int(usage["STACK"]), "hgmma": sass.count("HGMMA"),
-                  "tma_loads": sass.count("UTMALDG"), "cp_async": k.asm["ptx"].count("cp.async.cg"),
-                  "smem": k.metadata.shared}))
+results = []
+for case in json.loads(sys.argv[1]):
+    dt = case["dtype"]
+    cfg = A.tile_config(case["D"], {"bf16": A.torch.bfloat16, "fp16": A.torch.float16, "fp32": A.torch.float32}[dt],
+                        90, tma=case["USE_TMA"])
+    sig = {n: "*" + dt for n in ("Q", "K", "V", "Out")}
+    sig["Lse"] = "*fp32" if case["lse"] else "constexpr"
+    for n in ("qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "ob", "oh", "om"):
+        sig["stride_" + n] = "i64" if n.endswith("b") else "i32"
+    sig.update(H="i32", LQ="i32", S="i32", NUM_KEPT="i32", R_KV="i32", QK_SCALE="fp32")
+    const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=case["USE_TMA"],
+                 DOT_PRECISION="tf32x3" if dt == "fp32" else "tf32", RETURN_LSE=case["lse"])
+    if not case["lse"]:
+        const["Lse"] = None
+    sig.update({k: "constexpr" for k in const})
+    names = A._frame_stride_fwd.arg_names
+    aligned = [n for n in names if n in ("Q", "K", "V", "Out", "Lse") or n.startswith("stride_")]
+    attrs = {(names.index(n),): [["tt.divisibility", 16]] for n in aligned if sig[n] != "constexpr"}
+    src = ASTSource(fn=A._frame_stride_fwd, signature=sig, constexprs=const, attrs=attrs)
+    opts = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
+    if cfg["maxnreg"]:
+        opts["maxnreg"] = cfg["maxnreg"]
+    k = triton.compile(src, target=GPUTarget("cuda", 90, 64), options=opts)
+    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
+        f.write(k.asm["cubin"])
+    res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
+    sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
+    os.unlink(f.name)
+    usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
+    results.append({**case, **cfg, "regs": int(usage["REG"]), "stack": int(usage["STACK"]),
+                    "hgmma": sass.count("HGMMA"), "hmma": sass.count("HMMA"), "tma_loads": sass.count("UTMALDG"),
+                    "cp_async": k.asm["ptx"].count("cp.async.cg"), "local": sass.count("LDL") + sass.count("STL"),
+                    "smem": k.metadata.shared})
+print(json.dumps(results))
 """
 
+# The default config of each (dtype, head dim, load path) the package runs on Hopper, compiled as for VGGT's P.
+_SM90_CASES = [
+    {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": False},
+    {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": True},
+    {"dtype": "bf16", "D": 64, "USE_TMA": False, "lse": False},
+    {"dtype": "fp16", "D": 32, "USE_TMA": True, "lse": False},
+    {"dtype": "bf16", "D": 128, "USE_TMA": True, "lse": False},
+    {"dtype": "bf16", "D": 128, "USE_TMA": False, "lse": False},
+    {"dtype": "fp32", "D": 64, "USE_TMA": True, "lse": False},
+    {"dtype": "fp32", "D": 128, "USE_TMA": True, "lse": False},
+    {"dtype": "fp32", "D": 128, "USE_TMA": False, "lse": False},
+]
 
-def _compile_sm90(config: dict) -> dict:
-    """Register/stack use and key instructions of the kernel compiled for sm_90 on this GPU-less machine, in a
-    subprocess without TRITON_INTERPRET (under the interpreter the kernel is not a compilable object)."""
+
+def test_default_configs_compile_for_sm90_on_tensor_cores_without_spills():
+    """The compiled path (never run by the interpreter), each default config for sm_90 on this GPU-less machine,
+    in a subprocess without TRITON_INTERPRET: wgmma dots, TMA tile loads (or pipelined cp.async copies on the
+    pointer fallback), no local-memory spills; the 128-register config keeps two programs per SM."""
     import json
     import os
     import subprocess
@@ -268,33 +452,14 @@ def _compile_sm90(config: dict) -> dict:
     pytest.importorskip("triton.backends.nvidia")
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     res = subprocess.run(
-        [sys.executable, "-c", _COMPILE_SCRIPT, json.dumps(config)], env=env, capture_output=True, text=True
+        [sys.executable, "-c", _COMPILE_SCRIPT, json.dumps(_SM90_CASES)], env=env, capture_output=True, text=True
     )
     if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
         pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
     assert res.returncode == 0, res.stderr[-3000:]
-    return json.loads(res.stdout.strip().splitlines()[-1])
-
-
-@pytest.mark.parametrize(
-    "config",
-    [
-        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 0, "USE_TMA": True},
-        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 1, "USE_TMA": True, "maxnreg": 128},
-        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 3, "USE_TMA": True, "maxnreg": 128},
-        {"BLOCK_M": 256, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 3, "USE_TMA": True},
-        {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 0, "USE_TMA": False},
-    ],
-    ids=["nested-128x128", "flat-128x128-r128", "flat3-128x128-r128", "flat3-256x128", "pointers-nested-128x128"],
-)
-def test_vggt_configs_compile_for_sm90_on_tensor_cores_without_spills(config):
-    """bf16, D=64, P=1374 (VGGT): wgmma and TMA tile loads, no local-memory spills; the two-programs-per-SM
-    config must fit 128 registers and half the shared memory."""
-    r = _compile_sm90(config)
-    if config["USE_TMA"]:
-        assert r["hgmma"] > 0 and r["tma_loads"] > 0, r
-    else:  # the fallback for unaligned strides: pipelined cp.async 16-byte copies instead of TMA
-        assert r["hgmma"] > 0 and r["cp_async"] > 0, r
-    assert r["stack"] == 0, f"spills: {r}"
-    if config.get("maxnreg"):
-        assert r["regs"] <= 128 and r["smem"] <= 227 * 1024 // 2, r
+    for r in json.loads(res.stdout.strip().splitlines()[-1]):
+        assert (r["hgmma"] if r["BLOCK_M"] >= 64 else r["hmma"]) > 0, r  # wgmma needs 64-row tiles
+        assert (r["tma_loads"] > 0) if r["USE_TMA"] else (r["cp_async"] > 0), r
+        assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
+        if r["maxnreg"]:
+            assert r["regs"] <= r["maxnreg"] and r["smem"] <= 227 * 1024 // 2, r

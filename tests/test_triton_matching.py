@@ -8,6 +8,8 @@ Two kinds of checks (SPEC, "Testing parity without flaky ties"):
 
 from __future__ import annotations
 
+import inspect
+
 import pytest
 import torch
 
@@ -17,6 +19,22 @@ from spark3r_kernels.plan import merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 tmatch = pytest.importorskip("spark3r_kernels.triton.matching")
+
+# The backend contract's plan_from_matches(scores, best, finite, layout) and the API that passes it land together;
+# until both are in the tree, the tests through the public API with backend="triton" cannot run.
+CONTRACT_PLAN = len(inspect.signature(plan_from_matches).parameters) >= 4
+needs_contract_plan = pytest.mark.skipif(not CONTRACT_PLAN, reason="plan_from_matches(scores, best, finite, layout)")
+
+
+def plan_of(scores, best, finite, layout):
+    """The plan of a (scores, best, finite) triple, through either plan_from_matches signature."""
+    return plan_from_matches(scores, best, finite, layout) if CONTRACT_PLAN else plan_from_matches(scores, best, layout)
+
+
+def ref_matches(metric, layout):
+    """(scores, best) of the reference (which may also return finite flags)."""
+    return ref.cosine_matches(metric, layout)[:2]
+
 
 # (name, num_frames, patch_hw, num_special, r_q, group_size, protect_first_frame, batch)
 CASES = [
@@ -51,8 +69,8 @@ def _dev(x: torch.Tensor, device) -> torch.Tensor:
     return torch.empty_strided(x.size(), x.stride(), dtype=x.dtype, device=device).copy_(x)
 
 
-def _match(x: torch.Tensor, layout, device, **kwargs) -> tuple[torch.Tensor, torch.Tensor]:
-    """Run the kernel on ``device`` (CPU: the interpreter) and bring the results back to the CPU."""
+def _match(x: torch.Tensor, layout, device, config=None, with_finite=False):
+    """Run the kernel on ``device`` (CPU: the interpreter) and bring ``(scores, best[, finite])`` back to the CPU."""
     lay = merge_layout(
         num_frames=layout.num_frames,
         tokens_per_frame=layout.tokens_per_frame,
@@ -63,8 +81,9 @@ def _match(x: torch.Tensor, layout, device, **kwargs) -> tuple[torch.Tensor, tor
         protect_first_frame=layout.protect_first_frame,
         device=device,
     )
-    s, b = tmatch.cosine_matches(_dev(x, device), lay, **kwargs)
-    return s.cpu(), b.cpu()
+    s, b, f = tmatch._matches(_dev(x, device), lay, config=config)
+    assert f.shape == (x.shape[0], layout.num_tokens) and f.dtype == torch.bool
+    return (s.cpu(), b.cpu(), f.cpu()) if with_finite else (s.cpu(), b.cpu())
 
 
 def _skip_bf16_on_cpu(dtype, device) -> None:
@@ -138,7 +157,7 @@ def _check_optimal(metric, layout, scores, best, tol):
     valid = torch.isfinite(best_ref)
     assert (sim_all[valid] >= best_ref[valid] - tol).all(), "a source's choice is not optimal within tol"
     assert (scores.double()[valid] - sim_all[valid]).abs().max().item() <= tol if valid.any() else True
-    plan = plan_from_matches(scores, best, layout)
+    plan = plan_of(scores, best, torch.ones(B, layout.num_tokens, dtype=torch.bool), layout)
     t2r = plan.token_to_row
     merged = t2r[:, src] == torch.gather(t2r, 1, best.clamp_min(0))
     merged &= has_dst
@@ -165,16 +184,17 @@ def test_clear_winners_exact_plan(case, dtype, device):
     batch = case[-1]
     metric = _clear_winner_metric(layout, batch, 64, seed=hash(case[0]) % 1000).to(dtype)
     q = _to_q(metric, heads=4)
-    rs, rb = ref.cosine_matches(metric, layout)
+    rs, rb = ref_matches(metric, layout)
     for x in (q, metric):
-        s, b = _match(x, layout, device)
+        s, b, f = _match(x, layout, device, with_finite=True)
+        assert f.all()
         assert s.dtype == torch.float32 and b.dtype == torch.int64
         assert s.shape == b.shape == (batch, layout.num_sources)
         assert torch.equal(b, rb)
         finite = torch.isfinite(rs)
         assert torch.equal(torch.isneginf(s), ~finite)
         assert (s[finite] - rs[finite]).abs().max().item() <= 1e-5 if finite.any() else True
-        plan, rplan = plan_from_matches(s, b, layout), plan_from_matches(rs, rb, layout)
+        plan, rplan = plan_of(s, b, f, layout), plan_of(rs, rb, f, layout)
         assert torch.equal(plan.token_to_row, rplan.token_to_row)
 
 
@@ -212,9 +232,12 @@ def test_head_dim_not_power_of_two(device):
     _check_optimal(q, layout, s, b, tol=1e-5)
 
 
-@pytest.mark.parametrize("flat", [False, True])
+def _tiles(block_m: int, block_n: int) -> dict:
+    return {"block_m": block_m, "block_n": block_n, "num_warps": 4, "num_stages": 1}
+
+
 @pytest.mark.parametrize("block_n", [16, 32])
-def test_ties_go_to_smallest_destination(block_n, flat, device):
+def test_ties_go_to_smallest_destination(block_n, device):
     """All destinations of a group identical: every source must pick the group's first destination,
     inside one destination tile and across tiles (27 destinations per group: two tiles of 16)."""
     layout = _layout(CASES[0])
@@ -223,8 +246,8 @@ def test_ties_go_to_smallest_destination(block_n, flat, device):
     for g in range(layout.num_groups):
         dst = layout.dst_index[do[g] : do[g + 1]]
         x[:, dst] = x[:, dst[:1]]
-    s, b = _match(x, layout, device, block_n=block_n, flat=flat)
-    rs, rb = ref.cosine_matches(x, layout)
+    s, b = _match(x, layout, device, config=_tiles(32, block_n))
+    rs, rb = ref_matches(x, layout)
     assert torch.equal(b, rb)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]
     assert torch.equal(b, first.expand_as(b))
@@ -234,11 +257,15 @@ def test_poisoned_outputs_fully_written(device):
     layout = _layout(CASES[0], device)
     q, _, _ = video_like_qkv(2, 2, layout.num_frames, layout.tokens_per_frame, 16, seed=1, device=device)
     shape = (2, layout.num_sources)
-    out = (torch.full(shape, float("nan"), device=device), torch.full(shape, -7, dtype=torch.int64, device=device))
-    s, b = tmatch.cosine_matches(q, layout, out=out)
-    assert s.data_ptr() == out[0].data_ptr() and b.data_ptr() == out[1].data_ptr()
-    assert not torch.isnan(s).any() and (b >= 0).all()
-    rs, rb = ref.cosine_matches(q, layout)
+    out = (
+        torch.full(shape, float("nan"), device=device),
+        torch.full(shape, -7, dtype=torch.int64, device=device),
+        torch.zeros(2, layout.num_tokens, dtype=torch.bool, device=device),
+    )
+    s, b, f = tmatch.cosine_matches(q, layout, out=out)
+    assert all(x is o for x, o in zip((s, b, f), out, strict=True))
+    assert not torch.isnan(s).any() and (b >= 0).all() and f.all()
+    rs, rb = ref_matches(q, layout)
     assert (s - rs).abs().max() < 1e-5
 
 
@@ -248,12 +275,13 @@ def test_zero_vectors_use_eps(device):
     x = torch.randn(1, layout.num_tokens, 32)
     x[:, layout.src_index[:3]] = 0
     s, b = _match(x, layout, device)
-    rs, _ = ref.cosine_matches(x, layout)
+    rs, _ = ref_matches(x, layout)
     assert torch.equal(s[:, :3], torch.zeros(1, 3)) and torch.allclose(s, rs, atol=1e-6)
-    inv = tmatch.inverse_norms(_dev(x, device)).cpu()
-    assert torch.allclose(inv, 1 / x.norm(dim=-1).clamp_min(1e-6), rtol=1e-6)
+    inv, finite = tmatch.inverse_norms(_dev(x, device))
+    assert torch.allclose(inv.cpu(), 1 / x.norm(dim=-1).clamp_min(1e-6), rtol=1e-6) and finite.all()
 
 
+@needs_contract_plan
 def test_public_api_triton_backend(device):
     case = CASES[0]
     layout = _layout(case)
@@ -270,30 +298,115 @@ def test_public_api_triton_backend(device):
 
 
 @pytest.mark.parametrize("case", [CASES[0], CASES[3], CASES[5]], ids=[CASES[i][0] for i in (0, 3, 5)])
-def test_flat_loop_equals_nested_loop(case, device):
-    """The flattened (tile, head) loop accumulates in the same order as the nested one: same bits."""
+def test_tile_sizes_do_not_change_the_choice(case, device):
+    """16- and 32-wide destination tiles accumulate each similarity over the same heads in the same order."""
     layout = _layout(case)
     q, _, _ = video_like_qkv(case[-1], 3, layout.num_frames, layout.tokens_per_frame, 16, packed=True, seed=9)
-    s0, b0 = _match(q, layout, device, flat=False, block_n=16)
-    s1, b1 = _match(q, layout, device, flat=True, block_n=16)
-    assert torch.equal(b0, b1) and torch.equal(s0, s1)
+    s0, b0 = _match(q, layout, device, config=_tiles(16, 16))
+    s1, b1 = _match(q, layout, device, config=_tiles(32, 32))
+    assert torch.equal(b0, b1) and torch.allclose(s0, s1, atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("flat", [False, True])
-def test_match_kernel_compiles_for_sm90_on_tensor_cores(flat):
-    """The compiled path (never run by the interpreter): wgmma, cp.async pipelined 16-byte loads."""
+# ----------------------------------------------------------------------------- non-finite rows, empty channels
+def _masked_reference(metric: torch.Tensor, layout):
+    """float64 matching where a non-finite row neither chooses nor is chosen: (scores, best, finite)."""
+    m = metric if metric.dim() == 3 else ref.metric_from_q(metric)
+    finite = torch.isfinite(m).all(dim=-1)
+    unit = torch.where(finite[..., None], m, 0).double()
+    unit = unit / unit.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    B = m.shape[0]
+    scores = torch.full((B, layout.num_sources), float("-inf"), dtype=torch.float64)
+    best = torch.full((B, layout.num_sources), -1, dtype=torch.int64)
+    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    for g in range(layout.num_groups):
+        if so[g] == so[g + 1] or do[g] == do[g + 1]:
+            continue
+        src, dst = layout.src_index[so[g] : so[g + 1]], layout.dst_index[do[g] : do[g + 1]]
+        sim = unit[:, src] @ unit[:, dst].transpose(1, 2)
+        sim = sim.masked_fill(~finite[:, dst][:, None, :], float("-inf"))
+        val, arg = sim.max(dim=-1)
+        ok = finite[:, src] & torch.isfinite(val)
+        scores[:, so[g] : so[g + 1]] = torch.where(ok, val, float("-inf"))
+        best[:, so[g] : so[g + 1]] = torch.where(ok, dst[arg], -1)
+    return scores, best, finite
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf")], ids=["nan", "inf"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_non_finite_rows_never_match(dtype, value, device):
+    """A destination whose metric row holds a NaN/Inf is never chosen; such a source gets (-inf, -1); a source
+    whose group has no finite destination left gets (-inf, -1) too; finite[b, n] flags exactly those rows."""
+    case = CASES[0]
+    layout = _layout(case)
+    metric = _clear_winner_metric(layout, 2, 64, seed=21)
+    do, so = layout.dst_offsets_host, layout.src_offsets_host
+    x = metric.clone()
+    x[0, layout.dst_index[do[1] : do[1] + 3], 5] = value  # three destinations of group 1, batch 0
+    x[0, layout.src_index[so[1] + 2], 63] = value  # one source of group 1
+    x[1, layout.dst_index[do[0] : do[1]], 0] = value  # every destination of group 0, batch 1
+    x = x.to(dtype)
+    s, b, f = _match(_to_q(x, heads=4), layout, device, with_finite=True)
+    rs, rb, rf = _masked_reference(x, layout)
+    assert torch.equal(f, rf) and int((~f).sum()) == 3 + 1 + (do[1] - do[0])
+    assert torch.equal(b, rb)
+    assert torch.equal(torch.isneginf(s), torch.isneginf(rs))
+    ok = torch.isfinite(rs)
+    assert (s[ok].double() - rs[ok]).abs().max().item() < 1e-5
+    assert (b[0, so[1] + 2] == -1) and (b[1, so[0] : so[1]] == -1).all()
+    assert not torch.isin(b[0], layout.dst_index[do[1] : do[1] + 3]).any()
+    # Rows that are finite keep the plan the reference gives them (clear winners elsewhere)
+    clean_s, clean_b = ref_matches(metric, layout)
+    same = torch.ones_like(ok)
+    same[0, so[1] : so[2]] = False
+    same[1, so[0] : so[1]] = False
+    assert torch.equal(b[same], clean_b[same])
+
+
+@pytest.mark.parametrize("shape", ["bnc_c0", "bhnd_d0"])
+def test_metric_without_channels(shape, device):
+    """C = 0 (or D = 0): no ZeroDivisionError; every similarity is 0 (the cosine of zero vectors, as the
+    reference's x / max(|x|, 1e-6)), so each source takes its group's first destination with score 0."""
+    layout = _layout(CASES[0])
+    x = torch.empty(2, layout.num_tokens, 0) if shape == "bnc_c0" else torch.empty(2, 4, layout.num_tokens, 0)
+    s, b, f = _match(x, layout, device, with_finite=True)
+    first = layout.dst_index[layout.dst_offsets[layout.src_group]]
+    assert f.all() and torch.equal(b, first.expand_as(b)) and torch.equal(s, torch.zeros_like(s))
+
+
+def test_empty_inputs(device):
+    layout = _layout(CASES[0])
+    s, b, f = tmatch.cosine_matches(torch.empty(0, layout.num_tokens, 8, device=device), layout)
+    assert s.shape == (0, layout.num_sources) and b.shape == s.shape and f.shape == (0, layout.num_tokens)
+
+
+# ----------------------------------------------------------------------------- tiles, compiled path
+def test_match_config_is_a_table():
+    for dtype in (torch.float32, torch.float16, torch.bfloat16):
+        for arch in (80, 90, 100):
+            cfg = tmatch.match_config(dtype, arch)
+            assert set(cfg) == {"block_m", "block_n", "num_warps", "num_stages"}
+    assert tmatch.match_config(torch.bfloat16, 90) == {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 3}
+
+
+@pytest.mark.parametrize("dtype", ["bf16", "fp32"])
+def test_match_kernel_compiles_for_sm90_without_spills(dtype):
+    """The default config's compiled path (never run by the interpreter): wgmma for 16-bit metrics, cp.async
+    pipelined 16-byte loads, no local memory (fp32 runs FMA dots: its tile must fit the registers)."""
     from test_triton_merge import _compile_sm90
 
     names = ["x_ptr", "inv_ptr", "src_idx_ptr", "dst_idx_ptr", "tile_group_ptr", "tile_start_ptr", "src_off_ptr"]
     names += ["dst_off_ptr", "score_ptr", "best_ptr"]
-    types = ["*bf16", "*fp32", "*i64", "*i64", "*i32", "*i64", "*i64", "*i64", "*fp32", "*i64"]
+    types = ["*" + dtype, "*fp32", "*i64", "*i64", "*i32", "*i64", "*i64", "*i64", "*fp32", "*i64"]
     sig = dict(zip(names, types, strict=True))
     sig.update(N="i32", n_src="i32", H="constexpr", D="i32", C="i32", stride_b="i64", stride_h="i32")
     sig.update(stride_n="i32", stride_d="constexpr")
-    const = dict(H=16, stride_d=1, BLOCK_M=128, BLOCK_N=128, BLOCK_D=64, PRECISION="tf32")
-    const.update(FLAT=flat, WHILE_LOOP=False, EVEN_D=True)
+    cfg = tmatch.match_config({"bf16": torch.bfloat16, "fp32": torch.float32}[dtype], 90)
+    const = dict(H=16, stride_d=1, BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], BLOCK_D=64)
+    const.update(PRECISION="ieee" if dtype == "fp32" else "tf32", EVEN_D=True)
     sig.update({k: "constexpr" for k in const if k not in sig})
     aligned = names + ["stride_b", "stride_h", "stride_n", "D", "C"]
-    ptx = _compile_sm90("spark3r_kernels.triton.matching", "_match_kernel", sig, const, aligned, 8, 3)
-    assert "wgmma.mma_async" in ptx and "cp.async.cg.shared.global" in ptx
-    assert "ld.local" not in ptx and "st.local" not in ptx
+    ptx = _compile_sm90(
+        "spark3r_kernels.triton.matching", "_match_kernel", sig, const, aligned, cfg["num_warps"], cfg["num_stages"]
+    )
+    assert ("wgmma.mma_async" in ptx) == (dtype == "bf16") and "cp.async.cg.shared.global" in ptx
+    assert "ld.local" not in ptx and '"stack": 0}' in ptx, ptx.splitlines()[-1]

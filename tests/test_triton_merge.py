@@ -5,13 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 from helpers import ATOL, assert_within_2x, poison_like
+from test_triton_matching import needs_contract_plan
 
 from spark3r_kernels import api
 from spark3r_kernels import reference as ref
-from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
+from spark3r_kernels.plan import MergePlan, merge_layout
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
-tmerge = pytest.importorskip("spark3r_kernels.triton.merge")
+tmerge = pytest.importorskip("spark3r_kernels.triton.merge_unmerge")
 
 
 def _layout(S=5, hw=(6, 6), ns=5, r_q=4, G=3):
@@ -27,23 +28,25 @@ def _dev(x: torch.Tensor, device) -> torch.Tensor:
     return torch.empty_strided(x.size(), x.stride(), dtype=x.dtype, device=device).copy_(x)
 
 
-def _merge(x: torch.Tensor, plan: MergePlan, device, **kwargs) -> torch.Tensor:
+def _merge(x: torch.Tensor, plan: MergePlan, device, block_r: int | None = None) -> torch.Tensor:
     """The kernel on ``device`` (CPU: the interpreter), result back on the CPU."""
-    return tmerge.merge(_dev(x, device), plan.to(device), **kwargs).cpu()
+    return tmerge._merge(_dev(x, device), plan.to(device), block_r=block_r).cpu()
 
 
-def _unmerge(y: torch.Tensor, plan: MergePlan, device, **kwargs) -> torch.Tensor:
-    return tmerge.unmerge(_dev(y, device), plan.to(device), **kwargs).cpu()
+def _unmerge(y: torch.Tensor, plan: MergePlan, device, block_t: int | None = None) -> torch.Tensor:
+    return tmerge._unmerge(_dev(y, device), plan.to(device), block_t=block_t).cpu()
 
 
 def _plan(layout, batch: int, kind: str) -> MergePlan:
     """A real plan (reference matching on video-like tokens) or a skewed one (every merged source of a
     group into its first destination: one row with many members, the rest with one)."""
+    from test_triton_matching import plan_of, ref_matches
+
     x = video_like_tokens(batch, layout.num_frames, layout.tokens_per_frame, 32, seed=2)
-    scores, best = ref.cosine_matches(x, layout)
+    scores, best = ref_matches(x, layout)
     if kind == "skewed":
         best = layout.dst_index[layout.dst_offsets[layout.src_group]].expand_as(best).clone()
-    plan = plan_from_matches(scores, best, layout)
+    plan = plan_of(scores, best, torch.ones(batch, layout.num_tokens, dtype=torch.bool), layout)
     if kind == "skewed":
         assert plan.row_counts.max() > 10
     return plan
@@ -147,6 +150,29 @@ def test_block_sizes_do_not_change_results(device):
         assert torch.equal(_unmerge(y, plan, device, block_t=bt), z)
 
 
+@pytest.mark.parametrize("form", ["packed", "bnc_40"])
+def test_rows_without_members_are_zero(form, device):
+    """A batch element can have fewer rows than plan.num_rows (non-finite tokens change its plan): its empty
+    rows are written as 0 (never 0/0 = NaN); here empty trailing rows and an empty row inside."""
+    base = _plan(_layout(), 2, "real")
+    t2r = base.token_to_row.clone()
+    t2r[1] += (t2r[1] >= 3).long()  # batch 1: row 3 has no members, its rows shift up by one
+    plan = MergePlan(t2r, base.num_rows + 4, base.layout)
+    x = _dev(_inputs(plan, form, torch.float16), device)
+    shape = (*x.shape[:-2], plan.num_rows, x.shape[-1]) if x.dim() == 4 else (2, plan.num_rows, x.shape[-1])
+    out = poison_like(torch.empty(shape, dtype=x.dtype, device=device))
+    y = tmerge.merge(x, plan.to(device), out=out).cpu()
+    counts = plan.row_counts
+    empty = counts == 0
+    assert int(empty[0].sum()) == 4 and int(empty[1].sum()) == 4 and bool(empty[1, 3])
+    rows = y if y.dim() == 3 else y.transpose(1, 2)  # (B, R, ...)
+    assert torch.equal(rows[empty], torch.zeros_like(rows[empty]))
+    keep = ~empty[:, :, None] if y.dim() == 3 else ~empty[:, None, :, None]  # the other rows: the member mean
+    hi, lo = _exact_mean64(x.cpu(), plan), ref.merge(x.cpu(), plan)
+    assert_within_2x(y, torch.where(keep, hi, 0), torch.where(keep, lo, 0), what="rows with members")
+
+
+@needs_contract_plan
 def test_public_api_merge_unmerge_triton(device):
     layout = _layout()
     plan = _plan(layout, 2, "real")
@@ -160,8 +186,8 @@ def test_public_api_merge_unmerge_triton(device):
     assert api.unmerge(api.merge(q, plan2, backend="triton"), plan2, backend="triton").shape == q.shape
 
 
-_COMPILE_SM90 = """
-import importlib, json, sys
+_COMPILE_SM90 = r"""
+import importlib, json, os, subprocess, sys, tempfile
 import triton
 from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
@@ -170,7 +196,15 @@ fn = getattr(importlib.import_module(mod), kernel)
 attrs = {(fn.arg_names.index(k),): [["tt.divisibility", 16]] for k in aligned}
 src = ASTSource(fn=fn, signature=signature, constexprs=constexprs, attrs=attrs)
 opts = {"num_warps": num_warps, "num_stages": num_stages}
-sys.stdout.write(triton.compile(src, target=GPUTarget("cuda", 90, 32), options=opts).asm["ptx"])
+k = triton.compile(src, target=GPUTarget("cuda", 90, 32), options=opts)
+with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
+    f.write(k.asm["cubin"])
+tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
+res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
+os.unlink(f.name)
+usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
+# PTX first, the register / stack (spill) report of ptxas on the last line
+sys.stdout.write(k.asm["ptx"] + "\n" + json.dumps({"regs": int(usage["REG"]), "stack": int(usage["STACK"])}))
 """
 
 
@@ -178,7 +212,8 @@ def _compile_sm90(
     mod: str, kernel: str, signature: dict, constexprs: dict, aligned: list, num_warps: int = 4, num_stages: int = 3
 ) -> str:
     """PTX of a kernel compiled for Hopper on this GPU-less machine, in a subprocess without
-    TRITON_INTERPRET (under the interpreter the kernels are not compilable objects)."""
+    TRITON_INTERPRET (under the interpreter the kernels are not compilable objects); the PTX ends with a
+    JSON line of ptxas' report: registers and stack bytes (spills)."""
     import json
     import os
     import subprocess
@@ -188,8 +223,8 @@ def _compile_sm90(
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     args = json.dumps([mod, kernel, signature, constexprs, aligned, num_warps, num_stages])
     res = subprocess.run([sys.executable, "-c", _COMPILE_SM90, args], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and "No module named" in res.stderr and "ASTSource" in res.stderr:
-        pytest.skip("this Triton cannot compile ahead of time")
+    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
+        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
     assert res.returncode == 0, res.stderr[-3000:]
     return res.stdout
 
@@ -201,12 +236,11 @@ def test_merge_kernels_compile_for_sm90_with_vector_accesses():
         x_ptr="*bf16", out_ptr="*bf16", members_ptr="*i64", offsets_ptr="*i64", N="i32", R="i32", D="i32",
         NUM_CHUNKS="constexpr", xs_b="i64", xs_h="i32", xs_n="i32", xs_d="constexpr", os_b="i64", os_h="i32",
         os_r="i32", os_d="constexpr", BLOCK_R="constexpr", BLOCK_D="constexpr", EVEN_D="constexpr",
-        WHILE_LOOP="constexpr",
     )  # fmt: skip
-    const = dict(NUM_CHUNKS=1, xs_d=1, os_d=1, BLOCK_R=64, BLOCK_D=64, EVEN_D=True, WHILE_LOOP=False)
+    const = dict(NUM_CHUNKS=1, xs_d=1, os_d=1, BLOCK_R=64, BLOCK_D=64, EVEN_D=True)
     aligned = ["x_ptr", "out_ptr", "members_ptr", "offsets_ptr", "xs_b", "xs_h", "xs_n", "os_b", "os_h", "os_r", "D"]
-    ptx = _compile_sm90("spark3r_kernels.triton.merge", "_merge_kernel", sig, const, aligned)
-    assert "ld.global.v4" in ptx and "st.global.v4" in ptx
+    ptx = _compile_sm90("spark3r_kernels.triton.merge_unmerge", "_merge_kernel", sig, const, aligned)
+    assert "ld.global.v4" in ptx and "st.global.v4" in ptx and '"stack": 0}' in ptx
     sig = dict(
         y_ptr="*bf16", out_ptr="*bf16", t2r_ptr="*i64", N="i32", D="i32", NUM_CHUNKS="constexpr", ys_b="i64",
         ys_h="i32", ys_r="i32", ys_d="constexpr", os_b="i64", os_h="i32", os_n="i32", os_d="constexpr",
@@ -214,5 +248,5 @@ def test_merge_kernels_compile_for_sm90_with_vector_accesses():
     )  # fmt: skip
     const = dict(NUM_CHUNKS=1, ys_d=1, os_d=1, BLOCK_T=128, BLOCK_D=64, EVEN_D=True)
     aligned = ["y_ptr", "out_ptr", "t2r_ptr", "ys_b", "ys_h", "ys_r", "os_b", "os_h", "os_n", "D"]
-    ptx = _compile_sm90("spark3r_kernels.triton.merge", "_unmerge_kernel", sig, const, aligned)
+    ptx = _compile_sm90("spark3r_kernels.triton.merge_unmerge", "_unmerge_kernel", sig, const, aligned)
     assert "ld.global.v4" in ptx and "st.global.v4" in ptx

@@ -11,8 +11,8 @@ import importlib
 _OWNERS = {
     "frame_stride_attention": ".attention",
     "cosine_matches": ".matching",
-    "merge": ".merge",
-    "unmerge": ".merge",
+    "merge": ".merge_unmerge",
+    "unmerge": ".merge_unmerge",
 }
 
 __all__ = sorted(_OWNERS)
@@ -22,9 +22,3 @@ def __getattr__(name: str):
     if name in _OWNERS:
         return getattr(importlib.import_module(_OWNERS[name], __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-# ``merge`` names both a submodule and a function. The first import of the submodule sets the package
-# attribute ``merge`` to the module, shadowing the lazy lookup above (``backend_module("triton").merge``
-# then returned a module). Binding the two functions here, after that import, keeps them the attributes.
-from .merge import merge, unmerge  # noqa: E402, F401

@@ -1,194 +1,102 @@
-"""Frame-stride flash attention in Triton (SPEC sections 2 and 3; KERNEL_NOTES "Frame-stride attention").
+"""Frame-stride flash attention in Triton (frame-stride pruning of K/V, then attention).
 
 ``softmax(q k_kept^T * scale) v_kept`` where ``k_kept``/``v_kept`` are the rows of the frames ``f % r_kv == 0``
-of the full ``k``, ``v``. The kept rows are read in place: the kernel walks the kept frames and, inside each
-frame, tiles of ``BLOCK_N`` rows starting at physical row ``f * P + j0``. The last tile of a frame runs past
-``P`` into the next frame's rows (valid memory, or past the end of the tensor, where the load is bounded):
-those columns get a score of ``-inf``. No gathered copy of K/V is ever made.
+of the full ``k``, ``v``, read in place: no gathered copy of K/V is ever made.
 
 Design choices (why, not what):
 
 - One program per ``(query tile, b*H + h)``: query tiles on grid axis 0 so that programs running at the same
   time walk the same K/V tiles of one head and share them in L2.
-- ``scale * log2(e)`` is folded into ``q`` once (in fp32, then rounded to q's dtype), so the inner loop uses
-  ``exp2`` and a plain subtraction; the running max and sum stay in fp32.
-- ``FLAT=0``: a loop nest (kept frames, tiles); only the last tile of each frame is masked (when ``P`` is not
-  a multiple of ``BLOCK_N``), full tiles run without any mask. ``FLAT=1``: one loop over (frame, tile) pairs
-  that masks every tile (one software-pipelined loop instead of a nest, whose pipeline drains every frame).
-  ``FLAT=2``: as 1, with the QK^T dot of the next tile issued before the current softmax. ``FLAT=3``: as 1,
-  the mask behind a uniform branch that only each frame's last tile takes. sm_90 SASS of the bf16 D=64
-  128x128 loop: 6.9 instructions per score for the nest, 8.8 for FLAT=1 (index and mask arithmetic), 1.03
-  MUFU.EX2 per score for all: at D=64 the exp2 unit and the issue slots are as busy as the tensor cores.
-- ``USE_TMA=True`` (Hopper and newer, 16-byte aligned bases and strides) reads tiles through device-side
-  tensor descriptors (``tl.make_tensor_descriptor``, TMA); otherwise plain pointer loads with 64-bit row
-  offsets (``B*H*N*D`` passes 2^31 at 1,000 frames of 1,374 tokens, and VGGT's packed ``v`` has a token
-  stride of ``3*H*D``).
+- One flat loop over every (kept frame, key tile) pair, ``ceil(P / BLOCK_N)`` tiles per frame: one
+  software-pipelined loop instead of a (frame, tile) nest whose pipeline would drain at every frame.
+- A frame's last tile runs past ``P``. Its rows beyond the frame are never read: the tensor-descriptor path
+  views K/V as ``(S, P, D)``, so TMA zero-fills rows past the frame's end; the pointer path masks them. Their
+  scores are then *selected* out (``tl.where`` to ``-inf``) behind a uniform branch that only each frame's
+  last tile takes. So no value of a pruned frame (NaN and Inf included) can reach an output, and full tiles
+  run without any mask arithmetic.
+- The scores stay fp32 and unscaled out of the ``q k^T`` dot; ``scale * log2(e)`` is applied in fp32, fused
+  into the max subtraction (``exp2(qk * c - m)``, one FMA per score) as in FlashAttention-3. Folding the scale
+  into a rounded fp16/bf16 ``q`` instead would break the error bound at large logits. A negative scale flips
+  the sign of ``q`` (exact) so that ``c > 0`` and the running max of ``qk * c`` is the scaled max.
+- Tile sizes are a small table of (head dim, dtype, arch) in :func:`tile_config`; nothing is tuned at run time.
+  ``P`` is a compile-time constant (one compile per resolution); the frame count, the number of kept frames,
+  ``r_kv`` and the query length are run-time values that are not specialized on, so a video of a new length
+  reuses the compiled kernel.
+- Pointer-path offsets are 64-bit per row (``B*H*N*D`` passes 2^31 at 1,000 frames of 1,374 tokens, and
+  VGGT's packed ``v`` has a token stride of ``3*H*D``).
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
 
 import torch
 import triton
 import triton.language as tl
 
-__all__ = ["SUPPORTED_HEAD_DIMS", "frame_stride_attention"]
+from . import _interpreter
+
+__all__ = ["MAX_BATCH_HEADS", "SUPPORTED_HEAD_DIMS", "frame_stride_attention", "tile_config"]
+
+_interpreter.install()
 
 SUPPORTED_HEAD_DIMS = (32, 64, 128)
+MAX_BATCH_HEADS = 65535  # programs on grid axis 1 (B * H)
 _LOG2E = 1.4426950408889634
-
-
-def _interpreting() -> bool:
-    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
+# A zero scale gives every kept key the same weight. ``qk * 0`` would turn the masked ``-inf`` scores into NaN;
+# the smallest normal fp32 scale instead rounds every ``qk * c - m`` to 0 (exp2 -> exactly 1) and keeps -inf.
+_TINY_SCALE = 2.0**-126
 
 
 # ----------------------------------------------------------------------------- kernel
 @triton.jit
-def _exp2_half2(x):
-    """exp2 of a float16/bfloat16 tensor, two lanes per MUFU op (``ex2.approx.{f16x2, ftz.bf16x2}``, sm_90)."""
-    if x.dtype == tl.bfloat16:
-        return tl.inline_asm_elementwise(
-            "ex2.approx.ftz.bf16x2 $0, $1;", "=r,r", [x], dtype=tl.bfloat16, is_pure=True, pack=2
-        )
-    else:
-        return tl.inline_asm_elementwise(
-            "ex2.approx.f16x2 $0, $1;", "=r,r", [x], dtype=tl.float16, is_pure=True, pack=2
-        )
-
-
-@triton.jit
-def _softmax_pv(
-    acc,
-    l_i,
-    m_i,
-    qk,
-    v,
-    j0,
-    offs_n,
-    P: tl.constexpr,
-    MASK: tl.constexpr,
-    DOT_PRECISION: tl.constexpr,
-    FAST_EXP: tl.constexpr = False,
-):
-    """Online-softmax step for the scores ``qk`` of a (BLOCK_N, D) tile whose first row is in-frame row ``j0``."""
-    if MASK:
-        # Rows past the frame's end belong to the next frame (or lie past the tensor): no weight.
-        qk = qk + tl.where(j0 + offs_n < P, 0.0, float("-inf"))[None, :]
-    # Every tile has at least one in-frame column, so m_ij is finite and exp2(m_i - m_ij) never sees inf - inf.
-    m_ij = tl.maximum(m_i, tl.max(qk, 1))
-    alpha = tl.math.exp2(m_i - m_ij)
-    if FAST_EXP:
-        # At D=64 the exp2 unit is as busy as the tensor cores: half-precision pairs halve its work. p is
-        # rounded to v's dtype for the P @ V dot anyway; rounding its argument too costs ~10% more error.
-        p = _exp2_half2((qk - m_ij[:, None]).to(v.dtype))
-        l_i = l_i * alpha + tl.sum(p.to(tl.float32), 1)
-    else:
-        p = tl.math.exp2(qk - m_ij[:, None])
-        l_i = l_i * alpha + tl.sum(p, 1)
-        p = p.to(v.dtype)
-    acc = acc * alpha[:, None]
-    acc = tl.dot(p, v, acc, input_precision=DOT_PRECISION)
-    return acc, l_i, m_ij
-
-
-@triton.jit
-def _tile_update(
-    acc,
-    l_i,
-    m_i,
-    q,
-    k,
-    v,
-    j0,
-    offs_n,
-    P: tl.constexpr,
-    MASK: tl.constexpr,
-    DOT_PRECISION: tl.constexpr,
-    FAST_EXP: tl.constexpr,
-):
-    """One online-softmax step over a (BLOCK_N, D) tile of k and v whose first row is in-frame row ``j0``."""
-    qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-    return _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, MASK, DOT_PRECISION, FAST_EXP)
-
-
-@triton.jit
-def _load_rows(desc, base, stride_n, row, offs_n, offs_d, N, USE_TMA: tl.constexpr, BOUNDED: tl.constexpr):
-    """The (BLOCK_N, D) tile starting at physical row ``row``; ``BOUNDED`` masks rows >= N (pointer path)."""
+def _load_kv_tile(desc, base, stride_n, frame, j0, offs_n, offs_d, P: tl.constexpr, USE_TMA: tl.constexpr):
+    """The (BLOCK_N, D) tile of rows ``j0 ..`` of ``frame``; rows at or past the frame's end read as 0."""
     if USE_TMA:
-        # TMA zero-fills rows past the descriptor's shape: no explicit bound needed.
-        x = desc.load([row, 0])
+        x = desc.load([frame, j0, 0])
+        x = x.reshape(x.shape[1], x.shape[2])
     else:
-        ptrs = base + row.to(tl.int64) * stride_n + (offs_n[:, None] * stride_n + offs_d[None, :])
-        if BOUNDED:  # noqa: SIM108 (a constexpr branch: only the taken side is compiled)
-            x = tl.load(ptrs, mask=(row + offs_n)[:, None] < N, other=0.0)
-        else:
-            x = tl.load(ptrs)
+        row = frame.to(tl.int64) * P + j0
+        ptrs = base + row * stride_n + (offs_n[:, None] * stride_n + offs_d[None, :])
+        x = tl.load(ptrs, mask=(j0 + offs_n < P)[:, None], other=0.0)
     return x
 
 
-@triton.jit
-def _load_kv(
-    k_desc,
-    v_desc,
-    k_base,
-    v_base,
-    stride_kn,
-    stride_vn,
-    row,
-    offs_n,
-    offs_d,
-    N,
-    USE_TMA: tl.constexpr,
-    BOUNDED: tl.constexpr,
-):
-    """The (BLOCK_N, D) tiles of k and v starting at physical row ``row``."""
-    k = _load_rows(k_desc, k_base, stride_kn, row, offs_n, offs_d, N, USE_TMA, BOUNDED)
-    v = _load_rows(v_desc, v_base, stride_vn, row, offs_n, offs_d, N, USE_TMA, BOUNDED)
-    return k, v
-
-
-@triton.jit
+# Nothing that changes with the frame count is specialized on: not the run-time scalars (their divisibility by
+# 16 or equality to 1), nor the type of the batch strides (typed int64: they pass 2^31 from ~500 frames).
+@triton.jit(do_not_specialize=["LQ", "S", "NUM_KEPT", "R_KV"])
 def _frame_stride_fwd(
     Q,
     K,
     V,
     Out,
-    stride_qb,
+    Lse,
+    stride_qb: tl.int64,
     stride_qh,
     stride_qm,
-    stride_kb,
+    stride_kb: tl.int64,
     stride_kh,
     stride_kn,
-    stride_vb,
+    stride_vb: tl.int64,
     stride_vh,
     stride_vn,
-    stride_ob,
+    stride_ob: tl.int64,
     stride_oh,
     stride_om,
     H,
     LQ,
-    N,
+    S,
     NUM_KEPT,
-    FRAME_STEP,
+    R_KV,
     QK_SCALE,
-    L_KV,
     P: tl.constexpr,
     HEAD_DIM: tl.constexpr,
     BLOCK_M: tl.constexpr,
     BLOCK_N: tl.constexpr,
     USE_TMA: tl.constexpr,
-    FLAT: tl.constexpr,  # 0: loop nest (frames, tiles); 1: flat loop; 2: flat, next QK early; 3: flat, branch mask
-    WARP_SPECIALIZE: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
-    FAST_EXP: tl.constexpr = False,
-    NUM_KEPT_STATIC: tl.constexpr = 0,
+    RETURN_LSE: tl.constexpr,
 ):
-    # L_KV (= NUM_KEPT * P) is only an autotuning key.
-    # NUM_KEPT_STATIC > 0 only under the interpreter: it turns scalar arguments (and every assigned value) into
-    # 1-element arrays, which NumPy >= 2.3 refuses as a range() bound. On the GPU the bound stays a run-time
-    # value (no recompilation per frame count). Written inline because the interpreter rewrites assignments.
     pid_m = tl.program_id(0)
     bh = tl.program_id(1)
     b = (bh // H).to(tl.int64)
@@ -206,8 +114,13 @@ def _frame_stride_fwd(
     if USE_TMA:
         q_desc = tl.make_tensor_descriptor(q_base, [LQ, HEAD_DIM], [stride_qm, 1], [BLOCK_M, HEAD_DIM])
         o_desc = tl.make_tensor_descriptor(o_base, [LQ, HEAD_DIM], [stride_om, 1], [BLOCK_M, HEAD_DIM])
-        k_desc = tl.make_tensor_descriptor(k_base, [N, HEAD_DIM], [stride_kn, 1], [BLOCK_N, HEAD_DIM])
-        v_desc = tl.make_tensor_descriptor(v_base, [N, HEAD_DIM], [stride_vn, 1], [BLOCK_N, HEAD_DIM])
+        # (S, P, D) views: a box never crosses a frame's end, TMA zero-fills the rows past it.
+        k_desc = tl.make_tensor_descriptor(
+            k_base, [S, P, HEAD_DIM], [P * stride_kn, stride_kn, 1], [1, BLOCK_N, HEAD_DIM]
+        )
+        v_desc = tl.make_tensor_descriptor(
+            v_base, [S, P, HEAD_DIM], [P * stride_vn, stride_vn, 1], [1, BLOCK_N, HEAD_DIM]
+        )
         q = q_desc.load([start_m, 0])
     else:
         q_desc = None
@@ -216,109 +129,32 @@ def _frame_stride_fwd(
         v_desc = None
         q_ptrs = q_base + offs_m[:, None].to(tl.int64) * stride_qm + offs_d[None, :]
         q = tl.load(q_ptrs, mask=offs_m[:, None] < LQ, other=0.0)
-    # Fold scale*log2(e) into q once (fp32 product, one rounding to q's dtype): the loop then needs exp2 only.
-    q = (q.to(tl.float32) * QK_SCALE).to(q.dtype)
+    # exp2(qk * c - m) needs c > 0 for max(qk) * c to be the max of the scaled scores: flip q instead (exact).
+    q = tl.where(QK_SCALE < 0, -q, q)
+    qk_scale = tl.abs(QK_SCALE)
 
     m_i = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
     l_i = tl.zeros([BLOCK_M], dtype=tl.float32)
     acc = tl.zeros([BLOCK_M, HEAD_DIM], dtype=tl.float32)
 
     TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
-    FULL: tl.constexpr = P // BLOCK_N
-    if FLAT == 2:
-        # Flat loop, software-pipelined by hand: the QK^T dot of tile t+1 is issued before the softmax of
-        # tile t, so the tensor cores have work while the exp2/FMA units run the softmax.
-        k = _load_rows(k_desc, k_base, stride_kn, pid_m * 0, offs_n, offs_d, N, USE_TMA, True)
+    for t in tl.range(0, NUM_KEPT * TILES):
+        f = t // TILES
+        j0 = (t - f * TILES) * BLOCK_N
+        frame = f * R_KV
+        k = _load_kv_tile(k_desc, k_base, stride_kn, frame, j0, offs_n, offs_d, P, USE_TMA)
+        v = _load_kv_tile(v_desc, v_base, stride_vn, frame, j0, offs_n, offs_d, P, USE_TMA)
         qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-        for t in tl.range(0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES - 1):
-            f1 = (t + 1) // TILES
-            row1 = f1 * FRAME_STEP + (t + 1 - f1 * TILES) * BLOCK_N
-            k_next = _load_rows(k_desc, k_base, stride_kn, row1, offs_n, offs_d, N, USE_TMA, True)
-            qk_next = tl.dot(q, tl.trans(k_next), input_precision=DOT_PRECISION)
-            f = t // TILES
-            j0 = (t - f * TILES) * BLOCK_N
-            v = _load_rows(v_desc, v_base, stride_vn, f * FRAME_STEP + j0, offs_n, offs_d, N, USE_TMA, True)
-            acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION, FAST_EXP)
-            qk = qk_next
-        # The last tile is the last kept frame's last tile.
-        j0 = (TILES - 1) * BLOCK_N
-        row = ((NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) - 1) * FRAME_STEP + j0
-        v = _load_rows(v_desc, v_base, stride_vn, row, offs_n, offs_d, N, USE_TMA, True)
-        acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION, FAST_EXP)
-    elif FLAT == 3:
-        # Flat loop; the in-frame mask sits behind a uniform run-time branch taken by each frame's last tile only.
-        for t in tl.range(
-            0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES, warp_specialize=WARP_SPECIALIZE
-        ):
-            f = t // TILES
-            j0 = (t - f * TILES) * BLOCK_N
-            k, v = _load_kv(
-                k_desc,
-                v_desc,
-                k_base,
-                v_base,
-                stride_kn,
-                stride_vn,
-                f * FRAME_STEP + j0,
-                offs_n,
-                offs_d,
-                N,
-                USE_TMA,
-                True,
-            )
-            qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-            if j0 + BLOCK_N > P:
-                qk = qk + tl.where(j0 + offs_n < P, 0.0, float("-inf"))[None, :]
-            acc, l_i, m_i = _softmax_pv(acc, l_i, m_i, qk, v, j0, offs_n, P, False, DOT_PRECISION, FAST_EXP)
-    elif FLAT:
-        # One loop over every (kept frame, tile) pair; the in-frame bias is added on every tile.
-        for t in tl.range(
-            0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES, warp_specialize=WARP_SPECIALIZE
-        ):
-            f = t // TILES
-            j0 = (t - f * TILES) * BLOCK_N
-            row = f * FRAME_STEP + j0
-            k, v = _load_kv(k_desc, v_desc, k_base, v_base, stride_kn, stride_vn, row, offs_n, offs_d, N, USE_TMA, True)
-            acc, l_i, m_i = _tile_update(
-                acc, l_i, m_i, q, k, v, j0, offs_n, P, P % BLOCK_N != 0, DOT_PRECISION, FAST_EXP
-            )
-    else:
-        for f in range(0, NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT):
-            frame_row = f * FRAME_STEP
-            for jt in tl.range(0, FULL, warp_specialize=WARP_SPECIALIZE):
-                j0 = jt * BLOCK_N
-                k, v = _load_kv(
-                    k_desc,
-                    v_desc,
-                    k_base,
-                    v_base,
-                    stride_kn,
-                    stride_vn,
-                    frame_row + j0,
-                    offs_n,
-                    offs_d,
-                    N,
-                    USE_TMA,
-                    False,
-                )
-                acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, False, DOT_PRECISION, FAST_EXP)
-            if P % BLOCK_N != 0:
-                j0 = FULL * BLOCK_N
-                k, v = _load_kv(
-                    k_desc,
-                    v_desc,
-                    k_base,
-                    v_base,
-                    stride_kn,
-                    stride_vn,
-                    frame_row + j0,
-                    offs_n,
-                    offs_d,
-                    N,
-                    USE_TMA,
-                    True,
-                )
-                acc, l_i, m_i = _tile_update(acc, l_i, m_i, q, k, v, j0, offs_n, P, True, DOT_PRECISION, FAST_EXP)
+        if j0 + BLOCK_N > P:  # uniform: only a frame's last tile, when P is not a multiple of BLOCK_N
+            qk = tl.where((j0 + offs_n < P)[None, :], qk, float("-inf"))
+        # Every tile has an in-frame column (j0 < P), so m_ij is finite and exp2(m_i - m_ij) never sees inf - inf.
+        m_ij = tl.maximum(m_i, tl.max(qk, 1) * qk_scale)
+        p = tl.math.exp2(qk * qk_scale - m_ij[:, None])
+        alpha = tl.math.exp2(m_i - m_ij)
+        l_i = l_i * alpha + tl.sum(p, 1)
+        acc = acc * alpha[:, None]
+        acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
+        m_i = m_ij
 
     # One reciprocal per row instead of a full-precision division per element.
     out = (acc * (1.0 / l_i)[:, None]).to(Out.dtype.element_ty)
@@ -327,92 +163,72 @@ def _frame_stride_fwd(
     else:
         o_ptrs = o_base + offs_m[:, None].to(tl.int64) * stride_om + offs_d[None, :]
         tl.store(o_ptrs, out, mask=offs_m[:, None] < LQ)
+    if RETURN_LSE:
+        # m_i + log2(l_i) is log2-sum-exp2 of qk * scale * log2(e): times ln(2), the natural-log LSE.
+        lse = (m_i + tl.math.log2(l_i)) * 0.6931471805599453
+        tl.store(Lse + bh.to(tl.int64) * LQ + offs_m, lse, mask=offs_m < LQ)
 
 
-# ----------------------------------------------------------------------------- configs
-def _config(
-    block_m: int, block_n: int, warps: int, stages: int, flat: int = 0, maxnreg: int | None = None
-) -> triton.Config:
-    return triton.Config(
-        {"BLOCK_M": block_m, "BLOCK_N": block_n, "FLAT": int(flat)}, num_warps=warps, num_stages=stages, maxnreg=maxnreg
-    )
+# ----------------------------------------------------------------------------- tiles
+def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = True) -> dict:
+    """Tile sizes and launch options of the attention kernel: a fixed table, like FlashAttention-3's.
+
+    Parameters
+    ----------
+    head_dim : int
+        ``D`` (one of :data:`SUPPORTED_HEAD_DIMS`).
+    dtype : torch.dtype
+        float16, bfloat16 or float32 (3xTF32 dots).
+    arch : int
+        Compute capability ``10 * major + minor`` (90 for H100/H200); the interpreter uses 90.
+    tma : bool
+        Whether K/V tiles come through tensor descriptors (Hopper, aligned strides) or pointer loads.
+
+    Returns
+    -------
+    dict with ``BLOCK_M``, ``BLOCK_N``, ``num_warps``, ``num_stages`` and ``maxnreg`` (None: no cap).
+
+    Every entry compiles for its arch without register spills (the tests check the sm_90 ones from their
+    compile reports). bf16/fp16 on Hopper, D <= 64: 128x128, 8 warps, 2 stages, 128 registers per thread,
+    so two programs share an SM and one program's softmax runs under the other's MMAs (at D = 64 the exp2
+    unit and the issue slots are as busy as the tensor cores); pointer loads keep their addresses in
+    registers and would spill under the cap, so that path runs one program per SM. D = 128 doubles the
+    accumulator, which no longer fits 128 registers: 128x128 uncapped (168 registers with TMA). Ampere/Ada
+    (mma.sync, cp.async): 128x64 with 8 warps fits every head dim. fp32 splits each operand into a high and
+    a low TF32 part (three dots): about three times the operand registers, so small tiles; at D = 128 only
+    16-key tiles (wgmma, TMA) or 16-query tiles (mma.sync) avoid spills.
+    """
+    if dtype in (torch.float16, torch.bfloat16):
+        if arch < 90:
+            return _cfg(128, 64, 8, 2)
+        if head_dim <= 64 and tma:
+            return _cfg(128, 128, 8, 2, maxnreg=128)
+        return _cfg(128, 128, 8, 2)
+    if head_dim <= 64:
+        return _cfg(64, 32, 4, 2) if arch >= 90 else _cfg(32, 32, 4, 2)
+    return _cfg(64, 16, 8, 2) if arch >= 90 and tma else _cfg(16, 32, 4, 2)
 
 
-# Hopper-oriented search space for fp16/bf16: 128- or 256-row query tiles (one or two warpgroups), 64/128-row
-# K/V tiles, 2-3 stages. maxnreg=128 with 8 warps and 2 stages lets two programs share an SM (65,536
-# registers, ~82 KB of shared memory each), so one program's softmax can overlap the other's MMAs. Larger
-# query tiles cut the K/V bytes each SM pulls from L2 per FLOP (at D=64 a 128-row tile needs ~32 B/clk/SM).
-_HALF_CONFIGS = [
-    _config(128, 128, 8, 2, flat=3, maxnreg=128),
-    _config(128, 128, 8, 2, flat=1, maxnreg=128),
-    _config(128, 128, 8, 3),
-    _config(128, 128, 8, 2),
-    _config(128, 64, 4, 3),
-    _config(256, 64, 8, 2, flat=1),
-    _config(256, 128, 8, 2, flat=3),
-    _config(64, 64, 4, 3),
-]
-# fp32 (3xTF32 dots) needs about three times the operand registers: smaller tiles, flat loop (sm_90 compile
-# reports: 64x32 and 128x64 do not spill at D <= 64; at D=128 every tile spills a little).
-_FP32_CONFIGS = [
-    _config(128, 64, 8, 2, flat=1),
-    _config(64, 32, 4, 2, flat=1),
-    _config(32, 32, 4, 2, flat=1),
-]
-_GPU_CONFIGS = _HALF_CONFIGS + _FP32_CONFIGS
-# The interpreter runs one program at a time in NumPy: one small config keeps the tests fast.
-_INTERPRETER_CONFIGS = [_config(32, 32, 4, 1)]
-
-_SMEM_BYTES = 227 * 1024  # the most shared memory one program may use on sm_90
-# Below this many scores (B*H*Lq*Lkv, ~0.3 TFLOP at D=64: well under a millisecond) a fixed config runs.
-_TUNE_MIN_SCORES = 1 << 30
-# Fastest of bench/gpu_attention.py's sweep (NVIDIA H200, 2026-12-15, bf16 D=64 P=1374): the flat loop with the
-# in-frame mask behind a uniform branch, 128x128, 8 warps, 2 stages, 128 registers: 436-439 TF/s against
-# cuDNN's 405-411 on the pre-gathered K/V in the same run (the loop nest at the same tile: 301 TF/s).
-_HALF_DEFAULT = {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 3, "maxnreg": 128}
-# D = 128 was never timed: the previous default (loop nest, no register cap, which would spill at D = 128).
-_HALF_DEFAULT_D128 = {"BLOCK_M": 128, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2, "FLAT": 0}
-_FP32_DEFAULT = {"BLOCK_M": 64, "BLOCK_N": 32, "num_warps": 4, "num_stages": 2, "FLAT": 1}
+def _cfg(block_m: int, block_n: int, warps: int, stages: int, maxnreg: int | None = None) -> dict:
+    return {"BLOCK_M": block_m, "BLOCK_N": block_n, "num_warps": warps, "num_stages": stages, "maxnreg": maxnreg}
 
 
-def _fits(config: triton.Config, head_dim: int, elem_size: int) -> bool:
-    """Rough resource model calibrated on sm_90 compile reports (fp16/bf16): shared memory holds the q tile
-    and ``num_stages`` K and V tiles; the fp32 output accumulator plus score tile per thread must stay
-    under ~160 registers with 4 warps and ~192 with 8 (beyond that ptxas spills)."""
-    bm, bn = config.kwargs["BLOCK_M"], config.kwargs["BLOCK_N"]
-    smem = elem_size * head_dim * (bm + 2 * bn * config.num_stages)
-    regs = (bm * head_dim + bm * bn) // (32 * config.num_warps)
-    if config.maxnreg is not None:
-        regs = regs * 256 // config.maxnreg  # a register cap leaves less room: scale the need up
-    return smem <= _SMEM_BYTES and regs <= (192 if config.num_warps >= 8 else 160)
+def _interpreter_tiles(config: dict) -> dict:
+    """The interpreter runs one program at a time in NumPy: the same kernel and loop, tiles of at most 32 rows
+    (which also makes the tests cross several tiles per frame and the frame tail)."""
+    return {**config, "BLOCK_M": min(config["BLOCK_M"], 32), "BLOCK_N": min(config["BLOCK_N"], 32), "num_stages": 1}
 
 
-def _prune(configs, named_args, **kwargs):
-    """Keep the configs of the input's dtype family that fit its head dim (each other one would cost a
-    compile and a failed or spilling run while tuning)."""
-    D = kwargs.get("HEAD_DIM", named_args.get("HEAD_DIM"))
-    q = named_args.get("Q")
-    es = q.element_size() if hasattr(q, "element_size") else 2
-    if es == 4:
-        kept = [c for c in configs if any(c is f for f in _FP32_CONFIGS)]
-        kept = [c for c in kept if _fits_smem(c, D, es)] or kept[-1:]
-    else:
-        kept = [c for c in configs if not any(c is f for f in _FP32_CONFIGS) and _fits(c, D, es)]
-    return kept or configs[-1:]
+def _arch(device: torch.device) -> int:
+    if device.type != "cuda":
+        return 90  # the interpreter runs what Hopper runs
+    major, minor = torch.cuda.get_device_capability(device)
+    return 10 * major + minor
 
 
-def _fits_smem(config: triton.Config, head_dim: int, elem_size: int) -> bool:
-    bm, bn = config.kwargs["BLOCK_M"], config.kwargs["BLOCK_N"]
-    return elem_size * head_dim * (bm + 2 * bn * config.num_stages) <= _SMEM_BYTES
-
-
-_frame_stride_fwd_tuned = triton.autotune(
-    configs=_INTERPRETER_CONFIGS if _interpreting() else _GPU_CONFIGS,
-    key=["P", "HEAD_DIM", "L_KV", "USE_TMA", "DOT_PRECISION"],
-    prune_configs_by={"early_config_prune": _prune},
-    # Tuning a 1,000-frame shape costs ~30 s (8 compiles + timed runs): keep the winner in Triton's cache dir.
-    cache_results=True,
-)(_frame_stride_fwd)
+def _default_config(q: torch.Tensor, use_tma: bool) -> dict:
+    cfg = tile_config(q.shape[-1], q.dtype, _arch(q.device), tma=use_tma)
+    return _interpreter_tiles(cfg) if _interpreter.interpreting() else cfg
 
 
 # ----------------------------------------------------------------------------- launcher
@@ -442,9 +258,9 @@ def _tma_ok(*tensors: torch.Tensor) -> bool:
 
 
 def _tma_available(device: torch.device) -> bool:
-    if _interpreting() or device.type != "cuda":
+    if not hasattr(tl, "make_tensor_descriptor"):
         return False
-    return torch.cuda.get_device_capability(device)[0] >= 9 and hasattr(tl, "make_tensor_descriptor")
+    return _arch(device) >= 90
 
 
 def _last_dim_contiguous(x: torch.Tensor) -> torch.Tensor:
@@ -452,93 +268,32 @@ def _last_dim_contiguous(x: torch.Tensor) -> torch.Tensor:
     return x if x.stride(-1) == 1 or x.shape[-1] == 1 else x.contiguous()
 
 
-def frame_stride_attention(
+def _launch_args(
     q: torch.Tensor,
     k: torch.Tensor,
     v: torch.Tensor,
+    out: torch.Tensor,
+    lse: torch.Tensor | None,
     *,
     num_frames: int,
     r_kv: int,
     scale: float,
-    out: torch.Tensor | None = None,
-    use_tma: bool | None = None,
-    _config: dict | None = None,
-) -> torch.Tensor:
-    """Attention of ``q`` over the kept frames (``f % r_kv == 0``) of the full ``k``, ``v``, fused.
-
-    Parameters
-    ----------
-    q : (B, H, Lq, D) tensor
-        Queries, any ``Lq`` (e.g. merged queries), any strides.
-    k, v : (B, H, N, D) tensors
-        Full keys and values, ``N = num_frames * P``, any strides (VGGT's packed qkv views included); a copy
-        is made only when ``stride(-1) != 1``.
-    num_frames : int
-        ``S``, the number of frames of ``k`` and ``v``.
-    r_kv : int
-        Keep frames ``0, r_kv, 2*r_kv, ...``; 1 is plain attention, ``r_kv >= num_frames`` keeps frame 0 only.
-    scale : float
-        Logit scale (the API passes ``1/sqrt(D)`` by default).
-    out : (B, H, Lq, D) tensor, optional
-        Written in place (q's dtype, ``stride(-1) == 1``) and returned.
-    use_tma : bool, optional
-        Force tensor-descriptor (TMA) loads on or off; default: on for Hopper and newer when bases and
-        strides are 16-byte aligned.
-
-    Returns
-    -------
-    (B, H, Lq, D) tensor in q's dtype.
-
-    Notes
-    -----
-    float16/bfloat16: tensor-core dots in the input dtype with fp32 accumulation; probabilities are rounded
-    to the input dtype for the ``P @ V`` dot, as in FlashAttention. float32: both dots run as 3xTF32
-    (``input_precision="tf32x3"``: each operand split into a TF32 high and low part, error close to fp32's)
-    with fp32 probabilities. Head dims 32, 64 and 128 only. Inference only (no autograd).
-    Problems of at least 2^30 scores (``B*H*Lq*Lkv``) are autotuned on first use per (P, D, Lkv, dtype, TMA)
-    and the choice is cached on disk; smaller ones run a fixed config. ``P`` is a compile-time constant.
-    """
+    config: dict,
+    use_tma: bool,
+) -> tuple[tuple, tuple, dict]:
+    """``(grid, positional args, keyword args)`` of one launch (also what the cold-start tests bind)."""
     B, H, Lq, D = q.shape
-    N = k.shape[2]
-    if D not in SUPPORTED_HEAD_DIMS:
-        raise ValueError(
-            f"q.shape[-1] (head dim D) = {D} is not supported by the Triton frame-stride attention; "
-            f"supported: {SUPPORTED_HEAD_DIMS} (use backend='torch' for other head dims)"
-        )
-    if num_frames < 1 or N % num_frames:
-        raise ValueError(f"k has N={N} tokens, not a positive multiple of num_frames={num_frames}")
-    if r_kv < 1:
-        raise ValueError(f"r_kv must be >= 1, got {r_kv}")
-    P = N // num_frames
-    if P == 0:
-        raise ValueError("k and v have no tokens (N = 0): attention over an empty key set is undefined")
-    if q.dtype not in (torch.float16, torch.bfloat16, torch.float32):
-        raise TypeError(f"q.dtype must be float16, bfloat16 or float32, got {q.dtype}")
-    if out is None:
-        out = torch.empty((B, H, Lq, D), dtype=q.dtype, device=q.device)
-    elif out.shape != (B, H, Lq, D) or out.dtype != q.dtype or out.device != q.device or out.stride(-1) != 1:
-        raise ValueError(
-            f"out must be a (B, H, Lq, D) = {(B, H, Lq, D)} tensor of q's dtype {q.dtype} on {q.device} with "
-            f"stride(-1) == 1, got {tuple(out.shape)}, {out.dtype}, {out.device}, strides {out.stride()}"
-        )
-    if Lq == 0 or B * H == 0:
-        return out
-    if B * H > 65535:
-        raise ValueError(f"B * H = {B * H} exceeds the 65,535 programs of grid axis 1; split the batch")
-    q, k, v = _last_dim_contiguous(q), _last_dim_contiguous(k), _last_dim_contiguous(v)
-
+    P = k.shape[2] // num_frames
     num_kept = (num_frames + r_kv - 1) // r_kv
-    if use_tma is None:
-        use_tma = _tma_available(q.device) and _tma_ok(q, k, v, out)
-    if use_tma:
-        _ensure_allocator()
-    precision = "tf32x3" if q.dtype == torch.float32 else "tf32"
-
+    c = float(scale) * _LOG2E
+    if c == 0.0:
+        c = _TINY_SCALE
     args = (
         q,
         k,
         v,
         out,
+        lse,
         q.stride(0),
         q.stride(1),
         q.stride(2),
@@ -553,46 +308,119 @@ def frame_stride_attention(
         out.stride(2),
         H,
         Lq,
-        N,
+        num_frames,
         num_kept,
-        r_kv * P,
-        float(scale) * _LOG2E,
-        num_kept * P,
+        r_kv,
+        c,
     )
-    common = {
+    kwargs = {
         "P": P,
         "HEAD_DIM": D,
+        "BLOCK_M": config["BLOCK_M"],
+        "BLOCK_N": config["BLOCK_N"],
         "USE_TMA": bool(use_tma),
-        "DOT_PRECISION": precision,
-        "NUM_KEPT_STATIC": num_kept if _interpreting() else 0,
+        "DOT_PRECISION": "tf32x3" if q.dtype == torch.float32 else "tf32",
+        "RETURN_LSE": lse is not None,
+        "num_warps": config["num_warps"],
+        "num_stages": config["num_stages"],
     }
-    small = B * H * Lq * num_kept * P < _TUNE_MIN_SCORES
-    if _config is None and not _interpreting() and (small or os.environ.get("SPARK3R_TRITON_AUTOTUNE") == "0"):
-        # Small problems: tuning (8 compiles and timed runs) would cost more than it could save.
-        # SPARK3R_TRITON_AUTOTUNE=0 skips tuning everywhere (time-boxed benchmark runs on a fresh machine).
-        half_default = _HALF_DEFAULT_D128 if D > 64 else _HALF_DEFAULT
-        _config = _FP32_DEFAULT if q.dtype == torch.float32 else half_default
-    # Triton launches on the current device and the TMA scratch is allocated there: make it q's device.
-    with torch.cuda.device(q.device) if q.is_cuda else contextlib.nullcontext():
-        _launch(args, common, Lq, B * H, _config)
-    return out
+    if config.get("maxnreg") is not None:
+        kwargs["maxnreg"] = config["maxnreg"]
+    grid = (triton.cdiv(Lq, config["BLOCK_M"]), B * H)
+    return grid, args, kwargs
 
 
-def _launch(args: tuple, common: dict, Lq: int, programs_bh: int, _config: dict | None) -> None:
-    if _config is None:
+def _launch(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    num_frames: int,
+    r_kv: int,
+    scale: float,
+    return_lse: bool = False,
+    out: torch.Tensor | None = None,
+    config: dict | None = None,
+    use_tma: bool | None = None,
+):
+    """:func:`frame_stride_attention` with the tile config and the load path given explicitly (tests, benches)."""
+    B, H, Lq, D = q.shape
+    assert D in SUPPORTED_HEAD_DIMS and B * H <= MAX_BATCH_HEADS, (D, B * H)
+    assert num_frames >= 1 and r_kv >= 1 and k.shape[2] % num_frames == 0 and k.shape[2] > 0, (k.shape, num_frames)
+    if out is None:
+        out = torch.empty((B, H, Lq, D), dtype=q.dtype, device=q.device)
+    elif out.shape != (B, H, Lq, D) or out.dtype != q.dtype or out.device != q.device or out.stride(-1) != 1:
+        raise ValueError(
+            f"out must be a (B, H, Lq, D) = {(B, H, Lq, D)} tensor of q's dtype {q.dtype} on {q.device} with "
+            f"stride(-1) == 1, got {tuple(out.shape)}, {out.dtype}, {out.device}, strides {out.stride()}"
+        )
+    lse = torch.empty((B, H, Lq), dtype=torch.float32, device=q.device) if return_lse else None
+    if Lq > 0 and B * H > 0:
+        q, k, v = _last_dim_contiguous(q), _last_dim_contiguous(k), _last_dim_contiguous(v)
+        if use_tma is None:
+            use_tma = _tma_available(q.device) and _tma_ok(q, k, v, out)
+        if config is None:
+            config = _default_config(q, use_tma)
+        if use_tma and q.is_cuda:
+            _ensure_allocator()
+        grid, args, kwargs = _launch_args(
+            q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, scale=scale, config=config, use_tma=use_tma
+        )
+        # Triton launches on the current device and the TMA scratch is allocated there: make it q's device.
+        with torch.cuda.device(q.device) if q.is_cuda else contextlib.nullcontext():
+            _frame_stride_fwd[grid](*args, **kwargs)
+    return (out, lse) if return_lse else out
 
-        def grid(meta):
-            return (triton.cdiv(Lq, meta["BLOCK_M"]), programs_bh)
 
-        _frame_stride_fwd_tuned[grid](*args, WARP_SPECIALIZE=False, **common)
-    else:
-        # Explicit block sizes (tests and benchmarks): bypass the autotuner.
-        cfg = dict(_config)
-        launch = {"num_warps": cfg.pop("num_warps", 4), "num_stages": cfg.pop("num_stages", 2)}
-        if cfg.get("maxnreg") is not None:
-            launch["maxnreg"] = cfg.pop("maxnreg")
-        cfg.pop("maxnreg", None)
-        cfg["FLAT"] = int(cfg.get("FLAT", 0))
-        cfg.setdefault("WARP_SPECIALIZE", False)
-        grid = (triton.cdiv(Lq, cfg["BLOCK_M"]), programs_bh)
-        _frame_stride_fwd[grid](*args, **common, **cfg, **launch)
+@torch.no_grad()
+def frame_stride_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    *,
+    num_frames: int,
+    r_kv: int,
+    scale: float,
+    return_lse: bool = False,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """Attention of ``q`` over the kept frames (``f % r_kv == 0``) of the full ``k``, ``v``, fused.
+
+    Inputs are validated by the public API (``spark3r_kernels.frame_stride_attention``); this backend
+    function only asserts its own limits (head dim in :data:`SUPPORTED_HEAD_DIMS`, ``B * H`` at most
+    :data:`MAX_BATCH_HEADS`).
+
+    Parameters
+    ----------
+    q : (B, H, Lq, D) tensor
+        Queries, any ``Lq`` (e.g. merged queries), any strides; float16, bfloat16 or float32.
+    k, v : (B, H, N, D) tensors
+        Full keys and values, ``N = num_frames * P``, any strides (VGGT's packed qkv views included); a copy
+        is made only when ``stride(-1) != 1``. Rows of pruned frames are never read.
+    num_frames : int
+        ``S``, the number of frames of ``k`` and ``v``.
+    r_kv : int
+        Keep frames ``0, r_kv, 2*r_kv, ...``; 1 is plain attention, ``r_kv >= num_frames`` keeps frame 0 only.
+    scale : float
+        Logit scale (the API passes ``1/sqrt(D)`` by default); any finite value, 0 and negative included.
+    return_lse : bool
+        Also return the natural-log log-sum-exp of each row's scaled scores (what a flash backward needs).
+    out : (B, H, Lq, D) tensor, optional
+        Written in place (q's dtype, ``stride(-1) == 1``) and returned.
+
+    Returns
+    -------
+    out : (B, H, Lq, D) tensor in q's dtype
+    lse : (B, H, Lq) float32 tensor, only with ``return_lse=True``
+        ``log(sum_j exp(scale * q_i . k_j))`` over the kept keys.
+
+    Notes
+    -----
+    float16/bfloat16: tensor-core dots in the input dtype with fp32 accumulation; the scale is applied to the
+    fp32 scores; probabilities are rounded to the input dtype for the ``P @ V`` dot, as in FlashAttention.
+    float32: both dots run as 3xTF32 (``input_precision="tf32x3"``: each operand split into a TF32 high and
+    low part, error close to fp32's) with fp32 probabilities. Tiles come from :func:`tile_config` (no run-time
+    tuning); ``P`` is a compile-time constant, so the first call at a new resolution compiles once and a new
+    frame count compiles nothing. Inference only (no autograd).
+    """
+    return _launch(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale, return_lse=return_lse, out=out)

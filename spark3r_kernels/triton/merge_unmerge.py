@@ -1,4 +1,4 @@
-"""Merge (deterministic segment mean) and unmerge (row gather), Triton (SPEC section 1).
+"""Merge (deterministic segment mean) and unmerge (row gather), Triton.
 
 Both view their tensor as (B, H, L, D) with its own strides ((B, L, C) is H = 1, D = C) and put
 ``D``-chunks of every head on grid axis 1, so each program moves a (rows x chunk) tile whose rows are
@@ -7,7 +7,9 @@ contiguous ``D``-vectors: 16-byte vector loads whenever the last stride is 1.
 ``merge`` reads the plan's CSR (``plan.row_offsets``, ``plan.members_by_row``, built once per plan and
 cached on it) and sums each row's members in their CSR order in fp32: the same order every run, so the
 result is bitwise reproducible (no atomics). A program handles ``BLOCK_R`` consecutive rows and loops
-up to the largest member count among them; rows with fewer members mask their tail.
+up to the largest member count among them; rows with fewer members mask their tail, and a row without
+members (the trailing rows of a batch element with fewer rows than ``plan.num_rows``) is written as 0.
+Neither kernel specializes on the token or row count, so a new frame count compiles nothing.
 """
 
 from __future__ import annotations
@@ -17,8 +19,11 @@ import triton
 import triton.language as tl
 
 from ..plan import MergePlan
+from . import _interpreter
 
 __all__ = ["merge", "unmerge"]
+
+_interpreter.install()
 
 
 @triton.jit
@@ -31,7 +36,7 @@ def _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n):
     return acc + x.to(tl.float32)
 
 
-@triton.jit
+@triton.jit(do_not_specialize=["N", "R"])
 def _merge_kernel(
     x_ptr,
     out_ptr,
@@ -41,18 +46,17 @@ def _merge_kernel(
     R,
     D,
     NUM_CHUNKS: tl.constexpr,
-    xs_b,
+    xs_b: tl.int64,
     xs_h,
     xs_n,
     xs_d,
-    os_b,
+    os_b: tl.int64,
     os_h,
     os_r,
     os_d,
     BLOCK_R: tl.constexpr,
     BLOCK_D: tl.constexpr,
     EVEN_D: tl.constexpr,
-    WHILE_LOOP: tl.constexpr,
 ):
     pid_r = tl.program_id(0)
     pid_c = tl.program_id(1)
@@ -70,22 +74,15 @@ def _merge_kernel(
     m_ptrs = members_ptr + b * N + start
     x_bh = x_ptr + b * xs_b + h.to(tl.int64) * xs_h + offs_d[None, :] * xs_d
     acc = tl.zeros([BLOCK_R, BLOCK_D], dtype=tl.float32)
-    if WHILE_LOOP:
-        # Runtime bounds in range() break the Triton interpreter under numpy >= 2.4 (int() of a 1-element array)
-        j = max_count * 0
-        while j < max_count:
-            acc = _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n)
-            j += 1
-    else:
-        # (and a while loop here trips Triton 3.6's layout pass: "mask type matches ptr type")
-        for j in range(0, max_count):
-            acc = _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n)
+    for j in range(0, max_count):
+        acc = _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n)
+    # A row without members has acc = 0 and count 0: 0 / 1 = 0, never 0 / 0.
     mean = acc / tl.maximum(count, 1).to(tl.float32)[:, None]
     o_ptrs = out_ptr + b * os_b + h.to(tl.int64) * os_h + rows.to(tl.int64)[:, None] * os_r + offs_d[None, :] * os_d
     tl.store(o_ptrs, mean.to(out_ptr.dtype.element_ty), mask=row_ok[:, None] & d_ok[None, :])
 
 
-@triton.jit
+@triton.jit(do_not_specialize=["N"])
 def _unmerge_kernel(
     y_ptr,
     out_ptr,
@@ -93,11 +90,11 @@ def _unmerge_kernel(
     N,
     D,
     NUM_CHUNKS: tl.constexpr,
-    ys_b,
+    ys_b: tl.int64,
     ys_h,
     ys_r,
     ys_d,
-    os_b,
+    os_b: tl.int64,
     os_h,
     os_n,
     os_d,
@@ -147,11 +144,79 @@ def _csr(plan: MergePlan) -> tuple[torch.Tensor, torch.Tensor]:
     return plan.row_offsets, plan.members_by_row
 
 
+def _rows_per_program(block_d: int, device: torch.device, most: int, budget: int) -> int:
+    """Rows (merge) or tokens (unmerge) per program: ``budget`` elements per tile, between 16 and ``most``,
+    so a tile's registers stay bounded whatever the channel chunk; 32 under the interpreter (fast in NumPy,
+    and the tests cross several programs)."""
+    if device.type != "cuda":
+        return 32
+    return max(16, min(most, budget // block_d))
+
+
+def _merge_launch(x: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_r: int | None = None):
+    """``(grid, positional args, keyword args)`` of the merge kernel's launch."""
+    B = x.shape[0]
+    R, N = plan.num_rows, plan.num_tokens
+    H, D = (x.shape[1], x.shape[3]) if x.dim() == 4 else (1, x.shape[2])
+    offsets, members = _csr(plan)
+    _, (xs_b, xs_h, xs_n, xs_d) = _heads_view(x)
+    _, (os_b, os_h, os_r, os_d) = _heads_view(out)
+    block_d, chunks = _chunking(D)
+    block_r = block_r or _rows_per_program(block_d, x.device, 128, 4096)
+    grid = (triton.cdiv(R, block_r), H * chunks, B)
+    args = (x, out, members.contiguous(), offsets.contiguous(), N, R, D, chunks)
+    args += (xs_b, xs_h, xs_n, xs_d, os_b, os_h, os_r, os_d)
+    kwargs = {"BLOCK_R": block_r, "BLOCK_D": block_d, "EVEN_D": D % block_d == 0, "num_warps": 4}
+    return grid, args, kwargs
+
+
+def _unmerge_launch(y: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_t: int | None = None):
+    """``(grid, positional args, keyword args)`` of the unmerge kernel's launch."""
+    B, N = y.shape[0], plan.num_tokens
+    H, D = (y.shape[1], y.shape[3]) if y.dim() == 4 else (1, y.shape[2])
+    _, (ys_b, ys_h, ys_r, ys_d) = _heads_view(y)
+    _, (os_b, os_h, os_n, os_d) = _heads_view(out)
+    block_d, chunks = _chunking(D)
+    block_t = block_t or _rows_per_program(block_d, y.device, 256, 8192)
+    grid = (triton.cdiv(N, block_t), H * chunks, B)
+    args = (y, out, plan.token_to_row.contiguous(), N, D, chunks, ys_b, ys_h, ys_r, ys_d, os_b, os_h, os_n, os_d)
+    kwargs = {"BLOCK_T": block_t, "BLOCK_D": block_d, "EVEN_D": D % block_d == 0, "num_warps": 4}
+    return grid, args, kwargs
+
+
+def _merged_shape(x: torch.Tensor, rows: int) -> tuple[int, ...]:
+    return (x.shape[0], x.shape[1], rows, x.shape[3]) if x.dim() == 4 else (x.shape[0], rows, x.shape[2])
+
+
+def _merge(x: torch.Tensor, plan: MergePlan, out: torch.Tensor | None = None, block_r: int | None = None):
+    """:func:`merge` with the rows per program given explicitly (tests)."""
+    shape = _merged_shape(x, plan.num_rows)
+    if out is None:
+        out = torch.empty(shape, dtype=x.dtype, device=x.device)
+    else:
+        _check_out(out, shape, x)
+    if out.numel() > 0:
+        grid, args, kwargs = _merge_launch(x, plan, out, block_r)
+        _merge_kernel[grid](*args, **kwargs)
+    return out
+
+
+def _unmerge(y: torch.Tensor, plan: MergePlan, out: torch.Tensor | None = None, block_t: int | None = None):
+    """:func:`unmerge` with the tokens per program given explicitly (tests)."""
+    shape = _merged_shape(y, plan.num_tokens)
+    if out is None:
+        out = torch.empty(shape, dtype=y.dtype, device=y.device)
+    else:
+        _check_out(out, shape, y)
+    if out.numel() > 0:
+        grid, args, kwargs = _unmerge_launch(y, plan, out, block_t)
+        _unmerge_kernel[grid](*args, **kwargs)
+    return out
+
+
 @torch.no_grad()
-def merge(
-    x: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None, block_r: int | None = None
-) -> torch.Tensor:
-    """Mean of every row's member tokens, fp32 accumulation, deterministic.
+def merge(x: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean of every row's member tokens, fp32 accumulation, deterministic; 0 for a row without members.
 
     Parameters
     ----------
@@ -159,65 +224,16 @@ def merge(
     plan : MergePlan
     out : (B, H, R, D) or (B, R, C) in x's dtype, optional
         Preallocated output (any strides); every element is written.
-    block_r : int, optional
-        Rows per program (tuning override).
 
     Returns
     -------
     (B, H, R, D) or (B, R, C) in x's dtype.
     """
-    B = x.shape[0]
-    R, N = plan.num_rows, plan.num_tokens
-    if x.dim() == 4:
-        H, D = x.shape[1], x.shape[3]
-        shape = (B, H, R, D)
-    else:
-        H, D = 1, x.shape[2]
-        shape = (B, R, D)
-    if out is None:
-        out = torch.empty(shape, dtype=x.dtype, device=x.device)
-    else:
-        _check_out(out, shape, x)
-    if out.numel() == 0:
-        return out
-    offsets, members = _csr(plan)
-    offsets, members = offsets.contiguous(), members.contiguous()
-    _, (xs_b, xs_h, xs_n, xs_d) = _heads_view(x)
-    _, (os_b, os_h, os_r, os_d) = _heads_view(out)
-    block_d, chunks = _chunking(D)
-    if block_r is None:
-        block_r = 32 if x.device.type != "cuda" else max(16, min(128, 4096 // block_d))
-    grid = (triton.cdiv(R, block_r), H * chunks, B)
-    _merge_kernel[grid](
-        x,
-        out,
-        members,
-        offsets,
-        N,
-        R,
-        D,
-        chunks,
-        xs_b,
-        xs_h,
-        xs_n,
-        xs_d,
-        os_b,
-        os_h,
-        os_r,
-        os_d,
-        BLOCK_R=block_r,
-        BLOCK_D=block_d,
-        EVEN_D=D % block_d == 0,
-        WHILE_LOOP=x.device.type != "cuda",
-        num_warps=4,
-    )
-    return out
+    return _merge(x, plan, out)
 
 
 @torch.no_grad()
-def unmerge(
-    y: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None, block_t: int | None = None
-) -> torch.Tensor:
+def unmerge(y: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) -> torch.Tensor:
     """Copy each row back to all its tokens: ``out[b, :, n] = y[b, :, token_to_row[b, n]]``.
 
     Parameters
@@ -226,52 +242,9 @@ def unmerge(
     plan : MergePlan
     out : (B, H, N, D) or (B, N, C) in y's dtype, optional
         Preallocated output (any strides); every element is written.
-    block_t : int, optional
-        Tokens per program (tuning override).
 
     Returns
     -------
     (B, H, N, D) or (B, N, C) in y's dtype.
     """
-    B = y.shape[0]
-    N = plan.num_tokens
-    if y.dim() == 4:
-        H, D = y.shape[1], y.shape[3]
-        shape = (B, H, N, D)
-    else:
-        H, D = 1, y.shape[2]
-        shape = (B, N, D)
-    if out is None:
-        out = torch.empty(shape, dtype=y.dtype, device=y.device)
-    else:
-        _check_out(out, shape, y)
-    if out.numel() == 0:
-        return out
-    t2r = plan.token_to_row.contiguous()
-    _, (ys_b, ys_h, ys_r, ys_d) = _heads_view(y)
-    _, (os_b, os_h, os_n, os_d) = _heads_view(out)
-    block_d, chunks = _chunking(D)
-    if block_t is None:
-        block_t = 32 if y.device.type != "cuda" else max(16, min(256, 8192 // block_d))
-    grid = (triton.cdiv(N, block_t), H * chunks, B)
-    _unmerge_kernel[grid](
-        y,
-        out,
-        t2r,
-        N,
-        D,
-        chunks,
-        ys_b,
-        ys_h,
-        ys_r,
-        ys_d,
-        os_b,
-        os_h,
-        os_n,
-        os_d,
-        BLOCK_T=block_t,
-        BLOCK_D=block_d,
-        EVEN_D=D % block_d == 0,
-        num_warps=4,
-    )
-    return out
+    return _unmerge(y, plan, out)
