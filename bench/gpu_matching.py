@@ -1,16 +1,21 @@
-"""One-call GPU parity + timing of the Triton matching / plan / merge / unmerge against the PyTorch reference.
+"""One-call GPU parity + timing of the Triton matching / plan / merge / unmerge (the default kernels) against
+the PyTorch reference.
 
 Usage (device machine): ``PYTHONPATH=$PWD PYTHONUNBUFFERED=1 python bench/gpu_matching.py --out $OUT``
+(about a minute on an H100; ``--quick``: S=200 only). Check the script on a CPU first:
+``TRITON_INTERPRET=1 python bench/gpu_matching.py --cpu-dry-run``.
 
 VGGT shapes: B=1, H=16, D=64, P=1374 (5 special + 37x37), bf16; S=200 r_q=2 and S=1000 r_q=4.
-Prints the parity checks, then one table per case (ms, TF/s against a measured 8192^3 bf16 matmul,
-GB/s against a measured device-to-device copy, peak extra memory); writes the same as JSON under --out.
+Prints the parity checks (optimality within tolerance under the reference similarities, plan agreement,
+merge/unmerge exactness, and NaN rows: never chosen, never choosing, flagged not finite), then one table
+per case (ms, TF/s against a measured 8192^3 bf16 matmul, GB/s against a measured device-to-device copy,
+peak extra memory); writes the same as JSON under --out.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
+import inspect
 import json
 import math
 import os
@@ -25,17 +30,26 @@ import triton.testing
 from spark3r_kernels import reference as ref
 from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
-
-tmatch = importlib.import_module("spark3r_kernels.triton.matching")
-tmerge = importlib.import_module("spark3r_kernels.triton.merge")  # the module, not the function
+from spark3r_kernels.triton import matching as tmatch
+from spark3r_kernels.triton import merge_unmerge as tmerge
 
 B, H, D, P, NS, HW = 1, 16, 64, 1374, 5, (37, 37)
 C = H * D
 GIB = 1024**3
 DEV = "cuda"
 DTYPE = torch.bfloat16
-DEADLINE = 0.0  # --time-budget: wall-clock time after which optional variants are skipped
 CPU_DRY_RUN = False  # --cpu-dry-run: tiny shapes under TRITON_INTERPRET, to check this script before a GPU call
+
+
+def plan_of(scores, best, finite, layout) -> MergePlan:
+    """plan_from_matches of the backend contract (scores, best, finite, layout), or of the older signature."""
+    if len(inspect.signature(plan_from_matches).parameters) >= 4:
+        return plan_from_matches(scores, best, finite, layout)
+    return plan_from_matches(scores, best, layout)
+
+
+def ref_matches(metric, layout):
+    return ref.cosine_matches(metric, layout)[:2]
 
 
 def ms_bench(fn, reps: int | None = None) -> float:
@@ -99,9 +113,10 @@ def parity(q: torch.Tensor, layout, name: str, log: list) -> dict:
     n_src = layout.num_sources
     poison_s = torch.full((B, n_src), float("nan"), device=DEV)
     poison_b = torch.full((B, n_src), -7, dtype=torch.int64, device=DEV)
-    s, bd = tmatch.cosine_matches(q, layout, out=(poison_s, poison_b))
-    rs, rb = ref.cosine_matches(q, layout)
-    assert torch.isfinite(s).all() and (bd >= 0).all(), "unwritten or missing matches"
+    poison_f = torch.zeros(B, q.shape[2], dtype=torch.bool, device=DEV)
+    s, bd, fin = tmatch.cosine_matches(q, layout, out=(poison_s, poison_b, poison_f))
+    rs, rb = ref_matches(q, layout)
+    assert torch.isfinite(s).all() and (bd >= 0).all() and fin.all(), "unwritten or missing matches"
     metric = ref.metric_from_q(q)
     so = layout.src_offsets_host
     sim_ours = torch.empty(B, n_src, device=DEV)
@@ -116,8 +131,8 @@ def parity(q: torch.Tensor, layout, name: str, log: list) -> dict:
     gap_best = (rs - sim_ours).max().item()  # > 0 where our choice is worse than the reference best
     score_err = (s - sim_ours).abs().max().item()
     same_dst = (bd == rb).float().mean().item()
-    plan = plan_from_matches(s, bd, layout)
-    rplan = plan_from_matches(rs, rb, layout)
+    plan = plan_of(s, bd, fin, layout)
+    rplan = plan_of(rs, rb, fin, layout)
     same_row = (plan.token_to_row == rplan.token_to_row).float().mean().item()
     # merged set vs cut, under the reference similarity of our choices: a merged source shares its
     # destination's row; a kept source has a row of its own.
@@ -161,21 +176,42 @@ def parity(q: torch.Tensor, layout, name: str, log: list) -> dict:
     return res
 
 
-def packed_parity(S: int, r_q: int, log: list) -> None:
+def packed_parity(S: int, r_q: int, log: list) -> bool:
     q, k, v = video_like_qkv(B, H, S, P, D, device=DEV, dtype=DTYPE, packed=True)
     del k, v
     layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, device=DEV)
-    s1, b1 = tmatch.cosine_matches(q, layout)
-    s2, b2 = tmatch.cosine_matches(q.contiguous(), layout)
+    s1, b1, _ = tmatch.cosine_matches(q, layout)
+    s2, b2, _ = tmatch.cosine_matches(q.contiguous(), layout)
     res = {"case": f"packed S={S}", "same_as_contiguous": bool(torch.equal(b1, b2) and torch.equal(s1, s2))}
     m3 = ref.metric_from_q(q)
-    s3, b3 = tmatch.cosine_matches(m3, layout)
+    s3, b3, _ = tmatch.cosine_matches(m3, layout)
     res["bnc_metric_same_dst_frac"] = (b3 == b1).float().mean().item()
     res["bnc_metric_max_score_diff"] = (s3 - s1).abs().max().item()
+    # Non-finite rows: a NaN destination is never chosen, a NaN / Inf source gets (-inf, -1), flags match.
+    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    g = min(1, layout.num_groups - 1)
+    bad_dst = layout.dst_index[do[g] : do[g] + 5]
+    bad_src = layout.src_index[so[g] : so[g] + 3]
+    q[0, H - 1, bad_dst, 7] = float("nan")
+    q[0, 0, bad_src, 0] = float("inf")
+    s4, b4, f4 = tmatch.cosine_matches(q, layout)
+    expect_f = torch.ones_like(f4)
+    expect_f[0, bad_dst] = False
+    expect_f[0, bad_src] = False
+    nonfinite_ok = (
+        torch.equal(f4, expect_f)
+        and not torch.isin(b4, bad_dst).any()
+        and bool((b4[0, so[g] : so[g] + 3] == -1).all())
+        and bool(torch.isneginf(s4[0, so[g] : so[g] + 3]).all())
+        and bool(torch.isfinite(s4[0, so[g] + 3 : so[g + 1]]).all())
+    )
+    res["non_finite_rows_ok"] = bool(nonfinite_ok)
+    res["ok"] = res["same_as_contiguous"] and res["bnc_metric_same_dst_frac"] > 0.999 and nonfinite_ok
     log.append(res)
     print(json.dumps(res), flush=True)
     del q, m3
     _empty_cache()
+    return res["ok"]
 
 
 def peak_extra(fn, keep_bytes: int = 0) -> float:
@@ -194,7 +230,7 @@ def peak_extra(fn, keep_bytes: int = 0) -> float:
     return (peak - keep_bytes) / GIB
 
 
-def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list, log: list, slow_reps: int) -> None:
+def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slow_reps: int) -> None:
     N = S * P
     so, do = layout.src_offsets_host, layout.dst_offsets_host
     flops = 2 * B * C * sum((so[g + 1] - so[g]) * (do[g + 1] - do[g]) for g in range(layout.num_groups))
@@ -218,12 +254,13 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
         print(json.dumps(r), flush=True)
 
     # --- reference ("plain PyTorch pipeline")
-    rs, rb = ref.cosine_matches(q, layout)
+    rs, rb = ref_matches(q, layout)
     t_rm = ms_bench(lambda: ref.cosine_matches(q, layout), slow_reps)
     row("ref match", t_rm, tflops=flops / t_rm * 1e-9, key=True)
-    t_rp = ms_bench(lambda: plan_from_matches(rs, rb, layout), slow_reps)
+    all_finite = torch.ones(B, N, dtype=torch.bool, device=DEV)
+    t_rp = ms_bench(lambda: plan_of(rs, rb, all_finite, layout), slow_reps)
     row("ref plan", t_rp)
-    rplan = plan_from_matches(rs, rb, layout)
+    rplan = plan_of(rs, rb, all_finite, layout)
     t_rmg = ms_bench(lambda: ref.merge(q, MergePlan(rplan.token_to_row, R, layout)), slow_reps)
     row("ref merge", t_rmg, key=True)
     yr = ref.merge(q, rplan)
@@ -231,8 +268,8 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
     row("ref unmerge", t_ru)
 
     def ref_pipeline():
-        s_, b_ = ref.cosine_matches(q, layout)
-        p_ = plan_from_matches(s_, b_, layout)
+        s_, b_ = ref_matches(q, layout)
+        p_ = plan_of(s_, b_, all_finite, layout)
         return ref.merge(q, p_)
 
     t_ref_total = ms_bench(ref_pipeline, slow_reps)
@@ -240,31 +277,18 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
     row("ref match+plan+merge", t_ref_total, mem=mem_ref, key=True)
     _empty_cache()
 
-    # --- ours: match variants
-    best_cfg, best_t = None, float("inf")
-    for i, cfg in enumerate(variants):
-        if i > 0 and DEADLINE and time.time() > DEADLINE:
-            print(f"time budget reached: variants {variants[i:]} skipped", flush=True)
-            break
-        try:
-            fn = lambda cfg=cfg: tmatch.cosine_matches(q, layout, **cfg)  # noqa: E731
-            fn()
-            t = ms_bench(fn)
-        except Exception as exc:  # a config that does not compile (shared memory) is skipped, not fatal
-            print(f"variant {cfg} failed: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
-            continue
-        name = f"match {cfg['block_m']}x{cfg['block_n']} w{cfg['num_warps']} s{cfg['num_stages']}"
-        row(name + (" flat" if cfg.get("flat") else " nested"), t, flops / t * 1e-9)
-        if t < best_t:
-            best_cfg, best_t = cfg, t
-    short = f"{best_cfg['block_m']}x{best_cfg['block_n']} w{best_cfg['num_warps']} s{best_cfg['num_stages']}"
-    row(f"match, best: {short}{' flat' if best_cfg.get('flat') else ''}", best_t, flops / best_t * 1e-9, key=True)
+    # --- ours (the default kernels)
+    cfg = tmatch._default_config(q)
+    short = f"{cfg['block_m']}x{cfg['block_n']} w{cfg['num_warps']} s{cfg['num_stages']}"
+    tmatch.cosine_matches(q, layout)
+    t_match = ms_bench(lambda: tmatch.cosine_matches(q, layout))
+    row(f"match (default {short}, incl. inverse norms)", t_match, flops / t_match * 1e-9, key=True)
     t_inv = ms_bench(lambda: tmatch.inverse_norms(q))
-    row("  of which inverse norms", t_inv, gbs=q_bytes / t_inv * 1e-6, key=True)
-    s, bd = tmatch.cosine_matches(q, layout, **best_cfg)
-    t_p = ms_bench(lambda: plan_from_matches(s, bd, layout))
+    row("  of which inverse norms + finite flags", t_inv, gbs=q_bytes / t_inv * 1e-6, key=True)
+    s, bd, fin = tmatch.cosine_matches(q, layout)
+    t_p = ms_bench(lambda: plan_of(s, bd, fin, layout))
     row("plan_from_matches", t_p, key=True)
-    plan = plan_from_matches(s, bd, layout)
+    plan = plan_of(s, bd, fin, layout)
 
     def csr_build():
         p_ = MergePlan(plan.token_to_row, R, layout)
@@ -274,35 +298,25 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, variants: list
     row("CSR (row_offsets + members_by_row)", t_csr, key=True)
     merge_bytes = q_bytes + B * H * R * D * 2 + B * N * 8 + B * (R + 1) * 8
     unmerge_bytes = q_bytes + B * H * R * D * 2 + B * N * 8
-    for br in (32, 64):
-        t_m = ms_bench(lambda br=br: tmerge.merge(q, plan, block_r=br))
-        row(f"merge (CSR cached) block_r={br}", t_m, gbs=merge_bytes / t_m * 1e-6)
+    t_m = ms_bench(lambda: tmerge.merge(q, plan))
+    row("merge (CSR cached)", t_m, gbs=merge_bytes / t_m * 1e-6, key=True)
     t_mf = ms_bench(lambda: tmerge.merge(q, MergePlan(plan.token_to_row, R, layout)))
     row("merge incl. CSR build", t_mf, gbs=merge_bytes / t_mf * 1e-6, key=True)
     y = tmerge.merge(q, plan)
-    t_ub = {}
-    for bt in (128, 256):
-        t_ub[bt] = ms_bench(lambda bt=bt: tmerge.unmerge(y, plan, block_t=bt))
-        row(f"unmerge block_t={bt}", t_ub[bt], gbs=unmerge_bytes / t_ub[bt] * 1e-6)
-    bt = min(t_ub, key=t_ub.get)
+    t_u = ms_bench(lambda: tmerge.unmerge(y, plan))
     floor_ms = unmerge_bytes / (ceil["copy_gbs"] * 1e6)
-    row(
-        f"unmerge, best: block_t={bt} ({t_ub[bt] / floor_ms:.2f}x floor)",
-        t_ub[bt],
-        gbs=unmerge_bytes / t_ub[bt] * 1e-6,
-        key=True,
-    )
+    row(f"unmerge ({t_u / floor_ms:.2f}x floor)", t_u, gbs=unmerge_bytes / t_u * 1e-6, key=True)
 
     def ours_pipeline():
-        s_, b_ = tmatch.cosine_matches(q, layout, **best_cfg)
-        p_ = plan_from_matches(s_, b_, layout)
+        s_, b_, f_ = tmatch.cosine_matches(q, layout)
+        p_ = plan_of(s_, b_, f_, layout)
         return tmerge.merge(q, p_)
 
     t_total = ms_bench(ours_pipeline)
     mem = peak_extra(ours_pipeline, keep_bytes=B * H * R * D * 2)
     row("OURS match+plan+merge", t_total, mem=mem, key=True)
-    mem_match = peak_extra(lambda: tmatch.cosine_matches(q, layout, **best_cfg))
-    row("ours match alone (extra mem incl. outputs)", best_t, mem=mem_match)
+    mem_match = peak_extra(lambda: tmatch.cosine_matches(q, layout))
+    row("ours match alone (extra mem incl. outputs)", t_match, mem=mem_match)
     print(
         f"SUMMARY S={S}: ours match+plan+merge {t_total:.2f} ms vs ref {t_ref_total:.2f} ms "
         f"(x{t_ref_total / t_total:.1f}); target <= {t_ref_total / 5:.1f} (1/5 of ref) / 38 ms",
@@ -314,10 +328,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--quick", action="store_true", help="S=200 only")
-    ap.add_argument("--time-budget", type=float, default=35.0, help="s; then only the first match variant")
     ap.add_argument("--cpu-dry-run", action="store_true", help="tiny shapes on CPU (TRITON_INTERPRET=1)")
     args = ap.parse_args()
-    global DEADLINE, CPU_DRY_RUN, DEV, DTYPE, B, H, D, P, NS, HW, C
+    global CPU_DRY_RUN, DEV, DTYPE, B, H, D, P, NS, HW, C
     if args.cpu_dry_run:
         # float16: the interpreter's bf16 tl.dot returns garbage
         CPU_DRY_RUN, DEV, DTYPE = True, "cpu", torch.float16
@@ -328,25 +341,14 @@ def main() -> None:
     print(f"device: {name}; torch {torch.__version__}; triton {triton.__version__}", flush=True)
     log: list = [{"device": name}]
     t0 = time.time()
-    DEADLINE = t0 + args.time_budget if args.time_budget > 0 else 0.0
     ceil = ceilings()
     log.append(ceil)
     print(json.dumps(ceil), flush=True)
-    variants = [
-        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 3, "flat": False},
-        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 3, "flat": True},
-        {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 4, "flat": True},
-        {"block_m": 128, "block_n": 64, "num_warps": 4, "num_stages": 4, "flat": True},
-        {"block_m": 64, "block_n": 128, "num_warps": 4, "num_stages": 4, "flat": True},
-        {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 3, "flat": True},
-        {"block_m": 256, "block_n": 128, "num_warps": 8, "num_stages": 3, "flat": True},
-    ]
     all_ok = True
     # S=1000 first: its targets matter most if the time limit cuts the run short
     cases = [(200, 2)] if args.quick else [(1000, 4), (200, 2)]
     if CPU_DRY_RUN:
         cases = [(25, 4), (6, 2)]
-        variants = [{"block_m": 32, "block_n": 32, "num_warps": 4, "num_stages": 1, "flat": f} for f in (0, 1)]
     for S, r_q in cases:
         q = make_q(S)
         layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, device=DEV)
@@ -364,12 +366,12 @@ def main() -> None:
             all_ok = False
         if cases[0][0] == S:
             try:
-                packed_parity(S, r_q, log)
+                all_ok &= packed_parity(S, r_q, log)
             except Exception:
                 traceback.print_exc()
                 all_ok = False
         try:
-            timing(q, layout, S, r_q, ceil, variants, log, slow_reps=3 if S >= 1000 else 5)
+            timing(q, layout, S, r_q, ceil, log, slow_reps=3 if S >= 1000 else 5)
         except Exception:
             traceback.print_exc()
             all_ok = False
@@ -380,6 +382,10 @@ def main() -> None:
             json.dump(log, f, indent=1)
     print(f"\n=== {name} === ({time.time() - t0:.0f}s) parity ok: {all_ok}; all rows: {args.out}/gpu_matching.json")
     for r in log:
+        if "non_finite_rows_ok" in r:
+            same = 100 * r["bnc_metric_same_dst_frac"]
+            print(f"parity {r['case']}: same as contiguous {r['same_as_contiguous']}, (B, N, C) metric same dst "
+                  f"{same:.3f}%, non-finite rows ok {r['non_finite_rows_ok']}")  # fmt: skip
         if "same_dst_frac" in r:
             print(
                 f"parity {r['case']}: same dst {100 * r['same_dst_frac']:.3f}%, worst gap to ref best "
