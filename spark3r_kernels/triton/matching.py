@@ -248,7 +248,7 @@ def match_config(dtype: torch.dtype, arch: int) -> dict:
     dict with ``block_m`` (sources per tile), ``block_n`` (destinations per tile), ``num_warps``, ``num_stages``.
 
     16-bit metrics: 128x256, 8 warps, 3 stages: the 128x256 tile reads 85 FLOP per byte from L2 instead of
-    64 for 128x128, which bounds this GEMM (fp32 accumulator 128 registers per thread, no spills on sm_90).
+    64 for 128x128, which bounds this GEMM (255 registers per thread on sm_90, no spills).
     float32 metrics run full-precision (``ieee``) FMA dots, whose operands live in registers: 64x64 tiles.
     """
     if dtype == torch.float32:
