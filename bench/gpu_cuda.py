@@ -1,13 +1,16 @@
 """One-call GPU build + parity + timing of the C++/CUDA backend (csrc/, spark3r_kernels.cuda).
 
 Usage (device machine): ``PYTHONPATH=$PWD PYTHONUNBUFFERED=1 python bench/gpu_cuda.py --out $OUT``
+(about 2-3 minutes on an H100 including the one-time build; ``--quick`` skips the ceilings and the slow
+reference timings at S=1000).
 
-1. Build: JIT-compile the extension (timed; cached on disk by source hash and arch).
+1. Build: ``spark3r_kernels.cuda.build()`` (timed; a no-op when this source version is cached).
 2. Parity: ``python -m pytest tests/test_cuda_backend.py`` in a subprocess (log in ``$OUT/pytest_cuda.log``).
 3. Timing (median of CUDA-event runs, ``triton.testing.do_bench``), H=16, D=64, P=1374, bf16, B=1:
-   attention at S=200 r_q=2 r_kv=5, S=1000 r_q=4 r_kv=25 and r_kv=75 (Lq = N / r_q): every CUDA tile variant
-   vs cuDNN and flash SDPA on a pre-gathered K/V copy (TF/s = 4 B H Lq Lkv D / t); matching (CUDA vs the
-   reference and Triton's); merge / unmerge GB/s (bytes of tensors read + written, indices included).
+   attention at S=200 r_q=2 r_kv=5, S=1000 r_q=4 r_kv=25 and r_kv=75 (Lq = N / r_q): the default kernel (wgmma
+   on compute capability 9.0 with an sm_90a build) and the mma.sync fallback, vs cuDNN and flash SDPA on a
+   pre-gathered K/V copy (TF/s = 4 B H Lq Lkv D / t); matching (default, fallback, Triton, the reference);
+   merge / unmerge GB/s (bytes of tensors read + written, indices included).
 Writes ``$OUT/cuda_bench.json`` and prints a short table last.
 """
 
@@ -36,7 +39,6 @@ from spark3r_kernels.synthetic import video_like_qkv  # noqa: E402
 
 H, D, P = 16, 64, 1374
 ROWS: list[dict] = []
-MATCH_VARIANTS = [0, 1, 2, 3, 4]  # 3, 4: wgmma (sm_90a)
 QUICK = False  # --quick: skip the ceilings and the slow reference timings at S=1000
 
 
@@ -71,7 +73,15 @@ def ceilings() -> None:
     row("ceiling: bf16 matmul", "8192^3", ms, tflops=2 * 8192**3 / ms / 1e9)
 
 
-def attention(S: int, r_q: int, r_kv_list: list[int], q_full, k, v, variants: list[int]) -> None:
+def cuda_attention(kernel: str, q, k, v, S: int, r_kv: int, out: torch.Tensor) -> torch.Tensor:
+    """The default kernel through the backend, or the mma.sync fallback through its test hook."""
+    if kernel == "default":
+        return cu.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, scale=D**-0.5, out=out)
+    torch.ops.spark3r_cuda._frame_stride_attention_fallback(q, k, v, S, r_kv, D**-0.5, out)
+    return out
+
+
+def attention(S: int, r_q: int, r_kv_list: list[int], q_full, k, v) -> None:
     N = S * P
     Lq = N // r_q
     q = q_full[:, :, :Lq]
@@ -90,20 +100,15 @@ def attention(S: int, r_q: int, r_kv_list: list[int], q_full, k, v, variants: li
         ms = bench_ms(lambda r_kv=r_kv: kept_frames(k, S, r_kv).contiguous(), 20, 200)
         row("K gather copy (one of k, v)", shape, ms, gbs=2 * kk.numel() * 2 / ms / 1e6)
         del kk, vv
-        for var in variants:
-            out = torch.full_like(q, float("nan"))
-            try:
-                cu.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, out=out, variant=var)
-                torch.cuda.synchronize()
-            except RuntimeError as exc:  # e.g. the wgmma variants off compute capability 9.0
-                print(f"attn CUDA variant {var}: {str(exc).splitlines()[0][:200]}", flush=True)
-                continue
+        out = torch.empty_like(q)
+        for kernel in ("default", "fallback"):
+            out.fill_(float("nan"))
+            cuda_attention(kernel, q, k, v, S, r_kv, out)
+            torch.cuda.synchronize()
             err = (out.float() - ref_out.float()).abs().max().item()
-            ms = bench_ms(
-                lambda var=var, r_kv=r_kv: cu.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, variant=var)
-            )
-            row(f"attn CUDA variant {var}", shape, ms, flops / ms / 1e9, note=f"max|diff| vs cuDNN {err:.2e}")
-        del ref_out
+            ms = bench_ms(lambda kernel=kernel, r_kv=r_kv, out=out: cuda_attention(kernel, q, k, v, S, r_kv, out))
+            row(f"attn CUDA {kernel}", shape, ms, flops / ms / 1e9, note=f"max|diff| vs cuDNN {err:.2e}")
+        del ref_out, out
 
 
 def matching(S: int, r_q: int, q) -> object:
@@ -111,29 +116,27 @@ def matching(S: int, r_q: int, q) -> object:
     so, do = layout.src_offsets_host, layout.dst_offsets_host
     macs = sum((so[g + 1] - so[g]) * (do[g + 1] - do[g]) for g in range(layout.num_groups)) * H * D
     shape = f"S={S} r_q={r_q} n_src={layout.num_sources} n_dst={layout.num_destinations}"
-    scores, best = cu.cosine_matches(q, layout)
+    scores, best, finite = cu.cosine_matches(q, layout)
     torch.cuda.synchronize()
-    for var in MATCH_VARIANTS:
-        try:
-            s_v, b_v = cu.cosine_matches(q, layout, variant=var)
-            torch.cuda.synchronize()
-        except RuntimeError as exc:  # e.g. the wgmma variants off compute capability 9.0
-            print(f"match CUDA variant {var}: {str(exc).splitlines()[0][:200]}", flush=True)
-            continue
-        agree = (b_v == best).float().mean().item()
-        gap = (s_v - scores).abs().max().item()
-        ms = bench_ms(lambda var=var: cu.cosine_matches(q, layout, variant=var), 20, 300)
-        row(
-            f"match CUDA variant {var}",
-            shape,
-            ms,
-            2 * macs / ms / 1e9,
-            note=f"argmax = variant 0 on {agree:.4%}, max|score diff| {gap:.1e}",
-        )
-        del s_v, b_v
+    ms = bench_ms(lambda: cu.cosine_matches(q, layout), 20, 300)
+    row("match CUDA default", shape, ms, 2 * macs / ms / 1e9, note=f"finite tokens {finite.float().mean():.4%}")
+    args = cu._match_args(q, layout)
+    outs = (torch.empty_like(scores), torch.empty_like(best), torch.empty_like(finite))
+    torch.ops.spark3r_cuda._cosine_matches_fallback(*args, *outs)
+    agree = (outs[1] == best).float().mean().item()
+    gap = (outs[0] - scores).abs().max().item()
+    ms = bench_ms(lambda outs=outs: torch.ops.spark3r_cuda._cosine_matches_fallback(*args, *outs), 20, 300)
+    row(
+        "match CUDA fallback",
+        shape,
+        ms,
+        2 * macs / ms / 1e9,
+        note=f"argmax = default on {agree:.4%}, max|score diff| {gap:.1e}",
+    )
+    del outs
     note = ""
     if S <= 200:
-        r_scores, r_best = ref.cosine_matches(q, layout)
+        r_scores, r_best = ref.cosine_matches(q, layout)[:2]
         agree = (best == r_best).float().mean().item()
         note = f"argmax agrees with ref on {agree:.4%}, max|score diff| {(scores - r_scores).abs().max().item():.2e}"
         del r_scores, r_best
@@ -143,14 +146,14 @@ def matching(S: int, r_q: int, q) -> object:
     try:
         from spark3r_kernels.triton import matching as tm
 
-        t_scores, t_best = tm.cosine_matches(q, layout)
+        t_best = tm.cosine_matches(q, layout)[1]
         agree = (t_best == best).float().mean().item()
         ms = bench_ms(lambda: tm.cosine_matches(q, layout), 20, 300)
         row("match Triton", shape, ms, 2 * macs / ms / 1e9, note=f"argmax agrees with CUDA on {agree:.4%}")
-        del t_scores, t_best
+        del t_best
     except Exception as exc:  # report, do not abort the rest of the timing
         row("match Triton", shape, float("nan"), note=f"unavailable: {type(exc).__name__}: {exc}"[:200])
-    return plan_from_matches(scores, best, layout)
+    return plan_from_matches(scores, best, finite, layout)
 
 
 def merge_unmerge(S: int, r_q: int, q, plan) -> None:
@@ -190,25 +193,20 @@ def main() -> None:
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--skip-tests", action="store_true")
     ap.add_argument("--test-timeout", type=float, default=150.0)
-    # 0-8: mma.sync tiles; 9-13: wgmma (sm_90a), see csrc/attention.cuh and attention_wgmma.cuh
-    ap.add_argument("--variants", default="0,1,2,3,4,5,6,7,8,9,10,11,12,13")
-    ap.add_argument("--match-variants", default="0,1,2,3,4")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--only", default="attention,matching,merge")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     only = set(args.only.split(","))
-    variants = [int(x) for x in args.variants.split(",") if x]
     global QUICK
     QUICK = args.quick
-    MATCH_VARIANTS[:] = [int(x) for x in args.match_variants.split(",") if x]
     name = torch.cuda.get_device_name()
     print(f"device: {name}, torch {torch.__version__}, CUDA {torch.version.cuda}", flush=True)
 
     t0 = time.perf_counter()
-    cu.load()
-    row("build (JIT, or cached / AOT)", cu._build._loaded_from or "?", (time.perf_counter() - t0) * 1e3)
+    path = cu.build()
+    row("build (JIT, or cached / AOT)", path, (time.perf_counter() - t0) * 1e3)
 
     summary = "skipped"
     if not args.skip_tests:
@@ -237,7 +235,7 @@ def main() -> None:
         q, k, v = video_like_qkv(1, H, S, P, D, dtype=torch.bfloat16, device="cuda", seed=S)
         torch.cuda.empty_cache()
         if "attention" in only:
-            attention(S, r_q, r_kv_list, q, k, v, variants)
+            attention(S, r_q, r_kv_list, q, k, v)
         del k, v
         torch.cuda.empty_cache()
         if "matching" in only or "merge" in only:

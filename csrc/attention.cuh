@@ -3,12 +3,15 @@
 // softmax(q k_kept^T * scale) v_kept where k_kept / v_kept are the frames f % r_kv == 0 of the full k, v.
 // The kept rows are read in place: the kernel walks kept frames, and BLOCK_N-row tiles inside each frame;
 // the tile at in-frame offset j0 of kept frame i is the contiguous physical block starting at row
-// (i * r_kv) * P + j0. Rows past the frame end (j0 + r >= P) are zero-filled by cp.async and their scores
-// masked, so no load ever leaves the frame and no gathered copy of k or v exists.
+// (i * r_kv) * P + j0. Rows past the frame end (j0 + r >= P) belong to a pruned frame (or lie past the
+// tensor): cp.async zero-fills them by their in-frame index and never reads them, and their scores are
+// replaced by -inf (a select, not an addition), so their probabilities are exactly 0 and multiply zero V
+// rows: whatever a pruned frame holds, NaN and Inf included, cannot reach the output.
 //
 // One CTA = BM query rows of one (b, h); NWARPS warps each own BM / NWARPS rows (MT m16 tiles). Q stays
 // in registers; K and V tiles are double-buffered in shared memory (rows padded by 16 bytes so that
-// ldmatrix and cp.async are bank-conflict free).
+// ldmatrix and cp.async are bank-conflict free). The logit scale multiplies the fp32 scores inside the
+// exponent (fmaf(s, scale * log2(e), -max)); q is never rescaled in half precision.
 #pragma once
 
 #include <cmath>
@@ -28,6 +31,7 @@ struct AttnParams {
   int64_t v_sb, v_sh, v_sn;
   int64_t o_sb, o_sh, o_sn;
   int heads;
+  int batch_heads;      // B * H (blockIdx.z * gridDim.y + blockIdx.y runs over it: no 65535 grid.y limit)
   int lq;               // query rows
   int tokens_per_frame; // P
   int kept_frames;      // ceil(S / r_kv)
@@ -49,10 +53,8 @@ struct AttnConfig {
   static constexpr size_t kSmemBytes = static_cast<size_t>(kQElems + 4 * kKVElems) * sizeof(T);
 };
 
-// SPLIT = false: one cp.async group per K/V tile, one barrier per tile.
-// SPLIT = true (FlashAttention-2's order): K and V of a tile are separate groups; V(t) lands while S = Q K(t)^T
-// and the softmax run, K(t+1) while P V(t) runs; two barriers per tile.
-template <typename T, int D, int BM, int BN, int NWARPS, bool SPLIT>
+// One cp.async group per K/V tile (K and V together), one barrier per tile.
+template <typename T, int D, int BM, int BN, int NWARPS>
 __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(const AttnParams p) {
   using Cfg = AttnConfig<T, D, BM, BN, NWARPS>;
   constexpr int kMT = Cfg::kMT;
@@ -71,8 +73,10 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
   const int warp = tid / 32;
   const int lane = tid % 32;
   const int m0 = blockIdx.x * BM;
-  const int b = blockIdx.y / p.heads;
-  const int h = blockIdx.y % p.heads;
+  const int bh = blockIdx.z * gridDim.y + blockIdx.y;
+  if (bh >= p.batch_heads) return;
+  const int b = bh / p.heads;
+  const int h = bh % p.heads;
   const int P = p.tokens_per_frame;
   const int tiles_per_frame = (P + BN - 1) / BN;
   const int num_tiles = p.kept_frames * tiles_per_frame;
@@ -93,7 +97,7 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
     cp_async_16(smem_addr(s_q + r * kStride + c * 8), src, ok);
   }
 
-  // Rows j0 + r >= P belong to the next frame (or past the tensor): zero-filled, never read.
+  // Rows j0 + r >= P belong to the next (pruned) frame or lie past the tensor: zero-filled, never read.
   auto load_tile = [&](int t, const T* src_base, int64_t sn, T* dst) {
     const int frame = t / tiles_per_frame;
     const int j0 = (t - frame * tiles_per_frame) * BN;
@@ -110,18 +114,10 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
   auto load_k = [&](int t, int stage) { load_tile(t, kb, p.k_sn, s_k + stage * Cfg::kKVElems); };
   auto load_v = [&](int t, int stage) { load_tile(t, vb, p.v_sn, s_v + stage * Cfg::kKVElems); };
 
-  if constexpr (SPLIT) {
-    load_k(0, 0);
-    cp_async_commit();  // group: Q + K(0)
-    load_v(0, 0);
-    cp_async_commit();  // group: V(0)
-    cp_async_wait<1>();
-  } else {
-    load_k(0, 0);
-    load_v(0, 0);
-    cp_async_commit();
-    cp_async_wait<0>();
-  }
+  load_k(0, 0);
+  load_v(0, 0);
+  cp_async_commit();
+  cp_async_wait<0>();
   __syncthreads();
 
   // ---- Q fragments (A operand, row-major), kept in registers for the whole KV loop
@@ -157,24 +153,15 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
 
   for (int t = 0; t < num_tiles; ++t) {
     const int stage = t & 1;
-    if constexpr (SPLIT) {
-      if (t > 0) {
-        cp_async_wait<1>();  // K(t) landed (V(t) may still be in flight)
-        __syncthreads();     // ... for every thread; every warp is done with S(t-1), i.e. with K stage (t+1)&1
-      }
-      if (t + 1 < num_tiles) load_k(t + 1, stage ^ 1);
-      cp_async_commit();
-    } else {
-      if (t > 0) {
-        cp_async_wait<0>();
-        __syncthreads();  // tile t landed for every thread; every warp is done with stage (t+1)&1
-      }
-      if (t + 1 < num_tiles) {
-        load_k(t + 1, stage ^ 1);
-        load_v(t + 1, stage ^ 1);
-      }
-      cp_async_commit();
+    if (t > 0) {
+      cp_async_wait<0>();
+      __syncthreads();  // tile t landed for every thread; every warp is done with stage (t+1)&1
     }
+    if (t + 1 < num_tiles) {
+      load_k(t + 1, stage ^ 1);
+      load_v(t + 1, stage ^ 1);
+    }
+    cp_async_commit();
 
     const T* sk = s_k + stage * Cfg::kKVElems;
     const T* sv = s_v + stage * Cfg::kKVElems;
@@ -205,7 +192,8 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
       }
     }
 
-    // ---- mask rows past the frame end (only the last tile of each frame has any)
+    // ---- rows past the frame end (only the last tile of each frame has any): the score is replaced by -inf,
+    // so exp2 gives exactly 0 whatever the product held
     const int frame = t / tiles_per_frame;
     const int j0 = (t - frame * tiles_per_frame) * BN;
     const bool partial = j0 + BN > P;
@@ -256,13 +244,6 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
       }
     }
 
-    if constexpr (SPLIT) {
-      cp_async_wait<1>();  // V(t) landed (K(t+1) may still be in flight)
-      __syncthreads();     // ... for every thread; every warp is done with P V(t-1), i.e. with V stage (t+1)&1
-      if (t + 1 < num_tiles) load_v(t + 1, stage ^ 1);
-      cp_async_commit();
-    }
-
     // ---- O += P V (P re-packed from the score accumulators: the m16n8 C layout is the A layout)
 #pragma unroll
     for (int kk = 0; kk < BN / 16; ++kk) {
@@ -311,51 +292,35 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
   }
 }
 
-template <typename T, int D, int BM, int BN, int NWARPS, bool SPLIT = false>
-cudaError_t launch_frame_stride_attention(const AttnParams& p, int batch, cudaStream_t stream) {
+// B * H goes on grid.y (and grid.z past 65535) so that consecutive CTAs share one (b, h)'s K/V in L2.
+inline dim3 attention_grid(int row_tiles, int batch_heads) {
+  const int y = batch_heads < 65535 ? batch_heads : 65535;
+  return dim3(static_cast<unsigned>(row_tiles), static_cast<unsigned>(y), static_cast<unsigned>((batch_heads + y - 1) / y));
+}
+
+template <typename T, int D, int BM, int BN, int NWARPS>
+cudaError_t launch_frame_stride_attention(const AttnParams& p, cudaStream_t stream) {
   using Cfg = AttnConfig<T, D, BM, BN, NWARPS>;
-  auto kernel = frame_stride_attention_kernel<T, D, BM, BN, NWARPS, SPLIT>;
+  auto kernel = frame_stride_attention_kernel<T, D, BM, BN, NWARPS>;
   cudaError_t err =
       cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
   if (err != cudaSuccess) return err;
-  const dim3 grid((p.lq + BM - 1) / BM, batch * p.heads);
-  kernel<<<grid, Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
+  kernel<<<attention_grid((p.lq + BM - 1) / BM, p.batch_heads), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
   return cudaGetLastError();
 }
 
-// Tile shapes selectable at run time (the benchmark compares them); 0 = the default for the head dim.
-// D = 64: 0 and 2: 128x64, 4 warps; 1: 64x64, 4 warps; 3: 128x128, 4 warps (spills); 4: 128x64, 8 warps;
-// 5, 6: 0 / 4 with split K/V waits; 7, 8: 128x128, 8 warps, split / not.
-inline constexpr int kAttnVariants = 9;
-
+// The tile per head dim: 128 query rows x 64 keys; 4 warps at D = 32 / 64 (two CTAs per SM: at D = 64 this
+// measured fastest against 64 x 64, 128 x 128 and 8-warp tiles on H100), 8 warps at D = 128 (the output
+// accumulators of 32 rows x 128 columns per warp would not fit in registers).
 template <typename T>
-cudaError_t frame_stride_attention(const AttnParams& p, int batch, int head_dim, int variant, cudaStream_t stream) {
+cudaError_t frame_stride_attention(const AttnParams& p, int head_dim, cudaStream_t stream) {
   switch (head_dim) {
     case 32:
-      return launch_frame_stride_attention<T, 32, 128, 64, 4>(p, batch, stream);
+      return launch_frame_stride_attention<T, 32, 128, 64, 4>(p, stream);
     case 64:
-      switch (variant) {
-        case 1:
-          return launch_frame_stride_attention<T, 64, 64, 64, 4>(p, batch, stream);
-        case 2:
-          return launch_frame_stride_attention<T, 64, 128, 64, 4>(p, batch, stream);
-        case 3:
-          return launch_frame_stride_attention<T, 64, 128, 128, 4>(p, batch, stream);
-        case 4:
-          return launch_frame_stride_attention<T, 64, 128, 64, 8>(p, batch, stream);
-        case 5:
-          return launch_frame_stride_attention<T, 64, 128, 64, 4, true>(p, batch, stream);
-        case 6:
-          return launch_frame_stride_attention<T, 64, 128, 64, 8, true>(p, batch, stream);
-        case 7:
-          return launch_frame_stride_attention<T, 64, 128, 128, 8, true>(p, batch, stream);
-        case 8:
-          return launch_frame_stride_attention<T, 64, 128, 128, 8>(p, batch, stream);
-        default:
-          return launch_frame_stride_attention<T, 64, 128, 64, 4>(p, batch, stream);
-      }
+      return launch_frame_stride_attention<T, 64, 128, 64, 4>(p, stream);
     case 128:
-      return launch_frame_stride_attention<T, 128, 128, 64, 8>(p, batch, stream);
+      return launch_frame_stride_attention<T, 128, 128, 64, 8>(p, stream);
     default:
       return cudaErrorInvalidValue;
   }

@@ -9,16 +9,18 @@
 // of BN kept rows are staged by cp.async into 128-byte-swizzled shared memory (the canonical wgmma layout:
 // 16-byte chunk c of row r sits at chunk c ^ (r % 8) of its 128-byte row), read by wgmma through matrix
 // descriptors: K K-major for S = Q K^T, V MN-major (transposed read) for O += P V. P goes from the S
-// accumulators to A fragments in registers, never through shared memory.
+// accumulators to A fragments in registers, never through shared memory. Rows past a kept frame's end are
+// zero-filled by their in-frame index and their scores replaced by -inf (as in attention.cuh), so a pruned
+// frame never reaches the output; the scale multiplies the fp32 scores inside the exponent.
 //
 // Pipeline (per tile t, two K/V buffers): wait for tile t, barrier, start the loads of tile t+1 into the
 // other buffer (retired: every warpgroup waited for its MMAs of tile t-1 before the barrier), S(t) = Q K^T,
-// softmax, O += P V(t). HALVES = 2 splits the key tile in two sub-tiles with their own commit groups: the
-// softmax of sub-tile 0 runs while S of sub-tile 1 is on the tensor cores, and the exponentials of sub-tile 1
-// while P V of sub-tile 0 is (O is rescaled only after that MMA retires). The loads run under the MMAs and the softmax; the warpgroups of a CTA (and the CTAs
-// of an SM) interleave one's softmax with another's MMAs. Not waiting for P V(t) until S(t+1) would let one
-// warpgroup overlap itself, but ptxas (CUDA 13.0) then serializes every wgmma (C7515): the loop-carried
-// accumulators get register moves inside the open pipeline stage.
+// softmax, O += P V(t). The loads run under the MMAs and the softmax; the warpgroups of a CTA interleave one's
+// softmax with another's MMAs. Not waiting for P V(t) until S(t+1) would let one warpgroup overlap itself,
+// but ptxas (CUDA 13.0) then serializes every wgmma (C7515): the loop-carried accumulators get register moves
+// inside the open pipeline stage. The tile, 3 warpgroups x 64 query rows x 128 keys, measured fastest on H200
+// against 2 warpgroups, 64-key tiles and key tiles split into two sub-tiles (softmax of one under the MMAs of
+// the other).
 #pragma once
 
 #include <cmath>
@@ -29,27 +31,25 @@
 
 namespace spark3r {
 
-template <int D, int BN, int NWG, int STAGES = 2>
+template <int D, int BN, int NWG>
 struct WgmmaAttnConfig {
-  static_assert(D == 64 || D == 128, "the wgmma kernel covers head dims 64 and 128");
-  static_assert(BN == 64 || BN == 128, "BLOCK_N must be 64 or 128 (wgmma N of the score tile)");
-  static constexpr int kStages = STAGES;
+  static_assert(D == 64 && BN == 128, "csrc/wgmma.cuh holds the m64n64 (P V) and m64n128 (scores) wrappers");
+  static constexpr int kStages = 2;
   static constexpr int kBM = 64 * NWG;
   static constexpr int kThreads = 128 * NWG;
   static constexpr int kChunks = D / 8;               // 16-byte chunks per row
   static constexpr int kTileBytes = BN * D * 2;       // one K or V tile, swizzled, no padding
   static constexpr int kColBlockBytes = BN * 128;     // 64 columns of every row of a tile
   static constexpr int kQStride = D + 8;              // Q staging rows padded (ldmatrix, read once)
-  static constexpr size_t kSmemBytes = 1024 + static_cast<size_t>(2 * STAGES * kTileBytes) + kBM * kQStride * 2;
+  static constexpr size_t kSmemBytes = 1024 + static_cast<size_t>(2 * kStages * kTileBytes) + kBM * kQStride * 2;
 };
 
-template <typename T, int D, int BN, int NWG, int HALVES>
+template <typename T, int D, int BN, int NWG>
 __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_kernel(const AttnParams p) {
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
   using Cfg = WgmmaAttnConfig<D, BN, NWG>;
   constexpr int kStages = Cfg::kStages;
-  constexpr int kBH = BN / HALVES;  // keys per score sub-tile (one wgmma N)
-  constexpr int kHT = kBH / 8;      // n8 tiles of scores per sub-tile
+  constexpr int kNT = BN / 8;  // n8 tiles of scores
   constexpr int kDT = D / 8;   // n8 tiles of the output
   constexpr float kNegInf = -INFINITY;
 
@@ -68,8 +68,10 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
   const int warp_in_wg = (tid % 128) / 32;
   const int lane = tid % 32;
   const int m0 = blockIdx.x * Cfg::kBM;
-  const int b = blockIdx.y / p.heads;
-  const int h = blockIdx.y % p.heads;
+  const int bh = blockIdx.z * gridDim.y + blockIdx.y;
+  if (bh >= p.batch_heads) return;
+  const int b = bh / p.heads;
+  const int h = bh % p.heads;
   const int P = p.tokens_per_frame;
   const int tiles_per_frame = (P + BN - 1) / BN;
   const int num_tiles = p.kept_frames * tiles_per_frame;
@@ -91,7 +93,7 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
                 ok);
   }
 
-  // Rows j0 + r >= P belong to the next frame (or lie past the tensor): zero-filled, their scores masked.
+  // Rows j0 + r >= P belong to the next (pruned) frame or lie past the tensor: zero-filled, never read.
   auto load_tile = [&](int t, int stage) {
     const int frame = t / tiles_per_frame;
     const int j0 = (t - frame * tiles_per_frame) * BN;
@@ -130,16 +132,13 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
   float acc_o[kDT * 4];
 #pragma unroll
   for (int i = 0; i < kDT * 4; ++i) acc_o[i] = 0.f;
-  float s[HALVES][kHT * 4];  // scores, then probabilities, of each key sub-tile
+  float s[kNT * 4];  // scores, then probabilities
 #pragma unroll
-  for (int h = 0; h < HALVES; ++h) {
-#pragma unroll
-    for (int i = 0; i < kHT * 4; ++i) s[h][i] = 0.f;
-  }
+  for (int i = 0; i < kNT * 4; ++i) s[i] = 0.f;
   float row_max[2] = {kNegInf, kNegInf};
   float row_sum[2] = {0.f, 0.f};
   const float sl2 = p.scale_log2;
-  uint32_t pa[HALVES][kBH / 16][4];
+  uint32_t pa[BN / 16][4];
 
   for (int t = 0; t < num_tiles; ++t) {
     const int stage = t % kStages;
@@ -150,93 +149,84 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
     cp_async_commit();
     __syncwarp();  // the 3-warpgroup copy loop exits unevenly; .aligned wgmma needs the warp converged
 
-    // ---- S = Q K^T per key sub-tile (one commit group each): B = K^T, K-major (rows of K are keys, head dim
-    // contiguous), 16 head-dim columns per instruction
+    // ---- S = Q K^T: B = K^T, K-major (rows of K are keys, head dim contiguous), 16 head-dim columns each
     const uint32_t k_stage = k_addr + stage * Cfg::kTileBytes;
     wgmma_fence();
 #pragma unroll
-    for (int h = 0; h < HALVES; ++h) {
-#pragma unroll
-      for (int kk = 0; kk < D / 16; ++kk) {
-        const uint32_t addr = k_stage + (kk / 4) * Cfg::kColBlockBytes + h * kBH * 128 + (kk % 4) * 32;
-        WgmmaRS<kBH, T>::template run<0>(s[h], qf[kk], smem_desc_sw128(addr, 16, 1024), kk > 0 ? 1 : 0);
-      }
-      wgmma_commit();
+    for (int kk = 0; kk < D / 16; ++kk) {
+      const uint32_t addr = k_stage + (kk / 4) * Cfg::kColBlockBytes + (kk % 4) * 32;
+      WgmmaRS<BN, T>::template run<0>(s, qf[kk], smem_desc_sw128(addr, 16, 1024), kk > 0 ? 1 : 0);
     }
+    wgmma_commit();
+    wgmma_wait<0>();
+    fence_operands(s);
 
+    // ---- rows past the frame end: the score is replaced by -inf (a select), so exp2 gives exactly 0
     const int frame = t / tiles_per_frame;
     const int j0 = (t - frame * tiles_per_frame) * BN;
-    const uint32_t v_stage = v_addr + stage * Cfg::kTileBytes;
+    if (j0 + BN > P) {
 #pragma unroll
-    for (int h = 0; h < HALVES; ++h) {
-      // Groups still allowed in flight once S(h) is done: the later sub-tiles' S, and P V(h-1).
-      wgmma_wait_at_most(HALVES - 1 - h + (h > 0 ? 1 : 0));
-      fence_operands(s[h]);
-      const int jh = j0 + h * kBH;
-      if (jh + kBH > P) {
+      for (int nt = 0; nt < kNT; ++nt) {
 #pragma unroll
-        for (int nt = 0; nt < kHT; ++nt) {
-#pragma unroll
-          for (int e = 0; e < 4; ++e) {
-            const int col = nt * 8 + (lane % 4) * 2 + (e % 2);
-            if (jh + col >= P) s[h][nt * 4 + e] = kNegInf;
-          }
+        for (int e = 0; e < 4; ++e) {
+          const int col = nt * 8 + (lane % 4) * 2 + (e % 2);
+          if (j0 + col >= P) s[nt * 4 + e] = kNegInf;
         }
       }
-
-      // ---- online softmax (base 2). The first sub-tile of a tile always holds an in-frame key, so the
-      // running maxima are finite from the first tile on; a later sub-tile may be all -inf (p = 0, corr = 1).
-      float corr[2];
-#pragma unroll
-      for (int rh = 0; rh < 2; ++rh) {
-        float mx = kNegInf;
-#pragma unroll
-        for (int nt = 0; nt < kHT; ++nt) mx = fmaxf(mx, fmaxf(s[h][nt * 4 + 2 * rh], s[h][nt * 4 + 2 * rh + 1]));
-        mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 1));
-        mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 2));
-        const float m_new = fmaxf(row_max[rh], mx * sl2);
-        corr[rh] = fast_exp2(row_max[rh] - m_new);
-        row_max[rh] = m_new;
-        float sum = 0.f;
-#pragma unroll
-        for (int nt = 0; nt < kHT; ++nt) {
-#pragma unroll
-          for (int e = 0; e < 2; ++e) {
-            const float pe = fast_exp2(fmaf(s[h][nt * 4 + 2 * rh + e], sl2, -m_new));
-            s[h][nt * 4 + 2 * rh + e] = pe;
-            sum += pe;
-          }
-        }
-        row_sum[rh] = row_sum[rh] * corr[rh] + sum;
-      }
-#pragma unroll
-      for (int kk = 0; kk < kBH / 16; ++kk) {
-        pa[h][kk][0] = pack2<T>(s[h][(2 * kk) * 4 + 0], s[h][(2 * kk) * 4 + 1]);
-        pa[h][kk][1] = pack2<T>(s[h][(2 * kk) * 4 + 2], s[h][(2 * kk) * 4 + 3]);
-        pa[h][kk][2] = pack2<T>(s[h][(2 * kk + 1) * 4 + 0], s[h][(2 * kk + 1) * 4 + 1]);
-        pa[h][kk][3] = pack2<T>(s[h][(2 * kk + 1) * 4 + 2], s[h][(2 * kk + 1) * 4 + 3]);
-      }
-      if (h > 0) wgmma_wait_at_most(0);  // P V(h-1) retired: O may be rescaled
-      fence_operands(acc_o);
-#pragma unroll
-      for (int rh = 0; rh < 2; ++rh) {
-#pragma unroll
-        for (int nt = 0; nt < kDT; ++nt) {
-          acc_o[nt * 4 + 2 * rh] *= corr[rh];
-          acc_o[nt * 4 + 2 * rh + 1] *= corr[rh];
-        }
-      }
-
-      // ---- O += P V: B = V, MN-major (head dim contiguous) read transposed; 16 keys (2 swizzle atoms) each
-      wgmma_fence();
-#pragma unroll
-      for (int kk = 0; kk < kBH / 16; ++kk) {
-        const uint32_t addr = v_stage + (h * kBH / 16 + kk) * 16 * 128;
-        WgmmaRS<D, T>::template run<1>(acc_o, pa[h][kk], smem_desc_sw128(addr, Cfg::kColBlockBytes, 1024), 1);
-      }
-      wgmma_commit();
     }
-    wgmma_wait_at_most(0);
+
+    // ---- online softmax (base 2). Every tile holds an in-frame key, so the running maxima are finite.
+    float corr[2];
+#pragma unroll
+    for (int rh = 0; rh < 2; ++rh) {
+      float mx = kNegInf;
+#pragma unroll
+      for (int nt = 0; nt < kNT; ++nt) mx = fmaxf(mx, fmaxf(s[nt * 4 + 2 * rh], s[nt * 4 + 2 * rh + 1]));
+      mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 1));
+      mx = fmaxf(mx, __shfl_xor_sync(0xffffffffu, mx, 2));
+      const float m_new = fmaxf(row_max[rh], mx * sl2);
+      corr[rh] = fast_exp2(row_max[rh] - m_new);
+      row_max[rh] = m_new;
+      float sum = 0.f;
+#pragma unroll
+      for (int nt = 0; nt < kNT; ++nt) {
+#pragma unroll
+        for (int e = 0; e < 2; ++e) {
+          // Masked keys hold -inf: exp2(-inf) = 0 since sl2 > 0 (the adapter keeps it positive).
+          const float pe = fast_exp2(fmaf(s[nt * 4 + 2 * rh + e], sl2, -m_new));
+          s[nt * 4 + 2 * rh + e] = pe;
+          sum += pe;
+        }
+      }
+      row_sum[rh] = row_sum[rh] * corr[rh] + sum;
+    }
+#pragma unroll
+    for (int kk = 0; kk < BN / 16; ++kk) {
+      pa[kk][0] = pack2<T>(s[(2 * kk) * 4 + 0], s[(2 * kk) * 4 + 1]);
+      pa[kk][1] = pack2<T>(s[(2 * kk) * 4 + 2], s[(2 * kk) * 4 + 3]);
+      pa[kk][2] = pack2<T>(s[(2 * kk + 1) * 4 + 0], s[(2 * kk + 1) * 4 + 1]);
+      pa[kk][3] = pack2<T>(s[(2 * kk + 1) * 4 + 2], s[(2 * kk + 1) * 4 + 3]);
+    }
+    fence_operands(acc_o);
+#pragma unroll
+    for (int rh = 0; rh < 2; ++rh) {
+#pragma unroll
+      for (int nt = 0; nt < kDT; ++nt) {
+        acc_o[nt * 4 + 2 * rh] *= corr[rh];
+        acc_o[nt * 4 + 2 * rh + 1] *= corr[rh];
+      }
+    }
+
+    // ---- O += P V: B = V, MN-major (head dim contiguous) read transposed; 16 keys (2 swizzle atoms) each
+    const uint32_t v_stage = v_addr + stage * Cfg::kTileBytes;
+    wgmma_fence();
+#pragma unroll
+    for (int kk = 0; kk < BN / 16; ++kk) {
+      const uint32_t addr = v_stage + kk * 16 * 128;
+      WgmmaRS<D, T>::template run<1>(acc_o, pa[kk], smem_desc_sw128(addr, Cfg::kColBlockBytes, 1024), 1);
+    }
+    wgmma_commit();
+    wgmma_wait<0>();
     fence_operands(acc_o);
   }
 
@@ -257,7 +247,8 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
     }
   }
 #else
-  // Built without sm_90a code: the host side never launches this (wgmma_attention_available() is false).
+  // Built without sm_90a code: the host never launches this (wgmma_attention_built() is false, or the device
+  // is not compute capability 9.0).
   __trap();
 #endif
 }
@@ -272,58 +263,18 @@ inline bool wgmma_attention_built() {
 #endif
 }
 
-template <typename T, int D, int BN, int NWG, int HALVES = 1>
-cudaError_t launch_frame_stride_attention_wgmma(const AttnParams& p, int batch, cudaStream_t stream) {
-  using Cfg = WgmmaAttnConfig<D, BN, NWG>;
-  auto kernel = frame_stride_attention_wgmma_kernel<T, D, BN, NWG, HALVES>;
+// Head dim 64 only (VGGT's; the only one measured on wgmma): other head dims run the mma.sync kernel of
+// attention.cuh on every arch.
+template <typename T>
+cudaError_t frame_stride_attention_wgmma(const AttnParams& p, cudaStream_t stream) {
+  constexpr int kD = 64, kBN = 128, kNWG = 3;
+  using Cfg = WgmmaAttnConfig<kD, kBN, kNWG>;
+  auto kernel = frame_stride_attention_wgmma_kernel<T, kD, kBN, kNWG>;
   cudaError_t err =
       cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
   if (err != cudaSuccess) return err;
-  const dim3 grid((p.lq + Cfg::kBM - 1) / Cfg::kBM, batch * p.heads);
-  kernel<<<grid, Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
+  kernel<<<attention_grid((p.lq + Cfg::kBM - 1) / Cfg::kBM, p.batch_heads), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
   return cudaGetLastError();
-}
-
-// Variants after the kAttnVariants mma.sync ones (index here = variant - kAttnVariants):
-// D = 64:  0: 2 warpgroups (128 query rows) x 128 keys; 1: 3 warpgroups (192 rows) x 128 keys; 2: 2 x 64 keys;
-//          3, 4: as 0, 1 with the key tile split in two sub-tiles of 64 (the softmax of one overlaps the MMAs
-//          of the other within a warpgroup).
-// D = 128: 0: 2 warpgroups x 64 keys; 1: 3 x 64; 2: 1 x 64 (128 keys would need 192+ registers per thread);
-//          3, 4: as 0, 1 with sub-tiles of 32 keys.
-inline constexpr int kWgmmaAttnVariants = 5;
-
-template <typename T>
-cudaError_t frame_stride_attention_wgmma(const AttnParams& p, int batch, int head_dim, int variant,
-                                         cudaStream_t stream) {
-  if (head_dim == 64) {
-    switch (variant) {
-      case 1:
-        return launch_frame_stride_attention_wgmma<T, 64, 128, 3>(p, batch, stream);
-      case 2:
-        return launch_frame_stride_attention_wgmma<T, 64, 64, 2>(p, batch, stream);
-      case 3:
-        return launch_frame_stride_attention_wgmma<T, 64, 128, 2, 2>(p, batch, stream);
-      case 4:
-        return launch_frame_stride_attention_wgmma<T, 64, 128, 3, 2>(p, batch, stream);
-      default:
-        return launch_frame_stride_attention_wgmma<T, 64, 128, 2>(p, batch, stream);
-    }
-  }
-  if (head_dim == 128) {
-    switch (variant) {
-      case 1:
-        return launch_frame_stride_attention_wgmma<T, 128, 64, 3>(p, batch, stream);
-      case 2:
-        return launch_frame_stride_attention_wgmma<T, 128, 64, 1>(p, batch, stream);
-      case 3:
-        return launch_frame_stride_attention_wgmma<T, 128, 64, 2, 2>(p, batch, stream);
-      case 4:
-        return launch_frame_stride_attention_wgmma<T, 128, 64, 3, 2>(p, batch, stream);
-      default:
-        return launch_frame_stride_attention_wgmma<T, 128, 64, 2>(p, batch, stream);
-    }
-  }
-  return cudaErrorInvalidValue;
 }
 
 }  // namespace spark3r

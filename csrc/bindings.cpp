@@ -9,18 +9,20 @@ namespace spark3r {
 namespace {
 
 at::Tensor frame_stride_attention_meta(const at::Tensor& q, const at::Tensor& /*k*/, const at::Tensor& /*v*/,
-                                       int64_t /*num_frames*/, int64_t /*r_kv*/, double /*scale*/,
-                                       int64_t /*variant*/) {
+                                       int64_t /*num_frames*/, int64_t /*r_kv*/, double /*scale*/) {
   return at::empty_symint(q.sym_sizes(), q.options());
 }
 
-std::tuple<at::Tensor, at::Tensor> cosine_matches_meta(const at::Tensor& metric, const at::Tensor& src_index,
-                                                       const at::Tensor& /*dst_index*/, const at::Tensor& /*tiles*/,
-                                                       int64_t /*variant*/) {
+std::tuple<at::Tensor, at::Tensor, at::Tensor> cosine_matches_meta(const at::Tensor& metric,
+                                                                   const at::Tensor& src_index,
+                                                                   const at::Tensor& /*dst_index*/,
+                                                                   const at::Tensor& /*tiles*/) {
   const c10::SymInt B = metric.sym_size(0);
   const c10::SymInt n = src_index.sym_size(0);
+  const c10::SymInt N = metric.sym_size(-2);
   return {at::empty_symint({B, n}, metric.options().dtype(at::kFloat)),
-          at::empty_symint({B, n}, metric.options().dtype(at::kLong))};
+          at::empty_symint({B, n}, metric.options().dtype(at::kLong)),
+          at::empty_symint({B, N}, metric.options().dtype(at::kBool))};
 }
 
 at::Tensor merge_meta(const at::Tensor& x, const at::Tensor& /*members*/, const at::Tensor& /*offsets*/,
@@ -36,14 +38,17 @@ at::Tensor unmerge_meta(const at::Tensor& y, const at::Tensor& token_to_row) {
 }  // namespace spark3r
 
 TORCH_LIBRARY(spark3r_cuda, m) {
-  m.def("frame_stride_attention(Tensor q, Tensor k, Tensor v, int num_frames, int r_kv, float scale, "
-        "int variant=0) -> Tensor");
-  m.def("frame_stride_attention.out(Tensor q, Tensor k, Tensor v, int num_frames, int r_kv, float scale, "
-        "int variant, *, Tensor(a!) out) -> Tensor(a!)");
-  m.def("cosine_matches(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles, int variant=0) "
-        "-> (Tensor, Tensor)");
-  m.def("cosine_matches.out(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles, int variant, *, "
-        "Tensor(a!) scores, Tensor(b!) best) -> (Tensor(a!), Tensor(b!))");
+  m.def("frame_stride_attention(Tensor q, Tensor k, Tensor v, int num_frames, int r_kv, float scale) -> Tensor");
+  m.def("frame_stride_attention.out(Tensor q, Tensor k, Tensor v, int num_frames, int r_kv, float scale, *, "
+        "Tensor(a!) out) -> Tensor(a!)");
+  m.def("cosine_matches(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles) -> (Tensor, Tensor, Tensor)");
+  m.def("cosine_matches.out(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles, *, Tensor(a!) scores, "
+        "Tensor(b!) best, Tensor(c!) finite) -> (Tensor(a!), Tensor(b!), Tensor(c!))");
+  // Test hooks (leading underscore: not part of the backend's interface): the mma.sync fallback on any device.
+  m.def("_frame_stride_attention_fallback(Tensor q, Tensor k, Tensor v, int num_frames, int r_kv, float scale, "
+        "Tensor(a!) out) -> ()");
+  m.def("_cosine_matches_fallback(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles, "
+        "Tensor(a!) scores, Tensor(b!) best, Tensor(c!) finite) -> ()");
   m.def("merge(Tensor x, Tensor members, Tensor offsets, int num_rows) -> Tensor");
   m.def("merge.out(Tensor x, Tensor members, Tensor offsets, int num_rows, *, Tensor(a!) out) -> Tensor(a!)");
   m.def("unmerge(Tensor y, Tensor token_to_row) -> Tensor");
@@ -55,6 +60,8 @@ TORCH_LIBRARY_IMPL(spark3r_cuda, CUDA, m) {
   m.impl("frame_stride_attention.out", &spark3r::frame_stride_attention_out);
   m.impl("cosine_matches", &spark3r::cosine_matches);
   m.impl("cosine_matches.out", &spark3r::cosine_matches_out);
+  m.impl("_frame_stride_attention_fallback", &spark3r::frame_stride_attention_fallback);
+  m.impl("_cosine_matches_fallback", &spark3r::cosine_matches_fallback);
   m.impl("merge", &spark3r::merge);
   m.impl("merge.out", &spark3r::merge_out);
   m.impl("unmerge", &spark3r::unmerge);

@@ -8,6 +8,13 @@
 // CTA tile = BM sources x BN destinations, K loop over channels in BK chunks (cp.async, STAGES deep);
 // after the last chunk of a destination tile the fp32 dot products are scaled by the precomputed inverse
 // norms and folded into each source's running (max, argmax). The similarity matrix never exists in memory.
+//
+// Non-finite rows: the norm pass (over every token, also giving the (B, N) `finite` mask) writes NaN as the
+// inverse norm of a row holding a NaN or Inf. Every similarity it enters is then NaN, and the epilogue only
+// takes a value that compares greater than the running best, which a NaN never does (IEEE comparisons; no
+// fast-math): a non-finite destination is never chosen, and a non-finite source, or one whose destinations
+// are all non-finite, keeps score -inf and best -1. A NaN in a row reaches only that row's (or column's) dot
+// products, never another token's.
 #pragma once
 
 #include <climits>
@@ -27,23 +34,26 @@ struct MatchParams {
   const int64_t* dst_index;
   int64_t n_dst;
   const int64_t* tiles;  // [num_tiles][4]: src_begin, src_end, dst_begin, dst_end (group of each source tile)
-  const float* inv_src;  // (B, n_src) 1 / max(|x|, 1e-6)
+  const float* inv_src;  // (B, n_src) 1 / max(|x|, 1e-6), NaN for a non-finite row
   const float* inv_dst;  // (B, n_dst)
   float* scores;         // (B, n_src)
   int64_t* best;         // (B, n_src) destination token index, -1 when the group has no destination
 };
 
 // ---------------------------------------------------------------------------------------------- norms
-// One warp per listed token: inv[b, i] = 1 / max(|x[b, index[i]]|, 1e-6), fp32 accumulation.
+// One warp per token n of [0, N): inv[b, n] = 1 / max(|x[b, n]|, 1e-6) (fp32 accumulation), finite[b, n]
+// whether every channel is finite; a non-finite row gets inv = NaN. Every token, not only the listed sources
+// and destinations, because `finite` is part of the op's result (the plan keeps such tokens unmerged).
 template <typename T>
 __global__ void inverse_norm_kernel(const void* x_, int64_t sb, int64_t sh, int64_t sn, int head_dim, int channels,
-                                    const int64_t* index, int64_t count, float* out) {
+                                    int64_t num_tokens, float* inv, bool* finite) {
   const int lane = threadIdx.x % 32;
-  const int64_t i = static_cast<int64_t>(blockIdx.x) * (blockDim.x / 32) + threadIdx.x / 32;
+  const int64_t n = static_cast<int64_t>(blockIdx.x) * (blockDim.x / 32) + threadIdx.x / 32;
   const int b = blockIdx.y;
-  if (i >= count) return;
-  const T* base = static_cast<const T*>(x_) + b * sb + index[i] * sn;
+  if (n >= num_tokens) return;
+  const T* base = static_cast<const T*>(x_) + b * sb + n * sn;
   float acc = 0.f;
+  bool ok = true;
   for (int c = lane * 8; c < channels; c += 256) {
     const int h = c / head_dim;
     const uint4 raw = *reinterpret_cast<const uint4*>(base + h * sh + (c - h * head_dim));
@@ -51,12 +61,29 @@ __global__ void inverse_norm_kernel(const void* x_, int64_t sb, int64_t sh, int6
 #pragma unroll
     for (int j = 0; j < 8; ++j) {
       const float f = to_float<T>(e[j]);
+      ok = ok && fabsf(f) < INFINITY;  // false for NaN and +-Inf
       acc = fmaf(f, f, acc);
     }
   }
 #pragma unroll
   for (int off = 16; off > 0; off /= 2) acc += __shfl_xor_sync(0xffffffffu, acc, off);
-  if (lane == 0) out[b * count + i] = 1.f / fmaxf(sqrtf(acc), 1e-6f);
+  ok = __all_sync(0xffffffffu, ok);
+  if (lane == 0) {
+    inv[b * num_tokens + n] = ok ? 1.f / fmaxf(sqrtf(acc), 1e-6f) : __int_as_float(0x7fc00000);  // quiet NaN
+    finite[b * num_tokens + n] = ok;
+  }
+}
+
+// The fp32 inverse norms and finite flags of every token ((B, N) each).
+template <typename T>
+cudaError_t inverse_norms(const MatchParams& p, int batch, int64_t num_tokens, float* inv, bool* finite,
+                          cudaStream_t stream) {
+  constexpr int kWarpsPerBlock = 8;
+  if (num_tokens == 0 || batch == 0) return cudaSuccess;
+  const dim3 grid((num_tokens + kWarpsPerBlock - 1) / kWarpsPerBlock, batch);
+  inverse_norm_kernel<T><<<grid, kWarpsPerBlock * 32, 0, stream>>>(p.x, p.sb, p.sh, p.sn, p.head_dim, p.channels,
+                                                                    num_tokens, inv, finite);
+  return cudaGetLastError();
 }
 
 // ---------------------------------------------------------------------------------------------- GEMM
@@ -238,6 +265,7 @@ __global__ void __launch_bounds__(WM* WN * 32) cosine_match_kernel(const MatchPa
           for (int mt = 0; mt < kMT; ++mt) {
 #pragma unroll
             for (int rh = 0; rh < 2; ++rh) {
+              // NaN when the source or the destination is non-finite: never greater than the running best.
               const float v = acc[mt][nt][2 * rh + e] * inv_a[mt][rh] * inv_b;
               if (valid && v > best_v[mt][rh]) {
                 best_v[mt][rh] = v;
@@ -294,55 +322,21 @@ __global__ void __launch_bounds__(WM* WN * 32) cosine_match_kernel(const MatchPa
   }
 }
 
-// Sources per CTA for every variant: the host builds the per-tile table with this many sources per tile.
+// Sources per CTA (both GEMM kernels): the host builds the per-tile table with this many sources per tile.
 inline constexpr int kMatchBlockM = 128;
-inline constexpr int kMatchVariants = 3;
 
-template <typename T, int BN, int WM, int WN, int BK, int STAGES>
-cudaError_t launch_cosine_match(const MatchParams& p, int batch, int64_t num_tiles, cudaStream_t stream) {
-  using Cfg = MatchConfig<kMatchBlockM, BN, WM, WN, BK, STAGES>;
-  auto kernel = cosine_match_kernel<T, kMatchBlockM, BN, WM, WN, BK, STAGES>;
+// 128 sources x 256 destinations, 8 warps (64 x 64 each), BK = 32 channels, 4 cp.async stages: the fallback
+// where the wgmma GEMM (matching_wgmma.cuh) cannot run. Inverse norms come first (see inverse_norms).
+template <typename T>
+cudaError_t cosine_match_gemm(const MatchParams& p, int batch, int64_t num_tiles, cudaStream_t stream) {
+  constexpr int kBN = 256, kWM = 2, kWN = 4, kBK = 32, kStages = 4;
+  using Cfg = MatchConfig<kMatchBlockM, kBN, kWM, kWN, kBK, kStages>;
+  auto kernel = cosine_match_kernel<T, kMatchBlockM, kBN, kWM, kWN, kBK, kStages>;
   cudaError_t err =
       cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
   if (err != cudaSuccess) return err;
   kernel<<<dim3(static_cast<unsigned>(num_tiles), batch), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
   return cudaGetLastError();
-}
-
-// variant 0: 128 x 256 tile, 8 warps, BK = 32, 4 stages; 1: same with BK = 64, 3 stages (half the barriers);
-// 2: 128 x 128 tile, 4 warps, BK = 32, 4 stages (two CTAs per SM).
-// The fp32 inverse norms of every listed source and destination (p.inv_src, p.inv_dst).
-template <typename T>
-cudaError_t inverse_norms(const MatchParams& p, int batch, cudaStream_t stream) {
-  const int warps_per_block = 8;
-  if (p.n_src > 0) {
-    const dim3 grid_n((p.n_src + warps_per_block - 1) / warps_per_block, batch);
-    inverse_norm_kernel<T><<<grid_n, warps_per_block * 32, 0, stream>>>(
-        p.x, p.sb, p.sh, p.sn, p.head_dim, p.channels, p.src_index, p.n_src, const_cast<float*>(p.inv_src));
-    cudaError_t err = cudaGetLastError();
-    if (err != cudaSuccess) return err;
-  }
-  if (p.n_dst > 0) {
-    const dim3 grid_n((p.n_dst + warps_per_block - 1) / warps_per_block, batch);
-    inverse_norm_kernel<T><<<grid_n, warps_per_block * 32, 0, stream>>>(
-        p.x, p.sb, p.sh, p.sn, p.head_dim, p.channels, p.dst_index, p.n_dst, const_cast<float*>(p.inv_dst));
-    return cudaGetLastError();
-  }
-  return cudaSuccess;
-}
-
-template <typename T>
-cudaError_t cosine_matches(const MatchParams& p, int batch, int64_t num_tiles, int variant, cudaStream_t stream) {
-  cudaError_t err = inverse_norms<T>(p, batch, stream);
-  if (err != cudaSuccess || num_tiles == 0) return err;
-  switch (variant) {
-    case 1:
-      return launch_cosine_match<T, 256, 2, 4, 64, 3>(p, batch, num_tiles, stream);
-    case 2:
-      return launch_cosine_match<T, 128, 2, 2, 32, 4>(p, batch, num_tiles, stream);
-    default:
-      return launch_cosine_match<T, 256, 2, 4, 32, 4>(p, batch, num_tiles, stream);
-  }
 }
 
 }  // namespace spark3r

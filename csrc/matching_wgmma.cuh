@@ -3,12 +3,14 @@
 // Why: the mma.sync GEMM of matching.cuh reaches a third of the matmul ceiling; wgmma issues 64xBNx16 MMAs
 // from shared memory asynchronously, so the next chunk's barrier and copies overlap the running MMAs.
 //
-// CTA = 2 warpgroups x 64 sources (kMatchBlockM = 128) x BN destinations; the K loop walks the C = H*D
+// CTA = 2 warpgroups x 64 sources (kMatchBlockM = 128) x 256 destinations; the K loop walks the C = H*D
 // channels in chunks of 64 (one 128-byte row per token: the 128-byte swizzle atom), gathered rows staged by
 // cp.async into swizzled shared memory, STAGES buffers, prefetch distance STAGES - 2, one wgmma commit group
 // per chunk with one group kept in flight. After the last chunk of a destination tile the accumulators
 // (each warp holds its 16 sources x all BN destinations) are scaled by the inverse norms and folded into
 // each source's running (max, argmax); the first MMA of the next tile overwrites them (scale-d = 0).
+// Non-finite rows are handled as in matching.cuh (NaN inverse norms never beat the running best). The tile,
+// 128 x 256 with 4 stages (192 KB, one CTA per SM), measured faster on H200 than 128 x 128 with 3 stages.
 #pragma once
 
 #include <climits>
@@ -21,7 +23,7 @@ namespace spark3r {
 
 template <int BN, int STAGES>
 struct WgmmaMatchConfig {
-  static_assert(BN == 128 || BN == 256, "destination tile: 128 or 256 (one wgmma N)");
+  static_assert(BN == 256, "csrc/wgmma.cuh holds the m64n256 shared-memory wrapper only");
   static_assert(STAGES >= 3, "prefetch distance STAGES - 2 must be positive");
   static constexpr int kBM = 128;
   static constexpr int kThreads = 256;
@@ -166,6 +168,7 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
         const float inv_b = valid ? p.inv_dst[b * p.n_dst + d_begin + j] : 0.f;
 #pragma unroll
         for (int rh = 0; rh < 2; ++rh) {
+          // NaN when the source or the destination is non-finite: never greater than the running best.
           const float v = acc[nt * 4 + 2 * rh + e] * inv_a[rh] * inv_b;
           if (valid && v > best_v[rh]) {
             best_v[rh] = v;
@@ -196,7 +199,8 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
     }
   }
 #else
-  // Built without sm_90a code: the host side never launches this (wgmma_matching_built() is false).
+  // Built without sm_90a code: the host never launches this (wgmma_matching_built() is false, or the device
+  // is not compute capability 9.0).
   __trap();
 #endif
 }
@@ -209,29 +213,16 @@ inline bool wgmma_matching_built() {
 #endif
 }
 
-// Variants after the kMatchVariants mma.sync ones (index here = variant - kMatchVariants):
-// 0: 128 x 256 tile, 4 stages (192 KB); 1: 128 x 128 tile, 3 stages (96 KB, two CTAs per SM).
-inline constexpr int kWgmmaMatchVariants = 2;
-
-template <typename T, int BN, int STAGES, int MIN_BLOCKS>
-cudaError_t launch_cosine_match_wgmma(const MatchParams& p, int batch, int64_t num_tiles, cudaStream_t stream) {
-  using Cfg = WgmmaMatchConfig<BN, STAGES>;
-  auto kernel = cosine_match_wgmma_kernel<T, BN, STAGES, MIN_BLOCKS>;
+template <typename T>
+cudaError_t cosine_match_gemm_wgmma(const MatchParams& p, int batch, int64_t num_tiles, cudaStream_t stream) {
+  constexpr int kBN = 256, kStages = 4, kMinBlocks = 1;
+  using Cfg = WgmmaMatchConfig<kBN, kStages>;
+  auto kernel = cosine_match_wgmma_kernel<T, kBN, kStages, kMinBlocks>;
   cudaError_t err =
       cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
   if (err != cudaSuccess) return err;
   kernel<<<dim3(static_cast<unsigned>(num_tiles), batch), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
   return cudaGetLastError();
-}
-
-// Inverse norms first (shared with the mma.sync path), then the wgmma GEMM.
-template <typename T>
-cudaError_t cosine_matches_wgmma(const MatchParams& p, int batch, int64_t num_tiles, int variant,
-                                 cudaStream_t stream) {
-  cudaError_t err = inverse_norms<T>(p, batch, stream);
-  if (err != cudaSuccess || num_tiles == 0) return err;
-  if (variant == 1) return launch_cosine_match_wgmma<T, 128, 3, 2>(p, batch, num_tiles, stream);
-  return launch_cosine_match_wgmma<T, 256, 4, 1>(p, batch, num_tiles, stream);
 }
 
 }  // namespace spark3r

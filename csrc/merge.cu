@@ -17,28 +17,33 @@ void check_cuda_tensor(const at::Tensor& t, const char* op, const char* name) {
   TORCH_CHECK(t.is_cuda(), "spark3r_cuda.", op, ": ", name, " must be a CUDA tensor, got one on ", t.device());
 }
 
-void check_wgmma_variant(bool built, int device, const char* op, int first_variant, int last_variant) {
-  TORCH_CHECK(built, "spark3r_cuda.", op, ": variants ", first_variant, "-", last_variant,
-              " (wgmma) need the extension built for sm_90a; this build has no sm_90a code");
-  int major = 0, minor = 0;
-  cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device);
-  cudaDeviceGetAttribute(&minor, cudaDevAttrComputeCapabilityMinor, device);
-  TORCH_CHECK(major == 9 && minor == 0, "spark3r_cuda.", op, ": variants ", first_variant, "-", last_variant,
-              " (wgmma) run on compute capability 9.0 only, got ", major, ".", minor);
+namespace {
+
+// One cached device attribute per (device, attribute): the adapters ask on every call.
+int device_attribute(int device, cudaDeviceAttr attr, std::vector<int>& cache) {
+  static std::mutex mutex;
+  const std::lock_guard<std::mutex> lock(mutex);
+  if (device >= static_cast<int>(cache.size())) cache.resize(device + 1, -1);
+  if (cache[device] < 0) {
+    int n = 0;
+    const cudaError_t err = cudaDeviceGetAttribute(&n, attr, device);
+    TORCH_CHECK(err == cudaSuccess, "spark3r_cuda: cudaDeviceGetAttribute failed: ", cudaGetErrorString(err));
+    cache[device] = n;
+  }
+  return cache[device];
+}
+
+}  // namespace
+
+bool is_sm90(int device) {
+  static std::vector<int> major, minor;
+  return device_attribute(device, cudaDevAttrComputeCapabilityMajor, major) == 9 &&
+         device_attribute(device, cudaDevAttrComputeCapabilityMinor, minor) == 0;
 }
 
 int multiprocessor_count(int device) {
-  static std::mutex mutex;
   static std::vector<int> counts;
-  const std::lock_guard<std::mutex> lock(mutex);
-  if (device >= static_cast<int>(counts.size())) counts.resize(device + 1, 0);
-  if (counts[device] == 0) {
-    int n = 0;
-    const cudaError_t err = cudaDeviceGetAttribute(&n, cudaDevAttrMultiProcessorCount, device);
-    TORCH_CHECK(err == cudaSuccess, "spark3r_cuda: cudaDeviceGetAttribute failed: ", cudaGetErrorString(err));
-    counts[device] = n;
-  }
-  return counts[device];
+  return device_attribute(device, cudaDevAttrMultiProcessorCount, counts);
 }
 
 namespace {

@@ -3,7 +3,8 @@
 // Both are bandwidth-bound copies: one thread moves VEC contiguous elements (16 bytes when the head dim and
 // strides allow it) of one (b, h, row) and the flat index runs fastest over the head dim, so a warp reads
 // whole token rows. Merge sums the members of a row in their CSR order (ascending token index) in fp32:
-// the result is deterministic, with no atomics.
+// the result is deterministic, with no atomics. A row with no members is written as 0: num_rows is the maximum
+// over the batch, and an element has more rows than another when its non-finite tokens keep rows of their own.
 #pragma once
 
 #include "common.cuh"
@@ -61,7 +62,8 @@ __global__ void merge_kernel(const MergeParams p, int batch_heads) {
 #pragma unroll
         for (int e = 0; e < VEC; ++e) acc[e] += to_float<T>(val.v[e]);
       }
-      const float inv = 1.f / static_cast<float>(end - begin);
+      // A row without members (trailing rows of a shorter batch element) is written as 0, not 0/0.
+      const float inv = end > begin ? 1.f / static_cast<float>(end - begin) : 0.f;
       Vec<T, VEC> res;
 #pragma unroll
       for (int e = 0; e < VEC; ++e) res.v[e] = from_float<T>(acc[e] * inv);

@@ -1,6 +1,6 @@
 // Declarations of the torch-facing adapters (one per op, in attention.cu, matching.cu, merge.cu) that
-// bindings.cpp registers under torch.ops.spark3r_cuda. Each checks its arguments, then dispatches to the
-// framework-free kernels of the matching *.cuh.
+// bindings.cpp registers under torch.ops.spark3r_cuda. Each checks what keeps its kernels inside their
+// tensors, picks the kernel for the device, and launches it on the current stream.
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -10,17 +10,24 @@
 namespace spark3r {
 
 at::Tensor& frame_stride_attention_out(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-                                       int64_t num_frames, int64_t r_kv, double scale, int64_t variant,
-                                       at::Tensor& out);
+                                       int64_t num_frames, int64_t r_kv, double scale, at::Tensor& out);
 at::Tensor frame_stride_attention(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t num_frames,
-                                  int64_t r_kv, double scale, int64_t variant);
+                                  int64_t r_kv, double scale);
 
-std::tuple<at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric, const at::Tensor& src_index,
-                                                        const at::Tensor& dst_index, const at::Tensor& tiles,
-                                                        int64_t variant, at::Tensor& scores, at::Tensor& best);
-std::tuple<at::Tensor, at::Tensor> cosine_matches(const at::Tensor& metric, const at::Tensor& src_index,
-                                                  const at::Tensor& dst_index, const at::Tensor& tiles,
-                                                  int64_t variant);
+std::tuple<at::Tensor&, at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric,
+                                                                     const at::Tensor& src_index,
+                                                                     const at::Tensor& dst_index,
+                                                                     const at::Tensor& tiles, at::Tensor& scores,
+                                                                     at::Tensor& best, at::Tensor& finite);
+std::tuple<at::Tensor, at::Tensor, at::Tensor> cosine_matches(const at::Tensor& metric, const at::Tensor& src_index,
+                                                              const at::Tensor& dst_index, const at::Tensor& tiles);
+
+// Test hooks: the mma.sync kernels (the fallback of builds without sm_90a) on any device, written into the given
+// outputs, so that the GPU suite checks the fallback on the H100 / H200 where the wgmma kernels are the default.
+void frame_stride_attention_fallback(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t num_frames,
+                                     int64_t r_kv, double scale, at::Tensor& out);
+void cosine_matches_fallback(const at::Tensor& metric, const at::Tensor& src_index, const at::Tensor& dst_index,
+                             const at::Tensor& tiles, at::Tensor& scores, at::Tensor& best, at::Tensor& finite);
 
 at::Tensor& merge_out(const at::Tensor& x, const at::Tensor& members, const at::Tensor& offsets, int64_t num_rows,
                       at::Tensor& out);
@@ -29,10 +36,10 @@ at::Tensor merge(const at::Tensor& x, const at::Tensor& members, const at::Tenso
 at::Tensor& unmerge_out(const at::Tensor& y, const at::Tensor& token_to_row, at::Tensor& out);
 at::Tensor unmerge(const at::Tensor& y, const at::Tensor& token_to_row);
 
-// Shared argument checks (defined in merge.cu).
+// Shared helpers (defined in merge.cu).
 void check_cuda_tensor(const at::Tensor& t, const char* op, const char* name);
-// The wgmma kernels' preconditions: the build carries sm_90a code and `device` has compute capability 9.0.
-void check_wgmma_variant(bool built, int device, const char* op, int first_variant, int last_variant);
+// Compute capability 9.0 (H100 / H200), where sm_90a code (the wgmma kernels) runs; cached per device.
+bool is_sm90(int device);
 int multiprocessor_count(int device);
 
 }  // namespace spark3r

@@ -1,17 +1,23 @@
 """The C++/CUDA backend (csrc/, spark3r_kernels.cuda).
 
 On a GPU: parity of every op with the PyTorch reference (flash-attention's 2x rule for attention, exact for
-unmerge, optimality within tolerance for matching), NaN-poisoned ``out=`` buffers, odd shapes, strided
-inputs, every r_kv, and ``torch.library.opcheck`` of the registered ops.
-On a CPU: importing never compiles nor queries a device, calling the backend gives an error that says how to
-build it, setup.py builds nothing, and ``.ci/compile_csrc.sh`` compiles every csrc/ file when nvcc is
-present (skip it with ``SPARK3R_SKIP_CSRC_COMPILE=1``).
+unmerge, optimality within tolerance for matching) for the kernel the device runs by default (wgmma on
+H100 / H200 at head dim 64 and for matching) and for the mma.sync fallback of builds without sm_90a;
+NaN-poisoned outputs, odd shapes, strided inputs, every r_kv; pruned frames holding NaN / Inf never reach the
+output; non-finite metric rows are never matched; merge writes 0 for rows without members;
+``torch.library.opcheck`` of the registered ops.
+On a CPU: importing never compiles nor queries a device; calling the backend or missing a toolchain gives an
+error that says how to build; a JIT build announces what it compiles, for which arch, why and where; the cache
+key follows the sources and the arch; setup.py builds nothing; ``.ci/compile_csrc.sh`` compiles every csrc/
+file when nvcc is present (skip it with ``SPARK3R_SKIP_CSRC_COMPILE=1``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -24,7 +30,7 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
-from spark3r_kernels.plan import merge_layout, plan_from_matches
+from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,6 +39,9 @@ gpu = pytest.mark.skipif(
     not HAS_CUDA, reason="needs a CUDA GPU: the cuda backend's kernels run only there (CPU runs check imports/builds)"
 )
 LOWP = [torch.float16, torch.bfloat16]
+# "default": the kernel the device runs (wgmma on compute capability 9.0 where it applies);
+# "fallback": the mma.sync kernel that builds without sm_90a and other GPUs run.
+KERNELS = ["default", "fallback"]
 
 
 def _run_python(code: str, **env: str) -> subprocess.CompletedProcess:
@@ -41,7 +50,7 @@ def _run_python(code: str, **env: str) -> subprocess.CompletedProcess:
     )
 
 
-# =============================================================================== CPU: no build at import
+# =============================================================================== CPU: build UX
 def test_import_compiles_nothing_and_queries_no_device():
     code = """
 import torch, torch.utils.cpp_extension as ce
@@ -57,6 +66,7 @@ print("ok")
 """
     res = _run_python(code)
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
+    assert "compiling" not in res.stderr
 
 
 @pytest.mark.skipif(HAS_CUDA, reason="checks the error a CPU-only machine gives")
@@ -64,27 +74,50 @@ def test_cpu_call_says_how_to_build():
     import spark3r_kernels.cuda as cu
 
     q, k, v = video_like_qkv(1, 1, 2, 9, 32, dtype=torch.bfloat16)
-    with pytest.raises(cu.BuildError, match="SPARK3R_BUILD_CUDA=1"):
-        cu.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=None)
+    with pytest.raises(cu.BuildError, match="SPARK3R_BUILD_CUDA=1") as info:
+        cu.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.2)
+    assert "SPARK3R_BACKEND=triton" in str(info.value) and "python -m spark3r_kernels build" in str(info.value)
     with pytest.raises(cu.BuildError, match=r"torch.cuda.is_available\(\) is False.*nvcc"):
-        cu.load()
+        cu.build()
     assert not cu.is_loaded()
     # The public API refuses CPU tensors for backend='cuda' before reaching the backend.
-    with pytest.raises(ValueError, match="needs CUDA tensors"):
+    with pytest.raises(ValueError, match="CUDA tensors"):
         sk.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, backend="cuda")
 
 
-def test_float32_attention_is_rejected_clearly():
+def test_missing_toolchain_says_how_to_build(monkeypatch):
+    from torch.utils import cpp_extension
+
+    from spark3r_kernels.cuda import _build
+
+    monkeypatch.setattr(cpp_extension, "CUDA_HOME", None)
+    with pytest.raises(_build.BuildError) as info:
+        _build._jit_build("90a")
+    msg = str(info.value)
+    for needed in (
+        "nvcc",
+        "ninja",
+        "SPARK3R_BUILD_CUDA=1 pip install --no-build-isolation .",
+        "SPARK3R_BACKEND=triton",
+    ):
+        assert needed in msg, msg
+    monkeypatch.setattr(cpp_extension, "CUDA_HOME", "/opt/cuda")
+    monkeypatch.setattr(cpp_extension, "is_ninja_available", lambda: False)
+    with pytest.raises(_build.BuildError, match="pip install ninja"):
+        _build._jit_build("80")
+
+
+def test_float32_is_rejected_clearly():
     import spark3r_kernels.cuda as cu
 
     q, k, v = video_like_qkv(1, 1, 2, 9, 32)
     with pytest.raises(TypeError, match="float16 or bfloat16"):
-        cu.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=None)
+        cu.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.2)
     with pytest.raises(TypeError, match="float16 or bfloat16"):
         cu.cosine_matches(q, None)
 
 
-def test_source_hash_keys_the_cache(tmp_path, monkeypatch):
+def test_cache_key_follows_sources_torch_and_arch(tmp_path, monkeypatch):
     from spark3r_kernels.cuda import _build
 
     root = _build.csrc_dir()
@@ -95,8 +128,68 @@ def test_source_hash_keys_the_cache(tmp_path, monkeypatch):
     shutil.copytree(root, copy)
     (copy / "common.cuh").write_text((copy / "common.cuh").read_text() + "\n// changed\n")
     assert _build.source_hash(copy) != digest
+    monkeypatch.setattr(torch, "__version__", torch.__version__ + "+other")
+    assert _build.source_hash(root) != digest
     monkeypatch.setenv("SPARK3R_CACHE_DIR", str(tmp_path / "cache"))
-    assert _build.cache_dir("90", digest) == tmp_path / "cache" / f"{digest}-sm90"
+    assert _build.cache_dir("90a", digest) == tmp_path / "cache" / f"{digest}-sm90a"
+    assert _build.arch_for((9, 0)) == "90a" and _build.arch_for((8, 6)) == "86" and _build.arch_for((10, 0)) == "100"
+    assert _build.cache_dir("90a", digest) != _build.cache_dir("80", digest)
+    monkeypatch.delenv("SPARK3R_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert _build.cache_dir("80", digest) == tmp_path / "xdg" / "spark3r_kernels" / f"{digest}-sm80"
+
+
+def _fake_toolchain(monkeypatch, tmp_path):
+    """cpp_extension.load replaced by a stub that writes the library file: the build logic runs, nvcc does not."""
+    from torch.utils import cpp_extension
+
+    from spark3r_kernels.cuda import _build
+
+    calls = []
+
+    def fake_load(**kwargs):
+        calls.append(kwargs)
+        path = Path(kwargs["build_directory"]) / f"{kwargs['name']}{getattr(cpp_extension, 'LIB_EXT', '.so')}"
+        path.write_bytes(b"")
+        return str(path)
+
+    monkeypatch.setenv("SPARK3R_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(_build, "_check_toolchain", lambda: None)
+    monkeypatch.setattr(cpp_extension, "load", fake_load)
+    return calls
+
+
+def test_jit_build_announces_what_why_where_once(tmp_path, monkeypatch, capsys, caplog):
+    from spark3r_kernels.cuda import _build
+
+    caplog.set_level(logging.WARNING, logger="spark3r_kernels.cuda")  # logging not set up to show INFO: stderr
+    calls = _fake_toolchain(monkeypatch, tmp_path)
+    path = _build._jit_build("90a")
+    err = capsys.readouterr().err
+    digest = _build.source_hash()
+    first = err.splitlines()[0]
+    assert "compiling the CUDA extension" in first and "sm_90a" in first, err
+    assert f"first use of source version {digest}" in first and str(_build.cache_dir("90a", digest)) in first
+    assert "python -m spark3r_kernels build" in first
+    assert "built in" in err and path in err
+    flags = calls[0]["extra_cuda_cflags"]
+    assert "-gencode=arch=compute_90a,code=sm_90a" in flags and "-DSPARK3R_SM90A=1" in flags
+    # A cached build of the same sources is reused without a word; another arch compiles again (no sm_90a code).
+    assert _build._jit_build("90a") == path
+    assert capsys.readouterr().err == ""
+    _build._jit_build("80")
+    assert "sm_80" in capsys.readouterr().err
+    assert "-DSPARK3R_SM90A=1" not in calls[-1]["extra_cuda_cflags"]
+
+
+def test_jit_build_logs_when_logging_shows_info(tmp_path, monkeypatch, capsys, caplog):
+    from spark3r_kernels.cuda import _build
+
+    _fake_toolchain(monkeypatch, tmp_path)
+    with caplog.at_level(logging.INFO, logger="spark3r_kernels.cuda"):
+        _build._jit_build("86")
+    assert any("compiling the CUDA extension" in r.getMessage() and "sm_86" in r.getMessage() for r in caplog.records)
+    assert "compiling" not in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("flag", [None, "0"])
@@ -116,15 +209,13 @@ print(len(seen.get("ext_modules", [])))
     assert res.stdout.strip().splitlines()[-1] == "0"
 
 
-@pytest.mark.slow
 def test_generated_wgmma_header_is_current():
     """csrc/wgmma.cuh is generated: a hand edit or a generator change without regenerating fails here."""
     res = _run_python(
-        "import runpy, sys; sys.argv = ['x']; ns = runpy.run_path('python/gen_wgmma_header.py', run_name='lib'); "
-        "print(ns['header'](), end='')"
+        "import runpy; ns = runpy.run_path('tools/gen_wgmma_header.py', run_name='lib'); print(ns['header'](), end='')"
     )
     assert res.returncode == 0, res.stderr
-    assert res.stdout == (ROOT / "csrc" / "wgmma.cuh").read_text(), "run: python python/gen_wgmma_header.py"
+    assert res.stdout == (ROOT / "csrc" / "wgmma.cuh").read_text(), "run: python tools/gen_wgmma_header.py"
 
 
 @pytest.mark.skipif(shutil.which("nvcc") is None, reason="nvcc not on PATH: cannot compile csrc/")
@@ -141,6 +232,8 @@ def test_csrc_compiles_for_sm90a_sm90_sm80():
     assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-4000:]
     assert "all csrc/ files compiled" in res.stdout
     assert "registers" in res.stdout  # the ptxas resource report is printed
+    spills = [ln for ln in res.stdout.splitlines() if re.search(r"[1-9]\d* bytes spill (stores|loads)", ln)]
+    assert not spills, "register spills:\n" + "\n".join(spills)
 
 
 # =============================================================================== GPU: attention
@@ -148,35 +241,50 @@ def _qkv(B, H, S, P, D, dtype, *, packed=False, seed=0):
     return video_like_qkv(B, H, S, P, D, dtype=dtype, packed=packed, seed=seed, device="cuda")
 
 
-def _check_attention(q, k, v, *, num_frames, r_kv, scale=None, what="output", variant=0):
+def _attention(q, k, v, *, num_frames, r_kv, scale, kernel="default"):
+    """The backend's output written into a NaN-poisoned buffer, by the default kernel or the fallback."""
     import spark3r_kernels.cuda as cu
 
-    s = q.shape[-1] ** -0.5 if scale is None else scale
     out = poison_like(torch.empty(q.shape, dtype=q.dtype, device=q.device))
-    got = cu.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, out=out, variant=variant)
-    assert got.data_ptr() == out.data_ptr()
+    if kernel == "default":
+        got = cu.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale, out=out)
+        assert got.data_ptr() == out.data_ptr()
+    else:
+        cu.load(q.device)
+        q, k, v = cu._tile_ready(q), cu._tile_ready(k), cu._tile_ready(v)
+        torch.ops.spark3r_cuda._frame_stride_attention_fallback(q, k, v, num_frames, r_kv, scale, out)
+    return out
+
+
+def _check_attention(q, k, v, *, num_frames, r_kv, scale=None, what="output", kernel="default"):
+    s = q.shape[-1] ** -0.5 if scale is None else scale
+    out = _attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, kernel=kernel)
     hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=num_frames, r_kv=r_kv, scale=s)
     # Seen on an H100 (torch 2.11): the fused fp16 SDPA kernels return NaN for scale <= 0, so the low-precision
     # yardstick uses the math backend there.
     with sdpa_kernel(SDPBackend.MATH) if s <= 0 else contextlib.nullcontext():
         lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
-    assert_within_2x(out, hi, lo, what)
+    assert_within_2x(out, hi, lo, f"{what} ({kernel})")
+    return out
 
 
 @gpu
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("dtype", LOWP)
-@pytest.mark.parametrize("r_kv", [1, 2, 3, 5, 9])  # 9 > num_frames: frame 0 only
-def test_attention_every_r_kv_odd_shapes(dtype, r_kv):
+@pytest.mark.parametrize("r_kv", [1, 2, 3, 9])  # 9 > num_frames: frame 0 only
+def test_attention_every_r_kv_odd_shapes(kernel, dtype, r_kv):
     # P = 45 is not a multiple of the K/V tile; Lq = 50 is neither N nor a multiple of the query tile.
     q, k, v = _qkv(2, 3, 7, 45, 64, dtype)
-    _check_attention(q[:, :, 3:53], k, v, num_frames=7, r_kv=r_kv, what=f"r_kv={r_kv}")
+    _check_attention(q[:, :, 3:53], k, v, num_frames=7, r_kv=r_kv, what=f"r_kv={r_kv}", kernel=kernel)
 
 
 @gpu
-@pytest.mark.parametrize("P", [20, 64, 128, 200])  # shorter than a tile, exact multiples, a tail
-def test_attention_frame_length_vs_tile(P):
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("P", [20, 64, 128, 137, 200])  # shorter than a tile, exact multiples, tails
+def test_attention_frame_length_vs_tile(kernel, P):
     q, k, v = _qkv(1, 2, 5, P, 64, torch.bfloat16, seed=P)
-    _check_attention(q, k, v, num_frames=5, r_kv=2, what=f"P={P}")
+    # Lq = 595 is not a multiple of the 128 (mma.sync) or 192 (wgmma) query rows of a CTA.
+    _check_attention(q[:, :, 5:600], k, v, num_frames=5, r_kv=2, what=f"P={P}", kernel=kernel)
 
 
 @gpu
@@ -188,56 +296,12 @@ def test_attention_head_dims(dtype, D):
 
 
 @gpu
-@pytest.mark.parametrize("variant", range(9))
-def test_attention_every_tile_variant(variant):
-    q, k, v = _qkv(1, 4, 9, 137, 64, torch.bfloat16, seed=variant)
-    _check_attention(q[:, :, 5:600], k, v, num_frames=9, r_kv=3, variant=variant, what=f"variant={variant}")
-
-
-WGMMA_VARIANTS = (9, 10, 11, 12, 13)  # csrc/attention_wgmma.cuh, after the 9 mma.sync tile variants
-hopper = pytest.mark.skipif(
-    not (HAS_CUDA and torch.cuda.get_device_capability() == (9, 0)),
-    reason="the wgmma attention variants run on compute capability 9.0 (H100/H200) only",
-)
-
-
-@gpu
-@hopper
-@pytest.mark.parametrize("variant", WGMMA_VARIANTS)
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("dtype", LOWP)
-@pytest.mark.parametrize("D", [64, 128])
-def test_attention_wgmma_variants(variant, dtype, D):
-    # P = 137: every frame ends in a partial K/V tile; Lq = 595 is not a multiple of 128 or 192 query rows.
-    q, k, v = _qkv(2, 3, 9, 137, D, dtype, seed=variant + D)
-    _check_attention(q[:, :, 5:600], k, v, num_frames=9, r_kv=3, variant=variant, what=f"variant={variant} D={D}")
-
-
-@gpu
-@hopper
-@pytest.mark.parametrize("variant", WGMMA_VARIANTS)
-@pytest.mark.parametrize("scale", [-0.2, 0.0, 0.31])
-def test_attention_wgmma_packed_kv_scales_one_frame(variant, scale):
-    q, k, v = _qkv(1, 2, 4, 45, 64, torch.bfloat16, packed=True, seed=3)
-    _check_attention(q[:, :, ::3], k, v, num_frames=4, r_kv=2, scale=scale, variant=variant, what=f"scale={scale}")
-    q1, k1, v1 = _qkv(1, 2, 1, 20, 64, torch.float16, seed=4)  # one frame shorter than a K/V tile
-    _check_attention(q1, k1, v1, num_frames=1, r_kv=1, variant=variant, what="one frame")
-
-
-@gpu
-def test_attention_wgmma_rejects_unsupported_head_dim_or_arch():
-    import spark3r_kernels.cuda as cu
-
-    q, k, v = _qkv(1, 1, 2, 16, 32, torch.bfloat16)
-    with pytest.raises(RuntimeError, match="wgmma"):
-        cu.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, variant=9)
-
-
-@gpu
-@pytest.mark.parametrize("dtype", LOWP)
-def test_attention_packed_strided_kv_and_noncontiguous_q(dtype):
+def test_attention_packed_strided_kv_and_noncontiguous_q(kernel, dtype):
     q, k, v = _qkv(2, 2, 4, 37, 64, dtype, packed=True, seed=1)
     assert k.stride(2) == 3 * 2 * 64
-    _check_attention(q[:, :, ::3], k, v, num_frames=4, r_kv=3)
+    _check_attention(q[:, :, ::3], k, v, num_frames=4, r_kv=3, kernel=kernel)
 
 
 @gpu
@@ -249,10 +313,74 @@ def test_attention_unit_stride_copy():
 
 
 @gpu
-@pytest.mark.parametrize("scale", [0.3, -0.2, 0.0])
-def test_attention_scale_given(scale):
-    q, k, v = _qkv(1, 2, 4, 25, 64, torch.float16, seed=7)
-    _check_attention(q, k, v, num_frames=4, r_kv=2, scale=scale)
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("scale", [0.31, -0.2, 0.0])
+def test_attention_scale_given_and_one_short_frame(kernel, scale):
+    q, k, v = _qkv(1, 2, 4, 45, 64, torch.bfloat16, packed=True, seed=3)
+    _check_attention(q[:, :, ::3], k, v, num_frames=4, r_kv=2, scale=scale, what=f"scale={scale}", kernel=kernel)
+    q1, k1, v1 = _qkv(1, 2, 1, 20, 64, torch.float16, seed=4)  # one frame shorter than a K/V tile
+    _check_attention(q1, k1, v1, num_frames=1, r_kv=1, scale=scale, what="one frame", kernel=kernel)
+
+
+@gpu
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("dtype", LOWP)
+def test_attention_scale_applied_to_fp32_scores(kernel, dtype):
+    # Logits up to ~|700|: a q pre-scaled in half precision (q * scale * log2(e) rounded to fp16/bf16) misses
+    # the fp32 reference by far more than the 2x rule allows; scaling the fp32 scores does not.
+    gen = torch.Generator(device="cuda").manual_seed(5)
+    q = (14 * torch.randn(1, 2, 4 * 45, 64, device="cuda", generator=gen)).to(dtype)
+    k = (14 * torch.randn(1, 2, 4 * 45, 64, device="cuda", generator=gen)).to(dtype)
+    v = torch.randn(1, 2, 4 * 45, 64, device="cuda", generator=gen).to(dtype)
+    s = 0.125 * 1.0001  # not a power of two: its product with q is not exact in half precision
+    logits = (q.float() @ k.float().transpose(-1, -2)) * s
+    assert logits.abs().max() > 500
+    _check_attention(q, k, v, num_frames=4, r_kv=1, scale=s, what=f"large logits {dtype}", kernel=kernel)
+
+
+def _poison_pruned_frames(x: torch.Tensor, num_frames: int, r_kv: int, values=(float("nan"), float("inf"))):
+    """A copy of ``x`` (B, H, N, D) whose pruned frames (f % r_kv != 0) hold NaN and +-Inf everywhere."""
+    y = x.clone()
+    frames = y.unflatten(2, (num_frames, -1))
+    for f in range(num_frames):
+        if f % r_kv:
+            frames[:, :, f] = values[f % len(values)] * (1 if f % 2 else -1)
+    return y
+
+
+@gpu
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("dtype", LOWP)
+def test_pruned_frame_nan_never_reaches_output_repro(kernel, dtype):
+    # q, k, v of shape (1, 1, 42, 32), k[0, 0, 21] = NaN, num_frames = 2, r_kv = 2: token 21 is the first row
+    # of frame 1 (pruned), which the K/V tile that holds frame 0 (P = 21 rows) reaches past its end.
+    gen = torch.Generator(device="cuda").manual_seed(0)
+    q, k, v = (torch.randn(1, 1, 42, 32, device="cuda", generator=gen).to(dtype) for _ in range(3))
+    clean = _attention(q, k, v, num_frames=2, r_kv=2, scale=32**-0.5, kernel=kernel)
+    k_bad = k.clone()
+    k_bad[0, 0, 21] = float("nan")
+    v_bad = v.clone()
+    v_bad[0, 0, 21:] = float("nan")
+    got = _attention(q, k_bad, v_bad, num_frames=2, r_kv=2, scale=32**-0.5, kernel=kernel)
+    assert torch.isfinite(got).all()
+    assert torch.equal(got, clean)
+    hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=2, r_kv=2, scale=32**-0.5)
+    lo = ref.frame_stride_attention(q, k, v, num_frames=2, r_kv=2, scale=32**-0.5)
+    assert_within_2x(got, hi, lo, "repro")
+
+
+@gpu
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("D", [32, 64, 128])
+@pytest.mark.parametrize("P", [21, 45, 137])  # every kept frame ends inside a K/V tile
+def test_pruned_frames_full_of_nan_inf_change_nothing(kernel, D, P):
+    S, r_kv = 7, 3
+    q, k, v = _qkv(1, 2, S, P, D, torch.bfloat16, seed=P + D)
+    clean = _attention(q, k, v, num_frames=S, r_kv=r_kv, scale=D**-0.5, kernel=kernel)
+    k_bad, v_bad = _poison_pruned_frames(k, S, r_kv), _poison_pruned_frames(v, S, r_kv)
+    got = _attention(q, k_bad, v_bad, num_frames=S, r_kv=r_kv, scale=D**-0.5, kernel=kernel)
+    assert torch.isfinite(got).all(), "a pruned frame's NaN / Inf reached the output"
+    assert torch.equal(got, clean)
 
 
 @gpu
@@ -287,6 +415,26 @@ def _layout(S, P, r_q, *, patch_hw=None, num_special=5, group_size=20, protect=T
     )
 
 
+def _matches(metric, layout, kernel="default"):
+    """(scores, best, finite) written into poisoned buffers, by the default kernel or the fallback."""
+    import spark3r_kernels.cuda as cu
+
+    B, n_src, N = metric.shape[0], layout.num_sources, metric.shape[-2]
+    scores = poison_like(torch.empty(B, n_src, device="cuda"))
+    best = torch.full((B, n_src), -7, dtype=torch.int64, device="cuda")
+    finite = torch.zeros(B, N, dtype=torch.bool, device="cuda")
+    finite[:, ::2] = True  # a kernel that forgets a token fails
+    if kernel == "default":
+        got = cu.cosine_matches(metric, layout, out=(scores, best, finite))
+        assert [t.data_ptr() for t in got] == [scores.data_ptr(), best.data_ptr(), finite.data_ptr()]
+    else:
+        cu.load(metric.device)
+        torch.ops.spark3r_cuda._cosine_matches_fallback(*cu._match_args(metric, layout), scores, best, finite)
+    rows = ref.metric_from_q(metric) if metric.dim() == 4 else metric
+    assert torch.equal(finite, torch.isfinite(rows).all(-1)), "finite flags disagree with the metric rows"
+    return scores, best, finite
+
+
 def _normalized(metric):
     m = ref.metric_from_q(metric) if metric.dim() == 4 else metric
     m = m.float()
@@ -295,7 +443,7 @@ def _normalized(metric):
 
 def _check_optimal(metric, layout, scores, best, tol=2e-3):
     """Our choice is optimal within tol under the reference similarities, and in the source's own group."""
-    r_scores, r_best = ref.cosine_matches(metric, layout)
+    r_scores, r_best = ref.cosine_matches(metric, layout)[:2]
     has = r_best >= 0
     assert torch.equal(best >= 0, has), "groups with / without destinations disagree"
     assert torch.isinf(scores[~has]).all() and (scores[~has] < 0).all()
@@ -318,112 +466,135 @@ def _check_optimal(metric, layout, scores, best, tol=2e-3):
 
 
 @gpu
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("dtype", LOWP)
 @pytest.mark.parametrize("heads_first", [True, False])
-def test_matching_optimal_within_tolerance(dtype, heads_first):
-    import spark3r_kernels.cuda as cu
-
+def test_matching_optimal_within_tolerance(kernel, dtype, heads_first):
     B, H, S, P, D = 2, 4, 23, 5 + 14 * 14, 64
     q, _, _ = _qkv(B, H, S, P, D, dtype, seed=4)
     metric = q if heads_first else ref.metric_from_q(q)
     layout = _layout(S, P, 4, group_size=10)
-    scores = poison_like(torch.empty(B, layout.num_sources, device="cuda"))
-    best = torch.full((B, layout.num_sources), -7, dtype=torch.int64, device="cuda")
-    got = cu.cosine_matches(metric, layout, out=(scores, best))
-    assert got[0].data_ptr() == scores.data_ptr() and got[1].data_ptr() == best.data_ptr()
-    assert torch.isfinite(scores).all() and (best >= 0).all()
+    scores, best, finite = _matches(metric, layout, kernel)
+    assert torch.isfinite(scores).all() and (best >= 0).all() and finite.all()
     _check_optimal(metric, layout, scores, best)
 
 
-# The mma.sync tiles, then the wgmma kernels (csrc/matching_wgmma.cuh) on compute capability 9.0.
-MATCH_WGMMA = [pytest.param(3, marks=hopper), pytest.param(4, marks=hopper)]
-
-
 @gpu
-@pytest.mark.parametrize("variant", [0, 1, 2, *MATCH_WGMMA])
-def test_matching_every_tile_variant(variant):
-    import spark3r_kernels.cuda as cu
-
-    q, _, _ = _qkv(1, 8, 13, 5 + 16 * 16, 64, torch.bfloat16, seed=20 + variant)
-    layout = _layout(13, 5 + 256, 4, group_size=6)
-    scores, best = cu.cosine_matches(q, layout, variant=variant)
-    _check_optimal(q, layout, scores, best)
-
-
-@gpu
-@pytest.mark.parametrize("variant", [0, *MATCH_WGMMA])
+@pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("D", [32, 40, 128])  # 40: a head's channels are not a multiple of the K chunk
-def test_matching_head_dims_and_strided_q(D, variant):
-    import spark3r_kernels.cuda as cu
-
+def test_matching_head_dims_and_strided_q(kernel, D):
     q, _, _ = _qkv(1, 3, 8, 5 + 10 * 10, D, torch.bfloat16, packed=True, seed=D)
     layout = _layout(8, 5 + 100, 9, group_size=3)  # cell 3x3, leftover row/col sources
-    scores, best = cu.cosine_matches(q, layout, variant=variant)
+    scores, best, _ = _matches(q, layout, kernel)
     _check_optimal(q, layout, scores, best)
 
 
 @gpu
 def test_matching_odd_channel_count_is_padded():
-    import spark3r_kernels.cuda as cu
-
     x = video_like_tokens(2, 6, 5 + 64, 100, device="cuda", dtype=torch.float16, seed=5)  # C = 100
     layout = _layout(6, 69, 2, group_size=4)
-    scores, best = cu.cosine_matches(x, layout)
+    scores, best, _ = _matches(x, layout)
     _check_optimal(x, layout, scores, best)
 
 
-@gpu
-@pytest.mark.parametrize("variant", [0, *MATCH_WGMMA])
-def test_matching_exact_plan_on_clear_winners(variant):
-    import spark3r_kernels.cuda as cu
-
-    S, P, C = 12, 5 + 8 * 8, 64
-    layout = _layout(S, P, 4, group_size=5)
-    gen = torch.Generator(device="cuda").manual_seed(0)
-    x = torch.randn(2, S * P, C, device="cuda", generator=gen)
-    # Every source is a noisy copy of one destination of its group: a clear, unique winner.
+def _clear_winners(layout, B=2, C=64, seed=0):
+    """(B, N, C) fp32 metric where every source is a noisy copy of one destination of its group, and that pick."""
+    N = layout.num_frames * layout.tokens_per_frame
+    gen = torch.Generator(device="cuda").manual_seed(seed)
+    x = torch.randn(B, N, C, device="cuda", generator=gen)
     src, dst, so, do = layout.src_index, layout.dst_index, layout.src_offsets_host, layout.dst_offsets_host
+    picks = torch.full((B, layout.num_sources), -1, dtype=torch.int64, device="cuda")
     for g in range(layout.num_groups):
         if do[g + 1] == do[g]:
             continue
-        pick = torch.randint(do[g], do[g + 1], (2, so[g + 1] - so[g]), device="cuda", generator=gen)
-        x[:, src[so[g] : so[g + 1]]] = torch.gather(x, 1, dst[pick][..., None].expand(-1, -1, C)) + 0.05 * torch.randn(
-            2, so[g + 1] - so[g], C, device="cuda", generator=gen
-        )
-    x = x.to(torch.bfloat16)
-    scores, best = cu.cosine_matches(x, layout, variant=variant)
-    r_scores, r_best = ref.cosine_matches(x, layout)
-    assert torch.equal(best, r_best)
-    torch.testing.assert_close(scores, r_scores, atol=1e-4, rtol=0)
-    assert torch.equal(
-        plan_from_matches(scores, best, layout).token_to_row, plan_from_matches(r_scores, r_best, layout).token_to_row
-    )
+        pick = torch.randint(do[g], do[g + 1], (B, so[g + 1] - so[g]), device="cuda", generator=gen)
+        picks[:, so[g] : so[g + 1]] = dst[pick]
+        noise = 0.05 * torch.randn(B, so[g + 1] - so[g], C, device="cuda", generator=gen)
+        x[:, src[so[g] : so[g + 1]]] = torch.gather(x, 1, dst[pick][..., None].expand(-1, -1, C)) + noise
+    return x, picks
 
 
 @gpu
-@pytest.mark.parametrize("variant", [0, *MATCH_WGMMA])
-def test_matching_ties_go_to_the_smallest_destination(variant):
-    import spark3r_kernels.cuda as cu
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_matching_exact_plan_on_clear_winners(kernel):
+    S, P = 12, 5 + 8 * 8
+    layout = _layout(S, P, 4, group_size=5)
+    x, picks = _clear_winners(layout)
+    x = x.to(torch.bfloat16)
+    scores, best, finite = _matches(x, layout, kernel)
+    r_scores, r_best, r_finite = ref.cosine_matches(x, layout)
+    assert torch.equal(best, picks) and torch.equal(best, r_best) and torch.equal(finite, r_finite)
+    torch.testing.assert_close(scores, r_scores, atol=1e-4, rtol=0)
+    ours = plan_from_matches(scores, best, finite, layout)
+    theirs = plan_from_matches(r_scores, r_best, r_finite, layout)
+    assert torch.equal(ours.token_to_row, theirs.token_to_row)
 
+
+@gpu
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("dtype", LOWP)
+def test_matching_non_finite_rows_are_never_matched(kernel, dtype):
+    S, P = 12, 5 + 8 * 8
+    layout = _layout(S, P, 4, group_size=5)
+    x, picks = _clear_winners(layout, C=96, seed=1)
+    src, dst, so, do = layout.src_index, layout.dst_index, layout.src_offsets_host, layout.dst_offsets_host
+    bad_dst = dst[do[1]]  # a destination of group 1: its sources must pick another destination
+    bad_src = src[so[1] + 3]  # a source: -inf / -1 whatever its group holds
+    x[0, bad_dst, 7] = float("nan")
+    x[0, bad_src, 0] = float("inf")
+    x[1, dst[do[1] : do[2]], 5] = float("-inf")  # every destination of group 1 in batch element 1
+    x[0, 2, 3] = float("nan")  # a special token of frame 0: flagged, matched by no one
+    x = x.to(dtype)
+    scores, best, finite = _matches(x, layout, kernel)
+    assert (
+        not finite[0, bad_dst]
+        and not finite[0, bad_src]
+        and not finite[0, 2]
+        and not finite[1, dst[do[1] : do[2]]].any()
+    )
+    assert finite.sum() == finite.numel() - 3 - (do[2] - do[1])
+    i_bad = so[1] + 3
+    assert best[0, i_bad] == -1 and scores[0, i_bad] == float("-inf")
+    g1 = slice(so[1], so[2])
+    assert (best[1, g1] == -1).all() and torch.isneginf(scores[1, g1]).all()
+    assert not (best[0] == bad_dst).any(), "a non-finite destination was chosen"
+    # Everyone else: the designed winner, unless it was the poisoned destination (then another of its group).
+    n = _normalized(x.float().nan_to_num(0.0, 0.0, 0.0))
+    keep = torch.ones_like(best, dtype=torch.bool)
+    keep[0, i_bad] = False
+    keep[1, g1] = False
+    moved = keep & (picks == bad_dst) & (torch.arange(2, device="cuda")[:, None] == 0)
+    assert torch.equal(best[keep & ~moved], picks[keep & ~moved])
+    assert torch.isfinite(scores[keep]).all()
+    for i in moved[0].nonzero().flatten().tolist():
+        g = int(layout.src_group[i])
+        cand = dst[do[g] : do[g + 1]]
+        cand = cand[cand != bad_dst]
+        sims = n[0, cand] @ n[0, src[i]]
+        chosen = n[0, best[0, i]] @ n[0, src[i]]
+        assert best[0, i] in cand and chosen >= sims.max() - 1e-3, "not the best finite destination"
+
+
+@gpu
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_matching_ties_go_to_the_smallest_destination(kernel):
     S, P, C = 4, 5 + 16 * 16, 96
     layout = _layout(S, P, 4, group_size=2, protect=False)
     x = torch.randn(1, 1, C, device="cuda").expand(1, S * P, C).to(torch.float16).contiguous()
-    scores, best = cu.cosine_matches(x, layout, variant=variant)  # every similarity is exactly equal
+    _, best, _ = _matches(x, layout, kernel)  # every similarity is exactly equal
     group_first_dst = layout.dst_index[torch.tensor(layout.dst_offsets_host[:-1], device="cuda")]
     assert torch.equal(best[0], group_first_dst[layout.src_group])
 
 
 @gpu
-@pytest.mark.parametrize("variant", [0, *MATCH_WGMMA])
-def test_matching_groups_without_destinations(variant):
-    import spark3r_kernels.cuda as cu
-
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_matching_groups_without_destinations(kernel):
     # A 1 x 7 patch grid has no 2 x 2 cell: no destinations anywhere, every patch token is a source.
     layout = _layout(3, 5 + 7, 4, patch_hw=(1, 7), protect=False)
     assert layout.num_destinations == 0 and layout.num_sources > 0
     x = video_like_tokens(1, 3, 12, 64, device="cuda", dtype=torch.bfloat16)
-    scores, best = cu.cosine_matches(x, layout, variant=variant)
-    assert (best == -1).all() and torch.isneginf(scores).all()
+    scores, best, finite = _matches(x, layout, kernel)
+    assert (best == -1).all() and torch.isneginf(scores).all() and finite.all()
 
 
 @gpu
@@ -431,6 +602,20 @@ def test_plan_merge_through_public_api():
     q, _, _ = _qkv(1, 2, 21, 5 + 12 * 12, 64, torch.bfloat16, seed=8)
     plan = sk.plan_merge(q, num_frames=21, r_q=4, backend="cuda")
     assert plan.num_rows == plan.layout.num_rows
+
+
+@gpu
+def test_asym_sdpa_nan_query_at_a_destination_poisons_one_token():
+    # Dense SDPA with a NaN in one query token gives NaN in that token's output only; so must asym_sdpa.
+    S, P = 24, 5 + 12 * 12
+    q, k, v = _qkv(1, 2, S, P, 64, torch.bfloat16, seed=13)
+    layout = _layout(S, P, 2)
+    bad = int(layout.dst_index[layout.dst_offsets_host[0] + 4])
+    q = q.clone()
+    q[0, 1, bad, 0] = float("nan")
+    out = sk.asym_sdpa(q, k, v, num_frames=S, r_q=2, r_kv=3, backend="cuda")
+    nan_tokens = torch.isnan(out).any(-1).any(1)[0].nonzero().flatten().tolist()
+    assert nan_tokens == [bad]
 
 
 # =============================================================================== GPU: merge / unmerge
@@ -459,6 +644,24 @@ def test_merge_unmerge_parity(dtype, D):
     back = poison_like(torch.empty(B, 3, N, D, dtype=dtype, device="cuda"))
     cu.unmerge(y, plan, out=back)
     assert torch.equal(back, ref.unmerge(y, plan))
+
+
+@gpu
+@pytest.mark.parametrize("D", [64, 7])
+def test_merge_writes_zero_for_rows_without_members(D):
+    import spark3r_kernels.cuda as cu
+
+    # Batch element 0 uses rows 0..R-1, element 1 only rows 0..R-3 (as when element 0 has two non-finite
+    # tokens that keep rows of their own): element 1's last two rows are empty and must be 0, not 0/0.
+    N, R = 40, 30
+    t2r = torch.stack([torch.arange(N) * R // N, torch.arange(N) * (R - 2) // N]).cuda()
+    plan = MergePlan(token_to_row=t2r, num_rows=R)
+    x = torch.randn(2, 3, N, D, device="cuda", dtype=torch.bfloat16)
+    out = poison_like(torch.empty(2, 3, R, D, dtype=torch.bfloat16, device="cuda"))
+    cu.merge(x, plan, out=out)
+    assert torch.isfinite(out).all()
+    assert (out[1, :, R - 2 :] == 0).all()
+    torch.testing.assert_close(out[:, :, : R - 2], ref.merge(x, plan)[:, :, : R - 2], atol=8e-3, rtol=8e-3)
 
 
 @gpu
@@ -497,10 +700,10 @@ def test_opcheck_registered_ops():
     cu.load()
     ops = torch.ops.spark3r_cuda
     q, k, v = _qkv(1, 2, 4, 45, 64, torch.bfloat16, seed=2)
-    torch.library.opcheck(ops.frame_stride_attention.default, (q, k, v, 4, 2, 0.125, 0))
+    torch.library.opcheck(ops.frame_stride_attention.default, (q, k, v, 4, 2, 0.125))
     layout = _layout(6, 5 + 64, 4, group_size=3)
     x = video_like_tokens(1, 6, 69, 64, device="cuda", dtype=torch.bfloat16)
-    torch.library.opcheck(ops.cosine_matches.default, (x, layout.src_index, layout.dst_index, cu.match_tiles(layout)))
+    torch.library.opcheck(ops.cosine_matches.default, cu._match_args(x, layout))
     plan = _plan(B=1)
     x4 = torch.randn(1, 2, plan.num_tokens, 64, device="cuda", dtype=torch.float16)
     torch.library.opcheck(ops.merge.default, (x4, plan.members_by_row, plan.row_offsets, plan.num_rows))

@@ -1,26 +1,32 @@
 """CUDA backend (csrc/): thin wrappers over ``torch.ops.spark3r_cuda``, built ahead of time or on first use.
 
 Importing this module compiles nothing and queries no device: the extension is found or built (see
-:mod:`spark3r_kernels.cuda._build`) by the first call of an op.
+:mod:`spark3r_kernels.cuda._build`) by the first call of an op, or ahead of time by :func:`build`.
+
+Inputs are validated once by the public API (:mod:`spark3r_kernels.api`); these functions take the validated
+tensors. Each op runs one kernel per architecture, chosen inside the extension: on compute capability 9.0
+(H100 / H200) with an sm_90a build, Hopper warpgroup-MMA (wgmma) kernels for attention at head dim 64 and for
+matching; elsewhere (other archs, other head dims, builds without sm_90a) the mma.sync kernels (sm_80+).
 
 Dtypes: attention and matching run float16 / bfloat16 on tensor cores with fp32 accumulation; float32 inputs
 are rejected with a ``TypeError`` (use ``backend="triton"`` or ``"torch"``, or autocast). Merge and unmerge
-take float32 too. Inference only (the caller, ``spark3r_kernels.api``, routes inputs that require grad away).
+take float32 too. Inference only (the API routes inputs that require grad away).
 """
 
 from __future__ import annotations
 
-import math
 import weakref
 
 import torch
 import torch.nn.functional as F
 
 from ..plan import MergeLayout, MergePlan
-from ._build import BuildError, is_loaded, load
+from ._build import BuildError, build, is_loaded, load
 
 __all__ = [
+    "HEAD_DIMS",
     "BuildError",
+    "build",
     "cosine_matches",
     "frame_stride_attention",
     "is_loaded",
@@ -29,24 +35,17 @@ __all__ = [
     "unmerge",
 ]
 
-# Sources per CTA of the matching kernel (kMatchBlockM in csrc/matching.cuh): the tile table is cut to it.
+# Head dims the attention kernels are compiled for (csrc/attention.cuh).
+HEAD_DIMS = (32, 64, 128)
+# Sources per CTA of the matching kernels (kMatchBlockM in csrc/matching.cuh): the tile table is cut to it.
 MATCH_BLOCK_M = 128
-ATTENTION_HEAD_DIMS = (32, 64, 128)
 _HALF_DTYPES = (torch.float16, torch.bfloat16)
 
 _tiles_cache: weakref.WeakKeyDictionary[MergeLayout, torch.Tensor] = weakref.WeakKeyDictionary()
 
 
-def _ops(*tensors: torch.Tensor):
-    for t in tensors:
-        if t.device.type != "cuda":
-            raise BuildError(
-                f"spark3r_kernels' cuda backend runs CUDA tensors only, got one on {t.device}. "
-                + ("" if torch.cuda.is_available() else "torch.cuda.is_available() is False here. ")
-                + "Use backend='torch' on CPU; on a GPU machine the extension compiles on first use (nvcc + ninja) "
-                "or ahead of time with `SPARK3R_BUILD_CUDA=1 pip install --no-build-isolation .`"
-            )
-    load(tensors[0].device)
+def _ops(t: torch.Tensor):
+    load(t.device)
     return torch.ops.spark3r_cuda
 
 
@@ -57,32 +56,6 @@ def _check_half(op: str, **named: torch.Tensor) -> None:
                 f"spark3r_kernels cuda backend: {op} runs float16 or bfloat16 on tensor cores, got {name}.dtype = "
                 f"{t.dtype}; cast (e.g. under torch.autocast) or use backend='triton' / 'torch' for float32"
             )
-
-
-# Default kernels per (compute capability, head dim), from bench/gpu_cuda.py on an NVIDIA H200 (2026-12-15):
-# attention variant 10 (wgmma, 3 warpgroups) 356-363 TF/s against 283-294 for the mma.sync variant 0;
-# matching variant 3 (wgmma 128x256) 30.9 ms / 448 TF/s at S=1000 against 68.0 ms for variant 0.
-_DEFAULT_ATTENTION_VARIANT = {((9, 0), 64): 10}
-_DEFAULT_MATCH_VARIANT = {(9, 0): 3}
-_NO_SM90A = "built for sm_90a"  # in the op's error when the loaded build has no wgmma code
-_wgmma_unavailable = False  # set once an ahead-of-time build without sm_90a code said so
-
-
-def _with_wgmma_fallback(call, variant: int | None, default: int, fallback: int = 0):
-    """Run ``call(variant)``; the per-arch default falls back to the mma.sync kernel when the loaded build
-    lacks sm_90a code (an ahead-of-time build for 9.0 rather than 9.0a). An explicit variant never does."""
-    global _wgmma_unavailable
-    if variant is not None:
-        return call(variant)
-    if default == fallback or _wgmma_unavailable:
-        return call(fallback)
-    try:
-        return call(default)
-    except RuntimeError as exc:
-        if _NO_SM90A not in str(exc):
-            raise
-        _wgmma_unavailable = True
-        return call(fallback)
 
 
 def _tile_ready(t: torch.Tensor) -> torch.Tensor:
@@ -98,44 +71,33 @@ def frame_stride_attention(
     *,
     num_frames: int,
     r_kv: int,
-    scale: float | None = None,
+    scale: float,
     out: torch.Tensor | None = None,
-    variant: int | None = None,
 ) -> torch.Tensor:
     """``softmax(q k_kept^T * scale) v_kept`` over frames ``f % r_kv == 0``, read in place from the full k, v.
 
+    Rows of pruned frames are never read (the kernels zero-fill them by in-frame index and select their scores
+    out), so NaN / Inf there cannot reach the output. ``scale`` multiplies the fp32 scores.
+
     Parameters
     ----------
-    q : (B, H, Lq, D) float16 / bfloat16, any Lq; D in {32, 64, 128}
+    q : (B, H, Lq, D) float16 / bfloat16, any Lq; D in :data:`HEAD_DIMS`
     k, v : (B, H, N, D), ``N = num_frames * P``; any strides (copied only when stride(-1) != 1 or misaligned)
     num_frames, r_kv : int
-    scale : float or None
-        ``1/sqrt(D)`` when ``None``.
-    out : (B, H, Lq, D) contiguous tensor to write into, optional
-    variant : int, optional
-        Kernel and tile shape. ``None``: the fastest measured for the GPU and head dim (wgmma variant 10 on
-        compute capability 9.0 at D = 64, else 0). 0: the mma.sync default; 1-8: other mma.sync tiles at D = 64
-        (csrc/attention.cuh); 9-13: Hopper wgmma kernels for D = 64 / 128 (csrc/attention_wgmma.cuh; compute
-        capability 9.0 and an sm_90a build, which the JIT build of a 9.0 GPU is). ``bench/gpu_cuda.py`` times them.
+    scale : float
+        Finite logit scale.
+    out : (B, H, Lq, D) tensor to write into, optional (stride(-1) == 1, 16-byte aligned rows)
 
     Returns
     -------
     (B, H, Lq, D) in q's dtype.
     """
     _check_half("frame_stride_attention", q=q, k=k, v=v)
-    if q.shape[-1] not in ATTENTION_HEAD_DIMS:
-        raise ValueError(f"the cuda attention supports head dims {ATTENTION_HEAD_DIMS}, got D={q.shape[-1]}")
-    ops = _ops(q, k, v)
-    scale = 1.0 / math.sqrt(q.shape[-1]) if scale is None else float(scale)
+    ops = _ops(q)
     q, k, v = _tile_ready(q), _tile_ready(k), _tile_ready(v)
-    default = _DEFAULT_ATTENTION_VARIANT.get((torch.cuda.get_device_capability(q.device), q.shape[-1]), 0)
-
-    def call(var: int) -> torch.Tensor:
-        if out is None:
-            return ops.frame_stride_attention(q, k, v, num_frames, r_kv, scale, var)
-        return ops.frame_stride_attention.out(q, k, v, num_frames, r_kv, scale, var, out=out)
-
-    return _with_wgmma_fallback(call, variant, default)
+    if out is None:
+        return ops.frame_stride_attention(q, k, v, num_frames, r_kv, float(scale))
+    return ops.frame_stride_attention.out(q, k, v, num_frames, r_kv, float(scale), out=out)
 
 
 def match_tiles(layout: MergeLayout) -> torch.Tensor:
@@ -160,49 +122,50 @@ def cosine_matches(
     metric: torch.Tensor,
     layout: MergeLayout,
     *,
-    out: tuple[torch.Tensor, torch.Tensor] | None = None,
-    variant: int | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    out: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Each source's best destination in its group, as a tensor-core GEMM with a max/argmax epilogue.
 
     Parameters
     ----------
     metric : (B, N, C) or (B, H, N, D) (heads concatenated: channel ``h*D + d``), float16 / bfloat16
     layout : MergeLayout
-    out : (scores, best) to write into, optional
-    variant : int, optional
-        GEMM kernel and tile. ``None``: the fastest measured for the GPU (wgmma variant 3 on compute capability
-        9.0, else 0). 0: the mma.sync default, 1-2: other mma.sync tiles (csrc/matching.cuh); 3-4: Hopper wgmma
-        GEMMs (csrc/matching_wgmma.cuh; compute capability 9.0 and an sm_90a build).
+    out : (scores, best, finite) to write into, optional (contiguous, the shapes below)
 
     Returns
     -------
-    scores : (B, n_src) float32, cosine similarity of the chosen destination (``-inf`` without destinations)
-    best_dst : (B, n_src) int64, its token index (ties: smallest; ``-1`` without destinations)
+    scores : (B, n_src) float32
+        Cosine similarity of the chosen destination; ``-inf`` when the source's row is not finite or its group
+        has no destination with a finite row.
+    best : (B, n_src) int64
+        The chosen destination's token index (ties: smallest); ``-1`` where the score is ``-inf``.
+    finite : (B, N) bool
+        Whether each token's metric row holds only finite values; a non-finite destination is never chosen.
     """
     _check_half("cosine_matches", metric=metric)
     ops = _ops(metric)
+    args = _match_args(metric, layout)
+    if out is None:
+        return ops.cosine_matches(*args)
+    return ops.cosine_matches.out(*args, scores=out[0], best=out[1], finite=out[2])
+
+
+def _match_args(
+    metric: torch.Tensor, layout: MergeLayout
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The op's operands: the metric padded to a multiple of 8 channels and tile-ready, the layout's index lists
+    and source-tile table on the metric's device."""
     if metric.shape[-1] % 8:
-        # 16-byte loads need 8 channels per piece: zero channels change neither dot products nor norms.
+        # 16-byte loads need 8 channels per piece: zero channels change neither dot products, norms nor finiteness.
         if metric.dim() == 4:
             metric = metric.permute(0, 2, 1, 3).flatten(2)
         metric = F.pad(metric, (0, 8 - metric.shape[-1] % 8))
     metric = _tile_ready(metric)
     device = metric.device
-    src, dst = layout.src_index, layout.dst_index
+    src, dst, tiles = layout.src_index, layout.dst_index, match_tiles(layout)
     if src.device != device:
-        src, dst = src.to(device), dst.to(device)
-    tiles = match_tiles(layout)
-    if tiles.device != device:
-        tiles = tiles.to(device)
-    default = _DEFAULT_MATCH_VARIANT.get(torch.cuda.get_device_capability(device), 0)
-
-    def call(var: int) -> tuple[torch.Tensor, torch.Tensor]:
-        if out is None:
-            return ops.cosine_matches(metric, src, dst, tiles, var)
-        return ops.cosine_matches.out(metric, src, dst, tiles, var, scores=out[0], best=out[1])
-
-    return _with_wgmma_fallback(call, variant, default)
+        src, dst, tiles = src.to(device), dst.to(device), tiles.to(device)
+    return metric, src, dst, tiles
 
 
 def _heads_first(x: torch.Tensor) -> torch.Tensor:
@@ -211,7 +174,7 @@ def _heads_first(x: torch.Tensor) -> torch.Tensor:
 
 
 def merge(x: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean of every row's members (fp32 accumulation, fixed order: deterministic).
+    """Mean of every row's members (fp32 accumulation, fixed order: deterministic); 0 for a row without members.
 
     x: (B, H, N, D) -> (B, H, R, D), or (B, N, C) -> (B, R, C); float32 / float16 / bfloat16.
     ``out`` (contiguous, the result's shape) is written into when given.
