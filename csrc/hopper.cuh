@@ -16,16 +16,6 @@ template <int N>
 __device__ __forceinline__ void wgmma_wait() {
   asm volatile("wgmma.wait_group.sync.aligned %0;\n" ::"n"(N) : "memory");
 }
-// n is a constant once the loops around it are unrolled: the branches fold away.
-__device__ __forceinline__ void wgmma_wait_at_most(int n) {
-  if (n <= 0) {
-    wgmma_wait<0>();
-  } else if (n == 1) {
-    wgmma_wait<1>();
-  } else {
-    wgmma_wait<2>();
-  }
-}
 // cp.async writes shared memory through the generic proxy, wgmma reads it through the async proxy.
 __device__ __forceinline__ void fence_proxy_async() { asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory"); }
 // Keeps the compiler from moving accumulator reads/writes across the asynchronous MMA that owns them.
