@@ -292,21 +292,18 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
   }
 }
 
-// B * H goes on grid.y (and grid.z past 65535) so that consecutive CTAs share one (b, h)'s K/V in L2.
+// B * H (> 0) goes on grid.y, and grid.z past 65535, so that consecutive CTAs share one (b, h)'s K/V in L2.
 inline dim3 attention_grid(int row_tiles, int batch_heads) {
-  const int y = batch_heads < 65535 ? batch_heads : 65535;
-  return dim3(static_cast<unsigned>(row_tiles), static_cast<unsigned>(y), static_cast<unsigned>((batch_heads + y - 1) / y));
+  const unsigned y = batch_heads < 65535 ? batch_heads : 65535;
+  return dim3(static_cast<unsigned>(row_tiles), y, (static_cast<unsigned>(batch_heads) + y - 1) / y);
 }
 
 template <typename T, int D, int BM, int BN, int NWARPS>
 cudaError_t launch_frame_stride_attention(const AttnParams& p, cudaStream_t stream) {
   using Cfg = AttnConfig<T, D, BM, BN, NWARPS>;
-  auto kernel = frame_stride_attention_kernel<T, D, BM, BN, NWARPS>;
-  cudaError_t err =
-      cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
-  if (err != cudaSuccess) return err;
-  kernel<<<attention_grid((p.lq + BM - 1) / BM, p.batch_heads), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
-  return cudaGetLastError();
+  return launch_with_smem(frame_stride_attention_kernel<T, D, BM, BN, NWARPS>,
+                          attention_grid((p.lq + BM - 1) / BM, p.batch_heads), Cfg::kThreads, Cfg::kSmemBytes,
+                          stream, p);
 }
 
 // The tile per head dim: 128 query rows x 64 keys; 4 warps at D = 32 / 64 (two CTAs per SM: at D = 64 this

@@ -269,12 +269,9 @@ template <typename T>
 cudaError_t frame_stride_attention_wgmma(const AttnParams& p, cudaStream_t stream) {
   constexpr int kD = 64, kBN = 128, kNWG = 3;
   using Cfg = WgmmaAttnConfig<kD, kBN, kNWG>;
-  auto kernel = frame_stride_attention_wgmma_kernel<T, kD, kBN, kNWG>;
-  cudaError_t err =
-      cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
-  if (err != cudaSuccess) return err;
-  kernel<<<attention_grid((p.lq + Cfg::kBM - 1) / Cfg::kBM, p.batch_heads), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
-  return cudaGetLastError();
+  return launch_with_smem(frame_stride_attention_wgmma_kernel<T, kD, kBN, kNWG>,
+                          attention_grid((p.lq + Cfg::kBM - 1) / Cfg::kBM, p.batch_heads), Cfg::kThreads,
+                          Cfg::kSmemBytes, stream, p);
 }
 
 }  // namespace spark3r

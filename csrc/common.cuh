@@ -94,6 +94,18 @@ __device__ __forceinline__ T from_float(float x) {
   }
 }
 
+// kernel<<<grid, threads, smem_bytes, stream>>>(args...) after raising the kernel's dynamic shared-memory limit
+// (every tiled kernel here needs more than the 48 KB default).
+template <typename Kernel, typename... Args>
+cudaError_t launch_with_smem(Kernel kernel, dim3 grid, int threads, size_t smem_bytes, cudaStream_t stream,
+                             const Args&... args) {
+  const cudaError_t err =
+      cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(smem_bytes));
+  if (err != cudaSuccess) return err;
+  kernel<<<grid, threads, smem_bytes, stream>>>(args...);
+  return cudaGetLastError();
+}
+
 // exp2 on the SFU: the softmax arguments are <= 0 after the max shift, where ex2.approx is accurate to
 // ~2 ulp, far below bf16/fp16 rounding of the probabilities.
 __device__ __forceinline__ float fast_exp2(float x) {

@@ -75,11 +75,11 @@ void matches_into(const at::Tensor& metric, const at::Tensor& src_index, const a
   p.head_dim = static_cast<int>(D);
   p.channels = static_cast<int>(H * D);
   at::Tensor inv = at::empty({B, N}, metric.options().dtype(at::kFloat));
-  cudaError_t err = dtype == at::kHalf
-                        ? inverse_norms<__half>(p, static_cast<int>(B), N, inv.data_ptr<float>(), finite.data_ptr<bool>(),
-                                                stream)
-                        : inverse_norms<__nv_bfloat16>(p, static_cast<int>(B), N, inv.data_ptr<float>(),
-                                                       finite.data_ptr<bool>(), stream);
+  const int batch = static_cast<int>(B);
+  float* inv_all = inv.data_ptr<float>();
+  bool* finite_all = finite.data_ptr<bool>();
+  cudaError_t err = dtype == at::kHalf ? inverse_norms<__half>(p, batch, N, inv_all, finite_all, stream)
+                                       : inverse_norms<__nv_bfloat16>(p, batch, N, inv_all, finite_all, stream);
   TORCH_CHECK(err == cudaSuccess, "spark3r_cuda.cosine_matches: CUDA error: ", cudaGetErrorString(err));
   const int64_t num_tiles = tiles.size(0);
   if (n_src == 0 || num_tiles == 0) return;
@@ -96,7 +96,6 @@ void matches_into(const at::Tensor& metric, const at::Tensor& src_index, const a
   p.inv_dst = inv_dst.data_ptr<float>();
   p.scores = scores.data_ptr<float>();
   p.best = best.data_ptr<int64_t>();
-  const int batch = static_cast<int>(B);
   if (allow_wgmma && wgmma_matching_built() && is_sm90(metric.get_device())) {
     err = dtype == at::kHalf ? cosine_match_gemm_wgmma<__half>(p, batch, num_tiles, stream)
                              : cosine_match_gemm_wgmma<__nv_bfloat16>(p, batch, num_tiles, stream);

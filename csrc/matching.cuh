@@ -331,12 +331,8 @@ template <typename T>
 cudaError_t cosine_match_gemm(const MatchParams& p, int batch, int64_t num_tiles, cudaStream_t stream) {
   constexpr int kBN = 256, kWM = 2, kWN = 4, kBK = 32, kStages = 4;
   using Cfg = MatchConfig<kMatchBlockM, kBN, kWM, kWN, kBK, kStages>;
-  auto kernel = cosine_match_kernel<T, kMatchBlockM, kBN, kWM, kWN, kBK, kStages>;
-  cudaError_t err =
-      cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
-  if (err != cudaSuccess) return err;
-  kernel<<<dim3(static_cast<unsigned>(num_tiles), batch), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
-  return cudaGetLastError();
+  return launch_with_smem(cosine_match_kernel<T, kMatchBlockM, kBN, kWM, kWN, kBK, kStages>,
+                          dim3(static_cast<unsigned>(num_tiles), batch), Cfg::kThreads, Cfg::kSmemBytes, stream, p);
 }
 
 }  // namespace spark3r

@@ -217,12 +217,8 @@ template <typename T>
 cudaError_t cosine_match_gemm_wgmma(const MatchParams& p, int batch, int64_t num_tiles, cudaStream_t stream) {
   constexpr int kBN = 256, kStages = 4, kMinBlocks = 1;
   using Cfg = WgmmaMatchConfig<kBN, kStages>;
-  auto kernel = cosine_match_wgmma_kernel<T, kBN, kStages, kMinBlocks>;
-  cudaError_t err =
-      cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, static_cast<int>(Cfg::kSmemBytes));
-  if (err != cudaSuccess) return err;
-  kernel<<<dim3(static_cast<unsigned>(num_tiles), batch), Cfg::kThreads, Cfg::kSmemBytes, stream>>>(p);
-  return cudaGetLastError();
+  return launch_with_smem(cosine_match_wgmma_kernel<T, kBN, kStages, kMinBlocks>,
+                          dim3(static_cast<unsigned>(num_tiles), batch), Cfg::kThreads, Cfg::kSmemBytes, stream, p);
 }
 
 }  // namespace spark3r
