@@ -1,0 +1,1142 @@
+"""Whole-model benchmark: ``python -m spark3r_kernels bench-model`` (also ``spark3r bench-model``).
+
+Builds a real reconstruction model from its own package with random weights (timing does not depend on
+the weights), feeds it synthetic video-like frames, and times it dense and with ``sk.accelerate`` in the
+same process on the same card, per frame count:
+
+- total seconds per forward (median of ``--repeats``) and the first call at that frame count on its own;
+- seconds inside the hooked global-attention modules (CUDA events around them) vs everything else;
+- peak memory (``torch.cuda.max_memory_allocated``, reset per row), split into backbone and heads;
+- speedup over dense, accelerated calls per forward (``handle.stats``) and whether every output is finite.
+
+Dense rows that do not fit say ``OOM`` with what they tried to allocate; with ``--dense-estimate`` (or
+automatically after an OOM, or above ``--dense-max-frames``) the dense time is estimated as one dense
+global-attention layer timed at that frame count times the number of global layers, plus the accelerated
+run's measured time outside global attention, and labelled ``estimate``. Writes ``model_<name>.csv`` and,
+with matplotlib, ``model_<name>.png`` (speedup vs frames; where the accelerated time goes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import gc
+import os
+import re
+import statistics
+import sys
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import torch
+from torch import nn
+
+__all__ = [
+    "MODELS",
+    "ModelSpec",
+    "ModelUnavailableError",
+    "Row",
+    "TensorBytes",
+    "build_model",
+    "main",
+    "parse_size",
+    "scaled_da3_preset",
+    "synthetic_video",
+]
+
+_DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
+GIB = 1024**3
+
+# Whole-model speedups at ~1,000 frames in the Spark3R paper (single NVIDIA H20, bf16, TUM-dynamics): dense s,
+# accelerated s. Shown beside ours; another card, data and weights, so a reference point, not a target to equal.
+PAPER = {
+    "vggt": (993.7, 38.4),
+    "pi3": (739.4, 32.2),
+    "da3": (870.8, 54.0),
+    "vggt_omega": (448.7, 28.7),
+}
+
+
+class ModelUnavailableError(RuntimeError):
+    """The model's package is not installed (or cannot build the network); the message says how to get it."""
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """How to build one benchmarkable model.
+
+    ``size`` is the model's usual input ``(width, height)`` for 4:3 video: DA3's input processor resizes the
+    long side to 504 and the short side to a multiple of the patch (504 x 378); VGGT's preprocessing gives
+    518 x 392; pi3 is run at VGGT's size; VGGT-Omega (patch 16) at 512 x 384.
+    """
+
+    name: str
+    family: str
+    size: tuple[int, int]
+    patch: int
+    builder: Callable[[torch.device], nn.Module]
+    install: str
+
+
+def _quiet_da3_logger() -> contextlib.AbstractContextManager:
+    """DA3 prints an INFO line per forward (reference-view selection): keep the progress bar readable."""
+
+    @contextlib.contextmanager
+    def quiet():
+        try:
+            from depth_anything_3.utils import logger as da3_logger
+        except ImportError:
+            yield
+            return
+        old = da3_logger.logger.level
+        if "DA3_LOG_LEVEL" not in os.environ:
+            da3_logger.logger.level = da3_logger.LOG_LEVELS["WARN"]
+        try:
+            yield
+        finally:
+            da3_logger.logger.level = old
+
+    return quiet()
+
+
+def _da3_builder(config: str) -> Callable[[torch.device], nn.Module]:
+    def build(device: torch.device) -> nn.Module:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                from depth_anything_3.cfg import create_object, load_config
+                from depth_anything_3.registry import MODEL_REGISTRY
+        except ImportError as exc:
+            raise ModelUnavailableError(
+                f"cannot import depth_anything_3 ({exc}). {MODELS['da3-giant'].install}"
+            ) from exc
+        cfg = load_config(MODEL_REGISTRY[config])
+        for key in ("gs_head", "gs_adapter"):  # the 3D-Gaussian branch imports optional packages; not timed
+            cfg.pop(key, None)
+        with _quiet_da3_logger(), warnings.catch_warnings(), torch.device(device):
+            warnings.simplefilter("ignore")
+            # Built on the target device: initialising the Giant's 1.1 B parameters there takes seconds.
+            return create_object(cfg)
+
+    return build
+
+
+def _import_builder(module: str, cls: str, install: str) -> Callable[[torch.device], nn.Module]:
+    def build(device: torch.device) -> nn.Module:
+        try:
+            mod = __import__(module, fromlist=[cls])
+            model_cls = getattr(mod, cls)
+        except (ImportError, AttributeError) as exc:
+            raise ModelUnavailableError(f"cannot import {module}.{cls} ({exc}). {install}") from exc
+        with torch.device(device):
+            return model_cls()
+
+    return build
+
+
+_DA3_INSTALL = (
+    "Depth-Anything-3 is on PyPI: `pip install --no-deps depth-anything-3==0.1.1 einops omegaconf addict` "
+    "(the network builds offline from its configs; see .ci/install_models.sh)."
+)
+_VGGT_INSTALL = (
+    "VGGT is not on PyPI: `pip install git+https://github.com/facebookresearch/vggt` "
+    "(or clone it and `pip install -e .`)."
+)
+_PI3_INSTALL = (
+    "pi3 is not on PyPI: `git clone https://github.com/yyfz/Pi3`, `pip install -r Pi3/requirements.txt`, and "
+    "put the clone on PYTHONPATH (the package is `pi3`)."
+)
+_OMEGA_INSTALL = (
+    "VGGT-Omega is not on PyPI: install its `vggt_omega` package from the authors' source release (a clone on "
+    "PYTHONPATH or `pip install -e .` in it). With random weights it outputs NaN until its ViT initialisation "
+    "is applied; timings are still valid."
+)
+
+MODELS: dict[str, ModelSpec] = {
+    "da3-giant": ModelSpec("da3-giant", "da3", (504, 378), 14, _da3_builder("da3-giant"), _DA3_INSTALL),
+    "da3-large": ModelSpec("da3-large", "da3", (504, 378), 14, _da3_builder("da3-large"), _DA3_INSTALL),
+    "da3-base": ModelSpec("da3-base", "da3", (504, 378), 14, _da3_builder("da3-base"), _DA3_INSTALL),
+    "da3-small": ModelSpec("da3-small", "da3", (504, 378), 14, _da3_builder("da3-small"), _DA3_INSTALL),
+    "vggt": ModelSpec(
+        "vggt", "vggt", (518, 392), 14, _import_builder("vggt.models.vggt", "VGGT", _VGGT_INSTALL), _VGGT_INSTALL
+    ),
+    "pi3": ModelSpec(
+        "pi3", "pi3", (518, 392), 14, _import_builder("pi3.models.pi3", "Pi3", _PI3_INSTALL), _PI3_INSTALL
+    ),
+    "vggt-omega": ModelSpec(
+        "vggt-omega",
+        "vggt_omega",
+        (512, 384),
+        16,
+        _import_builder("vggt_omega.models.vggt_omega", "VGGTOmega", _OMEGA_INSTALL),
+        _OMEGA_INSTALL,
+    ),
+}
+
+
+def build_model(name: str, device: torch.device | str, seed: int = 0) -> nn.Module:
+    """The network ``name`` (a key of :data:`MODELS`) with random weights (seeded), in eval mode on ``device``.
+
+    Raises ``ModelUnavailableError`` with install instructions when its package is missing.
+    """
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; allowed: {sorted(MODELS)}")
+    torch.manual_seed(seed)
+    return MODELS[name].builder(torch.device(device)).eval()
+
+
+def parse_size(text: str, patch: int) -> tuple[int, int]:
+    """``"504x378"`` -> ``(width, height)``; both must be positive multiples of ``patch``."""
+    match = re.fullmatch(r"\s*(\d+)\s*[xX*]\s*(\d+)\s*", text)
+    if match is None:
+        raise ValueError(f"--size must be WIDTHxHEIGHT (e.g. 504x378), got {text!r}")
+    width, height = int(match.group(1)), int(match.group(2))
+    for label, value in (("width", width), ("height", height)):
+        if value < patch or value % patch:
+            low, high = max(patch, value // patch * patch), (value // patch + 1) * patch
+            raise ValueError(
+                f"--size {label} {value} is not a positive multiple of the patch size {patch} (try {low} or {high})"
+            )
+    return width, height
+
+
+def synthetic_video(
+    frames: int, height: int, width: int, *, device: torch.device | str = "cpu", seed: int = 0
+) -> torch.Tensor:
+    """``(1, frames, 3, height, width)`` in [0, 1]: a textured scene panning slowly, with a light flicker.
+
+    Neighbouring frames overlap as in a real video (what token merging exploits); never constant.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    scene = torch.rand(1, 3, height, 2 * width, generator=gen)
+    scene = torch.nn.functional.avg_pool2d(scene, 5, 1, 2) * 0.7 + 0.3 * torch.rand(scene.shape, generator=gen)
+    scene = scene.to(device)
+    shifts = torch.linspace(0, width, frames).long().tolist()
+    gains = 0.95 + 0.05 * torch.sin(torch.arange(frames, dtype=torch.float32) * 0.3)
+    video = torch.stack([scene[0, :, :, s : s + width] for s in shifts])  # (S, 3, H, W)
+    return (video * gains.to(device).view(frames, 1, 1, 1)).clamp_(0, 1).unsqueeze(0)
+
+
+def scaled_da3_preset(num_layers: int):
+    """The ``"da3"`` schedule (Giant, 14 global layers, high = 3..12) stretched to ``num_layers`` layers.
+
+    A layer is high-sensitivity when its relative depth ``(i + 0.5) / num_layers`` falls where the Giant's
+    high layers lie (``[3/14, 13/14)``). No published schedule exists for the smaller DA3 sizes; this keeps
+    the same shape (early and last layers reduced most) and is labelled in the output.
+    """
+    from .schedule import Preset, get_preset
+
+    giant = get_preset("da3")
+    if num_layers == giant.num_layers:
+        return giant
+    lo, hi = min(giant.high) / giant.num_layers, (max(giant.high) + 1) / giant.num_layers
+    high = [i for i in range(num_layers) if lo <= (i + 0.5) / num_layers < hi]
+    return Preset(num_layers, high=high, name=f"da3 scaled to {num_layers} layers")
+
+
+# ----------------------------------------------------------------------------- measurement helpers
+class _AttentionTimer:
+    """Seconds spent inside a set of modules: CUDA events around each call (summed after a sync), or
+    perf_counter on the CPU. Hooks of its own; they never change what the modules compute."""
+
+    def __init__(self, modules: list[nn.Module], device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+        self.device = device
+        self._open: list = []
+        self._spans: list = []
+        self._hooks = []
+        for module in modules:
+            self._hooks.append(module.register_forward_pre_hook(self._pre))
+            self._hooks.append(module.register_forward_hook(self._post, always_call=True))
+
+    def _pre(self, module, args):
+        if self.cuda:
+            start = torch.cuda.Event(enable_timing=True)
+            start.record()
+            self._open.append(start)
+        else:
+            self._open.append(time.perf_counter())
+
+    def _post(self, module, args, output):
+        if not self._open:
+            return
+        start = self._open.pop()
+        if self.cuda:
+            end = torch.cuda.Event(enable_timing=True)
+            end.record()
+            self._spans.append((start, end))
+        else:
+            self._spans.append(time.perf_counter() - start)
+
+    def reset(self) -> None:
+        self._open.clear()
+        self._spans.clear()
+
+    def seconds(self) -> float:
+        if self.cuda:
+            torch.cuda.synchronize(self.device)
+            return sum(s.elapsed_time(e) for s, e in self._spans) / 1e3
+        return float(sum(self._spans))
+
+    def remove(self) -> None:
+        while self._hooks:
+            self._hooks.pop().remove()
+
+
+class _PhasePeaks:
+    """Peak CUDA memory before / inside / after one module's forward (the backbone), per forward."""
+
+    def __init__(self, module: nn.Module | None, device: torch.device) -> None:
+        self.on = device.type == "cuda"
+        self.device = device
+        self.before = self.backbone = self.heads = 0
+        self._hooks = []
+        if self.on and module is not None:
+            self._hooks.append(module.register_forward_pre_hook(self._pre))
+            self._hooks.append(module.register_forward_hook(self._post, always_call=True))
+
+    def start(self) -> None:
+        if self.on:
+            torch.cuda.synchronize(self.device)
+            torch.cuda.reset_peak_memory_stats(self.device)
+            self.before = self.backbone = self.heads = 0
+
+    def _pre(self, module, args):
+        self.before = max(self.before, torch.cuda.max_memory_allocated(self.device))
+        torch.cuda.reset_peak_memory_stats(self.device)
+
+    def _post(self, module, args, output):
+        self.backbone = max(self.backbone, torch.cuda.max_memory_allocated(self.device))
+        torch.cuda.reset_peak_memory_stats(self.device)
+
+    def stop(self) -> tuple[int, int, int]:
+        """(overall, backbone, heads and everything after the backbone) peak bytes of this forward."""
+        if not self.on:
+            return 0, 0, 0
+        torch.cuda.synchronize(self.device)
+        after = torch.cuda.max_memory_allocated(self.device)
+        if self._hooks:
+            self.heads = after
+            return max(self.before, self.backbone, self.heads), self.backbone, self.heads
+        return after, 0, 0
+
+    def remove(self) -> None:
+        while self._hooks:
+            self._hooks.pop().remove()
+
+
+class TensorBytes:
+    """Peak bytes of tensor storage allocated while active, for CPU memory profiles (no CUDA needed).
+
+    A ``TorchDispatchMode`` that adds every new storage an op returns and subtracts it when the storage is
+    freed (storages keep their Python object, so a finaliser fires on free). Storages that exist before entry
+    (weights, inputs) are not counted. ``by_module`` tells which module was running at the peak.
+
+    >>> with TensorBytes(model) as tb:
+    ...     model(images)
+    >>> tb.peak, tb.peak_module
+    """
+
+    def __init__(self, model: nn.Module | None = None, exclude: tuple[torch.Tensor, ...] = ()) -> None:
+        self.model = model
+        self.exclude = exclude
+        self.live = 0
+        self.peak = 0
+        self.peak_module = ""
+        self.by_module: dict[str, int] = {}
+
+    def __enter__(self) -> TensorBytes:
+        import weakref
+
+        from torch.utils._python_dispatch import TorchDispatchMode
+        from torch.utils._pytree import tree_flatten
+
+        tracker = self
+        known = set()
+        if self.model is not None:
+            known |= {id(t.untyped_storage()) for t in (*self.model.parameters(), *self.model.buffers())}
+        known |= {id(t.untyped_storage()) for t in self.exclude}
+        self._pinned = [t.untyped_storage() for t in self.exclude]  # keep ids valid while active
+        sizes: dict[int, int] = {}
+        stack = ["(top)"]
+        names = {m: n or "(model)" for n, m in self.model.named_modules()} if self.model is not None else {}
+
+        def free(key: int) -> None:
+            tracker.live -= sizes.pop(key, 0)
+
+        class Mode(TorchDispatchMode):
+            def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+                out = func(*args, **(kwargs or {}))
+                for t in tree_flatten(out)[0]:
+                    if isinstance(t, torch.Tensor) and not t.is_meta:
+                        storage = t.untyped_storage()
+                        key = id(storage)
+                        if key in sizes or key in known or storage.nbytes() == 0:
+                            continue
+                        sizes[key] = storage.nbytes()
+                        tracker.live += storage.nbytes()
+                        weakref.finalize(storage, free, key)
+                if tracker.live > tracker.peak:
+                    tracker.peak = tracker.live
+                    tracker.peak_module = stack[-1]
+                where = stack[-1]
+                tracker.by_module[where] = max(tracker.by_module.get(where, 0), tracker.live)
+                return out
+
+        def pre(module, args):
+            stack.append(names.get(module, type(module).__name__))
+
+        def post(module, args, output):
+            if len(stack) > 1:
+                stack.pop()
+
+        self._hooks = [
+            torch.nn.modules.module.register_module_forward_pre_hook(pre),
+            torch.nn.modules.module.register_module_forward_hook(post, always_call=True),
+        ]
+        self._mode = Mode()
+        self._mode.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._mode.__exit__(*exc)
+        for hook in self._hooks:
+            hook.remove()
+        self._pinned = []
+
+
+def _all_finite(output) -> bool:
+    """Whether every floating-point tensor in a (nested) model output is finite."""
+    if isinstance(output, torch.Tensor):
+        return not output.is_floating_point() or bool(torch.isfinite(output).all())
+    if isinstance(output, dict):
+        return all(_all_finite(v) for v in output.values())
+    if isinstance(output, (list, tuple)):
+        return all(_all_finite(v) for v in output)
+    return True
+
+
+_OOM_SIZES = re.compile(r"Tried to allocate ([\d.]+ [KMGT]?i?B)")
+_OOM_FREE = re.compile(r"([\d.]+ [KMGT]?i?B) is free")
+_OOM_CAPACITY = re.compile(r"total capacity of ([\d.]+ [KMGT]?i?B)")
+_OOM_ALLOCATED = re.compile(r"([\d.]+ [KMGT]?i?B) is allocated by PyTorch")
+
+
+def describe_oom(message: str) -> str:
+    """One line from a ``torch.OutOfMemoryError`` message: what was asked for against what the card had."""
+    parts = []
+    for label, pattern in (
+        ("tried to allocate", _OOM_SIZES),
+        ("with", _OOM_ALLOCATED),
+        ("free", _OOM_FREE),
+        ("of", _OOM_CAPACITY),
+    ):
+        found = pattern.search(message)
+        if found:
+            parts.append(f"{label} {found.group(1)}" + (" allocated" if label == "with" else ""))
+    return "OOM: " + (", ".join(parts) if parts else message.strip().splitlines()[0][:160])
+
+
+# ----------------------------------------------------------------------------- rows
+@dataclass
+class Row:
+    """One CSV row: one model, frame count, mode (dense / spark3r) and memory option."""
+
+    model: str
+    card: str
+    torch: str
+    dtype: str
+    width: int
+    height: int
+    frames: int
+    tokens_per_frame: int
+    mode: str
+    memory: str = "default"
+    status: str = "ok"
+    total_s: float | None = None
+    global_attn_s: float | None = None
+    rest_s: float | None = None
+    global_share: float | None = None
+    first_call_s: float | None = None
+    first_over_steady: float | None = None
+    cold: bool = False
+    peak_gib: float | None = None
+    peak_backbone_gib: float | None = None
+    peak_heads_gib: float | None = None
+    needed_gib: float | None = None
+    speedup: float | None = None
+    r_q: int | None = None
+    r_kv: int | None = None
+    asym_calls: float | None = None
+    fallbacks: int | None = None
+    finite: bool | None = None
+    repeats: int = 0
+    note: str = ""
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def write_csv(rows: list[Row], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = [f.name for f in fields(Row)]
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=names)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: _fmt(v) for k, v in asdict(row).items()})
+
+
+def plot(rows: list[Row], path: Path, title: str) -> bool:
+    """Speedup vs frames, and a stacked bar of the accelerated time (global attention vs rest). False
+    (nothing written) without matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    fast = [r for r in rows if r.mode == "spark3r" and r.status == "ok"]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for memory in sorted({r.memory for r in fast}):
+        pts = sorted((r.frames, r.speedup, r.note.startswith("vs dense estimate")) for r in fast if r.memory == memory)
+        pts = [p for p in pts if p[1] is not None]
+        if pts:
+            ax1.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=f"spark3r ({memory} memory)")
+            est = [p for p in pts if p[2]]
+            if est:
+                ax1.plot([p[0] for p in est], [p[1] for p in est], "o", mfc="none", ms=11, color="gray")
+    family = next((MODELS[r.model].family for r in rows if r.model in MODELS), None)
+    if family in PAPER:
+        dense, accel = PAPER[family]
+        ax1.plot([1000], [dense / accel], "*", ms=12, color="crimson", label="paper (H20, ~1,000 frames)")
+    ax1.axhline(1.0, color="gray", lw=0.8)
+    ax1.set_xlabel("frames")
+    ax1.set_ylabel("speedup over dense (x)")
+    ax1.set_title(
+        "whole-model speedup" + (" (circled: vs dense estimate)" if any("estimate" in r.note for r in fast) else "")
+    )
+    ax1.legend(fontsize=8)
+    ax1.grid(alpha=0.3)
+    bars = sorted({r.frames for r in fast})
+    memory0 = sorted({r.memory for r in fast})[0] if fast else "default"
+    by_frames = {r.frames: r for r in fast if r.memory == memory0}
+    xs = list(range(len(bars)))
+    attn = [by_frames[f].global_attn_s or 0.0 for f in bars if f in by_frames]
+    rest = [by_frames[f].rest_s or 0.0 for f in bars if f in by_frames]
+    if attn:
+        ax2.bar(xs[: len(attn)], rest, label="everything else", color="#9bb7d4")
+        ax2.bar(xs[: len(attn)], attn, bottom=rest, label="global attention", color="#d95f02")
+        for x, a, r in zip(xs, attn, rest, strict=False):
+            share = a / (a + r) if a + r > 0 else 0.0
+            ax2.text(x, a + r, f"{100 * share:.0f}%", ha="center", va="bottom", fontsize=8)
+        ax2.set_xticks(xs[: len(attn)], [str(f) for f in bars if f in by_frames])
+    ax2.set_xlabel("frames")
+    ax2.set_ylabel("seconds per forward (spark3r)")
+    ax2.set_title(f"where the accelerated time goes ({memory0} memory)")
+    ax2.legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+# ----------------------------------------------------------------------------- progress
+class _Progress:
+    """A one-line progress bar on stderr (no dependency): forwards done of those planned, with elapsed time."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total = max(total, 1)
+        self.done = 0
+        self.enabled = enabled
+        self.tty = sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+        self.label = ""
+
+    def _draw(self, end: str = "") -> None:
+        if not self.enabled:
+            return
+        width = 24
+        filled = int(width * min(self.done, self.total) / self.total)
+        elapsed = time.perf_counter() - self.t0
+        bar = "#" * filled + "." * (width - filled)
+        line = f"[{bar}] {self.done}/{self.total} forwards, {elapsed:6.0f} s  {self.label}"
+        if self.tty:
+            sys.stderr.write("\r" + line[:150].ljust(150) + end)
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    def start(self, label: str) -> None:
+        self.label = label
+        if self.tty:
+            self._draw()
+
+    def step(self) -> None:
+        self.done += 1
+        self._draw()
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+# ----------------------------------------------------------------------------- the run
+@dataclass
+class _Settings:
+    spec: ModelSpec
+    device: torch.device
+    dtype: torch.dtype
+    width: int
+    height: int
+    repeats: int
+    overrides: dict
+    dense: bool
+    dense_estimate: bool
+    dense_max_frames: int | None
+    memory: list[str]
+    frames_per_chunk: int
+    cold: bool
+    cpu_memory: bool
+    card: str = ""
+    preset: object = None
+    preset_note: str = ""
+    layout: object = None
+    progress: _Progress | None = None
+    first_accelerated_done: bool = False
+    history: dict = field(default_factory=dict)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _free_memory(device: torch.device) -> None:
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+
+
+@contextlib.contextmanager
+def _memory_option(model: nn.Module, option: str, frames_per_chunk: int) -> Iterator[None]:
+    if option == "default":
+        yield
+        return
+    from .integrations.da3 import low_memory
+
+    with low_memory(model, frames_per_chunk=frames_per_chunk, offload=option == "offload"):
+        yield
+
+
+def _forward(model: nn.Module, images: torch.Tensor, st: _Settings):
+    use_autocast = st.dtype != torch.float32
+    with torch.no_grad(), torch.autocast(st.device.type, dtype=st.dtype, enabled=use_autocast):
+        return model(images)
+
+
+def _first_call(model, images, st: _Settings, label: str) -> tuple[float, bool]:
+    """Seconds of the first forward at this frame count, and whether its outputs are finite."""
+    st.progress.start(f"{label}: first call")
+    _sync(st.device)
+    t0 = time.perf_counter()
+    out = _forward(model, images, st)
+    _sync(st.device)
+    seconds = time.perf_counter() - t0
+    finite = _all_finite(out)
+    del out
+    st.progress.step()
+    return seconds, finite
+
+
+def _timed_calls(model, images, st: _Settings, timer: _AttentionTimer, phases: _PhasePeaks, label: str) -> dict:
+    """``repeats`` timed forwards: medians of the total and global-attention time, peak memory, finiteness."""
+    totals, attns, peaks, backbones, heads = [], [], [], [], []
+    tb_peak, finite = 0, True
+    for i in range(st.repeats):
+        st.progress.start(f"{label}: timed call {i + 1}/{st.repeats}")
+        timer.reset()
+        phases.start()
+        tracker = TensorBytes(model, exclude=(images,)) if st.cpu_memory and st.device.type == "cpu" else None
+        with tracker if tracker is not None else contextlib.nullcontext():
+            t0 = time.perf_counter()
+            out = _forward(model, images, st)
+            _sync(st.device)
+            totals.append(time.perf_counter() - t0)
+        if tracker is not None:
+            tb_peak = max(tb_peak, tracker.peak)
+        attns.append(timer.seconds())
+        peak, backbone, head = phases.stop()
+        peaks.append(peak)
+        backbones.append(backbone)
+        heads.append(head)
+        finite = finite and _all_finite(out)
+        del out
+        st.progress.step()
+    total, attn = statistics.median(totals), statistics.median(attns)
+    on_gpu = st.device.type == "cuda"
+    peak_bytes = max(peaks) if on_gpu else tb_peak
+    return {
+        "total_s": total,
+        "global_attn_s": attn,
+        "rest_s": max(total - attn, 0.0),
+        "global_share": attn / total if total > 0 else None,
+        "peak_gib": peak_bytes / GIB if peak_bytes else None,
+        "peak_backbone_gib": max(backbones) / GIB if on_gpu and max(backbones) else None,
+        "peak_heads_gib": max(heads) / GIB if on_gpu and max(heads) else None,
+        "finite": finite,
+    }
+
+
+def _measure(model, images, st: _Settings, timer, phases, label: str) -> dict:
+    first, finite = _first_call(model, images, st, label)
+    m = _timed_calls(model, images, st, timer, phases, label)
+    m["first_call_s"] = first
+    m["first_over_steady"] = first / m["total_s"] if m["total_s"] > 0 else None
+    m["finite"] = finite and m["finite"]
+    return m
+
+
+def _needed_gib(st: _Settings, key: tuple, frames: int) -> float | None:
+    """Peak memory extrapolated linearly in frames from the completed rows of the same mode."""
+    pts = sorted(st.history.get(key, []))
+    if len(pts) >= 2:
+        (f0, p0), (f1, p1) = pts[-2], pts[-1]
+        if f1 != f0:
+            return p1 + (p1 - p0) * (frames - f1) / (f1 - f0)
+    if len(pts) == 1 and pts[0][0] > 0:
+        return pts[0][1] * frames / pts[0][0]
+    return None
+
+
+def _oom_row(row: Row, st: _Settings, key: tuple, message: str) -> Row:
+    row.status = "OOM"
+    row.needed_gib = _needed_gib(st, key, row.frames)
+    need = (
+        f"; about {row.needed_gib:.1f} GiB needed (extrapolated from the smaller frame counts)"
+        if row.needed_gib
+        else ""
+    )
+    row.note = describe_oom(message) + need
+    return row
+
+
+def _run_dense(model, images, st, timer, phases, frames, memory) -> tuple[Row, bool]:
+    row = _new_row(st, frames, "dense", memory)
+    key = ("dense", memory)
+    oom_message = None
+    try:
+        with _memory_option(model, memory, st.frames_per_chunk):
+            m = _measure(model, images, st, timer, phases, f"S={frames} dense")
+    except torch.OutOfMemoryError as exc:
+        oom_message = str(exc)
+    if oom_message is not None:
+        _free_memory(st.device)
+        st.progress.done = min(st.progress.total, st.progress.done + st.repeats)  # forwards that will not run
+        return _oom_row(row, st, key, oom_message), False
+    _fill(row, m)
+    if row.peak_gib:
+        st.history.setdefault(key, []).append((frames, row.peak_gib))
+    return row, True
+
+
+def _new_row(st: _Settings, frames: int, mode: str, memory: str) -> Row:
+    return Row(
+        model=st.spec.name,
+        card=st.card,
+        torch=torch.__version__,
+        dtype=str(st.dtype).replace("torch.", ""),
+        width=st.width,
+        height=st.height,
+        frames=frames,
+        tokens_per_frame=st.layout.tokens_per_frame((st.height, st.width)),
+        mode=mode,
+        memory=memory,
+        repeats=st.repeats,
+    )
+
+
+def _fill(row: Row, m: dict) -> None:
+    for key, value in m.items():
+        setattr(row, key, value)
+
+
+class _Capture:
+    """Holds the inputs of one call of a module (to time it again, dense, for the estimate)."""
+
+    def __init__(self, module: nn.Module) -> None:
+        self.module = module
+        self.args = self.kwargs = None
+        self._hook = module.register_forward_pre_hook(self._pre, with_kwargs=True)
+
+    def _pre(self, module, args, kwargs):
+        if self.args is None:
+            self.args, self.kwargs = args, dict(kwargs)
+
+    def remove(self) -> None:
+        if self._hook is not None:
+            self._hook.remove()
+            self._hook = None
+
+
+def _time_dense_layer(capture: _Capture, st: _Settings) -> float:
+    """Median seconds of one dense call of the captured global-attention module at the captured inputs."""
+    times = []
+    for _ in range(1 + st.repeats):
+        _sync(st.device)
+        t0 = time.perf_counter()
+        with torch.no_grad(), torch.autocast(st.device.type, dtype=st.dtype, enabled=st.dtype != torch.float32):
+            out = capture.module(*capture.args, **capture.kwargs)
+        _sync(st.device)
+        times.append(time.perf_counter() - t0)
+        del out
+    return statistics.median(times[1:]) if len(times) > 1 else times[0]
+
+
+def _run_accelerated(model, images, st, timer, phases, frames, memory, want_estimate):
+    """The spark3r row at ``frames`` (and, if asked, one dense global layer timed on the inputs the first
+    accelerated call gave that layer). Returns (row, seconds of the dense layer or None)."""
+    import spark3r_kernels as sk
+
+    from .schedule import reduction_factors
+
+    row = _new_row(st, frames, "spark3r", memory)
+    auto_rq, auto_rkv = reduction_factors(frames)
+    row.r_q = st.overrides.get("r_q") or auto_rq
+    row.r_kv = st.overrides.get("r_kv") or auto_rkv
+    row.cold = not st.first_accelerated_done
+    st.first_accelerated_done = True
+    key = ("spark3r", memory)
+    label = f"S={frames} spark3r ({memory})"
+    oom_message, layer_s, capture = None, None, None
+
+    def accelerated():
+        return sk.accelerate(model, preset=st.preset, adapter=st.spec.family, **st.overrides)
+
+    try:
+        with _memory_option(model, memory, st.frames_per_chunk):
+            with accelerated():
+                if want_estimate:
+                    capture = _Capture(st.layout.attention[min(st.layout.attention)])
+                try:
+                    first, finite = _first_call(model, images, st, label)
+                finally:
+                    if capture is not None:
+                        capture.remove()
+            if capture is not None and capture.args is not None:
+                # Outside the handle: the module's own (dense) attention, on the inputs it had at this S.
+                st.progress.start(f"S={frames}: one dense global layer (for the estimate)")
+                layer_s = _time_dense_layer(capture, st)
+                capture.args = capture.kwargs = None
+            with accelerated() as handle:
+                m = _timed_calls(model, images, st, timer, phases, label)
+                row.asym_calls = handle.stats.total_asym / st.repeats
+                row.fallbacks = handle.stats.total_fallbacks
+    except torch.OutOfMemoryError as exc:
+        oom_message = str(exc)
+    finally:
+        if capture is not None:
+            capture.args = capture.kwargs = None
+    if oom_message is not None:
+        _free_memory(st.device)
+        st.progress.done = min(st.progress.total, st.progress.done + st.repeats)
+        return _oom_row(row, st, key, oom_message), None
+    m["first_call_s"] = first
+    m["first_over_steady"] = first / m["total_s"] if m["total_s"] > 0 else None
+    m["finite"] = finite and m["finite"]
+    _fill(row, m)
+    if row.cold:
+        row.note = "first call includes this process's one-time compiles/autotune (cold)"
+    if st.preset_note:
+        row.note = "; ".join(n for n in (row.note, st.preset_note) if n)
+    if row.peak_gib:
+        st.history.setdefault(key, []).append((frames, row.peak_gib))
+    return row, layer_s
+
+
+def _estimate_row(st: _Settings, frames: int, fast: Row, layer_s: float, memory: str, why: str) -> Row:
+    row = _new_row(st, frames, "dense", memory)
+    layers = len(st.layout.attention)
+    row.status = "estimate"
+    row.global_attn_s = layers * layer_s
+    row.rest_s = fast.rest_s
+    row.total_s = row.global_attn_s + (row.rest_s or 0.0)
+    row.global_share = row.global_attn_s / row.total_s if row.total_s else None
+    row.note = (
+        f"estimate ({why}): one dense global-attention layer timed at {frames} frames ({layer_s:.3f} s) x "
+        f"{layers} layers + the accelerated run's measured time outside global attention ({fast.rest_s:.3f} s)"
+    )
+    return row
+
+
+def run(st: _Settings, model: nn.Module, frame_counts: list[int]) -> list[Row]:
+    """Every row of the benchmark, in order (dense then spark3r per frame count)."""
+    rows: list[Row] = []
+    layout = st.layout
+    timer = _AttentionTimer([layout.attention[i] for i in sorted(layout.attention)], st.device)
+    backbone = layout.input_module if layout.input_module is not model else None
+    phases = _PhasePeaks(backbone, st.device)
+    dense_memory = st.memory[-1]  # the most frugal option listed: dense rows fit where they can
+    try:
+        for n, frames in enumerate(frame_counts):
+            images = synthetic_video(frames, st.height, st.width, device=st.device, seed=frames)
+            want_real_dense = (
+                st.dense and not st.dense_estimate and (st.dense_max_frames is None or frames <= st.dense_max_frames)
+            )
+            dense_row = None
+            order = ["dense", "spark3r"]
+            if st.cold and n == 0:
+                order = ["spark3r", "dense"]
+            fast_rows: list[Row] = []
+            layer_s = None
+            for what in order:
+                if what == "dense" and want_real_dense:
+                    dense_row, _ = _run_dense(model, images, st, timer, phases, frames, dense_memory)
+                    rows.append(dense_row)
+                elif what == "spark3r":
+                    for memory in st.memory:
+                        # The estimate needs the dense row's fate: with --cold the dense row runs after, so an
+                        # OOM there is not estimated at the first frame count.
+                        need_estimate = st.dense and (
+                            not want_real_dense or (dense_row is not None and dense_row.status == "OOM")
+                        )
+                        fast, ls = _run_accelerated(
+                            model, images, st, timer, phases, frames, memory, need_estimate and layer_s is None
+                        )
+                        layer_s = layer_s if ls is None else ls
+                        fast_rows.append(fast)
+                        rows.append(fast)
+            if st.dense and (dense_row is None or dense_row.status == "OOM") and layer_s is not None:
+                why = (
+                    "dense ran out of memory"
+                    if dense_row is not None
+                    else (
+                        "--dense-estimate" if st.dense_estimate else f"above --dense-max-frames {st.dense_max_frames}"
+                    )
+                )
+                base = next((r for r in fast_rows if r.status == "ok"), None)
+                if base is not None:
+                    dense_row = _estimate_row(st, frames, base, layer_s, dense_memory, why)
+                    rows.append(dense_row)
+            if dense_row is not None and dense_row.total_s:
+                for fast in fast_rows:
+                    if fast.status == "ok" and fast.total_s:
+                        fast.speedup = dense_row.total_s / fast.total_s
+                        if dense_row.status == "estimate":
+                            fast.note = "; ".join(x for x in ("vs dense estimate", fast.note) if x)
+            del images
+            _free_memory(st.device)
+    finally:
+        timer.remove()
+        phases.remove()
+        st.progress.close()
+    return rows
+
+
+def _print_summary(rows: list[Row], st: _Settings) -> None:
+    print(
+        f"\n{st.spec.name} on {st.card}: {st.width}x{st.height}, {str(st.dtype).replace('torch.', '')}"
+        f"{' autocast' if st.dtype != torch.float32 else ''}, preset {getattr(st.preset, 'name', st.preset)}"
+    )
+    head = (
+        f"{'frames':>6} {'mode':<8} {'memory':<8} {'status':<9} {'total s':>9} {'attn s':>8} {'rest s':>8} "
+        f"{'attn %':>7} {'first s':>8} {'1st/st':>7} {'peak GiB':>9} {'speedup':>8} {'asym/fwd':>9} finite"
+    )
+    print(head)
+    for r in rows:
+
+        def f(v, spec):
+            return format(v, spec) if v is not None else "-"
+
+        print(
+            f"{r.frames:>6} {r.mode:<8} {r.memory:<8} {r.status:<9} {f(r.total_s, '9.3f')} "
+            f"{f(r.global_attn_s, '8.3f')} "
+            f"{f(r.rest_s, '8.3f')} {f(None if r.global_share is None else 100 * r.global_share, '7.1f')} "
+            f"{f(r.first_call_s, '8.3f')} {f(r.first_over_steady, '7.2f')} {f(r.peak_gib, '9.2f')} "
+            f"{f(r.speedup, '7.2f') + ('x' if r.speedup else ''):>8} {f(r.asym_calls, '9.1f')} "
+            f"{'' if r.finite is None else r.finite}"
+        )
+        if r.status in ("OOM", "estimate") or (r.note and r.cold):
+            print(f"{'':>6} note: {r.note}")
+    family = st.spec.family
+    if family in PAPER:
+        dense, accel = PAPER[family]
+        print(
+            f"paper (Spark3R, single H20, ~1,000 frames, bf16): {dense} s -> {accel} s ({dense / accel:.1f}x); "
+            f"ours above on {st.card}"
+        )
+    if st.device.type == "cpu":
+        print("CPU timings are noisy (shared cores, no warm clocks): read them as a smoke test, not a benchmark.")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m spark3r_kernels bench-model",
+        description=(
+            "Time a whole reconstruction model (random weights) dense and with spark3r_kernels.accelerate on "
+            "synthetic video, per frame count: total, global attention vs the rest, first call, peak memory."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--model", default="da3-giant", choices=sorted(MODELS), help="network to build")
+    p.add_argument("--frames", type=int, nargs="+", default=[100, 200, 500, 1000], help="frame counts S")
+    p.add_argument(
+        "--size", default=None, help="WIDTHxHEIGHT, multiples of the patch (default: the model's usual size)"
+    )
+    p.add_argument("--device", default=None, help="cuda or cpu (default: cuda when available)")
+    p.add_argument(
+        "--dtype",
+        default=None,
+        choices=sorted(_DTYPES),
+        help="autocast dtype; float32 runs without autocast (default: bfloat16 on CUDA, float32 on CPU)",
+    )
+    p.add_argument("--repeats", type=int, default=2, help="timed forwards per row after the first call (median)")
+    p.add_argument("--out", default="bench/out", help="directory for model_<name>.csv and .png")
+    p.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True, help="also run the dense model")
+    p.add_argument(
+        "--dense-estimate",
+        action="store_true",
+        help="never run the dense model whole: estimate it (one dense global layer x layers + measured rest)",
+    )
+    p.add_argument(
+        "--dense-max-frames",
+        type=int,
+        default=None,
+        help="run dense whole up to this frame count and estimate it above (a dense 1,000-frame DA3-Giant "
+        "forward takes minutes)",
+    )
+    p.add_argument(
+        "--memory",
+        nargs="+",
+        default=["default"],
+        choices=["default", "low", "offload"],
+        help="DA3 memory option(s) for the accelerated rows, each run in turn: default (the model's own code), "
+        "low (integrations.da3.low_memory: kept layers once, heads in chunks; bit-identical outputs), offload "
+        "(low + kept layers in pinned host memory). Dense rows use the last one listed",
+    )
+    p.add_argument("--frames-per-chunk", type=int, default=32, help="frames per head chunk for --memory low/offload")
+    p.add_argument(
+        "--cold",
+        action="store_true",
+        help="make this process's first forward the accelerated one (its first call then includes every "
+        "one-time compile and autotune; build the CUDA extension first with `python -m spark3r_kernels build`)",
+    )
+    p.add_argument("--cpu-memory", action="store_true", help="on CPU, measure peak tensor memory (slower)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--r-q", type=int, default=None, help="base query factor (default: the length rule)")
+    p.add_argument("--r-kv", type=int, default=None, help="base key/value factor (default: the length rule)")
+    p.add_argument("--multiplier", type=int, default=None, help="low-sensitivity layer multiplier (preset's)")
+    p.add_argument("--backend", default="auto", choices=["auto", "torch", "triton", "cuda"])
+    p.add_argument("--reuse-plan", type=int, default=1, help="one merge plan for this many adjacent layers")
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    spec = MODELS[args.model]
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print("error: --device cuda but no CUDA device is available", file=sys.stderr)
+        return 2
+    try:
+        width, height = parse_size(args.size, spec.patch) if args.size else spec.size
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    bad = [f for f in args.frames if f < 1]
+    if bad or args.repeats < 1:
+        print(f"error: --frames must be >= 1 (got {bad}) and --repeats >= 1 (got {args.repeats})", file=sys.stderr)
+        return 2
+    if spec.family != "da3" and args.memory != ["default"]:
+        print(f"error: --memory low/offload is implemented for Depth-Anything-3 only, not {spec.name}", file=sys.stderr)
+        return 2
+    dtype = _DTYPES[args.dtype or ("bfloat16" if device.type == "cuda" else "float32")]
+    from .benchmark import device_name
+    from .integrations import find_layout
+
+    try:
+        print(f"building {spec.name} (random weights) on {device} ...", file=sys.stderr, flush=True)
+        model = build_model(spec.name, device, seed=args.seed)
+    except ModelUnavailableError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    layout = find_layout(model, spec.family)
+    preset, preset_note = spec.family, ""
+    from .schedule import get_preset
+
+    if get_preset(spec.family).num_layers != layout.num_layers:
+        if spec.family == "da3":
+            preset = scaled_da3_preset(layout.num_layers)
+            preset_note = f"preset: da3 schedule scaled to {layout.num_layers} layers, high={sorted(preset.high)}"
+        else:
+            from .schedule import Preset
+
+            preset = Preset(layout.num_layers, high=sorted(layout.attention), skip=layout.skipped, name="flat")
+            preset_note = f"preset: flat (every layer at the base r_kv): {layout.num_layers} layers, not the preset's"
+    overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan}
+    for name in ("r_q", "r_kv", "multiplier"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
+    frame_counts = list(dict.fromkeys(args.frames))
+    want_dense_real = args.dense and not args.dense_estimate
+    per_row = 1 + args.repeats
+    total = sum(
+        per_row * len(args.memory)
+        + (per_row if want_dense_real and (args.dense_max_frames is None or f <= args.dense_max_frames) else 0)
+        for f in frame_counts
+    )
+    st = _Settings(
+        spec=spec,
+        device=device,
+        dtype=dtype,
+        width=width,
+        height=height,
+        repeats=args.repeats,
+        overrides=overrides,
+        dense=args.dense,
+        dense_estimate=args.dense_estimate,
+        dense_max_frames=args.dense_max_frames,
+        memory=args.memory,
+        frames_per_chunk=args.frames_per_chunk,
+        cold=args.cold,
+        cpu_memory=args.cpu_memory,
+        card=device_name(device),
+        preset=preset,
+        preset_note=preset_note,
+        layout=layout,
+        progress=_Progress(total, not args.no_progress),
+    )
+    with _quiet_da3_logger():
+        rows = run(st, model, frame_counts)
+    out = Path(args.out)
+    csv_path = out / f"model_{spec.name}.csv"
+    write_csv(rows, csv_path)
+    _print_summary(rows, st)
+    print(f"\nwrote {csv_path}")
+    title = f"{spec.name} on {st.card}, {width}x{height}, {str(dtype).replace('torch.', '')}"
+    png = out / f"model_{spec.name}.png"
+    if plot(rows, png, title):
+        print(f"wrote {png}")
+    else:
+        print("matplotlib is not installed: `pip install matplotlib` and rerun for the plot (the CSV has every number)")
+    bad_rows = [r for r in rows if r.finite is False]
+    if bad_rows:
+        print(
+            f"warning: non-finite outputs in {len(bad_rows)} row(s) (random weights can overflow; the timings stand)",
+            file=sys.stderr,
+        )
+    return 0
