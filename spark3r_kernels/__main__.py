@@ -1,7 +1,14 @@
-"""Command line: ``python -m spark3r_kernels [demo|bench|study] ...`` (also the ``spark3r`` script).
+"""Command line: ``python -m spark3r_kernels <command> [options]`` (also the ``spark3r`` script).
 
-``demo`` (the default) times dense SDPA against ``asym_sdpa`` on VGGT-shaped, video-like tokens and
-prints speedup and output error for Q-only, KV-only and joint reduction.
+Commands (``<command> --help`` for each one's options):
+
+  demo         dense SDPA vs asym_sdpa on synthetic VGGT-shaped tokens: speedup and output error (default)
+  bench        kernel benchmark: ours vs cuDNN/flash SDPA per frame count; CSV and a time-vs-frames plot
+  study        error vs reduction factor (Q-only, KV-only, joint) and merge distances; CSV and plots
+  bench-model  a whole model (Depth-Anything-3, VGGT, pi3, VGGT-Omega; random weights) dense vs accelerated
+               per frame count: time, global attention share, first call, peak memory; CSV and a plot
+  build        compile the CUDA extension now (otherwise the first cuda-backend call compiles it)
+  help         this list (``help <command>``: that command's options)
 """
 
 from __future__ import annotations
@@ -79,23 +86,108 @@ def demo(argv: list[str]) -> int:
     return 0
 
 
+def build(argv: list[str]) -> int:
+    """``build``: compile (or load) the CUDA extension ahead of time and say where it is cached."""
+    p = argparse.ArgumentParser(
+        prog="python -m spark3r_kernels build",
+        description=(
+            "Compile the CUDA extension (csrc/) for this machine's GPU now, into its on-disk cache, so that "
+            "the first accelerated forward does not wait for it (one build per source version and GPU arch; "
+            "about half a minute on 16 cores). Needs an NVIDIA GPU, nvcc matching torch.version.cuda, and "
+            "ninja. The Triton kernels need no build step: they compile on first use and are cached by Triton."
+        ),
+    )
+    p.add_argument("--device", default=None, help="CUDA device to build for, e.g. cuda:1 (default: current)")
+    p.add_argument("--verbose", action="store_true", help="print the compiler's output")
+    args = p.parse_args(argv)
+    import importlib
+    import inspect
+    import os
+    import time
+
+    if args.verbose:
+        os.environ["SPARK3R_VERBOSE_BUILD"] = "1"
+    cuda_pkg = importlib.import_module("spark3r_kernels.cuda")
+    builder = getattr(cuda_pkg, "build", None)
+    if not callable(builder):
+        # The package's ahead-of-time entry point; its loader builds (or loads) the extension the same way.
+        builder = importlib.import_module("spark3r_kernels.cuda._build").load
+    error = getattr(cuda_pkg, "BuildError", RuntimeError)
+    if not torch.cuda.is_available():
+        print(
+            "nothing to build: torch.cuda.is_available() is False here (CPU-only torch or no GPU). The CUDA "
+            "extension is built for a GPU's architecture on a machine with one; backend='torch' and "
+            "'triton' need no build.",
+            file=sys.stderr,
+        )
+        return 1
+    device = torch.device(args.device) if args.device else torch.device("cuda", torch.cuda.current_device())
+    kwargs = {}
+    try:
+        params = inspect.signature(builder).parameters
+    except (TypeError, ValueError):
+        params = {}
+    if "device" in params:
+        kwargs["device"] = device
+    if "verbose" in params:
+        kwargs["verbose"] = args.verbose
+    print(f"building the spark3r_kernels CUDA extension for {torch.cuda.get_device_name(device)} ...", flush=True)
+    t0 = time.perf_counter()
+    try:
+        result = builder(**kwargs)
+    except error as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    where = result if isinstance(result, (str, os.PathLike)) else None
+    if where is None:
+        where = getattr(importlib.import_module("spark3r_kernels.cuda._build"), "_loaded_from", None)
+    print(f"ready in {time.perf_counter() - t0:.1f} s" + (f": {where}" if where else ""))
+    return 0
+
+
+def _bench(argv: list[str]) -> int:
+    from .bench_suite import main as bench_main
+
+    return bench_main(argv)
+
+
+def _study(argv: list[str]) -> int:
+    from .study import main as study_main
+
+    return study_main(argv)
+
+
+def _bench_model(argv: list[str]) -> int:
+    from .model_bench import main as bench_model_main
+
+    return bench_model_main(argv)
+
+
+COMMANDS = {
+    "demo": lambda argv: demo(argv),
+    "bench": _bench,
+    "study": _study,
+    "bench-model": _bench_model,
+    "build": lambda argv: build(argv),
+}
+_HELP = ("help", "-h", "--help")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    command = argv.pop(0) if argv and not argv[0].startswith("-") else "demo"
-    if command == "demo":
-        return demo(argv)
-    if command == "bench":
-        from .bench_suite import main as bench_main
-
-        return bench_main(argv)
-    if command == "study":
-        from .study import main as study_main
-
-        return study_main(argv)
-    if command in ("help", "-h", "--help"):
+    if argv and argv[0] in _HELP:
+        if argv[0] == "help" and len(argv) > 1 and argv[1] in COMMANDS:
+            return COMMANDS[argv[1]](["--help"])
         print(__doc__)
         return 0
-    print(f"unknown command {command!r}; allowed: demo (default), bench, study", file=sys.stderr)
+    command = argv.pop(0) if argv and not argv[0].startswith("-") else "demo"
+    if command in COMMANDS:
+        try:
+            return COMMANDS[command](argv)
+        except SystemExit as exc:  # argparse's --help and usage errors
+            return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    allowed = ", ".join(f"{c} (default)" if c == "demo" else c for c in COMMANDS)
+    print(f"unknown command {command!r}; allowed: {allowed}, help", file=sys.stderr)
     return 2
 
 
