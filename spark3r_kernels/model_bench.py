@@ -209,13 +209,18 @@ def synthetic_video(
 ) -> torch.Tensor:
     """``(1, frames, 3, height, width)`` in [0, 1]: a textured scene panning slowly, with a light flicker.
 
-    Neighbouring frames overlap as in a real video (what token merging exploits); never constant.
+    The camera moves ``width / 128`` pixels per frame (at least one) and turns back at the scene's edge, so
+    neighbouring frames overlap as in a real video (what token merging exploits) at any length; never constant.
     """
     gen = torch.Generator().manual_seed(seed)
-    scene = torch.rand(1, 3, height, 2 * width, generator=gen)
-    scene = torch.nn.functional.avg_pool2d(scene, 5, 1, 2) * 0.7 + 0.3 * torch.rand(scene.shape, generator=gen)
+    size = (height, 2 * width)
+    scene = torch.zeros(1, 3, *size)
+    for cell, weight in ((32, 0.55), (8, 0.3), (1, 0.15)):  # blobs, texture, fine grain (like a photo)
+        coarse = torch.rand(1, 3, max(2, size[0] // cell), max(2, size[1] // cell), generator=gen)
+        scene += weight * torch.nn.functional.interpolate(coarse, size=size, mode="bilinear", align_corners=False)
     scene = scene.to(device)
-    shifts = torch.linspace(0, width, frames).long().tolist()
+    speed = max(1, width // 128)
+    shifts = [width - abs(width - (f * speed) % (2 * width)) for f in range(frames)]  # 0 .. width and back
     gains = 0.95 + 0.05 * torch.sin(torch.arange(frames, dtype=torch.float32) * 0.3)
     video = torch.stack([scene[0, :, :, s : s + width] for s in shifts])  # (S, 3, H, W)
     return (video * gains.to(device).view(frames, 1, 1, 1)).clamp_(0, 1).unsqueeze(0)

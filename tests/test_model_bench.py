@@ -1,0 +1,138 @@
+"""bench-model on a CPU: DA3-Small at a tiny size, a few frame counts, reduction forced by overrides."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+
+from spark3r_kernels import model_bench
+from spark3r_kernels.__main__ import main
+
+pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.sh")
+
+TINY = ["--model", "da3-small", "--size", "56x42", "--repeats", "1", "--r-q", "2", "--r-kv", "2", "--no-progress"]
+
+
+def _rows(out) -> list[dict]:
+    return list(csv.DictReader((out / "model_da3-small.csv").open()))
+
+
+def test_bench_model_writes_csv_and_png_with_sane_numbers(tmp_path, capsys):
+    out = tmp_path / "bm"
+    assert main(["bench-model", *TINY, "--frames", "2", "4", "--out", str(out)]) == 0
+    rows = _rows(out)
+    assert [(r["frames"], r["mode"]) for r in rows] == [
+        ("2", "dense"),
+        ("2", "spark3r"),
+        ("4", "dense"),
+        ("4", "spark3r"),
+    ]
+    for r in rows:
+        assert r["status"] == "ok" and r["finite"] == "True", r
+        assert float(r["total_s"]) > 0 and float(r["first_call_s"]) > 0
+        assert 0 < float(r["global_attn_s"]) < float(r["total_s"])
+        assert abs(float(r["global_attn_s"]) + float(r["rest_s"]) - float(r["total_s"])) < 1e-3 * float(r["total_s"])
+        assert (r["width"], r["height"], r["tokens_per_frame"]) == ("56", "42", "13")
+        assert r["card"].startswith("CPU")
+    fast = [r for r in rows if r["mode"] == "spark3r"]
+    assert all(float(r["asym_calls"]) == 4 and r["fallbacks"] == "0" for r in fast)  # 4 global layers
+    assert all(float(r["speedup"]) > 0 and (r["r_q"], r["r_kv"]) == ("2", "2") for r in fast)
+    assert fast[0]["cold"] == "True" and fast[1]["cold"] == "False"
+    assert "da3 schedule scaled to 4 layers" in fast[0]["note"]
+    assert (out / "model_da3-small.png").stat().st_size > 1000
+    text = capsys.readouterr().out
+    assert "CPU timings are noisy" in text and "paper (Spark3R" in text
+
+
+def test_dense_oom_becomes_a_row_and_an_estimate(tmp_path, monkeypatch, capsys):
+    real_forward = model_bench._forward
+    message = (
+        "CUDA out of memory. Tried to allocate 37.50 GiB. GPU 0 has a total capacity of 79.19 GiB of which "
+        "12.31 GiB is free. Of the allocated memory 61.02 GiB is allocated by PyTorch, and 1.2 GiB is reserved"
+    )
+
+    def forward(model, images, st):
+        if torch.nn.functional.scaled_dot_product_attention is torch._C._nn.scaled_dot_product_attention:
+            raise torch.OutOfMemoryError(message)  # dense: SDPA is not switched
+        return real_forward(model, images, st)
+
+    monkeypatch.setattr(model_bench, "_forward", forward)
+    out = tmp_path / "oom"
+    assert main(["bench-model", *TINY, "--frames", "3", "--out", str(out)]) == 0
+    rows = _rows(out)
+    assert [(r["mode"], r["status"]) for r in rows] == [("dense", "OOM"), ("spark3r", "ok"), ("dense", "estimate")]
+    oom, fast, est = rows
+    assert "tried to allocate 37.50 GiB" in oom["note"] and "of 79.19 GiB" in oom["note"]
+    assert oom["total_s"] == ""
+    assert "one dense global-attention layer" in est["note"] and "dense ran out of memory" in est["note"]
+    assert float(est["global_attn_s"]) > 0 and float(est["rest_s"]) == pytest.approx(float(fast["rest_s"]), rel=1e-3)
+    assert float(fast["speedup"]) == pytest.approx(float(est["total_s"]) / float(fast["total_s"]), rel=1e-3)
+    assert fast["note"].startswith("vs dense estimate")
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_dense_above_max_frames_is_estimated_and_low_memory_rows(tmp_path):
+    out = tmp_path / "est"
+    argv = ["bench-model", *TINY, "--frames", "3", "--dense-max-frames", "2", "--memory", "low", "--out", str(out)]
+    assert main(argv) == 0
+    rows = _rows(out)
+    assert [(r["mode"], r["memory"], r["status"]) for r in rows] == [
+        ("spark3r", "low", "ok"),
+        ("dense", "low", "estimate"),
+    ]
+    assert "above --dense-max-frames 2" in rows[1]["note"]
+
+
+def test_oom_message_and_needed_size():
+    text = model_bench.describe_oom(
+        "CUDA out of memory. Tried to allocate 2.00 GiB. GPU 0 has a total capacity of 79.10 GiB of which "
+        "1.5 GiB is free. Including non-PyTorch memory, this process has 77.6 GiB memory in use. Of the "
+        "allocated memory 75.00 GiB is allocated by PyTorch"
+    )
+    assert text == "OOM: tried to allocate 2.00 GiB, with 75.00 GiB allocated, free 1.5 GiB, of 79.10 GiB"
+    assert model_bench.describe_oom("something else\nmore") == "OOM: something else"
+    st = model_bench._Settings.__new__(model_bench._Settings)
+    st.history = {("dense", "default"): [(100, 15.0), (200, 29.0)]}
+    assert model_bench._needed_gib(st, ("dense", "default"), 1000) == pytest.approx(141.0)
+
+
+def test_sizes_presets_and_video():
+    assert model_bench.parse_size("504x378", 14) == (504, 378)
+    with pytest.raises(ValueError, match="height 380 is not a positive multiple of the patch size 14.*378 or 392"):
+        model_bench.parse_size("504x380", 14)
+    with pytest.raises(ValueError, match="WIDTHxHEIGHT"):
+        model_bench.parse_size("504", 14)
+    assert model_bench.MODELS["da3-giant"].size == (504, 378)
+    assert sorted(model_bench.scaled_da3_preset(4).high) == [1, 2, 3]
+    assert sorted(model_bench.scaled_da3_preset(8).high) == [2, 3, 4, 5, 6]
+    assert model_bench.scaled_da3_preset(14).name == "da3"
+    video = model_bench.synthetic_video(5, 28, 42)
+    assert video.shape == (1, 5, 3, 28, 42)
+    assert video.min() >= 0 and video.max() <= 1 and video.std() > 0.05
+    step = (video[0, 1:] - video[0, :-1]).abs().mean()
+    assert 0 < step < 0.75 * (video[0, 0] - video[0, 0].roll(21, -1)).abs().mean()  # neighbours alike, not equal
+
+
+@pytest.mark.parametrize("name", ["vggt", "pi3", "vggt-omega"])
+def test_models_from_source_say_how_to_install(name, capsys):
+    pytest.importorskip("torch")
+    module = {"vggt": "vggt", "pi3": "pi3", "vggt-omega": "vggt_omega"}[name]
+    try:
+        __import__(module)
+        pytest.skip(f"{module} is installed here")
+    except ImportError:
+        pass
+    with pytest.raises(model_bench.ModelUnavailableError, match="not on PyPI"):
+        model_bench.build_model(name, "cpu")
+    assert main(["bench-model", "--model", name, "--frames", "2", "--no-progress"]) == 2
+    assert "not on PyPI" in capsys.readouterr().err
+
+
+def test_bad_arguments_are_reported(capsys):
+    assert main(["bench-model", "--model", "da3-small", "--size", "50x42"]) == 2
+    assert "multiple of the patch size 14" in capsys.readouterr().err
+    assert main(["bench-model", "--model", "vggt", "--memory", "low"]) == 2
+    assert "Depth-Anything-3 only" in capsys.readouterr().err
+    assert main(["bench-model", "--frames", "0"]) == 2
