@@ -177,9 +177,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in _HELP:
         if argv[0] == "help" and len(argv) > 1 and argv[1] in COMMANDS:
-            return COMMANDS[argv[1]](["--help"])
-        print(__doc__)
-        return 0
+            argv = [argv[1], "--help"]
+        else:
+            print(__doc__)
+            return 0
     command = argv.pop(0) if argv and not argv[0].startswith("-") else "demo"
     if command in COMMANDS:
         try:

@@ -51,3 +51,93 @@ def test_demo_flags_are_known(flag):
     from spark3r_kernels.__main__ import _demo_parser
 
     assert flag in _demo_parser().format_help()
+
+
+COMMANDS = ("demo", "bench", "study", "bench-model", "build")
+
+
+@pytest.mark.parametrize("flag", ["--help", "-h", "help"])
+def test_help_lists_every_command(flag, capsys):
+    assert main([flag]) == 0
+    text = capsys.readouterr().out
+    for command in COMMANDS:
+        assert f"\n  {command} " in text, command
+    assert "issue" not in text.lower()
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_has_its_own_help(command, capsys):
+    assert main([command, "--help"]) == 0
+    assert f"usage: python -m spark3r_kernels {command}" in capsys.readouterr().out
+
+
+def test_help_of_one_command(capsys):
+    assert main(["help", "bench-model"]) == 0
+    assert "usage: python -m spark3r_kernels bench-model" in capsys.readouterr().out
+
+
+def test_unknown_command_lists_the_allowed_ones(capsys):
+    assert main(["bench_model"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown command 'bench_model'" in err
+    for command in COMMANDS:
+        assert command in err
+
+
+def test_usage_errors_return_2_not_a_traceback(capsys):
+    assert main(["bench-model", "--model", "nope"]) == 2
+    assert "invalid choice" in capsys.readouterr().err
+
+
+def test_build_without_a_gpu_says_so(monkeypatch, capsys):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert main(["build"]) == 1
+    assert "nothing to build" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("entry_point", ["build", "load"])
+def test_build_calls_the_cuda_builder(entry_point, monkeypatch, capsys):
+    # With a GPU: spark3r_kernels.cuda.build() when the package has it, else the loader in cuda._build.
+    import torch
+
+    import spark3r_kernels.cuda as cuda_pkg
+    from spark3r_kernels.cuda import _build
+
+    calls = []
+
+    def fake(device=None):
+        calls.append(device)
+        return "/cache/spark3r/abc-sm90a"
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Fake GPU")
+    if entry_point == "build":
+        monkeypatch.setattr(cuda_pkg, "build", fake, raising=False)
+    else:
+        monkeypatch.delattr(cuda_pkg, "build", raising=False)
+        monkeypatch.setattr(_build, "load", fake)
+    assert main(["build"]) == 0
+    assert calls == [torch.device("cuda", 0)]
+    out = capsys.readouterr().out
+    assert "Fake GPU" in out and "/cache/spark3r/abc-sm90a" in out
+
+
+def test_build_failure_is_one_message(monkeypatch, capsys):
+    import torch
+
+    import spark3r_kernels.cuda as cuda_pkg
+    from spark3r_kernels.cuda import _build
+
+    def failing(device=None):
+        raise _build.BuildError("building the cuda backend needs ninja: `pip install ninja`")
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Fake GPU")
+    monkeypatch.delattr(cuda_pkg, "build", raising=False)
+    monkeypatch.setattr(_build, "load", failing)
+    assert main(["build"]) == 1
+    assert "needs ninja" in capsys.readouterr().err
