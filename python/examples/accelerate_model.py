@@ -13,6 +13,9 @@ VGGT, pi3 and VGGT-Omega install from their repositories (``pip install -e .`` i
 random weights outputs NaN until its ViT initialisation is applied (load a checkpoint).
 
 The model code is not edited: ``sk.accelerate`` hooks its global-attention modules and switches SDPA.
+Defaults run in seconds on a CPU: 16 frames at 8 x 8 patches, and since the paper's length rule reduces
+nothing below 101 frames, r_q = 2 and r_kv = 4 unless given. CPU timings are noisy; the whole-model
+benchmark on a GPU is ``python -m spark3r_kernels bench-model``.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import warnings
 import torch
 
 import spark3r_kernels as sk
+from spark3r_kernels.model_bench import scaled_da3_preset
 
 PATCH = {"da3": 14, "vggt": 14, "pi3": 14, "vggt_omega": 16}
 MAIN_OUTPUT = {"da3": "depth", "vggt": "depth", "pi3": "points", "vggt_omega": "depth"}
@@ -104,12 +108,12 @@ def main() -> None:
     p.add_argument("--model", choices=sorted(PATCH), default="da3")
     p.add_argument("--weights", default=None, help="checkpoint path or hub id (default: random weights)")
     p.add_argument("--config", default="da3-small", help="DA3 config name (da3-small, da3-large, da3-giant, ...)")
-    p.add_argument("--frames", type=int, default=8)
+    p.add_argument("--frames", type=int, default=16)
     p.add_argument("--size", type=int, default=None, help="image width and height (default: 8 patches)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--bf16", action="store_true", help="run under bf16 autocast (CUDA)")
-    p.add_argument("--r-q", type=int, default=None, help="base query factor (default: the length rule)")
-    p.add_argument("--r-kv", type=int, default=None, help="base KV factor (default: the length rule)")
+    p.add_argument("--r-q", type=int, default=None, help="base query factor (default: the length rule, else 2)")
+    p.add_argument("--r-kv", type=int, default=None, help="base KV factor (default: the length rule, else 4)")
     p.add_argument("--backend", default="auto", choices=("auto", "torch", "triton", "cuda"))
     p.add_argument("--reuse-plan", type=int, default=1, help="share one merge plan across this many layers")
     p.add_argument("--warmup", type=int, default=1)
@@ -125,17 +129,24 @@ def main() -> None:
     layout = sk.integrations.find_layout(model, args.model)
     preset: str | sk.Preset = args.model
     if sk.get_preset(args.model).num_layers != layout.num_layers:
-        # Another size of the family: no published schedule. Every layer keeps the base r_kv here; run
-        # python/examples/probe_layers.py for a real one.
-        preset = sk.Preset(layout.num_layers, high=sorted(layout.attention), skip=layout.skipped)
-        print(f"{args.model}: {layout.num_layers} cross-frame blocks, not the preset's; using a flat schedule")
+        # Another size of the family: no published schedule. DA3: the Giant's schedule stretched to this
+        # depth; others: every layer keeps the base r_kv. python/examples/probe_layers.py finds a real one.
+        if args.model == "da3":
+            preset = scaled_da3_preset(layout.num_layers)
+        else:
+            preset = sk.Preset(layout.num_layers, high=sorted(layout.attention), skip=layout.skipped, name="flat")
+        print(f"{args.model}: {layout.num_layers} cross-frame blocks, not the preset's; using {preset.name!r}")
+    r_q, r_kv = args.r_q, args.r_kv
+    if r_q is None and r_kv is None and sk.reduction_factors(args.frames) == (1, 1):
+        r_q, r_kv = 2, 4
+        print(f"S={args.frames} <= 100: the length rule reduces nothing; using r_q=2, r_kv=4 (pass --r-q/--r-kv)")
 
     def run():
         with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
             return model(images)
 
     base_out, base_ms = timed(run, device, args.warmup, args.reps)
-    overrides = dict(r_q=args.r_q, r_kv=args.r_kv, backend=args.backend, reuse_plan=args.reuse_plan)
+    overrides = dict(r_q=r_q, r_kv=r_kv, backend=args.backend, reuse_plan=args.reuse_plan)
     with sk.accelerate(model, preset=preset, adapter=args.model, **overrides) as handle:
         fast_out, fast_ms = timed(run, device, args.warmup, args.reps)
         calls = dict(handle.stats.asym_calls)
@@ -144,15 +155,20 @@ def main() -> None:
     rel = ((got - ref).norm() / ref.norm().clamp_min(1e-30)).item()
 
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "CPU"
-    r_q, r_kv = sk.reduction_factors(args.frames)
+    auto_rq, auto_rkv = sk.reduction_factors(args.frames)
     print(f"{args.model} on {name}: {args.frames} frames of {size}x{size}, bf16={args.bf16}, backend={args.backend}")
-    print(f"base factors r_q={args.r_q or r_q}, r_kv={args.r_kv or r_kv}; asym calls per layer: {calls}")
+    print(f"base factors r_q={r_q or auto_rq}, r_kv={r_kv or auto_rkv}; asym calls per layer: {calls}")
     if fallbacks:
         print(f"fallbacks to the original SDPA: {fallbacks}")
     print(f"{'':12} {'ms (median)':>12}")
     print(f"{'original':12} {base_ms:12.1f}")
     print(f"{'spark3r':12} {fast_ms:12.1f}   speed-up {base_ms / fast_ms:.2f}x")
     print(f"relative difference of {MAIN_OUTPUT[args.model]}: {rel:.3e}")
+    if device.type == "cpu":
+        print("CPU timings are noisy (shared cores, tiny shapes): a smoke test, not a benchmark.")
+        if fast_ms > base_ms:
+            print("At this size the reduction's bookkeeping costs more than the attention it saves; the speed-up")
+            print("grows with the frame count on a GPU: python -m spark3r_kernels bench-model")
 
 
 if __name__ == "__main__":
