@@ -136,3 +136,17 @@ def test_bad_arguments_are_reported(capsys):
     assert main(["bench-model", "--model", "vggt", "--memory", "low"]) == 2
     assert "Depth-Anything-3 only" in capsys.readouterr().err
     assert main(["bench-model", "--frames", "0"]) == 2
+
+
+def test_accelerate_model_example_reduces_by_default(monkeypatch, capsys):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "python" / "examples" / "accelerate_model.py"
+    monkeypatch.setattr(sys, "argv", [str(example), "--size", "42", "--reps", "1", "--warmup", "0"])
+    runpy.run_path(str(example), run_name="__main__")
+    text = capsys.readouterr().out
+    assert "S=16 <= 100: the length rule reduces nothing; using r_q=2, r_kv=4" in text
+    assert "base factors r_q=2, r_kv=4; asym calls per layer: {0: 1, 1: 1, 2: 1, 3: 1}" in text
+    assert "CPU timings are noisy" in text
