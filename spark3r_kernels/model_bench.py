@@ -431,6 +431,14 @@ _OOM_CAPACITY = re.compile(r"total capacity of ([\d.]+ [KMGT]?i?B)")
 _OOM_ALLOCATED = re.compile(r"([\d.]+ [KMGT]?i?B) is allocated by PyTorch")
 
 
+def _is_oom(exc: BaseException) -> bool:
+    """An allocation failure: torch's OutOfMemoryError, or a library's (cuBLAS/cuDNN) failed workspace alloc."""
+    if isinstance(exc, torch.OutOfMemoryError):
+        return True
+    text = str(exc)
+    return isinstance(exc, RuntimeError) and ("out of memory" in text or "ALLOC_FAILED" in text)
+
+
 def describe_oom(message: str) -> str:
     """One line from a ``torch.OutOfMemoryError`` message: what was asked for against what the card had."""
     parts = []
@@ -614,6 +622,7 @@ class _Settings:
     dense_max_frames: int | None
     memory: list[str]
     frames_per_chunk: int
+    dense_memory: str | None
     cold: bool
     cpu_memory: bool
     card: str = ""
@@ -743,14 +752,17 @@ def _run_dense(model, images, st, timer, phases, frames, memory) -> tuple[Row, b
     row = _new_row(st, frames, "dense", memory)
     key = ("dense", memory)
     oom_message = None
+    done_before = st.progress.done
     try:
         with _memory_option(model, memory, st.frames_per_chunk):
             m = _measure(model, images, st, timer, phases, f"S={frames} dense")
-    except torch.OutOfMemoryError as exc:
+    except (torch.OutOfMemoryError, RuntimeError) as exc:
+        if not _is_oom(exc):
+            raise
         oom_message = str(exc)
     if oom_message is not None:
         _free_memory(st.device)
-        st.progress.done = min(st.progress.total, st.progress.done + st.repeats)  # forwards that will not run
+        st.progress.done = done_before + 1 + st.repeats  # the forwards that will not run count as done
         return _oom_row(row, st, key, oom_message), False
     _fill(row, m)
     if row.peak_gib:
@@ -826,7 +838,8 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
     st.first_accelerated_done = True
     key = ("spark3r", memory)
     label = f"S={frames} spark3r ({memory})"
-    oom_message, layer_s, capture = None, None, None
+    oom_message, layer_s, capture, layer_note = None, None, None, ""
+    done_before = st.progress.done
 
     def accelerated():
         return sk.accelerate(model, preset=st.preset, adapter=st.spec.family, **st.overrides)
@@ -844,20 +857,28 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
             if capture is not None and capture.args is not None:
                 # Outside the handle: the module's own (dense) attention, on the inputs it had at this S.
                 st.progress.start(f"S={frames}: one dense global layer (for the estimate)")
-                layer_s = _time_dense_layer(capture, st)
+                try:
+                    layer_s = _time_dense_layer(capture, st)
+                except (torch.OutOfMemoryError, RuntimeError) as exc:
+                    if not _is_oom(exc):
+                        raise
+                    layer_note = "no dense estimate: " + describe_oom(str(exc))[5:] + " in one dense global layer"
                 capture.args = capture.kwargs = None
+                _free_memory(st.device)
             with accelerated() as handle:
                 m = _timed_calls(model, images, st, timer, phases, label)
                 row.asym_calls = handle.stats.total_asym / st.repeats
                 row.fallbacks = handle.stats.total_fallbacks
-    except torch.OutOfMemoryError as exc:
+    except (torch.OutOfMemoryError, RuntimeError) as exc:
+        if not _is_oom(exc):
+            raise
         oom_message = str(exc)
     finally:
         if capture is not None:
             capture.args = capture.kwargs = None
     if oom_message is not None:
         _free_memory(st.device)
-        st.progress.done = min(st.progress.total, st.progress.done + st.repeats)
+        st.progress.done = done_before + 1 + st.repeats
         return _oom_row(row, st, key, oom_message), None
     m["first_call_s"] = first
     m["first_over_steady"] = first / m["total_s"] if m["total_s"] > 0 else None
@@ -865,8 +886,7 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
     _fill(row, m)
     if row.cold:
         row.note = "first call includes this process's one-time compiles/autotune (cold)"
-    if st.preset_note:
-        row.note = "; ".join(n for n in (row.note, st.preset_note) if n)
+    row.note = "; ".join(n for n in (row.note, layer_note, st.preset_note) if n)
     if row.peak_gib:
         st.history.setdefault(key, []).append((frames, row.peak_gib))
     return row, layer_s
@@ -894,7 +914,7 @@ def run(st: _Settings, model: nn.Module, frame_counts: list[int]) -> list[Row]:
     timer = _AttentionTimer([layout.attention[i] for i in sorted(layout.attention)], st.device)
     backbone = layout.input_module if layout.input_module is not model else None
     phases = _PhasePeaks(backbone, st.device)
-    dense_memory = st.memory[-1]  # the most frugal option listed: dense rows fit where they can
+    dense_memory = st.dense_memory or st.memory[-1]  # default: the last listed, so dense fits where it can
     try:
         for n, frames in enumerate(frame_counts):
             images = synthetic_video(frames, st.height, st.width, device=st.device, seed=frames)
@@ -1030,7 +1050,13 @@ def _parser() -> argparse.ArgumentParser:
         choices=["default", "low", "offload"],
         help="DA3 memory option(s) for the accelerated rows, each run in turn: default (the model's own code), "
         "low (integrations.da3.low_memory: kept layers once, heads in chunks; bit-identical outputs), offload "
-        "(low + kept layers in pinned host memory). Dense rows use the last one listed",
+        "(low + kept layers in pinned host memory). Dense rows use --dense-memory",
+    )
+    p.add_argument(
+        "--dense-memory",
+        default=None,
+        choices=["default", "low", "offload"],
+        help="memory option of the dense rows (default: the last --memory listed)",
     )
     p.add_argument("--frames-per-chunk", type=int, default=32, help="frames per head chunk for --memory low/offload")
     p.add_argument(
@@ -1066,7 +1092,7 @@ def main(argv: list[str] | None = None) -> int:
     if bad or args.repeats < 1:
         print(f"error: --frames must be >= 1 (got {bad}) and --repeats >= 1 (got {args.repeats})", file=sys.stderr)
         return 2
-    if spec.family != "da3" and args.memory != ["default"]:
+    if spec.family != "da3" and (args.memory != ["default"] or args.dense_memory not in (None, "default")):
         print(f"error: --memory low/offload is implemented for Depth-Anything-3 only, not {spec.name}", file=sys.stderr)
         return 2
     dtype = _DTYPES[args.dtype or ("bfloat16" if device.type == "cuda" else "float32")]
@@ -1080,6 +1106,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     layout = find_layout(model, spec.family)
+    if {*args.memory, args.dense_memory} & {"low", "offload"}:
+        from .integrations.da3 import low_memory
+
+        try:
+            low_memory(model, frames_per_chunk=args.frames_per_chunk).remove()  # validates the options here
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     preset, preset_note = spec.family, ""
     from .schedule import get_preset
 
@@ -1117,6 +1151,7 @@ def main(argv: list[str] | None = None) -> int:
         dense_max_frames=args.dense_max_frames,
         memory=args.memory,
         frames_per_chunk=args.frames_per_chunk,
+        dense_memory=args.dense_memory,
         cold=args.cold,
         cpu_memory=args.cpu_memory,
         card=device_name(device),

@@ -150,3 +150,28 @@ def test_accelerate_model_example_reduces_by_default(monkeypatch, capsys):
     assert "S=16 <= 100: the length rule reduces nothing; using r_q=2, r_kv=4" in text
     assert "base factors r_q=2, r_kv=4; asym calls per layer: {0: 1, 1: 1, 2: 1, 3: 1}" in text
     assert "CPU timings are noisy" in text
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_bench_model_on_cuda_reports_memory_and_phases(tmp_path):
+    out = tmp_path / "gpu"
+    argv = ["bench-model", "--model", "da3-small", "--frames", "8", "24", "--size", "224x168", "--repeats", "1"]
+    argv += ["--r-q", "2", "--r-kv", "2", "--memory", "default", "offload", "--no-progress", "--out", str(out)]
+    assert main(argv) == 0
+    rows = _rows(out)
+    assert [(r["frames"], r["mode"], r["memory"]) for r in rows] == [
+        ("8", "dense", "offload"),
+        ("8", "spark3r", "default"),
+        ("8", "spark3r", "offload"),
+        ("24", "dense", "offload"),
+        ("24", "spark3r", "default"),
+        ("24", "spark3r", "offload"),
+    ]
+    for r in rows:
+        assert r["status"] == "ok" and r["finite"] == "True", r
+        assert float(r["peak_gib"]) >= max(float(r["peak_backbone_gib"]), float(r["peak_heads_gib"])) > 0
+        assert r["card"] == torch.cuda.get_device_name()
+    fast = {(r["frames"], r["memory"]): r for r in rows if r["mode"] == "spark3r"}
+    assert all(float(r["asym_calls"]) == 4 for r in fast.values())
+    assert float(fast["24", "offload"]["peak_gib"]) < float(fast["24", "default"]["peak_gib"])

@@ -121,15 +121,21 @@ class _KeptLayer:
         self.device = device
         self.copy_stream = copy_stream
         self.shape = tuple(tokens.shape)
+        # DA3 normalises inside the backbone, under the caller's autocast; the heads run with autocast off.
+        # Normalising later under the same autocast state keeps every dtype decision the same.
+        kind = device.type
+        self.autocast = (kind, torch.is_autocast_enabled(kind), torch.get_autocast_dtype(kind))
 
     def _normalise(self, raw: torch.Tensor) -> torch.Tensor:
         vit, C = self.vit, self.vit.embed_dim
-        if raw.shape[-1] == C:
-            out = vit.norm(raw)
-        elif raw.shape[-1] == 2 * C:
-            out = torch.cat([raw[..., :C], vit.norm(raw[..., C:])], dim=-1)
-        else:
-            raise ValueError(f"Invalid output shape: {tuple(raw.shape)}")
+        kind, enabled, dtype = self.autocast
+        with torch.autocast(kind, dtype=dtype, enabled=enabled):
+            if raw.shape[-1] == C:
+                out = vit.norm(raw)
+            elif raw.shape[-1] == 2 * C:
+                out = torch.cat([raw[..., :C], vit.norm(raw[..., C:])], dim=-1)
+            else:
+                raise ValueError(f"Invalid output shape: {tuple(raw.shape)}")
         return out[..., 1 + vit.num_register_tokens :, :]
 
     def rows(self, r0: int, r1: int) -> torch.Tensor:
