@@ -171,4 +171,5 @@ def test_bit_identical_and_lower_peak_on_cuda(offload):
             else:
                 want = out
     _assert_identical(got, want, f"cuda, offload={offload}")
-    assert peaks["low"] < 0.8 * peaks["default"], peaks
+    one_copy = len(model.backbone.out_layers) * 24 * (1 + 27 * 36) * 2 * model.backbone.pretrained.embed_dim * 4
+    assert peaks["default"] - peaks["low"] >= 0.5 * one_copy, (peaks, one_copy)
