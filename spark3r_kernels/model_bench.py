@@ -509,6 +509,31 @@ def write_csv(rows: list[Row], path: Path) -> None:
             writer.writerow({k: _fmt(v) for k, v in asdict(row).items()})
 
 
+def read_csv(path: Path) -> list[Row]:
+    """Rows back from a CSV written by :func:`write_csv` (to plot again without rerunning)."""
+    kinds = {f.name: str(f.type) for f in fields(Row)}
+    rows = []
+    with Path(path).open(newline="") as fh:
+        for record in csv.DictReader(fh):
+            values = {}
+            for name, text in record.items():
+                kind = kinds.get(name)
+                if kind is None:
+                    continue
+                if text == "" and "None" in kind:
+                    values[name] = None
+                elif kind.startswith("bool"):
+                    values[name] = text == "True"
+                elif kind.startswith("int"):
+                    values[name] = int(text)
+                elif kind.startswith("float"):
+                    values[name] = float(text)
+                else:
+                    values[name] = text
+            rows.append(Row(**values))
+    return rows
+
+
 def plot(rows: list[Row], path: Path, title: str) -> bool:
     """Speedup vs frames, and a stacked bar of the accelerated time (global attention vs rest). False
     (nothing written) without matplotlib."""
@@ -1073,11 +1098,21 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="auto", choices=["auto", "torch", "triton", "cuda"])
     p.add_argument("--reuse-plan", type=int, default=1, help="one merge plan for this many adjacent layers")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plot", metavar="CSV", default=None, help="only draw the PNG of an earlier run's CSV")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.plot:
+        rows = read_csv(Path(args.plot))
+        png = Path(args.plot).with_suffix(".png")
+        title = f"{rows[0].model} on {rows[0].card}, {rows[0].width}x{rows[0].height}, {rows[0].dtype}" if rows else ""
+        if not plot(rows, png, title):
+            print("error: drawing the plot needs matplotlib: `pip install matplotlib`", file=sys.stderr)
+            return 2
+        print(f"wrote {png}")
+        return 0
     spec = MODELS[args.model]
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -1172,7 +1207,10 @@ def main(argv: list[str] | None = None) -> int:
     if plot(rows, png, title):
         print(f"wrote {png}")
     else:
-        print("matplotlib is not installed: `pip install matplotlib` and rerun for the plot (the CSV has every number)")
+        print(
+            f"matplotlib is not installed, so no plot: `pip install matplotlib`, then "
+            f"`python -m spark3r_kernels bench-model --plot {csv_path}` draws it from the CSV"
+        )
     bad_rows = [r for r in rows if r.finite is False]
     if bad_rows:
         print(

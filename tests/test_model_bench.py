@@ -175,3 +175,43 @@ def test_bench_model_on_cuda_reports_memory_and_phases(tmp_path):
     fast = {(r["frames"], r["memory"]): r for r in rows if r["mode"] == "spark3r"}
     assert all(float(r["asym_calls"]) == 4 for r in fast.values())
     assert float(fast["24", "offload"]["peak_gib"]) < float(fast["24", "default"]["peak_gib"])
+
+
+def test_without_matplotlib_the_csv_is_written_and_the_plot_explained(tmp_path, monkeypatch):
+    import sys
+
+    row = model_bench.Row("da3-small", "CPU", "2", "float32", 56, 42, 2, 13, "spark3r", total_s=1.0, speedup=2.0)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib raises ImportError
+    assert model_bench.plot([row], tmp_path / "x.png", "t") is False
+    assert not (tmp_path / "x.png").exists()
+    model_bench.write_csv([row], tmp_path / "x.csv")
+    assert list(csv.DictReader((tmp_path / "x.csv").open()))[0]["speedup"] == "2"
+
+
+def test_plot_again_from_the_csv(tmp_path):
+    rows = [
+        model_bench.Row("da3-small", "CPU", "2", "float32", 56, 42, 2, 13, "dense", total_s=2.0, global_attn_s=1.0),
+        model_bench.Row(
+            "da3-small",
+            "CPU",
+            "2",
+            "float32",
+            56,
+            42,
+            2,
+            13,
+            "spark3r",
+            total_s=1.0,
+            global_attn_s=0.2,
+            rest_s=0.8,
+            speedup=2.0,
+            cold=True,
+            finite=True,
+            asym_calls=4.0,
+        ),
+    ]
+    model_bench.write_csv(rows, tmp_path / "m.csv")
+    back = model_bench.read_csv(tmp_path / "m.csv")
+    assert back[1].speedup == 2.0 and back[1].cold is True and back[1].frames == 2 and back[0].peak_gib is None
+    assert main(["bench-model", "--plot", str(tmp_path / "m.csv")]) == 0
+    assert (tmp_path / "m.png").stat().st_size > 1000
