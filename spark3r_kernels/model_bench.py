@@ -668,6 +668,11 @@ def _free_memory(device: torch.device) -> None:
     gc.collect()
     if device.type == "cuda":
         torch.cuda.empty_cache()
+        # Pinned host blocks of --memory offload stay cached (sized to a power of two): give them back
+        # between frame counts, or a 1,000-frame run holds the 500-frame run's blocks too.
+        empty_host = getattr(getattr(torch, "accelerator", None), "empty_host_cache", None)
+        if callable(empty_host):
+            empty_host()
 
 
 @contextlib.contextmanager
