@@ -246,46 +246,55 @@ def scaled_da3_preset(num_layers: int):
 # ----------------------------------------------------------------------------- measurement helpers
 class _AttentionTimer:
     """Seconds spent inside a set of modules: CUDA events around each call (summed after a sync), or
-    perf_counter on the CPU. Hooks of its own; they never change what the modules compute."""
+    perf_counter on the CPU. Hooks of its own; they never change what the modules compute.
+
+    Where a module has ``qkv`` and ``proj`` children (DA3, VGGT, pi3 attention), the span from the end of
+    ``qkv`` to the start of ``proj`` is timed too: the attention core (q/k norm, RoPE, SDPA or asym_sdpa), what
+    token reduction shortens; the projections around it scale with the tokens like the rest of the model.
+    """
 
     def __init__(self, modules: list[nn.Module], device: torch.device) -> None:
         self.cuda = device.type == "cuda"
         self.device = device
-        self._open: list = []
-        self._spans: list = []
+        self._open: dict[str, list] = {"module": [], "core": []}
+        self._spans: dict[str, list] = {"module": [], "core": []}
         self._hooks = []
+        self.has_core = bool(modules) and all(
+            isinstance(getattr(m, "qkv", None), nn.Module) and isinstance(getattr(m, "proj", None), nn.Module)
+            for m in modules
+        )
         for module in modules:
-            self._hooks.append(module.register_forward_pre_hook(self._pre))
-            self._hooks.append(module.register_forward_hook(self._post, always_call=True))
+            self._hooks.append(module.register_forward_pre_hook(lambda *a: self._start("module")))
+            self._hooks.append(module.register_forward_hook(lambda *a: self._stop("module"), always_call=True))
+            if self.has_core:
+                self._hooks.append(module.qkv.register_forward_hook(lambda *a: self._start("core")))
+                self._hooks.append(module.proj.register_forward_pre_hook(lambda *a: self._stop("core")))
 
-    def _pre(self, module, args):
+    def _mark(self):
         if self.cuda:
-            start = torch.cuda.Event(enable_timing=True)
-            start.record()
-            self._open.append(start)
-        else:
-            self._open.append(time.perf_counter())
+            event = torch.cuda.Event(enable_timing=True)
+            event.record()
+            return event
+        return time.perf_counter()
 
-    def _post(self, module, args, output):
-        if not self._open:
-            return
-        start = self._open.pop()
-        if self.cuda:
-            end = torch.cuda.Event(enable_timing=True)
-            end.record()
-            self._spans.append((start, end))
-        else:
-            self._spans.append(time.perf_counter() - start)
+    def _start(self, kind: str) -> None:
+        self._open[kind].append(self._mark())
+
+    def _stop(self, kind: str) -> None:
+        if self._open[kind]:
+            self._spans[kind].append((self._open[kind].pop(), self._mark()))
 
     def reset(self) -> None:
-        self._open.clear()
-        self._spans.clear()
+        for kind in self._open:
+            self._open[kind].clear()
+            self._spans[kind].clear()
 
-    def seconds(self) -> float:
+    def seconds(self, kind: str = "module") -> float:
+        spans = self._spans[kind]
         if self.cuda:
             torch.cuda.synchronize(self.device)
-            return sum(s.elapsed_time(e) for s, e in self._spans) / 1e3
-        return float(sum(self._spans))
+            return sum(s.elapsed_time(e) for s, e in spans) / 1e3
+        return float(sum(e - s for s, e in spans))
 
     def remove(self) -> None:
         while self._hooks:
@@ -474,6 +483,8 @@ class Row:
     global_attn_s: float | None = None
     rest_s: float | None = None
     global_share: float | None = None
+    attn_core_s: float | None = None
+    core_share: float | None = None
     first_call_s: float | None = None
     first_over_steady: float | None = None
     cold: bool = False
@@ -555,7 +566,7 @@ def plot(rows: list[Row], path: Path, title: str) -> bool:
             if est:
                 ax1.plot([p[0] for p in est], [p[1] for p in est], "o", mfc="none", ms=11, color="gray")
     family = next((MODELS[r.model].family for r in rows if r.model in MODELS), None)
-    if family in PAPER:
+    if family in PAPER and max((r.frames for r in rows), default=0) >= 500:
         dense, accel = PAPER[family]
         ax1.plot([1000], [dense / accel], "*", ms=12, color="crimson", label="paper (H20, ~1,000 frames)")
     ax1.axhline(1.0, color="gray", lw=0.8)
@@ -572,9 +583,16 @@ def plot(rows: list[Row], path: Path, title: str) -> bool:
     xs = list(range(len(bars)))
     attn = [by_frames[f].global_attn_s or 0.0 for f in bars if f in by_frames]
     rest = [by_frames[f].rest_s or 0.0 for f in bars if f in by_frames]
+    core = [by_frames[f].attn_core_s for f in bars if f in by_frames]
     if attn:
         ax2.bar(xs[: len(attn)], rest, label="everything else", color="#9bb7d4")
-        ax2.bar(xs[: len(attn)], attn, bottom=rest, label="global attention", color="#d95f02")
+        if all(c is not None for c in core):
+            proj = [a - c for a, c in zip(attn, core, strict=True)]
+            ax2.bar(xs[: len(attn)], proj, bottom=rest, label="global attention: projections", color="#fdb863")
+            base = [r + p for r, p in zip(rest, proj, strict=True)]
+            ax2.bar(xs[: len(attn)], core, bottom=base, label="global attention: core", color="#d95f02")
+        else:
+            ax2.bar(xs[: len(attn)], attn, bottom=rest, label="global attention", color="#d95f02")
         for x, a, r in zip(xs, attn, rest, strict=False):
             share = a / (a + r) if a + r > 0 else 0.0
             ax2.text(x, a + r, f"{100 * share:.0f}%", ha="center", va="bottom", fontsize=8)
@@ -708,7 +726,7 @@ def _first_call(model, images, st: _Settings, label: str) -> tuple[float, bool]:
 
 def _timed_calls(model, images, st: _Settings, timer: _AttentionTimer, phases: _PhasePeaks, label: str) -> dict:
     """``repeats`` timed forwards: medians of the total and global-attention time, peak memory, finiteness."""
-    totals, attns, peaks, backbones, heads = [], [], [], [], []
+    totals, attns, cores, peaks, backbones, heads = [], [], [], [], [], []
     tb_peak, finite = 0, True
     for i in range(st.repeats):
         st.progress.start(f"{label}: timed call {i + 1}/{st.repeats}")
@@ -723,6 +741,7 @@ def _timed_calls(model, images, st: _Settings, timer: _AttentionTimer, phases: _
         if tracker is not None:
             tb_peak = max(tb_peak, tracker.peak)
         attns.append(timer.seconds())
+        cores.append(timer.seconds("core"))
         peak, backbone, head = phases.stop()
         peaks.append(peak)
         backbones.append(backbone)
@@ -730,7 +749,7 @@ def _timed_calls(model, images, st: _Settings, timer: _AttentionTimer, phases: _
         finite = finite and _all_finite(out)
         del out
         st.progress.step()
-    total, attn = statistics.median(totals), statistics.median(attns)
+    total, attn, core = statistics.median(totals), statistics.median(attns), statistics.median(cores)
     on_gpu = st.device.type == "cuda"
     peak_bytes = max(peaks) if on_gpu else tb_peak
     return {
@@ -738,6 +757,8 @@ def _timed_calls(model, images, st: _Settings, timer: _AttentionTimer, phases: _
         "global_attn_s": attn,
         "rest_s": max(total - attn, 0.0),
         "global_share": attn / total if total > 0 else None,
+        "attn_core_s": core if timer.has_core else None,
+        "core_share": core / total if timer.has_core and total > 0 else None,
         "peak_gib": peak_bytes / GIB if peak_bytes else None,
         "peak_backbone_gib": max(backbones) / GIB if on_gpu and max(backbones) else None,
         "peak_heads_gib": max(heads) / GIB if on_gpu and max(heads) else None,
@@ -1008,7 +1029,8 @@ def _print_summary(rows: list[Row], st: _Settings) -> None:
     )
     head = (
         f"{'frames':>6} {'mode':<8} {'memory':<8} {'status':<9} {'total s':>9} {'attn s':>8} {'rest s':>8} "
-        f"{'attn %':>7} {'first s':>8} {'1st/st':>7} {'peak GiB':>9} {'speedup':>8} {'asym/fwd':>9} finite"
+        f"{'attn %':>7} {'core %':>7} {'first s':>8} {'1st/st':>7} {'peak GiB':>9} {'speedup':>8} {'asym/fwd':>9} "
+        "finite"
     )
     print(head)
     for r in rows:
@@ -1020,12 +1042,18 @@ def _print_summary(rows: list[Row], st: _Settings) -> None:
             f"{r.frames:>6} {r.mode:<8} {r.memory:<8} {r.status:<9} {f(r.total_s, '9.3f')} "
             f"{f(r.global_attn_s, '8.3f')} "
             f"{f(r.rest_s, '8.3f')} {f(None if r.global_share is None else 100 * r.global_share, '7.1f')} "
+            f"{f(None if r.core_share is None else 100 * r.core_share, '7.1f')} "
             f"{f(r.first_call_s, '8.3f')} {f(r.first_over_steady, '7.2f')} {f(r.peak_gib, '9.2f')} "
             f"{f(r.speedup, '7.2f') + ('x' if r.speedup else ''):>8} {f(r.asym_calls, '9.1f')} "
             f"{'' if r.finite is None else r.finite}"
         )
         if r.status in ("OOM", "estimate") or (r.note and r.cold):
             print(f"{'':>6} note: {r.note}")
+    print(
+        "attn = the global-attention modules (projections included), core = between their qkv and output "
+        "projections (q/k norm, RoPE, attention); peak = CUDA max_memory_allocated of a timed forward (weights "
+        "included; on CPU only with --cpu-memory: tensor bytes allocated during the forward)"
+    )
     family = st.spec.family
     if family in PAPER:
         dense, accel = PAPER[family]

@@ -33,6 +33,7 @@ def test_bench_model_writes_csv_and_png_with_sane_numbers(tmp_path, capsys):
         assert r["status"] == "ok" and r["finite"] == "True", r
         assert float(r["total_s"]) > 0 and float(r["first_call_s"]) > 0
         assert 0 < float(r["global_attn_s"]) < float(r["total_s"])
+        assert 0 < float(r["attn_core_s"]) < float(r["global_attn_s"])  # between DA3's qkv and proj
         assert abs(float(r["global_attn_s"]) + float(r["rest_s"]) - float(r["total_s"])) < 1e-3 * float(r["total_s"])
         assert (r["width"], r["height"], r["tokens_per_frame"]) == ("56", "42", "13")
         assert r["card"].startswith("CPU")
