@@ -958,8 +958,11 @@ def _estimate_row(st: _Settings, frames: int, fast: Row, layer_s: float, memory:
     return row
 
 
-def run(st: _Settings, model: nn.Module, frame_counts: list[int]) -> list[Row]:
-    """Every row of the benchmark, in order (dense then spark3r per frame count)."""
+def run(
+    st: _Settings, model: nn.Module, frame_counts: list[int], on_rows: Callable[[list[Row]], None] | None = None
+) -> list[Row]:
+    """Every row of the benchmark, in order (dense then spark3r per frame count). ``on_rows(rows)`` is called
+    after each frame count (the CLI rewrites the CSV, so a run stopped early keeps what it measured)."""
     rows: list[Row] = []
     layout = st.layout
     timer = _AttentionTimer([layout.attention[i] for i in sorted(layout.attention)], st.device)
@@ -1014,6 +1017,8 @@ def run(st: _Settings, model: nn.Module, frame_counts: list[int]) -> list[Row]:
                         if dense_row.status == "estimate":
                             fast.note = "; ".join(x for x in ("vs dense estimate", fast.note) if x)
             del images
+            if on_rows is not None:
+                on_rows(rows)
             _free_memory(st.device)
     finally:
         timer.remove()
@@ -1228,10 +1233,10 @@ def main(argv: list[str] | None = None) -> int:
         layout=layout,
         progress=_Progress(total, not args.no_progress),
     )
-    with _quiet_da3_logger():
-        rows = run(st, model, frame_counts)
     out = Path(args.out)
     csv_path = out / f"model_{spec.name}.csv"
+    with _quiet_da3_logger():
+        rows = run(st, model, frame_counts, on_rows=lambda done: write_csv(done, csv_path))
     write_csv(rows, csv_path)
     _print_summary(rows, st)
     print(f"\nwrote {csv_path}")
