@@ -1,8 +1,9 @@
-"""The benchmark table of issues 3/4: ours vs cuDNN/flash SDPA on pre-gathered K/V vs the plain pipeline.
+"""The benchmark table: each op of ours vs cuDNN/flash SDPA on the pre-gathered K/V and the plain PyTorch pipeline.
 
 ``python -m spark3r_kernels bench [--cases ...] [--backends triton cuda] [--out DIR]`` prints the table for
 the current card, appends every number to ``DIR/results.csv`` (card, versions, date) and writes
-``DIR/time_vs_frames.png``. On a CPU it runs a small version of the same table (reference backend).
+``DIR/time_vs_frames.png`` (that plot needs matplotlib: without it the command says how to get it). On a CPU
+it runs a small version of the same table (reference backend).
 """
 
 from __future__ import annotations
@@ -22,8 +23,10 @@ from .benchmark import (
     attention_flops,
     environment,
     matching_flops,
+    matplotlib_available,
     measure_ceilings,
     plot_time_vs_frames,
+    plots_skipped,
     time_ms,
 )
 from .reference import kept_frames
@@ -166,7 +169,7 @@ def _print_table(rows: list[ResultRow], ceilings) -> None:
         gb = "" if math.isnan(r.gbps) else f"{r.gbps:7.0f}"
         mem = "" if math.isnan(r.peak_extra_gib) else f"{r.peak_extra_gib:8.2f}"
         print(f"{r.frames:>5} {r.r_q:>3} {r.r_kv:>4}  {r.op:<11} {r.impl:<34} {r.ms:9.2f} {tf:>7} {gb:>7} {mem:>8}")
-    print(f"ceilings: matmul {ceilings.matmul_tflops:.0f} TF/s, copy {ceilings.copy_gbps:.0f} GB/s (measured)")
+    print(f"ceilings: matmul {ceilings.matmul_tflops:.3g} TF/s, copy {ceilings.copy_gbps:.3g} GB/s (measured)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -246,8 +249,13 @@ def main(argv: list[str] | None = None) -> int:
         },
     )
     e2e = [r for r in rows if r.op == "end-to-end"]
-    plot_time_vs_frames(e2e, f"{args.out}/time_vs_frames.png", f"{env['card']}, {str(dtype)[6:]}, H={heads}")
-    print(f"wrote {args.out}/results.csv and {args.out}/time_vs_frames.png")
+    png = f"{args.out}/time_vs_frames.png"
+    if matplotlib_available():
+        plot_time_vs_frames(e2e, png, f"{env['card']}, {str(dtype)[6:]}, H={heads}")
+        print(f"wrote {args.out}/results.csv and {png}")
+    else:
+        print(f"wrote {args.out}/results.csv")
+        print(plots_skipped([png]))
     return 0
 
 

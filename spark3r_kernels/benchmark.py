@@ -1,13 +1,16 @@
 """One benchmark harness: timing, FLOP and byte counts, measured ceilings, CSV rows and a PNG plot.
 
 Used by ``python -m spark3r_kernels bench``, the scripts in ``bench/`` and the demo. Times are medians
-of CUDA-event timings on GPUs (``triton.testing.do_bench``) and of wall-clock loops on CPUs.
+of CUDA-event timings on GPUs (``triton.testing.do_bench`` when Triton is installed, else an equivalent
+event loop) and of wall-clock loops on CPUs. Plots need matplotlib, which is optional: without it the
+commands write their CSV and say how to get the PNG (:func:`matplotlib_available`, :data:`PLOT_INSTALL_HINT`).
 """
 
 from __future__ import annotations
 
 import csv
 import datetime as _dt
+import importlib
 import math
 import os
 import platform
@@ -20,6 +23,7 @@ from pathlib import Path
 import torch
 
 __all__ = [
+    "PLOT_INSTALL_HINT",
     "Ceilings",
     "ResultRow",
     "append_csv",
@@ -27,10 +31,30 @@ __all__ = [
     "device_name",
     "environment",
     "matching_flops",
+    "matplotlib_available",
     "measure_ceilings",
     "plot_time_vs_frames",
+    "plots_skipped",
     "time_ms",
 ]
+
+PLOT_INSTALL_HINT = 'pip install matplotlib  (or: pip install "spark3r_kernels[plot]")'
+
+
+def matplotlib_available() -> bool:
+    """Whether matplotlib can be imported. It is an optional dependency (the ``plot`` extra): the commands
+    compute and write every number to CSV without it and only skip the PNG files."""
+    try:
+        importlib.import_module("matplotlib")
+    except ImportError:
+        return False
+    return True
+
+
+def plots_skipped(paths: list[str | Path]) -> str:
+    """The line a command prints instead of writing ``paths`` when matplotlib is missing."""
+    names = ", ".join(str(p) for p in paths)
+    return f"matplotlib is not installed: skipped {names} (every number is in the CSV). For plots: {PLOT_INSTALL_HINT}"
 
 
 def device_name(device: torch.device | str) -> str:
@@ -52,7 +76,7 @@ def environment(device: torch.device | str) -> dict[str, str]:
         import triton
 
         env["triton"] = triton.__version__
-    except ImportError:  # pragma: no cover - triton is a dependency
+    except ImportError:  # the reference backend runs without Triton (an optional extra)
         env["triton"] = "-"
     return env
 
@@ -60,9 +84,10 @@ def environment(device: torch.device | str) -> dict[str, str]:
 def time_ms(fn: Callable[[], object], *, device: torch.device | str, warmup: int = 3, rep: int = 10) -> float:
     """Median time of ``fn()`` in milliseconds (after warm-up).
 
-    On CUDA: ``triton.testing.do_bench`` (CUDA events, L2 flushed) for ordinary ops; ops slower than
-    50 ms (dense attention over long videos) are timed as the median of 3 event-timed calls after one
-    warm-up call instead, so a 20 s call is not repeated for seconds of "rep" budget.
+    On CUDA: ``triton.testing.do_bench`` (CUDA events, L2 flushed; :func:`_event_bench` when Triton is not
+    installed) for ordinary ops; ops slower than 50 ms (dense attention over long videos) are timed as the
+    median of 3 event-timed calls after one warm-up call instead, so a 20 s call is not repeated for seconds
+    of "rep" budget.
     """
     device = torch.device(device)
     if device.type == "cuda":
@@ -83,8 +108,10 @@ def time_ms(fn: Callable[[], object], *, device: torch.device | str, warmup: int
                 end.synchronize()
                 samples.append(start.elapsed_time(end))
             return statistics.median(samples)
-        import triton.testing
-
+        try:
+            import triton.testing
+        except ImportError:
+            return _event_bench(fn, first_ms=first)
         return float(triton.testing.do_bench(fn, warmup=25, rep=100, return_mode="median"))
     for _ in range(warmup):
         fn()
@@ -94,6 +121,22 @@ def time_ms(fn: Callable[[], object], *, device: torch.device | str, warmup: int
         fn()
         samples.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(samples)
+
+
+def _event_bench(fn: Callable[[], object], *, first_ms: float, rep_ms: float = 100.0) -> float:
+    """Median of CUDA-event-timed calls filling about ``rep_ms``, with L2 flushed before each call (what
+    ``triton.testing.do_bench`` does), for machines without Triton."""
+    flush = torch.empty(256 << 20, dtype=torch.int8, device="cuda")
+    n = max(5, min(1000, int(rep_ms / max(first_ms, 1e-3))))
+    starts = [torch.cuda.Event(enable_timing=True) for _ in range(n)]
+    ends = [torch.cuda.Event(enable_timing=True) for _ in range(n)]
+    for i in range(n):
+        flush.zero_()
+        starts[i].record()
+        fn()
+        ends[i].record()
+    torch.cuda.synchronize()
+    return statistics.median(s.elapsed_time(e) for s, e in zip(starts, ends, strict=True))
 
 
 def attention_flops(batch: int, heads: int, q_len: int, kv_len: int, head_dim: int) -> float:
@@ -172,13 +215,14 @@ def append_csv(path: str | Path, rows: list[ResultRow], env: dict[str, str]) -> 
 
 
 def plot_time_vs_frames(rows: list[ResultRow], path: str | Path, title: str) -> None:
-    """Log-log time vs frames, one line per ``impl`` of the end-to-end op."""
-    import matplotlib
+    """Log-log time vs frames, one line per ``impl`` of the end-to-end op (needs matplotlib)."""
+    # The object API with the Agg canvas: no pyplot, so the caller's matplotlib backend is untouched.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig = Figure(figsize=(6.4, 4.2))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
     for impl in dict.fromkeys(r.impl for r in rows):
         pts = sorted((r.frames, r.ms) for r in rows if r.impl == impl and math.isfinite(r.ms))
         if pts:
@@ -193,4 +237,3 @@ def plot_time_vs_frames(rows: list[ResultRow], path: str | Path, title: str) -> 
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
-    plt.close(fig)

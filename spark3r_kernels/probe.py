@@ -11,13 +11,15 @@ preset, the others get ``multiplier * r_kv``.
 ``run(model)`` runs the user's model on probing data (wrap it in ``torch.no_grad()`` as inference does) and
 returns whatever ``error(output, reference)`` needs; ``reference`` is ``run(model)`` without acceleration,
 computed once (ignore it when the metric compares to ground truth). Writes ``sensitivity.csv``,
-``sensitivity.png`` (bars per layer and the threshold line, like the paper's Figure 5) and ``preset.txt``.
+``sensitivity.png`` (bars per layer and the threshold line, like the paper's Figure 5; needs matplotlib, else
+a warning says how to get it) and ``preset.txt``.
 """
 
 from __future__ import annotations
 
 import csv
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +27,7 @@ from typing import Any
 
 from torch import nn
 
+from .benchmark import matplotlib_available, plots_skipped
 from .integrations import accelerate, find_layout
 from .schedule import Preset
 
@@ -53,7 +56,7 @@ class ProbeResult:
     multiplier : int
         ``l`` of the resulting preset.
     paths : dict[str, Path]
-        Files written (``csv``, ``png``, ``preset``), empty without ``out``.
+        Files written (``csv``, ``png``, ``preset``; no ``png`` without matplotlib), empty without ``out``.
     """
 
     family: str
@@ -206,7 +209,11 @@ def probe_layer_sensitivity(
 
 
 def write_probe(result: ProbeResult, out: str | Path) -> dict[str, Path]:
-    """Write ``sensitivity.csv``, ``sensitivity.png`` and ``preset.txt`` under ``out``; returns their paths."""
+    """Write ``sensitivity.csv``, ``sensitivity.png`` and ``preset.txt`` under ``out``; returns their paths.
+
+    Without matplotlib the PNG is skipped (a ``UserWarning`` says how to install it) and ``"png"`` is not in
+    the returned dict.
+    """
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     paths = {"csv": folder / "sensitivity.csv", "png": folder / "sensitivity.png", "preset": folder / "preset.txt"}
@@ -223,7 +230,10 @@ def write_probe(result: ProbeResult, out: str | Path) -> dict[str, Path]:
         f"# {result.family}: layers whose ratio exceeds {result.threshold}x when raised from r_kv="
         f"{result.base_r_kv} to {result.probe_r_kv}\n{result.preset_code()}\n"
     )
-    _plot(result, paths["png"])
+    if matplotlib_available():
+        _plot(result, paths["png"])
+    else:
+        warnings.warn(plots_skipped([paths.pop("png")]), UserWarning, stacklevel=2)
     return paths
 
 

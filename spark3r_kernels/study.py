@@ -7,6 +7,8 @@ video-like tokens (:mod:`spark3r_kernels.synthetic`).
    matched globally (``group_size = num_frames``, the paper's Figure 3).
 
 Writes ``error_vs_reduction.{csv,png}`` and ``merge_distance.{csv,png}`` under ``--out`` and prints a table.
+The PNG files need matplotlib (``pip install "spark3r_kernels[plot]"``); without it only the CSV files are
+written and the command says how to get the plots.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from pathlib import Path
 import torch
 
 from .api import asym_sdpa, plan_merge
+from .benchmark import matplotlib_available, plots_skipped
 from .synthetic import video_like_qkv
 
 __all__ = ["ReductionPoint", "error_vs_reduction", "main", "merge_distances"]
@@ -225,11 +228,18 @@ def main(argv: list[str] | None = None) -> int:
         w.writerow(["distance", "merges", "fraction"])
         for d, c in enumerate(counts):
             w.writerow([d, c, f"{c / total:.6g}"])
-    _plot_errors(points, out / "error_vs_reduction.png")
-    _plot_distances(counts, out / "merge_distance.png", S, args.merge_r_q)
+    pngs = [out / "error_vs_reduction.png", out / "merge_distance.png"]
+    plotted = matplotlib_available()
+    if plotted:
+        _plot_errors(points, pngs[0])
+        _plot_distances(counts, pngs[1], S, args.merge_r_q)
 
     print(f"study: S={S} frames, P={P} tokens/frame, H={args.heads}, D={args.head_dim}, {args.dtype}, {device}")
-    print(f"files in {out}/: error_vs_reduction.csv/.png, merge_distance.csv/.png")
+    if plotted:
+        print(f"files in {out}/: error_vs_reduction.csv/.png, merge_distance.csv/.png")
+    else:
+        print(f"files in {out}/: error_vs_reduction.csv, merge_distance.csv")
+        print(plots_skipped(pngs))
     print(f"global merges (r_q={args.merge_r_q}): {int(dist.numel())} pairs; ", end="")
     if dist.numel():
         near = (dist <= 3).float().mean().item()

@@ -5,6 +5,7 @@ first imported, so it is set here, before any test imports spark3r_kernels.
 """
 
 import os
+import sys
 
 import torch
 
@@ -17,3 +18,11 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+@pytest.fixture
+def no_matplotlib(monkeypatch) -> None:
+    """Make ``import matplotlib`` (and every submodule) fail as on a plain ``pip install``."""
+    for name in [m for m in sys.modules if m == "matplotlib" or m.startswith("matplotlib.")]:
+        monkeypatch.setitem(sys.modules, name, None)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)

@@ -14,7 +14,7 @@ from helpers import build_da3_small
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import current_context, find_layout
-from spark3r_kernels.probe import probe_layer_sensitivity
+from spark3r_kernels.probe import ProbeResult, probe_layer_sensitivity, write_probe
 
 pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.sh")
 
@@ -102,3 +102,16 @@ def test_probe_argument_errors(model, images):
         probe_layer_sensitivity(model, _run(images), _rel_error, base_r_kv=2, probe_r_kv=4, layers=[7])
     with pytest.raises(RuntimeError, match="never reached"):
         probe_layer_sensitivity(model, lambda m: torch.zeros(1), lambda o, r: 0.0, base_r_kv=2, probe_r_kv=4)
+
+
+def test_write_probe_without_matplotlib_keeps_csv_and_preset(tmp_path, no_matplotlib):
+    result = ProbeResult(
+        family="da3", num_layers=4, skipped=(), base_r_kv=2, probe_r_kv=6, base_error=0.5,
+        errors={0: 0.5, 1: 0.6, 2: 0.51, 3: 0.9}, threshold=1.05, multiplier=3, paths={},
+    )  # fmt: skip
+    with pytest.warns(UserWarning, match="pip install matplotlib"):
+        paths = write_probe(result, tmp_path)
+    assert sorted(paths) == ["csv", "preset"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["preset.txt", "sensitivity.csv"]
+    assert result.high == (1, 3)
+    assert "high=(1, 3)" in (tmp_path / "preset.txt").read_text()

@@ -35,6 +35,19 @@ def test_study_writes_csv_and_png(tmp_path, capsys):
     assert "Q only" in capsys.readouterr().out
 
 
+def test_study_without_matplotlib_writes_the_csv_and_says_how_to_plot(tmp_path, capsys, no_matplotlib):
+    from spark3r_kernels.benchmark import matplotlib_available
+
+    assert not matplotlib_available()
+    assert main([*ARGS, "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["error_vs_reduction.csv", "merge_distance.csv"]
+    with (tmp_path / "error_vs_reduction.csv").open() as f:
+        assert len(list(csv.DictReader(f))) == 9
+    text = capsys.readouterr().out
+    assert "matplotlib is not installed" in text and "pip install matplotlib" in text
+    assert "Q only" in text  # the table is still printed
+
+
 def test_kv_reduction_hurts_less_than_query_reduction():
     # The paper's asymmetry on redundant video-like tokens, at the same factor.
     q, k, v = video_like_qkv(1, 2, 20, 5 + 64, 16, seed=3)
@@ -51,7 +64,7 @@ def test_merge_distances_match_the_reference_matching():
     got = merge_distances(q, num_frames=S, r_q=2, num_special=special, backend="torch")
     layout = merge_layout(num_frames=S, tokens_per_frame=P, r_q=2, num_special=special, group_size=S)
     metric = q.transpose(1, 2).flatten(2)
-    _, best = cosine_matches(metric, layout)
+    best = cosine_matches(metric, layout)[1]
     t2r = plan_merge(q, num_frames=S, r_q=2, num_special=special, group_size=S, backend="torch").token_to_row[0]
     src, best = layout.src_index, best[0]
     merged = t2r[src] == t2r[best]
