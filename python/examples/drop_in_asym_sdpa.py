@@ -61,7 +61,8 @@ def main() -> None:
     print(f"vggt layer 0 (r_kv={sk.layer_r_kv('vggt', 0, r_kv)}): relative error {rel(layer0):.3e}")
     t_exact = median_ms(lambda: F.scaled_dot_product_attention(q, k, v), device)
     t_asym = median_ms(lambda: sk.asym_sdpa(q, k, v, num_frames=S), device)
-    print(f"SDPA {t_exact:.2f} ms, asym_sdpa {t_asym:.2f} ms (median)")
+    noisy = "" if device.type == "cuda" else "; CPU timings are noisy and say little about GPU speed"
+    print(f"SDPA {t_exact:.2f} ms, asym_sdpa {t_asym:.2f} ms (median of 5{noisy})")
 
 
 if __name__ == "__main__":
