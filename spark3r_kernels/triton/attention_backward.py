@@ -386,8 +386,9 @@ def _check_common(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, num_frames:
             f"supported: {SUPPORTED_HEAD_DIMS}"
         )
     if q.dtype not in (torch.float16, torch.bfloat16, torch.float32) or not (q.dtype == k.dtype == v.dtype):
-        raise TypeError(f"q, k, v must share one dtype among float16, bfloat16, float32, got {q.dtype}, {k.dtype}, "
-                        f"{v.dtype}")
+        raise TypeError(
+            f"q, k, v must share one dtype among float16, bfloat16, float32, got {q.dtype}, {k.dtype}, {v.dtype}"
+        )
     N = k.shape[2]
     if isinstance(num_frames, bool) or not isinstance(num_frames, int) or num_frames < 1 or N % num_frames:
         raise ValueError(f"num_frames must be a positive int dividing k's N={N}, got {num_frames!r}")

@@ -1,0 +1,391 @@
+"""Backward of the fused path vs autograd through the reference (CPU: Triton interpreter, float32/float16).
+
+Every gradient is checked by flash-attention's 2x rule: its error vs autograd through the reference in fp32
+is at most twice the error of autograd through the reference run in the kernel's dtype, plus ATOL. Kernel
+outputs are written into NaN-poisoned tensors; pruned frames' K/V rows hold NaN/Inf, so any of them reaching
+a gradient fails the test, and their dK/dV rows must be exactly zero.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import assert_within_2x, poison_like
+
+from spark3r_kernels import reference as ref
+from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
+from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
+
+ab = pytest.importorskip("spark3r_kernels.triton.attention_backward")
+mb = pytest.importorskip("spark3r_kernels.triton.merge_backward")
+fused = pytest.importorskip("spark3r_kernels.autograd_fused")
+
+DTYPES = [torch.float32, torch.float16]
+NS, HW = 5, (4, 4)  # P = 5 + 4*4 = 21: not a multiple of the 16-row interpreter tiles (every frame has a tail)
+P = NS + HW[0] * HW[1]
+
+
+def _qkv(B, H, S, D, dtype, device, *, packed=False, seed=0, P=P):
+    return video_like_qkv(B, H, S, P, D, dtype=dtype, packed=packed, seed=seed, device=device)
+
+
+def _poison_pruned(x: torch.Tensor, num_frames: int, r_kv: int) -> torch.Tensor:
+    """A copy of k or v (same strides) whose pruned frames hold NaN and Inf: they must never matter."""
+    y = torch.empty_strided(x.shape, x.stride(), dtype=x.dtype, device=x.device).copy_(x)
+    frames = y.unflatten(2, (num_frames, -1))
+    for f in range(num_frames):
+        if f % r_kv:
+            frames[:, :, f] = float("nan") if f % 2 else float("inf")
+    return y
+
+
+def _pruned_rows(N: int, num_frames: int, r_kv: int) -> torch.Tensor:
+    P_ = N // num_frames
+    return (torch.arange(N) // P_) % r_kv != 0
+
+
+def _reference_grads(q, k, v, dout, *, num_frames, r_kv, scale, dtype):
+    """Autograd through the reference in ``dtype`` (kept frames gathered first: pruned rows are NaN)."""
+    leaves = [t.detach().to(dtype).requires_grad_() for t in (q, k, v)]
+    out = ref.frame_stride_attention(*leaves, num_frames=num_frames, r_kv=r_kv, scale=scale)
+    out.backward(dout.to(dtype))
+    return out.detach(), [t.grad for t in leaves]
+
+
+def _lse(q, k, *, num_frames, r_kv, scale):
+    kk = ref.kept_frames(k.float(), num_frames, r_kv)
+    return torch.logsumexp(scale * q.float() @ kk.transpose(-1, -2), dim=-1)
+
+
+def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, what=""):
+    """Kernel gradients (poisoned outputs, NaN in pruned frames) vs the reference by the 2x rule."""
+    D = q.shape[-1]
+    scale = D**-0.5 if scale is None else scale
+    gen = torch.Generator(device=q.device).manual_seed(seed)
+    dout = torch.randn(q.shape, generator=gen, device=q.device).to(q.dtype)
+    out_hi, (dq_hi, dk_hi, dv_hi) = _reference_grads(
+        q, k, v, dout, num_frames=num_frames, r_kv=r_kv, scale=scale, dtype=torch.float32
+    )
+    out_lo, (dq_lo, dk_lo, dv_lo) = _reference_grads(
+        q, k, v, dout, num_frames=num_frames, r_kv=r_kv, scale=scale, dtype=q.dtype
+    )
+    kp, vp = _poison_pruned(k, num_frames, r_kv), _poison_pruned(v, num_frames, r_kv)
+    lse = _lse(q, k, num_frames=num_frames, r_kv=r_kv, scale=scale)
+    dq, dk, dv = (poison_like(torch.empty(t.shape, dtype=q.dtype, device=q.device)) for t in (q, k, v))
+    got = ab.frame_stride_attention_backward(
+        q, kp, vp, out_lo, dout, lse, num_frames=num_frames, r_kv=r_kv, scale=scale, dq=dq, dk=dk, dv=dv
+    )
+    assert got[0] is dq and got[1] is dk and got[2] is dv
+    pruned = _pruned_rows(k.shape[2], num_frames, r_kv).to(q.device)
+    assert (dk[:, :, pruned] == 0).all() and (dv[:, :, pruned] == 0).all(), f"{what}: pruned rows not zero"
+    assert_within_2x(dq, dq_hi, dq_lo, f"{what} dq")
+    assert_within_2x(dk, dk_hi, dk_lo, f"{what} dk")
+    assert_within_2x(dv, dv_hi, dv_lo, f"{what} dv")
+    return dq, dk, dv
+
+
+# ----------------------------------------------------------------------------- attention backward
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("r_kv", [1, 2, 3])
+def test_attention_backward_every_r_kv(device, dtype, r_kv):
+    # S = 5 with r_kv = 2 or 3: the last kept frame is followed by fewer than r_kv - 1 pruned frames (or none);
+    # Lq = 37 is not a multiple of the query tile; P = 21 leaves a tail tile in every frame.
+    B, H, S, D = 2, 2, 5, 32
+    q, k, v = _qkv(B, H, S, D, dtype, device, seed=r_kv)
+    _check_attention_backward(q[:, :, 4:41], k, v, num_frames=S, r_kv=r_kv, what=f"r_kv={r_kv}")
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_attention_backward_packed_qkv_views(device, dtype):
+    # VGGT layout: q, k, v are views of one (B, N, 3, H, D) buffer (token stride 3*H*D); q also subsampled.
+    B, H, S, D = 2, 2, 4, 32
+    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=5)
+    assert v.stride(2) == 3 * H * D and not v.is_contiguous()
+    _check_attention_backward(q[:, :, ::3], k, v, num_frames=S, r_kv=3, what="packed")
+
+
+def test_attention_backward_last_frame_kept_with_no_pruned_after(device):
+    # S = 7, r_kv = 3: kept frames 0, 3, 6; frame 6 is the last frame of the sequence.
+    q, k, v = _qkv(1, 1, 7, 32, torch.float32, device, seed=6)
+    _check_attention_backward(q[:, :, :23], k, v, num_frames=7, r_kv=3)
+
+
+@pytest.mark.parametrize("P_", [16, 9])  # an exact multiple of the tile (no tail branch); shorter than a tile
+def test_attention_backward_frame_length_vs_tile(device, P_):
+    q, k, v = _qkv(1, 2, 4, 32, torch.float16, device, seed=7, P=P_)
+    _check_attention_backward(q, k, v, num_frames=4, r_kv=2, what=f"P={P_}")
+
+
+def test_attention_backward_single_frame_and_r_kv_past_the_end(device):
+    q, k, v = _qkv(1, 1, 1, 32, torch.float32, device, seed=8)
+    _check_attention_backward(q, k, v, num_frames=1, r_kv=1)
+    q, k, v = _qkv(1, 1, 3, 32, torch.float32, device, seed=8)
+    _check_attention_backward(q[:, :, :30], k, v, num_frames=3, r_kv=5, what="frame 0 only")
+
+
+@pytest.mark.parametrize("D", [64, 128])
+def test_attention_backward_head_dims(device, D):
+    q, k, v = _qkv(1, 1, 3, D, torch.float32, device, seed=D)
+    _check_attention_backward(q[:, :, :20], k, v, num_frames=3, r_kv=2, what=f"D={D}")
+
+
+@pytest.mark.parametrize("scale", [0.3, -0.2])
+def test_attention_backward_given_scale(device, scale):
+    q, k, v = _qkv(1, 2, 4, 32, torch.float32, device, seed=9)
+    _check_attention_backward(q[:, :, :30], k, v, num_frames=4, r_kv=2, scale=scale, what=f"scale={scale}")
+
+
+def test_attention_backward_is_deterministic_and_skips_unneeded_kernels(device):
+    q, k, v = _qkv(1, 2, 5, 32, torch.float32, device, seed=10)
+    q = q[:, :, :40]
+    kw = dict(num_frames=5, r_kv=2, scale=32**-0.5)
+    out = ref.frame_stride_attention(q, k, v, **kw)
+    dout = torch.randn_like(out)
+    lse = _lse(q, k, **kw)
+    a = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw)
+    b = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw)
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    dq, dk, dv = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw, compute_dkdv=False)
+    assert dk is None and dv is None and torch.equal(dq, a[0])
+    dq, dk, dv = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw, compute_dq=False)
+    assert dq is None and torch.equal(dk, a[1]) and torch.equal(dv, a[2])
+
+
+def test_attention_backward_no_queries_gives_zero_kv_grads(device):
+    q, k, v = _qkv(1, 1, 2, 32, torch.float32, device)
+    q0 = q[:, :, :0]
+    dq, dk, dv = ab.frame_stride_attention_backward(
+        q0, k, v, q0, q0, torch.empty(1, 1, 0), num_frames=2, r_kv=1, scale=0.1, dk=poison_like(k), dv=poison_like(v)
+    )
+    assert dq.shape == q0.shape and (dk == 0).all() and (dv == 0).all()
+
+
+def test_attention_backward_bad_inputs_name_the_argument(device):
+    q, k, v = _qkv(1, 1, 2, 32, torch.float32, device)
+    lse = torch.zeros(1, 1, q.shape[2])
+    with pytest.raises(ValueError, match=r"lse must be"):
+        ab.frame_stride_attention_backward(q, k, v, q, q, lse[..., :3], num_frames=2, r_kv=1, scale=0.1)
+    with pytest.raises(ValueError, match=r"head dim"):
+        q48 = torch.zeros(1, 1, 4, 48)
+        ab.frame_stride_attention_backward(q48, q48, q48, q48, q48, lse[..., :4], num_frames=2, r_kv=1, scale=0.1)
+    with pytest.raises(ValueError, match=r"dk must be"):
+        ab.frame_stride_attention_backward(q, k, v, q, q, lse, num_frames=2, r_kv=1, scale=0.1, dk=k.half())
+    with pytest.raises(ValueError, match=r"num_frames"):
+        ab.frame_stride_attention_backward(q, k, v, q, q, lse, num_frames=5, r_kv=1, scale=0.1)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_lse_kernel_matches_logsumexp(device, dtype):
+    q, k, _ = _qkv(2, 2, 5, 32, dtype, device, packed=True, seed=11)
+    q = q[:, :, 3:40]
+    kp = _poison_pruned(k, 5, 2)
+    got = ab.frame_stride_lse(q, kp, num_frames=5, r_kv=2, scale=0.2)
+    expected = _lse(q, k, num_frames=5, r_kv=2, scale=0.2)
+    assert got.dtype == torch.float32 and got.shape == expected.shape
+    torch.testing.assert_close(got, expected, atol=2e-5, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- merge / unmerge backward
+def _plan(B: int, S: int, *, G: int = 2, r_q: int = 2, seed: int = 0) -> MergePlan:
+    layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, group_size=G)
+    metric = video_like_tokens(B, S, P, 24, seed=seed)
+    plan = plan_from_matches(*ref.cosine_matches(metric, layout)[:2], layout)
+    assert plan.num_rows < plan.num_tokens
+    return plan
+
+
+def _plan_with_empty_rows() -> MergePlan:
+    """Batch element 1 has fewer rows than ``num_rows`` (its trailing rows are empty), as SPEC 3b allows."""
+    base = _plan(2, 3, G=3)
+    t2r = base.token_to_row.clone()
+    t2r[1] = torch.clamp(t2r[1], max=base.num_rows - 4)  # rows R-3 .. R-1 of element 1 get no member
+    return MergePlan(t2r, base.num_rows, base.layout)
+
+
+def _tokens(plan: MergePlan, form: str, dtype: torch.dtype, device) -> torch.Tensor:
+    B, N = plan.batch_size, plan.num_tokens
+    if form == "packed":
+        q, _, _ = video_like_qkv(B, 2, N // P, P, 16, dtype=dtype, packed=True, seed=3, device=device)
+        return q
+    if form == "bnc":  # non-contiguous channel view, wider than one 128-channel chunk
+        return video_like_tokens(B, N // P, P, 160, dtype=dtype, seed=3, device=device)[..., 7:150]
+    raise ValueError(form)
+
+
+def _rows_like(plan: MergePlan, x: torch.Tensor, seed: int) -> torch.Tensor:
+    shape = list(x.shape)
+    shape[2 if x.dim() == 4 else 1] = plan.num_rows
+    gen = torch.Generator(device=x.device).manual_seed(seed)
+    return torch.randn(shape, generator=gen, device=x.device).to(x.dtype)
+
+
+def _vjp(fn, x: torch.Tensor, g: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    leaf = x.detach().to(dtype).requires_grad_()
+    fn(leaf).backward(g.to(dtype))
+    return leaf.grad
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("form", ["packed", "bnc"])
+def test_merge_backward_vs_reference(device, dtype, form):
+    plan = _plan(2, 5).to(device)  # groups of 2 frames, short last group (frame 4)
+    x = _tokens(plan, form, dtype, device)
+    g = _rows_like(plan, x, seed=1)
+    hi = _vjp(lambda t: ref.merge(t, plan), x, g, torch.float32)
+    lo = _vjp(lambda t: ref.merge(t, plan), x, g, dtype)
+    out = poison_like(torch.empty(hi.shape, dtype=dtype, device=device))
+    got = mb.merge_backward(g, plan, out=out)
+    assert got is out
+    assert_within_2x(got, hi, lo, "merge backward")
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("form", ["packed", "bnc"])
+def test_unmerge_backward_vs_reference(device, dtype, form):
+    plan = _plan(2, 5, r_q=4).to(device)
+    g = _tokens(plan, form, dtype, device)  # a gradient of unmerge's output: token-shaped
+    y = _rows_like(plan, g, seed=2)
+    hi = _vjp(lambda t: ref.unmerge(t, plan), y, g, torch.float32)
+    lo = _vjp(lambda t: ref.unmerge(t, plan), y, g, dtype)
+    out = poison_like(torch.empty(hi.shape, dtype=dtype, device=device))
+    got = mb.unmerge_backward(g, plan, out=out)
+    assert got is out
+    assert_within_2x(got, hi, lo, "unmerge backward")
+    again = mb.unmerge_backward(g, plan)
+    assert torch.equal(again, got)  # CSR order: bitwise reproducible
+
+
+def test_unmerge_backward_empty_rows_are_zero_and_merge_backward_skips_them(device):
+    plan = _plan_with_empty_rows().to(device)
+    assert (plan.row_counts[1, -3:] == 0).all()
+    g = _tokens(plan, "packed", torch.float32, device)
+    grad_y = mb.unmerge_backward(g, plan, out=poison_like(_rows_like(plan, g, 0)))
+    assert (grad_y[1, :, -3:] == 0).all()
+    expected = _vjp(lambda t: ref.unmerge(t, plan), _rows_like(plan, g, 0), g, torch.float32)
+    torch.testing.assert_close(grad_y, expected, atol=1e-5, rtol=1e-5)
+    gy = _rows_like(plan, g, 4)
+    gx = mb.merge_backward(gy, plan, out=poison_like(g.contiguous()))
+    t2r = plan.token_to_row
+    counts = plan.row_counts.gather(1, t2r).to(torch.float32)
+    expected = torch.gather(gy, 2, t2r[:, None, :, None].expand_as(g)) / counts[:, None, :, None]
+    torch.testing.assert_close(gx, expected, atol=1e-6, rtol=1e-6)
+
+
+def test_merge_backward_bad_inputs(device):
+    plan = _plan(1, 3).to(device)
+    with pytest.raises(ValueError, match=r"does not fit the plan"):
+        mb.merge_backward(torch.zeros(1, 2, plan.num_rows + 1, 8, device=device), plan)
+    with pytest.raises(TypeError, match=r"plan must be"):
+        mb.unmerge_backward(torch.zeros(1, 2, plan.num_tokens, 8, device=device), "plan")
+
+
+# ----------------------------------------------------------------------------- autograd functions
+def _asym_reference(q, k, v, plan, *, num_frames, r_kv, scale):
+    y = ref.frame_stride_attention(ref.merge(q, plan), k, v, num_frames=num_frames, r_kv=r_kv, scale=scale)
+    return ref.unmerge(y, plan)
+
+
+def _check_fused_train(device, dtype, r_kv, junk: float):
+    # B = 2, packed qkv, S = 5 in groups of 2 (short last group), r_q = 2.
+    B, H, S, D = 2, 2, 5, 32
+    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=12)
+    plan = _plan(B, S, seed=4).to(device)
+    scale = D**-0.5
+    gen = torch.Generator(device=device).manual_seed(13)
+    dout = torch.randn(q.shape, generator=gen, device=device).to(dtype)
+
+    def grads(fn, cast):
+        leaves = [t.detach().to(cast).requires_grad_() for t in (q, k, v)]
+        out = fn(*leaves)
+        out.backward(dout.to(cast))
+        return out.detach(), [t.grad for t in leaves]
+
+    kw = dict(num_frames=S, r_kv=r_kv, scale=scale)
+    out_hi, g_hi = grads(lambda a, b, c: _asym_reference(a, b, c, plan, **kw), torch.float32)
+    out_lo, g_lo = grads(lambda a, b, c: _asym_reference(a, b, c, plan, **kw), dtype)
+    # The fused run sees ``junk`` in the pruned frames' K/V of the very same packed buffer.
+    qkv = torch.stack([q, k, v]).permute(1, 3, 0, 2, 4).contiguous()  # (B, N, 3, H, D)
+    frames = qkv.unflatten(1, (S, P))
+    for f in range(S):
+        if f % r_kv:
+            frames[:, f, :, 1:] = junk
+    qkv.requires_grad_()
+    qf, kf, vf = qkv.permute(2, 0, 3, 1, 4).unbind(0)
+    out = fused.asym_sdpa_fused_train(qf, kf, vf, plan, **kw)
+    assert_within_2x(out.detach(), out_hi, out_lo, "forward")
+    out.backward(dout)
+    gq, gk, gv = qkv.grad.permute(2, 0, 3, 1, 4).unbind(0)
+    pruned = _pruned_rows(S * P, S, r_kv).to(device)
+    assert (gk[:, :, pruned] == 0).all() and (gv[:, :, pruned] == 0).all()
+    for name, got, hi, lo in zip("qkv", (gq, gk, gv), g_hi, g_lo, strict=True):
+        assert_within_2x(got, hi, lo, f"d{name}")
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("r_kv", [1, 3])
+def test_asym_sdpa_fused_train_gradients(device, dtype, r_kv):
+    # Large finite values in the pruned frames: any leak into an output or gradient shows as a large error.
+    _check_fused_train(device, dtype, r_kv, junk=300.0)
+
+
+@pytest.mark.skipif(
+    not fused._forward_returns_lse(),
+    reason="the fused forward in this checkout predates return_lse and its NaN-safe tail (BRIEF contract 3)",
+)
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_asym_sdpa_fused_train_nan_in_pruned_frames(device, dtype):
+    _check_fused_train(device, dtype, 2, junk=float("nan"))
+
+
+def test_fused_train_identity_plan_and_partial_requires_grad(device):
+    from spark3r_kernels.plan import identity_plan
+
+    B, H, S, D = 1, 2, 4, 32
+    q, k, v = _qkv(B, H, S, D, torch.float32, device, seed=14)
+    plan = identity_plan(B, S * P, device)
+    qg = q.clone().requires_grad_()
+    out = fused.asym_sdpa_fused_train(qg, k, v, plan, num_frames=S, r_kv=2)
+    out.sum().backward()
+    qr = q.clone().requires_grad_()
+    ref.frame_stride_attention(qr, k, v, num_frames=S, r_kv=2, scale=D**-0.5).sum().backward()
+    torch.testing.assert_close(qg.grad, qr.grad, atol=1e-5, rtol=1e-5)
+    # Only v requires grad: the dQ kernel is skipped, dv still right.
+    vg = v.clone().requires_grad_()
+    fused.frame_stride_attention_fused_train(q, k, vg, num_frames=S, r_kv=2).sum().backward()
+    vr = v.clone().requires_grad_()
+    ref.frame_stride_attention(q, k, vr, num_frames=S, r_kv=2, scale=D**-0.5).sum().backward()
+    torch.testing.assert_close(vg.grad, vr.grad, atol=1e-5, rtol=1e-5)
+
+
+def test_fused_train_supported(device):
+    q = torch.zeros(1, 1, 4, 32, device=device)
+    assert fused.fused_train_supported(q, q, q) == (device.type == "cuda" or _interpreter_on())
+    assert not fused.fused_train_supported(q[..., :24], q[..., :24], q[..., :24])
+    assert not fused.fused_train_supported(q, q.half(), q)
+
+
+def _interpreter_on() -> bool:
+    import os
+
+    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
+
+
+# ----------------------------------------------------------------------------- gradcheck of the reference
+def test_gradcheck_reference_ops_float64():
+    torch.manual_seed(0)
+    S, D = 2, 3
+    plan = _plan(1, S, G=2)
+    N, R = plan.num_tokens, plan.num_rows
+    q = torch.randn(1, 1, N, D, dtype=torch.float64, requires_grad=True)
+    k = torch.randn(1, 1, N, D, dtype=torch.float64, requires_grad=True)
+    v = torch.randn(1, 1, N, D, dtype=torch.float64, requires_grad=True)
+    y = torch.randn(1, 1, R, D, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: ref.merge(t, plan), (q,))
+    assert torch.autograd.gradcheck(lambda t: ref.unmerge(t, plan), (y,))
+    assert torch.autograd.gradcheck(
+        lambda a, b, c: ref.frame_stride_attention(a[:, :, :13], b, c, num_frames=S, r_kv=2, scale=0.4), (q, k, v)
+    )
+    assert torch.autograd.gradcheck(
+        lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=2, scale=0.5), (q, k, v)
+    )
