@@ -389,3 +389,68 @@ def test_gradcheck_reference_ops_float64():
     assert torch.autograd.gradcheck(
         lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=2, scale=0.5), (q, k, v)
     )
+
+
+# ----------------------------------------------------------------------------- compiled path (no GPU needed)
+_COMPILE_SCRIPT = r"""
+import json, os, subprocess, sys, tempfile
+import torch, triton
+from triton.backends.compiler import GPUTarget
+from triton.compiler import ASTSource
+from spark3r_kernels.triton import attention_backward as A
+
+D = int(sys.argv[1])
+tiles = A.backward_tiles(D, torch.bfloat16, interpreter=False)
+report = {}
+for kind in ("dkdv", "dq"):
+    cfg = tiles[kind]
+    if kind == "dkdv":
+        fn, ptrs = A._bwd_dkdv, ["Q", "K", "V", "DOut", "LSE", "Delta", "DK", "DV"]
+        strides = ["qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dkb", "dkh", "dkn",
+                   "dvb", "dvh", "dvn"]
+        scalars = dict(H="i32", LQ="i32", NUM_FRAMES="i32", R_KV="i32", SCALE="fp32", SCALE_LOG2E="fp32")
+        extra = dict(M_TILES_STATIC=0, R_KV_STATIC=0)
+    else:
+        fn, ptrs = A._bwd_dq, ["Q", "K", "V", "DOut", "LSE", "Delta", "DQ"]
+        strides = ["qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dqb", "dqh", "dqm"]
+        scalars = dict(H="i32", LQ="i32", NUM_KEPT="i32", FRAME_STEP="i32", SCALE="fp32", SCALE_LOG2E="fp32")
+        extra = dict(NUM_KEPT_STATIC=0)
+    sig = {p: ("*fp32" if p in ("LSE", "Delta") else "*bf16") for p in ptrs}
+    sig.update({"stride_" + n: "i64" if n.endswith("b") else "i32" for n in strides})
+    sig.update(scalars)
+    const = dict(P=1374, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], DOT_PRECISION="tf32", **extra)
+    sig.update({k: "constexpr" for k in const})
+    attrs = {(i,): [["tt.divisibility", 16]] for i in range(len(ptrs) + len(strides))}
+    src = ASTSource(fn=fn, signature=sig, constexprs=const, attrs=attrs)
+    k = triton.compile(src, target=GPUTarget("cuda", 90, 64),
+                       options=dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"]))
+    tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
+    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
+        f.write(k.asm["cubin"])
+    res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
+    sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
+    usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
+    report[kind] = {"regs": int(usage["REG"]), "stack": int(usage["STACK"]), "hgmma": sass.count("HGMMA"),
+                    "smem": k.metadata.shared}
+print(json.dumps(report))
+"""
+
+
+@pytest.mark.parametrize("D", [64, 128])
+def test_default_half_tiles_compile_for_sm90_on_tensor_cores_without_spills(D):
+    """bf16, P = 1374 (VGGT): both default backward kernels use wgmma and spill no registers (compiled ahead of
+    time in a subprocess without TRITON_INTERPRET; no GPU needed)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("triton.backends.nvidia")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    res = subprocess.run([sys.executable, "-c", _COMPILE_SCRIPT, str(D)], env=env, capture_output=True, text=True)
+    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
+        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    for kind, r in report.items():
+        assert r["hgmma"] > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)

@@ -36,6 +36,7 @@ import triton.language as tl
 
 __all__ = [
     "SUPPORTED_HEAD_DIMS",
+    "backward_candidates",
     "backward_tiles",
     "frame_stride_attention_backward",
     "frame_stride_lse",
@@ -322,46 +323,83 @@ def _lse_fwd(
 
 
 # ----------------------------------------------------------------------------- tiles
+def _t(block_m: int, block_n: int, warps: int, stages: int) -> dict[str, int]:
+    return {"BLOCK_M": block_m, "BLOCK_N": block_n, "num_warps": warps, "num_stages": stages}
+
+
+# Candidates per (kernel, head dim) for fp16/bf16, each compiled for sm_90 (P = 1374) without register spills
+# and with wgmma dots; the first is the default. The dK/dV program keeps two fp32 (BLOCK_N, D) accumulators and
+# its K/V tile for the whole query loop: BLOCK_N = 128 K/V rows (twice the FLOPs per byte of q/dO streamed
+# from L2 of a 64-row tile) over 64 query rows needs 8 warps (~225 registers); 4 warps spill. The dQ program
+# keeps one accumulator and q/dO: 128 query rows over 64-row K/V tiles fits 128 registers with 8 warps.
+_HALF_CANDIDATES = {
+    "dkdv": {
+        32: [_t(64, 128, 8, 2), _t(128, 128, 8, 2), _t(64, 64, 4, 3)],
+        64: [_t(64, 128, 8, 2), _t(64, 128, 8, 3), _t(64, 64, 4, 3), _t(32, 64, 4, 3)],
+        128: [_t(32, 128, 8, 2), _t(64, 64, 8, 2)],
+    },
+    "dq": {
+        32: [_t(128, 64, 8, 2), _t(128, 128, 8, 2), _t(128, 64, 4, 3)],
+        64: [_t(128, 64, 8, 2), _t(128, 32, 4, 3), _t(64, 64, 4, 3), _t(128, 128, 8, 2)],
+        128: [_t(128, 32, 8, 2), _t(128, 64, 8, 2), _t(64, 64, 4, 2), _t(64, 32, 4, 3)],
+    },
+}
+# fp32 inputs run 3xTF32 dots, whose split operands take about three times the registers: narrower tiles.
+# At D = 128 every fp32 tile tried spills a little (as in the forward); these spill least.
+_FP32_TILES = {
+    "dkdv": {32: _t(32, 64, 8, 2), 64: _t(32, 64, 8, 2), 128: _t(32, 64, 8, 2)},
+    "dq": {32: _t(64, 32, 4, 2), 64: _t(64, 32, 4, 2), 128: _t(64, 32, 8, 1)},
+}
+# The interpreter runs one program at a time in NumPy: small tiles, the same loop structure.
+_INTERPRETER_TILES = {"dkdv": _t(16, 16, 4, 1), "dq": _t(16, 16, 4, 1), "pre": {"BLOCK_M": 16, "num_warps": 4}}
+
+
 def backward_tiles(head_dim: int, dtype: torch.dtype, interpreter: bool | None = None) -> dict[str, dict[str, int]]:
-    """Tile sizes of the three backward kernels for a head dim and dtype.
+    """Default tile sizes of the three backward kernels for a head dim and dtype.
 
     Returns ``{"dkdv": {...}, "dq": {...}, "pre": {...}}``, each with ``BLOCK_M`` (query rows), ``BLOCK_N``
-    (K/V rows, absent for "pre"), ``num_warps`` and ``num_stages``.
-
-    Why these: the dK/dV program keeps two fp32 ``(BLOCK_N, D)`` accumulators plus its K and V tiles for the
-    whole query loop, so ``BLOCK_N = 128`` (the wgmma M side) with a narrow 32- or 64-row query tile keeps the
-    transposed score tile small; the dQ program keeps one accumulator and q/dO, so it takes 128 query rows and
-    narrow K/V tiles (many short loop steps pipeline well). At D = 128 the accumulators double: 8 warps.
-    fp32 inputs run 3xTF32 dots, whose split operands need about three times the registers: halved tiles.
-    Under the interpreter (NumPy, one program at a time) small tiles keep tests fast; the loop structure is
-    the same.
+    (K/V rows, absent for "pre"), ``num_warps`` and ``num_stages``. ``interpreter=None`` reads
+    ``TRITON_INTERPRET``.
     """
     if interpreter is None:
         interpreter = _interpreting()
     if interpreter:
-        return {
-            "dkdv": {"BLOCK_M": 16, "BLOCK_N": 16, "num_warps": 4, "num_stages": 1},
-            "dq": {"BLOCK_M": 16, "BLOCK_N": 16, "num_warps": 4, "num_stages": 1},
-            "pre": {"BLOCK_M": 16, "num_warps": 4, "num_stages": 1},
-        }
-    pre = {"BLOCK_M": 128 if head_dim <= 64 else 64, "num_warps": 4, "num_stages": 1}
+        return {k: dict(v) for k, v in _INTERPRETER_TILES.items()}
+    pre = {"BLOCK_M": 128 if head_dim <= 64 else 64, "num_warps": 4}
     if dtype == torch.float32:
-        return {
-            "dkdv": {"BLOCK_M": 32, "BLOCK_N": 64, "num_warps": 4 if head_dim <= 64 else 8, "num_stages": 2},
-            "dq": {"BLOCK_M": 64, "BLOCK_N": 32, "num_warps": 4 if head_dim <= 64 else 8, "num_stages": 2},
-            "pre": pre,
-        }
-    if head_dim <= 64:
-        return {
-            "dkdv": {"BLOCK_M": 64, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2},
-            "dq": {"BLOCK_M": 128, "BLOCK_N": 64, "num_warps": 8, "num_stages": 2},
-            "pre": pre,
-        }
+        return {"dkdv": dict(_FP32_TILES["dkdv"][head_dim]), "dq": dict(_FP32_TILES["dq"][head_dim]), "pre": pre}
     return {
-        "dkdv": {"BLOCK_M": 32, "BLOCK_N": 128, "num_warps": 8, "num_stages": 2},
-        "dq": {"BLOCK_M": 128, "BLOCK_N": 32, "num_warps": 8, "num_stages": 2},
+        "dkdv": dict(_HALF_CANDIDATES["dkdv"][head_dim][0]),
+        "dq": dict(_HALF_CANDIDATES["dq"][head_dim][0]),
         "pre": pre,
     }
+
+
+def backward_candidates(head_dim: int) -> dict[str, list[dict[str, int]]]:
+    """The fp16/bf16 tile candidates the autotuner times (``{"dkdv": [...], "dq": [...]}``), default first."""
+    return {kind: [dict(c) for c in _HALF_CANDIDATES[kind][head_dim]] for kind in ("dkdv", "dq")}
+
+
+# Below this many scores (B*H*Lq*Lkv, as in the forward) the default tiles run: tuning would cost more than it
+# could save. Above it, the first call per (P, D, dtype) times the candidates; the winner is cached on disk.
+_TUNE_MIN_SCORES = 1 << 30
+_TUNED: dict = {}
+
+
+def _tuned(kind: str, head_dim: int):
+    """The autotuned kernel of ``kind`` ("dkdv" or "dq") over the fp16/bf16 candidates of ``head_dim``."""
+    key = (kind, head_dim)
+    if key not in _TUNED:
+        configs = [
+            triton.Config(
+                {"BLOCK_M": c["BLOCK_M"], "BLOCK_N": c["BLOCK_N"]}, num_warps=c["num_warps"], num_stages=c["num_stages"]
+            )
+            for c in _HALF_CANDIDATES[kind][head_dim]
+        ]
+        fn = _bwd_dkdv if kind == "dkdv" else _bwd_dq
+        # Both kernels overwrite every element they own on each run: repeated timed runs are harmless.
+        _TUNED[key] = triton.autotune(configs=configs, key=["P", "HEAD_DIM", "DOT_PRECISION"], cache_results=True)(fn)
+    return _TUNED[key]
 
 
 # ----------------------------------------------------------------------------- launchers
@@ -573,6 +611,13 @@ def frame_stride_attention_backward(
     precision = _dot_precision(q.dtype)
     num_kept = (num_frames + r_kv - 1) // r_kv
     scale = float(scale)
+    tune = (
+        _config is None
+        and not interp
+        and q.dtype != torch.float32
+        and B * H * Lq * num_kept * P >= _TUNE_MIN_SCORES
+        and os.environ.get("SPARK3R_TRITON_AUTOTUNE") != "0"
+    )
 
     with _device_ctx(q):
         delta = torch.empty((B, H, Lq), dtype=torch.float32, device=q.device)
@@ -594,9 +639,7 @@ def frame_stride_attention_backward(
             **launch,
         )
         if compute_dkdv:
-            cfg, launch = _launch_opts(tiles["dkdv"])
-            tiles_per_frame = triton.cdiv(P, cfg["BLOCK_N"])
-            _bwd_dkdv[(num_kept * tiles_per_frame, B * H)](
+            args = (
                 q,
                 k,
                 v,
@@ -605,41 +648,32 @@ def frame_stride_attention_backward(
                 delta,
                 dk,
                 dv,
-                q.stride(0),
-                q.stride(1),
-                q.stride(2),
-                k.stride(0),
-                k.stride(1),
-                k.stride(2),
-                v.stride(0),
-                v.stride(1),
-                v.stride(2),
-                dout.stride(0),
-                dout.stride(1),
-                dout.stride(2),
-                dk.stride(0),
-                dk.stride(1),
-                dk.stride(2),
-                dv.stride(0),
-                dv.stride(1),
-                dv.stride(2),
+                *q.stride()[:3],
+                *k.stride()[:3],
+                *v.stride()[:3],
+                *dout.stride()[:3],
+                *dk.stride()[:3],
+                *dv.stride()[:3],
                 H,
                 Lq,
                 num_frames,
                 r_kv,
                 scale,
                 scale * _LOG2E,
-                P=P,
-                HEAD_DIM=D,
-                DOT_PRECISION=precision,
-                M_TILES_STATIC=triton.cdiv(Lq, cfg["BLOCK_M"]) if interp else 0,
-                R_KV_STATIC=r_kv if interp else 0,
-                **cfg,
-                **launch,
             )
+            common = {"P": P, "HEAD_DIM": D, "DOT_PRECISION": precision}
+            if tune:
+                _tuned("dkdv", D)[lambda meta: (num_kept * triton.cdiv(P, meta["BLOCK_N"]), B * H)](*args, **common)
+            else:
+                cfg, launch = _launch_opts(tiles["dkdv"])
+                static = {
+                    "M_TILES_STATIC": triton.cdiv(Lq, cfg["BLOCK_M"]) if interp else 0,
+                    "R_KV_STATIC": r_kv if interp else 0,
+                }
+                grid = (num_kept * triton.cdiv(P, cfg["BLOCK_N"]), B * H)
+                _bwd_dkdv[grid](*args, **common, **static, **cfg, **launch)
         if compute_dq:
-            cfg, launch = _launch_opts(tiles["dq"])
-            _bwd_dq[(triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)](
+            args = (
                 q,
                 k,
                 v,
@@ -647,32 +681,23 @@ def frame_stride_attention_backward(
                 lse,
                 delta,
                 dq,
-                q.stride(0),
-                q.stride(1),
-                q.stride(2),
-                k.stride(0),
-                k.stride(1),
-                k.stride(2),
-                v.stride(0),
-                v.stride(1),
-                v.stride(2),
-                dout.stride(0),
-                dout.stride(1),
-                dout.stride(2),
-                dq.stride(0),
-                dq.stride(1),
-                dq.stride(2),
+                *q.stride()[:3],
+                *k.stride()[:3],
+                *v.stride()[:3],
+                *dout.stride()[:3],
+                *dq.stride()[:3],
                 H,
                 Lq,
                 num_kept,
                 r_kv * P,
                 scale,
                 scale * _LOG2E,
-                P=P,
-                HEAD_DIM=D,
-                DOT_PRECISION=precision,
-                NUM_KEPT_STATIC=num_kept if interp else 0,
-                **cfg,
-                **launch,
             )
+            common = {"P": P, "HEAD_DIM": D, "DOT_PRECISION": precision}
+            if tune:
+                _tuned("dq", D)[lambda meta: (triton.cdiv(Lq, meta["BLOCK_M"]), B * H)](*args, **common)
+            else:
+                cfg, launch = _launch_opts(tiles["dq"])
+                static = {"NUM_KEPT_STATIC": num_kept if interp else 0}
+                _bwd_dq[(triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)](*args, **common, **static, **cfg, **launch)
     return dq, dk, dv
