@@ -129,6 +129,27 @@ def test_attention_backward_head_dims(device, D):
     _check_attention_backward(q[:, :, :20], k, v, num_frames=3, r_kv=2, what=f"D={D}")
 
 
+def test_attention_backward_every_score_very_negative(device):
+    # Every score of every row is about -96, so exp(-lse) overflows fp32: a column past a frame's end (its K row
+    # loaded as zeros, score 0) would carry an infinite probability unless it is selected out.
+    gen = torch.Generator(device=device).manual_seed(15)
+    S, D = 3, 32
+    k = 1 + 0.1 * torch.rand(1, 1, S * P, D, generator=gen, device=device)
+    v = torch.randn(1, 1, S * P, D, generator=gen, device=device)
+    q = 3 + 0.1 * torch.rand(1, 1, 20, D, generator=gen, device=device)
+    kw = dict(num_frames=S, r_kv=2, scale=-1.0)
+    lse = _lse(q, k, **kw)
+    assert lse.max() < -89
+    dout = torch.randn(q.shape, generator=gen, device=device)
+    out, expected = _reference_grads(q, k, v, dout, dtype=torch.float32, **kw)
+    got = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw)
+    for name, g, e in zip(("dq", "dk", "dv"), got, expected, strict=True):
+        # |scores| ~ 100 costs fp32 ~1e-5 in exp2's argument, and dQ cancels (near-equal keys): a yardstick
+        # relative to the largest element, not ATOL. An unselected column would give inf or NaN.
+        assert torch.isfinite(g).all(), name
+        torch.testing.assert_close(g, e, rtol=0, atol=1e-3 * e.abs().max().item(), msg=name)
+
+
 @pytest.mark.parametrize("scale", [0.3, -0.2])
 def test_attention_backward_given_scale(device, scale):
     q, k, v = _qkv(1, 2, 4, 32, torch.float32, device, seed=9)

@@ -19,8 +19,9 @@ Three kernels, none with atomics (bitwise reproducible):
 
 The kept rows are read in place as in the forward: kept frame ``i`` starts at physical row ``i * r_kv * P``;
 a frame's last tile may run past ``P`` into the next (pruned) frame, whose rows may hold anything (NaN
-included). Those rows are masked out of the K/V loads (so ``0 * NaN`` never enters a dot) and their
-probabilities are selected to 0 with ``tl.where``, never by adding ``-inf``. The logit scale is applied in
+included). Those rows are masked out of the K/V loads (so ``0 * NaN`` never enters a dot); in dQ their
+probabilities are selected to 0 with ``tl.where`` (never by adding ``-inf``), in dK/dV they only reach their
+own rows, which are never stored. The logit scale is applied in
 fp32 to the fp32 scores (``qk * scale*log2(e) - lse*log2(e)``, then ``exp2``); ``dS`` and ``P`` are rounded to
 the input dtype for their dots, as in FlashAttention; every accumulator is fp32; every row offset is int64.
 """
@@ -160,9 +161,10 @@ def _bwd_dkdv(
         delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
         # Transposed scores (BLOCK_N, BLOCK_M): the K/V tile is the dot's M side, the query tile its N side.
         qk_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
+        # No select is needed here: a K/V row past the frame's end was loaded as zeros and only ever reaches
+        # its own row of dK/dV (every dot keeps rows apart), which is never stored; a query row past Lq has
+        # q = dO = 0 and lse = delta = 0, so it adds exactly 0 to every row.
         p_t = tl.math.exp2(qk_t * SCALE_LOG2E - lse2[None, :])
-        # Columns past the frame's end and rows past Lq carry no probability (selected, not biased).
-        p_t = tl.where(in_frame[:, None] & m_ok[None, :], p_t, 0.0)
         dv = tl.dot(p_t.to(do.dtype), do, dv, input_precision=DOT_PRECISION)
         dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
         ds_t = p_t * (dp_t - delta[None, :])
@@ -255,8 +257,12 @@ def _bwd_dq(
             v = tl.load(v_base + rows_n * stride_vn + offs_d[None, :])
         qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
         p = tl.math.exp2(qk * SCALE_LOG2E - lse2[:, None])
-        if TAIL:
-            p = tl.where(in_frame[None, :], p, 0.0)
+        if TAIL:  # noqa: SIM102 (a constexpr branch around a run-time one: only the taken side is compiled)
+            # Only each frame's last tile has columns past the frame's end: a uniform branch skips the select
+            # on the others. Those columns must be selected out, not left to the zero K row: exp2(-lse) can
+            # overflow to inf when every score is very negative, and inf * 0 is NaN.
+            if j0 + BLOCK_N > P:
+                p = tl.where(in_frame[None, :], p, 0.0)
         dp = tl.dot(do, tl.trans(v), input_precision=DOT_PRECISION)
         ds = p * (dp - delta[:, None])
         dq = tl.dot(ds.to(k.dtype), k, dq, input_precision=DOT_PRECISION)
