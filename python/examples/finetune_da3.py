@@ -1,7 +1,9 @@
 """Fine-tune Depth-Anything-3 with Spark3R's reduction switched on: a few optimizer steps on synthetic frames.
 
     python python/examples/finetune_da3.py                     # offline, CPU: DA3-Small, random weights
-    python python/examples/finetune_da3.py --device cuda --dtype bf16 --frames 200 --size 518 --config da3-giant
+    python python/examples/finetune_da3.py --device cuda --dtype bf16 --fused            # fused backward kernels
+    python python/examples/finetune_da3.py --device cuda --dtype bf16 --config da3-giant --frames 200 --size 518 \
+        --fused --train-from-block 30 --steps 3                  # DA3-Giant, top 10 blocks + heads trainable
 
 The model code is not edited: ``sk.accelerate`` hooks its global-attention layers, and every forward in
 ``model.train()`` runs their attention through ``asym_sdpa`` (queries merged inside groups of frames, keys and
@@ -10,6 +12,12 @@ is a constant of the step (built without gradients: the matching is an argmax), 
 member means, the attention over the kept frames and the copy back, and reach every parameter. On a CPU the
 differentiable reference backend runs it; on a GPU the fused backward kernels do wherever the installed version
 routes gradients through them (``handle.stats.fallbacks`` shows any call that ran the original SDPA instead).
+
+``--fused`` routes the global layers through ``spark3r_kernels.autograd_fused.asym_sdpa_fused_train`` (Triton
+forward and backward kernels) with a handle whose ``compute`` is overridden, whatever ``backend="auto"`` picks.
+``--train-from-block K`` freezes the patch embedding and the first K blocks: autograd then saves no activations
+for them, which is what lets a long sequence fit (activation checkpointing does not combine with the switch yet:
+its recomputation runs outside the model's forward, where no frame count is known).
 
 The loss is the L1 distance of the predicted depth to a synthetic target (a smooth ramp): with random weights
 it only shows that training runs and the loss goes down, not that the model learns anything useful.
@@ -25,6 +33,7 @@ import torch
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import find_layout
+from spark3r_kernels.integrations.dispatcher import make_settings
 
 PATCH = 14
 
@@ -41,6 +50,28 @@ def build_da3(config: str) -> torch.nn.Module:
         cfg.pop(key, None)
     torch.manual_seed(0)
     return create_object(cfg)
+
+
+class FusedTrainHandle(sk.AccelerationHandle):
+    """Global layers through the fused differentiable path (Triton kernels forward and backward)."""
+
+    def compute(self, ctx, q, k, v, *, r_q, r_kv, scale):
+        from spark3r_kernels.autograd_fused import asym_sdpa_fused_train, fused_train_supported
+
+        if not fused_train_supported(q, k, v):
+            return super().compute(ctx, q, k, v, r_q=r_q, r_kv=r_kv, scale=scale)
+        s = self.settings
+        plan = sk.plan_merge(
+            q,
+            num_frames=ctx.num_frames,
+            r_q=r_q,
+            patch_hw=ctx.patch_hw,
+            num_special=ctx.num_special,
+            group_size=s.group_size,
+            protect_first_frame=s.protect_first_frame,
+            backend=s.backend,
+        )
+        return asym_sdpa_fused_train(q, k, v, plan, num_frames=ctx.num_frames, r_kv=r_kv, scale=scale)
 
 
 def synthetic_batch(frames: int, hw: tuple[int, int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -67,6 +98,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"], help="autocast dtype")
     parser.add_argument("--off", action="store_true", help="train without the reduction (baseline)")
+    parser.add_argument("--backend", default="auto", choices=["auto", "torch", "triton", "cuda"])
+    parser.add_argument("--fused", action="store_true", help="global layers through the fused autograd path")
+    parser.add_argument("--train-from-block", type=int, default=0, help="freeze the first K backbone blocks")
     args = parser.parse_args()
 
     hw = (args.size[0], args.size[-1])
@@ -80,6 +114,14 @@ def main() -> None:
     # (here: every global layer low-sensitivity, so the layer rule multiplies r_kv by 3 on all of them).
     preset = "da3" if layout.num_layers == 14 else sk.Preset(layout.num_layers, high=())
     images, target = synthetic_batch(args.frames, hw, device)
+    if args.train_from_block:
+        vit = model.backbone.pretrained
+        frozen = [vit.patch_embed, *vit.blocks[: args.train_from_block]]
+        for p in (p for mod in frozen for p in mod.parameters()):
+            p.requires_grad_(False)
+        for name in ("cls_token", "pos_embed", "register_tokens", "mask_token"):
+            if isinstance(getattr(vit, name, None), torch.nn.Parameter):
+                getattr(vit, name).requires_grad_(False)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=args.lr)
     amp_dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype]
@@ -87,7 +129,11 @@ def main() -> None:
 
     handle = None
     if not args.off:
-        handle = sk.accelerate(model, preset=preset, adapter="da3", r_q=args.r_q, r_kv=args.r_kv)
+        overrides = {"r_q": args.r_q, "r_kv": args.r_kv, "backend": args.backend}
+        if args.fused:
+            handle = FusedTrainHandle(model, layout, make_settings(preset, overrides, layout.protect_first_frame))
+        else:
+            handle = sk.accelerate(model, preset=preset, adapter="da3", **overrides)
         print(handle)
     losses = []
     try:
@@ -100,7 +146,9 @@ def main() -> None:
             scaler.scale(loss).backward()
             if step == 0:
                 missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
-                print(f"parameters without a gradient after the first backward: {len(missing)} of {len(params)}")
+                # A depth loss does not reach the camera encoder/decoder or the auxiliary head: those stay None
+                # with or without the switch (tests/test_train_da3.py checks that the two sets are equal).
+                print(f"trainable parameters without a gradient: {len(missing)} of {len(params)}")
             scaler.step(optimizer)
             scaler.update()
             if device.type == "cuda":
@@ -120,8 +168,8 @@ def main() -> None:
         print(f"peak GPU memory {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB")
     else:
         print(
-            "On a GPU: python python/examples/finetune_da3.py --device cuda --dtype bf16 --config da3-giant "
-            "--frames 200 --size 518 (add --off for the baseline without reduction)"
+            "On a GPU: python python/examples/finetune_da3.py --device cuda --dtype bf16 --fused --config da3-giant "
+            "--frames 200 --size 518 --train-from-block 30 (add --off for the baseline without reduction)"
         )
 
 
