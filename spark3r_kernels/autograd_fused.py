@@ -28,6 +28,8 @@ from .plan import MergePlan
 
 __all__ = [
     "FusedFrameStrideAttention",
+    "attention_backward_for_op",
+    "attention_setup_context",
     "FusedMerge",
     "FusedUnmerge",
     "asym_sdpa_fused_train",
@@ -149,6 +151,54 @@ class FusedUnmerge(torch.autograd.Function):
         from .triton.merge_backward import unmerge_backward
 
         return unmerge_backward(grad_out, ctx.plan), None
+
+
+# ----------------------------------------------------------------------------- torch.library
+def attention_setup_context(ctx, inputs, output) -> None:
+    """``setup_context`` for ``torch.library.register_autograd`` on a custom op
+    ``(q, k, v, num_frames: int, r_kv: int, scale: float) -> (out, lse)`` whose forward is the fused one.
+
+    Example::
+
+        @torch.library.custom_op("spark3r::frame_stride_attention", mutates_args=())
+        def op(q: Tensor, k: Tensor, v: Tensor, num_frames: int, r_kv: int, scale: float) -> tuple[Tensor, Tensor]:
+            return _attention_forward(q, k, v, num_frames, r_kv, scale)
+
+        torch.library.register_autograd(
+            "spark3r::frame_stride_attention", attention_backward_for_op, setup_context=attention_setup_context
+        )
+    """
+    q, k, v, num_frames, r_kv, scale = inputs
+    out, lse = output
+    ctx.save_for_backward(q, k, v, out, lse)
+    ctx.num_frames, ctx.r_kv, ctx.scale = int(num_frames), int(r_kv), float(scale)
+
+
+def attention_backward_for_op(ctx, grad_out, grad_lse):
+    """``backward`` for ``torch.library.register_autograd`` (see :func:`attention_setup_context`).
+
+    ``lse`` is an auxiliary output for the backward: a gradient flowing into it is not propagated.
+    """
+    from .triton.attention_backward import frame_stride_attention_backward
+
+    q, k, v, out, lse = ctx.saved_tensors
+    need_q, need_k, need_v = ctx.needs_input_grad[:3]
+    if grad_out is None:
+        return None, None, None, None, None, None
+    dq, dk, dv = frame_stride_attention_backward(
+        q,
+        k,
+        v,
+        out,
+        grad_out,
+        lse,
+        num_frames=ctx.num_frames,
+        r_kv=ctx.r_kv,
+        scale=ctx.scale,
+        compute_dq=need_q,
+        compute_dkdv=need_k or need_v,
+    )
+    return dq, dk if need_k else None, dv if need_v else None, None, None, None
 
 
 # ----------------------------------------------------------------------------- entry points

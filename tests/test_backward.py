@@ -475,3 +475,31 @@ def test_default_half_tiles_compile_for_sm90_on_tensor_cores_without_spills(D):
     report = json.loads(res.stdout.strip().splitlines()[-1])
     for kind, r in report.items():
         assert r["hgmma"] > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)
+
+
+def test_register_autograd_helpers_on_a_custom_op(device):
+    """The setup_context/backward pair drives torch.library.register_autograd on a fused forward op."""
+    from torch.library import custom_op, register_autograd
+
+    name = "spark3r_backward_test::frame_stride_attention"
+
+    @custom_op(name, mutates_args=())
+    def op(
+        q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, num_frames: int, r_kv: int, scale: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return fused._attention_forward(q, k, v, num_frames, r_kv, scale)
+
+    @op.register_fake
+    def _(q, k, v, num_frames, r_kv, scale):
+        return torch.empty_like(q), q.new_empty(q.shape[:3], dtype=torch.float32)
+
+    register_autograd(name, fused.attention_backward_for_op, setup_context=fused.attention_setup_context)
+    q, k, v = _qkv(1, 2, 4, 32, torch.float32, device, packed=True, seed=16)
+    leaves = [t.detach().clone().requires_grad_() for t in (q[:, :, :30], k, v)]
+    out, lse = op(*leaves, 4, 3, 0.2)
+    out.square().sum().backward()
+    expected = [t.detach().clone().requires_grad_() for t in (q[:, :, :30], k, v)]
+    ref.frame_stride_attention(*expected, num_frames=4, r_kv=3, scale=0.2).square().sum().backward()
+    torch.testing.assert_close(lse, _lse(q[:, :, :30], k, num_frames=4, r_kv=3, scale=0.2), atol=2e-5, rtol=1e-5)
+    for got, want in zip(leaves, expected, strict=True):
+        torch.testing.assert_close(got.grad, want.grad, atol=2e-5, rtol=1e-4)
