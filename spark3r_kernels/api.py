@@ -8,18 +8,17 @@ from __future__ import annotations
 import contextlib
 
 import torch
-import torch.nn.functional as F
 
 from . import ops, reference
 from .plan import MergePlan, identity_plan, merge_layout
-from .problem import Problem, asym_problem, attention_problem, merge_backend, plan_problem
+from .problem import Problem, asym_problem, attention_problem, autocast_enabled, merge_backend, plan_problem
 
 __all__ = ["asym_sdpa", "frame_stride_attention", "merge", "plan_merge", "unmerge"]
 
 
 def _no_autocast(device: torch.device):
     # The operators compute in the dtype the problem fixed; autocast would recast inside the reference.
-    if torch.is_autocast_enabled(device.type):
+    if autocast_enabled(device.type):
         return torch.autocast(device.type, enabled=False)
     return contextlib.nullcontext()
 
@@ -64,7 +63,7 @@ def run_asym(
 ) -> torch.Tensor:
     """``asym_sdpa`` of a validated problem (q, k, v after the autocast rule); ``plan`` reuses a plan."""
     if p.empty or not p.accelerated:
-        return F.scaled_dot_product_attention(q, k, v, scale=p.scale)
+        return reference.original_sdpa(q, k, v, scale=p.scale)
     with _no_autocast(q.device):
         if p.r_q == 1:
             return _attention(p, q, k, v)

@@ -99,14 +99,19 @@ def needs_grad(*tensors: torch.Tensor) -> bool:
 
 
 # ----------------------------------------------------------------------------- the SDPA rules
+def autocast_enabled(device_type: str) -> bool:
+    # Devices without autocast (meta) cannot even be asked.
+    return torch.amp.is_autocast_available(device_type) and torch.is_autocast_enabled(device_type)
+
+
 def autocast_dtype(device_type: str, dtype: torch.dtype) -> torch.dtype:
     """The dtype SDPA computes in for inputs of ``dtype``: the autocast dtype inside ``torch.autocast``."""
-    return torch.get_autocast_dtype(device_type) if torch.is_autocast_enabled(device_type) else dtype
+    return torch.get_autocast_dtype(device_type) if autocast_enabled(device_type) else dtype
 
 
 def autocast_qkv(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor):
     """Cast the way autocast casts SDPA; outside autocast, mixed dtypes are an error."""
-    if torch.is_autocast_enabled(q.device.type):
+    if autocast_enabled(q.device.type):
         dtype = autocast_dtype(q.device.type, q.dtype)
         return q.to(dtype), k.to(dtype), v.to(dtype)
     if not (q.dtype == k.dtype == v.dtype):

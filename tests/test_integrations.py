@@ -362,3 +362,46 @@ def test_frames_and_size_reads_every_input_form():
     assert frames_and_size(({"images": x4},), {}, "m") == (1, 3, (28, 42))
     with pytest.raises(ValueError, match=r"expected \(B, S, 3, H, W\).*shape \(3, 4\)"):
         frames_and_size((torch.zeros(3, 4),), {}, "m")
+
+
+# ----------------------------------------------------------------------------- torch.compile
+def test_accelerated_model_compiles_with_no_graph_break():
+    """Hooks, the patched SDPA, the context stack, the counters and the operators all trace into one graph."""
+    torch.manual_seed(0)
+    model = VGGTLike(depth=3).eval()
+    images = _video(1, 4, 28, 42)
+    torch._dynamo.reset()
+    with torch.no_grad(), sk.accelerate(model, preset=sk.Preset(3, high=(1,)), adapter="vggt", r_q=2, r_kv=2) as h:
+        want = model(images)
+        got = torch.compile(model, fullgraph=True, backend="aot_eager")(images)
+        assert dict(h.stats.asym_calls) == dict.fromkeys(range(3), 2)  # counted in the compiled run too
+    torch.testing.assert_close(got, want)
+    torch._dynamo.reset()
+
+
+def test_accelerated_da3_adds_no_graph_break(monkeypatch):
+    """Depth-Anything-3 has graph breaks of its own (rope's data-dependent ``int(positions.max())``, logging,
+    addict outputs), so it cannot compile with fullgraph=True; acceleration adds none to them once dynamo may
+    capture operators whose output size depends on data (our plan: ``capture_dynamic_output_shape_ops``, which
+    fullgraph=True turns on by itself)."""
+    pytest.importorskip("depth_anything_3")
+    from helpers import build_da3_small
+
+    monkeypatch.setattr(torch._dynamo.config, "capture_dynamic_output_shape_ops", True)
+    model = build_da3_small()
+    images = _video(1, 4, 28, 42)
+
+    def breaks():
+        torch._dynamo.reset()
+        explained = torch._dynamo.explain(model)(images)
+        return [(b.reason.splitlines()[0], [f.filename for f in b.user_stack]) for b in explained.break_reasons]
+
+    with torch.no_grad():
+        plain = breaks()
+        with sk.accelerate(model, preset=sk.Preset(4, high=(1, 2)), adapter="da3", r_q=2, r_kv=2) as handle:
+            accelerated = breaks()
+        assert handle.stats.total_asym == 4 and not handle.stats.fallbacks
+    torch._dynamo.reset()
+    assert plain, "DA3 compiles without a graph break now: test it with fullgraph=True instead"
+    assert sorted(r for r, _ in accelerated) == sorted(r for r, _ in plain)
+    assert not any("spark3r_kernels" in f for _, stack in accelerated for f in stack)

@@ -1,7 +1,13 @@
 """PyTorch ground truth for every operator (``backend="torch"``); differentiable, any device."""
 
 from .ablations import kv_merge_attention, kv_random_sampling_attention, uniform_reduction_attention
-from .attention import frame_stride_attention, frame_stride_attention_backward, kept_frames, sdpa_fp32
+from .attention import (
+    frame_stride_attention,
+    frame_stride_attention_backward,
+    kept_frames,
+    original_sdpa,
+    sdpa_fp32,
+)
 from .matching import cosine_matches, metric_from_q
 from .merge_unmerge import merge, merge_backward, unmerge, unmerge_backward
 
@@ -15,6 +21,7 @@ __all__ = [
     "merge",
     "merge_backward",
     "metric_from_q",
+    "original_sdpa",
     "sdpa_fp32",
     "uniform_reduction_attention",
     "unmerge",

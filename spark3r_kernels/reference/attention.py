@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
+
+# torch's own SDPA, never a patched ``F.scaled_dot_product_attention``: while an accelerated model runs, the
+# dispatcher owns that symbol, and inside a compiled graph its "this call is ours" flag is not set when an
+# operator's kernel runs (Python side effects replay at graph boundaries), so a call through it would recurse.
+original_sdpa = torch._C._nn.scaled_dot_product_attention
 
 
 def kept_frames(x: torch.Tensor, num_frames: int, r_kv: int) -> torch.Tensor:
@@ -17,7 +21,7 @@ def kept_frames(x: torch.Tensor, num_frames: int, r_kv: int) -> torch.Tensor:
 
 def sdpa_fp32(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float | None = None) -> torch.Tensor:
     """SDPA computed on fp32 copies, returned in ``q``'s dtype (the high-precision yardstick)."""
-    return F.scaled_dot_product_attention(q.float(), k.float(), v.float(), scale=scale).to(q.dtype)
+    return original_sdpa(q.float(), k.float(), v.float(), scale=scale).to(q.dtype)
 
 
 def frame_stride_attention(
@@ -32,7 +36,7 @@ def frame_stride_attention(
     k_kept, v_kept = kept_frames(k, num_frames, r_kv), kept_frames(v, num_frames, r_kv)
     if q.device.type == "cpu" and q.dtype in (torch.float16, torch.bfloat16):
         return sdpa_fp32(q, k_kept, v_kept, scale)
-    return F.scaled_dot_product_attention(q, k_kept, v_kept, scale=scale)
+    return original_sdpa(q, k_kept, v_kept, scale=scale)
 
 
 def frame_stride_attention_backward(

@@ -1,0 +1,153 @@
+"""The registered operators (torch.library, namespace ``spark3r``): opcheck, autograd, torch.compile."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+import spark3r_kernels as sk
+from spark3r_kernels import backends, ops
+from spark3r_kernels import reference as ref
+from spark3r_kernels.synthetic import video_like_qkv
+
+OPS = ("plan", "merge", "unmerge", "frame_stride_attention", "frame_stride_attention_backward")
+S, HW, SPECIAL = 6, (4, 5), 1
+P = SPECIAL + HW[0] * HW[1]
+PLAN_ARGS = (S, *HW, SPECIAL, 2, 4, True, 0)  # num_frames, patch h, w, num_special, r_q, group_size, protect, offset
+
+
+def qkv(B=2, H=2, D=8, dtype=torch.float32, seed=0):
+    return video_like_qkv(B, H, S, P, D, dtype=dtype, seed=seed)
+
+
+def test_operators_are_registered_under_spark3r():
+    for name in OPS:
+        assert hasattr(torch.ops.spark3r, name), name
+    q, _, _ = qkv()
+    t2r, counts = torch.ops.spark3r.plan(q, *PLAN_ARGS, "torch")
+    plan = sk.plan_merge(q, num_frames=S, r_q=2, patch_hw=HW, num_special=SPECIAL, group_size=4)
+    assert torch.equal(t2r, plan.token_to_row) and counts.shape == (2, plan.num_rows)
+
+
+@pytest.mark.parametrize("backend", ["torch", "triton"])
+def test_opcheck_every_op(backend):
+    """Schema, fake (meta) kernel against the real one, autograd registration, AOT dispatch with dynamic shapes."""
+    if backend == "triton":
+        pytest.importorskip("triton")
+    q, k, v = qkv(D=32 if backend == "triton" else 8)
+    t2r, counts = ops.plan(q, *PLAN_ARGS, "torch")
+    qg, kg, vg = (t.clone().requires_grad_() for t in (q, k, v))
+    merged = ops.merge(q, t2r, counts, "torch")
+    out = ops.frame_stride_attention(merged, k, v, S, 2, 0.3, "torch")
+    cases = [
+        (ops.merge, (qg, t2r, counts, backend)),
+        (ops.merge, (qg[:, 0], t2r, counts, backend)),  # (B, N, C) layout
+        (ops.unmerge, (merged.clone().requires_grad_(), t2r, backend)),
+        (ops.frame_stride_attention, (merged.clone().requires_grad_(), kg, vg, S, 2, 0.3, backend)),
+        (ops.frame_stride_attention, (qg, kg, vg, S, 1, 0.3, backend)),
+    ]
+    if backend == "torch":  # the Triton matching is checked by its own tests
+        cases += [
+            (ops.plan, (q, *PLAN_ARGS, backend)),
+            (ops.plan, (q[:, 0].contiguous(), S, *HW, SPECIAL, 3, 6, False, 2, backend)),
+            (ops.frame_stride_attention_backward, (torch.randn_like(out), merged, k, v, out, S, 2, 0.3, backend)),
+        ]
+    for op, args in cases:
+        torch.library.opcheck(op, args)
+
+
+def test_gradcheck_through_the_operators():
+    q, k, v = (t.double().requires_grad_() for t in video_like_qkv(1, 1, 3, 5, 3, seed=2))
+    t2r, counts = ops.plan(q.detach().float(), 3, 2, 2, 1, 2, 20, False, 0, "torch")
+    assert counts.shape[1] < 15  # something merges
+
+    def fn(q, k, v):
+        y = ops.frame_stride_attention(ops.merge(q, t2r, counts, "torch"), k, v, 3, 2, 0.7, "torch")
+        return ops.unmerge(y, t2r, "torch")
+
+    assert torch.autograd.gradcheck(fn, (q, k, v))
+
+
+def test_operator_gradients_equal_reference_autograd():
+    q, k, v = (t.requires_grad_() for t in qkv(seed=3))
+    out = sk.asym_sdpa(q, k, v, num_frames=S, patch_hw=HW, num_special=SPECIAL, r_q=2, r_kv=2, group_size=4)
+    grad = torch.randn_like(out)
+    got = torch.autograd.grad(out, (q, k, v), grad)
+    plan = sk.plan_merge(q.detach(), num_frames=S, r_q=2, patch_hw=HW, num_special=SPECIAL, group_size=4)
+    y = ref.frame_stride_attention(ref.merge(q, plan), k, v, num_frames=S, r_kv=2, scale=8**-0.5)
+    want = torch.autograd.grad(ref.unmerge(y, plan), (q, k, v), grad)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_a_registered_backward_lets_its_backend_take_grad(monkeypatch):
+    """The plug for fused backward kernels: once registered, the API routes grad to that backend's formula."""
+    pytest.importorskip("triton")
+    calls = []
+
+    def backward(grad, q, k, v, out, *, num_frames, r_kv, scale):
+        calls.append(r_kv)
+        return ref.frame_stride_attention_backward(grad, q, k, v, out, num_frames=num_frames, r_kv=r_kv, scale=scale)
+
+    monkeypatch.setitem(backends.BACKWARD, ("attention", "triton"), backward)
+    q, k, v = (t.requires_grad_() for t in qkv(D=32))
+    out = sk.frame_stride_attention(q, k, v, num_frames=S, r_kv=3, backend="triton")
+    out.sum().backward()
+    assert calls == [3] and q.grad is not None and k.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="unknown op"):
+        ops.register_backward("plan", "triton", backward)
+
+
+def test_backend_functions_are_looked_up_once():
+    q, k, v = qkv()
+    sk.asym_sdpa(q, k, v, num_frames=S, patch_hw=HW, num_special=SPECIAL, r_q=2, r_kv=2, backend="torch")
+    fn = backends.function("torch", "merge")
+    assert fn is ref.merge and backends._FUNCTIONS[("torch", "merge")] is fn
+
+
+def _asym(q, k, v):
+    return sk.asym_sdpa(q, k, v, num_frames=S, patch_hw=HW, num_special=SPECIAL, r_q=2, r_kv=2, group_size=4)
+
+
+@pytest.mark.parametrize("dynamic", [False, True])
+def test_asym_sdpa_compiles_without_graph_break(dynamic):
+    torch._dynamo.reset()
+    q, k, v = qkv(seed=4)
+    compiled = torch.compile(_asym, fullgraph=True, dynamic=dynamic)
+    torch.testing.assert_close(compiled(q, k, v), _asym(q, k, v))
+    q[1, 0, 3 * P + 7, 0] = float("nan")  # one more row: the data-dependent row count R at work
+    want = _asym(q, k, v)
+    got = compiled(q, k, v)
+    assert torch.equal(got.isnan(), want.isnan())
+    torch.testing.assert_close(got.nan_to_num(), want.nan_to_num())
+
+
+def test_compiled_training_step_matches_eager():
+    torch._dynamo.reset()
+    q, k, v = (t.requires_grad_() for t in qkv(seed=5))
+    compiled = torch.compile(_asym, fullgraph=True, backend="aot_eager")
+    grads = torch.autograd.grad(compiled(q, k, v).square().sum(), (q, k, v))
+    want = torch.autograd.grad(_asym(q, k, v).square().sum(), (q, k, v))
+    for a, b in zip(grads, want, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_the_public_pipeline_compiles_without_graph_break():
+    torch._dynamo.reset()
+
+    def pipeline(q, k, v):
+        plan = sk.plan_merge(q, num_frames=S, r_q=3, patch_hw=HW, num_special=SPECIAL)
+        y = sk.frame_stride_attention(sk.merge(q, plan), k, v, num_frames=S, r_kv=3)
+        return sk.unmerge(y, plan)
+
+    q, k, v = qkv(seed=6)
+    torch.testing.assert_close(torch.compile(pipeline, fullgraph=True, backend="aot_eager")(q, k, v), pipeline(q, k, v))
+
+
+def test_meta_tensors_give_shapes_like_sdpa():
+    q, k, v = (t.to("meta") for t in qkv())
+    out = _asym(q, k, v)
+    assert out.device.type == "meta" and out.shape == q.shape and out.dtype == q.dtype
+    assert F.scaled_dot_product_attention(q, k, v).shape == out.shape
+    plan = sk.plan_merge(q, num_frames=S, r_q=2, patch_hw=HW, num_special=SPECIAL)
+    assert plan.token_to_row.device.type == "meta" and plan.num_rows == plan.layout.num_rows
+    assert sk.frame_stride_attention(q[:, :, :5], k, v, num_frames=S, r_kv=2).shape == (2, 2, 5, 8)
