@@ -4,10 +4,12 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 import spark3r_kernels as sk
 from spark3r_kernels.plan import merge_layout
 from spark3r_kernels.reference import cosine_matches
+from spark3r_kernels.synthetic import video_like_qkv
 
 
 def spec_roles(S, P, h, w, num_special, r_q, protect):
@@ -27,14 +29,19 @@ def spec_roles(S, P, h, w, num_special, r_q, protect):
 
 
 def spec_plan(metric, S, P, h, w, num_special, r_q, G, protect):
-    """token_to_row from SPEC with float64 cosine; for inputs whose winners are clear."""
+    """token_to_row from SPEC with float64 cosine; for inputs whose winners are clear.
+
+    A token whose metric row is not finite is absent from its group (SPEC 3b): it keeps its own row and
+    counts neither in n_g nor as a source or destination.
+    """
     N = S * P
     roles = spec_roles(S, P, h, w, num_special, r_q, protect)
+    finite = torch.isfinite(metric).all(-1).tolist()
     x = metric.double()
     x = x / x.norm(dim=-1, keepdim=True).clamp_min(1e-6)
     target = {}
     for g0 in range(0, S, G):
-        toks = range(g0 * P, min(g0 + G, S) * P)
+        toks = [n for n in range(g0 * P, min(g0 + G, S) * P) if finite[n]]
         src = [n for n in toks if roles[n] == "src"]
         dst = [n for n in toks if roles[n] == "dst"]
         if not dst:
@@ -260,3 +267,129 @@ def test_plan_to_device_roundtrip():
     plan = sk.plan_merge(q, num_frames=4, r_q=2)
     moved = plan.to("cpu")
     assert torch.equal(moved.token_to_row, plan.token_to_row) and moved.num_rows == plan.num_rows
+
+
+# ----------------------------------------------------------------------------- non-finite metric rows (SPEC 3b)
+def poison_rows(metric, tokens, values=(float("nan"), float("inf"), float("-inf"))):
+    """A copy of ``metric`` (N, C) with one channel of each listed token set to NaN / +-Inf in turn."""
+    out = metric.clone()
+    for i, n in enumerate(tokens):
+        out[n, i % out.shape[1]] = values[i % len(values)]
+    return out
+
+
+@pytest.mark.parametrize(("S", "h", "w", "num_special", "r_q", "protect"), GRIDS)
+def test_plan_exact_with_non_finite_rows(S, h, w, num_special, r_q, protect):
+    """Non-finite tokens of every role (special, frame 0, source, destination) in batch element 1 only: each
+    element gets SPEC's plan, and R is the larger row count."""
+    P = num_special + h * w
+    gen = torch.Generator().manual_seed(S * 100 + r_q)
+    clean = clear_winner_metric(S, P, h, w, num_special, r_q, protect, seed=3)
+    roles = spec_roles(S, P, h, w, num_special, r_q, protect)
+    picks = [n for role in ("dst", "src", "keep") for n in [i for i, r in enumerate(roles) if r == role][:2]]
+    picks += torch.randperm(S * P, generator=gen)[: max(1, S * P // 10)].tolist()
+    metric = torch.stack([clean, poison_rows(clean, sorted(set(picks)))])
+    plan = sk.plan_merge(
+        metric, num_frames=S, r_q=r_q, patch_hw=(h, w), num_special=num_special, protect_first_frame=protect
+    )
+    rows = []
+    for b in range(2):
+        t2r, n_rows = spec_plan(metric[b], S, P, h, w, num_special, r_q, 20, protect)
+        assert torch.equal(plan.token_to_row[b], t2r), f"batch element {b}"
+        rows.append(n_rows)
+    assert plan.num_rows == max(rows) and rows[0] == plan.layout.num_rows and rows[1] >= rows[0]
+    counts = plan.row_counts
+    assert (counts[1, rows[1] :] == 0).all() and (counts[1, : rows[1]] >= 1).all()  # trailing rows are empty
+    bad = (~torch.isfinite(metric[1]).all(-1)).nonzero().squeeze(1)
+    assert (counts[1, plan.token_to_row[1, bad]] == 1).all()  # a non-finite token is alone in its row
+
+
+def test_reference_matches_mark_non_finite_rows():
+    S, P = 4, 1 + 16
+    layout = merge_layout(num_frames=S, tokens_per_frame=P, num_special=1, r_q=2, protect_first_frame=False)
+    metric = random_metric(1, S * P, 8, 5)
+    dst_all = layout.dst_index.tolist()
+    src_all = layout.src_index.tolist()
+    bad_src, bad_dst = src_all[3], dst_all[1]
+    metric[0, bad_src, 2] = float("nan")
+    metric[0, bad_dst, 0] = float("inf")
+    metric[0, dst_all[4:8], 1] = float("nan")  # frame 1: every destination of one frame, not of the group
+    scores, best, finite = cosine_matches(metric, layout)
+    assert finite.dtype == torch.bool and finite.shape == (1, S * P)
+    assert (~finite[0]).nonzero().squeeze(1).tolist() == sorted([bad_src, bad_dst, *dst_all[4:8]])
+    i = src_all.index(bad_src)
+    assert scores[0, i] == float("-inf") and best[0, i] == -1
+    assert torch.isfinite(scores[0, torch.arange(len(src_all)) != i]).all()
+    assert not torch.isin(best[0], torch.tensor([bad_dst, *dst_all[4:8]])).any()  # never chosen
+    # a group whose destinations are all non-finite: no source can merge
+    metric[0, dst_all, 0] = float("nan")
+    scores, best, _ = cosine_matches(metric, layout)
+    assert (scores == float("-inf")).all() and (best == -1).all()
+    plan = sk.plan_merge(metric, num_frames=S, r_q=2, num_special=1, protect_first_frame=False)
+    assert plan.num_rows == S * P and torch.equal(plan.token_to_row[0], torch.arange(S * P))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_non_finite_rows_follow_the_rule(seed):
+    """Random inputs, random non-finite tokens: the counts of SPEC 3b per group and batch element, the merged
+    set at the top of the finite scores, non-finite tokens alone, destinations receiving only finite tokens."""
+    gen = torch.Generator().manual_seed(seed)
+    S, G, r_q = 11, 4, 2 + seed % 3
+    h, w, ns = 4, 6, 1 + seed % 2
+    P = ns + h * w
+    B = 3
+    metric = torch.randn(B, S * P, 12, generator=gen)
+    bad = torch.rand(B, S * P, generator=gen) < 0.08 * (seed % 3)
+    metric[bad] = float("nan")
+    protect = seed % 2 == 0
+    kw = dict(num_frames=S, r_q=r_q, patch_hw=(h, w), num_special=ns, group_size=G, protect_first_frame=protect)
+    plan = sk.plan_merge(metric, **kw)
+    layout = plan.layout
+    scores, best, finite = cosine_matches(metric, layout)
+    assert torch.equal(finite, ~bad)
+    roles = spec_roles(S, P, h, w, ns, r_q, protect)
+    t2r, counts = plan.token_to_row, plan.row_counts
+    row_counts = [0] * B
+    for b in range(B):
+        merged = counts[b, t2r[b]] > 1  # tokens sharing a row
+        assert not merged[bad[b]].any()
+        for g0 in range(0, S, G):
+            toks = [n for n in range(g0 * P, min(g0 + G, S) * P) if not bad[b, n]]
+            src = [n for n in toks if roles[n] == "src"]
+            has_dst = any(roles[n] == "dst" for n in toks)
+            m = min(max(len(toks) - math.ceil(len(toks) / r_q), 0), len(src)) if has_dst else 0
+            merged_src = [n for n in src if merged[n]]
+            assert len(merged_src) == m
+            if 0 < m < len(src):
+                idx = {n: i for i, n in enumerate(layout.src_index.tolist())}
+                merged_scores = scores[b, [idx[n] for n in merged_src]]
+                others = scores[b, [idx[n] for n in src if n not in set(merged_src)]]
+                assert merged_scores.min() >= others.max() - 1e-6
+        row_counts[b] = int((counts[b] > 0).sum())
+        receivers = t2r[b, layout.src_index][counts[b, t2r[b, layout.src_index]] > 1]
+        assert finite[b, layout.dst_index][torch.isin(t2r[b, layout.dst_index], receivers)].all()
+    assert plan.num_rows == max(row_counts)
+    x = torch.randn(B, 2, S * P, 4, generator=gen)
+    y = sk.merge(x, plan)
+    assert torch.isfinite(y).all()
+    for b in range(B):
+        assert (y[b, :, row_counts[b] :] == 0).all()  # empty trailing rows are 0, never 0/0
+    torch.testing.assert_close(sk.unmerge(sk.merge(sk.unmerge(y, plan), plan), plan), sk.unmerge(y, plan))
+
+
+def test_nan_in_q_at_a_destination_poisons_what_sdpa_poisons():
+    """One NaN in q at a merge destination: no more NaN outputs than dense SDPA (there: that token's row)."""
+    S, P = 8, 5 + 36
+    q, k, v = video_like_qkv(2, 2, S, P, 8, seed=3)
+    layout = merge_layout(num_frames=S, tokens_per_frame=P, r_q=2)
+    d = layout.dst_index[layout.dst_offsets_host[0] + 20].item()  # a destination of frame >= 1
+    clean = sk.asym_sdpa(q, k, v, num_frames=S, r_q=2, r_kv=2)
+    q[1, 0, d, 3] = float("nan")
+    dense = F.scaled_dot_product_attention(q, k, v)
+    out = sk.asym_sdpa(q, k, v, num_frames=S, r_q=2, r_kv=2)
+    assert torch.equal(out.isnan().any(-1), dense.isnan().any(-1))  # exactly (b=1, h=0, n=d)
+    assert out.isnan().any(-1).sum() == 1
+    # the other batch element is untouched, and batch element 1 elsewhere differs only by its own plan
+    torch.testing.assert_close(out[0], clean[0])
+    plan = sk.plan_merge(q, num_frames=S, r_q=2)
+    assert plan.num_rows > layout.num_rows and (plan.row_counts[0, layout.num_rows :] == 0).all()
