@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 import spark3r_kernels as sk
 
@@ -208,3 +209,74 @@ def test_auto_table_per_arch_and_cuda_fallback(monkeypatch, capability, loadable
     assert backends.resolve("auto", "plan", cuda, torch.float32) == "triton"
     assert backends.resolve("auto", "attention", cuda, torch.float16, head_dim=80) == "torch"
     assert backends.resolve("auto", "attention", cuda, torch.float16, head_dim=64, needs_grad=True) == "torch"
+
+
+# ----------------------------------------------------------------------------- every argument, every layer
+@pytest.mark.parametrize(
+    ("kwargs", "error", "text"),
+    [
+        ({"backend": "nope"}, ValueError, "unknown backend='nope'"),
+        ({"r_q": 0}, ValueError, "r_q must be an integer >= 1, got 0"),
+        ({"multiplier": 0}, ValueError, "multiplier must be an integer >= 1, got 0"),
+        ({"scale": "0.5"}, TypeError, r"scale must be a real number or None, got str \('0.5'\)"),
+        ({"group_size": 0}, ValueError, "group_size must be >= 1, got 0"),
+        ({"patch_hw": (2, 4)}, ValueError, r"patch_hw=\(2, 4\) does not fit the frame"),
+        ({"metric": torch.randn(1, 55, 3)}, ValueError, r"metric must be \(B, N, C\)"),
+        ({"protect_first_frame": "yes"}, TypeError, "protect_first_frame must be a bool"),
+    ],
+)
+def test_a_skipped_layer_still_validates_its_arguments(kwargs, error, text):
+    with pytest.raises(error, match=text):
+        sk.asym_sdpa(Q, K, V, num_frames=4, preset="vggt_omega", layer=2, **kwargs)
+    # and the same call on a skipped layer with valid arguments runs plain SDPA
+    torch.testing.assert_close(
+        sk.asym_sdpa(Q, K, V, num_frames=4, preset="vggt_omega", layer=2), F.scaled_dot_product_attention(Q, K, V)
+    )
+
+
+def test_multiplier_and_scale_are_checked_without_preset_too():
+    with pytest.raises(ValueError, match="multiplier must be an integer >= 1, got 0"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, multiplier=0)
+    for bad in ("x", None.__class__, True, [1.0]):
+        with pytest.raises(TypeError, match="scale must be a real number or None"):
+            sk.asym_sdpa(Q, K, V, num_frames=4, scale=bad)
+        with pytest.raises(TypeError, match="scale must be a real number or None"):
+            sk.frame_stride_attention(Q, K, V, num_frames=4, r_kv=2, scale=bad)
+    out = sk.asym_sdpa(Q, K, V, num_frames=4, r_q=1, r_kv=1, scale=torch.tensor(0.5).item())
+    torch.testing.assert_close(out, F.scaled_dot_product_attention(Q, K, V, scale=0.5))
+
+
+@pytest.mark.parametrize(
+    "shape", [(1, 2, 56, 0), (0, 2, 56, 8), (1, 0, 56, 8), (1, 2, 0, 8)], ids=["D=0", "B=0", "H=0", "N=0"]
+)
+def test_empty_inputs_give_sdpas_result(shape):
+    q, k, v = (torch.randn(shape) for _ in range(3))
+    want = F.scaled_dot_product_attention(q, k, v)
+    for backend in ("auto", "torch", "triton"):
+        out = sk.asym_sdpa(q, k, v, num_frames=4, r_q=2, r_kv=2, backend=backend)
+        assert out.shape == want.shape and out.dtype == want.dtype
+        out = sk.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, backend=backend)
+        assert out.shape == want.shape
+    plan = sk.plan_merge(q, num_frames=4, r_q=2) if shape[1] * shape[3] else None  # C = H*D = 0: an error
+    if plan is not None:
+        assert sk.unmerge(sk.merge(q, plan), plan).shape == q.shape
+
+
+def test_no_keys_gives_zeros_like_sdpa():
+    q, k = torch.randn(1, 2, 5, 8), torch.randn(1, 2, 0, 8)
+    out = sk.frame_stride_attention(q, k, k, num_frames=3, r_kv=2)
+    torch.testing.assert_close(out, F.scaled_dot_product_attention(q, k, k))
+
+
+def test_metric_without_channels_is_an_error():
+    with pytest.raises(ValueError, match=r"metric of shape \(1, 56, 0\) has C = 0 channels"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, metric=torch.randn(1, 56, 0))
+    with pytest.raises(ValueError, match="metric_or_q of shape .* has C = 0 channels"):
+        sk.plan_merge(torch.randn(1, 56, 0), num_frames=4, r_q=2)
+
+
+def test_fused_backends_refuse_what_their_kernels_do_not_run():
+    with pytest.raises(ValueError, match=r"backend='triton' runs attention for head dims \(32, 64, 128\), got D=8"):
+        sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, backend="triton")
+    # auto on CPU is the reference, whatever the head dim
+    sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, backend="auto")
