@@ -69,7 +69,7 @@ def ms_bench(fn) -> float:
         return (time.perf_counter() - t) * 1e3
     import triton.testing
 
-    return triton.testing.do_bench(fn, warmup=50, rep=300, return_mode="median")
+    return triton.testing.do_bench(fn, warmup=100, rep=600, return_mode="median")
 
 
 def record(name: str, ok: bool, detail: str) -> None:
@@ -159,7 +159,8 @@ def parity_vggt() -> None:
         qm = q[:, :, ::step]
         if S == 1000:
             print(f"[parity] packed S={Sv}: largest element offset of v = {v.stride(2) * (v.shape[2] - 1):,}")
-        out = check(f"VGGT bf16 S={Sv} r_kv={r_kv} Lq=N/{step} packed", qm, k, v, Sv, r_kv, hi64=S == 200)
+        # fp32 yardstick: an fp64 SDPA would run PyTorch's math path and materialize Lq x Lkv scores per head
+        out = check(f"VGGT bf16 S={Sv} r_kv={r_kv} Lq=N/{step} packed", qm, k, v, Sv, r_kv)
         if out is not None:
             check_pruned_frame_poison(f"VGGT bf16 S={Sv}", qm, k, v, Sv, r_kv, out)
         check_lse(f"VGGT bf16 S={Sv}", qm, k, v, Sv, r_kv)
