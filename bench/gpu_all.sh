@@ -92,13 +92,16 @@ python -c "import xdist" 2>/dev/null && PYTEST+=(-n "${PYTEST_WORKERS:-8}")   # 
 python -c "import pytest_timeout" 2>/dev/null && PYTEST+=(--timeout "${PYTEST_TEST_TIMEOUT:-180}")
 
 # ---------------------------------------------------------------- stages
-build_pid=""
+build_pid="" build_ok=""
 if want build; then
   stamp "build: CUDA extension in the background (log: $OUT/build.log)"
   build_start=$(date +%s)
-  (timeout "$(limit 300)" python -m spark3r_kernels build \
-    || timeout "$(limit 300)" python -c "import torch; from spark3r_kernels.cuda import _build; _build.load(torch.device('cuda'))") \
-    >"$OUT/build.log" 2>&1 &
+  if python -m spark3r_kernels help 2>/dev/null | grep -qE '^ +build '; then
+    build_cmd=(python -m spark3r_kernels build)
+  else  # a tree without the build command: the loader builds on first load
+    build_cmd=(python -c "import torch; from spark3r_kernels.cuda import _build; _build.load(torch.device('cuda'))")
+  fi
+  timeout "$(limit 300)" "${build_cmd[@]}" >"$OUT/build.log" 2>&1 &
   build_pid=$!
 fi
 
@@ -112,6 +115,7 @@ if [[ -n $build_pid ]]; then
   wait "$build_pid"
   rc=$?
   tail -n 5 "$OUT/build.log"
+  [[ $rc == 0 ]] && build_ok=1
   record build "$([[ $rc == 0 ]] && echo ok || echo "FAILED (rc $rc)")" "" $(($(date +%s) - build_start))
 fi
 
@@ -121,9 +125,13 @@ if want cudatests; then
 fi
 
 if want table; then
+  # The CUDA column only when the extension is there: a failed build must not be retried inside the table.
   backends="triton"
-  python -c "from spark3r_kernels.cuda import _build; import sys; sys.exit(0 if _build.loadable() else 1)" 2>/dev/null \
-    && backends="triton cuda"
+  if [[ -n $build_ok ]]; then
+    backends="triton cuda"
+  elif ! want build && python -c "from spark3r_kernels.cuda import _build; import sys; sys.exit(not _build.loadable())"; then
+    backends="triton cuda"
+  fi
   # The CSV goes to $OUT, the PNG stays in $WORK: only 8 files come back.
   run_stage table "${TABLE_TIMEOUT:-200}" "$OUT/table.log" \
     python -m spark3r_kernels bench --backends $backends --dense-frames 100 200 --out "$WORK/table"
