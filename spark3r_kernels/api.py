@@ -10,7 +10,7 @@ import contextlib
 import torch
 
 from . import ops, reference
-from .plan import MergePlan, identity_plan, merge_layout
+from .plan import MergePlan, identity_plan, layout_on_device
 from .problem import Problem, asym_problem, attention_problem, autocast_enabled, merge_backend, plan_problem
 
 __all__ = ["asym_sdpa", "frame_stride_attention", "merge", "plan_merge", "unmerge"]
@@ -26,24 +26,11 @@ def _no_autocast(device: torch.device):
 # ----------------------------------------------------------------------------- the validated pipeline
 def _plan(p: Problem, x: torch.Tensor) -> MergePlan:
     if p.r_q == 1 or p.empty:
-        return identity_plan(p.batch, p.num_tokens, x.device)
+        return identity_plan(x.shape[0], x.shape[-2], x.device)
     with _no_autocast(x.device):
-        token_to_row, row_counts = ops.plan(x.detach(), *p.plan_args, p.backends["plan"])
+        token_to_row, row_counts = ops.plan(x.detach(), *p.layout, p.backends["plan"])
     # Inside torch.compile the layout (host index lists made into tensors) stays out of the graph.
-    layout = None
-    if not torch.compiler.is_compiling():
-        h, w = p.patch_hw
-        layout = merge_layout(
-            num_frames=p.num_frames,
-            tokens_per_frame=p.tokens_per_frame,
-            patch_hw=(h, w),
-            num_special=p.num_special,
-            r_q=p.r_q,
-            group_size=p.group_size,
-            protect_first_frame=p.protect_first_frame,
-            device=x.device,
-            frame_offset=p.frame_offset,
-        )
+    layout = None if torch.compiler.is_compiling() else layout_on_device(p.layout, x.device)
     return MergePlan(token_to_row, row_counts.shape[1], layout, {"row_counts": row_counts})
 
 
@@ -237,26 +224,5 @@ def asym_sdpa(
     -------
     (B, H, N, D) in q's dtype (after the autocast rule). Differentiable with ``backend="torch"``.
     """
-    p, q, k, v, metric = asym_problem(
-        q,
-        k,
-        v,
-        num_frames=num_frames,
-        patch_hw=patch_hw,
-        num_special=num_special,
-        r_q=r_q,
-        r_kv=r_kv,
-        preset=preset,
-        layer=layer,
-        multiplier=multiplier,
-        group_size=group_size,
-        protect_first_frame=protect_first_frame,
-        metric=metric,
-        scale=scale,
-        backend=backend,
-        attn_mask=attn_mask,
-        dropout_p=dropout_p,
-        is_causal=is_causal,
-        enable_gqa=enable_gqa,
-    )
+    p, q, k, v, metric = asym_problem(**locals())  # every argument, by name
     return run_asym(p, q, k, v, metric)

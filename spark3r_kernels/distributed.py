@@ -300,32 +300,17 @@ def all_gather_frames(x: torch.Tensor, *, chunks: FrameChunks, dim: int = 1, gro
 
 
 # ----------------------------------------------------------------------------- the operator
-def _scale_bits(scale: float | None) -> int:
-    return _NONE if scale is None else struct.unpack("<q", struct.pack("<d", float(scale)))[0]
+def _encode(value: object) -> int:
+    """An option as one int of the metadata exchange (a float by its bits: ranks must agree exactly)."""
+    if value is None:
+        return _NONE
+    return struct.unpack("<q", struct.pack("<d", value))[0] if isinstance(value, float) else int(value)
 
 
-_FIELDS = (
-    "ok",
-    "frame_offset",
-    "num_frames",
-    "tokens per frame P",
-    "batch B",
-    "heads H",
-    "head dim D",
-    "dtype",
-    "r_q",
-    "r_kv",
-    "group_size",
-    "num_special",
-    "patch h",
-    "patch w",
-    "protect_first_frame",
-    "layer",
-    "multiplier",
-    "scale",
-    "allow_split_groups",
-    "metric given",
-)
+_OPTIONS = ("r_q", "r_kv", "group_size", "num_special", "protect_first_frame", "layer", "multiplier", "scale")
+_OPTIONS += ("allow_split_groups",)
+_FIELDS = ("ok", "frame_offset", "num_frames", "tokens per frame P", "batch B", "heads H", "head dim D", "dtype")
+_FIELDS += ("patch h", "patch w", *_OPTIONS, "metric given")
 
 
 def asym_sdpa(
@@ -392,34 +377,13 @@ def asym_sdpa(
     (B, H, N_local, D) in q's dtype (after the autocast rule). Inference only (raises when an input
     requires grad): the all-gather carries no gradient.
     """
+    arguments = {name: x for name, x in locals().items() if name not in ("group", "chunks", "allow_split_groups")}
     rank, world, pg_backend = _group_info(group)
     error: Exception | None = None
     meta = [0] * len(_FIELDS)
     try:
-        p, q, k, v, metric = asym_problem(
-            q,
-            k,
-            v,
-            num_frames=num_frames,
-            patch_hw=patch_hw,
-            num_special=num_special,
-            r_q=r_q,
-            r_kv=r_kv,
-            preset=preset,
-            layer=layer,
-            multiplier=multiplier,
-            group_size=group_size,
-            protect_first_frame=protect_first_frame,
-            metric=metric,
-            scale=scale,
-            backend=backend,
-            attn_mask=attn_mask,
-            dropout_p=dropout_p,
-            is_causal=is_causal,
-            enable_gqa=enable_gqa,
-            frame_offset=frame_offset,
-            frames_note=" (num_frames is this rank's LOCAL frame count: N_local = num_frames * P)",
-        )
+        note = " (num_frames is this rank's LOCAL frame count: N_local = num_frames * P)"
+        p, q, k, v, metric = asym_problem(**arguments, frames_note=note)
         if needs_grad(q, k, v):
             raise ValueError(
                 "spark3r_kernels.distributed.asym_sdpa is inference-only (its K/V all-gather carries no "
@@ -436,29 +400,13 @@ def asym_sdpa(
                     f"chunks ({chunks.describe()}) do not describe this call on rank {rank} of {world}: "
                     f"frame_offset={frame_offset}, num_frames={p.num_frames}"
                 )
-        h, w = p.patch_hw or (0, 0)
-        meta = [
-            1,
-            frame_offset,
-            p.num_frames,
-            p.tokens_per_frame,
-            p.batch,
-            p.heads,
-            p.head_dim,
-            _DTYPE_CODE[p.dtype],
-            _NONE if r_q is None else check_factor(r_q, "r_q"),
-            _NONE if r_kv is None else check_factor(r_kv, "r_kv"),
-            group_size,
-            num_special,
-            h,
-            w,
-            int(protect_first_frame),
-            _NONE if layer is None else int(layer),
-            _NONE if multiplier is None else int(multiplier),
-            _scale_bits(scale),
-            int(allow_split_groups),
-            int(metric is not None),
-        ]
+        B, H, N, D = q.shape
+        h, w = p.layout[2:4] if p.layout else (0, 0)
+        factors = [None if x is None else check_factor(x, name) for x, name in ((r_q, "r_q"), (r_kv, "r_kv"))]
+        options = (*factors, group_size, num_special, protect_first_frame, layer, multiplier)
+        options += (None if scale is None else float(scale), allow_split_groups, metric is not None)
+        meta = [1, frame_offset, num_frames, N // num_frames, B, H, D, _DTYPE_CODE[q.dtype], h, w]
+        meta += [_encode(x) for x in options]
     except (TypeError, ValueError) as exc:
         if chunks is not None:
             # No metadata exchange to carry the failure: the other ranks wait in the K/V all-gather until

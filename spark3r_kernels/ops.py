@@ -1,7 +1,7 @@
 """The four operators, registered in ``torch.library`` (namespace ``spark3r``):
 
-- ``spark3r::plan(metric, num_frames, patch_h, patch_w, num_special, r_q, group_size, protect_first_frame,
-  frame_offset, backend) -> (token_to_row (B, N) int64, row_counts (B, R) int64)``
+- ``spark3r::plan(metric, num_frames, tokens_per_frame, patch_h, patch_w, num_special, r_q, group_size,
+  protect_first_frame, frame_offset, backend) -> (token_to_row (B, N) int64, row_counts (B, R) int64)``
 - ``spark3r::merge(x, token_to_row, row_counts, backend) -> (B, H, R, D) or (B, R, C)``
 - ``spark3r::unmerge(y, token_to_row, backend) -> (B, H, N, D) or (B, N, C)``
 - ``spark3r::frame_stride_attention(q, k, v, num_frames, r_kv, scale, backend) -> (B, H, Lq, D)``
@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from . import backends, reference
-from .plan import MergePlan, layout_num_rows, merge_layout, plan_from_matches
+from .plan import LayoutKey, MergePlan, layout_num_rows, layout_on_device, plan_from_matches
 
 __all__ = ["frame_stride_attention", "merge", "plan", "register_backward", "unmerge"]
 
@@ -56,6 +56,7 @@ def _register_kernels(op, kernel: Callable) -> None:
 def plan(
     metric: Tensor,
     num_frames: int,
+    tokens_per_frame: int,
     patch_h: int,
     patch_w: int,
     num_special: int,
@@ -65,44 +66,26 @@ def plan(
     frame_offset: int,
     backend: str,
 ) -> tuple[Tensor, Tensor]:
-    """Merge plan of ``metric`` ((B, N, C), or (B, H, N, D) with heads concatenated): ``token_to_row``
-    (B, N) int64 and ``row_counts`` (B, R) int64 (``R`` from the data, see ``plan_from_matches``)."""
-    args = (num_frames, patch_h, patch_w, num_special, r_q, group_size, protect_first_frame, frame_offset)
-    return _plan(metric, *args, "torch")
+    """Merge plan of ``metric`` ((B, N, C), or (B, H, N, D) with heads concatenated) for the layout of
+    these :class:`LayoutKey` fields: ``token_to_row`` (B, N) int64 and ``row_counts`` (B, R) int64 (``R``
+    from the data, see ``plan_from_matches``)."""
+    key = (num_frames, tokens_per_frame, patch_h, patch_w, num_special, r_q, group_size, protect_first_frame)
+    return _plan(metric, *key, frame_offset, "torch")
 
 
-def _plan(metric, num_frames, patch_h, patch_w, num_special, r_q, group_size, protect, frame_offset, backend):
-    N = metric.shape[-2]
-    layout = merge_layout(
-        num_frames=num_frames,
-        tokens_per_frame=N // num_frames,
-        patch_hw=(patch_h, patch_w),
-        num_special=num_special,
-        r_q=r_q,
-        group_size=group_size,
-        protect_first_frame=protect,
-        device=metric.device,
-        frame_offset=frame_offset,
-    )
+def _plan(metric: Tensor, *args) -> tuple[Tensor, Tensor]:
+    *key, backend = args
+    layout = layout_on_device(LayoutKey(*key), metric.device)
     p = plan_from_matches(*_fn(backend, "cosine_matches")(metric, layout), layout)
     return p.token_to_row, p.row_counts
 
 
 @plan.register_fake
-def _(metric, num_frames, patch_h, patch_w, num_special, r_q, group_size, protect_first_frame, frame_offset, backend):
+def _(metric: Tensor, *args) -> tuple[Tensor, Tensor]:
     B, N = metric.shape[0], metric.shape[-2]
-    rows = None  # R of all-finite rows: the fewest any input gives (computable from static shapes only)
-    if all(isinstance(x, int) for x in (num_frames, patch_h, patch_w, N)):
-        rows = layout_num_rows(
-            num_frames=num_frames,
-            tokens_per_frame=N // num_frames,
-            patch_hw=(patch_h, patch_w),
-            num_special=num_special,
-            r_q=r_q,
-            group_size=group_size,
-            protect_first_frame=protect_first_frame,
-            frame_offset=frame_offset,
-        )
+    key = LayoutKey(*args[:-1])
+    # R of all-finite rows, the fewest any input gives (computable from static shapes only)
+    rows = layout_num_rows(key) if all(isinstance(x, int) for x in (*key, N)) else None
     if metric.device.type == "meta":
         # Meta tensors carry no data, and no shape environment for a data-dependent size: the plan of
         # all-finite rows stands in (its row count never reaches an output of asym_sdpa).

@@ -13,16 +13,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import NamedTuple
 
 import torch
 from torch.fx.experimental.symbolic_shapes import guard_or_false
 
 __all__ = [
+    "LayoutKey",
     "MergeLayout",
     "MergePlan",
     "cell_size",
     "identity_plan",
     "layout_num_rows",
+    "layout_on_device",
     "merge_layout",
     "plan_from_matches",
     "resolve_patch_hw",
@@ -65,9 +68,23 @@ def resolve_patch_hw(tokens_per_frame: int, num_special: int, patch_hw: tuple[in
     return h, w
 
 
+class LayoutKey(NamedTuple):
+    """Everything a merge layout depends on (validated shapes and options); the plan operator's arguments."""
+
+    num_frames: int
+    tokens_per_frame: int
+    patch_h: int
+    patch_w: int
+    num_special: int
+    r_q: int
+    group_size: int
+    protect_first_frame: bool
+    frame_offset: int = 0
+
+
 @dataclass(frozen=True, eq=False)
 class MergeLayout:
-    """Roles of every token and per-group counts; depends on shapes only.
+    """Roles of every token and per-group counts; depends on shapes only (its :class:`LayoutKey`).
 
     Index tensors live on ``device``. Sources and destinations are listed in ascending token order;
     since groups are runs of consecutive frames, both lists are also grouped (group-major).
@@ -86,13 +103,7 @@ class MergeLayout:
                                  one chunk of a longer video, as in ``spark3r_kernels.distributed``)
     """
 
-    num_frames: int
-    tokens_per_frame: int
-    patch_hw: tuple[int, int]
-    num_special: int
-    r_q: int
-    group_size: int
-    protect_first_frame: bool
+    key: LayoutKey
     cell: int
     num_groups: int
     num_rows: int
@@ -108,11 +119,19 @@ class MergeLayout:
     src_offsets_host: tuple[int, ...] = field(repr=False)
     dst_offsets_host: tuple[int, ...] = field(repr=False)
     merge_counts_host: tuple[int, ...] = field(repr=False)
-    frame_offset: int = 0
+
+    def __getattr__(self, name: str):  # num_frames, tokens_per_frame, num_special, r_q, ...: the key's fields
+        if name in LayoutKey._fields:
+            return getattr(self.key, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    @property
+    def patch_hw(self) -> tuple[int, int]:
+        return self.key.patch_h, self.key.patch_w
 
     @property
     def num_tokens(self) -> int:
-        return self.num_frames * self.tokens_per_frame
+        return self.key.num_frames * self.key.tokens_per_frame
 
     @property
     def num_sources(self) -> int:
@@ -142,98 +161,51 @@ def _frame_roles(h: int, w: int, num_special: int, cell: int, frame: int) -> tup
     return src, dst
 
 
-@dataclass(frozen=True)
-class _HostLayout:
-    """The layout as Python ints only: safe to build while tracing (no tensor is created)."""
-
-    cell: int
-    num_groups: int
-    num_rows: int
-    src_index: list[int]
-    src_group: list[int]
-    src_offsets: tuple[int, ...]
-    dst_index: list[int]
-    dst_offsets: tuple[int, ...]
-    merge_counts: tuple[int, ...]
-    frame_group: list[int]
-    group_tokens: list[int]
+_HOST_LISTS = ("src_index", "src_group", "src_offsets", "dst_index", "dst_offsets", "merge_counts")
+_HOST_LISTS += ("frame_group", "group_tokens")
 
 
 @lru_cache(maxsize=64)
-def _layout_host(
-    num_frames: int,
-    tokens_per_frame: int,
-    patch_hw: tuple[int, int],
-    num_special: int,
-    r_q: int,
-    group_size: int,
-    protect_first_frame: bool,
-    frame_offset: int = 0,
-) -> _HostLayout:
-    h, w = patch_hw
-    P = tokens_per_frame
+def _layout_host(key: LayoutKey) -> dict:
+    """The layout as Python ints and lists only: safe to build while tracing (no tensor is created)."""
+    S, P, h, w, num_special, r_q, group_size, protect, frame_offset = key
     cell = cell_size(r_q)
     # Groups are global ([g*G, (g+1)*G) of the whole video) clipped to this chunk's frames
-    # [frame_offset, frame_offset + num_frames); with frame_offset = 0 that is the plain grouping.
+    # [frame_offset, frame_offset + S); with frame_offset = 0 that is the plain grouping.
     first_group = frame_offset // group_size
-    num_groups = -(-(frame_offset + num_frames) // group_size) - first_group
-    src_index, src_group, dst_index, frame_group, group_tokens = [], [], [], [], []
-    src_off, dst_off, counts = [0], [0], []
+    num_groups = -(-(frame_offset + S) // group_size) - first_group
+    out = {name: [] for name in _HOST_LISTS}
+    out["src_offsets"], out["dst_offsets"] = [0], [0]
     roles: dict[int, tuple[list[int], list[int]]] = {}
     for g in range(num_groups):
         g0 = (first_group + g) * group_size
-        f0 = max(g0, frame_offset) - frame_offset
-        f1 = min(g0 + group_size, frame_offset + num_frames) - frame_offset
-        n_src0, n_dst0 = len(src_index), len(dst_index)
+        f0, f1 = max(g0, frame_offset) - frame_offset, min(g0 + group_size, frame_offset + S) - frame_offset
         for f in range(f0, f1):
-            frame_group.append(g)
+            out["frame_group"].append(g)
             f_global = f + frame_offset  # cyclic offsets and frame-0 protection use global indices
-            if protect_first_frame and f_global == 0:
+            if protect and f_global == 0:
                 continue
             o = f_global % (cell * cell)
             if o not in roles:
                 roles[o] = _frame_roles(h, w, num_special, cell, f_global)
-            s, d = roles[o]
-            src_index.extend(i + f * P for i in s)
-            dst_index.extend(i + f * P for i in d)
-        n_src, n_dst = len(src_index) - n_src0, len(dst_index) - n_dst0
+            out["src_index"].extend(i + f * P for i in roles[o][0])
+            out["dst_index"].extend(i + f * P for i in roles[o][1])
+        n_src = len(out["src_index"]) - out["src_offsets"][-1]
+        n_dst = len(out["dst_index"]) - out["dst_offsets"][-1]
         n_g = (f1 - f0) * P
         t_g = -(-n_g // r_q)
-        counts.append(0 if n_dst == 0 else min(max(n_g - t_g, 0), n_src))
-        src_group.extend([g] * n_src)
-        src_off.append(len(src_index))
-        dst_off.append(len(dst_index))
-        group_tokens.append(n_g)
-    return _HostLayout(
-        cell=cell,
-        num_groups=num_groups,
-        num_rows=num_frames * P - sum(counts),
-        src_index=src_index,
-        src_group=src_group,
-        src_offsets=tuple(src_off),
-        dst_index=dst_index,
-        dst_offsets=tuple(dst_off),
-        merge_counts=tuple(counts),
-        frame_group=frame_group,
-        group_tokens=group_tokens,
-    )
+        out["merge_counts"].append(0 if n_dst == 0 else min(max(n_g - t_g, 0), n_src))
+        out["src_group"].extend([g] * n_src)
+        out["src_offsets"].append(len(out["src_index"]))
+        out["dst_offsets"].append(len(out["dst_index"]))
+        out["group_tokens"].append(n_g)
+    out.update(cell=cell, num_groups=num_groups, num_rows=S * P - sum(out["merge_counts"]))
+    return out
 
 
-def layout_num_rows(
-    *,
-    num_frames: int,
-    tokens_per_frame: int,
-    patch_hw: tuple[int, int],
-    num_special: int,
-    r_q: int,
-    group_size: int,
-    protect_first_frame: bool,
-    frame_offset: int = 0,
-) -> int:
-    """``R`` of a plan whose metric rows are all finite (the smallest ``R`` any input can give); no tensors."""
-    return _layout_host(
-        num_frames, tokens_per_frame, patch_hw, num_special, r_q, group_size, protect_first_frame, frame_offset
-    ).num_rows
+def layout_num_rows(key: LayoutKey) -> int:
+    """``R`` of a plan whose metric rows are all finite (the fewest rows any input gives); no tensors."""
+    return _layout_host(key)["num_rows"]
 
 
 def merge_layout(
@@ -257,63 +229,30 @@ def merge_layout(
     the chunk is clipped to it. The result is the global layout restricted to the chunk whenever the
     chunk's ends are multiples of ``group_size`` (or the video's end).
     """
-    hw = resolve_patch_hw(tokens_per_frame, num_special, patch_hw)
-    return _layout_on_device(
-        num_frames,
-        tokens_per_frame,
-        hw,
-        num_special,
-        int(r_q),
-        int(group_size),
-        bool(protect_first_frame),
-        torch.device(device),
-        int(frame_offset),
-    )
+    h, w = resolve_patch_hw(tokens_per_frame, num_special, patch_hw)
+    key = LayoutKey(num_frames, tokens_per_frame, h, w, num_special, r_q, group_size, protect_first_frame, frame_offset)
+    return layout_on_device(key, device)
 
 
 @lru_cache(maxsize=64)
-def _layout_on_device(
-    num_frames: int,
-    tokens_per_frame: int,
-    patch_hw: tuple[int, int],
-    num_special: int,
-    r_q: int,
-    group_size: int,
-    protect_first_frame: bool,
-    device: torch.device,
-    frame_offset: int = 0,
-) -> MergeLayout:
-    host = _layout_host(
-        num_frames, tokens_per_frame, patch_hw, num_special, r_q, group_size, protect_first_frame, frame_offset
-    )
-
-    def dev(x):
-        return torch.tensor(x, dtype=torch.int64, device=device)
-
+def _layout_on_device(key: LayoutKey, device: torch.device) -> MergeLayout:
+    host = _layout_host(key)
+    lists = {name: torch.tensor(host[name], dtype=torch.int64, device=device) for name in _HOST_LISTS}
     return MergeLayout(
-        num_frames=num_frames,
-        tokens_per_frame=tokens_per_frame,
-        patch_hw=patch_hw,
-        num_special=num_special,
-        r_q=r_q,
-        group_size=group_size,
-        protect_first_frame=protect_first_frame,
-        cell=host.cell,
-        num_groups=host.num_groups,
-        num_rows=host.num_rows,
-        src_index=dev(host.src_index),
-        src_group=dev(host.src_group),
-        src_offsets=dev(host.src_offsets),
-        dst_index=dev(host.dst_index),
-        dst_offsets=dev(host.dst_offsets),
-        merge_counts=dev(host.merge_counts),
-        frame_group=dev(host.frame_group),
-        group_tokens=dev(host.group_tokens),
-        src_offsets_host=host.src_offsets,
-        dst_offsets_host=host.dst_offsets,
-        merge_counts_host=host.merge_counts,
-        frame_offset=frame_offset,
+        key=key,
+        cell=host["cell"],
+        num_groups=host["num_groups"],
+        num_rows=host["num_rows"],
+        **lists,
+        src_offsets_host=tuple(host["src_offsets"]),
+        dst_offsets_host=tuple(host["dst_offsets"]),
+        merge_counts_host=tuple(host["merge_counts"]),
     )
+
+
+def layout_on_device(key: LayoutKey, device: torch.device | str) -> MergeLayout:
+    """The (cached) layout of ``key`` with its index tensors on ``device``."""
+    return _layout_on_device(LayoutKey(*(int(x) for x in key[:7]), bool(key[7]), int(key[8])), torch.device(device))
 
 
 @dataclass(eq=False)
@@ -384,19 +323,7 @@ class MergePlan:
         return self._cache["members_by_row"]
 
     def to(self, device: torch.device | str) -> MergePlan:
-        layout = self.layout
-        if layout is not None:
-            layout = _layout_on_device(
-                layout.num_frames,
-                layout.tokens_per_frame,
-                layout.patch_hw,
-                layout.num_special,
-                layout.r_q,
-                layout.group_size,
-                layout.protect_first_frame,
-                torch.device(device),
-                layout.frame_offset,
-            )
+        layout = None if self.layout is None else layout_on_device(self.layout.key, device)
         return MergePlan(self.token_to_row.to(device), self.num_rows, layout)
 
     def __repr__(self) -> str:

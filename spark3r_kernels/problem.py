@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch.fx.experimental.symbolic_shapes import guard_or_false
 
 from . import backends
-from .plan import MergePlan, resolve_patch_hw
+from .plan import LayoutKey, MergePlan, resolve_patch_hw
 from .schedule import check_factor, resolve_factors
 
 __all__ = [
@@ -173,72 +173,58 @@ class Problem:
 
     Attributes
     ----------
-    batch, heads, num_tokens, head_dim : int
-        ``B, H, N, D`` of k (``heads = head_dim = 0`` for a plan of a (B, N, C) metric).
-    num_frames, tokens_per_frame : int
-        ``S`` (this sequence's frames) and ``P``.
-    patch_hw : (int, int) or None
-        The patch grid (``None`` where no plan can run: attention alone, or no tokens).
-    num_special, group_size, frame_offset : int
-    protect_first_frame : bool
-    r_q, r_kv : int
-        Factors after the length rule, the preset and the layer rule.
+    num_frames : int
+        ``S`` of k and v (attention keeps frames ``f % r_kv == 0``).
+    r_kv : int
+        After the length rule, the preset and the layer rule.
+    layout : LayoutKey or None
+        The sequence (``S, P``, patch grid, special tokens) and the merge options (``r_q`` after the length
+        rule, groups, frame-0 protection, frame offset); ``None`` for attention alone or no tokens.
+    scale : float or None
+        The logit scale (``None`` only where SDPA's default applies: ``D == 0``).
+    dtype : torch.dtype or None
+        The compute dtype after the autocast rule.
+    backends : dict
+        Op (``"plan"``, ``"merge"``, ``"attention"``, ``"unmerge"``) -> concrete backend, for the ops that run.
     accelerated : bool
         False for a layer the preset leaves alone: plain SDPA runs.
     empty : bool
         Some input has no elements: SDPA's own behaviour, no kernel runs.
-    scale : float or None
-        The logit scale (``None`` only where SDPA's default applies: ``D == 0``).
-    dtype : torch.dtype
-        The compute dtype after the autocast rule.
-    backends : dict
-        Op (``"plan"``, ``"merge"``, ``"attention"``, ``"unmerge"``) -> concrete backend, for the ops this
-        problem runs.
     """
 
-    batch: int
-    heads: int
-    num_tokens: int
-    head_dim: int
     num_frames: int
-    tokens_per_frame: int
-    patch_hw: tuple[int, int] | None
-    num_special: int
-    group_size: int
-    frame_offset: int
-    protect_first_frame: bool
-    r_q: int
-    r_kv: int
-    accelerated: bool
-    empty: bool
-    scale: float | None
-    dtype: torch.dtype
-    backends: dict
+    r_kv: int = 1
+    layout: LayoutKey | None = None
+    scale: float | None = None
+    dtype: torch.dtype | None = None
+    backends: dict = field(default_factory=dict)
+    accelerated: bool = True
+    empty: bool = False
 
     @property
-    def plan_args(self) -> tuple:
-        """The shape arguments of the ``spark3r::plan`` operator (after the metric)."""
-        h, w = self.patch_hw
-        return (
-            self.num_frames,
-            h,
-            w,
-            self.num_special,
-            self.r_q,
-            self.group_size,
-            self.protect_first_frame,
-            self.frame_offset,
-        )
+    def r_q(self) -> int:
+        return 1 if self.layout is None else self.layout.r_q
 
-    def with_factors(self, r_q: int, r_kv: int, accelerated: bool) -> Problem:
-        return replace(self, r_q=r_q, r_kv=r_kv, accelerated=accelerated)
+    def with_factors(self, r_q: int, r_kv: int, accelerated: bool = True) -> Problem:
+        layout = None if self.layout is None else self.layout._replace(r_q=r_q)
+        return replace(self, layout=layout, r_kv=r_kv, accelerated=accelerated)
 
 
-def _grid(num_tokens: int, S: int, num_special: object, patch_hw: object) -> tuple[int, tuple | None]:
-    P = num_tokens // S
-    check_int(num_special, "num_special", 0)
-    # A sequence without tokens has no frame to check the grid against (SDPA's behaviour follows).
-    return P, (resolve_patch_hw(P, num_special, patch_hw) if num_tokens else None)
+def _layout(N, S, num_special, patch_hw, r_q, group_size, protect_first_frame, frame_offset, name, note=""):
+    """The validated :class:`LayoutKey` (``None`` without tokens); ``note`` is added to frame and grid errors."""
+    try:
+        check_frames(N, S, name)
+        check_int(num_special, "num_special", 0)
+        # A sequence without tokens has no frame to check the grid against (SDPA's behaviour follows).
+        hw = resolve_patch_hw(N // S, num_special, patch_hw) if N else None
+    except ValueError as exc:
+        raise ValueError(f"{exc}{note}") from None
+    check_int(group_size, "group_size", 1)
+    check_int(frame_offset, "frame_offset", 0)
+    check_bool(protect_first_frame, "protect_first_frame")
+    if hw is None:
+        return None
+    return LayoutKey(S, N // S, *hw, num_special, r_q, group_size, protect_first_frame, frame_offset)
 
 
 def _check_metric(metric: object, B: int, N: int, q: torch.Tensor) -> torch.Tensor:
@@ -246,13 +232,19 @@ def _check_metric(metric: object, B: int, N: int, q: torch.Tensor) -> torch.Tens
     if metric.shape[:2] != (B, N):
         raise ValueError(f"metric must be (B, N, C) = ({B}, {N}, C), got {tuple(metric.shape)}")
     same_device({"q": q, "metric": metric})
-    return metric
+    return _check_channels(metric, "metric")
 
 
-def _check_channels(x: torch.Tensor, name: str) -> None:
-    C = x.shape[-1] * (x.shape[1] if x.dim() == 4 else 1)
-    if C == 0:
+def _check_channels(x: torch.Tensor, name: str) -> torch.Tensor:
+    if x.shape[-1] * (x.shape[1] if x.dim() == 4 else 1) == 0:
         raise ValueError(f"{name} of shape {tuple(x.shape)} has C = 0 channels: cosine matching needs at least one")
+    return x
+
+
+def _attention_backend(backend: str, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> str:
+    B, H, _, D = k.shape
+    grad = needs_grad(q, k, v)
+    return backends.resolve(backend, "attention", q.device, q.dtype, head_dim=D, batch_heads=B * H, needs_grad=grad)
 
 
 def asym_problem(
@@ -283,57 +275,27 @@ def asym_problem(
     """Validate ``asym_sdpa``'s arguments: ``(problem, q, k, v, metric)`` with q, k, v after the autocast
     rule. Every argument is checked, also for a layer the preset leaves alone, and the backend of every op
     is resolved whenever the inputs are not empty. ``frame_offset`` places the sequence in a longer video
-    (its factors then come from :meth:`Problem.with_factors` of the whole video's); ``frames_note`` is added
-    to errors about the frame count or grid."""
+    (whose factors then replace these through :meth:`Problem.with_factors`); ``frames_note`` is added to
+    errors about the frame count or grid."""
     reject_sdpa_extras(attn_mask, dropout_p, is_causal, enable_gqa)
     q, k, v = check_qkv(q, k, v, query_length_free=False)
     B, H, N, D = k.shape
-    try:
-        S = check_frames(N, num_frames)
-        P, hw = _grid(N, S, num_special, patch_hw)
-    except ValueError as exc:
-        raise ValueError(f"{exc}{frames_note}") from None
-    check_int(group_size, "group_size", 1)
-    check_int(frame_offset, "frame_offset", 0)
-    check_bool(protect_first_frame, "protect_first_frame")
+    r_q, r_kv, accelerated = resolve_factors(
+        check_int(num_frames, "num_frames", 1), r_q, r_kv, preset=preset, layer=layer, multiplier=multiplier
+    )
+    args = (num_special, patch_hw, r_q, group_size, protect_first_frame, frame_offset, "q", frames_note)
+    layout = _layout(N, num_frames, *args)
     backend = backends.requested(backends.check_name(backend))
-    r_q, r_kv, accelerated = resolve_factors(S, r_q, r_kv, preset=preset, layer=layer, multiplier=multiplier)
-    if metric is not None:
-        metric = _check_metric(metric, B, N, q)
-        _check_channels(metric, "metric")
+    metric = None if metric is None else _check_metric(metric, B, N, q)
     scale = check_scale(scale, D)
     empty = is_empty(q, k)
     chosen = {}
     if not empty:
-        grad_qkv = needs_grad(q, k, v)
-        device, dtype = q.device, q.dtype
-        chosen["attention"] = backends.resolve(
-            backend, "attention", device, dtype, head_dim=D, batch_heads=B * H, needs_grad=grad_qkv
-        )
-        chosen["plan"] = backends.resolve(backend, "plan", device, dtype if metric is None else metric.dtype)
-        chosen["merge"] = backends.resolve(backend, "merge", device, dtype, needs_grad=needs_grad(q))
-        chosen["unmerge"] = backends.resolve(backend, "unmerge", device, dtype, needs_grad=grad_qkv)
-    problem = Problem(
-        batch=B,
-        heads=H,
-        num_tokens=N,
-        head_dim=D,
-        num_frames=S,
-        tokens_per_frame=P,
-        patch_hw=hw,
-        num_special=num_special,
-        group_size=group_size,
-        frame_offset=frame_offset,
-        protect_first_frame=protect_first_frame,
-        r_q=r_q,
-        r_kv=r_kv,
-        accelerated=accelerated,
-        empty=empty,
-        scale=scale,
-        dtype=q.dtype,
-        backends=chosen,
-    )
-    return problem, q, k, v, metric
+        chosen["attention"] = _attention_backend(backend, q, k, v)
+        chosen["plan"] = backends.resolve(backend, "plan", q.device, q.dtype if metric is None else metric.dtype)
+        chosen["merge"] = backends.resolve(backend, "merge", q.device, q.dtype, needs_grad=needs_grad(q))
+        chosen["unmerge"] = backends.resolve(backend, "unmerge", q.device, q.dtype, needs_grad=needs_grad(q, k, v))
+    return Problem(num_frames, r_kv, layout, scale, q.dtype, chosen, accelerated, empty), q, k, v, metric
 
 
 def attention_problem(
@@ -341,38 +303,13 @@ def attention_problem(
 ) -> tuple[Problem, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Validate ``frame_stride_attention``'s arguments (any query length)."""
     q, k, v = check_qkv(q, k, v, query_length_free=True)
-    B, H, N, D = k.shape
-    S = check_frames(N, num_frames, "k")
+    S = check_frames(k.shape[2], num_frames, "k")
     r_kv = check_factor(r_kv, "r_kv")
     backend = backends.requested(backends.check_name(backend))
-    scale = check_scale(scale, D)
-    empty = is_empty(q, k)
-    name = "torch"  # empty inputs: the reference, i.e. SDPA on the kept frames
-    if not empty:
-        name = backends.resolve(
-            backend, "attention", q.device, q.dtype, head_dim=D, batch_heads=B * H, needs_grad=needs_grad(q, k, v)
-        )
-    problem = Problem(
-        batch=B,
-        heads=H,
-        num_tokens=N,
-        head_dim=D,
-        num_frames=S,
-        tokens_per_frame=N // S,
-        patch_hw=None,
-        num_special=0,
-        group_size=1,
-        frame_offset=0,
-        protect_first_frame=False,
-        r_q=1,
-        r_kv=r_kv,
-        accelerated=True,
-        empty=empty,
-        scale=scale,
-        dtype=q.dtype,
-        backends={"attention": name},
-    )
-    return problem, q, k, v
+    scale = check_scale(scale, k.shape[-1])
+    if is_empty(q, k):  # the reference: SDPA's own behaviour on the kept frames
+        return Problem(S, r_kv, None, scale, q.dtype, {"attention": "torch"}, empty=True), q, k, v
+    return Problem(S, r_kv, None, scale, q.dtype, {"attention": _attention_backend(backend, q, k, v)}), q, k, v
 
 
 def plan_problem(
@@ -389,39 +326,16 @@ def plan_problem(
 ) -> tuple[Problem, torch.Tensor]:
     """Validate ``plan_merge``'s arguments; ``r_q=None`` takes the length rule of ``num_frames``."""
     x = check_tensor(metric_or_q, "metric_or_q", (3, 4))
-    N = x.shape[2] if x.dim() == 4 else x.shape[1]
-    S = check_frames(N, num_frames, "metric_or_q")
-    r_q, _, _ = resolve_factors(S, r_q, None)
-    P, hw = _grid(N, S, num_special, patch_hw)
-    check_int(group_size, "group_size", 1)
-    check_int(frame_offset, "frame_offset", 0)
-    check_bool(protect_first_frame, "protect_first_frame")
+    N = x.shape[-2]
+    r_q, _, _ = resolve_factors(check_int(num_frames, "num_frames", 1), r_q, None)
+    args = (num_special, patch_hw, r_q, group_size, protect_first_frame, frame_offset, "metric_or_q")
+    layout = _layout(N, num_frames, *args)
     backend = backends.requested(backends.check_name(backend))
     _check_channels(x, "metric_or_q")
     chosen = {}
-    if r_q > 1 and N > 0:
+    if layout is not None and r_q > 1:
         chosen["plan"] = "torch" if x.shape[0] == 0 else backends.resolve(backend, "plan", x.device, x.dtype)
-    problem = Problem(
-        batch=x.shape[0],
-        heads=x.shape[1] if x.dim() == 4 else 0,
-        num_tokens=N,
-        head_dim=x.shape[3] if x.dim() == 4 else 0,
-        num_frames=S,
-        tokens_per_frame=P,
-        patch_hw=hw,
-        num_special=num_special,
-        group_size=group_size,
-        frame_offset=frame_offset,
-        protect_first_frame=protect_first_frame,
-        r_q=r_q,
-        r_kv=1,
-        accelerated=True,
-        empty=N == 0,
-        scale=None,
-        dtype=x.dtype,
-        backends=chosen,
-    )
-    return problem, x
+    return Problem(num_frames, 1, layout, None, x.dtype, chosen, empty=layout is None), x
 
 
 def merge_backend(x: object, plan: object, backend: object, name: str) -> str:

@@ -12,7 +12,7 @@ from spark3r_kernels.synthetic import video_like_qkv
 OPS = ("plan", "merge", "unmerge", "frame_stride_attention", "frame_stride_attention_backward")
 S, HW, SPECIAL = 6, (4, 5), 1
 P = SPECIAL + HW[0] * HW[1]
-PLAN_ARGS = (S, *HW, SPECIAL, 2, 4, True, 0)  # num_frames, patch h, w, num_special, r_q, group_size, protect, offset
+PLAN_ARGS = (S, P, *HW, SPECIAL, 2, 4, True, 0)  # the LayoutKey: S, P, grid h, w, specials, r_q, G, protect, offset
 
 
 def qkv(B=2, H=2, D=8, dtype=torch.float32, seed=0):
@@ -48,7 +48,7 @@ def test_opcheck_every_op(backend):
     if backend == "torch":  # the Triton matching is checked by its own tests
         cases += [
             (ops.plan, (q, *PLAN_ARGS, backend)),
-            (ops.plan, (q[:, 0].contiguous(), S, *HW, SPECIAL, 3, 6, False, 2, backend)),
+            (ops.plan, (q[:, 0].contiguous(), S, P, *HW, SPECIAL, 3, 6, False, 2, backend)),
             (ops.frame_stride_attention_backward, (torch.randn_like(out), merged, k, v, out, S, 2, 0.3, backend)),
         ]
     for op, args in cases:
@@ -57,7 +57,7 @@ def test_opcheck_every_op(backend):
 
 def test_gradcheck_through_the_operators():
     q, k, v = (t.double().requires_grad_() for t in video_like_qkv(1, 1, 3, 5, 3, seed=2))
-    t2r, counts = ops.plan(q.detach().float(), 3, 2, 2, 1, 2, 20, False, 0, "torch")
+    t2r, counts = ops.plan(q.detach().float(), 3, 5, 2, 2, 1, 2, 20, False, 0, "torch")
     assert counts.shape[1] < 15  # something merges
 
     def fn(q, k, v):
