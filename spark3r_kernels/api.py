@@ -101,7 +101,8 @@ def plan_merge(
     Returns
     -------
     MergePlan with ``token_to_row`` (B, N) int64 in the canonical row order, ``num_rows`` and ``factor``.
-    The plan is built without gradients.
+    The plan is built without gradients. A token whose metric row is not finite keeps a row of its own and
+    its group is planned without it, so ``num_rows`` is the largest row count over the batch.
     """
     p, x = plan_problem(
         metric_or_q,
@@ -120,7 +121,8 @@ def plan_merge(
 def merge(x: torch.Tensor, plan: MergePlan, *, backend: str = "auto") -> torch.Tensor:
     """Mean of every row's member tokens (fp32 accumulation, result in ``x``'s dtype).
 
-    x: (B, H, N, D) -> (B, H, R, D), or (B, N, C) -> (B, R, C).
+    x: (B, H, N, D) -> (B, H, R, D), or (B, N, C) -> (B, R, C). A row without members (the trailing rows of
+    a batch element that needs fewer than ``plan.num_rows``) is 0.
     """
     name = merge_backend(x, plan, backend, "x")
     if plan.is_identity:
@@ -222,7 +224,15 @@ def asym_sdpa(
 
     Returns
     -------
-    (B, H, N, D) in q's dtype (after the autocast rule). Differentiable with ``backend="torch"``.
+    (B, H, N, D) in q's dtype (after the autocast rule). Differentiable with ``backend="torch"`` (and
+    ``"auto"``, which picks it for inputs that require grad).
+
+    Notes
+    -----
+    Every argument is checked, also on a layer the preset skips. A token whose metric row holds a NaN or
+    Inf is never merged and its group is planned as if it were absent (SPEC 3b), so a NaN in ``q`` reaches
+    no more outputs than in SDPA. Empty inputs (``B``, ``H``, ``N`` or ``D`` zero) give SDPA's result.
+    Traceable by ``torch.compile(fullgraph=True)``: each step is a ``spark3r::`` operator.
     """
     p, q, k, v, metric = asym_problem(**locals())  # every argument, by name
     return run_asym(p, q, k, v, metric)

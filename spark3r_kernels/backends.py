@@ -135,19 +135,10 @@ def has_backward(backend: str, *ops: str) -> bool:
     return backend in ("auto", "torch") or all((op, backend) in BACKWARD for op in ops)
 
 
-def resolve(
-    backend: str,
-    op: str,
-    device: torch.device,
-    dtype: torch.dtype,
-    *,
-    head_dim: int = 0,
-    batch_heads: int = 0,
-    needs_grad: bool = False,
-) -> str:
+def resolve(backend: str, op: str, device: torch.device, dtype: torch.dtype, **limits) -> str:
     """The concrete backend for ``op`` (``"torch"``, ``"triton"`` or ``"cuda"``); ``ValueError`` when the
-    requested one cannot run the inputs. ``backend`` is what :func:`requested` returned."""
-    limits = dict(head_dim=head_dim, batch_heads=batch_heads, needs_grad=needs_grad)
+    requested one cannot run the inputs. ``backend`` is what :func:`requested` returned; ``limits`` are
+    :func:`unsupported`'s (head dim, B * H, whether grad is needed)."""
     if backend != "auto":
         reason = unsupported(backend, op, device, dtype, **limits)
         if reason is not None:

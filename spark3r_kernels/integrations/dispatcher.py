@@ -15,7 +15,10 @@ Patches are reference-counted per symbol: the first active handle installs a dis
 original object, the last one to go puts the very same object back. Several handles (on several models, or
 nested on one model: the most recent wins) are safe in any order. Contexts live on a per-thread stack.
 
-Only the public API of the package is used here.
+The checks and rules come from :mod:`spark3r_kernels.problem` (validation, the autocast rule, SDPA's extras),
+:mod:`spark3r_kernels.schedule` (the layer's factors) and :mod:`spark3r_kernels.backends`; the attention
+itself is :func:`spark3r_kernels.api.run_asym` of the validated problem. The whole path traces under
+``torch.compile`` without a graph break.
 """
 
 from __future__ import annotations
@@ -426,6 +429,18 @@ class AccelerationHandle:
         self.stats.asym_calls[ctx.layer] += 1
         return out
 
+    def layer_options(self, ctx: GlobalAttentionContext) -> dict:
+        """The ``asym_sdpa`` options of the layer in ``ctx`` besides its factors and scale."""
+        s = self.settings
+        return dict(
+            num_frames=ctx.num_frames,
+            patch_hw=ctx.patch_hw,
+            num_special=ctx.num_special,
+            group_size=s.group_size,
+            protect_first_frame=s.protect_first_frame,
+            backend=s.backend,
+        )
+
     def compute(
         self,
         ctx: GlobalAttentionContext,
@@ -443,20 +458,7 @@ class AccelerationHandle:
         the layer, the frame count and the token layout, ``r_kv`` is already the layer-adaptive factor.
         """
         s = self.settings
-        p, q, k, v, _ = asym_problem(
-            q,
-            k,
-            v,
-            num_frames=ctx.num_frames,
-            patch_hw=ctx.patch_hw,
-            num_special=ctx.num_special,
-            r_q=r_q,
-            r_kv=r_kv,
-            group_size=s.group_size,
-            protect_first_frame=s.protect_first_frame,
-            scale=scale,
-            backend=s.backend,
-        )
+        p, q, k, v, _ = asym_problem(q, k, v, r_q=r_q, r_kv=r_kv, scale=scale, **self.layer_options(ctx))
         plan = None
         if s.reuse_plan > 1 and p.r_q > 1 and not p.empty:
             key = (ctx.layer // s.reuse_plan, tuple(q.shape), q.device, p.r_q)

@@ -135,23 +135,8 @@ class FrameParallelHandle(AccelerationHandle):
         r_q, r_kv, _ = resolve_factors(
             chunks.num_frames, s.r_q, s.r_kv, preset=s.preset, layer=ctx.layer, multiplier=s.multiplier
         )
-        return skd.asym_sdpa(
-            q,
-            k,
-            v,
-            num_frames=ctx.num_frames,
-            frame_offset=chunks.frame_offset,
-            group=self.group,
-            chunks=chunks,
-            patch_hw=ctx.patch_hw,
-            num_special=ctx.num_special,
-            r_q=r_q,
-            r_kv=r_kv,
-            group_size=s.group_size,
-            protect_first_frame=s.protect_first_frame,
-            scale=scale,
-            backend=s.backend,
-        )
+        options = dict(self.layer_options(ctx), frame_offset=chunks.frame_offset, group=self.group, chunks=chunks)
+        return skd.asym_sdpa(q, k, v, r_q=r_q, r_kv=r_kv, scale=scale, **options)
 
     def __repr__(self) -> str:
         return f"FrameParallel{super().__repr__()[:-1]}, frame_offset={self.frame_offset})"
