@@ -151,3 +151,37 @@ def test_meta_tensors_give_shapes_like_sdpa():
     plan = sk.plan_merge(q, num_frames=S, r_q=2, patch_hw=HW, num_special=SPECIAL)
     assert plan.token_to_row.device.type == "meta" and plan.num_rows == plan.layout.num_rows
     assert sk.frame_stride_attention(q[:, :, :5], k, v, num_frames=S, r_kv=2).shape == (2, 2, 5, 8)
+
+
+# ----------------------------------------------------------------------------- GPU (skipped on CPU)
+gpu = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+
+
+@gpu
+@pytest.mark.parametrize("backend", ["torch", "triton", "cuda"])
+def test_opcheck_every_op_on_the_gpu(backend):
+    S_, P_ = 5, 1 + 36
+    q, k, v = video_like_qkv(2, 2, S_, P_, 64, dtype=torch.float16, seed=7, device="cuda")
+    key = (S_, P_, 6, 6, 1, 2, 20, True, 0)
+    t2r, counts = ops.plan(q, *key, "torch")
+    merged = ops.merge(q, t2r, counts, "torch")
+    out = ops.frame_stride_attention(merged, k, v, S_, 2, 0.125, "torch")
+    for op, args in [
+        (ops.plan, (q, *key, backend)),
+        (ops.merge, (q, t2r, counts, backend)),
+        (ops.unmerge, (merged, t2r, backend)),
+        (ops.frame_stride_attention, (merged, k, v, S_, 2, 0.125, backend)),
+        (ops.frame_stride_attention_backward, (torch.randn_like(out), merged, k, v, out, S_, 2, 0.125, "torch")),
+    ]:
+        torch.library.opcheck(op, args, test_utils=("test_schema", "test_faketensor", "test_aot_dispatch_dynamic"))
+
+
+@gpu
+def test_asym_sdpa_compiles_on_the_gpu():
+    torch._dynamo.reset()
+    q, k, v = video_like_qkv(1, 4, 8, 1 + 36, 64, dtype=torch.bfloat16, seed=8, device="cuda")
+
+    def f(q, k, v):
+        return sk.asym_sdpa(q, k, v, num_frames=8, num_special=1, r_q=2, r_kv=3)
+
+    torch.testing.assert_close(torch.compile(f, fullgraph=True)(q, k, v), f(q, k, v))
