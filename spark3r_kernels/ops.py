@@ -1,10 +1,12 @@
-"""The four operators, registered in ``torch.library`` (namespace ``spark3r``):
+"""The operators, registered in ``torch.library`` (namespace ``spark3r``):
 
 - ``spark3r::plan(metric, num_frames, tokens_per_frame, patch_h, patch_w, num_special, r_q, group_size,
   protect_first_frame, frame_offset, backend) -> (token_to_row (B, N) int64, row_counts (B, R) int64)``
 - ``spark3r::merge(x, token_to_row, row_counts, backend) -> (B, H, R, D) or (B, R, C)``
 - ``spark3r::unmerge(y, token_to_row, backend) -> (B, H, N, D) or (B, N, C)``
 - ``spark3r::frame_stride_attention(q, k, v, num_frames, r_kv, scale, backend) -> (B, H, Lq, D)``
+- ``spark3r::frame_stride_attention_backward(grad, q, k, v, out, num_frames, r_kv, scale, backend)
+  -> (dq, dk, dv)``, the attention's backward
 
 Each has a fake (meta) implementation, so ``torch.compile`` traces through them without a graph break,
 and kernels per device type: CPU runs the reference, or the Triton kernels under ``TRITON_INTERPRET=1``
@@ -14,10 +16,12 @@ by :mod:`spark3r_kernels.problem`, which also checked that it can run the inputs
 The ops hold no tuning knobs: each backend picks its own tiles.
 
 Autograd: merge, unmerge and frame_stride_attention are differentiable through the formulas registered
-below with ``register_autograd``. Each backward looks up :data:`spark3r_kernels.backends.BACKWARD` for the
-(op, backend) of the forward and falls back to the reference formula; a fused backward plugs in with
-:func:`register_backward`, and from then on the API lets that backend run inputs that require grad.
-The plan is not differentiable (integer outputs; the API passes a detached metric).
+at the end of this module with ``register_autograd``. Each backward looks up
+:data:`spark3r_kernels.backends.BACKWARD` for the (op, backend) of the forward and falls back to the
+reference formula; a fused backward plugs in with :func:`register_backward`, and from then on the API lets
+that backend run inputs that require grad. The attention saves ``(q, k, v, out)``: a fused backward that
+needs the log-sum-exp recomputes it (the Triton forward's ``return_lse=True``). The plan is not
+differentiable (integer outputs; the API passes a detached metric).
 """
 
 from __future__ import annotations
@@ -34,10 +38,6 @@ __all__ = ["frame_stride_attention", "merge", "plan", "register_backward", "unme
 
 # Device types with kernels of their own; others run the reference (the default kernel).
 _DEVICE_TYPES = ("cpu", "cuda")
-
-
-def _fn(backend: str, name: str) -> Callable:
-    return backends.function(backend, name)
 
 
 def _fresh(out: Tensor, source: Tensor) -> Tensor:
@@ -76,7 +76,7 @@ def plan(
 def _plan(metric: Tensor, *args) -> tuple[Tensor, Tensor]:
     *key, backend = args
     layout = layout_on_device(LayoutKey(*key), metric.device)
-    p = plan_from_matches(*_fn(backend, "cosine_matches")(metric, layout), layout)
+    p = plan_from_matches(*backends.function(backend, "cosine_matches")(metric, layout), layout)
     return p.token_to_row, p.row_counts
 
 
@@ -112,7 +112,7 @@ def merge(x: Tensor, token_to_row: Tensor, row_counts: Tensor, backend: str) -> 
 
 def _merge(x: Tensor, token_to_row: Tensor, row_counts: Tensor, backend: str) -> Tensor:
     p = MergePlan(token_to_row, row_counts.shape[1], None, {"row_counts": row_counts})
-    return _fresh(_fn(backend, "merge")(x, p), x)
+    return _fresh(backends.function(backend, "merge")(x, p), x)
 
 
 @merge.register_fake
@@ -131,7 +131,7 @@ def unmerge(y: Tensor, token_to_row: Tensor, backend: str) -> Tensor:
 
 
 def _unmerge(y: Tensor, token_to_row: Tensor, backend: str) -> Tensor:
-    return _fresh(_fn(backend, "unmerge")(y, MergePlan(token_to_row, y.shape[-2])), y)
+    return _fresh(backends.function(backend, "unmerge")(y, MergePlan(token_to_row, y.shape[-2])), y)
 
 
 @unmerge.register_fake
@@ -152,7 +152,7 @@ def frame_stride_attention(
 
 
 def _attention(q, k, v, num_frames, r_kv, scale, backend):
-    out = _fn(backend, "frame_stride_attention")(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale)
+    out = backends.function(backend, "frame_stride_attention")(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale)
     return _fresh(out, q)
 
 
