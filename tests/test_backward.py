@@ -20,7 +20,8 @@ ab = pytest.importorskip("spark3r_kernels.triton.attention_backward")
 mb = pytest.importorskip("spark3r_kernels.triton.merge_backward")
 fused = pytest.importorskip("spark3r_kernels.autograd_fused")
 
-DTYPES = [torch.float32, torch.float16]
+# bfloat16 only on the GPU: the interpreter's bf16 tl.dot returns garbage (a known upstream bug).
+DTYPES = [torch.float32, torch.float16] + ([torch.bfloat16] if torch.cuda.is_available() else [])
 NS, HW = 5, (4, 4)  # P = 5 + 4*4 = 21: not a multiple of the 16-row interpreter tiles (every frame has a tail)
 P = NS + HW[0] * HW[1]
 

@@ -80,14 +80,15 @@ class _FusedTrainHandle(sk.AccelerationHandle):
         return asym_sdpa_fused_train(q, k, v, plan, num_frames=ctx.num_frames, r_kv=r_kv, scale=scale)
 
 
-def test_fused_autograd_path_gives_the_reference_gradients(model, images):
+def test_fused_autograd_path_gives_the_reference_gradients(device, images):
     pytest.importorskip("spark3r_kernels.triton.attention_backward")
-    if not torch.cuda.is_available():
-        import os
+    import os
 
-        if os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
-            pytest.skip("no GPU and no Triton interpreter")
-    with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2) as handle:
+    if device.type != "cuda" and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
+        pytest.skip("the fused kernels need a GPU or the Triton interpreter")
+    model = build_da3_small().train().to(device)
+    images = images.to(device)
+    with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2, backend="torch") as handle:
         expected = _grads(model, images)
     assert handle.stats.total_asym == 4
     layout = find_layout(model, "da3")
@@ -98,5 +99,6 @@ def test_fused_autograd_path_gives_the_reference_gradients(model, images):
         fused.remove()
     assert fused.stats.total_asym == 4 and fused.stats.total_fallbacks == 0
     assert set(got) == set(expected)
+    # fp32 both ways (3xTF32 dots on the GPU): per-parameter relative error of the whole network's gradient.
     worst = max(rel_error(got[n], expected[n]) for n in expected if expected[n].abs().max() > 0)
     assert worst < 1e-3, worst
