@@ -18,10 +18,23 @@ source whose row is not finite, or that has no finite destination in its group, 
 Ties go to the smaller destination token index: destinations are listed in ascending token order,
 ``tl.argmax`` returns the first maximal column of a tile, and a later tile replaces the running best
 only when strictly larger.
+
+A second path (``_PACKED``; see :func:`_matches_packed`) feeds the destination operand from a dense copy:
+
+1. ``_prep_kernel``: the same single read of the metric rows (inverse norm, finite flag) also writes the
+   rows of the destinations, heads concatenated, into a contiguous buffer (the destinations of a group
+   are consecutive rows there), in the metric's dtype, unscaled.
+2. ``_match_packed_kernel``: the GEMM reads dense ``(BLOCK_N, BLOCK_D)`` destination tiles from that buffer
+   (TMA through tensor descriptors on Hopper, plain block loads elsewhere); sources stay gathered by index.
+   One program per (source tile, range of destination tiles of its group); ranges of one source combine
+   through a 64-bit ``atomic_max`` of ``(order-preserving score bits, ~destination position)``, which keeps
+   the larger score and, among equal scores, the smaller destination position, whatever the order.
+3. ``_decode_kernel``: those keys back into ``(score, best token)``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import weakref
 
 import torch
@@ -30,6 +43,7 @@ import triton.language as tl
 
 from ..plan import MergeLayout
 from . import _interpreter
+from .attention import _ensure_allocator, _tma_available
 
 __all__ = ["cosine_matches", "inverse_norms", "match_config"]
 
@@ -339,6 +353,452 @@ def _matches(
     return scores, best, finite
 
 
+# ----------------------------------------------------------------------------- packed destinations
+# Selects the path of cosine_matches: False, the kernel above (sources and destinations gathered by index);
+# True, the packed-destination kernels below. Private: benches and tests set it or call the paths directly.
+_PACKED = False
+# Bytes of packed rows allowed at once, as a fraction of the metric's own bytes (None: every group at once).
+# Groups are packed and matched a chunk at a time within it (at least one group per chunk).
+_PACK_BUDGET: float | None = 0.01
+# Cost of a program beyond its destination tiles (pipeline fill and drain, final epilogue), in tiles: used only
+# to choose how many destination ranges a group's tiles are split into (see _split_parts).
+_UNIT_OVERHEAD_TILES = 0.5
+_KEY_NONE = tl.constexpr(-(2**63))  # the key of "no destination": below every real key
+
+
+@triton.jit(do_not_specialize=["N", "g0", "g1", "rows", "dst_row0", "src_row0"])
+def _prep_kernel(
+    x_ptr,
+    inv_ptr,
+    finite_ptr,
+    tok_off_ptr,
+    rowmap_ptr,
+    pk_ptr,
+    pk_inv_ptr,
+    N,
+    g0,
+    g1,
+    rows,
+    dst_row0,
+    src_row0,
+    H: tl.constexpr,
+    D,
+    C,
+    stride_b: tl.int64,
+    stride_h,
+    stride_n,
+    stride_d,
+    BLOCK_T: tl.constexpr,
+    BLOCK_D: tl.constexpr,
+    EVEN_D: tl.constexpr,
+    SRC_PACKED: tl.constexpr,
+):
+    """Inverse norms and finite flags of the tokens of groups ``[g0, g1)``, and their rows packed.
+
+    ``rowmap[t]`` is ``-2 - q`` for the destination at position ``q`` (packed row ``q - dst_row0``), ``p`` for
+    the source at position ``p`` (packed row ``p - src_row0``, only with ``SRC_PACKED``), ``-1`` otherwise.
+    A packed row holds the ``H`` slices of ``BLOCK_D`` channels back to back, zero past ``D`` (and ``C``)."""
+    pid = tl.program_id(0)
+    b = tl.program_id(1)
+    t_end = tl.load(tok_off_ptr + g1)
+    tok = tl.load(tok_off_ptr + g0) + pid * BLOCK_T + tl.arange(0, BLOCK_T)
+    tok_ok = tok < t_end
+    code = tl.load(rowmap_ptr + tok, mask=tok_ok, other=-1)
+    is_dst = code <= -2
+    pack_ok = tok_ok & ((code != -1) if SRC_PACKED else is_dst)
+    prow = tl.where(is_dst, -2 - code - dst_row0, code - src_row0).to(tl.int64)
+    offs_d = tl.arange(0, BLOCK_D)
+    ptrs = x_ptr + b.to(tl.int64) * stride_b + tok.to(tl.int64)[:, None] * stride_n + offs_d[None, :] * stride_d
+    pk_ptrs = pk_ptr + (b.to(tl.int64) * rows + prow)[:, None] * (H * BLOCK_D) + offs_d[None, :]
+    ssq = tl.zeros([BLOCK_T], dtype=tl.float32)
+    zero = tl.zeros([BLOCK_T], dtype=tl.float32)  # stays 0 unless the row holds a NaN or an Inf
+    for h in range(H):
+        d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
+        x = tl.load(ptrs, mask=tok_ok[:, None] & d_ok[None, :], other=0.0)
+        tl.store(pk_ptrs, x, mask=pack_ok[:, None])  # the values as they are: a copy, no rounding
+        xf = x.to(tl.float32)
+        ssq += tl.sum(xf * xf, axis=1)
+        zero += tl.sum(xf * 0.0, axis=1)
+        ptrs += stride_h
+        pk_ptrs += BLOCK_D
+    finite = zero == 0.0
+    inv = tl.where(finite, 1.0 / tl.maximum(tl.sqrt(ssq), 1e-6), -1.0)
+    out = b.to(tl.int64) * N + tok
+    tl.store(inv_ptr + out, inv, mask=tok_ok)
+    tl.store(finite_ptr + out, finite, mask=tok_ok)
+    tl.store(pk_inv_ptr + b.to(tl.int64) * rows + prow, inv, mask=pack_ok)
+
+
+@triton.jit(do_not_specialize=["N", "n_src", "rows", "dst_row0", "src_row0"])
+def _match_packed_kernel(
+    x_ptr,
+    inv_ptr,
+    pk_ptr,
+    pk_inv_ptr,
+    src_idx_ptr,
+    unit_ptr,
+    key_ptr,
+    N,
+    n_src,
+    rows,
+    dst_row0,
+    src_row0,
+    H: tl.constexpr,
+    D,
+    C,
+    stride_b: tl.int64,
+    stride_h,
+    stride_n,
+    stride_d,
+    BLOCK_M: tl.constexpr,
+    BLOCK_N: tl.constexpr,
+    BLOCK_D: tl.constexpr,
+    PRECISION: tl.constexpr,
+    EVEN_D: tl.constexpr,
+    SRC_PACKED: tl.constexpr,
+    USE_TMA: tl.constexpr,
+):
+    """One program per (unit, batch element); a unit is ``(s0, s_end, d0, d1)``: the sources ``[s0, s0 +
+    BLOCK_M)`` (clipped to their group's end ``s_end``) against the destination positions ``[d0, d1)``."""
+    u = tl.program_id(0)
+    b = tl.program_id(1)
+    # Positions fit int32 (the launcher checks): 32-bit loop counters and descriptor coordinates.
+    s0 = tl.load(unit_ptr + 4 * u).to(tl.int32)
+    s_end = tl.load(unit_ptr + 4 * u + 1).to(tl.int32)
+    d0 = tl.load(unit_ptr + 4 * u + 2).to(tl.int32)
+    d1 = tl.load(unit_ptr + 4 * u + 3).to(tl.int32)
+
+    offs_m = tl.arange(0, BLOCK_M)
+    offs_n = tl.arange(0, BLOCK_N)
+    offs_d = tl.arange(0, BLOCK_D)
+    rows_m = s0 + offs_m
+    row_ok = rows_m < s_end
+    src_tok = tl.load(src_idx_ptr + rows_m, mask=row_ok, other=0)
+    inv_src = tl.load(inv_ptr + b.to(tl.int64) * N + src_tok, mask=row_ok, other=-1.0)
+    C_PAD: tl.constexpr = H * BLOCK_D
+    pk_b = pk_ptr + b.to(tl.int64) * rows * C_PAD
+    pk_inv_b = pk_inv_ptr + b.to(tl.int64) * rows
+    if USE_TMA:
+        # Rows past the buffer read as 0; rows past d1 inside it are other destinations: masked below.
+        b_desc = tl.make_tensor_descriptor(pk_b, [rows, C_PAD], [C_PAD, 1], [BLOCK_N, BLOCK_D])
+        a_desc = tl.make_tensor_descriptor(pk_b, [rows, C_PAD], [C_PAD, 1], [BLOCK_M, BLOCK_D]) if SRC_PACKED else None
+    else:
+        b_desc = None
+        a_desc = None
+    a_row = s0 - src_row0  # packed row of the first source (SRC_PACKED)
+    src_base = x_ptr + b.to(tl.int64) * stride_b + src_tok[:, None] * stride_n + offs_d[None, :] * stride_d
+
+    best_val = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
+    best_pos = tl.full([BLOCK_M], -1, dtype=tl.int32)
+    acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
+    for it in tl.range(0, tl.cdiv(d1 - d0, BLOCK_N) * H):
+        jt = it // H
+        h = it - jt * H
+        j0 = d0 + jt * BLOCK_N
+        k0 = h * BLOCK_D
+        if SRC_PACKED:
+            if USE_TMA:
+                a = a_desc.load([a_row, k0])
+            else:
+                a_ptrs = pk_b + (a_row + offs_m).to(tl.int64)[:, None] * C_PAD + (k0 + offs_d)[None, :]
+                a = tl.load(a_ptrs, mask=row_ok[:, None], other=0.0)
+        else:
+            d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
+            a = tl.load(src_base + h.to(tl.int64) * stride_h, mask=row_ok[:, None] & d_ok[None, :], other=0.0)
+        if USE_TMA:
+            bt = b_desc.load([j0 - dst_row0, k0])
+        else:
+            b_ptrs = pk_b + (j0 - dst_row0 + offs_n).to(tl.int64)[:, None] * C_PAD + (k0 + offs_d)[None, :]
+            bt = tl.load(b_ptrs, mask=(j0 + offs_n < d1)[:, None], other=0.0)
+        acc = tl.dot(a, tl.trans(bt), acc, input_precision=PRECISION)
+        if h == H - 1:  # uniform: the tile's last channel slice, its epilogue
+            col_ok = j0 + offs_n < d1
+            inv_dst = tl.load(pk_inv_b + (j0 - dst_row0 + offs_n), mask=col_ok, other=-1.0)
+            # Columns past the range and non-finite destinations (inverse norm -1) never win.
+            sim = tl.where((inv_dst >= 0.0)[None, :], acc * inv_src[:, None] * inv_dst[None, :], float("-inf"))
+            # The first column holding the row's maximum: a max, then the smallest column equal to it (four
+            # operations per similarity; a (value, index) argmax reduction costs about twice that).
+            tile_max = tl.max(sim, axis=1)
+            tile_arg = tl.min(tl.where(sim == tile_max[:, None], offs_n[None, :], BLOCK_N), axis=1)
+            better = tile_max > best_val
+            best_val = tl.where(better, tile_max, best_val)
+            best_pos = tl.where(better, j0 + tile_arg, best_pos)
+            acc = tl.zeros_like(acc)
+
+    # Key: high word the score's bits made monotonic as a signed int (x >= 0 keeps its bits, x < 0 flips all
+    # but the sign), low word ~position, so the larger score wins and equal scores keep the smaller position.
+    # -0.0 becomes +0.0 first: the keys then order exactly as the float comparison (which calls them equal).
+    val = tl.where(best_val == 0.0, 0.0, best_val)
+    bits = val.to(tl.int32, bitcast=True)
+    ordered = bits ^ ((bits >> 31) & 0x7FFFFFFF)
+    key = (ordered.to(tl.int64) << 32) | (0xFFFFFFFF - best_pos.to(tl.int64))
+    found = (best_pos >= 0) & (inv_src >= 0.0)  # a non-finite source merges nowhere: its key stays "none"
+    tl.atomic_max(key_ptr + b.to(tl.int64) * n_src + rows_m, key, mask=row_ok & found, sem="relaxed")
+
+
+@triton.jit(do_not_specialize=["total"])
+def _decode_kernel(key_ptr, score_ptr, dst_idx_ptr, total, BLOCK: tl.constexpr):
+    """``(score, best token)`` of each key, in place of the keys (``(-inf, -1)`` where none was written)."""
+    offs = tl.program_id(0).to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
+    ok = offs < total
+    key = tl.load(key_ptr + offs, mask=ok, other=_KEY_NONE)
+    has = key != _KEY_NONE
+    hi = (key >> 32).to(tl.int32)
+    score = (hi ^ ((hi >> 31) & 0x7FFFFFFF)).to(tl.float32, bitcast=True)
+    tok = tl.load(dst_idx_ptr + (0xFFFFFFFF - (key & 0xFFFFFFFF)), mask=ok & has, other=-1)
+    tl.store(score_ptr + offs, tl.where(has, score, float("-inf")), mask=ok)
+    tl.store(key_ptr + offs, tl.where(has, tok, -1), mask=ok)
+
+
+def packed_match_config(dtype: torch.dtype, arch: int) -> dict:
+    """Tiles and launch options of the packed-destination match kernel (no run-time tuning).
+
+    Parameters
+    ----------
+    dtype : torch.dtype
+        The metric's dtype.
+    arch : int
+        Compute capability ``10 * major + minor``; the interpreter uses 90.
+
+    Returns
+    -------
+    dict with ``block_m``, ``block_n``, ``num_warps``, ``num_stages``, as :func:`match_config`.
+
+    16-bit metrics: 128 sources x 256 destinations (85 FLOP per byte read, the most a 128x256 fp32 accumulator
+    in 8 warps allows), 64-channel K steps; destination tiles come by TMA (no address registers), so four
+    48 KB stages fit (192 KB shared memory). float32 as :func:`match_config`.
+    """
+    if dtype == torch.float32:
+        return {"block_m": 64, "block_n": 64, "num_warps": 4, "num_stages": 2}
+    return {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 4}
+
+
+def _default_packed_config(metric: torch.Tensor) -> dict:
+    if metric.device.type != "cuda":
+        cfg = packed_match_config(metric.dtype, 90)
+        return {**cfg, "block_m": min(cfg["block_m"], 32), "block_n": min(cfg["block_n"], 32), "num_stages": 1}
+    major, minor = torch.cuda.get_device_capability(metric.device)
+    return packed_match_config(metric.dtype, 10 * major + minor)
+
+
+# Per layout: the token -> packed-row code map and group token offsets (device), and unit tables.
+_PACK_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _pack_tables(layout: MergeLayout) -> dict:
+    """``rowmap`` (N,) int32 (see :func:`_prep_kernel`) and ``tok_off`` (G+1,) int64, built on the device once."""
+    per = _PACK_CACHE.setdefault(layout, {})
+    if "rowmap" not in per:
+        dev = layout.device
+        rowmap = torch.full((layout.num_tokens,), -1, dtype=torch.int32, device=dev)
+        rowmap[layout.src_index] = torch.arange(layout.num_sources, dtype=torch.int32, device=dev)
+        rowmap[layout.dst_index] = -2 - torch.arange(layout.num_destinations, dtype=torch.int32, device=dev)
+        tok_off = torch.zeros(layout.num_groups + 1, dtype=torch.int64, device=dev)
+        torch.cumsum(layout.group_tokens, 0, out=tok_off[1:])
+        per["rowmap"], per["tok_off"] = rowmap, tok_off
+    return per
+
+
+def _pack_chunks(layout: MergeLayout, row_bytes: int, budget_bytes: float | None, src_packed: bool) -> list:
+    """Consecutive groups ``[(g0, g1), ...]`` whose packed rows (``row_bytes`` each, all batch elements) fit
+    ``budget_bytes`` together; a chunk holds at least one group."""
+    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    G = layout.num_groups
+    chunks, g0, rows = [], 0, 0
+    for g in range(G):
+        r = do[g + 1] - do[g] + (so[g + 1] - so[g] if src_packed else 0)
+        if g > g0 and budget_bytes is not None and (rows + r) * row_bytes > budget_bytes:
+            chunks.append((g0, g))
+            g0, rows = g, 0
+        rows += r
+    chunks.append((g0, G))
+    return chunks
+
+
+def _split_parts(n_src_tiles: list, n_dst_tiles: list, num_sms: int) -> int:
+    """How many destination ranges to split each group's destination tiles into, for one launch.
+
+    A program runs one (source tile, range) unit; programs of a launch run ``num_sms`` at a time, so a launch
+    lasts about ``ceil(units / num_sms)`` units. Few units per SM leave SMs idle in the last wave; small ranges
+    pay the per-unit overhead more often. Pick the split with the smallest estimate."""
+    best, best_est = 1, None
+    for p in range(1, max(n_dst_tiles) + 1):
+        units = sum(s * min(p, d) for s, d in zip(n_src_tiles, n_dst_tiles, strict=True))
+        longest = max(-(-d // min(p, d)) for d in n_dst_tiles)
+        est = -(-units // num_sms) * (longest + _UNIT_OVERHEAD_TILES)
+        if best_est is None or est < best_est:
+            best, best_est = p, est
+    return best
+
+
+def _units(layout: MergeLayout, g0: int, g1: int, block_m: int, block_n: int, parts: int | None, num_sms: int):
+    """(U, 4) int64 device table of the units of groups ``[g0, g1)``: ``(s0, s_end, d0, d1)`` source-tile major,
+    so the programs running together share source rows (and the whole group's destination rows) in L2."""
+    per = _PACK_CACHE.setdefault(layout, {})
+    key = ("units", g0, g1, block_m, block_n, parts, num_sms)
+    if key not in per:
+        so, do = layout.src_offsets_host, layout.dst_offsets_host
+        groups = [g for g in range(g0, g1) if so[g + 1] > so[g] and do[g + 1] > do[g]]
+        n_s = [-(-(so[g + 1] - so[g]) // block_m) for g in groups]
+        n_d = [-(-(do[g + 1] - do[g]) // block_n) for g in groups]
+        p = parts if parts is not None else (_split_parts(n_s, n_d, num_sms) if groups else 1)
+        table = []
+        for g, nd in zip(groups, n_d, strict=True):
+            k = min(p, nd)
+            # k ranges of whole tiles, sizes differing by at most one
+            edges = [do[g] + block_n * (i * (nd // k) + min(i, nd % k)) for i in range(k + 1)]
+            edges[-1] = do[g + 1]
+            for s in range(so[g], so[g + 1], block_m):
+                table.extend((s, so[g + 1], edges[i], edges[i + 1]) for i in range(k))
+        t = torch.tensor(table, dtype=torch.int64).reshape(-1, 4)
+        per[key] = t.to(layout.device)
+    return per[key]
+
+
+def _num_sms(device: torch.device) -> int:
+    if device.type != "cuda":
+        return 1  # the interpreter runs one program at a time
+    return torch.cuda.get_device_properties(device).multi_processor_count
+
+
+def _packed_layout(metric: torch.Tensor) -> tuple[int, int, int, tuple, int, bool]:
+    """``(H', D', C, strides, BLOCK_D, EVEN_D)`` of the metric's channel slices (see :func:`_as_heads`)."""
+    H, D, C, strides = _as_heads(metric)
+    block_d = max(16, triton.next_power_of_2(D))
+    return H, D, C, strides, block_d, block_d == D and C == H * D
+
+
+def _packed_buffers(metric: torch.Tensor, layout: MergeLayout, budget: float | None, src_packed: bool):
+    """The chunks and the packed buffers ``(B, rows, H' * BLOCK_D)`` (metric dtype) and ``(B, rows)`` fp32."""
+    B = metric.shape[0]
+    H, _, C, _, block_d, _ = _packed_layout(metric)
+    row_bytes = B * H * block_d * metric.element_size()
+    metric_bytes = B * layout.num_tokens * max(C, 1) * metric.element_size()
+    chunks = _pack_chunks(layout, row_bytes, None if budget is None else budget * metric_bytes, src_packed)
+    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    rows = max(do[g1] - do[g0] + (so[g1] - so[g0] if src_packed else 0) for g0, g1 in chunks)
+    pk = torch.empty(B, max(rows, 1), H * block_d, dtype=metric.dtype, device=metric.device)
+    pk_inv = torch.empty(B, max(rows, 1), dtype=torch.float32, device=metric.device)
+    return chunks, pk, pk_inv
+
+
+def _out_tensors(metric: torch.Tensor, layout: MergeLayout, out) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    B = metric.shape[0]
+    N = metric.shape[2] if metric.dim() == 4 else metric.shape[1]
+    device = metric.device
+    shapes = ((B, layout.num_sources, torch.float32), (B, layout.num_sources, torch.int64), (B, N, torch.bool))
+    if out is None:
+        return tuple(torch.empty(b, n, dtype=dt, device=device) for b, n, dt in shapes)
+    for t, (b, n, dt) in zip(out, shapes, strict=True):
+        if t.shape != (b, n) or t.dtype != dt or t.device != device or not t.is_contiguous():
+            raise ValueError(f"out tensors must be contiguous ({b}, {n}) {dt} on {device}, got {t.shape} {t.dtype}")
+    return out
+
+
+def _packed_launches(
+    metric: torch.Tensor,
+    layout: MergeLayout,
+    out: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    *,
+    config: dict | None = None,
+    budget: float | None | str = "default",
+    parts: int | None = None,
+    src_packed: bool = False,
+    use_tma: bool | None = None,
+) -> list[tuple]:
+    """The launches of :func:`_matches_packed` as ``[(kernel, grid, args, kwargs), ...]``, in order; the packed
+    buffers they use are allocated here. Needs ``B > 0``, ``N > 0``, ``n_src > 0``."""
+    scores, best, finite = out
+    B = metric.shape[0]
+    N = finite.shape[1]
+    n_src = layout.num_sources
+    assert n_src < 2**31 and layout.num_destinations < 2**31, "positions must fit int32"
+    cfg = config or _default_packed_config(metric)
+    if budget == "default":
+        budget = _PACK_BUDGET
+    if use_tma is None:
+        use_tma = metric.is_cuda and _tma_available(metric.device)
+    H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
+    tables = _pack_tables(layout)
+    chunks, pk, pk_inv = _packed_buffers(metric, layout, budget, src_packed)
+    inv = torch.empty(B, N, dtype=torch.float32, device=metric.device)
+    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    block_t = max(16, min(128, 8192 // block_d))
+    num_sms = _num_sms(metric.device)
+    precision = "ieee" if metric.dtype == torch.float32 else "tf32"
+    rows = pk.shape[1]
+    launches = []
+    for g0, g1 in chunks:
+        dst_row0 = do[g0]
+        src_row0 = so[g0] - (do[g1] - do[g0])  # sources follow the chunk's destinations in the packed rows
+        max_tokens = (g1 - g0) * layout.group_size * layout.tokens_per_frame
+        prep_args = (metric, inv, finite, tables["tok_off"], tables["rowmap"], pk, pk_inv)
+        prep_args += (N, g0, g1, rows, dst_row0, src_row0, H, D, C, sb, sh, sn, sd)
+        prep_kw = dict(BLOCK_T=block_t, BLOCK_D=block_d, EVEN_D=even_d, SRC_PACKED=src_packed, num_warps=4)
+        launches.append((_prep_kernel, (triton.cdiv(max_tokens, block_t), B), prep_args, prep_kw))
+        units = _units(layout, g0, g1, cfg["block_m"], cfg["block_n"], parts, num_sms)
+        if units.shape[0] == 0:
+            continue
+        match_args = (metric, inv, pk, pk_inv, layout.src_index, units, best)
+        match_args += (N, n_src, rows, dst_row0, src_row0, H, D, C, sb, sh, sn, sd)
+        match_kw = dict(
+            BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], BLOCK_D=block_d, PRECISION=precision, EVEN_D=even_d,
+            SRC_PACKED=src_packed, USE_TMA=bool(use_tma), num_warps=cfg["num_warps"], num_stages=cfg["num_stages"],
+        )  # fmt: skip
+        launches.append((_match_packed_kernel, (units.shape[0], B), match_args, match_kw))
+    total = B * n_src
+    launches.append(
+        (_decode_kernel, (triton.cdiv(total, 1024),), (best, scores, layout.dst_index, total), dict(BLOCK=1024))
+    )
+    return launches
+
+
+def _matches_packed(
+    metric: torch.Tensor,
+    layout: MergeLayout,
+    *,
+    out: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    config: dict | None = None,
+    budget: float | None | str = "default",
+    parts: int | None = None,
+    src_packed: bool = False,
+    use_tma: bool | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`cosine_matches` through packed destination rows.
+
+    ``budget``: packed bytes at once as a fraction of the metric's bytes (``None``: all groups at once; default
+    ``_PACK_BUDGET``). ``parts``: destination ranges per group (default: chosen per launch for the SM count).
+    ``src_packed``: pack the sources too (both GEMM operands dense; about the metric's size at once).
+    ``use_tma``: tensor descriptors for the packed tiles (default: on Hopper and newer).
+
+    Values are packed as they are, not normalised: the products are then those of the gathered kernel, exactly
+    (same operands, same channel order, fp32 accumulation) and the fp32 inverse norms scale the fp32 dot in
+    the epilogue. Pre-normalised rows would save that scaling (two multiplies per similarity, about a fifth
+    of the epilogue) at the price of rounding every normalised value to the metric's dtype: about 2^-9
+    relative per bf16 value, i.e. errors in the cosine near 1e-4 on rows of 1024 channels, ten times the
+    tolerance that separates near-ties in the parity checks.
+    """
+    scores, best, finite = out = _out_tensors(metric, layout, out)
+    B = metric.shape[0]
+    N = finite.shape[1]
+    if B == 0 or N == 0:
+        return scores, best, finite
+    if layout.num_sources == 0:
+        finite.copy_(inverse_norms(metric)[1])
+        return scores, best, finite
+    launches = _packed_launches(
+        metric, layout, out, config=config, budget=budget, parts=parts, src_packed=src_packed, use_tma=use_tma
+    )
+    best.fill_(-(2**63))  # "no destination" until a unit writes a key
+    if metric.is_cuda and any(kw.get("USE_TMA") for _, _, _, kw in launches):
+        _ensure_allocator()
+    # Triton launches on the current device and the TMA scratch is allocated there: make it the metric's device.
+    with torch.cuda.device(metric.device) if metric.is_cuda else contextlib.nullcontext():
+        for kernel, grid, args, kwargs in launches:
+            kernel[grid](*args, **kwargs)
+    return scores, best, finite
+
+
 @torch.no_grad()
 def cosine_matches(
     metric: torch.Tensor,
@@ -368,4 +828,6 @@ def cosine_matches(
     finite : (B, N) bool
         True iff token ``n``'s metric row holds only finite values.
     """
+    if _PACKED:
+        return _matches_packed(metric, layout, out=out)
     return _matches(metric, layout, out=out)
