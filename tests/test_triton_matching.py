@@ -69,7 +69,26 @@ def _dev(x: torch.Tensor, device) -> torch.Tensor:
     return torch.empty_strided(x.size(), x.stride(), dtype=x.dtype, device=device).copy_(x)
 
 
-def _match(x: torch.Tensor, layout, device, config=None, with_finite=False):
+# The two Triton paths: "gathered" (sources and destinations gathered by index) and the packed-destination one,
+# as it runs by default and in variants that exercise what the default skips on a CPU: one group per chunk,
+# several destination ranges per group (their atomic key combine), TMA descriptors, packed sources.
+PATHS = {
+    "gathered": None,
+    "packed": {},
+    "packed_chunks_tma": {"budget": 0.0, "parts": 2, "use_tma": True},
+    "packed_src": {"budget": None, "parts": 3, "src_packed": True, "use_tma": True},
+}
+ALL_PATHS = list(PATHS)
+FAST_PATHS = ["gathered", "packed_chunks_tma"]
+
+
+def _run(x: torch.Tensor, layout, path: str, config=None, out=None):
+    if PATHS[path] is None:
+        return tmatch._matches(x, layout, config=config, out=out)
+    return tmatch._matches_packed(x, layout, config=config, out=out, **PATHS[path])
+
+
+def _match(x: torch.Tensor, layout, device, config=None, with_finite=False, path="gathered"):
     """Run the kernel on ``device`` (CPU: the interpreter) and bring ``(scores, best[, finite])`` back to the CPU."""
     lay = merge_layout(
         num_frames=layout.num_frames,
@@ -81,7 +100,7 @@ def _match(x: torch.Tensor, layout, device, config=None, with_finite=False):
         protect_first_frame=layout.protect_first_frame,
         device=device,
     )
-    s, b, f = tmatch._matches(_dev(x, device), lay, config=config)
+    s, b, f = _run(_dev(x, device), lay, path, config=config)
     assert f.shape == (x.shape[0], layout.num_tokens) and f.dtype == torch.bool
     return (s.cpu(), b.cpu(), f.cpu()) if with_finite else (s.cpu(), b.cpu())
 
@@ -178,7 +197,8 @@ def _to_q(metric: torch.Tensor, heads: int) -> torch.Tensor:
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_clear_winners_exact_plan(case, dtype, device):
+@pytest.mark.parametrize("path", ALL_PATHS)
+def test_clear_winners_exact_plan(case, dtype, path, device):
     _skip_bf16_on_cpu(dtype, device)
     layout = _layout(case)
     batch = case[-1]
@@ -186,7 +206,7 @@ def test_clear_winners_exact_plan(case, dtype, device):
     q = _to_q(metric, heads=4)
     rs, rb = ref_matches(metric, layout)
     for x in (q, metric):
-        s, b, f = _match(x, layout, device, with_finite=True)
+        s, b, f = _match(x, layout, device, with_finite=True, path=path)
         assert f.all()
         assert s.dtype == torch.float32 and b.dtype == torch.int64
         assert s.shape == b.shape == (batch, layout.num_sources)
@@ -200,35 +220,38 @@ def test_clear_winners_exact_plan(case, dtype, device):
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_video_like_optimal_within_tol(case, dtype, device):
+@pytest.mark.parametrize("path", ALL_PATHS)
+def test_video_like_optimal_within_tol(case, dtype, path, device):
     _skip_bf16_on_cpu(dtype, device)
     layout = _layout(case)
     batch = case[-1]
     P = layout.tokens_per_frame
     q, _, _ = video_like_qkv(batch, 2, layout.num_frames, P, 16, dtype=dtype, packed=True, seed=3)
     assert q.stride(-2) == 3 * 2 * 16  # a strided view of packed qkv, as VGGT passes it
-    s, b = _match(q, layout, device)
+    s, b = _match(q, layout, device, path=path)
     _check_optimal(q, layout, s, b, tol=1e-5 if dtype == torch.float32 else 1e-4)
 
 
 @pytest.mark.parametrize("channels", [40, 96])
-def test_bnc_metric_unaligned_channels(channels, device):
+@pytest.mark.parametrize("path", ALL_PATHS)
+def test_bnc_metric_unaligned_channels(channels, path, device):
     """(B, N, C) metrics with C not a multiple of the 64-wide chunk (masked last chunk)."""
     layout = _layout(CASES[0])
     x = video_like_tokens(2, layout.num_frames, layout.tokens_per_frame, channels, seed=5)
-    s, b = _match(x, layout, device)
+    s, b = _match(x, layout, device, path=path)
     _check_optimal(x, layout, s, b, tol=1e-5)
     # non-contiguous token stride: the same metric inside a wider buffer
     wide = torch.randn(2, layout.num_tokens, channels + 8)
     wide[..., :channels] = x
-    s2, b2 = _match(wide[..., :channels], layout, device)
+    s2, b2 = _match(wide[..., :channels], layout, device, path=path)
     assert torch.equal(b2, b) and torch.allclose(s2, s, atol=1e-6)
 
 
-def test_head_dim_not_power_of_two(device):
+@pytest.mark.parametrize("path", ALL_PATHS)
+def test_head_dim_not_power_of_two(path, device):
     layout = _layout(CASES[3])
     q, _, _ = video_like_qkv(1, 3, layout.num_frames, layout.tokens_per_frame, 24, seed=7)
-    s, b = _match(q, layout, device)
+    s, b = _match(q, layout, device, path=path)
     _check_optimal(q, layout, s, b, tol=1e-5)
 
 
@@ -237,7 +260,8 @@ def _tiles(block_m: int, block_n: int) -> dict:
 
 
 @pytest.mark.parametrize("block_n", [16, 32])
-def test_ties_go_to_smallest_destination(block_n, device):
+@pytest.mark.parametrize("path", ALL_PATHS)
+def test_ties_go_to_smallest_destination(block_n, path, device):
     """All destinations of a group identical: every source must pick the group's first destination,
     inside one destination tile and across tiles (27 destinations per group: two tiles of 16)."""
     layout = _layout(CASES[0])
@@ -246,14 +270,17 @@ def test_ties_go_to_smallest_destination(block_n, device):
     for g in range(layout.num_groups):
         dst = layout.dst_index[do[g] : do[g + 1]]
         x[:, dst] = x[:, dst[:1]]
-    s, b = _match(x, layout, device, config=_tiles(32, block_n))
+    s, b = _match(x, layout, device, config=_tiles(32, block_n), path=path)
     rs, rb = ref_matches(x, layout)
     assert torch.equal(b, rb)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]
     assert torch.equal(b, first.expand_as(b))
 
 
-def test_poisoned_outputs_fully_written(device):
+@pytest.mark.parametrize("packed", [False, True], ids=["gathered", "packed"])
+def test_poisoned_outputs_fully_written(packed, device, monkeypatch):
+    """Through cosine_matches, with the private switch selecting either path."""
+    monkeypatch.setattr(tmatch, "_PACKED", packed)
     layout = _layout(CASES[0], device)
     q, _, _ = video_like_qkv(2, 2, layout.num_frames, layout.tokens_per_frame, 16, seed=1, device=device)
     shape = (2, layout.num_sources)
@@ -269,12 +296,13 @@ def test_poisoned_outputs_fully_written(device):
     assert (s - rs).abs().max() < 1e-5
 
 
-def test_zero_vectors_use_eps(device):
+@pytest.mark.parametrize("path", ALL_PATHS)
+def test_zero_vectors_use_eps(path, device):
     """An all-zero token has inverse norm 1e6 and similarity 0 (x / max(|x|, 1e-6)), as the reference."""
     layout = _layout(CASES[2])
     x = torch.randn(1, layout.num_tokens, 32)
     x[:, layout.src_index[:3]] = 0
-    s, b = _match(x, layout, device)
+    s, b = _match(x, layout, device, path=path)
     rs, _ = ref_matches(x, layout)
     assert torch.equal(s[:, :3], torch.zeros(1, 3)) and torch.allclose(s, rs, atol=1e-6)
     inv, finite = tmatch.inverse_norms(_dev(x, device))
@@ -298,12 +326,13 @@ def test_public_api_triton_backend(device):
 
 
 @pytest.mark.parametrize("case", [CASES[0], CASES[3], CASES[5]], ids=[CASES[i][0] for i in (0, 3, 5)])
-def test_tile_sizes_do_not_change_the_choice(case, device):
+@pytest.mark.parametrize("path", FAST_PATHS)
+def test_tile_sizes_do_not_change_the_choice(case, path, device):
     """16- and 32-wide destination tiles accumulate each similarity over the same heads in the same order."""
     layout = _layout(case)
     q, _, _ = video_like_qkv(case[-1], 3, layout.num_frames, layout.tokens_per_frame, 16, packed=True, seed=9)
-    s0, b0 = _match(q, layout, device, config=_tiles(16, 16))
-    s1, b1 = _match(q, layout, device, config=_tiles(32, 32))
+    s0, b0 = _match(q, layout, device, config=_tiles(16, 16), path=path)
+    s1, b1 = _match(q, layout, device, config=_tiles(32, 32), path=path)
     assert torch.equal(b0, b1) and torch.allclose(s0, s1, atol=1e-6, rtol=0)
 
 
@@ -333,7 +362,8 @@ def _masked_reference(metric: torch.Tensor, layout):
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf")], ids=["nan", "inf"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
-def test_non_finite_rows_never_match(dtype, value, device):
+@pytest.mark.parametrize("path", ALL_PATHS)
+def test_non_finite_rows_never_match(dtype, value, path, device):
     """A destination whose metric row holds a NaN/Inf is never chosen; such a source gets (-inf, -1); a source
     whose group has no finite destination left gets (-inf, -1) too; finite[b, n] flags exactly those rows."""
     case = CASES[0]
@@ -345,7 +375,7 @@ def test_non_finite_rows_never_match(dtype, value, device):
     x[0, layout.src_index[so[1] + 2], 63] = value  # one source of group 1
     x[1, layout.dst_index[do[0] : do[1]], 0] = value  # every destination of group 0, batch 1
     x = x.to(dtype)
-    s, b, f = _match(_to_q(x, heads=4), layout, device, with_finite=True)
+    s, b, f = _match(_to_q(x, heads=4), layout, device, with_finite=True, path=path)
     rs, rb, rf = _masked_reference(x, layout)
     assert torch.equal(f, rf) and int((~f).sum()) == 3 + 1 + (do[1] - do[0])
     assert torch.equal(b, rb)
@@ -363,17 +393,20 @@ def test_non_finite_rows_never_match(dtype, value, device):
 
 
 @pytest.mark.parametrize("shape", ["bnc_c0", "bhnd_d0"])
-def test_metric_without_channels(shape, device):
+@pytest.mark.parametrize("path", ALL_PATHS)
+def test_metric_without_channels(shape, path, device):
     """C = 0 (or D = 0): no ZeroDivisionError; every similarity is 0 (the cosine of zero vectors, as the
     reference's x / max(|x|, 1e-6)), so each source takes its group's first destination with score 0."""
     layout = _layout(CASES[0])
     x = torch.empty(2, layout.num_tokens, 0) if shape == "bnc_c0" else torch.empty(2, 4, layout.num_tokens, 0)
-    s, b, f = _match(x, layout, device, with_finite=True)
+    s, b, f = _match(x, layout, device, with_finite=True, path=path)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]
     assert f.all() and torch.equal(b, first.expand_as(b)) and torch.equal(s, torch.zeros_like(s))
 
 
-def test_empty_inputs(device):
+@pytest.mark.parametrize("packed", [False, True], ids=["gathered", "packed"])
+def test_empty_inputs(packed, device, monkeypatch):
+    monkeypatch.setattr(tmatch, "_PACKED", packed)
     layout = _layout(CASES[0])
     s, b, f = tmatch.cosine_matches(torch.empty(0, layout.num_tokens, 8, device=device), layout)
     assert s.shape == (0, layout.num_sources) and b.shape == s.shape and f.shape == (0, layout.num_tokens)
@@ -410,3 +443,252 @@ def test_match_kernel_compiles_for_sm90_without_spills(dtype):
     )
     assert ("wgmma.mma_async" in ptx) == (dtype == "bf16") and "cp.async.cg.shared.global" in ptx
     assert "ld.local" not in ptx and '"stack": 0}' in ptx, ptx.splitlines()[-1]
+
+
+# ----------------------------------------------------------------------------- packed destinations
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_packed_paths_equal_the_gathered_one_bit_for_bit(case, dtype, device):
+    """Packing copies the values and the GEMM sums the same products in the same channel order, so every variant
+    (chunks, destination ranges, TMA, packed sources, tile sizes) returns exactly the gathered kernel's output."""
+    layout = _layout(case)
+    q, _, _ = video_like_qkv(case[-1], 2, layout.num_frames, layout.tokens_per_frame, 16, dtype=dtype, packed=True)
+    ref_out = _match(q, layout, device, with_finite=True)
+    for path in ALL_PATHS[1:]:
+        got = _match(q, layout, device, with_finite=True, path=path)
+        assert all(torch.equal(a, b) for a, b in zip(got, ref_out, strict=True)), path
+    got = _match(q, layout, device, config=_tiles(16, 16), with_finite=True, path="packed_chunks_tma")
+    assert all(torch.equal(a, b) for a, b in zip(got, ref_out, strict=True))
+
+
+@pytest.mark.parametrize("path", ALL_PATHS[1:])
+def test_packed_keys_order_negative_scores(path, device):
+    """Every similarity negative (sources in the negative orthant, destinations in the positive one): the keys'
+    order-preserving encoding of negative floats keeps the largest (least negative) score, decoded exactly."""
+    layout = _layout(CASES[0])
+    gen = torch.Generator().manual_seed(4)
+    x = torch.randn(2, layout.num_tokens, 32, generator=gen).abs() + 0.01
+    x[:, layout.src_index] *= -1
+    s, b = _match(x, layout, device, config=_tiles(16, 16), path=path)
+    s0, b0 = _match(x, layout, device, config=_tiles(16, 16))
+    assert (s < 0).all() and torch.equal(b, b0) and torch.equal(s, s0)
+    _check_optimal(x, layout, s, b, tol=1e-5)
+
+
+def test_packed_signed_zero_ties_across_ranges(device):
+    """A zero source scores 0 against every destination, +0.0 or -0.0 by the products' signs (destinations of
+    negative values give -0.0 sums); the float comparison calls them equal, so the first destination must win
+    across destination ranges too: the keys make -0.0 into +0.0 before they compare."""
+    layout = _layout(CASES[0])
+    x = torch.randn(2, layout.num_tokens, 32)
+    do = layout.dst_offsets_host
+    for g in range(layout.num_groups):
+        dst = layout.dst_index[do[g] : do[g + 1]]
+        x[:, dst[: len(dst) // 2]] = x[:, dst[: len(dst) // 2]].abs()  # first half: +0.0 sums
+        x[:, dst[len(dst) // 2 :]] = -x[:, dst[len(dst) // 2 :]].abs()  # second half: -0.0 sums
+    x[:, layout.src_index[:5]] = 0
+    s, b = _match(x, layout, device, config=_tiles(16, 16), path="packed_chunks_tma")
+    first = layout.dst_index[layout.dst_offsets[layout.src_group[:5]]]
+    assert torch.equal(b[:, :5], first.expand(2, -1)) and (s[:, :5] == 0).all()
+    s0, b0 = _match(x, layout, device, config=_tiles(16, 16))
+    assert torch.equal(b, b0)
+
+
+@pytest.mark.parametrize("parts", [1, 2, 3, 100])
+def test_packed_ties_across_destination_ranges(parts, device):
+    """All destinations of a group identical and split into several ranges (programs): the atomic key combine
+    must still give every source the group's first destination."""
+    layout = _layout(CASES[0])
+    x = torch.randn(2, layout.num_tokens, 32)
+    do = layout.dst_offsets_host
+    for g in range(layout.num_groups):
+        dst = layout.dst_index[do[g] : do[g + 1]]
+        x[:, dst] = x[:, dst[:1]]
+    lay = layout if torch.device(device).type == "cpu" else _layout(CASES[0], device)
+    s, b, _ = tmatch._matches_packed(_dev(x, device), lay, config=_tiles(16, 8), parts=parts, budget=0.0)
+    first = layout.dst_index[layout.dst_offsets[layout.src_group]]
+    assert torch.equal(b.cpu(), first.expand(2, -1))
+
+
+def test_packed_units_cover_each_pair_once():
+    """Units of every chunk: each (source tile, destination) pair of a group exactly once, ranges of whole tiles,
+    sources in tiles of block_m from the group's start; chunks are consecutive groups within the budget."""
+    layout = merge_layout(num_frames=45, tokens_per_frame=5 + 37 * 37, patch_hw=(37, 37), num_special=5, r_q=4)
+    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    row_bytes = 1024 * 2
+    budget = 1.5 * (do[2] - do[1]) * row_bytes  # groups of 20, 20 and 5 frames: the last two fit together
+    chunks = tmatch._pack_chunks(layout, row_bytes, budget, src_packed=False)
+    assert chunks == [(0, 1), (1, 3)] and layout.num_groups == 3
+    assert tmatch._pack_chunks(layout, row_bytes, 0.0, src_packed=False) == [(0, 1), (1, 2), (2, 3)]
+    assert tmatch._pack_chunks(layout, row_bytes, None, src_packed=True) == [(0, 3)]
+    for parts in (None, 1, 3, 7):
+        for num_sms in (1, 132):
+            seen = {}
+            for g0, g1 in chunks:
+                units = tmatch._units(layout, g0, g1, 128, 256, parts, num_sms).tolist()
+                for s0, s_end, d0, d1 in units:
+                    g = next(g for g in range(g0, g1) if so[g] <= s0 < so[g + 1])
+                    assert s_end == so[g + 1] and (s0 - so[g]) % 128 == 0
+                    assert do[g] <= d0 < d1 <= do[g + 1] and ((d0 - do[g]) % 256 == 0)
+                    assert (d1 - d0) % 256 == 0 or d1 == do[g + 1]
+                    for d in range(d0, d1, 256):
+                        assert (s0, d) not in seen
+                        seen[(s0, d)] = True
+            expect = sum(-(-(so[g + 1] - so[g]) // 128) * -(-(do[g + 1] - do[g]) // 256) for g in range(3))
+            assert len(seen) == expect
+
+
+def test_split_parts_balances_a_launch():
+    """Few source tiles per launch (a small chunk) are split into destination ranges so that the launch's last
+    wave is nearly full; many keep whole groups (ranges cost a pipeline fill each)."""
+    assert tmatch._split_parts([164] * 50, [26] * 50, 132) == 1  # 8200 units: 62.1 waves already
+    p = tmatch._split_parts([164] * 2, [26] * 2, 132)  # 328 units: 2.5 waves unsplit
+    assert p > 1
+    units = 328 * p
+    waves = -(-units // 132)
+    assert units / (132 * waves) > 0.9
+    assert tmatch._split_parts([3], [5], 1) == 1
+
+
+def test_packed_buffer_within_budget(device):
+    """The packed rows allocated at once stay within the budget (a fraction of the metric's bytes), or hold one
+    group when a single group exceeds it; the default budget is 1% of the metric."""
+    layout = _layout(CASES[0], device)
+    x = torch.randn(2, layout.num_tokens, 64, device=device)
+    for budget in (0.0, 0.3, None):
+        chunks, pk, pk_inv = tmatch._packed_buffers(x, layout, budget, src_packed=False)
+        do = layout.dst_offsets_host
+        biggest = max(do[g + 1] - do[g] for g in range(layout.num_groups))
+        assert pk.shape[0] == 2 and pk.shape[2] == 64 and pk_inv.shape == pk.shape[:2]
+        if budget is None:
+            assert pk.shape[1] == layout.num_destinations and len(chunks) == 1
+        else:
+            assert pk.numel() * 4 <= max(budget * x.numel() * 4, biggest * 2 * 64 * 4)
+    assert tmatch._PACK_BUDGET == 0.01
+
+
+_COMPILE_PACKED = r"""
+import json, os, subprocess, sys, tempfile, re
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.compiler import ASTSource
+from spark3r_kernels.triton import matching as M
+
+dt, tma, src_packed = json.loads(sys.argv[1])
+cfg = M.packed_match_config({"bf16": M.torch.bfloat16, "fp32": M.torch.float32}[dt], 90)
+fn = M._match_packed_kernel
+sig = dict(x_ptr="*" + dt, inv_ptr="*fp32", pk_ptr="*" + dt, pk_inv_ptr="*fp32", src_idx_ptr="*i64", unit_ptr="*i64",
+           key_ptr="*i64", N="i32", n_src="i32", rows="i32", dst_row0="i32", src_row0="i32", H="constexpr", D="i32",
+           C="i32", stride_b="i64", stride_h="i32", stride_n="i32", stride_d="constexpr")
+const = dict(H=16, stride_d=1, BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], BLOCK_D=64,
+             PRECISION="ieee" if dt == "fp32" else "tf32", EVEN_D=True, SRC_PACKED=src_packed, USE_TMA=tma)
+sig.update({k: "constexpr" for k in const if k not in sig})
+aligned = [n for n in sig if n.endswith("_ptr")] + ["stride_b", "stride_h", "stride_n", "D", "C"]
+attrs = {(fn.arg_names.index(k),): [["tt.divisibility", 16]] for k in aligned}
+src = ASTSource(fn=fn, signature=sig, constexprs=const, attrs=attrs)
+k = triton.compile(src, target=GPUTarget("cuda", 90, 32),
+                   options={"num_warps": cfg["num_warps"], "num_stages": cfg["num_stages"]})
+with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
+    f.write(k.asm["cubin"])
+tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
+res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
+sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
+os.unlink(f.name)
+usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:", "LOCAL:")))
+ops = re.findall(r"/\*[0-9a-f]{4}\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_]*)", sass)
+print(json.dumps({"regs": int(usage["REG"]), "stack": int(usage["STACK"]), "local": int(usage["LOCAL"]),
+                  "hgmma": ops.count("HGMMA"), "utmaldg": ops.count("UTMALDG"), "ldgsts": ops.count("LDGSTS"),
+                  "instructions": len(ops), "wait1": "wgmma.wait_group.sync.aligned 1" in k.asm["ptx"]}))
+"""
+
+
+@pytest.mark.parametrize(
+    "dtype, tma, src_packed",
+    [("bf16", True, False), ("bf16", True, True), ("bf16", False, False), ("fp32", False, False)],
+    ids=["bf16_tma", "bf16_tma_src_packed", "bf16_pointers", "fp32_pointers"],
+)
+def test_packed_match_kernel_compiles_for_sm90(dtype, tma, src_packed):
+    """The compiled Hopper path (never run by the interpreter), from the SASS and ptxas' report: no spills; HGMMA
+    for 16-bit metrics with one MMA group left in flight across iterations; TMA loads (UTMALDG) for the packed
+    operands, cp.async (LDGSTS) only for gathered sources. float32 (FMA dots) loads by pointer: its TMA variant
+    spills, which is why the launcher never picks it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("triton.backends.nvidia")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    arg = json.dumps([dtype, tma, src_packed])
+    res = subprocess.run([sys.executable, "-c", _COMPILE_PACKED, arg], env=env, capture_output=True, text=True)
+    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
+        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
+    assert res.returncode == 0, res.stderr[-3000:]
+    rep = json.loads(res.stdout.strip().splitlines()[-1])
+    assert rep["stack"] == 0 and rep["local"] == 0, rep
+    assert (rep["hgmma"] > 0) == (dtype == "bf16"), rep
+    if dtype == "bf16":
+        assert rep["wait1"], "every MMA is waited for at once: the K loop does not overlap loads with MMAs"
+    assert (rep["utmaldg"] > 0) == tma, rep
+    assert (rep["ldgsts"] > 0) == (not (tma and src_packed)), rep
+
+
+_PACKED_KEYS_SCRIPT = r"""
+import json
+import torch
+from triton.backends.compiler import GPUTarget
+from triton.compiler import make_backend
+from triton.runtime.jit import compute_cache_key, create_function_from_signature
+from spark3r_kernels.plan import merge_layout
+from spark3r_kernels.triton import matching as M
+
+backend = make_backend(GPUTarget("cuda", 90, 64))
+
+
+def key(fn, args, kwargs):
+    binder = create_function_from_signature(fn.signature, fn.params, backend)
+    _, specialization, options = binder(*args, **kwargs)
+    return str(compute_cache_key({}, specialization, options))
+
+
+def keys(S, P=1374, H=16, D=64, budget=0.01, src_packed=False):
+    # VGGT's q as a view of packed qkv (meta: only strides and dtype matter), a real layout on the CPU.
+    layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=(37, 37), num_special=5, r_q=4)
+    q = torch.empty(1, S * P, 3, H, D, dtype=torch.bfloat16, device="meta")[:, :, 0].transpose(1, 2)
+    out = (torch.empty(1, layout.num_sources, device="meta"),
+           torch.empty(1, layout.num_sources, dtype=torch.int64, device="meta"),
+           torch.empty(1, S * P, dtype=torch.bool, device="meta"))
+    launches = M._packed_launches(q, layout, out, config=M.packed_match_config(q.dtype, 90), budget=budget,
+                                  src_packed=src_packed, use_tma=True)
+    per_kernel = {}
+    for fn, grid, args, kwargs in launches:
+        per_kernel.setdefault(fn.__name__, set()).add(key(fn, args, kwargs))
+    return {k: sorted(v) for k, v in per_kernel.items()}
+
+
+res = {"chunked": [keys(S) for S in (200, 333, 1000, 1001)],
+       "one_chunk_src_packed": [keys(S, budget=None, src_packed=True) for S in (200, 333, 1001)]}
+print(json.dumps(res))
+"""
+
+
+def test_packed_compile_keys_do_not_depend_on_frames():
+    """Cold start: a video of a new length must not compile the packed path again. Triton's binder computes the
+    compiled-kernel cache key of every launch (every chunk) for several frame counts (sm_90, no GPU): one key per
+    kernel, the same for every chunk and every S."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    res = subprocess.run([sys.executable, "-c", _PACKED_KEYS_SCRIPT], env=env, capture_output=True, text=True)
+    if res.returncode != 0 and "make_backend" in res.stderr:
+        pytest.skip(f"this Triton cannot bind launches ahead of time: {res.stderr[-300:]}")
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    for name, runs in out.items():
+        kernels = {k for r in runs for k in r}
+        assert kernels == {"_prep_kernel", "_match_packed_kernel", "_decode_kernel"}, (name, kernels)
+        for kernel in kernels:
+            assert len({k for r in runs for k in r[kernel]}) == 1, f"{name}: {kernel}'s key changes with S"

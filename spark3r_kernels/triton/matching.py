@@ -717,7 +717,9 @@ def _packed_launches(
     if budget == "default":
         budget = _PACK_BUDGET
     if use_tma is None:
-        use_tma = metric.is_cuda and _tma_available(metric.device)
+        # float32 runs FMA dots, whose operands go from shared memory to registers: with TMA-loaded (swizzled)
+        # tiles the sm_90 compile spills 5 KB per thread, with pointer loads it does not.
+        use_tma = metric.is_cuda and metric.dtype != torch.float32 and _tma_available(metric.device)
     H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
     tables = _pack_tables(layout)
     chunks, pk, pk_inv = _packed_buffers(metric, layout, budget, src_packed)
@@ -769,7 +771,7 @@ def _matches_packed(
     ``budget``: packed bytes at once as a fraction of the metric's bytes (``None``: all groups at once; default
     ``_PACK_BUDGET``). ``parts``: destination ranges per group (default: chosen per launch for the SM count).
     ``src_packed``: pack the sources too (both GEMM operands dense; about the metric's size at once).
-    ``use_tma``: tensor descriptors for the packed tiles (default: on Hopper and newer).
+    ``use_tma``: tensor descriptors for the packed tiles (default: 16-bit metrics on Hopper and newer).
 
     Values are packed as they are, not normalised: the products are then those of the gathered kernel, exactly
     (same operands, same channel order, fp32 accumulation) and the fp32 inverse norms scale the fp32 dot in
