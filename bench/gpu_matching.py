@@ -1,15 +1,17 @@
-"""One-call GPU parity + timing of the Triton matching / plan / merge / unmerge (the default kernels) against
-the PyTorch reference.
+"""One-call GPU parity + timing of the Triton grouped matching, both paths side by side (the gathered kernel and
+the packed-destination one), and of plan / merge / unmerge, against the PyTorch reference.
 
 Usage (device machine): ``PYTHONPATH=$PWD PYTHONUNBUFFERED=1 python bench/gpu_matching.py --out $OUT``
-(about a minute on an H100; ``--quick``: S=200 only). Check the script on a CPU first:
-``TRITON_INTERPRET=1 python bench/gpu_matching.py --cpu-dry-run``.
+(about 1-2 minutes on an H100; ``--quick``: S=200 only; ``--ref``: also time the reference pipeline). Check the
+script on a CPU first: ``TRITON_INTERPRET=1 python bench/gpu_matching.py --cpu-dry-run``.
 
-VGGT shapes: B=1, H=16, D=64, P=1374 (5 special + 37x37), bf16; S=200 r_q=2 and S=1000 r_q=4.
-Prints the parity checks (optimality within tolerance under the reference similarities, plan agreement,
-merge/unmerge exactness, and NaN rows: never chosen, never choosing, flagged not finite), then one table
-per case (ms, TF/s against a measured 8192^3 bf16 matmul, GB/s against a measured device-to-device copy,
-peak extra memory); writes the same as JSON under --out.
+VGGT shapes: B=1, H=16, D=64, P=1374 (5 special + 37x37), bf16; S=1000 r_q=4 and S=200 r_q=2.
+Prints the parity checks of each path (optimality within tolerance under the reference similarities, plan
+agreement, merge/unmerge exactness, NaN rows never chosen / never choosing / flagged), the parity between the
+paths (the packed one is meant to equal the gathered one bit for bit), then per case the matching variants (ms,
+TF/s, % of a measured 8192^3 bf16 matmul of the same run, peak extra memory incl. outputs as % of q), the packing
+pass alone, plan / merge / unmerge, and the whole match+plan+merge for each path; ends with a short table and
+writes every row as JSON under --out.
 """
 
 from __future__ import annotations
@@ -107,15 +109,15 @@ def make_q(S: int) -> torch.Tensor:
     return q
 
 
-def parity(q: torch.Tensor, layout, name: str, log: list) -> dict:
+def parity(q: torch.Tensor, layout, name: str, log: list, match_fn, ref_out=None) -> dict:
     """Optimality-within-tolerance of our matches under the reference similarities, plan agreement, merge."""
     tol = 1e-4
     n_src = layout.num_sources
     poison_s = torch.full((B, n_src), float("nan"), device=DEV)
     poison_b = torch.full((B, n_src), -7, dtype=torch.int64, device=DEV)
     poison_f = torch.zeros(B, q.shape[2], dtype=torch.bool, device=DEV)
-    s, bd, fin = tmatch.cosine_matches(q, layout, out=(poison_s, poison_b, poison_f))
-    rs, rb = ref_matches(q, layout)
+    s, bd, fin = match_fn(q, layout, out=(poison_s, poison_b, poison_f))
+    rs, rb = ref_out if ref_out is not None else ref_matches(q, layout)
     assert torch.isfinite(s).all() and (bd >= 0).all() and fin.all(), "unwritten or missing matches"
     metric = ref.metric_from_q(q)
     so = layout.src_offsets_host
@@ -176,15 +178,15 @@ def parity(q: torch.Tensor, layout, name: str, log: list) -> dict:
     return res
 
 
-def packed_parity(S: int, r_q: int, log: list) -> bool:
+def packed_parity(S: int, r_q: int, log: list, match_fn, name: str) -> bool:
     q, k, v = video_like_qkv(B, H, S, P, D, device=DEV, dtype=DTYPE, packed=True)
     del k, v
     layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, device=DEV)
-    s1, b1, _ = tmatch.cosine_matches(q, layout)
-    s2, b2, _ = tmatch.cosine_matches(q.contiguous(), layout)
-    res = {"case": f"packed S={S}", "same_as_contiguous": bool(torch.equal(b1, b2) and torch.equal(s1, s2))}
+    s1, b1, _ = match_fn(q, layout)
+    s2, b2, _ = match_fn(q.contiguous(), layout)
+    res = {"case": f"packed qkv S={S} {name}", "same_as_contiguous": bool(torch.equal(b1, b2) and torch.equal(s1, s2))}
     m3 = ref.metric_from_q(q)
-    s3, b3, _ = tmatch.cosine_matches(m3, layout)
+    s3, b3, _ = match_fn(m3, layout)
     res["bnc_metric_same_dst_frac"] = (b3 == b1).float().mean().item()
     res["bnc_metric_max_score_diff"] = (s3 - s1).abs().max().item()
     # Non-finite rows: a NaN destination is never chosen, a NaN / Inf source gets (-inf, -1), flags match.
@@ -194,7 +196,7 @@ def packed_parity(S: int, r_q: int, log: list) -> bool:
     bad_src = layout.src_index[so[g] : so[g] + 3]
     q[0, H - 1, bad_dst, 7] = float("nan")
     q[0, 0, bad_src, 0] = float("inf")
-    s4, b4, f4 = tmatch.cosine_matches(q, layout)
+    s4, b4, f4 = match_fn(q, layout)
     expect_f = torch.ones_like(f4)
     expect_f[0, bad_dst] = False
     expect_f[0, bad_src] = False
@@ -230,7 +232,68 @@ def peak_extra(fn, keep_bytes: int = 0) -> float:
     return (peak - keep_bytes) / GIB
 
 
-def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slow_reps: int) -> None:
+def gathered(metric, layout, out=None):
+    return tmatch._matches(metric, layout, out=out)
+
+
+def packed(metric, layout, out=None, **kw):
+    return tmatch._matches_packed(metric, layout, out=out, **kw)
+
+
+def variants() -> list:
+    """(name, match function): the gathered kernel, the packed path as it would ship (packed rows within
+    the memory budget, a chunk of groups at a time), and what the budget costs or buys (all groups at once, sources
+    packed too, other tiles / stages)."""
+
+    def cfg(**kw):  # the interpreter keeps its own small tiles
+        return None if CPU_DRY_RUN else {**tmatch.packed_match_config(DTYPE, 90), **kw}
+
+    def with_(**kw):
+        return lambda metric, layout, out=None: packed(metric, layout, out=out, **kw)
+
+    return [
+        ("gathered (current default)", gathered),
+        (f"packed, budget {tmatch._PACK_BUDGET:.0%} of q", packed),
+        ("packed, all groups at once", with_(budget=None)),
+        # 4 ranges per group: 4 programs in flight on each source tile, a quarter of the source rows in L2 at once
+        ("packed, all at once, 4 ranges/group", with_(budget=None, parts=4)),
+        ("packed src+dst, all at once", with_(budget=None, src_packed=True)),
+        ("packed, 3 stages", with_(config=cfg(num_stages=3))),
+        ("packed, 256x128 tiles", with_(config=cfg(block_m=256, block_n=128))),
+    ]
+
+
+def paths_parity(q, layout, name: str, log: list) -> bool:
+    """Each variant against the gathered kernel: the packed path is meant to be equal bit for bit."""
+    base = gathered(q, layout)
+    ok = True
+    for vname, fn in variants()[1:]:
+        try:
+            got = fn(q, layout)
+        except Exception:
+            traceback.print_exc()
+            ok = False
+            continue
+        res = {
+            "case": name,
+            "variant": vname,
+            "same_dst_frac_vs_gathered": (got[1] == base[1]).float().mean().item(),
+            "max_score_diff_vs_gathered": (got[0] - base[0]).abs().max().item(),
+            "finite_equal": bool(torch.equal(got[2], base[2])),
+            "bitwise_equal": all(bool(torch.equal(a, b)) for a, b in zip(got, base, strict=True)),
+        }
+        # identical products: anything but bitwise equality is a bug (a near-tie cannot explain it)
+        res["ok"] = res["bitwise_equal"]
+        ok &= res["ok"]
+        log.append(res)
+        print(json.dumps(res), flush=True)
+        del got
+    del base
+    _empty_cache()
+    return ok
+
+
+def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slow_reps: int, with_ref: bool) -> None:
     N = S * P
     so, do = layout.src_offsets_host, layout.dst_offsets_host
     flops = 2 * B * C * sum((so[g + 1] - so[g]) * (do[g + 1] - do[g]) for g in range(layout.num_groups))
@@ -253,39 +316,55 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
         log.append(r)
         print(json.dumps(r), flush=True)
 
-    # --- reference ("plain PyTorch pipeline")
-    rs, rb = ref_matches(q, layout)
-    t_rm = ms_bench(lambda: ref.cosine_matches(q, layout), slow_reps)
-    row("ref match", t_rm, tflops=flops / t_rm * 1e-9, key=True)
+    # --- reference ("plain PyTorch pipeline"), only with --ref: seconds at S=1000
     all_finite = torch.ones(B, N, dtype=torch.bool, device=DEV)
-    t_rp = ms_bench(lambda: plan_of(rs, rb, all_finite, layout), slow_reps)
-    row("ref plan", t_rp)
-    rplan = plan_of(rs, rb, all_finite, layout)
-    t_rmg = ms_bench(lambda: ref.merge(q, MergePlan(rplan.token_to_row, R, layout)), slow_reps)
-    row("ref merge", t_rmg, key=True)
-    yr = ref.merge(q, rplan)
-    t_ru = ms_bench(lambda: ref.unmerge(yr, rplan), slow_reps)
-    row("ref unmerge", t_ru)
+    if with_ref:
+        t_rm = ms_bench(lambda: ref.cosine_matches(q, layout), slow_reps)
+        row("ref match", t_rm, tflops=flops / t_rm * 1e-9, key=True)
 
-    def ref_pipeline():
-        s_, b_ = ref_matches(q, layout)
-        p_ = plan_of(s_, b_, all_finite, layout)
-        return ref.merge(q, p_)
+        def ref_pipeline():
+            s_, b_ = ref_matches(q, layout)
+            p_ = plan_of(s_, b_, all_finite, layout)
+            return ref.merge(q, p_)
 
-    t_ref_total = ms_bench(ref_pipeline, slow_reps)
-    mem_ref = peak_extra(ref_pipeline, keep_bytes=B * H * R * D * 2)
-    row("ref match+plan+merge", t_ref_total, mem=mem_ref, key=True)
+        t_ref_total = ms_bench(ref_pipeline, slow_reps)
+        mem_ref = peak_extra(ref_pipeline, keep_bytes=B * H * R * D * 2)
+        row("ref match+plan+merge", t_ref_total, mem=mem_ref, key=True)
+        _empty_cache()
+
+    # --- matching: every variant, then the packing pass alone
+    reps = slow_reps if S >= 1000 else None
+    t_var = {}
+    for vname, fn in variants():
+        try:
+            fn(q, layout)  # compile, build the cached tables
+            t = ms_bench(lambda fn=fn: fn(q, layout), reps)
+            mem = peak_extra(lambda fn=fn: fn(q, layout))
+            t_var[vname] = t
+            row(f"match: {vname}", t, flops / t * 1e-9, mem=mem, key=True)
+        except Exception:
+            traceback.print_exc()
+        _empty_cache()
+    t_inv = ms_bench(lambda: tmatch.inverse_norms(q))
+    row("  gathered: of which inverse norms", t_inv, gbs=q_bytes / t_inv * 1e-6, key=True)
+    out = tmatch._out_tensors(q, layout, None)
+    launches = [x for x in tmatch._packed_launches(q, layout, out) if x[0] is tmatch._prep_kernel]
+
+    def prep_only():
+        for kernel, grid, args, kwargs in launches:
+            kernel[grid](*args, **kwargs)
+
+    prep_only()
+    t_prep = ms_bench(prep_only)
+    pk_bytes = B * layout.num_destinations * C * q.element_size()
+    row(f"  packed: of which prep ({len(launches)} chunks)", t_prep, gbs=(q_bytes + pk_bytes) / t_prep * 1e-6, key=True)
+    cache = tmatch._PACK_CACHE.get(layout, {})
+    cached = sum(t.numel() * t.element_size() for t in cache.values() if isinstance(t, torch.Tensor))
+    print(f"  packed path: tables cached per layout {cached / 2**20:.1f} MiB ({100 * cached / q_bytes:.2f}% of q)")
     _empty_cache()
 
-    # --- ours (the default kernels)
-    cfg = tmatch._default_config(q)
-    short = f"{cfg['block_m']}x{cfg['block_n']} w{cfg['num_warps']} s{cfg['num_stages']}"
-    tmatch.cosine_matches(q, layout)
-    t_match = ms_bench(lambda: tmatch.cosine_matches(q, layout))
-    row(f"match (default {short}, incl. inverse norms)", t_match, flops / t_match * 1e-9, key=True)
-    t_inv = ms_bench(lambda: tmatch.inverse_norms(q))
-    row("  of which inverse norms + finite flags", t_inv, gbs=q_bytes / t_inv * 1e-6, key=True)
-    s, bd, fin = tmatch.cosine_matches(q, layout)
+    # --- plan, merge, unmerge (independent of the matching path)
+    s, bd, fin = gathered(q, layout)
     t_p = ms_bench(lambda: plan_of(s, bd, fin, layout))
     row("plan_from_matches", t_p, key=True)
     plan = plan_of(s, bd, fin, layout)
@@ -295,11 +374,9 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
         return p_.row_offsets, p_.members_by_row
 
     t_csr = ms_bench(csr_build)
-    row("CSR (row_offsets + members_by_row)", t_csr, key=True)
+    row("CSR (row_offsets + members_by_row)", t_csr)
     merge_bytes = q_bytes + B * H * R * D * 2 + B * N * 8 + B * (R + 1) * 8
     unmerge_bytes = q_bytes + B * H * R * D * 2 + B * N * 8
-    t_m = ms_bench(lambda: tmerge.merge(q, plan))
-    row("merge (CSR cached)", t_m, gbs=merge_bytes / t_m * 1e-6, key=True)
     t_mf = ms_bench(lambda: tmerge.merge(q, MergePlan(plan.token_to_row, R, layout)))
     row("merge incl. CSR build", t_mf, gbs=merge_bytes / t_mf * 1e-6, key=True)
     y = tmerge.merge(q, plan)
@@ -307,27 +384,33 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     floor_ms = unmerge_bytes / (ceil["copy_gbs"] * 1e6)
     row(f"unmerge ({t_u / floor_ms:.2f}x floor)", t_u, gbs=unmerge_bytes / t_u * 1e-6, key=True)
 
-    def ours_pipeline():
-        s_, b_, f_ = tmatch.cosine_matches(q, layout)
-        p_ = plan_of(s_, b_, f_, layout)
-        return tmerge.merge(q, p_)
+    # --- the whole match + plan + merge, per path
+    for vname, fn in variants()[:2]:
 
-    t_total = ms_bench(ours_pipeline)
-    mem = peak_extra(ours_pipeline, keep_bytes=B * H * R * D * 2)
-    row("OURS match+plan+merge", t_total, mem=mem, key=True)
-    mem_match = peak_extra(lambda: tmatch.cosine_matches(q, layout))
-    row("ours match alone (extra mem incl. outputs)", t_match, mem=mem_match)
-    print(
-        f"SUMMARY S={S}: ours match+plan+merge {t_total:.2f} ms vs ref {t_ref_total:.2f} ms "
-        f"(x{t_ref_total / t_total:.1f}); target <= {t_ref_total / 5:.1f} (1/5 of ref) / 38 ms",
-        flush=True,
-    )
+        def pipeline(fn=fn):
+            s_, b_, f_ = fn(q, layout)
+            p_ = plan_of(s_, b_, f_, layout)
+            return tmerge.merge(q, p_)
+
+        t_total = ms_bench(pipeline, reps)
+        mem = peak_extra(pipeline, keep_bytes=B * H * R * D * 2)
+        row(f"match+plan+merge: {vname}", t_total, mem=mem, key=True)
+        _empty_cache()
+    if t_var:
+        best = min(t_var, key=t_var.get)
+        print(
+            f"SUMMARY S={S}: best matching {best}: {t_var[best]:.2f} ms = {flops / t_var[best] * 1e-9:.0f} TF/s = "
+            f"{flops / t_var[best] * 1e-9 / ceil['matmul_tflops']:.2f}x the matmul ceiling "
+            f"(target 0.8x = {flops / (0.8 * ceil['matmul_tflops'] * 1e9):.1f} ms)",
+            flush=True,
+        )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--quick", action="store_true", help="S=200 only")
+    ap.add_argument("--ref", action="store_true", help="also time the reference pipeline (slow)")
     ap.add_argument("--cpu-dry-run", action="store_true", help="tiny shapes on CPU (TRITON_INTERPRET=1)")
     args = ap.parse_args()
     global CPU_DRY_RUN, DEV, DTYPE, B, H, D, P, NS, HW, C
@@ -360,18 +443,28 @@ def main() -> None:
         )
         # each stage guarded: a failure is reported and the run goes on to the next measurement
         try:
-            all_ok &= parity(q, layout, f"S={S} r_q={r_q}", log)["ok"]
+            ref_out = ref_matches(q, layout)
+            for pname, fn in variants()[:2]:
+                all_ok &= parity(q, layout, f"S={S} r_q={r_q} {pname}", log, fn, ref_out)["ok"]
+            del ref_out
+            _empty_cache()
+        except Exception:
+            traceback.print_exc()
+            all_ok = False
+        try:
+            all_ok &= paths_parity(q, layout, f"S={S} r_q={r_q}", log)
         except Exception:
             traceback.print_exc()
             all_ok = False
         if cases[0][0] == S:
-            try:
-                all_ok &= packed_parity(S, r_q, log)
-            except Exception:
-                traceback.print_exc()
-                all_ok = False
+            for pname, fn in variants()[:2]:
+                try:
+                    all_ok &= packed_parity(S, r_q, log, fn, pname)
+                except Exception:
+                    traceback.print_exc()
+                    all_ok = False
         try:
-            timing(q, layout, S, r_q, ceil, log, slow_reps=3 if S >= 1000 else 5)
+            timing(q, layout, S, r_q, ceil, log, slow_reps=5 if S >= 1000 else 7, with_ref=args.ref)
         except Exception:
             traceback.print_exc()
             all_ok = False
@@ -394,13 +487,19 @@ def main() -> None:
                 f", cut gap {r['max(unmerged - merged) per group']:.1e}, merge rel err {r['merge_max_rel_err']:.1e}, "
                 f"unmerge exact {r['unmerge_exact']}, max members/row {r['max_members_per_row']}"
             )
-    print(f"{'case':<13} {'op':<44} {'ms':>8} {'TF/s':>6} {'GB/s':>6} {'GiB+':>5}")
+        if "bitwise_equal" in r:
+            print(
+                f"paths {r['case']} {r['variant']}: bitwise equal to gathered {r['bitwise_equal']} (same dst "
+                f"{100 * r['same_dst_frac_vs_gathered']:.4f}%, max score diff {r['max_score_diff_vs_gathered']:.1e})"
+            )
+    print(f"{'case':<13} {'op':<48} {'ms':>8} {'TF/s':>6} {'%mm':>4} {'GB/s':>6} {'GiB+':>5} {'%q':>5}")
     for S_, _ in sorted(cases):
         for r in log:
             if r.get("key") and r["case"].startswith(f"S={S_} "):
                 print(
-                    f"{r['case']:<13} {r['op'][:44]:<44} {r['ms']:>8.2f} {r.get('TF/s', float('nan')):>6.0f} "
-                    f"{r.get('GB/s', float('nan')):>6.0f} {r.get('extra GiB', float('nan')):>5.2f}"
+                    f"{r['case']:<13} {r['op'][:48]:<48} {r['ms']:>8.2f} {r.get('TF/s', float('nan')):>6.0f} "
+                    f"{r.get('% matmul', float('nan')):>4.0f} {r.get('GB/s', float('nan')):>6.0f} "
+                    f"{r.get('extra GiB', float('nan')):>5.2f} {r.get('% of q', float('nan')):>5.2f}"
                 )
     print(f"ceilings ({name}): matmul {ceil['matmul_tflops']:.0f} TF/s, copy {ceil['copy_gbs']:.0f} GB/s")
     sys.exit(0 if all_ok else 1)
