@@ -260,6 +260,8 @@ def variants() -> list:
         ("packed src+dst, all at once", with_(budget=None, src_packed=True)),
         ("packed, 3 stages", with_(config=cfg(num_stages=3))),
         ("packed, 256x128 tiles", with_(config=cfg(block_m=256, block_n=128))),
+        # one warpgroup, 96 KB: two programs per SM, one's epilogue under the other's MMAs (64 FLOP/B instead of 85)
+        ("packed, 128x128 w4 s3 (2/SM)", with_(config=cfg(block_n=128, num_warps=4, num_stages=3))),
     ]
 
 
