@@ -661,6 +661,15 @@ def _num_sms(device: torch.device) -> int:
     return torch.cuda.get_device_properties(device).multi_processor_count
 
 
+def _programs_per_sm(cfg: dict, block_d: int, elem_bytes: int) -> int:
+    """Programs of the match kernel resident on one SM: by shared memory (the pipeline's stages, of 228 KB) and
+    by registers (the tiles are sized to use all 255 per thread, of 64K per SM)."""
+    stage = (cfg["block_m"] + cfg["block_n"]) * block_d * elem_bytes
+    by_smem = (228 * 1024) // max(1, cfg["num_stages"] * stage + 1024)
+    by_regs = 65536 // (cfg["num_warps"] * 32 * 256)
+    return max(1, min(by_smem, by_regs))
+
+
 def _packed_layout(metric: torch.Tensor) -> tuple[int, int, int, tuple, int, bool]:
     """``(H', D', C, strides, BLOCK_D, EVEN_D)`` of the metric's channel slices (see :func:`_as_heads`)."""
     H, D, C, strides = _as_heads(metric)
@@ -726,7 +735,8 @@ def _packed_launches(
     inv = torch.empty(B, N, dtype=torch.float32, device=metric.device)
     so, do = layout.src_offsets_host, layout.dst_offsets_host
     block_t = max(16, min(128, 8192 // block_d))
-    num_sms = _num_sms(metric.device)
+    # "SMs" for the split: program slots running at once
+    num_sms = _num_sms(metric.device) * _programs_per_sm(cfg, block_d, metric.element_size())
     precision = "ieee" if metric.dtype == torch.float32 else "tf32"
     rows = pk.shape[1]
     launches = []
