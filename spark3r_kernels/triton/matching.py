@@ -427,6 +427,13 @@ def _prep_kernel(
     tl.store(inv_ptr + out, inv, mask=tok_ok)
     tl.store(finite_ptr + out, finite, mask=tok_ok)
     tl.store(pk_inv_ptr + b.to(tl.int64) * rows + prow, inv, mask=pack_ok)
+    # A packed row that is not finite is stored as zeros instead: its products are then finite, and the match
+    # epilogue drops it by adding -inf (a NaN product would stay NaN). Predicated off for finite rows.
+    bad = pack_ok & (zero != 0.0)
+    pk_ptrs -= H * BLOCK_D
+    for _ in range(H):
+        tl.store(pk_ptrs, tl.zeros([BLOCK_T, BLOCK_D], dtype=pk_ptr.dtype.element_ty), mask=bad[:, None])
+        pk_ptrs += BLOCK_D
 
 
 @triton.jit(do_not_specialize=["N", "n_src", "rows", "dst_row0", "src_row0"])
@@ -490,7 +497,11 @@ def _match_packed_kernel(
 
     best_val = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
     best_pos = tl.full([BLOCK_M], -1, dtype=tl.int32)
-    acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
+    # Resetting the accumulator after each epilogue costs a register move per element: Triton 3.6 turns such a
+    # reset into the MMA's "ignore the accumulator" flag only on Blackwell, and a tile's first dot without an
+    # accumulator (a nested loop) makes the compiled loop wait for every MMA and spill. The flat loop stays.
+    zero_acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
+    acc = zero_acc
     for it in tl.range(0, tl.cdiv(d1 - d0, BLOCK_N) * H):
         jt = it // H
         h = it - jt * H
@@ -512,10 +523,15 @@ def _match_packed_kernel(
             bt = tl.load(b_ptrs, mask=(j0 + offs_n < d1)[:, None], other=0.0)
         acc = tl.dot(a, tl.trans(bt), acc, input_precision=PRECISION)
         if h == H - 1:  # uniform: the tile's last channel slice, its epilogue
-            col_ok = j0 + offs_n < d1
-            inv_dst = tl.load(pk_inv_b + (j0 - dst_row0 + offs_n), mask=col_ok, other=-1.0)
-            # Columns past the range and non-finite destinations (inverse norm -1) never win.
-            sim = tl.where((inv_dst >= 0.0)[None, :], acc * inv_src[:, None] * inv_dst[None, :], float("-inf"))
+            inv_dst = tl.load(pk_inv_b + (j0 - dst_row0 + offs_n), mask=j0 + offs_n < d1, other=-1.0)
+            # Columns past the range and non-finite destinations (inverse norm -1) never win: their products are
+            # finite (rows past the buffer read as 0, non-finite rows were packed as 0), so a per-column bias of
+            # -inf drops them in the same fused multiply-add that applies the destination's inverse norm
+            # (fma(x, y, 0) rounds once, as x * y: the similarities equal the gathered kernel's).
+            col_ok = inv_dst >= 0.0
+            scale = tl.where(col_ok, inv_dst, 0.0)
+            bias = tl.where(col_ok, 0.0, float("-inf"))
+            sim = tl.fma(acc * inv_src[:, None], scale[None, :], bias[None, :])
             # The first column holding the row's maximum: a max, then the smallest column equal to it (four
             # operations per similarity; a (value, index) argmax reduction costs about twice that).
             tile_max = tl.max(sim, axis=1)
@@ -523,7 +539,7 @@ def _match_packed_kernel(
             better = tile_max > best_val
             best_val = tl.where(better, tile_max, best_val)
             best_pos = tl.where(better, j0 + tile_arg, best_pos)
-            acc = tl.zeros_like(acc)
+            acc = zero_acc
 
     # Key: high word the score's bits made monotonic as a signed int (x >= 0 keeps its bits, x < 0 flips all
     # but the sign), low word ~position, so the larger score wins and equal scores keep the smaller position.
