@@ -525,9 +525,10 @@ def _match_packed_kernel(
         if h == H - 1:  # uniform: the tile's last channel slice, its epilogue
             inv_dst = tl.load(pk_inv_b + (j0 - dst_row0 + offs_n), mask=j0 + offs_n < d1, other=-1.0)
             # Columns past the range and non-finite destinations (inverse norm -1) never win: their products are
-            # finite (rows past the buffer read as 0, non-finite rows were packed as 0), so a per-column bias of
-            # -inf drops them in the same fused multiply-add that applies the destination's inverse norm
-            # (fma(x, y, 0) rounds once, as x * y: the similarities equal the gathered kernel's).
+            # finite (rows past the buffer read as 0, non-finite rows were packed as 0; only a dot that overflows
+            # fp32 is not, and that one is garbage on either path), so a per-column bias of -inf drops them in the
+            # fused multiply-add that applies the destination's inverse norm (fma(x, y, 0) rounds once, as
+            # x * y: the similarities equal the gathered kernel's).
             col_ok = inv_dst >= 0.0
             scale = tl.where(col_ok, inv_dst, 0.0)
             bias = tl.where(col_ok, 0.0, float("-inf"))
