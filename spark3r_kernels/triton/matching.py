@@ -45,7 +45,7 @@ from ..plan import MergeLayout
 from . import _interpreter
 from .attention import _ensure_allocator, _tma_available
 
-__all__ = ["cosine_matches", "inverse_norms", "match_config"]
+__all__ = ["cosine_matches", "inverse_norms", "match_config", "packed_match_config"]
 
 _interpreter.install()
 
@@ -803,9 +803,10 @@ def _matches_packed(
     Values are packed as they are, not normalised: the products are then those of the gathered kernel, exactly
     (same operands, same channel order, fp32 accumulation) and the fp32 inverse norms scale the fp32 dot in
     the epilogue. Pre-normalised rows would save that scaling (two multiplies per similarity, about a fifth
-    of the epilogue) at the price of rounding every normalised value to the metric's dtype: about 2^-9
-    relative per bf16 value, i.e. errors in the cosine near 1e-4 on rows of 1024 channels, ten times the
-    tolerance that separates near-ties in the parity checks.
+    of the epilogue) at the price of rounding every normalised value to the metric's dtype: up to 2^-8 relative
+    per bf16 value (8 significant bits), i.e. a cosine error of about 1e-4 (one standard deviation) on rows of
+    1024 channels, as large as the tolerance that separates near-ties in the parity checks and some hundred
+    times the fp32 error of scaling after the dot.
     """
     scores, best, finite = out = _out_tensors(metric, layout, out)
     B = metric.shape[0]
