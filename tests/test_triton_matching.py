@@ -497,7 +497,8 @@ def test_packed_signed_zero_ties_across_ranges(device):
 @pytest.mark.parametrize("parts", [1, 2, 3, 100])
 def test_packed_ties_across_destination_ranges(parts, device):
     """All destinations of a group identical and split into several ranges (programs): the atomic key combine
-    must still give every source the group's first destination."""
+    must still give every source the group's first destination (27 destinations per group: two 16-wide tiles, so
+    up to two ranges; 16 is the smallest tile a compiled tl.dot takes)."""
     layout = _layout(CASES[0])
     x = torch.randn(2, layout.num_tokens, 32)
     do = layout.dst_offsets_host
@@ -505,7 +506,7 @@ def test_packed_ties_across_destination_ranges(parts, device):
         dst = layout.dst_index[do[g] : do[g + 1]]
         x[:, dst] = x[:, dst[:1]]
     lay = layout if torch.device(device).type == "cpu" else _layout(CASES[0], device)
-    s, b, _ = tmatch._matches_packed(_dev(x, device), lay, config=_tiles(16, 8), parts=parts, budget=0.0)
+    s, b, _ = tmatch._matches_packed(_dev(x, device), lay, config=_tiles(16, 16), parts=parts, budget=0.0)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]
     assert torch.equal(b.cpu(), first.expand(2, -1))
 
