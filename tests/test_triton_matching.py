@@ -457,8 +457,10 @@ def test_packed_paths_equal_the_gathered_one_bit_for_bit(case, dtype, device):
     for path in ALL_PATHS[1:]:
         got = _match(q, layout, device, with_finite=True, path=path)
         assert all(torch.equal(a, b) for a, b in zip(got, ref_out, strict=True)), path
+    # Same tiles on both paths (other tiles may sum an MMA's K step in another order on a GPU)
+    small = _match(q, layout, device, config=_tiles(16, 16), with_finite=True)
     got = _match(q, layout, device, config=_tiles(16, 16), with_finite=True, path="packed_chunks_tma")
-    assert all(torch.equal(a, b) for a, b in zip(got, ref_out, strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(got, small, strict=True))
 
 
 @pytest.mark.parametrize("path", ALL_PATHS[1:])
