@@ -241,9 +241,9 @@ def packed(metric, layout, out=None, **kw):
 
 
 def variants() -> list:
-    """(name, match function): the gathered kernel, the packed path as it would ship (packed rows within
-    the memory budget, a chunk of groups at a time), and what the budget costs or buys (all groups at once, sources
-    packed too, other tiles / stages)."""
+    """(name, match function, same MMA tiles as the gathered kernel): the gathered kernel, the packed path as it
+    would ship (packed rows within the memory budget, a chunk of groups at a time), and what the budget costs or
+    buys (all groups at once, sources packed too, other tiles / stages)."""
 
     def cfg(**kw):  # the interpreter keeps its own small tiles
         return None if CPU_DRY_RUN else {**tmatch.packed_match_config(DTYPE, 90), **kw}
@@ -252,16 +252,16 @@ def variants() -> list:
         return lambda metric, layout, out=None: packed(metric, layout, out=out, **kw)
 
     return [
-        ("gathered (current default)", gathered),
-        (f"packed, budget {tmatch._PACK_BUDGET:.0%} of q", packed),
-        ("packed, all groups at once", with_(budget=None)),
+        ("gathered (current default)", gathered, True),
+        (f"packed, budget {tmatch._PACK_BUDGET:.0%} of q", packed, True),
+        ("packed, all groups at once", with_(budget=None), True),
         # 4 ranges per group: 4 programs in flight on each source tile, a quarter of the source rows in L2 at once
-        ("packed, all at once, 4 ranges/group", with_(budget=None, parts=4)),
-        ("packed src+dst, all at once", with_(budget=None, src_packed=True)),
-        ("packed, 3 stages", with_(config=cfg(num_stages=3))),
-        ("packed, 256x128 tiles", with_(config=cfg(block_m=256, block_n=128))),
+        ("packed, all at once, 4 ranges/group", with_(budget=None, parts=4), True),
+        ("packed src+dst, all at once", with_(budget=None, src_packed=True), True),
+        ("packed, 3 stages", with_(config=cfg(num_stages=3)), True),
+        ("packed, 256x128 tiles", with_(config=cfg(block_m=256, block_n=128)), False),
         # one warpgroup, 96 KB: two programs per SM, one's epilogue under the other's MMAs (64 FLOP/B instead of 85)
-        ("packed, 128x128 w4 s3 (2/SM)", with_(config=cfg(block_n=128, num_warps=4, num_stages=3))),
+        ("packed, 128x128 w4 s3 (2/SM)", with_(config=cfg(block_n=128, num_warps=4, num_stages=3)), False),
     ]
 
 
@@ -269,7 +269,7 @@ def paths_parity(q, layout, name: str, log: list) -> bool:
     """Each variant against the gathered kernel: the packed path is meant to be equal bit for bit."""
     base = gathered(q, layout)
     ok = True
-    for vname, fn in variants()[1:]:
+    for vname, fn, same_tiles in variants()[1:]:
         try:
             got = fn(q, layout)
         except Exception:
@@ -284,8 +284,11 @@ def paths_parity(q, layout, name: str, log: list) -> bool:
             "finite_equal": bool(torch.equal(got[2], base[2])),
             "bitwise_equal": all(bool(torch.equal(a, b)) for a, b in zip(got, base, strict=True)),
         }
-        # identical products: anything but bitwise equality is a bug (a near-tie cannot explain it)
-        res["ok"] = res["bitwise_equal"]
+        # Same tiles, identical products: anything but bitwise equality is a bug (a near-tie cannot explain it).
+        # Other MMA shapes may sum a K step in another order: the last bit of a score, a choice at an exact tie.
+        res["same_tiles"] = same_tiles
+        close = res["max_score_diff_vs_gathered"] <= 1e-6 and res["same_dst_frac_vs_gathered"] >= 0.9999
+        res["ok"] = res["bitwise_equal"] if same_tiles else (res["finite_equal"] and close)
         ok &= res["ok"]
         log.append(res)
         print(json.dumps(res), flush=True)
@@ -337,7 +340,7 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     # --- matching: every variant, then the packing pass alone
     reps = slow_reps if S >= 1000 else None
     t_var = {}
-    for vname, fn in variants():
+    for vname, fn, _ in variants():
         try:
             fn(q, layout)  # compile, build the cached tables
             t = ms_bench(lambda fn=fn: fn(q, layout), reps)
@@ -387,7 +390,7 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     row(f"unmerge ({t_u / floor_ms:.2f}x floor)", t_u, gbs=unmerge_bytes / t_u * 1e-6, key=True)
 
     # --- the whole match + plan + merge, per path
-    for vname, fn in variants()[:2]:
+    for vname, fn, _ in variants()[:2]:
 
         def pipeline(fn=fn):
             s_, b_, f_ = fn(q, layout)
@@ -446,7 +449,7 @@ def main() -> None:
         # each stage guarded: a failure is reported and the run goes on to the next measurement
         try:
             ref_out = ref_matches(q, layout)
-            for pname, fn in variants()[:2]:
+            for pname, fn, _ in variants()[:2]:
                 all_ok &= parity(q, layout, f"S={S} r_q={r_q} {pname}", log, fn, ref_out)["ok"]
             del ref_out
             _empty_cache()
@@ -459,7 +462,7 @@ def main() -> None:
             traceback.print_exc()
             all_ok = False
         if cases[0][0] == S:
-            for pname, fn in variants()[:2]:
+            for pname, fn, _ in variants()[:2]:
                 try:
                     all_ok &= packed_parity(S, r_q, log, fn, pname)
                 except Exception:
@@ -491,8 +494,9 @@ def main() -> None:
             )
         if "bitwise_equal" in r:
             print(
-                f"paths {r['case']} {r['variant']}: bitwise equal to gathered {r['bitwise_equal']} (same dst "
-                f"{100 * r['same_dst_frac_vs_gathered']:.4f}%, max score diff {r['max_score_diff_vs_gathered']:.1e})"
+                f"paths {r['case']} {r['variant']}: ok {r['ok']}, bitwise equal to gathered {r['bitwise_equal']} "
+                f"(same dst {100 * r['same_dst_frac_vs_gathered']:.4f}%, "
+                f"max score diff {r['max_score_diff_vs_gathered']:.1e})"
             )
     print(f"{'case':<13} {'op':<48} {'ms':>8} {'TF/s':>6} {'%mm':>4} {'GB/s':>6} {'GiB+':>5} {'%q':>5}")
     for S_, _ in sorted(cases):
