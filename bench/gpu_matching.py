@@ -15,7 +15,6 @@ peak extra memory); writes the same as JSON under --out.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import os
@@ -39,17 +38,6 @@ GIB = 1024**3
 DEV = "cuda"
 DTYPE = torch.bfloat16
 CPU_DRY_RUN = False  # --cpu-dry-run: tiny shapes under TRITON_INTERPRET, to check this script before a GPU call
-
-
-def plan_of(scores, best, finite, layout) -> MergePlan:
-    """plan_from_matches of the backend contract (scores, best, finite, layout), or of the older signature."""
-    if len(inspect.signature(plan_from_matches).parameters) >= 4:
-        return plan_from_matches(scores, best, finite, layout)
-    return plan_from_matches(scores, best, layout)
-
-
-def ref_matches(metric, layout):
-    return ref.cosine_matches(metric, layout)[:2]
 
 
 def ms_bench(fn, reps: int | None = None) -> float:
@@ -115,8 +103,9 @@ def parity(q: torch.Tensor, layout, name: str, log: list) -> dict:
     poison_b = torch.full((B, n_src), -7, dtype=torch.int64, device=DEV)
     poison_f = torch.zeros(B, q.shape[2], dtype=torch.bool, device=DEV)
     s, bd, fin = tmatch.cosine_matches(q, layout, out=(poison_s, poison_b, poison_f))
-    rs, rb = ref_matches(q, layout)
+    rs, rb, rf = ref.cosine_matches(q, layout)
     assert torch.isfinite(s).all() and (bd >= 0).all() and fin.all(), "unwritten or missing matches"
+    assert torch.equal(fin, rf), "finite flags disagree with the reference"
     metric = ref.metric_from_q(q)
     so = layout.src_offsets_host
     sim_ours = torch.empty(B, n_src, device=DEV)
@@ -131,8 +120,8 @@ def parity(q: torch.Tensor, layout, name: str, log: list) -> dict:
     gap_best = (rs - sim_ours).max().item()  # > 0 where our choice is worse than the reference best
     score_err = (s - sim_ours).abs().max().item()
     same_dst = (bd == rb).float().mean().item()
-    plan = plan_of(s, bd, fin, layout)
-    rplan = plan_of(rs, rb, fin, layout)
+    plan = plan_from_matches(s, bd, fin, layout)
+    rplan = plan_from_matches(rs, rb, rf, layout)
     same_row = (plan.token_to_row == rplan.token_to_row).float().mean().item()
     # merged set vs cut, under the reference similarity of our choices: a merged source shares its
     # destination's row; a kept source has a row of its own.
@@ -254,13 +243,12 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
         print(json.dumps(r), flush=True)
 
     # --- reference ("plain PyTorch pipeline")
-    rs, rb = ref_matches(q, layout)
+    rs, rb, rf = ref.cosine_matches(q, layout)
     t_rm = ms_bench(lambda: ref.cosine_matches(q, layout), slow_reps)
     row("ref match", t_rm, tflops=flops / t_rm * 1e-9, key=True)
-    all_finite = torch.ones(B, N, dtype=torch.bool, device=DEV)
-    t_rp = ms_bench(lambda: plan_of(rs, rb, all_finite, layout), slow_reps)
+    t_rp = ms_bench(lambda: plan_from_matches(rs, rb, rf, layout), slow_reps)
     row("ref plan", t_rp)
-    rplan = plan_of(rs, rb, all_finite, layout)
+    rplan = plan_from_matches(rs, rb, rf, layout)
     t_rmg = ms_bench(lambda: ref.merge(q, MergePlan(rplan.token_to_row, R, layout)), slow_reps)
     row("ref merge", t_rmg, key=True)
     yr = ref.merge(q, rplan)
@@ -268,9 +256,7 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     row("ref unmerge", t_ru)
 
     def ref_pipeline():
-        s_, b_ = ref_matches(q, layout)
-        p_ = plan_of(s_, b_, all_finite, layout)
-        return ref.merge(q, p_)
+        return ref.merge(q, plan_from_matches(*ref.cosine_matches(q, layout), layout))
 
     t_ref_total = ms_bench(ref_pipeline, slow_reps)
     mem_ref = peak_extra(ref_pipeline, keep_bytes=B * H * R * D * 2)
@@ -286,9 +272,9 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     t_inv = ms_bench(lambda: tmatch.inverse_norms(q))
     row("  of which inverse norms + finite flags", t_inv, gbs=q_bytes / t_inv * 1e-6, key=True)
     s, bd, fin = tmatch.cosine_matches(q, layout)
-    t_p = ms_bench(lambda: plan_of(s, bd, fin, layout))
+    t_p = ms_bench(lambda: plan_from_matches(s, bd, fin, layout))
     row("plan_from_matches", t_p, key=True)
-    plan = plan_of(s, bd, fin, layout)
+    plan = plan_from_matches(s, bd, fin, layout)
 
     def csr_build():
         p_ = MergePlan(plan.token_to_row, R, layout)
@@ -309,7 +295,7 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
 
     def ours_pipeline():
         s_, b_, f_ = tmatch.cosine_matches(q, layout)
-        p_ = plan_of(s_, b_, f_, layout)
+        p_ = plan_from_matches(s_, b_, f_, layout)
         return tmerge.merge(q, p_)
 
     t_total = ms_bench(ours_pipeline)

@@ -107,14 +107,31 @@ def test_missing_toolchain_says_how_to_build(monkeypatch):
         _build._jit_build("80")
 
 
-def test_float32_is_rejected_clearly():
+def test_float32_is_refused_by_the_validator():
+    # Attention and matching run on tensor cores only: the validator refuses float32 for backend='cuda' before
+    # the extension is reached (whose TORCH_CHECK guards memory); merge and unmerge take float32.
+    from spark3r_kernels import backends
+
+    gpu_device = torch.device("cuda", 0)
+    for op in ("attention", "plan"):
+        reason = backends.unsupported("cuda", op, gpu_device, torch.float32, head_dim=64)
+        assert reason is not None and "float16 or bfloat16" in reason and "backend='triton'" in reason, reason
+        assert backends.unsupported("cuda", op, gpu_device, torch.bfloat16, head_dim=64) is None
+    for op in ("merge", "unmerge"):
+        assert backends.unsupported("cuda", op, gpu_device, torch.float32) is None
+
+
+@gpu
+def test_extension_refuses_float32_itself():
+    # The memory guard behind the validator: a direct call with float32 is an error, never a misread buffer.
     import spark3r_kernels.cuda as cu
 
-    q, k, v = video_like_qkv(1, 1, 2, 9, 32)
-    with pytest.raises(TypeError, match="float16 or bfloat16"):
+    q, k, v = video_like_qkv(1, 1, 2, 9, 32, device="cuda")
+    with pytest.raises(RuntimeError, match="float16 or bfloat16"):
         cu.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.2)
-    with pytest.raises(TypeError, match="float16 or bfloat16"):
-        cu.cosine_matches(q, None)
+    layout = merge_layout(num_frames=2, tokens_per_frame=9, patch_hw=(2, 2), num_special=5, r_q=2, device="cuda")
+    with pytest.raises(RuntimeError, match="float16 or bfloat16"):
+        cu.cosine_matches(q, layout)
 
 
 def test_cache_key_follows_sources_torch_and_arch(tmp_path, monkeypatch):

@@ -12,7 +12,6 @@ from __future__ import annotations
 import pytest
 import torch
 from helpers import assert_within_2x, poison_like
-from test_triton_matching import needs_contract_plan
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
@@ -253,7 +252,6 @@ def test_asym_sdpa_backend_triton_attention_only(device, dtype):
     assert_within_2x(got, hi, lo)
 
 
-@needs_contract_plan
 def test_asym_sdpa_backend_triton_full(device):
     # Full pipeline: merged queries (r_q = 2) into the fused attention; compared with the same plan's
     # reference attention so that near-tie differences in matching cannot flake the test.
@@ -332,10 +330,7 @@ def match_and_merge(S, P=1374, H=16, D=64):
     finite = torch.empty(1, S * P, dtype=torch.bool, device="meta")
     scores = torch.zeros(1, layout.num_sources)
     best = layout.dst_index[layout.dst_offsets[layout.src_group]][None].clone()
-    try:  # the plan of contract (scores, best, finite, layout) or the older (scores, best, layout)
-        plan = plan_from_matches(scores, best, torch.ones(1, S * P, dtype=torch.bool), layout)
-    except TypeError:
-        plan = plan_from_matches(scores, best, layout)
+    plan = plan_from_matches(scores, best, torch.ones(1, S * P, dtype=torch.bool), layout)
     y = torch.empty(1, H, plan.num_rows, D, dtype=q.dtype, device="meta")
     launches = [
         (M._inv_norm_kernel, M._inv_norm_launch(q, inv, finite)),

@@ -8,8 +8,6 @@ Two kinds of checks (SPEC, "Testing parity without flaky ties"):
 
 from __future__ import annotations
 
-import inspect
-
 import pytest
 import torch
 
@@ -20,19 +18,9 @@ from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 tmatch = pytest.importorskip("spark3r_kernels.triton.matching")
 
-# The backend contract's plan_from_matches(scores, best, finite, layout) and the API that passes it land together;
-# until both are in the tree, the tests through the public API with backend="triton" cannot run.
-CONTRACT_PLAN = len(inspect.signature(plan_from_matches).parameters) >= 4
-needs_contract_plan = pytest.mark.skipif(not CONTRACT_PLAN, reason="plan_from_matches(scores, best, finite, layout)")
-
-
-def plan_of(scores, best, finite, layout):
-    """The plan of a (scores, best, finite) triple, through either plan_from_matches signature."""
-    return plan_from_matches(scores, best, finite, layout) if CONTRACT_PLAN else plan_from_matches(scores, best, layout)
-
 
 def ref_matches(metric, layout):
-    """(scores, best) of the reference (which may also return finite flags)."""
+    """(scores, best) of the reference (its finite flags dropped)."""
     return ref.cosine_matches(metric, layout)[:2]
 
 
@@ -157,7 +145,7 @@ def _check_optimal(metric, layout, scores, best, tol):
     valid = torch.isfinite(best_ref)
     assert (sim_all[valid] >= best_ref[valid] - tol).all(), "a source's choice is not optimal within tol"
     assert (scores.double()[valid] - sim_all[valid]).abs().max().item() <= tol if valid.any() else True
-    plan = plan_of(scores, best, torch.ones(B, layout.num_tokens, dtype=torch.bool), layout)
+    plan = plan_from_matches(scores, best, torch.ones(B, layout.num_tokens, dtype=torch.bool), layout)
     t2r = plan.token_to_row
     merged = t2r[:, src] == torch.gather(t2r, 1, best.clamp_min(0))
     merged &= has_dst
@@ -194,7 +182,7 @@ def test_clear_winners_exact_plan(case, dtype, device):
         finite = torch.isfinite(rs)
         assert torch.equal(torch.isneginf(s), ~finite)
         assert (s[finite] - rs[finite]).abs().max().item() <= 1e-5 if finite.any() else True
-        plan, rplan = plan_of(s, b, f, layout), plan_of(rs, rb, f, layout)
+        plan, rplan = plan_from_matches(s, b, f, layout), plan_from_matches(rs, rb, f, layout)
         assert torch.equal(plan.token_to_row, rplan.token_to_row)
 
 
@@ -281,7 +269,6 @@ def test_zero_vectors_use_eps(device):
     assert torch.allclose(inv.cpu(), 1 / x.norm(dim=-1).clamp_min(1e-6), rtol=1e-6) and finite.all()
 
 
-@needs_contract_plan
 def test_public_api_triton_backend(device):
     case = CASES[0]
     layout = _layout(case)

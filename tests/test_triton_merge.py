@@ -5,11 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 from helpers import ATOL, assert_within_2x, poison_like
-from test_triton_matching import needs_contract_plan
 
 from spark3r_kernels import api
 from spark3r_kernels import reference as ref
-from spark3r_kernels.plan import MergePlan, merge_layout
+from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 tmerge = pytest.importorskip("spark3r_kernels.triton.merge_unmerge")
@@ -40,13 +39,13 @@ def _unmerge(y: torch.Tensor, plan: MergePlan, device, block_t: int | None = Non
 def _plan(layout, batch: int, kind: str) -> MergePlan:
     """A real plan (reference matching on video-like tokens) or a skewed one (every merged source of a
     group into its first destination: one row with many members, the rest with one)."""
-    from test_triton_matching import plan_of, ref_matches
+    from test_triton_matching import ref_matches
 
     x = video_like_tokens(batch, layout.num_frames, layout.tokens_per_frame, 32, seed=2)
     scores, best = ref_matches(x, layout)
     if kind == "skewed":
         best = layout.dst_index[layout.dst_offsets[layout.src_group]].expand_as(best).clone()
-    plan = plan_of(scores, best, torch.ones(batch, layout.num_tokens, dtype=torch.bool), layout)
+    plan = plan_from_matches(scores, best, torch.ones(batch, layout.num_tokens, dtype=torch.bool), layout)
     if kind == "skewed":
         assert plan.row_counts.max() > 10
     return plan
@@ -172,7 +171,6 @@ def test_rows_without_members_are_zero(form, device):
     assert_within_2x(y, torch.where(keep, hi, 0), torch.where(keep, lo, 0), what="rows with members")
 
 
-@needs_contract_plan
 def test_public_api_merge_unmerge_triton(device):
     layout = _layout()
     plan = _plan(layout, 2, "real")

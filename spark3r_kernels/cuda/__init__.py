@@ -3,13 +3,16 @@
 Importing this module compiles nothing and queries no device: the extension is found or built (see
 :mod:`spark3r_kernels.cuda._build`) by the first call of an op, or ahead of time by :func:`build`.
 
-Inputs are validated once by the public API (:mod:`spark3r_kernels.api`); these functions take the validated
-tensors. Each op runs one kernel per architecture, chosen inside the extension: on compute capability 9.0
-(H100 / H200) with an sm_90a build, Hopper warpgroup-MMA (wgmma) kernels for attention at head dim 64 and for
-matching; elsewhere (other archs, other head dims, builds without sm_90a) the mma.sync kernels (sm_80+).
+Inputs are validated once by the public API (:mod:`spark3r_kernels.problem`, which also refuses what these
+kernels do not run: :func:`spark3r_kernels.backends.unsupported`); these functions take the validated tensors.
+The extension's own checks (``TORCH_CHECK``) guard memory only: shapes, dtypes, strides and alignment.
 
-Dtypes: attention and matching run float16 / bfloat16 on tensor cores with fp32 accumulation; float32 inputs
-are rejected with a ``TypeError`` (use ``backend="triton"`` or ``"torch"``, or autocast). Merge and unmerge
+Each op runs one kernel per architecture, chosen inside the extension: on compute capability 9.0 (H100 / H200)
+with an sm_90a build, Hopper warpgroup-MMA (wgmma) kernels for attention at head dim 64 and for matching;
+elsewhere (other archs, other head dims, builds without sm_90a) the mma.sync kernels (sm_80+).
+
+Dtypes: attention and matching run float16 / bfloat16 on tensor cores with fp32 accumulation (the API sends
+float32 to ``backend="triton"`` or ``"torch"``, or refuses it for ``backend="cuda"``). Merge and unmerge
 take float32 too. Inference only (the API routes inputs that require grad away).
 """
 
@@ -24,7 +27,6 @@ from ..plan import MergeLayout, MergePlan
 from ._build import BuildError, build, is_loaded, load
 
 __all__ = [
-    "HEAD_DIMS",
     "BuildError",
     "build",
     "cosine_matches",
@@ -35,11 +37,8 @@ __all__ = [
     "unmerge",
 ]
 
-# Head dims the attention kernels are compiled for (csrc/attention.cuh).
-HEAD_DIMS = (32, 64, 128)
 # Sources per CTA of the matching kernels (kMatchBlockM in csrc/matching.cuh): the tile table is cut to it.
 MATCH_BLOCK_M = 128
-_HALF_DTYPES = (torch.float16, torch.bfloat16)
 
 _tiles_cache: weakref.WeakKeyDictionary[MergeLayout, torch.Tensor] = weakref.WeakKeyDictionary()
 
@@ -47,15 +46,6 @@ _tiles_cache: weakref.WeakKeyDictionary[MergeLayout, torch.Tensor] = weakref.Wea
 def _ops(t: torch.Tensor):
     load(t.device)
     return torch.ops.spark3r_cuda
-
-
-def _check_half(op: str, **named: torch.Tensor) -> None:
-    for name, t in named.items():
-        if t.dtype not in _HALF_DTYPES:
-            raise TypeError(
-                f"spark3r_kernels cuda backend: {op} runs float16 or bfloat16 on tensor cores, got {name}.dtype = "
-                f"{t.dtype}; cast (e.g. under torch.autocast) or use backend='triton' / 'torch' for float32"
-            )
 
 
 def _tile_ready(t: torch.Tensor) -> torch.Tensor:
@@ -81,7 +71,7 @@ def frame_stride_attention(
 
     Parameters
     ----------
-    q : (B, H, Lq, D) float16 / bfloat16, any Lq; D in :data:`HEAD_DIMS`
+    q : (B, H, Lq, D) float16 / bfloat16, any Lq; D in ``backends.FUSED_HEAD_DIMS``
     k, v : (B, H, N, D), ``N = num_frames * P``; any strides (copied only when stride(-1) != 1 or misaligned)
     num_frames, r_kv : int
     scale : float
@@ -92,7 +82,6 @@ def frame_stride_attention(
     -------
     (B, H, Lq, D) in q's dtype.
     """
-    _check_half("frame_stride_attention", q=q, k=k, v=v)
     ops = _ops(q)
     q, k, v = _tile_ready(q), _tile_ready(k), _tile_ready(v)
     if out is None:
@@ -142,7 +131,6 @@ def cosine_matches(
     finite : (B, N) bool
         Whether each token's metric row holds only finite values; a non-finite destination is never chosen.
     """
-    _check_half("cosine_matches", metric=metric)
     ops = _ops(metric)
     args = _match_args(metric, layout)
     if out is None:

@@ -34,13 +34,13 @@ import torch
 import triton
 import triton.language as tl
 
+from ..backends import FUSED_HEAD_DIMS as SUPPORTED_HEAD_DIMS
 from . import _interpreter
 
 __all__ = ["MAX_BATCH_HEADS", "SUPPORTED_HEAD_DIMS", "frame_stride_attention", "tile_config"]
 
 _interpreter.install()
 
-SUPPORTED_HEAD_DIMS = (32, 64, 128)
 MAX_BATCH_HEADS = 65535  # programs on grid axis 1 (B * H)
 _LOG2E = 1.4426950408889634
 # A zero scale gives every kept key the same weight. ``qk * 0`` would turn the masked ``-inf`` scores into NaN;
