@@ -96,12 +96,7 @@ build_pid="" build_ok=""
 if want build; then
   stamp "build: CUDA extension in the background (log: $OUT/build.log)"
   build_start=$(date +%s)
-  if python -m spark3r_kernels help 2>/dev/null | grep -qE '^ +build '; then
-    build_cmd=(python -m spark3r_kernels build)
-  else  # a tree without the build command: the loader builds on first load
-    build_cmd=(python -c "import torch; from spark3r_kernels.cuda import _build; _build.load(torch.device('cuda'))")
-  fi
-  timeout "$(limit 300)" "${build_cmd[@]}" >"$OUT/build.log" 2>&1 &
+  timeout "$(limit 300)" python -m spark3r_kernels build >"$OUT/build.log" 2>&1 &
   build_pid=$!
 fi
 

@@ -36,6 +36,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 import spark3r_kernels as sk
+from spark3r_kernels.backends import BACKENDS
 from spark3r_kernels.synthetic import video_like_qkv
 
 # NVLink multicast stays off on the lent machines (KINDS.md); set before NCCL starts in the children.
@@ -271,7 +272,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, nargs="+", default=[1000, 2000])
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--backend", default="auto")
+    ap.add_argument("--backend", default="auto", choices=BACKENDS)
     ap.add_argument("--check-only", action="store_true")
     ap.add_argument("--cpu-dry-run", action="store_true", help="gloo, 2 CPU processes, tiny shapes")
     args = ap.parse_args()

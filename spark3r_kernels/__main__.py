@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
 import torch
 import torch.nn.functional as F
 
 from . import asym_sdpa, reduction_factors
+from .backends import BACKENDS
 from .benchmark import device_name, environment, time_ms
 from .synthetic import video_like_qkv
 
@@ -37,7 +39,7 @@ def _demo_parser() -> argparse.ArgumentParser:
     p.add_argument("--heads", type=int, default=None, help="default: 4 on CPU, 16 (VGGT) on CUDA")
     p.add_argument("--head-dim", type=int, default=64)
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
-    p.add_argument("--backend", default="auto", choices=["auto", "torch", "triton", "cuda"])
+    p.add_argument("--backend", default="auto", choices=BACKENDS)
     p.add_argument("--dtype", default=None, choices=sorted(_DTYPES), help="default: float32 on CPU, bfloat16 on CUDA")
     p.add_argument("--repeats", type=int, default=3, help="timed repetitions on CPU (median)")
     return p
@@ -100,19 +102,8 @@ def build(argv: list[str]) -> int:
     p.add_argument("--device", default=None, help="CUDA device to build for, e.g. cuda:1 (default: current)")
     p.add_argument("--verbose", action="store_true", help="print the compiler's output")
     args = p.parse_args(argv)
-    import importlib
-    import inspect
-    import os
-    import time
+    from . import cuda
 
-    if args.verbose:
-        os.environ["SPARK3R_VERBOSE_BUILD"] = "1"
-    cuda_pkg = importlib.import_module("spark3r_kernels.cuda")
-    builder = getattr(cuda_pkg, "build", None)
-    if not callable(builder):
-        # The package's ahead-of-time entry point; its loader builds (or loads) the extension the same way.
-        builder = importlib.import_module("spark3r_kernels.cuda._build").load
-    error = getattr(cuda_pkg, "BuildError", RuntimeError)
     if not torch.cuda.is_available():
         print(
             "nothing to build: torch.cuda.is_available() is False here (CPU-only torch or no GPU). The CUDA "
@@ -122,26 +113,14 @@ def build(argv: list[str]) -> int:
         )
         return 1
     device = torch.device(args.device) if args.device else torch.device("cuda", torch.cuda.current_device())
-    kwargs = {}
-    try:
-        params = inspect.signature(builder).parameters
-    except (TypeError, ValueError):
-        params = {}
-    if "device" in params:
-        kwargs["device"] = device
-    if "verbose" in params:
-        kwargs["verbose"] = args.verbose
     print(f"building the spark3r_kernels CUDA extension for {torch.cuda.get_device_name(device)} ...", flush=True)
     t0 = time.perf_counter()
     try:
-        result = builder(**kwargs)
-    except error as exc:
+        where = cuda.build(device, verbose=args.verbose)
+    except cuda.BuildError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    where = result if isinstance(result, (str, os.PathLike)) else None
-    if where is None:
-        where = getattr(importlib.import_module("spark3r_kernels.cuda._build"), "_loaded_from", None)
-    print(f"ready in {time.perf_counter() - t0:.1f} s" + (f": {where}" if where else ""))
+    print(f"ready in {time.perf_counter() - t0:.1f} s: {where}")
     return 0
 
 

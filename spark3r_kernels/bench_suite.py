@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from . import api
+from .backends import BACKENDS
 from .benchmark import (
     ResultRow,
     append_csv,
@@ -175,7 +176,13 @@ def _print_table(rows: list[ResultRow], ceilings) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m spark3r_kernels bench", description=__doc__)
     p.add_argument("--device", default=None)
-    p.add_argument("--backends", nargs="+", default=None, help="default: triton on CUDA, torch on CPU")
+    p.add_argument(
+        "--backends",
+        nargs="+",
+        choices=[b for b in BACKENDS if b != "auto"],
+        default=None,
+        help="default: triton on CUDA, torch on CPU",
+    )
     p.add_argument("--cases", nargs="+", default=None, help="S:r_q:r_kv, e.g. 200:2:5 1000:4:25")
     p.add_argument(
         "--dense-frames",

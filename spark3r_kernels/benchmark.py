@@ -26,6 +26,7 @@ __all__ = [
     "PLOT_INSTALL_HINT",
     "Ceilings",
     "ResultRow",
+    "agg_figure",
     "append_csv",
     "attention_flops",
     "device_name",
@@ -55,6 +56,20 @@ def plots_skipped(paths: list[str | Path]) -> str:
     """The line a command prints instead of writing ``paths`` when matplotlib is missing."""
     names = ", ".join(str(p) for p in paths)
     return f"matplotlib is not installed: skipped {names} (every number is in the CSV). For plots: {PLOT_INSTALL_HINT}"
+
+
+def agg_figure(figsize: tuple[float, float]):
+    """A ``matplotlib.figure.Figure`` on the Agg canvas (needs matplotlib; see :func:`matplotlib_available`).
+
+    The object API, no pyplot: the caller's matplotlib backend and pyplot's figure list stay untouched, and the
+    figure is freed with its last reference (no ``plt.close``).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 def device_name(device: torch.device | str) -> str:
@@ -216,12 +231,7 @@ def append_csv(path: str | Path, rows: list[ResultRow], env: dict[str, str]) -> 
 
 def plot_time_vs_frames(rows: list[ResultRow], path: str | Path, title: str) -> None:
     """Log-log time vs frames, one line per ``impl`` of the end-to-end op (needs matplotlib)."""
-    # The object API with the Agg canvas: no pyplot, so the caller's matplotlib backend is untouched.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6.4, 4.2))
-    FigureCanvasAgg(fig)
+    fig = agg_figure((6.4, 4.2))
     ax = fig.add_subplot(1, 1, 1)
     for impl in dict.fromkeys(r.impl for r in rows):
         pts = sorted((r.frames, r.ms) for r in rows if r.impl == impl and math.isfinite(r.ms))

@@ -35,6 +35,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from .backends import BACKENDS
+from .benchmark import PLOT_INSTALL_HINT, agg_figure, device_name, matplotlib_available, plots_skipped
+
 __all__ = [
     "MODELS",
     "ModelSpec",
@@ -548,15 +551,11 @@ def read_csv(path: Path) -> list[Row]:
 def plot(rows: list[Row], path: Path, title: str) -> bool:
     """Speedup vs frames, and a stacked bar of the accelerated time (global attention vs rest). False
     (nothing written) without matplotlib."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
+    if not matplotlib_available():
         return False
     fast = [r for r in rows if r.mode == "spark3r" and r.status == "ok"]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig = agg_figure((11, 4.2))
+    ax1, ax2 = fig.subplots(1, 2)
     for memory in sorted({r.memory for r in fast}):
         pts = sorted((r.frames, r.speedup, r.note.startswith("vs dense estimate")) for r in fast if r.memory == memory)
         pts = [p for p in pts if p[1] is not None]
@@ -605,7 +604,6 @@ def plot(rows: list[Row], path: Path, title: str) -> bool:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return True
 
 
@@ -1133,7 +1131,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--r-q", type=int, default=None, help="base query factor (default: the length rule)")
     p.add_argument("--r-kv", type=int, default=None, help="base key/value factor (default: the length rule)")
     p.add_argument("--multiplier", type=int, default=None, help="low-sensitivity layer multiplier (preset's)")
-    p.add_argument("--backend", default="auto", choices=["auto", "torch", "triton", "cuda"])
+    p.add_argument("--backend", default="auto", choices=BACKENDS)
     p.add_argument("--reuse-plan", type=int, default=1, help="one merge plan for this many adjacent layers")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plot", metavar="CSV", default=None, help="only draw the PNG of an earlier run's CSV")
@@ -1147,7 +1145,7 @@ def main(argv: list[str] | None = None) -> int:
         png = Path(args.plot).with_suffix(".png")
         title = f"{rows[0].model} on {rows[0].card}, {rows[0].width}x{rows[0].height}, {rows[0].dtype}" if rows else ""
         if not plot(rows, png, title):
-            print("error: drawing the plot needs matplotlib: `pip install matplotlib`", file=sys.stderr)
+            print(f"error: drawing the plot needs matplotlib: {PLOT_INSTALL_HINT}", file=sys.stderr)
             return 2
         print(f"wrote {png}")
         return 0
@@ -1169,7 +1167,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --memory low/offload is implemented for Depth-Anything-3 only, not {spec.name}", file=sys.stderr)
         return 2
     dtype = _DTYPES[args.dtype or ("bfloat16" if device.type == "cuda" else "float32")]
-    from .benchmark import device_name
     from .integrations import find_layout
 
     try:
@@ -1245,10 +1242,7 @@ def main(argv: list[str] | None = None) -> int:
     if plot(rows, png, title):
         print(f"wrote {png}")
     else:
-        print(
-            f"matplotlib is not installed, so no plot: `pip install matplotlib`, then "
-            f"`python -m spark3r_kernels bench-model --plot {csv_path}` draws it from the CSV"
-        )
+        print(f"{plots_skipped([png])}; then `python -m spark3r_kernels bench-model --plot {csv_path}` draws it")
     bad_rows = [r for r in rows if r.finite is False]
     if bad_rows:
         print(

@@ -27,7 +27,7 @@ from typing import Any
 
 from torch import nn
 
-from .benchmark import matplotlib_available, plots_skipped
+from .benchmark import agg_figure, matplotlib_available, plots_skipped
 from .integrations import accelerate, find_layout
 from .schedule import Preset
 
@@ -238,15 +238,10 @@ def write_probe(result: ProbeResult, out: str | Path) -> dict[str, Path]:
 
 
 def _plot(result: ProbeResult, path: Path) -> None:
-    # The object API with the Agg canvas: no pyplot, so the caller's matplotlib backend is untouched.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     layers = sorted(result.errors)
     ratios = result.ratios
     values = [min(ratios[layer], 1e6) for layer in layers]
-    fig = Figure(figsize=(max(6.0, 0.35 * len(layers) + 2), 3.2))
-    FigureCanvasAgg(fig)
+    fig = agg_figure((max(6.0, 0.35 * len(layers) + 2), 3.2))
     ax = fig.add_subplot(1, 1, 1)
     colors = ["tab:orange" if ratios[layer] > result.threshold else "tab:blue" for layer in layers]
     ax.bar([str(layer) for layer in layers], values, color=colors)

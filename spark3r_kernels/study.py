@@ -22,7 +22,8 @@ from pathlib import Path
 import torch
 
 from .api import asym_sdpa, plan_merge
-from .benchmark import matplotlib_available, plots_skipped
+from .backends import BACKENDS
+from .benchmark import agg_figure, matplotlib_available, plots_skipped
 from .synthetic import video_like_qkv
 
 __all__ = ["ReductionPoint", "error_vs_reduction", "main", "merge_distances"]
@@ -121,11 +122,7 @@ def merge_distances(
 
 
 def _plot_errors(points: list[ReductionPoint], path: Path) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(5.5, 3.6))
-    FigureCanvasAgg(fig)
+    fig = agg_figure((5.5, 3.6))
     ax = fig.add_subplot(1, 1, 1)
     labels = {"q_only": "Q only (r_q = f)", "kv_only": "KV only (r_kv = f)", "joint": "joint (r_q = r_kv = f)"}
     for mode, marker in zip(MODES, "osD", strict=True):
@@ -146,12 +143,8 @@ def _plot_errors(points: list[ReductionPoint], path: Path) -> None:
 
 
 def _plot_distances(counts: list[int], path: Path, num_frames: int, r_q: int) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     total = max(sum(counts), 1)
-    fig = Figure(figsize=(5.5, 3.4))
-    FigureCanvasAgg(fig)
+    fig = agg_figure((5.5, 3.4))
     ax = fig.add_subplot(1, 1, 1)
     ax.bar(range(len(counts)), [c / total for c in counts], color="tab:blue")
     ax.set_xlabel("inter-frame distance of merged pair")
@@ -190,7 +183,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
     p.add_argument("--dtype", choices=("float32", "float16", "bfloat16"), default="float32")
-    p.add_argument("--backend", default="auto", choices=("auto", "torch", "triton", "cuda"))
+    p.add_argument("--backend", default="auto", choices=BACKENDS)
     return p
 
 

@@ -97,47 +97,54 @@ def test_build_without_a_gpu_says_so(monkeypatch, capsys):
     assert "nothing to build" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("entry_point", ["build", "load"])
-def test_build_calls_the_cuda_builder(entry_point, monkeypatch, capsys):
-    # With a GPU: spark3r_kernels.cuda.build() when the package has it, else the loader in cuda._build.
+@pytest.mark.parametrize("verbose", [False, True])
+def test_build_calls_the_cuda_builder(verbose, monkeypatch, capsys):
+    # With a GPU: spark3r_kernels.cuda.build(device, verbose=...) builds (or loads) the extension.
     import torch
 
     import spark3r_kernels.cuda as cuda_pkg
-    from spark3r_kernels.cuda import _build
 
     calls = []
 
-    def fake(device=None):
-        calls.append(device)
+    def fake(device=None, *, verbose=False):
+        calls.append((device, verbose))
         return "/cache/spark3r/abc-sm90a"
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
     monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Fake GPU")
-    if entry_point == "build":
-        monkeypatch.setattr(cuda_pkg, "build", fake, raising=False)
-    else:
-        monkeypatch.delattr(cuda_pkg, "build", raising=False)
-        monkeypatch.setattr(_build, "load", fake)
-    assert main(["build"]) == 0
-    assert calls == [torch.device("cuda", 0)]
+    monkeypatch.setattr(cuda_pkg, "build", fake)
+    assert main(["build", "--verbose"] if verbose else ["build"]) == 0
+    assert calls == [(torch.device("cuda", 0), verbose)]
     out = capsys.readouterr().out
     assert "Fake GPU" in out and "/cache/spark3r/abc-sm90a" in out
+    assert main(["build", "--device", "cuda:1"]) == 0
+    assert calls[-1] == (torch.device("cuda", 1), False)
 
 
 def test_build_failure_is_one_message(monkeypatch, capsys):
     import torch
 
     import spark3r_kernels.cuda as cuda_pkg
-    from spark3r_kernels.cuda import _build
 
-    def failing(device=None):
-        raise _build.BuildError("building the cuda backend needs ninja: `pip install ninja`")
+    def failing(device=None, *, verbose=False):
+        raise cuda_pkg.BuildError("building the cuda backend needs ninja: `pip install ninja`")
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
     monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Fake GPU")
-    monkeypatch.delattr(cuda_pkg, "build", raising=False)
-    monkeypatch.setattr(_build, "load", failing)
+    monkeypatch.setattr(cuda_pkg, "build", failing)
     assert main(["build"]) == 1
-    assert "needs ninja" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "needs ninja" in err and "Traceback" not in err
+
+
+def test_build_passes_the_device_to_the_loader(monkeypatch):
+    import torch
+
+    from spark3r_kernels.cuda import _build
+
+    seen = []
+    monkeypatch.setattr(_build, "load", lambda device=None, *, verbose=False: seen.append((device, verbose)) or "lib")
+    assert _build.build("cuda:1", verbose=True) == "lib" and _build.build() == "lib"
+    assert seen == [(torch.device("cuda", 1), True), (None, False)]

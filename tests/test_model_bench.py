@@ -189,7 +189,13 @@ def test_without_matplotlib_the_csv_is_written_and_the_plot_explained(tmp_path, 
     assert list(csv.DictReader((tmp_path / "x.csv").open()))[0]["speedup"] == "2"
 
 
-def test_plot_again_from_the_csv(tmp_path):
+def test_plot_again_from_the_csv(tmp_path, monkeypatch):
+    import matplotlib
+
+    def no_backend_switch(*args, **kwargs):
+        raise AssertionError("the plot must not switch the caller's matplotlib backend")
+
+    monkeypatch.setattr(matplotlib, "use", no_backend_switch)
     rows = [
         model_bench.Row("da3-small", "CPU", "2", "float32", 56, 42, 2, 13, "dense", total_s=2.0, global_attn_s=1.0),
         model_bench.Row(

@@ -28,6 +28,7 @@ import warnings
 import torch
 
 import spark3r_kernels as sk
+from spark3r_kernels.backends import BACKENDS
 from spark3r_kernels.model_bench import scaled_da3_preset
 
 PATCH = {"da3": 14, "vggt": 14, "pi3": 14, "vggt_omega": 16}
@@ -114,7 +115,7 @@ def main() -> None:
     p.add_argument("--bf16", action="store_true", help="run under bf16 autocast (CUDA)")
     p.add_argument("--r-q", type=int, default=None, help="base query factor (default: the length rule, else 2)")
     p.add_argument("--r-kv", type=int, default=None, help="base KV factor (default: the length rule, else 4)")
-    p.add_argument("--backend", default="auto", choices=("auto", "torch", "triton", "cuda"))
+    p.add_argument("--backend", default="auto", choices=BACKENDS)
     p.add_argument("--reuse-plan", type=int, default=1, help="share one merge plan across this many layers")
     p.add_argument("--warmup", type=int, default=1)
     p.add_argument("--reps", type=int, default=3)

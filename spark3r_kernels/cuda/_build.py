@@ -251,14 +251,16 @@ def load(device: torch.device | None = None, *, verbose: bool = False) -> str:
         return origin
 
 
-def build(verbose: bool = False) -> str:
-    """Build the CUDA extension now (for the current GPU's arch) instead of on the first op call.
+def build(device: torch.device | str | None = None, *, verbose: bool = False) -> str:
+    """Build the CUDA extension now (for a GPU's arch) instead of on the first op call.
 
     Uses the ahead-of-time module when installed, else compiles csrc/ into the cache (a no-op when this source
     version is already built there) and registers the ops in this process.
 
     Parameters
     ----------
+    device : torch.device or str, optional
+        The CUDA device whose arch the build targets (default: the current one).
     verbose : bool
         Print the compiler's commands and output.
 
@@ -272,4 +274,4 @@ def build(verbose: bool = False) -> str:
     BuildError
         When there is no GPU, no nvcc / ninja, or the compile fails; the message says how to build.
     """
-    return load(verbose=verbose)
+    return load(None if device is None else torch.device(device), verbose=verbose)
