@@ -15,7 +15,8 @@
 #   kernels    bench/gpu_attention.py, gpu_matching.py, gpu_cuda.py (opt-in: per-kernel scripts)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (240),
 # CUDA_TESTS_TIMEOUT (150), TABLE_TIMEOUT (200), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240). Each stage gets
-# the smaller of its own limit and what is left of BUDGET.
+# the smaller of its own limit and what is left of BUDGET. With pytest-xdist, PYTEST_WORKERS processes run the
+# tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
 # Files in $OUT (at most 8 come back from the device machine): summary.txt, build.log, pytest_tests.log,
 # pytest_cuda.log, table.log, results.csv, plus model.log + the bench-model CSV, or kernels.log.
 # Python wheels in .whl/ (e.g. depth-anything-3 and its four dependencies for the model stage and the model

@@ -1,4 +1,4 @@
-// Frame-stride attention (SPEC sections 2-3), FlashAttention-2 style, mma.sync m16n8k16 (sm_80+, runs on sm_90).
+// Frame-stride attention (docs/spec.md, sections 2 and 3), FlashAttention-2 style, mma.sync m16n8k16 (sm_80+, runs on sm_90).
 //
 // softmax(q k_kept^T * scale) v_kept where k_kept / v_kept are the frames f % r_kv == 0 of the full k, v.
 // The kept rows are read in place: the kernel walks kept frames, and BLOCK_N-row tiles inside each frame;

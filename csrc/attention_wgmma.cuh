@@ -1,7 +1,7 @@
 // Frame-stride attention on Hopper warpgroup MMA (wgmma.mma_async, sm_90a), same contract as attention.cuh.
 //
 // Why a second kernel: mma.sync tops out near FlashAttention-2's ~300 TF/s on H100 at head dim 64; wgmma
-// issues a 64xNx16 MMA per warpgroup asynchronously, so the tensor cores run while the same warps do the
+// starts a 64xNx16 MMA per warpgroup asynchronously, so the tensor cores run while the same warps do the
 // softmax bookkeeping of the previous instruction group.
 //
 // Layout: one CTA = NWG warpgroups x 64 query rows of one (b, h). Q fragments stay in registers (the wgmma
@@ -142,7 +142,7 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
 
   for (int t = 0; t < num_tiles; ++t) {
     const int stage = t % kStages;
-    if (t > 0) cp_async_wait<0>();  // tile t (issued last iteration) landed for this thread
+    if (t > 0) cp_async_wait<0>();  // tile t (requested last iteration) landed for this thread
     fence_proxy_async();
     __syncthreads();  // ... for every thread; every warpgroup retired its MMAs of tile t-1 (see header)
     if (t + 1 < num_tiles) load_tile(t + 1, (t + 1) % kStages);

@@ -1,4 +1,4 @@
-// Grouped cosine matching (SPEC section 1) as a tensor-core GEMM with a running max / argmax epilogue.
+// Grouped cosine matching (docs/spec.md, section 1) as a tensor-core GEMM with a running max / argmax epilogue.
 //
 // For each source of a group: the destination (of the same group) with the highest cosine similarity,
 // ties to the smallest destination index. Sources and destinations are gathered rows of the metric

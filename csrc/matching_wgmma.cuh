@@ -1,6 +1,6 @@
 // Grouped cosine matching on Hopper warpgroup MMA (wgmma.mma_async, sm_90a), same contract as matching.cuh.
 //
-// Why: the mma.sync GEMM of matching.cuh reaches a third of the matmul ceiling; wgmma issues 64xBNx16 MMAs
+// Why: the mma.sync GEMM of matching.cuh reaches a third of the matmul ceiling; wgmma starts 64xBNx16 MMAs
 // from shared memory asynchronously, so the next chunk's barrier and copies overlap the running MMAs.
 //
 // CTA = 2 warpgroups x 64 sources (kMatchBlockM = 128) x 256 destinations; the K loop walks the C = H*D
@@ -126,7 +126,7 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
     inv_a[rh] = s < s_end ? p.inv_src[b * p.n_src + s] : 0.f;
   }
 
-  // One chunk: wait for its copies, barrier, refill the buffer of chunk it-2 (retired), issue its MMAs.
+  // One chunk: wait for its copies, barrier, refill the buffer of chunk it-2 (retired), start its MMAs.
   auto step = [&](int it, int kc) {
     cp_async_wait<STAGES - 3>();  // chunk `it` landed for this thread
     fence_proxy_async();

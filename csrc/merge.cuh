@@ -1,4 +1,4 @@
-// Merge (segment mean of each row's member tokens) and unmerge (gather rows back to tokens), SPEC section 1.
+// Merge (segment mean of each row's member tokens) and unmerge (gather rows back to tokens), docs/spec.md, section 1.
 //
 // Both are bandwidth-bound copies: one thread moves VEC contiguous elements (16 bytes when the head dim and
 // strides allow it) of one (b, h, row) and the flat index runs fastest over the head dim, so a warp reads

@@ -1,4 +1,4 @@
-"""Shapes-only structure of intra-group query merging (SPEC section 1), and the merge plan.
+"""Shapes-only structure of intra-group query merging (docs/spec.md, section 1), and the merge plan.
 
 Nothing here looks at token values except :func:`plan_from_matches`, which turns each source's
 (best score, best destination) and each token's finiteness into the plan with vectorised torch ops (any
@@ -220,7 +220,7 @@ def merge_layout(
     device: torch.device | str = "cpu",
     frame_offset: int = 0,
 ) -> MergeLayout:
-    """Build (or fetch from cache) the shapes-only layout of SPEC section 1.
+    """Build (or fetch from cache) the shapes-only layout of docs/spec.md, section 1.
 
     Arguments are assumed validated by the caller (see ``spark3r_kernels.problem``) except the grid,
     which is resolved here. ``frame_offset > 0`` describes frames ``[frame_offset, frame_offset +
@@ -263,7 +263,7 @@ class MergePlan:
     ----------
     token_to_row : (B, N) int64
         Row of token ``n`` in the merged sequence (a merged source maps to its destination's row).
-        Rows keep the original order of their representative tokens (SPEC: canonical order).
+        Rows keep the original order of their representative tokens (docs/spec.md, section 1, "Row order").
     num_rows : int
         ``R``, the largest row count over the batch. It is the layout's ``num_rows`` when every metric row
         is finite; a token with a non-finite metric row keeps a row of its own and its group merges fewer,
@@ -347,7 +347,7 @@ def identity_plan(batch_size: int, num_tokens: int, device: torch.device | str =
 def plan_from_matches(
     scores: torch.Tensor, best_dst: torch.Tensor, finite: torch.Tensor, layout: MergeLayout
 ) -> MergePlan:
-    """Pick the top-``m_g`` sources of every group and build ``token_to_row`` (SPEC sections 1 and 3b).
+    """Pick the top-``m_g`` sources of every group and build ``token_to_row`` (docs/spec.md, sections 1 and 3b).
 
     Parameters
     ----------
@@ -366,7 +366,7 @@ def plan_from_matches(
 
     A token whose metric row is not finite is planned as if absent: its group's ``n_g`` does not count
     it, so ``t_g = ceil(n_g / r_q)`` and ``m_g = clamp(n_g - t_g, 0, sources with a finite score)``; it
-    keeps a row of its own. Ties in the score go to the smaller token index first (SPEC). Vectorised;
+    keeps a row of its own. Ties in the score go to the smaller token index first (docs/spec.md, section 1). Vectorised;
     the one host sync reads ``R`` (the merged tensor's size depends on the data once a row is not finite).
     """
     B = scores.shape[0]

@@ -1,4 +1,4 @@
-"""Test session set-up: on a machine without CUDA, Triton kernels run under its interpreter.
+"""Test set-up: on a machine without CUDA, Triton kernels run under its interpreter.
 
 ``@triton.jit`` reads TRITON_INTERPRET when a kernel is decorated, i.e. when the kernel module is
 first imported, so it is set here, before any test imports spark3r_kernels.

@@ -1,4 +1,4 @@
-"""Merge plans of the reference backend against a from-scratch reading of SPEC section 1."""
+"""Merge plans of the reference backend against a from-scratch reading of docs/spec.md, section 1."""
 
 import math
 
@@ -13,7 +13,7 @@ from spark3r_kernels.synthetic import video_like_qkv
 
 
 def spec_roles(S, P, h, w, num_special, r_q, protect):
-    """Role of every token, written straight from SPEC: 'keep' (never merged), 'src' or 'dst'."""
+    """Role of every token, written straight from docs/spec.md: 'keep' (never merged), 'src' or 'dst'."""
     s = max(2, math.ceil(math.sqrt(r_q)))
     roles = []
     for n in range(S * P):
@@ -29,9 +29,9 @@ def spec_roles(S, P, h, w, num_special, r_q, protect):
 
 
 def spec_plan(metric, S, P, h, w, num_special, r_q, G, protect):
-    """token_to_row from SPEC with float64 cosine; for inputs whose winners are clear.
+    """token_to_row from docs/spec.md with float64 cosine; for inputs whose winners are clear.
 
-    A token whose metric row is not finite is absent from its group (SPEC 3b): it keeps its own row and
+    A token whose metric row is not finite is absent from its group (docs/spec.md, section 3b): it keeps its own row and
     counts neither in n_g nor as a source or destination.
     """
     N = S * P
@@ -181,7 +181,8 @@ def random_metric(B, N, C, seed):
 
 
 def test_random_inputs_choices_optimal_within_tolerance():
-    """On random inputs, every choice is optimal under float64 similarities (SPEC's last section)."""
+    """On random inputs, every choice is optimal under float64 similarities (docs/spec.md, "Testing parity
+    without flaky ties")."""
     S, h, w, ns = 25, 6, 6, 5
     P = ns + h * w
     metric = random_metric(2, S * P, 32, 1).half()
@@ -269,7 +270,7 @@ def test_plan_to_device_roundtrip():
     assert torch.equal(moved.token_to_row, plan.token_to_row) and moved.num_rows == plan.num_rows
 
 
-# ----------------------------------------------------------------------------- non-finite metric rows (SPEC 3b)
+# ------------------------------------------------------------------- non-finite metric rows (docs/spec.md, section 3b)
 def poison_rows(metric, tokens, values=(float("nan"), float("inf"), float("-inf"))):
     """A copy of ``metric`` (N, C) with one channel of each listed token set to NaN / +-Inf in turn."""
     out = metric.clone()
@@ -281,7 +282,7 @@ def poison_rows(metric, tokens, values=(float("nan"), float("inf"), float("-inf"
 @pytest.mark.parametrize(("S", "h", "w", "num_special", "r_q", "protect"), GRIDS)
 def test_plan_exact_with_non_finite_rows(S, h, w, num_special, r_q, protect):
     """Non-finite tokens of every role (special, frame 0, source, destination) in batch element 1 only: each
-    element gets SPEC's plan, and R is the larger row count."""
+    element gets the spec's plan, and R is the larger row count."""
     P = num_special + h * w
     gen = torch.Generator().manual_seed(S * 100 + r_q)
     clean = clear_winner_metric(S, P, h, w, num_special, r_q, protect, seed=3)
@@ -331,8 +332,9 @@ def test_reference_matches_mark_non_finite_rows():
 
 @pytest.mark.parametrize("seed", range(6))
 def test_random_non_finite_rows_follow_the_rule(seed):
-    """Random inputs, random non-finite tokens: the counts of SPEC 3b per group and batch element, the merged
-    set at the top of the finite scores, non-finite tokens alone, destinations receiving only finite tokens."""
+    """Random inputs, random non-finite tokens: the counts of docs/spec.md, section 3b, per group and batch element,
+    the merged set at the top of the finite scores, non-finite tokens alone, destinations receiving only finite
+    tokens."""
     gen = torch.Generator().manual_seed(seed)
     S, G, r_q = 11, 4, 2 + seed % 3
     h, w, ns = 4, 6, 1 + seed % 2

@@ -1,6 +1,6 @@
 """Triton grouped cosine matching vs the reference (CPU: TRITON_INTERPRET=1, float32/float16, small shapes).
 
-Two kinds of checks (SPEC, "Testing parity without flaky ties"):
+Two kinds of checks (docs/spec.md, "Testing parity without flaky ties"):
 (a) inputs built with clear winners (each source a noisy copy of one chosen destination, merged and
     unmerged sources separated by a wide score gap): exact plans;
 (b) video-like inputs: optimality within tolerance under the reference similarities.

@@ -29,7 +29,7 @@ class ModelLayout:
     family : str
         Adapter name (``"vggt"``, ``"pi3"``, ``"da3"``, ``"vggt_omega"``); also the default preset.
     num_layers : int
-        Number of blocks in the model's list of cross-frame blocks (SPEC section 4), checked against the
+        Number of blocks in the model's list of cross-frame blocks (docs/spec.md, section 4), checked against the
         preset's ``num_layers``.
     attention : dict[int, nn.Module]
         Layer index (position in that list) -> the attention module whose SDPA call is global. Blocks that

@@ -1,4 +1,4 @@
-"""Ablation operators of SPEC section 5 (reference implementations only).
+"""Ablation operators of docs/spec.md, section 5 (reference implementations only).
 
 - :func:`kv_random_sampling_attention`: KV reduced by uniform random token sampling.
 - :func:`kv_merge_attention`: KV reduced by ToMe-style averaging onto the kept frames.
@@ -105,7 +105,7 @@ def uniform_reduction_attention(
     size_bias: bool = False,
     scale: float | None = None,
 ) -> torch.Tensor:
-    """FastVGGT/ToMe-style reduction: one plan (SPEC section 1 with ``r_q = r``) merges q, k and v.
+    """FastVGGT/ToMe-style reduction: one plan (docs/spec.md, section 1, with ``r_q = r``) merges q, k and v.
 
     Attention runs among merged tokens, then the output is unmerged to (B, H, N, D).
     """

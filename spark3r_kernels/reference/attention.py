@@ -1,4 +1,4 @@
-"""Frame-stride attention, reference: gather the kept frames, then SDPA (SPEC sections 2, 3); its backward."""
+"""Frame-stride attention, reference: gather the kept frames, then SDPA; its backward (docs/spec.md, sections 2, 3)."""
 
 from __future__ import annotations
 

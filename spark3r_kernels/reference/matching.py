@@ -1,4 +1,4 @@
-"""Grouped cosine bipartite matching, reference (SPEC sections 1 and 3b)."""
+"""Grouped cosine bipartite matching, reference (docs/spec.md, sections 1 and 3b)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Merge (segment mean into rows) and unmerge (copy rows back), reference (SPEC section 1), and their
+"""Merge (segment mean into rows) and unmerge (copy rows back), reference (docs/spec.md, section 1), and their
 backward formulas (the ``spark3r::merge`` / ``spark3r::unmerge`` operators' reference autograd)."""
 
 from __future__ import annotations

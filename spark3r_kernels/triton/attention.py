@@ -191,7 +191,7 @@ def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = Tru
     Every entry compiles for its arch without register spills (the tests check the sm_90 ones from their
     compile reports). bf16/fp16 on Hopper, D <= 64: 128x128, 8 warps, 2 stages, 128 registers per thread,
     so two programs share an SM and one program's softmax runs under the other's MMAs (at D = 64 the exp2
-    unit and the issue slots are as busy as the tensor cores); pointer loads keep their addresses in
+    unit and the instruction slots are as busy as the tensor cores); pointer loads keep their addresses in
     registers and would spill under the cap, so that path runs one program per SM. D = 128 doubles the
     accumulator, which no longer fits 128 registers: 128x128 uncapped (168 registers with TMA). Ampere/Ada
     (mma.sync, cp.async): 128x64 with 8 warps fits every head dim. fp32 splits each operand into a high and
