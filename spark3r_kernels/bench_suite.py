@@ -212,39 +212,16 @@ def main(argv: list[str] | None = None) -> int:
     env = environment(device)
     print(" | ".join(f"{k} {v}" for k, v in env.items()))
     ceilings = measure_ceilings(device)
+    shape = dict(heads=heads, head_dim=args.head_dim, grid=grid, special=args.special, dtype=dtype, device=device)
     rows: list[ResultRow] = []
     for S, r_q, r_kv in cases:
         print(f"case S={S} r_q={r_q} r_kv={r_kv} ...", flush=True)
-        rows += run_case(
-            S,
-            r_q,
-            r_kv,
-            heads=heads,
-            head_dim=args.head_dim,
-            grid=grid,
-            special=args.special,
-            dtype=dtype,
-            device=device,
-            backends=backends,
-            dense=S in dense_frames,
-        )
+        rows += run_case(S, r_q, r_kv, **shape, backends=backends, dense=S in dense_frames)
         if on_gpu:
             torch.cuda.empty_cache()
     for S in sorted(dense_frames - {c[0] for c in cases}):
         r_q, r_kv = reduction_factors(S)
-        rows += run_case(
-            S,
-            max(r_q, 2),
-            max(r_kv, 2),
-            heads=heads,
-            head_dim=args.head_dim,
-            grid=grid,
-            special=args.special,
-            dtype=dtype,
-            device=device,
-            backends=backends,
-            dense=True,
-        )
+        rows += run_case(S, max(r_q, 2), max(r_kv, 2), **shape, backends=backends, dense=True)
     _print_table(rows, ceilings)
     append_csv(
         f"{args.out}/results.csv",

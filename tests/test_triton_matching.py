@@ -13,7 +13,7 @@ import torch
 
 from spark3r_kernels import api
 from spark3r_kernels import reference as ref
-from spark3r_kernels.plan import merge_layout, plan_from_matches
+from spark3r_kernels.plan import layout_on_device, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 tmatch = pytest.importorskip("spark3r_kernels.triton.matching")
@@ -59,17 +59,7 @@ def _dev(x: torch.Tensor, device) -> torch.Tensor:
 
 def _match(x: torch.Tensor, layout, device, config=None, with_finite=False):
     """Run the kernel on ``device`` (CPU: the interpreter) and bring ``(scores, best[, finite])`` back to the CPU."""
-    lay = merge_layout(
-        num_frames=layout.num_frames,
-        tokens_per_frame=layout.tokens_per_frame,
-        patch_hw=layout.patch_hw,
-        num_special=layout.num_special,
-        r_q=layout.r_q,
-        group_size=layout.group_size,
-        protect_first_frame=layout.protect_first_frame,
-        device=device,
-    )
-    s, b, f = tmatch._matches(_dev(x, device), lay, config=config)
+    s, b, f = tmatch._matches(_dev(x, device), layout_on_device(layout.key, device), config=config)
     assert f.shape == (x.shape[0], layout.num_tokens) and f.dtype == torch.bool
     return (s.cpu(), b.cpu(), f.cpu()) if with_finite else (s.cpu(), b.cpu())
 

@@ -252,26 +252,11 @@ def load(device: torch.device | None = None, *, verbose: bool = False) -> str:
 
 
 def build(device: torch.device | str | None = None, *, verbose: bool = False) -> str:
-    """Build the CUDA extension now (for a GPU's arch) instead of on the first op call.
+    """Build the CUDA extension now instead of on the first op call: :func:`load` (``device`` may be a string).
 
     Uses the ahead-of-time module when installed, else compiles csrc/ into the cache (a no-op when this source
-    version is already built there) and registers the ops in this process.
-
-    Parameters
-    ----------
-    device : torch.device or str, optional
-        The CUDA device whose arch the build targets (default: the current one).
-    verbose : bool
-        Print the compiler's commands and output.
-
-    Returns
-    -------
-    str
-        Path of the loaded shared library.
-
-    Raises
-    ------
-    BuildError
-        When there is no GPU, no nvcc / ninja, or the compile fails; the message says how to build.
+    version is already built there) and registers the ops in this process. Returns the library's path; raises
+    :class:`BuildError` when there is no GPU, no nvcc / ninja, or the compile fails (the message says how to
+    build).
     """
     return load(None if device is None else torch.device(device), verbose=verbose)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-__all__ = ["ModelLayout", "by_name_sdpa_sites", "frames_and_size", "iter_candidates"]
+__all__ = ["ModelLayout", "by_name_sdpa_sites", "frames_and_size", "int_attr", "iter_candidates"]
 
 SDPA_NAME = "scaled_dot_product_attention"
 
@@ -75,6 +75,12 @@ def iter_candidates(model: nn.Module) -> Iterator[nn.Module]:
     for _, module in model.named_modules():
         if module is not model:
             yield module
+
+
+def int_attr(module: nn.Module, name: str, default: int) -> int:
+    """``module.name`` when it is an int (not a bool), else ``default``: model attributes read for the layout."""
+    value = getattr(module, name, default)
+    return value if isinstance(value, int) and not isinstance(value, bool) else default
 
 
 def by_name_sdpa_sites(attention_modules) -> tuple[tuple[object, str], ...]:

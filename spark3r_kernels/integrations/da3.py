@@ -14,7 +14,7 @@ import sys
 import torch
 from torch import nn
 
-from .base import ModelLayout, by_name_sdpa_sites, iter_candidates
+from .base import ModelLayout, by_name_sdpa_sites, int_attr, iter_candidates
 
 NAME = "da3"
 DESCRIPTION = "a module with .backbone.pretrained.blocks and .backbone.pretrained.alt_start != -1 (DA3's DinoV2)"
@@ -33,15 +33,13 @@ def find_layout(model: nn.Module) -> ModelLayout | None:
             continue
         global_blocks = [i for i in range(len(blocks)) if i >= alt_start and i % 2 == 1]
         attention = {layer: blocks[i].attn for layer, i in enumerate(global_blocks)}
-        patch = getattr(vit, "patch_size", PATCH_SIZE)
-        registers = getattr(vit, "num_register_tokens", 0)
         return ModelLayout(
             family=NAME,
             num_layers=len(attention),
             attention=attention,
             input_module=backbone,
-            patch_size=patch if isinstance(patch, int) else PATCH_SIZE,
-            num_special=1 + (registers if isinstance(registers, int) else 0),
+            patch_size=int_attr(vit, "patch_size", PATCH_SIZE),
+            num_special=1 + int_attr(vit, "num_register_tokens", 0),
             protect_first_frame=True,
             sdpa_sites=by_name_sdpa_sites(attention.values()),
         )

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from .base import ModelLayout, by_name_sdpa_sites, iter_candidates
+from .base import ModelLayout, by_name_sdpa_sites, int_attr, iter_candidates
 
 NAME = "pi3"
 DESCRIPTION = "a module with .decoder (a ModuleList, odd blocks attend across frames), .register_token, .encoder"
@@ -29,15 +29,13 @@ def find_layout(model: nn.Module) -> ModelLayout | None:
         if not all(hasattr(b, "attn") for b in decoder):
             continue
         attention = {i // 2: decoder[i].attn for i in range(1, len(decoder), 2)}
-        patch = getattr(root, "patch_size", PATCH_SIZE)
-        special = getattr(root, "patch_start_idx", NUM_SPECIAL)
         return ModelLayout(
             family=NAME,
             num_layers=len(attention),
             attention=attention,
             input_module=root,
-            patch_size=patch if isinstance(patch, int) else PATCH_SIZE,
-            num_special=special if isinstance(special, int) else NUM_SPECIAL,
+            patch_size=int_attr(root, "patch_size", PATCH_SIZE),
+            num_special=int_attr(root, "patch_start_idx", NUM_SPECIAL),
             protect_first_frame=False,
             sdpa_sites=by_name_sdpa_sites(attention.values()),
         )

@@ -8,17 +8,12 @@ from __future__ import annotations
 
 from torch import nn
 
-from .base import ModelLayout, by_name_sdpa_sites, iter_candidates
+from .base import ModelLayout, by_name_sdpa_sites, int_attr, iter_candidates
 
 NAME = "vggt"
 DESCRIPTION = "a module with .aggregator.global_blocks (VGGT: 24 blocks, each with .attn)"
 PATCH_SIZE = 14
 NUM_SPECIAL = 5  # 1 camera + 4 register tokens per frame
-
-
-def _int_attr(module: nn.Module, name: str, default: int) -> int:
-    value = getattr(module, name, default)
-    return value if isinstance(value, int) and not isinstance(value, bool) else default
 
 
 def find_layout(model: nn.Module) -> ModelLayout | None:
@@ -38,8 +33,8 @@ def find_layout(model: nn.Module) -> ModelLayout | None:
             num_layers=len(blocks),
             attention=attention,
             input_module=agg,
-            patch_size=_int_attr(agg, "patch_size", PATCH_SIZE),
-            num_special=_int_attr(agg, "patch_start_idx", NUM_SPECIAL),
+            patch_size=int_attr(agg, "patch_size", PATCH_SIZE),
+            num_special=int_attr(agg, "patch_start_idx", NUM_SPECIAL),
             protect_first_frame=True,
             sdpa_sites=by_name_sdpa_sites(attention.values()),
         )

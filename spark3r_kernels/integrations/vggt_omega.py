@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from .base import ModelLayout, by_name_sdpa_sites, iter_candidates
+from .base import ModelLayout, by_name_sdpa_sites, int_attr, iter_candidates
 
 NAME = "vggt_omega"
 DESCRIPTION = (
@@ -45,15 +45,13 @@ def find_layout(model: nn.Module) -> ModelLayout | None:
             continue
         attention = {i: b.attn for i, b in enumerate(blocks) if modes[i] in _GLOBAL_MODES}
         skipped = tuple(i for i in range(len(blocks)) if modes[i] not in _GLOBAL_MODES)
-        patch = getattr(agg, "patch_size", PATCH_SIZE)
-        special = getattr(agg, "patch_token_start", getattr(agg, "patch_start_idx", NUM_SPECIAL))
         return ModelLayout(
             family=NAME,
             num_layers=len(blocks),
             attention=attention,
             input_module=agg,
-            patch_size=patch if isinstance(patch, int) else PATCH_SIZE,
-            num_special=special if isinstance(special, int) else NUM_SPECIAL,
+            patch_size=int_attr(agg, "patch_size", PATCH_SIZE),
+            num_special=int_attr(agg, "patch_token_start", int_attr(agg, "patch_start_idx", NUM_SPECIAL)),
             protect_first_frame=True,
             sdpa_sites=by_name_sdpa_sites(attention.values()),
             skipped=skipped,

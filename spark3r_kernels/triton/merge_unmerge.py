@@ -188,30 +188,27 @@ def _merged_shape(x: torch.Tensor, rows: int) -> tuple[int, ...]:
     return (x.shape[0], x.shape[1], rows, x.shape[3]) if x.dim() == 4 else (x.shape[0], rows, x.shape[2])
 
 
-def _merge(x: torch.Tensor, plan: MergePlan, out: torch.Tensor | None = None, block_r: int | None = None):
-    """:func:`merge` with the rows per program given explicitly (tests)."""
-    shape = _merged_shape(x, plan.num_rows)
+def _into(kernel, launch, x: torch.Tensor, plan: MergePlan, rows: int, out: torch.Tensor | None, block: int | None):
+    """Launch ``kernel`` writing ``out`` (allocated when None, checked otherwise): ``rows`` on the token axis."""
+    shape = _merged_shape(x, rows)
     if out is None:
         out = torch.empty(shape, dtype=x.dtype, device=x.device)
     else:
         _check_out(out, shape, x)
     if out.numel() > 0:
-        grid, args, kwargs = _merge_launch(x, plan, out, block_r)
-        _merge_kernel[grid](*args, **kwargs)
+        grid, args, kwargs = launch(x, plan, out, block)
+        kernel[grid](*args, **kwargs)
     return out
+
+
+def _merge(x: torch.Tensor, plan: MergePlan, out: torch.Tensor | None = None, block_r: int | None = None):
+    """:func:`merge` with the rows per program given explicitly (tests)."""
+    return _into(_merge_kernel, _merge_launch, x, plan, plan.num_rows, out, block_r)
 
 
 def _unmerge(y: torch.Tensor, plan: MergePlan, out: torch.Tensor | None = None, block_t: int | None = None):
     """:func:`unmerge` with the tokens per program given explicitly (tests)."""
-    shape = _merged_shape(y, plan.num_tokens)
-    if out is None:
-        out = torch.empty(shape, dtype=y.dtype, device=y.device)
-    else:
-        _check_out(out, shape, y)
-    if out.numel() > 0:
-        grid, args, kwargs = _unmerge_launch(y, plan, out, block_t)
-        _unmerge_kernel[grid](*args, **kwargs)
-    return out
+    return _into(_unmerge_kernel, _unmerge_launch, y, plan, plan.num_tokens, out, block_t)
 
 
 @torch.no_grad()
