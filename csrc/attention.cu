@@ -78,7 +78,7 @@ void attention_into(const at::Tensor& q, const at::Tensor& k, const at::Tensor& 
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream().stream();
   // The wgmma kernel where the build carries sm_90a code and the device is compute capability 9.0, at D = 64;
   // the mma.sync kernel everywhere else.
-  const bool wgmma = allow_wgmma && D == 64 && wgmma_attention_built() && is_sm90(q.get_device());
+  const bool wgmma = allow_wgmma && D == 64 && sm90a_built() && is_sm90(q.get_device());
   cudaError_t err;
   if (wgmma) {
     err = dtype == at::kHalf ? frame_stride_attention_wgmma<__half>(p, stream)

@@ -247,19 +247,9 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
     }
   }
 #else
-  // Built without sm_90a code: the host never launches this (wgmma_attention_built() is false, or the device
+  // Built without sm_90a code: the host never launches this (sm90a_built() is false, or the device
   // is not compute capability 9.0).
   __trap();
-#endif
-}
-
-// True when this translation unit carries sm_90a code (the JIT build and setup.py add -DSPARK3R_SM90A=1 with
-// the compute_90a target); the kernel then runs on compute capability 9.0 devices only.
-inline bool wgmma_attention_built() {
-#if defined(SPARK3R_SM90A)
-  return true;
-#else
-  return false;
 #endif
 }
 

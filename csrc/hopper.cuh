@@ -9,6 +9,16 @@
 
 namespace spark3r {
 
+// True when this translation unit carries sm_90a code (the JIT build and setup.py add -DSPARK3R_SM90A=1 with
+// the compute_90a target): the wgmma kernels are compiled in and run on compute capability 9.0 devices only.
+inline bool sm90a_built() {
+#if defined(SPARK3R_SM90A)
+  return true;
+#else
+  return false;
+#endif
+}
+
 #if defined(__CUDA_ARCH_FEAT_SM90_ALL)
 __device__ __forceinline__ void wgmma_fence() { asm volatile("wgmma.fence.sync.aligned;\n" ::: "memory"); }
 __device__ __forceinline__ void wgmma_commit() { asm volatile("wgmma.commit_group.sync.aligned;\n" ::: "memory"); }

@@ -96,7 +96,7 @@ void matches_into(const at::Tensor& metric, const at::Tensor& src_index, const a
   p.inv_dst = inv_dst.data_ptr<float>();
   p.scores = scores.data_ptr<float>();
   p.best = best.data_ptr<int64_t>();
-  if (allow_wgmma && wgmma_matching_built() && is_sm90(metric.get_device())) {
+  if (allow_wgmma && sm90a_built() && is_sm90(metric.get_device())) {
     err = dtype == at::kHalf ? cosine_match_gemm_wgmma<__half>(p, batch, num_tiles, stream)
                              : cosine_match_gemm_wgmma<__nv_bfloat16>(p, batch, num_tiles, stream);
   } else {

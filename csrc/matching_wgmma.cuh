@@ -199,17 +199,9 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
     }
   }
 #else
-  // Built without sm_90a code: the host never launches this (wgmma_matching_built() is false, or the device
+  // Built without sm_90a code: the host never launches this (sm90a_built() is false, or the device
   // is not compute capability 9.0).
   __trap();
-#endif
-}
-
-inline bool wgmma_matching_built() {
-#if defined(SPARK3R_SM90A)
-  return true;
-#else
-  return false;
 #endif
 }
 
