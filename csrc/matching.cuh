@@ -102,6 +102,19 @@ struct MatchConfig {
   static constexpr size_t kSmemBytes = kPipeBytes + static_cast<size_t>(WN) * BM * (sizeof(float) + sizeof(int));
 };
 
+// Element offsets of the metric rows a thread loads: rows index[first + i * step] for i < kRows, each
+// times the token stride; a position at or past `end` gets offset 0 and ok = false (its loads zero-fill).
+template <int kRows>
+__device__ __forceinline__ void row_offsets(const int64_t* index, int64_t first, int64_t end, int step,
+                                            int64_t stride, int64_t (&off)[kRows], bool (&ok)[kRows]) {
+#pragma unroll
+  for (int i = 0; i < kRows; ++i) {
+    const int64_t n = first + static_cast<int64_t>(i) * step;
+    ok[i] = n < end;
+    off[i] = ok[i] ? index[n] * stride : 0;
+  }
+}
+
 __device__ __forceinline__ void better_of(float& v, int& i, float ov, int oi) {
   if (ov > v || (ov == v && oi < i)) {
     v = ov;
@@ -149,12 +162,7 @@ __global__ void __launch_bounds__(WM* WN * 32) cosine_match_kernel(const MatchPa
 
   int64_t a_off[kARows];
   bool a_ok[kARows];
-#pragma unroll
-  for (int i = 0; i < kARows; ++i) {
-    const int64_t s = s_begin + lrow + i * kRowsPerPass;
-    a_ok[i] = s < s_end;
-    a_off[i] = a_ok[i] ? p.src_index[s] * p.sn : 0;
-  }
+  row_offsets(p.src_index, s_begin + lrow, s_end, kRowsPerPass, p.sn, a_off, a_ok);
   int64_t b_off[kBRows];
   bool b_ok[kBRows];
   int b_tile = -1;
@@ -164,12 +172,8 @@ __global__ void __launch_bounds__(WM* WN * 32) cosine_match_kernel(const MatchPa
     const int kc = it - dt * num_k;
     if (dt != b_tile) {
       b_tile = dt;
-#pragma unroll
-      for (int i = 0; i < kBRows; ++i) {
-        const int64_t j = d_begin + static_cast<int64_t>(dt) * BN + lrow + i * kRowsPerPass;
-        b_ok[i] = j < d_end;
-        b_off[i] = b_ok[i] ? p.dst_index[j] * p.sn : 0;
-      }
+      const int64_t first = d_begin + static_cast<int64_t>(dt) * BN + lrow;
+      row_offsets(p.dst_index, first, d_end, kRowsPerPass, p.sn, b_off, b_ok);
     }
     const int c = kc * BK + piece * 8;
     const bool c_ok = c < p.channels;

@@ -66,12 +66,7 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
 
   int64_t a_off[kARows];
   bool a_ok[kARows];
-#pragma unroll
-  for (int i = 0; i < kARows; ++i) {
-    const int64_t s = s_begin + lrow + i * kRowsPerPass;
-    a_ok[i] = s < s_end;
-    a_off[i] = a_ok[i] ? p.src_index[s] * p.sn : 0;
-  }
+  row_offsets(p.src_index, s_begin + lrow, s_end, kRowsPerPass, p.sn, a_off, a_ok);
   int64_t b_off[kBRows];
   bool b_ok[kBRows];
   int b_tile = -1;
@@ -81,12 +76,8 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
     const int kc = it - dt * num_k;
     if (dt != b_tile) {
       b_tile = dt;
-#pragma unroll
-      for (int i = 0; i < kBRows; ++i) {
-        const int64_t j = d_begin + static_cast<int64_t>(dt) * BN + lrow + i * kRowsPerPass;
-        b_ok[i] = j < d_end;
-        b_off[i] = b_ok[i] ? p.dst_index[j] * p.sn : 0;
-      }
+      const int64_t first = d_begin + static_cast<int64_t>(dt) * BN + lrow;
+      row_offsets(p.dst_index, first, d_end, kRowsPerPass, p.sn, b_off, b_ok);
     }
     const int c = kc * Cfg::kBK + piece * 8;
     const bool c_ok = c < p.channels;

@@ -235,6 +235,18 @@ def test_public_frame_stride_attention_backend_triton(device, dtype):
     assert_within_2x(got, hi, lo)
 
 
+def test_public_api_refuses_more_batch_heads_than_the_grid_holds(device):
+    # B * H is grid axis 1 (at most 65,535 programs): the validator refuses before any kernel runs; expanded
+    # views keep the inputs free.
+    q = torch.randn(1, 1, 10, 32, device=device).expand(tfa.MAX_BATCH_HEADS + 1, 1, 10, 32)
+    with pytest.raises(ValueError, match=r"backend='triton' runs attention for B \* H <= 65535, got 65536"):
+        sk.frame_stride_attention(q, q, q, num_frames=2, r_kv=1, backend="triton")
+    with pytest.raises(ValueError, match=r"B \* H <= 65535"):
+        sk.asym_sdpa(q, q, q, num_frames=2, num_special=1, patch_hw=(2, 2), r_q=1, r_kv=2, backend="triton")
+    few = q[:2].contiguous()
+    assert sk.frame_stride_attention(few, few, few, num_frames=2, r_kv=1, backend="triton").shape == few.shape
+
+
 def test_public_frame_stride_attention_refuses_grad(device):
     q, k, v = _qkv(1, 1, 2, 10, 32, torch.float32, device)
     with pytest.raises(ValueError, match=r"inference-only"):
