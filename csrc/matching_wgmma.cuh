@@ -1,6 +1,6 @@
 // Grouped cosine matching on Hopper warpgroup MMA (wgmma.mma_async, sm_90a), same contract as matching.cuh.
 //
-// Why: the mma.sync GEMM of matching.cuh reaches a third of the matmul ceiling; wgmma issues 64xBNx16 MMAs
+// Why: the mma.sync GEMM of matching.cuh reaches a third of the matmul ceiling; wgmma starts 64xBNx16 MMAs
 // from shared memory asynchronously, so the next chunk's barrier and copies overlap the running MMAs.
 //
 // CTA = 2 warpgroups x 64 sources (kMatchBlockM = 128) x 256 destinations; the K loop walks the C = H*D
@@ -66,12 +66,7 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
 
   int64_t a_off[kARows];
   bool a_ok[kARows];
-#pragma unroll
-  for (int i = 0; i < kARows; ++i) {
-    const int64_t s = s_begin + lrow + i * kRowsPerPass;
-    a_ok[i] = s < s_end;
-    a_off[i] = a_ok[i] ? p.src_index[s] * p.sn : 0;
-  }
+  row_offsets(p.src_index, s_begin + lrow, s_end, kRowsPerPass, p.sn, a_off, a_ok);
   int64_t b_off[kBRows];
   bool b_ok[kBRows];
   int b_tile = -1;
@@ -81,12 +76,8 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
     const int kc = it - dt * num_k;
     if (dt != b_tile) {
       b_tile = dt;
-#pragma unroll
-      for (int i = 0; i < kBRows; ++i) {
-        const int64_t j = d_begin + static_cast<int64_t>(dt) * BN + lrow + i * kRowsPerPass;
-        b_ok[i] = j < d_end;
-        b_off[i] = b_ok[i] ? p.dst_index[j] * p.sn : 0;
-      }
+      const int64_t first = d_begin + static_cast<int64_t>(dt) * BN + lrow;
+      row_offsets(p.dst_index, first, d_end, kRowsPerPass, p.sn, b_off, b_ok);
     }
     const int c = kc * Cfg::kBK + piece * 8;
     const bool c_ok = c < p.channels;
@@ -126,7 +117,7 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
     inv_a[rh] = s < s_end ? p.inv_src[b * p.n_src + s] : 0.f;
   }
 
-  // One chunk: wait for its copies, barrier, refill the buffer of chunk it-2 (retired), issue its MMAs.
+  // One chunk: wait for its copies, barrier, refill the buffer of chunk it-2 (retired), start its MMAs.
   auto step = [&](int it, int kc) {
     cp_async_wait<STAGES - 3>();  // chunk `it` landed for this thread
     fence_proxy_async();
@@ -199,17 +190,9 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
     }
   }
 #else
-  // Built without sm_90a code: the host never launches this (wgmma_matching_built() is false, or the device
+  // Built without sm_90a code: the host never launches this (sm90a_built() is false, or the device
   // is not compute capability 9.0).
   __trap();
-#endif
-}
-
-inline bool wgmma_matching_built() {
-#if defined(SPARK3R_SM90A)
-  return true;
-#else
-  return false;
 #endif
 }
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import pytest
 import torch
 from helpers import assert_within_2x, poison_like
-from test_triton_matching import needs_contract_plan
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
@@ -236,6 +235,18 @@ def test_public_frame_stride_attention_backend_triton(device, dtype):
     assert_within_2x(got, hi, lo)
 
 
+def test_public_api_refuses_more_batch_heads_than_the_grid_holds(device):
+    # B * H is grid axis 1 (at most 65,535 programs): the validator refuses before any kernel runs; expanded
+    # views keep the inputs free.
+    q = torch.randn(1, 1, 10, 32, device=device).expand(tfa.MAX_BATCH_HEADS + 1, 1, 10, 32)
+    with pytest.raises(ValueError, match=r"backend='triton' runs attention for B \* H <= 65535, got 65536"):
+        sk.frame_stride_attention(q, q, q, num_frames=2, r_kv=1, backend="triton")
+    with pytest.raises(ValueError, match=r"B \* H <= 65535"):
+        sk.asym_sdpa(q, q, q, num_frames=2, num_special=1, patch_hw=(2, 2), r_q=1, r_kv=2, backend="triton")
+    few = q[:2].contiguous()
+    assert sk.frame_stride_attention(few, few, few, num_frames=2, r_kv=1, backend="triton").shape == few.shape
+
+
 def test_public_frame_stride_attention_refuses_grad(device):
     q, k, v = _qkv(1, 1, 2, 10, 32, torch.float32, device)
     with pytest.raises(ValueError, match=r"inference-only"):
@@ -253,7 +264,6 @@ def test_asym_sdpa_backend_triton_attention_only(device, dtype):
     assert_within_2x(got, hi, lo)
 
 
-@needs_contract_plan
 def test_asym_sdpa_backend_triton_full(device):
     # Full pipeline: merged queries (r_q = 2) into the fused attention; compared with the same plan's
     # reference attention so that near-tie differences in matching cannot flake the test.
@@ -332,10 +342,7 @@ def match_and_merge(S, P=1374, H=16, D=64):
     finite = torch.empty(1, S * P, dtype=torch.bool, device="meta")
     scores = torch.zeros(1, layout.num_sources)
     best = layout.dst_index[layout.dst_offsets[layout.src_group]][None].clone()
-    try:  # the plan of contract (scores, best, finite, layout) or the older (scores, best, layout)
-        plan = plan_from_matches(scores, best, torch.ones(1, S * P, dtype=torch.bool), layout)
-    except TypeError:
-        plan = plan_from_matches(scores, best, layout)
+    plan = plan_from_matches(scores, best, torch.ones(1, S * P, dtype=torch.bool), layout)
     y = torch.empty(1, H, plan.num_rows, D, dtype=q.dtype, device="meta")
     launches = [
         (M._inv_norm_kernel, M._inv_norm_launch(q, inv, finite)),

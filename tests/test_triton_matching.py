@@ -1,6 +1,6 @@
 """Triton grouped cosine matching vs the reference (CPU: TRITON_INTERPRET=1, float32/float16, small shapes).
 
-Two kinds of checks (SPEC, "Testing parity without flaky ties"):
+Two kinds of checks (docs/spec.md, "Testing parity without flaky ties"):
 (a) inputs built with clear winners (each source a noisy copy of one chosen destination, merged and
     unmerged sources separated by a wide score gap): exact plans;
 (b) video-like inputs: optimality within tolerance under the reference similarities.
@@ -8,31 +8,19 @@ Two kinds of checks (SPEC, "Testing parity without flaky ties"):
 
 from __future__ import annotations
 
-import inspect
-
 import pytest
 import torch
 
 from spark3r_kernels import api
 from spark3r_kernels import reference as ref
-from spark3r_kernels.plan import merge_layout, plan_from_matches
+from spark3r_kernels.plan import layout_on_device, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 tmatch = pytest.importorskip("spark3r_kernels.triton.matching")
 
-# The backend contract's plan_from_matches(scores, best, finite, layout) and the API that passes it land together;
-# until both are in the tree, the tests through the public API with backend="triton" cannot run.
-CONTRACT_PLAN = len(inspect.signature(plan_from_matches).parameters) >= 4
-needs_contract_plan = pytest.mark.skipif(not CONTRACT_PLAN, reason="plan_from_matches(scores, best, finite, layout)")
-
-
-def plan_of(scores, best, finite, layout):
-    """The plan of a (scores, best, finite) triple, through either plan_from_matches signature."""
-    return plan_from_matches(scores, best, finite, layout) if CONTRACT_PLAN else plan_from_matches(scores, best, layout)
-
 
 def ref_matches(metric, layout):
-    """(scores, best) of the reference (which may also return finite flags)."""
+    """(scores, best) of the reference (its finite flags dropped)."""
     return ref.cosine_matches(metric, layout)[:2]
 
 
@@ -90,17 +78,7 @@ def _run(x: torch.Tensor, layout, path: str, config=None, out=None):
 
 def _match(x: torch.Tensor, layout, device, config=None, with_finite=False, path="gathered"):
     """Run the kernel on ``device`` (CPU: the interpreter) and bring ``(scores, best[, finite])`` back to the CPU."""
-    lay = merge_layout(
-        num_frames=layout.num_frames,
-        tokens_per_frame=layout.tokens_per_frame,
-        patch_hw=layout.patch_hw,
-        num_special=layout.num_special,
-        r_q=layout.r_q,
-        group_size=layout.group_size,
-        protect_first_frame=layout.protect_first_frame,
-        device=device,
-    )
-    s, b, f = _run(_dev(x, device), lay, path, config=config)
+    s, b, f = _run(_dev(x, device), layout_on_device(layout.key, device), path, config=config)
     assert f.shape == (x.shape[0], layout.num_tokens) and f.dtype == torch.bool
     return (s.cpu(), b.cpu(), f.cpu()) if with_finite else (s.cpu(), b.cpu())
 
@@ -176,7 +154,7 @@ def _check_optimal(metric, layout, scores, best, tol):
     valid = torch.isfinite(best_ref)
     assert (sim_all[valid] >= best_ref[valid] - tol).all(), "a source's choice is not optimal within tol"
     assert (scores.double()[valid] - sim_all[valid]).abs().max().item() <= tol if valid.any() else True
-    plan = plan_of(scores, best, torch.ones(B, layout.num_tokens, dtype=torch.bool), layout)
+    plan = plan_from_matches(scores, best, torch.ones(B, layout.num_tokens, dtype=torch.bool), layout)
     t2r = plan.token_to_row
     merged = t2r[:, src] == torch.gather(t2r, 1, best.clamp_min(0))
     merged &= has_dst
@@ -214,7 +192,7 @@ def test_clear_winners_exact_plan(case, dtype, path, device):
         finite = torch.isfinite(rs)
         assert torch.equal(torch.isneginf(s), ~finite)
         assert (s[finite] - rs[finite]).abs().max().item() <= 1e-5 if finite.any() else True
-        plan, rplan = plan_of(s, b, f, layout), plan_of(rs, rb, f, layout)
+        plan, rplan = plan_from_matches(s, b, f, layout), plan_from_matches(rs, rb, f, layout)
         assert torch.equal(plan.token_to_row, rplan.token_to_row)
 
 
@@ -309,7 +287,6 @@ def test_zero_vectors_use_eps(path, device):
     assert torch.allclose(inv.cpu(), 1 / x.norm(dim=-1).clamp_min(1e-6), rtol=1e-6) and finite.all()
 
 
-@needs_contract_plan
 def test_public_api_triton_backend(device):
     case = CASES[0]
     layout = _layout(case)

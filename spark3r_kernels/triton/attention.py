@@ -34,13 +34,13 @@ import torch
 import triton
 import triton.language as tl
 
+from ..backends import FUSED_HEAD_DIMS as SUPPORTED_HEAD_DIMS
 from . import _interpreter
 
 __all__ = ["MAX_BATCH_HEADS", "SUPPORTED_HEAD_DIMS", "frame_stride_attention", "tile_config"]
 
 _interpreter.install()
 
-SUPPORTED_HEAD_DIMS = (32, 64, 128)
 MAX_BATCH_HEADS = 65535  # programs on grid axis 1 (B * H)
 _LOG2E = 1.4426950408889634
 # A zero scale gives every kept key the same weight. ``qk * 0`` would turn the masked ``-inf`` scores into NaN;
@@ -191,7 +191,7 @@ def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = Tru
     Every entry compiles for its arch without register spills (the tests check the sm_90 ones from their
     compile reports). bf16/fp16 on Hopper, D <= 64: 128x128, 8 warps, 2 stages, 128 registers per thread,
     so two programs share an SM and one program's softmax runs under the other's MMAs (at D = 64 the exp2
-    unit and the issue slots are as busy as the tensor cores); pointer loads keep their addresses in
+    unit and the instruction slots are as busy as the tensor cores); pointer loads keep their addresses in
     registers and would spill under the cap, so that path runs one program per SM. D = 128 doubles the
     accumulator, which no longer fits 128 registers: 128x128 uncapped (168 registers with TMA). Ampere/Ada
     (mma.sync, cp.async): 128x64 with 8 warps fits every head dim. fp32 splits each operand into a high and
