@@ -1,6 +1,12 @@
 """Public operators: validate once (:mod:`.problem`), then one registered operator per step (:mod:`.ops`).
 
 ``asym_sdpa`` = ``plan_merge`` -> ``merge`` (queries) -> ``frame_stride_attention`` -> ``unmerge``.
+
+Training: every operator but the plan is differentiable on every backend (the fused backends through the
+Triton backward kernels, see :mod:`spark3r_kernels.ops`), so ``backend="auto"`` picks the same kernels with
+or without grad. The merge plan is a constant of the step: it is built from the detached metric (the
+matching is an argmax, with no useful derivative), and gradients flow through the row means, the attention
+over the kept frames and the copy back that it prescribes.
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ def _plan(p: Problem, x: torch.Tensor) -> MergePlan:
 def _attention(p: Problem, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     if p.empty:  # SDPA's own behaviour on the kept frames (e.g. no keys: zeros, as SDPA gives)
         return reference.frame_stride_attention(q, k, v, num_frames=p.num_frames, r_kv=p.r_kv, scale=p.scale)
-    return ops.frame_stride_attention(q, k, v, p.num_frames, p.r_kv, p.scale, p.backends["attention"])
+    return ops.attention(q, k, v, p.num_frames, p.r_kv, p.scale, p.backends["attention"])
 
 
 def run_asym(
@@ -101,7 +107,8 @@ def plan_merge(
     Returns
     -------
     MergePlan with ``token_to_row`` (B, N) int64 in the canonical row order, ``num_rows`` and ``factor``.
-    The plan is built without gradients. A token whose metric row is not finite keeps a row of its own and
+    The plan is built without gradients (from the detached metric): in training it is a constant of the step,
+    and no gradient flows through the matching. A token whose metric row is not finite keeps a row of its own and
     its group is planned without it, so ``num_rows`` is the largest row count over the batch.
     """
     p, x = plan_problem(
@@ -123,6 +130,9 @@ def merge(x: torch.Tensor, plan: MergePlan, *, backend: str = "auto") -> torch.T
 
     x: (B, H, N, D) -> (B, H, R, D), or (B, N, C) -> (B, R, C). A row without members (the trailing rows of
     a batch element that needs fewer than ``plan.num_rows``) is 0.
+
+    Differentiable in ``x`` on every backend: each member gets its row's gradient over the row's size (the
+    fused backends run a Triton kernel). The plan is a constant (no gradient).
     """
     name = merge_backend(x, plan, backend, "x")
     if plan.is_identity:
@@ -132,7 +142,11 @@ def merge(x: torch.Tensor, plan: MergePlan, *, backend: str = "auto") -> torch.T
 
 
 def unmerge(y: torch.Tensor, plan: MergePlan, *, backend: str = "auto") -> torch.Tensor:
-    """Copy each row back to all its tokens: (B, H, R, D) -> (B, H, N, D), or (B, R, C) -> (B, N, C)."""
+    """Copy each row back to all its tokens: (B, H, R, D) -> (B, H, N, D), or (B, R, C) -> (B, N, C).
+
+    Differentiable in ``y`` on every backend: each row gets the sum of its tokens' gradients (the fused backends
+    run a deterministic Triton segment sum). The plan is a constant (no gradient).
+    """
     name = merge_backend(y, plan, backend, "y")
     if plan.is_identity:
         return y
@@ -164,6 +178,13 @@ def frame_stride_attention(
     Returns
     -------
     (B, H, Lq, D) in q's dtype (after the autocast rule).
+
+    Notes
+    -----
+    Differentiable on every backend. On a fused one (``"triton"``, ``"cuda"``, or ``"auto"`` on a GPU for
+    head dims 32/64/128 in float16/bfloat16/float32) the forward also saves each row's log-sum-exp and the
+    Triton backward kernels write ``dq`` and the full-size ``dk``/``dv`` (zeros on the pruned frames' rows).
+    float64 runs the reference (``"auto"``; explicit fused backends raise ``TypeError``).
     """
     p, q, k, v = attention_problem(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale, backend=backend)
     with _no_autocast(q.device):
@@ -224,11 +245,16 @@ def asym_sdpa(
 
     Returns
     -------
-    (B, H, N, D) in q's dtype (after the autocast rule). Differentiable with ``backend="torch"`` (and
-    ``"auto"``, which picks it for inputs that require grad).
+    (B, H, N, D) in q's dtype (after the autocast rule).
 
     Notes
     -----
+    Differentiable in q, k, v (and ``metric`` gets no gradient) on every backend: ``"auto"`` on a GPU trains
+    through the fused kernels wherever they run the inputs (head dims 32/64/128; float16, bfloat16, float32)
+    and elsewhere through the reference (CPU, other head dims, float64; explicit ``"triton"``/``"cuda"`` raise
+    instead). The merge plan is a constant of the step: built from the detached metric, no gradient through
+    the matching; gradients flow through the merge means, the attention over the kept frames (``dk``, ``dv``
+    zero on the pruned frames' rows) and the copy back.
     Every argument is checked, also on a layer the preset skips. A token whose metric row holds a NaN or
     Inf is never merged and its group is planned as if it were absent (SPEC 3b), so a NaN in ``q`` reaches
     no more outputs than in SDPA. Empty inputs (``B``, ``H``, ``N`` or ``D`` zero) give SDPA's result.

@@ -10,8 +10,14 @@ What a backend cannot run is decided here, once, before any kernel starts (:func
 assume their inputs fit. ``"auto"`` never times anything at run time: CPU tensors get ``"torch"``; CUDA
 tensors get the per-op entry of :data:`AUTO_CUDA_BACKEND`, which records what ``bench/RESULTS.md`` measured
 fastest, or the next backend that can run the inputs. ``SPARK3R_BACKEND`` overrides ``"auto"``.
-Inputs that require grad need a backend with a backward for the op (:data:`BACKWARD`; the reference has one
-for every op, see :mod:`spark3r_kernels.ops`).
+
+Dtypes: the fused kernels run float32, float16 and bfloat16 (:data:`KERNEL_DTYPES`); the reference also takes
+float64 (``gradcheck``), which ``"auto"`` routes to it and an explicit fused backend refuses with a ``TypeError``.
+
+Inputs that require grad need a backend with a backward for the op (:data:`BACKWARD`, filled by
+:mod:`spark3r_kernels.ops`): the reference has one for every op, and ``"triton"`` and ``"cuda"`` have the fused
+Triton backward kernels (csrc has no backward: ``"cuda"`` trains with its forward kernels and the Triton
+backward). So ``"auto"`` picks the same fused backend with or without grad.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ __all__ = [
     "AUTO_CUDA_BACKEND",
     "BACKENDS",
     "BACKWARD",
+    "KERNEL_DTYPES",
     "OPS",
     "check_name",
     "function",
@@ -48,6 +55,8 @@ AUTO_CUDA_BACKEND: dict[int | None, dict[str, str]] = {
 
 # Head dims the fused attention kernels are built for; the reference takes any.
 FUSED_HEAD_DIMS = (32, 64, 128)
+# Dtypes the fused kernels run; the reference takes any floating dtype (float64 for gradcheck).
+KERNEL_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 _HALF = (torch.float16, torch.bfloat16)
 # Triton attention puts b*H on grid axis 1, which CUDA caps at 65,535 programs.
 _MAX_GRID_Y = 65535
@@ -84,6 +93,23 @@ def _triton_interpreter_on() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
+def _dtype_unsupported(backend: str, op: str, dtype: torch.dtype) -> str | None:
+    """Why ``backend`` cannot run ``op`` in ``dtype`` (a ``TypeError`` at the API), or ``None``."""
+    if backend == "torch":
+        return None
+    if dtype not in KERNEL_DTYPES:
+        return (
+            f"backend={backend!r} runs {op} in float32, float16 or bfloat16, got {dtype}; use backend='torch' "
+            "(any floating dtype, float64 included) or backend='auto' (which picks it)"
+        )
+    if backend == "cuda" and op in ("attention", "plan") and dtype not in _HALF:
+        return (
+            f"backend='cuda' runs {op} in float16 or bfloat16 on tensor cores, got {dtype}; cast (e.g. under "
+            "torch.autocast) or use backend='triton' / 'torch'"
+        )
+    return None
+
+
 def unsupported(
     backend: str,
     op: str,
@@ -99,7 +125,7 @@ def unsupported(
         return None
     if needs_grad and not has_backward(backend, op):
         return (
-            f"backend={backend!r} is inference-only but an input requires grad; use backend='torch' "
+            f"backend={backend!r} has no backward for {op} but an input requires grad; use backend='torch' "
             "(differentiable) or backend='auto' (which picks it), or run under torch.no_grad()"
         )
     if backend == "cuda" and device.type != "cuda":
@@ -109,18 +135,18 @@ def unsupported(
             f"backend='triton' needs CUDA tensors (or CPU tensors with TRITON_INTERPRET=1 set before "
             f"import), got tensors on {device}; use backend='torch' on CPU"
         )
+    reason = _dtype_unsupported(backend, op, dtype)
+    if reason is not None:
+        return reason
     if op == "attention" and head_dim not in FUSED_HEAD_DIMS:
         return (
             f"backend={backend!r} runs attention for head dims {FUSED_HEAD_DIMS}, got D={head_dim}; "
             "use backend='torch' (any head dim)"
         )
-    if backend == "triton" and op == "attention" and batch_heads > _MAX_GRID_Y:
-        return f"backend='triton' runs attention for B * H <= {_MAX_GRID_Y}, got {batch_heads}; split the batch"
-    if backend == "cuda" and op in ("attention", "plan") and dtype not in _HALF:
-        return (
-            f"backend='cuda' runs {op} in float16 or bfloat16 on tensor cores, got {dtype}; cast (e.g. under "
-            "torch.autocast) or use backend='triton' / 'torch'"
-        )
+    # The Triton forward, and the Triton backward that "cuda" trains with, put b*H on grid axis 1.
+    if op == "attention" and batch_heads > _MAX_GRID_Y and (backend == "triton" or needs_grad):
+        what = "attention" if backend == "triton" else "the attention backward (Triton)"
+        return f"backend={backend!r} runs {what} for B * H <= {_MAX_GRID_Y}, got {batch_heads}; split the batch"
     return None
 
 
@@ -137,12 +163,12 @@ def has_backward(backend: str, *ops: str) -> bool:
 
 def resolve(backend: str, op: str, device: torch.device, dtype: torch.dtype, **limits) -> str:
     """The concrete backend for ``op`` (``"torch"``, ``"triton"`` or ``"cuda"``); ``ValueError`` when the
-    requested one cannot run the inputs. ``backend`` is what :func:`requested` returned; ``limits`` are
-    :func:`unsupported`'s (head dim, B * H, whether grad is needed)."""
+    requested one cannot run the inputs (``TypeError`` when it is their dtype). ``backend`` is what
+    :func:`requested` returned; ``limits`` are :func:`unsupported`'s (head dim, B * H, whether grad is needed)."""
     if backend != "auto":
         reason = unsupported(backend, op, device, dtype, **limits)
         if reason is not None:
-            raise ValueError(reason)
+            raise (TypeError if reason == _dtype_unsupported(backend, op, dtype) else ValueError)(reason)
         return backend
     if device.type != "cuda":
         return "torch"

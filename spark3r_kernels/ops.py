@@ -5,8 +5,11 @@
 - ``spark3r::merge(x, token_to_row, row_counts, backend) -> (B, H, R, D) or (B, R, C)``
 - ``spark3r::unmerge(y, token_to_row, backend) -> (B, H, N, D) or (B, N, C)``
 - ``spark3r::frame_stride_attention(q, k, v, num_frames, r_kv, scale, backend) -> (B, H, Lq, D)``
-- ``spark3r::frame_stride_attention_backward(grad, q, k, v, out, num_frames, r_kv, scale, backend)
-  -> (dq, dk, dv)``, the attention's backward
+- ``spark3r::frame_stride_attention_lse(q, k, v, num_frames, r_kv, scale, backend) -> (out, lse (B, H, Lq) fp32)``,
+  the same attention also returning each row's log-sum-exp: the forward of training on a fused backend
+- ``spark3r::frame_stride_attention_backward(grad, q, k, v, out, lse, num_frames, r_kv, scale, backend)
+  -> (dq, dk, dv)``, the attention's backward (``lse`` optional); ``spark3r::merge_backward(grad, token_to_row,
+  row_counts, backend)`` and ``spark3r::unmerge_backward(grad, token_to_row, num_rows, backend)``
 
 Each has a fake (meta) implementation, so ``torch.compile`` traces through them without a graph break,
 and kernels per device type: CPU runs the reference, or the Triton kernels under ``TRITON_INTERPRET=1``
@@ -15,13 +18,25 @@ other device runs the reference. ``backend`` is always a concrete name ("torch",
 by :mod:`spark3r_kernels.problem`, which also checked that it can run the inputs: nothing here re-checks.
 The ops hold no tuning knobs: each backend picks its own tiles.
 
-Autograd: merge, unmerge and frame_stride_attention are differentiable through the formulas registered
-at the end of this module with ``register_autograd``. Each backward looks up
-:data:`spark3r_kernels.backends.BACKWARD` for the (op, backend) of the forward and falls back to the
-reference formula; a fused backward plugs in with :func:`register_backward`, and from then on the API lets
-that backend run inputs that require grad. The attention saves ``(q, k, v, out)``: a fused backward that
-needs the log-sum-exp recomputes it (the Triton forward's ``return_lse=True``). The plan is not
-differentiable (integer outputs; the API passes a detached metric).
+Autograd: merge, unmerge and both attention forwards are differentiable through the formulas registered at
+the end of this module with ``register_autograd``. Each backward looks up
+:data:`spark3r_kernels.backends.BACKWARD` for the (op, backend) of the forward (:func:`register_backward`):
+
+- ``"torch"``: the reference formulas (the ground truth; float64 included, for ``gradcheck``);
+- ``"triton"`` and ``"cuda"``: the fused Triton backward kernels. Merge backward is a scaled gather (each
+  member gets its row's gradient over the row's size), unmerge backward a segment sum in CSR order (fp32,
+  deterministic), the attention backward FlashAttention-2 style kernels that write dQ of the merged rows and
+  dK/dV into the kept frames' rows of the full-size gradients, zeros into the pruned frames' rows (no
+  gathered copy of K/V or of their gradients). csrc has no backward of its own: ``"cuda"`` trains with it.
+
+The fused attention backward reads the row log-sum-exp of the forward. :func:`attention` (what the API calls)
+therefore runs ``frame_stride_attention_lse`` when an input requires grad on a fused backend, whose LSE
+((B, H, Lq) fp32, 1/D of the output's size) is saved with ``(q, k, v, out)``: the Triton forward stores it in
+the same pass; ``"cuda"`` adds the fused Triton LSE kernel (one Q K^T pass, its forward has no LSE output).
+The plain ``frame_stride_attention`` saves ``(q, k, v, out)`` only, and its fused backward recomputes the LSE.
+
+The plan is not differentiable (integer outputs; the API passes a detached metric): it is a constant of the
+training step, and gradients flow through the means and copies it prescribes.
 """
 
 from __future__ import annotations
@@ -34,7 +49,18 @@ from torch import Tensor
 from . import backends, reference
 from .plan import LayoutKey, MergePlan, layout_num_rows, layout_on_device, plan_from_matches
 
-__all__ = ["frame_stride_attention", "merge", "plan", "register_backward", "unmerge"]
+__all__ = [
+    "attention",
+    "frame_stride_attention",
+    "frame_stride_attention_backward",
+    "frame_stride_attention_lse",
+    "merge",
+    "merge_backward",
+    "plan",
+    "register_backward",
+    "unmerge",
+    "unmerge_backward",
+]
 
 # Device types with kernels of their own; others run the reference (the default kernel).
 _DEVICE_TYPES = ("cpu", "cuda")
@@ -164,18 +190,70 @@ def _(q, k, v, num_frames, r_kv, scale, backend):
 _register_kernels(frame_stride_attention, _attention)
 
 
+@torch.library.custom_op("spark3r::frame_stride_attention_lse", mutates_args=())
+def frame_stride_attention_lse(
+    q: Tensor, k: Tensor, v: Tensor, num_frames: int, r_kv: int, scale: float, backend: str
+) -> tuple[Tensor, Tensor]:
+    """``(out, lse)``: :func:`frame_stride_attention` and the natural-log log-sum-exp (B, H, Lq) float32 of each
+    row's scaled scores over the kept keys. The forward of training on a fused backend: its backward reads the
+    saved ``lse`` instead of recomputing it. ``lse`` carries no gradient."""
+    return _attention_lse(q, k, v, num_frames, r_kv, scale, "torch")
+
+
+def _attention_lse(q, k, v, num_frames, r_kv, scale, backend):
+    kw = {"num_frames": num_frames, "r_kv": r_kv, "scale": scale}
+    if backend == "triton":  # one pass: the kernel stores each row's LSE beside its output
+        out, lse = backends.function("triton", "frame_stride_attention")(q, k, v, **kw, return_lse=True)
+    elif backend == "cuda":
+        # csrc's forward returns no LSE: the fused Triton LSE kernel adds one Q K^T pass over the kept rows
+        # (read in place, no gathered copy).
+        from .triton.attention_backward import frame_stride_lse
+
+        out = backends.function("cuda", "frame_stride_attention")(q, k, v, **kw)
+        lse = frame_stride_lse(q, k, **kw)
+    else:
+        out = reference.frame_stride_attention(q, k, v, **kw)
+        acc = torch.promote_types(q.dtype, torch.float32)
+        k_kept = reference.kept_frames(k, num_frames, r_kv).to(acc)
+        lse = torch.logsumexp((q.to(acc) @ k_kept.transpose(-1, -2)) * scale, dim=-1).float()
+    return _fresh(out, q), lse.contiguous()
+
+
+@frame_stride_attention_lse.register_fake
+def _(q, k, v, num_frames, r_kv, scale, backend):
+    return q.new_empty(q.shape), q.new_empty(q.shape[:3], dtype=torch.float32)
+
+
+_register_kernels(frame_stride_attention_lse, _attention_lse)
+
+# Backends whose attention backward reads the forward's LSE (the reference recomputes the probabilities).
+_SAVES_LSE = ("triton", "cuda")
+
+
+def attention(q: Tensor, k: Tensor, v: Tensor, num_frames: int, r_kv: int, scale: float, backend: str) -> Tensor:
+    """The attention operator for these inputs: with grad on a fused backend, :func:`frame_stride_attention_lse`
+    (its LSE is saved for the backward), else :func:`frame_stride_attention`."""
+    grad = torch.is_grad_enabled() and (q.requires_grad or k.requires_grad or v.requires_grad)
+    if grad and backend in _SAVES_LSE:
+        return frame_stride_attention_lse(q, k, v, num_frames, r_kv, scale, backend)[0]
+    return frame_stride_attention(q, k, v, num_frames, r_kv, scale, backend)
+
+
 # ----------------------------------------------------------------------------- autograd
 def register_backward(op: str, backend: str, fn: Callable) -> None:
     """Give ``backend`` a backward for ``op``; the API then lets it run inputs that require grad.
 
     Signatures (gradients in the inputs' dtypes; ``grad`` is the output's gradient):
 
-    - ``"attention"``: ``fn(grad, q, k, v, out, *, num_frames, r_kv, scale) -> (dq, dk, dv)``
+    - ``"attention"``: ``fn(grad, q, k, v, out, lse, *, num_frames, r_kv, scale) -> (dq, dk, dv)``, ``lse`` the
+      (B, H, Lq) float32 row log-sum-exp saved by :func:`frame_stride_attention_lse`, or ``None`` after the
+      plain :func:`frame_stride_attention` (a backward that needs it recomputes it)
     - ``"merge"``: ``fn(grad, token_to_row, row_counts) -> dx``
     - ``"unmerge"``: ``fn(grad, token_to_row, num_rows) -> dy``
 
-    The reference formulas (``spark3r_kernels.reference``: ``frame_stride_attention_backward``,
-    ``merge_backward``, ``unmerge_backward``) are the registered ``"torch"`` entries and the ground truth.
+    Registered here: the reference formulas (``spark3r_kernels.reference``: ``frame_stride_attention_backward``,
+    ``merge_backward``, ``unmerge_backward``; the ground truth) for ``"torch"``, and the fused Triton backward
+    kernels for ``"triton"`` and ``"cuda"``.
     """
     if op not in ("attention", "merge", "unmerge") or backend not in backends.BACKENDS[1:]:
         raise ValueError(f"register_backward: unknown op={op!r} or backend={backend!r}")
@@ -186,9 +264,44 @@ def _backward_of(op: str, backend: str) -> Callable:
     return backends.BACKWARD.get((op, backend), backends.BACKWARD[(op, "torch")])
 
 
-register_backward("attention", "torch", reference.frame_stride_attention_backward)
+def _reference_attention_backward(grad, q, k, v, out, lse, *, num_frames, r_kv, scale):
+    # The reference recomputes the probabilities from q and k: no use for the LSE.
+    return reference.frame_stride_attention_backward(grad, q, k, v, out, num_frames=num_frames, r_kv=r_kv, scale=scale)
+
+
+def _fused_attention_backward(grad, q, k, v, out, lse, *, num_frames, r_kv, scale):
+    """Triton kernels (FlashAttention-2 style, no atomics): dQ of the given rows, dK/dV written into the kept
+    frames' rows of the full-size gradients and zeros into the pruned ones; no gathered copy of K/V."""
+    from .triton.attention_backward import frame_stride_attention_backward, frame_stride_lse
+
+    kw = {"num_frames": num_frames, "r_kv": r_kv, "scale": scale}
+    if lse is None:  # the plain operator saved none: one Q K^T pass over the kept rows recomputes it
+        lse = frame_stride_lse(q, k, **kw)
+    return frame_stride_attention_backward(q, k, v, out, grad, lse, **kw)
+
+
+def _fused_merge_backward(grad, token_to_row, row_counts):
+    """Triton: each token gets its row's gradient over the row's size (a scaled gather)."""
+    from .triton.merge_backward import merge_backward
+
+    return merge_backward(grad, MergePlan(token_to_row, row_counts.shape[1], None, {"row_counts": row_counts}))
+
+
+def _fused_unmerge_backward(grad, token_to_row, num_rows):
+    """Triton: each row gets the sum of its tokens' gradients, in CSR order (deterministic, no atomics)."""
+    from .triton.merge_backward import unmerge_backward
+
+    return unmerge_backward(grad, MergePlan(token_to_row, num_rows))
+
+
+register_backward("attention", "torch", _reference_attention_backward)
 register_backward("merge", "torch", reference.merge_backward)
 register_backward("unmerge", "torch", reference.unmerge_backward)
+# csrc has no backward: the CUDA backend's forward kernels train with the Triton backward kernels.
+for _backend in ("triton", "cuda"):
+    register_backward("attention", _backend, _fused_attention_backward)
+    register_backward("merge", _backend, _fused_merge_backward)
+    register_backward("unmerge", _backend, _fused_unmerge_backward)
 
 
 def _merge_setup(ctx, inputs, output):
@@ -198,7 +311,7 @@ def _merge_setup(ctx, inputs, output):
 
 def _merge_backward(ctx, grad):
     token_to_row, row_counts = ctx.saved_tensors
-    return _backward_of("merge", ctx.backend)(grad, token_to_row, row_counts), None, None, None
+    return merge_backward(grad, token_to_row, row_counts, ctx.backend), None, None, None
 
 
 def _unmerge_setup(ctx, inputs, output):
@@ -209,37 +322,79 @@ def _unmerge_setup(ctx, inputs, output):
 
 def _unmerge_backward(ctx, grad):
     (token_to_row,) = ctx.saved_tensors
-    return _backward_of("unmerge", ctx.backend)(grad, token_to_row, ctx.num_rows), None, None
+    return unmerge_backward(grad, token_to_row, ctx.num_rows, ctx.backend), None, None
 
 
 def _attention_setup(ctx, inputs, output):
     q, k, v, ctx.num_frames, ctx.r_kv, ctx.scale, ctx.backend = inputs
-    ctx.save_for_backward(q, k, v, output)
+    ctx.save_for_backward(q, k, v, output, None)
 
 
-def _attention_backward(ctx, grad):
-    q, k, v, out = ctx.saved_tensors
-    dq, dk, dv = frame_stride_attention_backward(grad, q, k, v, out, ctx.num_frames, ctx.r_kv, ctx.scale, ctx.backend)
+def _attention_lse_setup(ctx, inputs, output):
+    q, k, v, ctx.num_frames, ctx.r_kv, ctx.scale, ctx.backend = inputs
+    out, lse = output
+    ctx.mark_non_differentiable(lse)
+    ctx.save_for_backward(q, k, v, out, lse)
+
+
+def _attention_backward(ctx, grad, *_):  # the LSE's gradient (the training forward's second output): none
+    q, k, v, out, lse = ctx.saved_tensors
+    args = (ctx.num_frames, ctx.r_kv, ctx.scale, ctx.backend)
+    dq, dk, dv = frame_stride_attention_backward(grad, q, k, v, out, lse, *args)
     return dq, dk, dv, None, None, None, None
 
 
-# The attention's backward is an operator of its own: compiled graphs keep it opaque, as they keep the forward
-# (inductor would otherwise lower the reference's matmuls over the data-dependent row count R, and guard on it).
+# Every backward is an operator of its own: compiled graphs keep it opaque, as they keep the forward (tracing
+# cannot run a Triton kernel on fake tensors, and inductor would otherwise lower the reference's matmuls over the
+# data-dependent row count R, and guard on it).
+@torch.library.custom_op("spark3r::merge_backward", mutates_args=())
+def merge_backward(grad: Tensor, token_to_row: Tensor, row_counts: Tensor, backend: str) -> Tensor:
+    """``dx`` of ``spark3r::merge``: (B, H, R, D) or (B, R, C) -> (B, H, N, D) or (B, N, C)."""
+    return _fresh(_backward_of("merge", backend)(grad, token_to_row, row_counts), grad)
+
+
+@merge_backward.register_fake
+def _(grad, token_to_row, row_counts, backend):
+    return grad.new_empty((*grad.shape[:-2], token_to_row.shape[1], grad.shape[-1]))
+
+
+@torch.library.custom_op("spark3r::unmerge_backward", mutates_args=())
+def unmerge_backward(grad: Tensor, token_to_row: Tensor, num_rows: int, backend: str) -> Tensor:
+    """``dy`` of ``spark3r::unmerge``: (B, H, N, D) or (B, N, C) -> (B, H, R, D) or (B, R, C), ``R = num_rows``."""
+    return _fresh(_backward_of("unmerge", backend)(grad, token_to_row, num_rows), grad)
+
+
+@unmerge_backward.register_fake
+def _(grad, token_to_row, num_rows, backend):
+    return grad.new_empty((*grad.shape[:-2], num_rows, grad.shape[-1]))
+
+
 @torch.library.custom_op("spark3r::frame_stride_attention_backward", mutates_args=())
 def frame_stride_attention_backward(
-    grad: Tensor, q: Tensor, k: Tensor, v: Tensor, out: Tensor, num_frames: int, r_kv: int, scale: float, backend: str
+    grad: Tensor,
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    out: Tensor,
+    lse: Tensor | None,
+    num_frames: int,
+    r_kv: int,
+    scale: float,
+    backend: str,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """``(dq, dk, dv)`` of ``spark3r::frame_stride_attention`` (the backward registered for ``backend``)."""
+    """``(dq, dk, dv)`` of ``spark3r::frame_stride_attention`` (the backward registered for ``backend``);
+    ``lse`` is the forward's (B, H, Lq) float32 row log-sum-exp, or ``None`` when it was not saved."""
     fn = _backward_of("attention", backend)
-    dq, dk, dv = fn(grad, q, k, v, out, num_frames=num_frames, r_kv=r_kv, scale=scale)
+    dq, dk, dv = fn(grad, q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, scale=scale)
     return dq.contiguous(), dk.contiguous(), dv.contiguous()
 
 
 @frame_stride_attention_backward.register_fake
-def _(grad, q, k, v, out, num_frames, r_kv, scale, backend):
+def _(grad, q, k, v, out, lse, num_frames, r_kv, scale, backend):
     return q.new_empty(q.shape), k.new_empty(k.shape), v.new_empty(v.shape)
 
 
 merge.register_autograd(_merge_backward, setup_context=_merge_setup)
 unmerge.register_autograd(_unmerge_backward, setup_context=_unmerge_setup)
 frame_stride_attention.register_autograd(_attention_backward, setup_context=_attention_setup)
+frame_stride_attention_lse.register_autograd(_attention_backward, setup_context=_attention_lse_setup)

@@ -35,7 +35,8 @@ __all__ = [
     "sdpa_extras",
 ]
 
-FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
+# The API takes these; float64 runs only on the reference (``"auto"`` picks it; fused backends refuse it).
+FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
 
 
 # ----------------------------------------------------------------------------- single arguments
@@ -46,7 +47,7 @@ def check_tensor(x: object, name: str, ranks: tuple[int, ...]) -> torch.Tensor:
         shapes = " or ".join({3: "(B, N, C)", 4: "(B, H, N, D)"}[r] for r in ranks)
         raise ValueError(f"{name} must be {shapes}, got a {x.dim()}-D tensor of shape {tuple(x.shape)}")
     if x.dtype not in FLOAT_DTYPES:
-        raise TypeError(f"{name}.dtype must be float32, float16 or bfloat16, got {x.dtype}")
+        raise TypeError(f"{name}.dtype must be float32, float16, bfloat16 or float64, got {x.dtype}")
     return x
 
 

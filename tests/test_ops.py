@@ -9,7 +9,16 @@ from spark3r_kernels import backends, ops
 from spark3r_kernels import reference as ref
 from spark3r_kernels.synthetic import video_like_qkv
 
-OPS = ("plan", "merge", "unmerge", "frame_stride_attention", "frame_stride_attention_backward")
+OPS = (
+    "plan",
+    "merge",
+    "unmerge",
+    "frame_stride_attention",
+    "frame_stride_attention_lse",
+    "frame_stride_attention_backward",
+    "merge_backward",
+    "unmerge_backward",
+)
 S, HW, SPECIAL = 6, (4, 5), 1
 P = SPECIAL + HW[0] * HW[1]
 PLAN_ARGS = (S, P, *HW, SPECIAL, 2, 4, True, 0)  # the LayoutKey: S, P, grid h, w, specials, r_q, G, protect, offset
@@ -33,26 +42,50 @@ def test_opcheck_every_op(backend):
     """Schema, fake (meta) kernel against the real one, autograd registration, AOT dispatch with dynamic shapes."""
     if backend == "triton":
         pytest.importorskip("triton")
-    q, k, v = qkv(D=32 if backend == "triton" else 8)
+    # The interpreter runs one program at a time: one head for "triton" (opcheck runs each case many times).
+    q, k, v = qkv(H=1, D=32) if backend == "triton" else qkv()
     t2r, counts = ops.plan(q, *PLAN_ARGS, "torch")
     qg, kg, vg = (t.clone().requires_grad_() for t in (q, k, v))
     merged = ops.merge(q, t2r, counts, "torch")
-    out = ops.frame_stride_attention(merged, k, v, S, 2, 0.3, "torch")
+    out, lse = ops.frame_stride_attention_lse(merged, k, v, S, 2, 0.3, "torch")
+    grad = torch.randn_like(out)
     cases = [
         (ops.merge, (qg, t2r, counts, backend)),
-        (ops.merge, (qg[:, 0], t2r, counts, backend)),  # (B, N, C) layout
-        (ops.unmerge, (merged.clone().requires_grad_(), t2r, backend)),
+        (ops.unmerge, (merged[:, 0].clone().requires_grad_(), t2r, backend)),  # (B, R, C) layout
+        # its backward without a saved LSE: the fused one recomputes it
         (ops.frame_stride_attention, (merged.clone().requires_grad_(), kg, vg, S, 2, 0.3, backend)),
-        (ops.frame_stride_attention, (qg, kg, vg, S, 1, 0.3, backend)),
+        (ops.frame_stride_attention_lse, (merged.clone().requires_grad_(), kg, vg, S, 2, 0.3, backend)),
+        (ops.frame_stride_attention_backward, (grad, merged, k, v, out, lse, S, 2, 0.3, backend)),
     ]
-    if backend == "torch":  # the Triton matching is checked by its own tests
+    if backend == "torch":  # the Triton matching is checked by its own tests; the rest is backend-independent
         cases += [
+            (ops.merge, (qg[:, 0], t2r, counts, backend)),  # (B, N, C) layout
+            (ops.unmerge, (merged.clone().requires_grad_(), t2r, backend)),
+            (ops.frame_stride_attention, (qg, kg, vg, S, 1, 0.3, backend)),
+            (ops.frame_stride_attention_backward, (grad, merged, k, v, out, None, S, 2, 0.3, backend)),
+            (ops.merge_backward, (merged, t2r, counts, backend)),
+            (ops.unmerge_backward, (q, t2r, counts.shape[1], backend)),
             (ops.plan, (q, *PLAN_ARGS, backend)),
             (ops.plan, (q[:, 0].contiguous(), S, P, *HW, SPECIAL, 3, 6, False, 2, backend)),
-            (ops.frame_stride_attention_backward, (torch.randn_like(out), merged, k, v, out, S, 2, 0.3, backend)),
         ]
+    # Under the interpreter, the static AOT check repeats the dynamic one's kernel runs: skipped for "triton".
+    utils = ("test_schema", "test_autograd_registration", "test_faketensor", "test_aot_dispatch_dynamic")
+    kw = {"test_utils": utils} if backend == "triton" else {}
     for op, args in cases:
-        torch.library.opcheck(op, args)
+        torch.library.opcheck(op, args, **kw)
+
+
+def test_training_forward_returns_the_row_logsumexp():
+    pytest.importorskip("triton")
+    q, k, v = qkv(D=32, seed=9)
+    q = q[:, :, 3:40]
+    k_kept = ref.kept_frames(k, S, 2)
+    want = torch.logsumexp(0.3 * q @ k_kept.transpose(-1, -2), dim=-1)
+    for backend in ("torch", "triton"):
+        out, lse = ops.frame_stride_attention_lse(q, k, v, S, 2, 0.3, backend)
+        assert lse.dtype == torch.float32 and lse.shape == q.shape[:3]
+        torch.testing.assert_close(lse, want, atol=2e-5, rtol=1e-5)
+        torch.testing.assert_close(out, ops.frame_stride_attention(q, k, v, S, 2, 0.3, backend))
 
 
 def test_gradcheck_through_the_operators():
@@ -84,15 +117,16 @@ def test_a_registered_backward_lets_its_backend_take_grad(monkeypatch):
     pytest.importorskip("triton")
     calls = []
 
-    def backward(grad, q, k, v, out, *, num_frames, r_kv, scale):
-        calls.append(r_kv)
+    def backward(grad, q, k, v, out, lse, *, num_frames, r_kv, scale):
+        calls.append((r_kv, lse.shape))
         return ref.frame_stride_attention_backward(grad, q, k, v, out, num_frames=num_frames, r_kv=r_kv, scale=scale)
 
     monkeypatch.setitem(backends.BACKWARD, ("attention", "triton"), backward)
     q, k, v = (t.requires_grad_() for t in qkv(D=32))
     out = sk.frame_stride_attention(q, k, v, num_frames=S, r_kv=3, backend="triton")
     out.sum().backward()
-    assert calls == [3] and q.grad is not None and k.grad.abs().sum() > 0
+    # The forward ran the training variant: the backward got its (B, H, Lq) LSE.
+    assert calls == [(3, q.shape[:3])] and q.grad is not None and k.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="unknown op"):
         ops.register_backward("plan", "triton", backward)
 
@@ -104,8 +138,9 @@ def test_backend_functions_are_looked_up_once():
     assert fn is ref.merge and backends._FUNCTIONS[("torch", "merge")] is fn
 
 
-def _asym(q, k, v):
-    return sk.asym_sdpa(q, k, v, num_frames=S, patch_hw=HW, num_special=SPECIAL, r_q=2, r_kv=2, group_size=4)
+def _asym(q, k, v, backend="auto"):
+    kw = {"patch_hw": HW, "num_special": SPECIAL, "group_size": 4, "backend": backend}
+    return sk.asym_sdpa(q, k, v, num_frames=S, r_q=2, r_kv=2, **kw)
 
 
 @pytest.mark.parametrize("dynamic", [False, True])
@@ -121,14 +156,20 @@ def test_asym_sdpa_compiles_without_graph_break(dynamic):
     torch.testing.assert_close(got.nan_to_num(), want.nan_to_num())
 
 
-def test_compiled_training_step_matches_eager():
+@pytest.mark.parametrize("backend", ["torch", "triton"])
+def test_compiled_training_step_matches_eager(backend):
+    """fullgraph=True over forward and backward; with "triton" the fused kernels (the training forward that saves
+    the LSE, the fused backward) run inside the compiled graph."""
+    if backend == "triton":
+        pytest.importorskip("triton")
     torch._dynamo.reset()
-    q, k, v = (t.requires_grad_() for t in qkv(seed=5))
+    q, k, v = (t.requires_grad_() for t in qkv(D=32 if backend == "triton" else 8, seed=5))
     compiled = torch.compile(_asym, fullgraph=True, backend="aot_eager")
-    grads = torch.autograd.grad(compiled(q, k, v).square().sum(), (q, k, v))
-    want = torch.autograd.grad(_asym(q, k, v).square().sum(), (q, k, v))
+    grads = torch.autograd.grad(compiled(q, k, v, backend).square().sum(), (q, k, v))
+    want = torch.autograd.grad(_asym(q, k, v, backend).square().sum(), (q, k, v))
     for a, b in zip(grads, want, strict=True):
         torch.testing.assert_close(a, b)
+    torch._dynamo.reset()
 
 
 def test_the_public_pipeline_compiles_without_graph_break():
@@ -165,13 +206,15 @@ def test_opcheck_every_op_on_the_gpu(backend):
     key = (S_, P_, 6, 6, 1, 2, 20, True, 0)
     t2r, counts = ops.plan(q, *key, "torch")
     merged = ops.merge(q, t2r, counts, "torch")
-    out = ops.frame_stride_attention(merged, k, v, S_, 2, 0.125, "torch")
+    out, lse = ops.frame_stride_attention_lse(merged, k, v, S_, 2, 0.125, "torch")
     for op, args in [
         (ops.plan, (q, *key, backend)),
         (ops.merge, (q, t2r, counts, backend)),
         (ops.unmerge, (merged, t2r, backend)),
         (ops.frame_stride_attention, (merged, k, v, S_, 2, 0.125, backend)),
-        (ops.frame_stride_attention_backward, (torch.randn_like(out), merged, k, v, out, S_, 2, 0.125, "torch")),
+        (ops.frame_stride_attention_lse, (merged, k, v, S_, 2, 0.125, backend)),
+        (ops.frame_stride_attention_backward, (torch.randn_like(out), merged, k, v, out, lse, S_, 2, 0.125, backend)),
+        (ops.frame_stride_attention_backward, (torch.randn_like(out), merged, k, v, out, None, S_, 2, 0.125, backend)),
     ]:
         torch.library.opcheck(op, args, test_utils=("test_schema", "test_faketensor", "test_aot_dispatch_dynamic"))
 

@@ -11,6 +11,13 @@ How one call flows::
                       no context (frame attention, heads, ...) -> the original SDPA, untouched
       global attn module post-hook -> pops its context (also when the forward raises)
 
+Training: grad-requiring calls run the same asymmetric path as inference (the fused kernels forward and
+backward wherever they run the inputs, else the reference), so ``model.train()`` computes the function that
+``model.eval()`` does; only SDPA's extras (dropout, masks, ...) go to the original, counted in the stats.
+Activation checkpointing (``torch.utils.checkpoint``) recomputes a block during the backward, outside the
+model's forward: a global-attention pre-hook that fires then reuses its layer's context (and merge plans) of
+the latest forward, so the recomputation computes what the forward did.
+
 Patches are reference-counted per symbol: the first active handle installs a dispatcher in place of the
 original object, the last one to go puts the very same object back. Several handles (on several models, or
 nested on one model: the most recent wins) are safe in any order. Contexts live on a per-thread stack.
@@ -55,6 +62,8 @@ __all__ = [
     "passthrough_calls",
 ]
 
+# The stats key of grad-requiring calls that ran the asym path on the reference backend unasked.
+REFERENCE_GRAD = "requires grad: reference asym path"
 _SDPA_ARGS = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")
 
 
@@ -231,9 +240,16 @@ class DispatchStats:
     skipped_calls : Counter[int]
         Layer -> calls of layers the preset leaves alone (plain SDPA).
     fallbacks : Counter[str]
-        Reason -> calls handed to the original SDPA because they carry what the method does not cover.
+        Reason -> calls handed to the original SDPA because they carry what the method does not cover
+        (``"attn_mask"``, ``"dropout_p"``, ...), and under ``"requires grad: reference asym path"`` the
+        grad-requiring calls that ran the asym path on the reference backend although the settings did not
+        ask for it (``backend="auto"`` on CPU, or on a GPU for inputs no fused kernel runs: head dim not
+        32/64/128, float64): correct, but slow, and it materializes the attention scores.
     plans_built, plans_reused : int
         Merge plans computed, and layers served by an earlier layer's plan (``reuse_plan > 1``).
+    recomputed : int
+        Calls made while autograd ran a backward (activation checkpointing recomputing a block); each also
+        counts in ``asym_calls`` (or wherever the call went).
     """
 
     asym_calls: Counter = field(default_factory=Counter)
@@ -241,6 +257,7 @@ class DispatchStats:
     fallbacks: Counter = field(default_factory=Counter)
     plans_built: int = 0
     plans_reused: int = 0
+    recomputed: int = 0
 
     @property
     def total_asym(self) -> int:
@@ -254,7 +271,7 @@ class DispatchStats:
         self.asym_calls.clear()
         self.skipped_calls.clear()
         self.fallbacks.clear()
-        self.plans_built = self.plans_reused = 0
+        self.plans_built = self.plans_reused = self.recomputed = 0
 
 
 def _bind_sdpa(args: tuple, kwargs: dict) -> dict:
@@ -286,6 +303,9 @@ class AccelerationHandle:
         self.settings = settings
         self.stats = DispatchStats()
         self._frames: list[tuple[int, int, tuple[int, int]] | None] = []
+        # Layer -> the context its pre-hook built in the latest forward (None: no model input was seen), for a
+        # recomputation of the layer during the backward (activation checkpointing).
+        self._contexts: dict[int, GlobalAttentionContext | None] = {}
         self._plans: dict = {}
         self._hooks: list = []
         self._patch_keys: list[tuple[int, str]] = []
@@ -318,6 +338,7 @@ class AccelerationHandle:
             _release(self._patch_keys.pop())
         self._plans.clear()
         self._frames.clear()
+        self._contexts.clear()
 
     def __enter__(self) -> AccelerationHandle:
         return self
@@ -339,14 +360,14 @@ class AccelerationHandle:
         self._plans.clear()
 
     def _input_post_hook(self, module, args, output):
+        # The plans of this forward stay until the next one starts: a block recomputed during the backward
+        # (activation checkpointing) must merge as the forward did, also with ``reuse_plan > 1``, where the
+        # backward recomputes the later layer of a pair first.
         if self._frames:
             self._frames.pop()
-        if not self._frames:
-            self._plans.clear()
 
     def _attention_pre_hook(self, layer: int):
         def hook(module, args):
-            ctx = None
             if self._frames:
                 B, S, image_hw = self._frames[-1]
                 lay = self.layout
@@ -361,8 +382,18 @@ class AccelerationHandle:
                     num_special=lay.num_special,
                     tokens_per_frame=lay.tokens_per_frame(image_hw),
                 )
+                self._contexts[layer] = ctx
+            elif torch._C._current_graph_task_id() != -1:
+                # A backward runs and no model forward does: activation checkpointing recomputes this block. Its
+                # context (frames, grid) is the latest forward's, the one being differentiated; the forward's
+                # plans are still cached, so the recomputation computes exactly what the forward did.
+                self.stats.recomputed += 1
+                ctx = self._contexts.get(layer)
+                if ctx is None:  # the forward had no model input either: the original SDPA, as then
+                    self.stats.fallbacks["no model input seen"] += 1
             else:
                 # The block runs outside the model's forward (called directly): no frame count to go by.
+                ctx = self._contexts[layer] = None
                 self.stats.fallbacks["no model input seen"] += 1
             _STATE.stack.append((self, module, ctx))
 
@@ -390,9 +421,6 @@ class AccelerationHandle:
         dtype = autocast_dtype(q.device.type, q.dtype)
         if dtype not in FLOAT_DTYPES:
             return f"dtype {dtype}"
-        fused = backends.requested(self.settings.backend)
-        if needs_grad(q, k, v) and not backends.has_backward(fused, "merge", "attention", "unmerge"):
-            return "requires grad with a fused backend"
         return None
 
     def dispatch(self, original: Callable, ctx: GlobalAttentionContext, args: tuple, kwargs: dict):
@@ -459,6 +487,8 @@ class AccelerationHandle:
         """
         s = self.settings
         p, q, k, v, _ = asym_problem(q, k, v, r_q=r_q, r_kv=r_kv, scale=scale, **self.layer_options(ctx))
+        if p.backends.get("attention") == "torch" and needs_grad(q, k, v) and backends.requested(s.backend) != "torch":
+            self.stats.fallbacks[REFERENCE_GRAD] += 1
         plan = None
         if s.reuse_plan > 1 and p.r_q > 1 and not p.empty:
             key = (ctx.layer // s.reuse_plan, tuple(q.shape), q.device, p.r_q)
