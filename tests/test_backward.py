@@ -1,4 +1,5 @@
-"""Backward of the fused path vs autograd through the reference (CPU: Triton interpreter, float32/float16).
+"""Backward of the fused path vs autograd through the reference (CPU: Triton interpreter, float32/float16):
+the Triton backward kernels themselves, then training through the public API with ``backend="triton"``.
 
 Every gradient is checked by flash-attention's 2x rule: its error vs autograd through the reference in fp32
 is at most twice the error of autograd through the reference run in the kernel's dtype, plus ATOL. Kernel
@@ -12,13 +13,13 @@ import pytest
 import torch
 from helpers import assert_within_2x, poison_like
 
+import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
 from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 ab = pytest.importorskip("spark3r_kernels.triton.attention_backward")
 mb = pytest.importorskip("spark3r_kernels.triton.merge_backward")
-fused = pytest.importorskip("spark3r_kernels.autograd_fused")
 
 # bfloat16 only on the GPU: the interpreter's bf16 tl.dot returns garbage (a known upstream bug).
 DTYPES = [torch.float32, torch.float16] + ([torch.bfloat16] if torch.cuda.is_available() else [])
@@ -212,7 +213,7 @@ def test_lse_kernel_matches_logsumexp(device, dtype):
 def _plan(B: int, S: int, *, G: int = 2, r_q: int = 2, seed: int = 0) -> MergePlan:
     layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, group_size=G)
     metric = video_like_tokens(B, S, P, 24, seed=seed)
-    plan = plan_from_matches(*ref.cosine_matches(metric, layout)[:2], layout)
+    plan = plan_from_matches(*ref.cosine_matches(metric, layout), layout)
     assert plan.num_rows < plan.num_tokens
     return plan
 
@@ -302,115 +303,159 @@ def test_merge_backward_bad_inputs(device):
         mb.unmerge_backward(torch.zeros(1, 2, plan.num_tokens, 8, device=device), "plan")
 
 
-# ----------------------------------------------------------------------------- autograd functions
+# ----------------------------------------------------------------------------- the public API, fused backend
+# Training through sk.asym_sdpa / merge / unmerge / frame_stride_attention with backend="triton": the operators'
+# training forward (the attention saves its LSE) and the fused backward kernels registered for the backend.
+KW = {"patch_hw": HW, "num_special": NS, "group_size": 2}  # S = 5 in groups of 2: a short last group
+
+
 def _asym_reference(q, k, v, plan, *, num_frames, r_kv, scale):
     y = ref.frame_stride_attention(ref.merge(q, plan), k, v, num_frames=num_frames, r_kv=r_kv, scale=scale)
     return ref.unmerge(y, plan)
 
 
-def _check_fused_train(device, dtype, r_kv, junk: float):
-    # B = 2, packed qkv, S = 5 in groups of 2 (short last group), r_q = 2.
-    B, H, S, D = 2, 2, 5, 32
-    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=12)
-    plan = _plan(B, S, seed=4).to(device)
-    scale = D**-0.5
-    gen = torch.Generator(device=device).manual_seed(13)
-    dout = torch.randn(q.shape, generator=gen, device=device).to(dtype)
-
-    def grads(fn, cast):
-        leaves = [t.detach().to(cast).requires_grad_() for t in (q, k, v)]
-        out = fn(*leaves)
-        out.backward(dout.to(cast))
-        return out.detach(), [t.grad for t in leaves]
-
-    kw = dict(num_frames=S, r_kv=r_kv, scale=scale)
-    out_hi, g_hi = grads(lambda a, b, c: _asym_reference(a, b, c, plan, **kw), torch.float32)
-    out_lo, g_lo = grads(lambda a, b, c: _asym_reference(a, b, c, plan, **kw), dtype)
-    # The fused run sees ``junk`` in the pruned frames' K/V of the very same packed buffer.
-    qkv = torch.stack([q, k, v]).permute(1, 3, 0, 2, 4).contiguous()  # (B, N, 3, H, D)
-    frames = qkv.unflatten(1, (S, P))
-    for f in range(S):
+def _packed_with_poison(q, k, v, num_frames: int, r_kv: int):
+    """One (B, N, 3, H, D) leaf holding q, k, v whose pruned frames' K/V rows are NaN/Inf, and its q, k, v views
+    (token stride 3*H*D, as VGGT's qkv linear makes them)."""
+    qkv = torch.stack([q, k, v]).permute(1, 3, 0, 2, 4).contiguous()
+    frames = qkv.unflatten(1, (num_frames, -1))
+    for f in range(num_frames):
         if f % r_kv:
-            frames[:, f, :, 1:] = junk
+            frames[:, f, :, 1:] = float("nan") if f % 2 else float("inf")
     qkv.requires_grad_()
-    qf, kf, vf = qkv.permute(2, 0, 3, 1, 4).unbind(0)
-    out = fused.asym_sdpa_fused_train(qf, kf, vf, plan, **kw)
-    assert_within_2x(out.detach(), out_hi, out_lo, "forward")
+    return qkv, qkv.permute(2, 0, 3, 1, 4).unbind(0)
+
+
+def _check_public(fused, reference, q, k, v, *, num_frames, r_kv, seed):
+    """``fused(q, k, v)`` on views of one poisoned packed leaf vs ``reference`` autograd on clean leaves (fp32 and
+    the kernel's dtype) by the 2x rule: output and full-size dq, dk, dv; pruned frames' dK/dV exactly zero."""
+    leaves_hi = [t.detach().float().requires_grad_() for t in (q, k, v)]
+    out_hi = reference(*leaves_hi)
+    gen = torch.Generator(device=q.device).manual_seed(seed)
+    dout = torch.randn(out_hi.shape, generator=gen, device=q.device).to(q.dtype)
+    out_hi.backward(dout.float())
+    leaves_lo = [t.detach().clone().requires_grad_() for t in (q, k, v)]
+    out_lo = reference(*leaves_lo)
+    out_lo.backward(dout)
+    qkv, views = _packed_with_poison(q, k, v, num_frames, r_kv)
+    out = fused(*views)
+    assert_within_2x(out.detach(), out_hi.detach(), out_lo.detach(), "output")
     out.backward(dout)
-    gq, gk, gv = qkv.grad.permute(2, 0, 3, 1, 4).unbind(0)
-    pruned = _pruned_rows(S * P, S, r_kv).to(device)
-    assert (gk[:, :, pruned] == 0).all() and (gv[:, :, pruned] == 0).all()
-    for name, got, hi, lo in zip("qkv", (gq, gk, gv), g_hi, g_lo, strict=True):
-        assert_within_2x(got, hi, lo, f"d{name}")
+    grads = qkv.grad.permute(2, 0, 3, 1, 4).unbind(0)
+    pruned = _pruned_rows(k.shape[2], num_frames, r_kv).to(q.device)
+    assert (grads[1][:, :, pruned] == 0).all() and (grads[2][:, :, pruned] == 0).all(), "pruned dK/dV not zero"
+    for name, got, hi, lo in zip("qkv", grads, leaves_hi, leaves_lo, strict=True):
+        assert_within_2x(got, hi.grad, lo.grad, f"d{name}")
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("r_kv", [1, 3])
-def test_asym_sdpa_fused_train_gradients(device, dtype, r_kv):
-    # Large finite values in the pruned frames: any leak into an output or gradient shows as a large error.
-    _check_fused_train(device, dtype, r_kv, junk=300.0)
+@pytest.mark.parametrize("r_kv", [1, 2, 3])
+def test_asym_sdpa_gradients_backend_triton(device, dtype, r_kv):
+    # B = 2, packed qkv, P = 21 (a tail tile in every frame), S = 5 with r_kv = 2 or 3: the last kept frame is
+    # followed by fewer pruned frames than the others (or none).
+    B, H, S, D = 2, 2, 5, 32
+    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=12 + r_kv)
+    plan = sk.plan_merge(q, num_frames=S, r_q=2, backend="triton", **KW)  # what asym_sdpa plans inside
+    assert plan.num_rows < plan.num_tokens
+    _check_public(
+        lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend="triton", **KW),
+        lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=r_kv, scale=D**-0.5),
+        q,
+        k,
+        v,
+        num_frames=S,
+        r_kv=r_kv,
+        seed=r_kv,
+    )
 
 
-@pytest.mark.skipif(
-    not fused._forward_returns_lse(),
-    reason="the fused forward in this checkout predates return_lse and its NaN-safe tail (BRIEF contract 3)",
-)
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_asym_sdpa_fused_train_nan_in_pruned_frames(device, dtype):
-    _check_fused_train(device, dtype, 2, junk=float("nan"))
+def test_frame_stride_attention_gradients_backend_triton(device, dtype):
+    # Lq = 37 rows of a strided q view (not a multiple of the query tile); the other rows of q get no gradient.
+    B, H, S, D = 2, 2, 5, 32
+    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=20)
+    _check_public(
+        lambda a, b, c: sk.frame_stride_attention(a[:, :, 4:41], b, c, num_frames=S, r_kv=3, backend="triton"),
+        lambda a, b, c: ref.frame_stride_attention(a[:, :, 4:41], b, c, num_frames=S, r_kv=3, scale=D**-0.5),
+        q,
+        k,
+        v,
+        num_frames=S,
+        r_kv=3,
+        seed=21,
+    )
 
 
-def test_fused_train_identity_plan_and_partial_requires_grad(device):
-    from spark3r_kernels.plan import identity_plan
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("form", ["packed", "bnc"])
+def test_merge_and_unmerge_gradients_backend_triton(device, dtype, form):
+    plan = _plan(2, 5).to(device)  # groups of 2 frames, short last group (frame 4)
+    x = _tokens(plan, form, dtype, device)
+    g = _rows_like(plan, x, seed=1)
+    hi = _vjp(lambda t: ref.merge(t, plan), x, g, torch.float32)
+    lo = _vjp(lambda t: ref.merge(t, plan), x, g, dtype)
+    assert_within_2x(_vjp(lambda t: sk.merge(t, plan, backend="triton"), x, g, dtype), hi, lo, "merge backward")
+    y = _rows_like(plan, x, seed=2)
+    hi = _vjp(lambda t: ref.unmerge(t, plan), y, x, torch.float32)
+    lo = _vjp(lambda t: ref.unmerge(t, plan), y, x, dtype)
+    assert_within_2x(_vjp(lambda t: sk.unmerge(t, plan, backend="triton"), y, x, dtype), hi, lo, "unmerge backward")
 
+
+def test_merge_and_unmerge_gradients_with_empty_rows_backend_triton(device):
+    plan = _plan_with_empty_rows().to(device)
+    x = _tokens(plan, "packed", torch.float32, device)
+    g = _rows_like(plan, x, seed=5)
+    got = _vjp(lambda t: sk.merge(t, plan, backend="triton"), x, g, torch.float32)
+    torch.testing.assert_close(got, _vjp(lambda t: ref.merge(t, plan), x, g, torch.float32), atol=1e-6, rtol=1e-6)
+    y = _rows_like(plan, x, seed=6)
+    got = _vjp(lambda t: sk.unmerge(t, plan, backend="triton"), y, x, torch.float32)
+    assert (got[1, :, -3:] == 0).all()
+    torch.testing.assert_close(got, _vjp(lambda t: ref.unmerge(t, plan), y, x, torch.float32), atol=1e-5, rtol=1e-5)
+
+
+def test_partial_requires_grad_and_reproducible_gradients_backend_triton(device):
+    # Only v requires grad: the training forward still runs (its LSE serves the backward), dv is right, and
+    # the fused kernels (no atomics) give the same bits on every run.
     B, H, S, D = 1, 2, 4, 32
     q, k, v = _qkv(B, H, S, D, torch.float32, device, seed=14)
-    plan = identity_plan(B, S * P, device)
+    runs = []
+    for _ in range(2):
+        vg = v.clone().requires_grad_()
+        sk.frame_stride_attention(q, k, vg, num_frames=S, r_kv=2, backend="triton").square().sum().backward()
+        runs.append(vg.grad)
+    assert torch.equal(runs[0], runs[1])
+    vr = v.clone().requires_grad_()
+    ref.frame_stride_attention(q, k, vr, num_frames=S, r_kv=2, scale=D**-0.5).square().sum().backward()
+    torch.testing.assert_close(runs[0], vr.grad, atol=1e-5, rtol=1e-5)
+    # r_q = 1: no merge, the attention alone (identity plan) trains through the fused kernels too
     qg = q.clone().requires_grad_()
-    out = fused.asym_sdpa_fused_train(qg, k, v, plan, num_frames=S, r_kv=2)
-    out.sum().backward()
+    sk.asym_sdpa(qg, k, v, num_frames=S, r_q=1, r_kv=2, backend="triton").sum().backward()
     qr = q.clone().requires_grad_()
     ref.frame_stride_attention(qr, k, v, num_frames=S, r_kv=2, scale=D**-0.5).sum().backward()
     torch.testing.assert_close(qg.grad, qr.grad, atol=1e-5, rtol=1e-5)
-    # Only v requires grad: the dQ kernel is skipped, dv still right.
-    vg = v.clone().requires_grad_()
-    fused.frame_stride_attention_fused_train(q, k, vg, num_frames=S, r_kv=2).sum().backward()
-    vr = v.clone().requires_grad_()
-    ref.frame_stride_attention(q, k, vr, num_frames=S, r_kv=2, scale=D**-0.5).sum().backward()
-    torch.testing.assert_close(vg.grad, vr.grad, atol=1e-5, rtol=1e-5)
-
-
-def test_fused_train_supported(device):
-    q = torch.zeros(1, 1, 4, 32, device=device)
-    assert fused.fused_train_supported(q, q, q) == (device.type == "cuda" or _interpreter_on())
-    assert not fused.fused_train_supported(q[..., :24], q[..., :24], q[..., :24])
-    assert not fused.fused_train_supported(q, q.half(), q)
-
-
-def _interpreter_on() -> bool:
-    import os
-
-    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
 # ----------------------------------------------------------------------------- gradcheck of the reference
-def test_gradcheck_reference_ops_float64():
+def test_gradcheck_float64_through_the_public_api():
+    """float64 runs the reference ("auto" picks it): gradcheck of every differentiable operator. asym_sdpa gets a
+    fixed metric, so that gradcheck's perturbations of q cannot change the plan (a constant of the step)."""
     torch.manual_seed(0)
     S, D = 2, 3
     plan = _plan(1, S, G=2)
     N, R = plan.num_tokens, plan.num_rows
-    q = torch.randn(1, 1, N, D, dtype=torch.float64, requires_grad=True)
-    k = torch.randn(1, 1, N, D, dtype=torch.float64, requires_grad=True)
-    v = torch.randn(1, 1, N, D, dtype=torch.float64, requires_grad=True)
+    q, k, v = (torch.randn(1, 1, N, D, dtype=torch.float64, requires_grad=True) for _ in range(3))
     y = torch.randn(1, 1, R, D, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda t: ref.merge(t, plan), (q,))
-    assert torch.autograd.gradcheck(lambda t: ref.unmerge(t, plan), (y,))
+    assert torch.autograd.gradcheck(lambda t: sk.merge(t, plan), (q,))
+    assert torch.autograd.gradcheck(lambda t: sk.unmerge(t, plan), (y,))
     assert torch.autograd.gradcheck(
-        lambda a, b, c: ref.frame_stride_attention(a[:, :, :13], b, c, num_frames=S, r_kv=2, scale=0.4), (q, k, v)
+        lambda a, b, c: sk.frame_stride_attention(a[:, :, :13], b, c, num_frames=S, r_kv=2, scale=0.4), (q, k, v)
     )
-    assert torch.autograd.gradcheck(
-        lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=2, scale=0.5), (q, k, v)
-    )
+    metric = video_like_tokens(1, S, P, 24, seed=0)  # the metric _plan matched
+    kw = {**KW, "r_q": 2, "r_kv": 2, "scale": 0.5, "metric": metric}
+    out = sk.asym_sdpa(q, k, v, num_frames=S, **kw)
+    want = _asym_reference(q, k, v, plan, num_frames=S, r_kv=2, scale=0.5)
+    assert out.dtype == torch.float64 and torch.allclose(out, want)  # the same plan as ``plan``
+    assert torch.autograd.gradcheck(lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, **kw), (q, k, v))
 
 
 # ----------------------------------------------------------------------------- compiled path (no GPU needed)
@@ -476,31 +521,3 @@ def test_default_half_tiles_compile_for_sm90_on_tensor_cores_without_spills(D):
     report = json.loads(res.stdout.strip().splitlines()[-1])
     for kind, r in report.items():
         assert r["hgmma"] > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)
-
-
-def test_register_autograd_helpers_on_a_custom_op(device):
-    """The setup_context/backward pair drives torch.library.register_autograd on a fused forward op."""
-    from torch.library import custom_op, register_autograd
-
-    name = "spark3r_backward_test::frame_stride_attention"
-
-    @custom_op(name, mutates_args=())
-    def op(
-        q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, num_frames: int, r_kv: int, scale: float
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        return fused._attention_forward(q, k, v, num_frames, r_kv, scale)
-
-    @op.register_fake
-    def _(q, k, v, num_frames, r_kv, scale):
-        return torch.empty_like(q), q.new_empty(q.shape[:3], dtype=torch.float32)
-
-    register_autograd(name, fused.attention_backward_for_op, setup_context=fused.attention_setup_context)
-    q, k, v = _qkv(1, 2, 4, 32, torch.float32, device, packed=True, seed=16)
-    leaves = [t.detach().clone().requires_grad_() for t in (q[:, :, :30], k, v)]
-    out, lse = op(*leaves, 4, 3, 0.2)
-    out.square().sum().backward()
-    expected = [t.detach().clone().requires_grad_() for t in (q[:, :, :30], k, v)]
-    ref.frame_stride_attention(*expected, num_frames=4, r_kv=3, scale=0.2).square().sum().backward()
-    torch.testing.assert_close(lse, _lse(q[:, :, :30], k, num_frames=4, r_kv=3, scale=0.2), atol=2e-5, rtol=1e-5)
-    for got, want in zip(leaves, expected, strict=True):
-        torch.testing.assert_close(got.grad, want.grad, atol=2e-5, rtol=1e-4)
