@@ -6,6 +6,7 @@ frame attention; 4 frames of 56 x 70 pixels give a 4 x 5 patch grid, P = 1 + 20 
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import pytest
@@ -146,11 +147,23 @@ def test_attn_mask_falls_back_to_the_original(model, images):
     assert torch.equal(got, want)
 
 
-def test_grad_with_a_fused_backend_falls_back(model, images):
+def test_grad_with_a_fused_backend_runs_the_asym_path(model, images):
+    """Autograd on (the parameters require grad): the global layers run the fused path they run under no_grad,
+    never the original SDPA, so training and inference compute one function."""
+    pytest.importorskip("triton")
+    if os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
+        pytest.skip(
+            "the model is on the CPU: backend='triton' needs the interpreter (tests/test_train_da3.py "
+            "trains it on the GPU)"
+        )
+    images = images[:, :3, :, :42, :56]  # 3 frames of 3 x 4 patches: the interpreter runs one program at a time
     with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2, backend="triton") as handle:
-        out = model(images)  # parameters require grad, autograd is on
-    assert handle.stats.fallbacks == {"requires grad with a fused backend": 4}
-    assert out["depth"].requires_grad
+        out = model(images)["depth"]
+        with torch.no_grad():
+            want = model(images)["depth"]
+    assert handle.stats.total_asym == 8 and not handle.stats.fallbacks
+    assert out.requires_grad
+    torch.testing.assert_close(out.detach(), want)
 
 
 def test_reused_plans_across_adjacent_layers(model, images):

@@ -1,19 +1,21 @@
 """Training through the reduction on a real Depth-Anything-3 network (DA3-Small, random weights, CPU-sized).
 
 ``model.train()``, autograd on: the accelerated global layers must pass gradients to every parameter the loss
-depends on (the same set as without acceleration), and the fused autograd path (Triton forward and backward
-kernels, under the interpreter on CPU) must give the gradients of the differentiable reference path.
+depends on (the same set as without acceleration); ``sk.accelerate(..., backend="triton")`` (Triton forward and
+backward kernels, under the interpreter on CPU) must give the gradients of the differentiable reference path;
+activation checkpointing must recompute what the forward computed.
 """
 
 from __future__ import annotations
+
+import os
 
 import pytest
 import torch
 from helpers import build_da3_small, rel_error
 
 import spark3r_kernels as sk
-from spark3r_kernels.integrations import find_layout
-from spark3r_kernels.integrations.dispatcher import make_settings
+from spark3r_kernels.integrations.dispatcher import REFERENCE_GRAD
 
 pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.sh")
 
@@ -51,7 +53,9 @@ def test_reduction_in_train_mode_reaches_every_parameter(model, images, baseline
     assert model.training
     with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2) as handle:
         grads = _grads(model, images)
-    assert handle.stats.total_asym == 4 and handle.stats.total_fallbacks == 0
+    assert model.training  # accelerate leaves the mode alone
+    # On CPU "auto" trains through the reference: the asym path (never the original SDPA), counted as such.
+    assert handle.stats.total_asym == 4 and handle.stats.fallbacks == {REFERENCE_GRAD: 4}
     assert set(grads) == set(baseline)
     assert all(torch.isfinite(g).all() for g in grads.values())
     # The reduction changes the function, so the gradients differ, but not wildly on a random network.
@@ -60,45 +64,48 @@ def test_reduction_in_train_mode_reaches_every_parameter(model, images, baseline
     assert rel_error(grads[qkv], baseline[qkv]) < 1.0
 
 
-class _FusedTrainHandle(sk.AccelerationHandle):
-    """The global layers run the fused differentiable path with the reference's plan."""
-
-    def compute(self, ctx, q, k, v, *, r_q, r_kv, scale):
-        from spark3r_kernels.autograd_fused import asym_sdpa_fused_train
-
-        s = self.settings
-        plan = sk.plan_merge(
-            q,
-            num_frames=ctx.num_frames,
-            r_q=r_q,
-            patch_hw=ctx.patch_hw,
-            num_special=ctx.num_special,
-            group_size=s.group_size,
-            protect_first_frame=s.protect_first_frame,
-            backend="torch",
-        )
-        return asym_sdpa_fused_train(q, k, v, plan, num_frames=ctx.num_frames, r_kv=r_kv, scale=scale)
-
-
-def test_fused_autograd_path_gives_the_reference_gradients(device, images):
-    pytest.importorskip("spark3r_kernels.triton.attention_backward")
-    import os
-
+def test_fused_backend_gives_the_reference_gradients(device, images):
     if device.type != "cuda" and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
         pytest.skip("the fused kernels need a GPU or the Triton interpreter")
+    pytest.importorskip("triton")
     model = build_da3_small().train().to(device)
-    images = images.to(device)
+    # The interpreter runs one program at a time: 3 frames of 3 x 4 patches on the CPU.
+    images = images.to(device) if device.type == "cuda" else images[:, :3, :, :42, :56]
     with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2, backend="torch") as handle:
         expected = _grads(model, images)
-    assert handle.stats.total_asym == 4
-    layout = find_layout(model, "da3")
-    fused = _FusedTrainHandle(model, layout, make_settings(PRESET, {"r_q": 2, "r_kv": 2}, True))
-    try:
+    assert handle.stats.total_asym == 4 and not handle.stats.fallbacks
+    with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2, backend="triton") as handle:
         got = _grads(model, images)
-    finally:
-        fused.remove()
-    assert fused.stats.total_asym == 4 and fused.stats.total_fallbacks == 0
+    assert handle.stats.total_asym == 4 and not handle.stats.fallbacks
     assert set(got) == set(expected)
     # fp32 both ways (3xTF32 dots on the GPU): per-parameter relative error of the whole network's gradient.
     worst = max(rel_error(got[n], expected[n]) for n in expected if expected[n].abs().max() > 0)
     assert worst < 1e-3, worst
+
+
+def _checkpoint_blocks(model, monkeypatch) -> None:
+    """Wrap every ViT block's forward in ``torch.utils.checkpoint`` (non-reentrant), as training scripts do."""
+    for block in model.backbone.pretrained.blocks:
+
+        def forward(*args, _orig=block.forward, **kwargs):
+            return torch.utils.checkpoint.checkpoint(_orig, *args, use_reentrant=False, **kwargs)
+
+        monkeypatch.setattr(block, "forward", forward)
+
+
+@pytest.mark.parametrize("reuse_plan", [1, 2])
+def test_activation_checkpointing_recomputes_the_reduced_attention(model, images, monkeypatch, reuse_plan):
+    """The recomputation during the backward runs outside the model's forward: the handle reuses the layer's
+    context and plans, so it recomputes the asym path (a block recomputed as plain SDPA would save other tensors,
+    which checkpointing reports as an error, or silently give other gradients)."""
+    opts = {"preset": PRESET, "adapter": "da3", "r_q": 2, "r_kv": 2, "reuse_plan": reuse_plan}
+    with sk.accelerate(model, **opts) as handle:
+        expected = _grads(model, images)
+    _checkpoint_blocks(model, monkeypatch)
+    with sk.accelerate(model, **opts) as handle:
+        got = _grads(model, images)
+    assert handle.stats.recomputed == 4
+    assert handle.stats.total_asym == 8  # 4 in the forward, 4 recomputed
+    assert set(got) == set(expected)
+    for name, g in expected.items():
+        torch.testing.assert_close(got[name], g, rtol=1e-5, atol=1e-6, msg=name)
