@@ -28,7 +28,7 @@ def test_not_a_tensor():
 
 
 def test_bad_dtype():
-    with pytest.raises(TypeError, match="q.dtype must be float32, float16 or bfloat16, got torch.int64"):
+    with pytest.raises(TypeError, match="q.dtype must be float32, float16, bfloat16 or float64, got torch.int64"):
         sk.asym_sdpa(Q.long(), K, V, num_frames=4)
 
 
@@ -143,15 +143,45 @@ def test_environment_override(monkeypatch):
     sk.asym_sdpa(Q, K, V, num_frames=4)  # explicit and valid: works
 
 
-def test_fused_backend_refuses_grad():
-    q = Q.clone().requires_grad_()
-    with pytest.raises(ValueError, match=r"backend='triton' is inference-only but an input requires grad"):
-        sk.frame_stride_attention(q, K, V, num_frames=4, r_kv=2, backend="triton")
-    with torch.no_grad(), pytest.raises(ValueError, match="backend='cuda' needs CUDA tensors"):
-        # under no_grad the grad check passes and the next check (the device) speaks
-        sk.frame_stride_attention(q, K, V, num_frames=4, r_kv=2, backend="cuda")
-    out = sk.frame_stride_attention(q, K, V, num_frames=4, r_kv=2)  # auto: the differentiable reference
-    assert out.requires_grad
+def test_fused_backend_takes_grad():
+    pytest.importorskip("triton")
+    q, k, v = (t.requires_grad_() for t in qkv(D=32))
+    out = sk.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, backend="triton")  # the interpreter on CPU
+    out.sum().backward()
+    assert q.grad is not None and k.grad is not None and v.grad is not None
+    with pytest.raises(ValueError, match="backend='cuda' needs CUDA tensors"):
+        sk.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, backend="cuda")
+
+
+def test_float64_runs_the_reference_and_fused_backends_refuse_it():
+    q, k, v = (t.double() for t in (Q, K, V))
+    out = sk.asym_sdpa(q, k, v, num_frames=4, r_q=2, r_kv=2)  # "auto": the reference
+    assert out.dtype == torch.float64
+    torch.testing.assert_close(out.float(), sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, r_kv=2))
+    text = r"backend='triton' runs {} in float32, float16 or bfloat16, got torch.float64; use backend='torch'"
+    with pytest.raises(TypeError, match=text.format("attention")):
+        sk.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, backend="triton")
+    with pytest.raises(TypeError, match=text.format("plan")):
+        sk.plan_merge(q, num_frames=4, r_q=2, backend="triton")
+    with pytest.raises(TypeError, match=text.format("merge")):
+        sk.merge(q, sk.plan_merge(q, num_frames=4, r_q=2), backend="triton")
+    from spark3r_kernels import backends
+
+    cuda = torch.device("cuda", 0)  # resolve reads only the device, dtype and limits: no GPU needed
+    with pytest.raises(TypeError, match=r"backend='cuda' runs attention in float32, float16 or bfloat16"):
+        backends.resolve("cuda", "attention", cuda, torch.float64, head_dim=64)
+    with pytest.raises(TypeError, match=r"backend='cuda' runs attention in float16 or bfloat16 on tensor cores"):
+        backends.resolve("cuda", "attention", cuda, torch.float32, head_dim=64)
+
+
+def test_cuda_backend_training_has_the_triton_backward_limits():
+    from spark3r_kernels import backends
+
+    cuda = torch.device("cuda", 0)
+    kw = {"head_dim": 64, "batch_heads": 70_000}
+    assert backends.resolve("cuda", "attention", cuda, torch.float16, **kw) == "cuda"
+    with pytest.raises(ValueError, match=r"attention backward \(Triton\) for B \* H <= 65535, got 70000"):
+        backends.resolve("cuda", "attention", cuda, torch.float16, needs_grad=True, **kw)
 
 
 @pytest.mark.parametrize(
@@ -208,7 +238,13 @@ def test_auto_table_per_arch_and_cuda_fallback(monkeypatch, capability, loadable
     # what the first choice cannot run goes to the next backend that can
     assert backends.resolve("auto", "plan", cuda, torch.float32) == "triton"
     assert backends.resolve("auto", "attention", cuda, torch.float16, head_dim=80) == "torch"
-    assert backends.resolve("auto", "attention", cuda, torch.float16, head_dim=64, needs_grad=True) == "torch"
+    # grad changes nothing: every fused backend has its backward (the Triton kernels)
+    assert backends.resolve("auto", "attention", cuda, torch.float16, head_dim=64, needs_grad=True) == "triton"
+    assert backends.resolve("auto", "merge", cuda, torch.bfloat16, needs_grad=True) == "triton"
+    assert backends.resolve("auto", "attention", cuda, torch.float16, head_dim=80, needs_grad=True) == "torch"
+    # float64 goes to the reference
+    assert backends.resolve("auto", "attention", cuda, torch.float64, head_dim=64, needs_grad=True) == "torch"
+    assert backends.resolve("auto", "plan", cuda, torch.float64) == "torch"
 
 
 # ----------------------------------------------------------------------------- every argument, every layer

@@ -19,6 +19,7 @@ from torch.nn.functional import scaled_dot_product_attention  # pi3 style: a by-
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import current_context, find_layout, passthrough_calls
 from spark3r_kernels.integrations.base import frames_and_size
+from spark3r_kernels.integrations.dispatcher import REFERENCE_GRAD
 
 TORCH_SDPA = torch._C._nn.scaled_dot_product_attention
 THIS_MODULE = sys.modules[__name__]
@@ -220,9 +221,80 @@ def test_autograd_through_the_reference_backend():
     model = VGGTLike(depth=24)
     with sk.accelerate(model, preset="vggt", r_q=2, r_kv=2) as handle:
         model(_video(1, 4, 28, 28)).square().mean().backward()
-    assert handle.stats.total_asym == 24 and handle.stats.total_fallbacks == 0
+    # "auto" on CPU trains through the reference: the asym path, counted as such (never the original SDPA).
+    assert handle.stats.total_asym == 24 and handle.stats.fallbacks == {REFERENCE_GRAD: 24}
     grad = model.aggregator.global_blocks[0].attn.qkv.weight.grad
     assert grad is not None and torch.isfinite(grad).all() and grad.abs().sum() > 0
+    with sk.accelerate(model, preset="vggt", r_q=2, r_kv=2, backend="torch") as handle:
+        model(_video(1, 4, 28, 28)).square().mean().backward()
+    assert handle.stats.total_asym == 24 and not handle.stats.fallbacks  # asked for: not counted
+
+
+def test_training_computes_what_inference_computes_and_dropout_still_falls_back():
+    torch.manual_seed(0)
+    model = VGGTLike(depth=3).train()
+    images = _video(1, 4, 28, 28)
+    with sk.accelerate(model, preset=sk.Preset(3, high=(1,)), adapter="vggt", r_q=2, r_kv=2) as handle:
+        out = model(images)
+        with torch.no_grad():
+            want = model(images)
+    assert out.requires_grad and model.training
+    assert handle.stats.total_asym == 6
+    torch.testing.assert_close(out.detach(), want)
+    model = VGGTLike(depth=3, global_kw={"dropout": 0.5}).train()
+    with sk.accelerate(model, preset=sk.Preset(3, high=(1,)), adapter="vggt", r_q=2, r_kv=2) as handle:
+        model(images).square().mean().backward()
+    assert handle.stats.fallbacks == {"dropout_p": 3} and handle.stats.total_asym == 0
+    assert model.aggregator.global_blocks[0].attn.qkv.weight.grad is not None
+
+
+@pytest.mark.parametrize("use_reentrant", [False, True])
+def test_activation_checkpointing_recomputes_the_asym_path(monkeypatch, use_reentrant):
+    """Blocks under torch.utils.checkpoint are recomputed during the backward, outside the model's forward: the
+    handle reuses the layer's context, so the gradients are those without checkpointing."""
+    torch.manual_seed(0)
+    model = VGGTLike(depth=3).train()
+    images = _video(1, 4, 28, 28)
+    opts = {"preset": sk.Preset(3, high=(1,)), "adapter": "vggt", "r_q": 2, "r_kv": 2}
+
+    def grads():
+        model.zero_grad(set_to_none=True)
+        model(images).square().mean().backward()
+        return [p.grad.clone() for p in model.parameters()]
+
+    with sk.accelerate(model, **opts):
+        want = grads()
+    for block in model.aggregator.global_blocks:
+
+        def forward(x, _orig=block.forward):
+            return torch.utils.checkpoint.checkpoint(_orig, x, use_reentrant=use_reentrant)
+
+        monkeypatch.setattr(block, "forward", forward)
+    with sk.accelerate(model, **opts) as handle:
+        got = grads()
+    assert handle.stats.recomputed == 3 and handle.stats.total_asym == 6
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def test_accelerated_training_step_compiles_with_no_graph_break():
+    torch.manual_seed(0)
+    model = VGGTLike(depth=3).train()
+    images = _video(1, 4, 28, 42)
+    torch._dynamo.reset()
+
+    def grads(fn):
+        model.zero_grad(set_to_none=True)
+        fn(images).square().mean().backward()
+        return [p.grad.clone() for p in model.parameters()]
+
+    with sk.accelerate(model, preset=sk.Preset(3, high=(1,)), adapter="vggt", r_q=2, r_kv=2, backend="torch") as h:
+        want = grads(model)
+        got = grads(torch.compile(model, fullgraph=True, backend="aot_eager"))
+        assert h.stats.total_asym == 6
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b)
+    torch._dynamo.reset()
 
 
 @pytest.mark.parametrize(
@@ -238,15 +310,17 @@ def test_calls_outside_the_method_fall_back(kw, reason):
     assert handle.stats.total_asym == 0
 
 
-def test_float64_falls_back():
-    model = VGGTLike().double().eval()
-    images = _video(1, 2, 28, 28).double()
-    with torch.no_grad():
+def test_float64_runs_the_asym_path_on_the_reference():
+    torch.manual_seed(0)
+    model = VGGTLike().eval()
+    images = _video(1, 2, 28, 28)
+    with torch.no_grad(), sk.accelerate(model, preset="vggt", r_q=2, r_kv=2) as handle:
         want = model(images)
-        with sk.accelerate(model, preset="vggt", r_q=2, r_kv=2) as handle:
-            got = model(images)
-    assert handle.stats.fallbacks == {"dtype torch.float64": 24}
-    assert torch.equal(got, want)
+        got = model.double()(images.double())
+    model.float()
+    assert handle.stats.total_asym == 48 and not handle.stats.fallbacks
+    assert got.dtype == torch.float64
+    torch.testing.assert_close(got.float(), want, rtol=1e-4, atol=1e-4)
 
 
 def test_block_called_outside_the_model_forward_is_left_alone():

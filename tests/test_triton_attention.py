@@ -236,10 +236,14 @@ def test_public_frame_stride_attention_backend_triton(device, dtype):
     assert_within_2x(got, hi, lo)
 
 
-def test_public_frame_stride_attention_refuses_grad(device):
-    q, k, v = _qkv(1, 1, 2, 10, 32, torch.float32, device)
-    with pytest.raises(ValueError, match=r"inference-only"):
-        sk.frame_stride_attention(q.requires_grad_(), k, v, num_frames=2, r_kv=1, backend="triton")
+def test_public_frame_stride_attention_takes_grad(device):
+    # Trains through the fused backward (tests/test_backward.py checks its gradients in depth).
+    q, k, v = (t.requires_grad_() for t in _qkv(1, 1, 2, 10, 32, torch.float32, device))
+    sk.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, backend="triton").square().sum().backward()
+    leaves = [t.detach().clone().requires_grad_() for t in (q, k, v)]
+    ref.frame_stride_attention(*leaves, num_frames=2, r_kv=1, scale=32**-0.5).square().sum().backward()
+    for got, want in zip((q, k, v), leaves, strict=True):
+        torch.testing.assert_close(got.grad, want.grad, atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

@@ -99,7 +99,19 @@ def accelerate(
     AccelerationHandle
         ``.remove()`` restores the model and the patched SDPA symbols exactly; usable as a context manager.
         ``.stats`` counts asym calls per layer, skipped layers and fallbacks to the original SDPA (calls with
-        ``attn_mask``, ``dropout_p > 0``, ``is_causal``, ``enable_gqa``, or grad with a fused backend).
+        ``attn_mask``, ``dropout_p > 0``, ``is_causal``, ``enable_gqa``), and under
+        ``"requires grad: reference asym path"`` the training calls that ran on the reference backend
+        without being asked to (CPU, or inputs no fused kernel runs).
+
+    Notes
+    -----
+    Training: the model's mode is left alone, and a forward with autograd on runs the same reduced attention
+    as inference, differentiable: with ``backend="auto"`` on a GPU the fused Triton/CUDA forward and the
+    fused Triton backward (head dims 32/64/128; float16, bfloat16, float32), elsewhere the reference. Gradients
+    reach every parameter they reach without the switch. The merge plan is a constant of each step (no
+    gradient through the matching). Activation checkpointing (``torch.utils.checkpoint``, reentrant or not) of
+    blocks inside the model works: a block recomputed during the backward reuses the context and merge plans
+    of the forward being differentiated (``stats.recomputed`` counts those calls).
     """
     family = adapter
     if family is None and isinstance(preset, str):
