@@ -369,6 +369,30 @@ def test_asym_sdpa_gradients_backend_triton(device, dtype, r_kv):
     )
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_asym_sdpa_gradients_backend_cuda(dtype):
+    """csrc has no backward: backend="cuda" trains with its forward kernels (plus the Triton LSE kernel) and the
+    Triton backward kernels."""
+    from spark3r_kernels.cuda import _build
+
+    if not _build.loadable():
+        pytest.skip("the CUDA extension is neither built nor buildable here")
+    B, H, S, D, r_kv = 2, 2, 5, 64, 2
+    q, k, v = _qkv(B, H, S, D, dtype, "cuda", packed=True, seed=30)
+    plan = sk.plan_merge(q, num_frames=S, r_q=2, backend="cuda", **KW)
+    _check_public(
+        lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend="cuda", **KW),
+        lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=r_kv, scale=D**-0.5),
+        q,
+        k,
+        v,
+        num_frames=S,
+        r_kv=r_kv,
+        seed=31,
+    )
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_frame_stride_attention_gradients_backend_triton(device, dtype):
     # Lq = 37 rows of a strided q view (not a multiple of the query tile); the other rows of q get no gradient.

@@ -1,23 +1,27 @@
 """Fine-tune Depth-Anything-3 with Spark3R's reduction switched on: a few optimizer steps on synthetic frames.
 
     python python/examples/finetune_da3.py                     # offline, CPU: DA3-Small, random weights
-    python python/examples/finetune_da3.py --device cuda --dtype bf16 --fused            # fused backward kernels
+    python python/examples/finetune_da3.py --device cuda --dtype bf16                  # fused kernels both ways
     python python/examples/finetune_da3.py --device cuda --dtype bf16 --config da3-giant --frames 200 --size 518 \
-        --fused --train-from-block 30 --steps 3                  # DA3-Giant, top 10 blocks + heads trainable
+        --checkpoint --train-from-block 30 --steps 3               # DA3-Giant: top 10 blocks + heads trainable
+    python python/examples/finetune_da3.py --device cuda --dtype bf16 --config da3-giant --frames 200 --size 518 \
+        --checkpoint --train-from-block 30 --steps 3 --off         # the same without the reduction (baseline)
 
 The model code is not edited: ``sk.accelerate`` hooks its global-attention layers, and every forward in
 ``model.train()`` runs their attention through ``asym_sdpa`` (queries merged inside groups of frames, keys and
 values of every ``r_kv``-th frame only). The backward goes through the same reduced attention: the merge plan
 is a constant of the step (built without gradients: the matching is an argmax), gradients flow through the
-member means, the attention over the kept frames and the copy back, and reach every parameter. On a CPU the
-differentiable reference backend runs it; on a GPU the fused backward kernels do wherever the installed version
-routes gradients through them (``handle.stats.fallbacks`` shows any call that ran the original SDPA instead).
+member means, the attention over the kept frames and the copy back, and reach every parameter. With
+``backend="auto"`` a GPU runs the fused kernels forward and backward (Triton; CUDA forwards where faster); a CPU
+runs the differentiable reference. ``handle.stats`` shows where the calls went: ``fallbacks`` counts calls
+that ran the original SDPA (masks, dropout) and, under "requires grad: reference asym path", training calls
+that ran the reference (every call on a CPU).
 
-``--fused`` routes the global layers through ``spark3r_kernels.autograd_fused.asym_sdpa_fused_train`` (Triton
-forward and backward kernels) with a handle whose ``compute`` is overridden, whatever ``backend="auto"`` picks.
-``--train-from-block K`` freezes the patch embedding and the first K blocks: autograd then saves no activations
-for them, which is what lets a long sequence fit (activation checkpointing does not combine with the switch yet:
-its recomputation runs outside the model's forward, where no frame count is known).
+``--checkpoint`` wraps every ViT block in ``torch.utils.checkpoint``: a block's activations are recomputed in
+the backward, which the switch follows (the recomputation reuses the layer's context and merge plan of the
+forward). ``--train-from-block K`` freezes the patch embedding and the first K blocks: autograd then keeps
+nothing for them. Together they bound the activation memory of a long sequence (a 200-frame DA3-Giant step
+stores the residual stream of every trainable block: 1.7 GB each in fp32).
 
 The loss is the L1 distance of the predicted depth to a synthetic target (a smooth ramp): with random weights
 it only shows that training runs and the loss goes down, not that the model learns anything useful.
@@ -30,10 +34,10 @@ import time
 import warnings
 
 import torch
+import torch.utils.checkpoint
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import find_layout
-from spark3r_kernels.integrations.dispatcher import make_settings
 
 PATCH = 14
 
@@ -50,28 +54,6 @@ def build_da3(config: str) -> torch.nn.Module:
         cfg.pop(key, None)
     torch.manual_seed(0)
     return create_object(cfg)
-
-
-class FusedTrainHandle(sk.AccelerationHandle):
-    """Global layers through the fused differentiable path (Triton kernels forward and backward)."""
-
-    def compute(self, ctx, q, k, v, *, r_q, r_kv, scale):
-        from spark3r_kernels.autograd_fused import asym_sdpa_fused_train, fused_train_supported
-
-        if not fused_train_supported(q, k, v):
-            return super().compute(ctx, q, k, v, r_q=r_q, r_kv=r_kv, scale=scale)
-        s = self.settings
-        plan = sk.plan_merge(
-            q,
-            num_frames=ctx.num_frames,
-            r_q=r_q,
-            patch_hw=ctx.patch_hw,
-            num_special=ctx.num_special,
-            group_size=s.group_size,
-            protect_first_frame=s.protect_first_frame,
-            backend=s.backend,
-        )
-        return asym_sdpa_fused_train(q, k, v, plan, num_frames=ctx.num_frames, r_kv=r_kv, scale=scale)
 
 
 def synthetic_batch(frames: int, hw: tuple[int, int], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -99,7 +81,7 @@ def main() -> None:
     parser.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"], help="autocast dtype")
     parser.add_argument("--off", action="store_true", help="train without the reduction (baseline)")
     parser.add_argument("--backend", default="auto", choices=["auto", "torch", "triton", "cuda"])
-    parser.add_argument("--fused", action="store_true", help="global layers through the fused autograd path")
+    parser.add_argument("--checkpoint", action="store_true", help="activation checkpointing of every ViT block")
     parser.add_argument("--train-from-block", type=int, default=0, help="freeze the first K backbone blocks")
     args = parser.parse_args()
 
@@ -122,6 +104,13 @@ def main() -> None:
         for name in ("cls_token", "pos_embed", "register_tokens", "mask_token"):
             if isinstance(getattr(vit, name, None), torch.nn.Parameter):
                 getattr(vit, name).requires_grad_(False)
+    if args.checkpoint:
+        for block in model.backbone.pretrained.blocks:
+
+            def forward(*a, _orig=block.forward, **kw):
+                return torch.utils.checkpoint.checkpoint(_orig, *a, use_reentrant=False, **kw)
+
+            block.forward = forward
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=args.lr)
     amp_dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype]
@@ -129,11 +118,7 @@ def main() -> None:
 
     handle = None
     if not args.off:
-        overrides = {"r_q": args.r_q, "r_kv": args.r_kv, "backend": args.backend}
-        if args.fused:
-            handle = FusedTrainHandle(model, layout, make_settings(preset, overrides, layout.protect_first_frame))
-        else:
-            handle = sk.accelerate(model, preset=preset, adapter="da3", **overrides)
+        handle = sk.accelerate(model, preset=preset, adapter="da3", r_q=args.r_q, r_kv=args.r_kv, backend=args.backend)
         print(handle)
     losses = []
     try:
@@ -160,7 +145,7 @@ def main() -> None:
             stats = handle.stats
             print(
                 f"asym calls per layer {dict(stats.asym_calls)}, skipped {dict(stats.skipped_calls)}, "
-                f"fallbacks {dict(stats.fallbacks) or 'none'}"
+                f"recomputed {stats.recomputed}, fallbacks {dict(stats.fallbacks) or 'none'}"
             )
             handle.remove()
     print(f"loss {losses[0]:.4f} -> {losses[-1]:.4f}: {'decreasing' if losses[-1] < losses[0] else 'NOT decreasing'}")
@@ -168,8 +153,8 @@ def main() -> None:
         print(f"peak GPU memory {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB")
     else:
         print(
-            "On a GPU: python python/examples/finetune_da3.py --device cuda --dtype bf16 --fused --config da3-giant "
-            "--frames 200 --size 518 --train-from-block 30 (add --off for the baseline without reduction)"
+            "On a GPU: python python/examples/finetune_da3.py --device cuda --dtype bf16 --config da3-giant "
+            "--frames 200 --size 518 --checkpoint --train-from-block 30 (add --off for the baseline without reduction)"
         )
 
 
