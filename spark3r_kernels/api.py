@@ -80,7 +80,7 @@ def plan_merge(
     backend: str = "auto",
     frame_offset: int = 0,
 ) -> MergePlan:
-    """Intra-group cosine bipartite matching of queries (SPEC section 1).
+    """Intra-group cosine bipartite matching of queries (docs/spec.md, section 1).
 
     Parameters
     ----------
@@ -256,8 +256,8 @@ def asym_sdpa(
     the matching; gradients flow through the merge means, the attention over the kept frames (``dk``, ``dv``
     zero on the pruned frames' rows) and the copy back.
     Every argument is checked, also on a layer the preset skips. A token whose metric row holds a NaN or
-    Inf is never merged and its group is planned as if it were absent (SPEC 3b), so a NaN in ``q`` reaches
-    no more outputs than in SDPA. Empty inputs (``B``, ``H``, ``N`` or ``D`` zero) give SDPA's result.
+    Inf is never merged and its group is planned as if it were absent (docs/spec.md, section 3b), so a NaN
+    in ``q`` reaches no more outputs than in SDPA. Empty inputs (``B``, ``H``, ``N`` or ``D`` zero) give SDPA's result.
     Traceable by ``torch.compile(fullgraph=True)``: each step is a ``spark3r::`` operator.
     """
     p, q, k, v, metric = asym_problem(**locals())  # every argument, by name

@@ -1,6 +1,6 @@
 """Backends: their names, what each can run, the static ``"auto"`` rule, and their modules.
 
-Every backend is a module exposing the same four functions, validated inputs in (SPEC, contract 1):
+Every backend is a module exposing the same four functions, validated inputs in (docs/spec.md):
 
 - ``frame_stride_attention(q, k, v, *, num_frames, r_kv, scale) -> (B, H, Lq, D)``
 - ``cosine_matches(metric, layout) -> (scores (B, n_src) fp32, best_dst (B, n_src) int64, finite (B, N) bool)``

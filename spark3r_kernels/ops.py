@@ -118,8 +118,9 @@ def _(metric: Tensor, *args) -> tuple[Tensor, Tensor]:
         R = rows
     else:
         # R depends on the data: a token whose metric row is not finite keeps a row of its own and its group
-        # merges fewer (SPEC 3b). An unbacked size keeps torch.compile honest about it at no cost, since
-        # nothing downstream branches on R (merge, attention and unmerge take their sizes from their inputs).
+        # merges fewer (docs/spec.md, section 3b). An unbacked size keeps torch.compile honest about it at no
+        # cost, since nothing downstream branches on R (merge, attention and unmerge take their sizes from
+        # their inputs).
         ctx = torch.library.get_ctx()
         R = ctx.new_dynamic_size() if rows is None else ctx.new_dynamic_size(min=rows, max=N)
     return metric.new_empty((B, N), dtype=torch.int64), metric.new_empty((B, R), dtype=torch.int64)

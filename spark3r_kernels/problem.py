@@ -1,4 +1,4 @@
-"""Validate once: the public arguments become a frozen :class:`Problem` in SPEC's terms.
+"""Validate once: the public arguments become a frozen :class:`Problem` in the terms of docs/spec.md.
 
 Every entry point (``asym_sdpa``, ``plan_merge``, ``merge``/``unmerge``, ``frame_stride_attention``,
 ``distributed.asym_sdpa``, the model dispatcher) builds its problem here; the operators and the backends
@@ -170,7 +170,7 @@ def check_qkv(q: object, k: object, v: object, *, query_length_free: bool):
 # ----------------------------------------------------------------------------- the problem
 @dataclass(frozen=True)
 class Problem:
-    """One validated call, in SPEC's terms.
+    """One validated call, in the terms of docs/spec.md.
 
     Attributes
     ----------

@@ -219,7 +219,7 @@ def _plan(B: int, S: int, *, G: int = 2, r_q: int = 2, seed: int = 0) -> MergePl
 
 
 def _plan_with_empty_rows() -> MergePlan:
-    """Batch element 1 has fewer rows than ``num_rows`` (its trailing rows are empty), as SPEC 3b allows."""
+    """Batch element 1 has fewer rows than ``num_rows`` (its trailing rows are empty): docs/spec.md, 3b."""
     base = _plan(2, 3, G=3)
     t2r = base.token_to_row.clone()
     t2r[1] = torch.clamp(t2r[1], max=base.num_rows - 4)  # rows R-3 .. R-1 of element 1 get no member

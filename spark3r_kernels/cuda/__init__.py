@@ -13,7 +13,8 @@ elsewhere (other archs, other head dims, builds without sm_90a) the mma.sync ker
 
 Dtypes: attention and matching run float16 / bfloat16 on tensor cores with fp32 accumulation (the API sends
 float32 to ``backend="triton"`` or ``"torch"``, or refuses it for ``backend="cuda"``). Merge and unmerge
-take float32 too. Inference only (the API routes inputs that require grad away).
+take float32 too. Forward kernels only: training runs them with the Triton backward kernels (see
+spark3r_kernels.ops).
 """
 
 from __future__ import annotations

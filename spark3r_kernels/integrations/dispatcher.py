@@ -83,7 +83,7 @@ class GlobalAttentionContext:
     module : nn.Module
         The global-attention module being run.
     layer : int
-        Its index in the model's list of cross-frame blocks (SPEC section 4).
+        Its index in the model's list of cross-frame blocks (docs/spec.md, section 4).
     batch_size, num_frames : int
         ``B`` and ``S`` of the model input.
     image_hw : (int, int)

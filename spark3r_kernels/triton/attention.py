@@ -421,6 +421,6 @@ def frame_stride_attention(
     float32: both dots run as 3xTF32 (``input_precision="tf32x3"``: each operand split into a TF32 high and
     low part, error close to fp32's) with fp32 probabilities. Tiles come from :func:`tile_config` (no run-time
     tuning); ``P`` is a compile-time constant, so the first call at a new resolution compiles once and a new
-    frame count compiles nothing. Inference only (no autograd).
+    frame count compiles nothing. No autograd here: spark3r_kernels.ops registers the backward.
     """
     return _launch(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale, return_lse=return_lse, out=out)

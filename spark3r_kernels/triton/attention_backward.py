@@ -1,4 +1,4 @@
-"""Backward of frame-stride attention in Triton, FlashAttention-2 style (SPEC sections 2 and 3).
+"""Backward of frame-stride attention in Triton, FlashAttention-2 style (docs/spec.md, sections 2 and 3).
 
 Forward: ``O = softmax(scale * Q K_kept^T) V_kept`` with ``K_kept``/``V_kept`` the rows of the frames
 ``f % r_kv == 0`` of the full ``K``, ``V``. With ``P_ij = exp(scale * q_i.k_j - lse_i)`` (``lse`` saved by
