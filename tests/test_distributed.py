@@ -555,7 +555,12 @@ def _worker(rank, world, port, cases, outdir):
     finally:
         with open(os.path.join(outdir, f"rank{rank}.json"), "w") as f:
             json.dump(results, f)
-        dist.destroy_process_group()
+        dist.barrier()
+        # Leave without the interpreter's teardown: gloo's and torch's background threads are sometimes still
+        # joinable when static destructors run, and the process then dies in std::terminate ("terminate
+        # called without an active exception") after its results are written, which failed runs at random.
+        # Every rank has passed the barrier, so no peer still waits on this one.
+        os._exit(0)
 
 
 def _free_port() -> int:
