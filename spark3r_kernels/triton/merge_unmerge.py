@@ -57,6 +57,7 @@ def _merge_kernel(
     BLOCK_R: tl.constexpr,
     BLOCK_D: tl.constexpr,
     EVEN_D: tl.constexpr,
+    MEAN: tl.constexpr,
 ):
     pid_r = tl.program_id(0)
     pid_c = tl.program_id(1)
@@ -76,18 +77,21 @@ def _merge_kernel(
     acc = tl.zeros([BLOCK_R, BLOCK_D], dtype=tl.float32)
     for j in range(0, max_count):
         acc = _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n)
-    # A row without members has acc = 0 and count 0: 0 / 1 = 0, never 0 / 0.
-    mean = acc / tl.maximum(count, 1).to(tl.float32)[:, None]
+    if MEAN:
+        # A row without members has acc = 0 and count 0: 0 / 1 = 0, never 0 / 0.
+        acc = acc / tl.maximum(count, 1).to(tl.float32)[:, None]
     o_ptrs = out_ptr + b * os_b + h.to(tl.int64) * os_h + rows.to(tl.int64)[:, None] * os_r + offs_d[None, :] * os_d
-    tl.store(o_ptrs, mean.to(out_ptr.dtype.element_ty), mask=row_ok[:, None] & d_ok[None, :])
+    tl.store(o_ptrs, acc.to(out_ptr.dtype.element_ty), mask=row_ok[:, None] & d_ok[None, :])
 
 
-@triton.jit(do_not_specialize=["N"])
+@triton.jit(do_not_specialize=["N", "R"])
 def _unmerge_kernel(
     y_ptr,
     out_ptr,
     t2r_ptr,
+    counts_ptr,
     N,
+    R,
     D,
     NUM_CHUNKS: tl.constexpr,
     ys_b: tl.int64,
@@ -101,6 +105,7 @@ def _unmerge_kernel(
     BLOCK_T: tl.constexpr,
     BLOCK_D: tl.constexpr,
     EVEN_D: tl.constexpr,
+    DIVIDE: tl.constexpr,
 ):
     pid_t = tl.program_id(0)
     pid_c = tl.program_id(1)
@@ -114,6 +119,9 @@ def _unmerge_kernel(
     row = tl.load(t2r_ptr + b * N + tok, mask=tok_ok, other=0)
     mask = tok_ok[:, None] & d_ok[None, :]
     v = tl.load(y_ptr + b * ys_b + h * ys_h + row[:, None] * ys_r + offs_d[None, :] * ys_d, mask=mask)
+    if DIVIDE:
+        count = tl.load(counts_ptr + b * R + row, mask=tok_ok, other=1)
+        v = (v.to(tl.float32) / tl.maximum(count, 1).to(tl.float32)[:, None]).to(out_ptr.dtype.element_ty)
     o_ptrs = out_ptr + b * os_b + h * os_h + tok.to(tl.int64)[:, None] * os_n + offs_d[None, :] * os_d
     tl.store(o_ptrs, v, mask=mask)
 
@@ -153,8 +161,8 @@ def _rows_per_program(block_d: int, device: torch.device, most: int, budget: int
     return max(16, min(most, budget // block_d))
 
 
-def _merge_launch(x: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_r: int | None = None):
-    """``(grid, positional args, keyword args)`` of the merge kernel's launch."""
+def _merge_launch(x: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_r: int | None = None, mean: bool = True):
+    """``(grid, positional args, keyword args)`` of the merge kernel's launch (``mean=False``: the segment sum)."""
     B = x.shape[0]
     R, N = plan.num_rows, plan.num_tokens
     H, D = (x.shape[1], x.shape[3]) if x.dim() == 4 else (1, x.shape[2])
@@ -166,12 +174,15 @@ def _merge_launch(x: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_r: 
     grid = (triton.cdiv(R, block_r), H * chunks, B)
     args = (x, out, members.contiguous(), offsets.contiguous(), N, R, D, chunks)
     args += (xs_b, xs_h, xs_n, xs_d, os_b, os_h, os_r, os_d)
-    kwargs = {"BLOCK_R": block_r, "BLOCK_D": block_d, "EVEN_D": D % block_d == 0, "num_warps": 4}
+    kwargs = {"BLOCK_R": block_r, "BLOCK_D": block_d, "EVEN_D": D % block_d == 0, "MEAN": mean, "num_warps": 4}
     return grid, args, kwargs
 
 
-def _unmerge_launch(y: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_t: int | None = None):
-    """``(grid, positional args, keyword args)`` of the unmerge kernel's launch."""
+def _unmerge_launch(
+    y: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_t: int | None = None, divide: bool = False
+):
+    """``(grid, positional args, keyword args)`` of the unmerge kernel's launch (``divide``: each row scaled by
+    1 / its member count, merge's backward)."""
     B, N = y.shape[0], plan.num_tokens
     H, D = (y.shape[1], y.shape[3]) if y.dim() == 4 else (1, y.shape[2])
     _, (ys_b, ys_h, ys_r, ys_d) = _heads_view(y)
@@ -179,8 +190,10 @@ def _unmerge_launch(y: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_t
     block_d, chunks = _chunking(D)
     block_t = block_t or _rows_per_program(block_d, y.device, 256, 8192)
     grid = (triton.cdiv(N, block_t), H * chunks, B)
-    args = (y, out, plan.token_to_row.contiguous(), N, D, chunks, ys_b, ys_h, ys_r, ys_d, os_b, os_h, os_n, os_d)
-    kwargs = {"BLOCK_T": block_t, "BLOCK_D": block_d, "EVEN_D": D % block_d == 0, "num_warps": 4}
+    t2r = plan.token_to_row.contiguous()
+    counts = plan.row_counts.contiguous() if divide else t2r  # never read without divide
+    args = (y, out, t2r, counts, N, plan.num_rows, D, chunks, ys_b, ys_h, ys_r, ys_d, os_b, os_h, os_n, os_d)
+    kwargs = {"BLOCK_T": block_t, "BLOCK_D": block_d, "EVEN_D": D % block_d == 0, "DIVIDE": divide, "num_warps": 4}
     return grid, args, kwargs
 
 
