@@ -155,6 +155,24 @@ def test_non_finite_in_pruned_frame_never_reaches_the_output(device, dtype, valu
     assert_within_2x(out, hi, ref.frame_stride_attention(q, k, v, num_frames=2, r_kv=2), "pruned frame NaN/Inf")
 
 
+@pytest.mark.parametrize("use_tma", [True, False], ids=["tma", "pointers"])
+@pytest.mark.parametrize("period", [1, 2, 3])
+def test_exp2_on_fma_tiles_within_2x(device, period, use_tma):
+    # fp16 only: the cubic's 7.5e-5 relative error is far below fp16/bf16 rounding of the probabilities, not
+    # below fp32's, so 16-bit configs alone may use it. P = 45 puts a short tail tile (masked columns) in
+    # every frame, and with period 2 or 3 some tails fall on the FMA tiles; a NaN in the pruned frame 1's
+    # first rows (read by frame 0's tail tile) must still never reach the output.
+    B, H, S, P, D = 2, 2, 5, 45, 32
+    q, k, v = _qkv(B, H, S, P, D, torch.float16, device, seed=period)
+    config = {**tfa._default_config(q, use_tma), "exp2_fma_period": period}
+    out = _check(q[:, :, 5:60], k, v, num_frames=S, r_kv=2, what=f"exp2 on FMA every {period}", config=config,
+                 use_tma=use_tma)  # fmt: skip
+    k_bad = k.clone()
+    k_bad[:, :, P : P + 3] = float("nan")
+    again = tfa._launch(q[:, :, 5:60], k_bad, v, num_frames=S, r_kv=2, scale=D**-0.5, config=config, use_tma=use_tma)
+    assert torch.equal(again, out)
+
+
 def test_nan_in_a_kept_frame_reaches_the_outputs_as_in_sdpa(device):
     q, k, v = _qkv(1, 1, 2, 21, 32, torch.float32, device, seed=4)
     k = k.clone()
