@@ -13,7 +13,14 @@ passes, as in the single-process :func:`spark3r_kernels.asym_sdpa`; the global c
 The chunk layout is checked once per call by a small all-gather (a few ints per rank, one host sync), or
 once per forward pass by :func:`frame_chunks`, whose result passed as ``chunks=`` skips that exchange.
 
-Inference only: the all-gather carries no gradient.
+Training: :func:`asym_sdpa` is differentiable in this rank's ``q``, ``k``, ``v``. The K/V exchange is an
+autograd function: its backward sums every rank's gradient of each rank's kept K/V onto the owner with one
+reduce-scatter (the inverse of the all-gather) and writes it into the kept frames of the full-size ``dk``,
+``dv`` (zeros in the pruned frames' rows); the rest (merge, attention over the kept K/V, unmerge) runs
+the single-GPU operators and their backward. The plan is a constant of the step (no gradient through the
+matching, as in :func:`spark3r_kernels.asym_sdpa`). The backward is a collective too: every rank must
+backpropagate through every call (as with DDP), and parameters shared by the ranks need their gradients
+summed over the group (DDP, or ``all_reduce``), since each rank's loss covers its own frames only.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from functools import lru_cache
 
 import torch
 import torch.distributed as dist
+from torch.autograd.function import once_differentiable
 
 from . import api, ops
 from .problem import asym_problem, check_int, needs_grad
@@ -32,7 +40,7 @@ from .schedule import check_factor, resolve_factors
 
 __all__ = ["FrameChunks", "all_gather_frames", "asym_sdpa", "frame_chunks", "gather_kept_kv", "kept_frame_count"]
 
-_DTYPE_CODE = {torch.float32: 0, torch.float16: 1, torch.bfloat16: 2}
+_DTYPE_CODE = {torch.float32: 0, torch.float16: 1, torch.bfloat16: 2, torch.float64: 3}
 _NONE = -1  # stands for an option left at None in the exchanged metadata
 
 
@@ -126,6 +134,12 @@ def _all_gather_flat(out: torch.Tensor, inp: torch.Tensor, group, async_op: bool
     # all_gather_single is the name torch >= 2.12 prefers; older versions only have all_gather_into_tensor.
     fn = getattr(dist, "all_gather_single", None) or dist.all_gather_into_tensor
     return fn(out, inp, group=group, async_op=async_op)
+
+
+def _reduce_scatter_flat(out: torch.Tensor, inp: torch.Tensor, group) -> None:
+    # reduce_scatter_single is the name torch >= 2.12 prefers; older versions only have reduce_scatter_tensor.
+    fn = getattr(dist, "reduce_scatter_single", None) or dist.reduce_scatter_tensor
+    fn(out, inp, group=group)
 
 
 def _chunks_from_rows(rows: list[list[int]], rank: int) -> FrameChunks:
@@ -223,9 +237,11 @@ def gather_kept_kv(
     Returns
     -------
     k_kept, v_kept : (B, H, K * P, D) with ``K = ceil(S / r_kv)`` kept frames in global frame order; views
-    of one token-major buffer (token stride ``2 * B * H * D``, last-dim stride 1).
+    of one token-major buffer (token stride ``2 * B * H * D``, last-dim stride 1). Differentiable in ``k``
+    and ``v``: the backward is a collective (a reduce-scatter, see :class:`_KeptKV`), so every rank must
+    backpropagate through it.
     """
-    return _start_gather(k, v, chunks, r_kv, group, async_op=False)()
+    return _KeptKV.apply(k, v, _start_gather(k, v, chunks, r_kv, group, async_op=False), chunks, r_kv, group)
 
 
 def _start_gather(k, v, chunks: FrameChunks, r_kv: int, group, async_op: bool):
@@ -248,7 +264,8 @@ def _start_gather(k, v, chunks: FrameChunks, r_kv: int, group, async_op: bool):
     if mine:
         dst = send[: mine * P].view(mine, P, 2, B, H, D)
         for i, x in enumerate((k, v)):
-            dst[:, :, i].copy_(x.unflatten(2, (n_loc, P))[:, :, first::r_kv].permute(2, 3, 0, 1, 4))
+            # detached: the gradient goes back through _KeptKV's backward, not through this copy
+            dst[:, :, i].copy_(x.detach().unflatten(2, (n_loc, P))[:, :, first::r_kv].permute(2, 3, 0, 1, 4))
     recv = torch.empty(world * n_max * P, 2, B, H, D, dtype=k.dtype, device=k.device)
     work = _all_gather_flat(recv, send, group, async_op=async_op)
     order = tuple(sorted(range(world), key=lambda r: chunks.offsets[r]))
@@ -265,6 +282,67 @@ def _start_gather(k, v, chunks: FrameChunks, r_kv: int, group, async_op: bool):
 
     send_alive = [send]  # the send buffer must outlive the collective
     return finish
+
+
+class _KeptKV(torch.autograd.Function):
+    """The K/V exchange as an autograd function: ``(k, v) -> (k_kept, v_kept)`` of every rank.
+
+    Forward: ``finish()`` of :func:`_start_gather` (the all-gather, started earlier so that it overlaps the
+    query merging). Backward: each rank holds the gradient of EVERY rank's kept K/V (its queries attended to
+    all of them); the owner's gradient is the sum over ranks, so one reduce-scatter (the inverse collective of
+    the all-gather) moves each rank's share to its owner, which writes it into the kept frames' rows of the
+    full-size ``dk``, ``dv`` (zeros in the pruned frames' rows). Nothing is saved for the backward: the kept
+    K/V the attention needs are saved by the attention operator.
+    """
+
+    @staticmethod
+    def forward(ctx, k, v, finish, chunks, r_kv, group):
+        ctx.chunks, ctx.r_kv, ctx.group, ctx.num_tokens = chunks, r_kv, group, k.shape[2]
+        return finish()
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dk_kept, dv_kept):
+        dk, dv = _return_kept_grads(dk_kept, dv_kept, ctx.chunks, ctx.r_kv, ctx.group, ctx.num_tokens)
+        return dk, dv, None, None, None, None
+
+
+def _return_kept_grads(
+    dk_kept: torch.Tensor, dv_kept: torch.Tensor, chunks: FrameChunks, r_kv: int, group, num_tokens: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sum the gradients of every rank's kept K/V onto their owners: (B, H, K * P, D) each, global frame
+    order -> this rank's full-size ``dk``, ``dv`` (B, H, N_local, D), zeros in the pruned frames' rows.
+
+    The gradients keep their dtype on the wire (the forward's K/V traffic, as DDP reduces gradients).
+    """
+    B, H, _, D = dk_kept.shape
+    n_loc = chunks.local_frames
+    P = num_tokens // n_loc
+    world = chunks.world_size
+    kept = chunks.kept_counts(r_kv)
+    n_max = max(kept)
+    rows = n_max * P
+    # Rank-major (rank, k|v, B, H, rows, D): reduce-scatter hands slot r to rank r; each slot is rank r's kept
+    # frames in order, padded to the largest count (the padding's sums are discarded by the owner).
+    send = torch.empty(world, 2, B, H, rows, D, dtype=dk_kept.dtype, device=dk_kept.device)
+    start = 0
+    for r in sorted(range(world), key=lambda r: chunks.offsets[r]):
+        n = kept[r] * P
+        for i, g in enumerate((dk_kept, dv_kept)):
+            send[r, i, :, :, :n].copy_(g[:, :, start : start + n])
+        send[r, :, :, :, n:].zero_()
+        start += n
+    recv = torch.empty(2, B, H, rows, D, dtype=send.dtype, device=send.device)
+    _reduce_scatter_flat(recv.view(-1), send.view(-1), group)
+    del send
+    dk = torch.zeros(B, H, num_tokens, D, dtype=dk_kept.dtype, device=dk_kept.device)
+    dv = torch.zeros_like(dk)
+    mine = kept[chunks.rank]
+    if mine:
+        first = -(-chunks.frame_offset // r_kv) * r_kv - chunks.frame_offset  # first kept local frame
+        for i, g in enumerate((dk, dv)):
+            g.unflatten(2, (n_loc, P))[:, :, first::r_kv].copy_(recv[i, :, :, : mine * P].unflatten(2, (mine, P)))
+    return dk, dv
 
 
 def all_gather_frames(x: torch.Tensor, *, chunks: FrameChunks, dim: int = 1, group=None) -> torch.Tensor:
@@ -310,7 +388,7 @@ def _encode(value: object) -> int:
 _OPTIONS = ("r_q", "r_kv", "group_size", "num_special", "protect_first_frame", "layer", "multiplier", "scale")
 _OPTIONS += ("allow_split_groups",)
 _FIELDS = ("ok", "frame_offset", "num_frames", "tokens per frame P", "batch B", "heads H", "head dim D", "dtype")
-_FIELDS += ("patch h", "patch w", *_OPTIONS, "metric given")
+_FIELDS += ("patch h", "patch w", *_OPTIONS, "metric given", "k or v requiring grad")
 
 
 def asym_sdpa(
@@ -374,8 +452,19 @@ def asym_sdpa(
 
     Returns
     -------
-    (B, H, N_local, D) in q's dtype (after the autocast rule). Inference only (raises when an input
-    requires grad): the all-gather carries no gradient.
+    (B, H, N_local, D) in q's dtype (after the autocast rule).
+
+    Notes
+    -----
+    Differentiable in this rank's ``q``, ``k``, ``v`` (``metric`` gets no gradient: the plan is a constant of
+    the step), on the backends that train single-GPU (``"auto"`` on a GPU: the fused Triton backward). The
+    gradients equal those of the single-process ``asym_sdpa`` of the whole video, restricted to this rank's
+    tokens, for the sum of every rank's loss. The kept K/V each rank received get their gradients summed
+    back onto their owner by one reduce-scatter in the backward (the all-gather's size, in the gradients'
+    dtype), written into the kept frames' rows of ``dk``, ``dv`` (zeros in the pruned frames' rows). The
+    backward is a collective: every rank must backpropagate through every call, and all ranks must agree on
+    whether k or v require grad (checked by the per-call exchange; with ``chunks=`` the caller guarantees
+    it). Double backward is not supported (raises).
     """
     arguments = {name: x for name, x in locals().items() if name not in ("group", "chunks", "allow_split_groups")}
     rank, world, pg_backend = _group_info(group)
@@ -384,11 +473,6 @@ def asym_sdpa(
     try:
         note = " (num_frames is this rank's LOCAL frame count: N_local = num_frames * P)"
         p, q, k, v, metric = asym_problem(**arguments, frames_note=note)
-        if needs_grad(q, k, v):
-            raise ValueError(
-                "spark3r_kernels.distributed.asym_sdpa is inference-only (its K/V all-gather carries no "
-                "gradient): run it under torch.no_grad() / torch.inference_mode()"
-            )
         if not isinstance(allow_split_groups, bool):
             raise TypeError(f"allow_split_groups must be a bool, got {allow_split_groups!r}")
         if chunks is not None:
@@ -404,7 +488,8 @@ def asym_sdpa(
         h, w = p.layout[2:4] if p.layout else (0, 0)
         factors = [None if x is None else check_factor(x, name) for x, name in ((r_q, "r_q"), (r_kv, "r_kv"))]
         options = (*factors, group_size, num_special, protect_first_frame, layer, multiplier)
-        options += (None if scale is None else float(scale), allow_split_groups, metric is not None)
+        # Ranks must agree on whether the K/V exchange gets a backward: it is a collective (a reduce-scatter).
+        options += (None if scale is None else float(scale), allow_split_groups, metric is not None, needs_grad(k, v))
         meta = [1, frame_offset, num_frames, N // num_frames, B, H, D, _DTYPE_CODE[q.dtype], h, w]
         meta += [_encode(x) for x in options]
     except (TypeError, ValueError) as exc:
@@ -440,14 +525,18 @@ def asym_sdpa(
 
     # The all-gather runs while this rank matches and merges its queries, which need no other rank.
     finish_gather = _start_gather(k, v, chunks, p.r_kv, group, async_op=True)
+
+    def kept_kv():  # differentiable: the backward returns dk, dv of the kept frames to their owners
+        return _KeptKV.apply(k, v, finish_gather, chunks, p.r_kv, group)
+
     # Attention over the gathered kept frames: every one of them is kept.
     kept = replace(p, num_frames=math.ceil(S / p.r_kv), r_kv=1)
     with api._no_autocast(q.device):
         if p.r_q == 1:
-            return api._attention(kept, q, *finish_gather())
+            return api._attention(kept, q, *kept_kv())
         plan = api._plan(p, q if metric is None else metric)
         q_merged = ops.merge(q, plan.token_to_row, plan.row_counts, p.backends["merge"])
-        y = api._attention(kept, q_merged, *finish_gather())
+        y = api._attention(kept, q_merged, *kept_kv())
         return ops.unmerge(y, plan.token_to_row, p.backends["unmerge"])
 
 

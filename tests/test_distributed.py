@@ -28,8 +28,11 @@ from spark3r_kernels.plan import merge_layout
 from spark3r_kernels.reference import kept_frames
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
-_DTYPES = {"float32": torch.float32, "float16": torch.float16}
-_ATOL = {"float32": 1e-5, "float16": 2e-3}
+_DTYPES = {"float32": torch.float32, "float16": torch.float16, "float64": torch.float64}
+_ATOL = {"float32": 1e-5, "float16": 2e-3, "float64": 1e-12}
+# Gradients vs autograd through the single-process reference, relative to the largest reference gradient: the
+# ranks' partial dk/dv are summed in another order than one process sums them.
+_GRAD_RTOL = {"float32": 2e-5, "float64": 1e-12}
 _DEADLINE_S = 150  # per spawn; a hang fails the tests instead of blocking CI
 
 
@@ -138,6 +141,10 @@ def _case(name, S, chunks, *, B=1, H=2, D=8, hw=(4, 4), special=1, dtype="float3
     return dict(name=name, S=S, chunks=chunks, B=B, H=H, D=D, hw=hw, special=special, dtype=dtype, expect=expect, **kw)
 
 
+def _grad_case(name, S, chunks, opts, *, dtype="float32", **kw):
+    return _case(name, S, chunks, kind="grad", dtype=dtype, opts=opts, **kw)
+
+
 CASES: dict[int, list[dict]] = {
     2: [
         _case("even_rkv_not_dividing_chunk_B2", 16, [(0, 8), (8, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
@@ -193,6 +200,73 @@ CASES: dict[int, list[dict]] = {
         ),
         _case(
             "precomputed_chunks", 16, [(0, 4), (4, 12)], B=2, frame_chunks=True, opts=dict(r_q=2, r_kv=3, group_size=4)
+        ),
+        # gradients of q, k, v on every rank vs autograd through the single-process reference
+        _grad_case("grad_uneven_chunks_B2", 16, [(0, 4), (4, 12)], dict(r_q=2, r_kv=3, group_size=4), B=2),
+        _grad_case(
+            "grad_float64_specials_strided",
+            12,
+            [(0, 4), (4, 8)],
+            dict(r_q=3, r_kv=2, group_size=4),
+            dtype="float64",
+            special=2,
+            hw=(4, 5),
+            strided=True,
+        ),
+        _grad_case(
+            # rank 0 holds frames [4, 16) (kept 6, 9, 12, 15), rank 1 frames [0, 4) (kept 0, 3)
+            "grad_ranks_not_in_frame_order_float64",
+            16,
+            [(4, 12), (0, 4)],
+            dict(r_q=2, r_kv=3, group_size=4),
+            dtype="float64",
+            B=2,
+        ),
+        _grad_case(
+            "grad_metric_without_gradient",
+            16,
+            [(0, 8), (8, 8)],
+            dict(r_q=5, r_kv=4, group_size=4, protect_first_frame=False),
+            metric=True,
+            special=5,
+        ),
+        _grad_case("grad_identity_rq1", 12, [(0, 4), (4, 8)], dict(r_q=1, r_kv=4, group_size=4)),
+        _grad_case(
+            "grad_split_group",
+            16,
+            [(0, 6), (6, 10)],
+            dict(r_q=2, r_kv=3, group_size=4, allow_split_groups=True),
+            expect="equal_split",
+        ),
+        _grad_case(
+            "grad_precomputed_chunks_k_only",
+            16,
+            [(0, 8), (8, 8)],
+            dict(r_q=2, r_kv=3, group_size=4),
+            frame_chunks=True,
+            requires_grad="k",
+        ),
+        # the fused Triton forward and backward (interpreter on CPU) on the gathered, token-major strided K/V
+        _grad_case(
+            "grad_triton_backend", 8, [(0, 4), (4, 4)], dict(r_q=2, r_kv=3, group_size=4), H=1, D=32, backend="triton"
+        ),
+        _grad_case(
+            "grad_ranks_disagree_on_requires_grad",
+            16,
+            [(0, 8), (8, 8)],
+            dict(r_q=2, r_kv=3, group_size=4),
+            rank_requires_grad={1: "q"},
+            expect="error",
+            error={0: "disagree on k or v requiring grad", 1: "disagree on k or v requiring grad"},
+        ),
+        _grad_case(
+            "grad_double_backward_refused",
+            8,
+            [(0, 4), (4, 4)],
+            dict(r_q=2, r_kv=3, group_size=4),
+            double_backward=True,
+            expect="error",
+            error={0: "differentiate twice|no autograd formula", 1: "differentiate twice|no autograd formula"},
         ),
         _case(
             "split_group_is_an_error",
@@ -271,6 +345,18 @@ CASES: dict[int, list[dict]] = {
     3: [
         _case("three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
         dict(name="all_gather_frames_uneven", kind="gather", chunks=[(5, 3), (0, 5), (8, 1)], expect="gathered"),
+        _grad_case("grad_three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], dict(r_q=2, r_kv=3, group_size=4), B=2),
+        _grad_case(
+            # r_kv=6 keeps frames 0, 6, 12, 18: rank 1 ([8, 12)) has none, its dk/dv are all zeros, and a merge
+            # group is cut by every boundary but the video's end (group_size=8)
+            "grad_rank_without_kept_frames_float64",
+            20,
+            [(0, 8), (8, 4), (12, 8)],
+            dict(r_q=3, r_kv=6, group_size=8, allow_split_groups=True),
+            dtype="float64",
+            expect="equal_split",
+            special=0,
+        ),
     ],
     4: [
         _case(
@@ -376,6 +462,87 @@ def _run_case(case, rank):
             backend="torch",
         )
         result["local_defaults_err"] = (alone.float() - ref.float()).abs().max().item()
+    return result
+
+
+def _leaf(x: torch.Tensor, grad: bool, strided: bool) -> torch.Tensor:
+    """A leaf copy of ``x`` (B, H, N, D); ``strided``: in (B, N, H, D) memory, as a fused qkv linear gives."""
+    x = x.detach()
+    x = x.transpose(1, 2).contiguous().transpose(1, 2) if strided else x.clone()
+    return x.requires_grad_(grad)
+
+
+def _run_grad_case(case, rank):
+    """Local q, k, v leaves -> distributed asym_sdpa -> (out * w).sum() backward, vs autograd through the
+    single-process reference on all frames of the same loss summed over the ranks."""
+    import torch.distributed as dist
+
+    q, k, v, metric, P = _inputs(case)
+    offset, count = case["chunks"][rank]
+    sl = slice(offset * P, (offset + count) * P)
+    wanted = case.get("rank_requires_grad", {}).get(rank, case.get("requires_grad", "qkv"))
+    strided = case.get("strided", False)
+    local = [_leaf(t[:, :, sl], name in wanted, strided) for name, t in zip("qkv", (q, k, v), strict=True)]
+    local_metric = None if metric is None else metric[:, sl].clone().requires_grad_()
+    weight = torch.randn(q.shape, generator=torch.Generator().manual_seed(5), dtype=torch.float64).to(q.dtype)
+    chunks = sk.distributed.frame_chunks(count, offset) if case.get("frame_chunks") else None
+    try:
+        out = sk.distributed.asym_sdpa(
+            *local,
+            num_frames=count,
+            frame_offset=offset,
+            chunks=chunks,
+            patch_hw=case["hw"],
+            num_special=case["special"],
+            metric=local_metric,
+            backend=case.get("backend", "torch"),
+            **case["opts"],
+        )
+        loss = (out * weight[:, :, sl]).sum()
+        if case.get("double_backward"):
+            grads = torch.autograd.grad(loss, local, create_graph=True)
+            sum(g.square().sum() for g in grads).backward()
+        else:
+            loss.backward()
+    except (ValueError, TypeError, RuntimeError) as exc:
+        return {"status": "raised", "type": type(exc).__name__, "message": str(exc)}
+    finally:
+        dist.barrier()
+
+    full = [_leaf(t, name in wanted, False) for name, t in zip("qkv", (q, k, v), strict=True)]
+    if case["expect"] == "equal_split":
+        parts = sorted(case["chunks"])
+        ref = torch.cat([_split_reference(case, *full, P, o, n) for o, n in parts], dim=2)
+    else:
+        ref = _single_process(case, *full, metric)
+    (ref * weight).sum().backward()
+    result = {
+        "status": "ok",
+        "max_err": (out.double() - ref[:, :, sl].double()).abs().max().item(),
+        "metric_grad_is_none": local_metric is None or local_metric.grad is None,
+    }
+    for name, mine, whole in zip("qkv", local, full, strict=True):
+        if name not in wanted:
+            result[f"d{name}"] = {"none": mine.grad is None}
+            continue
+        want = whole.grad[:, :, sl]
+        g = mine.grad
+        result[f"d{name}"] = {
+            "none": g is None,
+            "shape_ok": g is not None and g.shape == want.shape and g.dtype == want.dtype,
+            "finite": g is not None and bool(torch.isfinite(g).all()),
+            "rel_err": float("inf") if g is None else ((g - want).abs().max() / whole.grad.abs().max()).item(),
+            # frames f % r_kv != 0 get exactly zero (k, v)
+            "pruned_nonzero": 0
+            if g is None or name == "q"
+            else int(
+                g.unflatten(2, (count, P))[:, :, [f - offset for f in range(offset, offset + count)
+                                                  if f % case["opts"]["r_kv"]]].count_nonzero()  # fmt: skip
+            ),
+            # the check can fail: the reference gradient is nonzero (k, v: where this rank has a kept frame)
+            "ref_nonzero": bool(want.abs().max() > 0)
+            or (name != "q" and not kept_frame_count(offset, count, case["opts"]["r_kv"])),
+        }
     return result
 
 
@@ -548,7 +715,8 @@ def _worker(rank, world, port, cases, outdir):
     try:
         for case in cases:
             try:
-                run = {"model": _run_model_case, "gather": _run_gather_case}.get(case.get("kind"), _run_case)
+                kinds = {"model": _run_model_case, "gather": _run_gather_case, "grad": _run_grad_case}
+                run = kinds.get(case.get("kind"), _run_case)
                 results[case["name"]] = run(case, rank)
             except Exception:  # recorded, so that one broken case does not hide the others
                 results[case["name"]] = {"status": "crashed", "traceback": traceback.format_exc()}
@@ -623,6 +791,9 @@ def test_distributed_case(spawned, world, case):
         if case["expect"] == "gathered":
             assert res["equal"], f"rank {rank}: {res}"
             continue
+        if case.get("kind") == "grad":
+            _check_grads(case, rank, res)
+            continue
         assert res["shape_ok"] and res["finite"], f"rank {rank}: {res}"
         if case.get("kind") == "model":
             # frame-wise layers run on fewer frames than in the single-process model: GEMM rounding differs
@@ -634,3 +805,18 @@ def test_distributed_case(spawned, world, case):
         assert res["max_err"] <= tol, f"rank {rank}: max error {res['max_err']:.3e}"
         if case.get("differs_from_local"):
             assert res["local_defaults_err"] > 100 * _ATOL[case["dtype"]], "the case does not tell global from local"
+
+
+def _check_grads(case, rank, res):
+    assert res["max_err"] <= _ATOL[case["dtype"]], f"rank {rank}: forward max error {res['max_err']:.3e}"
+    assert res["metric_grad_is_none"], f"rank {rank}: the metric got a gradient (the plan is a constant)"
+    wanted = case.get("requires_grad", "qkv")
+    for name in "qkv":
+        g = res[f"d{name}"]
+        if name not in wanted:
+            assert g["none"], f"rank {rank}: d{name} computed although {name} does not require grad"
+            continue
+        assert not g["none"] and g["shape_ok"] and g["finite"], f"rank {rank}: d{name} {g}"
+        assert g["rel_err"] <= _GRAD_RTOL[case["dtype"]], f"rank {rank}: d{name} relative error {g['rel_err']:.3e}"
+        assert g["pruned_nonzero"] == 0, f"rank {rank}: d{name} is not zero on the pruned frames"
+        assert g["ref_nonzero"], f"rank {rank}: the reference d{name} is zero (the case tests nothing)"
