@@ -345,7 +345,9 @@ CASES: dict[int, list[dict]] = {
     3: [
         _case("three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
         dict(name="all_gather_frames_uneven", kind="gather", chunks=[(5, 3), (0, 5), (8, 1)], expect="gathered"),
-        _grad_case("grad_three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], dict(r_q=2, r_kv=3, group_size=4), B=2),
+        _grad_case(
+            "grad_three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], dict(r_q=2, r_kv=3, group_size=4), B=2
+        ),
         _grad_case(
             # r_kv=6 keeps frames 0, 6, 12, 18: rank 1 ([8, 12)) has none, its dk/dv are all zeros, and a merge
             # group is cut by every boundary but the video's end (group_size=8)
@@ -521,6 +523,7 @@ def _run_grad_case(case, rank):
         "max_err": (out.double() - ref[:, :, sl].double()).abs().max().item(),
         "metric_grad_is_none": local_metric is None or local_metric.grad is None,
     }
+    pruned = [f - offset for f in range(offset, offset + count) if f % case["opts"]["r_kv"]]
     for name, mine, whole in zip("qkv", local, full, strict=True):
         if name not in wanted:
             result[f"d{name}"] = {"none": mine.grad is None}
@@ -535,10 +538,7 @@ def _run_grad_case(case, rank):
             # frames f % r_kv != 0 get exactly zero (k, v)
             "pruned_nonzero": 0
             if g is None or name == "q"
-            else int(
-                g.unflatten(2, (count, P))[:, :, [f - offset for f in range(offset, offset + count)
-                                                  if f % case["opts"]["r_kv"]]].count_nonzero()  # fmt: skip
-            ),
+            else int(g.unflatten(2, (count, P))[:, :, pruned].count_nonzero()),
             # the check can fail: the reference gradient is nonzero (k, v: where this rank has a kept frame)
             "ref_nonzero": bool(want.abs().max() > 0)
             or (name != "q" and not kept_frame_count(offset, count, case["opts"]["r_kv"])),
