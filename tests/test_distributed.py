@@ -333,6 +333,8 @@ CASES: dict[int, list[dict]] = {
             error={0: "cannot run frame-parallel.*is_causal", 1: "cannot run frame-parallel"},
         ),
         dict(name="da3_small_frame_parallel", kind="model", model="da3", expect="equal"),
+        dict(name="vggt_tree_frame_parallel_training", kind="model_train", model="vggt", expect="equal"),
+        dict(name="da3_small_frame_parallel_training", kind="model_train", model="da3", expect="equal"),
         dict(
             name="da3_reference_choice_refused",
             kind="model",
@@ -688,6 +690,63 @@ def _run_model_case(case, rank):
     }
 
 
+def _run_model_train_case(case, rank):
+    """Frame-parallel training step: each rank's loss covers its frames, the parameters' gradients summed over
+    the ranks (what DDP does) must equal the single-process accelerated model's on the whole video."""
+    import torch.distributed as dist
+
+    from spark3r_kernels.integrations import accelerate
+    from spark3r_kernels.integrations.frame_parallel import accelerate_frame_parallel
+
+    if case["model"] == "da3":
+        try:
+            import depth_anything_3  # noqa: F401
+        except ImportError:
+            return {"status": "skipped", "reason": "depth_anything_3 not installed (.ci/install_models.sh)"}
+    family = "da3" if case["model"] == "da3" else "vggt"
+    model, images, preset, chunks, opts, _ = _build(case["model"])
+    model.train()
+    opts = dict(opts, r_q=2, r_kv=2, backend="torch")
+    call = {} if family == "vggt" else {"ref_view_strategy": "first"}
+    offset, count = chunks[rank]
+    S = images.shape[1]
+
+    def loss_of(out: list[torch.Tensor], frames: slice) -> torch.Tensor:
+        # a weighted sum over frames (output i: (B, S, ...)), so the whole video's loss is the sum of the ranks'
+        def weight(i: int, t: torch.Tensor) -> torch.Tensor:
+            return torch.randn(t.shape[0], S, *t.shape[2:], generator=torch.Generator().manual_seed(i))[:, frames]
+
+        return sum((t * weight(i, t)).sum() for i, t in enumerate(out))
+
+    params = dict(model.named_parameters())
+    with accelerate_frame_parallel(model, preset, adapter=family, frame_offset=offset, **opts) as handle:
+        loss_of(_outputs(model(images[:, offset : offset + count], **call)), slice(offset, offset + count)).backward()
+        layers = handle.stats.total_asym
+    grads = {}
+    for name, p in params.items():  # the same order on every rank: one all_reduce each
+        g = torch.zeros_like(p) if p.grad is None else p.grad.clone()
+        dist.all_reduce(g)
+        grads[name] = g
+    model.zero_grad(set_to_none=True)
+    with accelerate(model, preset, adapter=family, **opts):
+        loss_of(_outputs(model(images, **call)), slice(None)).backward()
+    errors = {
+        name: ((grads[name] - p.grad).abs().max() / p.grad.abs().max()).item()
+        for name, p in params.items()
+        if p.grad is not None and p.grad.abs().max() > 1e-6
+    }
+    worst = max(errors, key=errors.get)
+    return {
+        "status": "ok",
+        "training": model.training,
+        "asym_layers": layers,
+        "with_grad": len(errors),
+        "missing": sorted(n for n, p in params.items() if (p.grad is None) != (grads[n].abs().max() == 0)),
+        "worst": worst,
+        "rel_err": errors[worst],
+    }
+
+
 def _run_gather_case(case, rank):
     """all_gather_frames of (B, S_local, 2) tensors whose entries name (global frame, rank)."""
     offset, count = case["chunks"][rank]
@@ -716,6 +775,7 @@ def _worker(rank, world, port, cases, outdir):
         for case in cases:
             try:
                 kinds = {"model": _run_model_case, "gather": _run_gather_case, "grad": _run_grad_case}
+                kinds["model_train"] = _run_model_train_case
                 run = kinds.get(case.get("kind"), _run_case)
                 results[case["name"]] = run(case, rank)
             except Exception:  # recorded, so that one broken case does not hide the others
@@ -793,6 +853,11 @@ def test_distributed_case(spawned, world, case):
             continue
         if case.get("kind") == "grad":
             _check_grads(case, rank, res)
+            continue
+        if case.get("kind") == "model_train":
+            assert res["training"] and res["asym_layers"] > 0 and res["with_grad"] > 10, f"rank {rank}: {res}"
+            assert not res["missing"], f"rank {rank}: gradients missing or extra: {res['missing']}"
+            assert res["rel_err"] <= 1e-4, f"rank {rank}: {res['worst']} relative error {res['rel_err']:.3e}"
             continue
         assert res["shape_ok"] and res["finite"], f"rank {rank}: {res}"
         if case.get("kind") == "model":

@@ -153,23 +153,24 @@ def _root_of(handle: FrameParallelHandle, attr: str) -> nn.Module | None:
 
 def _vggt_install(handle: FrameParallelHandle) -> list:
     agg = handle.layout.input_module
-    tokens = [
-        p
+    names = [
+        name
         for name in ("camera_token", "register_token")
         if isinstance(p := getattr(agg, name, None), torch.Tensor) and p.dim() >= 2 and p.shape[1] == 2
     ]
-    saved: list[tuple[torch.Tensor, torch.Tensor]] = []
 
     def pre(module, args):
         if handle.frame_offset > 0:  # global frame 0 is elsewhere: all frames here are "other" frames
-            for p in tokens:
-                saved.append((p, p.data))
-                p.data = p.data[:, 1:2].expand_as(p.data).clone()
+            for name in names:
+                p = getattr(module, name)
+                # An instance attribute shadows the parameter (nn.Module looks parameters up only when normal
+                # lookup fails) for this forward: slot 1 in both slots, as a differentiable view, so that in
+                # training the gradient of every frame here reaches slot 1, where the whole-video run puts it.
+                module.__dict__[name] = p[:, 1:2].expand_as(p)
 
     def post(module, args, output):
-        while saved:
-            p, data = saved.pop()
-            p.data = data
+        for name in names:
+            module.__dict__.pop(name, None)
 
     hooks = [agg.register_forward_pre_hook(pre), agg.register_forward_hook(post, always_call=True)]
     root = _root_of(handle, "aggregator")
