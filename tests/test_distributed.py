@@ -8,6 +8,7 @@ Inputs are video-like (spark3r_kernels.synthetic), small enough for 2 CPU cores.
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import os
 import re
@@ -334,6 +335,13 @@ CASES: dict[int, list[dict]] = {
         ),
         dict(name="da3_small_frame_parallel", kind="model", model="da3", expect="equal"),
         dict(name="vggt_tree_frame_parallel_training", kind="model_train", model="vggt", expect="equal"),
+        dict(
+            name="vggt_tree_frame_parallel_training_checkpointed",
+            kind="model_train",
+            model="vggt",
+            checkpoint=True,
+            expect="equal",
+        ),
         dict(name="da3_small_frame_parallel_training", kind="model_train", model="da3", expect="equal"),
         dict(
             name="da3_reference_choice_refused",
@@ -718,10 +726,17 @@ def _run_model_train_case(case, rank):
 
         return sum((t * weight(i, t)).sum() for i, t in enumerate(out))
 
+    if case.get("checkpoint"):
+        from torch.utils.checkpoint import checkpoint
+
+        # activation checkpointing of the global blocks: the backward recomputes them, all-gather included
+        for block in model.aggregator.global_blocks:
+            block.forward = functools.partial(checkpoint, block.forward, use_reentrant=False)
     params = dict(model.named_parameters())
     with accelerate_frame_parallel(model, preset, adapter=family, frame_offset=offset, **opts) as handle:
         loss_of(_outputs(model(images[:, offset : offset + count], **call)), slice(offset, offset + count)).backward()
         layers = handle.stats.total_asym
+        recomputed = handle.stats.recomputed
     grads = {}
     for name, p in params.items():  # the same order on every rank: one all_reduce each
         g = torch.zeros_like(p) if p.grad is None else p.grad.clone()
@@ -740,6 +755,7 @@ def _run_model_train_case(case, rank):
         "status": "ok",
         "training": model.training,
         "asym_layers": layers,
+        "recomputed": recomputed,
         "with_grad": len(errors),
         "missing": sorted(n for n, p in params.items() if (p.grad is None) != (grads[n].abs().max() == 0)),
         "worst": worst,
@@ -857,6 +873,7 @@ def test_distributed_case(spawned, world, case):
         if case.get("kind") == "model_train":
             assert res["training"] and res["asym_layers"] > 0 and res["with_grad"] > 10, f"rank {rank}: {res}"
             assert not res["missing"], f"rank {rank}: gradients missing or extra: {res['missing']}"
+            assert res["recomputed"] == (3 if case.get("checkpoint") else 0), f"rank {rank}: {res}"
             assert res["rel_err"] <= 1e-4, f"rank {rank}: {res['worst']} relative error {res['rel_err']:.3e}"
             continue
         assert res["shape_ok"] and res["finite"], f"rank {rank}: {res}"

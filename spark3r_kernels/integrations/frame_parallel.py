@@ -11,6 +11,13 @@ tile the video; chunk boundaries at multiples of ``group_size`` keep query mergi
 rank's output equal to the single-process accelerated model's output on those frames. One small all-gather
 of chunk sizes runs per forward (not per layer). Set ``handle.frame_offset`` before a forward on another chunk.
 
+Training (``model.train()``, autograd on) works: the global layers' backward returns the gradients of the kept
+K/V each rank received to their owners (:func:`spark3r_kernels.distributed.asym_sdpa`). Each rank's loss covers
+its own frames, so the parameters' gradients must be summed (or averaged) over the group, as DDP does; the sum
+equals the single-process accelerated model's gradient of the whole video's loss (the sum of the ranks'). Every
+rank must run the backward (it is a collective). Activation checkpointing of the global blocks works: the
+recomputation reuses the forward's chunk layout and re-runs the K/V all-gather inside the backward.
+
 Besides the global layers, models exchange other things across frames. Each adapter's policy states them and
 handles them, or refuses with a clear error (see :data:`POLICIES` and each policy's ``crosses_frames``):
 
