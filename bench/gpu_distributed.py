@@ -17,6 +17,13 @@ Check the script itself on a CPU first (gloo, 2 processes, tiny shapes):
    ``sk.asym_sdpa`` on all S frames (world size 1). Scaling efficiency = T_single / (W * T_total).
    (triton.testing.do_bench is not used: its rep count is chosen per rank, and a collective that one rank
    runs more often than another hangs.)
+3. Training (``--train-frames``, default S=1000; ``--no-backward`` skips it): gradient equality at the check
+   shape (dq, dk, dv of ``(out * w).sum()`` on each rank vs the single-GPU op's, restricted to the rank's
+   frames, and both vs an fp32 yardstick: the same plan, torch merge/unmerge and SDPA's own backward on the
+   kept frames; errors relative to the gradient's largest entry, passing by the forward's rule
+   |dist-single| <= max(2 |single-fp32|, 1e-2)), and a timing row of
+   forward+backward per global layer (``train`` = the distributed op with ``chunks``, ``single`` = ``sk.asym_sdpa``
+   on all S frames at W=1; ``torch.autograd.grad`` w.r.t. packed q, k, v views).
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ import torch.multiprocessing as mp
 
 import spark3r_kernels as sk
 from spark3r_kernels.backends import BACKENDS
+from spark3r_kernels.reference import kept_frames
 from spark3r_kernels.synthetic import video_like_qkv
 
 # NVLink multicast stays off on the lent machines (KINDS.md); set before NCCL starts in the children.
@@ -150,6 +158,63 @@ def equality(rank, world, device, cfg, log):
             f"max|dist-fp32| {row['err_vs_fp32']:.3e} (single-fp32 {row['single_err_vs_fp32']:.3e})"
         )
     del q, k, v, single, ref32
+    if cfg["backward"]:
+        rows += grad_equality(rank, world, device, cfg, layouts, log)
+    return rows
+
+
+def _grads_of(fn, leaves, weight):
+    """``d (fn(*leaves) * weight).sum() / d leaves`` (no accumulation into ``.grad``)."""
+    out = fn(*leaves)
+    return torch.autograd.grad(out, leaves, weight.to(out.dtype))
+
+
+def grad_equality(rank, world, device, cfg, layouts, log) -> list[dict]:
+    """dq, dk, dv of the distributed op on each rank vs the single-GPU op's on the rank's frames (same backend)
+    and vs an fp32 yardstick (same plan; torch merge/unmerge and SDPA's own backward on the kept frames)."""
+    H, D, P, dtype, special = cfg["H"], cfg["D"], cfg["P"], cfg["dtype"], cfg["special"]
+    S, backend = cfg["check_frames"], cfg["backend"]
+    opts = dict(r_q=2, r_kv=4, group_size=G, num_special=special)
+    q, k, v = (t.detach().requires_grad_() for t in video_like_qkv(1, H, S, P, D, device=device, dtype=dtype, seed=3))
+    weight = torch.randn(q.shape, generator=torch.Generator(device=device).manual_seed(4), device=device)
+    single = _grads_of(lambda *t: sk.asym_sdpa(*t, num_frames=S, backend=backend, **opts), (q, k, v), weight)
+    plan = sk.plan_merge(q.detach(), num_frames=S, r_q=2, group_size=G, num_special=special, backend=backend)
+
+    def fp32(q32, k32, v32):
+        kept = [kept_frames(t, S, 4) for t in (k32, v32)]
+        y = torch.nn.functional.scaled_dot_product_attention(sk.merge(q32, plan, backend="torch"), *kept)
+        return sk.unmerge(y, plan, backend="torch")
+
+    ref = _grads_of(fp32, tuple(t.detach().float().requires_grad_() for t in (q, k, v)), weight)
+    rows = []
+    for name, chunks in layouts.items():
+        if chunks is None or world > S // G:
+            continue
+        off, n = chunks[rank]
+        sl = slice(off * P, (off + n) * P)
+        mine = tuple(t.detach()[:, :, sl].clone().requires_grad_() for t in (q, k, v))
+
+        def dist_op(*t, n=n, off=off):
+            return sk.distributed.asym_sdpa(*t, num_frames=n, frame_offset=off, backend=backend, **opts)
+
+        got = _grads_of(dist_op, mine, weight[:, :, sl])
+        row = dict(layout=f"{name} grad", chunks=chunks, finite=True, err_vs_single=0.0, err_vs_fp32=0.0)
+        row["single_err_vs_fp32"] = 0.0
+        for g, s1, r32 in zip(got, single, ref, strict=True):
+            scale = r32.abs().max().item()  # the same on every rank (the whole video's gradient)
+            s1, r32 = s1[:, :, sl].float(), r32[:, :, sl]
+            row["err_vs_single"] = max(row["err_vs_single"], (g.float() - s1).abs().max().item() / scale)
+            row["err_vs_fp32"] = max(row["err_vs_fp32"], (g.float() - r32).abs().max().item() / scale)
+            row["single_err_vs_fp32"] = max(row["single_err_vs_fp32"], (s1 - r32).abs().max().item() / scale)
+            row["finite"] &= bool(torch.isfinite(g).all())
+        for key in ("err_vs_single", "err_vs_fp32", "single_err_vs_fp32"):
+            row[key] = max_over_ranks(row[key], device)
+        row["finite"] = bool(max_over_ranks(float(not row["finite"]), device) == 0)
+        rows.append(row)
+        log(
+            f"[grad W={world}] {name} {chunks}: max|dist-single|/scale {row['err_vs_single']:.3e}, "
+            f"max|dist-fp32|/scale {row['err_vs_fp32']:.3e} (single-fp32 {row['single_err_vs_fp32']:.3e})"
+        )
     return rows
 
 
@@ -205,9 +270,33 @@ def time_frames(S, rank, world, device, cfg, log) -> dict:
 
         row["local_ms"] = max_over_ranks(timed(local, device, iters, warmup, True), device)
     row["gathered_MB"] = k_kept.numel() * k_kept.element_size() * 2 / 1e6
+    if cfg["backward"] and S in cfg["train_frames"]:
+        # forward + backward: gradients w.r.t. the packed q, k, v views (leaves sharing the packed buffer)
+        leaves = tuple(t.detach().requires_grad_() for t in (q, k, v))
+        grad_out = torch.randn(q.shape, generator=torch.Generator(device=device).manual_seed(rank), device=device)
+        grad_out = grad_out.to(dtype)
+
+        def train(op):
+            return lambda: torch.autograd.grad(op(*leaves), leaves, grad_out)
+
+        def dist_op(*t):
+            return sk.distributed.asym_sdpa(
+                *t, num_frames=n, frame_offset=off, chunks=chunks, num_special=special, backend=backend
+            )
+
+        if world == 1:
+
+            def single_op(*t):
+                return sk.asym_sdpa(*t, num_frames=S, num_special=special, backend=backend)
+
+            row["single_train_ms"] = timed(train(single_op), device, iters, warmup, False)
+        row["train_ms"] = max_over_ranks(timed(train(dist_op), device, iters, warmup, True), device)
     peak = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else 0.0
     row["peak_GiB"] = max_over_ranks(peak, device)
     extra = f", single {row['single_ms']:.2f} ms" if world == 1 else ""
+    if "train_ms" in row:
+        extra += f", forward+backward {row['train_ms']:.2f} ms"
+        extra += f" (single {row['single_train_ms']:.2f} ms)" if world == 1 else ""
     log(
         f"[time W={world}] S={S}: total {row['total_ms']:.2f} ms, gather {row['gather_ms']:.2f} ms, "
         f"local {row['local_ms']:.2f} ms{extra}"
@@ -274,6 +363,8 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--backend", default="auto", choices=BACKENDS)
     ap.add_argument("--check-only", action="store_true")
+    ap.add_argument("--train-frames", type=int, nargs="*", default=[1000], help="S of the forward+backward rows")
+    ap.add_argument("--no-backward", action="store_true", help="skip the gradient check and training rows")
     ap.add_argument("--cpu-dry-run", action="store_true", help="gloo, 2 CPU processes, tiny shapes")
     args = ap.parse_args()
 
@@ -293,12 +384,15 @@ def main() -> int:
         check_only=args.check_only,
         check_single=False,
         timeout_s=600,
+        backward=not args.no_backward,
+        train_frames=args.train_frames,
     )
     worlds = args.worlds
     if cpu:
         cfg.update(
             H=2, D=8, P=1 + 4 * 4, special=1, dtype=torch.float32, frames=[120, 240], iters=2, warmup=1, check_frames=80
         )
+        cfg["train_frames"] = [120]
         cfg["backend"] = "torch" if args.backend == "auto" else args.backend
         worlds = [w for w in worlds if w <= 2]
     else:
@@ -343,6 +437,22 @@ def main() -> int:
                 f"{row['peak_GiB']:5.1f}"
             )
     print("  (gather = sk.distributed.gather_kept_kv: packing + all-gather + compaction; nccl = the bare collective)")
+    single_train = {
+        row["S"]: row["single_train_ms"] for res in results for row in res.get("timing", []) if "single_train_ms" in row
+    }
+    if single_train:
+        print("\nforward+backward per global layer (ms, median per rank, max over ranks; grads of packed q, k, v)")
+        print(f"  {'card':22s} {'S':>5s} {'W':>2s} {'train':>9s} {'single':>9s} {'speedup':>8s} {'effic.':>7s}")
+        for res in results:
+            for row in res.get("timing", []):
+                if "train_ms" not in row:
+                    continue
+                base = single_train.get(row["S"])
+                sp = base / row["train_ms"] if base else float("nan")
+                print(
+                    f"  {res['device'][:22]:22s} {row['S']:5d} {row['world']:2d} {row['train_ms']:9.2f} "
+                    f"{base or float('nan'):9.2f} {sp:8.2f} {sp / row['world']:7.2f}"
+                )
     for res in results:
         for row in res.get("timing", []):
             base = single.get(row["S"])
