@@ -251,12 +251,10 @@ def _start_gather(k, v, chunks: FrameChunks, r_kv: int, group, async_op: bool):
     ``finish`` makes the current stream wait for it, without a host sync).
     """
     B, H, N, D = k.shape
-    n_loc = chunks.local_frames
-    P = N // n_loc
+    P = N // chunks.local_frames
     world = chunks.world_size
     kept = chunks.kept_counts(r_kv)
     n_max = max(kept)
-    first = -(-chunks.frame_offset // r_kv) * r_kv - chunks.frame_offset  # first kept local frame
     # Token-major (token, k|v, B, H, D): the gathered buffer is then already (B, H, tokens, D) through a
     # strided view, so no copy is needed after the collective when every rank sends the same count.
     send = torch.empty(n_max * P, 2, B, H, D, dtype=k.dtype, device=k.device)
@@ -265,7 +263,7 @@ def _start_gather(k, v, chunks: FrameChunks, r_kv: int, group, async_op: bool):
         dst = send[: mine * P].view(mine, P, 2, B, H, D)
         for i, x in enumerate((k, v)):
             # detached: the gradient goes back through _KeptKV's backward, not through this copy
-            dst[:, :, i].copy_(x.detach().unflatten(2, (n_loc, P))[:, :, first::r_kv].permute(2, 3, 0, 1, 4))
+            dst[:, :, i].copy_(_local_kept(x.detach(), chunks, r_kv).permute(2, 3, 0, 1, 4))
     recv = torch.empty(world * n_max * P, 2, B, H, D, dtype=k.dtype, device=k.device)
     work = _all_gather_flat(recv, send, group, async_op=async_op)
     order = tuple(sorted(range(world), key=lambda r: chunks.offsets[r]))
@@ -316,12 +314,9 @@ def _return_kept_grads(
     The gradients keep their dtype on the wire (the forward's K/V traffic, as DDP reduces gradients).
     """
     B, H, _, D = dk_kept.shape
-    n_loc = chunks.local_frames
-    P = num_tokens // n_loc
-    world = chunks.world_size
-    kept = chunks.kept_counts(r_kv)
-    n_max = max(kept)
-    rows = n_max * P
+    P = num_tokens // chunks.local_frames
+    world, kept = chunks.world_size, chunks.kept_counts(r_kv)
+    rows = max(kept) * P
     # Rank-major (rank, k|v, B, H, rows, D): reduce-scatter hands slot r to rank r; each slot is rank r's kept
     # frames in order, padded to the largest count (the padding's sums are discarded by the owner).
     send = torch.empty(world, 2, B, H, rows, D, dtype=dk_kept.dtype, device=dk_kept.device)
@@ -339,10 +334,17 @@ def _return_kept_grads(
     dv = torch.zeros_like(dk)
     mine = kept[chunks.rank]
     if mine:
-        first = -(-chunks.frame_offset // r_kv) * r_kv - chunks.frame_offset  # first kept local frame
         for i, g in enumerate((dk, dv)):
-            g.unflatten(2, (n_loc, P))[:, :, first::r_kv].copy_(recv[i, :, :, : mine * P].unflatten(2, (mine, P)))
+            _local_kept(g, chunks, r_kv).copy_(recv[i, :, :, : mine * P].unflatten(2, (mine, P)))
     return dk, dv
+
+
+def _local_kept(x: torch.Tensor, chunks: FrameChunks, r_kv: int) -> torch.Tensor:
+    """The kept frames (``f % r_kv == 0``, global ``f``) of this rank's x (B, H, N_local, D), as a strided view
+    (B, H, kept frames, P, D)."""
+    n_loc = chunks.local_frames
+    first = -(-chunks.frame_offset // r_kv) * r_kv - chunks.frame_offset  # first kept local frame
+    return x.unflatten(2, (n_loc, x.shape[2] // n_loc))[:, :, first::r_kv]
 
 
 def all_gather_frames(x: torch.Tensor, *, chunks: FrameChunks, dim: int = 1, group=None) -> torch.Tensor:

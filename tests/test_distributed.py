@@ -142,8 +142,43 @@ def _case(name, S, chunks, *, B=1, H=2, D=8, hw=(4, 4), special=1, dtype="float3
     return dict(name=name, S=S, chunks=chunks, B=B, H=H, D=D, hw=hw, special=special, dtype=dtype, expect=expect, **kw)
 
 
-def _grad_case(name, S, chunks, opts, *, dtype="float32", **kw):
-    return _case(name, S, chunks, kind="grad", dtype=dtype, opts=opts, **kw)
+_GRAD_OPTS = dict(r_q=2, r_kv=3, group_size=4)
+
+
+def _grad_case(name, S, chunks, opts=_GRAD_OPTS, **kw):
+    return _case(name, S, chunks, kind="grad", opts=opts, **kw)
+
+
+# Gradients of q, k, v on every rank vs autograd through the single-process reference (one line a case).
+# fmt: off
+GRAD_CASES_2 = [
+    _grad_case("grad_uneven_chunks_B2", 16, [(0, 4), (4, 12)], B=2),
+    _grad_case("grad_float64_specials_strided", 12, [(0, 4), (4, 8)], dict(r_q=3, r_kv=2, group_size=4),
+               dtype="float64", special=2, hw=(4, 5), strided=True),
+    # rank 0 holds frames [4, 16) (kept 6, 9, 12, 15), rank 1 frames [0, 4) (kept 0, 3)
+    _grad_case("grad_ranks_not_in_frame_order_float64", 16, [(4, 12), (0, 4)], dtype="float64", B=2),
+    _grad_case("grad_metric_without_gradient", 16, [(0, 8), (8, 8)],
+               dict(r_q=5, r_kv=4, group_size=4, protect_first_frame=False), metric=True, special=5),
+    _grad_case("grad_identity_rq1", 12, [(0, 4), (4, 8)], dict(r_q=1, r_kv=4, group_size=4)),
+    _grad_case("grad_split_group", 16, [(0, 6), (6, 10)], dict(_GRAD_OPTS, allow_split_groups=True),
+               expect="equal_split"),
+    _grad_case("grad_precomputed_chunks_k_only", 16, [(0, 8), (8, 8)], frame_chunks=True, requires_grad="k"),
+    # the fused Triton forward and backward (interpreter on CPU) on the gathered, token-major strided K/V
+    _grad_case("grad_triton_backend", 8, [(0, 4), (4, 4)], H=1, D=32, backend="triton"),
+    _grad_case("grad_ranks_disagree_on_requires_grad", 16, [(0, 8), (8, 8)], rank_requires_grad={1: "q"},
+               expect="error", error=dict.fromkeys((0, 1), "disagree on k or v requiring grad")),
+    _grad_case("grad_double_backward_refused", 8, [(0, 4), (4, 4)], double_backward=True, expect="error",
+               error=dict.fromkeys((0, 1), "differentiate twice|no autograd formula")),
+]
+GRAD_CASES_3 = [
+    _grad_case("grad_three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2),
+    # r_kv=6 keeps frames 0, 6, 12, 18: rank 1 ([8, 12)) has none, its dk/dv are all zeros, and a merge group is
+    # cut by every boundary but the video's end (group_size=8)
+    _grad_case("grad_rank_without_kept_frames_float64", 20, [(0, 8), (8, 4), (12, 8)],
+               dict(r_q=3, r_kv=6, group_size=8, allow_split_groups=True), dtype="float64", expect="equal_split",
+               special=0),
+]
+# fmt: on
 
 
 CASES: dict[int, list[dict]] = {
@@ -202,73 +237,7 @@ CASES: dict[int, list[dict]] = {
         _case(
             "precomputed_chunks", 16, [(0, 4), (4, 12)], B=2, frame_chunks=True, opts=dict(r_q=2, r_kv=3, group_size=4)
         ),
-        # gradients of q, k, v on every rank vs autograd through the single-process reference
-        _grad_case("grad_uneven_chunks_B2", 16, [(0, 4), (4, 12)], dict(r_q=2, r_kv=3, group_size=4), B=2),
-        _grad_case(
-            "grad_float64_specials_strided",
-            12,
-            [(0, 4), (4, 8)],
-            dict(r_q=3, r_kv=2, group_size=4),
-            dtype="float64",
-            special=2,
-            hw=(4, 5),
-            strided=True,
-        ),
-        _grad_case(
-            # rank 0 holds frames [4, 16) (kept 6, 9, 12, 15), rank 1 frames [0, 4) (kept 0, 3)
-            "grad_ranks_not_in_frame_order_float64",
-            16,
-            [(4, 12), (0, 4)],
-            dict(r_q=2, r_kv=3, group_size=4),
-            dtype="float64",
-            B=2,
-        ),
-        _grad_case(
-            "grad_metric_without_gradient",
-            16,
-            [(0, 8), (8, 8)],
-            dict(r_q=5, r_kv=4, group_size=4, protect_first_frame=False),
-            metric=True,
-            special=5,
-        ),
-        _grad_case("grad_identity_rq1", 12, [(0, 4), (4, 8)], dict(r_q=1, r_kv=4, group_size=4)),
-        _grad_case(
-            "grad_split_group",
-            16,
-            [(0, 6), (6, 10)],
-            dict(r_q=2, r_kv=3, group_size=4, allow_split_groups=True),
-            expect="equal_split",
-        ),
-        _grad_case(
-            "grad_precomputed_chunks_k_only",
-            16,
-            [(0, 8), (8, 8)],
-            dict(r_q=2, r_kv=3, group_size=4),
-            frame_chunks=True,
-            requires_grad="k",
-        ),
-        # the fused Triton forward and backward (interpreter on CPU) on the gathered, token-major strided K/V
-        _grad_case(
-            "grad_triton_backend", 8, [(0, 4), (4, 4)], dict(r_q=2, r_kv=3, group_size=4), H=1, D=32, backend="triton"
-        ),
-        _grad_case(
-            "grad_ranks_disagree_on_requires_grad",
-            16,
-            [(0, 8), (8, 8)],
-            dict(r_q=2, r_kv=3, group_size=4),
-            rank_requires_grad={1: "q"},
-            expect="error",
-            error={0: "disagree on k or v requiring grad", 1: "disagree on k or v requiring grad"},
-        ),
-        _grad_case(
-            "grad_double_backward_refused",
-            8,
-            [(0, 4), (4, 4)],
-            dict(r_q=2, r_kv=3, group_size=4),
-            double_backward=True,
-            expect="error",
-            error={0: "differentiate twice|no autograd formula", 1: "differentiate twice|no autograd formula"},
-        ),
+        *GRAD_CASES_2,
         _case(
             "split_group_is_an_error",
             16,
@@ -355,20 +324,7 @@ CASES: dict[int, list[dict]] = {
     3: [
         _case("three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
         dict(name="all_gather_frames_uneven", kind="gather", chunks=[(5, 3), (0, 5), (8, 1)], expect="gathered"),
-        _grad_case(
-            "grad_three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], dict(r_q=2, r_kv=3, group_size=4), B=2
-        ),
-        _grad_case(
-            # r_kv=6 keeps frames 0, 6, 12, 18: rank 1 ([8, 12)) has none, its dk/dv are all zeros, and a merge
-            # group is cut by every boundary but the video's end (group_size=8)
-            "grad_rank_without_kept_frames_float64",
-            20,
-            [(0, 8), (8, 4), (12, 8)],
-            dict(r_q=3, r_kv=6, group_size=8, allow_split_groups=True),
-            dtype="float64",
-            expect="equal_split",
-            special=0,
-        ),
+        *GRAD_CASES_3,
     ],
     4: [
         _case(
@@ -653,6 +609,23 @@ def _rel(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
     return max(((x - y).abs().max() / y.abs().max()).item() for x, y in zip(a, b, strict=True))
 
 
+_NO_DA3 = {"status": "skipped", "reason": "depth_anything_3 not installed (.ci/install_models.sh)"}
+
+
+def _model_setup(case):
+    """``(family, model, images, preset, chunks, opts, call kwargs)`` of a model case; None without DA3."""
+    if case["model"] == "da3":
+        try:
+            import depth_anything_3  # noqa: F401
+        except ImportError:
+            return None
+    family = "da3" if case["model"] == "da3" else "vggt"
+    model, images, preset, chunks, opts, _ = _build(case["model"])
+    opts = dict(opts, r_q=2, r_kv=2, backend="torch")
+    call = {} if family == "vggt" else {"ref_view_strategy": case.get("strategy", "first")}
+    return family, model, images, preset, chunks, opts, call
+
+
 def _run_model_case(case, rank):
     from spark3r_kernels.integrations import accelerate, find_layout
     from spark3r_kernels.integrations.dispatcher import make_settings
@@ -662,15 +635,10 @@ def _run_model_case(case, rank):
         accelerate_frame_parallel,
     )
 
-    if case["model"] == "da3":
-        try:
-            import depth_anything_3  # noqa: F401
-        except ImportError:
-            return {"status": "skipped", "reason": "depth_anything_3 not installed (.ci/install_models.sh)"}
-    family = "da3" if case["model"] == "da3" else "vggt"
-    model, images, preset, chunks, opts, _ = _build(case["model"])
-    opts = dict(opts, r_q=2, r_kv=2, backend="torch")
-    call = {} if case["model"].startswith("vggt") else {"ref_view_strategy": case.get("strategy", "first")}
+    setup = _model_setup(case)
+    if setup is None:
+        return _NO_DA3
+    family, model, images, preset, chunks, opts, call = setup
     offset, count = chunks[rank]
     local = images[:, offset : offset + count]
     with torch.no_grad():
@@ -706,16 +674,11 @@ def _run_model_train_case(case, rank):
     from spark3r_kernels.integrations import accelerate
     from spark3r_kernels.integrations.frame_parallel import accelerate_frame_parallel
 
-    if case["model"] == "da3":
-        try:
-            import depth_anything_3  # noqa: F401
-        except ImportError:
-            return {"status": "skipped", "reason": "depth_anything_3 not installed (.ci/install_models.sh)"}
-    family = "da3" if case["model"] == "da3" else "vggt"
-    model, images, preset, chunks, opts, _ = _build(case["model"])
+    setup = _model_setup(case)
+    if setup is None:
+        return _NO_DA3
+    family, model, images, preset, chunks, opts, call = setup
     model.train()
-    opts = dict(opts, r_q=2, r_kv=2, backend="torch")
-    call = {} if family == "vggt" else {"ref_view_strategy": "first"}
     offset, count = chunks[rank]
     S = images.shape[1]
 
