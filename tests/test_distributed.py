@@ -325,6 +325,13 @@ CASES: dict[int, list[dict]] = {
         _case("three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
         dict(name="all_gather_frames_uneven", kind="gather", chunks=[(5, 3), (0, 5), (8, 1)], expect="gathered"),
         *GRAD_CASES_3,
+        dict(
+            name="gather_kept_kv_backward",
+            kind="gather_grad",
+            chunks=[(5, 3), (0, 5), (8, 4)],
+            r_kv=3,
+            expect="gathered",
+        ),  # fmt: skip
     ],
     4: [
         _case(
@@ -737,6 +744,27 @@ def _run_gather_case(case, rank):
     return {"status": "ok", "equal": bool(torch.equal(out, want)), "shape": list(out.shape)}
 
 
+def _run_gather_grad_case(case, rank):
+    """gather_kept_kv's backward: every rank weights the gathered kept K/V with the same (global) weights, so
+    the owner's dk, dv are world_size times its kept frames' weights, zeros on its pruned frames."""
+    offset, count = case["chunks"][rank]
+    S, P, r_kv = sum(n for _, n in case["chunks"]), 3, case["r_kv"]
+    chunks = sk.distributed.frame_chunks(count, offset)
+    gen = torch.Generator().manual_seed(rank)
+    k, v = (torch.randn(2, 2, count * P, 4, generator=gen, dtype=torch.float64).requires_grad_() for _ in "kv")
+    k_kept, v_kept = sk.distributed.gather_kept_kv(k, v, chunks=chunks, r_kv=r_kv)
+    w = torch.randn(2, 2, 2, S * P, 4, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    want = [kept_frames(x, S, r_kv) for x in w]  # the weights of the kept frames, in global order
+    ((k_kept * want[0]).sum() + (v_kept * want[1]).sum()).backward()
+    expected = [torch.zeros_like(k), torch.zeros_like(v)]
+    for f in range(offset, offset + count):
+        if f % r_kv == 0:
+            for e, x in zip(expected, w, strict=True):
+                e[:, :, (f - offset) * P : (f - offset + 1) * P] = chunks.world_size * x[:, :, f * P : (f + 1) * P]
+    close = all(torch.allclose(g, e, rtol=1e-12, atol=0) for g, e in zip((k.grad, v.grad), expected, strict=True))
+    return {"status": "ok", "equal": close}
+
+
 def _worker(rank, world, port, cases, outdir):
     import torch.distributed as dist
 
@@ -754,7 +782,7 @@ def _worker(rank, world, port, cases, outdir):
         for case in cases:
             try:
                 kinds = {"model": _run_model_case, "gather": _run_gather_case, "grad": _run_grad_case}
-                kinds["model_train"] = _run_model_train_case
+                kinds.update(model_train=_run_model_train_case, gather_grad=_run_gather_grad_case)
                 run = kinds.get(case.get("kind"), _run_case)
                 results[case["name"]] = run(case, rank)
             except Exception:  # recorded, so that one broken case does not hide the others
