@@ -331,7 +331,7 @@ CASES: dict[int, list[dict]] = {
             chunks=[(5, 3), (0, 5), (8, 4)],
             r_kv=3,
             expect="gathered",
-        ),  # fmt: skip
+        ),
     ],
     4: [
         _case(
