@@ -8,6 +8,7 @@ Inputs are video-like (spark3r_kernels.synthetic), small enough for 2 CPU cores.
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import os
 import re
@@ -28,8 +29,11 @@ from spark3r_kernels.plan import merge_layout
 from spark3r_kernels.reference import kept_frames
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
-_DTYPES = {"float32": torch.float32, "float16": torch.float16}
-_ATOL = {"float32": 1e-5, "float16": 2e-3}
+_DTYPES = {"float32": torch.float32, "float16": torch.float16, "float64": torch.float64}
+_ATOL = {"float32": 1e-5, "float16": 2e-3, "float64": 1e-12}
+# Gradients vs autograd through the single-process reference, relative to the largest reference gradient: the
+# ranks' partial dk/dv are summed in another order than one process sums them.
+_GRAD_RTOL = {"float32": 2e-5, "float64": 1e-12}
 _DEADLINE_S = 150  # per spawn; a hang fails the tests instead of blocking CI
 
 
@@ -138,6 +142,45 @@ def _case(name, S, chunks, *, B=1, H=2, D=8, hw=(4, 4), special=1, dtype="float3
     return dict(name=name, S=S, chunks=chunks, B=B, H=H, D=D, hw=hw, special=special, dtype=dtype, expect=expect, **kw)
 
 
+_GRAD_OPTS = dict(r_q=2, r_kv=3, group_size=4)
+
+
+def _grad_case(name, S, chunks, opts=_GRAD_OPTS, **kw):
+    return _case(name, S, chunks, kind="grad", opts=opts, **kw)
+
+
+# Gradients of q, k, v on every rank vs autograd through the single-process reference (one line a case).
+# fmt: off
+GRAD_CASES_2 = [
+    _grad_case("grad_uneven_chunks_B2", 16, [(0, 4), (4, 12)], B=2),
+    _grad_case("grad_float64_specials_strided", 12, [(0, 4), (4, 8)], dict(r_q=3, r_kv=2, group_size=4),
+               dtype="float64", special=2, hw=(4, 5), strided=True),
+    # rank 0 holds frames [4, 16) (kept 6, 9, 12, 15), rank 1 frames [0, 4) (kept 0, 3)
+    _grad_case("grad_ranks_not_in_frame_order_float64", 16, [(4, 12), (0, 4)], dtype="float64", B=2),
+    _grad_case("grad_metric_without_gradient", 16, [(0, 8), (8, 8)],
+               dict(r_q=5, r_kv=4, group_size=4, protect_first_frame=False), metric=True, special=5),
+    _grad_case("grad_identity_rq1", 12, [(0, 4), (4, 8)], dict(r_q=1, r_kv=4, group_size=4)),
+    _grad_case("grad_split_group", 16, [(0, 6), (6, 10)], dict(_GRAD_OPTS, allow_split_groups=True),
+               expect="equal_split"),
+    _grad_case("grad_precomputed_chunks_k_only", 16, [(0, 8), (8, 8)], frame_chunks=True, requires_grad="k"),
+    # the fused Triton forward and backward (interpreter on CPU) on the gathered, token-major strided K/V
+    _grad_case("grad_triton_backend", 8, [(0, 4), (4, 4)], H=1, D=32, backend="triton"),
+    _grad_case("grad_ranks_disagree_on_requires_grad", 16, [(0, 8), (8, 8)], rank_requires_grad={1: "q"},
+               expect="error", error=dict.fromkeys((0, 1), "disagree on k or v requiring grad")),
+    _grad_case("grad_double_backward_refused", 8, [(0, 4), (4, 4)], double_backward=True, expect="error",
+               error=dict.fromkeys((0, 1), "differentiate twice|no autograd formula")),
+]
+GRAD_CASES_3 = [
+    _grad_case("grad_three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2),
+    # r_kv=6 keeps frames 0, 6, 12, 18: rank 1 ([8, 12)) has none, its dk/dv are all zeros, and a merge group is
+    # cut by every boundary but the video's end (group_size=8)
+    _grad_case("grad_rank_without_kept_frames_float64", 20, [(0, 8), (8, 4), (12, 8)],
+               dict(r_q=3, r_kv=6, group_size=8, allow_split_groups=True), dtype="float64", expect="equal_split",
+               special=0),
+]
+# fmt: on
+
+
 CASES: dict[int, list[dict]] = {
     2: [
         _case("even_rkv_not_dividing_chunk_B2", 16, [(0, 8), (8, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
@@ -194,6 +237,7 @@ CASES: dict[int, list[dict]] = {
         _case(
             "precomputed_chunks", 16, [(0, 4), (4, 12)], B=2, frame_chunks=True, opts=dict(r_q=2, r_kv=3, group_size=4)
         ),
+        *GRAD_CASES_2,
         _case(
             "split_group_is_an_error",
             16,
@@ -259,6 +303,15 @@ CASES: dict[int, list[dict]] = {
             error={0: "cannot run frame-parallel.*is_causal", 1: "cannot run frame-parallel"},
         ),
         dict(name="da3_small_frame_parallel", kind="model", model="da3", expect="equal"),
+        dict(name="vggt_tree_frame_parallel_training", kind="model_train", model="vggt", expect="equal"),
+        dict(
+            name="vggt_tree_frame_parallel_training_checkpointed",
+            kind="model_train",
+            model="vggt",
+            checkpoint=True,
+            expect="equal",
+        ),
+        dict(name="da3_small_frame_parallel_training", kind="model_train", model="da3", expect="equal"),
         dict(
             name="da3_reference_choice_refused",
             kind="model",
@@ -271,6 +324,14 @@ CASES: dict[int, list[dict]] = {
     3: [
         _case("three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
         dict(name="all_gather_frames_uneven", kind="gather", chunks=[(5, 3), (0, 5), (8, 1)], expect="gathered"),
+        *GRAD_CASES_3,
+        dict(
+            name="gather_kept_kv_backward",
+            kind="gather_grad",
+            chunks=[(5, 3), (0, 5), (8, 4)],
+            r_kv=3,
+            expect="gathered",
+        ),
     ],
     4: [
         _case(
@@ -379,6 +440,85 @@ def _run_case(case, rank):
     return result
 
 
+def _leaf(x: torch.Tensor, grad: bool, strided: bool) -> torch.Tensor:
+    """A leaf copy of ``x`` (B, H, N, D); ``strided``: in (B, N, H, D) memory, as a fused qkv linear gives."""
+    x = x.detach()
+    x = x.transpose(1, 2).contiguous().transpose(1, 2) if strided else x.clone()
+    return x.requires_grad_(grad)
+
+
+def _run_grad_case(case, rank):
+    """Local q, k, v leaves -> distributed asym_sdpa -> (out * w).sum() backward, vs autograd through the
+    single-process reference on all frames of the same loss summed over the ranks."""
+    import torch.distributed as dist
+
+    q, k, v, metric, P = _inputs(case)
+    offset, count = case["chunks"][rank]
+    sl = slice(offset * P, (offset + count) * P)
+    wanted = case.get("rank_requires_grad", {}).get(rank, case.get("requires_grad", "qkv"))
+    strided = case.get("strided", False)
+    local = [_leaf(t[:, :, sl], name in wanted, strided) for name, t in zip("qkv", (q, k, v), strict=True)]
+    local_metric = None if metric is None else metric[:, sl].clone().requires_grad_()
+    weight = torch.randn(q.shape, generator=torch.Generator().manual_seed(5), dtype=torch.float64).to(q.dtype)
+    chunks = sk.distributed.frame_chunks(count, offset) if case.get("frame_chunks") else None
+    try:
+        out = sk.distributed.asym_sdpa(
+            *local,
+            num_frames=count,
+            frame_offset=offset,
+            chunks=chunks,
+            patch_hw=case["hw"],
+            num_special=case["special"],
+            metric=local_metric,
+            backend=case.get("backend", "torch"),
+            **case["opts"],
+        )
+        loss = (out * weight[:, :, sl]).sum()
+        if case.get("double_backward"):
+            grads = torch.autograd.grad(loss, local, create_graph=True)
+            sum(g.square().sum() for g in grads).backward()
+        else:
+            loss.backward()
+    except (ValueError, TypeError, RuntimeError) as exc:
+        return {"status": "raised", "type": type(exc).__name__, "message": str(exc)}
+    finally:
+        dist.barrier()
+
+    full = [_leaf(t, name in wanted, False) for name, t in zip("qkv", (q, k, v), strict=True)]
+    if case["expect"] == "equal_split":
+        parts = sorted(case["chunks"])
+        ref = torch.cat([_split_reference(case, *full, P, o, n) for o, n in parts], dim=2)
+    else:
+        ref = _single_process(case, *full, metric)
+    (ref * weight).sum().backward()
+    result = {
+        "status": "ok",
+        "max_err": (out.double() - ref[:, :, sl].double()).abs().max().item(),
+        "metric_grad_is_none": local_metric is None or local_metric.grad is None,
+    }
+    pruned = [f - offset for f in range(offset, offset + count) if f % case["opts"]["r_kv"]]
+    for name, mine, whole in zip("qkv", local, full, strict=True):
+        if name not in wanted:
+            result[f"d{name}"] = {"none": mine.grad is None}
+            continue
+        want = whole.grad[:, :, sl]
+        g = mine.grad
+        result[f"d{name}"] = {
+            "none": g is None,
+            "shape_ok": g is not None and g.shape == want.shape and g.dtype == want.dtype,
+            "finite": g is not None and bool(torch.isfinite(g).all()),
+            "rel_err": float("inf") if g is None else ((g - want).abs().max() / whole.grad.abs().max()).item(),
+            # frames f % r_kv != 0 get exactly zero (k, v)
+            "pruned_nonzero": 0
+            if g is None or name == "q"
+            else int(g.unflatten(2, (count, P))[:, :, pruned].count_nonzero()),
+            # the check can fail: the reference gradient is nonzero (k, v: where this rank has a kept frame)
+            "ref_nonzero": bool(want.abs().max() > 0)
+            or (name != "q" and not kept_frame_count(offset, count, case["opts"]["r_kv"])),
+        }
+    return result
+
+
 # ----------------------------------------------------------------------------- model trees
 DIM, HEADS = 16, 2
 
@@ -476,6 +616,23 @@ def _rel(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
     return max(((x - y).abs().max() / y.abs().max()).item() for x, y in zip(a, b, strict=True))
 
 
+_NO_DA3 = {"status": "skipped", "reason": "depth_anything_3 not installed (.ci/install_models.sh)"}
+
+
+def _model_setup(case):
+    """``(family, model, images, preset, chunks, opts, call kwargs)`` of a model case; None without DA3."""
+    if case["model"] == "da3":
+        try:
+            import depth_anything_3  # noqa: F401
+        except ImportError:
+            return None
+    family = "da3" if case["model"] == "da3" else "vggt"
+    model, images, preset, chunks, opts, _ = _build(case["model"])
+    opts = dict(opts, r_q=2, r_kv=2, backend="torch")
+    call = {} if family == "vggt" else {"ref_view_strategy": case.get("strategy", "first")}
+    return family, model, images, preset, chunks, opts, call
+
+
 def _run_model_case(case, rank):
     from spark3r_kernels.integrations import accelerate, find_layout
     from spark3r_kernels.integrations.dispatcher import make_settings
@@ -485,15 +642,10 @@ def _run_model_case(case, rank):
         accelerate_frame_parallel,
     )
 
-    if case["model"] == "da3":
-        try:
-            import depth_anything_3  # noqa: F401
-        except ImportError:
-            return {"status": "skipped", "reason": "depth_anything_3 not installed (.ci/install_models.sh)"}
-    family = "da3" if case["model"] == "da3" else "vggt"
-    model, images, preset, chunks, opts, _ = _build(case["model"])
-    opts = dict(opts, r_q=2, r_kv=2, backend="torch")
-    call = {} if case["model"].startswith("vggt") else {"ref_view_strategy": case.get("strategy", "first")}
+    setup = _model_setup(case)
+    if setup is None:
+        return _NO_DA3
+    family, model, images, preset, chunks, opts, call = setup
     offset, count = chunks[rank]
     local = images[:, offset : offset + count]
     with torch.no_grad():
@@ -521,6 +673,66 @@ def _run_model_case(case, rank):
     }
 
 
+def _run_model_train_case(case, rank):
+    """Frame-parallel training step: each rank's loss covers its frames, the parameters' gradients summed over
+    the ranks (what DDP does) must equal the single-process accelerated model's on the whole video."""
+    import torch.distributed as dist
+
+    from spark3r_kernels.integrations import accelerate
+    from spark3r_kernels.integrations.frame_parallel import accelerate_frame_parallel
+
+    setup = _model_setup(case)
+    if setup is None:
+        return _NO_DA3
+    family, model, images, preset, chunks, opts, call = setup
+    model.train()
+    offset, count = chunks[rank]
+    S = images.shape[1]
+
+    def loss_of(out: list[torch.Tensor], frames: slice) -> torch.Tensor:
+        # a weighted sum over frames (output i: (B, S, ...)), so the whole video's loss is the sum of the ranks'
+        def weight(i: int, t: torch.Tensor) -> torch.Tensor:
+            return torch.randn(t.shape[0], S, *t.shape[2:], generator=torch.Generator().manual_seed(i))[:, frames]
+
+        return sum((t * weight(i, t)).sum() for i, t in enumerate(out))
+
+    if case.get("checkpoint"):
+        from torch.utils.checkpoint import checkpoint
+
+        # activation checkpointing of the global blocks: the backward recomputes them, all-gather included
+        for block in model.aggregator.global_blocks:
+            block.forward = functools.partial(checkpoint, block.forward, use_reentrant=False)
+    params = dict(model.named_parameters())
+    with accelerate_frame_parallel(model, preset, adapter=family, frame_offset=offset, **opts) as handle:
+        loss_of(_outputs(model(images[:, offset : offset + count], **call)), slice(offset, offset + count)).backward()
+        layers = handle.stats.total_asym
+        recomputed = handle.stats.recomputed
+    grads = {}
+    for name, p in params.items():  # the same order on every rank: one all_reduce each
+        g = torch.zeros_like(p) if p.grad is None else p.grad.clone()
+        dist.all_reduce(g)
+        grads[name] = g
+    model.zero_grad(set_to_none=True)
+    with accelerate(model, preset, adapter=family, **opts):
+        loss_of(_outputs(model(images, **call)), slice(None)).backward()
+    errors = {
+        name: ((grads[name] - p.grad).abs().max() / p.grad.abs().max()).item()
+        for name, p in params.items()
+        if p.grad is not None and p.grad.abs().max() > 1e-6
+    }
+    worst = max(errors, key=errors.get)
+    return {
+        "status": "ok",
+        "training": model.training,
+        "asym_layers": layers,
+        "recomputed": recomputed,
+        "with_grad": len(errors),
+        "missing": sorted(n for n, p in params.items() if (p.grad is None) != (grads[n].abs().max() == 0)),
+        "worst": worst,
+        "rel_err": errors[worst],
+    }
+
+
 def _run_gather_case(case, rank):
     """all_gather_frames of (B, S_local, 2) tensors whose entries name (global frame, rank)."""
     offset, count = case["chunks"][rank]
@@ -530,6 +742,27 @@ def _run_gather_case(case, rank):
     owner = [r for f in range(chunks.num_frames) for r, (o, n) in enumerate(case["chunks"]) if o <= f < o + n]
     want = torch.stack([torch.arange(chunks.num_frames).float(), torch.tensor(owner).float()], -1).expand(2, -1, 2)
     return {"status": "ok", "equal": bool(torch.equal(out, want)), "shape": list(out.shape)}
+
+
+def _run_gather_grad_case(case, rank):
+    """gather_kept_kv's backward: every rank weights the gathered kept K/V with the same (global) weights, so
+    the owner's dk, dv are world_size times its kept frames' weights, zeros on its pruned frames."""
+    offset, count = case["chunks"][rank]
+    S, P, r_kv = sum(n for _, n in case["chunks"]), 3, case["r_kv"]
+    chunks = sk.distributed.frame_chunks(count, offset)
+    gen = torch.Generator().manual_seed(rank)
+    k, v = (torch.randn(2, 2, count * P, 4, generator=gen, dtype=torch.float64).requires_grad_() for _ in "kv")
+    k_kept, v_kept = sk.distributed.gather_kept_kv(k, v, chunks=chunks, r_kv=r_kv)
+    w = torch.randn(2, 2, 2, S * P, 4, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    want = [kept_frames(x, S, r_kv) for x in w]  # the weights of the kept frames, in global order
+    ((k_kept * want[0]).sum() + (v_kept * want[1]).sum()).backward()
+    expected = [torch.zeros_like(k), torch.zeros_like(v)]
+    for f in range(offset, offset + count):
+        if f % r_kv == 0:
+            for e, x in zip(expected, w, strict=True):
+                e[:, :, (f - offset) * P : (f - offset + 1) * P] = chunks.world_size * x[:, :, f * P : (f + 1) * P]
+    close = all(torch.allclose(g, e, rtol=1e-12, atol=0) for g, e in zip((k.grad, v.grad), expected, strict=True))
+    return {"status": "ok", "equal": close}
 
 
 def _worker(rank, world, port, cases, outdir):
@@ -548,7 +781,9 @@ def _worker(rank, world, port, cases, outdir):
     try:
         for case in cases:
             try:
-                run = {"model": _run_model_case, "gather": _run_gather_case}.get(case.get("kind"), _run_case)
+                kinds = {"model": _run_model_case, "gather": _run_gather_case, "grad": _run_grad_case}
+                kinds.update(model_train=_run_model_train_case, gather_grad=_run_gather_grad_case)
+                run = kinds.get(case.get("kind"), _run_case)
                 results[case["name"]] = run(case, rank)
             except Exception:  # recorded, so that one broken case does not hide the others
                 results[case["name"]] = {"status": "crashed", "traceback": traceback.format_exc()}
@@ -623,6 +858,15 @@ def test_distributed_case(spawned, world, case):
         if case["expect"] == "gathered":
             assert res["equal"], f"rank {rank}: {res}"
             continue
+        if case.get("kind") == "grad":
+            _check_grads(case, rank, res)
+            continue
+        if case.get("kind") == "model_train":
+            assert res["training"] and res["asym_layers"] > 0 and res["with_grad"] > 10, f"rank {rank}: {res}"
+            assert not res["missing"], f"rank {rank}: gradients missing or extra: {res['missing']}"
+            assert res["recomputed"] == (3 if case.get("checkpoint") else 0), f"rank {rank}: {res}"
+            assert res["rel_err"] <= 1e-4, f"rank {rank}: {res['worst']} relative error {res['rel_err']:.3e}"
+            continue
         assert res["shape_ok"] and res["finite"], f"rank {rank}: {res}"
         if case.get("kind") == "model":
             # frame-wise layers run on fewer frames than in the single-process model: GEMM rounding differs
@@ -634,3 +878,18 @@ def test_distributed_case(spawned, world, case):
         assert res["max_err"] <= tol, f"rank {rank}: max error {res['max_err']:.3e}"
         if case.get("differs_from_local"):
             assert res["local_defaults_err"] > 100 * _ATOL[case["dtype"]], "the case does not tell global from local"
+
+
+def _check_grads(case, rank, res):
+    assert res["max_err"] <= _ATOL[case["dtype"]], f"rank {rank}: forward max error {res['max_err']:.3e}"
+    assert res["metric_grad_is_none"], f"rank {rank}: the metric got a gradient (the plan is a constant)"
+    wanted = case.get("requires_grad", "qkv")
+    for name in "qkv":
+        g = res[f"d{name}"]
+        if name not in wanted:
+            assert g["none"], f"rank {rank}: d{name} computed although {name} does not require grad"
+            continue
+        assert not g["none"] and g["shape_ok"] and g["finite"], f"rank {rank}: d{name} {g}"
+        assert g["rel_err"] <= _GRAD_RTOL[case["dtype"]], f"rank {rank}: d{name} relative error {g['rel_err']:.3e}"
+        assert g["pruned_nonzero"] == 0, f"rank {rank}: d{name} is not zero on the pruned frames"
+        assert g["ref_nonzero"], f"rank {rank}: the reference d{name} is zero (the case tests nothing)"

@@ -11,6 +11,13 @@ tile the video; chunk boundaries at multiples of ``group_size`` keep query mergi
 rank's output equal to the single-process accelerated model's output on those frames. One small all-gather
 of chunk sizes runs per forward (not per layer). Set ``handle.frame_offset`` before a forward on another chunk.
 
+Training (``model.train()``, autograd on) works: the global layers' backward returns the gradients of the kept
+K/V each rank received to their owners (:func:`spark3r_kernels.distributed.asym_sdpa`). Each rank's loss covers
+its own frames, so the parameters' gradients must be summed (or averaged) over the group, as DDP does; the sum
+equals the single-process accelerated model's gradient of the whole video's loss (the sum of the ranks'). Every
+rank must run the backward (it is a collective). Activation checkpointing of the global blocks works: the
+recomputation reuses the forward's chunk layout and re-runs the K/V all-gather inside the backward.
+
 Besides the global layers, models exchange other things across frames. Each adapter's policy states them and
 handles them, or refuses with a clear error (see :data:`POLICIES` and each policy's ``crosses_frames``):
 
@@ -153,23 +160,24 @@ def _root_of(handle: FrameParallelHandle, attr: str) -> nn.Module | None:
 
 def _vggt_install(handle: FrameParallelHandle) -> list:
     agg = handle.layout.input_module
-    tokens = [
-        p
+    names = [
+        name
         for name in ("camera_token", "register_token")
         if isinstance(p := getattr(agg, name, None), torch.Tensor) and p.dim() >= 2 and p.shape[1] == 2
     ]
-    saved: list[tuple[torch.Tensor, torch.Tensor]] = []
 
     def pre(module, args):
         if handle.frame_offset > 0:  # global frame 0 is elsewhere: all frames here are "other" frames
-            for p in tokens:
-                saved.append((p, p.data))
-                p.data = p.data[:, 1:2].expand_as(p.data).clone()
+            for name in names:
+                p = getattr(module, name)
+                # An instance attribute shadows the parameter (nn.Module looks parameters up only when normal
+                # lookup fails) for this forward: slot 1 in both slots, as a differentiable view, so that in
+                # training the gradient of every frame here reaches slot 1, where the whole-video run puts it.
+                module.__dict__[name] = p[:, 1:2].expand_as(p)
 
     def post(module, args, output):
-        while saved:
-            p, data = saved.pop()
-            p.data = data
+        for name in names:
+            module.__dict__.pop(name, None)
 
     hooks = [agg.register_forward_pre_hook(pre), agg.register_forward_hook(post, always_call=True)]
     root = _root_of(handle, "aggregator")
