@@ -214,3 +214,52 @@ def test_da3_giant_structure_fits_the_da3_preset(monkeypatch):
     assert [layout.attention[i] for i in range(14)] == [blocks[i].attn for i in range(13, 40, 2)]
     with sk.accelerate(giant, preset="da3") as handle:
         assert handle.active and handle.settings.preset.name == "da3"
+
+
+# ----------------------------------------------------------------------------- low_memory's host pool
+def _equal_outputs(got: dict, want: dict) -> None:
+    for key in OUTPUT_KEYS:
+        assert got[key].dtype == want[key].dtype and torch.equal(got[key], want[key]), key
+
+
+@pytest.mark.parametrize("block_bytes", [1000, 1 << 20])
+def test_offload_through_the_host_pool_is_bit_identical(model, monkeypatch, block_bytes):
+    # The CPU runs the same byte copies into pool blocks that offload runs on CUDA (rows straddle 1,000-byte
+    # blocks; one 1 MiB block holds a whole layer), so what the heads read back must be the same bits.
+    from spark3r_kernels.integrations import da3
+
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    video = torch.rand(1, 10, 3, *IMAGE_HW, generator=torch.Generator().manual_seed(3))
+    want = _run(model, video)
+    pool = da3.HostPool(block_bytes)
+    with da3.low_memory(model, frames_per_chunk=8, offload=True, host_pool=pool) as handle:
+        got = _run(model, video)
+        assert handle.chunks_run == 2
+    _equal_outputs(got, want)
+    vit = model.backbone.pretrained
+    layer_bytes = 10 * (1 + 20) * 2 * vit.embed_dim * 4
+    offloaded = len(model.backbone.out_layers) - 1
+    assert pool.blocks == offloaded * -(-layer_bytes // block_bytes) and pool.pinned_bytes == pool.blocks * block_bytes
+    assert len(pool._free) == pool.blocks  # every block came back when the forward's kept layers were freed
+
+
+def test_host_pool_grows_only_for_a_larger_frame_count(model, monkeypatch):
+    from spark3r_kernels.integrations import da3
+
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    pool = da3.HostPool(4096)
+    sizes = []
+    with da3.low_memory(model, frames_per_chunk=8, offload=True, host_pool=pool):
+        for frames in (4, 9, 4, 9):
+            video = torch.rand(1, frames, 3, *IMAGE_HW, generator=torch.Generator().manual_seed(frames))
+            _run(model, video)
+            sizes.append(pool.blocks)
+    assert sizes[0] < sizes[1] == sizes[2] == sizes[3], sizes  # reused across calls and frame counts
+    with da3.low_memory(model, frames_per_chunk=8, offload=True) as handle:
+        _run(model, video)
+        assert handle.host_pool.blocks > 0
+    assert handle.host_pool.blocks == 0  # a pool of the handle's own is let go on remove()
+    with pytest.raises(TypeError, match="host_pool"):
+        da3.low_memory(model, offload=True, host_pool=object())
+    with pytest.raises(ValueError, match="block_bytes"):
+        da3.HostPool(0)

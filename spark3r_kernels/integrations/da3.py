@@ -9,7 +9,9 @@ the backbone's input (``(B, S, 3, H, W)``), whichever wrapper (API class, nested
 
 from __future__ import annotations
 
+import contextlib
 import sys
+import time
 
 import torch
 from torch import nn
@@ -106,23 +108,158 @@ def _head_chunk(head: nn.Module) -> int | None:
     return value if isinstance(value, int) and not isinstance(value, bool) and value > 0 else None
 
 
+class HostPool:
+    """A grow-only pool of host memory blocks of one size (pinned for CUDA), reused across calls and frame counts.
+
+    :func:`low_memory` with ``offload=True`` stores every offloaded layer in these blocks. Pages are pinned
+    once: a later call at the same or a smaller frame count allocates nothing, a larger one only the blocks
+    it lacks. Fixed-size blocks (a power of two, which is what torch's pinned allocator hands out anyway) waste
+    under one block per layer, where one tensor per layer would be rounded up to the next power of two (a
+    12 GB layer pins 16 GB). :meth:`grow_while_busy` pins blocks ahead while the GPU still has queued work, so
+    that pinning is hidden behind it; what is pinned when a layer needs it at once counts as blocking.
+
+    Attributes
+    ----------
+    block_bytes : int
+    blocks : int
+        Blocks owned (free and in use).
+    blocking_s, hidden_s : float
+        Seconds spent pinning on demand, and ahead of need while the GPU was busy (cumulative).
+    pinned_bytes : int
+        Bytes allocated so far (cumulative; the pool never shrinks until :meth:`clear`).
+    """
+
+    def __init__(self, block_bytes: int = 128 << 20, *, pin: bool = True) -> None:
+        if isinstance(block_bytes, bool) or not isinstance(block_bytes, int) or block_bytes < 1:
+            raise ValueError(f"block_bytes must be a positive int, got {block_bytes!r}")
+        self.block_bytes = block_bytes
+        self.pin = pin
+        self._free: list[torch.Tensor] = []
+        self.blocks = 0
+        self.blocking_s = 0.0
+        self.hidden_s = 0.0
+        self.pinned_bytes = 0
+
+    def __repr__(self) -> str:
+        return (
+            f"HostPool({self.blocks} blocks of {self.block_bytes >> 20} MiB, {len(self._free)} free, "
+            f"pinned {self.pinned_bytes / 2**30:.2f} GiB, {self.blocking_s:.2f} s blocking + "
+            f"{self.hidden_s:.2f} s hidden)"
+        )
+
+    def _new(self) -> torch.Tensor:
+        block = torch.empty(self.block_bytes, dtype=torch.uint8, pin_memory=self.pin and torch.cuda.is_available())
+        self.blocks += 1
+        self.pinned_bytes += self.block_bytes
+        return block
+
+    def blocks_for(self, nbytes: int) -> int:
+        return -(-nbytes // self.block_bytes)
+
+    def take(self, nbytes: int) -> list[torch.Tensor]:
+        """Blocks holding ``nbytes`` (allocating, as blocking time, those the free list lacks)."""
+        want = self.blocks_for(nbytes)
+        missing = want - len(self._free)
+        if missing > 0:
+            t0 = time.perf_counter()
+            self._free.extend(self._new() for _ in range(missing))
+            self.blocking_s += time.perf_counter() - t0
+        taken, self._free = self._free[:want], self._free[want:]
+        return taken
+
+    def give_back(self, blocks: list[torch.Tensor]) -> None:
+        self._free.extend(blocks)
+
+    def grow_while_busy(self, total_blocks: int, device: torch.device) -> None:
+        """Pin blocks until ``total_blocks`` are owned or the GPU has run all the work queued so far.
+
+        The event marks the end of the queued work: pinning stops as soon as the GPU is idle, so it delays
+        the GPU by one block's pinning at most, and never syncs.
+        """
+        if self.blocks >= total_blocks or device.type != "cuda":
+            return
+        done = torch.cuda.Event()
+        done.record(torch.cuda.current_stream(device))
+        t0 = time.perf_counter()
+        while self.blocks < total_blocks and not done.query():
+            self._free.append(self._new())
+        self.hidden_s += time.perf_counter() - t0
+
+    def clear(self) -> None:
+        """Drop the free blocks (blocks in use return to torch's pinned cache when their layer is freed)."""
+        self._free.clear()
+        self.blocks = 0
+
+
+def _release(pool: HostPool, blocks: list[torch.Tensor], stream, device: torch.device) -> None:
+    # The next write into these blocks is ordered after the current stream (the copy stream waits on it), so
+    # the current stream waits for this layer's pending copy first: a block is never written twice at once.
+    if stream is not None:
+        torch.cuda.current_stream(device).wait_stream(stream)
+    pool.give_back(blocks)
+
+
 class _KeptLayer:
     """One out-layer's tokens ``(B, S, P, D)`` as the backbone produced them, normalised on demand.
 
-    ``tokens`` lives on the compute device, or in pinned host memory when offloaded (``device`` is where the
-    rows are normalised). Not a tensor on purpose: code that expects DA3's normalised features fails loudly.
+    ``tokens`` lives on the compute device, or, offloaded, as raw bytes in blocks of a :class:`HostPool`
+    (``device`` is where the rows are normalised). Not a tensor on purpose: code that expects DA3's
+    normalised features fails loudly.
     """
 
-    def __init__(self, vit: nn.Module, tokens: torch.Tensor, device: torch.device, copy_stream=None) -> None:
+    def __init__(self, vit: nn.Module, tokens: torch.Tensor | None, device: torch.device, **offloaded) -> None:
         self.vit = vit
         self.tokens = tokens
         self.device = device
-        self.copy_stream = copy_stream
-        self.shape = tuple(tokens.shape)
+        self.blocks: list[torch.Tensor] = offloaded.get("blocks", [])
+        self.copy_stream = offloaded.get("copy_stream")
+        self.shape = tuple(tokens.shape) if tokens is not None else offloaded["shape"]
+        self.dtype = tokens.dtype if tokens is not None else offloaded["dtype"]
         # DA3 normalises inside the backbone, under the caller's autocast; the heads run with autocast off.
         # Normalising later under the same autocast state keeps every dtype decision the same.
         kind = device.type
         self.autocast = (kind, torch.is_autocast_enabled(kind), torch.get_autocast_dtype(kind))
+
+    @classmethod
+    def offload(cls, vit, out_x: torch.Tensor, device, pool: HostPool, copy_stream) -> _KeptLayer:
+        """Copy ``out_x`` byte for byte into pool blocks (on ``copy_stream`` when on CUDA)."""
+        import weakref
+
+        flat = out_x.contiguous().reshape(-1).view(torch.uint8)
+        blocks = pool.take(flat.numel())
+        layer = cls(vit, None, device, blocks=blocks, copy_stream=copy_stream, shape=out_x.shape, dtype=out_x.dtype)
+        if copy_stream is not None:
+            copy_stream.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(copy_stream) if copy_stream is not None else contextlib.nullcontext():
+            for block, lo, hi in layer._pieces(0, flat.numel()):
+                block[: hi - lo].copy_(flat[lo:hi], non_blocking=True)
+        if copy_stream is not None:
+            flat.record_stream(copy_stream)  # its memory is reused only after the copy
+        weakref.finalize(layer, _release, pool, blocks, copy_stream, device)
+        return layer
+
+    def _pieces(self, lo: int, hi: int):
+        """``(block view from its offset, start, end)`` covering the flat bytes ``lo:hi``."""
+        size = self.blocks[0].numel() if self.blocks else 1
+        while lo < hi:
+            b, off = divmod(lo, size)
+            end = min(hi, (b + 1) * size)
+            yield self.blocks[b][off:], lo, end
+            lo = end
+
+    def _raw_rows(self, r0: int, r1: int) -> torch.Tensor:
+        B, S, P, D = self.shape
+        if self.tokens is not None:
+            raw = self.tokens.reshape(B * S, P, D)[r0:r1]
+            return raw if raw.device == self.device else raw.to(self.device, non_blocking=True)
+        row_bytes = P * D * self.dtype.itemsize
+        out = torch.empty((r1 - r0) * row_bytes, dtype=torch.uint8, device=self.device)
+        if self.copy_stream is not None:
+            torch.cuda.current_stream(self.device).wait_stream(self.copy_stream)
+        base = r0 * row_bytes
+        for block, lo, hi in self._pieces(base, r1 * row_bytes):
+            out[lo - base : hi - base].copy_(block[: hi - lo], non_blocking=True)
+        return out.view(self.dtype).view(r1 - r0, P, D)
 
     def _normalise(self, raw: torch.Tensor) -> torch.Tensor:
         vit, C = self.vit, self.vit.embed_dim
@@ -138,13 +275,7 @@ class _KeptLayer:
 
     def rows(self, r0: int, r1: int) -> torch.Tensor:
         """Normalised patch tokens of flattened frames ``r0:r1`` (over B * S), shaped ``(1, r1 - r0, N, D)``."""
-        B, S, P, D = self.shape
-        raw = self.tokens.reshape(B * S, P, D)[r0:r1]
-        if raw.device != self.device:
-            if self.copy_stream is not None:
-                torch.cuda.current_stream(self.device).wait_stream(self.copy_stream)
-            raw = raw.to(self.device, non_blocking=True)
-        return self._normalise(raw.unsqueeze(0))
+        return self._normalise(self._raw_rows(r0, r1).unsqueeze(0))
 
     def full(self) -> torch.Tensor:
         """All frames normalised, ``(B, S, N, D)``: what DA3's get_intermediate_layers returns."""
@@ -168,10 +299,17 @@ class _KeptLayers(tuple):
 class LowMemoryHandle:
     """Active :func:`low_memory` on one or more DA3 networks; ``.remove()`` (or ``with``) restores them."""
 
-    def __init__(self, nets: list[nn.Module], frames_per_chunk: int, offload: bool) -> None:
+    # Devices whose kept layers offload moves to host memory (the tests add "cpu" to run the same copies).
+    offload_devices = ("cuda",)
+
+    def __init__(
+        self, nets: list[nn.Module], frames_per_chunk: int, offload: bool, host_pool: HostPool | None = None
+    ) -> None:
         self.nets = nets
         self.frames_per_chunk = frames_per_chunk
         self.offload = offload
+        self._own_pool = host_pool is None
+        self.host_pool = HostPool() if host_pool is None else host_pool
         self.chunks_run = 0
         self._restore: list[tuple[object, str]] = []
         self._hooks: list = []
@@ -188,12 +326,15 @@ class LowMemoryHandle:
         return bool(self._restore)
 
     def remove(self) -> None:
-        """Take the overrides off (idempotent): the networks run DA3's own code again."""
+        """Take the overrides off (idempotent): the networks run DA3's own code again, and a host pool the
+        handle made itself lets go of its blocks."""
         while self._hooks:
             self._hooks.pop().remove()
         while self._restore:
             owner, name = self._restore.pop()
             owner.__dict__.pop(name, None)
+        if self._own_pool:
+            self.host_pool.clear()
 
     def __enter__(self) -> LowMemoryHandle:
         return self
@@ -251,8 +392,13 @@ class LowMemoryHandle:
         last_taken = max((i for i in range(total) if i in take), default=-1)
         pos, pos_nodiff = vit._prepare_rope(B, S, H, W, x.device)
         device = x.device
-        offload = self.offload and device.type == "cuda"
-        copy_stream = torch.cuda.Stream(device) if offload else None
+        offload = self.offload and device.type in self.offload_devices
+        copy_stream = torch.cuda.Stream(device) if offload and device.type == "cuda" else None
+        # Blocks the offloaded layers of this call need (all taken layers but the last), pinned ahead while
+        # the GPU works through the blocks before them.
+        offloaded = sum(1 for i in range(total) if i in take and i != last_taken) if offload else 0
+        width = x.shape[-1] * (2 if vit.cat_token else 1)
+        need = offloaded * self.host_pool.blocks_for(x[..., :1].numel() * width * x.element_size())
         kept, aux, b_idx, local_x = [], [], None, None
         for i, blk in enumerate(vit.blocks):
             if i < vit.rope_start or vit.rope is None:
@@ -288,22 +434,19 @@ class LowMemoryHandle:
                 del out_x
             if i in export_feat_layers:
                 aux.append(x)
+            if need:
+                self.host_pool.grow_while_busy(need, device)
         del x, local_x
         aux = [vit.norm(out)[..., 1 + vit.num_register_tokens :, :] for out in aux]
         return _KeptLayers(kept), aux
 
-    @staticmethod
-    def _keep(vit, out_x: torch.Tensor, device, offload: bool, copy_stream):
+    def _keep(self, vit, out_x: torch.Tensor, device, offload: bool, copy_stream):
         if not offload:
             # The camera tokens stay a view of the kept tokens, exactly as DA3 returns them.
             return _KeptLayer(vit, out_x, device), out_x[:, :, 0]
-        host = torch.empty(out_x.shape, dtype=out_x.dtype, pin_memory=True)
-        copy_stream.wait_stream(torch.cuda.current_stream(device))
-        with torch.cuda.stream(copy_stream):
-            host.copy_(out_x, non_blocking=True)
-        out_x.record_stream(copy_stream)  # its memory is reused only after the copy
+        layer = _KeptLayer.offload(vit, out_x, device, self.host_pool, copy_stream)
         # Only the last kept layer's camera tokens feed the camera decoder, and that layer is never offloaded.
-        return _KeptLayer(vit, host, device, copy_stream), out_x[:, :, 0].clone()
+        return layer, out_x[:, :, 0].clone()
 
     # -- the heads: DA3's own head over chunks of frames, outputs written in place
     def _depth_head(self, net, feats, H, W):
@@ -364,7 +507,9 @@ def _da3_networks(model: nn.Module) -> list[nn.Module]:
     return nets
 
 
-def low_memory(model: nn.Module, *, frames_per_chunk: int = 32, offload: bool = False) -> LowMemoryHandle:
+def low_memory(
+    model: nn.Module, *, frames_per_chunk: int = 32, offload: bool = False, host_pool: HostPool | None = None
+) -> LowMemoryHandle:
     """Run Depth-Anything-3 over long videos in less memory, with bit-identical outputs, until removed.
 
     >>> with sk.integrations.da3.low_memory(model, offload=True):   # composes with sk.accelerate
@@ -377,6 +522,11 @@ def low_memory(model: nn.Module, *, frames_per_chunk: int = 32, offload: bool = 
     it is produced (on a side stream), which removes them from the memory peak of the last global blocks.
     Only the storage of intermediate tensors changes, never an arithmetic op or its batch.
 
+    The host memory comes from a grow-only :class:`HostPool` of pinned blocks: pages are pinned once, while
+    the GPU runs the blocks before the first offloaded layer where it can, and reused by every later call
+    (any frame count up to the largest seen allocates nothing). Pass one ``host_pool`` to several handles to
+    keep it across them; a pool the handle made is released by :meth:`LowMemoryHandle.remove`.
+
     Parameters
     ----------
     model : nn.Module
@@ -387,6 +537,8 @@ def low_memory(model: nn.Module, *, frames_per_chunk: int = 32, offload: bool = 
         Keep all but the last kept layer in pinned host memory (CUDA only; needs about
         ``3 x frames x tokens per frame x 2 x width x 4`` bytes of host RAM, e.g. 36 GB at 1,000 frames of
         504 x 378 for DA3-Giant). Ignored for tensors on the CPU.
+    host_pool : HostPool, optional
+        Where offloaded layers live (default: a pool of the handle's own).
 
     Returns
     -------
@@ -404,6 +556,8 @@ def low_memory(model: nn.Module, *, frames_per_chunk: int = 32, offload: bool = 
         raise ValueError(f"frames_per_chunk must be a positive int, got {frames_per_chunk!r}")
     if not isinstance(offload, bool):
         raise TypeError(f"offload must be a bool, got {type(offload).__name__}")
+    if host_pool is not None and not isinstance(host_pool, HostPool):
+        raise TypeError(f"host_pool must be an integrations.da3.HostPool, got {type(host_pool).__name__}")
     if not isinstance(model, nn.Module):
         raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
     nets = _da3_networks(model)
@@ -420,4 +574,4 @@ def low_memory(model: nn.Module, *, frames_per_chunk: int = 32, offload: bool = 
                 f"frames_per_chunk must be a multiple of the head's own chunk of {inner} frames (so every "
                 f"convolution sees the batches it sees without low_memory), got {frames_per_chunk}"
             )
-    return LowMemoryHandle(nets, frames_per_chunk, offload)
+    return LowMemoryHandle(nets, frames_per_chunk, offload, host_pool)
