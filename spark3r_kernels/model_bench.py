@@ -346,6 +346,117 @@ class _PhasePeaks:
             self._hooks.pop().remove()
 
 
+# What one forward paid once: (name, unit scale, CSV field of the first call, of the steady call or None).
+COST_FIELDS = (
+    ("pinned_s", "s", "first_pinned_s", "steady_pinned_s"),
+    ("pinned_hidden_s", "s", "first_pinned_hidden_s", None),
+    ("pinned_gib", "GiB", "first_pinned_gib", None),
+    ("mallocs", "", "first_mallocs", "steady_mallocs"),
+    ("malloc_gib", "GiB", "first_malloc_gib", None),
+    ("alloc_retries", "", "first_alloc_retries", "steady_alloc_retries"),
+    ("compiles", "", "first_compiles", "steady_compiles"),
+    ("compile_s", "s", "first_compile_s", None),
+    ("layouts", "", "first_layouts", None),
+)
+
+
+class _CostProbe:
+    """Counts what a forward pays once, to attribute a first call's extra time (cumulative; diff two readings).
+
+    - ``pinned_s`` / ``pinned_gib``: time in CUDA's pinned host allocation and bytes pinned (torch's
+      ``host_memory_stats``; :class:`~spark3r_kernels.integrations.da3.HostPool` allocates through it), and
+      ``pinned_hidden_s``, the part the pool pinned ahead while the GPU was busy (not on the critical path);
+    - ``mallocs`` / ``malloc_gib`` / ``alloc_retries``: cudaMalloc calls and bytes of the caching allocator's
+      new segments, and its retries after a failed cudaMalloc (each frees every cached block after a sync);
+    - ``compiles`` / ``compile_s``: Triton kernels compiled or loaded from the disk cache (JIT hooks);
+    - ``layouts``: merge layouts built (host index lists of a new frame count or grid).
+    """
+
+    def __init__(self, device: torch.device, pool=None) -> None:
+        self.cuda = device.type == "cuda"
+        self.device = device
+        self.pool = pool
+        self.compiles = 0
+        self.compile_s = 0.0
+        self._started: dict = {}
+        self._saved = None
+        try:
+            from triton import knobs
+        except ImportError:  # no Triton: nothing compiles
+            return
+        self._knobs = knobs.runtime
+        self._saved = (self._knobs.jit_cache_hook, self._knobs.jit_post_compile_hook)
+        before, after = self._saved
+
+        def pre(*args, **kwargs):
+            self._started[id(kwargs.get("key"))] = time.perf_counter()
+            return before(*args, **kwargs) if before else None
+
+        def post(*args, **kwargs):
+            t0 = self._started.pop(id(kwargs.get("key")), None)
+            self.compiles += 1
+            self.compile_s += 0.0 if t0 is None else time.perf_counter() - t0
+            return after(*args, **kwargs) if after else None
+
+        self._knobs.jit_cache_hook, self._knobs.jit_post_compile_hook = pre, post
+
+    def read(self) -> dict:
+        from .plan import _layout_on_device
+
+        out = dict.fromkeys(name for name, *_ in COST_FIELDS)
+        out.update(compiles=self.compiles, compile_s=self.compile_s, layouts=_layout_on_device.cache_info().misses)
+        out["pinned_hidden_s"] = self.pool.hidden_s if self.pool is not None else 0.0
+        if self.cuda:
+            dev = torch.cuda.memory_stats(self.device)
+            host = torch.cuda.host_memory_stats()
+            out.update(
+                pinned_s=host.get("host_alloc_time.total", 0) / 1e6,
+                pinned_gib=host.get("allocated_bytes.allocated", 0) / GIB,
+                mallocs=dev.get("num_device_alloc", 0),
+                malloc_gib=dev.get("reserved_bytes.all.allocated", 0) / GIB,
+                alloc_retries=dev.get("num_alloc_retries", 0),
+            )
+        return out
+
+    @staticmethod
+    def delta(before: dict, after: dict) -> dict:
+        return {k: None if after[k] is None else after[k] - before[k] for k in after}
+
+    def remove(self) -> None:
+        if self._saved is not None:
+            self._knobs.jit_cache_hook, self._knobs.jit_post_compile_hook = self._saved
+            self._saved = None
+
+
+def cost_line(row: Row) -> str:
+    """The first call's one-time costs against the steady call's, in one line (empty without numbers)."""
+
+    def part(prefix: str, fmt: str, **fields) -> str:
+        values = {k: getattr(row, f"{prefix}_{f}") for k, f in fields.items()}
+        return "" if None in values.values() else fmt.format(**values)
+
+    first = [
+        part(
+            "first",
+            "pinned {p:.2f} s ({g:.1f} GiB; {h:.2f} s more pinned ahead, hidden)",
+            p="pinned_s",
+            g="pinned_gib",
+            h="pinned_hidden_s",
+        ),
+        part("first", "cudaMalloc {n} ({g:.1f} GiB), retries {r}", n="mallocs", g="malloc_gib", r="alloc_retries"),
+        part("first", "Triton compiles {n} ({t:.2f} s), merge layouts {m}", n="compiles", t="compile_s", m="layouts"),
+    ]
+    steady = [
+        part("steady", "pinned {p:.2f} s", p="pinned_s"),
+        part("steady", "cudaMalloc {n}, retries {r}", n="mallocs", r="alloc_retries"),
+        part("steady", "compiles {n}", n="compiles"),
+    ]
+    if not any(first):
+        return ""
+    extra = "" if row.first_call_s is None or row.total_s is None else f" {row.first_call_s - row.total_s:+.2f} s"
+    return f"first call{extra}: {', '.join(x for x in first if x)} | steady: {', '.join(x for x in steady if x)}"
+
+
 class TensorBytes:
     """Peak bytes of tensor storage allocated while active, for CPU memory profiles (no CUDA needed).
 
@@ -490,6 +601,19 @@ class Row:
     core_share: float | None = None
     first_call_s: float | None = None
     first_over_steady: float | None = None
+    first_pinned_s: float | None = None
+    first_pinned_hidden_s: float | None = None
+    first_pinned_gib: float | None = None
+    first_mallocs: int | None = None
+    first_malloc_gib: float | None = None
+    first_alloc_retries: int | None = None
+    first_compiles: int | None = None
+    first_compile_s: float | None = None
+    first_layouts: int | None = None
+    steady_pinned_s: float | None = None
+    steady_mallocs: int | None = None
+    steady_alloc_retries: int | None = None
+    steady_compiles: int | None = None
     cold: bool = False
     peak_gib: float | None = None
     peak_backbone_gib: float | None = None
@@ -671,6 +795,8 @@ class _Settings:
     preset_note: str = ""
     layout: object = None
     progress: _Progress | None = None
+    host_pool: object = None
+    probe: _CostProbe | None = None
     first_accelerated_done: bool = False
     history: dict = field(default_factory=dict)
 
@@ -684,22 +810,34 @@ def _free_memory(device: torch.device) -> None:
     gc.collect()
     if device.type == "cuda":
         torch.cuda.empty_cache()
-        # Pinned host blocks of --memory offload stay cached (sized to a power of two): give them back
-        # between frame counts, or a 1,000-frame run holds the 500-frame run's blocks too.
+        # Pinned host blocks outside the offload pool stay cached (sized to a power of two): give them back
+        # between frame counts. The pool's own blocks are in use by the pool, so they stay for the next count.
         empty_host = getattr(getattr(torch, "accelerator", None), "empty_host_cache", None)
         if callable(empty_host):
             empty_host()
 
 
 @contextlib.contextmanager
-def _memory_option(model: nn.Module, option: str, frames_per_chunk: int) -> Iterator[None]:
+def _memory_option(model: nn.Module, option: str, st: _Settings) -> Iterator[None]:
     if option == "default":
         yield
         return
     from .integrations.da3 import low_memory
 
-    with low_memory(model, frames_per_chunk=frames_per_chunk, offload=option == "offload"):
+    offload = option == "offload"
+    with low_memory(model, frames_per_chunk=st.frames_per_chunk, offload=offload, host_pool=st.host_pool):
         yield
+
+
+@contextlib.contextmanager
+def _oom_into(messages: list[str]) -> Iterator[None]:
+    """Run the block; an allocation failure in it is appended to ``messages`` instead of raised."""
+    try:
+        yield
+    except (torch.OutOfMemoryError, RuntimeError) as exc:
+        if not _is_oom(exc):
+            raise
+        messages.append(str(exc))
 
 
 def _forward(model: nn.Module, images: torch.Tensor, st: _Settings):
@@ -708,67 +846,59 @@ def _forward(model: nn.Module, images: torch.Tensor, st: _Settings):
         return model(images)
 
 
-def _first_call(model, images, st: _Settings, label: str) -> tuple[float, bool]:
-    """Seconds of the first forward at this frame count, and whether its outputs are finite."""
-    st.progress.start(f"{label}: first call")
+def _call(model, images, st: _Settings, label: str, tracker=None) -> tuple[float, bool, dict]:
+    """One forward: seconds, whether its outputs are finite, and what it paid once (``_CostProbe`` delta)."""
+    st.progress.start(label)
     _sync(st.device)
-    t0 = time.perf_counter()
-    out = _forward(model, images, st)
-    _sync(st.device)
-    seconds = time.perf_counter() - t0
+    before = st.probe.read()
+    with tracker if tracker is not None else contextlib.nullcontext():
+        t0 = time.perf_counter()
+        out = _forward(model, images, st)
+        _sync(st.device)
+        seconds = time.perf_counter() - t0
+    costs = _CostProbe.delta(before, st.probe.read())
     finite = _all_finite(out)
     del out
     st.progress.step()
-    return seconds, finite
+    return seconds, finite, costs
 
 
 def _timed_calls(model, images, st: _Settings, timer: _AttentionTimer, phases: _PhasePeaks, label: str) -> dict:
-    """``repeats`` timed forwards: medians of the total and global-attention time, peak memory, finiteness."""
-    totals, attns, cores, peaks, backbones, heads = [], [], [], [], [], []
-    tb_peak, finite = 0, True
+    """``repeats`` timed forwards: medians of the total and global-attention time, peak memory, finiteness,
+    and the last call's one-time costs (none, once warm)."""
+    calls = []
     for i in range(st.repeats):
-        st.progress.start(f"{label}: timed call {i + 1}/{st.repeats}")
         timer.reset()
         phases.start()
         tracker = TensorBytes(model, exclude=(images,)) if st.cpu_memory and st.device.type == "cpu" else None
-        with tracker if tracker is not None else contextlib.nullcontext():
-            t0 = time.perf_counter()
-            out = _forward(model, images, st)
-            _sync(st.device)
-            totals.append(time.perf_counter() - t0)
-        if tracker is not None:
-            tb_peak = max(tb_peak, tracker.peak)
-        attns.append(timer.seconds())
-        cores.append(timer.seconds("core"))
-        peak, backbone, head = phases.stop()
-        peaks.append(peak)
-        backbones.append(backbone)
-        heads.append(head)
-        finite = finite and _all_finite(out)
-        del out
-        st.progress.step()
-    total, attn, core = statistics.median(totals), statistics.median(attns), statistics.median(cores)
+        seconds, finite, costs = _call(model, images, st, f"{label}: timed call {i + 1}/{st.repeats}", tracker)
+        peaks = phases.stop()
+        calls.append((seconds, timer.seconds(), timer.seconds("core"), finite, tracker.peak if tracker else 0, peaks))
+    total, attn, core = (statistics.median(c[k] for c in calls) for k in range(3))
     on_gpu = st.device.type == "cuda"
-    peak_bytes = max(peaks) if on_gpu else tb_peak
-    return {
+    peak, backbone, head = (max(c[5][k] for c in calls) for k in range(3))
+    peak = peak if on_gpu else max(c[4] for c in calls)
+    m = {
         "total_s": total,
         "global_attn_s": attn,
         "rest_s": max(total - attn, 0.0),
         "global_share": attn / total if total > 0 else None,
         "attn_core_s": core if timer.has_core else None,
         "core_share": core / total if timer.has_core and total > 0 else None,
-        "peak_gib": peak_bytes / GIB if peak_bytes else None,
-        "peak_backbone_gib": max(backbones) / GIB if on_gpu and max(backbones) else None,
-        "peak_heads_gib": max(heads) / GIB if on_gpu and max(heads) else None,
-        "finite": finite,
+        "peak_gib": peak / GIB if peak else None,
+        "peak_backbone_gib": backbone / GIB if on_gpu and backbone else None,
+        "peak_heads_gib": head / GIB if on_gpu and head else None,
+        "finite": all(c[3] for c in calls),
     }
+    m.update({s_field: costs[name] for name, _, _, s_field in COST_FIELDS if s_field})
+    return m
 
 
-def _measure(model, images, st: _Settings, timer, phases, label: str) -> dict:
-    first, finite = _first_call(model, images, st, label)
-    m = _timed_calls(model, images, st, timer, phases, label)
-    m["first_call_s"] = first
-    m["first_over_steady"] = first / m["total_s"] if m["total_s"] > 0 else None
+def _with_first(m: dict, first: tuple[float, bool, dict]) -> dict:
+    seconds, finite, costs = first
+    m.update({f_field: costs[name] for name, _, f_field, _ in COST_FIELDS})
+    m["first_call_s"] = seconds
+    m["first_over_steady"] = seconds / m["total_s"] if m["total_s"] > 0 else None
     m["finite"] = finite and m["finite"]
     return m
 
@@ -785,38 +915,34 @@ def _needed_gib(st: _Settings, key: tuple, frames: int) -> float | None:
     return None
 
 
-def _oom_row(row: Row, st: _Settings, key: tuple, message: str) -> Row:
-    row.status = "OOM"
-    row.needed_gib = _needed_gib(st, key, row.frames)
-    need = (
-        f"; about {row.needed_gib:.1f} GiB needed (extrapolated from the smaller frame counts)"
-        if row.needed_gib
-        else ""
-    )
-    row.note = describe_oom(message) + need
+def _finish(row: Row, st: _Settings, m: dict | None, oom: list[str], done_before: int) -> Row:
+    """Fill ``row`` from the measurements, or mark it OOM (with the extrapolated need) after a failure."""
+    key = (row.mode, row.memory)
+    if oom:
+        _free_memory(st.device)
+        st.progress.done = done_before + 1 + st.repeats  # the forwards that will not run count as done
+        row.status = "OOM"
+        row.needed_gib = _needed_gib(st, key, row.frames)
+        need = (
+            row.needed_gib and f"; about {row.needed_gib:.1f} GiB needed (extrapolated from the smaller frame counts)"
+        )
+        row.note = describe_oom(oom[0]) + (need or "")
+        return row
+    for name, value in m.items():
+        setattr(row, name, value)
+    if row.peak_gib:
+        st.history.setdefault(key, []).append((row.frames, row.peak_gib))
     return row
 
 
-def _run_dense(model, images, st, timer, phases, frames, memory) -> tuple[Row, bool]:
-    row = _new_row(st, frames, "dense", memory)
-    key = ("dense", memory)
-    oom_message = None
+def _run_dense(model, images, st, timer, phases, frames, memory) -> Row:
+    row, oom, m = _new_row(st, frames, "dense", memory), [], None
     done_before = st.progress.done
-    try:
-        with _memory_option(model, memory, st.frames_per_chunk):
-            m = _measure(model, images, st, timer, phases, f"S={frames} dense")
-    except (torch.OutOfMemoryError, RuntimeError) as exc:
-        if not _is_oom(exc):
-            raise
-        oom_message = str(exc)
-    if oom_message is not None:
-        _free_memory(st.device)
-        st.progress.done = done_before + 1 + st.repeats  # the forwards that will not run count as done
-        return _oom_row(row, st, key, oom_message), False
-    _fill(row, m)
-    if row.peak_gib:
-        st.history.setdefault(key, []).append((frames, row.peak_gib))
-    return row, True
+    label = f"S={frames} dense"
+    with _oom_into(oom), _memory_option(model, memory, st):
+        first = _call(model, images, st, f"{label}: first call")
+        m = _with_first(_timed_calls(model, images, st, timer, phases, label), first)
+    return _finish(row, st, m, oom, done_before)
 
 
 def _new_row(st: _Settings, frames: int, mode: str, memory: str) -> Row:
@@ -833,11 +959,6 @@ def _new_row(st: _Settings, frames: int, mode: str, memory: str) -> Row:
         memory=memory,
         repeats=st.repeats,
     )
-
-
-def _fill(row: Row, m: dict) -> None:
-    for key, value in m.items():
-        setattr(row, key, value)
 
 
 class _Capture:
@@ -885,59 +1006,42 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
     row.r_kv = st.overrides.get("r_kv") or auto_rkv
     row.cold = not st.first_accelerated_done
     st.first_accelerated_done = True
-    key = ("spark3r", memory)
     label = f"S={frames} spark3r ({memory})"
-    oom_message, layer_s, capture, layer_note = None, None, None, ""
+    oom, layer_oom, m, layer_s, capture = [], [], None, None, None
     done_before = st.progress.done
 
     def accelerated():
         return sk.accelerate(model, preset=st.preset, adapter=st.spec.family, **st.overrides)
 
-    try:
-        with _memory_option(model, memory, st.frames_per_chunk):
-            with accelerated():
-                if want_estimate:
-                    capture = _Capture(st.layout.attention[min(st.layout.attention)])
-                try:
-                    first, finite = _first_call(model, images, st, label)
-                finally:
-                    if capture is not None:
-                        capture.remove()
-            if capture is not None and capture.args is not None:
-                # Outside the handle: the module's own (dense) attention, on the inputs it had at this S.
-                st.progress.start(f"S={frames}: one dense global layer (for the estimate)")
-                try:
-                    layer_s = _time_dense_layer(capture, st)
-                except (torch.OutOfMemoryError, RuntimeError) as exc:
-                    if not _is_oom(exc):
-                        raise
-                    layer_note = "no dense estimate: " + describe_oom(str(exc))[5:] + " in one dense global layer"
-                capture.args = capture.kwargs = None
-                _free_memory(st.device)
-            with accelerated() as handle:
-                m = _timed_calls(model, images, st, timer, phases, label)
-                row.asym_calls = handle.stats.total_asym / st.repeats
-                row.fallbacks = handle.stats.total_fallbacks
-    except (torch.OutOfMemoryError, RuntimeError) as exc:
-        if not _is_oom(exc):
-            raise
-        oom_message = str(exc)
-    finally:
-        if capture is not None:
+    with _oom_into(oom), _memory_option(model, memory, st):
+        with accelerated():
+            capture = _Capture(st.layout.attention[min(st.layout.attention)]) if want_estimate else None
+            try:
+                first = _call(model, images, st, f"{label}: first call")
+            finally:
+                if capture is not None:
+                    capture.remove()
+        if capture is not None and capture.args is not None:
+            # Outside the handle: the module's own (dense) attention, on the inputs it had at this S.
+            st.progress.start(f"S={frames}: one dense global layer (for the estimate)")
+            with _oom_into(layer_oom):
+                layer_s = _time_dense_layer(capture, st)
             capture.args = capture.kwargs = None
-    if oom_message is not None:
-        _free_memory(st.device)
-        st.progress.done = done_before + 1 + st.repeats
-        return _oom_row(row, st, key, oom_message), None
-    m["first_call_s"] = first
-    m["first_over_steady"] = first / m["total_s"] if m["total_s"] > 0 else None
-    m["finite"] = finite and m["finite"]
-    _fill(row, m)
-    if row.cold:
-        row.note = "first call includes this process's one-time compiles/autotune (cold)"
-    row.note = "; ".join(n for n in (row.note, layer_note, st.preset_note) if n)
-    if row.peak_gib:
-        st.history.setdefault(key, []).append((frames, row.peak_gib))
+            _free_memory(st.device)
+        with accelerated() as handle:
+            m = _with_first(_timed_calls(model, images, st, timer, phases, label), first)
+            m["asym_calls"] = handle.stats.total_asym / st.repeats
+            m["fallbacks"] = handle.stats.total_fallbacks
+    if capture is not None:
+        capture.args = capture.kwargs = None
+    _finish(row, st, m, oom, done_before)
+    if oom:
+        return row, None
+    notes = ["first call includes this process's one-time compiles/autotune (cold)" if row.cold else ""]
+    notes.append(
+        "no dense estimate: " + describe_oom(layer_oom[0])[5:] + " in one dense global layer" if layer_oom else ""
+    )
+    row.note = "; ".join(n for n in (*notes, st.preset_note) if n)
     return row, layer_s
 
 
@@ -967,6 +1071,12 @@ def run(
     backbone = layout.input_module if layout.input_module is not model else None
     phases = _PhasePeaks(backbone, st.device)
     dense_memory = st.dense_memory or st.memory[-1]  # default: the last listed, so dense fits where it can
+    if "offload" in (*st.memory, dense_memory) and st.host_pool is None:
+        from .integrations.da3 import HostPool
+
+        # One pool for every row: a frame count pins only what the larger earlier ones did not.
+        st.host_pool = HostPool()
+    st.probe = _CostProbe(st.device, st.host_pool)
     try:
         for n, frames in enumerate(frame_counts):
             images = synthetic_video(frames, st.height, st.width, device=st.device, seed=frames)
@@ -981,7 +1091,7 @@ def run(
             layer_s = None
             for what in order:
                 if what == "dense" and want_real_dense:
-                    dense_row, _ = _run_dense(model, images, st, timer, phases, frames, dense_memory)
+                    dense_row = _run_dense(model, images, st, timer, phases, frames, dense_memory)
                     rows.append(dense_row)
                 elif what == "spark3r":
                     for memory in st.memory:
@@ -1021,6 +1131,9 @@ def run(
     finally:
         timer.remove()
         phases.remove()
+        st.probe.remove()
+        if st.host_pool is not None:
+            st.host_pool.clear()
         st.progress.close()
     return rows
 
@@ -1052,10 +1165,15 @@ def _print_summary(rows: list[Row], st: _Settings) -> None:
         )
         if r.status in ("OOM", "estimate") or (r.note and r.cold):
             print(f"{'':>6} note: {r.note}")
+        if r.status == "ok" and cost_line(r):
+            print(f"{'':>6} {cost_line(r)}")
     print(
         "attn = the global-attention modules (projections included), core = between their qkv and output "
         "projections (q/k norm, RoPE, attention); peak = CUDA max_memory_allocated of a timed forward (weights "
-        "included; on CPU only with --cpu-memory: tensor bytes allocated during the forward)"
+        "included; on CPU only with --cpu-memory: tensor bytes allocated during the forward); first call = "
+        "what the first forward at that frame count paid that the steady one did not: pinned host allocation "
+        "(and the part pinned ahead, hidden behind GPU work), cudaMalloc calls/GiB, allocator retries, Triton "
+        "compiles, merge layouts built"
     )
     family = st.spec.family
     if family in PAPER:

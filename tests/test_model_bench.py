@@ -37,6 +37,10 @@ def test_bench_model_writes_csv_and_png_with_sane_numbers(tmp_path, capsys):
         assert abs(float(r["global_attn_s"]) + float(r["rest_s"]) - float(r["total_s"])) < 1e-3 * float(r["total_s"])
         assert (r["width"], r["height"], r["tokens_per_frame"]) == ("56", "42", "13")
         assert r["card"].startswith("CPU")
+        # One-time costs of the first call: CPU has no pinned memory or cudaMalloc to count (empty), the
+        # interpreter compiles nothing, and a warm call builds no merge layout.
+        assert r["first_pinned_s"] == r["first_mallocs"] == r["steady_mallocs"] == ""
+        assert r["first_compiles"] == r["steady_compiles"] == "0" and int(r["first_layouts"]) >= 0
     fast = [r for r in rows if r["mode"] == "spark3r"]
     assert all(float(r["asym_calls"]) == 4 and r["fallbacks"] == "0" for r in fast)  # 4 global layers
     assert all(float(r["speedup"]) > 0 and (r["r_q"], r["r_kv"]) == ("2", "2") for r in fast)
@@ -45,6 +49,37 @@ def test_bench_model_writes_csv_and_png_with_sane_numbers(tmp_path, capsys):
     assert (out / "model_da3-small.png").stat().st_size > 1000
     text = capsys.readouterr().out
     assert "CPU timings are noisy" in text and "paper (Spark3R" in text
+    assert text.count("first call ") >= 4 and "Triton compiles 0 (0.00 s), merge layouts" in text
+
+
+def test_cost_probe_counts_compiles_and_layouts_and_restores_the_hooks():
+    from triton import knobs
+
+    from spark3r_kernels.plan import merge_layout
+
+    seen = []
+    knobs.runtime.jit_post_compile_hook = lambda **kw: seen.append(kw["key"])  # someone else's hook
+    try:
+        probe = model_bench._CostProbe(torch.device("cpu"))
+        before = probe.read()
+        key = object()
+        assert knobs.runtime.jit_cache_hook(key=key) is None  # never skips the compile
+        knobs.runtime.jit_post_compile_hook(key=key)
+        merge_layout(num_frames=97, tokens_per_frame=13, patch_hw=(3, 4), num_special=1, r_q=2)  # a new layout
+        merge_layout(num_frames=97, tokens_per_frame=13, patch_hw=(3, 4), num_special=1, r_q=2)  # cached
+        delta = probe.delta(before, probe.read())
+        assert (delta["compiles"], delta["layouts"]) == (1, 1) and delta["compile_s"] >= 0
+        assert delta["pinned_s"] is None and delta["pinned_hidden_s"] == 0.0  # no CUDA, no pool
+        assert seen == [key]  # the earlier hook still ran
+        probe.remove()
+        assert knobs.runtime.jit_cache_hook is None and knobs.runtime.jit_post_compile_hook is not None
+        row = model_bench.Row("m", "c", "t", "d", 1, 1, 1, 1, "spark3r", total_s=1.0, first_call_s=3.5)
+        row.first_compiles, row.first_compile_s, row.first_layouts, row.steady_compiles = 2, 1.25, 1, 0
+        assert model_bench.cost_line(row) == (
+            "first call +2.50 s: Triton compiles 2 (1.25 s), merge layouts 1 | steady: compiles 0"
+        )
+    finally:
+        knobs.runtime.jit_post_compile_hook = None
 
 
 def test_dense_oom_becomes_a_row_and_an_estimate(tmp_path, monkeypatch, capsys):
