@@ -257,3 +257,31 @@ def test_plot_again_from_the_csv(tmp_path, monkeypatch):
     assert back[1].speedup == 2.0 and back[1].cold is True and back[1].frames == 2 and back[0].peak_gib is None
     assert main(["bench-model", "--plot", str(tmp_path / "m.csv")]) == 0
     assert (tmp_path / "m.png").stat().st_size > 1000
+
+
+def test_gpu_layer_profile_smoke(tmp_path, capsys):
+    # bench/gpu_layer_profile.py at tiny shapes on the CPU (reference backend: the interpreter's kernels would
+    # take most of a minute): every stage, the anchor and the real DA3-Small block get a row, two files written.
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "gpu_layer_profile.py"
+    spec = importlib.util.spec_from_file_location("gpu_layer_profile", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)  # nothing runs at import
+    assert script.main(["--smoke", "--backends", "torch", "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["layer_profile.csv", "layer_profile.txt"]
+    rows = list(csv.DictReader((tmp_path / "layer_profile.csv").open()))
+    stages = {(r["section"], r["layer"], r["stage"]) for r in rows}
+    for layer in ("0", "3"):
+        for stage in ("matching", "select (plan_from_matches)", "merge", "attention", "unmerge"):
+            assert ("asym", layer, stage) in stages
+        assert ("anchor", layer, "math SDPA (gathered)") in stages
+        assert ("block", layer, "asym_sdpa (dispatcher compute)") in stages
+    assert ("block", "3", "dense: attention module") in stages
+    timed = [float(r["ms"]) for r in rows if r["ms"]]
+    assert timed and all(t > 0 for t in timed)
+    block = {r["stage"]: float(r["ms"]) for r in rows if r["section"] == "block" and r["layer"] == "3" and r["ms"]}
+    assert block["block"] >= block["attention module"] >= block["asym_sdpa (dispatcher compute)"] > 0
+    text = capsys.readouterr().out
+    assert "top ops (CPU), run_asym torch" in text and "dispatcher got: q torch.float32" in text
