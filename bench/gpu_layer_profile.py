@@ -148,21 +148,12 @@ def top_kernels(fn, device: torch.device, rep: Report, label: str, count: int) -
 
 # ----------------------------------------------------------------------------- the problem
 def da3_layout(smoke: bool) -> tuple[int, int, int, str]:
-    """``(heads, head_dim, num_special, source)`` of DA3-Giant's global attention, read from the model built on
-    the meta device (no memory, no weights) where depth-anything-3 is installed; else the constants."""
+    """``(heads, head_dim, num_special, source)`` of DA3-Giant's global attention (its config: ViT-g, 1536
+    channels in 24 heads, no register tokens, so the camera token is the one special token per frame; the
+    real-block section prints the adapter's own P beside it)."""
     if smoke:
         return 2, 32, 1, "smoke shapes"
-    try:
-        from spark3r_kernels.integrations import find_layout
-        from spark3r_kernels.model_bench import build_model
-
-        model = build_model("da3-giant", "meta")
-        layout = find_layout(model, "da3")
-        attn = layout.attention[0]
-        heads = int(attn.num_heads)
-        return heads, int(attn.qkv.in_features) // heads, layout.num_special, "read from DA3-Giant (meta device)"
-    except Exception as exc:  # noqa: BLE001 - the constants are DA3-Giant's
-        return GIANT_HEADS, GIANT_HEAD_DIM, GIANT_SPECIAL, f"constants (could not build on meta: {exc!r:.80})"
+    return GIANT_HEADS, GIANT_HEAD_DIM, GIANT_SPECIAL, "DA3-Giant's config"
 
 
 def layer_kinds(frames: int, smoke: bool) -> list[tuple[int, int, int]]:
@@ -306,7 +297,11 @@ def block_section(args, rep: Report, device, backends_: list[str]) -> None:
     preset = scaled_da3_preset(layout.num_layers)
     S, Hi, Wi = args.frames, args.height, args.width
     P = layout.tokens_per_frame((Hi, Wi))
-    rep.say(f"\nreal block: {name} built in {time.perf_counter() - t0:.1f} s; S={S}, P={P}, preset {preset.name}")
+    heads = layout.attention[0].num_heads
+    rep.say(
+        f"\nreal block: {name} built in {time.perf_counter() - t0:.1f} s; S={S}, P={P} ({layout.num_special} special, "
+        f"as the adapter reports), H={heads}, D={vit.embed_dim // heads}, preset {preset.name}"
+    )
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     gen = torch.Generator(device=device).manual_seed(0)
     x = torch.randn(1, S, P, vit.embed_dim, generator=gen, device=device)

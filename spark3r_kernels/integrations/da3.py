@@ -135,6 +135,7 @@ class HostPool:
         self.block_bytes = block_bytes
         self.pin = pin
         self._free: list[torch.Tensor] = []
+        self._generation = 0  # blocks handed out before a clear() are not taken back
         self.blocks = 0
         self.blocking_s = 0.0
         self.hidden_s = 0.0
@@ -167,8 +168,9 @@ class HostPool:
         taken, self._free = self._free[:want], self._free[want:]
         return taken
 
-    def give_back(self, blocks: list[torch.Tensor]) -> None:
-        self._free.extend(blocks)
+    def give_back(self, blocks: list[torch.Tensor], generation: int) -> None:
+        if generation == self._generation:
+            self._free.extend(blocks)
 
     def grow_while_busy(self, total_blocks: int, device: torch.device) -> None:
         """Pin blocks until ``total_blocks`` are owned or the GPU has run all the work queued so far.
@@ -189,14 +191,15 @@ class HostPool:
         """Drop the free blocks (blocks in use return to torch's pinned cache when their layer is freed)."""
         self._free.clear()
         self.blocks = 0
+        self._generation += 1
 
 
-def _release(pool: HostPool, blocks: list[torch.Tensor], stream, device: torch.device) -> None:
+def _release(pool: HostPool, blocks: list[torch.Tensor], generation: int, stream, device: torch.device) -> None:
     # The next write into these blocks is ordered after the current stream (the copy stream waits on it), so
     # the current stream waits for this layer's pending copy first: a block is never written twice at once.
     if stream is not None:
         torch.cuda.current_stream(device).wait_stream(stream)
-    pool.give_back(blocks)
+    pool.give_back(blocks, generation)
 
 
 class _KeptLayer:
@@ -235,7 +238,7 @@ class _KeptLayer:
                 block[: hi - lo].copy_(flat[lo:hi], non_blocking=True)
         if copy_stream is not None:
             flat.record_stream(copy_stream)  # its memory is reused only after the copy
-        weakref.finalize(layer, _release, pool, blocks, copy_stream, device)
+        weakref.finalize(layer, _release, pool, blocks, pool._generation, copy_stream, device)
         return layer
 
     def _pieces(self, lo: int, hi: int):
