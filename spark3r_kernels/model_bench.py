@@ -85,25 +85,21 @@ class ModelSpec:
     install: str
 
 
-def _quiet_da3_logger() -> contextlib.AbstractContextManager:
+@contextlib.contextmanager
+def _quiet_da3_logger() -> Iterator[None]:
     """DA3 prints an INFO line per forward (reference-view selection): keep the progress bar readable."""
-
-    @contextlib.contextmanager
-    def quiet():
-        try:
-            from depth_anything_3.utils import logger as da3_logger
-        except ImportError:
-            yield
-            return
-        old = da3_logger.logger.level
-        if "DA3_LOG_LEVEL" not in os.environ:
-            da3_logger.logger.level = da3_logger.LOG_LEVELS["WARN"]
-        try:
-            yield
-        finally:
-            da3_logger.logger.level = old
-
-    return quiet()
+    try:
+        from depth_anything_3.utils import logger as da3_logger
+    except ImportError:
+        yield
+        return
+    old = da3_logger.logger.level
+    if "DA3_LOG_LEVEL" not in os.environ:
+        da3_logger.logger.level = da3_logger.LOG_LEVELS["WARN"]
+    try:
+        yield
+    finally:
+        da3_logger.logger.level = old
 
 
 def _da3_builder(config: str) -> Callable[[torch.device], nn.Module]:
@@ -160,10 +156,10 @@ _OMEGA_INSTALL = (
 )
 
 MODELS: dict[str, ModelSpec] = {
-    "da3-giant": ModelSpec("da3-giant", "da3", (504, 378), 14, _da3_builder("da3-giant"), _DA3_INSTALL),
-    "da3-large": ModelSpec("da3-large", "da3", (504, 378), 14, _da3_builder("da3-large"), _DA3_INSTALL),
-    "da3-base": ModelSpec("da3-base", "da3", (504, 378), 14, _da3_builder("da3-base"), _DA3_INSTALL),
-    "da3-small": ModelSpec("da3-small", "da3", (504, 378), 14, _da3_builder("da3-small"), _DA3_INSTALL),
+    **{
+        name: ModelSpec(name, "da3", (504, 378), 14, _da3_builder(name), _DA3_INSTALL)
+        for name in ("da3-giant", "da3-large", "da3-base", "da3-small")
+    },
     "vggt": ModelSpec(
         "vggt", "vggt", (518, 392), 14, _import_builder("vggt.models.vggt", "VGGT", _VGGT_INSTALL), _VGGT_INSTALL
     ),
@@ -1060,6 +1056,12 @@ def _estimate_row(st: _Settings, frames: int, fast: Row, layer_s: float, memory:
     return row
 
 
+def _real_dense(options, frames: int) -> bool:
+    """Whether the dense row at ``frames`` runs whole (not estimated); ``options``: the settings or the CLI args."""
+    cap = options.dense_max_frames
+    return options.dense and not options.dense_estimate and (cap is None or frames <= cap)
+
+
 def run(
     st: _Settings, model: nn.Module, frame_counts: list[int], on_rows: Callable[[list[Row]], None] | None = None
 ) -> list[Row]:
@@ -1080,9 +1082,7 @@ def run(
     try:
         for n, frames in enumerate(frame_counts):
             images = synthetic_video(frames, st.height, st.width, device=st.device, seed=frames)
-            want_real_dense = (
-                st.dense and not st.dense_estimate and (st.dense_max_frames is None or frames <= st.dense_max_frames)
-            )
+            want_real_dense = _real_dense(st, frames)
             dense_row = None
             order = ["dense", "spark3r"]
             if st.cold and n == 0:
@@ -1138,31 +1138,44 @@ def run(
     return rows
 
 
+def _pct(value: float | None) -> float | None:
+    return None if value is None else 100 * value
+
+
+# The summary table: (header, width, format, value of a row).
+_COLUMNS = (
+    ("frames", 6, "d", lambda r: r.frames),
+    ("mode", 8, "", lambda r: r.mode),
+    ("memory", 8, "", lambda r: r.memory),
+    ("status", 9, "", lambda r: r.status),
+    ("total s", 9, ".3f", lambda r: r.total_s),
+    ("attn s", 8, ".3f", lambda r: r.global_attn_s),
+    ("rest s", 8, ".3f", lambda r: r.rest_s),
+    ("attn %", 7, ".1f", lambda r: _pct(r.global_share)),
+    ("core %", 7, ".1f", lambda r: _pct(r.core_share)),
+    ("first s", 8, ".3f", lambda r: r.first_call_s),
+    ("1st/st", 7, ".2f", lambda r: r.first_over_steady),
+    ("peak GiB", 9, ".2f", lambda r: r.peak_gib),
+    ("speedup", 8, "", lambda r: None if r.speedup is None else f"{r.speedup:.2f}x"),
+    ("asym/fwd", 9, ".1f", lambda r: r.asym_calls),
+    ("finite", 6, "", lambda r: "" if r.finite is None else str(r.finite)),
+)
+_LEFT = ("mode", "memory", "status")
+
+
 def _print_summary(rows: list[Row], st: _Settings) -> None:
     print(
         f"\n{st.spec.name} on {st.card}: {st.width}x{st.height}, {str(st.dtype).replace('torch.', '')}"
         f"{' autocast' if st.dtype != torch.float32 else ''}, preset {getattr(st.preset, 'name', st.preset)}"
     )
-    head = (
-        f"{'frames':>6} {'mode':<8} {'memory':<8} {'status':<9} {'total s':>9} {'attn s':>8} {'rest s':>8} "
-        f"{'attn %':>7} {'core %':>7} {'first s':>8} {'1st/st':>7} {'peak GiB':>9} {'speedup':>8} {'asym/fwd':>9} "
-        "finite"
-    )
-    print(head)
+    print(" ".join(format(name, f"{'<' if name in _LEFT else '>'}{width}") for name, width, _, _ in _COLUMNS))
     for r in rows:
-
-        def f(v, spec):
-            return format(v, spec) if v is not None else "-"
-
-        print(
-            f"{r.frames:>6} {r.mode:<8} {r.memory:<8} {r.status:<9} {f(r.total_s, '9.3f')} "
-            f"{f(r.global_attn_s, '8.3f')} "
-            f"{f(r.rest_s, '8.3f')} {f(None if r.global_share is None else 100 * r.global_share, '7.1f')} "
-            f"{f(None if r.core_share is None else 100 * r.core_share, '7.1f')} "
-            f"{f(r.first_call_s, '8.3f')} {f(r.first_over_steady, '7.2f')} {f(r.peak_gib, '9.2f')} "
-            f"{f(r.speedup, '7.2f') + ('x' if r.speedup else ''):>8} {f(r.asym_calls, '9.1f')} "
-            f"{'' if r.finite is None else r.finite}"
-        )
+        cells = []
+        for name, width, spec, get in _COLUMNS:
+            value = get(r)
+            text = "-" if value is None else format(value, spec)
+            cells.append(format(text, f"{'<' if name in _LEFT else '>'}{width}"))
+        print(" ".join(cells))
         if r.status in ("OOM", "estimate") or (r.note and r.cold):
             print(f"{'':>6} note: {r.note}")
         if r.status == "ok" and cost_line(r):
@@ -1256,6 +1269,71 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+# The _Settings fields that are the command line's own options.
+_ARG_SETTINGS = (
+    "repeats", "dense", "dense_estimate", "dense_max_frames", "memory", "frames_per_chunk", "dense_memory", "cold",
+    "cpu_memory",
+)  # fmt: skip
+
+
+def _preset_for(spec: ModelSpec, layout) -> tuple[object, str]:
+    """The family's preset, or (when the model's global layers differ from it) a stand-in and a note saying so."""
+    from .schedule import Preset, get_preset
+
+    if get_preset(spec.family).num_layers == layout.num_layers:
+        return spec.family, ""
+    if spec.family == "da3":
+        preset = scaled_da3_preset(layout.num_layers)
+        return preset, f"preset: da3 schedule scaled to {layout.num_layers} layers, high={sorted(preset.high)}"
+    preset = Preset(layout.num_layers, high=sorted(layout.attention), skip=layout.skipped, name="flat")
+    return preset, f"preset: flat (every layer at the base r_kv): {layout.num_layers} layers, not the preset's"
+
+
+def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
+    """Check the options, build the model and the settings; ``ValueError`` / ``ModelUnavailableError`` on bad input."""
+    spec = MODELS[args.model]
+    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda but no CUDA device is available")
+    width, height = parse_size(args.size, spec.patch) if args.size else spec.size
+    bad = [f for f in args.frames if f < 1]
+    if bad or args.repeats < 1:
+        raise ValueError(f"--frames must be >= 1 (got {bad}) and --repeats >= 1 (got {args.repeats})")
+    low = {*args.memory, args.dense_memory} & {"low", "offload"}
+    if spec.family != "da3" and low:
+        raise ValueError(f"--memory low/offload is implemented for Depth-Anything-3 only, not {spec.name}")
+    from .integrations import find_layout
+
+    print(f"building {spec.name} (random weights) on {device} ...", file=sys.stderr, flush=True)
+    model = build_model(spec.name, device, seed=args.seed)
+    layout = find_layout(model, spec.family)
+    if low:
+        from .integrations.da3 import low_memory
+
+        low_memory(model, frames_per_chunk=args.frames_per_chunk).remove()  # validates the options here
+    preset, preset_note = _preset_for(spec, layout)
+    overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan}
+    overrides.update({n: getattr(args, n) for n in ("r_q", "r_kv", "multiplier") if getattr(args, n) is not None})
+    frame_counts = list(dict.fromkeys(args.frames))
+    real_dense = sum(_real_dense(args, f) for f in frame_counts)
+    total = (1 + args.repeats) * (len(frame_counts) * len(args.memory) + real_dense)
+    st = _Settings(
+        spec=spec,
+        device=device,
+        dtype=_DTYPES[args.dtype or ("bfloat16" if device.type == "cuda" else "float32")],
+        width=width,
+        height=height,
+        overrides=overrides,
+        card=device_name(device),
+        preset=preset,
+        preset_note=preset_note,
+        layout=layout,
+        progress=_Progress(total, not args.no_progress),
+        **{name: getattr(args, name) for name in _ARG_SETTINGS},
+    )
+    return st, model, frame_counts
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.plot:
@@ -1267,87 +1345,12 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(f"wrote {png}")
         return 0
-    spec = MODELS[args.model]
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    if device.type == "cuda" and not torch.cuda.is_available():
-        print("error: --device cuda but no CUDA device is available", file=sys.stderr)
-        return 2
     try:
-        width, height = parse_size(args.size, spec.patch) if args.size else spec.size
-    except ValueError as exc:
+        st, model, frame_counts = _setup(args)
+    except (ValueError, ModelUnavailableError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    bad = [f for f in args.frames if f < 1]
-    if bad or args.repeats < 1:
-        print(f"error: --frames must be >= 1 (got {bad}) and --repeats >= 1 (got {args.repeats})", file=sys.stderr)
-        return 2
-    if spec.family != "da3" and (args.memory != ["default"] or args.dense_memory not in (None, "default")):
-        print(f"error: --memory low/offload is implemented for Depth-Anything-3 only, not {spec.name}", file=sys.stderr)
-        return 2
-    dtype = _DTYPES[args.dtype or ("bfloat16" if device.type == "cuda" else "float32")]
-    from .integrations import find_layout
-
-    try:
-        print(f"building {spec.name} (random weights) on {device} ...", file=sys.stderr, flush=True)
-        model = build_model(spec.name, device, seed=args.seed)
-    except ModelUnavailableError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    layout = find_layout(model, spec.family)
-    if {*args.memory, args.dense_memory} & {"low", "offload"}:
-        from .integrations.da3 import low_memory
-
-        try:
-            low_memory(model, frames_per_chunk=args.frames_per_chunk).remove()  # validates the options here
-        except ValueError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-    preset, preset_note = spec.family, ""
-    from .schedule import get_preset
-
-    if get_preset(spec.family).num_layers != layout.num_layers:
-        if spec.family == "da3":
-            preset = scaled_da3_preset(layout.num_layers)
-            preset_note = f"preset: da3 schedule scaled to {layout.num_layers} layers, high={sorted(preset.high)}"
-        else:
-            from .schedule import Preset
-
-            preset = Preset(layout.num_layers, high=sorted(layout.attention), skip=layout.skipped, name="flat")
-            preset_note = f"preset: flat (every layer at the base r_kv): {layout.num_layers} layers, not the preset's"
-    overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan}
-    for name in ("r_q", "r_kv", "multiplier"):
-        if getattr(args, name) is not None:
-            overrides[name] = getattr(args, name)
-    frame_counts = list(dict.fromkeys(args.frames))
-    want_dense_real = args.dense and not args.dense_estimate
-    per_row = 1 + args.repeats
-    total = sum(
-        per_row * len(args.memory)
-        + (per_row if want_dense_real and (args.dense_max_frames is None or f <= args.dense_max_frames) else 0)
-        for f in frame_counts
-    )
-    st = _Settings(
-        spec=spec,
-        device=device,
-        dtype=dtype,
-        width=width,
-        height=height,
-        repeats=args.repeats,
-        overrides=overrides,
-        dense=args.dense,
-        dense_estimate=args.dense_estimate,
-        dense_max_frames=args.dense_max_frames,
-        memory=args.memory,
-        frames_per_chunk=args.frames_per_chunk,
-        dense_memory=args.dense_memory,
-        cold=args.cold,
-        cpu_memory=args.cpu_memory,
-        card=device_name(device),
-        preset=preset,
-        preset_note=preset_note,
-        layout=layout,
-        progress=_Progress(total, not args.no_progress),
-    )
+    spec, width, height, dtype = st.spec, st.width, st.height, st.dtype
     out = Path(args.out)
     csv_path = out / f"model_{spec.name}.csv"
     with _quiet_da3_logger():

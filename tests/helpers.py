@@ -43,3 +43,12 @@ def build_da3_small() -> torch.nn.Module:
         cfg = load_config(MODEL_REGISTRY["da3-small"])
     torch.manual_seed(0)
     return create_object(cfg).eval()
+
+
+def gradient_frames(num_frames: int, image_hw: tuple[int, int], seed: int = 1) -> torch.Tensor:
+    """(1, S, 3, H, W) in [0, 1]: one random image plus a gradient that strengthens frame by frame, so
+    neighbouring views are redundant, as in video (the DA3 model tests' input)."""
+    gen = torch.Generator().manual_seed(seed)
+    base = torch.rand(1, 1, 3, *image_hw, generator=gen)
+    shift = torch.linspace(0, 0.3, num_frames).view(1, num_frames, 1, 1, 1)
+    return (base + shift * torch.linspace(0, 1, image_hw[1])).clamp(0, 1)

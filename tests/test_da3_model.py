@@ -12,7 +12,7 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import build_da3_small
+from helpers import build_da3_small, gradient_frames
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import find_layout, passthrough_calls
@@ -31,11 +31,7 @@ def model() -> torch.nn.Module:
 
 @pytest.fixture(scope="module")
 def images() -> torch.Tensor:
-    gen = torch.Generator().manual_seed(1)
-    # Smoothly changing frames (a moving gradient plus texture): neighbouring views are redundant, as in video.
-    base = torch.rand(1, 1, 3, *IMAGE_HW, generator=gen)
-    shift = torch.linspace(0, 0.3, NUM_FRAMES).view(1, NUM_FRAMES, 1, 1, 1)
-    return (base + shift * torch.linspace(0, 1, IMAGE_HW[1])).clamp(0, 1)
+    return gradient_frames(NUM_FRAMES, IMAGE_HW)
 
 
 @pytest.fixture(scope="module")

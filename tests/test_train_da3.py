@@ -12,7 +12,7 @@ import os
 
 import pytest
 import torch
-from helpers import build_da3_small, rel_error
+from helpers import build_da3_small, gradient_frames, rel_error
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations.dispatcher import REFERENCE_GRAD
@@ -30,10 +30,7 @@ def model() -> torch.nn.Module:
 
 @pytest.fixture(scope="module")
 def images() -> torch.Tensor:
-    gen = torch.Generator().manual_seed(1)
-    base = torch.rand(1, 1, 3, *IMAGE_HW, generator=gen)
-    shift = torch.linspace(0, 0.3, NUM_FRAMES).view(1, NUM_FRAMES, 1, 1, 1)
-    return (base + shift * torch.linspace(0, 1, IMAGE_HW[1])).clamp(0, 1)
+    return gradient_frames(NUM_FRAMES, IMAGE_HW)
 
 
 def _grads(model, images) -> dict[str, torch.Tensor]:
