@@ -404,10 +404,13 @@ class _CostProbe:
         out["pinned_hidden_s"] = self.pool.hidden_s if self.pool is not None else 0.0
         if self.cuda:
             dev = torch.cuda.memory_stats(self.device)
-            host = torch.cuda.host_memory_stats()
+            stats = getattr(torch.cuda, "host_memory_stats", None)  # torch >= 2.7; else the pool's own count
+            host = stats() if stats is not None else {}
+            pool = self.pool
+            pool_s, pool_bytes = (pool.blocking_s + pool.hidden_s, pool.pinned_bytes) if pool is not None else (0, 0)
             out.update(
-                pinned_s=host.get("host_alloc_time.total", 0) / 1e6,
-                pinned_gib=host.get("allocated_bytes.allocated", 0) / GIB,
+                pinned_s=host["host_alloc_time.total"] / 1e6 if "host_alloc_time.total" in host else pool_s,
+                pinned_gib=host.get("allocated_bytes.allocated", pool_bytes) / GIB,
                 mallocs=dev.get("num_device_alloc", 0),
                 malloc_gib=dev.get("reserved_bytes.all.allocated", 0) / GIB,
                 alloc_retries=dev.get("num_alloc_retries", 0),
