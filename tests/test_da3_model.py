@@ -259,3 +259,26 @@ def test_host_pool_grows_only_for_a_larger_frame_count(model, monkeypatch):
         da3.low_memory(model, offload=True, host_pool=object())
     with pytest.raises(ValueError, match="block_bytes"):
         da3.HostPool(0)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_offload_pool_on_cuda_is_bit_identical_pinned_and_reused():
+    # bf16 autocast at DA3's resolution; 1 MiB pinned blocks (rows straddle them), copies on the side stream.
+    from spark3r_kernels.integrations import da3
+    from spark3r_kernels.model_bench import synthetic_video
+
+    net = build_da3_small().cuda()
+    pool = da3.HostPool(1 << 20)
+    blocks = []
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
+        for frames in (24, 16, 24):
+            video = synthetic_video(frames, 378, 504, device="cuda", seed=frames)
+            want = {k: net(video)[k].clone() for k in OUTPUT_KEYS}
+            with da3.low_memory(net, frames_per_chunk=8, offload=True, host_pool=pool):
+                got = {k: v.clone() for k, v in net(video).items() if k in OUTPUT_KEYS}
+            torch.cuda.synchronize()
+            _equal_outputs(got, want)
+            blocks.append(pool.blocks)
+    assert blocks[0] > 0 and blocks[0] == blocks[1] == blocks[2]  # pinned once, reused at 16 and 24 frames
+    assert all(b.is_pinned() for b in pool._free) and len(pool._free) == pool.blocks
