@@ -437,7 +437,7 @@ def cost_line(row: Row) -> str:
     first = [
         part(
             "first",
-            "pinned {p:.2f} s ({g:.1f} GiB; {h:.2f} s more pinned ahead, hidden)",
+            "pinned {p:.2f} s ({g:.1f} GiB; {h:.2f} s of it pinned ahead, hidden behind GPU work)",
             p="pinned_s",
             g="pinned_gib",
             h="pinned_hidden_s",
