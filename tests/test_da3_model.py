@@ -255,6 +255,9 @@ def test_host_pool_grows_only_for_a_larger_frame_count(model, monkeypatch):
         _run(model, video)
         assert handle.host_pool.blocks > 0
     assert handle.host_pool.blocks == 0  # a pool of the handle's own is let go on remove()
+    pool.reserve(pool.blocks * pool.block_bytes + 1)  # one block more; nothing when already held
+    pool.reserve(10)
+    assert pool.blocks == sizes[-1] + 1 and len(pool._free) == pool.blocks
     with pytest.raises(TypeError, match="host_pool"):
         da3.low_memory(model, offload=True, host_pool=object())
     with pytest.raises(ValueError, match="block_bytes"):

@@ -168,6 +168,13 @@ class HostPool:
         taken, self._free = self._free[:want], self._free[want:]
         return taken
 
+    def reserve(self, nbytes: int) -> None:
+        """Pin blocks now until the pool holds ``nbytes`` (e.g. at start-up, for the longest video to come:
+        ``3 x frames x tokens per frame x 2 x width x 4`` bytes for DA3), so that no call pins any later."""
+        missing = self.blocks_for(nbytes) - self.blocks
+        if missing > 0:
+            self._free.extend(self._new() for _ in range(missing))
+
     def give_back(self, blocks: list[torch.Tensor], generation: int) -> None:
         if generation == self._generation:
             self._free.extend(blocks)
