@@ -12,7 +12,7 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import build_da3_small
+from helpers import build_da3_small, gradient_frames
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import find_layout, passthrough_calls
@@ -31,11 +31,7 @@ def model() -> torch.nn.Module:
 
 @pytest.fixture(scope="module")
 def images() -> torch.Tensor:
-    gen = torch.Generator().manual_seed(1)
-    # Smoothly changing frames (a moving gradient plus texture): neighbouring views are redundant, as in video.
-    base = torch.rand(1, 1, 3, *IMAGE_HW, generator=gen)
-    shift = torch.linspace(0, 0.3, NUM_FRAMES).view(1, NUM_FRAMES, 1, 1, 1)
-    return (base + shift * torch.linspace(0, 1, IMAGE_HW[1])).clamp(0, 1)
+    return gradient_frames(NUM_FRAMES, IMAGE_HW)
 
 
 @pytest.fixture(scope="module")
@@ -214,3 +210,78 @@ def test_da3_giant_structure_fits_the_da3_preset(monkeypatch):
     assert [layout.attention[i] for i in range(14)] == [blocks[i].attn for i in range(13, 40, 2)]
     with sk.accelerate(giant, preset="da3") as handle:
         assert handle.active and handle.settings.preset.name == "da3"
+
+
+# ----------------------------------------------------------------------------- low_memory's host pool
+def _equal_outputs(got: dict, want: dict) -> None:
+    for key in OUTPUT_KEYS:
+        assert got[key].dtype == want[key].dtype and torch.equal(got[key], want[key]), key
+
+
+@pytest.mark.parametrize("block_bytes", [1000, 1 << 20])
+def test_offload_through_the_host_pool_is_bit_identical(model, monkeypatch, block_bytes):
+    # The CPU runs the same byte copies into pool blocks that offload runs on CUDA (rows straddle 1,000-byte
+    # blocks; one 1 MiB block holds a whole layer), so what the heads read back must be the same bits.
+    from spark3r_kernels.integrations import da3
+
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    video = torch.rand(1, 10, 3, *IMAGE_HW, generator=torch.Generator().manual_seed(3))
+    want = _run(model, video)
+    pool = da3.HostPool(block_bytes)
+    with da3.low_memory(model, frames_per_chunk=8, offload=True, host_pool=pool) as handle:
+        got = _run(model, video)
+        assert handle.chunks_run == 2
+    _equal_outputs(got, want)
+    vit = model.backbone.pretrained
+    layer_bytes = 10 * (1 + 20) * 2 * vit.embed_dim * 4
+    offloaded = len(model.backbone.out_layers) - 1
+    assert pool.blocks == offloaded * -(-layer_bytes // block_bytes) and pool.pinned_bytes == pool.blocks * block_bytes
+    assert len(pool._free) == pool.blocks  # every block came back when the forward's kept layers were freed
+
+
+def test_host_pool_grows_only_for_a_larger_frame_count(model, monkeypatch):
+    from spark3r_kernels.integrations import da3
+
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    pool = da3.HostPool(4096)
+    sizes = []
+    with da3.low_memory(model, frames_per_chunk=8, offload=True, host_pool=pool):
+        for frames in (4, 9, 4, 9):
+            video = torch.rand(1, frames, 3, *IMAGE_HW, generator=torch.Generator().manual_seed(frames))
+            _run(model, video)
+            sizes.append(pool.blocks)
+    assert sizes[0] < sizes[1] == sizes[2] == sizes[3], sizes  # reused across calls and frame counts
+    with da3.low_memory(model, frames_per_chunk=8, offload=True) as handle:
+        _run(model, video)
+        assert handle.host_pool.blocks > 0
+    assert handle.host_pool.blocks == 0  # a pool of the handle's own is let go on remove()
+    pool.reserve(pool.blocks * pool.block_bytes + 1)  # one block more; nothing when already held
+    pool.reserve(10)
+    assert pool.blocks == sizes[-1] + 1 and len(pool._free) == pool.blocks
+    with pytest.raises(TypeError, match="host_pool"):
+        da3.low_memory(model, offload=True, host_pool=object())
+    with pytest.raises(ValueError, match="block_bytes"):
+        da3.HostPool(0)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_offload_pool_on_cuda_is_bit_identical_pinned_and_reused():
+    # bf16 autocast at DA3's resolution; 1 MiB pinned blocks (rows straddle them), copies on the side stream.
+    from spark3r_kernels.integrations import da3
+    from spark3r_kernels.model_bench import synthetic_video
+
+    net = build_da3_small().cuda()
+    pool = da3.HostPool(1 << 20)
+    blocks = []
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
+        for frames in (24, 16, 24):
+            video = synthetic_video(frames, 378, 504, device="cuda", seed=frames)
+            want = {k: net(video)[k].clone() for k in OUTPUT_KEYS}
+            with da3.low_memory(net, frames_per_chunk=8, offload=True, host_pool=pool):
+                got = {k: v.clone() for k, v in net(video).items() if k in OUTPUT_KEYS}
+            torch.cuda.synchronize()
+            _equal_outputs(got, want)
+            blocks.append(pool.blocks)
+    assert blocks[0] > 0 and blocks[0] == blocks[1] == blocks[2]  # pinned once, reused at 16 and 24 frames
+    assert all(b.is_pinned() for b in pool._free) and len(pool._free) == pool.blocks
