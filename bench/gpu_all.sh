@@ -14,8 +14,10 @@
 #   model      python -m spark3r_kernels bench-model $MODEL_ARGS (opt-in: minutes per frame count)
 #   kernels    bench/gpu_attention.py, gpu_matching.py, gpu_cuda.py (opt-in: per-kernel scripts)
 #   backward   bench/gpu_backward.py (opt-in: training parity, timing against cuDNN's backward, memory)
+#   profile    bench/gpu_layer_profile.py (opt-in: one DA3-Giant global layer at 1,000 frames, stage by stage)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (240),
-# CUDA_TESTS_TIMEOUT (150), TABLE_TIMEOUT (200), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200). Each stage gets
+# CUDA_TESTS_TIMEOUT (150), TABLE_TIMEOUT (200), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
+# PROFILE_TIMEOUT (240). Each stage gets
 # the smaller of its own limit and what is left of BUDGET. With pytest-xdist, PYTEST_WORKERS processes run the
 # tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
 # Files in $OUT (at most 8 come back from the device machine): summary.txt, build.log, pytest_tests.log,
@@ -149,6 +151,11 @@ fi
 
 if want backward; then
   run_stage backward "${BACKWARD_TIMEOUT:-200}" "$OUT/backward.log" python bench/gpu_backward.py ${BACKWARD_ARGS:-}
+fi
+
+if want profile; then
+  run_stage profile "${PROFILE_TIMEOUT:-240}" "$OUT/profile.log" python bench/gpu_layer_profile.py --out "$WORK/profile" ${PROFILE_ARGS:-}
+  [[ -f $WORK/profile/layer_profile.csv ]] && cp "$WORK/profile/layer_profile.csv" "$OUT/"
 fi
 
 # ---------------------------------------------------------------- summary
