@@ -424,13 +424,15 @@ for case in json.loads(sys.argv[1]):
     dt = case["dtype"]
     cfg = A.tile_config(case["D"], {"bf16": A.torch.bfloat16, "fp16": A.torch.float16, "fp32": A.torch.float32}[dt],
                         90, tma=case["USE_TMA"])
+    cfg["exp2_fma_period"] = case.get("exp2_fma_period", cfg["exp2_fma_period"])
     sig = {n: "*" + dt for n in ("Q", "K", "V", "Out")}
     sig["Lse"] = "*fp32" if case["lse"] else "constexpr"
     for n in ("qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "ob", "oh", "om"):
         sig["stride_" + n] = "i64" if n.endswith("b") else "i32"
     sig.update(H="i32", LQ="i32", S="i32", NUM_KEPT="i32", R_KV="i32", QK_SCALE="fp32")
     const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=case["USE_TMA"],
-                 DOT_PRECISION="tf32x3" if dt == "fp32" else "tf32", RETURN_LSE=case["lse"])
+                 DOT_PRECISION="tf32x3" if dt == "fp32" else "tf32", RETURN_LSE=case["lse"],
+                 EXP2_FMA_PERIOD=cfg["exp2_fma_period"])
     if not case["lse"]:
         const["Lse"] = None
     sig.update({k: "constexpr" for k in const})
@@ -466,6 +468,9 @@ _SM90_CASES = [
     {"dtype": "fp32", "D": 64, "USE_TMA": True, "lse": False},
     {"dtype": "fp32", "D": 128, "USE_TMA": True, "lse": False},
     {"dtype": "fp32", "D": 128, "USE_TMA": False, "lse": False},
+    # The exp2-on-FMA candidates of the bf16 D = 64 default must fit its 128-register cap too.
+    {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": False, "exp2_fma_period": 2},
+    {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": True, "exp2_fma_period": 3},
 ]
 
 

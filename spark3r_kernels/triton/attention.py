@@ -113,7 +113,7 @@ def _frame_stride_fwd(
     USE_TMA: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
     RETURN_LSE: tl.constexpr,
-    EXP2_FMA_PERIOD: tl.constexpr = 0,
+    EXP2_FMA_PERIOD: tl.constexpr,
 ):
     pid_m = tl.program_id(0)
     bh = tl.program_id(1)
