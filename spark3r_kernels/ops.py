@@ -32,8 +32,8 @@ the end of this module with ``register_autograd``. Each backward looks up
 The fused attention backward reads the row log-sum-exp of the forward. :func:`attention` (what the API calls)
 therefore runs ``frame_stride_attention_lse`` when an input requires grad on a fused backend, whose LSE
 ((B, H, Lq) fp32, 1/D of the output's size) is saved with ``(q, k, v, out)``: the Triton forward stores it in
-the same pass; ``"cuda"`` adds the fused Triton LSE kernel (one Q K^T pass, its forward has no LSE output).
-The plain ``frame_stride_attention`` saves ``(q, k, v, out)`` only, and its fused backward recomputes the LSE.
+the same pass, for ``"cuda"`` too (csrc's forward has no LSE output). The plain ``frame_stride_attention``
+saves ``(q, k, v, out)`` only, and its fused backward reruns the Triton forward for the LSE.
 
 The plan is not differentiable (integer outputs; the API passes a detached metric): it is a constant of the
 training step, and gradients flow through the means and copies it prescribes.
@@ -203,21 +203,20 @@ def frame_stride_attention_lse(
 
 def _attention_lse(q, k, v, num_frames, r_kv, scale, backend):
     kw = {"num_frames": num_frames, "r_kv": r_kv, "scale": scale}
-    if backend == "triton":  # one pass: the kernel stores each row's LSE beside its output
-        out, lse = backends.function("triton", "frame_stride_attention")(q, k, v, **kw, return_lse=True)
-    elif backend == "cuda":
-        # csrc's forward returns no LSE: the fused Triton LSE kernel adds one Q K^T pass over the kept rows
-        # (read in place, no gathered copy).
-        from .triton.attention_backward import frame_stride_lse
-
-        out = backends.function("cuda", "frame_stride_attention")(q, k, v, **kw)
-        lse = frame_stride_lse(q, k, **kw)
+    if backend in _SAVES_LSE:
+        # One pass: the Triton kernel stores each row's LSE beside its output. csrc's forward has no LSE output,
+        # so "cuda" trains on the Triton forward too (it trains on the Triton backward already).
+        out, lse = _triton_lse(q, k, v, **kw)
     else:
         out = reference.frame_stride_attention(q, k, v, **kw)
         acc = torch.promote_types(q.dtype, torch.float32)
         k_kept = reference.kept_frames(k, num_frames, r_kv).to(acc)
         lse = torch.logsumexp((q.to(acc) @ k_kept.transpose(-1, -2)) * scale, dim=-1).float()
     return _fresh(out, q), lse.contiguous()
+
+
+def _triton_lse(q, k, v, **kw) -> tuple[Tensor, Tensor]:
+    return backends.function("triton", "frame_stride_attention")(q, k, v, **kw, return_lse=True)
 
 
 @frame_stride_attention_lse.register_fake
@@ -273,11 +272,11 @@ def _reference_attention_backward(grad, q, k, v, out, lse, *, num_frames, r_kv, 
 def _fused_attention_backward(grad, q, k, v, out, lse, *, num_frames, r_kv, scale):
     """Triton kernels (FlashAttention-2 style, no atomics): dQ of the given rows, dK/dV written into the kept
     frames' rows of the full-size gradients and zeros into the pruned ones; no gathered copy of K/V."""
-    from .triton.attention_backward import frame_stride_attention_backward, frame_stride_lse
+    from .triton.attention_backward import frame_stride_attention_backward
 
     kw = {"num_frames": num_frames, "r_kv": r_kv, "scale": scale}
-    if lse is None:  # the plain operator saved none: one Q K^T pass over the kept rows recomputes it
-        lse = frame_stride_lse(q, k, **kw)
+    if lse is None:  # the plain operator saved none: the Triton forward recomputes it
+        lse = _triton_lse(q, k, v, **kw)[1]
     return frame_stride_attention_backward(q, k, v, out, grad, lse, **kw)
 
 

@@ -184,29 +184,15 @@ def test_attention_backward_no_queries_gives_zero_kv_grads(device):
     assert dq.shape == q0.shape and (dk == 0).all() and (dv == 0).all()
 
 
-def test_attention_backward_bad_inputs_name_the_argument(device):
+def test_attention_backward_bad_outputs_name_the_argument(device):
+    # Everything else is validated by the public API; the backend checks only the outputs it is handed.
     q, k, v = _qkv(1, 1, 2, 32, torch.float32, device)
     lse = torch.zeros(1, 1, q.shape[2])
-    with pytest.raises(ValueError, match=r"lse must be"):
-        ab.frame_stride_attention_backward(q, k, v, q, q, lse[..., :3], num_frames=2, r_kv=1, scale=0.1)
-    with pytest.raises(ValueError, match=r"head dim"):
-        q48 = torch.zeros(1, 1, 4, 48)
-        ab.frame_stride_attention_backward(q48, q48, q48, q48, q48, lse[..., :4], num_frames=2, r_kv=1, scale=0.1)
     with pytest.raises(ValueError, match=r"dk must be"):
         ab.frame_stride_attention_backward(q, k, v, q, q, lse, num_frames=2, r_kv=1, scale=0.1, dk=k.half())
-    with pytest.raises(ValueError, match=r"num_frames"):
-        ab.frame_stride_attention_backward(q, k, v, q, q, lse, num_frames=5, r_kv=1, scale=0.1)
-
-
-@pytest.mark.parametrize("dtype", DTYPES)
-def test_lse_kernel_matches_logsumexp(device, dtype):
-    q, k, _ = _qkv(2, 2, 5, 32, dtype, device, packed=True, seed=11)
-    q = q[:, :, 3:40]
-    kp = _poison_pruned(k, 5, 2)
-    got = ab.frame_stride_lse(q, kp, num_frames=5, r_kv=2, scale=0.2)
-    expected = _lse(q, k, num_frames=5, r_kv=2, scale=0.2)
-    assert got.dtype == torch.float32 and got.shape == expected.shape
-    torch.testing.assert_close(got, expected, atol=2e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match=r"dv must be .* dk's strides"):
+        dv = torch.empty(k.shape[::-1]).transpose(0, 3)
+        ab.frame_stride_attention_backward(q, k, v, q, q, lse, num_frames=2, r_kv=1, scale=0.1, dv=dv)
 
 
 # ----------------------------------------------------------------------------- merge / unmerge backward
@@ -493,19 +479,13 @@ from spark3r_kernels.triton import attention_backward as A
 D = int(sys.argv[1])
 tiles = A.backward_tiles(D, torch.bfloat16, interpreter=False)
 report = {}
+ptrs = ["Q", "K", "V", "DOut", "LSE", "Delta", "DQ", "DK", "DV"]
+strides = ["qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dqb", "dqh", "dqm", "dkb", "dkh",
+           "dkn"]
+scalars = dict(H="i32", LQ="i32", NUM_FRAMES="i32", R_KV="i32", SCALE="fp32", SCALE_LOG2E="fp32")
 for kind in ("dkdv", "dq"):
     cfg = tiles[kind]
-    if kind == "dkdv":
-        fn, ptrs = A._bwd_dkdv, ["Q", "K", "V", "DOut", "LSE", "Delta", "DK", "DV"]
-        strides = ["qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dkb", "dkh", "dkn",
-                   "dvb", "dvh", "dvn"]
-        scalars = dict(H="i32", LQ="i32", NUM_FRAMES="i32", R_KV="i32", SCALE="fp32", SCALE_LOG2E="fp32")
-        extra = dict(M_TILES_STATIC=0, R_KV_STATIC=0)
-    else:
-        fn, ptrs = A._bwd_dq, ["Q", "K", "V", "DOut", "LSE", "Delta", "DQ"]
-        strides = ["qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dqb", "dqh", "dqm"]
-        scalars = dict(H="i32", LQ="i32", NUM_KEPT="i32", FRAME_STEP="i32", SCALE="fp32", SCALE_LOG2E="fp32")
-        extra = dict(NUM_KEPT_STATIC=0)
+    fn, extra = A._bwd, dict(DKDV=kind == "dkdv")
     sig = {p: ("*fp32" if p in ("LSE", "Delta") else "*bf16") for p in ptrs}
     sig.update({"stride_" + n: "i64" if n.endswith("b") else "i32" for n in strides})
     sig.update(scalars)

@@ -268,6 +268,17 @@ def _last_dim_contiguous(x: torch.Tensor) -> torch.Tensor:
     return x if x.stride(-1) == 1 or x.shape[-1] == 1 else x.contiguous()
 
 
+def _on_device(x: torch.Tensor):
+    # Triton launches on the current device (and the TMA scratch is allocated there): make it x's device.
+    return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
+
+
+def dot_precision(dtype: torch.dtype) -> str:
+    """``input_precision`` of the dots: 3xTF32 for float32 (error close to fp32's; the interpreter's NumPy dots
+    are plain fp32 whatever it says), ignored for half inputs."""
+    return "tf32x3" if dtype == torch.float32 else "tf32"
+
+
 def _launch_args(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -319,7 +330,7 @@ def _launch_args(
         "BLOCK_M": config["BLOCK_M"],
         "BLOCK_N": config["BLOCK_N"],
         "USE_TMA": bool(use_tma),
-        "DOT_PRECISION": "tf32x3" if q.dtype == torch.float32 else "tf32",
+        "DOT_PRECISION": dot_precision(q.dtype),
         "RETURN_LSE": lse is not None,
         "num_warps": config["num_warps"],
         "num_stages": config["num_stages"],
@@ -366,8 +377,7 @@ def _launch(
         grid, args, kwargs = _launch_args(
             q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, scale=scale, config=config, use_tma=use_tma
         )
-        # Triton launches on the current device and the TMA scratch is allocated there: make it q's device.
-        with torch.cuda.device(q.device) if q.is_cuda else contextlib.nullcontext():
+        with _on_device(q):
             _frame_stride_fwd[grid](*args, **kwargs)
     return (out, lse) if return_lse else out
 

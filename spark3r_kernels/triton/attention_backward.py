@@ -7,15 +7,17 @@ the forward) and ``delta_i = rowsum(dO_i * O_i)``::
     dV_kept = P^T dO        dS = P * (dO V_kept^T - delta)        dQ = scale * dS K_kept
     dK_kept = scale * dS^T Q
 
-Three kernels, none with atomics (bitwise reproducible):
+Two kernels, none with atomics (bitwise reproducible):
 
 - ``_bwd_preprocess``: ``delta = rowsum(dO * O)`` in fp32, one program per (query tile, b*H + h).
-- ``_bwd_dkdv``: one program per (kept K/V tile, b*H + h); the K/V tile stays in registers while the
-  program walks every query tile, recomputing ``P`` from ``lse``. It writes the kept frames' rows of the
-  full-size ``dK``/``dV`` and zeros into the same in-frame rows of the ``r_kv - 1`` pruned frames that follow
-  its frame, so the gradients are written exactly once (no memset pass, no gathered copy of K/V or of
-  their gradients).
-- ``_bwd_dq``: one program per (query tile, b*H + h) walking the kept (frame, tile) pairs in one flat loop.
+- ``_bwd``, launched once per gradient with a compile-time switch: the dK/dV side runs one program per (kept
+  K/V tile, b*H + h); the K/V tile stays in registers while the program walks every query tile, recomputing
+  ``P`` from ``lse``. It writes the kept frames' rows of the full-size ``dK``/``dV`` and zeros into the same
+  in-frame rows of the ``r_kv - 1`` pruned frames that follow its frame, so the gradients are written exactly
+  once (no memset pass, no gathered copy of K/V or of their gradients). The dQ side runs one program per
+  (query tile, b*H + h) walking the kept (frame, tile) pairs in one flat loop, as the forward does.
+
+The row log-sum-exp ``lse`` comes from the forward kernel (``return_lse=True``).
 
 The kept rows are read in place as in the forward: kept frame ``i`` starts at physical row ``i * r_kv * P``;
 a frame's last tile may run past ``P`` into the next (pruned) frame, whose rows may hold anything (NaN
@@ -28,30 +30,27 @@ the input dtype for their dots, as in FlashAttention; every accumulator is fp32;
 
 from __future__ import annotations
 
-import contextlib
 import os
 
 import torch
 import triton
 import triton.language as tl
 
-__all__ = [
-    "SUPPORTED_HEAD_DIMS",
-    "backward_candidates",
-    "backward_tiles",
-    "frame_stride_attention_backward",
-    "frame_stride_lse",
-]
+from . import _interpreter
+from .attention import _LOG2E, MAX_BATCH_HEADS, SUPPORTED_HEAD_DIMS, _last_dim_contiguous, _load_kv_tile, _on_device
+from .attention import dot_precision as _dot_precision
 
-SUPPORTED_HEAD_DIMS = (32, 64, 128)
-_LOG2E = 1.4426950408889634
-
-
-def _interpreting() -> bool:
-    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
+__all__ = ["backward_candidates", "backward_tiles", "frame_stride_attention_backward"]
 
 
 # ----------------------------------------------------------------------------- kernels
+@triton.jit
+def _rows(base, offs_m, stride_m, offs_d, LQ):
+    """The (BLOCK_M, D) tile of rows ``offs_m`` of one head's (Lq, D) matrix; rows at or past ``LQ`` read as 0."""
+    ptrs = base + offs_m.to(tl.int64)[:, None] * stride_m + offs_d[None, :]
+    return tl.load(ptrs, mask=(offs_m < LQ)[:, None], other=0.0)
+
+
 @triton.jit
 def _bwd_preprocess(
     Out,
@@ -74,119 +73,14 @@ def _bwd_preprocess(
     h = (bh % H).to(tl.int64)
     offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_d = tl.arange(0, HEAD_DIM)
-    m_ok = offs_m < LQ
-    rows = offs_m.to(tl.int64)[:, None]
-    o = tl.load(Out + b * stride_ob + h * stride_oh + rows * stride_om + offs_d[None, :], mask=m_ok[:, None])
-    do = tl.load(DOut + b * stride_dob + h * stride_doh + rows * stride_dom + offs_d[None, :], mask=m_ok[:, None])
+    o = _rows(Out + b * stride_ob + h * stride_oh, offs_m, stride_om, offs_d, LQ)
+    do = _rows(DOut + b * stride_dob + h * stride_doh, offs_m, stride_dom, offs_d, LQ)
     delta = tl.sum(o.to(tl.float32) * do.to(tl.float32), axis=1)
-    tl.store(Delta + bh.to(tl.int64) * LQ + offs_m, delta, mask=m_ok)
+    tl.store(Delta + bh.to(tl.int64) * LQ + offs_m, delta, mask=offs_m < LQ)
 
 
 @triton.jit
-def _bwd_dkdv(
-    Q,
-    K,
-    V,
-    DOut,
-    LSE,
-    Delta,
-    DK,
-    DV,
-    stride_qb,
-    stride_qh,
-    stride_qm,
-    stride_kb,
-    stride_kh,
-    stride_kn,
-    stride_vb,
-    stride_vh,
-    stride_vn,
-    stride_dob,
-    stride_doh,
-    stride_dom,
-    stride_dkb,
-    stride_dkh,
-    stride_dkn,
-    stride_dvb,
-    stride_dvh,
-    stride_dvn,
-    H,
-    LQ,
-    NUM_FRAMES,
-    R_KV,
-    SCALE,
-    SCALE_LOG2E,
-    P: tl.constexpr,
-    HEAD_DIM: tl.constexpr,
-    BLOCK_M: tl.constexpr,
-    BLOCK_N: tl.constexpr,
-    DOT_PRECISION: tl.constexpr,
-    M_TILES_STATIC: tl.constexpr = 0,
-    R_KV_STATIC: tl.constexpr = 0,
-):
-    # *_STATIC > 0 only under the interpreter, which turns scalar arguments into 1-element arrays that
-    # NumPy >= 2.3 refuses as a range() bound; on the GPU the bounds stay run-time values (one compile for
-    # every Lq and r_kv). Written inline because the interpreter also rewrites assigned values.
-    TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
-    pid_t = tl.program_id(0)
-    bh = tl.program_id(1)
-    b = (bh // H).to(tl.int64)
-    h = (bh % H).to(tl.int64)
-    f = pid_t // TILES  # index among the kept frames
-    j0 = (pid_t - f * TILES) * BLOCK_N  # first in-frame row of the tile
-    frame = f.to(tl.int64) * R_KV  # physical frame
-
-    offs_n = tl.arange(0, BLOCK_N)
-    offs_d = tl.arange(0, HEAD_DIM)
-    in_frame = (j0 + offs_n) < P
-    rows_n = (frame * P + j0 + offs_n).to(tl.int64)[:, None]
-    kv_mask = in_frame[:, None]
-    k = tl.load(K + b * stride_kb + h * stride_kh + rows_n * stride_kn + offs_d[None, :], mask=kv_mask, other=0.0)
-    v = tl.load(V + b * stride_vb + h * stride_vh + rows_n * stride_vn + offs_d[None, :], mask=kv_mask, other=0.0)
-
-    q_base = Q + b * stride_qb + h * stride_qh
-    do_base = DOut + b * stride_dob + h * stride_doh
-    lse_base = LSE + bh.to(tl.int64) * LQ
-    delta_base = Delta + bh.to(tl.int64) * LQ
-
-    dk = tl.zeros([BLOCK_N, HEAD_DIM], dtype=tl.float32)
-    dv = tl.zeros([BLOCK_N, HEAD_DIM], dtype=tl.float32)
-    for mt in tl.range(0, M_TILES_STATIC if M_TILES_STATIC > 0 else tl.cdiv(LQ, BLOCK_M)):
-        offs_m = mt * BLOCK_M + tl.arange(0, BLOCK_M)
-        m_ok = offs_m < LQ
-        rows_m = offs_m.to(tl.int64)[:, None]
-        q = tl.load(q_base + rows_m * stride_qm + offs_d[None, :], mask=m_ok[:, None], other=0.0)
-        do = tl.load(do_base + rows_m * stride_dom + offs_d[None, :], mask=m_ok[:, None], other=0.0)
-        lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
-        delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
-        # Transposed scores (BLOCK_N, BLOCK_M): the K/V tile is the dot's M side, the query tile its N side.
-        qk_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
-        # No select is needed here: a K/V row past the frame's end was loaded as zeros and only ever reaches
-        # its own row of dK/dV (every dot keeps rows apart), which is never stored; a query row past Lq has
-        # q = dO = 0 and lse = delta = 0, so it adds exactly 0 to every row.
-        p_t = tl.math.exp2(qk_t * SCALE_LOG2E - lse2[None, :])
-        dv = tl.dot(p_t.to(do.dtype), do, dv, input_precision=DOT_PRECISION)
-        dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
-        ds_t = p_t * (dp_t - delta[None, :])
-        dk = tl.dot(ds_t.to(q.dtype), q, dk, input_precision=DOT_PRECISION)
-    dk = dk * SCALE
-
-    dk_base = DK + b * stride_dkb + h * stride_dkh
-    dv_base = DV + b * stride_dvb + h * stride_dvh
-    tl.store(dk_base + rows_n * stride_dkn + offs_d[None, :], dk.to(DK.dtype.element_ty), mask=kv_mask)
-    tl.store(dv_base + rows_n * stride_dvn + offs_d[None, :], dv.to(DV.dtype.element_ty), mask=kv_mask)
-    # The pruned frames frame+1 .. frame+r_kv-1 (those < S) get zeros at the same in-frame rows: every pruned
-    # row of the gradients is covered exactly once, by the program of its preceding kept frame's tile.
-    zero = tl.zeros([BLOCK_N, HEAD_DIM], dtype=DK.dtype.element_ty)
-    for g in tl.range(1, R_KV_STATIC if R_KV_STATIC > 0 else R_KV):
-        z_rows = ((frame + g) * P + j0 + offs_n).to(tl.int64)[:, None]
-        z_mask = kv_mask & (frame + g < NUM_FRAMES)
-        tl.store(dk_base + z_rows * stride_dkn + offs_d[None, :], zero, mask=z_mask)
-        tl.store(dv_base + z_rows * stride_dvn + offs_d[None, :], zero.to(DV.dtype.element_ty), mask=z_mask)
-
-
-@triton.jit
-def _bwd_dq(
+def _bwd(
     Q,
     K,
     V,
@@ -194,6 +88,8 @@ def _bwd_dq(
     LSE,
     Delta,
     DQ,
+    DK,
+    DV,
     stride_qb,
     stride_qh,
     stride_qm,
@@ -209,10 +105,13 @@ def _bwd_dq(
     stride_dqb,
     stride_dqh,
     stride_dqm,
+    stride_dkb,  # dK and dV share their strides
+    stride_dkh,
+    stride_dkn,
     H,
     LQ,
-    NUM_KEPT,
-    FRAME_STEP,
+    NUM_FRAMES,
+    R_KV,
     SCALE,
     SCALE_LOG2E,
     P: tl.constexpr,
@@ -220,112 +119,90 @@ def _bwd_dq(
     BLOCK_M: tl.constexpr,
     BLOCK_N: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
-    NUM_KEPT_STATIC: tl.constexpr = 0,
+    DKDV: tl.constexpr,
 ):
+    """``DKDV``: the dK/dV program of one (kept K/V tile, b*H + h); else the dQ program of one (query tile,
+    b*H + h). One kernel with a compile-time switch: each launch compiles only its side."""
     TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
-    TAIL: tl.constexpr = P % BLOCK_N != 0
-    pid_m = tl.program_id(0)
+    pid = tl.program_id(0)
     bh = tl.program_id(1)
     b = (bh // H).to(tl.int64)
     h = (bh % H).to(tl.int64)
-    offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_n = tl.arange(0, BLOCK_N)
     offs_d = tl.arange(0, HEAD_DIM)
-    m_ok = offs_m < LQ
-    rows_m = offs_m.to(tl.int64)[:, None]
-    q = tl.load(Q + b * stride_qb + h * stride_qh + rows_m * stride_qm + offs_d[None, :], mask=m_ok[:, None], other=0.0)
-    do = tl.load(
-        DOut + b * stride_dob + h * stride_doh + rows_m * stride_dom + offs_d[None, :], mask=m_ok[:, None], other=0.0
-    )
-    lse2 = tl.load(LSE + bh.to(tl.int64) * LQ + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
-    delta = tl.load(Delta + bh.to(tl.int64) * LQ + offs_m, mask=m_ok, other=0.0)
+    q_base = Q + b * stride_qb + h * stride_qh
     k_base = K + b * stride_kb + h * stride_kh
     v_base = V + b * stride_vb + h * stride_vh
-
-    dq = tl.zeros([BLOCK_M, HEAD_DIM], dtype=tl.float32)
-    for t in tl.range(0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES):
-        f = t // TILES
-        j0 = (t - f * TILES) * BLOCK_N
-        rows_n = (f.to(tl.int64) * FRAME_STEP + j0 + offs_n)[:, None]
-        in_frame = (j0 + offs_n) < P
-        if TAIL:
+    do_base = DOut + b * stride_dob + h * stride_doh
+    lse_base = LSE + bh.to(tl.int64) * LQ
+    delta_base = Delta + bh.to(tl.int64) * LQ
+    if DKDV:
+        f = pid // TILES  # index among the kept frames
+        j0 = (pid - f * TILES) * BLOCK_N  # first in-frame row of the tile
+        frame = f.to(tl.int64) * R_KV  # physical frame
+        kv_mask = ((j0 + offs_n) < P)[:, None]
+        k = _load_kv_tile(None, k_base, stride_kn, frame, j0, offs_n, offs_d, P, False)
+        v = _load_kv_tile(None, v_base, stride_vn, frame, j0, offs_n, offs_d, P, False)
+        dk = tl.zeros([BLOCK_N, HEAD_DIM], dtype=tl.float32)
+        dv = tl.zeros([BLOCK_N, HEAD_DIM], dtype=tl.float32)
+        for mt in tl.range(0, tl.cdiv(LQ, BLOCK_M)):
+            offs_m = mt * BLOCK_M + tl.arange(0, BLOCK_M)
+            m_ok = offs_m < LQ
+            q = _rows(q_base, offs_m, stride_qm, offs_d, LQ)
+            do = _rows(do_base, offs_m, stride_dom, offs_d, LQ)
+            lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
+            delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
+            # Transposed scores (BLOCK_N, BLOCK_M): the K/V tile is the dot's M side, the query tile its N side.
+            qk_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
+            # No select is needed here: a K/V row past the frame's end was loaded as zeros and only ever reaches
+            # its own row of dK/dV (every dot keeps rows apart), which is never stored; a query row past Lq has
+            # q = dO = 0 and lse = delta = 0, so it adds exactly 0 to every row.
+            p_t = tl.math.exp2(qk_t * SCALE_LOG2E - lse2[None, :])
+            dv = tl.dot(p_t.to(do.dtype), do, dv, input_precision=DOT_PRECISION)
+            dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
+            ds_t = p_t * (dp_t - delta[None, :])
+            dk = tl.dot(ds_t.to(q.dtype), q, dk, input_precision=DOT_PRECISION)
+        dk = dk * SCALE
+        dk_base = DK + b * stride_dkb + h * stride_dkh
+        dv_base = DV + b * stride_dkb + h * stride_dkh
+        rows_n = (frame * P + j0 + offs_n).to(tl.int64)[:, None]
+        tl.store(dk_base + rows_n * stride_dkn + offs_d[None, :], dk.to(DK.dtype.element_ty), mask=kv_mask)
+        tl.store(dv_base + rows_n * stride_dkn + offs_d[None, :], dv.to(DV.dtype.element_ty), mask=kv_mask)
+        # The pruned frames frame+1 .. frame+r_kv-1 (those < S) get zeros at the same in-frame rows: every pruned
+        # row of the gradients is covered exactly once, by the program of its preceding kept frame's tile.
+        zero = tl.zeros([BLOCK_N, HEAD_DIM], dtype=DK.dtype.element_ty)
+        for g in tl.range(1, R_KV):
+            z_rows = ((frame + g) * P + j0 + offs_n).to(tl.int64)[:, None]
+            z_mask = kv_mask & (frame + g < NUM_FRAMES)
+            tl.store(dk_base + z_rows * stride_dkn + offs_d[None, :], zero, mask=z_mask)
+            tl.store(dv_base + z_rows * stride_dkn + offs_d[None, :], zero.to(DV.dtype.element_ty), mask=z_mask)
+    else:
+        offs_m = pid * BLOCK_M + tl.arange(0, BLOCK_M)
+        m_ok = offs_m < LQ
+        q = _rows(q_base, offs_m, stride_qm, offs_d, LQ)
+        do = _rows(do_base, offs_m, stride_dom, offs_d, LQ)
+        lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
+        delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
+        dq = tl.zeros([BLOCK_M, HEAD_DIM], dtype=tl.float32)
+        for t in tl.range(0, tl.cdiv(NUM_FRAMES, R_KV) * TILES):
+            f = t // TILES
+            j0 = (t - f * TILES) * BLOCK_N
             # Rows past the frame's end belong to a pruned frame: never loaded (0 * NaN would reach dQ).
-            k = tl.load(k_base + rows_n * stride_kn + offs_d[None, :], mask=in_frame[:, None], other=0.0)
-            v = tl.load(v_base + rows_n * stride_vn + offs_d[None, :], mask=in_frame[:, None], other=0.0)
-        else:
-            k = tl.load(k_base + rows_n * stride_kn + offs_d[None, :])
-            v = tl.load(v_base + rows_n * stride_vn + offs_d[None, :])
-        qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-        p = tl.math.exp2(qk * SCALE_LOG2E - lse2[:, None])
-        if TAIL:  # noqa: SIM102 (a constexpr branch around a run-time one: only the taken side is compiled)
-            # Only each frame's last tile has columns past the frame's end: a uniform branch skips the select
-            # on the others. Those columns must be selected out, not left to the zero K row: exp2(-lse) can
-            # overflow to inf when every score is very negative, and inf * 0 is NaN.
+            k = _load_kv_tile(None, k_base, stride_kn, f * R_KV, j0, offs_n, offs_d, P, False)
+            v = _load_kv_tile(None, v_base, stride_vn, f * R_KV, j0, offs_n, offs_d, P, False)
+            qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
+            p = tl.math.exp2(qk * SCALE_LOG2E - lse2[:, None])
+            # Only each frame's last tile has columns past the frame's end: a uniform branch skips the select on
+            # the others. Those columns must be selected out, not left to the zero K row: exp2(-lse) can overflow
+            # to inf when every score is very negative, and inf * 0 is NaN.
             if j0 + BLOCK_N > P:
-                p = tl.where(in_frame[None, :], p, 0.0)
-        dp = tl.dot(do, tl.trans(v), input_precision=DOT_PRECISION)
-        ds = p * (dp - delta[:, None])
-        dq = tl.dot(ds.to(k.dtype), k, dq, input_precision=DOT_PRECISION)
-    dq = dq * SCALE
-    tl.store(
-        DQ + b * stride_dqb + h * stride_dqh + rows_m * stride_dqm + offs_d[None, :],
-        dq.to(DQ.dtype.element_ty),
-        mask=m_ok[:, None],
-    )
-
-
-@triton.jit
-def _lse_fwd(
-    Q,
-    K,
-    LSE,
-    stride_qb,
-    stride_qh,
-    stride_qm,
-    stride_kb,
-    stride_kh,
-    stride_kn,
-    H,
-    LQ,
-    NUM_KEPT,
-    FRAME_STEP,
-    SCALE_LOG2E,
-    P: tl.constexpr,
-    HEAD_DIM: tl.constexpr,
-    BLOCK_M: tl.constexpr,
-    BLOCK_N: tl.constexpr,
-    DOT_PRECISION: tl.constexpr,
-    NUM_KEPT_STATIC: tl.constexpr = 0,
-):
-    """Row-wise log-sum-exp of the scaled scores over the kept rows (online, base 2, stored in natural log)."""
-    TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
-    pid_m = tl.program_id(0)
-    bh = tl.program_id(1)
-    b = (bh // H).to(tl.int64)
-    h = (bh % H).to(tl.int64)
-    offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
-    offs_n = tl.arange(0, BLOCK_N)
-    offs_d = tl.arange(0, HEAD_DIM)
-    m_ok = offs_m < LQ
-    rows_m = offs_m.to(tl.int64)[:, None]
-    q = tl.load(Q + b * stride_qb + h * stride_qh + rows_m * stride_qm + offs_d[None, :], mask=m_ok[:, None], other=0.0)
-    k_base = K + b * stride_kb + h * stride_kh
-    m_i = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
-    l_i = tl.zeros([BLOCK_M], dtype=tl.float32)
-    for t in tl.range(0, (NUM_KEPT_STATIC if NUM_KEPT_STATIC > 0 else NUM_KEPT) * TILES):
-        f = t // TILES
-        j0 = (t - f * TILES) * BLOCK_N
-        rows_n = (f.to(tl.int64) * FRAME_STEP + j0 + offs_n)[:, None]
-        in_frame = (j0 + offs_n) < P
-        k = tl.load(k_base + rows_n * stride_kn + offs_d[None, :], mask=in_frame[:, None], other=0.0)
-        s = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION) * SCALE_LOG2E
-        s = tl.where(in_frame[None, :], s, float("-inf"))
-        # Every tile has an in-frame column: m_new is finite and exp2(m_i - m_new) never sees inf - inf.
-        m_new = tl.maximum(m_i, tl.max(s, 1))
-        l_i = l_i * tl.math.exp2(m_i - m_new) + tl.sum(tl.math.exp2(s - m_new[:, None]), 1)
-        m_i = m_new
-    lse = (m_i + tl.math.log2(l_i)) * 0.6931471805599453
-    tl.store(LSE + bh.to(tl.int64) * LQ + offs_m, lse, mask=m_ok)
+                p = tl.where(((j0 + offs_n) < P)[None, :], p, 0.0)
+            dp = tl.dot(do, tl.trans(v), input_precision=DOT_PRECISION)
+            ds = p * (dp - delta[:, None])
+            dq = tl.dot(ds.to(k.dtype), k, dq, input_precision=DOT_PRECISION)
+        dq = dq * SCALE
+        dq_ptrs = DQ + b * stride_dqb + h * stride_dqh + offs_m.to(tl.int64)[:, None] * stride_dqm + offs_d[None, :]
+        tl.store(dq_ptrs, dq.to(DQ.dtype.element_ty), mask=m_ok[:, None])
 
 
 # ----------------------------------------------------------------------------- tiles
@@ -368,7 +245,7 @@ def backward_tiles(head_dim: int, dtype: torch.dtype, interpreter: bool | None =
     ``TRITON_INTERPRET``.
     """
     if interpreter is None:
-        interpreter = _interpreting()
+        interpreter = _interpreter.interpreting()
     if interpreter:
         return {k: dict(v) for k, v in _INTERPRETER_TILES.items()}
     pre = {"BLOCK_M": 128 if head_dim <= 64 else 64, "num_warps": 4}
@@ -402,130 +279,17 @@ def _tuned(kind: str, head_dim: int):
             )
             for c in _HALF_CANDIDATES[kind][head_dim]
         ]
-        fn = _bwd_dkdv if kind == "dkdv" else _bwd_dq
-        # Both kernels overwrite every element they own on each run: repeated timed runs are harmless.
-        _TUNED[key] = triton.autotune(configs=configs, key=["P", "HEAD_DIM", "DOT_PRECISION"], cache_results=True)(fn)
+        # Both sides overwrite every element they own on each run: repeated timed runs are harmless.
+        key_names = ["P", "HEAD_DIM", "DOT_PRECISION", "DKDV"]
+        _TUNED[key] = triton.autotune(configs=configs, key=key_names, cache_results=True)(_bwd)
     return _TUNED[key]
 
 
 # ----------------------------------------------------------------------------- launchers
-def _last_dim_contiguous(x: torch.Tensor) -> torch.Tensor:
-    # Only a strided head dimension needs a copy: every other stride is handled in the kernels.
-    return x if x.stride(-1) == 1 or x.shape[-1] == 1 else x.contiguous()
-
-
-def _check_common(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, num_frames: int, r_kv: int) -> int:
-    """Validate shapes; return ``P``."""
-    if q.dim() != 4 or k.dim() != 4 or k.shape != v.shape:
-        raise ValueError(
-            f"q must be (B, H, Lq, D) and k, v (B, H, N, D) of one shape, got q: {tuple(q.shape)}, "
-            f"k: {tuple(k.shape)}, v: {tuple(v.shape)}"
-        )
-    B, H, _, D = q.shape
-    if k.shape[0] != B or k.shape[1] != H or k.shape[3] != D:
-        raise ValueError(f"q {tuple(q.shape)} and k {tuple(k.shape)} disagree in batch, heads or head dim")
-    if D not in SUPPORTED_HEAD_DIMS:
-        raise ValueError(
-            f"q.shape[-1] (head dim D) = {D} is not supported by the Triton frame-stride attention backward; "
-            f"supported: {SUPPORTED_HEAD_DIMS}"
-        )
-    if q.dtype not in (torch.float16, torch.bfloat16, torch.float32) or not (q.dtype == k.dtype == v.dtype):
-        raise TypeError(
-            f"q, k, v must share one dtype among float16, bfloat16, float32, got {q.dtype}, {k.dtype}, {v.dtype}"
-        )
-    N = k.shape[2]
-    if isinstance(num_frames, bool) or not isinstance(num_frames, int) or num_frames < 1 or N % num_frames:
-        raise ValueError(f"num_frames must be a positive int dividing k's N={N}, got {num_frames!r}")
-    if isinstance(r_kv, bool) or not isinstance(r_kv, int) or r_kv < 1:
-        raise ValueError(f"r_kv must be an int >= 1, got {r_kv!r}")
-    if N == 0:
-        raise ValueError("k and v have no tokens (N = 0): attention over an empty key set is undefined")
-    if B * H > 65535:
-        raise ValueError(f"B * H = {B * H} exceeds the 65,535 programs of grid axis 1; split the batch")
-    return N // num_frames
-
-
 def _launch_opts(cfg: dict) -> tuple[dict, dict]:
     cfg = dict(cfg)
     launch = {"num_warps": cfg.pop("num_warps", 4), "num_stages": cfg.pop("num_stages", 2)}
     return cfg, launch
-
-
-def _device_ctx(x: torch.Tensor):
-    # Triton launches on the current device: make it the tensors' device.
-    return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
-
-
-def frame_stride_lse(
-    q: torch.Tensor, k: torch.Tensor, *, num_frames: int, r_kv: int, scale: float, block: int | None = None
-) -> torch.Tensor:
-    """Natural-log log-sum-exp of ``scale * q k_kept^T`` per query row, fused (no gathered copy of ``k``).
-
-    The backward needs it; a forward that returns it (``return_lse=True``) makes this pass unnecessary.
-
-    Parameters
-    ----------
-    q : (B, H, Lq, D), any strides
-    k : (B, H, N, D), ``N = num_frames * P``, any strides
-    num_frames, r_kv : int
-    scale : float
-    block : int, optional
-        Square tile override (tests).
-
-    Returns
-    -------
-    (B, H, Lq) float32, contiguous.
-    """
-    P = _check_common(q, k, k, num_frames, r_kv)
-    B, H, Lq, D = q.shape
-    lse = torch.empty((B, H, Lq), dtype=torch.float32, device=q.device)
-    if Lq == 0 or B * H == 0:
-        return lse
-    q, k = _last_dim_contiguous(q), _last_dim_contiguous(k)
-    num_kept = (num_frames + r_kv - 1) // r_kv
-    interp = _interpreting()
-    if block is not None:
-        bm = bn = block
-        launch = {"num_warps": 4, "num_stages": 1 if interp else 2}
-    elif interp:
-        bm = bn = 16
-        launch = {"num_warps": 4, "num_stages": 1}
-    else:
-        bm, bn = (64, 32) if q.dtype == torch.float32 else (128, 64)
-        launch = {"num_warps": 4 if q.dtype == torch.float32 else 8, "num_stages": 2}
-    precision = _dot_precision(q.dtype)
-    with _device_ctx(q):
-        _lse_fwd[(triton.cdiv(Lq, bm), B * H)](
-            q,
-            k,
-            lse,
-            q.stride(0),
-            q.stride(1),
-            q.stride(2),
-            k.stride(0),
-            k.stride(1),
-            k.stride(2),
-            H,
-            Lq,
-            num_kept,
-            r_kv * P,
-            float(scale) * _LOG2E,
-            P=P,
-            HEAD_DIM=D,
-            BLOCK_M=bm,
-            BLOCK_N=bn,
-            DOT_PRECISION=precision,
-            NUM_KEPT_STATIC=num_kept if interp else 0,
-            **launch,
-        )
-    return lse
-
-
-def _dot_precision(dtype: torch.dtype) -> str:
-    if dtype != torch.float32:
-        return "tf32"  # ignored for half inputs
-    # 3xTF32 on the GPU (error close to fp32's); the interpreter's NumPy dots are plain fp32 ("ieee").
-    return "ieee" if _interpreting() else "tf32x3"
 
 
 def frame_stride_attention_backward(
@@ -566,8 +330,8 @@ def frame_stride_attention_backward(
     scale : float
         The forward's logit scale.
     dq, dk, dv : tensors, optional
-        Outputs to write (q's dtype; dq (B, H, Lq, D), dk/dv (B, H, N, D); ``stride(-1) == 1``); every element
-        is written (pruned frames' rows get zeros).
+        Outputs to write (q's dtype; dq (B, H, Lq, D), dk/dv (B, H, N, D); ``stride(-1) == 1``, dv with dk's
+        strides); every element is written (pruned frames' rows get zeros).
     compute_dq, compute_dkdv : bool
         Skip a kernel whose gradients are not needed (its outputs are then returned as ``None``).
     _config : dict, optional
@@ -577,29 +341,28 @@ def frame_stride_attention_backward(
     -------
     (dq, dk, dv) in q's dtype; ``dk``/``dv`` are zero on the rows of pruned frames. Deterministic (no atomics).
     """
-    P = _check_common(q, k, v, num_frames, r_kv)
     B, H, Lq, D = q.shape
     N = k.shape[2]
-    if out.shape != q.shape or dout.shape != q.shape:
-        raise ValueError(
-            f"out and dout must be (B, H, Lq, D) = {tuple(q.shape)}, got {tuple(out.shape)}, {tuple(dout.shape)}"
-        )
-    if lse.shape != (B, H, Lq) or lse.dtype != torch.float32:
-        raise ValueError(f"lse must be a (B, H, Lq) = {(B, H, Lq)} float32 tensor, got {tuple(lse.shape)} {lse.dtype}")
+    P = N // num_frames
+    # Validated by the public API; the kernel's own limits only.
+    assert D in SUPPORTED_HEAD_DIMS and B * H <= MAX_BATCH_HEADS and N > 0 and N % num_frames == 0, (q.shape, k.shape)
 
-    def _out(t: torch.Tensor | None, shape: tuple[int, ...], name: str) -> torch.Tensor:
+    def _out(t: torch.Tensor | None, shape: tuple[int, ...], name: str, like: torch.Tensor | None = None):
         if t is None:
-            return torch.empty(shape, dtype=q.dtype, device=q.device)
-        if t.shape != shape or t.dtype != q.dtype or t.device != q.device or t.stride(-1) != 1:
+            strides = torch.empty(shape, device="meta").stride() if like is None else like.stride()
+            return torch.empty_strided(shape, strides, dtype=q.dtype, device=q.device)
+        strides_ok = t.stride(-1) == 1 if like is None else t.stride() == like.stride()
+        if t.shape != shape or t.dtype != q.dtype or t.device != q.device or not strides_ok:
+            need = "stride(-1) == 1" if like is None else f"dk's strides {like.stride()}"
             raise ValueError(
-                f"{name} must be a {shape} tensor of q's dtype {q.dtype} on {q.device} with stride(-1) == 1, got "
+                f"{name} must be a {shape} tensor of q's dtype {q.dtype} on {q.device} with {need}, got "
                 f"{tuple(t.shape)} {t.dtype} on {t.device}, strides {t.stride()}"
             )
         return t
 
     dq = _out(dq, (B, H, Lq, D), "dq") if compute_dq else None
     dk = _out(dk, (B, H, N, D), "dk") if compute_dkdv else None
-    dv = _out(dv, (B, H, N, D), "dv") if compute_dkdv else None
+    dv = _out(dv, (B, H, N, D), "dv", like=dk) if compute_dkdv else None
     if B * H == 0:
         return dq, dk, dv
     if Lq == 0:
@@ -613,97 +376,37 @@ def frame_stride_attention_backward(
     out, dout = _last_dim_contiguous(out), _last_dim_contiguous(dout)
     lse = lse.contiguous()
     tiles = backward_tiles(D, q.dtype) if _config is None else _config
-    interp = _interpreting()
-    precision = _dot_precision(q.dtype)
     num_kept = (num_frames + r_kv - 1) // r_kv
     scale = float(scale)
     tune = (
         _config is None
-        and not interp
+        and not _interpreter.interpreting()
         and q.dtype != torch.float32
         and B * H * Lq * num_kept * P >= _TUNE_MIN_SCORES
         and os.environ.get("SPARK3R_TRITON_AUTOTUNE") != "0"
     )
 
-    with _device_ctx(q):
+    with _on_device(q):
         delta = torch.empty((B, H, Lq), dtype=torch.float32, device=q.device)
         cfg, launch = _launch_opts(tiles["pre"])
         _bwd_preprocess[(triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)](
-            out,
-            dout,
-            delta,
-            out.stride(0),
-            out.stride(1),
-            out.stride(2),
-            dout.stride(0),
-            dout.stride(1),
-            dout.stride(2),
-            H,
-            Lq,
-            HEAD_DIM=D,
-            **cfg,
-            **launch,
+            out, dout, delta, *out.stride()[:3], *dout.stride()[:3], H, Lq, HEAD_DIM=D, **cfg, **launch
         )
-        if compute_dkdv:
-            args = (
-                q,
-                k,
-                v,
-                dout,
-                lse,
-                delta,
-                dk,
-                dv,
-                *q.stride()[:3],
-                *k.stride()[:3],
-                *v.stride()[:3],
-                *dout.stride()[:3],
-                *dk.stride()[:3],
-                *dv.stride()[:3],
-                H,
-                Lq,
-                num_frames,
-                r_kv,
-                scale,
-                scale * _LOG2E,
-            )
-            common = {"P": P, "HEAD_DIM": D, "DOT_PRECISION": precision}
+        # A gradient not computed gets a stand-in pointer (its side of the kernel never touches it).
+        args = (q, k, v, dout, lse, delta, q if dq is None else dq, k if dk is None else dk, v if dv is None else dv)
+        args += (*q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3])
+        args += (*(q if dq is None else dq).stride()[:3], *(k if dk is None else dk).stride()[:3])
+        args += (H, Lq, num_frames, r_kv, scale, scale * _LOG2E)
+        for kind in ("dkdv",) * compute_dkdv + ("dq",) * compute_dq:
+            common = {"P": P, "HEAD_DIM": D, "DOT_PRECISION": _dot_precision(q.dtype), "DKDV": kind == "dkdv"}
+
+            def grid(meta: dict, dkdv: bool = kind == "dkdv") -> tuple[int, int]:
+                # dK/dV: one program per kept K/V tile; dQ: one per query tile
+                return num_kept * triton.cdiv(P, meta["BLOCK_N"]) if dkdv else triton.cdiv(Lq, meta["BLOCK_M"]), B * H
+
             if tune:
-                _tuned("dkdv", D)[lambda meta: (num_kept * triton.cdiv(P, meta["BLOCK_N"]), B * H)](*args, **common)
+                _tuned(kind, D)[grid](*args, **common)
             else:
-                cfg, launch = _launch_opts(tiles["dkdv"])
-                static = {
-                    "M_TILES_STATIC": triton.cdiv(Lq, cfg["BLOCK_M"]) if interp else 0,
-                    "R_KV_STATIC": r_kv if interp else 0,
-                }
-                grid = (num_kept * triton.cdiv(P, cfg["BLOCK_N"]), B * H)
-                _bwd_dkdv[grid](*args, **common, **static, **cfg, **launch)
-        if compute_dq:
-            args = (
-                q,
-                k,
-                v,
-                dout,
-                lse,
-                delta,
-                dq,
-                *q.stride()[:3],
-                *k.stride()[:3],
-                *v.stride()[:3],
-                *dout.stride()[:3],
-                *dq.stride()[:3],
-                H,
-                Lq,
-                num_kept,
-                r_kv * P,
-                scale,
-                scale * _LOG2E,
-            )
-            common = {"P": P, "HEAD_DIM": D, "DOT_PRECISION": precision}
-            if tune:
-                _tuned("dq", D)[lambda meta: (triton.cdiv(Lq, meta["BLOCK_M"]), B * H)](*args, **common)
-            else:
-                cfg, launch = _launch_opts(tiles["dq"])
-                static = {"NUM_KEPT_STATIC": num_kept if interp else 0}
-                _bwd_dq[(triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)](*args, **common, **static, **cfg, **launch)
+                cfg, launch = _launch_opts(tiles[kind])
+                _bwd[grid(cfg)](*args, **common, **cfg, **launch)
     return dq, dk, dv
