@@ -50,6 +50,13 @@ _TINY_SCALE = 2.0**-126
 
 # ----------------------------------------------------------------------------- kernel
 @triton.jit
+def _batch_head(H):
+    """``(b*H + h, b, h)`` of a program on grid axis 1; ``b``, ``h`` int64 for the row offsets."""
+    bh = tl.program_id(1)
+    return bh, (bh // H).to(tl.int64), (bh % H).to(tl.int64)
+
+
+@triton.jit
 def _load_kv_tile(desc, base, stride_n, frame, j0, offs_n, offs_d, P: tl.constexpr, USE_TMA: tl.constexpr):
     """The (BLOCK_N, D) tile of rows ``j0 ..`` of ``frame``; rows at or past the frame's end read as 0."""
     if USE_TMA:
@@ -98,9 +105,7 @@ def _frame_stride_fwd(
     RETURN_LSE: tl.constexpr,
 ):
     pid_m = tl.program_id(0)
-    bh = tl.program_id(1)
-    b = (bh // H).to(tl.int64)
-    h = (bh % H).to(tl.int64)
+    bh, b, h = _batch_head(H)
     q_base = Q + b * stride_qb + h * stride_qh
     k_base = K + b * stride_kb + h * stride_kh
     v_base = V + b * stride_vb + h * stride_vh

@@ -37,7 +37,15 @@ import triton
 import triton.language as tl
 
 from . import _interpreter
-from .attention import _LOG2E, MAX_BATCH_HEADS, SUPPORTED_HEAD_DIMS, _last_dim_contiguous, _load_kv_tile, _on_device
+from .attention import (
+    _LOG2E,
+    MAX_BATCH_HEADS,
+    SUPPORTED_HEAD_DIMS,
+    _batch_head,
+    _last_dim_contiguous,
+    _load_kv_tile,
+    _on_device,
+)
 from .attention import dot_precision as _dot_precision
 
 __all__ = ["backward_candidates", "backward_tiles", "frame_stride_attention_backward"]
@@ -49,6 +57,17 @@ def _rows(base, offs_m, stride_m, offs_d, LQ):
     """The (BLOCK_M, D) tile of rows ``offs_m`` of one head's (Lq, D) matrix; rows at or past ``LQ`` read as 0."""
     ptrs = base + offs_m.to(tl.int64)[:, None] * stride_m + offs_d[None, :]
     return tl.load(ptrs, mask=(offs_m < LQ)[:, None], other=0.0)
+
+
+@triton.jit
+def _query_tile(q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ):
+    """``q``, ``dO``, ``lse * log2(e)`` and ``delta`` of the query rows ``offs_m`` (zeros past ``LQ``)."""
+    m_ok = offs_m < LQ
+    q = _rows(q_base, offs_m, stride_qm, offs_d, LQ)
+    do = _rows(do_base, offs_m, stride_dom, offs_d, LQ)
+    lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
+    delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
+    return q, do, lse2, delta
 
 
 @triton.jit
@@ -67,11 +86,8 @@ def _bwd_preprocess(
     HEAD_DIM: tl.constexpr,
     BLOCK_M: tl.constexpr,
 ):
-    pid_m = tl.program_id(0)
-    bh = tl.program_id(1)
-    b = (bh // H).to(tl.int64)
-    h = (bh % H).to(tl.int64)
-    offs_m = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
+    bh, b, h = _batch_head(H)
+    offs_m = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_d = tl.arange(0, HEAD_DIM)
     o = _rows(Out + b * stride_ob + h * stride_oh, offs_m, stride_om, offs_d, LQ)
     do = _rows(DOut + b * stride_dob + h * stride_doh, offs_m, stride_dom, offs_d, LQ)
@@ -125,9 +141,7 @@ def _bwd(
     b*H + h). One kernel with a compile-time switch: each launch compiles only its side."""
     TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
     pid = tl.program_id(0)
-    bh = tl.program_id(1)
-    b = (bh // H).to(tl.int64)
-    h = (bh % H).to(tl.int64)
+    bh, b, h = _batch_head(H)
     offs_n = tl.arange(0, BLOCK_N)
     offs_d = tl.arange(0, HEAD_DIM)
     q_base = Q + b * stride_qb + h * stride_qh
@@ -147,11 +161,9 @@ def _bwd(
         dv = tl.zeros([BLOCK_N, HEAD_DIM], dtype=tl.float32)
         for mt in tl.range(0, tl.cdiv(LQ, BLOCK_M)):
             offs_m = mt * BLOCK_M + tl.arange(0, BLOCK_M)
-            m_ok = offs_m < LQ
-            q = _rows(q_base, offs_m, stride_qm, offs_d, LQ)
-            do = _rows(do_base, offs_m, stride_dom, offs_d, LQ)
-            lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
-            delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
+            q, do, lse2, delta = _query_tile(
+                q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ
+            )
             # Transposed scores (BLOCK_N, BLOCK_M): the K/V tile is the dot's M side, the query tile its N side.
             qk_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
             # No select is needed here: a K/V row past the frame's end was loaded as zeros and only ever reaches
@@ -178,11 +190,9 @@ def _bwd(
             tl.store(dv_base + z_rows * stride_dkn + offs_d[None, :], zero.to(DV.dtype.element_ty), mask=z_mask)
     else:
         offs_m = pid * BLOCK_M + tl.arange(0, BLOCK_M)
-        m_ok = offs_m < LQ
-        q = _rows(q_base, offs_m, stride_qm, offs_d, LQ)
-        do = _rows(do_base, offs_m, stride_dom, offs_d, LQ)
-        lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
-        delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
+        q, do, lse2, delta = _query_tile(
+            q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ
+        )
         dq = tl.zeros([BLOCK_M, HEAD_DIM], dtype=tl.float32)
         for t in tl.range(0, tl.cdiv(NUM_FRAMES, R_KV) * TILES):
             f = t // TILES
@@ -202,7 +212,7 @@ def _bwd(
             dq = tl.dot(ds.to(k.dtype), k, dq, input_precision=DOT_PRECISION)
         dq = dq * SCALE
         dq_ptrs = DQ + b * stride_dqb + h * stride_dqh + offs_m.to(tl.int64)[:, None] * stride_dqm + offs_d[None, :]
-        tl.store(dq_ptrs, dq.to(DQ.dtype.element_ty), mask=m_ok[:, None])
+        tl.store(dq_ptrs, dq.to(DQ.dtype.element_ty), mask=(offs_m < LQ)[:, None])
 
 
 # ----------------------------------------------------------------------------- tiles
