@@ -282,14 +282,14 @@ def _fused_attention_backward(grad, q, k, v, out, lse, *, num_frames, r_kv, scal
 
 def _fused_merge_backward(grad, token_to_row, row_counts):
     """Triton: each token gets its row's gradient over the row's size (a scaled gather)."""
-    from .triton.merge_backward import merge_backward
+    from .triton.merge_unmerge import merge_backward
 
     return merge_backward(grad, MergePlan(token_to_row, row_counts.shape[1], None, {"row_counts": row_counts}))
 
 
 def _fused_unmerge_backward(grad, token_to_row, num_rows):
     """Triton: each row gets the sum of its tokens' gradients, in CSR order (deterministic, no atomics)."""
-    from .triton.merge_backward import unmerge_backward
+    from .triton.merge_unmerge import unmerge_backward
 
     return unmerge_backward(grad, MergePlan(token_to_row, num_rows))
 

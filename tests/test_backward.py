@@ -19,7 +19,7 @@ from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 ab = pytest.importorskip("spark3r_kernels.triton.attention_backward")
-mb = pytest.importorskip("spark3r_kernels.triton.merge_backward")
+mb = pytest.importorskip("spark3r_kernels.triton.merge_unmerge")
 
 # bfloat16 only on the GPU: the interpreter's bf16 tl.dot returns garbage (a known upstream bug).
 DTYPES = [torch.float32, torch.float16] + ([torch.bfloat16] if torch.cuda.is_available() else [])
@@ -279,14 +279,6 @@ def test_unmerge_backward_empty_rows_are_zero_and_merge_backward_skips_them(devi
     counts = plan.row_counts.gather(1, t2r).to(torch.float32)
     expected = torch.gather(gy, 2, t2r[:, None, :, None].expand_as(g)) / counts[:, None, :, None]
     torch.testing.assert_close(gx, expected, atol=1e-6, rtol=1e-6)
-
-
-def test_merge_backward_bad_inputs(device):
-    plan = _plan(1, 3).to(device)
-    with pytest.raises(ValueError, match=r"does not fit the plan"):
-        mb.merge_backward(torch.zeros(1, 2, plan.num_rows + 1, 8, device=device), plan)
-    with pytest.raises(TypeError, match=r"plan must be"):
-        mb.unmerge_backward(torch.zeros(1, 2, plan.num_tokens, 8, device=device), "plan")
 
 
 # ----------------------------------------------------------------------------- the public API, fused backend

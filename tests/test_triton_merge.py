@@ -29,11 +29,11 @@ def _dev(x: torch.Tensor, device) -> torch.Tensor:
 
 def _merge(x: torch.Tensor, plan: MergePlan, device, block_r: int | None = None) -> torch.Tensor:
     """The kernel on ``device`` (CPU: the interpreter), result back on the CPU."""
-    return tmerge._merge(_dev(x, device), plan.to(device), block_r=block_r).cpu()
+    return tmerge._run("merge", _dev(x, device), plan.to(device), block=block_r).cpu()
 
 
 def _unmerge(y: torch.Tensor, plan: MergePlan, device, block_t: int | None = None) -> torch.Tensor:
-    return tmerge._unmerge(_dev(y, device), plan.to(device), block_t=block_t).cpu()
+    return tmerge._run("unmerge", _dev(y, device), plan.to(device), block=block_t).cpu()
 
 
 def _plan(layout, batch: int, kind: str) -> MergePlan:

@@ -1,4 +1,4 @@
-"""Merge (deterministic segment mean) and unmerge (row gather), Triton.
+"""Merge (deterministic segment mean) and unmerge (row gather), and their backward, Triton.
 
 Both view their tensor as (B, H, L, D) with its own strides ((B, L, C) is H = 1, D = C) and put
 ``D``-chunks of every head on grid axis 1, so each program moves a (rows x chunk) tile whose rows are
@@ -10,9 +10,16 @@ result is bitwise reproducible (no atomics). A program handles ``BLOCK_R`` conse
 up to the largest member count among them; rows with fewer members mask their tail, and a row without
 members (the trailing rows of a batch element with fewer rows than ``plan.num_rows``) is written as 0.
 Neither kernel specializes on the token or row count, so a new frame count compiles nothing.
+
+The backward of each is the other's kernel: merge's (``grad_x[n] = grad_y[row(n)] / count[row(n)]``) is the
+gather with each row scaled by 1 / its member count, unmerge's (``grad_y[r] = sum of grad_out[n] over row r``)
+the segment sum without the division, in the same CSR order (bitwise reproducible). The plan is a constant of
+the step: no gradient flows into it.
 """
 
 from __future__ import annotations
+
+import functools
 
 import torch
 import triton
@@ -21,7 +28,7 @@ import triton.language as tl
 from ..plan import MergePlan
 from . import _interpreter
 
-__all__ = ["merge", "unmerge"]
+__all__ = ["merge", "merge_backward", "unmerge", "unmerge_backward"]
 
 _interpreter.install()
 
@@ -147,11 +154,6 @@ def _check_out(out: torch.Tensor, shape: tuple[int, ...], like: torch.Tensor) ->
         )
 
 
-def _csr(plan: MergePlan) -> tuple[torch.Tensor, torch.Tensor]:
-    # The plan caches both, so a plan merged several times (q of every layer) builds them once.
-    return plan.row_offsets, plan.members_by_row
-
-
 def _rows_per_program(block_d: int, device: torch.device, most: int, budget: int) -> int:
     """Rows (merge) or tokens (unmerge) per program: ``budget`` elements per tile, between 16 and ``most``,
     so a tile's registers stay bounded whatever the channel chunk; 32 under the interpreter (fast in NumPy,
@@ -166,7 +168,8 @@ def _merge_launch(x: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_r: 
     B = x.shape[0]
     R, N = plan.num_rows, plan.num_tokens
     H, D = (x.shape[1], x.shape[3]) if x.dim() == 4 else (1, x.shape[2])
-    offsets, members = _csr(plan)
+    # The plan caches its CSR, so a plan merged several times (q of every layer) builds it once.
+    offsets, members = plan.row_offsets, plan.members_by_row
     _, (xs_b, xs_h, xs_n, xs_d) = _heads_view(x)
     _, (os_b, os_h, os_r, os_d) = _heads_view(out)
     block_d, chunks = _chunking(D)
@@ -201,9 +204,22 @@ def _merged_shape(x: torch.Tensor, rows: int) -> tuple[int, ...]:
     return (x.shape[0], x.shape[1], rows, x.shape[3]) if x.dim() == 4 else (x.shape[0], rows, x.shape[2])
 
 
-def _into(kernel, launch, x: torch.Tensor, plan: MergePlan, rows: int, out: torch.Tensor | None, block: int | None):
-    """Launch ``kernel`` writing ``out`` (allocated when None, checked otherwise): ``rows`` on the token axis."""
-    shape = _merged_shape(x, rows)
+# What each op launches, and the plan's length of its output's token axis. The backward of each op is the other
+# op's kernel: merge's is the gather scaled by 1 / count, unmerge's the segment sum (the mean without division).
+_OPS = {
+    "merge": (_merge_kernel, _merge_launch, "num_rows"),
+    "unmerge": (_unmerge_kernel, _unmerge_launch, "num_tokens"),
+    "merge_backward": (_unmerge_kernel, functools.partial(_unmerge_launch, divide=True), "num_tokens"),
+    "unmerge_backward": (_merge_kernel, functools.partial(_merge_launch, mean=False), "num_rows"),
+}
+
+
+@torch.no_grad()
+def _run(op: str, x: torch.Tensor, plan: MergePlan, out: torch.Tensor | None = None, block: int | None = None):
+    """Launch ``op`` writing ``out`` (allocated when None, checked otherwise); ``block`` overrides the rows or
+    tokens per program (tests)."""
+    kernel, launch, length = _OPS[op]
+    shape = _merged_shape(x, getattr(plan, length))
     if out is None:
         out = torch.empty(shape, dtype=x.dtype, device=x.device)
     else:
@@ -214,47 +230,28 @@ def _into(kernel, launch, x: torch.Tensor, plan: MergePlan, rows: int, out: torc
     return out
 
 
-def _merge(x: torch.Tensor, plan: MergePlan, out: torch.Tensor | None = None, block_r: int | None = None):
-    """:func:`merge` with the rows per program given explicitly (tests)."""
-    return _into(_merge_kernel, _merge_launch, x, plan, plan.num_rows, out, block_r)
-
-
-def _unmerge(y: torch.Tensor, plan: MergePlan, out: torch.Tensor | None = None, block_t: int | None = None):
-    """:func:`unmerge` with the tokens per program given explicitly (tests)."""
-    return _into(_unmerge_kernel, _unmerge_launch, y, plan, plan.num_tokens, out, block_t)
-
-
-@torch.no_grad()
+# x, y and the gradients: (B, H, L, D) or (B, L, C), float32/float16/bfloat16, any strides; ``out``: a
+# preallocated result in their dtype (any strides), every element of it written.
 def merge(x: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean of every row's member tokens, fp32 accumulation, deterministic; 0 for a row without members.
-
-    Parameters
-    ----------
-    x : (B, H, N, D) or (B, N, C), float32/float16/bfloat16, any strides
-    plan : MergePlan
-    out : (B, H, R, D) or (B, R, C) in x's dtype, optional
-        Preallocated output (any strides); every element is written.
-
-    Returns
-    -------
-    (B, H, R, D) or (B, R, C) in x's dtype.
-    """
-    return _merge(x, plan, out)
+    """Mean of every row's member tokens, fp32 accumulation, deterministic; 0 for a row without members:
+    (B, H, N, D) -> (B, H, R, D), or (B, N, C) -> (B, R, C)."""
+    return _run("merge", x, plan, out)
 
 
-@torch.no_grad()
 def unmerge(y: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) -> torch.Tensor:
-    """Copy each row back to all its tokens: ``out[b, :, n] = y[b, :, token_to_row[b, n]]``.
+    """Copy each row back to all its tokens, ``out[b, :, n] = y[b, :, token_to_row[b, n]]``:
+    (B, H, R, D) -> (B, H, N, D), or (B, R, C) -> (B, N, C)."""
+    return _run("unmerge", y, plan, out)
 
-    Parameters
-    ----------
-    y : (B, H, R, D) or (B, R, C), any strides
-    plan : MergePlan
-    out : (B, H, N, D) or (B, N, C) in y's dtype, optional
-        Preallocated output (any strides); every element is written.
 
-    Returns
-    -------
-    (B, H, N, D) or (B, N, C) in y's dtype.
-    """
-    return _unmerge(y, plan, out)
+def merge_backward(grad_y: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Gradient of :func:`merge`, ``grad_x[b, :, n] = grad_y[b, :, row] / count[b, row]`` with
+    ``row = plan.token_to_row[b, n]`` (fp32 division): (B, H, R, D) -> (B, H, N, D), or (B, R, C) -> (B, N, C)."""
+    return _run("merge_backward", grad_y, plan, out)
+
+
+def unmerge_backward(grad_out: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Gradient of :func:`unmerge`, ``grad_y[b, :, r] = sum(grad_out[b, :, n])`` over the members ``n`` of row
+    ``r`` in the plan's CSR order (fp32, deterministic; 0 for a row without members): (B, H, N, D) ->
+    (B, H, R, D), or (B, N, C) -> (B, R, C)."""
+    return _run("unmerge_backward", grad_out, plan, out)
