@@ -43,3 +43,19 @@ def build_da3_small() -> torch.nn.Module:
         cfg = load_config(MODEL_REGISTRY["da3-small"])
     torch.manual_seed(0)
     return create_object(cfg).eval()
+
+
+def layout_of(S, P, r_q, *, patch_hw=None, num_special=5, group_size=20, protect=True, device="cpu"):
+    """``merge_layout`` of ``S`` frames of ``P`` tokens (``patch_hw=None``: a square grid)."""
+    from spark3r_kernels.plan import merge_layout
+
+    return merge_layout(
+        num_frames=S,
+        tokens_per_frame=P,
+        patch_hw=patch_hw,
+        num_special=num_special,
+        r_q=r_q,
+        group_size=group_size,
+        protect_first_frame=protect,
+        device=device,
+    )

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import assert_within_2x, poison_like
+from helpers import assert_within_2x, layout_of, poison_like
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 import spark3r_kernels as sk
@@ -419,17 +419,8 @@ def test_attention_through_public_api():
 
 
 # =============================================================================== GPU: matching
-def _layout(S, P, r_q, *, patch_hw=None, num_special=5, group_size=20, protect=True):
-    return merge_layout(
-        num_frames=S,
-        tokens_per_frame=P,
-        patch_hw=patch_hw,
-        num_special=num_special,
-        r_q=r_q,
-        group_size=group_size,
-        protect_first_frame=protect,
-        device="cuda",
-    )
+def _layout(S, P, r_q, **kw):
+    return layout_of(S, P, r_q, device="cuda", **kw)
 
 
 def _matches(metric, layout, kernel="default"):

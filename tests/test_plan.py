@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import layout_of
 
 import spark3r_kernels as sk
 from spark3r_kernels.plan import merge_layout
@@ -120,14 +121,7 @@ def test_plan_exact_on_clear_winners(S, h, w, num_special, r_q, protect):
 @pytest.mark.parametrize(("S", "h", "w", "num_special", "r_q", "protect"), GRIDS)
 def test_layout_roles_and_counts(S, h, w, num_special, r_q, protect):
     P = num_special + h * w
-    layout = merge_layout(
-        num_frames=S,
-        tokens_per_frame=P,
-        patch_hw=(h, w),
-        num_special=num_special,
-        r_q=r_q,
-        protect_first_frame=protect,
-    )
+    layout = layout_of(S, P, r_q, patch_hw=(h, w), num_special=num_special, protect=protect)
     roles = spec_roles(S, P, h, w, num_special, r_q, protect)
     assert layout.src_index.tolist() == [n for n, r in enumerate(roles) if r == "src"]
     assert layout.dst_index.tolist() == [n for n, r in enumerate(roles) if r == "dst"]

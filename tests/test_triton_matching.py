@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import layout_of
 
 from spark3r_kernels import api
 from spark3r_kernels import reference as ref
@@ -38,16 +39,8 @@ CASES = [
 
 def _layout(case, device="cpu"):
     _, S, hw, ns, r_q, G, protect, _ = case
-    return merge_layout(
-        num_frames=S,
-        tokens_per_frame=ns + hw[0] * hw[1],
-        patch_hw=hw,
-        num_special=ns,
-        r_q=r_q,
-        group_size=G,
-        protect_first_frame=protect,
-        device=device,
-    )
+    P = ns + hw[0] * hw[1]
+    return layout_of(S, P, r_q, patch_hw=hw, num_special=ns, group_size=G, protect=protect, device=device)
 
 
 def _dev(x: torch.Tensor, device) -> torch.Tensor:
