@@ -9,6 +9,7 @@ a gradient fails the test, and their dK/dV rows must be exactly zero.
 
 from __future__ import annotations
 
+import aot
 import pytest
 import torch
 from helpers import assert_within_2x, poison_like
@@ -462,58 +463,34 @@ def test_gradcheck_float64_through_the_public_api():
 
 # ----------------------------------------------------------------------------- compiled path (no GPU needed)
 _COMPILE_SCRIPT = r"""
-import json, os, subprocess, sys, tempfile
-import torch, triton
-from triton.backends.compiler import GPUTarget
-from triton.compiler import ASTSource
+import json, sys
+import torch
+from aot import compile_sm90, report
 from spark3r_kernels.triton import attention_backward as A
 
 D = int(sys.argv[1])
 tiles = A.backward_tiles(D, torch.bfloat16, interpreter=False)
-report = {}
 ptrs = ["Q", "K", "V", "DOut", "LSE", "Delta", "DQ", "DK", "DV"]
-strides = ["qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dqb", "dqh", "dqm", "dkb", "dkh",
-           "dkn"]
-scalars = dict(H="i32", LQ="i32", NUM_FRAMES="i32", R_KV="i32", SCALE="fp32", SCALE_LOG2E="fp32")
+strides = ["stride_" + n for n in ("qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dqb",
+                                   "dqh", "dqm", "dkb", "dkh", "dkn")]
+sig = {p: ("*fp32" if p in ("LSE", "Delta") else "*bf16") for p in ptrs}
+sig.update({n: "i64" if n.endswith("b") else "i32" for n in strides})
+sig.update(H="i32", LQ="i32", NUM_FRAMES="i32", R_KV="i32", SCALE="fp32", SCALE_LOG2E="fp32")
+reports = {}
 for kind in ("dkdv", "dq"):
     cfg = tiles[kind]
-    fn, extra = A._bwd, dict(DKDV=kind == "dkdv")
-    sig = {p: ("*fp32" if p in ("LSE", "Delta") else "*bf16") for p in ptrs}
-    sig.update({"stride_" + n: "i64" if n.endswith("b") else "i32" for n in strides})
-    sig.update(scalars)
-    const = dict(P=1374, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], DOT_PRECISION="tf32", **extra)
-    sig.update({k: "constexpr" for k in const})
-    attrs = {(i,): [["tt.divisibility", 16]] for i in range(len(ptrs) + len(strides))}
-    src = ASTSource(fn=fn, signature=sig, constexprs=const, attrs=attrs)
-    k = triton.compile(src, target=GPUTarget("cuda", 90, 64),
-                       options=dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"]))
-    tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
-    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-        f.write(k.asm["cubin"])
-    res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
-    sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
-    usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
-    report[kind] = {"regs": int(usage["REG"]), "stack": int(usage["STACK"]), "hgmma": sass.count("HGMMA"),
-                    "smem": k.metadata.shared}
-print(json.dumps(report))
+    const = dict(P=1374, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], DOT_PRECISION="tf32",
+                 DKDV=kind == "dkdv")
+    k = compile_sm90(A._bwd, {**sig, **{c: "constexpr" for c in const}}, const, ptrs + strides,
+                     num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
+    reports[kind] = report(k)
+print(json.dumps(reports))
 """
 
 
 @pytest.mark.parametrize("D", [64, 128])
 def test_default_half_tiles_compile_for_sm90_on_tensor_cores_without_spills(D):
-    """bf16, P = 1374 (VGGT): both default backward kernels use wgmma and spill no registers (compiled ahead of
-    time in a subprocess without TRITON_INTERPRET; no GPU needed)."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    pytest.importorskip("triton.backends.nvidia")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    res = subprocess.run([sys.executable, "-c", _COMPILE_SCRIPT, str(D)], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
-        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    report = json.loads(res.stdout.strip().splitlines()[-1])
-    for kind, r in report.items():
-        assert r["hgmma"] > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)
+    """bf16, P = 1374 (VGGT): both sides of the backward kernel use wgmma and spill no registers (compiled ahead
+    of time; no GPU needed)."""
+    for kind, r in aot.run(_COMPILE_SCRIPT, str(D)).items():
+        assert r["ops"].get("HGMMA", 0) > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)

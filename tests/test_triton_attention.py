@@ -9,6 +9,9 @@ when it runs in the kernel's dtype, plus a small per-dtype ATOL.
 
 from __future__ import annotations
 
+import json
+
+import aot
 import pytest
 import torch
 from helpers import assert_within_2x, poison_like
@@ -307,20 +310,9 @@ def test_interpreter_runs_the_gpu_table_with_smaller_tiles():
 _COLD_START_SCRIPT = r"""
 import json
 import torch
-from triton.backends.compiler import GPUTarget
-from triton.compiler import make_backend
-from triton.runtime.jit import compute_cache_key, create_function_from_signature
+from aot import launch_key as key
 from spark3r_kernels.plan import merge_layout, plan_from_matches
 from spark3r_kernels.triton import attention as A, matching as M, merge_unmerge as MU
-
-backend = make_backend(GPUTarget("cuda", 90, 64))
-
-
-def key(fn, args, kwargs):
-    # What JITFunction.run looks its compiled kernels up by (Triton's own binder; meta tensors, no GPU).
-    binder = create_function_from_signature(fn.signature, fn.params, backend)
-    _, specialization, options = binder(*args, **kwargs)
-    return str(compute_cache_key({}, specialization, options))
 
 
 def attention(S, P=1374, H=16, D=64, dtype=torch.bfloat16, packed=True, tma=True):
@@ -374,17 +366,7 @@ def test_new_frame_count_reuses_the_compiled_kernels():
     the compiled-kernel cache key of each launch for several frame counts (sm_90 target, no GPU): the keys of
     the attention, matching, inverse-norm, merge and unmerge kernels must not change with S, while a new P
     (a compile-time constant, one compile per resolution) must."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    res = subprocess.run([sys.executable, "-c", _COLD_START_SCRIPT], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and "make_backend" in res.stderr:
-        pytest.skip(f"this Triton cannot bind launches ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    keys = json.loads(res.stdout.strip().splitlines()[-1])
+    keys = aot.run(_COLD_START_SCRIPT)
     for name in ("attention", "attention_pointers_unpacked", "attention_d128_fp16"):
         assert len(set(keys[name])) == 1, f"{name}: the compiled-kernel key changes with the frame count"
     assert keys["other_P"] != keys["attention"][0]
@@ -394,13 +376,10 @@ def test_new_frame_count_reuses_the_compiled_kernels():
 
 # ----------------------------------------------------------------------------- compiled path (no GPU needed)
 _COMPILE_SCRIPT = r"""
-import json, os, subprocess, sys, tempfile
-import triton
-from triton.backends.compiler import GPUTarget
-from triton.compiler import ASTSource
+import json, sys
+from aot import compile_sm90, report
 from spark3r_kernels.triton import attention as A
 
-tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
 results = []
 for case in json.loads(sys.argv[1]):
     dt = case["dtype"]
@@ -412,28 +391,17 @@ for case in json.loads(sys.argv[1]):
         sig["stride_" + n] = "i64" if n.endswith("b") else "i32"
     sig.update(H="i32", LQ="i32", S="i32", NUM_KEPT="i32", R_KV="i32", QK_SCALE="fp32")
     const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=case["USE_TMA"],
-                 DOT_PRECISION="tf32x3" if dt == "fp32" else "tf32", RETURN_LSE=case["lse"])
+                 DOT_PRECISION=A.dot_precision(A.torch.float32 if dt == "fp32" else A.torch.float16),
+                 RETURN_LSE=case["lse"])
     if not case["lse"]:
         const["Lse"] = None
     sig.update({k: "constexpr" for k in const})
-    names = A._frame_stride_fwd.arg_names
-    aligned = [n for n in names if n in ("Q", "K", "V", "Out", "Lse") or n.startswith("stride_")]
-    attrs = {(names.index(n),): [["tt.divisibility", 16]] for n in aligned if sig[n] != "constexpr"}
-    src = ASTSource(fn=A._frame_stride_fwd, signature=sig, constexprs=const, attrs=attrs)
+    aligned = [n for n, t in sig.items() if (t.startswith("*") or n.startswith("stride_")) and t != "constexpr"]
     opts = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
     if cfg["maxnreg"]:
         opts["maxnreg"] = cfg["maxnreg"]
-    k = triton.compile(src, target=GPUTarget("cuda", 90, 64), options=opts)
-    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-        f.write(k.asm["cubin"])
-    res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
-    sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
-    os.unlink(f.name)
-    usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
-    results.append({**case, **cfg, "regs": int(usage["REG"]), "stack": int(usage["STACK"]),
-                    "hgmma": sass.count("HGMMA"), "hmma": sass.count("HMMA"), "tma_loads": sass.count("UTMALDG"),
-                    "cp_async": k.asm["ptx"].count("cp.async.cg"), "local": sass.count("LDL") + sass.count("STL"),
-                    "smem": k.metadata.shared})
+    k = compile_sm90(A._frame_stride_fwd, sig, const, aligned, **opts)
+    results.append({**case, **cfg, **report(k), "cp_async": k.asm["ptx"].count("cp.async.cg")})
 print(json.dumps(results))
 """
 
@@ -455,22 +423,10 @@ def test_default_configs_compile_for_sm90_on_tensor_cores_without_spills():
     """The compiled path (never run by the interpreter), each default config for sm_90 on this GPU-less machine,
     in a subprocess without TRITON_INTERPRET: wgmma dots, TMA tile loads (or pipelined cp.async copies on the
     pointer fallback), no local-memory spills; the 128-register config keeps two programs per SM."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    pytest.importorskip("triton.backends.nvidia")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    res = subprocess.run(
-        [sys.executable, "-c", _COMPILE_SCRIPT, json.dumps(_SM90_CASES)], env=env, capture_output=True, text=True
-    )
-    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
-        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    for r in json.loads(res.stdout.strip().splitlines()[-1]):
-        assert (r["hgmma"] if r["BLOCK_M"] >= 64 else r["hmma"]) > 0, r  # wgmma needs 64-row tiles
-        assert (r["tma_loads"] > 0) if r["USE_TMA"] else (r["cp_async"] > 0), r
+    for r in aot.run(_COMPILE_SCRIPT, json.dumps(_SM90_CASES)):
+        ops = r["ops"]
+        assert ops.get("HGMMA" if r["BLOCK_M"] >= 64 else "HMMA", 0) > 0, r  # wgmma needs 64-row tiles
+        assert (ops.get("UTMALDG", 0) > 0) if r["USE_TMA"] else (r["cp_async"] > 0), r
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
         if r["maxnreg"]:
             assert r["regs"] <= r["maxnreg"] and r["smem"] <= 227 * 1024 // 2, r

@@ -8,6 +8,9 @@ Two kinds of checks (docs/spec.md, "Testing parity without flaky ties"):
 
 from __future__ import annotations
 
+import json
+
+import aot
 import pytest
 import torch
 from helpers import layout_of
@@ -541,15 +544,12 @@ def test_packed_buffer_within_budget(device):
 
 
 _COMPILE_PACKED = r"""
-import json, os, subprocess, sys, tempfile, re
-import triton
-from triton.backends.compiler import GPUTarget
-from triton.compiler import ASTSource
+import json, sys
+from aot import compile_sm90, report
 from spark3r_kernels.triton import matching as M
 
 dt, tma, src_packed = json.loads(sys.argv[1])
 cfg = M.packed_match_config({"bf16": M.torch.bfloat16, "fp32": M.torch.float32}[dt], 90)
-fn = M._match_packed_kernel
 sig = dict(x_ptr="*" + dt, inv_ptr="*fp32", pk_ptr="*" + dt, pk_inv_ptr="*fp32", src_idx_ptr="*i64", unit_ptr="*i64",
            key_ptr="*i64", N="i32", n_src="i32", rows="i32", dst_row0="i32", src_row0="i32", H="constexpr", D="i32",
            C="i32", stride_b="i64", stride_h="i32", stride_n="i32", stride_d="constexpr")
@@ -557,21 +557,8 @@ const = dict(H=16, stride_d=1, BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], B
              PRECISION="ieee" if dt == "fp32" else "tf32", EVEN_D=True, SRC_PACKED=src_packed, USE_TMA=tma)
 sig.update({k: "constexpr" for k in const if k not in sig})
 aligned = [n for n in sig if n.endswith("_ptr")] + ["stride_b", "stride_h", "stride_n", "D", "C"]
-attrs = {(fn.arg_names.index(k),): [["tt.divisibility", 16]] for k in aligned}
-src = ASTSource(fn=fn, signature=sig, constexprs=const, attrs=attrs)
-k = triton.compile(src, target=GPUTarget("cuda", 90, 32),
-                   options={"num_warps": cfg["num_warps"], "num_stages": cfg["num_stages"]})
-with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-    f.write(k.asm["cubin"])
-tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
-res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
-sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
-os.unlink(f.name)
-usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:", "LOCAL:")))
-ops = re.findall(r"/\*[0-9a-f]{4}\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_]*)", sass)
-print(json.dumps({"regs": int(usage["REG"]), "stack": int(usage["STACK"]), "local": int(usage["LOCAL"]),
-                  "hgmma": ops.count("HGMMA"), "utmaldg": ops.count("UTMALDG"), "ldgsts": ops.count("LDGSTS"),
-                  "instructions": len(ops), "wait1": "wgmma.wait_group.sync.aligned 1" in k.asm["ptx"]}))
+k = compile_sm90(M._match_packed_kernel, sig, const, aligned, num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
+print(json.dumps({**report(k), "wait1": "wgmma.wait_group.sync.aligned 1" in k.asm["ptx"]}))
 """
 
 
@@ -585,43 +572,22 @@ def test_packed_match_kernel_compiles_for_sm90(dtype, tma, src_packed):
     for 16-bit metrics with one MMA group left in flight across iterations; TMA loads (UTMALDG) for the packed
     operands, cp.async (LDGSTS) only for gathered sources. float32 (FMA dots) loads by pointer: its TMA variant
     spills, which is why the launcher never picks it."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    pytest.importorskip("triton.backends.nvidia")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    arg = json.dumps([dtype, tma, src_packed])
-    res = subprocess.run([sys.executable, "-c", _COMPILE_PACKED, arg], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
-        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    rep = json.loads(res.stdout.strip().splitlines()[-1])
+    rep = aot.run(_COMPILE_PACKED, json.dumps([dtype, tma, src_packed]))
+    ops = rep["ops"]
     assert rep["stack"] == 0 and rep["local"] == 0, rep
-    assert (rep["hgmma"] > 0) == (dtype == "bf16"), rep
+    assert (ops.get("HGMMA", 0) > 0) == (dtype == "bf16"), rep
     if dtype == "bf16":
         assert rep["wait1"], "every MMA is waited for at once: the K loop does not overlap loads with MMAs"
-    assert (rep["utmaldg"] > 0) == tma, rep
-    assert (rep["ldgsts"] > 0) == (not (tma and src_packed)), rep
+    assert (ops.get("UTMALDG", 0) > 0) == tma, rep
+    assert (ops.get("LDGSTS", 0) > 0) == (not (tma and src_packed)), rep
 
 
 _PACKED_KEYS_SCRIPT = r"""
 import json
 import torch
-from triton.backends.compiler import GPUTarget
-from triton.compiler import make_backend
-from triton.runtime.jit import compute_cache_key, create_function_from_signature
+from aot import launch_key as key
 from spark3r_kernels.plan import merge_layout
 from spark3r_kernels.triton import matching as M
-
-backend = make_backend(GPUTarget("cuda", 90, 64))
-
-
-def key(fn, args, kwargs):
-    binder = create_function_from_signature(fn.signature, fn.params, backend)
-    _, specialization, options = binder(*args, **kwargs)
-    return str(compute_cache_key({}, specialization, options))
 
 
 def keys(S, P=1374, H=16, D=64, budget=0.01, src_packed=False):
@@ -649,17 +615,7 @@ def test_packed_compile_keys_do_not_depend_on_frames():
     """Cold start: a video of a new length must not compile the packed path again. Triton's binder computes the
     compiled-kernel cache key of every launch (every chunk) for several frame counts (sm_90, no GPU): one key per
     kernel, the same for every chunk and every S."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    res = subprocess.run([sys.executable, "-c", _PACKED_KEYS_SCRIPT], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and "make_backend" in res.stderr:
-        pytest.skip(f"this Triton cannot bind launches ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out = aot.run(_PACKED_KEYS_SCRIPT)
     for name, runs in out.items():
         kernels = {k for r in runs for k in r}
         assert kernels == {"_prep_kernel", "_match_packed_kernel", "_decode_kernel"}, (name, kernels)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+
+import aot
 import pytest
 import torch
 from helpers import ATOL, assert_within_2x, poison_like
@@ -185,46 +188,21 @@ def test_public_api_merge_unmerge_triton(device):
 
 
 _COMPILE_SM90 = r"""
-import importlib, json, os, subprocess, sys, tempfile
-import triton
-from triton.backends.compiler import GPUTarget
-from triton.compiler import ASTSource
+import importlib, json, sys
+from aot import compile_sm90, report
 mod, kernel, signature, constexprs, aligned, num_warps, num_stages = json.loads(sys.argv[1])
 fn = getattr(importlib.import_module(mod), kernel)
-attrs = {(fn.arg_names.index(k),): [["tt.divisibility", 16]] for k in aligned}
-src = ASTSource(fn=fn, signature=signature, constexprs=constexprs, attrs=attrs)
-opts = {"num_warps": num_warps, "num_stages": num_stages}
-k = triton.compile(src, target=GPUTarget("cuda", 90, 32), options=opts)
-with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-    f.write(k.asm["cubin"])
-tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
-res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
-os.unlink(f.name)
-usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
-# PTX first, the register / stack (spill) report of ptxas on the last line
-sys.stdout.write(k.asm["ptx"] + "\n" + json.dumps({"regs": int(usage["REG"]), "stack": int(usage["STACK"])}))
+k = compile_sm90(fn, signature, constexprs, aligned, num_warps=num_warps, num_stages=num_stages)
+print(json.dumps({**report(k), "ptx": k.asm["ptx"]}))
 """
 
 
 def _compile_sm90(
     mod: str, kernel: str, signature: dict, constexprs: dict, aligned: list, num_warps: int = 4, num_stages: int = 3
-) -> str:
-    """PTX of a kernel compiled for Hopper on this GPU-less machine, in a subprocess without
-    TRITON_INTERPRET (under the interpreter the kernels are not compilable objects); the PTX ends with a
-    JSON line of ptxas' report: registers and stack bytes (spills)."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    pytest.importorskip("triton.backends.nvidia")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    args = json.dumps([mod, kernel, signature, constexprs, aligned, num_warps, num_stages])
-    res = subprocess.run([sys.executable, "-c", _COMPILE_SM90, args], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
-        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    return res.stdout
+) -> dict:
+    """ptxas' report (registers, stack bytes: spills) and the PTX of a kernel compiled for Hopper on this
+    GPU-less machine."""
+    return aot.run(_COMPILE_SM90, json.dumps([mod, kernel, signature, constexprs, aligned, num_warps, num_stages]))
 
 
 def test_merge_kernels_compile_for_sm90_with_vector_accesses():
@@ -233,18 +211,21 @@ def test_merge_kernels_compile_for_sm90_with_vector_accesses():
     sig = dict(
         x_ptr="*bf16", out_ptr="*bf16", members_ptr="*i64", offsets_ptr="*i64", N="i32", R="i32", D="i32",
         NUM_CHUNKS="constexpr", xs_b="i64", xs_h="i32", xs_n="i32", xs_d="constexpr", os_b="i64", os_h="i32",
-        os_r="i32", os_d="constexpr", BLOCK_R="constexpr", BLOCK_D="constexpr", EVEN_D="constexpr",
+        os_r="i32", os_d="constexpr", BLOCK_R="constexpr", BLOCK_D="constexpr", EVEN_D="constexpr", MEAN="constexpr",
     )  # fmt: skip
-    const = dict(NUM_CHUNKS=1, xs_d=1, os_d=1, BLOCK_R=64, BLOCK_D=64, EVEN_D=True)
     aligned = ["x_ptr", "out_ptr", "members_ptr", "offsets_ptr", "xs_b", "xs_h", "xs_n", "os_b", "os_h", "os_r", "D"]
-    ptx = _compile_sm90("spark3r_kernels.triton.merge_unmerge", "_merge_kernel", sig, const, aligned)
-    assert "ld.global.v4" in ptx and "st.global.v4" in ptx and '"stack": 0}' in ptx
+    for mean in (True, False):  # merge, and unmerge's backward (the segment sum)
+        const = dict(NUM_CHUNKS=1, xs_d=1, os_d=1, BLOCK_R=64, BLOCK_D=64, EVEN_D=True, MEAN=mean)
+        rep = _compile_sm90("spark3r_kernels.triton.merge_unmerge", "_merge_kernel", sig, const, aligned)
+        assert "ld.global.v4" in rep["ptx"] and "st.global.v4" in rep["ptx"] and rep["stack"] == 0, mean
     sig = dict(
-        y_ptr="*bf16", out_ptr="*bf16", t2r_ptr="*i64", N="i32", D="i32", NUM_CHUNKS="constexpr", ys_b="i64",
-        ys_h="i32", ys_r="i32", ys_d="constexpr", os_b="i64", os_h="i32", os_n="i32", os_d="constexpr",
-        BLOCK_T="constexpr", BLOCK_D="constexpr", EVEN_D="constexpr",
+        y_ptr="*bf16", out_ptr="*bf16", t2r_ptr="*i64", counts_ptr="*i64", N="i32", R="i32", D="i32",
+        NUM_CHUNKS="constexpr", ys_b="i64", ys_h="i32", ys_r="i32", ys_d="constexpr", os_b="i64", os_h="i32",
+        os_n="i32", os_d="constexpr", BLOCK_T="constexpr", BLOCK_D="constexpr", EVEN_D="constexpr",
+        DIVIDE="constexpr",
     )  # fmt: skip
-    const = dict(NUM_CHUNKS=1, ys_d=1, os_d=1, BLOCK_T=128, BLOCK_D=64, EVEN_D=True)
-    aligned = ["y_ptr", "out_ptr", "t2r_ptr", "ys_b", "ys_h", "ys_r", "os_b", "os_h", "os_n", "D"]
-    ptx = _compile_sm90("spark3r_kernels.triton.merge_unmerge", "_unmerge_kernel", sig, const, aligned)
-    assert "ld.global.v4" in ptx and "st.global.v4" in ptx
+    aligned = ["y_ptr", "out_ptr", "t2r_ptr", "counts_ptr", "ys_b", "ys_h", "ys_r", "os_b", "os_h", "os_n", "D"]
+    for divide in (False, True):  # unmerge, and merge's backward (the gather scaled by 1 / count)
+        const = dict(NUM_CHUNKS=1, ys_d=1, os_d=1, BLOCK_T=128, BLOCK_D=64, EVEN_D=True, DIVIDE=divide)
+        rep = _compile_sm90("spark3r_kernels.triton.merge_unmerge", "_unmerge_kernel", sig, const, aligned)
+        assert "ld.global.v4" in rep["ptx"] and "st.global.v4" in rep["ptx"] and rep["stack"] == 0, divide

@@ -1,0 +1,87 @@
+"""Compiling the Triton kernels for sm_90 ahead of time on a machine without a GPU: tests of the compiled path,
+which the interpreter never runs.
+
+Under ``TRITON_INTERPRET=1`` a kernel is not a compilable object, so a test hands a script to :func:`run`, which
+runs it in a subprocess without the interpreter and returns the JSON of its last output line. The scripts
+import this module for the common steps: :func:`compile_sm90` (Triton's own compiler, sm_90 target),
+:func:`report` (ptxas' register and spill report and the SASS opcode counts) and :func:`launch_key` (the key
+``JITFunction.run`` looks its compiled kernels up by, from Triton's binder on meta tensors).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+# The last error when this Triton cannot compile, disassemble or bind ahead of time (an API it lacks, no
+# cuobjdump): the test is skipped. Any other failure (a kernel that does not compile) fails it.
+_UNSUPPORTED = ("ImportError", "ModuleNotFoundError", "AttributeError: module 'triton", "FileNotFoundError")
+
+
+def run(script: str, *args: str) -> object:
+    """The JSON of the last stdout line of ``script`` run with ``args``, without ``TRITON_INTERPRET``."""
+    import pytest
+
+    pytest.importorskip("triton.backends.nvidia")
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["PYTHONPATH"] = os.pathsep.join([_HERE, env.get("PYTHONPATH", "")])
+    res = subprocess.run([sys.executable, "-c", script, *args], env=env, capture_output=True, text=True)
+    last = res.stderr.strip().splitlines()[-1] if res.stderr.strip() else ""
+    if res.returncode != 0 and last.startswith(_UNSUPPORTED):
+        pytest.skip(f"this Triton cannot compile, disassemble or bind ahead of time: {res.stderr[-300:]}")
+    assert res.returncode == 0, res.stderr[-3000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def compile_sm90(fn, signature: dict, constexprs: dict, aligned, **options):
+    """``fn`` compiled for sm_90; the arguments named in ``aligned`` are declared 16-divisible (as the
+    launcher's aligned tensors and strides are specialized)."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+
+    attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in aligned}
+    src = ASTSource(fn=fn, signature=signature, constexprs=constexprs, attrs=attrs)
+    return triton.compile(src, target=GPUTarget("cuda", 90, 32), options=options)
+
+
+def report(kernel) -> dict:
+    """Registers, stack and local bytes (spills) from ptxas, shared memory, and the count of every SASS opcode
+    (``ops``) of a compiled kernel."""
+    import triton
+
+    tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
+    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
+        f.write(kernel.asm["cubin"])
+    try:
+        usage = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
+        sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
+    finally:
+        os.unlink(f.name)
+    usage = dict(w.split(":") for w in usage.split() if w.startswith(("REG:", "STACK:", "LOCAL:")))
+    ops: dict[str, int] = {}
+    for op in re.findall(r"/\*[0-9a-f]{4}\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_]*)", sass):
+        ops[op] = ops.get(op, 0) + 1
+    return {
+        "regs": int(usage["REG"]),
+        "stack": int(usage["STACK"]),
+        "local": int(usage.get("LOCAL", 0)),
+        "smem": kernel.metadata.shared,
+        "ops": ops,
+    }
+
+
+def launch_key(fn, args: tuple, kwargs: dict) -> str:
+    """The compiled-kernel cache key of launching ``fn`` with these arguments on sm_90 (no GPU needed)."""
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import make_backend
+    from triton.runtime.jit import compute_cache_key, create_function_from_signature
+
+    binder = create_function_from_signature(fn.signature, fn.params, make_backend(GPUTarget("cuda", 90, 32)))
+    _, specialization, options = binder(*args, **kwargs)
+    return str(compute_cache_key({}, specialization, options))
