@@ -45,17 +45,8 @@ def build_da3_small() -> torch.nn.Module:
     return create_object(cfg).eval()
 
 
-def layout_of(S, P, r_q, *, patch_hw=None, num_special=5, group_size=20, protect=True, device="cpu"):
-    """``merge_layout`` of ``S`` frames of ``P`` tokens (``patch_hw=None``: a square grid)."""
+def layout_of(S, P, r_q, *, protect=True, **kw):
+    """``merge_layout`` of ``S`` frames of ``P`` tokens; ``kw``: its other arguments (``patch_hw``, ...)."""
     from spark3r_kernels.plan import merge_layout
 
-    return merge_layout(
-        num_frames=S,
-        tokens_per_frame=P,
-        patch_hw=patch_hw,
-        num_special=num_special,
-        r_q=r_q,
-        group_size=group_size,
-        protect_first_frame=protect,
-        device=device,
-    )
+    return merge_layout(num_frames=S, tokens_per_frame=P, r_q=r_q, protect_first_frame=protect, **kw)

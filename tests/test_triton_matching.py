@@ -163,15 +163,20 @@ def _check_optimal(metric, layout, scores, best, tol):
                 assert s[mg].min() >= s[~mg].max() - tol, "the merged set is not the top-m within tol"
 
 
+def _every_case_dtype_path(test):
+    """Parametrize ``test`` over every case, dtype and kernel path."""
+    test = pytest.mark.parametrize("path", ALL_PATHS)(test)
+    test = pytest.mark.parametrize("dtype", DTYPES)(test)
+    return pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])(test)
+
+
 def _to_q(metric: torch.Tensor, heads: int) -> torch.Tensor:
     """(B, N, C) -> (B, H, N, D) non-contiguous view (heads concatenated = the metric)."""
     B, N, C = metric.shape
     return metric.view(B, N, heads, C // heads).permute(0, 2, 1, 3)
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("path", ALL_PATHS)
+@_every_case_dtype_path
 def test_clear_winners_exact_plan(case, dtype, path, device):
     _skip_bf16_on_cpu(dtype, device)
     layout = _layout(case)
@@ -192,9 +197,7 @@ def test_clear_winners_exact_plan(case, dtype, path, device):
         assert torch.equal(plan.token_to_row, rplan.token_to_row)
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("path", ALL_PATHS)
+@_every_case_dtype_path
 def test_video_like_optimal_within_tol(case, dtype, path, device):
     _skip_bf16_on_cpu(dtype, device)
     layout = _layout(case)
@@ -411,11 +414,12 @@ def test_match_kernel_compiles_for_sm90_without_spills(dtype):
     const.update(PRECISION="ieee" if dtype == "fp32" else "tf32", EVEN_D=True)
     sig.update({k: "constexpr" for k in const if k not in sig})
     aligned = names + ["stride_b", "stride_h", "stride_n", "D", "C"]
-    ptx = _compile_sm90(
+    rep = _compile_sm90(
         "spark3r_kernels.triton.matching", "_match_kernel", sig, const, aligned, cfg["num_warps"], cfg["num_stages"]
     )
+    ptx = rep.pop("ptx")
     assert ("wgmma.mma_async" in ptx) == (dtype == "bf16") and "cp.async.cg.shared.global" in ptx
-    assert "ld.local" not in ptx and '"stack": 0}' in ptx, ptx.splitlines()[-1]
+    assert "ld.local" not in ptx and rep["stack"] == 0, rep
 
 
 # ----------------------------------------------------------------------------- packed destinations
