@@ -238,32 +238,22 @@ def _vjp(fn, x: torch.Tensor, g: torch.Tensor, dtype: torch.dtype) -> torch.Tens
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("form", ["packed", "bnc"])
-def test_merge_backward_vs_reference(device, dtype, form):
-    plan = _plan(2, 5).to(device)  # groups of 2 frames, short last group (frame 4)
-    x = _tokens(plan, form, dtype, device)
-    g = _rows_like(plan, x, seed=1)
-    hi = _vjp(lambda t: ref.merge(t, plan), x, g, torch.float32)
-    lo = _vjp(lambda t: ref.merge(t, plan), x, g, dtype)
+@pytest.mark.parametrize("op", ["merge", "unmerge"])
+def test_merge_and_unmerge_backward_vs_reference(device, dtype, form, op):
+    """The backward kernel (into a poisoned output), then training through the public API (backend="triton")."""
+    plan = _plan(2, 5, r_q=2 if op == "merge" else 4).to(device)  # groups of 2 frames, short last group (frame 4)
+    tokens = _tokens(plan, form, dtype, device)
+    rows = _rows_like(plan, tokens, seed=1)
+    # merge maps tokens to rows (its gradient is row-shaped), unmerge rows to tokens
+    x, g = (tokens, rows) if op == "merge" else (rows, tokens)
+    reference, public, kernel = getattr(ref, op), getattr(sk, op), getattr(mb, op + "_backward")
+    hi = _vjp(lambda t: reference(t, plan), x, g, torch.float32)
+    lo = _vjp(lambda t: reference(t, plan), x, g, dtype)
     out = poison_like(torch.empty(hi.shape, dtype=dtype, device=device))
-    got = mb.merge_backward(g, plan, out=out)
-    assert got is out
-    assert_within_2x(got, hi, lo, "merge backward")
-
-
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("form", ["packed", "bnc"])
-def test_unmerge_backward_vs_reference(device, dtype, form):
-    plan = _plan(2, 5, r_q=4).to(device)
-    g = _tokens(plan, form, dtype, device)  # a gradient of unmerge's output: token-shaped
-    y = _rows_like(plan, g, seed=2)
-    hi = _vjp(lambda t: ref.unmerge(t, plan), y, g, torch.float32)
-    lo = _vjp(lambda t: ref.unmerge(t, plan), y, g, dtype)
-    out = poison_like(torch.empty(hi.shape, dtype=dtype, device=device))
-    got = mb.unmerge_backward(g, plan, out=out)
-    assert got is out
-    assert_within_2x(got, hi, lo, "unmerge backward")
-    again = mb.unmerge_backward(g, plan)
-    assert torch.equal(again, got)  # CSR order: bitwise reproducible
+    assert kernel(g, plan, out=out) is out
+    assert_within_2x(out, hi, lo, f"{op} backward")
+    assert torch.equal(kernel(g, plan), out)  # fixed order (CSR for the segment sum): bitwise reproducible
+    assert_within_2x(_vjp(lambda t: public(t, plan, backend="triton"), x, g, dtype), hi, lo, f"{op} through the API")
 
 
 def test_unmerge_backward_empty_rows_are_zero_and_merge_backward_skips_them(device):
@@ -387,21 +377,6 @@ def test_frame_stride_attention_gradients_backend_triton(device, dtype):
         r_kv=3,
         seed=21,
     )
-
-
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("form", ["packed", "bnc"])
-def test_merge_and_unmerge_gradients_backend_triton(device, dtype, form):
-    plan = _plan(2, 5).to(device)  # groups of 2 frames, short last group (frame 4)
-    x = _tokens(plan, form, dtype, device)
-    g = _rows_like(plan, x, seed=1)
-    hi = _vjp(lambda t: ref.merge(t, plan), x, g, torch.float32)
-    lo = _vjp(lambda t: ref.merge(t, plan), x, g, dtype)
-    assert_within_2x(_vjp(lambda t: sk.merge(t, plan, backend="triton"), x, g, dtype), hi, lo, "merge backward")
-    y = _rows_like(plan, x, seed=2)
-    hi = _vjp(lambda t: ref.unmerge(t, plan), y, x, torch.float32)
-    lo = _vjp(lambda t: ref.unmerge(t, plan), y, x, dtype)
-    assert_within_2x(_vjp(lambda t: sk.unmerge(t, plan, backend="triton"), y, x, dtype), hi, lo, "unmerge backward")
 
 
 def test_merge_and_unmerge_gradients_with_empty_rows_backend_triton(device):
