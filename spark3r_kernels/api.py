@@ -111,17 +111,7 @@ def plan_merge(
     and no gradient flows through the matching. A token whose metric row is not finite keeps a row of its own and
     its group is planned without it, so ``num_rows`` is the largest row count over the batch.
     """
-    p, x = plan_problem(
-        metric_or_q,
-        num_frames=num_frames,
-        r_q=r_q,
-        patch_hw=patch_hw,
-        num_special=num_special,
-        group_size=group_size,
-        protect_first_frame=protect_first_frame,
-        backend=backend,
-        frame_offset=frame_offset,
-    )
+    p, x = plan_problem(**locals())  # every argument, by name
     return _plan(p, x)
 
 

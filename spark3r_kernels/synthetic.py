@@ -34,26 +34,18 @@ def video_like_tokens(
 
 
 def video_like_qkv(
-    batch: int,
-    heads: int,
-    num_frames: int,
-    tokens_per_frame: int,
-    head_dim: int,
-    *,
-    drift: float = 0.05,
-    noise: float = 0.1,
-    seed: int = 0,
-    device: torch.device | str = "cpu",
-    dtype: torch.dtype = torch.float32,
-    packed: bool = False,
+    batch: int, heads: int, num_frames: int, tokens_per_frame: int, head_dim: int, *, packed: bool = False, **scene
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """q, k, v of shape (B, H, N, D) projected from :func:`video_like_tokens`.
 
-    ``packed=True`` returns strided views of one ``(B, N, 3, H, D)`` buffer, the layout VGGT's
-    fused qkv linear produces (token stride ``3*H*D``).
+    ``scene``: the keyword arguments of :func:`video_like_tokens` (``drift``, ``noise``, ``seed``, ``device``,
+    ``dtype``: that of q, k and v). ``packed=True`` returns strided views of one ``(B, N, 3, H, D)`` buffer, the
+    layout VGGT's fused qkv linear produces (token stride ``3*H*D``).
     """
     C = heads * head_dim
-    x = video_like_tokens(batch, num_frames, tokens_per_frame, C, drift=drift, noise=noise, seed=seed, device=device)
+    dtype = scene.pop("dtype", torch.float32)
+    x = video_like_tokens(batch, num_frames, tokens_per_frame, C, **scene)  # float32: projected, then cast
+    device, seed = x.device, scene.get("seed", 0)
     gen = torch.Generator(device=device).manual_seed(seed + 1)
     w = torch.randn(C, 3 * C, generator=gen, device=device) / C**0.5
     qkv = (x @ w).to(dtype).view(batch, num_frames * tokens_per_frame, 3, heads, head_dim)
