@@ -3,19 +3,20 @@
 An adapter is a module exposing ``NAME`` (its preset name), ``DESCRIPTION`` (the module paths it looks
 for, shown in error messages) and ``find_layout(model) -> ModelLayout | None``, which duck-types the
 module tree (no third-party import, no copied code). Everything model-specific lives there; the
-dispatcher only reads the layout.
+dispatcher only reads the layout. The common steps are here: :func:`first_layout` tries the model and each
+submodule, :meth:`ModelLayout.of_blocks` builds the layout of a list of blocks with ``.attn`` modules.
 """
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
-__all__ = ["ModelLayout", "by_name_sdpa_sites", "frames_and_size", "int_attr", "iter_candidates"]
+__all__ = ["ModelLayout", "by_name_sdpa_sites", "first_layout", "frames_and_size", "int_attr", "iter_candidates"]
 
 SDPA_NAME = "scaled_dot_product_attention"
 
@@ -59,6 +60,32 @@ class ModelLayout:
     sdpa_sites: tuple[tuple[object, str], ...] = field(default=())
     skipped: tuple[int, ...] = ()
 
+    @classmethod
+    def of_blocks(
+        cls,
+        family: str,
+        blocks: nn.ModuleList,
+        layers: dict[int, int],
+        input_module: nn.Module,
+        *,
+        patch_size: int,
+        num_special: int,
+        protect_first_frame: bool = True,
+        num_layers: int | None = None,
+        skipped: tuple[int, ...] = (),
+    ) -> ModelLayout | None:
+        """The layout whose global attention modules are ``blocks[layers[i]].attn`` for layer ``i``, or ``None``
+        when a block lacks ``.attn`` (not the model family expected). ``num_layers`` defaults to the number of
+        layers; the SDPA sites are found from the attention modules' classes."""
+        if not all(hasattr(b, "attn") for b in blocks):
+            return None
+        attention = {layer: blocks[i].attn for layer, i in layers.items()}
+        num_layers = len(attention) if num_layers is None else num_layers
+        sites = by_name_sdpa_sites(attention.values())
+        return cls(
+            family, num_layers, attention, input_module, patch_size, num_special, protect_first_frame, sites, skipped
+        )
+
     def patch_grid(self, image_hw: tuple[int, int]) -> tuple[int, int]:
         """``(h, w)`` patch grid of an ``(H, W)`` image."""
         return image_hw[0] // self.patch_size, image_hw[1] // self.patch_size
@@ -75,6 +102,15 @@ def iter_candidates(model: nn.Module) -> Iterator[nn.Module]:
     for _, module in model.named_modules():
         if module is not model:
             yield module
+
+
+def first_layout(model: nn.Module, layout_of: Callable[[nn.Module], ModelLayout | None]) -> ModelLayout | None:
+    """``layout_of`` of the model itself, else of the first submodule it recognises (see :func:`iter_candidates`)."""
+    for root in iter_candidates(model):
+        layout = layout_of(root)
+        if layout is not None:
+            return layout
+    return None
 
 
 def int_attr(module: nn.Module, name: str, default: int) -> int:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from .base import ModelLayout, by_name_sdpa_sites, int_attr, iter_candidates
+from .base import ModelLayout, first_layout, int_attr
 
 NAME = "pi3"
 DESCRIPTION = "a module with .decoder (a ModuleList, odd blocks attend across frames), .register_token, .encoder"
@@ -20,23 +20,17 @@ NUM_SPECIAL = 5
 
 
 def find_layout(model: nn.Module) -> ModelLayout | None:
-    for root in iter_candidates(model):
-        decoder = getattr(root, "decoder", None)
-        if not isinstance(decoder, nn.ModuleList) or len(decoder) < 2:
-            continue
-        if not (hasattr(root, "register_token") and hasattr(root, "encoder")):
-            continue
-        if not all(hasattr(b, "attn") for b in decoder):
-            continue
-        attention = {i // 2: decoder[i].attn for i in range(1, len(decoder), 2)}
-        return ModelLayout(
-            family=NAME,
-            num_layers=len(attention),
-            attention=attention,
-            input_module=root,
-            patch_size=int_attr(root, "patch_size", PATCH_SIZE),
-            num_special=int_attr(root, "patch_start_idx", NUM_SPECIAL),
-            protect_first_frame=False,
-            sdpa_sites=by_name_sdpa_sites(attention.values()),
-        )
-    return None
+    return first_layout(model, _layout_of)
+
+
+def _layout_of(root: nn.Module) -> ModelLayout | None:
+    decoder = getattr(root, "decoder", None)
+    if not isinstance(decoder, nn.ModuleList) or len(decoder) < 2:
+        return None
+    if not (hasattr(root, "register_token") and hasattr(root, "encoder")):
+        return None
+    patch_size, num_special = int_attr(root, "patch_size", PATCH_SIZE), int_attr(root, "patch_start_idx", NUM_SPECIAL)
+    layers = {i // 2: i for i in range(1, len(decoder), 2)}  # the odd blocks attend across frames
+    return ModelLayout.of_blocks(
+        NAME, decoder, layers, root, patch_size=patch_size, num_special=num_special, protect_first_frame=False
+    )

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from .base import ModelLayout, by_name_sdpa_sites, int_attr, iter_candidates
+from .base import ModelLayout, first_layout, int_attr
 
 NAME = "vggt"
 DESCRIPTION = "a module with .aggregator.global_blocks (VGGT: 24 blocks, each with .attn)"
@@ -17,25 +17,17 @@ NUM_SPECIAL = 5  # 1 camera + 4 register tokens per frame
 
 
 def find_layout(model: nn.Module) -> ModelLayout | None:
-    for root in iter_candidates(model):
-        agg = getattr(root, "aggregator", None)
-        blocks = getattr(agg, "global_blocks", None)
-        if not isinstance(blocks, nn.ModuleList) or not hasattr(agg, "frame_blocks"):
-            continue
-        # VGGT-Omega's aggregator also has global_blocks in old releases, with per-block attention modes.
-        if hasattr(agg, "global_attn_modes") or hasattr(agg, "inter_frame_blocks"):
-            continue
-        if not all(hasattr(b, "attn") for b in blocks):
-            continue
-        attention = {i: b.attn for i, b in enumerate(blocks)}
-        return ModelLayout(
-            family=NAME,
-            num_layers=len(blocks),
-            attention=attention,
-            input_module=agg,
-            patch_size=int_attr(agg, "patch_size", PATCH_SIZE),
-            num_special=int_attr(agg, "patch_start_idx", NUM_SPECIAL),
-            protect_first_frame=True,
-            sdpa_sites=by_name_sdpa_sites(attention.values()),
-        )
-    return None
+    return first_layout(model, _layout_of)
+
+
+def _layout_of(root: nn.Module) -> ModelLayout | None:
+    agg = getattr(root, "aggregator", None)
+    blocks = getattr(agg, "global_blocks", None)
+    if not isinstance(blocks, nn.ModuleList) or not hasattr(agg, "frame_blocks"):
+        return None
+    # VGGT-Omega's aggregator also has global_blocks in old releases, with per-block attention modes.
+    if hasattr(agg, "global_attn_modes") or hasattr(agg, "inter_frame_blocks"):
+        return None
+    patch_size, num_special = int_attr(agg, "patch_size", PATCH_SIZE), int_attr(agg, "patch_start_idx", NUM_SPECIAL)
+    layers = {i: i for i in range(len(blocks))}
+    return ModelLayout.of_blocks(NAME, blocks, layers, agg, patch_size=patch_size, num_special=num_special)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from .base import ModelLayout, by_name_sdpa_sites, int_attr, iter_candidates
+from .base import ModelLayout, first_layout, int_attr
 
 NAME = "vggt_omega"
 DESCRIPTION = (
@@ -36,24 +36,18 @@ def _blocks_and_modes(agg: nn.Module):
 
 
 def find_layout(model: nn.Module) -> ModelLayout | None:
-    for root in iter_candidates(model):
-        agg = getattr(root, "aggregator", None)
-        if agg is None:
-            continue
-        blocks, modes = _blocks_and_modes(agg)
-        if blocks is None or not all(hasattr(b, "attn") for b in blocks):
-            continue
-        attention = {i: b.attn for i, b in enumerate(blocks) if modes[i] in _GLOBAL_MODES}
-        skipped = tuple(i for i in range(len(blocks)) if modes[i] not in _GLOBAL_MODES)
-        return ModelLayout(
-            family=NAME,
-            num_layers=len(blocks),
-            attention=attention,
-            input_module=agg,
-            patch_size=int_attr(agg, "patch_size", PATCH_SIZE),
-            num_special=int_attr(agg, "patch_token_start", int_attr(agg, "patch_start_idx", NUM_SPECIAL)),
-            protect_first_frame=True,
-            sdpa_sites=by_name_sdpa_sites(attention.values()),
-            skipped=skipped,
-        )
-    return None
+    return first_layout(model, _layout_of)
+
+
+def _layout_of(root: nn.Module) -> ModelLayout | None:
+    agg = getattr(root, "aggregator", None)
+    blocks, modes = (None, None) if agg is None else _blocks_and_modes(agg)
+    if blocks is None:
+        return None
+    layers = {i: i for i in range(len(blocks)) if modes[i] in _GLOBAL_MODES}
+    skipped = tuple(i for i in range(len(blocks)) if i not in layers)
+    special = int_attr(agg, "patch_token_start", int_attr(agg, "patch_start_idx", NUM_SPECIAL))
+    patch_size = int_attr(agg, "patch_size", PATCH_SIZE)
+    return ModelLayout.of_blocks(
+        NAME, blocks, layers, agg, patch_size=patch_size, num_special=special, num_layers=len(blocks), skipped=skipped
+    )
