@@ -163,6 +163,16 @@ def _check_optimal(metric, layout, scores, best, tol):
                 assert s[mg].min() >= s[~mg].max() - tol, "the merged set is not the top-m within tol"
 
 
+def _tied_destinations(layout) -> torch.Tensor:
+    """(2, N, 32) random tokens in which every destination of a group equals the group's first one."""
+    x = torch.randn(2, layout.num_tokens, 32)
+    do = layout.dst_offsets_host
+    for g in range(layout.num_groups):
+        dst = layout.dst_index[do[g] : do[g + 1]]
+        x[:, dst] = x[:, dst[:1]]
+    return x
+
+
 def _every_case_dtype_path(test):
     """Parametrize ``test`` over every case, dtype and kernel path."""
     test = pytest.mark.parametrize("path", ALL_PATHS)(test)
@@ -242,11 +252,7 @@ def test_ties_go_to_smallest_destination(block_n, path, device):
     """All destinations of a group identical: every source must pick the group's first destination,
     inside one destination tile and across tiles (27 destinations per group: two tiles of 16)."""
     layout = _layout(CASES[0])
-    x = torch.randn(2, layout.num_tokens, 32)
-    do = layout.dst_offsets_host
-    for g in range(layout.num_groups):
-        dst = layout.dst_index[do[g] : do[g + 1]]
-        x[:, dst] = x[:, dst[:1]]
+    x = _tied_destinations(layout)
     s, b = _match(x, layout, device, config=_tiles(32, block_n), path=path)
     rs, rb = ref_matches(x, layout)
     assert torch.equal(b, rb)
@@ -479,11 +485,7 @@ def test_packed_ties_across_destination_ranges(parts, device):
     must still give every source the group's first destination (27 destinations per group: two 16-wide tiles, so
     up to two ranges; 16 is the smallest tile a compiled tl.dot takes)."""
     layout = _layout(CASES[0])
-    x = torch.randn(2, layout.num_tokens, 32)
-    do = layout.dst_offsets_host
-    for g in range(layout.num_groups):
-        dst = layout.dst_index[do[g] : do[g + 1]]
-        x[:, dst] = x[:, dst[:1]]
+    x = _tied_destinations(layout)
     lay = layout if torch.device(device).type == "cpu" else _layout(CASES[0], device)
     s, b, _ = tmatch._matches_packed(_dev(x, device), lay, config=_tiles(16, 16), parts=parts, budget=0.0)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]

@@ -34,6 +34,16 @@ _interpreter.install()
 
 
 @triton.jit
+def _batch_head_chunk(D, NUM_CHUNKS: tl.constexpr, BLOCK_D: tl.constexpr, EVEN_D: tl.constexpr):
+    """``(b, h, channel offsets, their mask)`` of a program: batch on grid axis 2, (head, D-chunk) on axis 1."""
+    pid_c = tl.program_id(1)
+    offs_d = (pid_c % NUM_CHUNKS) * BLOCK_D + tl.arange(0, BLOCK_D)
+    # constant along D when chunks tile it exactly: a mask varying along D would split 16-byte accesses
+    d_ok = (offs_d < D) | EVEN_D
+    return tl.program_id(2).to(tl.int64), (pid_c // NUM_CHUNKS).to(tl.int64), offs_d, d_ok
+
+
+@triton.jit
 def _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n):
     m_ok = j < count  # rows past R have count 0 (and start 0)
     # An unmasked load of a clamped, always valid index: a masked one trips Triton 3.6's layout pass
@@ -66,28 +76,22 @@ def _merge_kernel(
     EVEN_D: tl.constexpr,
     MEAN: tl.constexpr,
 ):
-    pid_r = tl.program_id(0)
-    pid_c = tl.program_id(1)
-    b = tl.program_id(2).to(tl.int64)
-    h = pid_c // NUM_CHUNKS
-    offs_d = (pid_c % NUM_CHUNKS) * BLOCK_D + tl.arange(0, BLOCK_D)
-    # constant along D when chunks tile it exactly: a mask varying along D would split 16-byte accesses
-    d_ok = (offs_d < D) | EVEN_D
-    rows = pid_r * BLOCK_R + tl.arange(0, BLOCK_R)
+    b, h, offs_d, d_ok = _batch_head_chunk(D, NUM_CHUNKS, BLOCK_D, EVEN_D)
+    rows = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
     row_ok = rows < R
     off_b = offsets_ptr + b * (R + 1)
     start = tl.load(off_b + rows, mask=row_ok, other=0)
     count = tl.load(off_b + rows + 1, mask=row_ok, other=0) - start
     max_count = tl.max(count, axis=0)
     m_ptrs = members_ptr + b * N + start
-    x_bh = x_ptr + b * xs_b + h.to(tl.int64) * xs_h + offs_d[None, :] * xs_d
+    x_bh = x_ptr + b * xs_b + h * xs_h + offs_d[None, :] * xs_d
     acc = tl.zeros([BLOCK_R, BLOCK_D], dtype=tl.float32)
     for j in range(0, max_count):
         acc = _merge_step(j, acc, count, m_ptrs, d_ok, x_bh, xs_n)
     if MEAN:
         # A row without members has acc = 0 and count 0: 0 / 1 = 0, never 0 / 0.
         acc = acc / tl.maximum(count, 1).to(tl.float32)[:, None]
-    o_ptrs = out_ptr + b * os_b + h.to(tl.int64) * os_h + rows.to(tl.int64)[:, None] * os_r + offs_d[None, :] * os_d
+    o_ptrs = out_ptr + b * os_b + h * os_h + rows.to(tl.int64)[:, None] * os_r + offs_d[None, :] * os_d
     tl.store(o_ptrs, acc.to(out_ptr.dtype.element_ty), mask=row_ok[:, None] & d_ok[None, :])
 
 
@@ -114,14 +118,8 @@ def _unmerge_kernel(
     EVEN_D: tl.constexpr,
     DIVIDE: tl.constexpr,
 ):
-    pid_t = tl.program_id(0)
-    pid_c = tl.program_id(1)
-    b = tl.program_id(2).to(tl.int64)
-    h = (pid_c // NUM_CHUNKS).to(tl.int64)
-    offs_d = (pid_c % NUM_CHUNKS) * BLOCK_D + tl.arange(0, BLOCK_D)
-    # constant along D when chunks tile it exactly: a mask varying along D would split 16-byte accesses
-    d_ok = (offs_d < D) | EVEN_D
-    tok = pid_t * BLOCK_T + tl.arange(0, BLOCK_T)
+    b, h, offs_d, d_ok = _batch_head_chunk(D, NUM_CHUNKS, BLOCK_D, EVEN_D)
+    tok = tl.program_id(0) * BLOCK_T + tl.arange(0, BLOCK_T)
     tok_ok = tok < N
     row = tl.load(t2r_ptr + b * N + tok, mask=tok_ok, other=0)
     mask = tok_ok[:, None] & d_ok[None, :]
