@@ -32,13 +32,12 @@ def _qkv(B, H, S, P, D, dtype, device, *, packed=False, seed=0):
 def _check(q, k, v, *, num_frames, r_kv, scale=None, what="output", **launch):
     """Run the kernel into a poisoned out= and compare with the reference (fp32 and in q's dtype).
 
-    ``launch``: ``config=`` (tile sizes) and/or ``use_tma=`` for the private launcher; none: the public entry.
+    ``launch``: ``config=`` (tile sizes) and/or ``use_tma=`` (the load path); none: the defaults.
     """
     D = q.shape[-1]
     s = D**-0.5 if scale is None else scale
     out = poison_like(torch.empty(q.shape, dtype=q.dtype, device=q.device))
-    entry = tfa._launch if launch else tfa.frame_stride_attention
-    got = entry(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, out=out, **launch)
+    got = tfa.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, out=out, **launch)
     assert got is out
     hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=num_frames, r_kv=r_kv, scale=s)
     lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
@@ -147,12 +146,12 @@ def test_non_finite_in_pruned_frame_never_reaches_the_output(device, dtype, valu
     # the pruned frame 1. A value there must not matter at all: same bits as with clean inputs.
     g = torch.Generator().manual_seed(0)
     q, k, v = (torch.randn(1, 1, 42, 32, generator=g).to(dtype).to(device) for _ in range(3))
-    clean = tfa._launch(q, k, v, num_frames=2, r_kv=2, scale=32**-0.5, use_tma=use_tma)
+    clean = tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=2, scale=32**-0.5, use_tma=use_tma)
     bad = {"k": k.clone(), "v": v.clone()}
     bad[where][0, 0, 21] = value
     bad[where][0, 0, 30, 5] = value
     out = poison_like(q)
-    tfa._launch(q, bad["k"], bad["v"], num_frames=2, r_kv=2, scale=32**-0.5, out=out, use_tma=use_tma)
+    tfa.frame_stride_attention(q, bad["k"], bad["v"], num_frames=2, r_kv=2, scale=32**-0.5, out=out, use_tma=use_tma)
     assert torch.equal(out, clean)
     hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=2, r_kv=2)
     assert_within_2x(out, hi, ref.frame_stride_attention(q, k, v, num_frames=2, r_kv=2), "pruned frame NaN/Inf")
@@ -191,13 +190,13 @@ def test_return_lse(device, dtype, scale, use_tma):
     B, H, S, P, D = 2, 2, 5, 45, 32
     q, k, v = _qkv(B, H, S, P, D, dtype, device, seed=31)
     qm = q[:, :, 7:70]
-    out, lse = tfa._launch(qm, k, v, num_frames=S, r_kv=2, scale=scale, return_lse=True, use_tma=use_tma)
+    out, lse = tfa.frame_stride_attention(qm, k, v, num_frames=S, r_kv=2, scale=scale, return_lse=True, use_tma=use_tma)
     assert lse.shape == (B, H, 63) and lse.dtype == torch.float32
     kk = ref.kept_frames(k.float(), S, 2)
     expected = torch.logsumexp(scale * qm.float() @ kk.transpose(-1, -2), dim=-1)
     torch.testing.assert_close(lse, expected, atol=1e-4, rtol=1e-5)
     # The LSE costs no accuracy of the output: the same bits as without it.
-    assert torch.equal(tfa._launch(qm, k, v, num_frames=S, r_kv=2, scale=scale, use_tma=use_tma), out)
+    assert torch.equal(tfa.frame_stride_attention(qm, k, v, num_frames=S, r_kv=2, scale=scale, use_tma=use_tma), out)
     if use_tma:  # the interpreter's default path for these aligned inputs
         got = tfa.frame_stride_attention(qm, k, v, num_frames=S, r_kv=2, scale=scale, return_lse=True)
         assert isinstance(got, tuple) and torch.equal(got[0], out) and torch.equal(got[1], lse)

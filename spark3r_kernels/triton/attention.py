@@ -346,7 +346,8 @@ def _launch_args(
     return grid, args, kwargs
 
 
-def _launch(
+@torch.no_grad()
+def frame_stride_attention(
     q: torch.Tensor,
     k: torch.Tensor,
     v: torch.Tensor,
@@ -358,8 +359,49 @@ def _launch(
     out: torch.Tensor | None = None,
     config: dict | None = None,
     use_tma: bool | None = None,
-):
-    """:func:`frame_stride_attention` with the tile config and the load path given explicitly (tests, benches)."""
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """Attention of ``q`` over the kept frames (``f % r_kv == 0``) of the full ``k``, ``v``, fused.
+
+    Inputs are validated by the public API (``spark3r_kernels.frame_stride_attention``); this backend
+    function only asserts its own limits (head dim in :data:`SUPPORTED_HEAD_DIMS`, ``B * H`` at most
+    :data:`MAX_BATCH_HEADS`).
+
+    Parameters
+    ----------
+    q : (B, H, Lq, D) tensor
+        Queries, any ``Lq`` (e.g. merged queries), any strides; float16, bfloat16 or float32.
+    k, v : (B, H, N, D) tensors
+        Full keys and values, ``N = num_frames * P``, any strides (VGGT's packed qkv views included); a copy
+        is made only when ``stride(-1) != 1``. Rows of pruned frames are never read.
+    num_frames : int
+        ``S``, the number of frames of ``k`` and ``v``.
+    r_kv : int
+        Keep frames ``0, r_kv, 2*r_kv, ...``; 1 is plain attention, ``r_kv >= num_frames`` keeps frame 0 only.
+    scale : float
+        Logit scale (the API passes ``1/sqrt(D)`` by default); any finite value, 0 and negative included.
+    return_lse : bool
+        Also return the natural-log log-sum-exp of each row's scaled scores (what a flash backward needs).
+    out : (B, H, Lq, D) tensor, optional
+        Written in place (q's dtype, ``stride(-1) == 1``) and returned.
+    config, use_tma : optional
+        Tests and benchmarks only: a tile config (:func:`tile_config`'s keys) and the K/V load path (tensor
+        descriptors or pointers) instead of the defaults for the inputs.
+
+    Returns
+    -------
+    out : (B, H, Lq, D) tensor in q's dtype
+    lse : (B, H, Lq) float32 tensor, only with ``return_lse=True``
+        ``log(sum_j exp(scale * q_i . k_j))`` over the kept keys.
+
+    Notes
+    -----
+    float16/bfloat16: tensor-core dots in the input dtype with fp32 accumulation; the scale is applied to the
+    fp32 scores; probabilities are rounded to the input dtype for the ``P @ V`` dot, as in FlashAttention.
+    float32: both dots run as 3xTF32 (``input_precision="tf32x3"``: each operand split into a TF32 high and
+    low part, error close to fp32's) with fp32 probabilities. Tiles come from :func:`tile_config` (no run-time
+    tuning); ``P`` is a compile-time constant, so the first call at a new resolution compiles once and a new
+    frame count compiles nothing. No autograd here: spark3r_kernels.ops registers the backward.
+    """
     B, H, Lq, D = q.shape
     assert D in SUPPORTED_HEAD_DIMS and B * H <= MAX_BATCH_HEADS, (D, B * H)
     assert num_frames >= 1 and r_kv >= 1 and k.shape[2] % num_frames == 0 and k.shape[2] > 0, (k.shape, num_frames)
@@ -385,57 +427,3 @@ def _launch(
         with _on_device(q):
             _frame_stride_fwd[grid](*args, **kwargs)
     return (out, lse) if return_lse else out
-
-
-@torch.no_grad()
-def frame_stride_attention(
-    q: torch.Tensor,
-    k: torch.Tensor,
-    v: torch.Tensor,
-    *,
-    num_frames: int,
-    r_kv: int,
-    scale: float,
-    return_lse: bool = False,
-    out: torch.Tensor | None = None,
-) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-    """Attention of ``q`` over the kept frames (``f % r_kv == 0``) of the full ``k``, ``v``, fused.
-
-    Inputs are validated by the public API (``spark3r_kernels.frame_stride_attention``); this backend
-    function only asserts its own limits (head dim in :data:`SUPPORTED_HEAD_DIMS`, ``B * H`` at most
-    :data:`MAX_BATCH_HEADS`).
-
-    Parameters
-    ----------
-    q : (B, H, Lq, D) tensor
-        Queries, any ``Lq`` (e.g. merged queries), any strides; float16, bfloat16 or float32.
-    k, v : (B, H, N, D) tensors
-        Full keys and values, ``N = num_frames * P``, any strides (VGGT's packed qkv views included); a copy
-        is made only when ``stride(-1) != 1``. Rows of pruned frames are never read.
-    num_frames : int
-        ``S``, the number of frames of ``k`` and ``v``.
-    r_kv : int
-        Keep frames ``0, r_kv, 2*r_kv, ...``; 1 is plain attention, ``r_kv >= num_frames`` keeps frame 0 only.
-    scale : float
-        Logit scale (the API passes ``1/sqrt(D)`` by default); any finite value, 0 and negative included.
-    return_lse : bool
-        Also return the natural-log log-sum-exp of each row's scaled scores (what a flash backward needs).
-    out : (B, H, Lq, D) tensor, optional
-        Written in place (q's dtype, ``stride(-1) == 1``) and returned.
-
-    Returns
-    -------
-    out : (B, H, Lq, D) tensor in q's dtype
-    lse : (B, H, Lq) float32 tensor, only with ``return_lse=True``
-        ``log(sum_j exp(scale * q_i . k_j))`` over the kept keys.
-
-    Notes
-    -----
-    float16/bfloat16: tensor-core dots in the input dtype with fp32 accumulation; the scale is applied to the
-    fp32 scores; probabilities are rounded to the input dtype for the ``P @ V`` dot, as in FlashAttention.
-    float32: both dots run as 3xTF32 (``input_precision="tf32x3"``: each operand split into a TF32 high and
-    low part, error close to fp32's) with fp32 probabilities. Tiles come from :func:`tile_config` (no run-time
-    tuning); ``P`` is a compile-time constant, so the first call at a new resolution compiles once and a new
-    frame count compiles nothing. No autograd here: spark3r_kernels.ops registers the backward.
-    """
-    return _launch(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale, return_lse=return_lse, out=out)
