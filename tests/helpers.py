@@ -50,3 +50,14 @@ def layout_of(S, P, r_q, *, protect=True, **kw):
     from spark3r_kernels.plan import merge_layout
 
     return merge_layout(num_frames=S, tokens_per_frame=P, r_q=r_q, protect_first_frame=protect, **kw)
+
+
+def poison_pruned(x: torch.Tensor, num_frames: int, r_kv: int) -> torch.Tensor:
+    """A copy of k or v (B, H, N, D), same strides, whose pruned frames (``f % r_kv != 0``) hold NaN, +Inf and
+    -Inf: none of them may ever reach an output."""
+    y = torch.empty_strided(x.shape, x.stride(), dtype=x.dtype, device=x.device).copy_(x)
+    frames = y.unflatten(2, (num_frames, -1))
+    for f in range(num_frames):
+        if f % r_kv:
+            frames[:, :, f] = float("nan") if f % 2 else (-1) ** (f // 2) * float("inf")
+    return y

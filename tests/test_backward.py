@@ -12,7 +12,7 @@ from __future__ import annotations
 import aot
 import pytest
 import torch
-from helpers import assert_within_2x, poison_like
+from helpers import assert_within_2x, poison_like, poison_pruned
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
@@ -30,16 +30,6 @@ P = NS + HW[0] * HW[1]
 
 def _qkv(B, H, S, D, dtype, device, *, packed=False, seed=0, P=P):
     return video_like_qkv(B, H, S, P, D, dtype=dtype, packed=packed, seed=seed, device=device)
-
-
-def _poison_pruned(x: torch.Tensor, num_frames: int, r_kv: int) -> torch.Tensor:
-    """A copy of k or v (same strides) whose pruned frames hold NaN and Inf: they must never matter."""
-    y = torch.empty_strided(x.shape, x.stride(), dtype=x.dtype, device=x.device).copy_(x)
-    frames = y.unflatten(2, (num_frames, -1))
-    for f in range(num_frames):
-        if f % r_kv:
-            frames[:, :, f] = float("nan") if f % 2 else float("inf")
-    return y
 
 
 def _pruned_rows(N: int, num_frames: int, r_kv: int) -> torch.Tensor:
@@ -72,7 +62,7 @@ def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, 
     out_lo, (dq_lo, dk_lo, dv_lo) = _reference_grads(
         q, k, v, dout, num_frames=num_frames, r_kv=r_kv, scale=scale, dtype=q.dtype
     )
-    kp, vp = _poison_pruned(k, num_frames, r_kv), _poison_pruned(v, num_frames, r_kv)
+    kp, vp = poison_pruned(k, num_frames, r_kv), poison_pruned(v, num_frames, r_kv)
     lse = _lse(q, k, num_frames=num_frames, r_kv=r_kv, scale=scale)
     dq, dk, dv = (poison_like(torch.empty(t.shape, dtype=q.dtype, device=q.device)) for t in (q, k, v))
     got = ab.frame_stride_attention_backward(

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import assert_within_2x, layout_of, poison_like
+from helpers import assert_within_2x, layout_of, poison_like, poison_pruned
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 import spark3r_kernels as sk
@@ -355,16 +355,6 @@ def test_attention_scale_applied_to_fp32_scores(kernel, dtype):
     _check_attention(q, k, v, num_frames=4, r_kv=1, scale=s, what=f"large logits {dtype}", kernel=kernel)
 
 
-def _poison_pruned_frames(x: torch.Tensor, num_frames: int, r_kv: int, values=(float("nan"), float("inf"))):
-    """A copy of ``x`` (B, H, N, D) whose pruned frames (f % r_kv != 0) hold NaN and +-Inf everywhere."""
-    y = x.clone()
-    frames = y.unflatten(2, (num_frames, -1))
-    for f in range(num_frames):
-        if f % r_kv:
-            frames[:, :, f] = values[f % len(values)] * (1 if f % 2 else -1)
-    return y
-
-
 @gpu
 @pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("dtype", LOWP)
@@ -394,7 +384,7 @@ def test_pruned_frames_full_of_nan_inf_change_nothing(kernel, D, P):
     S, r_kv = 7, 3
     q, k, v = _qkv(1, 2, S, P, D, torch.bfloat16, seed=P + D)
     clean = _attention(q, k, v, num_frames=S, r_kv=r_kv, scale=D**-0.5, kernel=kernel)
-    k_bad, v_bad = _poison_pruned_frames(k, S, r_kv), _poison_pruned_frames(v, S, r_kv)
+    k_bad, v_bad = poison_pruned(k, S, r_kv), poison_pruned(v, S, r_kv)
     got = _attention(q, k_bad, v_bad, num_frames=S, r_kv=r_kv, scale=D**-0.5, kernel=kernel)
     assert torch.isfinite(got).all(), "a pruned frame's NaN / Inf reached the output"
     assert torch.equal(got, clean)
