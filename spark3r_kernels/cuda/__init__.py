@@ -162,6 +162,15 @@ def _heads_first(x: torch.Tensor) -> torch.Tensor:
     return x4 if x4.stride(-1) == 1 else x4.contiguous()
 
 
+def _rows_op(name: str, x: torch.Tensor, *args, out: torch.Tensor | None) -> torch.Tensor:
+    """The extension's op ``name`` on ``x`` seen as (B, H, L, D) ((B, L, C) is H = 1), into ``out`` when given;
+    the result has ``x``'s rank."""
+    op = getattr(_ops(x), name)
+    x4 = _heads_first(x)
+    y = op(x4, *args) if out is None else op.out(x4, *args, out=out if out.dim() == 4 else out.unsqueeze(1))
+    return y if x.dim() == 4 else y.squeeze(1)
+
+
 def merge(x: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) -> torch.Tensor:
     """Mean of every row's members (fp32 accumulation, fixed order: deterministic); 0 for a row without members.
 
@@ -170,25 +179,11 @@ def merge(x: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) 
     """
     if plan.is_identity:
         return x
-    ops = _ops(x)
-    x4 = _heads_first(x)
-    members, offsets = plan.members_by_row, plan.row_offsets
-    if out is None:
-        y = ops.merge(x4, members, offsets, plan.num_rows)
-    else:
-        y = ops.merge.out(x4, members, offsets, plan.num_rows, out=out if out.dim() == 4 else out.unsqueeze(1))
-    return y if x.dim() == 4 else y.squeeze(1)
+    return _rows_op("merge", x, plan.members_by_row, plan.row_offsets, plan.num_rows, out=out)
 
 
 def unmerge(y: torch.Tensor, plan: MergePlan, *, out: torch.Tensor | None = None) -> torch.Tensor:
     """``out[b, :, n] = y[b, :, token_to_row[b, n]]``: (B, H, R, D) -> (B, H, N, D), or (B, R, C) -> (B, N, C)."""
     if plan.is_identity:
         return y
-    ops = _ops(y)
-    y4 = _heads_first(y)
-    t2r = plan.token_to_row.contiguous()
-    if out is None:
-        x = ops.unmerge(y4, t2r)
-    else:
-        x = ops.unmerge.out(y4, t2r, out=out if out.dim() == 4 else out.unsqueeze(1))
-    return x if y.dim() == 4 else x.squeeze(1)
+    return _rows_op("unmerge", y, plan.token_to_row.contiguous(), out=out)
