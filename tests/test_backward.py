@@ -307,49 +307,41 @@ def _check_public(fused, reference, q, k, v, *, num_frames, r_kv, seed):
         assert_within_2x(got, hi.grad, lo.grad, f"d{name}")
 
 
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("r_kv", [1, 2, 3])
-def test_asym_sdpa_gradients_backend_triton(device, dtype, r_kv):
-    # B = 2, packed qkv, P = 21 (a tail tile in every frame), S = 5 with r_kv = 2 or 3: the last kept frame is
-    # followed by fewer pruned frames than the others (or none).
-    B, H, S, D = 2, 2, 5, 32
-    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=12 + r_kv)
-    plan = sk.plan_merge(q, num_frames=S, r_q=2, backend="triton", **KW)  # what asym_sdpa plans inside
+def _check_asym_public(backend: str, dtype, device, *, D: int, r_kv: int, seed: int) -> None:
+    """Training through ``sk.asym_sdpa`` on ``backend``: B = 2, packed qkv, P = 21 (a tail tile in every frame)."""
+    B, H, S = 2, 2, 5
+    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=seed)
+    plan = sk.plan_merge(q, num_frames=S, r_q=2, backend=backend, **KW)  # what asym_sdpa plans inside
     assert plan.num_rows < plan.num_tokens
     _check_public(
-        lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend="triton", **KW),
+        lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend=backend, **KW),
         lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=r_kv, scale=D**-0.5),
         q,
         k,
         v,
         num_frames=S,
         r_kv=r_kv,
-        seed=r_kv,
+        seed=seed,
     )
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("r_kv", [1, 2, 3])
+def test_asym_sdpa_gradients_backend_triton(device, dtype, r_kv):
+    # S = 5 with r_kv = 2 or 3: the last kept frame is followed by fewer pruned frames than the others (or none).
+    _check_asym_public("triton", dtype, device, D=32, r_kv=r_kv, seed=12 + r_kv)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_asym_sdpa_gradients_backend_cuda(dtype):
-    """csrc has no backward: backend="cuda" trains with its forward kernels (plus the Triton LSE kernel) and the
-    Triton backward kernels."""
+    """csrc has no backward: with grad, backend="cuda" runs its matching, merge and unmerge kernels and trains the attention
+    on the Triton kernels (the forward that returns the LSE, the backward)."""
     from spark3r_kernels.cuda import _build
 
     if not _build.loadable():
         pytest.skip("the CUDA extension is neither built nor buildable here")
-    B, H, S, D, r_kv = 2, 2, 5, 64, 2
-    q, k, v = _qkv(B, H, S, D, dtype, "cuda", packed=True, seed=30)
-    plan = sk.plan_merge(q, num_frames=S, r_q=2, backend="cuda", **KW)
-    _check_public(
-        lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend="cuda", **KW),
-        lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=r_kv, scale=D**-0.5),
-        q,
-        k,
-        v,
-        num_frames=S,
-        r_kv=r_kv,
-        seed=31,
-    )
+    _check_asym_public("cuda", dtype, "cuda", D=64, r_kv=2, seed=30)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
