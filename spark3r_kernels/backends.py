@@ -16,8 +16,9 @@ float64 (``gradcheck``), which ``"auto"`` routes to it and an explicit fused bac
 
 Inputs that require grad need a backend with a backward for the op (:data:`BACKWARD`, filled by
 :mod:`spark3r_kernels.ops`): the reference has one for every op, and ``"triton"`` and ``"cuda"`` have the fused
-Triton backward kernels (csrc has no backward: ``"cuda"`` trains with its forward kernels and the Triton
-backward). So ``"auto"`` picks the same fused backend with or without grad.
+Triton backward kernels (csrc has no backward: ``"cuda"`` trains with its matching, merge and unmerge kernels,
+and the Triton attention forward, which returns the row LSE, and backward). So ``"auto"`` picks the same fused
+backend with or without grad.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ import os
 from collections.abc import Callable
 
 import torch
+
+from .triton._interpreter import interpreting  # os only: Triton itself is imported by the kernel modules
 
 __all__ = [
     "AUTO_CUDA_BACKEND",
@@ -89,10 +92,6 @@ def _cuda_loadable() -> bool:
     return _build.loadable()
 
 
-def _triton_interpreter_on() -> bool:
-    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
-
-
 def _dtype_unsupported(backend: str, op: str, dtype: torch.dtype) -> str | None:
     """Why ``backend`` cannot run ``op`` in ``dtype`` (a ``TypeError`` at the API), or ``None``."""
     if backend == "torch":
@@ -130,7 +129,7 @@ def unsupported(
         )
     if backend == "cuda" and device.type != "cuda":
         return f"backend='cuda' needs CUDA tensors, got tensors on {device}; use backend='torch' on CPU"
-    if backend == "triton" and device.type != "cuda" and not (device.type == "cpu" and _triton_interpreter_on()):
+    if backend == "triton" and device.type != "cuda" and not (device.type == "cpu" and interpreting()):
         return (
             f"backend='triton' needs CUDA tensors (or CPU tensors with TRITON_INTERPRET=1 set before "
             f"import), got tensors on {device}; use backend='torch' on CPU"
@@ -143,9 +142,9 @@ def unsupported(
             f"backend={backend!r} runs attention for head dims {FUSED_HEAD_DIMS}, got D={head_dim}; "
             "use backend='torch' (any head dim)"
         )
-    # The Triton forward, and the Triton backward that "cuda" trains with, put b*H on grid axis 1.
+    # The Triton attention, which "cuda" also trains with, puts b*H on grid axis 1.
     if op == "attention" and batch_heads > _MAX_GRID_Y and (backend == "triton" or needs_grad):
-        what = "attention" if backend == "triton" else "the attention backward (Triton)"
+        what = "attention" if backend == "triton" else "the attention's training kernels (Triton)"
         return f"backend={backend!r} runs {what} for B * H <= {_MAX_GRID_Y}, got {batch_heads}; split the batch"
     return None
 
