@@ -180,7 +180,7 @@ def test_cuda_backend_training_has_the_triton_backward_limits():
     cuda = torch.device("cuda", 0)
     kw = {"head_dim": 64, "batch_heads": 70_000}
     assert backends.resolve("cuda", "attention", cuda, torch.float16, **kw) == "cuda"
-    with pytest.raises(ValueError, match=r"attention backward \(Triton\) for B \* H <= 65535, got 70000"):
+    with pytest.raises(ValueError, match=r"attention's training kernels \(Triton\) for B \* H <= 65535, got 70000"):
         backends.resolve("cuda", "attention", cuda, torch.float16, needs_grad=True, **kw)
 
 
