@@ -97,29 +97,18 @@ def uniform_reduction_attention(
     *,
     num_frames: int,
     r: int,
-    patch_hw: tuple[int, int] | None = None,
-    num_special: int = 5,
-    group_size: int = 20,
-    protect_first_frame: bool = True,
     metric: torch.Tensor | None = None,
     size_bias: bool = False,
     scale: float | None = None,
+    **grouping,
 ) -> torch.Tensor:
     """FastVGGT/ToMe-style reduction: one plan (docs/spec.md, section 1, with ``r_q = r``) merges q, k and v.
 
-    Attention runs among merged tokens, then the output is unmerged to (B, H, N, D).
+    ``grouping``: ``patch_hw``, ``num_special``, ``group_size``, ``protect_first_frame`` as in ``plan_merge``
+    (the same defaults). Attention runs among merged tokens, then the output is unmerged to (B, H, N, D).
     """
-    B, H, N, D = q.shape
-    layout = merge_layout(
-        num_frames=num_frames,
-        tokens_per_frame=N // num_frames,
-        patch_hw=patch_hw,
-        num_special=num_special,
-        r_q=r,
-        group_size=group_size,
-        protect_first_frame=protect_first_frame,
-        device=q.device,
-    )
+    N = q.shape[2]
+    layout = merge_layout(num_frames=num_frames, tokens_per_frame=N // num_frames, r_q=r, device=q.device, **grouping)
     plan = plan_from_matches(*cosine_matches(q if metric is None else metric, layout), layout)
     q_m, k_m, v_m = merge(q, plan), merge(k, plan), merge(v, plan)
     mask = _size_bias(plan, q.dtype) if size_bias else None
