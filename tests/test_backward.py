@@ -449,7 +449,8 @@ print(json.dumps(reports))
 def test_default_half_tiles_compile_for_sm90_on_tensor_cores_without_spills(D):
     """bf16, P = 1374 (VGGT): both sides of the backward kernel use wgmma and spill no registers (compiled ahead
     of time; no GPU needed)."""
-    for kind, r in aot.run(_COMPILE_SCRIPT, str(D)).items():
+    reports = aot.run(_COMPILE_SCRIPT, str(D))
+    for kind, r in reports.items():
         assert r["ops"].get("HGMMA", 0) > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)
     if D <= 64:  # the dQ tile is chosen to fit 128 registers: two 8-warp programs per SM
-        assert r["regs"] <= 128 and 2 * r["smem"] <= 227 * 1024, r
+        assert reports["dq"]["regs"] <= 128 and 2 * reports["dq"]["smem"] <= 227 * 1024, reports["dq"]
