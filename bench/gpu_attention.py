@@ -97,7 +97,7 @@ def check(tag: str, q, k, v, S: int, r_kv: int, *, hi64: bool = False, **launch)
     s = q.shape[-1] ** -0.5
     out = torch.full(q.shape, float("nan"), dtype=q.dtype, device=q.device)
     try:
-        tfa._launch(q, k, v, num_frames=S, r_kv=r_kv, scale=s, out=out, **launch)
+        tfa.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, scale=s, out=out, **launch)
         sync()
     except Exception as e:  # reported, not fatal: the rest of the run still produces its table
         record(tag, False, f"{type(e).__name__}: {str(e)[:300]}")
@@ -225,7 +225,7 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
     ref = F.scaled_dot_product_attention(qm, kg, vg, scale=scale) if ref is None else ref
 
     def ours(**launch):
-        return lambda: tfa._launch(qm, k, v, num_frames=S_eff, r_kv=r_kv, scale=scale, out=out, **launch)
+        return lambda: tfa.frame_stride_attention(qm, k, v, num_frames=S_eff, r_kv=r_kv, scale=scale, out=out, **launch)
 
     cfg = tfa._default_config(qm, tfa._tma_available(qm.device) and tfa._tma_ok(qm, k, v, out))
     label = f"{cfg['BLOCK_M']}x{cfg['BLOCK_N']} w{cfg['num_warps']} s{cfg['num_stages']} r{cfg['maxnreg']}"

@@ -9,9 +9,10 @@ a gradient fails the test, and their dK/dV rows must be exactly zero.
 
 from __future__ import annotations
 
+import aot
 import pytest
 import torch
-from helpers import assert_within_2x, poison_like
+from helpers import assert_within_2x, poison_like, poison_pruned
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
@@ -19,7 +20,7 @@ from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 ab = pytest.importorskip("spark3r_kernels.triton.attention_backward")
-mb = pytest.importorskip("spark3r_kernels.triton.merge_backward")
+mb = pytest.importorskip("spark3r_kernels.triton.merge_unmerge")
 
 # bfloat16 only on the GPU: the interpreter's bf16 tl.dot returns garbage (a known upstream bug).
 DTYPES = [torch.float32, torch.float16] + ([torch.bfloat16] if torch.cuda.is_available() else [])
@@ -29,16 +30,6 @@ P = NS + HW[0] * HW[1]
 
 def _qkv(B, H, S, D, dtype, device, *, packed=False, seed=0, P=P):
     return video_like_qkv(B, H, S, P, D, dtype=dtype, packed=packed, seed=seed, device=device)
-
-
-def _poison_pruned(x: torch.Tensor, num_frames: int, r_kv: int) -> torch.Tensor:
-    """A copy of k or v (same strides) whose pruned frames hold NaN and Inf: they must never matter."""
-    y = torch.empty_strided(x.shape, x.stride(), dtype=x.dtype, device=x.device).copy_(x)
-    frames = y.unflatten(2, (num_frames, -1))
-    for f in range(num_frames):
-        if f % r_kv:
-            frames[:, :, f] = float("nan") if f % 2 else float("inf")
-    return y
 
 
 def _pruned_rows(N: int, num_frames: int, r_kv: int) -> torch.Tensor:
@@ -71,7 +62,7 @@ def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, 
     out_lo, (dq_lo, dk_lo, dv_lo) = _reference_grads(
         q, k, v, dout, num_frames=num_frames, r_kv=r_kv, scale=scale, dtype=q.dtype
     )
-    kp, vp = _poison_pruned(k, num_frames, r_kv), _poison_pruned(v, num_frames, r_kv)
+    kp, vp = poison_pruned(k, num_frames, r_kv), poison_pruned(v, num_frames, r_kv)
     lse = _lse(q, k, num_frames=num_frames, r_kv=r_kv, scale=scale)
     dq, dk, dv = (poison_like(torch.empty(t.shape, dtype=q.dtype, device=q.device)) for t in (q, k, v))
     got = ab.frame_stride_attention_backward(
@@ -184,29 +175,15 @@ def test_attention_backward_no_queries_gives_zero_kv_grads(device):
     assert dq.shape == q0.shape and (dk == 0).all() and (dv == 0).all()
 
 
-def test_attention_backward_bad_inputs_name_the_argument(device):
+def test_attention_backward_bad_outputs_name_the_argument(device):
+    # Everything else is validated by the public API; the backend checks only the outputs it is handed.
     q, k, v = _qkv(1, 1, 2, 32, torch.float32, device)
     lse = torch.zeros(1, 1, q.shape[2])
-    with pytest.raises(ValueError, match=r"lse must be"):
-        ab.frame_stride_attention_backward(q, k, v, q, q, lse[..., :3], num_frames=2, r_kv=1, scale=0.1)
-    with pytest.raises(ValueError, match=r"head dim"):
-        q48 = torch.zeros(1, 1, 4, 48)
-        ab.frame_stride_attention_backward(q48, q48, q48, q48, q48, lse[..., :4], num_frames=2, r_kv=1, scale=0.1)
     with pytest.raises(ValueError, match=r"dk must be"):
         ab.frame_stride_attention_backward(q, k, v, q, q, lse, num_frames=2, r_kv=1, scale=0.1, dk=k.half())
-    with pytest.raises(ValueError, match=r"num_frames"):
-        ab.frame_stride_attention_backward(q, k, v, q, q, lse, num_frames=5, r_kv=1, scale=0.1)
-
-
-@pytest.mark.parametrize("dtype", DTYPES)
-def test_lse_kernel_matches_logsumexp(device, dtype):
-    q, k, _ = _qkv(2, 2, 5, 32, dtype, device, packed=True, seed=11)
-    q = q[:, :, 3:40]
-    kp = _poison_pruned(k, 5, 2)
-    got = ab.frame_stride_lse(q, kp, num_frames=5, r_kv=2, scale=0.2)
-    expected = _lse(q, k, num_frames=5, r_kv=2, scale=0.2)
-    assert got.dtype == torch.float32 and got.shape == expected.shape
-    torch.testing.assert_close(got, expected, atol=2e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match=r"dv must be .* dk's strides"):
+        dv = torch.empty(k.shape[::-1]).transpose(0, 3)
+        ab.frame_stride_attention_backward(q, k, v, q, q, lse, num_frames=2, r_kv=1, scale=0.1, dv=dv)
 
 
 # ----------------------------------------------------------------------------- merge / unmerge backward
@@ -251,32 +228,22 @@ def _vjp(fn, x: torch.Tensor, g: torch.Tensor, dtype: torch.dtype) -> torch.Tens
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("form", ["packed", "bnc"])
-def test_merge_backward_vs_reference(device, dtype, form):
-    plan = _plan(2, 5).to(device)  # groups of 2 frames, short last group (frame 4)
-    x = _tokens(plan, form, dtype, device)
-    g = _rows_like(plan, x, seed=1)
-    hi = _vjp(lambda t: ref.merge(t, plan), x, g, torch.float32)
-    lo = _vjp(lambda t: ref.merge(t, plan), x, g, dtype)
+@pytest.mark.parametrize("op", ["merge", "unmerge"])
+def test_merge_and_unmerge_backward_vs_reference(device, dtype, form, op):
+    """The backward kernel (into a poisoned output), then training through the public API (backend="triton")."""
+    plan = _plan(2, 5, r_q=2 if op == "merge" else 4).to(device)  # groups of 2 frames, short last group (frame 4)
+    tokens = _tokens(plan, form, dtype, device)
+    rows = _rows_like(plan, tokens, seed=1)
+    # merge maps tokens to rows (its gradient is row-shaped), unmerge rows to tokens
+    x, g = (tokens, rows) if op == "merge" else (rows, tokens)
+    reference, public, kernel = getattr(ref, op), getattr(sk, op), getattr(mb, op + "_backward")
+    hi = _vjp(lambda t: reference(t, plan), x, g, torch.float32)
+    lo = _vjp(lambda t: reference(t, plan), x, g, dtype)
     out = poison_like(torch.empty(hi.shape, dtype=dtype, device=device))
-    got = mb.merge_backward(g, plan, out=out)
-    assert got is out
-    assert_within_2x(got, hi, lo, "merge backward")
-
-
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("form", ["packed", "bnc"])
-def test_unmerge_backward_vs_reference(device, dtype, form):
-    plan = _plan(2, 5, r_q=4).to(device)
-    g = _tokens(plan, form, dtype, device)  # a gradient of unmerge's output: token-shaped
-    y = _rows_like(plan, g, seed=2)
-    hi = _vjp(lambda t: ref.unmerge(t, plan), y, g, torch.float32)
-    lo = _vjp(lambda t: ref.unmerge(t, plan), y, g, dtype)
-    out = poison_like(torch.empty(hi.shape, dtype=dtype, device=device))
-    got = mb.unmerge_backward(g, plan, out=out)
-    assert got is out
-    assert_within_2x(got, hi, lo, "unmerge backward")
-    again = mb.unmerge_backward(g, plan)
-    assert torch.equal(again, got)  # CSR order: bitwise reproducible
+    assert kernel(g, plan, out=out) is out
+    assert_within_2x(out, hi, lo, f"{op} backward")
+    assert torch.equal(kernel(g, plan), out)  # fixed order (CSR for the segment sum): bitwise reproducible
+    assert_within_2x(_vjp(lambda t: public(t, plan, backend="triton"), x, g, dtype), hi, lo, f"{op} through the API")
 
 
 def test_unmerge_backward_empty_rows_are_zero_and_merge_backward_skips_them(device):
@@ -293,14 +260,6 @@ def test_unmerge_backward_empty_rows_are_zero_and_merge_backward_skips_them(devi
     counts = plan.row_counts.gather(1, t2r).to(torch.float32)
     expected = torch.gather(gy, 2, t2r[:, None, :, None].expand_as(g)) / counts[:, None, :, None]
     torch.testing.assert_close(gx, expected, atol=1e-6, rtol=1e-6)
-
-
-def test_merge_backward_bad_inputs(device):
-    plan = _plan(1, 3).to(device)
-    with pytest.raises(ValueError, match=r"does not fit the plan"):
-        mb.merge_backward(torch.zeros(1, 2, plan.num_rows + 1, 8, device=device), plan)
-    with pytest.raises(TypeError, match=r"plan must be"):
-        mb.unmerge_backward(torch.zeros(1, 2, plan.num_tokens, 8, device=device), "plan")
 
 
 # ----------------------------------------------------------------------------- the public API, fused backend
@@ -348,49 +307,41 @@ def _check_public(fused, reference, q, k, v, *, num_frames, r_kv, seed):
         assert_within_2x(got, hi.grad, lo.grad, f"d{name}")
 
 
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("r_kv", [1, 2, 3])
-def test_asym_sdpa_gradients_backend_triton(device, dtype, r_kv):
-    # B = 2, packed qkv, P = 21 (a tail tile in every frame), S = 5 with r_kv = 2 or 3: the last kept frame is
-    # followed by fewer pruned frames than the others (or none).
-    B, H, S, D = 2, 2, 5, 32
-    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=12 + r_kv)
-    plan = sk.plan_merge(q, num_frames=S, r_q=2, backend="triton", **KW)  # what asym_sdpa plans inside
+def _check_asym_public(backend: str, dtype, device, *, D: int, r_kv: int, seed: int) -> None:
+    """Training through ``sk.asym_sdpa`` on ``backend``: B = 2, packed qkv, P = 21 (a tail tile in every frame)."""
+    B, H, S = 2, 2, 5
+    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=seed)
+    plan = sk.plan_merge(q, num_frames=S, r_q=2, backend=backend, **KW)  # what asym_sdpa plans inside
     assert plan.num_rows < plan.num_tokens
     _check_public(
-        lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend="triton", **KW),
+        lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend=backend, **KW),
         lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=r_kv, scale=D**-0.5),
         q,
         k,
         v,
         num_frames=S,
         r_kv=r_kv,
-        seed=r_kv,
+        seed=seed,
     )
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("r_kv", [1, 2, 3])
+def test_asym_sdpa_gradients_backend_triton(device, dtype, r_kv):
+    # S = 5 with r_kv = 2 or 3: the last kept frame is followed by fewer pruned frames than the others (or none).
+    _check_asym_public("triton", dtype, device, D=32, r_kv=r_kv, seed=12 + r_kv)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_asym_sdpa_gradients_backend_cuda(dtype):
-    """csrc has no backward: backend="cuda" trains with its forward kernels (plus the Triton LSE kernel) and the
-    Triton backward kernels."""
+    """csrc has no backward: with grad, backend="cuda" runs its matching, merge and unmerge kernels and trains
+    the attention on the Triton kernels (the forward that returns the LSE, the backward)."""
     from spark3r_kernels.cuda import _build
 
     if not _build.loadable():
         pytest.skip("the CUDA extension is neither built nor buildable here")
-    B, H, S, D, r_kv = 2, 2, 5, 64, 2
-    q, k, v = _qkv(B, H, S, D, dtype, "cuda", packed=True, seed=30)
-    plan = sk.plan_merge(q, num_frames=S, r_q=2, backend="cuda", **KW)
-    _check_public(
-        lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend="cuda", **KW),
-        lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=r_kv, scale=D**-0.5),
-        q,
-        k,
-        v,
-        num_frames=S,
-        r_kv=r_kv,
-        seed=31,
-    )
+    _check_asym_public("cuda", dtype, "cuda", D=64, r_kv=2, seed=30)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -408,21 +359,6 @@ def test_frame_stride_attention_gradients_backend_triton(device, dtype):
         r_kv=3,
         seed=21,
     )
-
-
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("form", ["packed", "bnc"])
-def test_merge_and_unmerge_gradients_backend_triton(device, dtype, form):
-    plan = _plan(2, 5).to(device)  # groups of 2 frames, short last group (frame 4)
-    x = _tokens(plan, form, dtype, device)
-    g = _rows_like(plan, x, seed=1)
-    hi = _vjp(lambda t: ref.merge(t, plan), x, g, torch.float32)
-    lo = _vjp(lambda t: ref.merge(t, plan), x, g, dtype)
-    assert_within_2x(_vjp(lambda t: sk.merge(t, plan, backend="triton"), x, g, dtype), hi, lo, "merge backward")
-    y = _rows_like(plan, x, seed=2)
-    hi = _vjp(lambda t: ref.unmerge(t, plan), y, x, torch.float32)
-    lo = _vjp(lambda t: ref.unmerge(t, plan), y, x, dtype)
-    assert_within_2x(_vjp(lambda t: sk.unmerge(t, plan, backend="triton"), y, x, dtype), hi, lo, "unmerge backward")
 
 
 def test_merge_and_unmerge_gradients_with_empty_rows_backend_triton(device):
@@ -484,64 +420,37 @@ def test_gradcheck_float64_through_the_public_api():
 
 # ----------------------------------------------------------------------------- compiled path (no GPU needed)
 _COMPILE_SCRIPT = r"""
-import json, os, subprocess, sys, tempfile
-import torch, triton
-from triton.backends.compiler import GPUTarget
-from triton.compiler import ASTSource
+import json, sys
+import torch
+from aot import compile_sm90, report
 from spark3r_kernels.triton import attention_backward as A
 
 D = int(sys.argv[1])
 tiles = A.backward_tiles(D, torch.bfloat16, interpreter=False)
-report = {}
+ptrs = ["Q", "K", "V", "DOut", "LSE", "Delta", "DQ", "DK", "DV"]
+strides = ["stride_" + n for n in ("qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dqb",
+                                   "dqh", "dqm", "dkb", "dkh", "dkn")]
+sig = {p: ("*fp32" if p in ("LSE", "Delta") else "*bf16") for p in ptrs}
+sig.update({n: "i64" if n.endswith("b") else "i32" for n in strides})
+sig.update(H="i32", LQ="i32", NUM_FRAMES="i32", R_KV="i32", SCALE="fp32", SCALE_LOG2E="fp32")
+reports = {}
 for kind in ("dkdv", "dq"):
     cfg = tiles[kind]
-    if kind == "dkdv":
-        fn, ptrs = A._bwd_dkdv, ["Q", "K", "V", "DOut", "LSE", "Delta", "DK", "DV"]
-        strides = ["qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dkb", "dkh", "dkn",
-                   "dvb", "dvh", "dvn"]
-        scalars = dict(H="i32", LQ="i32", NUM_FRAMES="i32", R_KV="i32", SCALE="fp32", SCALE_LOG2E="fp32")
-        extra = dict(M_TILES_STATIC=0, R_KV_STATIC=0)
-    else:
-        fn, ptrs = A._bwd_dq, ["Q", "K", "V", "DOut", "LSE", "Delta", "DQ"]
-        strides = ["qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dqb", "dqh", "dqm"]
-        scalars = dict(H="i32", LQ="i32", NUM_KEPT="i32", FRAME_STEP="i32", SCALE="fp32", SCALE_LOG2E="fp32")
-        extra = dict(NUM_KEPT_STATIC=0)
-    sig = {p: ("*fp32" if p in ("LSE", "Delta") else "*bf16") for p in ptrs}
-    sig.update({"stride_" + n: "i64" if n.endswith("b") else "i32" for n in strides})
-    sig.update(scalars)
-    const = dict(P=1374, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], DOT_PRECISION="tf32", **extra)
-    sig.update({k: "constexpr" for k in const})
-    attrs = {(i,): [["tt.divisibility", 16]] for i in range(len(ptrs) + len(strides))}
-    src = ASTSource(fn=fn, signature=sig, constexprs=const, attrs=attrs)
-    k = triton.compile(src, target=GPUTarget("cuda", 90, 64),
-                       options=dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"]))
-    tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
-    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-        f.write(k.asm["cubin"])
-    res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
-    sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
-    usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
-    report[kind] = {"regs": int(usage["REG"]), "stack": int(usage["STACK"]), "hgmma": sass.count("HGMMA"),
-                    "smem": k.metadata.shared}
-print(json.dumps(report))
+    const = dict(P=1374, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], DOT_PRECISION="tf32",
+                 DKDV=kind == "dkdv")
+    k = compile_sm90(A._bwd, {**sig, **{c: "constexpr" for c in const}}, const, ptrs + strides,
+                     num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
+    reports[kind] = report(k)
+print(json.dumps(reports))
 """
 
 
 @pytest.mark.parametrize("D", [64, 128])
 def test_default_half_tiles_compile_for_sm90_on_tensor_cores_without_spills(D):
-    """bf16, P = 1374 (VGGT): both default backward kernels use wgmma and spill no registers (compiled ahead of
-    time in a subprocess without TRITON_INTERPRET; no GPU needed)."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    pytest.importorskip("triton.backends.nvidia")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    res = subprocess.run([sys.executable, "-c", _COMPILE_SCRIPT, str(D)], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
-        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    report = json.loads(res.stdout.strip().splitlines()[-1])
-    for kind, r in report.items():
-        assert r["hgmma"] > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)
+    """bf16, P = 1374 (VGGT): both sides of the backward kernel use wgmma and spill no registers (compiled ahead
+    of time; no GPU needed)."""
+    reports = aot.run(_COMPILE_SCRIPT, str(D))
+    for kind, r in reports.items():
+        assert r["ops"].get("HGMMA", 0) > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)
+    if D <= 64:  # the dQ tile is chosen to fit 128 registers: two 8-warp programs per SM
+        assert reports["dq"]["regs"] <= 128 and 2 * reports["dq"]["smem"] <= 227 * 1024, reports["dq"]

@@ -9,6 +9,9 @@ when it runs in the kernel's dtype, plus a small per-dtype ATOL.
 
 from __future__ import annotations
 
+import json
+
+import aot
 import pytest
 import torch
 from helpers import assert_within_2x, poison_like
@@ -29,13 +32,12 @@ def _qkv(B, H, S, P, D, dtype, device, *, packed=False, seed=0):
 def _check(q, k, v, *, num_frames, r_kv, scale=None, what="output", **launch):
     """Run the kernel into a poisoned out= and compare with the reference (fp32 and in q's dtype).
 
-    ``launch``: ``config=`` (tile sizes) and/or ``use_tma=`` for the private launcher; none: the public entry.
+    ``launch``: ``config=`` (tile sizes) and/or ``use_tma=`` (the load path); none: the defaults.
     """
     D = q.shape[-1]
     s = D**-0.5 if scale is None else scale
     out = poison_like(torch.empty(q.shape, dtype=q.dtype, device=q.device))
-    entry = tfa._launch if launch else tfa.frame_stride_attention
-    got = entry(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, out=out, **launch)
+    got = tfa.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, out=out, **launch)
     assert got is out
     hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=num_frames, r_kv=r_kv, scale=s)
     lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
@@ -144,12 +146,12 @@ def test_non_finite_in_pruned_frame_never_reaches_the_output(device, dtype, valu
     # the pruned frame 1. A value there must not matter at all: same bits as with clean inputs.
     g = torch.Generator().manual_seed(0)
     q, k, v = (torch.randn(1, 1, 42, 32, generator=g).to(dtype).to(device) for _ in range(3))
-    clean = tfa._launch(q, k, v, num_frames=2, r_kv=2, scale=32**-0.5, use_tma=use_tma)
+    clean = tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=2, scale=32**-0.5, use_tma=use_tma)
     bad = {"k": k.clone(), "v": v.clone()}
     bad[where][0, 0, 21] = value
     bad[where][0, 0, 30, 5] = value
     out = poison_like(q)
-    tfa._launch(q, bad["k"], bad["v"], num_frames=2, r_kv=2, scale=32**-0.5, out=out, use_tma=use_tma)
+    tfa.frame_stride_attention(q, bad["k"], bad["v"], num_frames=2, r_kv=2, scale=32**-0.5, out=out, use_tma=use_tma)
     assert torch.equal(out, clean)
     hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=2, r_kv=2)
     assert_within_2x(out, hi, ref.frame_stride_attention(q, k, v, num_frames=2, r_kv=2), "pruned frame NaN/Inf")
@@ -169,7 +171,9 @@ def test_exp2_on_fma_tiles_within_2x(device, period, use_tma):
                  use_tma=use_tma)  # fmt: skip
     k_bad = k.clone()
     k_bad[:, :, P : P + 3] = float("nan")
-    again = tfa._launch(q[:, :, 5:60], k_bad, v, num_frames=S, r_kv=2, scale=D**-0.5, config=config, use_tma=use_tma)
+    again = tfa.frame_stride_attention(
+        q[:, :, 5:60], k_bad, v, num_frames=S, r_kv=2, scale=D**-0.5, config=config, use_tma=use_tma
+    )
     assert torch.equal(again, out)
 
 
@@ -206,13 +210,13 @@ def test_return_lse(device, dtype, scale, use_tma):
     B, H, S, P, D = 2, 2, 5, 45, 32
     q, k, v = _qkv(B, H, S, P, D, dtype, device, seed=31)
     qm = q[:, :, 7:70]
-    out, lse = tfa._launch(qm, k, v, num_frames=S, r_kv=2, scale=scale, return_lse=True, use_tma=use_tma)
+    out, lse = tfa.frame_stride_attention(qm, k, v, num_frames=S, r_kv=2, scale=scale, return_lse=True, use_tma=use_tma)
     assert lse.shape == (B, H, 63) and lse.dtype == torch.float32
     kk = ref.kept_frames(k.float(), S, 2)
     expected = torch.logsumexp(scale * qm.float() @ kk.transpose(-1, -2), dim=-1)
     torch.testing.assert_close(lse, expected, atol=1e-4, rtol=1e-5)
     # The LSE costs no accuracy of the output: the same bits as without it.
-    assert torch.equal(tfa._launch(qm, k, v, num_frames=S, r_kv=2, scale=scale, use_tma=use_tma), out)
+    assert torch.equal(tfa.frame_stride_attention(qm, k, v, num_frames=S, r_kv=2, scale=scale, use_tma=use_tma), out)
     if use_tma:  # the interpreter's default path for these aligned inputs
         got = tfa.frame_stride_attention(qm, k, v, num_frames=S, r_kv=2, scale=scale, return_lse=True)
         assert isinstance(got, tuple) and torch.equal(got[0], out) and torch.equal(got[1], lse)
@@ -325,20 +329,9 @@ def test_interpreter_runs_the_gpu_table_with_smaller_tiles():
 _COLD_START_SCRIPT = r"""
 import json
 import torch
-from triton.backends.compiler import GPUTarget
-from triton.compiler import make_backend
-from triton.runtime.jit import compute_cache_key, create_function_from_signature
+from aot import launch_key as key
 from spark3r_kernels.plan import merge_layout, plan_from_matches
 from spark3r_kernels.triton import attention as A, matching as M, merge_unmerge as MU
-
-backend = make_backend(GPUTarget("cuda", 90, 64))
-
-
-def key(fn, args, kwargs):
-    # What JITFunction.run looks its compiled kernels up by (Triton's own binder; meta tensors, no GPU).
-    binder = create_function_from_signature(fn.signature, fn.params, backend)
-    _, specialization, options = binder(*args, **kwargs)
-    return str(compute_cache_key({}, specialization, options))
 
 
 def attention(S, P=1374, H=16, D=64, dtype=torch.bfloat16, packed=True, tma=True):
@@ -392,17 +385,7 @@ def test_new_frame_count_reuses_the_compiled_kernels():
     the compiled-kernel cache key of each launch for several frame counts (sm_90 target, no GPU): the keys of
     the attention, matching, inverse-norm, merge and unmerge kernels must not change with S, while a new P
     (a compile-time constant, one compile per resolution) must."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    res = subprocess.run([sys.executable, "-c", _COLD_START_SCRIPT], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and "make_backend" in res.stderr:
-        pytest.skip(f"this Triton cannot bind launches ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    keys = json.loads(res.stdout.strip().splitlines()[-1])
+    keys = aot.run(_COLD_START_SCRIPT)
     for name in ("attention", "attention_pointers_unpacked", "attention_d128_fp16"):
         assert len(set(keys[name])) == 1, f"{name}: the compiled-kernel key changes with the frame count"
     assert keys["other_P"] != keys["attention"][0]
@@ -412,13 +395,10 @@ def test_new_frame_count_reuses_the_compiled_kernels():
 
 # ----------------------------------------------------------------------------- compiled path (no GPU needed)
 _COMPILE_SCRIPT = r"""
-import json, os, subprocess, sys, tempfile
-import triton
-from triton.backends.compiler import GPUTarget
-from triton.compiler import ASTSource
+import json, sys
+from aot import compile_sm90, report
 from spark3r_kernels.triton import attention as A
 
-tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
 results = []
 for case in json.loads(sys.argv[1]):
     dt = case["dtype"]
@@ -431,29 +411,17 @@ for case in json.loads(sys.argv[1]):
         sig["stride_" + n] = "i64" if n.endswith("b") else "i32"
     sig.update(H="i32", LQ="i32", S="i32", NUM_KEPT="i32", R_KV="i32", QK_SCALE="fp32")
     const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=case["USE_TMA"],
-                 DOT_PRECISION="tf32x3" if dt == "fp32" else "tf32", RETURN_LSE=case["lse"],
-                 EXP2_FMA_PERIOD=cfg["exp2_fma_period"])
+                 DOT_PRECISION=A.dot_precision(A.torch.float32 if dt == "fp32" else A.torch.float16),
+                 RETURN_LSE=case["lse"], EXP2_FMA_PERIOD=cfg["exp2_fma_period"])
     if not case["lse"]:
         const["Lse"] = None
     sig.update({k: "constexpr" for k in const})
-    names = A._frame_stride_fwd.arg_names
-    aligned = [n for n in names if n in ("Q", "K", "V", "Out", "Lse") or n.startswith("stride_")]
-    attrs = {(names.index(n),): [["tt.divisibility", 16]] for n in aligned if sig[n] != "constexpr"}
-    src = ASTSource(fn=A._frame_stride_fwd, signature=sig, constexprs=const, attrs=attrs)
+    aligned = [n for n, t in sig.items() if (t.startswith("*") or n.startswith("stride_")) and t != "constexpr"]
     opts = dict(num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
     if cfg["maxnreg"]:
         opts["maxnreg"] = cfg["maxnreg"]
-    k = triton.compile(src, target=GPUTarget("cuda", 90, 64), options=opts)
-    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-        f.write(k.asm["cubin"])
-    res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
-    sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
-    os.unlink(f.name)
-    usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:")))
-    results.append({**case, **cfg, "regs": int(usage["REG"]), "stack": int(usage["STACK"]),
-                    "hgmma": sass.count("HGMMA"), "hmma": sass.count("HMMA"), "tma_loads": sass.count("UTMALDG"),
-                    "cp_async": k.asm["ptx"].count("cp.async.cg"), "local": sass.count("LDL") + sass.count("STL"),
-                    "smem": k.metadata.shared})
+    k = compile_sm90(A._frame_stride_fwd, sig, const, aligned, **opts)
+    results.append({**case, **cfg, **report(k), "cp_async": k.asm["ptx"].count("cp.async.cg")})
 print(json.dumps(results))
 """
 
@@ -478,22 +446,10 @@ def test_default_configs_compile_for_sm90_on_tensor_cores_without_spills():
     """The compiled path (never run by the interpreter), each default config for sm_90 on this GPU-less machine,
     in a subprocess without TRITON_INTERPRET: wgmma dots, TMA tile loads (or pipelined cp.async copies on the
     pointer fallback), no local-memory spills; the 128-register config keeps two programs per SM."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    pytest.importorskip("triton.backends.nvidia")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    res = subprocess.run(
-        [sys.executable, "-c", _COMPILE_SCRIPT, json.dumps(_SM90_CASES)], env=env, capture_output=True, text=True
-    )
-    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
-        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    for r in json.loads(res.stdout.strip().splitlines()[-1]):
-        assert (r["hgmma"] if r["BLOCK_M"] >= 64 else r["hmma"]) > 0, r  # wgmma needs 64-row tiles
-        assert (r["tma_loads"] > 0) if r["USE_TMA"] else (r["cp_async"] > 0), r
+    for r in aot.run(_COMPILE_SCRIPT, json.dumps(_SM90_CASES)):
+        ops = r["ops"]
+        assert ops.get("HGMMA" if r["BLOCK_M"] >= 64 else "HMMA", 0) > 0, r  # wgmma needs 64-row tiles
+        assert (ops.get("UTMALDG", 0) > 0) if r["USE_TMA"] else (r["cp_async"] > 0), r
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
         if r["maxnreg"]:
             assert r["regs"] <= r["maxnreg"] and r["smem"] <= 227 * 1024 // 2, r

@@ -8,8 +8,12 @@ Two kinds of checks (docs/spec.md, "Testing parity without flaky ties"):
 
 from __future__ import annotations
 
+import json
+
+import aot
 import pytest
 import torch
+from helpers import layout_of
 
 from spark3r_kernels import api
 from spark3r_kernels import reference as ref
@@ -38,16 +42,8 @@ CASES = [
 
 def _layout(case, device="cpu"):
     _, S, hw, ns, r_q, G, protect, _ = case
-    return merge_layout(
-        num_frames=S,
-        tokens_per_frame=ns + hw[0] * hw[1],
-        patch_hw=hw,
-        num_special=ns,
-        r_q=r_q,
-        group_size=G,
-        protect_first_frame=protect,
-        device=device,
-    )
+    P = ns + hw[0] * hw[1]
+    return layout_of(S, P, r_q, patch_hw=hw, num_special=ns, group_size=G, protect=protect, device=device)
 
 
 def _dev(x: torch.Tensor, device) -> torch.Tensor:
@@ -167,15 +163,30 @@ def _check_optimal(metric, layout, scores, best, tol):
                 assert s[mg].min() >= s[~mg].max() - tol, "the merged set is not the top-m within tol"
 
 
+def _tied_destinations(layout) -> torch.Tensor:
+    """(2, N, 32) random tokens in which every destination of a group equals the group's first one."""
+    x = torch.randn(2, layout.num_tokens, 32)
+    do = layout.dst_offsets_host
+    for g in range(layout.num_groups):
+        dst = layout.dst_index[do[g] : do[g + 1]]
+        x[:, dst] = x[:, dst[:1]]
+    return x
+
+
+def _every_case_dtype_path(test):
+    """Parametrize ``test`` over every case, dtype and kernel path."""
+    test = pytest.mark.parametrize("path", ALL_PATHS)(test)
+    test = pytest.mark.parametrize("dtype", DTYPES)(test)
+    return pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])(test)
+
+
 def _to_q(metric: torch.Tensor, heads: int) -> torch.Tensor:
     """(B, N, C) -> (B, H, N, D) non-contiguous view (heads concatenated = the metric)."""
     B, N, C = metric.shape
     return metric.view(B, N, heads, C // heads).permute(0, 2, 1, 3)
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("path", ALL_PATHS)
+@_every_case_dtype_path
 def test_clear_winners_exact_plan(case, dtype, path, device):
     _skip_bf16_on_cpu(dtype, device)
     layout = _layout(case)
@@ -196,9 +207,7 @@ def test_clear_winners_exact_plan(case, dtype, path, device):
         assert torch.equal(plan.token_to_row, rplan.token_to_row)
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-@pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("path", ALL_PATHS)
+@_every_case_dtype_path
 def test_video_like_optimal_within_tol(case, dtype, path, device):
     _skip_bf16_on_cpu(dtype, device)
     layout = _layout(case)
@@ -243,11 +252,7 @@ def test_ties_go_to_smallest_destination(block_n, path, device):
     """All destinations of a group identical: every source must pick the group's first destination,
     inside one destination tile and across tiles (27 destinations per group: two tiles of 16)."""
     layout = _layout(CASES[0])
-    x = torch.randn(2, layout.num_tokens, 32)
-    do = layout.dst_offsets_host
-    for g in range(layout.num_groups):
-        dst = layout.dst_index[do[g] : do[g + 1]]
-        x[:, dst] = x[:, dst[:1]]
+    x = _tied_destinations(layout)
     s, b = _match(x, layout, device, config=_tiles(32, block_n), path=path)
     rs, rb = ref_matches(x, layout)
     assert torch.equal(b, rb)
@@ -415,11 +420,12 @@ def test_match_kernel_compiles_for_sm90_without_spills(dtype):
     const.update(PRECISION="ieee" if dtype == "fp32" else "tf32", EVEN_D=True)
     sig.update({k: "constexpr" for k in const if k not in sig})
     aligned = names + ["stride_b", "stride_h", "stride_n", "D", "C"]
-    ptx = _compile_sm90(
+    rep = _compile_sm90(
         "spark3r_kernels.triton.matching", "_match_kernel", sig, const, aligned, cfg["num_warps"], cfg["num_stages"]
     )
+    ptx = rep.pop("ptx")
     assert ("wgmma.mma_async" in ptx) == (dtype == "bf16") and "cp.async.cg.shared.global" in ptx
-    assert "ld.local" not in ptx and '"stack": 0}' in ptx, ptx.splitlines()[-1]
+    assert "ld.local" not in ptx and rep["stack"] == 0, rep
 
 
 # ----------------------------------------------------------------------------- packed destinations
@@ -479,11 +485,7 @@ def test_packed_ties_across_destination_ranges(parts, device):
     must still give every source the group's first destination (27 destinations per group: two 16-wide tiles, so
     up to two ranges; 16 is the smallest tile a compiled tl.dot takes)."""
     layout = _layout(CASES[0])
-    x = torch.randn(2, layout.num_tokens, 32)
-    do = layout.dst_offsets_host
-    for g in range(layout.num_groups):
-        dst = layout.dst_index[do[g] : do[g + 1]]
-        x[:, dst] = x[:, dst[:1]]
+    x = _tied_destinations(layout)
     lay = layout if torch.device(device).type == "cpu" else _layout(CASES[0], device)
     s, b, _ = tmatch._matches_packed(_dev(x, device), lay, config=_tiles(16, 16), parts=parts, budget=0.0)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]
@@ -548,15 +550,12 @@ def test_packed_buffer_within_budget(device):
 
 
 _COMPILE_PACKED = r"""
-import json, os, subprocess, sys, tempfile, re
-import triton
-from triton.backends.compiler import GPUTarget
-from triton.compiler import ASTSource
+import json, sys
+from aot import compile_sm90, report
 from spark3r_kernels.triton import matching as M
 
 dt, tma, src_packed = json.loads(sys.argv[1])
 cfg = M.packed_match_config({"bf16": M.torch.bfloat16, "fp32": M.torch.float32}[dt], 90)
-fn = M._match_packed_kernel
 sig = dict(x_ptr="*" + dt, inv_ptr="*fp32", pk_ptr="*" + dt, pk_inv_ptr="*fp32", src_idx_ptr="*i64", unit_ptr="*i64",
            key_ptr="*i64", N="i32", n_src="i32", rows="i32", dst_row0="i32", src_row0="i32", H="constexpr", D="i32",
            C="i32", stride_b="i64", stride_h="i32", stride_n="i32", stride_d="constexpr")
@@ -564,21 +563,8 @@ const = dict(H=16, stride_d=1, BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], B
              PRECISION="ieee" if dt == "fp32" else "tf32", EVEN_D=True, SRC_PACKED=src_packed, USE_TMA=tma)
 sig.update({k: "constexpr" for k in const if k not in sig})
 aligned = [n for n in sig if n.endswith("_ptr")] + ["stride_b", "stride_h", "stride_n", "D", "C"]
-attrs = {(fn.arg_names.index(k),): [["tt.divisibility", 16]] for k in aligned}
-src = ASTSource(fn=fn, signature=sig, constexprs=const, attrs=attrs)
-k = triton.compile(src, target=GPUTarget("cuda", 90, 32),
-                   options={"num_warps": cfg["num_warps"], "num_stages": cfg["num_stages"]})
-with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-    f.write(k.asm["cubin"])
-tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
-res = subprocess.run([tool, "--dump-resource-usage", f.name], capture_output=True, text=True).stdout
-sass = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
-os.unlink(f.name)
-usage = dict(w.split(":") for w in res.split() if w.startswith(("REG:", "STACK:", "LOCAL:")))
-ops = re.findall(r"/\*[0-9a-f]{4}\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_]*)", sass)
-print(json.dumps({"regs": int(usage["REG"]), "stack": int(usage["STACK"]), "local": int(usage["LOCAL"]),
-                  "hgmma": ops.count("HGMMA"), "utmaldg": ops.count("UTMALDG"), "ldgsts": ops.count("LDGSTS"),
-                  "instructions": len(ops), "wait1": "wgmma.wait_group.sync.aligned 1" in k.asm["ptx"]}))
+k = compile_sm90(M._match_packed_kernel, sig, const, aligned, num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
+print(json.dumps({**report(k), "wait1": "wgmma.wait_group.sync.aligned 1" in k.asm["ptx"]}))
 """
 
 
@@ -592,43 +578,22 @@ def test_packed_match_kernel_compiles_for_sm90(dtype, tma, src_packed):
     for 16-bit metrics with one MMA group left in flight across iterations; TMA loads (UTMALDG) for the packed
     operands, cp.async (LDGSTS) only for gathered sources. float32 (FMA dots) loads by pointer: its TMA variant
     spills, which is why the launcher never picks it."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    pytest.importorskip("triton.backends.nvidia")
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    arg = json.dumps([dtype, tma, src_packed])
-    res = subprocess.run([sys.executable, "-c", _COMPILE_PACKED, arg], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and ("ASTSource" in res.stderr or "cuobjdump" in res.stderr):
-        pytest.skip(f"this Triton cannot compile or disassemble ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    rep = json.loads(res.stdout.strip().splitlines()[-1])
+    rep = aot.run(_COMPILE_PACKED, json.dumps([dtype, tma, src_packed]))
+    ops = rep["ops"]
     assert rep["stack"] == 0 and rep["local"] == 0, rep
-    assert (rep["hgmma"] > 0) == (dtype == "bf16"), rep
+    assert (ops.get("HGMMA", 0) > 0) == (dtype == "bf16"), rep
     if dtype == "bf16":
         assert rep["wait1"], "every MMA is waited for at once: the K loop does not overlap loads with MMAs"
-    assert (rep["utmaldg"] > 0) == tma, rep
-    assert (rep["ldgsts"] > 0) == (not (tma and src_packed)), rep
+    assert (ops.get("UTMALDG", 0) > 0) == tma, rep
+    assert (ops.get("LDGSTS", 0) > 0) == (not (tma and src_packed)), rep
 
 
 _PACKED_KEYS_SCRIPT = r"""
 import json
 import torch
-from triton.backends.compiler import GPUTarget
-from triton.compiler import make_backend
-from triton.runtime.jit import compute_cache_key, create_function_from_signature
+from aot import launch_key as key
 from spark3r_kernels.plan import merge_layout
 from spark3r_kernels.triton import matching as M
-
-backend = make_backend(GPUTarget("cuda", 90, 64))
-
-
-def key(fn, args, kwargs):
-    binder = create_function_from_signature(fn.signature, fn.params, backend)
-    _, specialization, options = binder(*args, **kwargs)
-    return str(compute_cache_key({}, specialization, options))
 
 
 def keys(S, P=1374, H=16, D=64, budget=0.01, src_packed=False):
@@ -656,17 +621,7 @@ def test_packed_compile_keys_do_not_depend_on_frames():
     """Cold start: a video of a new length must not compile the packed path again. Triton's binder computes the
     compiled-kernel cache key of every launch (every chunk) for several frame counts (sm_90, no GPU): one key per
     kernel, the same for every chunk and every S."""
-    import json
-    import os
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    res = subprocess.run([sys.executable, "-c", _PACKED_KEYS_SCRIPT], env=env, capture_output=True, text=True)
-    if res.returncode != 0 and "make_backend" in res.stderr:
-        pytest.skip(f"this Triton cannot bind launches ahead of time: {res.stderr[-300:]}")
-    assert res.returncode == 0, res.stderr[-3000:]
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out = aot.run(_PACKED_KEYS_SCRIPT)
     for name, runs in out.items():
         kernels = {k for r in runs for k in r}
         assert kernels == {"_prep_kernel", "_match_packed_kernel", "_decode_kernel"}, (name, kernels)

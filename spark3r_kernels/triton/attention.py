@@ -50,6 +50,13 @@ _TINY_SCALE = 2.0**-126
 
 # ----------------------------------------------------------------------------- kernel
 @triton.jit
+def _batch_head(H):
+    """``(b*H + h, b, h)`` of a program on grid axis 1; ``b``, ``h`` int64 for the row offsets."""
+    bh = tl.program_id(1)
+    return bh, (bh // H).to(tl.int64), (bh % H).to(tl.int64)
+
+
+@triton.jit
 def _load_kv_tile(desc, base, stride_n, frame, j0, offs_n, offs_d, P: tl.constexpr, USE_TMA: tl.constexpr):
     """The (BLOCK_N, D) tile of rows ``j0 ..`` of ``frame``; rows at or past the frame's end read as 0."""
     if USE_TMA:
@@ -116,9 +123,7 @@ def _frame_stride_fwd(
     EXP2_FMA_PERIOD: tl.constexpr,
 ):
     pid_m = tl.program_id(0)
-    bh = tl.program_id(1)
-    b = (bh // H).to(tl.int64)
-    h = (bh % H).to(tl.int64)
+    bh, b, h = _batch_head(H)
     q_base = Q + b * stride_qb + h * stride_qh
     k_base = K + b * stride_kb + h * stride_kh
     v_base = V + b * stride_vb + h * stride_vh
@@ -302,6 +307,17 @@ def _last_dim_contiguous(x: torch.Tensor) -> torch.Tensor:
     return x if x.stride(-1) == 1 or x.shape[-1] == 1 else x.contiguous()
 
 
+def _on_device(x: torch.Tensor):
+    # Triton launches on the current device (and the TMA scratch is allocated there): make it x's device.
+    return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
+
+
+def dot_precision(dtype: torch.dtype) -> str:
+    """``input_precision`` of the dots: 3xTF32 for float32 (error close to fp32's; the interpreter's NumPy dots
+    are plain fp32 whatever it says), ignored for half inputs."""
+    return "tf32x3" if dtype == torch.float32 else "tf32"
+
+
 def _launch_args(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -353,7 +369,7 @@ def _launch_args(
         "BLOCK_M": config["BLOCK_M"],
         "BLOCK_N": config["BLOCK_N"],
         "USE_TMA": bool(use_tma),
-        "DOT_PRECISION": "tf32x3" if q.dtype == torch.float32 else "tf32",
+        "DOT_PRECISION": dot_precision(q.dtype),
         "RETURN_LSE": lse is not None,
         "EXP2_FMA_PERIOD": config.get("exp2_fma_period", 0),
         "num_warps": config["num_warps"],
@@ -363,48 +379,6 @@ def _launch_args(
         kwargs["maxnreg"] = config["maxnreg"]
     grid = (triton.cdiv(Lq, config["BLOCK_M"]), B * H)
     return grid, args, kwargs
-
-
-def _launch(
-    q: torch.Tensor,
-    k: torch.Tensor,
-    v: torch.Tensor,
-    *,
-    num_frames: int,
-    r_kv: int,
-    scale: float,
-    return_lse: bool = False,
-    out: torch.Tensor | None = None,
-    config: dict | None = None,
-    use_tma: bool | None = None,
-):
-    """:func:`frame_stride_attention` with the tile config and the load path given explicitly (tests, benches)."""
-    B, H, Lq, D = q.shape
-    assert D in SUPPORTED_HEAD_DIMS and B * H <= MAX_BATCH_HEADS, (D, B * H)
-    assert num_frames >= 1 and r_kv >= 1 and k.shape[2] % num_frames == 0 and k.shape[2] > 0, (k.shape, num_frames)
-    if out is None:
-        out = torch.empty((B, H, Lq, D), dtype=q.dtype, device=q.device)
-    elif out.shape != (B, H, Lq, D) or out.dtype != q.dtype or out.device != q.device or out.stride(-1) != 1:
-        raise ValueError(
-            f"out must be a (B, H, Lq, D) = {(B, H, Lq, D)} tensor of q's dtype {q.dtype} on {q.device} with "
-            f"stride(-1) == 1, got {tuple(out.shape)}, {out.dtype}, {out.device}, strides {out.stride()}"
-        )
-    lse = torch.empty((B, H, Lq), dtype=torch.float32, device=q.device) if return_lse else None
-    if Lq > 0 and B * H > 0:
-        q, k, v = _last_dim_contiguous(q), _last_dim_contiguous(k), _last_dim_contiguous(v)
-        if use_tma is None:
-            use_tma = _tma_available(q.device) and _tma_ok(q, k, v, out)
-        if config is None:
-            config = _default_config(q, use_tma)
-        if use_tma and q.is_cuda:
-            _ensure_allocator()
-        grid, args, kwargs = _launch_args(
-            q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, scale=scale, config=config, use_tma=use_tma
-        )
-        # Triton launches on the current device and the TMA scratch is allocated there: make it q's device.
-        with torch.cuda.device(q.device) if q.is_cuda else contextlib.nullcontext():
-            _frame_stride_fwd[grid](*args, **kwargs)
-    return (out, lse) if return_lse else out
 
 
 @torch.no_grad()
@@ -418,6 +392,8 @@ def frame_stride_attention(
     scale: float,
     return_lse: bool = False,
     out: torch.Tensor | None = None,
+    config: dict | None = None,
+    use_tma: bool | None = None,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Attention of ``q`` over the kept frames (``f % r_kv == 0``) of the full ``k``, ``v``, fused.
 
@@ -442,6 +418,9 @@ def frame_stride_attention(
         Also return the natural-log log-sum-exp of each row's scaled scores (what a flash backward needs).
     out : (B, H, Lq, D) tensor, optional
         Written in place (q's dtype, ``stride(-1) == 1``) and returned.
+    config, use_tma : optional
+        Tests and benchmarks only: a tile config (:func:`tile_config`'s keys) and the K/V load path (tensor
+        descriptors or pointers) instead of the defaults for the inputs.
 
     Returns
     -------
@@ -458,4 +437,28 @@ def frame_stride_attention(
     tuning); ``P`` is a compile-time constant, so the first call at a new resolution compiles once and a new
     frame count compiles nothing. No autograd here: spark3r_kernels.ops registers the backward.
     """
-    return _launch(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale, return_lse=return_lse, out=out)
+    B, H, Lq, D = q.shape
+    assert D in SUPPORTED_HEAD_DIMS and B * H <= MAX_BATCH_HEADS, (D, B * H)
+    assert num_frames >= 1 and r_kv >= 1 and k.shape[2] % num_frames == 0 and k.shape[2] > 0, (k.shape, num_frames)
+    if out is None:
+        out = torch.empty((B, H, Lq, D), dtype=q.dtype, device=q.device)
+    elif out.shape != (B, H, Lq, D) or out.dtype != q.dtype or out.device != q.device or out.stride(-1) != 1:
+        raise ValueError(
+            f"out must be a (B, H, Lq, D) = {(B, H, Lq, D)} tensor of q's dtype {q.dtype} on {q.device} with "
+            f"stride(-1) == 1, got {tuple(out.shape)}, {out.dtype}, {out.device}, strides {out.stride()}"
+        )
+    lse = torch.empty((B, H, Lq), dtype=torch.float32, device=q.device) if return_lse else None
+    if Lq > 0 and B * H > 0:
+        q, k, v = _last_dim_contiguous(q), _last_dim_contiguous(k), _last_dim_contiguous(v)
+        if use_tma is None:
+            use_tma = _tma_available(q.device) and _tma_ok(q, k, v, out)
+        if config is None:
+            config = _default_config(q, use_tma)
+        if use_tma and q.is_cuda:
+            _ensure_allocator()
+        grid, args, kwargs = _launch_args(
+            q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, scale=scale, config=config, use_tma=use_tma
+        )
+        with _on_device(q):
+            _frame_stride_fwd[grid](*args, **kwargs)
+    return (out, lse) if return_lse else out
