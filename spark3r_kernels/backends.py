@@ -52,7 +52,7 @@ OPS = ("plan", "merge", "unmerge", "attention")
 # Keep in step with bench/RESULTS.md. A "cuda" entry falls back to "triton" where the extension can neither
 # load nor be built (no nvcc / ninja), and any entry to the next backend that can run the inputs.
 AUTO_CUDA_BACKEND: dict[int | None, dict[str, str]] = {
-    9: {"attention": "triton", "plan": "cuda", "merge": "triton", "unmerge": "triton"},
+    9: {"attention": "triton", "plan": "triton", "merge": "triton", "unmerge": "triton"},
     None: {"attention": "triton", "plan": "triton", "merge": "triton", "unmerge": "triton"},
 }
 

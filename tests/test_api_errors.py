@@ -143,21 +143,23 @@ def test_environment_override(monkeypatch):
     sk.asym_sdpa(Q, K, V, num_frames=4)  # explicit and valid: works
 
 
-def test_fused_backend_takes_grad():
+def test_fused_backend_takes_grad(device):
     pytest.importorskip("triton")
-    q, k, v = (t.requires_grad_() for t in qkv(D=32))
+    q, k, v = (t.to(device).requires_grad_() for t in qkv(D=32))
     out = sk.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, backend="triton")  # the interpreter on CPU
     out.sum().backward()
     assert q.grad is not None and k.grad is not None and v.grad is not None
-    with pytest.raises(ValueError, match="backend='cuda' needs CUDA tensors"):
-        sk.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, backend="cuda")
+    if device.type == "cpu":
+        with pytest.raises(ValueError, match="backend='cuda' needs CUDA tensors"):
+            sk.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, backend="cuda")
 
 
-def test_float64_runs_the_reference_and_fused_backends_refuse_it():
-    q, k, v = (t.double() for t in (Q, K, V))
+def test_float64_runs_the_reference_and_fused_backends_refuse_it(device):
+    q, k, v = (t.double().to(device) for t in (Q, K, V))
     out = sk.asym_sdpa(q, k, v, num_frames=4, r_q=2, r_kv=2)  # "auto": the reference
     assert out.dtype == torch.float64
-    torch.testing.assert_close(out.float(), sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, r_kv=2))
+    want = sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, r_kv=2, backend="torch")
+    torch.testing.assert_close(out.float().cpu(), want, atol=1e-5, rtol=1e-5)
     text = r"backend='triton' runs {} in float32, float16 or bfloat16, got torch.float64; use backend='torch'"
     with pytest.raises(TypeError, match=text.format("attention")):
         sk.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, backend="triton")
@@ -229,6 +231,10 @@ def test_bad_group_size_and_special():
 def test_auto_table_per_arch_and_cuda_fallback(monkeypatch, capability, loadable, want):
     from spark3r_kernels import backends
 
+    # The shipped table picks Triton everywhere (its packed matching beats the CUDA wgmma one on Hopper); a
+    # "cuda" entry, as here, must fall back to Triton where the extension cannot load.
+    assert all(b == "triton" for row in backends.AUTO_CUDA_BACKEND.values() for b in row.values())
+    monkeypatch.setitem(backends.AUTO_CUDA_BACKEND, 9, {**backends.AUTO_CUDA_BACKEND[9], "plan": "cuda"})
     monkeypatch.delenv("SPARK3R_BACKEND", raising=False)
     monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
     monkeypatch.setattr(backends, "_cuda_loadable", lambda: loadable)

@@ -25,7 +25,9 @@ PLAN_ARGS = (S, P, *HW, SPECIAL, 2, 4, True, 0)  # the LayoutKey: S, P, grid h, 
 
 
 def qkv(B=2, H=2, D=8, dtype=torch.float32, seed=0):
-    return video_like_qkv(B, H, S, P, D, dtype=dtype, seed=seed)
+    # On a GPU machine the same tests run the Triton backend on CUDA tensors (the interpreter only runs on CPU).
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    return video_like_qkv(B, H, S, P, D, dtype=dtype, seed=seed, device=device)
 
 
 def test_operators_are_registered_under_spark3r():

@@ -14,6 +14,7 @@ import json
 import aot
 import pytest
 import torch
+import torch.nn.attention
 from helpers import assert_within_2x, poison_like
 
 import spark3r_kernels as sk
@@ -41,6 +42,9 @@ def _check(q, k, v, *, num_frames, r_kv, scale=None, what="output", **launch):
     assert got is out
     hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=num_frames, r_kv=r_kv, scale=s)
     lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
+    if not torch.isfinite(lo).all():  # PyTorch's fused fp16 SDPA kernels give NaN for some negative scales
+        with torch.nn.attention.sdpa_kernel(torch.nn.attention.SDPBackend.MATH):
+            lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
     assert_within_2x(out, hi, lo, what)
     return out
 
@@ -434,7 +438,6 @@ _SM90_CASES = [
     {"dtype": "bf16", "D": 128, "USE_TMA": True, "lse": False},
     {"dtype": "bf16", "D": 128, "USE_TMA": False, "lse": False},
     {"dtype": "fp32", "D": 64, "USE_TMA": True, "lse": False},
-    {"dtype": "fp32", "D": 128, "USE_TMA": True, "lse": False},
     {"dtype": "fp32", "D": 128, "USE_TMA": False, "lse": False},
     # The exp2-on-FMA candidates of the bf16 D = 64 default must fit its 128-register cap too.
     {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": False, "exp2_fma_period": 2},

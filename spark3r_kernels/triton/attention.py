@@ -288,7 +288,11 @@ def _ensure_allocator() -> None:
 
 
 def _tma_ok(*tensors: torch.Tensor) -> bool:
-    """TMA needs 16-byte aligned bases and 16-byte multiples for every stride but the last (which is 1)."""
+    """TMA needs 16-byte aligned bases and 16-byte multiples for every stride but the last (which is 1). Rows
+    of more than 256 bytes (fp32 at D = 128) take the pointer path: their tensor-descriptor loads fault on
+    sm_90 with this Triton, while 256-byte rows (bf16 at D = 128, fp32 at D = 64) run correctly."""
+    if tensors and tensors[0].shape[-1] * tensors[0].element_size() > 256:
+        return False
     for t in tensors:
         es = t.element_size()
         if t.data_ptr() % 16 or any((s * es) % 16 for s in t.stride()[:-1]):
@@ -454,7 +458,7 @@ def frame_stride_attention(
             use_tma = _tma_available(q.device) and _tma_ok(q, k, v, out)
         if config is None:
             config = _default_config(q, use_tma)
-        if use_tma and q.is_cuda:
+        if q.is_cuda:
             _ensure_allocator()
         grid, args, kwargs = _launch_args(
             q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, scale=scale, config=config, use_tma=use_tma
