@@ -111,7 +111,18 @@ def plan_merge(
     and no gradient flows through the matching. A token whose metric row is not finite keeps a row of its own and
     its group is planned without it, so ``num_rows`` is the largest row count over the batch.
     """
-    p, x = plan_problem(**locals())  # every argument, by name
+    # Arguments by name, not **locals(): Dynamo in torch 2.11 cannot trace locals(), and fullgraph must hold.
+    p, x = plan_problem(
+        metric_or_q,
+        num_frames=num_frames,
+        r_q=r_q,
+        patch_hw=patch_hw,
+        num_special=num_special,
+        group_size=group_size,
+        protect_first_frame=protect_first_frame,
+        backend=backend,
+        frame_offset=frame_offset,
+    )
     return _plan(p, x)
 
 
@@ -250,5 +261,26 @@ def asym_sdpa(
     in ``q`` reaches no more outputs than in SDPA. Empty inputs (``B``, ``H``, ``N`` or ``D`` zero) give SDPA's result.
     Traceable by ``torch.compile(fullgraph=True)``: each step is a ``spark3r::`` operator.
     """
-    p, q, k, v, metric = asym_problem(**locals())  # every argument, by name
+    p, q, k, v, metric = asym_problem(
+        q,
+        k,
+        v,
+        num_frames=num_frames,
+        patch_hw=patch_hw,
+        num_special=num_special,
+        r_q=r_q,
+        r_kv=r_kv,
+        preset=preset,
+        layer=layer,
+        multiplier=multiplier,
+        group_size=group_size,
+        protect_first_frame=protect_first_frame,
+        metric=metric,
+        scale=scale,
+        backend=backend,
+        attn_mask=attn_mask,
+        dropout_p=dropout_p,
+        is_causal=is_causal,
+        enable_gqa=enable_gqa,
+    )  # by name, not **locals(): see plan_merge
     return run_asym(p, q, k, v, metric)

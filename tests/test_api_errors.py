@@ -317,8 +317,8 @@ def test_metric_without_channels_is_an_error():
         sk.plan_merge(torch.randn(1, 56, 0), num_frames=4, r_q=2)
 
 
-def test_fused_backends_refuse_what_their_kernels_do_not_run():
+def test_fused_backends_refuse_what_their_kernels_do_not_run(device):
     with pytest.raises(ValueError, match=r"backend='triton' runs attention for head dims \(32, 64, 128\), got D=8"):
-        sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, backend="triton")
+        sk.asym_sdpa(Q.to(device), K.to(device), V.to(device), num_frames=4, r_q=2, backend="triton")
     # auto on CPU is the reference, whatever the head dim
     sk.asym_sdpa(Q, K, V, num_frames=4, r_q=2, backend="auto")
