@@ -297,12 +297,9 @@ def main() -> None:
         parity_vggt()
         parity_small()
         print(f"[parity] done at {time.time() - T_START:.0f}s")
-    # Exponentials on the FMA units for every n-th key tile, beside the table's default (bf16, D = 64, Hopper).
-    base = tfa.tile_config(D, torch.bfloat16, 90)
-    d64 = [(f"exp2 on FMA every {n} tiles", {"config": {**base, "exp2_fma_period": n}}) for n in (2, 3, 4)]
     for S, r_q, r_kv in ((200, 2, 5), (1000, 4, 25), (1000, 4, 75)):
         if not out_of_time(f"S={S} r_kv={r_kv}"):
-            time_shape(S, r_q, r_kv, candidates=[] if CPU else d64)
+            time_shape(S, r_q, r_kv)
     d128 = [
         ("tile candidate 128x64 w8 s2", {"config": tfa._cfg(128, 64, 8, 2)}),
         ("tile candidate 128x128 w8 s3", {"config": tfa._cfg(128, 128, 8, 3)}),

@@ -161,26 +161,6 @@ def test_non_finite_in_pruned_frame_never_reaches_the_output(device, dtype, valu
     assert_within_2x(out, hi, ref.frame_stride_attention(q, k, v, num_frames=2, r_kv=2), "pruned frame NaN/Inf")
 
 
-@pytest.mark.parametrize("use_tma", [True, False], ids=["tma", "pointers"])
-@pytest.mark.parametrize("period", [1, 2, 3])
-def test_exp2_on_fma_tiles_within_2x(device, period, use_tma):
-    # fp16 only: the cubic's 7.5e-5 relative error is far below fp16/bf16 rounding of the probabilities, not
-    # below fp32's, so 16-bit configs alone may use it. P = 45 puts a short tail tile (masked columns) in
-    # every frame, and with period 2 or 3 some tails fall on the FMA tiles; a NaN in the pruned frame 1's
-    # first rows (read by frame 0's tail tile) must still never reach the output.
-    B, H, S, P, D = 2, 2, 5, 45, 32
-    q, k, v = _qkv(B, H, S, P, D, torch.float16, device, seed=period)
-    config = {**tfa._default_config(q, use_tma), "exp2_fma_period": period}
-    out = _check(q[:, :, 5:60], k, v, num_frames=S, r_kv=2, what=f"exp2 on FMA every {period}", config=config,
-                 use_tma=use_tma)  # fmt: skip
-    k_bad = k.clone()
-    k_bad[:, :, P : P + 3] = float("nan")
-    again = tfa.frame_stride_attention(
-        q[:, :, 5:60], k_bad, v, num_frames=S, r_kv=2, scale=D**-0.5, config=config, use_tma=use_tma
-    )
-    assert torch.equal(again, out)
-
-
 def test_nan_in_a_kept_frame_reaches_the_outputs_as_in_sdpa(device):
     q, k, v = _qkv(1, 1, 2, 21, 32, torch.float32, device, seed=4)
     k = k.clone()
@@ -408,7 +388,6 @@ for case in json.loads(sys.argv[1]):
     dt = case["dtype"]
     cfg = A.tile_config(case["D"], {"bf16": A.torch.bfloat16, "fp16": A.torch.float16, "fp32": A.torch.float32}[dt],
                         90, tma=case["USE_TMA"])
-    cfg["exp2_fma_period"] = case.get("exp2_fma_period", cfg["exp2_fma_period"])
     sig = {n: "*" + dt for n in ("Q", "K", "V", "Out")}
     sig["Lse"] = "*fp32" if case["lse"] else "constexpr"
     for n in ("qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "ob", "oh", "om"):
@@ -416,7 +395,7 @@ for case in json.loads(sys.argv[1]):
     sig.update(H="i32", LQ="i32", S="i32", NUM_KEPT="i32", R_KV="i32", QK_SCALE="fp32")
     const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=case["USE_TMA"],
                  DOT_PRECISION=A.dot_precision(A.torch.float32 if dt == "fp32" else A.torch.float16),
-                 RETURN_LSE=case["lse"], EXP2_FMA_PERIOD=cfg["exp2_fma_period"])
+                 RETURN_LSE=case["lse"])
     if not case["lse"]:
         const["Lse"] = None
     sig.update({k: "constexpr" for k in const})
@@ -439,9 +418,6 @@ _SM90_CASES = [
     {"dtype": "bf16", "D": 128, "USE_TMA": False, "lse": False},
     {"dtype": "fp32", "D": 64, "USE_TMA": True, "lse": False},
     {"dtype": "fp32", "D": 128, "USE_TMA": False, "lse": False},
-    # The exp2-on-FMA candidates of the bf16 D = 64 default must fit its 128-register cap too.
-    {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": False, "exp2_fma_period": 2},
-    {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": True, "exp2_fma_period": 3},
 ]
 
 

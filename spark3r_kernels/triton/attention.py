@@ -69,23 +69,6 @@ def _load_kv_tile(desc, base, stride_n, frame, j0, offs_n, offs_d, P: tl.constex
     return x
 
 
-@triton.jit
-def _exp2_on_fma(x):
-    """``exp2(x)`` for ``x <= 0`` on the FMA units instead of the exp2 (MUFU) unit: ``2^round(x)`` goes into the
-    exponent bits, a cubic gives ``2^f`` for ``f = x - round(x)`` in [-0.5, 0.5] (relative error 7.5e-5, well
-    under the rounding of the probabilities to fp16/bf16 for the ``P @ V`` dot). ``x`` is clamped at -126 so
-    that the exponent never underflows (the result there is below 2^-125, i.e. nothing next to the row's 1);
-    NaN stays NaN."""
-    x = tl.maximum(x, -126.0, propagate_nan=tl.PropagateNan.ALL)
-    shifted = x + 12582912.0  # 1.5 * 2^23: the sum's low mantissa bits hold round(x)
-    f = x - (shifted - 12582912.0)
-    p = f * 0.055170862 + 0.24260915
-    p = p * f + 0.69326094
-    p = p * f + 0.9999282
-    bits = p.to(tl.int32, bitcast=True) + (shifted.to(tl.int32, bitcast=True) << 23)
-    return bits.to(tl.float32, bitcast=True)
-
-
 # Nothing that changes with the frame count is specialized on: not the run-time scalars (their divisibility by
 # 16 or equality to 1), nor the type of the batch strides (typed int64: they pass 2^31 from ~500 frames).
 @triton.jit(do_not_specialize=["LQ", "S", "NUM_KEPT", "R_KV"])
@@ -120,7 +103,6 @@ def _frame_stride_fwd(
     USE_TMA: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
     RETURN_LSE: tl.constexpr,
-    EXP2_FMA_PERIOD: tl.constexpr,
 ):
     pid_m = tl.program_id(0)
     bh, b, h = _batch_head(H)
@@ -172,14 +154,7 @@ def _frame_stride_fwd(
             qk = tl.where((j0 + offs_n < P)[None, :], qk, float("-inf"))
         # Every tile has an in-frame column (j0 < P), so m_ij is finite and exp2(m_i - m_ij) never sees inf - inf.
         m_ij = tl.maximum(m_i, tl.max(qk, 1) * qk_scale)
-        if EXP2_FMA_PERIOD > 0 and t % EXP2_FMA_PERIOD == EXP2_FMA_PERIOD - 1:
-            # Every EXP2_FMA_PERIOD-th tile exponentiates on the FMA units: at D <= 64 the exp2 unit is as busy as
-            # the tensor cores, while the FMA units have room (the warps of an SM are at different tiles).
-            p = _exp2_on_fma(qk * qk_scale - m_ij[:, None])
-            if j0 + BLOCK_N > P:
-                p = tl.where((j0 + offs_n < P)[None, :], p, 0.0)
-        else:
-            p = tl.math.exp2(qk * qk_scale - m_ij[:, None])
+        p = tl.math.exp2(qk * qk_scale - m_ij[:, None])
         alpha = tl.math.exp2(m_i - m_ij)
         l_i = l_i * alpha + tl.sum(p, 1)
         acc = acc * alpha[:, None]
@@ -225,8 +200,8 @@ def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = Tru
     registers and would spill under the cap, so that path runs one program per SM. D = 128 doubles the
     accumulator, which no longer fits 128 registers: 128x128 uncapped (168 registers with TMA). Ampere/Ada
     (mma.sync, cp.async): 128x64 with 8 warps fits every head dim. fp32 splits each operand into a high and
-    a low TF32 part (three dots): about three times the operand registers, so small tiles; at D = 128 only
-    16-key tiles (wgmma, TMA) or 16-query tiles (mma.sync) avoid spills.
+    a low TF32 part (three dots): about three times the operand registers, so small tiles; at D = 128 (512-byte
+    rows, which take pointer loads) only 16-query tiles (mma.sync) avoid spills.
     """
     if dtype in (torch.float16, torch.bfloat16):
         if arch < 90:
@@ -236,20 +211,11 @@ def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = Tru
         return _cfg(128, 128, 8, 2)
     if head_dim <= 64:
         return _cfg(64, 32, 4, 2) if arch >= 90 else _cfg(32, 32, 4, 2)
-    return _cfg(64, 16, 8, 2) if arch >= 90 and tma else _cfg(16, 32, 4, 2)
+    return _cfg(16, 32, 4, 2)  # D = 128: 512-byte fp32 rows always take pointer loads (see _tma_ok)
 
 
-def _cfg(
-    block_m: int, block_n: int, warps: int, stages: int, maxnreg: int | None = None, exp2_fma_period: int = 0
-) -> dict:
-    return {
-        "BLOCK_M": block_m,
-        "BLOCK_N": block_n,
-        "num_warps": warps,
-        "num_stages": stages,
-        "maxnreg": maxnreg,
-        "exp2_fma_period": exp2_fma_period,
-    }
+def _cfg(block_m: int, block_n: int, warps: int, stages: int, maxnreg: int | None = None) -> dict:
+    return {"BLOCK_M": block_m, "BLOCK_N": block_n, "num_warps": warps, "num_stages": stages, "maxnreg": maxnreg}
 
 
 def _interpreter_tiles(config: dict) -> dict:
@@ -375,7 +341,6 @@ def _launch_args(
         "USE_TMA": bool(use_tma),
         "DOT_PRECISION": dot_precision(q.dtype),
         "RETURN_LSE": lse is not None,
-        "EXP2_FMA_PERIOD": config.get("exp2_fma_period", 0),
         "num_warps": config["num_warps"],
         "num_stages": config["num_stages"],
     }
