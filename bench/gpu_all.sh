@@ -15,8 +15,8 @@
 #   kernels    bench/gpu_attention.py, gpu_matching.py, gpu_cuda.py (opt-in: per-kernel scripts)
 #   backward   bench/gpu_backward.py (opt-in: training parity, timing against cuDNN's backward, memory)
 #   profile    bench/gpu_layer_profile.py (opt-in: one DA3-Giant global layer at 1,000 frames, stage by stage)
-# Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (240),
-# CUDA_TESTS_TIMEOUT (150), TABLE_TIMEOUT (200), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
+# Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
+# CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
 # PROFILE_TIMEOUT (240). Each stage gets
 # the smaller of its own limit and what is left of BUDGET. With pytest-xdist, PYTEST_WORKERS processes run the
 # tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
@@ -105,7 +105,7 @@ if want build; then
 fi
 
 if want tests; then
-  run_stage tests "${TESTS_TIMEOUT:-240}" "$OUT/pytest_tests.log" \
+  run_stage tests "${TESTS_TIMEOUT:-390}" "$OUT/pytest_tests.log" \
     "${PYTEST[@]}" tests --ignore=tests/test_cuda_backend.py
 fi
 
@@ -119,7 +119,7 @@ if [[ -n $build_pid ]]; then
 fi
 
 if want cudatests; then
-  SPARK3R_SKIP_CSRC_COMPILE=1 run_stage cudatests "${CUDA_TESTS_TIMEOUT:-150}" "$OUT/pytest_cuda.log" \
+  SPARK3R_SKIP_CSRC_COMPILE=1 run_stage cudatests "${CUDA_TESTS_TIMEOUT:-80}" "$OUT/pytest_cuda.log" \
     "${PYTEST[@]}" tests/test_cuda_backend.py
 fi
 
@@ -132,7 +132,7 @@ if want table; then
     backends="triton cuda"
   fi
   # The CSV goes to $OUT, the PNG stays in $WORK: only 8 files come back.
-  run_stage table "${TABLE_TIMEOUT:-200}" "$OUT/table.log" \
+  run_stage table "${TABLE_TIMEOUT:-90}" "$OUT/table.log" \
     python -m spark3r_kernels bench --backends $backends --dense-frames 100 200 --out "$WORK/table"
   [[ -f $WORK/table/results.csv ]] && cp "$WORK/table/results.csv" "$OUT/results.csv"
 fi
