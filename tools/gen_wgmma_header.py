@@ -30,41 +30,51 @@ def _accumulator_operands(n: int) -> tuple[int, str, str]:
     return acc, regs, outs
 
 
-def specialization(n: int, ctype: str, ptx: str) -> str:
+def _macro(lines: str) -> str:
+    """Continue every line of a macro body with a backslash (aligned), the last one excepted."""
+    rows = lines.rstrip("\n").split("\n")
+    width = max(len(r) for r in rows) + 1
+    return "\n".join(r.ljust(width) + "\\" for r in rows[:-1]) + "\n" + rows[-1] + "\n"
+
+
+def rs_macro(n: int) -> str:
+    """``SPARK3R_WGMMA_RS_<n>(CTYPE, PTX)``: the m64n<n>k16 specialization with A in registers; the element
+    type is a macro argument because the asm template must be one string literal (``PTX`` is pasted in)."""
     acc, regs, outs = _accumulator_operands(n)
-    return f"""template <>
-struct WgmmaRS<{n}, {ctype}> {{
+    return _macro(f"""#define SPARK3R_WGMMA_RS_{n}(CTYPE, PTX)
+template <>
+struct WgmmaRS<{n}, CTYPE> {{
   template <int TRANS_B>
   static __device__ __forceinline__ void run(float (&d)[{acc}], const uint32_t (&a)[4], uint64_t desc_b, int scale_d) {{
     asm volatile(
       "{{\\n.reg .pred p;\\nsetp.ne.b32 p, %{acc + 5}, 0;\\n"
-      "wgmma.mma_async.sync.aligned.m64n{n}k16.f32.{ptx}.{ptx} {{"
+      "wgmma.mma_async.sync.aligned.m64n{n}k16.f32." PTX "." PTX " {{"
 {regs}
       "}}, {{%{acc}, %{acc + 1}, %{acc + 2}, %{acc + 3}}}, %{acc + 4}, p, 1, 1, %{acc + 6};\\n}}\\n"
       :
 {outs}
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(desc_b), "r"(scale_d), "n"(TRANS_B));
   }}
-}};
-"""
+}};""")
 
 
-def ss_specialization(n: int, ctype: str, ptx: str) -> str:
+def ss_macro(n: int) -> str:
+    """``SPARK3R_WGMMA_SS_<n>(CTYPE, PTX)``: the m64n<n>k16 specialization with both operands in shared memory."""
     acc, regs, outs = _accumulator_operands(n)
-    return f"""template <>
-struct WgmmaSS<{n}, {ctype}> {{
+    return _macro(f"""#define SPARK3R_WGMMA_SS_{n}(CTYPE, PTX)
+template <>
+struct WgmmaSS<{n}, CTYPE> {{
   static __device__ __forceinline__ void run(float (&d)[{acc}], uint64_t desc_a, uint64_t desc_b, int scale_d) {{
     asm volatile(
       "{{\\n.reg .pred p;\\nsetp.ne.b32 p, %{acc + 2}, 0;\\n"
-      "wgmma.mma_async.sync.aligned.m64n{n}k16.f32.{ptx}.{ptx} {{"
+      "wgmma.mma_async.sync.aligned.m64n{n}k16.f32." PTX "." PTX " {{"
 {regs}
       "}}, %{acc}, %{acc + 1}, p, 1, 1, 0, 0;\\n}}\\n"
       :
 {outs}
       : "l"(desc_a), "l"(desc_b), "r"(scale_d));
   }}
-}};
-"""
+}};""")
 
 
 def header() -> str:
@@ -91,12 +101,11 @@ def header() -> str:
         "",
         "#if defined(__CUDA_ARCH_FEAT_SM90_ALL)",
     ]
-    for n in RS_SHAPES:
-        for ctype, ptx in TYPES:
-            parts.append(specialization(n, ctype, ptx))
-    for n in SS_SHAPES:
-        for ctype, ptx in TYPES:
-            parts.append(ss_specialization(n, ctype, ptx))
+    for kind, make, shapes in (("RS", rs_macro, RS_SHAPES), ("SS", ss_macro, SS_SHAPES)):
+        for n in shapes:
+            parts.append(make(n))
+            parts += [f'SPARK3R_WGMMA_{kind}_{n}({ctype}, "{ptx}")' for ctype, ptx in TYPES]
+            parts += [f"#undef SPARK3R_WGMMA_{kind}_{n}", ""]
     parts += ["#endif  // __CUDA_ARCH_FEAT_SM90_ALL", "", "}  // namespace spark3r", ""]
     return "\n".join(parts)
 
