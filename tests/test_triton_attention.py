@@ -140,6 +140,13 @@ def test_default_path_is_tensor_descriptors_when_aligned(device):
     _check(q, odd.copy_(k), v, num_frames=2, r_kv=1)
 
 
+def test_rows_over_256_bytes_take_pointer_loads(device):
+    # fp32 at D = 128 (512-byte rows) faults through tensor descriptors on sm_90; 256-byte rows do not.
+    for dtype, D, tma in ((torch.float32, 128, False), (torch.bfloat16, 128, True), (torch.float32, 64, True)):
+        x = torch.empty(1, 1, 8, D, dtype=dtype, device=device)
+        assert tfa._tma_ok(x, x, x) is tma, (dtype, D)
+
+
 # ----------------------------------------------------------------------------- non-finite values, precision
 @pytest.mark.parametrize("use_tma", [True, False], ids=["tma", "pointers"])
 @pytest.mark.parametrize("where", ["k", "v"])
