@@ -64,7 +64,8 @@ run_stage() {
   fi
   stamp "$name (limit ${lim}s): $*"
   start=$(date +%s)
-  timeout --kill-after=10 "$lim" "$@" >"$log" 2>&1
+  # SIGINT first: pytest then still prints its failures (with tracebacks) and summary before it stops.
+  timeout --signal=INT --kill-after=20 "$lim" "$@" >"$log" 2>&1
   rc=$?
   tail -n 15 "$log"
   case $rc in
@@ -91,7 +92,7 @@ if [[ -d .whl ]] && compgen -G ".whl/*.whl" >/dev/null; then
     && export PYTHONPATH="/tmp/site:$PYTHONPATH" && echo "installed $(ls .whl/*.whl | wc -l) wheels from .whl/"
 fi
 
-PYTEST=(python -m pytest -v -p no:cacheprovider)
+PYTEST=(python -m pytest -v -p no:cacheprovider --tb=short)
 python -c "import xdist" 2>/dev/null && PYTEST+=(-n "${PYTEST_WORKERS:-8}")   # 16 CPU cores compile the kernels
 python -c "import pytest_timeout" 2>/dev/null && PYTEST+=(--timeout "${PYTEST_TEST_TIMEOUT:-180}")
 
