@@ -339,17 +339,25 @@ def match_and_merge(S, P=1374, H=16, D=64):
     q = torch.empty(1, S * P, 3, H, D, dtype=torch.bfloat16, device="meta")[:, :, 0].transpose(1, 2)
     inv = torch.empty(1, S * P, device="meta")
     finite = torch.empty(1, S * P, dtype=torch.bool, device="meta")
+    out = (torch.empty(1, layout.num_sources, device="meta"),
+           torch.empty(1, layout.num_sources, dtype=torch.int64, device="meta"), finite)
+    # The matching's launches, one prep and one match per chunk of groups, then the decode, as on Hopper
+    matching = M._packed_launches(q, layout, out, config=M.packed_match_config(q.dtype, 90), use_tma=True)
+    per_kernel = {}
+    for fn, _, args, kwargs in matching:
+        per_kernel.setdefault(fn.__name__, set()).add(key(fn, args, kwargs))
     scores = torch.zeros(1, layout.num_sources)
     best = layout.dst_index[layout.dst_offsets[layout.src_group]][None].clone()
     plan = plan_from_matches(scores, best, torch.ones(1, S * P, dtype=torch.bool), layout)
     y = torch.empty(1, H, plan.num_rows, D, dtype=q.dtype, device="meta")
     launches = [
         (M._inv_norm_kernel, M._inv_norm_launch(q, inv, finite)),
-        (M._match_kernel, M._match_launch(q, layout, inv, scores, best, M.match_config(q.dtype, 90))),
         (MU._merge_kernel, MU._merge_launch(q, plan, y)),
         (MU._unmerge_kernel, MU._unmerge_launch(y, plan, torch.empty_like(q))),
     ]
-    return [key(fn, args, kwargs) for fn, (_, args, kwargs) in launches]
+    keys = [key(fn, args, kwargs) for fn, (_, args, kwargs) in launches]
+    # every chunk's launch of a kernel must share one key too: the sorted distinct keys of each
+    return keys + [sorted(per_kernel[n]) for n in ("_prep_kernel", "_match_packed_kernel", "_decode_kernel")]
 
 
 frames = [200, 333, 500, 1000, 1001]
@@ -367,14 +375,16 @@ print(json.dumps(res))
 def test_new_frame_count_reuses_the_compiled_kernels():
     """Cold start: a video of a new length (same P, D, dtype) must not compile again. Triton's own binder computes
     the compiled-kernel cache key of each launch for several frame counts (sm_90 target, no GPU): the keys of
-    the attention, matching, inverse-norm, merge and unmerge kernels must not change with S, while a new P
-    (a compile-time constant, one compile per resolution) must."""
+    the attention, inverse-norm, merge, unmerge and matching (prep, match, decode: every chunk's launch) kernels
+    must not change with S, while a new P (a compile-time constant, one compile per resolution) must."""
     keys = aot.run(_COLD_START_SCRIPT)
     for name in ("attention", "attention_pointers_unpacked", "attention_d128_fp16"):
         assert len(set(keys[name])) == 1, f"{name}: the compiled-kernel key changes with the frame count"
     assert keys["other_P"] != keys["attention"][0]
-    for i, kernel in enumerate(("inverse norms", "match", "merge", "unmerge")):
-        assert len({k[i] for k in keys["match_merge"]}) == 1, f"{kernel}: the key changes with the frame count"
+    for i, kernel in enumerate(("inverse norms", "merge", "unmerge", "prep", "match", "decode")):
+        runs = [k[i] if i < 3 else tuple(k[i]) for k in keys["match_merge"]]
+        assert len(set(runs)) == 1, f"{kernel}: the key changes with the frame count"
+        assert i < 3 or len(runs[0]) == 1, f"{kernel}: the chunks of one launch compile different kernels"
 
 
 # ----------------------------------------------------------------------------- compiled path (no GPU needed)

@@ -53,28 +53,22 @@ def _dev(x: torch.Tensor, device) -> torch.Tensor:
     return torch.empty_strided(x.size(), x.stride(), dtype=x.dtype, device=device).copy_(x)
 
 
-# The two Triton paths: "gathered" (sources and destinations gathered by index) and the packed-destination one,
-# as it runs by default and in variants that exercise what the default skips on a CPU: one group per chunk,
-# several destination ranges per group (their atomic key combine), TMA descriptors, packed sources.
+# The launch choices of the one kernel path: as it runs by default, and forced to what the default does on a GPU
+# but not on these small CPU inputs: several groups per chunk and one group per chunk, several destination ranges
+# per group (their atomic key combine), TMA descriptors and pointer loads.
 PATHS = {
-    "gathered": None,
-    "packed": {},
-    "packed_chunks_tma": {"budget": 0.0, "parts": 2, "use_tma": True},
-    "packed_src": {"budget": None, "parts": 3, "src_packed": True, "use_tma": True},
+    "default": {},
+    "chunks_tma": {"budget": 0.0, "parts": 2, "use_tma": True},
+    "one_chunk_ranges": {"budget": 1.0, "parts": 3, "use_tma": False},
 }
 ALL_PATHS = list(PATHS)
-FAST_PATHS = ["gathered", "packed_chunks_tma"]
+FAST_PATHS = ["default", "chunks_tma"]
 
 
-def _run(x: torch.Tensor, layout, path: str, config=None, out=None):
-    if PATHS[path] is None:
-        return tmatch._matches(x, layout, config=config, out=out)
-    return tmatch._matches_packed(x, layout, config=config, out=out, **PATHS[path])
-
-
-def _match(x: torch.Tensor, layout, device, config=None, with_finite=False, path="gathered"):
+def _match(x: torch.Tensor, layout, device, config=None, with_finite=False, path="default"):
     """Run the kernel on ``device`` (CPU: the interpreter) and bring ``(scores, best[, finite])`` back to the CPU."""
-    s, b, f = _run(_dev(x, device), layout_on_device(layout.key, device), path, config=config)
+    lay = layout_on_device(layout.key, device)
+    s, b, f = tmatch._matches(_dev(x, device), lay, config=config, **PATHS[path])
     assert f.shape == (x.shape[0], layout.num_tokens) and f.dtype == torch.bool
     return (s.cpu(), b.cpu(), f.cpu()) if with_finite else (s.cpu(), b.cpu())
 
@@ -174,7 +168,7 @@ def _tied_destinations(layout) -> torch.Tensor:
 
 
 def _every_case_dtype_path(test):
-    """Parametrize ``test`` over every case, dtype and kernel path."""
+    """Parametrize ``test`` over every case, dtype and launch choice."""
     test = pytest.mark.parametrize("path", ALL_PATHS)(test)
     test = pytest.mark.parametrize("dtype", DTYPES)(test)
     return pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])(test)
@@ -260,10 +254,8 @@ def test_ties_go_to_smallest_destination(block_n, path, device):
     assert torch.equal(b, first.expand_as(b))
 
 
-@pytest.mark.parametrize("packed", [False, True], ids=["gathered", "packed"])
-def test_poisoned_outputs_fully_written(packed, device, monkeypatch):
-    """Through cosine_matches, with the private switch selecting either path."""
-    monkeypatch.setattr(tmatch, "_PACKED", packed)
+def test_poisoned_outputs_fully_written(device):
+    """Through cosine_matches: every element of the given outputs is written."""
     layout = _layout(CASES[0], device)
     q, _, _ = video_like_qkv(2, 2, layout.num_frames, layout.tokens_per_frame, 16, seed=1, device=device)
     shape = (2, layout.num_sources)
@@ -386,68 +378,41 @@ def test_metric_without_channels(shape, path, device):
     assert f.all() and torch.equal(b, first.expand_as(b)) and torch.equal(s, torch.zeros_like(s))
 
 
-@pytest.mark.parametrize("packed", [False, True], ids=["gathered", "packed"])
-def test_empty_inputs(packed, device, monkeypatch):
-    monkeypatch.setattr(tmatch, "_PACKED", packed)
+def test_empty_inputs(device):
     layout = _layout(CASES[0])
     s, b, f = tmatch.cosine_matches(torch.empty(0, layout.num_tokens, 8, device=device), layout)
     assert s.shape == (0, layout.num_sources) and b.shape == s.shape and f.shape == (0, layout.num_tokens)
 
 
-# ----------------------------------------------------------------------------- tiles, compiled path
+# ----------------------------------------------------------------------------- tiles, launch choices
 def test_match_config_is_a_table():
     for dtype in (torch.float32, torch.float16, torch.bfloat16):
         for arch in (80, 90, 100):
-            cfg = tmatch.match_config(dtype, arch)
+            cfg = tmatch.packed_match_config(dtype, arch)
             assert set(cfg) == {"block_m", "block_n", "num_warps", "num_stages"}
-    assert tmatch.match_config(torch.bfloat16, 90) == {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 3}
+    bf16 = {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 4}
+    assert tmatch.packed_match_config(torch.bfloat16, 90) == bf16
 
 
-@pytest.mark.parametrize("dtype", ["bf16", "fp32"])
-def test_match_kernel_compiles_for_sm90_without_spills(dtype):
-    """The default config's compiled path (never run by the interpreter): wgmma for 16-bit metrics, cp.async
-    pipelined 16-byte loads, no local memory (fp32 runs FMA dots: its tile must fit the registers)."""
-    from test_triton_merge import _compile_sm90
-
-    names = ["x_ptr", "inv_ptr", "src_idx_ptr", "dst_idx_ptr", "tile_group_ptr", "tile_start_ptr", "src_off_ptr"]
-    names += ["dst_off_ptr", "score_ptr", "best_ptr"]
-    types = ["*" + dtype, "*fp32", "*i64", "*i64", "*i32", "*i64", "*i64", "*i64", "*fp32", "*i64"]
-    sig = dict(zip(names, types, strict=True))
-    sig.update(N="i32", n_src="i32", H="constexpr", D="i32", C="i32", stride_b="i64", stride_h="i32")
-    sig.update(stride_n="i32", stride_d="constexpr")
-    cfg = tmatch.match_config({"bf16": torch.bfloat16, "fp32": torch.float32}[dtype], 90)
-    const = dict(H=16, stride_d=1, BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], BLOCK_D=64)
-    const.update(PRECISION="ieee" if dtype == "fp32" else "tf32", EVEN_D=True)
-    sig.update({k: "constexpr" for k in const if k not in sig})
-    aligned = names + ["stride_b", "stride_h", "stride_n", "D", "C"]
-    rep = _compile_sm90(
-        "spark3r_kernels.triton.matching", "_match_kernel", sig, const, aligned, cfg["num_warps"], cfg["num_stages"]
-    )
-    ptx = rep.pop("ptx")
-    assert ("wgmma.mma_async" in ptx) == (dtype == "bf16") and "cp.async.cg.shared.global" in ptx
-    assert "ld.local" not in ptx and rep["stack"] == 0, rep
-
-
-# ----------------------------------------------------------------------------- packed destinations
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
-def test_packed_paths_equal_the_gathered_one_bit_for_bit(case, dtype, device):
-    """Packing copies the values and the GEMM sums the same products in the same channel order, so every variant
-    (chunks, destination ranges, TMA, packed sources, tile sizes) returns exactly the gathered kernel's output."""
+def test_launch_choices_do_not_change_a_bit(case, dtype, device):
+    """Every launch choice sums the same products in the same channel order, so each (chunks of one group or of
+    all groups, destination ranges, TMA or pointer loads) returns exactly the default's output."""
     layout = _layout(case)
     q, _, _ = video_like_qkv(case[-1], 2, layout.num_frames, layout.tokens_per_frame, 16, dtype=dtype, packed=True)
     ref_out = _match(q, layout, device, with_finite=True)
     for path in ALL_PATHS[1:]:
         got = _match(q, layout, device, with_finite=True, path=path)
         assert all(torch.equal(a, b) for a, b in zip(got, ref_out, strict=True)), path
-    # Same tiles on both paths (other tiles may sum an MMA's K step in another order on a GPU)
+    # Other tiles, the same for both (other tiles may sum an MMA's K step in another order on a GPU)
     small = _match(q, layout, device, config=_tiles(16, 16), with_finite=True)
-    got = _match(q, layout, device, config=_tiles(16, 16), with_finite=True, path="packed_chunks_tma")
+    got = _match(q, layout, device, config=_tiles(16, 16), with_finite=True, path="chunks_tma")
     assert all(torch.equal(a, b) for a, b in zip(got, small, strict=True))
 
 
 @pytest.mark.parametrize("path", ALL_PATHS[1:])
-def test_packed_keys_order_negative_scores(path, device):
+def test_keys_order_negative_scores(path, device):
     """Every similarity negative (sources in the negative orthant, destinations in the positive one): the keys'
     order-preserving encoding of negative floats keeps the largest (least negative) score, decoded exactly."""
     layout = _layout(CASES[0])
@@ -460,7 +425,7 @@ def test_packed_keys_order_negative_scores(path, device):
     _check_optimal(x, layout, s, b, tol=1e-5)
 
 
-def test_packed_signed_zero_ties_across_ranges(device):
+def test_signed_zero_ties_across_ranges(device):
     """A zero source scores 0 against every destination, +0.0 or -0.0 by the products' signs (destinations of
     negative values give -0.0 sums); the float comparison calls them equal, so the first destination must win
     across destination ranges too: the keys make -0.0 into +0.0 before they compare."""
@@ -472,7 +437,7 @@ def test_packed_signed_zero_ties_across_ranges(device):
         x[:, dst[: len(dst) // 2]] = x[:, dst[: len(dst) // 2]].abs()  # first half: +0.0 sums
         x[:, dst[len(dst) // 2 :]] = -x[:, dst[len(dst) // 2 :]].abs()  # second half: -0.0 sums
     x[:, layout.src_index[:5]] = 0
-    s, b = _match(x, layout, device, config=_tiles(16, 16), path="packed_chunks_tma")
+    s, b = _match(x, layout, device, config=_tiles(16, 16), path="chunks_tma")
     first = layout.dst_index[layout.dst_offsets[layout.src_group[:5]]]
     assert torch.equal(b[:, :5], first.expand(2, -1)) and (s[:, :5] == 0).all()
     s0, b0 = _match(x, layout, device, config=_tiles(16, 16))
@@ -480,29 +445,29 @@ def test_packed_signed_zero_ties_across_ranges(device):
 
 
 @pytest.mark.parametrize("parts", [1, 2, 3, 100])
-def test_packed_ties_across_destination_ranges(parts, device):
+def test_ties_across_destination_ranges(parts, device):
     """All destinations of a group identical and split into several ranges (programs): the atomic key combine
     must still give every source the group's first destination (27 destinations per group: two 16-wide tiles, so
     up to two ranges; 16 is the smallest tile a compiled tl.dot takes)."""
     layout = _layout(CASES[0])
     x = _tied_destinations(layout)
     lay = layout if torch.device(device).type == "cpu" else _layout(CASES[0], device)
-    s, b, _ = tmatch._matches_packed(_dev(x, device), lay, config=_tiles(16, 16), parts=parts, budget=0.0)
+    s, b, _ = tmatch._matches(_dev(x, device), lay, config=_tiles(16, 16), parts=parts, budget=0.0)
     first = layout.dst_index[layout.dst_offsets[layout.src_group]]
     assert torch.equal(b.cpu(), first.expand(2, -1))
 
 
-def test_packed_units_cover_each_pair_once():
+def test_units_cover_each_pair_once():
     """Units of every chunk: each (source tile, destination) pair of a group exactly once, ranges of whole tiles,
     sources in tiles of block_m from the group's start; chunks are consecutive groups within the budget."""
     layout = merge_layout(num_frames=45, tokens_per_frame=5 + 37 * 37, patch_hw=(37, 37), num_special=5, r_q=4)
     so, do = layout.src_offsets_host, layout.dst_offsets_host
     row_bytes = 1024 * 2
     budget = 1.5 * (do[2] - do[1]) * row_bytes  # groups of 20, 20 and 5 frames: the last two fit together
-    chunks = tmatch._pack_chunks(layout, row_bytes, budget, src_packed=False)
+    chunks = tmatch._pack_chunks(layout, row_bytes, budget)
     assert chunks == [(0, 1), (1, 3)] and layout.num_groups == 3
-    assert tmatch._pack_chunks(layout, row_bytes, 0.0, src_packed=False) == [(0, 1), (1, 2), (2, 3)]
-    assert tmatch._pack_chunks(layout, row_bytes, None, src_packed=True) == [(0, 3)]
+    assert tmatch._pack_chunks(layout, row_bytes, 0.0) == [(0, 1), (1, 2), (2, 3)]
+    assert tmatch._pack_chunks(layout, row_bytes, layout.num_destinations * row_bytes) == [(0, 3)]
     for parts in (None, 1, 3, 7):
         for num_sms in (1, 132):
             seen = {}
@@ -537,12 +502,12 @@ def test_packed_buffer_within_budget(device):
     group when a single group exceeds it; the default budget is 1% of the metric."""
     layout = _layout(CASES[0], device)
     x = torch.randn(2, layout.num_tokens, 64, device=device)
-    for budget in (0.0, 0.3, None):
-        chunks, pk, pk_inv = tmatch._packed_buffers(x, layout, budget, src_packed=False)
+    for budget in (0.0, 0.3, 1.0):
+        chunks, pk, pk_inv = tmatch._packed_buffers(x, layout, budget)
         do = layout.dst_offsets_host
         biggest = max(do[g + 1] - do[g] for g in range(layout.num_groups))
         assert pk.shape[0] == 2 and pk.shape[2] == 64 and pk_inv.shape == pk.shape[:2]
-        if budget is None:
+        if budget == 1.0:  # every destination row fits the metric's own bytes: one chunk
             assert pk.shape[1] == layout.num_destinations and len(chunks) == 1
         else:
             assert pk.numel() * 4 <= max(budget * x.numel() * 4, biggest * 2 * 64 * 4)
@@ -554,13 +519,13 @@ import json, sys
 from aot import compile_sm90, report
 from spark3r_kernels.triton import matching as M
 
-dt, tma, src_packed = json.loads(sys.argv[1])
+dt, tma = json.loads(sys.argv[1])
 cfg = M.packed_match_config({"bf16": M.torch.bfloat16, "fp32": M.torch.float32}[dt], 90)
 sig = dict(x_ptr="*" + dt, inv_ptr="*fp32", pk_ptr="*" + dt, pk_inv_ptr="*fp32", src_idx_ptr="*i64", unit_ptr="*i64",
-           key_ptr="*i64", N="i32", n_src="i32", rows="i32", dst_row0="i32", src_row0="i32", H="constexpr", D="i32",
-           C="i32", stride_b="i64", stride_h="i32", stride_n="i32", stride_d="constexpr")
+           key_ptr="*i64", N="i32", n_src="i32", rows="i32", dst_row0="i32", H="constexpr", D="i32", C="i32",
+           stride_b="i64", stride_h="i32", stride_n="i32", stride_d="constexpr")
 const = dict(H=16, stride_d=1, BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], BLOCK_D=64,
-             PRECISION="ieee" if dt == "fp32" else "tf32", EVEN_D=True, SRC_PACKED=src_packed, USE_TMA=tma)
+             PRECISION="ieee" if dt == "fp32" else "tf32", EVEN_D=True, USE_TMA=tma)
 sig.update({k: "constexpr" for k in const if k not in sig})
 aligned = [n for n in sig if n.endswith("_ptr")] + ["stride_b", "stride_h", "stride_n", "D", "C"]
 k = compile_sm90(M._match_packed_kernel, sig, const, aligned, num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
@@ -569,61 +534,18 @@ print(json.dumps({**report(k), "wait1": "wgmma.wait_group.sync.aligned 1" in k.a
 
 
 @pytest.mark.parametrize(
-    "dtype, tma, src_packed",
-    [("bf16", True, False), ("bf16", True, True), ("bf16", False, False), ("fp32", False, False)],
-    ids=["bf16_tma", "bf16_tma_src_packed", "bf16_pointers", "fp32_pointers"],
+    "dtype, tma", [("bf16", True), ("bf16", False), ("fp32", False)], ids=["bf16_tma", "bf16_pointers", "fp32_pointers"]
 )
-def test_packed_match_kernel_compiles_for_sm90(dtype, tma, src_packed):
+def test_match_kernel_compiles_for_sm90(dtype, tma):
     """The compiled Hopper path (never run by the interpreter), from the SASS and ptxas' report: no spills; HGMMA
     for 16-bit metrics with one MMA group left in flight across iterations; TMA loads (UTMALDG) for the packed
-    operands, cp.async (LDGSTS) only for gathered sources. float32 (FMA dots) loads by pointer: its TMA variant
-    spills, which is why the launcher never picks it."""
-    rep = aot.run(_COMPILE_PACKED, json.dumps([dtype, tma, src_packed]))
+    destinations, pipelined cp.async (LDGSTS) for the sources gathered by index. float32 (FMA dots) loads by
+    pointer: its TMA variant spills, which is why the launcher never picks it."""
+    rep = aot.run(_COMPILE_PACKED, json.dumps([dtype, tma]))
     ops = rep["ops"]
     assert rep["stack"] == 0 and rep["local"] == 0, rep
     assert (ops.get("HGMMA", 0) > 0) == (dtype == "bf16"), rep
     if dtype == "bf16":
         assert rep["wait1"], "every MMA is waited for at once: the K loop does not overlap loads with MMAs"
     assert (ops.get("UTMALDG", 0) > 0) == tma, rep
-    assert (ops.get("LDGSTS", 0) > 0) == (not (tma and src_packed)), rep
-
-
-_PACKED_KEYS_SCRIPT = r"""
-import json
-import torch
-from aot import launch_key as key
-from spark3r_kernels.plan import merge_layout
-from spark3r_kernels.triton import matching as M
-
-
-def keys(S, P=1374, H=16, D=64, budget=0.01, src_packed=False):
-    # VGGT's q as a view of packed qkv (meta: only strides and dtype matter), a real layout on the CPU.
-    layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=(37, 37), num_special=5, r_q=4)
-    q = torch.empty(1, S * P, 3, H, D, dtype=torch.bfloat16, device="meta")[:, :, 0].transpose(1, 2)
-    out = (torch.empty(1, layout.num_sources, device="meta"),
-           torch.empty(1, layout.num_sources, dtype=torch.int64, device="meta"),
-           torch.empty(1, S * P, dtype=torch.bool, device="meta"))
-    launches = M._packed_launches(q, layout, out, config=M.packed_match_config(q.dtype, 90), budget=budget,
-                                  src_packed=src_packed, use_tma=True)
-    per_kernel = {}
-    for fn, grid, args, kwargs in launches:
-        per_kernel.setdefault(fn.__name__, set()).add(key(fn, args, kwargs))
-    return {k: sorted(v) for k, v in per_kernel.items()}
-
-
-res = {"chunked": [keys(S) for S in (200, 333, 1000, 1001)],
-       "one_chunk_src_packed": [keys(S, budget=None, src_packed=True) for S in (200, 333, 1001)]}
-print(json.dumps(res))
-"""
-
-
-def test_packed_compile_keys_do_not_depend_on_frames():
-    """Cold start: a video of a new length must not compile the packed path again. Triton's binder computes the
-    compiled-kernel cache key of every launch (every chunk) for several frame counts (sm_90, no GPU): one key per
-    kernel, the same for every chunk and every S."""
-    out = aot.run(_PACKED_KEYS_SCRIPT)
-    for name, runs in out.items():
-        kernels = {k for r in runs for k in r}
-        assert kernels == {"_prep_kernel", "_match_packed_kernel", "_decode_kernel"}, (name, kernels)
-        for kernel in kernels:
-            assert len({k for r in runs for k in r[kernel]}) == 1, f"{name}: {kernel}'s key changes with S"
+    assert ops.get("LDGSTS", 0) > 0, rep

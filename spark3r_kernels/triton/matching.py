@@ -1,35 +1,37 @@
 """Grouped cosine bipartite matching on chip (intra-group bipartite matching of query tokens), Triton.
 
-Two launches:
+Each source's similarities to its group's destinations form a GEMM over ``C = H * D`` channels whose
+output is reduced at once to one (max, argmax) per source: no sources x destinations buffer ever exists.
+The GEMM's two operands are not alike. The sources of a tile are read once per destination tile, by index,
+straight from ``q[b, h, n, :]`` with the tensor's own strides (no permuted or gathered copy of q). The
+destinations are the operand streamed through the loop: they come from a dense copy, so every destination
+tile is one rectangular block that the Hopper tensor-memory accelerator (TMA) loads into shared memory
+without address registers, which leaves the registers to a 128 x 256 fp32 accumulator (85 FLOP per byte
+read) and lets four pipeline stages hide the loads behind the MMAs. The copy is small: about one token in
+``r_q`` is a destination, and they are packed a chunk of groups at a time within a fixed fraction of the
+metric's bytes. Two launches per chunk of groups, then one decode:
 
-1. ``_inv_norm_kernel``: one fp32 ``1 / max(|x|, 1e-6)`` per token and whether its row is finite, from a
-   single read of the metric (``sum(x * 0)`` is 0 exactly when every value is finite: one FMA per value on
-   data already in registers). A non-finite row gets inverse norm ``-1``, so the match kernel tells finite
-   rows (``inv >= 0``) from the others without a second load.
-2. ``_match_kernel``: one program per (source tile of one group, batch element). One flat loop over every
-   (destination tile, head) pair: each similarity tile is a tensor-core GEMM over ``C = H * D`` channels,
-   accumulated head by head from ``D``-wide slices read straight from ``q[b, h, n, :]`` with the tensor's
-   own strides (no permuted copy, no gathered copy), and a tile's epilogue (scaling by the two inverse
-   norms, running max/argmax) runs on its last head, so the software pipeline runs across tile boundaries.
-   No sources x destinations buffer ever exists; only ``(score fp32, dst int64)`` per source is written.
+1. ``_prep_kernel``: one read of the metric rows gives each token's fp32 ``1 / max(|x|, 1e-6)`` and whether
+   its row is finite (``sum(x * 0)`` is 0 exactly when every value is finite: one FMA per value on data
+   already in registers; a non-finite row gets inverse norm ``-1``), and writes the rows of the chunk's
+   destinations, heads concatenated, into the packed buffer, in the metric's dtype, unscaled.
+2. ``_match_packed_kernel``: one program per (source tile, range of destination tiles of its group). One flat
+   loop over every (destination tile, channel slice) pair accumulates a similarity tile on tensor cores; its
+   epilogue (the two inverse norms, the running max/argmax) runs on the tile's last slice, so the software
+   pipeline runs across tile boundaries. A group's destination tiles are split into ranges only as far as
+   that fills the last wave of programs; the ranges of one source combine through a 64-bit ``atomic_max`` of
+   ``(order-preserving score bits, ~destination position)``, which keeps the larger score and, among equal
+   scores, the smaller destination position, whatever order the programs run in.
+3. ``_decode_kernel``: those keys back into ``(score, best token)``.
+
+A layout without sources has nothing to match, only finite flags to give: ``_inv_norm_kernel`` (behind
+:func:`inverse_norms`) reads the metric once for them, without packing anything.
 
 Non-finite rows: a destination whose row is not finite never wins (its similarity counts as ``-inf``); a
 source whose row is not finite, or that has no finite destination in its group, gets ``(-inf, -1)``.
-Ties go to the smaller destination token index: destinations are listed in ascending token order,
-``tl.argmax`` returns the first maximal column of a tile, and a later tile replaces the running best
-only when strictly larger.
-
-A second path (``_PACKED``; see :func:`_matches_packed`) feeds the destination operand from a dense copy:
-
-1. ``_prep_kernel``: the same single read of the metric rows (inverse norm, finite flag) also writes the
-   rows of the destinations, heads concatenated, into a contiguous buffer (the destinations of a group
-   are consecutive rows there), in the metric's dtype, unscaled.
-2. ``_match_packed_kernel``: the GEMM reads dense ``(BLOCK_N, BLOCK_D)`` destination tiles from that buffer
-   (TMA through tensor descriptors on Hopper, plain block loads elsewhere); sources stay gathered by index.
-   One program per (source tile, range of destination tiles of its group); ranges of one source combine
-   through a 64-bit ``atomic_max`` of ``(order-preserving score bits, ~destination position)``, which keeps
-   the larger score and, among equal scores, the smaller destination position, whatever the order.
-3. ``_decode_kernel``: those keys back into ``(score, best token)``.
+Ties go to the smaller destination token index: destinations are listed in ascending token order, each
+tile takes the first column holding its maximum, a later tile replaces the running best only when strictly
+larger, and the keys order equal scores by position.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ from ..plan import MergeLayout
 from . import _interpreter
 from .attention import _ensure_allocator, _tma_available
 
-__all__ = ["cosine_matches", "inverse_norms", "match_config", "packed_match_config"]
+__all__ = ["cosine_matches", "inverse_norms", "packed_match_config"]
 
 _interpreter.install()
 
@@ -86,109 +88,6 @@ def _inv_norm_kernel(
     out = b.to(tl.int64) * N + tok
     tl.store(inv_ptr + out, inv, mask=tok_ok)
     tl.store(finite_ptr + out, finite, mask=tok_ok)
-
-
-@triton.jit(do_not_specialize=["N", "n_src"])
-def _match_kernel(
-    x_ptr,
-    inv_ptr,
-    src_idx_ptr,
-    dst_idx_ptr,
-    tile_group_ptr,
-    tile_start_ptr,
-    src_off_ptr,
-    dst_off_ptr,
-    score_ptr,
-    best_ptr,
-    N,
-    n_src,
-    H: tl.constexpr,
-    D,
-    C,
-    stride_b: tl.int64,
-    stride_h,
-    stride_n,
-    stride_d,
-    BLOCK_M: tl.constexpr,
-    BLOCK_N: tl.constexpr,
-    BLOCK_D: tl.constexpr,
-    PRECISION: tl.constexpr,
-    EVEN_D: tl.constexpr,
-):
-    t = tl.program_id(0)
-    b = tl.program_id(1)
-    g = tl.load(tile_group_ptr + t)
-    s0 = tl.load(tile_start_ptr + t)
-    s_end = tl.load(src_off_ptr + g + 1)
-    d_begin = tl.load(dst_off_ptr + g)
-    d_end = tl.load(dst_off_ptr + g + 1)
-
-    rows = s0 + tl.arange(0, BLOCK_M)
-    row_ok = rows < s_end
-    src_tok = tl.load(src_idx_ptr + rows, mask=row_ok, other=0)
-    x_b = x_ptr + b.to(tl.int64) * stride_b
-    inv_b = inv_ptr + b.to(tl.int64) * N
-    inv_src = tl.load(inv_b + src_tok, mask=row_ok, other=-1.0)
-    offs_d = tl.arange(0, BLOCK_D)
-    src_base = x_b + src_tok[:, None] * stride_n + offs_d[None, :] * stride_d
-
-    best_val = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
-    best_pos = tl.full([BLOCK_M], -1, dtype=tl.int64)
-    acc = tl.zeros([BLOCK_M, BLOCK_N], dtype=tl.float32)
-    for it in tl.range(0, tl.cdiv(d_end - d_begin, BLOCK_N) * H):
-        jt = it // H
-        h = it - jt * H
-        j0 = d_begin + jt * BLOCK_N
-        cols = j0 + tl.arange(0, BLOCK_N)
-        col_ok = cols < d_end
-        dst_tok = tl.load(dst_idx_ptr + cols, mask=col_ok, other=0)
-        d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
-        h_off = h.to(tl.int64) * stride_h
-        a = tl.load(src_base + h_off, mask=row_ok[:, None] & d_ok[None, :], other=0.0)
-        bt = tl.load(
-            x_b + h_off + dst_tok[:, None] * stride_n + offs_d[None, :] * stride_d,
-            mask=col_ok[:, None] & d_ok[None, :],
-            other=0.0,
-        )
-        acc = tl.dot(a, tl.trans(bt), acc, input_precision=PRECISION)
-        if h == H - 1:  # uniform: the tile's last head, its epilogue
-            inv_dst = tl.load(inv_b + dst_tok, mask=col_ok, other=-1.0)
-            # Columns past the group and non-finite destinations (inverse norm -1) never win.
-            sim = tl.where((inv_dst >= 0.0)[None, :], acc * inv_src[:, None] * inv_dst[None, :], float("-inf"))
-            tile_max = tl.max(sim, axis=1)
-            tile_arg = tl.argmax(sim, axis=1, tie_break_left=True)
-            better = tile_max > best_val
-            best_val = tl.where(better, tile_max, best_val)
-            best_pos = tl.where(better, j0 + tile_arg.to(tl.int64), best_pos)
-            acc = tl.zeros_like(acc)
-
-    found = (best_pos >= 0) & (inv_src >= 0.0)  # a non-finite source merges nowhere
-    best_tok = tl.load(dst_idx_ptr + best_pos, mask=row_ok & found, other=-1)
-    out_off = b.to(tl.int64) * n_src + rows
-    tl.store(score_ptr + out_off, tl.where(found, best_val, float("-inf")), mask=row_ok)
-    tl.store(best_ptr + out_off, tl.where(found, best_tok, -1), mask=row_ok)
-
-
-# Per layout and BLOCK_M: (tile -> group, tile -> first source position), built once on the host.
-_TILE_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
-def _tiles(layout: MergeLayout, block_m: int) -> tuple[torch.Tensor, torch.Tensor]:
-    per_layout = _TILE_CACHE.setdefault(layout, {})
-    if block_m not in per_layout:
-        # Groups without destinations keep their tiles: the kernel writes their (-inf, -1).
-        so = layout.src_offsets_host
-        groups, starts = [], []
-        for g in range(layout.num_groups):
-            for s in range(so[g], so[g + 1], block_m):
-                groups.append(g)
-                starts.append(s)
-        dev = layout.device
-        per_layout[block_m] = (
-            torch.tensor(groups, dtype=torch.int32, device=dev),
-            torch.tensor(starts, dtype=torch.int64, device=dev),
-        )
-    return per_layout[block_m]
 
 
 def _as_heads(metric: torch.Tensor, chunk: int = 64) -> tuple[int, int, int, tuple[int, int, int, int]]:
@@ -247,127 +146,17 @@ def _inv_norm_launch(metric: torch.Tensor, inv: torch.Tensor, finite: torch.Tens
     return (triton.cdiv(N, block_t), B), (metric, inv, finite, N, H, D, C, sb, sh, sn, sd), kwargs
 
 
-def match_config(dtype: torch.dtype, arch: int) -> dict:
-    """Tiles and launch options of the match kernel (no run-time tuning).
-
-    Parameters
-    ----------
-    dtype : torch.dtype
-        The metric's dtype.
-    arch : int
-        Compute capability ``10 * major + minor``; the interpreter uses 90.
-
-    Returns
-    -------
-    dict with ``block_m`` (sources per tile), ``block_n`` (destinations per tile), ``num_warps``, ``num_stages``.
-
-    16-bit metrics: 128x256, 8 warps, 3 stages: the 128x256 tile reads 85 FLOP per byte from L2 instead of
-    64 for 128x128, which bounds this GEMM (255 registers per thread on sm_90, no spills).
-    float32 metrics run full-precision (``ieee``) FMA dots, whose operands live in registers: 64x64 tiles.
-    """
-    if dtype == torch.float32:
-        return {"block_m": 64, "block_n": 64, "num_warps": 4, "num_stages": 2}
-    return {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 3}
-
-
-def _default_config(metric: torch.Tensor) -> dict:
-    if metric.device.type != "cuda":
-        # The interpreter: same kernel, 32x32 tiles (fast in NumPy; tests cross several tiles per group).
-        cfg = match_config(metric.dtype, 90)
-        return {**cfg, "block_m": min(cfg["block_m"], 32), "block_n": min(cfg["block_n"], 32), "num_stages": 1}
-    major, minor = torch.cuda.get_device_capability(metric.device)
-    return match_config(metric.dtype, 10 * major + minor)
-
-
-def _match_launch(
-    metric: torch.Tensor, layout: MergeLayout, inv: torch.Tensor, scores: torch.Tensor, best: torch.Tensor, cfg: dict
-) -> tuple[tuple, tuple, dict]:
-    """``(grid, positional args, keyword args)`` of the match kernel's launch."""
-    B = metric.shape[0]
-    N = metric.shape[2] if metric.dim() == 4 else metric.shape[1]
-    H, D, C, (sb, sh, sn, sd) = _as_heads(metric)
-    block_d = max(16, triton.next_power_of_2(D))
-    tile_group, tile_start = _tiles(layout, cfg["block_m"])
-    args = (
-        metric,
-        inv,
-        layout.src_index,
-        layout.dst_index,
-        tile_group,
-        tile_start,
-        layout.src_offsets,
-        layout.dst_offsets,
-        scores,
-        best,
-        N,
-        layout.num_sources,
-        H,
-        D,
-        C,
-        sb,
-        sh,
-        sn,
-        sd,
-    )
-    kwargs = {
-        "BLOCK_M": cfg["block_m"],
-        "BLOCK_N": cfg["block_n"],
-        "BLOCK_D": block_d,
-        "PRECISION": "ieee" if metric.dtype == torch.float32 else "tf32",
-        # No channel mask when every slice is full: a mask varying along D would split the 16-byte loads.
-        "EVEN_D": block_d == D and C == H * D,
-        "num_warps": cfg["num_warps"],
-        "num_stages": cfg["num_stages"],
-    }
-    return (tile_group.numel(), B), args, kwargs
-
-
-def _matches(
-    metric: torch.Tensor,
-    layout: MergeLayout,
-    *,
-    out: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
-    config: dict | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`cosine_matches` with the tile config given explicitly (tests, benches)."""
-    B = metric.shape[0]
-    N = metric.shape[2] if metric.dim() == 4 else metric.shape[1]
-    device = metric.device
-    n_src = layout.num_sources
-    shapes = ((B, n_src, torch.float32), (B, n_src, torch.int64), (B, N, torch.bool))
-    if out is None:
-        out = tuple(torch.empty(b, n, dtype=dt, device=device) for b, n, dt in shapes)
-    else:
-        for t, (b, n, dt) in zip(out, shapes, strict=True):
-            if t.shape != (b, n) or t.dtype != dt or t.device != device or not t.is_contiguous():
-                raise ValueError(f"out tensors must be contiguous ({b}, {n}) {dt} on {device}, got {t.shape} {t.dtype}")
-    scores, best, finite = out
-    if B == 0 or N == 0:
-        return scores, best, finite
-    inv, fin = inverse_norms(metric)
-    finite.copy_(fin)
-    if n_src == 0:
-        return scores, best, finite
-    grid, args, kwargs = _match_launch(metric, layout, inv, scores, best, config or _default_config(metric))
-    _match_kernel[grid](*args, **kwargs)
-    return scores, best, finite
-
-
-# ----------------------------------------------------------------------------- packed destinations
-# Selects the path of cosine_matches: True (default), the packed-destination kernels below, 1.7x faster on
-# Hopper at 1,000 frames (dense TMA-fed destination tiles); False, the kernel above (sources and destinations
-# gathered by index). Private: benches and tests set it or call the paths directly.
-_PACKED = True
-# Bytes of packed rows allowed at once, as a fraction of the metric's own bytes (None: every group at once).
-# Groups are packed and matched a chunk at a time within it (at least one group per chunk).
-_PACK_BUDGET: float | None = 0.01
+# Bytes of packed rows allowed at once, as a fraction of the metric's own bytes: groups are packed and matched a
+# chunk at a time within it (at least one group per chunk), so the copy costs about 1% more memory than q, and a
+# chunk's rows are still in L2 when its match launch reads them.
+_PACK_BUDGET = 0.01
 # Cost of a program beyond its destination tiles (pipeline fill and drain, final epilogue), in tiles: used only
 # to choose how many destination ranges a group's tiles are split into (see _split_parts).
 _UNIT_OVERHEAD_TILES = 0.5
 _KEY_NONE = tl.constexpr(-(2**63))  # the key of "no destination": below every real key
 
 
-@triton.jit(do_not_specialize=["N", "g0", "g1", "rows", "dst_row0", "src_row0"])
+@triton.jit(do_not_specialize=["N", "g0", "g1", "rows", "dst_row0"])
 def _prep_kernel(
     x_ptr,
     inv_ptr,
@@ -381,7 +170,6 @@ def _prep_kernel(
     g1,
     rows,
     dst_row0,
-    src_row0,
     H: tl.constexpr,
     D,
     C,
@@ -392,12 +180,10 @@ def _prep_kernel(
     BLOCK_T: tl.constexpr,
     BLOCK_D: tl.constexpr,
     EVEN_D: tl.constexpr,
-    SRC_PACKED: tl.constexpr,
 ):
-    """Inverse norms and finite flags of the tokens of groups ``[g0, g1)``, and their rows packed.
+    """Inverse norms and finite flags of the tokens of groups ``[g0, g1)``, and their destinations' rows packed.
 
-    ``rowmap[t]`` is ``-2 - q`` for the destination at position ``q`` (packed row ``q - dst_row0``), ``p`` for
-    the source at position ``p`` (packed row ``p - src_row0``, only with ``SRC_PACKED``), ``-1`` otherwise.
+    ``rowmap[t]`` is ``q`` for the destination at position ``q`` (packed row ``q - dst_row0``), ``-1`` otherwise.
     A packed row holds the ``H`` slices of ``BLOCK_D`` channels back to back, zero past ``D`` (and ``C``)."""
     pid = tl.program_id(0)
     b = tl.program_id(1)
@@ -405,9 +191,8 @@ def _prep_kernel(
     tok = tl.load(tok_off_ptr + g0) + pid * BLOCK_T + tl.arange(0, BLOCK_T)
     tok_ok = tok < t_end
     code = tl.load(rowmap_ptr + tok, mask=tok_ok, other=-1)
-    is_dst = code <= -2
-    pack_ok = tok_ok & ((code != -1) if SRC_PACKED else is_dst)
-    prow = tl.where(is_dst, -2 - code - dst_row0, code - src_row0).to(tl.int64)
+    pack_ok = tok_ok & (code >= 0)
+    prow = (code - dst_row0).to(tl.int64)
     offs_d = tl.arange(0, BLOCK_D)
     ptrs = x_ptr + b.to(tl.int64) * stride_b + tok.to(tl.int64)[:, None] * stride_n + offs_d[None, :] * stride_d
     pk_ptrs = pk_ptr + (b.to(tl.int64) * rows + prow)[:, None] * (H * BLOCK_D) + offs_d[None, :]
@@ -437,7 +222,7 @@ def _prep_kernel(
         pk_ptrs += BLOCK_D
 
 
-@triton.jit(do_not_specialize=["N", "n_src", "rows", "dst_row0", "src_row0"])
+@triton.jit(do_not_specialize=["N", "n_src", "rows", "dst_row0"])
 def _match_packed_kernel(
     x_ptr,
     inv_ptr,
@@ -450,7 +235,6 @@ def _match_packed_kernel(
     n_src,
     rows,
     dst_row0,
-    src_row0,
     H: tl.constexpr,
     D,
     C,
@@ -463,11 +247,14 @@ def _match_packed_kernel(
     BLOCK_D: tl.constexpr,
     PRECISION: tl.constexpr,
     EVEN_D: tl.constexpr,
-    SRC_PACKED: tl.constexpr,
     USE_TMA: tl.constexpr,
 ):
     """One program per (unit, batch element); a unit is ``(s0, s_end, d0, d1)``: the sources ``[s0, s0 +
-    BLOCK_M)`` (clipped to their group's end ``s_end``) against the destination positions ``[d0, d1)``."""
+    BLOCK_M)`` (clipped to their group's end ``s_end``) against the destination positions ``[d0, d1)``.
+
+    Sources are gathered by index from the metric: a source tile is reloaded with every destination tile (a third
+    of the tile traffic, from L2), so packing sources too would copy most of the metric for no gain. Destinations
+    come from the packed rows (``dst_row0``: the position of the chunk's first packed row)."""
     u = tl.program_id(0)
     b = tl.program_id(1)
     # Positions fit int32 (the launcher checks): 32-bit loop counters and descriptor coordinates.
@@ -486,14 +273,8 @@ def _match_packed_kernel(
     C_PAD: tl.constexpr = H * BLOCK_D
     pk_b = pk_ptr + b.to(tl.int64) * rows * C_PAD
     pk_inv_b = pk_inv_ptr + b.to(tl.int64) * rows
-    if USE_TMA:
-        # Rows past the buffer read as 0; rows past d1 inside it are other destinations: masked below.
-        b_desc = tl.make_tensor_descriptor(pk_b, [rows, C_PAD], [C_PAD, 1], [BLOCK_N, BLOCK_D])
-        a_desc = tl.make_tensor_descriptor(pk_b, [rows, C_PAD], [C_PAD, 1], [BLOCK_M, BLOCK_D]) if SRC_PACKED else None
-    else:
-        b_desc = None
-        a_desc = None
-    a_row = s0 - src_row0  # packed row of the first source (SRC_PACKED)
+    # Rows past the buffer read as 0; rows past d1 inside it are other destinations: masked below.
+    b_desc = tl.make_tensor_descriptor(pk_b, [rows, C_PAD], [C_PAD, 1], [BLOCK_N, BLOCK_D]) if USE_TMA else None
     src_base = x_ptr + b.to(tl.int64) * stride_b + src_tok[:, None] * stride_n + offs_d[None, :] * stride_d
 
     best_val = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
@@ -508,15 +289,9 @@ def _match_packed_kernel(
         h = it - jt * H
         j0 = d0 + jt * BLOCK_N
         k0 = h * BLOCK_D
-        if SRC_PACKED:
-            if USE_TMA:
-                a = a_desc.load([a_row, k0])
-            else:
-                a_ptrs = pk_b + (a_row + offs_m).to(tl.int64)[:, None] * C_PAD + (k0 + offs_d)[None, :]
-                a = tl.load(a_ptrs, mask=row_ok[:, None], other=0.0)
-        else:
-            d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
-            a = tl.load(src_base + h.to(tl.int64) * stride_h, mask=row_ok[:, None] & d_ok[None, :], other=0.0)
+        # No channel mask when every slice is full: a mask varying along D would split the 16-byte loads.
+        d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
+        a = tl.load(src_base + h.to(tl.int64) * stride_h, mask=row_ok[:, None] & d_ok[None, :], other=0.0)
         if USE_TMA:
             bt = b_desc.load([j0 - dst_row0, k0])
         else:
@@ -527,9 +302,9 @@ def _match_packed_kernel(
             inv_dst = tl.load(pk_inv_b + (j0 - dst_row0 + offs_n), mask=j0 + offs_n < d1, other=-1.0)
             # Columns past the range and non-finite destinations (inverse norm -1) never win: their products are
             # finite (rows past the buffer read as 0, non-finite rows were packed as 0; only a dot that overflows
-            # fp32 is not, and that one is garbage on either path), so a per-column bias of -inf drops them in the
-            # fused multiply-add that applies the destination's inverse norm (fma(x, y, 0) rounds once, as
-            # x * y: the similarities equal the gathered kernel's).
+            # fp32 is not, and that one is garbage anyway), so a per-column bias of -inf drops them in the fused
+            # multiply-add that applies the destination's inverse norm (fma(x, y, 0) rounds once, as x * y: the
+            # similarity is (dot * inv_src) * inv_dst, rounded as two products, whatever the column).
             col_ok = inv_dst >= 0.0
             scale = tl.where(col_ok, inv_dst, 0.0)
             bias = tl.where(col_ok, 0.0, float("-inf"))
@@ -569,7 +344,7 @@ def _decode_kernel(key_ptr, score_ptr, dst_idx_ptr, total, BLOCK: tl.constexpr):
 
 
 def packed_match_config(dtype: torch.dtype, arch: int) -> dict:
-    """Tiles and launch options of the packed-destination match kernel (no run-time tuning).
+    """Tiles and launch options of the match kernel (no run-time tuning).
 
     Parameters
     ----------
@@ -580,26 +355,28 @@ def packed_match_config(dtype: torch.dtype, arch: int) -> dict:
 
     Returns
     -------
-    dict with ``block_m``, ``block_n``, ``num_warps``, ``num_stages``, as :func:`match_config`.
+    dict with ``block_m`` (sources per tile), ``block_n`` (destinations per tile), ``num_warps``, ``num_stages``.
 
     16-bit metrics: 128 sources x 256 destinations (85 FLOP per byte read, the most a 128x256 fp32 accumulator
     in 8 warps allows), 64-channel K steps; destination tiles come by TMA (no address registers), so four
-    48 KB stages fit (192 KB shared memory). float32 as :func:`match_config`.
+    48 KB stages fit (192 KB shared memory). float32 metrics run full-precision (``ieee``) FMA dots, whose
+    operands live in registers: 64x64 tiles.
     """
     if dtype == torch.float32:
         return {"block_m": 64, "block_n": 64, "num_warps": 4, "num_stages": 2}
     return {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 4}
 
 
-def _default_packed_config(metric: torch.Tensor) -> dict:
+def _default_config(metric: torch.Tensor) -> dict:
     if metric.device.type != "cuda":
+        # The interpreter: same kernel, 32x32 tiles (fast in NumPy; tests cross several tiles per group).
         cfg = packed_match_config(metric.dtype, 90)
         return {**cfg, "block_m": min(cfg["block_m"], 32), "block_n": min(cfg["block_n"], 32), "num_stages": 1}
     major, minor = torch.cuda.get_device_capability(metric.device)
     return packed_match_config(metric.dtype, 10 * major + minor)
 
 
-# Per layout: the token -> packed-row code map and group token offsets (device), and unit tables.
+# Per layout: the token -> packed-row map and group token offsets (device), and unit tables.
 _PACK_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
@@ -609,23 +386,22 @@ def _pack_tables(layout: MergeLayout) -> dict:
     if "rowmap" not in per:
         dev = layout.device
         rowmap = torch.full((layout.num_tokens,), -1, dtype=torch.int32, device=dev)
-        rowmap[layout.src_index] = torch.arange(layout.num_sources, dtype=torch.int32, device=dev)
-        rowmap[layout.dst_index] = -2 - torch.arange(layout.num_destinations, dtype=torch.int32, device=dev)
+        rowmap[layout.dst_index] = torch.arange(layout.num_destinations, dtype=torch.int32, device=dev)
         tok_off = torch.zeros(layout.num_groups + 1, dtype=torch.int64, device=dev)
         torch.cumsum(layout.group_tokens, 0, out=tok_off[1:])
         per["rowmap"], per["tok_off"] = rowmap, tok_off
     return per
 
 
-def _pack_chunks(layout: MergeLayout, row_bytes: int, budget_bytes: float | None, src_packed: bool) -> list:
-    """Consecutive groups ``[(g0, g1), ...]`` whose packed rows (``row_bytes`` each, all batch elements) fit
-    ``budget_bytes`` together; a chunk holds at least one group."""
-    so, do = layout.src_offsets_host, layout.dst_offsets_host
+def _pack_chunks(layout: MergeLayout, row_bytes: int, budget_bytes: float) -> list:
+    """Consecutive groups ``[(g0, g1), ...]`` whose packed destination rows (``row_bytes`` each, all batch
+    elements) fit ``budget_bytes`` together; a chunk holds at least one group."""
+    do = layout.dst_offsets_host
     G = layout.num_groups
     chunks, g0, rows = [], 0, 0
     for g in range(G):
-        r = do[g + 1] - do[g] + (so[g + 1] - so[g] if src_packed else 0)
-        if g > g0 and budget_bytes is not None and (rows + r) * row_bytes > budget_bytes:
+        r = do[g + 1] - do[g]
+        if g > g0 and (rows + r) * row_bytes > budget_bytes:
             chunks.append((g0, g))
             g0, rows = g, 0
         rows += r
@@ -695,15 +471,15 @@ def _packed_layout(metric: torch.Tensor) -> tuple[int, int, int, tuple, int, boo
     return H, D, C, strides, block_d, block_d == D and C == H * D
 
 
-def _packed_buffers(metric: torch.Tensor, layout: MergeLayout, budget: float | None, src_packed: bool):
+def _packed_buffers(metric: torch.Tensor, layout: MergeLayout, budget: float):
     """The chunks and the packed buffers ``(B, rows, H' * BLOCK_D)`` (metric dtype) and ``(B, rows)`` fp32."""
     B = metric.shape[0]
     H, _, C, _, block_d, _ = _packed_layout(metric)
     row_bytes = B * H * block_d * metric.element_size()
     metric_bytes = B * layout.num_tokens * max(C, 1) * metric.element_size()
-    chunks = _pack_chunks(layout, row_bytes, None if budget is None else budget * metric_bytes, src_packed)
-    so, do = layout.src_offsets_host, layout.dst_offsets_host
-    rows = max(do[g1] - do[g0] + (so[g1] - so[g0] if src_packed else 0) for g0, g1 in chunks)
+    chunks = _pack_chunks(layout, row_bytes, budget * metric_bytes)
+    do = layout.dst_offsets_host
+    rows = max(do[g1] - do[g0] for g0, g1 in chunks)
     pk = torch.empty(B, max(rows, 1), H * block_d, dtype=metric.dtype, device=metric.device)
     pk_inv = torch.empty(B, max(rows, 1), dtype=torch.float32, device=metric.device)
     return chunks, pk, pk_inv
@@ -728,30 +504,27 @@ def _packed_launches(
     out: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
     *,
     config: dict | None = None,
-    budget: float | None | str = "default",
+    budget: float = _PACK_BUDGET,
     parts: int | None = None,
-    src_packed: bool = False,
     use_tma: bool | None = None,
 ) -> list[tuple]:
-    """The launches of :func:`_matches_packed` as ``[(kernel, grid, args, kwargs), ...]``, in order; the packed
+    """The launches of :func:`_matches` as ``[(kernel, grid, args, kwargs), ...]``, in order; the packed
     buffers they use are allocated here. Needs ``B > 0``, ``N > 0``, ``n_src > 0``."""
     scores, best, finite = out
     B = metric.shape[0]
     N = finite.shape[1]
     n_src = layout.num_sources
     assert n_src < 2**31 and layout.num_destinations < 2**31, "positions must fit int32"
-    cfg = config or _default_packed_config(metric)
-    if budget == "default":
-        budget = _PACK_BUDGET
+    cfg = config or _default_config(metric)
     if use_tma is None:
         # float32 runs FMA dots, whose operands go from shared memory to registers: with TMA-loaded (swizzled)
         # tiles the sm_90 compile spills 5 KB per thread, with pointer loads it does not.
         use_tma = metric.is_cuda and metric.dtype != torch.float32 and _tma_available(metric.device)
     H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
     tables = _pack_tables(layout)
-    chunks, pk, pk_inv = _packed_buffers(metric, layout, budget, src_packed)
+    chunks, pk, pk_inv = _packed_buffers(metric, layout, budget)
     inv = torch.empty(B, N, dtype=torch.float32, device=metric.device)
-    so, do = layout.src_offsets_host, layout.dst_offsets_host
+    do = layout.dst_offsets_host
     block_t = max(16, min(128, 8192 // block_d))
     # "SMs" for the split: program slots running at once
     num_sms = _num_sms(metric.device) * _programs_per_sm(cfg, block_d, metric.element_size())
@@ -760,20 +533,19 @@ def _packed_launches(
     launches = []
     for g0, g1 in chunks:
         dst_row0 = do[g0]
-        src_row0 = so[g0] - (do[g1] - do[g0])  # sources follow the chunk's destinations in the packed rows
         max_tokens = (g1 - g0) * layout.group_size * layout.tokens_per_frame
         prep_args = (metric, inv, finite, tables["tok_off"], tables["rowmap"], pk, pk_inv)
-        prep_args += (N, g0, g1, rows, dst_row0, src_row0, H, D, C, sb, sh, sn, sd)
-        prep_kw = dict(BLOCK_T=block_t, BLOCK_D=block_d, EVEN_D=even_d, SRC_PACKED=src_packed, num_warps=4)
+        prep_args += (N, g0, g1, rows, dst_row0, H, D, C, sb, sh, sn, sd)
+        prep_kw = dict(BLOCK_T=block_t, BLOCK_D=block_d, EVEN_D=even_d, num_warps=4)
         launches.append((_prep_kernel, (triton.cdiv(max_tokens, block_t), B), prep_args, prep_kw))
         units = _units(layout, g0, g1, cfg["block_m"], cfg["block_n"], parts, num_sms)
         if units.shape[0] == 0:
             continue
         match_args = (metric, inv, pk, pk_inv, layout.src_index, units, best)
-        match_args += (N, n_src, rows, dst_row0, src_row0, H, D, C, sb, sh, sn, sd)
+        match_args += (N, n_src, rows, dst_row0, H, D, C, sb, sh, sn, sd)
         match_kw = dict(
             BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], BLOCK_D=block_d, PRECISION=precision, EVEN_D=even_d,
-            SRC_PACKED=src_packed, USE_TMA=bool(use_tma), num_warps=cfg["num_warps"], num_stages=cfg["num_stages"],
+            USE_TMA=bool(use_tma), num_warps=cfg["num_warps"], num_stages=cfg["num_stages"],
         )  # fmt: skip
         launches.append((_match_packed_kernel, (units.shape[0], B), match_args, match_kw))
     total = B * n_src
@@ -783,31 +555,30 @@ def _packed_launches(
     return launches
 
 
-def _matches_packed(
+def _matches(
     metric: torch.Tensor,
     layout: MergeLayout,
     *,
     out: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
     config: dict | None = None,
-    budget: float | None | str = "default",
+    budget: float = _PACK_BUDGET,
     parts: int | None = None,
-    src_packed: bool = False,
     use_tma: bool | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`cosine_matches` through packed destination rows.
+    """:func:`cosine_matches` with the launch choices given explicitly (tests, benches).
 
-    ``budget``: packed bytes at once as a fraction of the metric's bytes (``None``: all groups at once; default
-    ``_PACK_BUDGET``). ``parts``: destination ranges per group (default: chosen per launch for the SM count).
-    ``src_packed``: pack the sources too (both GEMM operands dense; about the metric's size at once).
+    ``config``: tiles (default: :func:`packed_match_config`). ``budget``: packed bytes at once as a fraction of
+    the metric's bytes. ``parts``: destination ranges per group (default: chosen per launch for the SM count).
     ``use_tma``: tensor descriptors for the packed tiles (default: 16-bit metrics on Hopper and newer).
+    ``budget``, ``parts`` and ``use_tma`` change no bit of the result (each similarity sums the same products
+    in the same order); other tiles may sum an MMA's K step in another order on a GPU.
 
-    Values are packed as they are, not normalised: the products are then those of the gathered kernel, exactly
-    (same operands, same channel order, fp32 accumulation) and the fp32 inverse norms scale the fp32 dot in
-    the epilogue. Pre-normalised rows would save that scaling (two multiplies per similarity, about a fifth
-    of the epilogue) at the price of rounding every normalised value to the metric's dtype: up to 2^-8 relative
-    per bf16 value (8 significant bits), i.e. a cosine error of about 1e-4 (one standard deviation) on rows of
-    1024 channels, as large as the tolerance that separates near-ties in the parity checks and some hundred
-    times the fp32 error of scaling after the dot.
+    Values are packed as they are, not normalised: the products are those of the metric's own values (fp32
+    accumulation) and the fp32 inverse norms scale the fp32 dot in the epilogue. Pre-normalised rows would save
+    that scaling (two multiplies per similarity, about a fifth of the epilogue) at the price of rounding every
+    normalised value to the metric's dtype: up to 2^-8 relative per bf16 value (8 significant bits), i.e. a
+    cosine error of about 1e-4 (one standard deviation) on rows of 1024 channels, as large as the tolerance
+    that separates near-ties in the parity checks and some hundred times the fp32 error of scaling after the dot.
     """
     scores, best, finite = out = _out_tensors(metric, layout, out)
     B = metric.shape[0]
@@ -817,9 +588,7 @@ def _matches_packed(
     if layout.num_sources == 0:
         finite.copy_(inverse_norms(metric)[1])
         return scores, best, finite
-    launches = _packed_launches(
-        metric, layout, out, config=config, budget=budget, parts=parts, src_packed=src_packed, use_tma=use_tma
-    )
+    launches = _packed_launches(metric, layout, out, config=config, budget=budget, parts=parts, use_tma=use_tma)
     best.fill_(-(2**63))  # "no destination" until a unit writes a key
     if metric.is_cuda and any(kw.get("USE_TMA") for _, _, _, kw in launches):
         _ensure_allocator()
@@ -859,6 +628,4 @@ def cosine_matches(
     finite : (B, N) bool
         True iff token ``n``'s metric row holds only finite values.
     """
-    if _PACKED:
-        return _matches_packed(metric, layout, out=out)
     return _matches(metric, layout, out=out)
