@@ -1,17 +1,17 @@
-"""One-call GPU parity + timing of the Triton grouped matching, both paths side by side (the gathered kernel and
-the packed-destination one), and of plan / merge / unmerge, against the PyTorch reference.
+"""One-call GPU parity + timing of the Triton grouped matching and of plan / merge / unmerge, against the PyTorch
+reference.
 
 Usage (device machine): ``PYTHONPATH=$PWD PYTHONUNBUFFERED=1 python bench/gpu_matching.py --out $OUT``
 (about 1-2 minutes on an H100; ``--quick``: S=200 only; ``--ref``: also time the reference pipeline). Check the
 script on a CPU first: ``TRITON_INTERPRET=1 python bench/gpu_matching.py --cpu-dry-run``.
 
 VGGT shapes: B=1, H=16, D=64, P=1374 (5 special + 37x37), bf16; S=1000 r_q=4 and S=200 r_q=2.
-Prints the parity checks of each path (optimality within tolerance under the reference similarities, plan
-agreement, merge/unmerge exactness, NaN rows never chosen / never choosing / flagged), the parity between the
-paths (the packed one is meant to equal the gathered one bit for bit), then per case the matching variants (ms,
-TF/s, % of a measured 8192^3 bf16 matmul of the same run, peak extra memory incl. outputs as % of q), the packing
-pass alone, plan / merge / unmerge, and the whole match+plan+merge for each path; ends with a short table and
-writes every row as JSON under --out.
+Prints the parity checks (optimality within tolerance under the reference similarities, plan agreement,
+merge/unmerge exactness, NaN rows never chosen / never choosing / flagged), the parity of the launch choices
+the default makes per shape (chunks, destination ranges, TMA or pointer loads: each meant to equal the default
+bit for bit), then per case the matching (ms, TF/s, % of a measured 8192^3 bf16 matmul of the same run, peak
+extra memory incl. outputs as % of q), the packing pass alone, plan / merge / unmerge, and the whole
+match+plan+merge; ends with a short table and writes every row as JSON under --out.
 """
 
 from __future__ import annotations
@@ -178,13 +178,13 @@ def parity(q: torch.Tensor, layout, name: str, log: list, match_fn, ref_out=None
     return res
 
 
-def packed_parity(S: int, r_q: int, log: list, match_fn, name: str) -> bool:
+def packed_parity(S: int, r_q: int, log: list, match_fn) -> bool:
     q, k, v = video_like_qkv(B, H, S, P, D, device=DEV, dtype=DTYPE, packed=True)
     del k, v
     layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, device=DEV)
     s1, b1, _ = match_fn(q, layout)
     s2, b2, _ = match_fn(q.contiguous(), layout)
-    res = {"case": f"packed qkv S={S} {name}", "same_as_contiguous": bool(torch.equal(b1, b2) and torch.equal(s1, s2))}
+    res = {"case": f"packed qkv S={S}", "same_as_contiguous": bool(torch.equal(b1, b2) and torch.equal(s1, s2))}
     m3 = ref.metric_from_q(q)
     s3, b3, _ = match_fn(m3, layout)
     res["bnc_metric_same_dst_frac"] = (b3 == b1).float().mean().item()
@@ -232,44 +232,30 @@ def peak_extra(fn, keep_bytes: int = 0) -> float:
     return (peak - keep_bytes) / GIB
 
 
-def gathered(metric, layout, out=None):
-    return tmatch._matches(metric, layout, out=out)
-
-
-def packed(metric, layout, out=None, **kw):
-    return tmatch._matches_packed(metric, layout, out=out, **kw)
+def match(metric, layout, out=None):
+    return tmatch.cosine_matches(metric, layout, out=out)
 
 
 def variants() -> list:
-    """(name, match function, same MMA tiles as the gathered kernel): the gathered kernel, the packed path as it
-    would ship (packed rows within the memory budget, a chunk of groups at a time), and what the budget costs or
-    buys (all groups at once, sources packed too, other tiles / stages)."""
-
-    def cfg(**kw):  # the interpreter keeps its own small tiles
-        return None if CPU_DRY_RUN else {**tmatch.packed_match_config(DTYPE, 90), **kw}
+    """(name, match function): launch choices the default makes for some shapes, forced on these: one group per
+    chunk with 4 destination ranges per group (4 programs per source tile, their atomic key combine), every group
+    in one chunk, pointer loads instead of TMA. Same tiles: each must equal the default bit for bit."""
 
     def with_(**kw):
-        return lambda metric, layout, out=None: packed(metric, layout, out=out, **kw)
+        return lambda metric, layout, out=None: tmatch._matches(metric, layout, out=out, **kw)
 
     return [
-        ("gathered (current default)", gathered, True),
-        (f"packed, budget {tmatch._PACK_BUDGET:.0%} of q", packed, True),
-        ("packed, all groups at once", with_(budget=None), True),
-        # 4 ranges per group: 4 programs in flight on each source tile, a quarter of the source rows in L2 at once
-        ("packed, all at once, 4 ranges/group", with_(budget=None, parts=4), True),
-        ("packed src+dst, all at once", with_(budget=None, src_packed=True), True),
-        ("packed, 3 stages", with_(config=cfg(num_stages=3)), True),
-        ("packed, 256x128 tiles", with_(config=cfg(block_m=256, block_n=128)), False),
-        # one warpgroup, 96 KB: two programs per SM, one's epilogue under the other's MMAs (64 FLOP/B instead of 85)
-        ("packed, 128x128 w4 s3 (2/SM)", with_(config=cfg(block_n=128, num_warps=4, num_stages=3)), False),
+        ("one group per chunk, 4 ranges/group", with_(budget=0.0, parts=4)),
+        ("every group in one chunk", with_(budget=1.0)),
+        ("pointer loads", with_(use_tma=False)),
     ]
 
 
-def paths_parity(q, layout, name: str, log: list) -> bool:
-    """Each variant against the gathered kernel: the packed path is meant to be equal bit for bit."""
-    base = gathered(q, layout)
+def launch_parity(q, layout, name: str, log: list) -> bool:
+    """Each launch choice against the default: the same products in the same order, so equal bit for bit."""
+    base = match(q, layout)
     ok = True
-    for vname, fn, same_tiles in variants()[1:]:
+    for vname, fn in variants():
         try:
             got = fn(q, layout)
         except Exception:
@@ -279,16 +265,12 @@ def paths_parity(q, layout, name: str, log: list) -> bool:
         res = {
             "case": name,
             "variant": vname,
-            "same_dst_frac_vs_gathered": (got[1] == base[1]).float().mean().item(),
-            "max_score_diff_vs_gathered": (got[0] - base[0]).abs().max().item(),
-            "finite_equal": bool(torch.equal(got[2], base[2])),
+            "same_dst_frac_vs_default": (got[1] == base[1]).float().mean().item(),
+            "max_score_diff_vs_default": (got[0] - base[0]).abs().max().item(),
             "bitwise_equal": all(bool(torch.equal(a, b)) for a, b in zip(got, base, strict=True)),
         }
         # Same tiles, identical products: anything but bitwise equality is a bug (a near-tie cannot explain it).
-        # Other MMA shapes may sum a K step in another order: the last bit of a score, a choice at an exact tie.
-        res["same_tiles"] = same_tiles
-        close = res["max_score_diff_vs_gathered"] <= 1e-6 and res["same_dst_frac_vs_gathered"] >= 0.9999
-        res["ok"] = res["bitwise_equal"] if same_tiles else (res["finite_equal"] and close)
+        res["ok"] = res["bitwise_equal"]
         ok &= res["ok"]
         log.append(res)
         print(json.dumps(res), flush=True)
@@ -337,21 +319,13 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
         row("ref match+plan+merge", t_ref_total, mem=mem_ref, key=True)
         _empty_cache()
 
-    # --- matching: every variant, then the packing pass alone
+    # --- matching, then the packing pass alone
     reps = slow_reps if S >= 1000 else None
-    t_var = {}
-    for vname, fn, _ in variants():
-        try:
-            fn(q, layout)  # compile, build the cached tables
-            t = ms_bench(lambda fn=fn: fn(q, layout), reps)
-            mem = peak_extra(lambda fn=fn: fn(q, layout))
-            t_var[vname] = t
-            row(f"match: {vname}", t, flops / t * 1e-9, mem=mem, key=True)
-        except Exception:
-            traceback.print_exc()
-        _empty_cache()
-    t_inv = ms_bench(lambda: tmatch.inverse_norms(q))
-    row("  gathered: of which inverse norms", t_inv, gbs=q_bytes / t_inv * 1e-6, key=True)
+    match(q, layout)  # compile, build the cached tables
+    t_match = ms_bench(lambda: match(q, layout), reps)
+    mem = peak_extra(lambda: match(q, layout))
+    row("match", t_match, flops / t_match * 1e-9, mem=mem, key=True)
+    _empty_cache()
     out = tmatch._out_tensors(q, layout, None)
     launches = [x for x in tmatch._packed_launches(q, layout, out) if x[0] is tmatch._prep_kernel]
 
@@ -362,14 +336,14 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     prep_only()
     t_prep = ms_bench(prep_only)
     pk_bytes = B * layout.num_destinations * C * q.element_size()
-    row(f"  packed: of which prep ({len(launches)} chunks)", t_prep, gbs=(q_bytes + pk_bytes) / t_prep * 1e-6, key=True)
+    row(f"  of which prep ({len(launches)} chunks)", t_prep, gbs=(q_bytes + pk_bytes) / t_prep * 1e-6, key=True)
     cache = tmatch._PACK_CACHE.get(layout, {})
     cached = sum(t.numel() * t.element_size() for t in cache.values() if isinstance(t, torch.Tensor))
-    print(f"  packed path: tables cached per layout {cached / 2**20:.1f} MiB ({100 * cached / q_bytes:.2f}% of q)")
+    print(f"  tables cached per layout {cached / 2**20:.1f} MiB ({100 * cached / q_bytes:.2f}% of q)")
     _empty_cache()
 
-    # --- plan, merge, unmerge (independent of the matching path)
-    s, bd, fin = gathered(q, layout)
+    # --- plan, merge, unmerge
+    s, bd, fin = match(q, layout)
     t_p = ms_bench(lambda: plan_of(s, bd, fin, layout))
     row("plan_from_matches", t_p, key=True)
     plan = plan_of(s, bd, fin, layout)
@@ -389,26 +363,22 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     floor_ms = unmerge_bytes / (ceil["copy_gbs"] * 1e6)
     row(f"unmerge ({t_u / floor_ms:.2f}x floor)", t_u, gbs=unmerge_bytes / t_u * 1e-6, key=True)
 
-    # --- the whole match + plan + merge, per path
-    for vname, fn, _ in variants()[:2]:
+    # --- the whole match + plan + merge
+    def pipeline():
+        s_, b_, f_ = match(q, layout)
+        p_ = plan_of(s_, b_, f_, layout)
+        return tmerge.merge(q, p_)
 
-        def pipeline(fn=fn):
-            s_, b_, f_ = fn(q, layout)
-            p_ = plan_of(s_, b_, f_, layout)
-            return tmerge.merge(q, p_)
-
-        t_total = ms_bench(pipeline, reps)
-        mem = peak_extra(pipeline, keep_bytes=B * H * R * D * 2)
-        row(f"match+plan+merge: {vname}", t_total, mem=mem, key=True)
-        _empty_cache()
-    if t_var:
-        best = min(t_var, key=t_var.get)
-        print(
-            f"SUMMARY S={S}: best matching {best}: {t_var[best]:.2f} ms = {flops / t_var[best] * 1e-9:.0f} TF/s = "
-            f"{flops / t_var[best] * 1e-9 / ceil['matmul_tflops']:.2f}x the matmul ceiling "
-            f"(target 0.8x = {flops / (0.8 * ceil['matmul_tflops'] * 1e9):.1f} ms)",
-            flush=True,
-        )
+    t_total = ms_bench(pipeline, reps)
+    mem = peak_extra(pipeline, keep_bytes=B * H * R * D * 2)
+    row("match+plan+merge", t_total, mem=mem, key=True)
+    _empty_cache()
+    print(
+        f"SUMMARY S={S}: matching {t_match:.2f} ms = {flops / t_match * 1e-9:.0f} TF/s = "
+        f"{flops / t_match * 1e-9 / ceil['matmul_tflops']:.2f}x the matmul ceiling "
+        f"(target 0.8x = {flops / (0.8 * ceil['matmul_tflops'] * 1e9):.1f} ms)",
+        flush=True,
+    )
 
 
 def main() -> None:
@@ -449,25 +419,23 @@ def main() -> None:
         # each stage guarded: a failure is reported and the run goes on to the next measurement
         try:
             ref_out = ref_matches(q, layout)
-            for pname, fn, _ in variants()[:2]:
-                all_ok &= parity(q, layout, f"S={S} r_q={r_q} {pname}", log, fn, ref_out)["ok"]
+            all_ok &= parity(q, layout, f"S={S} r_q={r_q}", log, match, ref_out)["ok"]
             del ref_out
             _empty_cache()
         except Exception:
             traceback.print_exc()
             all_ok = False
         try:
-            all_ok &= paths_parity(q, layout, f"S={S} r_q={r_q}", log)
+            all_ok &= launch_parity(q, layout, f"S={S} r_q={r_q}", log)
         except Exception:
             traceback.print_exc()
             all_ok = False
         if cases[0][0] == S:
-            for pname, fn, _ in variants()[:2]:
-                try:
-                    all_ok &= packed_parity(S, r_q, log, fn, pname)
-                except Exception:
-                    traceback.print_exc()
-                    all_ok = False
+            try:
+                all_ok &= packed_parity(S, r_q, log, match)
+            except Exception:
+                traceback.print_exc()
+                all_ok = False
         try:
             timing(q, layout, S, r_q, ceil, log, slow_reps=5 if S >= 1000 else 7, with_ref=args.ref)
         except Exception:
@@ -494,9 +462,9 @@ def main() -> None:
             )
         if "bitwise_equal" in r:
             print(
-                f"paths {r['case']} {r['variant']}: ok {r['ok']}, bitwise equal to gathered {r['bitwise_equal']} "
-                f"(same dst {100 * r['same_dst_frac_vs_gathered']:.4f}%, "
-                f"max score diff {r['max_score_diff_vs_gathered']:.1e})"
+                f"launch {r['case']} {r['variant']}: ok {r['ok']}, bitwise equal to the default {r['bitwise_equal']} "
+                f"(same dst {100 * r['same_dst_frac_vs_default']:.4f}%, "
+                f"max score diff {r['max_score_diff_vs_default']:.1e})"
             )
     print(f"{'case':<13} {'op':<48} {'ms':>8} {'TF/s':>6} {'%mm':>4} {'GB/s':>6} {'GiB+':>5} {'%q':>5}")
     for S_, _ in sorted(cases):
