@@ -303,21 +303,23 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
         log.append(r)
         print(json.dumps(r), flush=True)
 
+    def pipeline_row(name, match_fn, merge_fn, reps_):
+        """The whole match + plan + merge: time and peak extra memory beyond the merged rows it returns."""
+
+        def pipeline():
+            s_, b_, f_ = match_fn(q, layout)
+            return merge_fn(q, plan_of(s_, b_, f_, layout))
+
+        t_total = ms_bench(pipeline, reps_)
+        mem = peak_extra(pipeline, keep_bytes=B * H * R * D * 2)
+        row(name, t_total, mem=mem, key=True)
+        _empty_cache()
+
     # --- reference ("plain PyTorch pipeline"), only with --ref: seconds at S=1000
-    all_finite = torch.ones(B, N, dtype=torch.bool, device=DEV)
     if with_ref:
         t_rm = ms_bench(lambda: ref.cosine_matches(q, layout), slow_reps)
         row("ref match", t_rm, tflops=flops / t_rm * 1e-9, key=True)
-
-        def ref_pipeline():
-            s_, b_ = ref_matches(q, layout)
-            p_ = plan_of(s_, b_, all_finite, layout)
-            return ref.merge(q, p_)
-
-        t_ref_total = ms_bench(ref_pipeline, slow_reps)
-        mem_ref = peak_extra(ref_pipeline, keep_bytes=B * H * R * D * 2)
-        row("ref match+plan+merge", t_ref_total, mem=mem_ref, key=True)
-        _empty_cache()
+        pipeline_row("ref match+plan+merge", ref.cosine_matches, ref.merge, slow_reps)
 
     # --- matching, then the packing pass alone
     reps = slow_reps if S >= 1000 else None
@@ -363,16 +365,7 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     floor_ms = unmerge_bytes / (ceil["copy_gbs"] * 1e6)
     row(f"unmerge ({t_u / floor_ms:.2f}x floor)", t_u, gbs=unmerge_bytes / t_u * 1e-6, key=True)
 
-    # --- the whole match + plan + merge
-    def pipeline():
-        s_, b_, f_ = match(q, layout)
-        p_ = plan_of(s_, b_, f_, layout)
-        return tmerge.merge(q, p_)
-
-    t_total = ms_bench(pipeline, reps)
-    mem = peak_extra(pipeline, keep_bytes=B * H * R * D * 2)
-    row("match+plan+merge", t_total, mem=mem, key=True)
-    _empty_cache()
+    pipeline_row("match+plan+merge", match, tmerge.merge, reps)
     print(
         f"SUMMARY S={S}: matching {t_match:.2f} ms = {flops / t_match * 1e-9:.0f} TF/s = "
         f"{flops / t_match * 1e-9 / ceil['matmul_tflops']:.2f}x the matmul ceiling "
