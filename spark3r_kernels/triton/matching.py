@@ -147,8 +147,8 @@ def _inv_norm_launch(metric: torch.Tensor, inv: torch.Tensor, finite: torch.Tens
 
 
 # Bytes of packed rows allowed at once, as a fraction of the metric's own bytes: groups are packed and matched a
-# chunk at a time within it (at least one group per chunk), so the copy costs about 1% more memory than q, and a
-# chunk's rows are still in L2 when its match launch reads them.
+# chunk at a time within it (at least one group per chunk), so the copy holds about 1% of the metric's bytes
+# instead of every destination (about 1 / r_q of them); the chunk's extra launches cost no measurable time.
 _PACK_BUDGET = 0.01
 # Cost of a program beyond its destination tiles (pipeline fill and drain, final epilogue), in tiles: used only
 # to choose how many destination ranges a group's tiles are split into (see _split_parts).
