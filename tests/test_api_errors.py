@@ -291,8 +291,8 @@ def test_multiplier_and_scale_are_checked_without_preset_too():
 @pytest.mark.parametrize(
     "shape", [(1, 2, 56, 0), (0, 2, 56, 8), (1, 0, 56, 8), (1, 2, 0, 8)], ids=["D=0", "B=0", "H=0", "N=0"]
 )
-def test_empty_inputs_give_sdpas_result(shape):
-    q, k, v = (torch.randn(shape) for _ in range(3))
+def test_empty_inputs_give_sdpas_result(shape, device):
+    q, k, v = (torch.randn(shape, device=device) for _ in range(3))
     want = F.scaled_dot_product_attention(q, k, v)
     for backend in ("auto", "torch", "triton"):
         out = sk.asym_sdpa(q, k, v, num_frames=4, r_q=2, r_kv=2, backend=backend)
