@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import statistics
 import time
 import traceback
 
@@ -42,6 +41,7 @@ import torch.nn.functional as F
 import spark3r_kernels as sk
 from spark3r_kernels import ops
 from spark3r_kernels import reference as ref
+from spark3r_kernels.benchmark import median_ms
 from spark3r_kernels.problem import asym_problem
 from spark3r_kernels.synthetic import video_like_qkv
 
@@ -65,23 +65,8 @@ def _empty_cache() -> None:
 
 
 def _time(fn, reps: int) -> float:
-    """Median milliseconds of ``fn()`` over ``reps`` runs after one warm-up run."""
-    fn()
-    _sync()
-    times = []
-    for _ in range(reps):
-        if DEVICE != "cuda":  # --cpu-smoke: wall clock
-            t0 = time.perf_counter()
-            fn()
-            times.append((time.perf_counter() - t0) * 1e3)
-            continue
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        fn()
-        end.record()
-        torch.cuda.synchronize()
-        times.append(start.elapsed_time(end))
-    return statistics.median(times)
+    """Median milliseconds of ``fn()`` over ``reps`` runs after one warm-up run (wall clock on --cpu-smoke)."""
+    return median_ms(fn, reps=reps, device=DEVICE)
 
 
 def _packed_leaf(S: int, heads: int, dtype: torch.dtype, seed: int, r_kv: int | None = None) -> torch.Tensor:

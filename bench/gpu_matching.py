@@ -30,6 +30,7 @@ import triton
 import triton.testing
 
 from spark3r_kernels import reference as ref
+from spark3r_kernels.benchmark import median_ms
 from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 from spark3r_kernels.triton import matching as tmatch
@@ -62,18 +63,7 @@ def ms_bench(fn, reps: int | None = None) -> float:
         return (time.perf_counter() - t) * 1e3
     if reps is None:
         return triton.testing.do_bench(fn, warmup=25, rep=200, return_mode="median")
-    fn()
-    torch.cuda.synchronize()
-    times = []
-    for _ in range(reps):
-        s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        s.record()
-        fn()
-        e.record()
-        torch.cuda.synchronize()
-        times.append(s.elapsed_time(e))
-    times.sort()
-    return times[len(times) // 2]
+    return median_ms(fn, reps=reps, device="cuda")
 
 
 def ceilings() -> dict:

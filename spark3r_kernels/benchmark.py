@@ -138,6 +138,30 @@ def time_ms(fn: Callable[[], object], *, device: torch.device | str, warmup: int
     return statistics.median(samples)
 
 
+def median_ms(fn: Callable[[], object], *, reps: int, device: torch.device | str) -> float:
+    """Median of ``reps`` timed calls of ``fn()`` in milliseconds, after one warm-up call: CUDA events on
+    CUDA, the wall clock elsewhere. A fixed count, for ops too slow for :func:`time_ms`'s time budget (and for
+    scripts that time the same op under several settings alike)."""
+    device = torch.device(device)
+    fn()
+    samples = []
+    if device.type != "cuda":
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            samples.append((time.perf_counter() - t0) * 1e3)
+        return statistics.median(samples)
+    torch.cuda.synchronize(device)
+    start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+    for _ in range(reps):
+        start.record()
+        fn()
+        end.record()
+        end.synchronize()
+        samples.append(start.elapsed_time(end))
+    return statistics.median(samples)
+
+
 def _event_bench(fn: Callable[[], object], *, first_ms: float, rep_ms: float = 100.0) -> float:
     """Median of CUDA-event-timed calls filling about ``rep_ms``, with L2 flushed before each call (what
     ``triton.testing.do_bench`` does), for machines without Triton."""

@@ -52,6 +52,18 @@ __all__ = ["cosine_matches", "inverse_norms", "packed_match_config"]
 _interpreter.install()
 
 
+@triton.jit
+def _store_inverse_norms(ssq, zero, inv_ptr, finite_ptr, b, N, tok, tok_ok):
+    """From a row's sum of squares and its ``sum(x * 0)`` (0 exactly when the row is finite): store
+    ``1 / max(|x|, 1e-6)``, or -1 for a row that is not finite, and the finite flag; return the former."""
+    finite = zero == 0.0
+    inv = tl.where(finite, 1.0 / tl.maximum(tl.sqrt(ssq), 1e-6), -1.0)
+    out = b.to(tl.int64) * N + tok
+    tl.store(inv_ptr + out, inv, mask=tok_ok)
+    tl.store(finite_ptr + out, finite, mask=tok_ok)
+    return inv
+
+
 @triton.jit(do_not_specialize=["N"])
 def _inv_norm_kernel(
     x_ptr,
@@ -83,11 +95,7 @@ def _inv_norm_kernel(
         ssq += tl.sum(x * x, axis=1)
         zero += tl.sum(x * 0.0, axis=1)
         ptrs += stride_h
-    finite = zero == 0.0
-    inv = tl.where(finite, 1.0 / tl.maximum(tl.sqrt(ssq), 1e-6), -1.0)
-    out = b.to(tl.int64) * N + tok
-    tl.store(inv_ptr + out, inv, mask=tok_ok)
-    tl.store(finite_ptr + out, finite, mask=tok_ok)
+    _store_inverse_norms(ssq, zero, inv_ptr, finite_ptr, b, N, tok, tok_ok)
 
 
 def _as_heads(metric: torch.Tensor, chunk: int = 64) -> tuple[int, int, int, tuple[int, int, int, int]]:
@@ -207,11 +215,7 @@ def _prep_kernel(
         zero += tl.sum(xf * 0.0, axis=1)
         ptrs += stride_h
         pk_ptrs += BLOCK_D
-    finite = zero == 0.0
-    inv = tl.where(finite, 1.0 / tl.maximum(tl.sqrt(ssq), 1e-6), -1.0)
-    out = b.to(tl.int64) * N + tok
-    tl.store(inv_ptr + out, inv, mask=tok_ok)
-    tl.store(finite_ptr + out, finite, mask=tok_ok)
+    inv = _store_inverse_norms(ssq, zero, inv_ptr, finite_ptr, b, N, tok, tok_ok)
     tl.store(pk_inv_ptr + b.to(tl.int64) * rows + prow, inv, mask=pack_ok)
     # A packed row that is not finite is stored as zeros instead: its products are then finite, and the match
     # epilogue drops it by adding -inf (a NaN product would stay NaN). Predicated off for finite rows.
