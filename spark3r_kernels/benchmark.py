@@ -108,34 +108,17 @@ def time_ms(fn: Callable[[], object], *, device: torch.device | str, warmup: int
     if device.type == "cuda":
         fn()
         torch.cuda.synchronize(device)
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        start.record()
-        fn()
-        end.record()
-        end.synchronize()
-        first = start.elapsed_time(end)
+        first = _event_ms(fn)
         if first > 50.0:
-            samples = [first]
-            for _ in range(2):
-                start.record()
-                fn()
-                end.record()
-                end.synchronize()
-                samples.append(start.elapsed_time(end))
-            return statistics.median(samples)
+            return statistics.median([first, _event_ms(fn), _event_ms(fn)])
         try:
             import triton.testing
         except ImportError:
             return _event_bench(fn, first_ms=first)
         return float(triton.testing.do_bench(fn, warmup=25, rep=100, return_mode="median"))
-    for _ in range(warmup):
+    for _ in range(warmup - 1):  # median_ms makes the last warm-up call
         fn()
-    samples = []
-    for _ in range(rep):
-        t0 = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(samples)
+    return median_ms(fn, reps=rep, device=device)
 
 
 def median_ms(fn: Callable[[], object], *, reps: int, device: torch.device | str) -> float:
@@ -144,22 +127,25 @@ def median_ms(fn: Callable[[], object], *, reps: int, device: torch.device | str
     scripts that time the same op under several settings alike)."""
     device = torch.device(device)
     fn()
-    samples = []
     if device.type != "cuda":
+        samples = []
         for _ in range(reps):
             t0 = time.perf_counter()
             fn()
             samples.append((time.perf_counter() - t0) * 1e3)
         return statistics.median(samples)
     torch.cuda.synchronize(device)
+    return statistics.median(_event_ms(fn) for _ in range(reps))
+
+
+def _event_ms(fn: Callable[[], object]) -> float:
+    """Milliseconds of one ``fn()`` between two CUDA events on the current stream (waits for it)."""
     start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-    for _ in range(reps):
-        start.record()
-        fn()
-        end.record()
-        end.synchronize()
-        samples.append(start.elapsed_time(end))
-    return statistics.median(samples)
+    start.record()
+    fn()
+    end.record()
+    end.synchronize()
+    return start.elapsed_time(end)
 
 
 def _event_bench(fn: Callable[[], object], *, first_ms: float, rep_ms: float = 100.0) -> float:
