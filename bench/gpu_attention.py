@@ -301,8 +301,9 @@ def main() -> None:
         if not out_of_time(f"S={S} r_kv={r_kv}"):
             time_shape(S, r_q, r_kv)
     d128 = [
-        ("tile candidate 128x64 w8 s2", {"config": tfa._cfg(128, 64, 8, 2)}),
-        ("tile candidate 128x128 w8 s3", {"config": tfa._cfg(128, 128, 8, 3)}),
+        ("tile candidate 128x128 w8 s2", {"config": tfa._cfg(128, 128, 8, 2)}),
+        ("tile candidate 128x64 w8 s3", {"config": tfa._cfg(128, 64, 8, 3)}),
+        ("tile candidate 64x64 w4 s3", {"config": tfa._cfg(64, 64, 4, 3)}),
     ]
     if not out_of_time("D=128"):
         time_shape(200, 2, 5, heads=8, head_dim=128, candidates=[] if CPU else d128)

@@ -131,8 +131,11 @@ def _import_builder(module: str, cls: str, install: str) -> Callable[[torch.devi
             model_cls = getattr(mod, cls)
         except (ImportError, AttributeError) as exc:
             raise ModelUnavailableError(f"cannot import {module}.{cls} ({exc}). {install}") from exc
+        # Building under the device context skips a host copy of the weights; the final .to() moves what
+        # the context cannot place (buffers made by legacy constructors such as torch.FloatTensor(list)).
         with torch.device(device):
-            return model_cls()
+            model = model_cls()
+        return model.to(device)
 
     return build
 

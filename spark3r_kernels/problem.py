@@ -101,8 +101,13 @@ def needs_grad(*tensors: torch.Tensor) -> bool:
 
 # ----------------------------------------------------------------------------- the SDPA rules
 def autocast_enabled(device_type: str) -> bool:
-    # Devices without autocast (meta) cannot even be asked.
-    return torch.amp.is_autocast_available(device_type) and torch.is_autocast_enabled(device_type)
+    # Devices without autocast (meta) cannot even be asked. Dynamo (torch 2.11) cannot trace the availability
+    # query, and every device a compiled graph runs on has autocast, so a compiled call skips it.
+    if device_type == "meta":
+        return False
+    if not torch.compiler.is_compiling() and not torch.amp.is_autocast_available(device_type):
+        return False
+    return torch.is_autocast_enabled(device_type)
 
 
 def autocast_dtype(device_type: str, dtype: torch.dtype) -> torch.dtype:

@@ -784,6 +784,11 @@ def _worker(rank, world, port, cases, outdir):
                 kinds = {"model": _run_model_case, "gather": _run_gather_case, "grad": _run_grad_case}
                 kinds.update(model_train=_run_model_train_case, gather_grad=_run_gather_grad_case)
                 run = kinds.get(case.get("kind"), _run_case)
+                if case.get("backend") == "triton" and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
+                    # gloo ranks hold CPU tensors: the Triton kernels run on them only under the interpreter
+                    # (CPU machines); on a GPU machine bench/gpu_distributed.py runs them on CUDA tensors.
+                    results[case["name"]] = {"status": "skipped", "reason": "Triton on CPU needs TRITON_INTERPRET=1"}
+                    continue
                 results[case["name"]] = run(case, rank)
             except Exception:  # recorded, so that one broken case does not hide the others
                 results[case["name"]] = {"status": "crashed", "traceback": traceback.format_exc()}

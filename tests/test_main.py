@@ -36,7 +36,10 @@ def test_unknown_command(capsys):
 
 def test_bench_table_on_cpu(tmp_path, capsys):
     out = tmp_path / "bench"
-    assert main(["bench", "--cases", "6:2:3", "--dense-frames", "6", "--grid", "4", "--out", str(out)]) == 0
+    assert (
+        main(["bench", "--cases", "6:2:3", "--dense-frames", "6", "--grid", "4", "--device", "cpu", "--out", str(out)])
+        == 0
+    )
     rows = list(csv.DictReader((out / "results.csv").open()))
     impls = {r["impl"] for r in rows}
     assert {"dense SDPA", "plain PyTorch asym"} <= impls

@@ -21,7 +21,7 @@ def _rows(out) -> list[dict]:
 
 def test_bench_model_writes_csv_and_png_with_sane_numbers(tmp_path, capsys):
     out = tmp_path / "bm"
-    assert main(["bench-model", *TINY, "--frames", "2", "4", "--out", str(out)]) == 0
+    assert main(["bench-model", *TINY, "--device", "cpu", "--frames", "2", "4", "--out", str(out)]) == 0
     rows = _rows(out)
     assert [(r["frames"], r["mode"]) for r in rows] == [
         ("2", "dense"),
@@ -180,7 +180,7 @@ def test_accelerate_model_example_reduces_by_default(monkeypatch, capsys):
     from pathlib import Path
 
     example = Path(__file__).resolve().parents[1] / "python" / "examples" / "accelerate_model.py"
-    monkeypatch.setattr(sys, "argv", [str(example), "--size", "42", "--reps", "1", "--warmup", "0"])
+    monkeypatch.setattr(sys, "argv", [str(example), "--device", "cpu", "--size", "42", "--reps", "1", "--warmup", "0"])
     runpy.run_path(str(example), run_name="__main__")
     text = capsys.readouterr().out
     assert "S=16 <= 100: the length rule reduces nothing; using r_q=2, r_kv=4" in text

@@ -198,7 +198,8 @@ def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = Tru
     so two programs share an SM and one program's softmax runs under the other's MMAs (at D = 64 the exp2
     unit and the instruction slots are as busy as the tensor cores); pointer loads keep their addresses in
     registers and would spill under the cap, so that path runs one program per SM. D = 128 doubles the
-    accumulator, which no longer fits 128 registers: 128x128 uncapped (168 registers with TMA). Ampere/Ada
+    accumulator and the K/V tiles: 128-key tiles leave one program per SM with nothing to hide its softmax
+    under, while 128x64 tiles halve the score tile and the K/V stages (H200: 1.36x faster). Ampere/Ada
     (mma.sync, cp.async): 128x64 with 8 warps fits every head dim. fp32 splits each operand into a high and
     a low TF32 part (three dots): about three times the operand registers, so small tiles; at D = 128 (512-byte
     rows, which take pointer loads) only 16-query tiles (mma.sync) avoid spills.
@@ -206,9 +207,9 @@ def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = Tru
     if dtype in (torch.float16, torch.bfloat16):
         if arch < 90:
             return _cfg(128, 64, 8, 2)
-        if head_dim <= 64 and tma:
-            return _cfg(128, 128, 8, 2, maxnreg=128)
-        return _cfg(128, 128, 8, 2)
+        if head_dim <= 64:
+            return _cfg(128, 128, 8, 2, maxnreg=128) if tma else _cfg(128, 128, 8, 2)
+        return _cfg(128, 64, 8, 2)
     if head_dim <= 64:
         return _cfg(64, 32, 4, 2) if arch >= 90 else _cfg(32, 32, 4, 2)
     return _cfg(16, 32, 4, 2)  # D = 128: 512-byte fp32 rows always take pointer loads (see _tma_ok)
