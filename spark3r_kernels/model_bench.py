@@ -819,15 +819,46 @@ def _free_memory(device: torch.device) -> None:
             empty_host()
 
 
+# --memory options per model family, and why a family has none.
+_MEMORY_OPTIONS = {"da3": ("low", "offload"), "vggt": ("low",), "vggt_omega": ("low",)}
+_NO_MEMORY_OPTION = {
+    "pi3": "pi3 keeps no per-layer outputs (its heads read only its last two decoder layers), so low has "
+    "nothing to drop; run --memory default",
+}
+
+
+def _check_memory_options(spec: ModelSpec, wanted: set[str]) -> None:
+    """``ValueError`` when ``spec``'s family has no such ``--memory`` option, saying which it has."""
+    allowed = _MEMORY_OPTIONS.get(spec.family, ())
+    bad = sorted(wanted - set(allowed))
+    if not bad:
+        return
+    why = _NO_MEMORY_OPTION.get(spec.family)
+    if why is None:
+        why = f"{spec.name} takes --memory {' / '.join(('default', *allowed))}"
+        if "offload" in bad:
+            why += " (offload to host memory is implemented for Depth-Anything-3 only)"
+    raise ValueError(f"--memory {'/'.join(bad)} is not available for {spec.name}: {why}")
+
+
+def _low_memory(model: nn.Module, family: str, option: str, frames_per_chunk: int, host_pool=None):
+    """The family's memory opt-in as a handle (``.remove()`` / context manager)."""
+    if family == "da3":
+        from .integrations.da3 import low_memory
+
+        offload = option == "offload"
+        return low_memory(model, frames_per_chunk=frames_per_chunk, offload=offload, host_pool=host_pool)
+    from .integrations import vggt, vggt_omega
+
+    return {"vggt": vggt, "vggt_omega": vggt_omega}[family].low_memory(model)
+
+
 @contextlib.contextmanager
 def _memory_option(model: nn.Module, option: str, st: _Settings) -> Iterator[None]:
     if option == "default":
         yield
         return
-    from .integrations.da3 import low_memory
-
-    offload = option == "offload"
-    with low_memory(model, frames_per_chunk=st.frames_per_chunk, offload=offload, host_pool=st.host_pool):
+    with _low_memory(model, st.spec.family, option, st.frames_per_chunk, st.host_pool):
         yield
 
 
@@ -1246,9 +1277,10 @@ def _parser() -> argparse.ArgumentParser:
         nargs="+",
         default=["default"],
         choices=["default", "low", "offload"],
-        help="DA3 memory option(s) for the accelerated rows, each run in turn: default (the model's own code), "
-        "low (integrations.da3.low_memory: kept layers once, heads in chunks; bit-identical outputs), offload "
-        "(low + kept layers in pinned host memory). Dense rows use --dense-memory",
+        help="memory option(s) for the accelerated rows, each run in turn: default (the model's own code), "
+        "low (bit-identical outputs; DA3: integrations.da3.low_memory, kept layers once, heads in chunks; VGGT, "
+        "VGGT-Omega: integrations.vggt.low_memory, only the aggregator layers the heads read are kept), offload "
+        "(DA3 only: low + kept layers in pinned host memory). Dense rows use --dense-memory",
     )
     p.add_argument(
         "--dense-memory",
@@ -1306,17 +1338,14 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     if bad or args.repeats < 1:
         raise ValueError(f"--frames must be >= 1 (got {bad}) and --repeats >= 1 (got {args.repeats})")
     low = {*args.memory, args.dense_memory} & {"low", "offload"}
-    if spec.family != "da3" and low:
-        raise ValueError(f"--memory low/offload is implemented for Depth-Anything-3 only, not {spec.name}")
+    _check_memory_options(spec, low)
     from .integrations import find_layout
 
     print(f"building {spec.name} (random weights) on {device} ...", file=sys.stderr, flush=True)
     model = build_model(spec.name, device, seed=args.seed)
     layout = find_layout(model, spec.family)
     if low:
-        from .integrations.da3 import low_memory
-
-        low_memory(model, frames_per_chunk=args.frames_per_chunk).remove()  # validates the options here
+        _low_memory(model, spec.family, "low", args.frames_per_chunk).remove()  # validates the options here
     preset, preset_note = _preset_for(spec, layout)
     overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan}
     overrides.update({n: getattr(args, n) for n in ("r_q", "r_kv", "multiplier") if getattr(args, n) is not None})

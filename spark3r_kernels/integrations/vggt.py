@@ -6,9 +6,12 @@ q/k norm and RoPE) and a bf16 v, which the dispatcher casts as autocast does. Fr
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 from torch import nn
 
 from .base import ModelLayout, first_layout, int_attr
+from .keep_layers import KeptLayersHandle, keep_read_layers
 
 NAME = "vggt"
 DESCRIPTION = "a module with .aggregator.global_blocks (VGGT: 24 blocks, each with .attn)"
@@ -31,3 +34,41 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
     patch_size, num_special = int_attr(agg, "patch_size", PATCH_SIZE), int_attr(agg, "patch_start_idx", NUM_SPECIAL)
     layers = {i: i for i in range(len(blocks))}
     return ModelLayout.of_blocks(NAME, blocks, layers, agg, patch_size=patch_size, num_special=num_special)
+
+
+def low_memory(model: nn.Module, *, keep: Iterable[int] = ()) -> KeptLayersHandle:
+    """Run VGGT over long videos in less memory, with bit-identical outputs, until removed.
+
+    >>> with sk.integrations.vggt.low_memory(model):   # composes with sk.accelerate
+    ...     out = model(images)                        # same tensors, lower peak memory
+
+    The aggregator keeps the ``cat([frame, global])`` output of each of its 24 layers for the heads (fp32
+    ``(B, S, P, 2C)`` under bf16 autocast: 8.5 MB per frame and layer at 518 x 392); the heads read five
+    (the DPT heads' ``intermediate_layer_idx`` ``[4, 11, 17, 23]`` and the camera head's last). While active,
+    only the layers the model's heads read (found from the instance, see
+    :func:`~spark3r_kernels.integrations.keep_layers.find_read_layers`) plus ``keep`` are stored; the others
+    become empty ``(B, S, P, 0)`` tensors as soon as their block has run. Only storage changes, never an op,
+    so every output is bit-identical. At 518 x 392 the peak drops from about 0.23 GiB to about 0.065 GiB
+    per frame (plus the weights), which lets 1,000 frames fit on one 80 GB card. VGGT's heads already run
+    over chunks of 8 frames, so they are left alone.
+
+    Parameters
+    ----------
+    model : nn.Module
+        A VGGT model (or a wrapper holding one): a module with ``.aggregator`` (VGGT's Aggregator).
+    keep : iterable of int
+        More aggregator layers to store in full (for a head of your own that reads them).
+
+    Returns
+    -------
+    KeptLayersHandle
+        ``.kept_layers`` / ``.dropped_layers``; ``.remove()`` restores the aggregator; a context manager.
+        While active, calling the aggregator alone returns width-0 tensors for the dropped layers.
+
+    Raises
+    ------
+    ValueError
+        No VGGT aggregator in ``model``; a layer index out of range; applied twice to one model; the
+        aggregator's output is not the list of per-layer outputs this relies on (another implementation).
+    """
+    return keep_read_layers(model, NAME, keep=keep)

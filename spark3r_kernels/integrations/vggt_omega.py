@@ -11,9 +11,12 @@ Note: with random weights the model outputs NaN until its ViT initialisation is 
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 from torch import nn
 
 from .base import ModelLayout, first_layout, int_attr
+from .keep_layers import KeptLayersHandle, keep_read_layers
 
 NAME = "vggt_omega"
 DESCRIPTION = (
@@ -51,3 +54,31 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
     return ModelLayout.of_blocks(
         NAME, blocks, layers, agg, patch_size=patch_size, num_special=special, num_layers=len(blocks), skipped=skipped
     )
+
+
+def low_memory(model: nn.Module, *, keep: Iterable[int] = ()) -> KeptLayersHandle:
+    """Store only the aggregator layers VGGT-Omega's heads read, with bit-identical outputs, until removed.
+
+    VGGT-Omega's aggregator already stores ``None`` for the layers outside ``cached_layer_indices``; this
+    narrows that set to the layers the heads read (the dense head's ``intermediate_layer_idx`` and the last)
+    plus ``keep``. The released config caches exactly ``(4, 11, 17, 23)``, which is what its heads read, so
+    there it changes nothing: its memory per frame is the aggregator's working set, not kept layers.
+
+    Parameters
+    ----------
+    model : nn.Module
+        A VGGT-Omega model (or a wrapper holding one): ``.aggregator`` with ``.cached_layer_indices``.
+    keep : iterable of int
+        More layers to keep cached (only among those the model caches itself).
+
+    Returns
+    -------
+    KeptLayersHandle
+        ``.kept_layers`` / ``.dropped_layers``; ``.remove()`` restores ``cached_layer_indices``.
+
+    Raises
+    ------
+    ValueError
+        No VGGT-Omega aggregator in ``model``; a layer index out of range; applied twice to one model.
+    """
+    return keep_read_layers(model, NAME, keep=keep)
