@@ -3,7 +3,7 @@
 VGGT's aggregator returns the outputs of all its alternating-attention layers, each ``cat([frame, global])``
 tokens ``(B, S, P, 2C)`` (fp32 under bf16 autocast: 8.5 MB per frame at 518 x 392), and keeps them to the end
 of the forward, while its heads read four of them (the DPT heads' ``intermediate_layer_idx``, ``[4, 11, 17,
-23]``) plus the last (the camera head). That list grows by about 0.2 GB per frame, which is what stops 1,000
+23]``; the camera head reads the last). That list grows by about 0.2 GB per frame, which is what stops 1,000
 frames on one 80 GB card. The aggregator builds that list itself, so the layers cannot be filtered from
 outside after the fact; instead the two methods that run one frame / one global step are wrapped (instance
 attributes shadowing the class methods, removed again by :meth:`KeptLayersHandle.remove`) and return an empty

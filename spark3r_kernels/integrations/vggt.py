@@ -43,14 +43,16 @@ def low_memory(model: nn.Module, *, keep: Iterable[int] = ()) -> KeptLayersHandl
     ...     out = model(images)                        # same tensors, lower peak memory
 
     The aggregator keeps the ``cat([frame, global])`` output of each of its 24 layers for the heads (fp32
-    ``(B, S, P, 2C)`` under bf16 autocast: 8.5 MB per frame and layer at 518 x 392); the heads read five
-    (the DPT heads' ``intermediate_layer_idx`` ``[4, 11, 17, 23]`` and the camera head's last). While active,
+    ``(B, S, P, 2C)`` under bf16 autocast: 8.5 MB per frame and layer at 518 x 392); the heads read four
+    (the DPT heads' ``intermediate_layer_idx`` ``[4, 11, 17, 23]``; the camera head reads the last). While active,
     only the layers the model's heads read (found from the instance, see
     :func:`~spark3r_kernels.integrations.keep_layers.find_read_layers`) plus ``keep`` are stored; the others
     become empty ``(B, S, P, 0)`` tensors as soon as their block has run. Only storage changes, never an op,
-    so every output is bit-identical. At 518 x 392 the peak drops from about 0.23 GiB to about 0.065 GiB
-    per frame (plus the weights), which lets 1,000 frames fit on one 80 GB card. VGGT's heads already run
-    over chunks of 8 frames, so they are left alone.
+    so every output is bit-identical. At 518 x 392 under bf16 autocast the tensor shapes put the peak
+    (reached in the last global block) at about 228 MiB per frame without it (23 stored layers) and 66 MiB
+    with it (3 stored layers; the rest is that block's working set, the patch tokens and the images), i.e.
+    about 69 GiB at 1,000 frames with the 4.7 GiB of fp32 weights. VGGT's heads already run over chunks of
+    8 frames, so they are left alone.
 
     Parameters
     ----------
