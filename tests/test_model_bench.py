@@ -169,8 +169,8 @@ def test_models_from_source_say_how_to_install(name, capsys):
 def test_bad_arguments_are_reported(capsys):
     assert main(["bench-model", "--model", "da3-small", "--size", "50x42"]) == 2
     assert "multiple of the patch size 14" in capsys.readouterr().err
-    assert main(["bench-model", "--model", "vggt", "--memory", "low"]) == 2
-    assert "Depth-Anything-3 only" in capsys.readouterr().err
+    assert main(["bench-model", "--model", "pi3", "--memory", "low"]) == 2
+    assert "pi3 keeps no per-layer outputs" in capsys.readouterr().err
     assert main(["bench-model", "--frames", "0"]) == 2
 
 
