@@ -356,6 +356,7 @@ COST_FIELDS = (
     ("compiles", "", "first_compiles", "steady_compiles"),
     ("compile_s", "s", "first_compile_s", None),
     ("layouts", "", "first_layouts", None),
+    ("layout_s", "s", "first_layout_s", None),
 )
 
 
@@ -368,7 +369,8 @@ class _CostProbe:
     - ``mallocs`` / ``malloc_gib`` / ``alloc_retries``: cudaMalloc calls and bytes of the caching allocator's
       new segments, and its retries after a failed cudaMalloc (each frees every cached block after a sync);
     - ``compiles`` / ``compile_s``: Triton kernels compiled or loaded from the disk cache (JIT hooks);
-    - ``layouts``: merge layouts built (host index lists of a new frame count or grid).
+    - ``layouts`` / ``layout_s``: merge layouts built (host index lists of a new frame count or grid, made into
+      device tensors) and the seconds that took (the layout builders are wrapped while the probe is active).
     """
 
     def __init__(self, device: torch.device, pool=None) -> None:
@@ -377,8 +379,10 @@ class _CostProbe:
         self.pool = pool
         self.compiles = 0
         self.compile_s = 0.0
+        self.layout_s = 0.0
         self._started: dict = {}
         self._saved = None
+        self._wrap_layout_builders()
         try:
             from triton import knobs
         except ImportError:  # no Triton: nothing compiles
@@ -399,18 +403,49 @@ class _CostProbe:
 
         self._knobs.jit_cache_hook, self._knobs.jit_post_compile_hook = pre, post
 
+    def _wrap_layout_builders(self) -> None:
+        """Time the misses of the two cached layout builders (host lists; device tensors): the outermost call
+        that built something counts, so a device build that builds its host lists is counted once."""
+        from . import plan
+
+        self._plan = plan
+        self._layout_saved = (plan._layout_host, plan._layout_on_device)
+        depth = [0]
+
+        def timed(fn):
+            def wrapper(*args):
+                if depth[0]:
+                    return fn(*args)
+                misses = fn.cache_info().misses
+                depth[0] += 1
+                t0 = time.perf_counter()
+                try:
+                    return fn(*args)
+                finally:
+                    depth[0] -= 1
+                    if fn.cache_info().misses != misses:
+                        self.layout_s += time.perf_counter() - t0
+
+            wrapper.cache_info, wrapper.cache_clear = fn.cache_info, fn.cache_clear
+            return wrapper
+
+        plan._layout_host, plan._layout_on_device = (timed(fn) for fn in self._layout_saved)
+
     def read(self) -> dict:
         from .plan import _layout_on_device
 
         out = dict.fromkeys(name for name, *_ in COST_FIELDS)
         out.update(compiles=self.compiles, compile_s=self.compile_s, layouts=_layout_on_device.cache_info().misses)
+        out["layout_s"] = self.layout_s
         out["pinned_hidden_s"] = self.pool.hidden_s if self.pool is not None else 0.0
         if self.cuda:
             dev = torch.cuda.memory_stats(self.device)
             stats = getattr(torch.cuda, "host_memory_stats", None)  # torch >= 2.7; else the pool's own count
             host = stats() if stats is not None else {}
             pool = self.pool
-            pool_s, pool_bytes = (pool.blocking_s + pool.hidden_s, pool.pinned_bytes) if pool is not None else (0, 0)
+            pool_s, pool_bytes = (0, 0)
+            if pool is not None:
+                pool_s, pool_bytes = pool.blocking_s + pool.hidden_s + pool.reserve_s, pool.pinned_bytes
             out.update(
                 pinned_s=host["host_alloc_time.total"] / 1e6 if "host_alloc_time.total" in host else pool_s,
                 pinned_gib=host.get("allocated_bytes.allocated", pool_bytes) / GIB,
@@ -428,10 +463,14 @@ class _CostProbe:
         if self._saved is not None:
             self._knobs.jit_cache_hook, self._knobs.jit_post_compile_hook = self._saved
             self._saved = None
+        if self._layout_saved is not None:
+            self._plan._layout_host, self._plan._layout_on_device = self._layout_saved
+            self._layout_saved = None
 
 
 def cost_line(row: Row) -> str:
-    """The first call's one-time costs against the steady call's, in one line (empty without numbers)."""
+    """The first call's one-time costs against the steady call's, in one line (empty without numbers); for a
+    ``reserve`` row, what the reserve paid."""
 
     def part(prefix: str, fmt: str, **fields) -> str:
         values = {k: getattr(row, f"{prefix}_{f}") for k, f in fields.items()}
@@ -446,7 +485,8 @@ def cost_line(row: Row) -> str:
             h="pinned_hidden_s",
         ),
         part("first", "cudaMalloc {n} ({g:.1f} GiB), retries {r}", n="mallocs", g="malloc_gib", r="alloc_retries"),
-        part("first", "Triton compiles {n} ({t:.2f} s), merge layouts {m}", n="compiles", t="compile_s", m="layouts"),
+        part("first", "Triton compiles {n} ({t:.2f} s), merge layouts {m}", n="compiles", t="compile_s", m="layouts")
+        + ("" if row.first_layout_s is None or row.first_layouts is None else f" ({row.first_layout_s:.2f} s)"),
     ]
     steady = [
         part("steady", "pinned {p:.2f} s", p="pinned_s"),
@@ -455,6 +495,8 @@ def cost_line(row: Row) -> str:
     ]
     if not any(first):
         return ""
+    if row.mode == "reserve":
+        return f"one-time reserve paid: {', '.join(x for x in first if x)}"
     extra = "" if row.first_call_s is None or row.total_s is None else f" {row.first_call_s - row.total_s:+.2f} s"
     return f"first call{extra}: {', '.join(x for x in first if x)} | steady: {', '.join(x for x in steady if x)}"
 
@@ -582,7 +624,14 @@ def describe_oom(message: str) -> str:
 # ----------------------------------------------------------------------------- rows
 @dataclass
 class Row:
-    """One CSV row: one model, frame count, mode (dense / spark3r) and memory option."""
+    """One CSV row: one model, frame count, mode (dense / spark3r) and memory option.
+
+    A ``reserve`` row (``--reserve``) is the one-time cost paid before the timed rows for ``frames`` frames:
+    ``total_s`` all of it, ``reserve_pin_s`` the host pool's pinning, ``first_call_s`` the warm-up forward (with
+    ``--reserve forward``), the ``first_*`` costs what it paid. Every row after it has ``reserved_frames`` set.
+    ``pool_gib`` / ``cache_gib``: the offload host pool and the CUDA caching allocator's reserved segments after
+    the row (constant across rows when nothing grew).
+    """
 
     model: str
     card: str
@@ -612,6 +661,7 @@ class Row:
     first_compiles: int | None = None
     first_compile_s: float | None = None
     first_layouts: int | None = None
+    first_layout_s: float | None = None
     steady_pinned_s: float | None = None
     steady_mallocs: int | None = None
     steady_alloc_retries: int | None = None
@@ -628,6 +678,10 @@ class Row:
     fallbacks: int | None = None
     finite: bool | None = None
     repeats: int = 0
+    reserved_frames: int | None = None
+    reserve_pin_s: float | None = None
+    pool_gib: float | None = None
+    cache_gib: float | None = None
     note: str = ""
 
 
@@ -801,6 +855,17 @@ class _Settings:
     probe: _CostProbe | None = None
     first_accelerated_done: bool = False
     history: dict = field(default_factory=dict)
+    reserve: str = "none"  # resolved --reserve: none, pool, forward or segment
+    reserve_frames: int | None = None
+    reserve_gib: float | None = None
+    pin_threads: int = 0
+    reserved: int | None = None  # frames reserved ahead, once the reserve ran
+
+    @property
+    def keep_cache(self) -> bool:
+        """With a reserve, the allocators keep their caches between frame counts (as a long-running process
+        does); without, they are emptied so that every frame count's first call shows its own growth."""
+        return self.reserve != "none"
 
 
 def _sync(device: torch.device) -> None:
@@ -808,9 +873,9 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _free_memory(device: torch.device) -> None:
+def _free_memory(device: torch.device, keep_cache: bool = False) -> None:
     gc.collect()
-    if device.type == "cuda":
+    if device.type == "cuda" and not keep_cache:
         torch.cuda.empty_cache()
         # Pinned host blocks outside the offload pool stay cached (sized to a power of two): give them back
         # between frame counts. The pool's own blocks are in use by the pool, so they stay for the next count.
@@ -920,6 +985,7 @@ def _needed_gib(st: _Settings, key: tuple, frames: int) -> float | None:
 def _finish(row: Row, st: _Settings, m: dict | None, oom: list[str], done_before: int) -> Row:
     """Fill ``row`` from the measurements, or mark it OOM (with the extrapolated need) after a failure."""
     key = (row.mode, row.memory)
+    _memory_state(row, st)
     if oom:
         _free_memory(st.device)
         st.progress.done = done_before + 1 + st.repeats  # the forwards that will not run count as done
@@ -935,6 +1001,108 @@ def _finish(row: Row, st: _Settings, m: dict | None, oom: list[str], done_before
     if row.peak_gib:
         st.history.setdefault(key, []).append((row.frames, row.peak_gib))
     return row
+
+
+def _memory_state(row: Row, st: _Settings) -> None:
+    """What the row leaves allocated for the next: the reserve it runs after, the host pool, the CUDA cache."""
+    row.reserved_frames = st.reserved
+    pool = st.host_pool
+    if pool is not None:
+        row.pool_gib = pool.blocks * pool.block_bytes / GIB
+    if st.device.type == "cuda":
+        row.cache_gib = torch.cuda.memory_reserved(st.device) / GIB
+
+
+def _run_reserve(model: nn.Module, st: _Settings, phases: _PhasePeaks, longest: int) -> list[Row]:
+    """Pay once, before the timed rows, what a first call at up to ``frames`` frames would grow (``--reserve``):
+    the offload host pool sized from the model's config (``HostPool.reserve_for``) and, with ``forward``, one
+    accelerated forward there per ``--memory`` option (the CUDA caching allocator's segments, that length's
+    layouts), or, with ``segment``, one device block of ``--reserve-gib`` allocated and freed (a cached segment
+    that later allocations split). One ``reserve`` row each (the first one also holds the pool's pinning)."""
+    import spark3r_kernels as sk
+
+    from .integrations.da3 import LowMemoryHandle
+    from .schedule import reduction_factors
+
+    frames = st.reserve_frames or longest
+    pool, pin_s, pin_note = st.host_pool, None, ""
+    mark, t_mark = st.probe.read(), time.perf_counter()  # where the next row's costs start
+    if pool is not None and st.device.type in LowMemoryHandle.offload_devices:
+        st.progress.start(f"reserve: pinning the offload host pool for {frames} frames")
+        pool.reserve_for(model, frames, (st.width, st.height))
+        pin_s = time.perf_counter() - t_mark
+        gib = pool.blocks * pool.block_bytes / GIB
+        rate = f", {pin_s / gib:.3f} s/GiB" if gib else ""
+        how = f" (cudaHostRegister, pages touched on {st.pin_threads} threads)" if st.pin_threads else ""
+        pin_note = f"host pool for {frames} frames: {gib:.2f} GiB pinned in {pin_s:.2f} s{rate}{how}"
+    rows: list[Row] = []
+
+    def add_row(memory: str, note: str, oom: list[str], forward: tuple | None = None) -> Row:
+        nonlocal mark, t_mark
+        row = _new_row(st, frames, "reserve", memory)
+        row.repeats = 0
+        row.total_s = time.perf_counter() - t_mark
+        costs = _CostProbe.delta(mark, st.probe.read())
+        for name, _, f_field, _ in COST_FIELDS:
+            setattr(row, f_field, costs[name])
+        if not rows:
+            row.reserve_pin_s = pin_s
+            note = "; ".join(x for x in (pin_note, note) if x)
+        if forward is not None:
+            row.first_call_s, row.finite = forward[0], forward[1]
+        row.note = note
+        if oom:
+            row.status = "OOM"
+            row.note = "; ".join(x for x in (note, describe_oom(oom[0])) if x)
+            _free_memory(st.device)
+        _memory_state(row, st)
+        rows.append(row)
+        mark, t_mark = st.probe.read(), time.perf_counter()
+        return row
+
+    if st.reserve == "pool":
+        add_row("offload", "", [])
+    elif st.reserve == "segment":
+        oom: list[str] = []
+        st.progress.start(f"reserve: one {st.reserve_gib:g} GiB device segment")
+        t0 = time.perf_counter()
+        with _oom_into(oom):
+            block = torch.empty(int(st.reserve_gib * GIB), dtype=torch.uint8, device=st.device)
+            _sync(st.device)
+            del block  # cached by the allocator: later allocations split it
+        note = f"one {st.reserve_gib:g} GiB device block allocated and freed in {time.perf_counter() - t0:.2f} s"
+        add_row(st.memory[-1], note, oom)
+    else:  # forward
+        auto_rq, auto_rkv = reduction_factors(frames)
+        images = synthetic_video(frames, st.height, st.width, device=st.device, seed=frames)
+        for memory in st.memory:
+            oom, first = [], None
+            cold = not st.first_accelerated_done
+            st.first_accelerated_done = True
+            phases.start()
+            with (
+                _oom_into(oom),
+                _memory_option(model, memory, st),
+                sk.accelerate(model, preset=st.preset, adapter=st.spec.family, **st.overrides),
+            ):
+                first = _call(model, images, st, f"reserve: one accelerated forward at {frames} frames ({memory})")
+            peak = phases.stop()[0]
+            note = f"one accelerated forward at {frames} frames ({memory} memory)"
+            if first is not None:
+                note += f" {first[0]:.2f} s" + (", with this process's one-time compiles/autotune (cold)" * cold)
+            row = add_row(memory, note, oom, first)
+            row.cold = cold
+            row.peak_gib = peak / GIB if peak else None
+            row.r_q = st.overrides.get("r_q") or auto_rq
+            row.r_kv = st.overrides.get("r_kv") or auto_rkv
+        del images
+    st.reserved = frames
+    kept = "kept for every frame count up to it" if frames >= longest else f"longer ones than {frames} frames grow"
+    for row in rows:
+        row.reserved_frames = frames
+        row.note = "; ".join(x for x in (row.note, f"paid once, before the timed rows ({kept})") if x)
+    _free_memory(st.device, keep_cache=True)
+    return rows
 
 
 def _run_dense(model, images, st, timer, phases, frames, memory) -> Row:
@@ -1029,7 +1197,7 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
             with _oom_into(layer_oom):
                 layer_s = _time_dense_layer(capture, st)
             capture.args = capture.kwargs = None
-            _free_memory(st.device)
+            _free_memory(st.device, st.keep_cache)
         with accelerated() as handle:
             m = _with_first(_timed_calls(model, images, st, timer, phases, label), first)
             m["asym_calls"] = handle.stats.total_asym / st.repeats
@@ -1086,6 +1254,10 @@ def run(
         st.host_pool = HostPool()
     st.probe = _CostProbe(st.device, st.host_pool)
     try:
+        if st.reserve != "none":
+            rows.extend(_run_reserve(model, st, phases, max(frame_counts)))
+            if on_rows is not None:
+                on_rows(rows)
         for n, frames in enumerate(frame_counts):
             images = synthetic_video(frames, st.height, st.width, device=st.device, seed=frames)
             want_real_dense = _real_dense(st, frames)
@@ -1133,7 +1305,7 @@ def run(
             del images
             if on_rows is not None:
                 on_rows(rows)
-            _free_memory(st.device)
+            _free_memory(st.device, st.keep_cache)
     finally:
         timer.remove()
         phases.remove()
@@ -1142,6 +1314,38 @@ def run(
             st.host_pool.clear()
         st.progress.close()
     return rows
+
+
+def reserve_verdict(rows: list[Row], target: float = 1.1) -> str:
+    """One line: after the one-time reserve, what the first accelerated calls at up to the reserved frame count
+    cost against the steady ones, and whether they still pinned or cudaMalloc'd anything (empty without a
+    reserve)."""
+    reserves = [r for r in rows if r.mode == "reserve"]
+    if not reserves:
+        return ""
+    frames = reserves[0].frames
+    spent = sum(r.total_s or 0.0 for r in reserves)
+    after = [
+        r
+        for r in rows
+        if r.mode == "spark3r" and r.status == "ok" and r.first_over_steady is not None and r.frames <= frames
+    ]
+    if not after:
+        return f"one-time reserve for {frames} frames: {spent:.2f} s; no accelerated row at or below it ran"
+    ratios = ", ".join(f"{r.frames} {r.memory} {r.first_over_steady:.2f}x" for r in after)
+    worst = max(r.first_over_steady for r in after)
+    line = (
+        f"after the one-time reserve for {frames} frames ({spent:.2f} s): first/steady {ratios} (target <= "
+        f"{target:.2f}: {'met' if worst <= target else 'NOT met'})"
+    )
+    pinned = [r.first_pinned_gib for r in after if r.first_pinned_gib is not None]
+    mallocs = [r.first_mallocs for r in after if r.first_mallocs is not None]
+    if pinned or mallocs:
+        line += (
+            f"; those first calls pinned {sum(pinned):.2f} GiB and made {sum(mallocs)} cudaMalloc calls "
+            f"({'nothing grew' if not any(pinned) and not any(mallocs) else 'the reserve did not cover all'})"
+        )
+    return line
 
 
 def _pct(value: float | None) -> float | None:
@@ -1182,17 +1386,20 @@ def _print_summary(rows: list[Row], st: _Settings) -> None:
             text = "-" if value is None else format(value, spec)
             cells.append(format(text, f"{'<' if name in _LEFT else '>'}{width}"))
         print(" ".join(cells))
-        if r.status in ("OOM", "estimate") or (r.note and r.cold):
+        if r.status in ("OOM", "estimate") or (r.note and r.cold) or r.mode == "reserve":
             print(f"{'':>6} note: {r.note}")
         if r.status == "ok" and cost_line(r):
             print(f"{'':>6} {cost_line(r)}")
+    verdict = reserve_verdict(rows)
+    if verdict:
+        print(verdict)
     print(
         "attn = the global-attention modules (projections included), core = between their qkv and output "
         "projections (q/k norm, RoPE, attention); peak = CUDA max_memory_allocated of a timed forward (weights "
         "included; on CPU only with --cpu-memory: tensor bytes allocated during the forward); first call = "
         "what the first forward at that frame count paid that the steady one did not: pinned host allocation "
         "(and the part pinned ahead, hidden behind GPU work), cudaMalloc calls/GiB, allocator retries, Triton "
-        "compiles, merge layouts built"
+        "compiles, merge layouts built; reserve = the one-time cost paid before the timed rows (--reserve)"
     )
     family = st.spec.family
     if family in PAPER:
@@ -1263,6 +1470,33 @@ def _parser() -> argparse.ArgumentParser:
         help="make this process's first forward the accelerated one (its first call then includes every "
         "one-time compile and autotune; build the CUDA extension first with `python -m spark3r_kernels build`)",
     )
+    p.add_argument(
+        "--reserve",
+        default="auto",
+        choices=["auto", "none", "pool", "forward", "segment"],
+        help="what to pay once, before the timed rows, for the longest frame count (--reserve-frames): pool = pin "
+        "the offload host pool for it (integrations.da3.HostPool.reserve_for; needs --memory offload); forward = "
+        "pool + one accelerated forward there per --memory option (grows the CUDA caching allocator's segments "
+        "once); segment = pool + one --reserve-gib device block allocated and freed (a cached segment that later "
+        "allocations split); none = nothing, and the allocator caches are emptied between frame counts. A "
+        "'reserve' row records the one-time cost; with a reserve the caches are kept between frame counts. "
+        "auto: forward with --memory offload, else none",
+    )
+    p.add_argument(
+        "--reserve-frames",
+        type=int,
+        default=None,
+        help="frames the reserve is for (default: the largest --frames)",
+    )
+    p.add_argument("--reserve-gib", type=float, default=None, help="device block of --reserve segment, in GiB")
+    p.add_argument(
+        "--pin-threads",
+        type=int,
+        default=0,
+        help="CUDA: pin host memory with cudaHostRegister after touching its pages on this many threads (a power "
+        "of two; torch's pinned_use_cuda_host_register / pinned_num_register_threads allocator settings); "
+        "0 = torch's default (cudaHostAlloc)",
+    )
     p.add_argument("--cpu-memory", action="store_true", help="on CPU, measure peak tensor memory (slower)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--r-q", type=int, default=None, help="base query factor (default: the length rule)")
@@ -1321,8 +1555,10 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan}
     overrides.update({n: getattr(args, n) for n in ("r_q", "r_kv", "multiplier") if getattr(args, n) is not None})
     frame_counts = list(dict.fromkeys(args.frames))
+    reserve = _resolve_reserve(args, device, spec)
     real_dense = sum(_real_dense(args, f) for f in frame_counts)
     total = (1 + args.repeats) * (len(frame_counts) * len(args.memory) + real_dense)
+    total += len(args.memory) if reserve == "forward" else 0
     st = _Settings(
         spec=spec,
         device=device,
@@ -1335,9 +1571,53 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
         preset_note=preset_note,
         layout=layout,
         progress=_Progress(total, not args.no_progress),
+        reserve=reserve,
+        reserve_frames=args.reserve_frames,
+        reserve_gib=args.reserve_gib,
+        pin_threads=args.pin_threads,
         **{name: getattr(args, name) for name in _ARG_SETTINGS},
     )
+    if args.pin_threads:
+        _use_host_register(args.pin_threads)
     return st, model, frame_counts
+
+
+def _resolve_reserve(args, device: torch.device, spec: ModelSpec) -> str:
+    """``--reserve`` and its options checked; ``auto`` resolved (``forward`` with ``--memory offload``)."""
+    offload = "offload" in (*args.memory, args.dense_memory)
+    reserve = args.reserve
+    if reserve == "auto":
+        reserve = "forward" if offload else "none"
+    if reserve == "pool" and not offload:
+        raise ValueError("--reserve pool sizes the offload host pool ahead: it needs --memory offload")
+    if reserve == "segment":
+        if device.type != "cuda":
+            raise ValueError("--reserve segment reserves CUDA memory: it needs a CUDA device")
+        if args.reserve_gib is None or not args.reserve_gib > 0:
+            raise ValueError(f"--reserve segment needs --reserve-gib > 0 (the block's size), got {args.reserve_gib}")
+    elif args.reserve_gib is not None:
+        raise ValueError("--reserve-gib is the block size of --reserve segment")
+    if args.reserve_frames is not None and args.reserve_frames < 1:
+        raise ValueError(f"--reserve-frames must be >= 1, got {args.reserve_frames}")
+    if args.reserve_frames is not None and reserve == "none":
+        raise ValueError("--reserve-frames needs a --reserve (pool, forward or segment)")
+    threads = args.pin_threads
+    if threads < 0 or threads > 128 or threads & (threads - 1):
+        raise ValueError(f"--pin-threads must be 0 or a power of two up to 128, got {threads}")
+    if threads and device.type != "cuda":
+        raise ValueError("--pin-threads sets how CUDA pins host memory: it needs a CUDA device")
+    return reserve
+
+
+def _use_host_register(threads: int) -> str:
+    """Make torch pin host memory with cudaHostRegister after ``threads`` threads touched its pages (instead of
+    one cudaHostAlloc call, which faults and locks every page in one thread); returns the setting."""
+    setting = f"pinned_use_cuda_host_register:True,pinned_num_register_threads:{threads}"
+    setter = getattr(torch._C, "_accelerator_setAllocatorSettings", None)
+    if setter is None:  # older torch
+        setter = torch.cuda.memory._set_allocator_settings
+    setter(setting)
+    return setting
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -118,6 +118,11 @@ class HostPool:
     12 GB layer pins 16 GB). :meth:`grow_while_busy` pins blocks ahead while the GPU still has queued work, so
     that pinning is hidden behind it; what is pinned when a layer needs it at once counts as blocking.
 
+    To pay the pinning once, ahead, for the longest video to come, :meth:`reserve_for` sizes the pool from the
+    model's config (the bytes offload keeps for that many frames at one resolution). With ``background=True``
+    it pins on a thread of its own while the caller goes on; a layer that needs blocks still being pinned takes
+    them as they come (its wait counts as blocking).
+
     Attributes
     ----------
     block_bytes : int
@@ -125,6 +130,8 @@ class HostPool:
         Blocks owned (free and in use).
     blocking_s, hidden_s : float
         Seconds spent pinning on demand, and ahead of need while the GPU was busy (cumulative).
+    reserve_s : float
+        Seconds spent pinning by :meth:`reserve` / :meth:`reserve_for` (cumulative, background ones included).
     pinned_bytes : int
         Bytes allocated so far (cumulative; the pool never shrinks until :meth:`clear`).
     """
@@ -132,6 +139,8 @@ class HostPool:
     def __init__(self, block_bytes: int = 128 << 20, *, pin: bool = True) -> None:
         if isinstance(block_bytes, bool) or not isinstance(block_bytes, int) or block_bytes < 1:
             raise ValueError(f"block_bytes must be a positive int, got {block_bytes!r}")
+        import threading
+
         self.block_bytes = block_bytes
         self.pin = pin
         self._free: list[torch.Tensor] = []
@@ -139,20 +148,34 @@ class HostPool:
         self.blocks = 0
         self.blocking_s = 0.0
         self.hidden_s = 0.0
+        self.reserve_s = 0.0
         self.pinned_bytes = 0
+        # A background reservation and the caller share the free list and the counts: both change only under
+        # this lock, while the pinning itself (the slow part) runs outside it.
+        self._cond = threading.Condition()
+        self._target = 0  # blocks a background reservation pins up to
+        self._busy = False  # a background reservation is pinning
+        self._thread = None
+        self._error: BaseException | None = None
 
     def __repr__(self) -> str:
         return (
             f"HostPool({self.blocks} blocks of {self.block_bytes >> 20} MiB, {len(self._free)} free, "
             f"pinned {self.pinned_bytes / 2**30:.2f} GiB, {self.blocking_s:.2f} s blocking + "
-            f"{self.hidden_s:.2f} s hidden)"
+            f"{self.hidden_s:.2f} s hidden + {self.reserve_s:.2f} s reserved{', pinning' if self._busy else ''})"
         )
 
-    def _new(self) -> torch.Tensor:
+    def _pin_one(self, generation: int) -> bool:
+        """Allocate one block into the free list; False (block dropped) if the pool was cleared meanwhile."""
         block = torch.empty(self.block_bytes, dtype=torch.uint8, pin_memory=self.pin and torch.cuda.is_available())
-        self.blocks += 1
-        self.pinned_bytes += self.block_bytes
-        return block
+        with self._cond:
+            if generation != self._generation:
+                return False
+            self._free.append(block)
+            self.blocks += 1
+            self.pinned_bytes += self.block_bytes
+            self._cond.notify_all()
+        return True
 
     def blocks_for(self, nbytes: int) -> int:
         return -(-nbytes // self.block_bytes)
@@ -160,45 +183,226 @@ class HostPool:
     def take(self, nbytes: int) -> list[torch.Tensor]:
         """Blocks holding ``nbytes`` (allocating, as blocking time, those the free list lacks)."""
         want = self.blocks_for(nbytes)
-        missing = want - len(self._free)
-        if missing > 0:
-            t0 = time.perf_counter()
-            self._free.extend(self._new() for _ in range(missing))
+        t0 = time.perf_counter()
+        paid = False
+        with self._cond:
+            while len(self._free) < want and self._busy:  # a background reservation hands blocks over as pinned
+                paid = True
+                self._cond.wait(0.5)
+            generation, missing = self._generation, want - len(self._free)
+        for _ in range(missing):
+            paid = True
+            self._pin_one(generation)
+        with self._cond:
+            taken, self._free = self._free[:want], self._free[want:]
+        if paid:
             self.blocking_s += time.perf_counter() - t0
-        taken, self._free = self._free[:want], self._free[want:]
         return taken
 
-    def reserve(self, nbytes: int) -> None:
-        """Pin blocks now until the pool holds ``nbytes`` (e.g. at start-up, for the longest video to come:
-        ``3 x frames x tokens per frame x 2 x width x 4`` bytes for DA3), so that no call pins any later."""
-        missing = self.blocks_for(nbytes) - self.blocks
-        if missing > 0:
-            self._free.extend(self._new() for _ in range(missing))
+    def reserve(self, nbytes: int, *, background: bool = False) -> None:
+        """Pin blocks until the pool holds ``nbytes`` (e.g. at start-up, for the longest video to come; see
+        :meth:`reserve_for`, which computes the bytes), so that no call pins any later."""
+        self._reserve_blocks(self.blocks_for(nbytes), background)
+
+    def _reserve_blocks(self, total: int, background: bool) -> None:
+        import threading
+
+        if not isinstance(background, bool):
+            raise TypeError(f"background must be a bool, got {type(background).__name__}")
+        with self._cond:
+            if self.blocks >= total:
+                return
+            self._target = max(self._target, total)
+            running = self._busy  # a running reservation reads the new target before it stops
+            self._busy = self._busy or background
+            generation = self._generation
+        if background:
+            if not running:
+                self._thread = threading.Thread(
+                    target=self._pin_up_to_target, args=(generation,), name="HostPool.reserve", daemon=True
+                )
+                self._thread.start()
+            return
+        if running:
+            self.wait()  # it pins up to this target too
+        t0 = time.perf_counter()
+        while self.blocks < total and self._pin_one(generation):
+            pass
+        self.reserve_s += time.perf_counter() - t0
+
+    def _pin_up_to_target(self, generation: int) -> None:
+        t0 = time.perf_counter()
+        try:
+            while True:
+                with self._cond:
+                    # Deciding to stop and saying so happen under one lock: a target raised meanwhile is seen.
+                    if generation != self._generation or self.blocks >= self._target:
+                        self._stopped(t0)
+                        return
+                self._pin_one(generation)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller by wait()
+            with self._cond:
+                self._error = exc
+                self._stopped(t0)
+
+    def _stopped(self, t0: float) -> None:
+        self.reserve_s += time.perf_counter() - t0
+        self._busy = False
+        self._cond.notify_all()
+
+    @property
+    def reserving(self) -> bool:
+        """Whether a background reservation is still pinning."""
+        return self._busy
+
+    def wait(self) -> None:
+        """Block until a background reservation is done; raise what made it fail, if anything did."""
+        thread = self._thread
+        if thread is not None:
+            thread.join()
+            self._thread = None
+        error, self._error = self._error, None
+        if error is not None:
+            raise RuntimeError(f"the host pool's background reservation failed: {error}") from error
+
+    @staticmethod
+    def offloaded_layers(
+        model: nn.Module, frames: int, size: tuple[int, int], *, dtype: torch.dtype | None = None
+    ) -> list[list[int]]:
+        """Bytes of each layer :func:`low_memory` with ``offload=True`` moves to host memory in one forward over
+        ``frames`` frames of ``size``, one list per DA3 network in ``model`` (the networks run one after another,
+        each giving its blocks back when its heads are done).
+
+        Each DA3 network keeps the layers its backbone's ``out_layers`` name, ``(B, S, P, width)`` tokens with
+        ``P = 1 + register tokens + (height / patch) x (width / patch)`` and ``width = 2 x embed_dim`` where the
+        local and global tokens are concatenated (``cat_token``); all but the last are offloaded.
+
+        Parameters
+        ----------
+        model : nn.Module
+            What :func:`low_memory` is applied to.
+        frames : int
+            Frames of one forward, over the batch (``B x S``; a batch of 2 videos of 500 frames is 1,000).
+        size : (int, int)
+            The input images' ``(width, height)`` in pixels, multiples of the patch (DA3: 14; 504 x 378 is DA3's
+            input size for 4:3 video). Only the product of the patch counts matters, so the order cannot be
+            wrong.
+        dtype : torch.dtype, optional
+            The dtype of the backbone's tokens. Default: the promotion of its class token and position
+            embedding dtypes, which is what the residual stream holds, under autocast too (fp32 weights keep
+            fp32 tokens).
+
+        Returns
+        -------
+        list of list of int
+            ``[[bytes of each offloaded layer] for each DA3 network]``.
+        """
+        if not isinstance(model, nn.Module):
+            raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+        if isinstance(frames, bool) or not isinstance(frames, int):
+            raise TypeError(f"frames must be an int (frames of one forward, over the batch), got {frames!r}")
+        if frames < 1:
+            raise ValueError(f"frames must be >= 1, got {frames}")
+        if (
+            not isinstance(size, (tuple, list))
+            or len(size) != 2
+            or not all(isinstance(s, int) and not isinstance(s, bool) for s in size)
+        ):
+            raise TypeError(f"size must be (width, height) in pixels, two ints, got {size!r}")
+        if dtype is not None and not isinstance(dtype, torch.dtype):
+            raise TypeError(f"dtype must be a torch.dtype or None, got {dtype!r}")
+        nets = _da3_networks(model)
+        if not nets:
+            raise ValueError(f"{type(model).__name__} holds no Depth-Anything-3 network")
+        out = []
+        for net in nets:
+            backbone, vit = net.backbone, net.backbone.pretrained
+            patch = getattr(getattr(vit, "patch_embed", None), "patch_size", vit.patch_size)
+            ph, pw = (patch, patch) if isinstance(patch, int) else tuple(patch)
+            width_px, height_px = size
+            if width_px < pw or height_px < ph or width_px % pw or height_px % ph:
+                raise ValueError(f"size must be (width, height), positive multiples of the patch {pw}, got {size}")
+            take = getattr(backbone, "out_layers", None)
+            if take is None:
+                raise ValueError(f"{type(backbone).__name__} has no out_layers: which layers it keeps is unknown")
+            total = len(vit.blocks)
+            take = range(total - take, total) if isinstance(take, int) else take
+            kept = sum(1 for i in range(total) if i in take)
+            tokens = 1 + vit.num_register_tokens + (height_px // ph) * (width_px // pw)
+            width = vit.embed_dim * (2 if vit.cat_token else 1)
+            kind = dtype or torch.promote_types(vit.cls_token.dtype, vit.pos_embed.dtype)
+            out.append([frames * tokens * width * kind.itemsize] * max(kept - 1, 0))
+        return out
+
+    def blocks_needed(
+        self, model: nn.Module, frames: int, size: tuple[int, int], *, dtype: torch.dtype | None = None
+    ) -> int:
+        """Blocks of this pool one forward over ``frames`` frames of ``size`` holds at once (see
+        :meth:`offloaded_layers`): each layer takes whole blocks, and the largest network's layers count."""
+        per_net = self.offloaded_layers(model, frames, size, dtype=dtype)
+        return max(sum(self.blocks_for(b) for b in layers) for layers in per_net)
+
+    def reserve_for(
+        self,
+        model: nn.Module,
+        frames: int,
+        size: tuple[int, int],
+        *,
+        dtype: torch.dtype | None = None,
+        background: bool = False,
+    ) -> int:
+        """Pin now what offload needs at ``frames`` frames of ``size`` (width, height), so that no forward at
+        that or any smaller frame count (same size or smaller) pins anything; returns the blocks reserved.
+
+        >>> pool = HostPool()
+        >>> pool.reserve_for(model, 1000, (504, 378))  # DA3-Giant: 3 layers of 11.1 GiB = 270 blocks, 33.8 GiB
+        >>> with low_memory(model, offload=True, host_pool=pool): ...
+
+        The pinning takes about as long as pinning that much memory on demand (CUDA's page-locking is the
+        cost, reported in :attr:`reserve_s`), but once, ahead. ``background=True`` returns at once and pins on
+        a thread (:meth:`wait` joins it); a forward that needs blocks before they are pinned takes them as
+        they come. The memory stays pinned (unavailable to the rest of the system) until :meth:`clear`.
+        """
+        need = self.blocks_needed(model, frames, size, dtype=dtype)
+        self._reserve_blocks(need, background)
+        return need
 
     def give_back(self, blocks: list[torch.Tensor], generation: int) -> None:
-        if generation == self._generation:
-            self._free.extend(blocks)
+        with self._cond:
+            if generation == self._generation:
+                self._free.extend(blocks)
+                self._cond.notify_all()
 
     def grow_while_busy(self, total_blocks: int, device: torch.device) -> None:
         """Pin blocks until ``total_blocks`` are owned or the GPU has run all the work queued so far.
 
         The event marks the end of the queued work: pinning stops as soon as the GPU is idle, so it delays
-        the GPU by one block's pinning at most, and never syncs.
+        the GPU by one block's pinning at most, and never syncs. Nothing while a background reservation pins.
         """
-        if self.blocks >= total_blocks or device.type != "cuda":
+        if self.blocks >= total_blocks or device.type != "cuda" or self._busy:
             return
         done = torch.cuda.Event()
         done.record(torch.cuda.current_stream(device))
         t0 = time.perf_counter()
+        generation = self._generation
         while self.blocks < total_blocks and not done.query():
-            self._free.append(self._new())
+            if not self._pin_one(generation):
+                break
         self.hidden_s += time.perf_counter() - t0
 
     def clear(self) -> None:
-        """Drop the free blocks (blocks in use return to torch's pinned cache when their layer is freed)."""
-        self._free.clear()
-        self.blocks = 0
-        self._generation += 1
+        """Drop the free blocks (blocks in use return to torch's pinned cache when their layer is freed); a
+        background reservation stops after the block it is pinning."""
+        with self._cond:
+            self._free.clear()
+            self.blocks = 0
+            self._target = 0
+            self._generation += 1
+            self._cond.notify_all()
+        thread = self._thread
+        if thread is not None:
+            thread.join()
+            self._thread = None
 
 
 def _release(pool: HostPool, blocks: list[torch.Tensor], generation: int, stream, device: torch.device) -> None:
@@ -518,7 +722,14 @@ def _da3_networks(model: nn.Module) -> list[nn.Module]:
 
 
 def low_memory(
-    model: nn.Module, *, frames_per_chunk: int = 32, offload: bool = False, host_pool: HostPool | None = None
+    model: nn.Module,
+    *,
+    frames_per_chunk: int = 32,
+    offload: bool = False,
+    host_pool: HostPool | None = None,
+    reserve_frames: int | None = None,
+    size: tuple[int, int] | None = None,
+    reserve_in_background: bool = False,
 ) -> LowMemoryHandle:
     """Run Depth-Anything-3 over long videos in less memory, with bit-identical outputs, until removed.
 
@@ -537,6 +748,15 @@ def low_memory(
     (any frame count up to the largest seen allocates nothing). Pass one ``host_pool`` to several handles to
     keep it across them; a pool the handle made is released by :meth:`LowMemoryHandle.remove`.
 
+    To pay that pinning once, ahead, for the longest video to come, pass ``reserve_frames`` and ``size``:
+
+    >>> handle = low_memory(model, offload=True, reserve_frames=1000, size=(504, 378))  # pins ~33 GiB (Giant)
+    >>> handle.host_pool.reserve_s                                   # what it took, once
+
+    Then no forward of up to 1,000 frames at 504 x 378 pins anything. The GPU's caching allocator grows on the
+    first forward at a longer length too (cudaMalloc of its new segments): one forward at the longest length,
+    before the ones that count, grows it once, and it keeps its segments for every shorter forward.
+
     Parameters
     ----------
     model : nn.Module
@@ -546,9 +766,17 @@ def low_memory(
     offload : bool
         Keep all but the last kept layer in pinned host memory (CUDA only; needs about
         ``3 x frames x tokens per frame x 2 x width x 4`` bytes of host RAM, e.g. 36 GB at 1,000 frames of
-        504 x 378 for DA3-Giant). Ignored for tensors on the CPU.
+        504 x 378 for DA3-Giant; :meth:`HostPool.offloaded_layers` computes it). Ignored for tensors on the CPU.
     host_pool : HostPool, optional
         Where offloaded layers live (default: a pool of the handle's own).
+    reserve_frames : int, optional
+        With ``offload=True``: pin the pool now for forwards of up to this many frames (over the batch) of
+        ``size`` (:meth:`HostPool.reserve_for`). Nothing is pinned for a model on the CPU (offload is off there).
+    size : (int, int), optional
+        The input ``(width, height)`` in pixels that ``reserve_frames`` is for; required with it.
+    reserve_in_background : bool
+        Pin the reservation on a background thread and return at once (a forward that needs blocks before
+        they are pinned takes them as they come); ``handle.host_pool.wait()`` joins it.
 
     Returns
     -------
@@ -560,7 +788,11 @@ def low_memory(
     ------
     ValueError
         No DA3 network in ``model``; ``frames_per_chunk`` not a positive multiple of 8; the installed
-        depth-anything-3 is not the implementation this mirrors (0.1.1).
+        depth-anything-3 is not the implementation this mirrors (0.1.1); ``reserve_frames`` below 1, without
+        ``offload=True`` or without ``size``; ``size`` not multiples of the patch.
+    TypeError
+        ``offload`` / ``reserve_in_background`` not a bool, ``host_pool`` not a :class:`HostPool`,
+        ``reserve_frames`` not an int, ``size`` not two ints.
     """
     if isinstance(frames_per_chunk, bool) or not isinstance(frames_per_chunk, int) or frames_per_chunk < 1:
         raise ValueError(f"frames_per_chunk must be a positive int, got {frames_per_chunk!r}")
@@ -568,6 +800,8 @@ def low_memory(
         raise TypeError(f"offload must be a bool, got {type(offload).__name__}")
     if host_pool is not None and not isinstance(host_pool, HostPool):
         raise TypeError(f"host_pool must be an integrations.da3.HostPool, got {type(host_pool).__name__}")
+    if not isinstance(reserve_in_background, bool):
+        raise TypeError(f"reserve_in_background must be a bool, got {type(reserve_in_background).__name__}")
     if not isinstance(model, nn.Module):
         raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
     nets = _da3_networks(model)
@@ -584,4 +818,20 @@ def low_memory(
                 f"frames_per_chunk must be a multiple of the head's own chunk of {inner} frames (so every "
                 f"convolution sees the batches it sees without low_memory), got {frames_per_chunk}"
             )
-    return LowMemoryHandle(nets, frames_per_chunk, offload, host_pool)
+    if reserve_frames is not None:
+        if not offload:
+            raise ValueError("reserve_frames sizes the host memory of offload=True: pass offload=True with it")
+        if size is None:
+            raise ValueError("reserve_frames needs size=(width, height), the input size it reserves for")
+        HostPool.offloaded_layers(model, reserve_frames, size)  # checks both before anything is installed
+    elif size is not None:
+        raise ValueError("size is the input size of reserve_frames: pass reserve_frames with it")
+    handle = LowMemoryHandle(nets, frames_per_chunk, offload, host_pool)
+    devices = {p.device.type for net in nets for p in net.parameters()}
+    if reserve_frames is not None and devices & set(handle.offload_devices):
+        try:
+            handle.host_pool.reserve_for(model, reserve_frames, size, background=reserve_in_background)
+        except Exception:
+            handle.remove()
+            raise
+    return handle
