@@ -1542,6 +1542,7 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     low = {*args.memory, args.dense_memory} & {"low", "offload"}
     if spec.family != "da3" and low:
         raise ValueError(f"--memory low/offload is implemented for Depth-Anything-3 only, not {spec.name}")
+    reserve = _resolve_reserve(args, device)
     from .integrations import find_layout
 
     print(f"building {spec.name} (random weights) on {device} ...", file=sys.stderr, flush=True)
@@ -1555,7 +1556,6 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan}
     overrides.update({n: getattr(args, n) for n in ("r_q", "r_kv", "multiplier") if getattr(args, n) is not None})
     frame_counts = list(dict.fromkeys(args.frames))
-    reserve = _resolve_reserve(args, device, spec)
     real_dense = sum(_real_dense(args, f) for f in frame_counts)
     total = (1 + args.repeats) * (len(frame_counts) * len(args.memory) + real_dense)
     total += len(args.memory) if reserve == "forward" else 0
@@ -1582,7 +1582,7 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     return st, model, frame_counts
 
 
-def _resolve_reserve(args, device: torch.device, spec: ModelSpec) -> str:
+def _resolve_reserve(args, device: torch.device) -> str:
     """``--reserve`` and its options checked; ``auto`` resolved (``forward`` with ``--memory offload``)."""
     offload = "offload" in (*args.memory, args.dense_memory)
     reserve = args.reserve

@@ -173,3 +173,158 @@ def test_bit_identical_and_lower_peak_on_cuda(offload):
     _assert_identical(got, want, f"cuda, offload={offload}")
     one_copy = len(model.backbone.out_layers) * 24 * (1 + 27 * 36) * 2 * model.backbone.pretrained.embed_dim * 4
     assert peaks["default"] - peaks["low"] >= 0.5 * one_copy, (peaks, one_copy)
+
+
+# ----------------------------------------------------------------------------- reserving the host pool ahead
+def _pool_state(pool: da3.HostPool) -> tuple:
+    return pool.blocks, pool.pinned_bytes, len(pool._free), pool.blocking_s, pool.hidden_s
+
+
+@pytest.mark.parametrize(
+    ("frames", "block_bytes", "autocast"), [(10, 1000, False), (9, 1 << 20, False), (10, 4096, True)]
+)
+def test_reserve_for_sizes_the_pool_as_offload_fills_it(model, monkeypatch, frames, block_bytes, autocast):
+    # The CPU runs offload's own byte copies into pool blocks (offload_devices), so the blocks a forward takes
+    # are the real ones: the reservation computed from the config must be exactly that, and by hand:
+    # 3 offloaded layers (out_layers 5, 7, 9 of [5, 7, 9, 11]) x S x 13 tokens x 2 x 384 channels x fp32.
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    layer_bytes = frames * 13 * 2 * 384 * 4
+    assert da3.HostPool.offloaded_layers(model, frames, (WIDTH, HEIGHT)) == [[layer_bytes] * 3]
+    reserved = da3.HostPool(block_bytes)
+    need = reserved.reserve_for(model, frames, (WIDTH, HEIGHT))
+    assert need == 3 * -(-layer_bytes // block_bytes) == reserved.blocks and reserved.reserve_s > 0
+    assert reserved.pinned_bytes == need * block_bytes and reserved.blocking_s == reserved.hidden_s == 0
+    grown = da3.HostPool(block_bytes)
+    autocast_on = torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast)
+    with torch.no_grad(), autocast_on, da3.low_memory(model, frames_per_chunk=8, offload=True, host_pool=grown):
+        model(_video(frames))
+    assert grown.blocks == need and grown.pinned_bytes == reserved.pinned_bytes  # fp32 tokens under autocast too
+    assert da3.HostPool(block_bytes).reserve_for(model, frames, (HEIGHT, WIDTH)) == need  # order cannot matter
+
+
+def test_after_a_reserve_no_call_up_to_that_length_grows_and_outputs_stay_identical(model, monkeypatch):
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    wants = {}
+    with torch.no_grad():
+        for frames in (12, 5, 9):
+            wants[frames] = model(_video(frames))
+    pool = da3.HostPool(4096)
+    with (
+        torch.no_grad(),
+        da3.low_memory(
+            model, frames_per_chunk=8, offload=True, host_pool=pool, reserve_frames=12, size=(WIDTH, HEIGHT)
+        ) as handle,
+    ):
+        assert handle.host_pool is pool and pool.blocks == pool.blocks_needed(model, 12, (WIDTH, HEIGHT)) > 0
+        reserved = _pool_state(pool)
+        for frames in (12, 5, 9, 12):  # the longest first, shorter ones, the longest again
+            got = model(_video(frames))
+            _assert_identical(got, wants[frames], f"S={frames} after a reserve for 12 frames")
+            assert _pool_state(pool) == reserved, frames  # no block pinned, none lost, no time spent
+        model(_video(13))  # one frame more than reserved grows the pool: the check above can fail
+        assert pool.blocks > reserved[0] and pool.blocking_s > 0
+
+
+def test_a_reserve_made_by_low_memory_is_released_with_it_and_skipped_on_cpu(model, monkeypatch):
+    with da3.low_memory(model, offload=True, reserve_frames=8, size=(WIDTH, HEIGHT)) as handle:
+        assert handle.host_pool.blocks == 0  # offload is off for a model on the CPU: nothing to pin
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    with da3.low_memory(model, offload=True, reserve_frames=8, size=(WIDTH, HEIGHT)) as handle:
+        assert handle.host_pool.blocks == 3  # 3 layers of 8 x 13 x 768 x 4 bytes, under one 128 MiB block each
+    assert handle.host_pool.blocks == 0 and handle.host_pool._free == []
+
+
+class _SlowPool(da3.HostPool):
+    """Pins slowly (as CUDA does: ~0.1 s per 128 MiB block), so a background reservation is still running."""
+
+    delay = 0.02
+
+    def _pin_one(self, generation: int) -> bool:
+        import time
+
+        time.sleep(self.delay)
+        return super()._pin_one(generation)
+
+
+def test_background_reservation_hands_blocks_over_as_they_come(model, monkeypatch):
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    images = _video(10)
+    with torch.no_grad():
+        want = model(images)
+    pool = _SlowPool(1000)
+    need = pool.blocks_needed(model, 10, (WIDTH, HEIGHT))  # 3 layers x 40 blocks: ~2.4 s at 0.02 s a block
+    with (
+        torch.no_grad(),
+        da3.low_memory(
+            model,
+            frames_per_chunk=8,
+            offload=True,
+            host_pool=pool,
+            reserve_frames=10,
+            size=(WIDTH, HEIGHT),
+            reserve_in_background=True,
+        ),
+    ):
+        assert pool.reserving and pool.blocks < need  # returned at once, still pinning
+        got = model(images)  # the offloaded layers wait for the blocks they need, and take them
+    _assert_identical(got, want, "background reservation")
+    pool.wait()
+    assert not pool.reserving and pool.blocks == need and len(pool._free) == need  # pinned exactly the target
+    assert pool.reserve_s > 0 and pool.hidden_s == 0
+
+
+def test_clear_stops_a_background_reservation_and_errors_reach_wait(model):
+    pool = _SlowPool(1000)
+    pool.reserve(10_000_000, background=True)  # 10,000 blocks: 200 s at 0.02 s each
+    assert pool.reserving
+    pool.clear()
+    assert not pool.reserving and pool.blocks == 0 and pool._free == []
+    pool.reserve(3000)  # the pool works on after it: a foreground reservation of 3 blocks
+    assert pool.blocks == 3
+
+    class Failing(da3.HostPool):
+        def _pin_one(self, generation):
+            if self.blocks == 2:
+                raise RuntimeError("CUDA error: out of memory (pinned)")
+            return super()._pin_one(generation)
+
+    failing = Failing(1000)
+    failing.reserve(5000, background=True)
+    with pytest.raises(RuntimeError, match="background reservation failed: CUDA error: out of memory"):
+        failing.wait()
+    assert failing.blocks == 2 and not failing.reserving
+    failing.wait()  # the error is reported once
+
+
+def test_reserve_arguments_are_checked_before_anything_is_installed(model):
+    size = (WIDTH, HEIGHT)
+    bad = [
+        (dict(offload=True, reserve_frames=-1, size=size), ValueError, "frames must be >= 1, got -1"),
+        (dict(offload=True, reserve_frames=0, size=size), ValueError, "frames must be >= 1, got 0"),
+        (dict(offload=True, reserve_frames="10", size=size), TypeError, "frames must be an int"),
+        (dict(offload=True, reserve_frames=2.5, size=size), TypeError, "frames must be an int"),
+        (dict(offload=True, reserve_frames=True, size=size), TypeError, "frames must be an int"),
+        (dict(reserve_frames=10, size=size), ValueError, "pass offload=True with it"),
+        (dict(offload=True, reserve_frames=10), ValueError, r"needs size=\(width, height\)"),
+        (dict(offload=True, size=size), ValueError, "pass reserve_frames with it"),
+        (dict(offload=True, reserve_frames=10, size=(50, 42)), ValueError, "multiples of the patch 14, got"),
+        (dict(offload=True, reserve_frames=10, size=(56,)), TypeError, r"size must be \(width, height\)"),
+        (dict(offload=True, reserve_frames=10, size=(56.0, 42)), TypeError, "two ints"),
+        (dict(offload=True, reserve_frames=10, size=size, reserve_in_background=1), TypeError, "must be a bool"),
+    ]
+    for kwargs, kind, match in bad:
+        with pytest.raises(kind, match=match):
+            da3.low_memory(model, **kwargs)
+        assert _overrides(model) == [], kwargs
+    pool = da3.HostPool()
+    with pytest.raises(ValueError, match="holds no Depth-Anything-3 network"):
+        pool.reserve_for(torch.nn.Linear(2, 2), 10, size)
+    with pytest.raises(TypeError, match="model must be a torch.nn.Module"):
+        pool.reserve_for("model", 10, size)
+    with pytest.raises(TypeError, match="dtype must be a torch.dtype"):
+        pool.reserve_for(model, 10, size, dtype="float32")
+    with pytest.raises(TypeError, match="background must be a bool"):
+        pool.reserve_for(model, 10, size, background="yes")
+    assert pool.blocks == 0
+    assert pool.blocks_needed(model, 10, size, dtype=torch.bfloat16) == 3  # 2-byte tokens: half the bytes
+    assert da3.HostPool(1000).blocks_needed(model, 10, size, dtype=torch.bfloat16) == 3 * 200

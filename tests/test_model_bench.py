@@ -55,8 +55,10 @@ def test_bench_model_writes_csv_and_png_with_sane_numbers(tmp_path, capsys):
 def test_cost_probe_counts_compiles_and_layouts_and_restores_the_hooks():
     from triton import knobs
 
+    from spark3r_kernels import plan
     from spark3r_kernels.plan import merge_layout
 
+    layout_builders = (plan._layout_host, plan._layout_on_device)
     seen = []
     knobs.runtime.jit_post_compile_hook = lambda **kw: seen.append(kw["key"])  # someone else's hook
     try:
@@ -69,10 +71,12 @@ def test_cost_probe_counts_compiles_and_layouts_and_restores_the_hooks():
         merge_layout(num_frames=97, tokens_per_frame=13, patch_hw=(3, 4), num_special=1, r_q=2)  # cached
         delta = probe.delta(before, probe.read())
         assert (delta["compiles"], delta["layouts"]) == (1, 1) and delta["compile_s"] >= 0
+        assert delta["layout_s"] > 0  # the one build timed, the cached call not
         assert delta["pinned_s"] is None and delta["pinned_hidden_s"] == 0.0  # no CUDA, no pool
         assert seen == [key]  # the earlier hook still ran
         probe.remove()
         assert knobs.runtime.jit_cache_hook is None and knobs.runtime.jit_post_compile_hook is not None
+        assert plan._layout_on_device is layout_builders[1] and plan._layout_host is layout_builders[0]
         row = model_bench.Row("m", "c", "t", "d", 1, 1, 1, 1, "spark3r", total_s=1.0, first_call_s=3.5)
         row.first_compiles, row.first_compile_s, row.first_layouts, row.steady_compiles = 2, 1.25, 1, 0
         assert model_bench.cost_line(row) == (
@@ -172,6 +176,17 @@ def test_bad_arguments_are_reported(capsys):
     assert main(["bench-model", "--model", "vggt", "--memory", "low"]) == 2
     assert "Depth-Anything-3 only" in capsys.readouterr().err
     assert main(["bench-model", "--frames", "0"]) == 2
+    for argv, message in (
+        (["--reserve", "pool"], "needs --memory offload"),
+        (["--reserve", "segment", "--reserve-gib", "4"], "needs a CUDA device"),
+        (["--reserve-gib", "4", "--memory", "offload"], "block size of --reserve segment"),
+        (["--reserve-frames", "0", "--memory", "offload"], "--reserve-frames must be >= 1, got 0"),
+        (["--reserve-frames", "10"], "needs a --reserve"),
+        (["--pin-threads", "3"], "power of two up to 128, got 3"),
+        (["--pin-threads", "8"], "needs a CUDA device"),
+    ):
+        assert main(["bench-model", "--model", "da3-small", "--device", "cpu", *argv]) == 2, argv
+        assert message in capsys.readouterr().err, argv
 
 
 def test_accelerate_model_example_reduces_by_default(monkeypatch, capsys):
@@ -194,7 +209,7 @@ def test_bench_model_on_cuda_reports_memory_and_phases(tmp_path):
     out = tmp_path / "gpu"
     argv = ["bench-model", "--model", "da3-small", "--frames", "8", "24", "--size", "224x168", "--repeats", "1"]
     argv += ["--r-q", "2", "--r-kv", "2", "--memory", "default", "offload", "--no-progress", "--out", str(out)]
-    assert main(argv) == 0
+    assert main([*argv, "--reserve", "none"]) == 0  # each frame count's first call pays its own growth
     rows = _rows(out)
     assert [(r["frames"], r["mode"], r["memory"]) for r in rows] == [
         ("8", "dense", "offload"),
@@ -285,3 +300,85 @@ def test_gpu_layer_profile_smoke(tmp_path, capsys):
     assert block["block"] >= block["attention module"] >= block["asym_sdpa (dispatcher compute)"] > 0
     text = capsys.readouterr().out
     assert "top ops (CPU), run_asym torch" in text and "dispatcher got: q torch.float32" in text
+
+
+def test_reserve_is_paid_once_before_the_rows_and_recorded(tmp_path, monkeypatch, capsys):
+    # --memory offload reserves by default: the pool sized for the longest frame count (the CPU runs offload's
+    # copies here, so the pool is really used) and one accelerated forward there, as a "reserve" row first.
+    from spark3r_kernels.integrations import da3
+
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    out = tmp_path / "reserve"
+    argv = ["bench-model", *TINY, "--device", "cpu", "--frames", "2", "4", "--memory", "offload", "--out", str(out)]
+    assert main(argv) == 0
+    rows = _rows(out)
+    assert [(r["frames"], r["mode"]) for r in rows] == [
+        ("4", "reserve"),
+        ("2", "dense"),
+        ("2", "spark3r"),
+        ("4", "dense"),
+        ("4", "spark3r"),
+    ]
+    reserve = rows[0]
+    assert reserve["status"] == "ok" and reserve["finite"] == "True" and reserve["cold"] == "True"
+    assert float(reserve["total_s"]) >= float(reserve["first_call_s"]) > 0 and float(reserve["reserve_pin_s"]) > 0
+    assert reserve["first_over_steady"] == "" and reserve["repeats"] == "0"
+    assert "host pool for 4 frames" in reserve["note"] and "one accelerated forward at 4 frames" in reserve["note"]
+    assert "paid once, before the timed rows" in reserve["note"]
+    assert reserve["first_layouts"] == "1" and float(reserve["first_layout_s"]) > 0  # the 4-frame layout
+    # 3 offloaded layers of DA3-Small, each under one 128 MiB block: 0.375 GiB, never grown after the reserve
+    assert float(reserve["pool_gib"]) == pytest.approx(3 * 128 / 1024)
+    for r in rows:
+        assert r["reserved_frames"] == "4" and r["pool_gib"] == reserve["pool_gib"], r
+    fast = [r for r in rows if r["mode"] == "spark3r"]
+    assert all(r["status"] == "ok" and r["cold"] == "False" and float(r["first_call_s"]) > 0 for r in fast)
+    assert fast[1]["first_layouts"] == "0"  # the reserve built the 4-frame layout
+    text = capsys.readouterr().out
+    assert "one-time reserve paid:" in text
+    assert "after the one-time reserve for 4 frames" in text and "first/steady 2 offload" in text
+    back = model_bench.read_csv(out / "model_da3-small.csv")
+    assert back[0].mode == "reserve" and back[0].reserved_frames == 4 and back[0].reserve_pin_s > 0
+
+
+def test_reserve_verdict_reads_the_rows():
+    def row(frames, mode, **kw):
+        return model_bench.Row("m", "c", "t", "d", 1, 1, frames, 1, mode, memory="offload", **kw)
+
+    rows = [
+        row(1000, "reserve", total_s=40.0, reserved_frames=1000),
+        row(200, "spark3r", total_s=3.5, first_over_steady=1.03, first_pinned_gib=0.0, first_mallocs=0),
+        row(1000, "spark3r", total_s=16.0, first_over_steady=1.12, first_pinned_gib=0.0, first_mallocs=2),
+    ]
+    line = model_bench.reserve_verdict(rows)
+    assert line.startswith("after the one-time reserve for 1000 frames (40.00 s): first/steady 200 offload 1.03x")
+    assert "(target <= 1.10: NOT met)" in line and "made 2 cudaMalloc calls (the reserve did not cover all)" in line
+    rows[2].first_over_steady, rows[2].first_mallocs = 1.01, 0
+    line = model_bench.reserve_verdict(rows)
+    assert "target <= 1.10: met" in line and "pinned 0.00 GiB and made 0 cudaMalloc calls (nothing grew)" in line
+    assert model_bench.reserve_verdict(rows[1:]) == ""
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("reserve", ["forward", "pool"])
+def test_reserve_on_cuda_removes_the_first_calls_growth(tmp_path, reserve):
+    # The allocator-stats check of the reserve: after it, no first call at or below the reserved length pins
+    # host memory (the pool was sized from the config); with a warm-up forward, no accelerated first call
+    # cudaMallocs either (the caching allocator keeps the longest forward's segments and splits them).
+    out = tmp_path / reserve
+    argv = ["bench-model", "--model", "da3-small", "--frames", "8", "24", "16", "--size", "224x168"]
+    argv += ["--repeats", "1", "--r-q", "2", "--r-kv", "2", "--memory", "offload", "--reserve", reserve]
+    assert main([*argv, "--no-progress", "--out", str(out)]) == 0
+    rows = _rows(out)
+    assert [(r["frames"], r["mode"]) for r in rows][0] == ("24", "reserve")
+    pool = rows[0]["pool_gib"]
+    assert float(pool) > 0 and float(rows[0]["reserve_pin_s"]) > 0
+    for r in rows[1:]:
+        assert r["status"] == "ok" and r["finite"] == "True", r
+        assert float(r["first_pinned_gib"]) == 0 and r["pool_gib"] == pool, r  # the pool grew nothing
+    fast = [r for r in rows if r["mode"] == "spark3r"]
+    if reserve == "forward":
+        assert [int(r["first_mallocs"]) for r in fast] == [0, 0, 0], fast
+        for before, r in zip(rows, rows[1:], strict=False):
+            if r["mode"] == "spark3r":  # its first and timed calls left the allocator's segments as they were
+                assert r["cache_gib"] == before["cache_gib"], (before, r)
