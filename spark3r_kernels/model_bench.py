@@ -7,7 +7,13 @@ same process on the same card, per frame count:
 - total seconds per forward (median of ``--repeats``) and the first call at that frame count on its own;
 - seconds inside the hooked global-attention modules (CUDA events around them) vs everything else;
 - peak memory (``torch.cuda.max_memory_allocated``, reset per row), split into backbone and heads;
-- speedup over dense, accelerated calls per forward (``handle.stats``) and whether every output is finite.
+- speedup over dense, accelerated calls per forward (``handle.stats``) and whether every output is finite;
+- what the first call at a frame count paid once (pinned host memory, cudaMalloc, compiles, merge layouts).
+
+``--reserve`` (on by default with ``--memory offload``) pays the memory growth once, before the timed rows, for
+the longest frame count: the offload host pool sized from the model's config and one accelerated forward there
+(the CUDA caching allocator keeps its segments for every shorter forward). A ``reserve`` row records that
+one-time cost; the first calls after it pay about one steady call.
 
 Dense rows that do not fit say ``OOM`` with what they tried to allocate; with ``--dense-estimate`` (or
 automatically after an OOM, or above ``--dense-max-frames``) the dense time is estimated as one dense
@@ -858,6 +864,7 @@ class _Settings:
     reserve: str = "none"  # resolved --reserve: none, pool, forward or segment
     reserve_frames: int | None = None
     reserve_gib: float | None = None
+    reserve_background: bool = False
     pin_threads: int = 0
     reserved: int | None = None  # frames reserved ahead, once the reserve ran
 
@@ -1025,20 +1032,35 @@ def _run_reserve(model: nn.Module, st: _Settings, phases: _PhasePeaks, longest: 
     from .schedule import reduction_factors
 
     frames = st.reserve_frames or longest
-    pool, pin_s, pin_note = st.host_pool, None, ""
+    pool = st.host_pool if st.device.type in LowMemoryHandle.offload_devices else None
+    background = st.reserve_background and pool is not None
     mark, t_mark = st.probe.read(), time.perf_counter()  # where the next row's costs start
-    if pool is not None and st.device.type in LowMemoryHandle.offload_devices:
+    if pool is not None:
         st.progress.start(f"reserve: pinning the offload host pool for {frames} frames")
-        pool.reserve_for(model, frames, (st.width, st.height))
-        pin_s = time.perf_counter() - t_mark
-        gib = pool.blocks * pool.block_bytes / GIB
-        rate = f", {pin_s / gib:.3f} s/GiB" if gib else ""
-        how = f" (cudaHostRegister, pages touched on {st.pin_threads} threads)" if st.pin_threads else ""
-        pin_note = f"host pool for {frames} frames: {gib:.2f} GiB pinned in {pin_s:.2f} s{rate}{how}"
+        pool.reserve_for(model, frames, (st.width, st.height), background=background)
+    pin_s = None if pool is None or background else time.perf_counter() - t_mark
     rows: list[Row] = []
+
+    def pin_note() -> str:
+        nonlocal pin_s
+        if pool is None:
+            return ""
+        if background:
+            pool.wait()  # it pinned while the step below ran: this row's time includes what is left of it
+            pin_s = pool.reserve_s
+        gib = pool.blocks * pool.block_bytes / GIB
+        how = [
+            f"{pin_s / gib:.3f} s/GiB" if gib else "",
+            f"cudaHostRegister, pages touched on {st.pin_threads} threads" if st.pin_threads else "",
+            "on a background thread, beside the step below" if background else "",
+        ]
+        how = "; ".join(x for x in how if x)
+        return f"host pool for {frames} frames: {gib:.2f} GiB pinned in {pin_s:.2f} s" + (f" ({how})" if how else "")
 
     def add_row(memory: str, note: str, oom: list[str], forward: tuple | None = None) -> Row:
         nonlocal mark, t_mark
+        if not rows:
+            note = "; ".join(x for x in (pin_note(), note) if x)
         row = _new_row(st, frames, "reserve", memory)
         row.repeats = 0
         row.total_s = time.perf_counter() - t_mark
@@ -1047,7 +1069,6 @@ def _run_reserve(model: nn.Module, st: _Settings, phases: _PhasePeaks, longest: 
             setattr(row, f_field, costs[name])
         if not rows:
             row.reserve_pin_s = pin_s
-            note = "; ".join(x for x in (pin_note, note) if x)
         if forward is not None:
             row.first_call_s, row.finite = forward[0], forward[1]
         row.note = note
@@ -1490,6 +1511,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--reserve-gib", type=float, default=None, help="device block of --reserve segment, in GiB")
     p.add_argument(
+        "--reserve-background",
+        action="store_true",
+        help="pin the reserve's host pool on a background thread while its forward (or segment) runs",
+    )
+    p.add_argument(
         "--pin-threads",
         type=int,
         default=0,
@@ -1574,6 +1600,7 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
         reserve=reserve,
         reserve_frames=args.reserve_frames,
         reserve_gib=args.reserve_gib,
+        reserve_background=args.reserve_background,
         pin_threads=args.pin_threads,
         **{name: getattr(args, name) for name in _ARG_SETTINGS},
     )
@@ -1599,8 +1626,8 @@ def _resolve_reserve(args, device: torch.device) -> str:
         raise ValueError("--reserve-gib is the block size of --reserve segment")
     if args.reserve_frames is not None and args.reserve_frames < 1:
         raise ValueError(f"--reserve-frames must be >= 1, got {args.reserve_frames}")
-    if args.reserve_frames is not None and reserve == "none":
-        raise ValueError("--reserve-frames needs a --reserve (pool, forward or segment)")
+    if (args.reserve_frames is not None or args.reserve_background) and reserve == "none":
+        raise ValueError("--reserve-frames / --reserve-background need a --reserve (pool, forward or segment)")
     threads = args.pin_threads
     if threads < 0 or threads > 128 or threads & (threads - 1):
         raise ValueError(f"--pin-threads must be 0 or a power of two up to 128, got {threads}")

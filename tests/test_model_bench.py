@@ -181,7 +181,8 @@ def test_bad_arguments_are_reported(capsys):
         (["--reserve", "segment", "--reserve-gib", "4"], "needs a CUDA device"),
         (["--reserve-gib", "4", "--memory", "offload"], "block size of --reserve segment"),
         (["--reserve-frames", "0", "--memory", "offload"], "--reserve-frames must be >= 1, got 0"),
-        (["--reserve-frames", "10"], "needs a --reserve"),
+        (["--reserve-frames", "10"], "need a --reserve"),
+        (["--reserve-background"], "need a --reserve"),
         (["--pin-threads", "3"], "power of two up to 128, got 3"),
         (["--pin-threads", "8"], "needs a CUDA device"),
     ):
@@ -305,9 +306,12 @@ def test_gpu_layer_profile_smoke(tmp_path, capsys):
 def test_reserve_is_paid_once_before_the_rows_and_recorded(tmp_path, monkeypatch, capsys):
     # --memory offload reserves by default: the pool sized for the longest frame count (the CPU runs offload's
     # copies here, so the pool is really used) and one accelerated forward there, as a "reserve" row first.
+    from spark3r_kernels import plan
     from spark3r_kernels.integrations import da3
 
     monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    plan._layout_on_device.cache_clear()  # earlier tests of this process built the 4-frame layout already
+    plan._layout_host.cache_clear()
     out = tmp_path / "reserve"
     argv = ["bench-model", *TINY, "--device", "cpu", "--frames", "2", "4", "--memory", "offload", "--out", str(out)]
     assert main(argv) == 0
