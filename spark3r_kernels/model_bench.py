@@ -503,7 +503,14 @@ def cost_line(row: Row) -> str:
         return ""
     if row.mode == "reserve":
         return f"one-time reserve paid: {', '.join(x for x in first if x)}"
-    extra = "" if row.first_call_s is None or row.total_s is None else f" {row.first_call_s - row.total_s:+.2f} s"
+    extra = ""
+    if row.first_call_s is not None and row.total_s is not None:
+        extra = f" {row.first_call_s - row.total_s:+.2f} s"
+        # What the timed costs leave of the difference: cudaMalloc (counted, not timed), libraries' per-shape
+        # plans, noise. Pinning ahead ran beside the GPU, so only the blocking part counts.
+        blocking = (row.first_pinned_s or 0.0) - (row.first_pinned_hidden_s or 0.0)
+        timed = blocking + (row.first_compile_s or 0.0) + (row.first_layout_s or 0.0)
+        first.append(f"not attributed {row.first_call_s - row.total_s - timed:+.2f} s")
     return f"first call{extra}: {', '.join(x for x in first if x)} | steady: {', '.join(x for x in steady if x)}"
 
 

@@ -80,7 +80,8 @@ def test_cost_probe_counts_compiles_and_layouts_and_restores_the_hooks():
         row = model_bench.Row("m", "c", "t", "d", 1, 1, 1, 1, "spark3r", total_s=1.0, first_call_s=3.5)
         row.first_compiles, row.first_compile_s, row.first_layouts, row.steady_compiles = 2, 1.25, 1, 0
         assert model_bench.cost_line(row) == (
-            "first call +2.50 s: Triton compiles 2 (1.25 s), merge layouts 1 | steady: compiles 0"
+            "first call +2.50 s: Triton compiles 2 (1.25 s), merge layouts 1, not attributed +1.25 s | "
+            "steady: compiles 0"
         )
     finally:
         knobs.runtime.jit_post_compile_hook = None
