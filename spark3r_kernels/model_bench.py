@@ -1514,7 +1514,7 @@ def _parser() -> argparse.ArgumentParser:
         "--reserve-frames",
         type=int,
         default=None,
-        help="frames the reserve is for (default: the largest --frames)",
+        help="frames the reserve is for; None: the largest --frames",
     )
     p.add_argument("--reserve-gib", type=float, default=None, help="device block of --reserve segment, in GiB")
     p.add_argument(
