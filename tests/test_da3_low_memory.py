@@ -328,3 +328,33 @@ def test_reserve_arguments_are_checked_before_anything_is_installed(model):
     assert pool.blocks == 0
     assert pool.blocks_needed(model, 10, size, dtype=torch.bfloat16) == 3  # 2-byte tokens: half the bytes
     assert da3.HostPool(1000).blocks_needed(model, 10, size, dtype=torch.bfloat16) == 3 * 200
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("background", [False, True])
+def test_reserve_on_cuda_pins_what_offload_takes(background):
+    # bf16 autocast at DA3's resolution (fp32 tokens): the reservation is what the forwards take, nothing is
+    # pinned after it at 24 or 16 frames, the blocks are page-locked and the outputs equal the model's own.
+    model = build_da3_small().cuda()
+    pool = da3.HostPool(1 << 20)
+    with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
+        wants = {f: model(synthetic_video(f, 378, 504, device="cuda", seed=f)) for f in (24, 16)}
+        with da3.low_memory(
+            model,
+            frames_per_chunk=8,
+            offload=True,
+            host_pool=pool,
+            reserve_frames=24,
+            size=(504, 378),
+            reserve_in_background=background,
+        ):
+            for frames in (24, 16, 24):
+                got = model(synthetic_video(frames, 378, 504, device="cuda", seed=frames))
+                torch.cuda.synchronize()
+                _assert_identical(got, wants[frames], f"cuda, reserved, S={frames}")
+        pool.wait()
+    layer_bytes = 24 * (1 + 27 * 36) * 2 * model.backbone.pretrained.embed_dim * 4
+    assert pool.blocks == 3 * -(-layer_bytes // (1 << 20)) and pool.hidden_s == 0
+    assert background or pool.blocking_s == 0  # a background reservation may still have been pinning at 24
+    assert all(b.is_pinned() for b in pool._free) and len(pool._free) == pool.blocks
