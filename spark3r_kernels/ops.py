@@ -398,3 +398,54 @@ merge.register_autograd(_merge_backward, setup_context=_merge_setup)
 unmerge.register_autograd(_unmerge_backward, setup_context=_unmerge_setup)
 frame_stride_attention.register_autograd(_attention_backward, setup_context=_attention_setup)
 frame_stride_attention_lse.register_autograd(_attention_backward, setup_context=_attention_lse_setup)
+
+
+# ----------------------------------------------------------------------------- q/k prologue
+# ``spark3r::qk_prologue(qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype,
+# backend) -> (q, k)``: LayerNorm over the head dim and 2-D RoPE of q and k read from the packed qkv projection
+# (B, N, 3, H, D), in fp32, written (B, H, N, D) in ``out_dtype`` (spark3r_kernels.reference.qk_prologue).
+# An operator so that accelerated models trace through the fused attention forward under torch.compile; it has
+# no autograd formula: spark3r_kernels.integrations.prologue calls it only when no gradient is needed.
+@torch.library.custom_op("spark3r::qk_prologue", mutates_args=())
+def qk_prologue(
+    qkv: Tensor,
+    q_weight: Tensor | None,
+    q_bias: Tensor | None,
+    q_eps: float | None,
+    k_weight: Tensor | None,
+    k_bias: Tensor | None,
+    k_eps: float | None,
+    pos: Tensor | None,
+    rope_base: float | None,
+    out_dtype: torch.dtype,
+    backend: str,
+) -> tuple[Tensor, Tensor]:
+    """``(q, k)``, each (B, H, N, D) of ``out_dtype``, contiguous; ``backend`` is ``"torch"`` or ``"triton"``."""
+    return _qk_prologue(qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype, "torch")
+
+
+def _qk_prologue(qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype, backend):
+    fn = backends.function(backend, "qk_prologue")
+    q, k = fn(
+        qkv,
+        q_weight=q_weight,
+        q_bias=q_bias,
+        q_eps=q_eps,
+        k_weight=k_weight,
+        k_bias=k_bias,
+        k_eps=k_eps,
+        pos=pos,
+        rope_base=rope_base,
+        out_dtype=out_dtype,
+    )
+    return q.contiguous(), k.contiguous()
+
+
+@qk_prologue.register_fake
+def _(qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype, backend):
+    B, N, _, H, D = qkv.shape
+    return qkv.new_empty((B, H, N, D), dtype=out_dtype), qkv.new_empty((B, H, N, D), dtype=out_dtype)
+
+
+_register_kernels(qk_prologue, _qk_prologue)
+__all__ += ["qk_prologue"]

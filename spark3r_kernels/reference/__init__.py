@@ -10,6 +10,7 @@ from .attention import (
 )
 from .matching import cosine_matches, metric_from_q
 from .merge_unmerge import merge, merge_backward, unmerge, unmerge_backward
+from .norm_rope import qk_prologue, rope2d, rope_inv_freq
 
 __all__ = [
     "cosine_matches",
@@ -22,6 +23,9 @@ __all__ = [
     "merge_backward",
     "metric_from_q",
     "original_sdpa",
+    "qk_prologue",
+    "rope2d",
+    "rope_inv_freq",
     "sdpa_fp32",
     "uniform_reduction_attention",
     "unmerge",

@@ -13,6 +13,7 @@ _OWNERS = {
     "cosine_matches": ".matching",
     "merge": ".merge_unmerge",
     "unmerge": ".merge_unmerge",
+    "qk_prologue": ".norm_rope",
 }
 
 __all__ = sorted(_OWNERS)
