@@ -48,6 +48,13 @@ class ModelLayout:
         active. ``torch.nn.functional`` is always one; a module that imported the function by name is another.
     skipped : tuple of int
         Cross-frame blocks the adapter leaves alone (e.g. VGGT-Omega's register-attention layers).
+    fused_prologue : bool
+        Default of the ``fused_prologue`` option (:mod:`.prologue`): ``True`` where the attention modules are
+        the DINOv2-style ``Attention`` with LayerNorm q/k norms and 2-D RoPE that the fused kernel mirrors.
+    frame_attention : dict[int, nn.Module]
+        The frame (per-frame, local) attention modules, by the index of their block in the model's list of
+        blocks that holds them (DA3 ``blocks[i]``, VGGT ``frame_blocks[i]``); the ``fused_prologue="all"`` option
+        fuses their prologue too. Empty where the adapter does not list them.
     """
 
     family: str
@@ -59,6 +66,8 @@ class ModelLayout:
     protect_first_frame: bool = True
     sdpa_sites: tuple[tuple[object, str], ...] = field(default=())
     skipped: tuple[int, ...] = ()
+    fused_prologue: bool = False
+    frame_attention: dict[int, nn.Module] = field(default_factory=dict)
 
     @classmethod
     def of_blocks(
@@ -73,17 +82,31 @@ class ModelLayout:
         protect_first_frame: bool = True,
         num_layers: int | None = None,
         skipped: tuple[int, ...] = (),
+        fused_prologue: bool = False,
+        frame_blocks: nn.ModuleList | None = None,
     ) -> ModelLayout | None:
         """The layout whose global attention modules are ``blocks[layers[i]].attn`` for layer ``i``, or ``None``
         when a block lacks ``.attn`` (not the model family expected). ``num_layers`` defaults to the number of
-        layers; the SDPA sites are found from the attention modules' classes."""
+        layers; the SDPA sites are found from the attention modules' classes. ``frame_blocks``: the blocks of
+        frame attention, whose ``.attn`` modules become ``frame_attention``."""
         if not all(hasattr(b, "attn") for b in blocks):
             return None
         attention = {layer: blocks[i].attn for layer, i in layers.items()}
         num_layers = len(attention) if num_layers is None else num_layers
         sites = by_name_sdpa_sites(attention.values())
+        frames = {} if frame_blocks is None else {i: b.attn for i, b in enumerate(frame_blocks) if hasattr(b, "attn")}
         return cls(
-            family, num_layers, attention, input_module, patch_size, num_special, protect_first_frame, sites, skipped
+            family,
+            num_layers,
+            attention,
+            input_module,
+            patch_size,
+            num_special,
+            protect_first_frame,
+            sites,
+            skipped,
+            fused_prologue,
+            frames,
         )
 
     def patch_grid(self, image_hw: tuple[int, int]) -> tuple[int, int]:

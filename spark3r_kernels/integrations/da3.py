@@ -35,6 +35,7 @@ def find_layout(model: nn.Module) -> ModelLayout | None:
             continue
         global_blocks = [i for i in range(len(blocks)) if i >= alt_start and i % 2 == 1]
         attention = {layer: blocks[i].attn for layer, i in enumerate(global_blocks)}
+        frame_blocks = [i for i in range(len(blocks)) if i not in global_blocks]
         return ModelLayout(
             family=NAME,
             num_layers=len(attention),
@@ -44,6 +45,8 @@ def find_layout(model: nn.Module) -> ModelLayout | None:
             num_special=1 + int_attr(vit, "num_register_tokens", 0),
             protect_first_frame=True,
             sdpa_sites=by_name_sdpa_sites(attention.values()),
+            fused_prologue=True,
+            frame_attention={i: blocks[i].attn for i in frame_blocks},
         )
     return None
 

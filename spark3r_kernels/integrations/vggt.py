@@ -30,4 +30,14 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
         return None
     patch_size, num_special = int_attr(agg, "patch_size", PATCH_SIZE), int_attr(agg, "patch_start_idx", NUM_SPECIAL)
     layers = {i: i for i in range(len(blocks))}
-    return ModelLayout.of_blocks(NAME, blocks, layers, agg, patch_size=patch_size, num_special=num_special)
+    frames = agg.frame_blocks if isinstance(agg.frame_blocks, nn.ModuleList) else None
+    return ModelLayout.of_blocks(
+        NAME,
+        blocks,
+        layers,
+        agg,
+        patch_size=patch_size,
+        num_special=num_special,
+        fused_prologue=True,
+        frame_blocks=frames,
+    )

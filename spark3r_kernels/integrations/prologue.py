@@ -1,0 +1,394 @@
+"""Fused q/k prologue for accelerated models: one kernel between the qkv Linear and the attention.
+
+Depth-Anything-3 and VGGT run, in every attention module, ``qkv`` Linear -> per-head LayerNorm of q and k
+(fp32 under CUDA autocast) -> 2-D RoPE (``RotaryPositionEmbedding2D``, a dozen fp32 elementwise passes and a
+host sync) -> SDPA, which casts q and k back to bf16. At 1,000 frames that prologue costs about as much as the
+reduced attention itself. While installed, :class:`FusedPrologue` runs those modules' forward as: the module's
+own ``qkv`` Linear, ``spark3r::qk_prologue`` (LayerNorm and RoPE in fp32 registers, q and k written once in the
+attention's dtype), ``scaled_dot_product_attention`` looked up at call time (so the accelerated dispatcher
+takes global layers to ``asym_sdpa``, and frame attention goes to torch's own SDPA), then the module's own
+``proj`` and ``proj_drop``.
+
+The same math, to fp32 rounding: a module is fused only when its class's ``forward`` and its RoPE's methods are
+the ones mirrored here (checked on their syntax trees, so formatting and comments do not matter; see
+:data:`MIRRORED_FORWARDS`), its norms are ``nn.LayerNorm`` over the head dim or ``nn.Identity``, and a call is
+fused only when the model's own forward would compute the RoPE in fp32 (LayerNorm under CUDA autocast, or an
+fp32 model): where the model rounds q/k to half precision before its RoPE, that call runs the original forward.
+Every other call runs the original forward too, counted by reason in :class:`PrologueStats`: autograd needs the
+result (training, or inputs/parameters that require grad), an ``attn_mask``, attention dropout in training,
+``fused_attn=False``, a device the Triton kernel does not run (CUDA; CPU only under ``TRITON_INTERPRET=1``),
+positions of another shape or dtype.
+
+Which models: DA3 and VGGT (their ``Attention`` classes; VGGT's ``RotaryPositionEmbedding2D`` is DA3's, same
+syntax tree). pi3's ``AttentionRope`` casts q and k to v's dtype between the norm and its own ``RoPE2D`` (a
+bf16 RoPE under autocast, or its CUDA extension), and VGGT-Omega's ``SelfAttention`` applies DINOv3 RoPE from
+precomputed sin/cos to the patch tokens only: neither is this computation, so neither is fused.
+"""
+
+from __future__ import annotations
+
+import ast
+import hashlib
+import importlib.util
+import inspect
+import textwrap
+from collections import Counter
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from .. import ops
+from ..problem import autocast_dtype, autocast_enabled
+from ..triton._interpreter import interpreting
+
+__all__ = ["MIRRORED_FORWARDS", "FusedPrologue", "PrologueStats", "check_option", "install", "source_digest"]
+
+# Syntax-tree digests (see :func:`source_digest`) of the attention forwards this module mirrors, with their
+# arguments. DA3: depth-anything-3 0.1.1 ``depth_anything_3.model.dinov2.layers.attention.Attention``; VGGT:
+# ``vggt.layers.attention.Attention`` (which applies its RoPE whenever it has one: a call without positions
+# runs the original, which fails as it would).
+MIRRORED_FORWARDS: dict[str, tuple[str, tuple[str, ...], bool]] = {
+    # digest: (family, parameters after self, RoPE needs positions to apply)
+    "b1feb7b27bcfa167": ("da3", ("x", "pos", "attn_mask"), True),
+    "4198933238fccfa0": ("vggt", ("x", "pos"), False),
+}
+# ``RotaryPositionEmbedding2D`` of DA3 and VGGT (identical syntax trees): the math of reference.rope2d.
+_MIRRORED_ROPE = {
+    "forward": "b4b7014438ceb983",
+    "_apply_1d_rope": "8b1a537fea2dffdd",
+    "_rotate_features": "f2144df4de378920",
+    "_compute_frequency_components": "83506676a2915af4",
+}
+_DIGESTS: dict[object, str | None] = {}
+
+
+def source_digest(fn) -> str | None:
+    """16 hex digits of the syntax tree of ``fn``'s source without docstrings (``None`` when it has no source):
+    formatting and comments do not change it, any change to the code does."""
+    key = getattr(fn, "__code__", fn)
+    if key in _DIGESTS:
+        return _DIGESTS[key]
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(fn)))
+    except (OSError, TypeError, SyntaxError):
+        digest = None
+    else:
+        for node in ast.walk(tree):
+            body = getattr(node, "body", None)
+            if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) or not body:
+                continue
+            first = body[0]
+            if (
+                isinstance(first, ast.Expr)
+                and isinstance(first.value, ast.Constant)
+                and isinstance(first.value.value, str)
+            ):
+                node.body = body[1:] or [ast.Pass()]
+        digest = hashlib.sha256(ast.dump(tree).encode()).hexdigest()[:16]
+    _DIGESTS[key] = digest
+    return digest
+
+
+# ----------------------------------------------------------------------------- option and stats
+def check_option(value: object) -> bool | str | None:
+    """The ``fused_prologue`` option: ``None`` (the adapter's default), ``True`` (global-attention modules),
+    ``"all"`` (global and frame attention), ``False`` (off). Anything else is a ``ValueError``."""
+    if value is None or isinstance(value, bool) or value == "all":
+        return value
+    raise ValueError(f"fused_prologue must be True, False, 'all' or None (the model's default), got {value!r}")
+
+
+@dataclass
+class PrologueStats:
+    """Calls of the modules a :class:`FusedPrologue` holds (host integers: counting never syncs the GPU).
+
+    Attributes
+    ----------
+    fused : Counter[int]
+        Global-attention layer -> calls that ran the fused prologue.
+    frame_fused : Counter[int]
+        Frame-attention block (its key in ``layout.frame_attention``) -> fused calls.
+    fallbacks : Counter[str]
+        Reason -> calls that ran the module's original forward (e.g. ``"requires grad"``, ``"attn_mask"``).
+    """
+
+    fused: Counter = field(default_factory=Counter)
+    frame_fused: Counter = field(default_factory=Counter)
+    fallbacks: Counter = field(default_factory=Counter)
+
+    @property
+    def total_fused(self) -> int:
+        return sum(self.fused.values()) + sum(self.frame_fused.values())
+
+    @property
+    def total_fallbacks(self) -> int:
+        return sum(self.fallbacks.values())
+
+    def reset(self) -> None:
+        self.fused.clear()
+        self.frame_fused.clear()
+        self.fallbacks.clear()
+
+
+# ----------------------------------------------------------------------------- what a module must be
+@dataclass(frozen=True)
+class _Spec:
+    params: tuple[str, ...]  # the forward's parameters after self
+    rope_needs_pos: bool  # DA3 skips its RoPE without positions; VGGT calls it anyway
+    q_norm: bool  # LayerNorm (True) or Identity (False)
+    k_norm: bool
+
+
+def _norm_kind(norm: nn.Module, head_dim: int) -> bool | str:
+    """True for a LayerNorm over the head dim, False for Identity, else why it cannot be fused."""
+    if type(norm) is nn.Identity:
+        return False
+    if type(norm) is nn.LayerNorm and tuple(norm.normalized_shape) == (head_dim,):
+        return True
+    return f"q/k norm {type(norm).__name__} (only nn.LayerNorm over the head dim or nn.Identity)"
+
+
+def _rope_recognised(rope: nn.Module | None) -> bool:
+    if rope is None:
+        return True
+    base = getattr(rope, "base_frequency", None)
+    if isinstance(base, bool) or not isinstance(base, (int, float)):
+        return False
+    return all(source_digest(getattr(type(rope), name, None)) == d for name, d in _MIRRORED_ROPE.items())
+
+
+def module_spec(module: nn.Module) -> _Spec | str:
+    """How to fuse ``module``'s prologue, or why it cannot be (the reason is shown in ``not_fused``)."""
+    cls = type(module)
+    if "forward" in vars(module):
+        return "forward already replaced on the instance"
+    mirrored = MIRRORED_FORWARDS.get(source_digest(cls.forward))
+    if mirrored is None:
+        return f"{cls.__module__}.{cls.__qualname__}.forward is not a mirrored attention forward"
+    _, params, rope_needs_pos = mirrored
+    num_heads = getattr(module, "num_heads", None)
+    qkv, proj = getattr(module, "qkv", None), getattr(module, "proj", None)
+    if not isinstance(num_heads, int) or not isinstance(qkv, nn.Linear) or not isinstance(proj, nn.Module):
+        return "no num_heads / qkv Linear / proj"
+    if qkv.in_features % num_heads or qkv.out_features != 3 * qkv.in_features:
+        return f"qkv Linear {qkv.in_features} -> {qkv.out_features} is not a packed projection over {num_heads} heads"
+    head_dim = qkv.in_features // num_heads
+    kinds = [_norm_kind(getattr(module, name, None), head_dim) for name in ("q_norm", "k_norm")]
+    for kind in kinds:
+        if isinstance(kind, str):
+            return kind
+    rope = getattr(module, "rope", None)
+    if not _rope_recognised(rope):
+        return f"RoPE {type(rope).__name__} is not the mirrored RotaryPositionEmbedding2D"
+    if not any(kinds) and rope is None:
+        return "no q/k norm and no RoPE: nothing to fuse"
+    if head_dim % 4:
+        return f"head dim {head_dim} is not a multiple of 4"
+    if not isinstance(getattr(module, "attn_drop", None), nn.Dropout):
+        return "attn_drop is not an nn.Dropout"
+    return _Spec(params, rope_needs_pos, kinds[0], kinds[1])
+
+
+def _kernel_unavailable() -> str | None:
+    if importlib.util.find_spec("triton") is None:
+        return "Triton is not installed"
+    return None
+
+
+# ----------------------------------------------------------------------------- the fused forward
+class _Override:
+    """The fused forward of one module, installed as the instance's ``forward``; shared by every
+    :class:`FusedPrologue` holding the module (the most recent one counts the calls)."""
+
+    ATTR = "_spark3r_prologue"
+
+    def __init__(self, module: nn.Module, spec: _Spec) -> None:
+        self.module = module
+        self.spec = spec
+        self.original = type(module).forward.__get__(module)
+        self.owners: list[tuple[FusedPrologue, str, int]] = []
+        self.cpu_ok = interpreting()
+        self.params = list(module.parameters())
+
+    def install(self) -> None:
+        setattr(self.module, self.ATTR, self)
+        self.module.forward = self.forward
+
+    def uninstall(self) -> None:
+        d = vars(self.module)
+        if d.get(self.ATTR) is self:
+            del d[self.ATTR]
+        if d.get("forward") == self.forward:
+            del d["forward"]
+
+    def _bind(self, args: tuple, kwargs: dict) -> dict | None:
+        names = self.spec.params
+        if len(args) > len(names) or any(k not in names for k in kwargs):
+            return None
+        bound = dict(zip(names, args, strict=False))
+        for k, v in kwargs.items():
+            if k in bound:
+                return None
+            bound[k] = v
+        return bound if "x" in bound else None
+
+    def _fallback_reason(self, bound: dict | None) -> str | None:
+        if bound is None:
+            return "unexpected arguments"
+        m, x = self.module, bound["x"]
+        if not isinstance(x, torch.Tensor) or x.dim() != 3:
+            return "x is not a (B, N, C) tensor"
+        if bound.get("attn_mask") is not None:
+            return "attn_mask"
+        if not getattr(m, "fused_attn", True):
+            return "fused_attn=False"
+        if m.training and m.attn_drop.p > 0:
+            return "attention dropout in training"
+        if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.params)):
+            return "requires grad"
+        device = x.device
+        if device.type != "cuda" and not (device.type == "cpu" and self.cpu_ok):
+            return f"device {device.type} (the kernel runs CUDA, or CPU under TRITON_INTERPRET=1)"
+        if m.rope is None:
+            return None
+        pos = bound.get("pos")
+        if pos is None:
+            # DA3 skips its RoPE without positions (fused: no rotation); VGGT calls it anyway: the original decides.
+            return "RoPE without positions" if not self.spec.rope_needs_pos else None
+        B, N = x.shape[:2]
+        if not isinstance(pos, torch.Tensor) or tuple(pos.shape) not in ((B, N, 2), (1, N, 2)):
+            return "positions not (B, N, 2)"
+        if pos.dtype not in (torch.int32, torch.int64) or pos.device != device:
+            return "positions not int32/int64 on the input's device"
+        # The model computes its RoPE in q/k's dtype after the norm: fp32 for an fp32 model, or a LayerNorm under
+        # CUDA autocast (which runs layer_norm in fp32). In half precision it rounds at every step: not fused.
+        qkv_dtype = autocast_dtype(device.type, x.dtype)
+        if qkv_dtype != torch.float32:
+            ln_fp32 = device.type == "cuda" and autocast_enabled("cuda")
+            if not (ln_fp32 and self.spec.q_norm and self.spec.k_norm):
+                return "the model's RoPE runs in half precision"
+        return None
+
+    def forward(self, *args, **kwargs):
+        owner, kind, key = self.owners[-1]
+        bound = self._bind(args, kwargs)
+        reason = self._fallback_reason(bound)
+        if reason is not None:
+            owner.stats.fallbacks[reason] += 1
+            return self.original(*args, **kwargs)
+        (owner.stats.fused if kind == "global" else owner.stats.frame_fused)[key] += 1
+        return self._fused(bound["x"], bound.get("pos"))
+
+    def _fused(self, x: torch.Tensor, pos: torch.Tensor | None) -> torch.Tensor:
+        m, spec = self.module, self.spec
+        B, N, C = x.shape
+        H = m.num_heads
+        qkv = m.qkv(x).reshape(B, N, 3, H, C // H)
+        qn, kn = m.q_norm, m.k_norm
+        rope = m.rope if pos is not None else None
+        q, k = ops.qk_prologue(
+            qkv,
+            qn.weight if spec.q_norm else None,
+            qn.bias if spec.q_norm else None,
+            qn.eps if spec.q_norm else None,
+            kn.weight if spec.k_norm else None,
+            kn.bias if spec.k_norm else None,
+            kn.eps if spec.k_norm else None,
+            pos if rope is not None else None,
+            float(rope.base_frequency) if rope is not None else None,
+            autocast_dtype(x.device.type, qkv.dtype),
+            "triton",
+        )
+        v = qkv[:, :, 2].transpose(1, 2)
+        dropout_p = m.attn_drop.p if m.training else 0.0
+        # Looked up now, not imported: while an accelerated model runs, the dispatcher owns this symbol.
+        sdpa = torch.nn.functional.scaled_dot_product_attention
+        if "attn_mask" in spec.params:
+            out = sdpa(q, k, v, dropout_p=dropout_p, attn_mask=None)
+        else:
+            out = sdpa(q, k, v, dropout_p=dropout_p)
+        out = out.transpose(1, 2).reshape(B, N, C)
+        return m.proj_drop(m.proj(out))
+
+
+# ----------------------------------------------------------------------------- the handle's part
+class FusedPrologue:
+    """The fused q/k prologue on the attention modules of one :class:`AccelerationHandle`.
+
+    Attributes
+    ----------
+    stats : PrologueStats
+        Fused calls per layer and fallbacks per reason.
+    fused_modules : dict[str, nn.Module]
+        ``"global <layer>"`` / ``"frame <block>"`` -> each module whose forward is fused.
+    not_fused : dict[str, str]
+        The same keys -> why a module keeps its own forward (checked once, when installed).
+    """
+
+    def __init__(self, handle, *, frame_attention: bool = False, stats: PrologueStats | None = None) -> None:
+        self.stats = PrologueStats() if stats is None else stats
+        self.fused_modules: dict[str, nn.Module] = {}
+        self.not_fused: dict[str, str] = {}
+        self._overrides: list[_Override] = []
+        layout = handle.layout
+        modules = [("global", layer, m) for layer, m in sorted(layout.attention.items())]
+        if frame_attention:
+            modules += [("frame", i, m) for i, m in sorted(layout.frame_attention.items())]
+        blocked = _kernel_unavailable()
+        if blocked is None and handle.settings.backend == "torch":
+            blocked = "backend='torch' (the fused prologue is a Triton kernel)"
+        for kind, key, module in modules:
+            name = f"{kind} {key}"
+            override = getattr(module, _Override.ATTR, None)
+            if override is None:
+                spec = blocked or module_spec(module)
+                if isinstance(spec, str):
+                    self.not_fused[name] = spec
+                    continue
+                override = _Override(module, spec)
+                override.install()
+            override.owners.append((self, kind, key))
+            self._overrides.append(override)
+            self.fused_modules[name] = module
+
+    def remove(self) -> None:
+        """Give every module back its own forward (idempotent; other holders of a module keep theirs)."""
+        while self._overrides:
+            override = self._overrides.pop()
+            override.owners[:] = [o for o in override.owners if o[0] is not self]
+            if not override.owners:
+                override.uninstall()
+        self.fused_modules.clear()
+
+    def __repr__(self) -> str:
+        return f"FusedPrologue({len(self.fused_modules)} modules fused, {len(self.not_fused)} not, {self.stats})"
+
+
+def install(handle, option: bool | str | None = True, *, stats: PrologueStats | None = None) -> FusedPrologue | None:
+    """Fuse the q/k prologue of ``handle``'s attention modules until the handle is removed.
+
+    Parameters
+    ----------
+    handle : AccelerationHandle
+        An active handle of :func:`spark3r_kernels.accelerate`; ``handle.remove()`` also removes the prologue.
+    option : True, False, "all" or None
+        ``True``: the global-attention modules the handle hooks; ``"all"``: also the model's frame-attention
+        modules (they call torch's own SDPA on the fused q/k); ``False``: nothing; ``None``: the adapter's
+        default (``handle.layout.fused_prologue``: on for DA3 and VGGT).
+    stats : PrologueStats, optional
+        Where to count calls (default: a new one, ``.stats`` of the result).
+
+    Returns
+    -------
+    FusedPrologue or None
+        ``None`` when the option (or the adapter's default) is off.
+    """
+    option = check_option(option)
+    if option is None:
+        option = bool(getattr(handle.layout, "fused_prologue", False))
+    if not option:
+        return None
+    prologue = FusedPrologue(handle, frame_attention=option == "all", stats=stats)
+    handle._hooks.append(prologue)  # handle.remove() calls prologue.remove()
+    return prologue
