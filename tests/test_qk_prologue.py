@@ -1,0 +1,604 @@
+"""The fused q/k prologue (LayerNorm over the head dim + 2-D RoPE + cast): kernel vs reference, reference vs
+Depth-Anything-3's own modules, and the accelerated models' fused attention forward.
+
+CPU runs the Triton kernel under the interpreter (float32/float16; conftest sets TRITON_INTERPRET=1).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import types
+import warnings
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+from helpers import ATOL, assert_within_2x, build_da3_small, gradient_frames, poison_like
+from torch import nn
+
+import spark3r_kernels as sk
+from spark3r_kernels import ops, reference
+from spark3r_kernels.integrations import prologue as pro
+from spark3r_kernels.reference.norm_rope import rope_frequency_table
+
+norm_rope = pytest.importorskip("spark3r_kernels.triton.norm_rope")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------- inputs
+def _packed_qkv(B, N, H, D, dtype=torch.float32, *, layout="linear", seed=0):
+    """A (B, N, 3, H, D) view of a packed projection output. ``linear``: ``linear(x).reshape`` (contiguous);
+    ``strided``: every other token of a wider buffer with padding per token; ``heads_outer``: memory ordered
+    (B, N, H, 3, D), so q/k/v of one head are adjacent (stride of the 3-axis D, of the head axis 3D)."""
+    gen = torch.Generator().manual_seed(seed)
+    C = H * D
+    if layout == "linear":
+        return (torch.randn(B, N, 3 * C, generator=gen) * 2 + 0.5).to(dtype).reshape(B, N, 3, H, D)
+    if layout == "strided":
+        buf = (torch.randn(B, 2 * N, 3 * C + 8, generator=gen) * 2 + 0.5).to(dtype)
+        return buf[:, ::2, 8:].unflatten(-1, (3, H, D))
+    if layout == "heads_outer":
+        buf = (torch.randn(B, N, H, 3, D, generator=gen) * 2 + 0.5).to(dtype)
+        return buf.permute(0, 1, 3, 2, 4)
+    raise ValueError(layout)
+
+
+def _positions(B, S, hw, num_special, *, nodiff=False):
+    """DA3's positions (B, S * P, 2): special tokens at (0, 0), patches at their (y, x) + 1 (``nodiff``: all
+    patches at (1, 1), what DA3's global layers get)."""
+    h, w = hw
+    grid = torch.cartesian_prod(torch.arange(h), torch.arange(w)) + 1
+    if nodiff:
+        grid = torch.ones_like(grid)
+    frame = torch.cat([torch.zeros(num_special, 2, dtype=grid.dtype), grid])
+    return frame.repeat(B, S, 1)
+
+
+def _norm_params(D, seed, *, weight=True, bias=True):
+    gen = torch.Generator().manual_seed(seed)
+    w = torch.rand(D, generator=gen) + 0.5 if weight else None
+    b = torch.randn(D, generator=gen) * 0.3 if bias else None
+    return w, b
+
+
+def _args(D, *, q_norm="affine", k_norm="affine", pos=None, base=100.0):
+    def norm(kind, seed):
+        if kind is None:
+            return None, None, None
+        w, b = _norm_params(D, seed, weight=kind != "plain", bias=kind == "affine")
+        return w, b, 1e-5 if seed else 1e-6
+
+    qw, qb, qe = norm(q_norm, 1)
+    kw, kb, ke = norm(k_norm, 2)
+    return dict(
+        q_weight=qw,
+        q_bias=qb,
+        q_eps=qe,
+        k_weight=kw,
+        k_bias=kb,
+        k_eps=ke,
+        pos=pos,
+        rope_base=None if pos is None else base,
+    )
+
+
+def _run_fused(qkv, kw, out_dtype):
+    B, N, _, H, D = qkv.shape
+    out = (poison_like(torch.empty(B, H, N, D, dtype=out_dtype)), poison_like(torch.empty(B, H, N, D, dtype=out_dtype)))
+    q, k = norm_rope.qk_prologue(qkv, **kw, out_dtype=out_dtype, out=out)
+    assert q is out[0] and k is out[1]
+    assert torch.isfinite(q).all() and torch.isfinite(k).all(), "an output element was not written"
+    return q, k
+
+
+# ----------------------------------------------------------------------------- kernel vs reference
+@pytest.mark.parametrize("D", [64, 128, 32])
+@pytest.mark.parametrize("layout", ["linear", "strided", "heads_outer"])
+def test_kernel_matches_reference_fp32(D, layout):
+    B, S, hw, special = 2, 3, (3, 4), 1
+    N = S * (special + hw[0] * hw[1])  # 39 tokens: odd, several programs and a partial last one
+    qkv = _packed_qkv(B, N, 3, D, layout=layout)
+    kw = _args(D, pos=_positions(B, S, hw, special))
+    q, k = _run_fused(qkv, kw, torch.float32)
+    q_ref, k_ref = reference.qk_prologue(qkv, **kw)
+    torch.testing.assert_close(q, q_ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(k, k_ref, atol=1e-5, rtol=1e-5)
+    assert q.is_contiguous() and q.shape == (B, 3, N, D)
+
+
+@pytest.mark.parametrize("q_norm, k_norm", [("affine", None), (None, "plain"), ("weight", "affine"), (None, None)])
+@pytest.mark.parametrize("rope", [True, False])
+def test_kernel_norm_and_rope_variants(q_norm, k_norm, rope):
+    """Identity norms, LayerNorm without affine / without bias, and no RoPE (the prologue is then a split + cast)."""
+    B, S, hw, special, D = 1, 2, (2, 3), 5, 64  # 5 special tokens (VGGT's count)
+    N = S * (special + hw[0] * hw[1])
+    qkv = _packed_qkv(B, N, 2, D, layout="strided", seed=3)
+    kw = _args(D, q_norm=q_norm, k_norm=k_norm, pos=_positions(B, S, hw, special) if rope else None)
+    q, k = _run_fused(qkv, kw, torch.float32)
+    q_ref, k_ref = reference.qk_prologue(qkv, **kw)
+    torch.testing.assert_close(q, q_ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(k, k_ref, atol=1e-5, rtol=1e-5)
+    if q_norm is None and not rope:
+        assert torch.equal(q, qkv[:, :, 0].transpose(1, 2)), "a pure split must copy q exactly"
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.float32])
+@pytest.mark.parametrize("out_dtype", [torch.float16, torch.float32])
+def test_kernel_half_precision_two_x_rule(dtype, out_dtype):
+    """fp32 math inside, one rounding at the end: the kernel's error vs the fp32 result is within twice the
+    rounding of the cast itself (the reference's own cast) plus ATOL."""
+    B, S, hw, special, D = 2, 2, (3, 3), 1, 64
+    N = S * (special + hw[0] * hw[1])
+    qkv = _packed_qkv(B, N, 2, D, dtype, seed=4)
+    kw = _args(D, pos=_positions(B, S, hw, special))
+    q, k = _run_fused(qkv, kw, out_dtype)
+    hi = reference.qk_prologue(qkv, **kw, out_dtype=torch.float32)
+    lo = reference.qk_prologue(qkv, **kw, out_dtype=out_dtype)
+    for got, h, lo_ in zip((q, k), hi, lo, strict=True):
+        assert got.dtype == out_dtype
+        assert_within_2x(got, h, lo_, what=f"{dtype} -> {out_dtype}")
+
+
+def test_kernel_positions_broadcast_int32_strided_and_large():
+    """One set of positions for every batch element (batch stride 0), int32 positions read through a strided
+    view, and positions far beyond a patch grid (the kernel computes angles, it has no table)."""
+    B, N, H, D = 3, 21, 2, 32
+    qkv = _packed_qkv(B, N, H, D, seed=5)
+    gen = torch.Generator().manual_seed(6)
+    wide = torch.randint(0, 5000, (1, N, 3), generator=gen, dtype=torch.int32)
+    pos = wide[..., 1:]  # (1, N, 2), strides (3N, 3, 1)
+    kw = _args(D, pos=pos)
+    q, k = _run_fused(qkv, kw, torch.float32)
+    ref_kw = dict(kw, pos=pos.expand(B, N, 2).long())
+    q_ref, k_ref = reference.qk_prologue(qkv, **ref_kw)
+    # cos/sin of angles up to ~5000 rad: fp32 argument reduction differs between libraries by a few ulp of 5000
+    torch.testing.assert_close(q, q_ref, atol=2e-4, rtol=1e-4)
+    torch.testing.assert_close(k, k_ref, atol=2e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("D", [12, 20])
+def test_kernel_head_dims_whose_quarter_is_not_a_power_of_two(D):
+    B, N, H = 1, 17, 2
+    qkv = _packed_qkv(B, N, H, D, seed=7)
+    kw = _args(D, pos=torch.randint(0, 9, (B, N, 2), generator=torch.Generator().manual_seed(8)))
+    q, k = _run_fused(qkv, kw, torch.float32)
+    q_ref, k_ref = reference.qk_prologue(qkv, **kw)
+    torch.testing.assert_close(q, q_ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(k, k_ref, atol=1e-5, rtol=1e-5)
+
+
+def test_kernel_no_tokens_and_bad_input():
+    empty = torch.empty(2, 0, 3, 2, 64)
+    q, k = norm_rope.qk_prologue(empty, q_eps=1e-5, k_eps=1e-5)
+    assert q.shape == (2, 2, 0, 64) and k.shape == (2, 2, 0, 64)
+    qkv = _packed_qkv(1, 5, 2, 64)
+    with pytest.raises(ValueError, match="multiple of 4"):
+        norm_rope.qk_prologue(torch.randn(1, 5, 3, 2, 6))
+    with pytest.raises(ValueError, match=r"qkv must be \(B, N, 3, H, D\)"):
+        norm_rope.qk_prologue(torch.randn(1, 5, 2, 2, 8))
+    with pytest.raises(ValueError, match="pos must be"):
+        norm_rope.qk_prologue(qkv, pos=torch.zeros(1, 4, 2, dtype=torch.long), rope_base=100.0)
+    with pytest.raises(ValueError, match="pos must be"):
+        norm_rope.qk_prologue(qkv, pos=torch.zeros(1, 5, 2), rope_base=100.0)
+    with pytest.raises(ValueError, match="q_weight must be"):
+        norm_rope.qk_prologue(qkv, q_weight=torch.ones(32), q_eps=1e-5)
+    with pytest.raises(ValueError, match=r"out\[0\] must be"):
+        norm_rope.qk_prologue(qkv, out=(torch.empty(1, 2, 5, 32), torch.empty(1, 2, 5, 64)))
+    with pytest.raises(TypeError, match="float32, float16 or bfloat16"):
+        norm_rope.qk_prologue(qkv, out_dtype=torch.float64)
+
+
+def test_operator_schema_fake_and_kernels():
+    qkv = _packed_qkv(1, 9, 2, 32, layout="strided")
+    kw = _args(32, pos=torch.randint(0, 4, (1, 9, 2), generator=torch.Generator().manual_seed(1)))
+    args = (qkv, kw["q_weight"], kw["q_bias"], kw["q_eps"], kw["k_weight"], kw["k_bias"], kw["k_eps"], kw["pos"])
+    args += (kw["rope_base"], torch.float16)
+    for backend in ("torch", "triton"):
+        torch.library.opcheck(ops.qk_prologue, (*args, backend), test_utils=("test_schema", "test_faketensor"))
+    q_t, k_t = ops.qk_prologue(*args, "triton")
+    q_r, k_r = ops.qk_prologue(*args, "torch")
+    assert q_t.dtype == torch.float16 and q_t.is_contiguous()
+    assert_within_2x(q_t, reference.qk_prologue(qkv, **kw)[0], q_r)
+    with torch.device("meta"):
+        meta = ops.qk_prologue(torch.empty(2, 7, 3, 4, 64), None, None, 1e-5, None, None, None, None, None,
+                               torch.bfloat16, "triton")  # fmt: skip
+    assert meta[0].shape == (2, 4, 7, 64) and meta[1].dtype == torch.bfloat16
+
+
+# ----------------------------------------------------------------------------- the models' own modules
+try:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from depth_anything_3.model.dinov2.layers import attention as da3_attention
+        from depth_anything_3.model.dinov2.layers import rope as da3_rope
+except ImportError:
+    da3_attention = da3_rope = None
+needs_da3 = pytest.mark.skipif(da3_attention is None, reason="install depth-anything-3 with .ci/install_models.sh")
+
+
+def _da3_attention(C=96, H=3, *, qk_norm=True, rope=True, seed=0):
+    torch.manual_seed(seed)
+    m = da3_attention.Attention(
+        C, num_heads=H, qkv_bias=True, qk_norm=qk_norm, rope=da3_rope.RotaryPositionEmbedding2D(100.0) if rope else None
+    ).eval()
+    with torch.no_grad():  # LayerNorm weights away from their (1, 0) initialisation
+        for norm in (m.q_norm, m.k_norm):
+            if isinstance(norm, nn.LayerNorm):
+                norm.weight.uniform_(0.5, 1.5)
+                norm.bias.normal_(0, 0.3)
+    return m
+
+
+def _captured_sdpa(module, x, pos, monkeypatch):
+    seen = []
+    original = F.scaled_dot_product_attention
+
+    def recording(q, k, v, **kw):
+        seen.append((q, k, v))
+        return original(q, k, v, **kw)
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", recording)
+    out = module(x, pos=pos)
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", original)
+    return out, seen[0]
+
+
+@needs_da3
+@pytest.mark.parametrize("nodiff", [False, True])
+def test_reference_is_da3s_own_math_in_fp32(nodiff, monkeypatch):
+    """fp32: the q, k DA3's attention hands to SDPA are exactly the reference's (local and global positions)."""
+    m = _da3_attention()
+    B, S, hw = 2, 2, (3, 4)
+    pos = _positions(B, S, hw, 1, nodiff=nodiff)
+    x = torch.randn(B, pos.shape[1], 96)
+    with torch.no_grad():
+        _, (q_e, k_e, _) = _captured_sdpa(m, x, pos, monkeypatch)
+        qkv = m.qkv(x).reshape(B, -1, 3, 3, 32)
+        q_r, k_r = reference.qk_prologue(
+            qkv, q_weight=m.q_norm.weight, q_bias=m.q_norm.bias, q_eps=m.q_norm.eps, k_weight=m.k_norm.weight,
+            k_bias=m.k_norm.bias, k_eps=m.k_norm.eps, pos=pos, rope_base=m.rope.base_frequency,
+        )  # fmt: skip
+    torch.testing.assert_close(q_r, q_e, atol=0, rtol=0)
+    torch.testing.assert_close(k_r, k_e, atol=0, rtol=0)
+
+
+@needs_da3
+def test_reference_beats_da3_under_cpu_bf16_autocast(monkeypatch):
+    """CPU autocast runs DA3's LayerNorm and RoPE in bf16 (rounding at every step); the reference rounds once,
+    so its error vs the fp32 math on the same bf16 projection is within the 2x rule of DA3's own."""
+    m = _da3_attention(seed=1)
+    B, S, hw = 1, 3, (2, 5)
+    pos = _positions(B, S, hw, 1)
+    x = torch.randn(B, pos.shape[1], 96)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        _, (q_e, k_e, _) = _captured_sdpa(m, x, pos, monkeypatch)
+        qkv = m.qkv(x).reshape(B, -1, 3, 3, 32)
+    assert qkv.dtype == torch.bfloat16 and q_e.dtype == torch.bfloat16
+    kw = dict(
+        q_weight=m.q_norm.weight, q_bias=m.q_norm.bias, q_eps=m.q_norm.eps, k_weight=m.k_norm.weight,
+        k_bias=m.k_norm.bias, k_eps=m.k_norm.eps, pos=pos, rope_base=100.0,
+    )  # fmt: skip
+    hi = reference.qk_prologue(qkv, **kw, out_dtype=torch.float32)
+    once = reference.qk_prologue(qkv, **kw, out_dtype=torch.bfloat16)
+    for got, h, eager in zip(once, hi, (q_e, k_e), strict=True):
+        assert_within_2x(got, h, eager, what="reference vs DA3 bf16")
+
+
+@needs_da3
+def test_inv_freq_and_table_follow_the_rope_module():
+    rope = da3_rope.RotaryPositionEmbedding2D(frequency=100.0)
+    cos, sin = rope._compute_frequency_components(32, 7, torch.device("cpu"), torch.float32)
+    cos_r, sin_r = rope_frequency_table(64, 100.0, 7, "cpu", torch.float32)
+    assert torch.equal(cos, cos_r) and torch.equal(sin, sin_r)
+    tokens = torch.randn(2, 3, 11, 64)
+    pos = torch.randint(0, 7, (2, 11, 2), generator=torch.Generator().manual_seed(2))
+    assert torch.equal(rope(tokens, pos), reference.rope2d(tokens, pos, 100.0))
+
+
+# ----------------------------------------------------------------------------- the fused forward, module level
+def _fake_handle(global_modules=(), frame_modules=(), backend="auto"):
+    """What FusedPrologue reads from an AccelerationHandle (its layout's modules, the backend, the hook list)."""
+    layout = types.SimpleNamespace(
+        attention=dict(enumerate(global_modules)), frame_attention=dict(enumerate(frame_modules)), fused_prologue=True
+    )
+    return types.SimpleNamespace(layout=layout, settings=types.SimpleNamespace(backend=backend), _hooks=[])
+
+
+@needs_da3
+@pytest.mark.parametrize("nodiff", [False, True])
+def test_fused_forward_equals_the_modules_forward(nodiff):
+    m = _da3_attention(seed=2)
+    B, S, hw = 2, 2, (3, 3)
+    pos = _positions(B, S, hw, 1, nodiff=nodiff)
+    x = torch.randn(B, pos.shape[1], 96)
+    with torch.no_grad():
+        want = m(x, pos=pos)
+        fp = pro.install(_fake_handle(frame_modules=[m]), "all")
+        got = m(x, pos=pos)
+        got_kw = m(x=x, pos=pos, attn_mask=None)
+        fp.remove()
+        again = m(x, pos=pos)
+    assert dict(fp.stats.frame_fused) == {0: 2} and not fp.stats.fallbacks
+    torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
+    torch.testing.assert_close(got_kw, want, atol=2e-5, rtol=1e-5)
+    assert torch.equal(again, want) and "forward" not in vars(m)
+
+
+@needs_da3
+def test_fused_forward_without_positions_and_with_identity_norms():
+    """DA3 without positions skips its RoPE (so does the fused forward); a module with RoPE but no q/k norm is
+    fused in fp32; one with neither has nothing to fuse and keeps its own forward."""
+    with_rope = _da3_attention(qk_norm=False, seed=3)
+    bare = _da3_attention(qk_norm=False, rope=False, seed=4)
+    normed = _da3_attention(seed=5)
+    x = torch.randn(1, 13, 96)
+    pos = torch.randint(0, 5, (1, 13, 2), generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        want = (with_rope(x, pos=pos), normed(x))
+        fp = pro.install(_fake_handle(frame_modules=[with_rope, bare, normed]), "all")
+        got = (with_rope(x, pos=pos), normed(x))
+        fp.remove()
+    assert fp.not_fused == {"frame 1": "no q/k norm and no RoPE: nothing to fuse"}
+    assert dict(fp.stats.frame_fused) == {0: 1, 2: 1}
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, atol=2e-5, rtol=1e-5)
+
+
+@needs_da3
+def test_fallbacks_run_the_original_forward():
+    m = _da3_attention(seed=6)
+    x = torch.randn(1, 10, 96)
+    pos = torch.randint(0, 4, (1, 10, 2), generator=torch.Generator().manual_seed(6))
+    fp = pro.install(_fake_handle(frame_modules=[m]), "all")
+    override = getattr(m, pro._Override.ATTR)
+    try:
+        want = m.__class__.forward(m, x, pos=pos)  # the module's own forward, with grad
+        out = m(x, pos=pos)  # parameters require grad
+        assert torch.equal(out, want) and out.requires_grad
+        out.sum().backward()
+        assert m.q_norm.weight.grad is not None
+        with torch.no_grad():
+            m(x, pos=pos, attn_mask=torch.ones(1, 10, 10, dtype=torch.bool))
+            with pytest.raises(AssertionError):  # DA3's RoPE refuses positions of this shape
+                m(x, pos=torch.zeros(1, 10, 3, dtype=torch.long))
+            with pytest.raises(RuntimeError):  # and F.embedding float positions
+                m(x, pos=pos.float())
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                m(x, pos=pos)  # CPU autocast: DA3's own LayerNorm and RoPE run in bf16
+            m.attn_drop.p = 0.1
+            m.train()
+            m(x, pos=pos)
+            m.attn_drop.p = 0.0
+            m(x, pos=pos)  # training mode without dropout and without grad: fused
+            m.eval()
+            m.fused_attn = False
+            m(x, pos=pos)
+            m.fused_attn = True
+            override.cpu_ok = False
+            m(x, pos=pos)
+            override.cpu_ok = True
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                m(x)  # no positions: no RoPE in DA3 either; LayerNorm alone rounds once in both
+    finally:
+        fp.remove()
+    assert dict(fp.stats.fallbacks) == {
+        "requires grad": 1,
+        "attn_mask": 1,
+        "positions not (B, N, 2)": 1,
+        "positions not int32/int64 on the input's device": 1,
+        "the model's RoPE runs in half precision": 1,
+        "attention dropout in training": 1,
+        "fused_attn=False": 1,
+        "device cpu (the kernel runs CUDA, or CPU under TRITON_INTERPRET=1)": 1,
+    }
+    assert dict(fp.stats.frame_fused) == {0: 2}
+
+
+@needs_da3
+def test_only_mirrored_modules_are_fused():
+    class Edited(da3_attention.Attention):
+        def forward(self, x, pos=None, attn_mask=None):
+            return super().forward(x, pos=pos, attn_mask=attn_mask) * 2
+
+    class OtherRope(da3_rope.RotaryPositionEmbedding2D):
+        def _rotate_features(self, x):
+            return x
+
+    torch.manual_seed(0)
+    edited = Edited(64, num_heads=2, qk_norm=True)
+    other_rope = da3_attention.Attention(64, num_heads=2, qk_norm=True, rope=OtherRope())
+    rms = da3_attention.Attention(64, num_heads=2, qk_norm=True, norm_layer=nn.RMSNorm)
+    instance = _da3_attention()
+    instance.forward = lambda *a, **k: None
+    fp = pro.install(_fake_handle(frame_modules=[edited, other_rope, rms, instance]), "all")
+    assert set(fp.not_fused) == {"frame 0", "frame 1", "frame 2", "frame 3"} and not fp.fused_modules
+    assert "is not a mirrored attention forward" in fp.not_fused["frame 0"]
+    assert "is not the mirrored RotaryPositionEmbedding2D" in fp.not_fused["frame 1"]
+    assert "RMSNorm" in fp.not_fused["frame 2"]
+    assert fp.not_fused["frame 3"] == "forward already replaced on the instance"
+    torch_backend = pro.install(_fake_handle(frame_modules=[_da3_attention()], backend="torch"), "all")
+    assert "backend='torch'" in torch_backend.not_fused["frame 0"]
+
+
+@needs_da3
+def test_two_holders_and_removal_in_any_order():
+    m = _da3_attention(seed=7)
+    x, pos = torch.randn(1, 6, 96), torch.zeros(1, 6, 2, dtype=torch.long)
+    outer = pro.install(_fake_handle(global_modules=[m]), True)
+    inner = pro.install(_fake_handle(global_modules=[m]), True)
+    with torch.no_grad():
+        m(x, pos=pos)
+        outer.remove()
+        m(x, pos=pos)
+        assert "forward" in vars(m), "the inner holder still fuses"
+        inner.remove()
+        m(x, pos=pos)
+    assert dict(inner.stats.fused) == {0: 2} and not outer.stats.fused
+    assert "forward" not in vars(m) and not hasattr(m, pro._Override.ATTR)
+    assert pro.install(_fake_handle(global_modules=[m]), False) is None
+    with pytest.raises(ValueError, match="fused_prologue must be"):
+        pro.install(_fake_handle(global_modules=[m]), "frames")
+
+
+@needs_da3
+def test_fused_frame_module_traces_in_one_graph():
+    m = _da3_attention(seed=8)
+    x = torch.randn(1, 12, 96)
+    pos = _positions(1, 2, (2, 3), 0)
+    fp = pro.install(_fake_handle(frame_modules=[m]), "all")
+    try:
+        with torch.no_grad():
+            want = m(x, pos=pos)
+            torch._dynamo.reset()
+            got = torch.compile(m, fullgraph=True, backend="eager")(x, pos=pos)
+    finally:
+        torch._dynamo.reset()
+        fp.remove()
+    torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-6)
+    assert fp.stats.frame_fused[0] >= 2
+
+
+def test_mirrored_vggt_sources_match_when_installed():
+    vggt_attention = pytest.importorskip("vggt.layers.attention", reason="VGGT is not installed")
+    vggt_rope = pytest.importorskip("vggt.layers.rope")
+    assert pro.MIRRORED_FORWARDS[pro.source_digest(vggt_attention.Attention.forward)][0] == "vggt"
+    assert pro._rope_recognised(vggt_rope.RotaryPositionEmbedding2D(100.0))
+
+
+# ----------------------------------------------------------------------------- accelerated DA3-Small
+OUTPUT_KEYS = ("depth", "depth_conf", "extrinsics", "intrinsics")
+
+
+@pytest.fixture(scope="module")
+def da3_model():
+    pytest.importorskip("depth_anything_3")
+    return build_da3_small()
+
+
+def _off() -> dict:
+    """Accelerate without the fused prologue, whether or not ``accelerate`` already switches it on itself."""
+    from spark3r_kernels.integrations import AccelerationSettings
+
+    return {"fused_prologue": False} if "fused_prologue" in AccelerationSettings.__dataclass_fields__ else {}
+
+
+@needs_da3
+def test_accelerated_da3_fused_equals_unfused(da3_model):
+    images = gradient_frames(4, (56, 70))
+    preset = sk.Preset(4, high=(1, 2))
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_q=2, r_kv=2, **_off()) as handle:
+            want = {k: da3_model(images)[k].clone() for k in OUTPUT_KEYS}
+        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_q=2, r_kv=2, **_off()) as handle:
+            fp = pro.install(handle, "all")
+            got = da3_model(images)
+        assert handle.stats.total_asym == 4 and not handle.stats.fallbacks
+    assert dict(fp.stats.fused) == {0: 1, 1: 1, 2: 1, 3: 1}
+    # DA3-Small: blocks 0-3 have neither q/k norm nor RoPE; the frame blocks from alt_start = 4 are fused.
+    assert dict(fp.stats.frame_fused) == {4: 1, 6: 1, 8: 1, 10: 1} and not fp.stats.fallbacks
+    assert set(fp.not_fused) == {"frame 0", "frame 1", "frame 2", "frame 3"}
+    assert not any("forward" in vars(m) for m in da3_model.modules()), "remove() left a fused forward"
+    for key in OUTPUT_KEYS:
+        torch.testing.assert_close(got[key], want[key], atol=1e-5, rtol=1e-5, msg=key)
+
+
+@needs_da3
+def test_accelerated_da3_training_falls_back(da3_model):
+    images = gradient_frames(3, (28, 42))
+    da3_model.train()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with sk.accelerate(da3_model, preset=sk.Preset(4, high=()), adapter="da3", r_q=2, r_kv=2) as handle:
+                fp = pro.install(handle, True)
+                out = da3_model(images)
+                out["depth"].mean().backward()
+    finally:
+        da3_model.eval()
+        da3_model.zero_grad(set_to_none=True)
+    assert fp.stats.total_fused == 0 and dict(fp.stats.fallbacks) == {"requires grad": 4}
+    assert handle.stats.total_asym == 4
+
+
+@needs_da3
+def test_accelerated_da3_fused_adds_no_graph_break(da3_model, monkeypatch):
+    """With the global layers fused, the accelerated model's graph breaks are DA3's own, fewer of them (the fused
+    layers no longer run RoPE's ``int(positions.max())``), and none in spark3r_kernels."""
+    monkeypatch.setattr(torch._dynamo.config, "capture_dynamic_output_shape_ops", True)
+    images = torch.rand(1, 4, 3, 28, 42, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with sk.accelerate(da3_model, preset=sk.Preset(4, high=(1, 2)), adapter="da3", r_q=2, r_kv=2) as handle:
+            fp = pro.install(handle, True)
+            torch._dynamo.reset()
+            explained = torch._dynamo.explain(da3_model)(images)
+    torch._dynamo.reset()
+    breaks = [(b.reason.splitlines()[0], [f.filename for f in b.user_stack]) for b in explained.break_reasons]
+    assert fp.stats.total_fused == 4 and handle.stats.total_asym == 4
+    assert not any("spark3r_kernels" in f for _, stack in breaks for f in stack)
+    # DA3-Small's 8 RoPE layers break at int(positions.max()) unfused; the 4 fused global layers do not.
+    item = Counter(r for r, _ in breaks)["Unsupported Tensor.item() call with capture_scalar_outputs=False"]
+    assert item == 4, breaks
+
+
+@needs_da3
+def test_layouts_name_the_frame_attention_modules(da3_model):
+    from spark3r_kernels.integrations import find_layout
+
+    layout = find_layout(da3_model)
+    blocks = da3_model.backbone.pretrained.blocks
+    assert layout.fused_prologue is True
+    assert layout.frame_attention == {i: blocks[i].attn for i in (0, 1, 2, 3, 4, 6, 8, 10)}
+
+    class Blocks(nn.Module):  # VGGT's aggregator shape: frame_blocks and global_blocks of blocks with .attn
+        def __init__(self):
+            super().__init__()
+            self.frame_blocks = nn.ModuleList(nn.Module() for _ in range(2))
+            self.global_blocks = nn.ModuleList(nn.Module() for _ in range(2))
+            for b in (*self.frame_blocks, *self.global_blocks):
+                b.attn = _da3_attention(64, 2)
+
+    vggt = nn.Module()
+    vggt.aggregator = Blocks()
+    layout = find_layout(vggt, "vggt")
+    assert layout.fused_prologue is True
+    assert layout.frame_attention == {i: vggt.aggregator.frame_blocks[i].attn for i in range(2)}
+
+
+# ----------------------------------------------------------------------------- the GPU script and the GPU
+def test_gpu_script_smoke_mode_runs_on_cpu():
+    env = dict(os.environ, TRITON_INTERPRET="1", PYTHONPATH=f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "gpu_prologue.py"), "--smoke"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert "parity" in res.stdout and "FAIL" not in res.stdout and "fused prologue" in res.stdout
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("out_dtype", [torch.bfloat16, torch.float16, torch.float32])
+def test_kernel_on_the_gpu(out_dtype):
+    B, S, hw, special, H, D = 2, 5, (7, 9), 1, 4, 64
+    N = S * (special + hw[0] * hw[1])
+    qkv = _packed_qkv(B, N, H, D, torch.bfloat16).cuda()
+    kw = {
+        k: v.cuda() if isinstance(v, torch.Tensor) else v
+        for k, v in _args(D, pos=_positions(B, S, hw, special)).items()
+    }
+    q, k = norm_rope.qk_prologue(qkv, **kw, out_dtype=out_dtype)
+    hi = reference.qk_prologue(qkv, **kw, out_dtype=torch.float32)
+    lo = reference.qk_prologue(qkv, **kw, out_dtype=out_dtype)
+    for got, h, lo_ in zip((q, k), hi, lo, strict=True):
+        assert_within_2x(got, h, lo_)
+        if out_dtype == torch.float32:  # libdevice cos/sin are torch's: fp32 rounding only
+            torch.testing.assert_close(got, h, atol=ATOL[torch.float32], rtol=1e-5)
