@@ -90,7 +90,8 @@ def _args(D, *, q_norm="affine", k_norm="affine", pos=None, base=100.0):
 def _run_fused(qkv, kw, out_dtype):
     B, N, _, H, D = qkv.shape
     out = (poison_like(torch.empty(B, H, N, D, dtype=out_dtype)), poison_like(torch.empty(B, H, N, D, dtype=out_dtype)))
-    q, k = norm_rope.qk_prologue(qkv, **kw, out_dtype=out_dtype, out=out)
+    # 16 tokens per program: every test crosses several programs and ends in a partial one
+    q, k = norm_rope.qk_prologue(qkv, **kw, out_dtype=out_dtype, out=out, config={"BLOCK_N": 16, "num_warps": 4})
     assert q is out[0] and k is out[1]
     assert torch.isfinite(q).all() and torch.isfinite(k).all(), "an output element was not written"
     return q, k
@@ -208,6 +209,61 @@ def test_operator_schema_fake_and_kernels():
         meta = ops.qk_prologue(torch.empty(2, 7, 3, 4, 64), None, None, 1e-5, None, None, None, None, None,
                                torch.bfloat16, "triton")  # fmt: skip
     assert meta[0].shape == (2, 4, 7, 64) and meta[1].dtype == torch.bfloat16
+
+
+# ----------------------------------------------------------------------------- compiled path (no GPU needed)
+_AOT_SCRIPT = r"""
+import json
+import torch
+from aot import compile_sm90, launch_key, report
+from spark3r_kernels.triton import norm_rope as NR
+
+
+def launch(S, P=973, H=24, D=64, B=1, batch_pos=True):
+    N = S * P
+    qkv = torch.empty(B, N, 3 * H * D, dtype=torch.bfloat16, device="meta").unflatten(-1, (3, H, D))
+    q = torch.empty(B, H, N, D, dtype=torch.bfloat16, device="meta")
+    w = torch.empty(D, device="meta")
+    pos = torch.empty(B if batch_pos else 1, N, 2, dtype=torch.int64, device="meta")
+    return NR._launch_args(qkv, q, torch.empty_like(q), (w, w, 1e-5, w, w, 1e-5), pos, 100.0, None)
+
+
+keys = [launch_key(NR._qk_prologue_kernel, *launch(S)[1:]) for S in (200, 333, 999, 1000, 1001)]
+grid, args, kwargs = launch(1000)
+sig = {n: "constexpr" if n in kwargs else None for n in NR._qk_prologue_kernel.arg_names}
+names = NR._qk_prologue_kernel.arg_names
+for name, value in zip(names, args):
+    if isinstance(value, torch.Tensor):
+        sig[name] = "*" + {torch.bfloat16: "bf16", torch.float32: "fp32", torch.int64: "i64"}[value.dtype]
+    elif isinstance(value, float):
+        sig[name] = "fp32"
+    else:
+        sig[name] = "i64" if name in ("s_b", "s_n", "p_b", "o_b", "o_h") else "i32"
+const = {n: v for n, v in kwargs.items() if n in names}
+for name, value in zip(names, args):  # strides of 1 are specialized as constants, as the launcher's are
+    if sig[name] in ("i32", "i64") and value == 1:
+        sig[name], const[name] = "constexpr", 1
+aligned = [n for n, v in zip(names, args) if sig[n] != "constexpr" and (isinstance(v, torch.Tensor) or
+           (isinstance(v, int) and v % 16 == 0 and n not in ("N", "p_b")))]
+k = compile_sm90(NR._qk_prologue_kernel, sig, const, aligned, num_warps=kwargs["num_warps"])
+ptx = k.asm["ptx"]
+print(json.dumps({"keys": keys, "grid": grid, "int64_tokens": 1000 * 973 * 3 * 24 * 64 > 2**31, **report(k),
+                  "ld_v4": ptx.count("ld.global.v4"), "st_v4": ptx.count("st.global.v4"),
+                  "approx_trig": "sin.approx" in ptx or "cos.approx" in ptx}))
+"""
+
+
+def test_kernel_compiles_for_sm90_vectorized_and_cold_start_free():
+    """The compiled path, which the interpreter never runs: sm_90 code without register spills, 16-byte loads
+    and stores, libdevice (not approximate) cos/sin; and one compiled kernel for every frame count (nothing
+    that changes with N is specialized on)."""
+    import aot
+
+    res = aot.run(_AOT_SCRIPT)
+    assert len(set(res["keys"])) == 1, res["keys"]
+    assert res["local"] == 0 and res["regs"] <= 255, res
+    assert res["ld_v4"] > 0 and res["st_v4"] > 0 and not res["approx_trig"], res
+    assert res["int64_tokens"] and res["grid"] == [-(-973000 // 64), 1]
 
 
 # ----------------------------------------------------------------------------- the models' own modules

@@ -87,11 +87,10 @@ def _layer_norm(x0, x1, x2, x3, w_ptr, b_ptr, eps, j_ok, D: tl.constexpr, Q: tl.
 
 
 @triton.jit
-def _one(src, dst, s_d, mask, w_ptr, b_ptr, eps, j_ok, cos_y, sin_y, cos_x, sin_x,
-         D: tl.constexpr, Q: tl.constexpr, BLOCK_Q: tl.constexpr, EVEN: tl.constexpr, NORM: tl.constexpr,
-         AFFINE_W: tl.constexpr, AFFINE_B: tl.constexpr, ROPE: tl.constexpr):  # fmt: skip
-    """Normalise, rotate and store one head row tile (``BLOCK_N`` tokens) of q or k."""
-    x0, x1, x2, x3 = _load_quarters(src, s_d, mask, Q, BLOCK_Q)
+def _transform(x0, x1, x2, x3, w_ptr, b_ptr, eps, j_ok, cos_y, sin_y, cos_x, sin_x,
+               D: tl.constexpr, Q: tl.constexpr, BLOCK_Q: tl.constexpr, EVEN: tl.constexpr, NORM: tl.constexpr,
+               AFFINE_W: tl.constexpr, AFFINE_B: tl.constexpr, ROPE: tl.constexpr):  # fmt: skip
+    """LayerNorm then RoPE of one head row tile (``BLOCK_N`` tokens, four quarters) of q or k, in fp32."""
     if NORM:
         x0, x1, x2, x3 = _layer_norm(x0, x1, x2, x3, w_ptr, b_ptr, eps, j_ok, D, Q, BLOCK_Q, EVEN, AFFINE_W, AFFINE_B)
     if ROPE:
@@ -101,6 +100,11 @@ def _one(src, dst, s_d, mask, w_ptr, b_ptr, eps, j_ok, cos_y, sin_y, cos_x, sin_
         y2 = x2 * cos_x - x3 * sin_x
         y3 = x3 * cos_x + x2 * sin_x
         x0, x1, x2, x3 = y0, y1, y2, y3
+    return x0, x1, x2, x3
+
+
+@triton.jit
+def _store_quarters(dst, x0, x1, x2, x3, mask, Q: tl.constexpr, BLOCK_Q: tl.constexpr):
     offs = tl.arange(0, BLOCK_Q)[None, :]
     ty = dst.dtype.element_ty
     tl.store(dst + offs, x0.to(ty), mask=mask)
@@ -109,7 +113,7 @@ def _one(src, dst, s_d, mask, w_ptr, b_ptr, eps, j_ok, cos_y, sin_y, cos_x, sin_
     tl.store(dst + (offs + 3 * Q), x3.to(ty), mask=mask)
 
 
-@triton.jit(do_not_specialize=["N", "s_n", "p_n", "o_h", "o_n"])
+@triton.jit(do_not_specialize=["N", "p_b"])
 def _qk_prologue_kernel(
     qkv_ptr,
     q_ptr,
@@ -184,10 +188,16 @@ def _qk_prologue_kernel(
     for h in range(0, H):
         src_h = src + h * s_h
         dst_h = dst + h * o_h
-        _one(src_h, q_ptr + dst_h, s_d, mask, qw_ptr, qb_ptr, q_eps, j_ok, cos_y, sin_y, cos_x, sin_x,
-             D, Q, BLOCK_Q, EVEN, Q_NORM, Q_W, Q_B, ROPE)  # fmt: skip
-        _one(src_h + s_3, k_ptr + dst_h, s_d, mask, kw_ptr, kb_ptr, k_eps, j_ok, cos_y, sin_y, cos_x, sin_x,
-             D, Q, BLOCK_Q, EVEN, K_NORM, K_W, K_B, ROPE)  # fmt: skip
+        # Both rows are loaded before either is stored: the stores could alias the loads as far as the compiler
+        # knows, so this order is what keeps two head rows of reads in flight.
+        q0, q1, q2, q3 = _load_quarters(src_h, s_d, mask, Q, BLOCK_Q)
+        k0, k1, k2, k3 = _load_quarters(src_h + s_3, s_d, mask, Q, BLOCK_Q)
+        q0, q1, q2, q3 = _transform(q0, q1, q2, q3, qw_ptr, qb_ptr, q_eps, j_ok, cos_y, sin_y, cos_x, sin_x,
+                                    D, Q, BLOCK_Q, EVEN, Q_NORM, Q_W, Q_B, ROPE)  # fmt: skip
+        _store_quarters(q_ptr + dst_h, q0, q1, q2, q3, mask, Q, BLOCK_Q)
+        k0, k1, k2, k3 = _transform(k0, k1, k2, k3, kw_ptr, kb_ptr, k_eps, j_ok, cos_y, sin_y, cos_x, sin_x,
+                                    D, Q, BLOCK_Q, EVEN, K_NORM, K_W, K_B, ROPE)  # fmt: skip
+        _store_quarters(k_ptr + dst_h, k0, k1, k2, k3, mask, Q, BLOCK_Q)
 
 
 # ----------------------------------------------------------------------------- launcher
@@ -200,12 +210,10 @@ def _inv_freq(head_dim: int, base: float, device: torch.device) -> torch.Tensor:
     return table
 
 
-def default_config(head_dim: int, device: torch.device) -> dict:
-    """``BLOCK_N`` (tokens per program) and ``num_warps``: about 4,096 elements per row tile, so a tile's four
-    fp32 quarters and its cos/sin stay in registers; 16 tokens under the interpreter (cheap in NumPy, and the
-    tests cross several programs)."""
-    if device.type != "cuda":
-        return {"BLOCK_N": 16, "num_warps": 4}
+def default_config(head_dim: int) -> dict:
+    """``BLOCK_N`` (tokens per program) and ``num_warps``: about 4,096 elements per head row tile (64 tokens at
+    D = 64), so that a tile's q and k quarters and the program's cos/sin stay in registers (154 registers a
+    thread, no spills, on sm_90 at D = 64). The interpreter runs the same tiles (its cost is per program)."""
     return {"BLOCK_N": max(8, min(128, 4096 // triton.next_power_of_2(head_dim))), "num_warps": 4}
 
 
@@ -218,6 +226,58 @@ def _check_param(t: torch.Tensor | None, name: str, D: int, device: torch.device
         raise ValueError(
             f"{name} must be a floating ({D},) tensor on {device}, got {tuple(t.shape)} {t.dtype} on {t.device}"
         )
+
+
+def _launch_args(qkv, q_out, k_out, norms: tuple, pos, rope_base, config: dict | None) -> tuple[tuple, tuple, dict]:
+    """``(grid, positional args, keyword args)`` of one launch on checked inputs (also what the cold-start test binds);
+    ``pos=None``: no rotation."""
+    B, N, _, H, D = qkv.shape
+    q_weight, q_bias, q_eps, k_weight, k_bias, k_eps = norms
+    rope = pos is not None
+    if rope:
+        pos = pos.expand(B, N, 2)
+        inv_freq = _inv_freq(D, rope_base, qkv.device)
+        p_b, p_n, p_c = pos.stride()
+    else:
+        pos, inv_freq, (p_b, p_n, p_c) = qkv, qkv, (0, 0, 0)  # never read
+    cfg = config or default_config(D)
+    dummy = q_out  # pointer arguments that a constexpr flag keeps from being read
+    args = (
+        qkv,
+        q_out,
+        k_out,
+        pos,
+        inv_freq,
+        dummy if q_weight is None else q_weight,
+        dummy if q_bias is None else q_bias,
+        dummy if k_weight is None else k_weight,
+        dummy if k_bias is None else k_bias,
+        N,
+        H,
+        *qkv.stride(),
+        p_b,
+        p_n,
+        p_c,
+        *q_out.stride()[:3],
+        0.0 if q_eps is None else float(q_eps),
+        0.0 if k_eps is None else float(k_eps),
+    )
+    kwargs = dict(
+        D=D,
+        BLOCK_Q=triton.next_power_of_2(D // 4),
+        BLOCK_N=cfg["BLOCK_N"],
+        Q_NORM=q_eps is not None,
+        Q_W=q_eps is not None and q_weight is not None,
+        Q_B=q_eps is not None and q_bias is not None,
+        K_NORM=k_eps is not None,
+        K_W=k_eps is not None and k_weight is not None,
+        K_B=k_eps is not None and k_bias is not None,
+        ROPE=rope,
+        # libdevice's cosf/sinf (torch's own on CUDA); the interpreter's NumPy has no libdevice
+        ACCURATE_TRIG=not _interpreter.interpreting(),
+        num_warps=cfg["num_warps"],
+    )
+    return (triton.cdiv(N, cfg["BLOCK_N"]), B), args, kwargs
 
 
 @torch.no_grad()
@@ -305,54 +365,8 @@ def qk_prologue(
             raise ValueError(f"out tensors must share strides, got {q_out.stride()} and {k_out.stride()}")
     if q_out.numel() == 0:
         return q_out, k_out
-    if rope:
-        pos = pos.expand(B, N, 2)
-        inv_freq = _inv_freq(D, rope_base, device)
-        p_b, p_n, p_c = pos.stride()
-    else:
-        pos, inv_freq, (p_b, p_n, p_c) = qkv, qkv, (0, 0, 0)  # never read
-    cfg = config or default_config(D, device)
-    s_b, s_n, s_3, s_h, s_d = qkv.stride()
-    o_b, o_h, o_n, _ = q_out.stride()
-    grid = (triton.cdiv(N, cfg["BLOCK_N"]), B)
-    dummy = q_out  # pointer arguments that a constexpr flag keeps from being read
+    norms = (q_weight, q_bias, q_eps, k_weight, k_bias, k_eps)
+    grid, args, kwargs = _launch_args(qkv, q_out, k_out, norms, pos if rope else None, rope_base, config)
     with _on_device(qkv):
-        _qk_prologue_kernel[grid](
-            qkv,
-            q_out,
-            k_out,
-            pos,
-            inv_freq,
-            dummy if q_weight is None else q_weight,
-            dummy if q_bias is None else q_bias,
-            dummy if k_weight is None else k_weight,
-            dummy if k_bias is None else k_bias,
-            N,
-            H,
-            s_b,
-            s_n,
-            s_3,
-            s_h,
-            s_d,
-            p_b,
-            p_n,
-            p_c,
-            o_b,
-            o_h,
-            o_n,
-            0.0 if q_eps is None else float(q_eps),
-            0.0 if k_eps is None else float(k_eps),
-            D=D,
-            BLOCK_Q=triton.next_power_of_2(D // 4),
-            BLOCK_N=cfg["BLOCK_N"],
-            Q_NORM=q_eps is not None,
-            Q_W=q_eps is not None and q_weight is not None,
-            Q_B=q_eps is not None and q_bias is not None,
-            K_NORM=k_eps is not None,
-            K_W=k_eps is not None and k_weight is not None,
-            K_B=k_eps is not None and k_bias is not None,
-            ROPE=rope,
-            ACCURATE_TRIG=device.type == "cuda",
-            num_warps=cfg["num_warps"],
-        )
+        _qk_prologue_kernel[grid](*args, **kwargs)
     return q_out, k_out
