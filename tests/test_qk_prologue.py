@@ -411,7 +411,6 @@ def test_fallbacks_run_the_original_forward():
     x = torch.randn(1, 10, 96)
     pos = torch.randint(0, 4, (1, 10, 2), generator=torch.Generator().manual_seed(6))
     fp = pro.install(_fake_handle(frame_modules=[m]), "all")
-    override = getattr(m, pro._Override.ATTR)
     try:
         want = m.__class__.forward(m, x, pos=pos)  # the module's own forward, with grad
         out = m(x, pos=pos)  # parameters require grad
@@ -435,9 +434,9 @@ def test_fallbacks_run_the_original_forward():
             m.fused_attn = False
             m(x, pos=pos)
             m.fused_attn = True
-            override.cpu_ok = False
+            fp.cpu_ok = False
             m(x, pos=pos)
-            override.cpu_ok = True
+            fp.cpu_ok = True
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 m(x)  # no positions: no RoPE in DA3 either; LayerNorm alone rounds once in both
     finally:
@@ -450,7 +449,7 @@ def test_fallbacks_run_the_original_forward():
         "the model's RoPE runs in half precision": 1,
         "attention dropout in training": 1,
         "fused_attn=False": 1,
-        "device cpu (the kernel runs CUDA, or CPU under TRITON_INTERPRET=1)": 1,
+        "device cpu (the kernel runs CUDA; CPU under TRITON_INTERPRET=1 when asked for)": 1,
     }
     assert dict(fp.stats.frame_fused) == {0: 2}
 
@@ -497,6 +496,13 @@ def test_two_holders_and_removal_in_any_order():
     assert dict(inner.stats.fused) == {0: 2} and not outer.stats.fused
     assert "forward" not in vars(m) and not hasattr(m, pro._Override.ATTR)
     assert pro.install(_fake_handle(global_modules=[m]), False) is None
+    default = pro.install(_fake_handle(global_modules=[m]), None)  # the adapter's default: CUDA tensors only
+    with torch.no_grad():
+        m(x, pos=pos)
+    default.remove()
+    assert not default.stats.total_fused and list(default.stats.fallbacks) == [
+        "device cpu (the kernel runs CUDA; CPU under TRITON_INTERPRET=1 when asked for)"
+    ]
     with pytest.raises(ValueError, match="fused_prologue must be"):
         pro.install(_fake_handle(global_modules=[m]), "frames")
 

@@ -208,7 +208,6 @@ class _Override:
         self.spec = spec
         self.original = type(module).forward.__get__(module)
         self.owners: list[tuple[FusedPrologue, str, int]] = []
-        self.cpu_ok = interpreting()
         self.params = list(module.parameters())
 
     def install(self) -> None:
@@ -233,7 +232,7 @@ class _Override:
             bound[k] = v
         return bound if "x" in bound else None
 
-    def _fallback_reason(self, bound: dict | None) -> str | None:
+    def _fallback_reason(self, bound: dict | None, owner: FusedPrologue) -> str | None:
         if bound is None:
             return "unexpected arguments"
         m, x = self.module, bound["x"]
@@ -248,8 +247,8 @@ class _Override:
         if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.params)):
             return "requires grad"
         device = x.device
-        if device.type != "cuda" and not (device.type == "cpu" and self.cpu_ok):
-            return f"device {device.type} (the kernel runs CUDA, or CPU under TRITON_INTERPRET=1)"
+        if device.type != "cuda" and not (device.type == "cpu" and owner.cpu_ok):
+            return f"device {device.type} (the kernel runs CUDA; CPU under TRITON_INTERPRET=1 when asked for)"
         if m.rope is None:
             return None
         pos = bound.get("pos")
@@ -273,7 +272,7 @@ class _Override:
     def forward(self, *args, **kwargs):
         owner, kind, key = self.owners[-1]
         bound = self._bind(args, kwargs)
-        reason = self._fallback_reason(bound)
+        reason = self._fallback_reason(bound, owner)
         if reason is not None:
             owner.stats.fallbacks[reason] += 1
             return self.original(*args, **kwargs)
@@ -326,8 +325,13 @@ class FusedPrologue:
         The same keys -> why a module keeps its own forward (checked once, when installed).
     """
 
-    def __init__(self, handle, *, frame_attention: bool = False, stats: PrologueStats | None = None) -> None:
+    def __init__(
+        self, handle, *, frame_attention: bool = False, stats: PrologueStats | None = None, cpu: bool = True
+    ) -> None:
         self.stats = PrologueStats() if stats is None else stats
+        # CPU tensors run the kernel in Triton's interpreter: for tests, and only when asked for explicitly (a
+        # model's default would make every CPU forward of an accelerated model slow under TRITON_INTERPRET=1).
+        self.cpu_ok = cpu and interpreting()
         self.fused_modules: dict[str, nn.Module] = {}
         self.not_fused: dict[str, str] = {}
         self._overrides: list[_Override] = []
@@ -375,7 +379,8 @@ def install(handle, option: bool | str | None = True, *, stats: PrologueStats | 
     option : True, False, "all" or None
         ``True``: the global-attention modules the handle hooks; ``"all"``: also the model's frame-attention
         modules (they call torch's own SDPA on the fused q/k); ``False``: nothing; ``None``: the adapter's
-        default (``handle.layout.fused_prologue``: on for DA3 and VGGT).
+        default (``handle.layout.fused_prologue``: on for DA3 and VGGT), on CUDA tensors only (an explicit
+        ``True``/``"all"`` also runs CPU tensors under ``TRITON_INTERPRET=1``, for tests).
     stats : PrologueStats, optional
         Where to count calls (default: a new one, ``.stats`` of the result).
 
@@ -385,10 +390,11 @@ def install(handle, option: bool | str | None = True, *, stats: PrologueStats | 
         ``None`` when the option (or the adapter's default) is off.
     """
     option = check_option(option)
+    explicit = option is not None
     if option is None:
-        option = bool(getattr(handle.layout, "fused_prologue", False))
+        option = bool(handle.layout.fused_prologue)
     if not option:
         return None
-    prologue = FusedPrologue(handle, frame_attention=option == "all", stats=stats)
+    prologue = FusedPrologue(handle, frame_attention=option == "all", stats=stats, cpu=explicit)
     handle._hooks.append(prologue)  # handle.remove() calls prologue.remove()
     return prologue

@@ -213,7 +213,10 @@ def _inv_freq(head_dim: int, base: float, device: torch.device) -> torch.Tensor:
 def default_config(head_dim: int) -> dict:
     """``BLOCK_N`` (tokens per program) and ``num_warps``: about 4,096 elements per head row tile (64 tokens at
     D = 64), so that a tile's q and k quarters and the program's cos/sin stay in registers (154 registers a
-    thread, no spills, on sm_90 at D = 64). The interpreter runs the same tiles (its cost is per program)."""
+    thread, no spills, on sm_90 at D = 64). Under the interpreter, whose cost is per program and per operation
+    rather than per element, 128 tokens."""
+    if _interpreter.interpreting():
+        return {"BLOCK_N": 128, "num_warps": 4}
     return {"BLOCK_N": max(8, min(128, 4096 // triton.next_power_of_2(head_dim))), "num_warps": 4}
 
 
