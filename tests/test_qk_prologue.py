@@ -6,6 +6,7 @@ CPU runs the Triton kernel under the interpreter (float32/float16; conftest sets
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -497,12 +498,9 @@ def test_two_holders_and_removal_in_any_order():
     assert "forward" not in vars(m) and not hasattr(m, pro._Override.ATTR)
     assert pro.install(_fake_handle(global_modules=[m]), False) is None
     default = pro.install(_fake_handle(global_modules=[m]), None)  # the adapter's default: CUDA tensors only
-    with torch.no_grad():
-        m(x, pos=pos)
-    default.remove()
-    assert not default.stats.total_fused and list(default.stats.fallbacks) == [
-        "device cpu (the kernel runs CUDA; CPU under TRITON_INTERPRET=1 when asked for)"
-    ]
+    assert not default.fused_modules and "forward" not in vars(m)
+    assert default.not_fused == {"global 0": "parameters on cpu (the kernel runs CUDA tensors: move the model there "
+                                 "before accelerate())"}  # fmt: skip
     with pytest.raises(ValueError, match="fused_prologue must be"):
         pro.install(_fake_handle(global_modules=[m]), "frames")
 
@@ -588,25 +586,41 @@ def test_accelerated_da3_training_falls_back(da3_model):
     assert handle.stats.total_asym == 4
 
 
+_GRAPH_BREAKS_SCRIPT = r"""
+import json, warnings
+import torch
+from helpers import build_da3_small
+import spark3r_kernels as sk
+from spark3r_kernels.integrations import prologue as pro
+
+warnings.simplefilter("ignore")
+torch._dynamo.config.capture_dynamic_output_shape_ops = True
+model = build_da3_small()
+images = torch.rand(1, 4, 3, 28, 42, generator=torch.Generator().manual_seed(0))
+with torch.no_grad():
+    with sk.accelerate(model, preset=sk.Preset(4, high=(1, 2)), adapter="da3", r_q=2, r_kv=2) as handle:
+        fp = pro.install(handle, True)
+        explained = torch._dynamo.explain(model)(images)
+breaks = [(b.reason.splitlines()[0], [f.filename for f in b.user_stack]) for b in explained.break_reasons]
+print(json.dumps({"fused": fp.stats.total_fused, "asym": handle.stats.total_asym, "breaks": breaks}))
+"""
+
+
 @needs_da3
-def test_accelerated_da3_fused_adds_no_graph_break(da3_model, monkeypatch):
+def test_accelerated_da3_fused_adds_no_graph_break():
     """With the global layers fused, the accelerated model's graph breaks are DA3's own, fewer of them (the fused
-    layers no longer run RoPE's ``int(positions.max())``), and none in spark3r_kernels."""
-    monkeypatch.setattr(torch._dynamo.config, "capture_dynamic_output_shape_ops", True)
-    images = torch.rand(1, 4, 3, 28, 42, generator=torch.Generator().manual_seed(0))
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        with sk.accelerate(da3_model, preset=sk.Preset(4, high=(1, 2)), adapter="da3", r_q=2, r_kv=2) as handle:
-            fp = pro.install(handle, True)
-            torch._dynamo.reset()
-            explained = torch._dynamo.explain(da3_model)(images)
-    torch._dynamo.reset()
-    breaks = [(b.reason.splitlines()[0], [f.filename for f in b.user_stack]) for b in explained.break_reasons]
-    assert fp.stats.total_fused == 4 and handle.stats.total_asym == 4
-    assert not any("spark3r_kernels" in f for _, stack in breaks for f in stack)
+    layers no longer run RoPE's ``int(positions.max())``), and none in spark3r_kernels. In a fresh process: the
+    dynamo state of this one depends on which tests ran before."""
+    env = dict(os.environ, TRITON_INTERPRET="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests"), env.get("PYTHONPATH", "")])
+    res = subprocess.run([sys.executable, "-c", _GRAPH_BREAKS_SCRIPT], capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["fused"] == 4 and out["asym"] == 4
+    assert not any("spark3r_kernels" in f for _, stack in out["breaks"] for f in stack), out["breaks"]
     # DA3-Small's 8 RoPE layers break at int(positions.max()) unfused; the 4 fused global layers do not.
-    item = Counter(r for r, _ in breaks)["Unsupported Tensor.item() call with capture_scalar_outputs=False"]
-    assert item == 4, breaks
+    item = Counter(r for r, _ in out["breaks"])["Unsupported Tensor.item() call with capture_scalar_outputs=False"]
+    assert item == 4, out["breaks"]
 
 
 @needs_da3

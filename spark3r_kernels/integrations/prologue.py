@@ -344,9 +344,15 @@ class FusedPrologue:
             blocked = "backend='torch' (the fused prologue is a Triton kernel)"
         for kind, key, module in modules:
             name = f"{kind} {key}"
+            # Where no call can run the kernel, the module keeps its own forward: an extra frame in every call
+            # would only add graph-break records under torch.compile.
+            reason = blocked or self._device_reason(module)
+            if reason is not None:
+                self.not_fused[name] = reason
+                continue
             override = getattr(module, _Override.ATTR, None)
             if override is None:
-                spec = blocked or module_spec(module)
+                spec = module_spec(module)
                 if isinstance(spec, str):
                     self.not_fused[name] = spec
                     continue
@@ -355,6 +361,13 @@ class FusedPrologue:
             override.owners.append((self, kind, key))
             self._overrides.append(override)
             self.fused_modules[name] = module
+
+    def _device_reason(self, module: nn.Module) -> str | None:
+        param = next(module.parameters(), None)
+        kind = "cpu" if param is None else param.device.type
+        if kind == "cuda" or (kind == "cpu" and self.cpu_ok):
+            return None
+        return f"parameters on {kind} (the kernel runs CUDA tensors: move the model there before accelerate())"
 
     def remove(self) -> None:
         """Give every module back its own forward (idempotent; other holders of a module keep theirs)."""
