@@ -29,6 +29,9 @@ from spark3r_kernels.reference.norm_rope import rope_frequency_table
 norm_rope = pytest.importorskip("spark3r_kernels.triton.norm_rope")
 
 ROOT = Path(__file__).resolve().parents[1]
+# CUDA where there is one (the compiled kernel), else the CPU under the interpreter (conftest sets it)
+DEV = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+cpu_only = pytest.mark.skipif(DEV.type != "cpu", reason="CPU-specific behaviour (CPU autocast, the interpreter)")
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -39,12 +42,12 @@ def _packed_qkv(B, N, H, D, dtype=torch.float32, *, layout="linear", seed=0):
     gen = torch.Generator().manual_seed(seed)
     C = H * D
     if layout == "linear":
-        return (torch.randn(B, N, 3 * C, generator=gen) * 2 + 0.5).to(dtype).reshape(B, N, 3, H, D)
+        return (torch.randn(B, N, 3 * C, generator=gen) * 2 + 0.5).to(DEV, dtype).reshape(B, N, 3, H, D)
     if layout == "strided":
-        buf = (torch.randn(B, 2 * N, 3 * C + 8, generator=gen) * 2 + 0.5).to(dtype)
+        buf = (torch.randn(B, 2 * N, 3 * C + 8, generator=gen) * 2 + 0.5).to(DEV, dtype)
         return buf[:, ::2, 8:].unflatten(-1, (3, H, D))
     if layout == "heads_outer":
-        buf = (torch.randn(B, N, H, 3, D, generator=gen) * 2 + 0.5).to(dtype)
+        buf = (torch.randn(B, N, H, 3, D, generator=gen) * 2 + 0.5).to(DEV, dtype)
         return buf.permute(0, 1, 3, 2, 4)
     raise ValueError(layout)
 
@@ -57,13 +60,13 @@ def _positions(B, S, hw, num_special, *, nodiff=False):
     if nodiff:
         grid = torch.ones_like(grid)
     frame = torch.cat([torch.zeros(num_special, 2, dtype=grid.dtype), grid])
-    return frame.repeat(B, S, 1)
+    return frame.repeat(B, S, 1).to(DEV)
 
 
 def _norm_params(D, seed, *, weight=True, bias=True):
     gen = torch.Generator().manual_seed(seed)
-    w = torch.rand(D, generator=gen) + 0.5 if weight else None
-    b = torch.randn(D, generator=gen) * 0.3 if bias else None
+    w = torch.rand(D, generator=gen).to(DEV) + 0.5 if weight else None
+    b = torch.randn(D, generator=gen).to(DEV) * 0.3 if bias else None
     return w, b
 
 
@@ -90,7 +93,7 @@ def _args(D, *, q_norm="affine", k_norm="affine", pos=None, base=100.0):
 
 def _run_fused(qkv, kw, out_dtype):
     B, N, _, H, D = qkv.shape
-    out = (poison_like(torch.empty(B, H, N, D, dtype=out_dtype)), poison_like(torch.empty(B, H, N, D, dtype=out_dtype)))
+    out = tuple(poison_like(torch.empty(B, H, N, D, dtype=out_dtype, device=DEV)) for _ in range(2))
     # 16 tokens per program: every test crosses several programs and ends in a partial one
     q, k = norm_rope.qk_prologue(qkv, **kw, out_dtype=out_dtype, out=out, config={"BLOCK_N": 16, "num_warps": 4})
     assert q is out[0] and k is out[1]
@@ -152,7 +155,7 @@ def test_kernel_positions_broadcast_int32_strided_and_large():
     B, N, H, D = 3, 21, 2, 32
     qkv = _packed_qkv(B, N, H, D, seed=5)
     gen = torch.Generator().manual_seed(6)
-    wide = torch.randint(0, 5000, (1, N, 3), generator=gen, dtype=torch.int32)
+    wide = torch.randint(0, 5000, (1, N, 3), generator=gen, dtype=torch.int32).to(DEV)
     pos = wide[..., 1:]  # (1, N, 2), strides (3N, 3, 1)
     kw = _args(D, pos=pos)
     q, k = _run_fused(qkv, kw, torch.float32)
@@ -167,7 +170,7 @@ def test_kernel_positions_broadcast_int32_strided_and_large():
 def test_kernel_head_dims_whose_quarter_is_not_a_power_of_two(D):
     B, N, H = 1, 17, 2
     qkv = _packed_qkv(B, N, H, D, seed=7)
-    kw = _args(D, pos=torch.randint(0, 9, (B, N, 2), generator=torch.Generator().manual_seed(8)))
+    kw = _args(D, pos=torch.randint(0, 9, (B, N, 2), generator=torch.Generator().manual_seed(8)).to(DEV))
     q, k = _run_fused(qkv, kw, torch.float32)
     q_ref, k_ref = reference.qk_prologue(qkv, **kw)
     torch.testing.assert_close(q, q_ref, atol=1e-5, rtol=1e-5)
@@ -175,29 +178,29 @@ def test_kernel_head_dims_whose_quarter_is_not_a_power_of_two(D):
 
 
 def test_kernel_no_tokens_and_bad_input():
-    empty = torch.empty(2, 0, 3, 2, 64)
+    empty = torch.empty(2, 0, 3, 2, 64, device=DEV)
     q, k = norm_rope.qk_prologue(empty, q_eps=1e-5, k_eps=1e-5)
     assert q.shape == (2, 2, 0, 64) and k.shape == (2, 2, 0, 64)
     qkv = _packed_qkv(1, 5, 2, 64)
     with pytest.raises(ValueError, match="multiple of 4"):
-        norm_rope.qk_prologue(torch.randn(1, 5, 3, 2, 6))
+        norm_rope.qk_prologue(torch.randn(1, 5, 3, 2, 6, device=DEV))
     with pytest.raises(ValueError, match=r"qkv must be \(B, N, 3, H, D\)"):
-        norm_rope.qk_prologue(torch.randn(1, 5, 2, 2, 8))
+        norm_rope.qk_prologue(torch.randn(1, 5, 2, 2, 8, device=DEV))
     with pytest.raises(ValueError, match="pos must be"):
-        norm_rope.qk_prologue(qkv, pos=torch.zeros(1, 4, 2, dtype=torch.long), rope_base=100.0)
+        norm_rope.qk_prologue(qkv, pos=torch.zeros(1, 4, 2, dtype=torch.long, device=DEV), rope_base=100.0)
     with pytest.raises(ValueError, match="pos must be"):
-        norm_rope.qk_prologue(qkv, pos=torch.zeros(1, 5, 2), rope_base=100.0)
+        norm_rope.qk_prologue(qkv, pos=torch.zeros(1, 5, 2, device=DEV), rope_base=100.0)
     with pytest.raises(ValueError, match="q_weight must be"):
-        norm_rope.qk_prologue(qkv, q_weight=torch.ones(32), q_eps=1e-5)
+        norm_rope.qk_prologue(qkv, q_weight=torch.ones(32, device=DEV), q_eps=1e-5)
     with pytest.raises(ValueError, match=r"out\[0\] must be"):
-        norm_rope.qk_prologue(qkv, out=(torch.empty(1, 2, 5, 32), torch.empty(1, 2, 5, 64)))
+        norm_rope.qk_prologue(qkv, out=(torch.empty(1, 2, 5, 32, device=DEV), torch.empty(1, 2, 5, 64, device=DEV)))
     with pytest.raises(TypeError, match="float32, float16 or bfloat16"):
         norm_rope.qk_prologue(qkv, out_dtype=torch.float64)
 
 
 def test_operator_schema_fake_and_kernels():
     qkv = _packed_qkv(1, 9, 2, 32, layout="strided")
-    kw = _args(32, pos=torch.randint(0, 4, (1, 9, 2), generator=torch.Generator().manual_seed(1)))
+    kw = _args(32, pos=torch.randint(0, 4, (1, 9, 2), generator=torch.Generator().manual_seed(1)).to(DEV))
     args = (qkv, kw["q_weight"], kw["q_bias"], kw["q_eps"], kw["k_weight"], kw["k_bias"], kw["k_eps"], kw["pos"])
     args += (kw["rope_base"], torch.float16)
     for backend in ("torch", "triton"):
@@ -278,7 +281,7 @@ except ImportError:
 needs_da3 = pytest.mark.skipif(da3_attention is None, reason="install depth-anything-3 with .ci/install_models.sh")
 
 
-def _da3_attention(C=96, H=3, *, qk_norm=True, rope=True, seed=0):
+def _da3_attention(C=96, H=3, *, qk_norm=True, rope=True, seed=0, device=DEV):
     torch.manual_seed(seed)
     m = da3_attention.Attention(
         C, num_heads=H, qkv_bias=True, qk_norm=qk_norm, rope=da3_rope.RotaryPositionEmbedding2D(100.0) if rope else None
@@ -288,7 +291,7 @@ def _da3_attention(C=96, H=3, *, qk_norm=True, rope=True, seed=0):
             if isinstance(norm, nn.LayerNorm):
                 norm.weight.uniform_(0.5, 1.5)
                 norm.bias.normal_(0, 0.3)
-    return m
+    return m.to(device)
 
 
 def _captured_sdpa(module, x, pos, monkeypatch):
@@ -312,7 +315,7 @@ def test_reference_is_da3s_own_math_in_fp32(nodiff, monkeypatch):
     m = _da3_attention()
     B, S, hw = 2, 2, (3, 4)
     pos = _positions(B, S, hw, 1, nodiff=nodiff)
-    x = torch.randn(B, pos.shape[1], 96)
+    x = torch.randn(B, pos.shape[1], 96, device=DEV)
     with torch.no_grad():
         _, (q_e, k_e, _) = _captured_sdpa(m, x, pos, monkeypatch)
         qkv = m.qkv(x).reshape(B, -1, 3, 3, 32)
@@ -328,9 +331,9 @@ def test_reference_is_da3s_own_math_in_fp32(nodiff, monkeypatch):
 def test_reference_beats_da3_under_cpu_bf16_autocast(monkeypatch):
     """CPU autocast runs DA3's LayerNorm and RoPE in bf16 (rounding at every step); the reference rounds once,
     so its error vs the fp32 math on the same bf16 projection is within the 2x rule of DA3's own."""
-    m = _da3_attention(seed=1)
+    m = _da3_attention(seed=1, device="cpu")
     B, S, hw = 1, 3, (2, 5)
-    pos = _positions(B, S, hw, 1)
+    pos = _positions(B, S, hw, 1).cpu()
     x = torch.randn(B, pos.shape[1], 96)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         _, (q_e, k_e, _) = _captured_sdpa(m, x, pos, monkeypatch)
@@ -372,7 +375,7 @@ def test_fused_forward_equals_the_modules_forward(nodiff):
     m = _da3_attention(seed=2)
     B, S, hw = 2, 2, (3, 3)
     pos = _positions(B, S, hw, 1, nodiff=nodiff)
-    x = torch.randn(B, pos.shape[1], 96)
+    x = torch.randn(B, pos.shape[1], 96, device=DEV)
     with torch.no_grad():
         want = m(x, pos=pos)
         fp = pro.install(_fake_handle(frame_modules=[m]), "all")
@@ -393,8 +396,8 @@ def test_fused_forward_without_positions_and_with_identity_norms():
     with_rope = _da3_attention(qk_norm=False, seed=3)
     bare = _da3_attention(qk_norm=False, rope=False, seed=4)
     normed = _da3_attention(seed=5)
-    x = torch.randn(1, 13, 96)
-    pos = torch.randint(0, 5, (1, 13, 2), generator=torch.Generator().manual_seed(5))
+    x = torch.randn(1, 13, 96, device=DEV)
+    pos = torch.randint(0, 5, (1, 13, 2), generator=torch.Generator().manual_seed(5)).to(DEV)
     with torch.no_grad():
         want = (with_rope(x, pos=pos), normed(x))
         fp = pro.install(_fake_handle(frame_modules=[with_rope, bare, normed]), "all")
@@ -407,6 +410,7 @@ def test_fused_forward_without_positions_and_with_identity_norms():
 
 
 @needs_da3
+@cpu_only
 def test_fallbacks_run_the_original_forward():
     m = _da3_attention(seed=6)
     x = torch.randn(1, 10, 96)
@@ -456,6 +460,30 @@ def test_fallbacks_run_the_original_forward():
 
 
 @needs_da3
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_fused_forward_under_cuda_autocast():
+    """CUDA autocast runs DA3's LayerNorm in fp32, so its RoPE is fp32 too: fused, within the 2x rule of the
+    model's own bf16 result vs its fp32 one. Without q/k norm the model's RoPE runs in bf16: not fused."""
+    normed = _da3_attention(seed=10)
+    bare = _da3_attention(qk_norm=False, seed=11)
+    B, S, hw = 2, 3, (4, 5)
+    pos = _positions(B, S, hw, 1)
+    x = torch.randn(B, pos.shape[1], 96, device=DEV)
+    with torch.no_grad():
+        hi = normed(x, pos=pos)
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            lo = normed(x, pos=pos)
+            fp = pro.install(_fake_handle(frame_modules=[normed, bare]), "all")
+            got = normed(x, pos=pos)
+            bare(x, pos=pos)
+            fp.remove()
+    assert dict(fp.stats.frame_fused) == {0: 1}
+    assert dict(fp.stats.fallbacks) == {"the model's RoPE runs in half precision": 1}
+    assert got.dtype == lo.dtype == torch.bfloat16
+    assert_within_2x(got, hi, lo, what="fused vs DA3 under CUDA autocast")
+
+
+@needs_da3
 def test_only_mirrored_modules_are_fused():
     class Edited(da3_attention.Attention):
         def forward(self, x, pos=None, attn_mask=None):
@@ -466,9 +494,9 @@ def test_only_mirrored_modules_are_fused():
             return x
 
     torch.manual_seed(0)
-    edited = Edited(64, num_heads=2, qk_norm=True)
-    other_rope = da3_attention.Attention(64, num_heads=2, qk_norm=True, rope=OtherRope())
-    rms = da3_attention.Attention(64, num_heads=2, qk_norm=True, norm_layer=nn.RMSNorm)
+    edited = Edited(64, num_heads=2, qk_norm=True).to(DEV)
+    other_rope = da3_attention.Attention(64, num_heads=2, qk_norm=True, rope=OtherRope()).to(DEV)
+    rms = da3_attention.Attention(64, num_heads=2, qk_norm=True, norm_layer=nn.RMSNorm).to(DEV)
     instance = _da3_attention()
     instance.forward = lambda *a, **k: None
     fp = pro.install(_fake_handle(frame_modules=[edited, other_rope, rms, instance]), "all")
@@ -484,7 +512,7 @@ def test_only_mirrored_modules_are_fused():
 @needs_da3
 def test_two_holders_and_removal_in_any_order():
     m = _da3_attention(seed=7)
-    x, pos = torch.randn(1, 6, 96), torch.zeros(1, 6, 2, dtype=torch.long)
+    x, pos = torch.randn(1, 6, 96, device=DEV), torch.zeros(1, 6, 2, dtype=torch.long, device=DEV)
     outer = pro.install(_fake_handle(global_modules=[m]), True)
     inner = pro.install(_fake_handle(global_modules=[m]), True)
     with torch.no_grad():
@@ -497,8 +525,9 @@ def test_two_holders_and_removal_in_any_order():
     assert dict(inner.stats.fused) == {0: 2} and not outer.stats.fused
     assert "forward" not in vars(m) and not hasattr(m, pro._Override.ATTR)
     assert pro.install(_fake_handle(global_modules=[m]), False) is None
-    default = pro.install(_fake_handle(global_modules=[m]), None)  # the adapter's default: CUDA tensors only
-    assert not default.fused_modules and "forward" not in vars(m)
+    on_cpu = _da3_attention(seed=9, device="cpu")
+    default = pro.install(_fake_handle(global_modules=[on_cpu]), None)  # the adapter's default: CUDA tensors only
+    assert not default.fused_modules and "forward" not in vars(on_cpu)
     assert default.not_fused == {"global 0": "parameters on cpu (the kernel runs CUDA tensors: move the model there "
                                  "before accelerate())"}  # fmt: skip
     with pytest.raises(ValueError, match="fused_prologue must be"):
@@ -508,7 +537,7 @@ def test_two_holders_and_removal_in_any_order():
 @needs_da3
 def test_fused_frame_module_traces_in_one_graph():
     m = _da3_attention(seed=8)
-    x = torch.randn(1, 12, 96)
+    x = torch.randn(1, 12, 96, device=DEV)
     pos = _positions(1, 2, (2, 3), 0)
     fp = pro.install(_fake_handle(frame_modules=[m]), "all")
     try:
@@ -537,7 +566,7 @@ OUTPUT_KEYS = ("depth", "depth_conf", "extrinsics", "intrinsics")
 @pytest.fixture(scope="module")
 def da3_model():
     pytest.importorskip("depth_anything_3")
-    return build_da3_small()
+    return build_da3_small().to(DEV)
 
 
 def _off() -> dict:
@@ -549,7 +578,7 @@ def _off() -> dict:
 
 @needs_da3
 def test_accelerated_da3_fused_equals_unfused(da3_model):
-    images = gradient_frames(4, (56, 70))
+    images = gradient_frames(4, (56, 70)).to(DEV)
     preset = sk.Preset(4, high=(1, 2))
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -570,7 +599,7 @@ def test_accelerated_da3_fused_equals_unfused(da3_model):
 
 @needs_da3
 def test_accelerated_da3_training_falls_back(da3_model):
-    images = gradient_frames(3, (28, 42))
+    images = gradient_frames(3, (28, 42)).to(DEV)
     da3_model.train()
     try:
         with warnings.catch_warnings():
