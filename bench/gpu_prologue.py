@@ -16,7 +16,8 @@ builds them (global layers: patches at (1, 1), the camera token at (0, 0); local
    rope on q and k, fp32 out), the same plus the cast to bf16 that the accelerated dispatcher then makes (what
    an accelerated layer pays today), the fused kernel (default tiles, then a small tile sweep), and the
    memory-bound floor: a plain copy of the strided bf16 q/k views into contiguous bf16 tensors, which moves
-   the same bytes as the kernel (read q, k; write q, k). GB/s = those bytes / time.
+   the same bytes as the kernel (read q, k; write q, k). GB/s = those bytes / time. ``--no-sweep`` skips the
+   four other tile configs.
 3. module timing: one DA3 ``Attention`` built with DA3-Giant's global-layer arguments (random weights,
    ``qk_norm=True``, DA3's RotaryPositionEmbedding2D), in a minimal DA3-shaped tree so that
    ``sk.accelerate`` hooks it, fed fp32 x (norm1's output under autocast) under bf16 autocast at S frames:
@@ -190,13 +191,13 @@ def module_section(args, device, S: int, hw, C: int, H: int) -> None:
 
             label = f"module: accelerated, {'fused prologue' if fused else 'DA3 prologue'} (r_q={r_q}, r_kv={r_kv})"
             times[fused] = timed(label, run, device, args.module_reps)
-            outs[fused] = run().float()
+            outs[fused] = run()  # bf16 under autocast: 3 GB at 1,000 frames, not 6
             calls = handle.stats.total_asym
             extra = f", fused {fp.stats.total_fused}, fallbacks {dict(fp.stats.fallbacks)}" if fp else ""
             print(f"        asym calls {calls}{extra}")
             if fused and (fp.stats.total_fused != calls or fp.stats.fallbacks):
                 FAILED.append("module: not every call fused")
-    rel = ((outs[True] - outs[False]).norm() / outs[False].norm()).item()
+    rel = ((outs[True].float() - outs[False].float()).norm() / outs[False].float().norm()).item()
     print(f"module  output rel. difference fused vs DA3 prologue: {rel:.3e}; time {times[False] / times[True]:.2f}x")
     if not rel < 5e-2:
         FAILED.append("module output")
@@ -247,13 +248,13 @@ def full_shape_section(args, device, S: int, hw, H: int, D: int, gen, big_chunk:
         nbytes,
     )
     t_floor = timed("floor: copy of the strided bf16 q/k views (same bytes)", floor, device, args.reps, nbytes)
-    if device.type == "cuda":
-        for block_n in (32, 64, 128):
-            for warps in (4, 8):
-                c = {"BLOCK_N": block_n, "num_warps": warps}
-                if c != cfg:
-                    timed(f"  fused, BLOCK_N={block_n}, warps={warps}", lambda c=c: qk_prologue(
-                        qkv, **kw, out_dtype=torch.bfloat16, config=c), device, args.reps, nbytes)  # fmt: skip
+    if device.type == "cuda" and not args.no_sweep:
+        # Tiles around the default 64/4 (registers a thread on sm_90 at D = 64: 64/4 and 32/2: 154, 32/4 and 64/8:
+        # 91, 128/8: 128)
+        for block_n, warps in ((32, 4), (64, 8), (128, 8), (32, 2)):
+            c = {"BLOCK_N": block_n, "num_warps": warps}
+            timed(f"  fused, BLOCK_N={block_n}, warps={warps}", lambda c=c: qk_prologue(
+                qkv, **kw, out_dtype=torch.bfloat16, config=c), device, args.reps, nbytes)  # fmt: skip
     print(
         f"prologue: fused {t_eager / t_fused:.1f}x faster than DA3's eager; {t_floor / t_fused:.2f} of the copy floor"
     )
@@ -268,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--r-q", type=int, default=None, help="query factor (default: the length rule)")
     ap.add_argument("--r-kv", type=int, default=None, help="key/value factor (default: the length rule)")
     ap.add_argument("--no-module", action="store_true", help="skip the module timing")
+    ap.add_argument("--no-sweep", action="store_true", help="time the kernel's default tiles only")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
     if args.smoke:
