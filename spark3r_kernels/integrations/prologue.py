@@ -16,8 +16,10 @@ fused only when the model's own forward would compute the RoPE in fp32 (LayerNor
 fp32 model): where the model rounds q/k to half precision before its RoPE, that call runs the original forward.
 Every other call runs the original forward too, counted by reason in :class:`PrologueStats`: autograd needs the
 result (training, or inputs/parameters that require grad), an ``attn_mask``, attention dropout in training,
-``fused_attn=False``, a device the Triton kernel does not run (CUDA; CPU only under ``TRITON_INTERPRET=1``),
-positions of another shape or dtype.
+``fused_attn=False``, a device the Triton kernel does not run, positions of another shape or dtype. The kernel
+runs CUDA tensors; CPU tensors only under ``TRITON_INTERPRET=1`` and when the option was given explicitly (for
+tests: the interpreter is slow). A module whose parameters are on another device when the prologue is installed
+keeps its own forward (move the model to the GPU before ``accelerate``).
 
 Which models: DA3 and VGGT (their ``Attention`` classes; VGGT's ``RotaryPositionEmbedding2D`` is DA3's, same
 syntax tree). pi3's ``AttentionRope`` casts q and k to v's dtype between the norm and its own ``RoPE2D`` (a
