@@ -597,6 +597,37 @@ def test_accelerated_da3_fused_equals_unfused(da3_model):
         torch.testing.assert_close(got[key], want[key], atol=1e-5, rtol=1e-5, msg=key)
 
 
+def _has_option() -> bool:
+    from spark3r_kernels.integrations import AccelerationSettings
+
+    return "fused_prologue" in AccelerationSettings.__dataclass_fields__
+
+
+@needs_da3
+@pytest.mark.skipif(not _has_option(), reason="accelerate() takes no fused_prologue option in this version")
+def test_accelerate_fused_prologue_option(da3_model):
+    images = gradient_frames(4, (56, 70)).to(DEV)
+    preset = sk.Preset(4, high=(1, 2))
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_kv=2, fused_prologue="all") as handle:
+            da3_model(images)
+            assert handle.prologue is not None and handle.stats.prologue is handle.prologue.stats
+        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_kv=2, fused_prologue=False) as off:
+            assert off.prologue is None
+        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_kv=2) as default:
+            fused_by_default = dict(default.prologue.fused_modules)
+    assert dict(handle.stats.prologue.fused) == {0: 1, 1: 1, 2: 1, 3: 1}
+    assert dict(handle.stats.prologue.frame_fused) == {4: 1, 6: 1, 8: 1, 10: 1}
+    # The default fuses the global layers on CUDA; on the CPU only an explicit option runs the interpreter.
+    assert len(fused_by_default) == (4 if DEV.type == "cuda" else 0)
+    assert not any("forward" in vars(m) for m in da3_model.modules())
+    handle.stats.reset()
+    assert not handle.stats.prologue.fused
+    with pytest.raises(ValueError, match="fused_prologue must be"):
+        sk.accelerate(da3_model, preset=preset, adapter="da3", fused_prologue="frames")
+
+
 @needs_da3
 def test_accelerated_da3_training_falls_back(da3_model):
     images = gradient_frames(3, (28, 42)).to(DEV)
