@@ -10,7 +10,7 @@ Design choices (why, not what):
 
 - One program per ``(BLOCK_N tokens, batch element)``, looping over every head for q and k: the RoPE angles
   depend on the token only, so each program computes its ``BLOCK_N x D/2`` cos/sin once and reuses them for
-  ``2 H`` rows (recomputing them per head would cost more than the memory traffic).
+  ``2 H`` rows (per head, the accurate cos/sin would be ``2 H`` times the work, comparable to the memory time).
 - A head row is handled as four quarters ``(y1, y2, x1, x2)`` of ``D / 4`` features: RoPE pairs feature ``i``
   with ``i + D/4`` inside each half, so with quarters both partners of a pair sit in registers of the same
   thread and every load and store stays a contiguous vector (no gather of the rotated partner).
@@ -19,8 +19,10 @@ Design choices (why, not what):
   its size and any position works. ``inv_freq`` itself comes from the reference's torch ops on the device.
 - LayerNorm is two-pass in registers (mean, then the centred sum of squares): the row is already loaded.
 - 64-bit token offsets: ``B * N * 3 * H * D`` passes 2^31 at 1,000 frames of DA3-Giant. Nothing that changes
-  with the frame count is specialized on (the token count, the batch and position strides), so a video of a
-  new length compiles nothing.
+  with the frame count is specialized on: not the token count, not the positions' batch stride (``2 N``), and
+  the batch and head strides of q/k/v are typed int64 and stay multiples of 16 (their specialization, which
+  keeps every row access a 16-byte vector, is the same for every N), so a video of a new length compiles
+  nothing.
 """
 
 from __future__ import annotations
