@@ -9,6 +9,7 @@ VGGT-Omega) or a module-level name imported from ``torch.nn.functional`` (pi3).
 from __future__ import annotations
 
 import sys
+from collections import Counter
 
 import pytest
 import torch
@@ -453,7 +454,7 @@ def test_accelerated_model_compiles_with_no_graph_break():
     torch._dynamo.reset()
 
 
-def test_accelerated_da3_adds_no_graph_break(monkeypatch):
+def test_accelerated_da3_adds_no_graph_break():
     """Depth-Anything-3 has graph breaks of its own (rope's data-dependent ``int(positions.max())``, logging,
     addict outputs), so it cannot compile with fullgraph=True; acceleration adds none to them once dynamo may
     capture operators whose output size depends on data (our plan: ``capture_dynamic_output_shape_ops``, which
@@ -461,7 +462,6 @@ def test_accelerated_da3_adds_no_graph_break(monkeypatch):
     pytest.importorskip("depth_anything_3")
     from helpers import build_da3_small
 
-    monkeypatch.setattr(torch._dynamo.config, "capture_dynamic_output_shape_ops", True)
     model = build_da3_small()
     images = _video(1, 4, 28, 42)
 
@@ -470,12 +470,14 @@ def test_accelerated_da3_adds_no_graph_break(monkeypatch):
         explained = torch._dynamo.explain(model)(images)
         return [(b.reason.splitlines()[0], [f.filename for f in b.user_stack]) for b in explained.break_reasons]
 
-    with torch.no_grad():
+    # config.patch, not monkeypatch: pytest's undo deletes the option from torch's config module for the session
+    with torch._dynamo.config.patch(capture_dynamic_output_shape_ops=True), torch.no_grad():
         plain = breaks()
         with sk.accelerate(model, preset=sk.Preset(4, high=(1, 2)), adapter="da3", r_q=2, r_kv=2) as handle:
             accelerated = breaks()
         assert handle.stats.total_asym == 4 and not handle.stats.fallbacks
     torch._dynamo.reset()
     assert plain, "DA3 compiles without a graph break now: test it with fullgraph=True instead"
-    assert sorted(r for r, _ in accelerated) == sorted(r for r, _ in plain)
+    # The fused q/k prologue (on CUDA by default) removes the RoPE breaks of the layers it fuses: never adds one.
+    assert not Counter(r for r, _ in accelerated) - Counter(r for r, _ in plain)
     assert not any("spark3r_kernels" in f for _, stack in accelerated for f in stack)

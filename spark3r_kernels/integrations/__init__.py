@@ -92,7 +92,10 @@ def accelerate(
     **overrides
         ``r_q``, ``r_kv`` (base factors; ``None``: the length rule of each input), ``multiplier``,
         ``group_size``, ``backend``, ``protect_first_frame`` (default: the adapter's), ``reuse_plan``
-        (one merge plan for that many adjacent layers; a speed option, 1 = off).
+        (one merge plan for that many adjacent layers; a speed option, 1 = off), ``fused_prologue`` (the q/k
+        LayerNorm and RoPE of the attention modules as one kernel: ``True`` global attention, ``"all"`` also
+        frame attention, ``False`` off; default: off (DA3 and VGGT take ``True`` on CUDA);
+        ``handle.prologue`` and ``handle.stats.prologue`` say what ran).
 
     Returns
     -------

@@ -52,6 +52,8 @@ from ..problem import (
 )
 from ..schedule import Preset, check_factor, get_preset, resolve_factors
 from .base import ModelLayout, frames_and_size
+from .prologue import PrologueStats, check_option
+from .prologue import install as install_prologue
 
 __all__ = [
     "AccelerationHandle",
@@ -217,6 +219,10 @@ class AccelerationSettings:
     reuse_plan : int
         Speed option: one merge plan serves this many adjacent layers (layers ``k*n .. k*n + n - 1``); 1 builds
         a plan per layer, as the method does.
+    fused_prologue : bool, "all" or None
+        Run the attention modules' q/k LayerNorm and RoPE as one fused kernel (:mod:`.prologue`): ``True`` on
+        the global-attention modules, ``"all"`` also on frame attention, ``False`` off; ``None`` takes the
+        adapter's default (off: opt in with ``True`` for DA3 and VGGT on CUDA).
     """
 
     preset: Preset
@@ -227,6 +233,7 @@ class AccelerationSettings:
     backend: str = "auto"
     protect_first_frame: bool = True
     reuse_plan: int = 1
+    fused_prologue: bool | str | None = None
 
 
 @dataclass
@@ -250,6 +257,9 @@ class DispatchStats:
     recomputed : int
         Calls made while autograd ran a backward (activation checkpointing recomputing a block); each also
         counts in ``asym_calls`` (or wherever the call went).
+    prologue : PrologueStats
+        The fused q/k prologue: ``prologue.fused`` (layer -> calls), ``prologue.frame_fused`` and
+        ``prologue.fallbacks`` (reason -> calls that ran the module's own forward, e.g. ``"requires grad"``).
     """
 
     asym_calls: Counter = field(default_factory=Counter)
@@ -258,6 +268,7 @@ class DispatchStats:
     plans_built: int = 0
     plans_reused: int = 0
     recomputed: int = 0
+    prologue: PrologueStats = field(default_factory=PrologueStats)
 
     @property
     def total_asym(self) -> int:
@@ -272,6 +283,7 @@ class DispatchStats:
         self.skipped_calls.clear()
         self.fallbacks.clear()
         self.plans_built = self.plans_reused = self.recomputed = 0
+        self.prologue.reset()
 
 
 def _bind_sdpa(args: tuple, kwargs: dict) -> dict:
@@ -309,6 +321,7 @@ class AccelerationHandle:
         self._plans: dict = {}
         self._hooks: list = []
         self._patch_keys: list[tuple[int, str]] = []
+        self.prologue = None  # the FusedPrologue, when the fused q/k prologue is on
         self._install()
 
     # -- lifecycle
@@ -326,6 +339,8 @@ class AccelerationHandle:
                 self._hooks.append(module.register_forward_hook(self._attention_post_hook, always_call=True))
             for owner, name in lay.sdpa_sites:
                 self._patch_keys.append(_acquire(owner, name))
+            # Registers itself in self._hooks: remove() takes it off with the hooks.
+            self.prologue = install_prologue(self, self.settings.fused_prologue, stats=self.stats.prologue)
         except Exception:
             self.remove()
             raise
@@ -515,5 +530,6 @@ def make_settings(preset: str | Preset, overrides: dict, default_protect: bool) 
     for name in ("group_size", "reuse_plan"):
         check_int(values.get(name, 1), name, 1)
     backends.check_name(values.get("backend", "auto"))
+    values["fused_prologue"] = check_option(values.get("fused_prologue"))
     check_bool(values["protect_first_frame"], "protect_first_frame")
     return AccelerationSettings(preset=get_preset(preset), **values)

@@ -33,7 +33,17 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
         return None
     patch_size, num_special = int_attr(agg, "patch_size", PATCH_SIZE), int_attr(agg, "patch_start_idx", NUM_SPECIAL)
     layers = {i: i for i in range(len(blocks))}
-    return ModelLayout.of_blocks(NAME, blocks, layers, agg, patch_size=patch_size, num_special=num_special)
+    frames = agg.frame_blocks if isinstance(agg.frame_blocks, nn.ModuleList) else None
+    return ModelLayout.of_blocks(
+        NAME,
+        blocks,
+        layers,
+        agg,
+        patch_size=patch_size,
+        num_special=num_special,
+        fused_prologue=False,  # opt-in until the kernel is timed on a GPU (bench/gpu_prologue.py)
+        frame_blocks=frames,
+    )
 
 
 def low_memory(model: nn.Module, *, keep: Iterable[int] = ()) -> KeptLayersHandle:
