@@ -15,9 +15,10 @@
 #   kernels    bench/gpu_attention.py, gpu_matching.py, gpu_cuda.py (opt-in: per-kernel scripts)
 #   backward   bench/gpu_backward.py (opt-in: training parity, timing against cuDNN's backward, memory)
 #   profile    bench/gpu_layer_profile.py (opt-in: one DA3-Giant global layer at 1,000 frames, stage by stage)
+#   prologue   bench/gpu_prologue.py (opt-in: the fused q/k LayerNorm + RoPE kernel vs DA3's own ops)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
-# PROFILE_TIMEOUT (240). Each stage gets
+# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150). Each stage gets
 # the smaller of its own limit and what is left of BUDGET. With pytest-xdist, PYTEST_WORKERS processes run the
 # tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
 # Files in $OUT (at most 8 come back from the device machine): summary.txt, build.log, pytest_tests.log,
@@ -157,6 +158,10 @@ fi
 if want profile; then
   run_stage profile "${PROFILE_TIMEOUT:-240}" "$OUT/profile.log" python bench/gpu_layer_profile.py --out "$WORK/profile" ${PROFILE_ARGS:-}
   [[ -f $WORK/profile/layer_profile.csv ]] && cp "$WORK/profile/layer_profile.csv" "$OUT/"
+fi
+
+if want prologue; then
+  run_stage prologue "${PROLOGUE_TIMEOUT:-150}" "$OUT/prologue.log" python bench/gpu_prologue.py ${PROLOGUE_ARGS:-}
 fi
 
 # ---------------------------------------------------------------- summary
