@@ -387,3 +387,26 @@ def test_reserve_on_cuda_removes_the_first_calls_growth(tmp_path, reserve):
         for before, r in zip(rows, rows[1:], strict=False):
             if r["mode"] == "spark3r":  # its first and timed calls left the allocator's segments as they were
                 assert r["cache_gib"] == before["cache_gib"], (before, r)
+
+
+def test_bench_model_fused_prologue_option_reaches_accelerate(tmp_path, capsys, monkeypatch):
+    from spark3r_kernels.integrations import prologue
+
+    installed = []
+    real_install = prologue.install
+
+    def spy(handle, option=True, **kwargs):
+        fused = real_install(handle, option, **kwargs)
+        installed.append((option, fused is not None and len(fused.fused_modules)))
+        return fused
+
+    monkeypatch.setattr("spark3r_kernels.integrations.dispatcher.install_prologue", spy)
+    out = tmp_path / "bm"
+    assert (
+        main(["bench-model", *TINY, "--device", "cpu", "--frames", "2", "--fused-prologue", "on", "--out", str(out)])
+        == 0
+    )
+    assert "fused q/k prologue: True" in capsys.readouterr().out
+    rows = _rows(out)
+    assert [r["mode"] for r in rows] == ["dense", "spark3r"] and all(r["status"] == "ok" for r in rows)
+    assert installed and all(option is True and count == 4 for option, count in installed)  # DA3-Small: 4 layers
