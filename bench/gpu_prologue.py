@@ -46,6 +46,7 @@ from spark3r_kernels import reference  # noqa: E402
 from spark3r_kernels.benchmark import median_ms  # noqa: E402
 from spark3r_kernels.integrations import AccelerationSettings, prologue  # noqa: E402
 from spark3r_kernels.schedule import resolve_factors  # noqa: E402
+from spark3r_kernels.synthetic import rope_positions  # noqa: E402
 
 ATOL = {torch.float32: 2e-5, torch.float16: 2e-3, torch.bfloat16: 1.6e-2}
 FAILED: list[str] = []
@@ -54,12 +55,7 @@ FAILED: list[str] = []
 # ----------------------------------------------------------------------------- inputs
 def positions(B: int, S: int, hw: tuple[int, int], special: int, *, nodiff: bool, device) -> torch.Tensor:
     """DA3's ``pos`` (B, S * P, 2) int64: special tokens (0, 0); patches (y + 1, x + 1), or (1, 1) for global layers."""
-    h, w = hw
-    grid = torch.cartesian_prod(torch.arange(h), torch.arange(w)) + 1
-    if nodiff:
-        grid = torch.ones_like(grid)
-    frame = torch.cat([torch.zeros(special, 2, dtype=grid.dtype), grid])
-    return frame.repeat(B, S, 1).to(device)
+    return rope_positions(B, S, hw, special, same_position=nodiff, device=device)
 
 
 def da3_attention(C: int, H: int, device, seed: int = 0) -> nn.Module:

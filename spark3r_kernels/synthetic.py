@@ -53,3 +53,25 @@ def video_like_qkv(
     if packed:
         return q, k, v
     return q.contiguous(), k.contiguous(), v.contiguous()
+
+
+def rope_positions(
+    batch: int,
+    num_frames: int,
+    patch_hw: tuple[int, int],
+    num_special: int,
+    *,
+    same_position: bool = False,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """DA3's / VGGT's 2-D RoPE positions ``(batch, num_frames * P, 2)`` int64 (y, x), P = special + h * w.
+
+    Special tokens sit at (0, 0) and patches at their (y, x) + 1; ``same_position`` puts every patch at (1, 1),
+    what DA3's global layers get.
+    """
+    h, w = patch_hw
+    grid = torch.cartesian_prod(torch.arange(h), torch.arange(w)) + 1
+    if same_position:
+        grid = torch.ones_like(grid)
+    frame = torch.cat([torch.zeros(num_special, 2, dtype=grid.dtype), grid])
+    return frame.repeat(batch, num_frames, 1).to(device)

@@ -25,6 +25,7 @@ import spark3r_kernels as sk
 from spark3r_kernels import ops, reference
 from spark3r_kernels.integrations import prologue as pro
 from spark3r_kernels.reference.norm_rope import rope_frequency_table
+from spark3r_kernels.synthetic import rope_positions
 
 norm_rope = pytest.importorskip("spark3r_kernels.triton.norm_rope")
 
@@ -53,14 +54,8 @@ def _packed_qkv(B, N, H, D, dtype=torch.float32, *, layout="linear", seed=0):
 
 
 def _positions(B, S, hw, num_special, *, nodiff=False):
-    """DA3's positions (B, S * P, 2): special tokens at (0, 0), patches at their (y, x) + 1 (``nodiff``: all
-    patches at (1, 1), what DA3's global layers get)."""
-    h, w = hw
-    grid = torch.cartesian_prod(torch.arange(h), torch.arange(w)) + 1
-    if nodiff:
-        grid = torch.ones_like(grid)
-    frame = torch.cat([torch.zeros(num_special, 2, dtype=grid.dtype), grid])
-    return frame.repeat(B, S, 1).to(DEV)
+    """DA3's positions (B, S * P, 2) (``nodiff``: all patches at (1, 1), what DA3's global layers get)."""
+    return rope_positions(B, S, hw, num_special, same_position=nodiff, device=DEV)
 
 
 def _norm_params(D, seed, *, weight=True, bias=True):
