@@ -12,6 +12,7 @@ over the kept frames and the copy back that it prescribes.
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
 
 import torch
 
@@ -58,13 +59,27 @@ def run_asym(
     if p.empty or not p.accelerated:
         return reference.original_sdpa(q, k, v, scale=p.scale)
     with _no_autocast(q.device):
-        if p.r_q == 1:
-            return _attention(p, q, k, v)
-        if plan is None:
-            plan = _plan(p, q if metric is None else metric)
-        q_merged = ops.merge(q, plan.token_to_row, plan.row_counts, p.backends["merge"])
-        y = _attention(p, q_merged, k, v)
-        return ops.unmerge(y, plan.token_to_row, p.backends["unmerge"])
+        return merged_attention(p, q, lambda x: _attention(p, x, k, v), metric, plan)
+
+
+def merged_attention(
+    p: Problem,
+    q: torch.Tensor,
+    attend: Callable[[torch.Tensor], torch.Tensor],
+    metric: torch.Tensor | None = None,
+    plan: MergePlan | None = None,
+) -> torch.Tensor:
+    """``unmerge(attend(merge(q)))`` with the plan of ``metric`` (default ``q``), or ``attend(q)`` at ``r_q == 1``.
+
+    ``attend`` maps queries (B, H, L, D) to their attention output; the single-process and the frame-parallel
+    ``asym_sdpa`` differ only in it (which K/V it reads). Called with autocast off.
+    """
+    if p.r_q == 1:
+        return attend(q)
+    if plan is None:
+        plan = _plan(p, q if metric is None else metric)
+    q_merged = ops.merge(q, plan.token_to_row, plan.row_counts, p.backends["merge"])
+    return ops.unmerge(attend(q_merged), plan.token_to_row, p.backends["unmerge"])
 
 
 # ----------------------------------------------------------------------------- operators

@@ -34,7 +34,7 @@ import torch
 import torch.distributed as dist
 from torch.autograd.function import once_differentiable
 
-from . import api, ops
+from . import api
 from .problem import asym_problem, check_int, needs_grad
 from .schedule import check_factor, resolve_factors
 
@@ -534,12 +534,7 @@ def asym_sdpa(
     # Attention over the gathered kept frames: every one of them is kept.
     kept = replace(p, num_frames=math.ceil(S / p.r_kv), r_kv=1)
     with api._no_autocast(q.device):
-        if p.r_q == 1:
-            return api._attention(kept, q, *kept_kv())
-        plan = api._plan(p, q if metric is None else metric)
-        q_merged = ops.merge(q, plan.token_to_row, plan.row_counts, p.backends["merge"])
-        y = api._attention(kept, q_merged, *kept_kv())
-        return ops.unmerge(y, plan.token_to_row, p.backends["unmerge"])
+        return api.merged_attention(p, q, lambda x: api._attention(kept, x, *kept_kv()), metric)
 
 
 def _show(name: str, value: int) -> str:
