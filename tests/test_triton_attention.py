@@ -358,7 +358,7 @@ def match_and_merge(S, P=1374, H=16, D=64):
     plan = plan_from_matches(scores, best, torch.ones(1, S * P, dtype=torch.bool), layout)
     y = torch.empty(1, H, plan.num_rows, D, dtype=q.dtype, device="meta")
     launches = [
-        (M._inv_norm_kernel, M._inv_norm_launch(q, inv, finite)),
+        (M._prep_kernel, M._inv_norm_launch(q, inv, finite)),
         (MU._merge_kernel, MU._merge_launch(q, plan, y)),
         (MU._unmerge_kernel, MU._unmerge_launch(y, plan, torch.empty_like(q))),
     ]

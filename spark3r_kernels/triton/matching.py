@@ -24,8 +24,8 @@ metric's bytes. Two launches per chunk of groups, then one decode:
    scores, the smaller destination position, whatever order the programs run in.
 3. ``_decode_kernel``: those keys back into ``(score, best token)``.
 
-A layout without sources has nothing to match, only finite flags to give: ``_inv_norm_kernel`` (behind
-:func:`inverse_norms`) reads the metric once for them, without packing anything.
+A layout without sources has nothing to match, only finite flags to give: ``_prep_kernel`` without packing
+(behind :func:`inverse_norms`) reads the metric once for them.
 
 Non-finite rows: a destination whose row is not finite never wins (its similarity counts as ``-inf``); a
 source whose row is not finite, or that has no finite destination in its group, gets ``(-inf, -1)``.
@@ -62,40 +62,6 @@ def _store_inverse_norms(ssq, zero, inv_ptr, finite_ptr, b, N, tok, tok_ok):
     tl.store(inv_ptr + out, inv, mask=tok_ok)
     tl.store(finite_ptr + out, finite, mask=tok_ok)
     return inv
-
-
-@triton.jit(do_not_specialize=["N"])
-def _inv_norm_kernel(
-    x_ptr,
-    inv_ptr,
-    finite_ptr,
-    N,
-    H: tl.constexpr,
-    D,
-    C,
-    stride_b: tl.int64,
-    stride_h,
-    stride_n,
-    stride_d,
-    BLOCK_T: tl.constexpr,
-    BLOCK_D: tl.constexpr,
-    EVEN_D: tl.constexpr,
-):
-    pid = tl.program_id(0)
-    b = tl.program_id(1)
-    tok = pid * BLOCK_T + tl.arange(0, BLOCK_T)
-    tok_ok = tok < N
-    offs_d = tl.arange(0, BLOCK_D)
-    ptrs = x_ptr + b.to(tl.int64) * stride_b + tok.to(tl.int64)[:, None] * stride_n + offs_d[None, :] * stride_d
-    ssq = tl.zeros([BLOCK_T], dtype=tl.float32)
-    zero = tl.zeros([BLOCK_T], dtype=tl.float32)  # stays 0 unless the row holds a NaN or an Inf
-    for h in range(H):
-        d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
-        x = tl.load(ptrs, mask=tok_ok[:, None] & d_ok[None, :], other=0.0).to(tl.float32)
-        ssq += tl.sum(x * x, axis=1)
-        zero += tl.sum(x * 0.0, axis=1)
-        ptrs += stride_h
-    _store_inverse_norms(ssq, zero, inv_ptr, finite_ptr, b, N, tok, tok_ok)
 
 
 def _as_heads(metric: torch.Tensor, chunk: int = 64) -> tuple[int, int, int, tuple[int, int, int, int]]:
@@ -140,18 +106,19 @@ def inverse_norms(metric: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     finite = torch.empty(B, N, dtype=torch.bool, device=metric.device)
     if N > 0 and B > 0:
         grid, args, kwargs = _inv_norm_launch(metric, inv, finite)
-        _inv_norm_kernel[grid](*args, **kwargs)
+        _prep_kernel[grid](*args, **kwargs)
     return inv, finite
 
 
 def _inv_norm_launch(metric: torch.Tensor, inv: torch.Tensor, finite: torch.Tensor) -> tuple[tuple, tuple, dict]:
-    """``(grid, positional args, keyword args)`` of the inverse-norm kernel's launch."""
+    """``(grid, positional args, keyword args)`` of the inverse-norm launch (:func:`_prep_kernel` without packing)."""
     B, N = inv.shape
-    H, D, C, (sb, sh, sn, sd) = _as_heads(metric)
-    block_d = max(16, triton.next_power_of_2(D))
+    H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
     block_t = max(16, min(128, 8192 // block_d))
-    kwargs = {"BLOCK_T": block_t, "BLOCK_D": block_d, "EVEN_D": block_d == D and C == H * D, "num_warps": 4}
-    return (triton.cdiv(N, block_t), B), (metric, inv, finite, N, H, D, C, sb, sh, sn, sd), kwargs
+    kwargs = {"BLOCK_T": block_t, "BLOCK_D": block_d, "EVEN_D": even_d, "PACK": False, "num_warps": 4}
+    # The packing operands are not read without PACK: inv stands in for their pointers, 0 for their scalars.
+    args = (metric, inv, finite, inv, inv, inv, inv, N, 0, 0, 0, 0, H, D, C, sb, sh, sn, sd)
+    return (triton.cdiv(N, block_t), B), args, kwargs
 
 
 # Bytes of packed rows allowed at once, as a fraction of the metric's own bytes: groups are packed and matched a
@@ -188,42 +155,52 @@ def _prep_kernel(
     BLOCK_T: tl.constexpr,
     BLOCK_D: tl.constexpr,
     EVEN_D: tl.constexpr,
+    PACK: tl.constexpr,
 ):
     """Inverse norms and finite flags of the tokens of groups ``[g0, g1)``, and their destinations' rows packed.
 
     ``rowmap[t]`` is ``q`` for the destination at position ``q`` (packed row ``q - dst_row0``), ``-1`` otherwise.
-    A packed row holds the ``H`` slices of ``BLOCK_D`` channels back to back, zero past ``D`` (and ``C``)."""
+    A packed row holds the ``H`` slices of ``BLOCK_D`` channels back to back, zero past ``D`` (and ``C``).
+    Without ``PACK`` (:func:`inverse_norms`): every token ``[0, N)``, and nothing is packed (the pointers
+    ``tok_off_ptr`` to ``pk_inv_ptr`` are not read)."""
     pid = tl.program_id(0)
     b = tl.program_id(1)
-    t_end = tl.load(tok_off_ptr + g1)
-    tok = tl.load(tok_off_ptr + g0) + pid * BLOCK_T + tl.arange(0, BLOCK_T)
+    if PACK:
+        t_end = tl.load(tok_off_ptr + g1)
+        tok = tl.load(tok_off_ptr + g0) + pid * BLOCK_T + tl.arange(0, BLOCK_T)
+    else:
+        t_end = N
+        tok = pid * BLOCK_T + tl.arange(0, BLOCK_T)
     tok_ok = tok < t_end
-    code = tl.load(rowmap_ptr + tok, mask=tok_ok, other=-1)
-    pack_ok = tok_ok & (code >= 0)
-    prow = (code - dst_row0).to(tl.int64)
     offs_d = tl.arange(0, BLOCK_D)
     ptrs = x_ptr + b.to(tl.int64) * stride_b + tok.to(tl.int64)[:, None] * stride_n + offs_d[None, :] * stride_d
-    pk_ptrs = pk_ptr + (b.to(tl.int64) * rows + prow)[:, None] * (H * BLOCK_D) + offs_d[None, :]
+    if PACK:
+        code = tl.load(rowmap_ptr + tok, mask=tok_ok, other=-1)
+        pack_ok = tok_ok & (code >= 0)
+        prow = (code - dst_row0).to(tl.int64)
+        pk_ptrs = pk_ptr + (b.to(tl.int64) * rows + prow)[:, None] * (H * BLOCK_D) + offs_d[None, :]
     ssq = tl.zeros([BLOCK_T], dtype=tl.float32)
     zero = tl.zeros([BLOCK_T], dtype=tl.float32)  # stays 0 unless the row holds a NaN or an Inf
     for h in range(H):
         d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
         x = tl.load(ptrs, mask=tok_ok[:, None] & d_ok[None, :], other=0.0)
-        tl.store(pk_ptrs, x, mask=pack_ok[:, None])  # the values as they are: a copy, no rounding
+        if PACK:
+            tl.store(pk_ptrs, x, mask=pack_ok[:, None])  # the values as they are: a copy, no rounding
+            pk_ptrs += BLOCK_D
         xf = x.to(tl.float32)
         ssq += tl.sum(xf * xf, axis=1)
         zero += tl.sum(xf * 0.0, axis=1)
         ptrs += stride_h
-        pk_ptrs += BLOCK_D
     inv = _store_inverse_norms(ssq, zero, inv_ptr, finite_ptr, b, N, tok, tok_ok)
-    tl.store(pk_inv_ptr + b.to(tl.int64) * rows + prow, inv, mask=pack_ok)
-    # A packed row that is not finite is stored as zeros instead: its products are then finite, and the match
-    # epilogue drops it by adding -inf (a NaN product would stay NaN). Predicated off for finite rows.
-    bad = pack_ok & (zero != 0.0)
-    pk_ptrs -= H * BLOCK_D
-    for _ in range(H):
-        tl.store(pk_ptrs, tl.zeros([BLOCK_T, BLOCK_D], dtype=pk_ptr.dtype.element_ty), mask=bad[:, None])
-        pk_ptrs += BLOCK_D
+    if PACK:
+        tl.store(pk_inv_ptr + b.to(tl.int64) * rows + prow, inv, mask=pack_ok)
+        # A packed row that is not finite is stored as zeros instead: its products are then finite, and the match
+        # epilogue drops it by adding -inf (a NaN product would stay NaN). Predicated off for finite rows.
+        bad = pack_ok & (zero != 0.0)
+        pk_ptrs -= H * BLOCK_D
+        for _ in range(H):
+            tl.store(pk_ptrs, tl.zeros([BLOCK_T, BLOCK_D], dtype=pk_ptr.dtype.element_ty), mask=bad[:, None])
+            pk_ptrs += BLOCK_D
 
 
 @triton.jit(do_not_specialize=["N", "n_src", "rows", "dst_row0"])
@@ -540,7 +517,7 @@ def _packed_launches(
         max_tokens = (g1 - g0) * layout.group_size * layout.tokens_per_frame
         prep_args = (metric, inv, finite, tables["tok_off"], tables["rowmap"], pk, pk_inv)
         prep_args += (N, g0, g1, rows, dst_row0, H, D, C, sb, sh, sn, sd)
-        prep_kw = dict(BLOCK_T=block_t, BLOCK_D=block_d, EVEN_D=even_d, num_warps=4)
+        prep_kw = dict(BLOCK_T=block_t, BLOCK_D=block_d, EVEN_D=even_d, PACK=True, num_warps=4)
         launches.append((_prep_kernel, (triton.cdiv(max_tokens, block_t), B), prep_args, prep_kw))
         units = _units(layout, g0, g1, cfg["block_m"], cfg["block_n"], parts, num_sms)
         if units.shape[0] == 0:
