@@ -34,13 +34,15 @@ _interpreter.install()
 
 
 @triton.jit
-def _batch_head_chunk(D, NUM_CHUNKS: tl.constexpr, BLOCK_D: tl.constexpr, EVEN_D: tl.constexpr):
-    """``(b, h, channel offsets, their mask)`` of a program: batch on grid axis 2, (head, D-chunk) on axis 1."""
+def _program_tile(L, D, BLOCK_L: tl.constexpr, NUM_CHUNKS: tl.constexpr, BLOCK_D: tl.constexpr, EVEN_D: tl.constexpr):
+    """``(b, h, row offsets, their mask, channel offsets, their mask)`` of a program: ``BLOCK_L`` of the ``L``
+    rows (merge) or tokens (unmerge) on grid axis 0, (head, D-chunk) on axis 1, batch on axis 2."""
+    offs_l = tl.program_id(0) * BLOCK_L + tl.arange(0, BLOCK_L)
     pid_c = tl.program_id(1)
     offs_d = (pid_c % NUM_CHUNKS) * BLOCK_D + tl.arange(0, BLOCK_D)
     # constant along D when chunks tile it exactly: a mask varying along D would split 16-byte accesses
     d_ok = (offs_d < D) | EVEN_D
-    return tl.program_id(2).to(tl.int64), (pid_c // NUM_CHUNKS).to(tl.int64), offs_d, d_ok
+    return tl.program_id(2).to(tl.int64), (pid_c // NUM_CHUNKS).to(tl.int64), offs_l, offs_l < L, offs_d, d_ok
 
 
 @triton.jit
@@ -76,9 +78,7 @@ def _merge_kernel(
     EVEN_D: tl.constexpr,
     MEAN: tl.constexpr,
 ):
-    b, h, offs_d, d_ok = _batch_head_chunk(D, NUM_CHUNKS, BLOCK_D, EVEN_D)
-    rows = tl.program_id(0) * BLOCK_R + tl.arange(0, BLOCK_R)
-    row_ok = rows < R
+    b, h, rows, row_ok, offs_d, d_ok = _program_tile(R, D, BLOCK_R, NUM_CHUNKS, BLOCK_D, EVEN_D)
     off_b = offsets_ptr + b * (R + 1)
     start = tl.load(off_b + rows, mask=row_ok, other=0)
     count = tl.load(off_b + rows + 1, mask=row_ok, other=0) - start
@@ -118,9 +118,7 @@ def _unmerge_kernel(
     EVEN_D: tl.constexpr,
     DIVIDE: tl.constexpr,
 ):
-    b, h, offs_d, d_ok = _batch_head_chunk(D, NUM_CHUNKS, BLOCK_D, EVEN_D)
-    tok = tl.program_id(0) * BLOCK_T + tl.arange(0, BLOCK_T)
-    tok_ok = tok < N
+    b, h, tok, tok_ok, offs_d, d_ok = _program_tile(N, D, BLOCK_T, NUM_CHUNKS, BLOCK_D, EVEN_D)
     row = tl.load(t2r_ptr + b * N + tok, mask=tok_ok, other=0)
     mask = tok_ok[:, None] & d_ok[None, :]
     v = tl.load(y_ptr + b * ys_b + h * ys_h + row[:, None] * ys_r + offs_d[None, :] * ys_d, mask=mask)
@@ -131,12 +129,12 @@ def _unmerge_kernel(
     tl.store(o_ptrs, v, mask=mask)
 
 
-def _heads_view(t: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int, int]]:
+def _heads_strides(t: torch.Tensor) -> tuple[int, int, int, int]:
     """(B, H, L, D) strides of a 4-D tensor, or of a (B, L, C) tensor seen as H = 1."""
     if t.dim() == 4:
-        return t, t.stride()
+        return t.stride()
     sb, sl, sc = t.stride()
-    return t, (sb, 0, sl, sc)
+    return sb, 0, sl, sc
 
 
 def _chunking(D: int) -> tuple[int, int]:
@@ -161,22 +159,24 @@ def _rows_per_program(block_d: int, device: torch.device, most: int, budget: int
     return max(16, min(most, budget // block_d))
 
 
+def _launch(x: torch.Tensor, out: torch.Tensor, length: int, block: int | None, most: int, budget: int):
+    """What both launches share: ``(grid, (D, chunks, x's and out's strides), block, keyword args)`` for programs
+    of ``block`` of the ``length`` rows or tokens (see :func:`_program_tile`)."""
+    H, D = (x.shape[1], x.shape[3]) if x.dim() == 4 else (1, x.shape[2])
+    block_d, chunks = _chunking(D)
+    block = block or _rows_per_program(block_d, x.device, most, budget)
+    grid = (triton.cdiv(length, block), H * chunks, x.shape[0])
+    shape_args = (D, chunks, *_heads_strides(x), *_heads_strides(out))
+    return grid, shape_args, block, {"BLOCK_D": block_d, "EVEN_D": D % block_d == 0, "num_warps": 4}
+
+
 def _merge_launch(x: torch.Tensor, plan: MergePlan, out: torch.Tensor, block_r: int | None = None, mean: bool = True):
     """``(grid, positional args, keyword args)`` of the merge kernel's launch (``mean=False``: the segment sum)."""
-    B = x.shape[0]
     R, N = plan.num_rows, plan.num_tokens
-    H, D = (x.shape[1], x.shape[3]) if x.dim() == 4 else (1, x.shape[2])
+    grid, shape_args, block_r, kwargs = _launch(x, out, R, block_r, 128, 4096)
     # The plan caches its CSR, so a plan merged several times (q of every layer) builds it once.
-    offsets, members = plan.row_offsets, plan.members_by_row
-    _, (xs_b, xs_h, xs_n, xs_d) = _heads_view(x)
-    _, (os_b, os_h, os_r, os_d) = _heads_view(out)
-    block_d, chunks = _chunking(D)
-    block_r = block_r or _rows_per_program(block_d, x.device, 128, 4096)
-    grid = (triton.cdiv(R, block_r), H * chunks, B)
-    args = (x, out, members.contiguous(), offsets.contiguous(), N, R, D, chunks)
-    args += (xs_b, xs_h, xs_n, xs_d, os_b, os_h, os_r, os_d)
-    kwargs = {"BLOCK_R": block_r, "BLOCK_D": block_d, "EVEN_D": D % block_d == 0, "MEAN": mean, "num_warps": 4}
-    return grid, args, kwargs
+    args = (x, out, plan.members_by_row.contiguous(), plan.row_offsets.contiguous(), N, R, *shape_args)
+    return grid, args, {"BLOCK_R": block_r, "MEAN": mean, **kwargs}
 
 
 def _unmerge_launch(
@@ -184,18 +184,11 @@ def _unmerge_launch(
 ):
     """``(grid, positional args, keyword args)`` of the unmerge kernel's launch (``divide``: each row scaled by
     1 / its member count, merge's backward)."""
-    B, N = y.shape[0], plan.num_tokens
-    H, D = (y.shape[1], y.shape[3]) if y.dim() == 4 else (1, y.shape[2])
-    _, (ys_b, ys_h, ys_r, ys_d) = _heads_view(y)
-    _, (os_b, os_h, os_n, os_d) = _heads_view(out)
-    block_d, chunks = _chunking(D)
-    block_t = block_t or _rows_per_program(block_d, y.device, 256, 8192)
-    grid = (triton.cdiv(N, block_t), H * chunks, B)
+    grid, shape_args, block_t, kwargs = _launch(y, out, plan.num_tokens, block_t, 256, 8192)
     t2r = plan.token_to_row.contiguous()
     counts = plan.row_counts.contiguous() if divide else t2r  # never read without divide
-    args = (y, out, t2r, counts, N, plan.num_rows, D, chunks, ys_b, ys_h, ys_r, ys_d, os_b, os_h, os_n, os_d)
-    kwargs = {"BLOCK_T": block_t, "BLOCK_D": block_d, "EVEN_D": D % block_d == 0, "DIVIDE": divide, "num_warps": 4}
-    return grid, args, kwargs
+    args = (y, out, t2r, counts, plan.num_tokens, plan.num_rows, *shape_args)
+    return grid, args, {"BLOCK_T": block_t, "DIVIDE": divide, **kwargs}
 
 
 def _merged_shape(x: torch.Tensor, rows: int) -> tuple[int, ...]:
