@@ -1,9 +1,10 @@
 """Writes csrc/wgmma.cuh: the wgmma.mma_async wrappers (A in registers or shared memory, B in shared memory).
 
 Each N needs N/2 accumulator operands spelled out in the asm statement; generating them keeps the header
-free of hand-typed operand lists. Only the shapes the kernels use are generated: the attention kernel's
-score tile (m64n128k16) and P V product (m64n64k16, head dim 64) with A in registers, and the matching
-GEMM's 256-destination tile (m64n256k16) with both operands in shared memory.
+free of hand-typed operand lists, and each list is written once, as the next shorter list plus the rest. Only
+the shapes the kernels use are generated: the attention kernel's score tile (m64n128k16) and P V product
+(m64n64k16, head dim 64) with A in registers, and the matching GEMM's 256-destination tile (m64n256k16) with
+both operands in shared memory.
 Run: ``python tools/gen_wgmma_header.py`` (from the repository root); tests check the header is current.
 """
 
@@ -21,15 +22,6 @@ def _wrap(items: list[str], indent: str, width: int = 110) -> str:
     return textwrap.fill(", ".join(items), width=width, initial_indent=indent, subsequent_indent=indent)
 
 
-def _accumulator_operands(n: int) -> tuple[int, str, str]:
-    """The N/2 fp32 accumulators of an m64nNk16 wgmma: their count, asm placeholders and output constraints."""
-    acc = n // 2
-    regs = ", ".join(f"%{i}" for i in range(acc))
-    regs = "\n".join(f'      "{line} "' for line in textwrap.wrap(regs, width=96))
-    outs = _wrap([f'"+f"(d[{i}])' for i in range(acc)], "        ")
-    return acc, regs, outs
-
-
 def _macro(lines: str) -> str:
     """Continue every line of a macro body with a backslash (aligned), the last one excepted."""
     rows = lines.rstrip("\n").split("\n")
@@ -37,10 +29,28 @@ def _macro(lines: str) -> str:
     return "\n".join(r.ljust(width) + "\\" for r in rows[:-1]) + "\n" + rows[-1] + "\n"
 
 
+def accumulator_macros(counts: list[int]) -> str:
+    """``SPARK3R_WGMMA_REGS_<n>`` (the asm placeholders ``%0`` .. ``%<n-1>``) and ``SPARK3R_WGMMA_ACC_<n>`` (the
+    output constraints of ``d[0]`` .. ``d[n-1]``) for each accumulator count, each built on the next smaller one,
+    so every operand is spelled out once."""
+    parts, done = [], 0
+    for acc in sorted(counts):
+        regs = ", ".join(f"%{i}" for i in range(done, acc))
+        regs = "\n".join(f'  "{line}"' for line in textwrap.wrap(regs, width=96))
+        outs = _wrap([f'"+f"(d[{i}])' for i in range(done, acc)], "  ")
+        if done:
+            regs = f'  SPARK3R_WGMMA_REGS_{done} ", "\n{regs}'
+            outs = f"  SPARK3R_WGMMA_ACC_{done},\n{outs}"
+        parts.append(_macro(f"#define SPARK3R_WGMMA_REGS_{acc}\n{regs}"))
+        parts.append(_macro(f"#define SPARK3R_WGMMA_ACC_{acc}\n{outs}"))
+        done = acc
+    return "\n".join(parts)
+
+
 def rs_macro(n: int) -> str:
     """``SPARK3R_WGMMA_RS_<n>(CTYPE, PTX)``: the m64n<n>k16 specialization with A in registers; the element
     type is a macro argument because the asm template must be one string literal (``PTX`` is pasted in)."""
-    acc, regs, outs = _accumulator_operands(n)
+    acc = n // 2
     return _macro(f"""#define SPARK3R_WGMMA_RS_{n}(CTYPE, PTX)
 template <>
 struct WgmmaRS<{n}, CTYPE> {{
@@ -48,11 +58,9 @@ struct WgmmaRS<{n}, CTYPE> {{
   static __device__ __forceinline__ void run(float (&d)[{acc}], const uint32_t (&a)[4], uint64_t desc_b, int scale_d) {{
     asm volatile(
       "{{\\n.reg .pred p;\\nsetp.ne.b32 p, %{acc + 5}, 0;\\n"
-      "wgmma.mma_async.sync.aligned.m64n{n}k16.f32." PTX "." PTX " {{"
-{regs}
-      "}}, {{%{acc}, %{acc + 1}, %{acc + 2}, %{acc + 3}}}, %{acc + 4}, p, 1, 1, %{acc + 6};\\n}}\\n"
-      :
-{outs}
+      "wgmma.mma_async.sync.aligned.m64n{n}k16.f32." PTX "." PTX " {{" SPARK3R_WGMMA_REGS_{acc}
+      " }}, {{%{acc}, %{acc + 1}, %{acc + 2}, %{acc + 3}}}, %{acc + 4}, p, 1, 1, %{acc + 6};\\n}}\\n"
+      : SPARK3R_WGMMA_ACC_{acc}
       : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(desc_b), "r"(scale_d), "n"(TRANS_B));
   }}
 }};""")
@@ -60,18 +68,16 @@ struct WgmmaRS<{n}, CTYPE> {{
 
 def ss_macro(n: int) -> str:
     """``SPARK3R_WGMMA_SS_<n>(CTYPE, PTX)``: the m64n<n>k16 specialization with both operands in shared memory."""
-    acc, regs, outs = _accumulator_operands(n)
+    acc = n // 2
     return _macro(f"""#define SPARK3R_WGMMA_SS_{n}(CTYPE, PTX)
 template <>
 struct WgmmaSS<{n}, CTYPE> {{
   static __device__ __forceinline__ void run(float (&d)[{acc}], uint64_t desc_a, uint64_t desc_b, int scale_d) {{
     asm volatile(
       "{{\\n.reg .pred p;\\nsetp.ne.b32 p, %{acc + 2}, 0;\\n"
-      "wgmma.mma_async.sync.aligned.m64n{n}k16.f32." PTX "." PTX " {{"
-{regs}
-      "}}, %{acc}, %{acc + 1}, p, 1, 1, 0, 0;\\n}}\\n"
-      :
-{outs}
+      "wgmma.mma_async.sync.aligned.m64n{n}k16.f32." PTX "." PTX " {{" SPARK3R_WGMMA_REGS_{acc}
+      " }}, %{acc}, %{acc + 1}, p, 1, 1, 0, 0;\\n}}\\n"
+      : SPARK3R_WGMMA_ACC_{acc}
       : "l"(desc_a), "l"(desc_b), "r"(scale_d));
   }}
 }};""")
@@ -101,12 +107,15 @@ def header() -> str:
         "",
         "#if defined(__CUDA_ARCH_FEAT_SM90_ALL)",
     ]
+    counts = sorted({n // 2 for n in (*RS_SHAPES, *SS_SHAPES)})
+    parts.append(accumulator_macros(counts))
     for kind, make, shapes in (("RS", rs_macro, RS_SHAPES), ("SS", ss_macro, SS_SHAPES)):
         for n in shapes:
             parts.append(make(n))
             parts += [f'SPARK3R_WGMMA_{kind}_{n}({ctype}, "{ptx}")' for ctype, ptx in TYPES]
             parts += [f"#undef SPARK3R_WGMMA_{kind}_{n}", ""]
-    parts += ["#endif  // __CUDA_ARCH_FEAT_SM90_ALL", "", "}  // namespace spark3r", ""]
+    parts += [f"#undef SPARK3R_WGMMA_{what}_{acc}" for acc in counts for what in ("REGS", "ACC")]
+    parts += ["", "#endif  // __CUDA_ARCH_FEAT_SM90_ALL", "", "}  // namespace spark3r", ""]
     return "\n".join(parts)
 
 
