@@ -115,6 +115,54 @@ __device__ __forceinline__ void row_offsets(const int64_t* index, int64_t first,
   }
 }
 
+// The cp.async loader of both GEMM kernels (this one and matching_wgmma.cuh's). A thread copies the 16-byte
+// piece `piece` of rows lrow + i * kRowsPerPass of each operand: kARows gathered source rows (fixed for the CTA)
+// and kBRows destination rows of the current destination tile (their offsets recomputed when it changes).
+// Channel c of a token sits at (c / D) * sh + c % D (heads concatenated); a row past its range or a piece past
+// C zero-fills.
+template <int BN, int BK, int kRowsPerPass, int kARows, int kBRows>
+struct RowGather {
+  int64_t a_off[kARows];
+  bool a_ok[kARows];
+  int64_t b_off[kBRows];
+  bool b_ok[kBRows];
+  int b_tile = -1;
+
+  __device__ __forceinline__ RowGather(const MatchParams& p, int64_t s_begin, int64_t s_end, int lrow) {
+    row_offsets(p.src_index, s_begin + lrow, s_end, kRowsPerPass, p.sn, a_off, a_ok);
+  }
+
+  // Chunk `it` (destination tile it / num_k, channels from (it % num_k) * BK) into pipeline stage `stage`:
+  // a_dst(stage, r) / b_dst(stage, r) is the shared-memory address of row r's piece.
+  template <typename T, typename DstA, typename DstB>
+  __device__ __forceinline__ void load(const MatchParams& p, const T* xb, int it, int stage, int num_k,
+                                       int64_t d_begin, int64_t d_end, int piece, int lrow, DstA a_dst, DstB b_dst) {
+    const int dt = it / num_k;
+    const int kc = it - dt * num_k;
+    if (dt != b_tile) {
+      b_tile = dt;
+      const int64_t first = d_begin + static_cast<int64_t>(dt) * BN + lrow;
+      row_offsets(p.dst_index, first, d_end, kRowsPerPass, p.sn, b_off, b_ok);
+    }
+    const int c = kc * BK + piece * 8;
+    const bool c_ok = c < p.channels;
+    const int h = c / p.head_dim;
+    const int64_t c_off = c_ok ? h * p.sh + (c - h * p.head_dim) : 0;
+#pragma unroll
+    for (int i = 0; i < kARows; ++i) {
+      const int r = lrow + i * kRowsPerPass;
+      const bool ok = a_ok[i] && c_ok;
+      cp_async_16(a_dst(stage, r), ok ? xb + a_off[i] + c_off : xb, ok);
+    }
+#pragma unroll
+    for (int i = 0; i < kBRows; ++i) {
+      const int r = lrow + i * kRowsPerPass;
+      const bool ok = b_ok[i] && c_ok;
+      cp_async_16(b_dst(stage, r), ok ? xb + b_off[i] + c_off : xb, ok);
+    }
+  }
+};
+
 __device__ __forceinline__ void better_of(float& v, int& i, float ov, int oi) {
   if (ov > v || (ov == v && oi < i)) {
     v = ov;
@@ -160,39 +208,11 @@ __global__ void __launch_bounds__(WM* WN * 32) cosine_match_kernel(const MatchPa
   const int piece = tid % kChunks;
   const int lrow = tid / kChunks;
 
-  int64_t a_off[kARows];
-  bool a_ok[kARows];
-  row_offsets(p.src_index, s_begin + lrow, s_end, kRowsPerPass, p.sn, a_off, a_ok);
-  int64_t b_off[kBRows];
-  bool b_ok[kBRows];
-  int b_tile = -1;
-
+  RowGather<BN, BK, kRowsPerPass, kARows, kBRows> gather(p, s_begin, s_end, lrow);
   auto load = [&](int it, int stage) {
-    const int dt = it / num_k;
-    const int kc = it - dt * num_k;
-    if (dt != b_tile) {
-      b_tile = dt;
-      const int64_t first = d_begin + static_cast<int64_t>(dt) * BN + lrow;
-      row_offsets(p.dst_index, first, d_end, kRowsPerPass, p.sn, b_off, b_ok);
-    }
-    const int c = kc * BK + piece * 8;
-    const bool c_ok = c < p.channels;
-    const int h = c / p.head_dim;
-    const int64_t c_off = c_ok ? h * p.sh + (c - h * p.head_dim) : 0;
-    T* da = s_a + stage * Cfg::kAElems;
-    T* db = s_b + stage * Cfg::kBElems;
-#pragma unroll
-    for (int i = 0; i < kARows; ++i) {
-      const int r = lrow + i * kRowsPerPass;
-      const bool ok = a_ok[i] && c_ok;
-      cp_async_16(smem_addr(da + r * kStride + piece * 8), ok ? xb + a_off[i] + c_off : xb, ok);
-    }
-#pragma unroll
-    for (int i = 0; i < kBRows; ++i) {
-      const int r = lrow + i * kRowsPerPass;
-      const bool ok = b_ok[i] && c_ok;
-      cp_async_16(smem_addr(db + r * kStride + piece * 8), ok ? xb + b_off[i] + c_off : xb, ok);
-    }
+    gather.load(p, xb, it, stage, num_k, d_begin, d_end, piece, lrow,
+                [&](int st, int r) { return smem_addr(s_a + st * Cfg::kAElems + r * kStride + piece * 8); },
+                [&](int st, int r) { return smem_addr(s_b + st * Cfg::kBElems + r * kStride + piece * 8); });
   };
 
 #pragma unroll

@@ -64,39 +64,13 @@ __global__ void __launch_bounds__(256, MIN_BLOCKS) cosine_match_wgmma_kernel(con
   const int piece = tid % 8;
   const int lrow = tid / 8;
 
-  int64_t a_off[kARows];
-  bool a_ok[kARows];
-  row_offsets(p.src_index, s_begin + lrow, s_end, kRowsPerPass, p.sn, a_off, a_ok);
-  int64_t b_off[kBRows];
-  bool b_ok[kBRows];
-  int b_tile = -1;
-
+  RowGather<BN, Cfg::kBK, kRowsPerPass, kARows, kBRows> gather(p, s_begin, s_end, lrow);
   auto load = [&](int it, int stage) {
-    const int dt = it / num_k;
-    const int kc = it - dt * num_k;
-    if (dt != b_tile) {
-      b_tile = dt;
-      const int64_t first = d_begin + static_cast<int64_t>(dt) * BN + lrow;
-      row_offsets(p.dst_index, first, d_end, kRowsPerPass, p.sn, b_off, b_ok);
-    }
-    const int c = kc * Cfg::kBK + piece * 8;
-    const bool c_ok = c < p.channels;
-    const int h = c / p.head_dim;
-    const int64_t c_off = c_ok ? h * p.sh + (c - h * p.head_dim) : 0;
-    const uint32_t a_stage = base + stage * Cfg::kStageBytes;
-    const uint32_t b_stage = a_stage + Cfg::kABytes;
-#pragma unroll
-    for (int i = 0; i < kARows; ++i) {
-      const int r = lrow + i * kRowsPerPass;
-      const bool ok = a_ok[i] && c_ok;
-      cp_async_16(a_stage + sw128_offset(r, piece, Cfg::kBM), ok ? xb + a_off[i] + c_off : xb, ok);
-    }
-#pragma unroll
-    for (int i = 0; i < kBRows; ++i) {
-      const int r = lrow + i * kRowsPerPass;
-      const bool ok = b_ok[i] && c_ok;
-      cp_async_16(b_stage + sw128_offset(r, piece, BN), ok ? xb + b_off[i] + c_off : xb, ok);
-    }
+    gather.load(p, xb, it, stage, num_k, d_begin, d_end, piece, lrow,
+                [&](int st, int r) { return base + st * Cfg::kStageBytes + sw128_offset(r, piece, Cfg::kBM); },
+                [&](int st, int r) {
+                  return base + st * Cfg::kStageBytes + Cfg::kABytes + sw128_offset(r, piece, BN);
+                });
   };
 
 #pragma unroll
