@@ -40,6 +40,29 @@ struct AttnParams {
   bool negate_q;        // scale < 0: softmax(s * scale) == softmax((-s) * |scale|), sign flip is exact
 };
 
+// What both attention kernels (this one and attention_wgmma.cuh's) derive from the CTA's (b, h) = bh: the
+// kept K/V tiles of BN rows (every kept frame cut into tiles_per_frame tiles) and the (b, h) slices of q, k, v, o.
+template <typename T, int BN>
+struct AttnHead {
+  int P, tiles_per_frame, num_tiles;
+  const T* q;
+  const T* k;
+  const T* v;
+  T* o;
+
+  __device__ __forceinline__ AttnHead(const AttnParams& p, int bh) {
+    const int b = bh / p.heads;
+    const int h = bh % p.heads;
+    P = p.tokens_per_frame;
+    tiles_per_frame = (P + BN - 1) / BN;
+    num_tiles = p.kept_frames * tiles_per_frame;
+    q = static_cast<const T*>(p.q) + b * p.q_sb + h * p.q_sh;
+    k = static_cast<const T*>(p.k) + b * p.k_sb + h * p.k_sh;
+    v = static_cast<const T*>(p.v) + b * p.v_sb + h * p.v_sh;
+    o = static_cast<T*>(p.o) + b * p.o_sb + h * p.o_sh;
+  }
+};
+
 template <typename T, int D, int BM, int BN, int NWARPS>
 struct AttnConfig {
   static_assert(D % 16 == 0 && BN % 16 == 0, "head dim and BLOCK_N must be multiples of 16");
@@ -75,16 +98,7 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
   const int m0 = blockIdx.x * BM;
   const int bh = blockIdx.z * gridDim.y + blockIdx.y;
   if (bh >= p.batch_heads) return;
-  const int b = bh / p.heads;
-  const int h = bh % p.heads;
-  const int P = p.tokens_per_frame;
-  const int tiles_per_frame = (P + BN - 1) / BN;
-  const int num_tiles = p.kept_frames * tiles_per_frame;
-
-  const T* qb = static_cast<const T*>(p.q) + b * p.q_sb + h * p.q_sh;
-  const T* kb = static_cast<const T*>(p.k) + b * p.k_sb + h * p.k_sh;
-  const T* vb = static_cast<const T*>(p.v) + b * p.v_sb + h * p.v_sh;
-  T* ob = static_cast<T*>(p.o) + b * p.o_sb + h * p.o_sh;
+  const AttnHead<T, BN> hd(p, bh);
 
   // ---- Q tile -> smem (rows past Lq zero-filled)
   static_assert((BM * kChunks) % Cfg::kThreads == 0 && (BN * kChunks) % Cfg::kThreads == 0, "tile / threads");
@@ -93,26 +107,26 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
     const int i = tid + it * Cfg::kThreads;
     const int r = i / kChunks, c = i % kChunks;
     const bool ok = m0 + r < p.lq;
-    const T* src = qb + static_cast<int64_t>(ok ? m0 + r : 0) * p.q_sn + c * 8;
+    const T* src = hd.q + static_cast<int64_t>(ok ? m0 + r : 0) * p.q_sn + c * 8;
     cp_async_16(smem_addr(s_q + r * kStride + c * 8), src, ok);
   }
 
   // Rows j0 + r >= P belong to the next (pruned) frame or lie past the tensor: zero-filled, never read.
   auto load_tile = [&](int t, const T* src_base, int64_t sn, T* dst) {
-    const int frame = t / tiles_per_frame;
-    const int j0 = (t - frame * tiles_per_frame) * BN;
-    const int64_t row0 = static_cast<int64_t>(frame) * p.r_kv * P + j0;
+    const int frame = t / hd.tiles_per_frame;
+    const int j0 = (t - frame * hd.tiles_per_frame) * BN;
+    const int64_t row0 = static_cast<int64_t>(frame) * p.r_kv * hd.P + j0;
 #pragma unroll
     for (int it = 0; it < BN * kChunks / Cfg::kThreads; ++it) {
       const int i = tid + it * Cfg::kThreads;
       const int r = i / kChunks, c = i % kChunks;
-      const bool ok = j0 + r < P;
+      const bool ok = j0 + r < hd.P;
       const int64_t row = row0 + (ok ? r : 0);
       cp_async_16(smem_addr(dst + r * kStride + c * 8), src_base + row * sn + c * 8, ok);
     }
   };
-  auto load_k = [&](int t, int stage) { load_tile(t, kb, p.k_sn, s_k + stage * Cfg::kKVElems); };
-  auto load_v = [&](int t, int stage) { load_tile(t, vb, p.v_sn, s_v + stage * Cfg::kKVElems); };
+  auto load_k = [&](int t, int stage) { load_tile(t, hd.k, p.k_sn, s_k + stage * Cfg::kKVElems); };
+  auto load_v = [&](int t, int stage) { load_tile(t, hd.v, p.v_sn, s_v + stage * Cfg::kKVElems); };
 
   load_k(0, 0);
   load_v(0, 0);
@@ -151,13 +165,13 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
   }
   const float sl2 = p.scale_log2;
 
-  for (int t = 0; t < num_tiles; ++t) {
+  for (int t = 0; t < hd.num_tiles; ++t) {
     const int stage = t & 1;
     if (t > 0) {
       cp_async_wait<0>();
       __syncthreads();  // tile t landed for every thread; every warp is done with stage (t+1)&1
     }
-    if (t + 1 < num_tiles) {
+    if (t + 1 < hd.num_tiles) {
       load_k(t + 1, stage ^ 1);
       load_v(t + 1, stage ^ 1);
     }
@@ -194,9 +208,9 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
 
     // ---- rows past the frame end (only the last tile of each frame has any): the score is replaced by -inf,
     // so exp2 gives exactly 0 whatever the product held
-    const int frame = t / tiles_per_frame;
-    const int j0 = (t - frame * tiles_per_frame) * BN;
-    const bool partial = j0 + BN > P;
+    const int frame = t / hd.tiles_per_frame;
+    const int j0 = (t - frame * hd.tiles_per_frame) * BN;
+    const bool partial = j0 + BN > hd.P;
     if (partial) {
 #pragma unroll
       for (int mt = 0; mt < kMT; ++mt) {
@@ -205,7 +219,7 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
 #pragma unroll
           for (int e = 0; e < 4; ++e) {
             const int col = nt * 8 + (lane % 4) * 2 + (e % 2);
-            if (j0 + col >= P) s[mt][nt][e] = kNegInf;
+            if (j0 + col >= hd.P) s[mt][nt][e] = kNegInf;
           }
         }
       }
@@ -281,7 +295,7 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
       const float inv = 1.f / l;
       const int row = m0 + (warp * kMT + mt) * 16 + lane / 4 + rh * 8;
       if (row < p.lq) {
-        T* dst = ob + static_cast<int64_t>(row) * p.o_sn + (lane % 4) * 2;
+        T* dst = hd.o + static_cast<int64_t>(row) * p.o_sn + (lane % 4) * 2;
 #pragma unroll
         for (int nt = 0; nt < kDT; ++nt) {
           *reinterpret_cast<uint32_t*>(dst + nt * 8) =

@@ -70,16 +70,7 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
   const int m0 = blockIdx.x * Cfg::kBM;
   const int bh = blockIdx.z * gridDim.y + blockIdx.y;
   if (bh >= p.batch_heads) return;
-  const int b = bh / p.heads;
-  const int h = bh % p.heads;
-  const int P = p.tokens_per_frame;
-  const int tiles_per_frame = (P + BN - 1) / BN;
-  const int num_tiles = p.kept_frames * tiles_per_frame;
-
-  const T* qb = static_cast<const T*>(p.q) + b * p.q_sb + h * p.q_sh;
-  const T* kb = static_cast<const T*>(p.k) + b * p.k_sb + h * p.k_sh;
-  const T* vb = static_cast<const T*>(p.v) + b * p.v_sb + h * p.v_sh;
-  T* ob = static_cast<T*>(p.o) + b * p.o_sb + h * p.o_sh;
+  const AttnHead<T, BN> hd(p, bh);
 
   // 3 warpgroups (384 threads) do not divide the 16-byte chunks of a tile evenly: guarded round-robin loops.
   constexpr int kQCopies = Cfg::kBM * Cfg::kChunks, kTileCopies = BN * Cfg::kChunks;
@@ -89,25 +80,25 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
     if (kQCopies % Cfg::kThreads != 0 && i >= kQCopies) break;
     const int r = i / Cfg::kChunks, c = i % Cfg::kChunks;
     const bool ok = m0 + r < p.lq;
-    cp_async_16(smem_addr(s_q + r * Cfg::kQStride + c * 8), qb + static_cast<int64_t>(ok ? m0 + r : 0) * p.q_sn + c * 8,
-                ok);
+    cp_async_16(smem_addr(s_q + r * Cfg::kQStride + c * 8),
+                hd.q + static_cast<int64_t>(ok ? m0 + r : 0) * p.q_sn + c * 8, ok);
   }
 
   // Rows j0 + r >= P belong to the next (pruned) frame or lie past the tensor: zero-filled, never read.
   auto load_tile = [&](int t, int stage) {
-    const int frame = t / tiles_per_frame;
-    const int j0 = (t - frame * tiles_per_frame) * BN;
-    const int64_t row0 = static_cast<int64_t>(frame) * p.r_kv * P + j0;
+    const int frame = t / hd.tiles_per_frame;
+    const int j0 = (t - frame * hd.tiles_per_frame) * BN;
+    const int64_t row0 = static_cast<int64_t>(frame) * p.r_kv * hd.P + j0;
 #pragma unroll
     for (int it = 0; it < (kTileCopies + Cfg::kThreads - 1) / Cfg::kThreads; ++it) {
       const int i = tid + it * Cfg::kThreads;
       if (kTileCopies % Cfg::kThreads != 0 && i >= kTileCopies) break;
       const int r = i / Cfg::kChunks, c = i % Cfg::kChunks;
-      const bool ok = j0 + r < P;
+      const bool ok = j0 + r < hd.P;
       const int64_t row = row0 + (ok ? r : 0);
       const uint32_t off = stage * Cfg::kTileBytes + sw128_offset(r, c, BN);
-      cp_async_16(k_addr + off, kb + row * p.k_sn + c * 8, ok);
-      cp_async_16(v_addr + off, vb + row * p.v_sn + c * 8, ok);
+      cp_async_16(k_addr + off, hd.k + row * p.k_sn + c * 8, ok);
+      cp_async_16(v_addr + off, hd.v + row * p.v_sn + c * 8, ok);
     }
   };
 
@@ -140,12 +131,12 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
   const float sl2 = p.scale_log2;
   uint32_t pa[BN / 16][4];
 
-  for (int t = 0; t < num_tiles; ++t) {
+  for (int t = 0; t < hd.num_tiles; ++t) {
     const int stage = t % kStages;
     if (t > 0) cp_async_wait<0>();  // tile t (requested last iteration) landed for this thread
     fence_proxy_async();
     __syncthreads();  // ... for every thread; every warpgroup retired its MMAs of tile t-1 (see header)
-    if (t + 1 < num_tiles) load_tile(t + 1, (t + 1) % kStages);
+    if (t + 1 < hd.num_tiles) load_tile(t + 1, (t + 1) % kStages);
     cp_async_commit();
     __syncwarp();  // the 3-warpgroup copy loop exits unevenly; .aligned wgmma needs the warp converged
 
@@ -162,15 +153,15 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
     fence_operands(s);
 
     // ---- rows past the frame end: the score is replaced by -inf (a select), so exp2 gives exactly 0
-    const int frame = t / tiles_per_frame;
-    const int j0 = (t - frame * tiles_per_frame) * BN;
-    if (j0 + BN > P) {
+    const int frame = t / hd.tiles_per_frame;
+    const int j0 = (t - frame * hd.tiles_per_frame) * BN;
+    if (j0 + BN > hd.P) {
 #pragma unroll
       for (int nt = 0; nt < kNT; ++nt) {
 #pragma unroll
         for (int e = 0; e < 4; ++e) {
           const int col = nt * 8 + (lane % 4) * 2 + (e % 2);
-          if (j0 + col >= P) s[nt * 4 + e] = kNegInf;
+          if (j0 + col >= hd.P) s[nt * 4 + e] = kNegInf;
         }
       }
     }
@@ -239,7 +230,7 @@ __global__ void __launch_bounds__(NWG * 128, 1) frame_stride_attention_wgmma_ker
     const float inv = 1.f / l;
     const int row = m0 + wg * 64 + warp_in_wg * 16 + lane / 4 + rh * 8;
     if (row < p.lq) {
-      T* dst = ob + static_cast<int64_t>(row) * p.o_sn + (lane % 4) * 2;
+      T* dst = hd.o + static_cast<int64_t>(row) * p.o_sn + (lane % 4) * 2;
 #pragma unroll
       for (int nt = 0; nt < kDT; ++nt) {
         *reinterpret_cast<uint32_t*>(dst + nt * 8) = pack2<T>(acc_o[nt * 4 + 2 * rh] * inv, acc_o[nt * 4 + 2 * rh + 1] * inv);
