@@ -151,15 +151,11 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
   }
 
   float acc_o[kMT][kDT][4];
+  zero_fill(acc_o);
   float row_max[kMT][2];
   float row_sum[kMT][2];
 #pragma unroll
   for (int mt = 0; mt < kMT; ++mt) {
-#pragma unroll
-    for (int nt = 0; nt < kDT; ++nt) {
-#pragma unroll
-      for (int e = 0; e < 4; ++e) acc_o[mt][nt][e] = 0.f;
-    }
     row_max[mt][0] = row_max[mt][1] = kNegInf;
     row_sum[mt][0] = row_sum[mt][1] = 0.f;
   }
@@ -182,14 +178,7 @@ __global__ void __launch_bounds__(NWARPS * 32) frame_stride_attention_kernel(con
 
     // ---- S = Q K^T
     float s[kMT][kNT][4];
-#pragma unroll
-    for (int mt = 0; mt < kMT; ++mt) {
-#pragma unroll
-      for (int nt = 0; nt < kNT; ++nt) {
-#pragma unroll
-        for (int e = 0; e < 4; ++e) s[mt][nt][e] = 0.f;
-      }
-    }
+    zero_fill(s);
 #pragma unroll
     for (int kk = 0; kk < D / 16; ++kk) {
 #pragma unroll

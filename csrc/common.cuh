@@ -72,6 +72,19 @@ __device__ __forceinline__ uint32_t pack2(float lo, float hi) {
   }
 }
 
+// Zero a per-thread fragment array (fully unrolled: it stays in registers).
+template <int M, int N, int E>
+__device__ __forceinline__ void zero_fill(float (&a)[M][N][E]) {
+#pragma unroll
+  for (int i = 0; i < M; ++i) {
+#pragma unroll
+    for (int j = 0; j < N; ++j) {
+#pragma unroll
+      for (int e = 0; e < E; ++e) a[i][j][e] = 0.f;
+    }
+  }
+}
+
 template <typename T>
 __device__ __forceinline__ float to_float(T x) {
   if constexpr (std::is_same_v<T, float>) {

@@ -222,16 +222,12 @@ __global__ void __launch_bounds__(WM* WN * 32) cosine_match_kernel(const MatchPa
   }
 
   float acc[kMT][kNT][4];
+  zero_fill(acc);
   float best_v[kMT][2];
   int best_i[kMT][2];
   float inv_a[kMT][2];
 #pragma unroll
   for (int mt = 0; mt < kMT; ++mt) {
-#pragma unroll
-    for (int nt = 0; nt < kNT; ++nt) {
-#pragma unroll
-      for (int e = 0; e < 4; ++e) acc[mt][nt][e] = 0.f;
-    }
 #pragma unroll
     for (int rh = 0; rh < 2; ++rh) {
       best_v[mt][rh] = -INFINITY;
@@ -299,14 +295,7 @@ __global__ void __launch_bounds__(WM* WN * 32) cosine_match_kernel(const MatchPa
           }
         }
       }
-#pragma unroll
-      for (int mt = 0; mt < kMT; ++mt) {
-#pragma unroll
-        for (int nt = 0; nt < kNT; ++nt) {
-#pragma unroll
-          for (int e = 0; e < 4; ++e) acc[mt][nt][e] = 0.f;
-        }
-      }
+      zero_fill(acc);
     }
   }
   cp_async_wait<0>();
