@@ -167,6 +167,7 @@ def layer_kinds(frames: int, smoke: bool) -> list[tuple[int, int, int]]:
 
 def op_section(args, rep: Report, device, backends_: list[str]) -> None:
     from spark3r_kernels import api, backends, ops
+    from spark3r_kernels.benchmark import sdpa_with
     from spark3r_kernels.plan import layout_on_device, plan_from_matches
     from spark3r_kernels.problem import asym_problem, autocast_qkv
     from spark3r_kernels.reference.attention import kept_frames
@@ -220,71 +221,20 @@ def op_section(args, rep: Report, device, backends_: list[str]) -> None:
         # The anchors: the same reduced problem, pre-gathered and contiguous (what cuDNN/flash need).
         qm_c = qm.contiguous()
         kk, vk = kept_frames(k, S, r_kv).contiguous(), kept_frames(vv, S, r_kv).contiguous()
-        for name, kind in anchor_kinds(device):
+        anchors = {"cuDNN SDPA": "cudnn", "flash SDPA": "flash"} if device.type == "cuda" else {"math SDPA": "math"}
+        for name, kind in anchors.items():
             try:
-                with sdpa_backend(kind):
-                    sdpa = partial(torch.nn.functional.scaled_dot_product_attention, qm_c, kk, vk)
-                    ms, host, _ = timed(sdpa, device, args.reps)
+                ms, host, _ = timed(partial(sdpa_with(kind), qm_c, kk, vk), device, args.reps)
                 rep.row("anchor", f"{name} (gathered)", ms, host_ms=host, tflops=flops / ms / 1e9, **kw)
             except RuntimeError as exc:
                 rep.row("anchor", f"{name} (gathered)", None, **kw, note=f"not run: {str(exc).splitlines()[0][:60]}")
         del qm, qm_c, kk, vk, y, plan, found
 
 
-def anchor_kinds(device) -> list[tuple[str, object]]:
-    from torch.nn.attention import SDPBackend
-
-    if device.type != "cuda":
-        return [("math SDPA", SDPBackend.MATH)]
-    return [("cuDNN SDPA", SDPBackend.CUDNN_ATTENTION), ("flash SDPA", SDPBackend.FLASH_ATTENTION)]
-
-
-def sdpa_backend(kind):
-    from torch.nn.attention import sdpa_kernel
-
-    return sdpa_kernel([kind])
-
-
 # ----------------------------------------------------------------------------- the real block
-class _Spans:
-    """CUDA-event spans (or wall time on CPU) around module calls and the dispatcher's compute."""
-
-    def __init__(self, device: torch.device) -> None:
-        self.device = device
-        self.open: dict[str, list] = {}
-        self.done: dict[str, list] = {}
-        self.seen: list[str] = []
-
-    def mark(self):
-        if self.device.type == "cuda":
-            e = torch.cuda.Event(enable_timing=True)
-            e.record()
-            return e
-        return time.perf_counter()
-
-    def start(self, name: str) -> None:
-        self.open.setdefault(name, []).append(self.mark())
-
-    def stop(self, name: str) -> None:
-        if self.open.get(name):
-            self.done.setdefault(name, []).append((self.open[name].pop(), self.mark()))
-
-    def ms(self, name: str) -> float | None:
-        spans = self.done.get(name)
-        if not spans:
-            return None
-        sync(self.device)
-        if self.device.type == "cuda":
-            return sum(s.elapsed_time(e) for s, e in spans)
-        return 1e3 * sum(e - s for s, e in spans)
-
-    def clear(self) -> None:
-        self.open.clear()
-        self.done.clear()
-
-
 def block_section(args, rep: Report, device, backends_: list[str]) -> None:
     import spark3r_kernels as sk
+    from spark3r_kernels.benchmark import Spans
     from spark3r_kernels.integrations import find_layout
     from spark3r_kernels.model_bench import build_model, scaled_da3_preset
 
@@ -307,7 +257,8 @@ def block_section(args, rep: Report, device, backends_: list[str]) -> None:
     x = torch.randn(1, S, P, vit.embed_dim, generator=gen, device=device)
     _, pos = vit._prepare_rope(1, S, Hi, Wi, device)  # global blocks use the frame-agnostic positions
     images = torch.empty(1, S, 3, Hi, Wi, device="meta")  # what the adapter reads B, S, (H, W) from
-    spans = _Spans(device)
+    spans = Spans(device)
+    seen: list[str] = []  # what the dispatcher received
     hooks = []
     for attn in layout.attention.values():
         hooks += [
@@ -348,7 +299,7 @@ def block_section(args, rep: Report, device, backends_: list[str]) -> None:
 
                 def dispatched(original, ctx, args_, kwargs, dispatch=handle.dispatch):
                     q, k, v = args_[:3]
-                    spans.seen.append(f"q {q.dtype} {tuple(q.stride())}, k {k.dtype}, v {v.dtype} {tuple(v.stride())}")
+                    seen.append(f"q {q.dtype} {tuple(q.stride())}, k {k.dtype}, v {v.dtype} {tuple(v.stride())}")
                     spans.start("dispatch (cast + asym_sdpa)")
                     out = dispatch(original, ctx, args_, kwargs)
                     spans.stop("dispatch (cast + asym_sdpa)")
@@ -364,7 +315,7 @@ def block_section(args, rep: Report, device, backends_: list[str]) -> None:
                         ms = spans.ms(stage)
                         rep.row("block", stage, None if ms is None else ms / calls, backend=b, layer=layer,
                                 r_q=r_q, r_kv=r_kv, host_ms=host if stage == "block" else "")  # fmt: skip
-                    rep.say(f"   dispatcher got: {spans.seen[-1] if spans.seen else 'no call'}")
+                    rep.say(f"   dispatcher got: {seen[-1] if seen else 'no call'}")
                     top_kernels(partial(run_block, global_blocks[layer]), device, rep,
                                 f"accelerated block {b}, layer {layer}", args.top)  # fmt: skip
                 rep.say(f"   {handle.stats.total_asym} asym calls, fallbacks {dict(handle.stats.fallbacks)}")

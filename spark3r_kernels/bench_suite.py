@@ -26,8 +26,10 @@ from .benchmark import (
     matching_flops,
     matplotlib_available,
     measure_ceilings,
+    peak_extra_gib,
     plot_time_vs_frames,
     plots_skipped,
+    sdpa_with,
     time_ms,
 )
 from .reference import kept_frames
@@ -38,19 +40,6 @@ GPU_CASES = [(200, 2, 5), (1000, 4, 25), (1000, 4, 75)]
 CPU_CASES = [(20, 2, 5), (40, 4, 8)]
 
 
-def _sdpa_with(backend_name: str) -> Callable:
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-
-    kind = {"cudnn": SDPBackend.CUDNN_ATTENTION, "flash": SDPBackend.FLASH_ATTENTION, "math": SDPBackend.MATH}
-    chosen = kind[backend_name]
-
-    def run(q, k, v):
-        with sdpa_kernel(chosen):
-            return F.scaled_dot_product_attention(q, k, v)
-
-    return run
-
-
 def _available(fn: Callable[[], object]) -> bool:
     try:
         fn()
@@ -58,19 +47,6 @@ def _available(fn: Callable[[], object]) -> bool:
     except (RuntimeError, ValueError, ImportError, NotImplementedError) as exc:
         print(f"  (skipped: {type(exc).__name__}: {str(exc).splitlines()[0][:120]})")
         return False
-
-
-def _peak_extra_gib(fn: Callable[[], object], baseline_bytes: int, device: torch.device) -> float:
-    if device.type != "cuda":
-        return float("nan")
-    torch.cuda.synchronize()
-    torch.cuda.reset_peak_memory_stats(device)
-    start = torch.cuda.memory_allocated(device)
-    out = fn()
-    torch.cuda.synchronize()
-    peak = torch.cuda.max_memory_allocated(device) - start
-    del out
-    return (peak - baseline_bytes) / 2**30
 
 
 def run_case(
@@ -105,7 +81,7 @@ def run_case(
         ms = time_ms(fn, device=device)
         row = ResultRow(op, impl, S, r_q, r_kv, ms, flops / ms / 1e9, nbytes / ms / 1e6, note=note)
         if mem_base is not None:
-            row.peak_extra_gib = _peak_extra_gib(fn, mem_base, device)
+            row.peak_extra_gib = peak_extra_gib(fn, device, keep_bytes=mem_base)
         rows.append(row)
         # One line as soon as a row is measured: a time-boxed run that is cut short still reports it.
         print(f"  {op:<11} {impl:<34} {ms:9.2f} ms", flush=True)
@@ -117,7 +93,7 @@ def run_case(
             add(
                 "attention",
                 f"{name} SDPA (pre-gathered K/V)",
-                lambda n=name: _sdpa_with(n)(q_m, k_kept, v_kept),
+                lambda n=name: sdpa_with(n)(q_m, k_kept, v_kept),
                 fl_attn,
             )
     if dense:

@@ -26,6 +26,7 @@ __all__ = [
     "PLOT_INSTALL_HINT",
     "Ceilings",
     "ResultRow",
+    "Spans",
     "agg_figure",
     "append_csv",
     "attention_flops",
@@ -34,8 +35,10 @@ __all__ = [
     "matching_flops",
     "matplotlib_available",
     "measure_ceilings",
+    "peak_extra_gib",
     "plot_time_vs_frames",
     "plots_skipped",
+    "sdpa_with",
     "time_ms",
 ]
 
@@ -162,6 +165,75 @@ def _event_bench(fn: Callable[[], object], *, first_ms: float, rep_ms: float = 1
         ends[i].record()
     torch.cuda.synchronize()
     return statistics.median(s.elapsed_time(e) for s, e in zip(starts, ends, strict=True))
+
+
+class Spans:
+    """Named time spans: CUDA events around them on a CUDA device (summed after a sync), the wall clock
+    elsewhere. ``start(name)`` / ``stop(name)`` nest per name; ``ms(name)`` sums the closed ones."""
+
+    def __init__(self, device: torch.device | str) -> None:
+        self.device = torch.device(device)
+        self._open: dict[str, list] = {}
+        self._done: dict[str, list] = {}
+
+    def _mark(self):
+        if self.device.type == "cuda":
+            event = torch.cuda.Event(enable_timing=True)
+            event.record()
+            return event
+        return time.perf_counter()
+
+    def start(self, name: str) -> None:
+        self._open.setdefault(name, []).append(self._mark())
+
+    def stop(self, name: str) -> None:
+        if self._open.get(name):
+            self._done.setdefault(name, []).append((self._open[name].pop(), self._mark()))
+
+    def ms(self, name: str) -> float | None:
+        """Milliseconds in the closed spans of ``name``; None when there are none."""
+        spans = self._done.get(name)
+        if not spans:
+            return None
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+            return sum(s.elapsed_time(e) for s, e in spans)
+        return 1e3 * sum(e - s for s, e in spans)
+
+    def clear(self) -> None:
+        self._open.clear()
+        self._done.clear()
+
+
+def sdpa_with(name: str) -> Callable[..., torch.Tensor]:
+    """``F.scaled_dot_product_attention`` run by one of torch's SDPA backends: ``"cudnn"``, ``"flash"`` or
+    ``"math"`` (the anchors the op table and the GPU scripts compare against)."""
+    import torch.nn.functional as F
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    kind = {"cudnn": SDPBackend.CUDNN_ATTENTION, "flash": SDPBackend.FLASH_ATTENTION, "math": SDPBackend.MATH}[name]
+
+    def run(q, k, v, **kwargs):
+        with sdpa_kernel(kind):
+            return F.scaled_dot_product_attention(q, k, v, **kwargs)
+
+    return run
+
+
+def peak_extra_gib(fn: Callable[[], object], device: torch.device | str, keep_bytes: int = 0) -> float:
+    """GiB allocated at the peak of ``fn()`` beyond what was allocated before it, minus ``keep_bytes`` (the
+    outputs it returns); NaN off CUDA, without running ``fn``."""
+    device = torch.device(device)
+    if device.type != "cuda":
+        return float("nan")
+    torch.cuda.synchronize(device)
+    start = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    out = fn()
+    torch.cuda.synchronize(device)
+    peak = torch.cuda.max_memory_allocated(device) - start
+    del out
+    return (peak - keep_bytes) / 2**30
 
 
 def attention_flops(batch: int, heads: int, q_len: int, kv_len: int, head_dim: int) -> float:

@@ -42,7 +42,7 @@ import torch
 from torch import nn
 
 from .backends import BACKENDS
-from .benchmark import PLOT_INSTALL_HINT, agg_figure, device_name, matplotlib_available, plots_skipped
+from .benchmark import PLOT_INSTALL_HINT, Spans, agg_figure, device_name, matplotlib_available, plots_skipped
 
 __all__ = [
     "MODELS",
@@ -252,57 +252,32 @@ def scaled_da3_preset(num_layers: int):
 
 
 # ----------------------------------------------------------------------------- measurement helpers
-class _AttentionTimer:
-    """Seconds spent inside a set of modules: CUDA events around each call (summed after a sync), or
-    perf_counter on the CPU. Hooks of its own; they never change what the modules compute.
+class _AttentionTimer(Spans):
+    """Seconds spent inside a set of modules (span ``module``): CUDA events around each call (summed after a
+    sync), or perf_counter on the CPU. Hooks of its own; they never change what the modules compute.
 
     Where a module has ``qkv`` and ``proj`` children (DA3, VGGT, pi3 attention), the span from the end of
-    ``qkv`` to the start of ``proj`` is timed too: the attention core (q/k norm, RoPE, SDPA or asym_sdpa), what
-    token reduction shortens; the projections around it scale with the tokens like the rest of the model.
+    ``qkv`` to the start of ``proj`` is timed too (span ``core``): the attention core (q/k norm, RoPE, SDPA or
+    asym_sdpa), what token reduction shortens; the projections around it scale with the tokens like the rest of
+    the model.
     """
 
     def __init__(self, modules: list[nn.Module], device: torch.device) -> None:
-        self.cuda = device.type == "cuda"
-        self.device = device
-        self._open: dict[str, list] = {"module": [], "core": []}
-        self._spans: dict[str, list] = {"module": [], "core": []}
+        super().__init__(device)
         self._hooks = []
         self.has_core = bool(modules) and all(
             isinstance(getattr(m, "qkv", None), nn.Module) and isinstance(getattr(m, "proj", None), nn.Module)
             for m in modules
         )
         for module in modules:
-            self._hooks.append(module.register_forward_pre_hook(lambda *a: self._start("module")))
-            self._hooks.append(module.register_forward_hook(lambda *a: self._stop("module"), always_call=True))
+            self._hooks.append(module.register_forward_pre_hook(lambda *a: self.start("module")))
+            self._hooks.append(module.register_forward_hook(lambda *a: self.stop("module"), always_call=True))
             if self.has_core:
-                self._hooks.append(module.qkv.register_forward_hook(lambda *a: self._start("core")))
-                self._hooks.append(module.proj.register_forward_pre_hook(lambda *a: self._stop("core")))
-
-    def _mark(self):
-        if self.cuda:
-            event = torch.cuda.Event(enable_timing=True)
-            event.record()
-            return event
-        return time.perf_counter()
-
-    def _start(self, kind: str) -> None:
-        self._open[kind].append(self._mark())
-
-    def _stop(self, kind: str) -> None:
-        if self._open[kind]:
-            self._spans[kind].append((self._open[kind].pop(), self._mark()))
-
-    def reset(self) -> None:
-        for kind in self._open:
-            self._open[kind].clear()
-            self._spans[kind].clear()
+                self._hooks.append(module.qkv.register_forward_hook(lambda *a: self.start("core")))
+                self._hooks.append(module.proj.register_forward_pre_hook(lambda *a: self.stop("core")))
 
     def seconds(self, kind: str = "module") -> float:
-        spans = self._spans[kind]
-        if self.cuda:
-            torch.cuda.synchronize(self.device)
-            return sum(s.elapsed_time(e) for s, e in spans) / 1e3
-        return float(sum(e - s for s, e in spans))
+        return (self.ms(kind) or 0.0) / 1e3
 
     def remove(self) -> None:
         while self._hooks:
@@ -980,7 +955,7 @@ def _timed_calls(model, images, st: _Settings, timer: _AttentionTimer, phases: _
     and the last call's one-time costs (none, once warm)."""
     calls = []
     for i in range(st.repeats):
-        timer.reset()
+        timer.clear()
         phases.start()
         tracker = TensorBytes(model, exclude=(images,)) if st.cpu_memory and st.device.type == "cpu" else None
         seconds, finite, costs = _call(model, images, st, f"{label}: timed call {i + 1}/{st.repeats}", tracker)
