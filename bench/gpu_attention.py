@@ -28,6 +28,7 @@ import time
 import torch
 import torch.nn.functional as F
 
+from spark3r_kernels.benchmark import sdpa_with
 from spark3r_kernels.reference.attention import kept_frames
 from spark3r_kernels.synthetic import video_like_qkv
 from spark3r_kernels.triton import attention as tfa
@@ -75,20 +76,6 @@ def ms_bench(fn) -> float:
 def record(name: str, ok: bool, detail: str) -> None:
     CHECKS.append((name, ok, detail))
     print(f"[parity] {'ok  ' if ok else 'FAIL'} {name}: {detail}")
-
-
-def sdpa_with(backend_name: str):
-    if CPU:
-        return lambda q, k, v, scale=None: F.scaled_dot_product_attention(q, k, v, scale=scale)
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-
-    be = {"cudnn": SDPBackend.CUDNN_ATTENTION, "flash": SDPBackend.FLASH_ATTENTION}[backend_name]
-
-    def run(q, k, v, scale=None):
-        with sdpa_kernel(be):
-            return F.scaled_dot_product_attention(q, k, v, scale=scale)
-
-    return run
 
 
 # ----------------------------------------------------------------------------- parity
@@ -214,12 +201,12 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
     kg, vg = kept_frames(k, S_eff, r_kv).contiguous(), kept_frames(v, S_eff, r_kv).contiguous()
     ref = None
     for name in ("cudnn", "flash"):
-        fn = sdpa_with(name)
+        fn = F.scaled_dot_product_attention if CPU else sdpa_with(name)
         try:
-            y = fn(qm, kg, vg, scale)
+            y = fn(qm, kg, vg, scale=scale)
             sync()
             ref = y if ref is None else ref
-            add_row(shape, f"{name} SDPA (gathered K/V)", ms_bench(lambda fn=fn: fn(qm, kg, vg, scale)), flops)
+            add_row(shape, f"{name} SDPA (gathered K/V)", ms_bench(lambda fn=fn: fn(qm, kg, vg, scale=scale)), flops)
         except Exception as e:
             print(f"[time] {shape} {name}: unavailable ({type(e).__name__}: {str(e)[:200]})")
     ref = F.scaled_dot_product_attention(qm, kg, vg, scale=scale) if ref is None else ref

@@ -25,14 +25,13 @@ import time
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
-from torch.nn.attention import SDPBackend, sdpa_kernel
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import spark3r_kernels.cuda as cu  # noqa: E402
 from spark3r_kernels import reference as ref  # noqa: E402
+from spark3r_kernels.benchmark import sdpa_with  # noqa: E402
 from spark3r_kernels.plan import merge_layout, plan_from_matches  # noqa: E402
 from spark3r_kernels.reference.attention import kept_frames  # noqa: E402
 from spark3r_kernels.synthetic import video_like_qkv  # noqa: E402
@@ -90,13 +89,11 @@ def attention(S: int, r_q: int, r_kv_list: list[int], q_full, k, v) -> None:
         Lkv = kk.shape[2]
         flops = 4 * H * Lq * Lkv * D
         shape = f"S={S} r_q={r_q} r_kv={r_kv} Lq={Lq} Lkv={Lkv}"
-        with sdpa_kernel(SDPBackend.CUDNN_ATTENTION):
-            ref_out = F.scaled_dot_product_attention(q, kk, vv)
-            ms = bench_ms(lambda kk=kk, vv=vv: F.scaled_dot_product_attention(q, kk, vv))
-        row("attn cuDNN SDPA (gathered K/V)", shape, ms, flops / ms / 1e9)
-        with sdpa_kernel(SDPBackend.FLASH_ATTENTION):
-            ms = bench_ms(lambda kk=kk, vv=vv: F.scaled_dot_product_attention(q, kk, vv))
-        row("attn flash SDPA (gathered K/V)", shape, ms, flops / ms / 1e9)
+        ref_out = sdpa_with("cudnn")(q, kk, vv)
+        for name, label in (("cudnn", "cuDNN"), ("flash", "flash")):
+            fn = sdpa_with(name)
+            ms = bench_ms(lambda kk=kk, vv=vv, fn=fn: fn(q, kk, vv))
+            row(f"attn {label} SDPA (gathered K/V)", shape, ms, flops / ms / 1e9)
         ms = bench_ms(lambda r_kv=r_kv: kept_frames(k, S, r_kv).contiguous(), 20, 200)
         row("K gather copy (one of k, v)", shape, ms, gbs=2 * kk.numel() * 2 / ms / 1e6)
         del kk, vv

@@ -17,7 +17,6 @@ match+plan+merge; ends with a short table and writes every row as JSON under --o
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import os
@@ -30,7 +29,7 @@ import triton
 import triton.testing
 
 from spark3r_kernels import reference as ref
-from spark3r_kernels.benchmark import median_ms
+from spark3r_kernels.benchmark import median_ms, peak_extra_gib
 from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 from spark3r_kernels.triton import matching as tmatch
@@ -42,13 +41,6 @@ GIB = 1024**3
 DEV = "cuda"
 DTYPE = torch.bfloat16
 CPU_DRY_RUN = False  # --cpu-dry-run: tiny shapes under TRITON_INTERPRET, to check this script before a GPU call
-
-
-def plan_of(scores, best, finite, layout) -> MergePlan:
-    """plan_from_matches of the backend contract (scores, best, finite, layout), or of the older signature."""
-    if len(inspect.signature(plan_from_matches).parameters) >= 4:
-        return plan_from_matches(scores, best, finite, layout)
-    return plan_from_matches(scores, best, layout)
 
 
 def ref_matches(metric, layout):
@@ -123,8 +115,8 @@ def parity(q: torch.Tensor, layout, name: str, log: list, match_fn, ref_out=None
     gap_best = (rs - sim_ours).max().item()  # > 0 where our choice is worse than the reference best
     score_err = (s - sim_ours).abs().max().item()
     same_dst = (bd == rb).float().mean().item()
-    plan = plan_of(s, bd, fin, layout)
-    rplan = plan_of(rs, rb, fin, layout)
+    plan = plan_from_matches(s, bd, fin, layout)
+    rplan = plan_from_matches(rs, rb, fin, layout)
     same_row = (plan.token_to_row == rplan.token_to_row).float().mean().item()
     # merged set vs cut, under the reference similarity of our choices: a merged source shares its
     # destination's row; a kept source has a row of its own.
@@ -206,22 +198,6 @@ def packed_parity(S: int, r_q: int, log: list, match_fn) -> bool:
     return res["ok"]
 
 
-def peak_extra(fn, keep_bytes: int = 0) -> float:
-    """GiB allocated at peak during fn beyond what was allocated before it (minus kept outputs)."""
-    if CPU_DRY_RUN:
-        fn()
-        return float("nan")
-    torch.cuda.synchronize()
-    _empty_cache()
-    base = torch.cuda.memory_allocated()
-    torch.cuda.reset_peak_memory_stats()
-    out = fn()
-    torch.cuda.synchronize()
-    peak = torch.cuda.max_memory_allocated() - base
-    del out
-    return (peak - keep_bytes) / GIB
-
-
 def match(metric, layout, out=None):
     return tmatch.cosine_matches(metric, layout, out=out)
 
@@ -298,10 +274,10 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
 
         def pipeline():
             s_, b_, f_ = match_fn(q, layout)
-            return merge_fn(q, plan_of(s_, b_, f_, layout))
+            return merge_fn(q, plan_from_matches(s_, b_, f_, layout))
 
         t_total = ms_bench(pipeline, reps_)
-        mem = peak_extra(pipeline, keep_bytes=B * H * R * D * 2)
+        mem = peak_extra_gib(pipeline, DEV, keep_bytes=B * H * R * D * 2)
         row(name, t_total, mem=mem, key=True)
         _empty_cache()
 
@@ -315,7 +291,7 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     reps = slow_reps if S >= 1000 else None
     match(q, layout)  # compile, build the cached tables
     t_match = ms_bench(lambda: match(q, layout), reps)
-    mem = peak_extra(lambda: match(q, layout))
+    mem = peak_extra_gib(lambda: match(q, layout), DEV)
     row("match", t_match, flops / t_match * 1e-9, mem=mem, key=True)
     _empty_cache()
     out = tmatch._out_tensors(q, layout, None)
@@ -336,9 +312,9 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
 
     # --- plan, merge, unmerge
     s, bd, fin = match(q, layout)
-    t_p = ms_bench(lambda: plan_of(s, bd, fin, layout))
+    t_p = ms_bench(lambda: plan_from_matches(s, bd, fin, layout))
     row("plan_from_matches", t_p, key=True)
-    plan = plan_of(s, bd, fin, layout)
+    plan = plan_from_matches(s, bd, fin, layout)
 
     def csr_build():
         p_ = MergePlan(plan.token_to_row, R, layout)
