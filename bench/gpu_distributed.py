@@ -420,46 +420,41 @@ def main() -> int:
                 f"|dist-fp32| {row['err_vs_fp32']:.2e}  |single-fp32| {row['single_err_vs_fp32']:.2e}  "
                 f"{'ok' if ok else 'FAIL'}"
             )
-    single = {row["S"]: row["single_ms"] for res in results for row in res.get("timing", []) if "single_ms" in row}
+    timing = [(res, row) for res in results for row in res.get("timing", [])]
+
+    def against(key: str, single_key: str):
+        """(res, row, the W=1 baseline's ms, speedup) of every timing row holding ``key``."""
+        single = {row["S"]: row[single_key] for _, row in timing if single_key in row}
+        for res, row in timing:
+            if key in row:
+                base = single.get(row["S"])
+                yield res, row, base, base / row[key] if base else float("nan")
+
     print("\ntime per global layer (ms, median per rank, max over ranks)")
     print(
         f"  {'card':22s} {'S':>5s} {'W':>2s} {'total':>9s} {'gather':>8s} {'local':>9s} {'single':>9s} "
         f"{'speedup':>8s} {'effic.':>7s} {'KV MB':>7s} {'nccl':>7s} {'GB/s':>6s} {'GiB':>5s}"
     )
-    for res in results:
-        for row in res.get("timing", []):
-            base = single.get(row["S"])
-            sp = base / row["total_ms"] if base else float("nan")
-            print(
-                f"  {res['device'][:22]:22s} {row['S']:5d} {row['world']:2d} {row['total_ms']:9.2f} "
-                f"{row['gather_ms']:8.2f} {row['local_ms']:9.2f} {base or float('nan'):9.2f} {sp:8.2f} "
-                f"{sp / row['world']:7.2f} {row['gathered_MB']:7.1f} {row['nccl_ms']:7.2f} {row['busbw_GBs']:6.0f} "
-                f"{row['peak_GiB']:5.1f}"
-            )
+    for res, row, base, sp in against("total_ms", "single_ms"):
+        print(
+            f"  {res['device'][:22]:22s} {row['S']:5d} {row['world']:2d} {row['total_ms']:9.2f} "
+            f"{row['gather_ms']:8.2f} {row['local_ms']:9.2f} {base or float('nan'):9.2f} {sp:8.2f} "
+            f"{sp / row['world']:7.2f} {row['gathered_MB']:7.1f} {row['nccl_ms']:7.2f} {row['busbw_GBs']:6.0f} "
+            f"{row['peak_GiB']:5.1f}"
+        )
     print("  (gather = sk.distributed.gather_kept_kv: packing + all-gather + compaction; nccl = the bare collective)")
-    single_train = {
-        row["S"]: row["single_train_ms"] for res in results for row in res.get("timing", []) if "single_train_ms" in row
-    }
-    if single_train:
+    if any("single_train_ms" in row for _, row in timing):
         print("\nforward+backward per global layer (ms, median per rank, max over ranks; grads of packed q, k, v)")
         print(f"  {'card':22s} {'S':>5s} {'W':>2s} {'train':>9s} {'single':>9s} {'speedup':>8s} {'effic.':>7s}")
-        for res in results:
-            for row in res.get("timing", []):
-                if "train_ms" not in row:
-                    continue
-                base = single_train.get(row["S"])
-                sp = base / row["train_ms"] if base else float("nan")
-                print(
-                    f"  {res['device'][:22]:22s} {row['S']:5d} {row['world']:2d} {row['train_ms']:9.2f} "
-                    f"{base or float('nan'):9.2f} {sp:8.2f} {sp / row['world']:7.2f}"
-                )
-    for res in results:
-        for row in res.get("timing", []):
-            base = single.get(row["S"])
-            if base and row["world"] > 1 and row["S"] == max(cfg["frames"]):
-                eff = base / row["total_ms"] / row["world"]
-                verdict = "met" if eff >= 0.85 else "NOT met"
-                print(f"  target >= 0.85x linear at S={row['S']}, W={row['world']}: {eff:.2f} ({verdict})")
+        for res, row, base, sp in against("train_ms", "single_train_ms"):
+            print(
+                f"  {res['device'][:22]:22s} {row['S']:5d} {row['world']:2d} {row['train_ms']:9.2f} "
+                f"{base or float('nan'):9.2f} {sp:8.2f} {sp / row['world']:7.2f}"
+            )
+    for _, row, base, sp in against("total_ms", "single_ms"):
+        if base and row["world"] > 1 and row["S"] == max(cfg["frames"]):
+            eff, verdict = sp / row["world"], "met" if sp / row["world"] >= 0.85 else "NOT met"
+            print(f"  target >= 0.85x linear at S={row['S']}, W={row['world']}: {eff:.2f} ({verdict})")
     if bad:
         print("EQUALITY FAILED:", ", ".join(bad))
         return 1
