@@ -66,9 +66,19 @@ def find_layout(model: nn.Module, family: str | None = None) -> ModelLayout:
     raise ValueError(f"{type(model).__name__} does not look like a supported model ({wanted})")
 
 
-def _custom_preset_hint(layout: ModelLayout) -> str:
-    skip = f", skip={layout.skipped}" if layout.skipped else ""
-    return f"sk.Preset({layout.num_layers}, high=(...){skip}, multiplier=3)"
+def _checked_preset(layout: ModelLayout, preset: str | Preset | None, call: str = "sk.accelerate") -> Preset:
+    """``preset`` (default: the family's), checked against the model's global layers; ``call`` names the function
+    in the hint."""
+    chosen = get_preset(layout.family if preset is None else preset)
+    if chosen.num_layers != layout.num_layers:
+        skip = f", skip={layout.skipped}" if layout.skipped else ""
+        raise ValueError(
+            f"preset {chosen.name!r} schedules {chosen.num_layers} global layers but this {layout.family} model "
+            f"has {layout.num_layers} cross-frame blocks (another size or config?); pass a schedule of its own, "
+            f"e.g. {call}(model, preset=sk.Preset({layout.num_layers}, high=(...){skip}, multiplier=3), "
+            f"adapter={layout.family!r}), with the high-sensitivity layers from spark3r_kernels.probe"
+        )
+    return chosen
 
 
 def accelerate(
@@ -116,17 +126,7 @@ def accelerate(
     blocks inside the model works: a block recomputed during the backward reuses the context and merge plans
     of the forward being differentiated (``stats.recomputed`` counts those calls).
     """
-    family = adapter
-    if family is None and isinstance(preset, str):
-        family = preset
-    layout = find_layout(model, family)
-    chosen = get_preset(layout.family if preset is None else preset)
-    if chosen.num_layers != layout.num_layers:
-        raise ValueError(
-            f"preset {chosen.name!r} schedules {chosen.num_layers} global layers but this {layout.family} model "
-            f"has {layout.num_layers} cross-frame blocks (another size or config?); pass a schedule of its own, "
-            f"e.g. sk.accelerate(model, preset={_custom_preset_hint(layout)}, adapter={layout.family!r}), with "
-            f"the high-sensitivity layers from spark3r_kernels.probe"
-        )
+    layout = find_layout(model, adapter if adapter is not None else preset if isinstance(preset, str) else None)
+    chosen = _checked_preset(layout, preset)
     settings = make_settings(chosen, overrides, layout.protect_first_frame)
     return AccelerationHandle(model, layout, settings)

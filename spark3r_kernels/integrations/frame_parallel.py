@@ -48,8 +48,8 @@ import torch
 from torch import nn
 
 from .. import distributed as skd
-from ..schedule import Preset, get_preset, resolve_factors
-from . import find_layout
+from ..schedule import Preset, resolve_factors
+from . import _checked_preset, find_layout
 from .base import ModelLayout, iter_candidates
 from .dispatcher import AccelerationHandle, AccelerationSettings, GlobalAttentionContext, _bind_sdpa, make_settings
 
@@ -304,17 +304,11 @@ def accelerate_frame_parallel(
     """
     if isinstance(frame_offset, bool) or not isinstance(frame_offset, int) or frame_offset < 0:
         raise ValueError(f"frame_offset must be an int >= 0 (this rank's first global frame), got {frame_offset!r}")
-    family = adapter if adapter is not None else preset if isinstance(preset, str) else None
-    layout = find_layout(model, family)
+    layout = find_layout(model, adapter if adapter is not None else preset if isinstance(preset, str) else None)
     policy = POLICIES[layout.family]
     if policy.refused:
         raise ValueError(f"frame-parallel mode refused for {layout.family}: {policy.refused}")
-    chosen = get_preset(layout.family if preset is None else preset)
-    if chosen.num_layers != layout.num_layers:
-        raise ValueError(
-            f"preset {chosen.name!r} schedules {chosen.num_layers} global layers but this {layout.family} model "
-            f"has {layout.num_layers} cross-frame blocks; pass a Preset of its own (see sk.accelerate)"
-        )
+    chosen = _checked_preset(layout, preset, call="accelerate_frame_parallel")
     if chosen.skip:
         raise ValueError(
             f"preset {chosen.name!r} leaves layers {sorted(chosen.skip)} on the original SDPA, which frame-parallel "
