@@ -45,7 +45,7 @@ import triton.language as tl
 
 from ..plan import MergeLayout
 from . import _interpreter
-from .attention import _ensure_allocator, _tma_available
+from .attention import _arch, _ensure_allocator, _tma_available
 
 __all__ = ["cosine_matches", "inverse_norms", "packed_match_config"]
 
@@ -349,12 +349,11 @@ def packed_match_config(dtype: torch.dtype, arch: int) -> dict:
 
 
 def _default_config(metric: torch.Tensor) -> dict:
+    cfg = packed_match_config(metric.dtype, _arch(metric.device))
     if metric.device.type != "cuda":
         # The interpreter: same kernel, 32x32 tiles (fast in NumPy; tests cross several tiles per group).
-        cfg = packed_match_config(metric.dtype, 90)
         return {**cfg, "block_m": min(cfg["block_m"], 32), "block_n": min(cfg["block_n"], 32), "num_stages": 1}
-    major, minor = torch.cuda.get_device_capability(metric.device)
-    return packed_match_config(metric.dtype, 10 * major + minor)
+    return cfg
 
 
 # Per layout: the token -> packed-row map and group token offsets (device), and unit tables.
