@@ -716,6 +716,11 @@ def read_csv(path: Path) -> list[Row]:
     return rows
 
 
+def _title(rows: list[Row]) -> str:
+    r = rows[0] if rows else None
+    return f"{r.model} on {r.card}, {r.width}x{r.height}, {r.dtype}" if r else ""
+
+
 def plot(rows: list[Row], path: Path, title: str) -> bool:
     """Speedup vs frames, and a stacked bar of the accelerated time (global attention vs rest). False
     (nothing written) without matplotlib."""
@@ -1033,16 +1038,37 @@ def _memory_state(row: Row, st: _Settings) -> None:
         row.cache_gib = torch.cuda.memory_reserved(st.device) / GIB
 
 
+def _notes(*parts: str) -> str:
+    return "; ".join(p for p in parts if p)
+
+
+def _accelerated(model: nn.Module, st: _Settings):
+    """``sk.accelerate`` of the benchmark's settings (a fresh handle: its stats count this block's calls)."""
+    from .integrations import accelerate
+
+    return accelerate(model, preset=st.preset, adapter=st.spec.family, **st.overrides)
+
+
+def _accelerated_row(row: Row, st: _Settings) -> Row:
+    """The factors an accelerated row runs (the CLI's or the length rule's) and whether it is the process's
+    first accelerated forward (``cold``: it pays every one-time compile and autotune)."""
+    from .schedule import reduction_factors
+
+    auto_rq, auto_rkv = reduction_factors(row.frames)
+    row.r_q = st.overrides.get("r_q") or auto_rq
+    row.r_kv = st.overrides.get("r_kv") or auto_rkv
+    row.cold = not st.first_accelerated_done
+    st.first_accelerated_done = True
+    return row
+
+
 def _run_reserve(model: nn.Module, st: _Settings, phases: _PhasePeaks, longest: int) -> list[Row]:
     """Pay once, before the timed rows, what a first call at up to ``frames`` frames would grow (``--reserve``):
     the offload host pool sized from the model's config (``HostPool.reserve_for``) and, with ``forward``, one
     accelerated forward there per ``--memory`` option (the CUDA caching allocator's segments, that length's
     layouts), or, with ``segment``, one device block of ``--reserve-gib`` allocated and freed (a cached segment
     that later allocations split). One ``reserve`` row each (the first one also holds the pool's pinning)."""
-    import spark3r_kernels as sk
-
     from .integrations.da3 import LowMemoryHandle
-    from .schedule import reduction_factors
 
     frames = st.reserve_frames or longest
     pool = st.host_pool if st.device.type in LowMemoryHandle.offload_devices else None
@@ -1067,13 +1093,13 @@ def _run_reserve(model: nn.Module, st: _Settings, phases: _PhasePeaks, longest: 
             f"cudaHostRegister, pages touched on {st.pin_threads} threads" if st.pin_threads else "",
             "on a background thread, beside the step below" if background else "",
         ]
-        how = "; ".join(x for x in how if x)
+        how = _notes(*how)
         return f"host pool for {frames} frames: {gib:.2f} GiB pinned in {pin_s:.2f} s" + (f" ({how})" if how else "")
 
     def add_row(memory: str, note: str, oom: list[str], forward: tuple | None = None) -> Row:
         nonlocal mark, t_mark
         if not rows:
-            note = "; ".join(x for x in (pin_note(), note) if x)
+            note = _notes(pin_note(), note)
         row = _new_row(st, frames, "reserve", memory)
         row.repeats = 0
         row.total_s = time.perf_counter() - t_mark
@@ -1087,7 +1113,7 @@ def _run_reserve(model: nn.Module, st: _Settings, phases: _PhasePeaks, longest: 
         row.note = note
         if oom:
             row.status = "OOM"
-            row.note = "; ".join(x for x in (note, describe_oom(oom[0])) if x)
+            row.note = _notes(note, describe_oom(oom[0]))
             _free_memory(st.device)
         _memory_state(row, st)
         rows.append(row)
@@ -1107,34 +1133,24 @@ def _run_reserve(model: nn.Module, st: _Settings, phases: _PhasePeaks, longest: 
         note = f"one {st.reserve_gib:g} GiB device block allocated and freed in {time.perf_counter() - t0:.2f} s"
         add_row(st.memory[-1], note, oom)
     else:  # forward
-        auto_rq, auto_rkv = reduction_factors(frames)
         images = synthetic_video(frames, st.height, st.width, device=st.device, seed=frames)
         for memory in st.memory:
-            oom, first = [], None
-            cold = not st.first_accelerated_done
-            st.first_accelerated_done = True
+            oom, first, cold = [], None, not st.first_accelerated_done
             phases.start()
-            with (
-                _oom_into(oom),
-                _memory_option(model, memory, st),
-                sk.accelerate(model, preset=st.preset, adapter=st.spec.family, **st.overrides),
-            ):
+            with _oom_into(oom), _memory_option(model, memory, st), _accelerated(model, st):
                 first = _call(model, images, st, f"reserve: one accelerated forward at {frames} frames ({memory})")
             peak = phases.stop()[0]
             note = f"one accelerated forward at {frames} frames ({memory} memory)"
             if first is not None:
                 note += f" {first[0]:.2f} s" + (", with this process's one-time compiles/autotune (cold)" * cold)
-            row = add_row(memory, note, oom, first)
-            row.cold = cold
+            row = _accelerated_row(add_row(memory, note, oom, first), st)  # r_q, r_kv, cold
             row.peak_gib = peak / GIB if peak else None
-            row.r_q = st.overrides.get("r_q") or auto_rq
-            row.r_kv = st.overrides.get("r_kv") or auto_rkv
         del images
     st.reserved = frames
     kept = "kept for every frame count up to it" if frames >= longest else f"longer ones than {frames} frames grow"
     for row in rows:
         row.reserved_frames = frames
-        row.note = "; ".join(x for x in (row.note, f"paid once, before the timed rows ({kept})") if x)
+        row.note = _notes(row.note, f"paid once, before the timed rows ({kept})")
     _free_memory(st.device, keep_cache=True)
     return rows
 
@@ -1200,25 +1216,13 @@ def _time_dense_layer(capture: _Capture, st: _Settings) -> float:
 def _run_accelerated(model, images, st, timer, phases, frames, memory, want_estimate):
     """The spark3r row at ``frames`` (and, if asked, one dense global layer timed on the inputs the first
     accelerated call gave that layer). Returns (row, seconds of the dense layer or None)."""
-    import spark3r_kernels as sk
-
-    from .schedule import reduction_factors
-
-    row = _new_row(st, frames, "spark3r", memory)
-    auto_rq, auto_rkv = reduction_factors(frames)
-    row.r_q = st.overrides.get("r_q") or auto_rq
-    row.r_kv = st.overrides.get("r_kv") or auto_rkv
-    row.cold = not st.first_accelerated_done
-    st.first_accelerated_done = True
+    row = _accelerated_row(_new_row(st, frames, "spark3r", memory), st)
     label = f"S={frames} spark3r ({memory})"
     oom, layer_oom, m, layer_s, capture = [], [], None, None, None
     done_before = st.progress.done
 
-    def accelerated():
-        return sk.accelerate(model, preset=st.preset, adapter=st.spec.family, **st.overrides)
-
     with _oom_into(oom), _memory_option(model, memory, st):
-        with accelerated():
+        with _accelerated(model, st):
             capture = _Capture(st.layout.attention[min(st.layout.attention)]) if want_estimate else None
             try:
                 first = _call(model, images, st, f"{label}: first call")
@@ -1232,7 +1236,7 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
                 layer_s = _time_dense_layer(capture, st)
             capture.args = capture.kwargs = None
             _free_memory(st.device, st.keep_cache)
-        with accelerated() as handle:
+        with _accelerated(model, st) as handle:
             m = _with_first(_timed_calls(model, images, st, timer, phases, label), first)
             m["asym_calls"] = handle.stats.total_asym / st.repeats
             m["fallbacks"] = handle.stats.total_fallbacks
@@ -1245,7 +1249,7 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
     notes.append(
         "no dense estimate: " + describe_oom(layer_oom[0])[5:] + " in one dense global layer" if layer_oom else ""
     )
-    row.note = "; ".join(n for n in (*notes, st.preset_note) if n)
+    row.note = _notes(*notes, st.preset_note)
     return row, layer_s
 
 
@@ -1335,7 +1339,7 @@ def run(
                     if fast.status == "ok" and fast.total_s:
                         fast.speedup = dense_row.total_s / fast.total_s
                         if dense_row.status == "estimate":
-                            fast.note = "; ".join(x for x in ("vs dense estimate", fast.note) if x)
+                            fast.note = _notes("vs dense estimate", fast.note)
             del images
             if on_rows is not None:
                 on_rows(rows)
@@ -1673,8 +1677,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.plot:
         rows = read_csv(Path(args.plot))
         png = Path(args.plot).with_suffix(".png")
-        title = f"{rows[0].model} on {rows[0].card}, {rows[0].width}x{rows[0].height}, {rows[0].dtype}" if rows else ""
-        if not plot(rows, png, title):
+        if not plot(rows, png, _title(rows)):
             print(f"error: drawing the plot needs matplotlib: {PLOT_INSTALL_HINT}", file=sys.stderr)
             return 2
         print(f"wrote {png}")
@@ -1684,7 +1687,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, ModelUnavailableError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    spec, width, height, dtype = st.spec, st.width, st.height, st.dtype
+    spec = st.spec
     out = Path(args.out)
     csv_path = out / f"model_{spec.name}.csv"
     with _quiet_da3_logger():
@@ -1692,9 +1695,8 @@ def main(argv: list[str] | None = None) -> int:
     write_csv(rows, csv_path)
     _print_summary(rows, st)
     print(f"\nwrote {csv_path}")
-    title = f"{spec.name} on {st.card}, {width}x{height}, {str(dtype).replace('torch.', '')}"
     png = out / f"model_{spec.name}.png"
-    if plot(rows, png, title):
+    if plot(rows, png, _title(rows)):
         print(f"wrote {png}")
     else:
         print(f"{plots_skipped([png])}; then `python -m spark3r_kernels bench-model --plot {csv_path}` draws it")
