@@ -53,6 +53,7 @@ __all__ = [
     "build_model",
     "main",
     "parse_size",
+    "preset_for",
     "scaled_da3_preset",
     "synthetic_video",
 ]
@@ -1569,13 +1570,16 @@ _ARG_SETTINGS = (
 )  # fmt: skip
 
 
-def _preset_for(spec: ModelSpec, layout) -> tuple[object, str]:
-    """The family's preset, or (when the model's global layers differ from it) a stand-in and a note saying so."""
+def preset_for(family: str, layout) -> tuple[object, str]:
+    """The family's preset, or (when the model's global layers differ from it: another size of the family, no
+    published schedule) a stand-in and a note saying so: for DA3 :func:`scaled_da3_preset`, otherwise every
+    layer at the base ``r_kv`` ("flat"). ``layout``: the model's :class:`~spark3r_kernels.integrations.ModelLayout`.
+    """
     from .schedule import Preset, get_preset
 
-    if get_preset(spec.family).num_layers == layout.num_layers:
-        return spec.family, ""
-    if spec.family == "da3":
+    if get_preset(family).num_layers == layout.num_layers:
+        return family, ""
+    if family == "da3":
         preset = scaled_da3_preset(layout.num_layers)
         return preset, f"preset: da3 schedule scaled to {layout.num_layers} layers, high={sorted(preset.high)}"
     preset = Preset(layout.num_layers, high=sorted(layout.attention), skip=layout.skipped, name="flat")
@@ -1602,7 +1606,7 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     layout = find_layout(model, spec.family)
     if low:
         _low_memory(model, spec.family, "low", args.frames_per_chunk).remove()  # validates the options here
-    preset, preset_note = _preset_for(spec, layout)
+    preset, preset_note = preset_for(spec.family, layout)
     overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan}
     overrides["fused_prologue"] = {"off": False, "on": True, "all": "all"}[args.fused_prologue]
     overrides.update({n: getattr(args, n) for n in ("r_q", "r_kv", "multiplier") if getattr(args, n) is not None})

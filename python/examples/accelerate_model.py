@@ -29,7 +29,7 @@ import torch
 
 import spark3r_kernels as sk
 from spark3r_kernels.backends import BACKENDS
-from spark3r_kernels.model_bench import scaled_da3_preset
+from spark3r_kernels.model_bench import preset_for
 
 PATCH = {"da3": 14, "vggt": 14, "pi3": 14, "vggt_omega": 16}
 MAIN_OUTPUT = {"da3": "depth", "vggt": "depth", "pi3": "points", "vggt_omega": "depth"}
@@ -127,16 +127,10 @@ def main() -> None:
     model = load_model(args.model, args.weights, args.config).to(device).eval()
     images = video(args.frames, size, size, device)
 
-    layout = sk.integrations.find_layout(model, args.model)
-    preset: str | sk.Preset = args.model
-    if sk.get_preset(args.model).num_layers != layout.num_layers:
-        # Another size of the family: no published schedule. DA3: the Giant's schedule stretched to this
-        # depth; others: every layer keeps the base r_kv. python/examples/probe_layers.py finds a real one.
-        if args.model == "da3":
-            preset = scaled_da3_preset(layout.num_layers)
-        else:
-            preset = sk.Preset(layout.num_layers, high=sorted(layout.attention), skip=layout.skipped, name="flat")
-        print(f"{args.model}: {layout.num_layers} cross-frame blocks, not the preset's; using {preset.name!r}")
+    # Another size of the family has no published schedule: a stand-in (python/examples/probe_layers.py finds one).
+    preset, note = preset_for(args.model, sk.integrations.find_layout(model, args.model))
+    if note:
+        print(f"{args.model}: {note}")
     r_q, r_kv = args.r_q, args.r_kv
     if r_q is None and r_kv is None and sk.reduction_factors(args.frames) == (1, 1):
         r_q, r_kv = 2, 4
