@@ -14,6 +14,7 @@ Commands (``<command> --help`` for each one's options):
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 import time
 
@@ -124,29 +125,16 @@ def build(argv: list[str]) -> int:
     return 0
 
 
-def _bench(argv: list[str]) -> int:
-    from .bench_suite import main as bench_main
-
-    return bench_main(argv)
-
-
-def _study(argv: list[str]) -> int:
-    from .study import main as study_main
-
-    return study_main(argv)
-
-
-def _bench_model(argv: list[str]) -> int:
-    from .model_bench import main as bench_model_main
-
-    return bench_model_main(argv)
+def _main_of(module: str):
+    """The ``main(argv)`` of submodule ``module``, imported when the command runs (they import more)."""
+    return lambda argv: importlib.import_module(f".{module}", __package__).main(argv)
 
 
 COMMANDS = {
-    "demo": lambda argv: demo(argv),
-    "bench": _bench,
-    "study": _study,
-    "bench-model": _bench_model,
+    "demo": lambda argv: demo(argv),  # looked up per call (tests replace it)
+    "bench": _main_of("bench_suite"),
+    "study": _main_of("study"),
+    "bench-model": _main_of("model_bench"),
     "build": lambda argv: build(argv),
 }
 _HELP = ("help", "-h", "--help")
