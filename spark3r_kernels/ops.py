@@ -449,3 +449,47 @@ def _(qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out
 
 _register_kernels(qk_prologue, _qk_prologue)
 __all__ += ["qk_prologue"]
+
+
+# ``spark3r::norm_rope(x, weight, bias, eps, pos, rope_base, out_dtype, backend) -> (B, H, N, D)``: the prologue of
+# one tensor, ``x`` a (B, N, H, D) view of q (or of k) alone, for the fused module forward of a reduced global
+# layer, whose queries cover every token while its keys cover the kept frames only (two token counts, so not one
+# qk_prologue launch).
+@torch.library.custom_op("spark3r::norm_rope", mutates_args=())
+def norm_rope(
+    x: Tensor,
+    weight: Tensor | None,
+    bias: Tensor | None,
+    eps: float | None,
+    pos: Tensor | None,
+    rope_base: float | None,
+    out_dtype: torch.dtype,
+    backend: str,
+) -> Tensor:
+    """LayerNorm over the head dim (``eps=None``: none) and 2-D RoPE (``pos=None``: none) of ``x`` (B, N, H, D),
+    any strides, in fp32: (B, H, N, D) of ``out_dtype``, contiguous; ``backend`` is ``"torch"`` or ``"triton"``."""
+    return _norm_rope(x, weight, bias, eps, pos, rope_base, out_dtype, "torch")
+
+
+def _norm_rope(x, weight, bias, eps, pos, rope_base, out_dtype, backend):
+    # x in both slots of the q/k prologue (slot stride 0), with the same norm in both: the two rows it computes of
+    # each token are the same values, so the fused kernel writes them into one output (the second store rewrites
+    # identical bits), and the read of the second slot hits the cache lines of the first. No second buffer.
+    B, N, H, D = x.shape
+    packed = x.unsqueeze(2).expand(B, N, 3, H, D)
+    norm = dict(q_weight=weight, q_bias=bias, q_eps=eps, k_weight=weight, k_bias=bias, k_eps=eps)
+    kw = dict(norm, pos=pos, rope_base=rope_base, out_dtype=out_dtype)
+    if backend == "triton":
+        out = torch.empty((B, H, N, D), dtype=out_dtype, device=x.device)
+        return backends.function(backend, "qk_prologue")(packed, **kw, out=(out, out))[0]
+    return backends.function(backend, "qk_prologue")(packed, **kw)[0].contiguous()
+
+
+@norm_rope.register_fake
+def _(x, weight, bias, eps, pos, rope_base, out_dtype, backend):
+    B, N, H, D = x.shape
+    return x.new_empty((B, H, N, D), dtype=out_dtype)
+
+
+_register_kernels(norm_rope, _norm_rope)
+__all__ += ["norm_rope"]

@@ -40,6 +40,7 @@ import torch
 from torch import nn
 
 from .. import api, backends
+from ..plan import MergePlan
 from ..problem import (
     FLOAT_DTYPES,
     asym_problem,
@@ -455,10 +456,7 @@ class AccelerationHandle:
                 f"patches = {P} tokens (N should be S*P = {S * P}); images must be (B, S, 3, H, W) with H and W "
                 f"multiples of the patch size {self.layout.patch_size}"
             )
-        s = self.settings
-        r_q, r_kv, accelerated = resolve_factors(
-            S, s.r_q, s.r_kv, preset=s.preset, layer=ctx.layer, multiplier=s.multiplier
-        )
+        r_q, r_kv, accelerated = self.layer_factors(ctx)
         if not accelerated:
             self.stats.skipped_calls[ctx.layer] += 1
             return original(*args, **kwargs)
@@ -471,6 +469,14 @@ class AccelerationHandle:
             _STATE.busy = False
         self.stats.asym_calls[ctx.layer] += 1
         return out
+
+    def layer_factors(self, ctx: GlobalAttentionContext) -> tuple[int, int, bool]:
+        """``(r_q, r_kv, accelerated)`` of the layer in ``ctx`` for this input: the settings' base factors (or the
+        length rule of ``ctx.num_frames``) after the preset's layer rule; ``accelerated`` is False for a layer the
+        preset leaves alone. The one place a call's factors are resolved (SDPA dispatch and the fused module
+        forward both ask here)."""
+        s = self.settings
+        return resolve_factors(ctx.num_frames, s.r_q, s.r_kv, preset=s.preset, layer=ctx.layer, multiplier=s.multiplier)
 
     def layer_options(self, ctx: GlobalAttentionContext) -> dict:
         """The ``asym_sdpa`` options of the layer in ``ctx`` besides its factors and scale."""
@@ -506,14 +512,113 @@ class AccelerationHandle:
             self.stats.fallbacks[REFERENCE_GRAD] += 1
         plan = None
         if s.reuse_plan > 1 and p.r_q > 1 and not p.empty:
-            key = (ctx.layer // s.reuse_plan, tuple(q.shape), q.device, p.r_q)
-            plan = self._plans.get(key)
-            if plan is None:
-                plan = self._plans[key] = api._plan(p, q)
-                self.stats.plans_built += 1
-            else:
-                self.stats.plans_reused += 1
+            plan = self._shared_plan(ctx, q, p.r_q, lambda: api._plan(p, q))
         return api.run_asym(p, q, k, v, plan=plan)
+
+    def _shared_plan(self, ctx: GlobalAttentionContext, q: torch.Tensor, r_q: int, build: Callable) -> MergePlan:
+        """The merge plan of ``q`` that layers ``k*n .. k*n + n - 1`` share (``reuse_plan = n > 1``): ``build()``
+        for the first of them in a forward, the cached one for the others (counted in the stats)."""
+        key = (ctx.layer // self.settings.reuse_plan, tuple(q.shape), q.device, r_q)
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = self._plans[key] = build()
+            self.stats.plans_built += 1
+        else:
+            self.stats.plans_reused += 1
+        return plan
+
+    # -- the fused module forward's reduced call (integrations.prologue)
+    @staticmethod
+    def reduced_call(module: nn.Module, num_tokens: int) -> tuple[GlobalAttentionContext, int, int] | None:
+        """``(ctx, r_q, r_kv)`` when the global-attention call ``module`` is running now would run reduced
+        (``r_q > 1`` or ``r_kv > 1``) through :meth:`compute` of ``ctx.handle`` (the handle the SDPA dispatch
+        would use: the innermost on this thread), so that ``ctx.handle.compute_projected`` can replace the
+        module's SDPA and ``proj``; ``None`` where the SDPA dispatch must decide: no context
+        (no model input seen, or ``module`` is not the innermost global-attention module), a layer the preset
+        leaves alone, factors of 1, a token count the dispatch would refuse (its error is raised there), or a
+        handle whose :meth:`compute` is overridden (e.g. frame-parallel: it computes the attention its own way)."""
+        ctx = current_context()
+        if ctx is None or ctx.module is not module:
+            return None
+        handle = ctx.handle
+        if type(handle).compute is not AccelerationHandle.compute or num_tokens != ctx.num_tokens or not num_tokens:
+            return None
+        r_q, r_kv, accelerated = handle.layer_factors(ctx)
+        if not accelerated or r_q == r_kv == 1:
+            return None
+        return ctx, r_q, r_kv
+
+    def compute_projected(
+        self,
+        ctx: GlobalAttentionContext,
+        q: torch.Tensor,
+        k: torch.Tensor,
+        v: torch.Tensor,
+        project: Callable[[torch.Tensor], torch.Tensor],
+        *,
+        r_q: int,
+        r_kv: int,
+        scale: float | None = None,
+    ) -> torch.Tensor:
+        """One reduced global layer given only what the reduction reads, with the output projection inside:
+        ``unmerge(project(attention(merge(q), k_kept, v_kept)))``, which equals ``project`` of the
+        :meth:`compute` result, ``project(unmerge(y)) == unmerge(project(y))`` for a map of each row alone
+        (a Linear): it then runs on the merged rows only.
+
+        Parameters
+        ----------
+        ctx : GlobalAttentionContext
+            From :meth:`reduced_call`; ``ctx.handle`` is this handle.
+        q : (B, H, N, D)
+            Every token's query, ``N = S * P``.
+        k, v : (B, H, ceil(S / r_kv) * P, D)
+            The keys and values of the kept frames only (``f % r_kv == 0``, frame 0 first, in frame order): the
+            set and order the frame-stride attention reads from the full K/V, so attending over all of these
+            (``r_kv = 1``) is the same attention; the pruned frames' K/V need not exist.
+        project : callable
+            ``(B, M, H * D) -> (B, M, C_out)``, applied to each row on its own (the module's ``proj`` Linear).
+        r_q, r_kv : int
+            The layer's factors (:meth:`reduced_call`).
+        scale : float or None
+            Logit scale (``1/sqrt(D)`` when ``None``).
+
+        Returns
+        -------
+        (B, N, C_out): ``project``'s output of each token's row.
+
+        Counts the call in ``stats.asym_calls`` (and plan reuse) as the SDPA dispatch counts a call it runs.
+        """
+        s = self.settings
+        q, k, v = autocast_qkv(q, k, v)
+        B, H, N, D = q.shape
+        S, P = ctx.num_frames, ctx.tokens_per_frame
+        kept = -(-S // r_kv)
+        if tuple(k.shape) != (B, H, kept * P, D):
+            raise ValueError(
+                f"compute_projected: k and v must hold the {kept} kept frames of {P} tokens, (B, H, {kept * P}, D) = "
+                f"{(B, H, kept * P, D)}; got k: {tuple(k.shape)}"
+            )
+        opts = self.layer_options(ctx)
+        plan_opts = {name: opts[name] for name in ("num_frames", "patch_hw", "num_special", "group_size")}
+        plan_opts.update(protect_first_frame=opts["protect_first_frame"], backend=s.backend)
+
+        def build() -> MergePlan:
+            return api.plan_merge(q, r_q=r_q, **plan_opts)
+
+        _STATE.busy = True
+        try:
+            plan = None
+            if r_q > 1:
+                plan = self._shared_plan(ctx, q, r_q, build) if s.reuse_plan > 1 else build()
+                q = api.merge(q, plan, backend=s.backend)
+            y = api.frame_stride_attention(q, k, v, num_frames=kept, r_kv=1, scale=scale, backend=s.backend)
+        finally:
+            _STATE.busy = False
+        out = project(y.transpose(1, 2).reshape(B, y.shape[2], H * D))  # under the model's autocast, as its proj runs
+        if plan is not None:
+            out = api.unmerge(out, plan, backend=s.backend)
+        self.stats.asym_calls[ctx.layer] += 1
+        return out
 
 
 def make_settings(preset: str | Preset, overrides: dict, default_protect: bool) -> AccelerationSettings:

@@ -38,6 +38,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from .. import ops
@@ -113,11 +114,15 @@ class PrologueStats:
         Frame-attention block (its key in ``layout.frame_attention``) -> fused calls.
     fallbacks : Counter[str]
         Reason -> calls that ran the module's original forward (e.g. ``"requires grad"``, ``"attn_mask"``).
+    reduced : Counter[int]
+        Global-attention layer -> fused calls (counted in ``fused`` too) that ran reduced inside the module: K/V
+        projected for the kept frames only and ``proj`` on the merged rows (see :class:`FusedPrologue`).
     """
 
     fused: Counter = field(default_factory=Counter)
     frame_fused: Counter = field(default_factory=Counter)
     fallbacks: Counter = field(default_factory=Counter)
+    reduced: Counter = field(default_factory=Counter)
 
     @property
     def total_fused(self) -> int:
@@ -131,6 +136,7 @@ class PrologueStats:
         self.fused.clear()
         self.frame_fused.clear()
         self.fallbacks.clear()
+        self.reduced.clear()
 
 
 # ----------------------------------------------------------------------------- what a module must be
@@ -190,6 +196,18 @@ def module_spec(module: nn.Module) -> _Spec | str:
     if not isinstance(getattr(module, "attn_drop", None), nn.Dropout):
         return "attn_drop is not an nn.Dropout"
     return _Spec(params, rope_needs_pos, kinds[0], kinds[1])
+
+
+def _plain_linear(module: nn.Module) -> bool:
+    """An ``nn.Linear`` itself (not a subclass, e.g. a parametrized or quantized one), with neither hooks nor a
+    forward of its own on the instance: its forward is ``F.linear(x, weight, bias)`` of each row alone, so the
+    reduced forward may call it on fewer rows (``proj``) or apply its weight's slices itself (``qkv``)."""
+    return (
+        type(module) is nn.Linear
+        and not module._forward_hooks
+        and not module._forward_pre_hooks
+        and "forward" not in vars(module)
+    )
 
 
 def _kernel_unavailable() -> str | None:
@@ -279,25 +297,37 @@ class _Override:
             owner.stats.fallbacks[reason] += 1
             return self.original(*args, **kwargs)
         (owner.stats.fused if kind == "global" else owner.stats.frame_fused)[key] += 1
-        return self._fused(bound["x"], bound.get("pos"))
+        x, pos = bound["x"], bound.get("pos")
+        if kind == "global" and owner.reduced_projections:
+            reduced = self._reduced_call(owner, x)
+            if reduced is not None:
+                out = self._reduced(x, pos, *reduced)
+                owner.stats.reduced[key] += 1
+                return out
+        return self._fused(x, pos)
+
+    def _norm_args(self, which: str) -> tuple:
+        norm = getattr(self.module, f"{which}_norm")
+        if not (self.spec.q_norm if which == "q" else self.spec.k_norm):
+            return None, None, None
+        return norm.weight, norm.bias, norm.eps
+
+    def _rope_args(self, pos: torch.Tensor | None) -> tuple:
+        rope = self.module.rope
+        if rope is None or pos is None:
+            return None, None
+        return pos, float(rope.base_frequency)
 
     def _fused(self, x: torch.Tensor, pos: torch.Tensor | None) -> torch.Tensor:
         m, spec = self.module, self.spec
         B, N, C = x.shape
         H = m.num_heads
         qkv = m.qkv(x).reshape(B, N, 3, H, C // H)
-        qn, kn = m.q_norm, m.k_norm
-        rope = m.rope if pos is not None else None
         q, k = ops.qk_prologue(
             qkv,
-            qn.weight if spec.q_norm else None,
-            qn.bias if spec.q_norm else None,
-            qn.eps if spec.q_norm else None,
-            kn.weight if spec.k_norm else None,
-            kn.bias if spec.k_norm else None,
-            kn.eps if spec.k_norm else None,
-            pos if rope is not None else None,
-            float(rope.base_frequency) if rope is not None else None,
+            *self._norm_args("q"),
+            *self._norm_args("k"),
+            *self._rope_args(pos),
             autocast_dtype(x.device.type, qkv.dtype),
             "triton",
         )
@@ -312,6 +342,55 @@ class _Override:
         out = out.transpose(1, 2).reshape(B, N, C)
         return m.proj_drop(m.proj(out))
 
+    # -- a reduced global layer: only what the reduction reads
+    def _reduced_call(self, owner: FusedPrologue, x: torch.Tensor) -> tuple | None:
+        """``(ctx, r_q, r_kv)`` when this call can run :meth:`_reduced`, else ``None`` (today's fused forward)."""
+        find = getattr(owner.handle, "reduced_call", None)
+        m = self.module
+        if find is None or not (_plain_linear(m.qkv) and _plain_linear(m.proj)):
+            return None
+        if m.proj.in_features != x.shape[-1]:
+            return None
+        return find(m, x.shape[1])
+
+    def _reduced(self, x: torch.Tensor, pos: torch.Tensor | None, ctx, r_q: int, r_kv: int) -> torch.Tensor:
+        """The module's forward for a global layer that runs reduced, computing only what the reduction reads
+        (the same function as :meth:`_fused` up to the rounding of the GEMMs' other shapes):
+
+        - with ``r_kv > 1``, K and V are projected for the kept frames' tokens only (``x[:, kept frames]``
+          times the K/V rows of the qkv weight), and only they get the k LayerNorm and RoPE (at their own
+          positions): a pruned frame's K/V never reach an output (docs/spec.md, section 3b), so they are not
+          computed; attention then runs over those compact K/V with ``r_kv = 1``, which is the frame-stride
+          attention's key set in its order;
+        - ``proj`` (a Linear: each row on its own) runs on the ``M`` merged rows before they are copied back to
+          their tokens: ``proj(unmerge(y)) == unmerge(proj(y))``, and ``M`` is about ``N / r_q``.
+        """
+        m = self.module
+        B, N, C = x.shape
+        H = m.num_heads
+        D = C // H
+        S, P = ctx.num_frames, ctx.tokens_per_frame
+        if r_kv == 1:
+            qkv = m.qkv(x).reshape(B, N, 3, H, D)
+            out_dtype = autocast_dtype(x.device.type, qkv.dtype)
+            q, k = ops.qk_prologue(
+                qkv, *self._norm_args("q"), *self._norm_args("k"), *self._rope_args(pos), out_dtype, "triton"
+            )
+            v = qkv[:, :, 2].transpose(1, 2)
+        else:
+            w, b = m.qkv.weight, m.qkv.bias
+            q_lin = F.linear(x, w[:C], None if b is None else b[:C]).view(B, N, H, D)
+            x_kept = x.unflatten(1, (S, P))[:, ::r_kv].flatten(1, 2)
+            kv = F.linear(x_kept, w[C:], None if b is None else b[C:]).unflatten(-1, (2, H, D))
+            out_dtype = autocast_dtype(x.device.type, q_lin.dtype)
+            pos_q, base = self._rope_args(pos)
+            pos_k = None if pos_q is None else pos_q.unflatten(1, (S, P))[:, ::r_kv].flatten(1, 2)
+            q = ops.norm_rope(q_lin, *self._norm_args("q"), pos_q, base, out_dtype, "triton")
+            k = ops.norm_rope(kv[:, :, 0], *self._norm_args("k"), pos_k, base, out_dtype, "triton")
+            v = kv[:, :, 1].transpose(1, 2)
+        out = ctx.handle.compute_projected(ctx, q, k, v, m.proj, r_q=r_q, r_kv=r_kv)
+        return m.proj_drop(out)
+
 
 # ----------------------------------------------------------------------------- the handle's part
 class FusedPrologue:
@@ -325,12 +404,22 @@ class FusedPrologue:
         ``"global <layer>"`` / ``"frame <block>"`` -> each module whose forward is fused.
     not_fused : dict[str, str]
         The same keys -> why a module keeps its own forward (checked once, when installed).
+    reduced_projections : bool
+        ``True`` (the default): a fused global layer that runs reduced (``r_q > 1`` or ``r_kv > 1``, through the
+        handle's own attention) projects K and V for the kept frames only and applies ``proj`` to the merged
+        rows before they are copied back to their tokens (``stats.reduced`` counts those calls); the output is
+        the same up to the GEMMs' rounding. ``False`` runs every layer's full qkv and proj (for comparisons).
     """
 
     def __init__(
         self, handle, *, frame_attention: bool = False, stats: PrologueStats | None = None, cpu: bool = True
     ) -> None:
         self.stats = PrologueStats() if stats is None else stats
+        self.handle = handle
+        # Reduced global layers run reduced inside the module (see the class docstring). Not an option of
+        # accelerate(): it computes the same function up to the GEMMs' rounding, only less of it, so there is
+        # nothing to choose; this switch exists to time and test the two paths against each other.
+        self.reduced_projections = True
         # CPU tensors run the kernel in Triton's interpreter: for tests, and only when asked for explicitly (a
         # model's default would make every CPU forward of an accelerated model slow under TRITON_INTERPRET=1).
         self.cpu_ok = cpu and interpreting()
