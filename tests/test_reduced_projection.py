@@ -173,6 +173,11 @@ def _inputs(B: int, C: int, num_special: int, *, pos_batch: int | None = None, s
     images = torch.zeros(B, S, 3, HW[0] * 14, HW[1] * 14, device=DEV)  # only its shape is read
     x = torch.randn(B, S * P, C, generator=gen).to(DEV)
     pos = rope_positions(B if pos_batch is None else pos_batch, S, HW, num_special, device=DEV)
+    # DA3's grid positions repeat in every frame; shifted by frame (and batch element) here, so that a kept frame's
+    # keys rotated at another frame's positions would show
+    by_frame = torch.arange(S, device=DEV).repeat_interleave(P)
+    by_batch = 7 * torch.arange(pos.shape[0], device=DEV)
+    pos = pos + (by_frame[None, :] + by_batch[:, None])[..., None]
     return images, x, pos
 
 
@@ -391,8 +396,8 @@ def test_norm_rope_op_is_one_slot_of_the_qk_prologue(norm, rope):
     pos = torch.randint(0, 7, (1, N, 2), generator=gen).to(DEV) if rope else None
     base = 100.0 if rope else None
     packed = torch.stack([x, x, x], dim=2)
-    want = reference.qk_prologue(packed, q_weight=w, q_bias=b, q_eps=eps, pos=None if pos is None else pos.expand(B, N, 2),
-                                 rope_base=base)[0]  # fmt: skip
+    pos_b = None if pos is None else pos.expand(B, N, 2)
+    want = reference.qk_prologue(packed, q_weight=w, q_bias=b, q_eps=eps, pos=pos_b, rope_base=base)[0]
     for backend in ("torch", "triton"):
         got = ops.norm_rope(x, w, b, eps, pos, base, torch.float32, backend)
         assert got.shape == (B, H, N, D) and got.is_contiguous()
@@ -443,4 +448,6 @@ def test_accelerated_da3_small_reduced_equals_full(da3_small, r_q, r_kv, reuse):
     for mode in ("full", "unfused"):
         for name in ("asym_calls", "skipped_calls", "fallbacks", "plans_built", "plans_reused"):
             assert getattr(stats["reduced"], name) == getattr(stats[mode], name), (mode, name)
-    assert stats["reduced"].plans_built == (0 if r_q == 1 else 4 // reuse)
+    # counted where layers share plans (reuse_plan > 1): one plan per pair of layers
+    plans = (stats["reduced"].plans_built, stats["reduced"].plans_reused)
+    assert plans == ((2, 2) if reuse > 1 and r_q > 1 else (0, 0))
