@@ -20,9 +20,12 @@ builds them (global layers: patches at (1, 1), the camera token at (0, 0); local
    four other tile configs.
 3. module timing: one DA3 ``Attention`` built with DA3-Giant's global-layer arguments (random weights,
    ``qk_norm=True``, DA3's RotaryPositionEmbedding2D), in a minimal DA3-shaped tree so that
-   ``sk.accelerate`` hooks it, fed fp32 x (norm1's output under autocast) under bf16 autocast at S frames:
-   accelerated with DA3's own prologue, and accelerated with the fused prologue; module time, the handle's
-   call counts, and the relative difference of the two outputs.
+   ``sk.accelerate`` hooks it, fed fp32 x (norm1's output under autocast) under bf16 autocast at S frames, as a
+   high-sensitivity layer (``--low``: a low-sensitivity one, 3 x r_kv): accelerated with DA3's own prologue,
+   with the fused prologue projecting everything (``reduced_projections = False``), and with the fused
+   prologue's reduced layer (K/V projected for the kept frames only, ``proj`` on the merged rows: the default);
+   module time, the handle's call counts (fused / reduced), the relative differences of the outputs and the
+   time saved; then the projection GEMMs alone, full and reduced.
 
 Exits non-zero when a parity check fails.
 """
@@ -39,6 +42,7 @@ if "--smoke" in sys.argv:  # Triton reads this when a kernel module is imported
     os.environ.setdefault("TRITON_INTERPRET", "1")
 
 import torch  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
 from torch import nn  # noqa: E402
 
 import spark3r_kernels as sk  # noqa: E402
@@ -172,31 +176,82 @@ def module_section(args, device, S: int, hw, C: int, H: int) -> None:
     images = torch.empty(1, S, 3, hw[0] * 14, hw[1] * 14, device="meta")  # only its shape is read
     pos = positions(1, S, hw, 1, nodiff=True, device=device)
     x = torch.randn(1, N, C, device=device)  # norm1's output: fp32 under autocast
-    preset = sk.Preset(1, high=())
+    # One layer of the preset: high-sensitivity (the base r_kv) unless --low (3 x r_kv)
+    preset = sk.Preset(1, high=() if args.low else (0,))
     r_q, r_kv, _ = resolve_factors(S, args.r_q, args.r_kv, preset=preset, layer=0)
+    reduced_layer = r_q > 1 or r_kv > 1
+    autocast = dict(device_type=device.type, dtype=torch.bfloat16, enabled=device.type == "cuda")
     outs, times = {}, {}
     # Where accelerate() fuses by default, the first run switches it off.
     off = {"fused_prologue": False} if "fused_prologue" in AccelerationSettings.__dataclass_fields__ else {}
-    for fused in (False, True):
+    modes = (("DA3 prologue", None), ("fused prologue, full projections", False))
+    modes += (("fused prologue, reduced projections", True),)
+    for label, reduced in modes:
         with sk.accelerate(tree, preset=preset, adapter="da3", r_q=args.r_q, r_kv=args.r_kv, **off) as handle:
-            fp = prologue.install(handle, True) if fused else None
+            fp = None if reduced is None else prologue.install(handle, True)
+            if fp is not None:
+                fp.reduced_projections = reduced
 
             def run():
-                with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+                with torch.no_grad(), torch.autocast(**autocast):
                     return tree.backbone(images, x, pos)
 
-            label = f"module: accelerated, {'fused prologue' if fused else 'DA3 prologue'} (r_q={r_q}, r_kv={r_kv})"
-            times[fused] = timed(label, run, device, args.module_reps)
-            outs[fused] = run()  # bf16 under autocast: 3 GB at 1,000 frames, not 6
+            times[label] = timed(f"module: {label} (r_q={r_q}, r_kv={r_kv})", run, device, args.module_reps)
+            outs[label] = run()  # bf16 under autocast: 3 GB at 1,000 frames, not 6
             calls = handle.stats.total_asym
-            extra = f", fused {fp.stats.total_fused}, fallbacks {dict(fp.stats.fallbacks)}" if fp else ""
+            extra = ""
+            if fp is not None:
+                st = fp.stats
+                extra = f", fused {st.total_fused}, reduced {sum(st.reduced.values())}, fallbacks {dict(st.fallbacks)}"
+                if st.total_fused != calls or st.fallbacks:
+                    FAILED.append(f"module ({label}): not every call fused")
+                if sum(st.reduced.values()) != (calls if reduced and reduced_layer else 0):
+                    FAILED.append(f"module ({label}): reduced calls")
             print(f"        asym calls {calls}{extra}")
-            if fused and (fp.stats.total_fused != calls or fp.stats.fallbacks):
-                FAILED.append("module: not every call fused")
-    rel = ((outs[True].float() - outs[False].float()).norm() / outs[False].float().norm()).item()
-    print(f"module  output rel. difference fused vs DA3 prologue: {rel:.3e}; time {times[False] / times[True]:.2f}x")
-    if not rel < 5e-2:
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+    base, full, red = (label for label, _ in modes)
+    diff = {
+        pair: ((outs[pair[0]].float() - outs[pair[1]].float()).norm() / outs[pair[1]].float().norm()).item()
+        for pair in ((full, base), (red, full), (red, base))
+    }
+    outs.clear()
+    print(f"module  output rel. difference fused vs DA3 prologue: {diff[full, base]:.3e}; "
+          f"time {times[base] / times[full]:.2f}x")  # fmt: skip
+    print(
+        f"module  output rel. difference reduced vs full projections: {diff[red, full]:.3e}; vs DA3 prologue "
+        f"{diff[red, base]:.3e}; time {times[full]:.1f} -> {times[red]:.1f} ms "
+        f"({times[full] - times[red]:+.1f} ms saved)"
+    )
+    if not diff[full, base] < 5e-2 or not diff[red, base] < 5e-2:
         FAILED.append("module output")
+    if not diff[red, full] < 2e-2:  # the same function: bf16 GEMMs of other shapes round differently
+        FAILED.append("module output: reduced vs full projections")
+    projection_gemms(args, device, attn, x, S, P, r_kv, r_q, autocast)
+
+
+def projection_gemms(args, device, attn: nn.Module, x: torch.Tensor, S: int, P: int, r_kv: int, r_q: int, autocast):
+    """The projections alone (bf16 autocast): the full qkv and proj GEMMs, and the reduced ones (q for every token,
+    K/V for the kept frames, proj for N / r_q rows, the merged row count the plan aims at)."""
+    C = x.shape[-1]
+    w, b = attn.qkv.weight, attn.qkv.bias
+    kept = -(-S // r_kv) * P
+    rows = -(-x.shape[1] // r_q)
+    y_full = torch.randn(1, x.shape[1], C, device=device, dtype=torch.bfloat16 if device.type == "cuda" else x.dtype)
+    y_rows = y_full[:, :rows]
+
+    def full():
+        with torch.no_grad(), torch.autocast(**autocast):
+            return attn.qkv(x), attn.proj(y_full)
+
+    def reduced():
+        with torch.no_grad(), torch.autocast(**autocast):
+            x_kept = x.unflatten(1, (S, P))[:, ::r_kv].flatten(1, 2)  # the copy the reduced forward makes
+            return F.linear(x, w[:C], b[:C]), F.linear(x_kept, w[C:], b[C:]), attn.proj(y_rows)
+
+    t_full = timed("GEMMs: full qkv + proj (N rows)", full, device, args.reps)
+    t_red = timed(f"GEMMs: q (N rows) + k/v ({kept} rows, copy incl.) + proj ({rows} rows)", reduced, device, args.reps)
+    print(f"gemms   projections {t_full:.1f} -> {t_red:.1f} ms ({t_full - t_red:+.1f} ms saved)")
 
 
 def full_shape_section(args, device, S: int, hw, H: int, D: int, gen, big_chunk: int) -> None:
@@ -264,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--module-reps", type=int, default=3, help="timed calls per module measurement (median)")
     ap.add_argument("--r-q", type=int, default=None, help="query factor (default: the length rule)")
     ap.add_argument("--r-kv", type=int, default=None, help="key/value factor (default: the length rule)")
+    ap.add_argument("--low", action="store_true", help="time a low-sensitivity layer (3 x r_kv) in the module timing")
     ap.add_argument("--no-module", action="store_true", help="skip the module timing")
     ap.add_argument("--no-sweep", action="store_true", help="time the kernel's default tiles only")
     args = ap.parse_args(argv)
@@ -272,6 +328,9 @@ def main(argv: list[str] | None = None) -> int:
         device = torch.device("cpu")
         S, hw, H, D = 3, (2, 3), 2, 64
         args.reps = args.module_reps = 1
+        # a reduced layer even at 3 frames (the length rule gives factors of 1 there)
+        args.r_q = 2 if args.r_q is None else args.r_q
+        args.r_kv = 2 if args.r_kv is None else args.r_kv
         big_chunk = 1 << 30
     else:
         if not torch.cuda.is_available():

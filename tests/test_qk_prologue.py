@@ -648,21 +648,23 @@ with torch.no_grad():
         fp = pro.install(handle, True)
         explained = torch._dynamo.explain(model)(images)
 breaks = [(b.reason.splitlines()[0], [f.filename for f in b.user_stack]) for b in explained.break_reasons]
-print(json.dumps({"fused": fp.stats.total_fused, "asym": handle.stats.total_asym, "breaks": breaks}))
+counts = {"fused": fp.stats.total_fused, "asym": handle.stats.total_asym, "reduced": sum(fp.stats.reduced.values())}
+print(json.dumps({**counts, "breaks": breaks}))
 """
 
 
 @needs_da3
 def test_accelerated_da3_fused_adds_no_graph_break():
-    """With the global layers fused, the accelerated model's graph breaks are DA3's own, fewer of them (the fused
-    layers no longer run RoPE's ``int(positions.max())``), and none in spark3r_kernels. In a fresh process: the
-    dynamo state of this one depends on which tests ran before."""
+    """With the global layers fused (and run reduced: K/V of the kept frames, proj on the merged rows), the
+    accelerated model's graph breaks are DA3's own, fewer of them (the fused layers no longer run RoPE's
+    ``int(positions.max())``), and none in spark3r_kernels. In a fresh process: the dynamo state of this one
+    depends on which tests ran before."""
     env = dict(os.environ, TRITON_INTERPRET="1")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests"), env.get("PYTHONPATH", "")])
     res = subprocess.run([sys.executable, "-c", _GRAPH_BREAKS_SCRIPT], capture_output=True, text=True, env=env)
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
-    assert out["fused"] == 4 and out["asym"] == 4
+    assert out["fused"] == 4 and out["asym"] == 4 and out["reduced"] == 4  # every global layer runs reduced
     assert not any("spark3r_kernels" in f for _, stack in out["breaks"] for f in stack), out["breaks"]
     # DA3-Small's 8 RoPE layers break at int(positions.max()) unfused; the 4 fused global layers do not.
     item = Counter(r for r, _ in out["breaks"])["Unsupported Tensor.item() call with capture_scalar_outputs=False"]

@@ -13,7 +13,7 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import build_da3_small, gradient_frames
+from helpers import build_da3_small, gradient_frames, rel_error
 from torch import Tensor, nn
 
 import spark3r_kernels as sk
@@ -181,16 +181,17 @@ def _inputs(B: int, C: int, num_special: int, *, pos_batch: int | None = None, s
     return images, x, pos
 
 
-def _run(tree, family, images, x, pos, mode, *, r_q, r_kv, preset=None, **kw):
+def _run(tree, family, images, x, pos, mode, *, r_q, r_kv, preset=None, autocast=False, **kw):
     """One accelerated forward: ``mode`` "unfused" (the module's own forward), "full" (the fused forward projecting
-    everything) or "reduced"; returns the output and the handle's stats."""
+    everything) or "reduced"; ``autocast``: under CUDA bf16 autocast. Returns the output and the handle's stats."""
     preset = sk.Preset(1, high=(0,)) if preset is None else preset  # a high-sensitivity layer: r_kv as given
     fused = {"unfused": False, "full": True, "reduced": True}[mode]
     with torch.no_grad(), sk.accelerate(tree, preset=preset, adapter=family, r_q=r_q, r_kv=r_kv, fused_prologue=fused,
                                         **kw) as handle:  # fmt: skip
         if handle.prologue is not None:
             handle.prologue.reduced_projections = mode == "reduced"
-        out = tree(images, x, pos)
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=autocast):
+            out = tree(images, x, pos)
     return out, handle.stats
 
 
@@ -226,6 +227,41 @@ def test_reduced_module_equals_full_and_unfused(family, B, special, r_q, r_kv):
     assert dict(stats["full"].prologue.fused) == {0: 1} and not stats["full"].prologue.reduced
     assert dict(stats["reduced"].prologue.fused) == {0: 1} and not stats["reduced"].prologue.fallbacks
     assert dict(stats["reduced"].prologue.reduced) == ({} if r_q == r_kv == 1 else {0: 1})
+
+
+@needs_da3
+@pytest.mark.parametrize("family", ["da3", "vggt"])
+def test_reduced_module_on_the_fused_backend(family):
+    """backend="triton" (the interpreter on CPU): the Triton merge, attention over the compact K/V and unmerge of
+    the projected rows (B, M, C)."""
+    C, B, special, r_q, r_kv = 64, 2, 5, 2, 3
+    attn = _attention(family, C, seed=11)
+    images, x, pos = _inputs(B, C, special)
+    kw = dict(r_q=r_q, r_kv=r_kv, backend="triton")
+    got, st = _run(_tree(family, attn, special), family, images, x, pos, "reduced", **kw)
+    want, _ = _run(_tree(family, attn, special), family, images, x, pos, "full", **kw)
+    ref, _ = _run(_tree(family, attn, special), family, images, x, pos, "unfused", r_q=r_q, r_kv=r_kv)
+    assert dict(st.prologue.reduced) == {0: 1} and dict(st.asym_calls) == {0: 1}
+    torch.testing.assert_close(got, want, **TOL)
+    torch.testing.assert_close(got, ref, **TOL)
+
+
+@needs_da3
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("family", ["da3", "vggt"])
+@pytest.mark.parametrize("r_q, r_kv", [(1, 3), (2, 1), (4, 2)])
+def test_reduced_module_under_cuda_autocast(family, r_q, r_kv):
+    """bf16 autocast on the GPU (the compiled kernels, the fused backends): the reduced layer equals the full fused
+    one and the model's own module to bf16 rounding."""
+    C, B, special = 128, 2, 5  # D = 64
+    attn = _attention(family, C, seed=12)
+    images, x, pos = _inputs(B, C, special)
+    kw = dict(r_q=r_q, r_kv=r_kv, autocast=True)
+    got, st = _run(_tree(family, attn, special), family, images, x, pos, "reduced", **kw)
+    want, _ = _run(_tree(family, attn, special), family, images, x, pos, "full", **kw)
+    ref, _ = _run(_tree(family, attn, special), family, images, x, pos, "unfused", **kw)
+    assert dict(st.prologue.reduced) == {0: 1} and got.dtype == torch.bfloat16
+    assert rel_error(got, want) < 1e-2 and rel_error(got, ref) < 2e-2, (rel_error(got, want), rel_error(got, ref))
 
 
 def _linear_rows(monkeypatch) -> list[tuple[int, int, int]]:
