@@ -11,6 +11,10 @@ How one call flows::
                       no context (frame attention, heads, ...) -> the original SDPA, untouched
       global attn module post-hook -> pops its context (also when the forward raises)
 
+A module whose forward the fused q/k prologue runs (:mod:`.prologue`) asks :meth:`AccelerationHandle.reduced_call`
+instead, and on a reduced layer hands :meth:`AccelerationHandle.compute_projected` the K/V of the kept frames
+only and its ``proj`` (which then runs on the merged rows); same factors, same plans, same stats.
+
 Training: grad-requiring calls run the same asymmetric path as inference (the fused kernels forward and
 backward wherever they run the inputs, else the reference), so ``model.train()`` computes the function that
 ``model.eval()`` does; only SDPA's extras (dropout, masks, ...) go to the original, counted in the stats.

@@ -9,6 +9,18 @@ attention's dtype), ``scaled_dot_product_attention`` looked up at call time (so 
 takes global layers to ``asym_sdpa``, and frame attention goes to torch's own SDPA), then the module's own
 ``proj`` and ``proj_drop``.
 
+A global layer that runs reduced (``r_q > 1`` or ``r_kv > 1`` for this input, as the handle resolves them) does
+only the work the reduction reads: q is projected for every token, but K and V only for the kept frames' tokens
+(``spark3r::norm_rope`` normalises and rotates each at its own tokens' positions), the attention runs over those
+compact K/V (the frame-stride attention's key set, in its order), and ``proj`` runs on the merged rows before
+they are copied back to their tokens (a Linear maps each row alone, so it commutes with the copy). At DA3-Giant's
+1,000 frames (``r_kv = 25``, ``r_q = 4``) that skips about 96% of the K/V GEMM and 3/4 of the ``proj`` GEMM.
+This is part of the fused forward, not an option: the output is the same up to the rounding of GEMMs of other
+shapes (``FusedPrologue.reduced_projections = False`` runs the full projections, for comparisons). It needs a
+plain ``nn.Linear`` ``qkv`` and ``proj`` (no subclass, no hooks: they would see other rows) and a handle that
+computes the attention itself (an overridden :meth:`AccelerationHandle.compute`, e.g. frame-parallel, sees the
+full K/V as before).
+
 The same math, to fp32 rounding: a module is fused only when its class's ``forward`` and its RoPE's methods are
 the ones mirrored here (checked on their syntax trees, so formatting and comments do not matter; see
 :data:`MIRRORED_FORWARDS`), its norms are ``nn.LayerNorm`` over the head dim or ``nn.Identity``, and a call is
