@@ -351,6 +351,10 @@ def test_calls_that_keep_the_full_forward():
     assert dict(st.prologue.reduced) == {0: 1}
     torch.testing.assert_close(got, want, **TOL)
 
+    # no batch elements: the full fused forward (SDPA's behaviour on empty inputs, as the dispatch gives it)
+    empty, st = _run(_tree(family, attn, special), family, images[:0], x[:0], pos[:0], "reduced", r_q=2, r_kv=2)
+    assert empty.shape == (0, *x.shape[1:]) and dict(st.prologue.fused) == {0: 1} and not st.prologue.reduced
+
     # DA3 without positions: no RoPE, fused and reduced
     with torch.no_grad():
         tree = _tree(family, attn, special)

@@ -361,7 +361,7 @@ class _Override:
         m = self.module
         if find is None or not (_plain_linear(m.qkv) and _plain_linear(m.proj)):
             return None
-        if m.proj.in_features != x.shape[-1]:
+        if m.proj.in_features != x.shape[-1] or x.numel() == 0:  # no tokens: SDPA's own behaviour, as dispatched
             return None
         return find(m, x.shape[1])
 
