@@ -38,6 +38,42 @@ def run(script: str, *args: str) -> object:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+_EACH = r"""
+import contextlib, io, json, sys, traceback
+code = compile(sys.argv[1], "<aot script>", "exec")
+results = []
+for args in json.loads(sys.argv[2]):
+    sys.argv, out = ["-c", *args], io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            exec(code, {"__name__": "__main__"})
+        results.append({"out": out.getvalue()})
+    except Exception:
+        results.append({"error": traceback.format_exc()})
+print(json.dumps(results))
+"""
+
+
+def run_each(script: str, arg_lists: list[list[str]]) -> list:
+    """:func:`run` of ``script`` once per argument list, all in one subprocess: the interpreter start, the imports
+    and Triton's compiler set-up are paid once. Entry i is the JSON of run i's last output line; a run that raised
+    gives an exception (``AssertionError`` with its traceback, or ``pytest.skip`` where this Triton lacks an API),
+    raised by :func:`unpack` in the test that reads it, so that one failing case leaves the others' results."""
+    return run(_EACH, script, json.dumps(arg_lists))
+
+
+def unpack(entry: dict) -> object:
+    """One entry of :func:`run_each`: its JSON, or the failure of that run (see there)."""
+    import pytest
+
+    if "error" in entry:
+        last = entry["error"].strip().splitlines()[-1]
+        if last.startswith(_UNSUPPORTED):
+            pytest.skip(f"this Triton cannot compile, disassemble or bind ahead of time: {entry['error'][-300:]}")
+        raise AssertionError(entry["error"][-3000:])
+    return json.loads(entry["out"].strip().splitlines()[-1])
+
+
 def compile_sm90(fn, signature: dict, constexprs: dict, aligned, **options):
     """``fn`` compiled for sm_90; the arguments named in ``aligned`` are declared 16-divisible (as the
     launcher's aligned tensors and strides are specialized)."""

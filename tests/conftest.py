@@ -1,7 +1,13 @@
-"""Test set-up: on a machine without CUDA, Triton kernels run under its interpreter.
+"""Test set-up: on a machine without CUDA, Triton kernels run under its interpreter, one CPU thread per process.
 
 ``@triton.jit`` reads TRITON_INTERPRET when a kernel is decorated, i.e. when the kernel module is
 first imported, so it is set here, before any test imports spark3r_kernels.
+
+The tests' tensors are tiny: an op gains nothing from a second thread, while an OpenMP pool with more
+threads than free cores spin-waits at every op (a DA3-Small forward ran several times slower with two
+threads than with one on a 2-core machine with one other busy process). So each process runs torch on one
+thread, and the suite's parallelism comes from pytest-xdist's worker processes instead. OMP_NUM_THREADS also
+reaches the subprocesses the tests start; a value set by the caller is kept.
 """
 
 import os
@@ -11,8 +17,59 @@ import torch
 
 if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
+    if "OMP_NUM_THREADS" not in os.environ:
+        os.environ["OMP_NUM_THREADS"] = "1"
+        torch.set_num_threads(1)
 
 import pytest  # noqa: E402
+
+
+def _patch_each_launch_once() -> None:
+    """Under the interpreter, a launch patches ``triton.language`` (every builtin wrapped to run on NumPy) and
+    restores it when the grid is done; but a ``@triton.jit`` helper called from the kernel patches it again on
+    every call, from every program instance. Those calls find the modules already patched, wrap nothing new
+    and leave nothing to restore (their scope is dropped), yet scan every module member each time: a fifth of
+    the interpreter's time in the matching tests. Here a helper call skips the patch when its modules are the
+    ones the running launch already patched; any other call (a launch, a helper from a module that sees
+    another ``triton.language`` module) patches as before. A Triton without these internals is left alone."""
+    try:
+        import threading
+
+        import triton.language as tl
+        from triton.runtime import interpreter
+    except ImportError:
+        return
+    patch_lang = getattr(interpreter, "_patch_lang", None)
+    executor, scope = getattr(interpreter, "GridExecutor", None), getattr(interpreter, "_LangPatchScope", None)
+    if None in (patch_lang, executor, scope) or getattr(patch_lang, "_once_per_launch", False):
+        return
+    grid_call = executor.__call__
+    langs_of = (tl, tl.core)
+    state = threading.local()  # per thread: the modules the launch in progress has patched
+
+    def _patch_lang(fn):
+        langs = {id(v) for v in fn.__globals__.values() if any(v is m for m in langs_of)}
+        patched = getattr(state, "patched", None)
+        if patched is not None:  # inside a launch; its own call comes first and finds the set empty
+            if patched and langs <= patched:
+                return scope()  # nothing to patch, nothing to restore
+            patched.update(langs)
+        return patch_lang(fn)
+
+    def _grid_call(self, *args, **kwargs):
+        outer, state.patched = getattr(state, "patched", None), set()
+        try:
+            return grid_call(self, *args, **kwargs)
+        finally:
+            state.patched = outer
+
+    _patch_lang._once_per_launch = True
+    interpreter._patch_lang = _patch_lang
+    executor.__call__ = _grid_call
+
+
+if os.environ.get("TRITON_INTERPRET", "0") not in ("", "0"):
+    _patch_each_launch_once()
 
 
 @pytest.fixture(scope="session")

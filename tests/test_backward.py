@@ -9,6 +9,8 @@ a gradient fails the test, and their dK/dV rows must be exactly zero.
 
 from __future__ import annotations
 
+import functools
+
 import aot
 import pytest
 import torch
@@ -445,11 +447,21 @@ print(json.dumps(reports))
 """
 
 
-@pytest.mark.parametrize("D", [64, 128])
+_COMPILE_HEAD_DIMS = [64, 128]
+
+
+@functools.cache
+def _compile_reports() -> list:
+    """Both head dims compiled in one subprocess (one interpreter start and compiler set-up for both)."""
+    return aot.run_each(_COMPILE_SCRIPT, [[str(D)] for D in _COMPILE_HEAD_DIMS])
+
+
+@pytest.mark.xdist_group("aot_backward")  # one worker compiles both head dims, once
+@pytest.mark.parametrize("D", _COMPILE_HEAD_DIMS)
 def test_default_half_tiles_compile_for_sm90_on_tensor_cores_without_spills(D):
     """bf16, P = 1374 (VGGT): both sides of the backward kernel use wgmma and spill no registers (compiled ahead
     of time; no GPU needed)."""
-    reports = aot.run(_COMPILE_SCRIPT, str(D))
+    reports = aot.unpack(_compile_reports()[_COMPILE_HEAD_DIMS.index(D)])
     for kind, r in reports.items():
         assert r["ops"].get("HGMMA", 0) > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)
     if D <= 64:  # the dQ tile is chosen to fit 128 registers: two 8-warp programs per SM

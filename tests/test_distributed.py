@@ -844,8 +844,15 @@ def spawned():
     return get
 
 
+# One spawn serves every case of its world size: under pytest-xdist the cases of one world run in one worker
+# (--dist loadgroup), which otherwise spawns that world again for the cases it was handed.
 @pytest.mark.parametrize(
-    "world, case", [(w, c) for w, cs in CASES.items() for c in cs], ids=[c["name"] for cs in CASES.values() for c in cs]
+    "world, case",
+    [
+        pytest.param(w, c, id=c["name"], marks=pytest.mark.xdist_group(f"gloo_world{w}"))
+        for w, cs in CASES.items()
+        for c in cs
+    ],
 )
 def test_distributed_case(spawned, world, case):
     results = spawned(world)

@@ -8,6 +8,7 @@ Two kinds of checks (docs/spec.md, "Testing parity without flaky ties"):
 
 from __future__ import annotations
 
+import functools
 import json
 
 import aot
@@ -533,15 +534,23 @@ print(json.dumps({**report(k), "wait1": "wgmma.wait_group.sync.aligned 1" in k.a
 """
 
 
-@pytest.mark.parametrize(
-    "dtype, tma", [("bf16", True), ("bf16", False), ("fp32", False)], ids=["bf16_tma", "bf16_pointers", "fp32_pointers"]
-)
+_PACKED_CASES = [("bf16", True), ("bf16", False), ("fp32", False)]
+
+
+@functools.cache
+def _packed_reports() -> list:
+    """The three cases compiled in one subprocess (one interpreter start and compiler set-up for all)."""
+    return aot.run_each(_COMPILE_PACKED, [[json.dumps(case)] for case in _PACKED_CASES])
+
+
+@pytest.mark.xdist_group("aot_match_packed")  # one worker compiles the three cases, once
+@pytest.mark.parametrize("dtype, tma", _PACKED_CASES, ids=["bf16_tma", "bf16_pointers", "fp32_pointers"])
 def test_match_kernel_compiles_for_sm90(dtype, tma):
     """The compiled Hopper path (never run by the interpreter), from the SASS and ptxas' report: no spills; HGMMA
     for 16-bit metrics with one MMA group left in flight across iterations; TMA loads (UTMALDG) for the packed
     destinations, pipelined cp.async (LDGSTS) for the sources gathered by index. float32 (FMA dots) loads by
     pointer: its TMA variant spills, which is why the launcher never picks it."""
-    rep = aot.run(_COMPILE_PACKED, json.dumps([dtype, tma]))
+    rep = aot.unpack(_packed_reports()[_PACKED_CASES.index((dtype, tma))])
     ops = rep["ops"]
     assert rep["stack"] == 0 and rep["local"] == 0, rep
     assert (ops.get("HGMMA", 0) > 0) == (dtype == "bf16"), rep

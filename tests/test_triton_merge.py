@@ -197,12 +197,11 @@ print(json.dumps({**report(k), "ptx": k.asm["ptx"]}))
 """
 
 
-def _compile_sm90(
-    mod: str, kernel: str, signature: dict, constexprs: dict, aligned: list, num_warps: int = 4, num_stages: int = 3
-) -> dict:
-    """ptxas' report (registers, stack bytes: spills) and the PTX of a kernel compiled for Hopper on this
-    GPU-less machine."""
-    return aot.run(_COMPILE_SM90, json.dumps([mod, kernel, signature, constexprs, aligned, num_warps, num_stages]))
+def _compile_sm90(specs: list[tuple[str, str, dict, dict, list]], num_warps: int = 4, num_stages: int = 3) -> list:
+    """ptxas' report (registers, stack bytes: spills) and the PTX of each kernel ``(module, name, signature,
+    constexprs, aligned)`` compiled for Hopper on this GPU-less machine, all in one subprocess."""
+    runs = [[json.dumps([*spec, num_warps, num_stages])] for spec in specs]
+    return [aot.unpack(entry) for entry in aot.run_each(_COMPILE_SM90, runs)]
 
 
 def test_merge_kernels_compile_for_sm90_with_vector_accesses():
@@ -214,10 +213,11 @@ def test_merge_kernels_compile_for_sm90_with_vector_accesses():
         os_r="i32", os_d="constexpr", BLOCK_R="constexpr", BLOCK_D="constexpr", EVEN_D="constexpr", MEAN="constexpr",
     )  # fmt: skip
     aligned = ["x_ptr", "out_ptr", "members_ptr", "offsets_ptr", "xs_b", "xs_h", "xs_n", "os_b", "os_h", "os_r", "D"]
+    mod, specs, cases = "spark3r_kernels.triton.merge_unmerge", [], []
     for mean in (True, False):  # merge, and unmerge's backward (the segment sum)
         const = dict(NUM_CHUNKS=1, xs_d=1, os_d=1, BLOCK_R=64, BLOCK_D=64, EVEN_D=True, MEAN=mean)
-        rep = _compile_sm90("spark3r_kernels.triton.merge_unmerge", "_merge_kernel", sig, const, aligned)
-        assert "ld.global.v4" in rep["ptx"] and "st.global.v4" in rep["ptx"] and rep["stack"] == 0, mean
+        specs.append((mod, "_merge_kernel", sig, const, aligned))
+        cases.append(("merge", mean))
     sig = dict(
         y_ptr="*bf16", out_ptr="*bf16", t2r_ptr="*i64", counts_ptr="*i64", N="i32", R="i32", D="i32",
         NUM_CHUNKS="constexpr", ys_b="i64", ys_h="i32", ys_r="i32", ys_d="constexpr", os_b="i64", os_h="i32",
@@ -227,5 +227,7 @@ def test_merge_kernels_compile_for_sm90_with_vector_accesses():
     aligned = ["y_ptr", "out_ptr", "t2r_ptr", "counts_ptr", "ys_b", "ys_h", "ys_r", "os_b", "os_h", "os_n", "D"]
     for divide in (False, True):  # unmerge, and merge's backward (the gather scaled by 1 / count)
         const = dict(NUM_CHUNKS=1, ys_d=1, os_d=1, BLOCK_T=128, BLOCK_D=64, EVEN_D=True, DIVIDE=divide)
-        rep = _compile_sm90("spark3r_kernels.triton.merge_unmerge", "_unmerge_kernel", sig, const, aligned)
-        assert "ld.global.v4" in rep["ptx"] and "st.global.v4" in rep["ptx"] and rep["stack"] == 0, divide
+        specs.append((mod, "_unmerge_kernel", sig, const, aligned))
+        cases.append(("unmerge", divide))
+    for case, rep in zip(cases, _compile_sm90(specs), strict=True):
+        assert "ld.global.v4" in rep["ptx"] and "st.global.v4" in rep["ptx"] and rep["stack"] == 0, case
