@@ -809,11 +809,28 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+# What this module and the ranks' cases import (the server skips one that is missing, e.g. triton).
+_PRELOAD = [
+    "pytest",
+    "torch.distributed",
+    "spark3r_kernels.distributed",
+    "spark3r_kernels.integrations.frame_parallel",
+    "spark3r_kernels.synthetic",
+    "spark3r_kernels.triton",
+]
+
+
 def _spawn(world: int) -> list[dict]:
     cases = CASES[world]
+    # forkserver, with torch and the package preloaded: the server imports them once per test process and forks
+    # every rank of every world from there, where "spawn" started each of the 2 + 3 + 4 ranks as a fresh
+    # interpreter that imported them again. The ranks stay separate processes that share nothing but imported
+    # code (no CUDA, no process group, no thread before the fork). This module itself is not preloadable (its
+    # folder is on sys.path only inside pytest): each rank still imports it, cheaply once its imports are there.
+    mp.set_forkserver_preload(_PRELOAD)
     with tempfile.TemporaryDirectory() as outdir:
         ctx = mp.start_processes(
-            _worker, args=(world, _free_port(), cases, outdir), nprocs=world, join=False, start_method="spawn"
+            _worker, args=(world, _free_port(), cases, outdir), nprocs=world, join=False, start_method="forkserver"
         )
         deadline = time.monotonic() + _DEADLINE_S
         try:
@@ -844,15 +861,11 @@ def spawned():
     return get
 
 
-# One spawn serves every case of its world size: under pytest-xdist the cases of one world run in one worker
-# (--dist loadgroup), which otherwise spawns that world again for the cases it was handed.
+# One spawn serves every case of its world size, and one forkserver every world: under pytest-xdist all cases run
+# in one worker (--dist loadgroup), where a worker handed some of them would start its own server and worlds.
 @pytest.mark.parametrize(
     "world, case",
-    [
-        pytest.param(w, c, id=c["name"], marks=pytest.mark.xdist_group(f"gloo_world{w}"))
-        for w, cs in CASES.items()
-        for c in cs
-    ],
+    [pytest.param(w, c, id=c["name"], marks=pytest.mark.xdist_group("gloo")) for w, cs in CASES.items() for c in cs],
 )
 def test_distributed_case(spawned, world, case):
     results = spawned(world)
