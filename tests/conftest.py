@@ -44,11 +44,10 @@ def _patch_each_launch_once() -> None:
     if None in (patch_lang, executor, scope) or getattr(patch_lang, "_once_per_launch", False):
         return
     grid_call = executor.__call__
-    langs_of = (tl, tl.core)
     state = threading.local()  # per thread: the modules the launch in progress has patched
 
     def _patch_lang(fn):
-        langs = {id(v) for v in fn.__globals__.values() if any(v is m for m in langs_of)}
+        langs = {id(v) for v in fn.__globals__.values() if v is tl or v is tl.core}  # as the interpreter finds them
         patched = getattr(state, "patched", None)
         if patched is not None:  # inside a launch; its own call comes first and finds the set empty
             if patched and langs <= patched:
