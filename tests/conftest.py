@@ -71,6 +71,31 @@ if os.environ.get("TRITON_INTERPRET", "0") not in ("", "0"):
     _patch_each_launch_once()
 
 
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist's own hook turns "auto" into a worker count
+def pytest_cmdline_main(config: pytest.Config) -> None:
+    """Where pytest-xdist is installed (the ``[test]`` extra), the suite runs on every core: ``-n auto --dist
+    loadgroup`` unless the command line says ``-n`` (``-n0``: one process, e.g. for a debugger; ``--pdb`` also
+    keeps one). Without pytest-xdist it runs in one process. Not an ``addopts`` entry, which would make
+    ``-n`` an unknown option wherever pytest-xdist is missing."""
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    if hasattr(config, "workerinput"):
+        # A worker parses the command line again, without what is set below; it takes part in loadgroup (sends
+        # each test's group) when the controller says so.
+        if config.workerinput.get("spark3r_dist") == "loadgroup":
+            config.option.loadgroup = True
+        return
+    if config.getoption("numprocesses", None) is None:
+        config.option.numprocesses = "auto"
+        if config.getoption("dist", "no") == "no":
+            config.option.dist = "loadgroup"
+
+
+@pytest.hookimpl(optionalhook=True)  # a pytest-xdist hook: absent without it
+def pytest_configure_node(node) -> None:
+    node.workerinput["spark3r_dist"] = node.config.getoption("dist")
+
+
 @pytest.fixture(scope="session")
 def device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
