@@ -73,10 +73,11 @@ if os.environ.get("TRITON_INTERPRET", "0") not in ("", "0"):
 
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist's own hook turns "auto" into a worker count
 def pytest_cmdline_main(config: pytest.Config) -> None:
-    """Where pytest-xdist is installed (the ``[test]`` extra), the suite runs on every core: ``-n auto --dist
-    loadgroup`` unless the command line says ``-n`` (``-n0``: one process, e.g. for a debugger; ``--pdb`` also
-    keeps one). Without pytest-xdist it runs in one process. Not an ``addopts`` entry, which would make
-    ``-n`` an unknown option wherever pytest-xdist is missing."""
+    """On a CPU machine with pytest-xdist installed (the ``[test]`` extra), the suite runs on every core:
+    ``-n auto --dist loadgroup`` unless the command line says ``-n`` (``-n0``: one process, e.g. for a debugger;
+    ``--pdb`` also keeps one). Without pytest-xdist it runs in one process. Not an ``addopts`` entry, which
+    would make ``-n`` an unknown option wherever pytest-xdist is missing. On a GPU machine the caller picks
+    ``-n`` (one worker per core would put every core's tests on the one GPU at once)."""
     if not config.pluginmanager.hasplugin("xdist"):
         return
     if hasattr(config, "workerinput"):
@@ -85,7 +86,7 @@ def pytest_cmdline_main(config: pytest.Config) -> None:
         if config.workerinput.get("spark3r_dist") == "loadgroup":
             config.option.loadgroup = True
         return
-    if config.getoption("numprocesses", None) is None:
+    if config.getoption("numprocesses", None) is None and not torch.cuda.is_available():
         config.option.numprocesses = "auto"
         if config.getoption("dist", "no") == "no":
             config.option.dist = "loadgroup"
