@@ -251,7 +251,7 @@ def test_background_reservation_hands_blocks_over_as_they_come(model, monkeypatc
     images = _video(10)
     with torch.no_grad():
         want = model(images)
-    pool = _SlowPool(1000)
+    pool = _SlowPool(10_000)
     need = pool.blocks_needed(model, 10, (WIDTH, HEIGHT))  # 3 layers x 40 blocks: ~2.4 s at 0.02 s a block
     with (
         torch.no_grad(),
