@@ -94,7 +94,7 @@ if [[ -d .whl ]] && compgen -G ".whl/*.whl" >/dev/null; then
 fi
 
 PYTEST=(python -m pytest -v -p no:cacheprovider --tb=short)
-python -c "import xdist" 2>/dev/null && PYTEST+=(-n "${PYTEST_WORKERS:-8}")   # 16 CPU cores compile the kernels
+python -c "import xdist" 2>/dev/null && PYTEST+=(-n "${PYTEST_WORKERS:-8}" --dist loadgroup)   # 16 CPU cores compile the kernels
 python -c "import pytest_timeout" 2>/dev/null && PYTEST+=(--timeout "${PYTEST_TEST_TIMEOUT:-180}")
 
 # ---------------------------------------------------------------- stages
