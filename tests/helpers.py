@@ -70,3 +70,17 @@ def poison_pruned(x: torch.Tensor, num_frames: int, r_kv: int) -> torch.Tensor:
         if f % r_kv:
             frames[:, :, f] = float("nan") if f % 2 else (-1) ** (f // 2) * float("inf")
     return y
+
+
+def import_da3_attention():
+    """Depth-Anything-3's ``attention`` and ``rope`` layer modules, or ``(None, None)`` where it is not installed
+    (its import warns about optional extras, which says nothing about the tests)."""
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            from depth_anything_3.model.dinov2.layers import attention, rope
+    except ImportError:
+        return None, None
+    return attention, rope

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import ATOL, assert_within_2x, build_da3_small, gradient_frames, poison_like
+from helpers import ATOL, assert_within_2x, build_da3_small, gradient_frames, import_da3_attention, poison_like
 from torch import nn
 
 import spark3r_kernels as sk
@@ -266,13 +266,7 @@ def test_kernel_compiles_for_sm90_vectorized_and_cold_start_free():
 
 
 # ----------------------------------------------------------------------------- the models' own modules
-try:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from depth_anything_3.model.dinov2.layers import attention as da3_attention
-        from depth_anything_3.model.dinov2.layers import rope as da3_rope
-except ImportError:
-    da3_attention = da3_rope = None
+da3_attention, da3_rope = import_da3_attention()
 needs_da3 = pytest.mark.skipif(da3_attention is None, reason="install depth-anything-3 with .ci/install_models.sh")
 
 

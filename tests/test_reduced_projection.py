@@ -13,7 +13,7 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import build_da3_small, gradient_frames, rel_error
+from helpers import build_da3_small, gradient_frames, import_da3_attention, rel_error
 from torch import Tensor, nn
 
 import spark3r_kernels as sk
@@ -24,13 +24,7 @@ from spark3r_kernels.integrations.dispatcher import make_settings
 from spark3r_kernels.synthetic import rope_positions
 
 pytest.importorskip("spark3r_kernels.triton.norm_rope")
-try:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from depth_anything_3.model.dinov2.layers import attention as da3_attention
-        from depth_anything_3.model.dinov2.layers import rope as da3_rope
-except ImportError:
-    da3_attention = da3_rope = None
+da3_attention, da3_rope = import_da3_attention()
 needs_da3 = pytest.mark.skipif(da3_attention is None, reason="install depth-anything-3 with .ci/install_models.sh")
 
 DEV = torch.device("cuda" if torch.cuda.is_available() else "cpu")
