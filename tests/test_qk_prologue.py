@@ -558,11 +558,8 @@ def da3_model():
     return build_da3_small().to(DEV)
 
 
-def _off() -> dict:
-    """Accelerate without the fused prologue, whether or not ``accelerate`` already switches it on itself."""
-    from spark3r_kernels.integrations import AccelerationSettings
-
-    return {"fused_prologue": False} if "fused_prologue" in AccelerationSettings.__dataclass_fields__ else {}
+# Accelerate without the fused prologue, whatever the adapter's default.
+OFF = {"fused_prologue": False}
 
 
 @needs_da3
@@ -571,9 +568,9 @@ def test_accelerated_da3_fused_equals_unfused(da3_model):
     preset = sk.Preset(4, high=(1, 2))
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_q=2, r_kv=2, **_off()) as handle:
+        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_q=2, r_kv=2, **OFF) as handle:
             want = {k: da3_model(images)[k].clone() for k in OUTPUT_KEYS}
-        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_q=2, r_kv=2, **_off()) as handle:
+        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_q=2, r_kv=2, **OFF) as handle:
             fp = pro.install(handle, "all")
             got = da3_model(images)
         assert handle.stats.total_asym == 4 and not handle.stats.fallbacks
