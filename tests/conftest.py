@@ -1,4 +1,5 @@
-"""Test set-up: on a machine without CUDA, Triton kernels run under its interpreter, one CPU thread per process.
+"""Test set-up: on a machine without CUDA, Triton kernels run under its interpreter, one CPU thread per process
+(on a GPU machine, each pytest-xdist worker gets its share of the cores).
 
 ``@triton.jit`` reads TRITON_INTERPRET when a kernel is decorated, i.e. when the kernel module is
 first imported, so it is set here, before any test imports spark3r_kernels.
@@ -20,6 +21,12 @@ if not torch.cuda.is_available():
     if "OMP_NUM_THREADS" not in os.environ:
         os.environ["OMP_NUM_THREADS"] = "1"
         torch.set_num_threads(1)
+elif "OMP_NUM_THREADS" not in os.environ and "PYTEST_XDIST_WORKER_COUNT" in os.environ:
+    # A GPU machine's workers share its cores: each takes its share, not all of them (a CPU-side model test
+    # with every worker's pool spin-waiting over all cores ran past its time limit).
+    _threads = max(1, (os.cpu_count() or 1) // max(1, int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
+    os.environ["OMP_NUM_THREADS"] = str(_threads)
+    torch.set_num_threads(_threads)
 
 import pytest  # noqa: E402
 

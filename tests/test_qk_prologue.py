@@ -472,6 +472,21 @@ def test_fused_forward_under_cuda_autocast():
     assert_within_2x(got, hi, lo, what="fused vs DA3 under CUDA autocast")
 
 
+def test_source_digest_is_the_same_on_every_python_version():
+    # The mirrored digests are pinned constants, so the tree they hash must not depend on the interpreter:
+    # Python 3.12 adds FunctionDef.type_params and 3.13's ast.dump leaves out empty fields. This string is what
+    # 3.11, 3.12 and 3.13 all give.
+    import ast
+
+    tree = ast.parse("def f(x, *, y=1):\n    return x[y] + f'{x!r}'\n")
+    assert pro._canonical_dump(tree) == (
+        "Module(body=[FunctionDef(name='f', args=arguments(args=[arg(arg='x')], kwonlyargs=[arg(arg='y')], "
+        "kw_defaults=[Constant(value=1)]), body=[Return(value=BinOp(left=Subscript(value=Name(id='x', "
+        "ctx=Load()), slice=Name(id='y', ctx=Load()), ctx=Load()), op=Add(), right=JoinedStr(values=["
+        "FormattedValue(value=Name(id='x', ctx=Load()), conversion=114)])))])])"
+    )
+
+
 @needs_da3
 def test_only_mirrored_modules_are_fused():
     class Edited(da3_attention.Attention):

@@ -65,15 +65,15 @@ __all__ = ["MIRRORED_FORWARDS", "FusedPrologue", "PrologueStats", "check_option"
 # runs the original, which fails as it would).
 MIRRORED_FORWARDS: dict[str, tuple[str, tuple[str, ...], bool]] = {
     # digest: (family, parameters after self, RoPE needs positions to apply)
-    "b1feb7b27bcfa167": ("da3", ("x", "pos", "attn_mask"), True),
-    "4198933238fccfa0": ("vggt", ("x", "pos"), False),
+    "da69e745957b04b5": ("da3", ("x", "pos", "attn_mask"), True),
+    "afb7cedd5a527fb3": ("vggt", ("x", "pos"), False),
 }
 # ``RotaryPositionEmbedding2D`` of DA3 and VGGT (identical syntax trees): the math of reference.rope2d.
 _MIRRORED_ROPE = {
-    "forward": "b4b7014438ceb983",
-    "_apply_1d_rope": "8b1a537fea2dffdd",
-    "_rotate_features": "f2144df4de378920",
-    "_compute_frequency_components": "83506676a2915af4",
+    "forward": "b908dc3699aada51",
+    "_apply_1d_rope": "821af2d1d024a9df",
+    "_rotate_features": "79a6323f8bb312cd",
+    "_compute_frequency_components": "98425490ac9f1d38",
 }
 _DIGESTS: dict[object, str | None] = {}
 
@@ -100,9 +100,25 @@ def source_digest(fn) -> str | None:
                 and isinstance(first.value.value, str)
             ):
                 node.body = body[1:] or [ast.Pass()]
-        digest = hashlib.sha256(ast.dump(tree).encode()).hexdigest()[:16]
+        digest = hashlib.sha256(_canonical_dump(tree).encode()).hexdigest()[:16]
     _DIGESTS[key] = digest
     return digest
+
+
+def _canonical_dump(node: object) -> str:
+    """``ast.dump`` without what differs between Python versions for the same code: each version adds fields
+    (3.12 ``type_params``) and 3.13 omits empty ones, so fields that are ``None`` or empty are left out here."""
+    if isinstance(node, ast.AST):
+        fields = []
+        for name in node._fields:
+            value = getattr(node, name, None)
+            if value is None or (isinstance(value, list) and not value):
+                continue
+            fields.append(f"{name}={_canonical_dump(value)}")
+        return f"{type(node).__name__}({', '.join(fields)})"
+    if isinstance(node, list):
+        return f"[{', '.join(_canonical_dump(item) for item in node)}]"
+    return repr(node)
 
 
 # ----------------------------------------------------------------------------- option and stats
