@@ -18,9 +18,9 @@
 #   prologue   bench/gpu_prologue.py (opt-in: the fused q/k LayerNorm + RoPE kernel vs DA3's own ops)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
-# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150). Each stage gets
-# the smaller of its own limit and what is left of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes run the
-# tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
+# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150). Each stage gets the smaller of its own limit and what is left
+# of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
+# run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
 # Files in $OUT (at most 8 come back from the device machine): summary.txt, build.log, pytest_tests.log,
 # pytest_cuda.log, table.log, results.csv, plus model.log + the bench-model CSV, or kernels.log.
 # Python wheels in .whl/ (e.g. depth-anything-3 and its four dependencies for the model stage and the model
