@@ -276,10 +276,15 @@ def test_plot_again_from_the_csv(tmp_path, monkeypatch):
     assert (tmp_path / "m.png").stat().st_size > 1000
 
 
-def test_gpu_layer_profile_smoke(tmp_path, capsys):
+def test_gpu_layer_profile_smoke(tmp_path, capsys, monkeypatch):
     # bench/gpu_layer_profile.py at tiny shapes on the CPU (reference backend: the interpreter's kernels would
     # take most of a minute): every stage, the anchor and the real DA3-Small block get a row, two files written.
+    # The script sets TRITON_INTERPRET for a CPU run; monkeypatch restores it, so that on a GPU machine the
+    # worker's later tests do not take their CUDA kernels for interpreted ones.
     import importlib.util
+    import os
+
+    monkeypatch.setenv("TRITON_INTERPRET", os.environ.get("TRITON_INTERPRET", "0"))
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "bench" / "gpu_layer_profile.py"

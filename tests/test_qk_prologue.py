@@ -595,7 +595,7 @@ def test_accelerated_da3_fused_equals_unfused(da3_model):
     assert set(fp.not_fused) == {"frame 0", "frame 1", "frame 2", "frame 3"}
     assert not any("forward" in vars(m) for m in da3_model.modules()), "remove() left a fused forward"
     for key in OUTPUT_KEYS:
-        torch.testing.assert_close(got[key], want[key], atol=1e-5, rtol=1e-5, msg=key)
+        torch.testing.assert_close(got[key], want[key], atol=1e-5, rtol=1e-5, msg=lambda m, k=key: f"{k}: {m}")
 
 
 @needs_da3
