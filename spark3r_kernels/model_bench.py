@@ -1414,10 +1414,11 @@ _LEFT = ("mode", "memory", "status")
 
 def _print_summary(rows: list[Row], st: _Settings) -> None:
     fused = st.overrides.get("fused_prologue")
+    fused = "model default" if fused is None else fused
     print(
         f"\n{st.spec.name} on {st.card}: {st.width}x{st.height}, {str(st.dtype).replace('torch.', '')}"
         f"{' autocast' if st.dtype != torch.float32 else ''}, preset {getattr(st.preset, 'name', st.preset)}"
-        f"{f', fused q/k prologue: {fused}' if fused else ''}"
+        f", fused q/k prologue: {fused}"
     )
     print(" ".join(format(name, f"{'<' if name in _LEFT else '>'}{width}") for name, width, _, _ in _COLUMNS))
     for r in rows:
@@ -1553,10 +1554,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--reuse-plan", type=int, default=1, help="one merge plan for this many adjacent layers")
     p.add_argument(
         "--fused-prologue",
-        choices=("off", "on", "all"),
-        default="off",
+        choices=("default", "off", "on", "all"),
+        default="default",
         help="sk.accelerate's fused_prologue: the q/k LayerNorm + RoPE as one kernel in the global-attention "
-        "modules (on) or in every attention module (all); DA3 and VGGT",
+        "modules (on) or in every attention module (all); DA3 and VGGT. default: the model's (on for DA3 on "
+        "CUDA, off for VGGT)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plot", metavar="CSV", default=None, help="only draw the PNG of an earlier run's CSV")
@@ -1608,7 +1610,7 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
         _low_memory(model, spec.family, "low", args.frames_per_chunk).remove()  # validates the options here
     preset, preset_note = preset_for(spec.family, layout)
     overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan}
-    overrides["fused_prologue"] = {"off": False, "on": True, "all": "all"}[args.fused_prologue]
+    overrides["fused_prologue"] = {"default": None, "off": False, "on": True, "all": "all"}[args.fused_prologue]
     overrides.update({n: getattr(args, n) for n in ("r_q", "r_kv", "multiplier") if getattr(args, n) is not None})
     frame_counts = list(dict.fromkeys(args.frames))
     real_dense = sum(_real_dense(args, f) for f in frame_counts)

@@ -9,6 +9,13 @@ ATOL = {torch.float32: 2e-5, torch.float16: 2e-3, torch.bfloat16: 1.6e-2}
 
 POISON = float("nan")
 
+# Whole-model fp32 outputs of two paths that compute the same function with different rounding (fused vs
+# unfused prologue; K/V projected for the kept frames only vs for all). On the CPU both round alike and agree
+# to 1e-5. On a GPU, cuBLAS picks other GEMM kernels for other row counts and the LayerNorm reduces in another
+# order: relative differences of ~1e-7 per op grow through DA3-Small's 12 blocks and DPT head to ~7e-5 in
+# depth, so the bound there is 2e-4 (3x that). A wrong plan, mask or row mapping moves outputs by 1e-2 or more.
+MODEL_FP32_TOL = dict(atol=1e-5, rtol=2e-5) if not torch.cuda.is_available() else dict(atol=2e-4, rtol=2e-4)
+
 
 def poison_like(x: torch.Tensor) -> torch.Tensor:
     """A tensor like ``x`` filled with NaN: an element a kernel forgets to write fails every check."""

@@ -396,6 +396,7 @@ def test_reserve_on_cuda_removes_the_first_calls_growth(tmp_path, reserve):
 
 def test_bench_model_fused_prologue_option_reaches_accelerate(tmp_path, capsys, monkeypatch):
     from spark3r_kernels.integrations import prologue
+    from spark3r_kernels.triton._interpreter import interpreting
 
     installed = []
     real_install = prologue.install
@@ -414,4 +415,6 @@ def test_bench_model_fused_prologue_option_reaches_accelerate(tmp_path, capsys, 
     assert "fused q/k prologue: True" in capsys.readouterr().out
     rows = _rows(out)
     assert [r["mode"] for r in rows] == ["dense", "spark3r"] and all(r["status"] == "ok" for r in rows)
-    assert installed and all(option is True and count == 4 for option, count in installed)  # DA3-Small: 4 layers
+    # DA3-Small: 4 layers; a CPU model is fused only where the kernel can run on CPU (the interpreter)
+    fused = 4 if interpreting() else 0
+    assert installed and all(option is True and count == fused for option, count in installed)

@@ -18,7 +18,15 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import ATOL, assert_within_2x, build_da3_small, gradient_frames, import_da3_attention, poison_like
+from helpers import (
+    ATOL,
+    MODEL_FP32_TOL,
+    assert_within_2x,
+    build_da3_small,
+    gradient_frames,
+    import_da3_attention,
+    poison_like,
+)
 from torch import nn
 
 import spark3r_kernels as sk
@@ -595,7 +603,7 @@ def test_accelerated_da3_fused_equals_unfused(da3_model):
     assert set(fp.not_fused) == {"frame 0", "frame 1", "frame 2", "frame 3"}
     assert not any("forward" in vars(m) for m in da3_model.modules()), "remove() left a fused forward"
     for key in OUTPUT_KEYS:
-        torch.testing.assert_close(got[key], want[key], atol=1e-5, rtol=1e-5, msg=lambda m, k=key: f"{k}: {m}")
+        torch.testing.assert_close(got[key], want[key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}")
 
 
 @needs_da3
@@ -610,7 +618,9 @@ def test_accelerate_fused_prologue_option(da3_model):
         with sk.accelerate(da3_model, preset=preset, adapter="da3", r_kv=2, fused_prologue=False) as off:
             assert off.prologue is None
         with sk.accelerate(da3_model, preset=preset, adapter="da3", r_kv=2) as default:
-            assert default.prologue is None  # opt-in: off unless asked for
+            # DA3's default is on, for CUDA tensors only: a CPU model keeps every module's own forward
+            assert default.prologue is not None
+            assert bool(default.prologue.fused_modules) == (DEV.type == "cuda")
     assert dict(handle.stats.prologue.fused) == {0: 1, 1: 1, 2: 1, 3: 1}
     assert dict(handle.stats.prologue.frame_fused) == {4: 1, 6: 1, 8: 1, 10: 1}
     assert not any("forward" in vars(m) for m in da3_model.modules())
@@ -683,7 +693,7 @@ def test_layouts_name_the_frame_attention_modules(da3_model):
 
     layout = find_layout(da3_model)
     blocks = da3_model.backbone.pretrained.blocks
-    assert layout.fused_prologue is False  # opt-in
+    assert layout.fused_prologue is True  # on by default for DA3 (CUDA tensors only)
     assert layout.frame_attention == {i: blocks[i].attn for i in (0, 1, 2, 3, 4, 6, 8, 10)}
 
     class Blocks(nn.Module):  # VGGT's aggregator shape: frame_blocks and global_blocks of blocks with .attn
@@ -697,7 +707,7 @@ def test_layouts_name_the_frame_attention_modules(da3_model):
     vggt = nn.Module()
     vggt.aggregator = Blocks()
     layout = find_layout(vggt, "vggt")
-    assert layout.fused_prologue is False  # opt-in
+    assert layout.fused_prologue is False  # opt-in for VGGT
     assert layout.frame_attention == {i: vggt.aggregator.frame_blocks[i].attn for i in range(2)}
 
 

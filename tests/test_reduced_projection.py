@@ -13,7 +13,7 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import build_da3_small, gradient_frames, import_da3_attention, rel_error
+from helpers import MODEL_FP32_TOL, build_da3_small, gradient_frames, import_da3_attention, rel_error
 from torch import Tensor, nn
 
 import spark3r_kernels as sk
@@ -475,11 +475,10 @@ def test_accelerated_da3_small_reduced_equals_full(da3_small, r_q, r_kv, reuse):
         outs[mode], stats[mode] = _da3_forward(da3_small, images, mode, **kw)
     for key in KEYS:
         torch.testing.assert_close(
-            outs["reduced"][key], outs["full"][key], atol=1e-5, rtol=1e-5, msg=lambda m, k=key: f"{k}: {m}"
+            outs["reduced"][key], outs["full"][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
         )
-        # the model's heads amplify the fused prologue's fp32 rounding (intrinsics in pixels: rtol)
         torch.testing.assert_close(
-            outs["reduced"][key], outs["unfused"][key], atol=1e-5, rtol=2e-5, msg=lambda m, k=key: f"{k}: {m}"
+            outs["reduced"][key], outs["unfused"][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
         )
     # low-sensitivity layers 0 and 3 run 3 * r_kv: every layer is reduced
     assert dict(stats["reduced"].prologue.reduced) == {0: 1, 1: 1, 2: 1, 3: 1}

@@ -41,7 +41,8 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
         agg,
         patch_size=patch_size,
         num_special=num_special,
-        fused_prologue=False,  # opt-in until the kernel is timed on a GPU (bench/gpu_prologue.py)
+        # Opt-in: the same kernel as DA3's (on by default there) but not yet timed inside a whole VGGT on a GPU.
+        fused_prologue=False,
         frame_blocks=frames,
     )
 
