@@ -70,14 +70,21 @@ def test_fused_backend_gives_the_reference_gradients(device, images):
     images = images.to(device) if device.type == "cuda" else images[:, :3, :, :42, :56]
     with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2, backend="torch") as handle:
         expected = _grads(model, images)
-    assert handle.stats.total_asym == 4 and not handle.stats.fallbacks
+        expected_again = _grads(model, images)
+    assert handle.stats.total_asym == 2 * 4 and not handle.stats.fallbacks
     with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=2, r_kv=2, backend="triton") as handle:
         got = _grads(model, images)
     assert handle.stats.total_asym == 4 and not handle.stats.fallbacks
     assert set(got) == set(expected)
-    # fp32 both ways (3xTF32 dots on the GPU): per-parameter relative error of the whole network's gradient.
-    worst = max(rel_error(got[n], expected[n]) for n in expected if expected[n].abs().max() > 0)
-    assert worst < 1e-3, worst
+    # fp32 both ways (3xTF32 dots on the GPU): per-parameter relative error of the whole network's gradient,
+    # against the reference path's own run-to-run difference (the 2x rule). On the GPU that path is not
+    # deterministic (cuDNN's convolution and SDPA backward kernels sum in varying order): two identical runs
+    # differ by up to ~3e-3 in the DPT head's weights and the small q/k-norm gradients. On the CPU it is
+    # deterministic and the bound is 1e-3.
+    nonzero = [n for n in expected if expected[n].abs().max() > 0]
+    noise = max(rel_error(expected_again[n], expected[n]) for n in nonzero)
+    worst = max(rel_error(got[n], expected[n]) for n in nonzero)
+    assert worst < max(1e-3, 2 * noise), (worst, noise)
 
 
 def _checkpoint_blocks(model, monkeypatch) -> None:
