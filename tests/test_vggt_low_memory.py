@@ -533,7 +533,7 @@ def hub_stub(monkeypatch):
         monkeypatch.setitem(sys.modules, "huggingface_hub", stub)
 
 
-def _real_vggt(monkeypatch, **agg_kw):
+def _real_vggt(monkeypatch, embed_dim=64, **agg_kw):
     pytest.importorskip("einops")
     vggt_model = pytest.importorskip("vggt.models.vggt", reason="VGGT is not installed (clone on PYTHONPATH)")
     from vggt.models.aggregator import Aggregator as RealAggregator
@@ -542,7 +542,7 @@ def _real_vggt(monkeypatch, **agg_kw):
     small = functools.partial(RealAggregator, patch_embed="conv", num_heads=4, **agg_kw)
     monkeypatch.setattr(vggt_model, "Aggregator", small)
     torch.manual_seed(0)
-    return vggt_model.VGGT(img_size=140, embed_dim=64).eval()
+    return vggt_model.VGGT(img_size=140, embed_dim=embed_dim).eval()
 
 
 @pytest.mark.filterwarnings("ignore::FutureWarning")
@@ -568,6 +568,35 @@ def test_real_vggt_outputs_are_bit_identical(hub_stub, monkeypatch, agg_kw):
             got = model(images)
     assert acc.stats.total_asym == 2 * 24
     _assert_identical(got, want, "real VGGT, bf16 autocast, accelerated")
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning")
+def test_real_vggt_fused_prologue_equals_the_models_own(hub_stub, monkeypatch):
+    """The fused q/k prologue (opt-in for VGGT) in every global layer of a real VGGT, with the reduced layers'
+    K/V projected for the kept frames only and proj on the merged rows: the outputs of the model's own
+    prologue, to fp32 rounding (under the interpreter on the CPU, the kernels on a GPU)."""
+    from helpers import MODEL_FP32_TOL
+
+    from spark3r_kernels.triton._interpreter import interpreting
+
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.type == "cpu" and not interpreting():
+        pytest.skip("the fused prologue runs CUDA tensors, or CPU ones under TRITON_INTERPRET=1")
+    model = _real_vggt(monkeypatch, embed_dim=128).to(device)  # 4 heads of 32 channels
+    images = _video(1, 3, 140, 154).to(device)
+    outs, stats = {}, {}
+    with torch.no_grad():
+        for mode in (False, True):
+            with sk.accelerate(model, preset="vggt", r_q=2, r_kv=2, fused_prologue=mode) as handle:
+                outs[mode] = model(images)
+                stats[mode] = handle.stats
+    assert stats[False].prologue.total_fused == 0 and stats[True].total_asym == stats[False].total_asym == 24
+    assert dict(stats[True].prologue.fused) == dict.fromkeys(range(24), 1) and not stats[True].prologue.fallbacks
+    assert sum(stats[True].prologue.reduced.values()) > 0  # the reduced layers ran reduced in the module
+    for key in ("depth", "depth_conf", "world_points", "pose_enc"):
+        torch.testing.assert_close(
+            outs[True][key], outs[False][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
+        )
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
