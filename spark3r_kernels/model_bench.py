@@ -664,6 +664,8 @@ class Row:
     r_q: int | None = None
     r_kv: int | None = None
     asym_calls: float | None = None
+    prologue_calls: float | None = None  # fused q/k prologue calls per forward (global and frame attention)
+    reduced_calls: float | None = None  # of those, global layers that projected only what the reduction reads
     fallbacks: int | None = None
     finite: bool | None = None
     repeats: int = 0
@@ -1240,6 +1242,9 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
         with _accelerated(model, st) as handle:
             m = _with_first(_timed_calls(model, images, st, timer, phases, label), first)
             m["asym_calls"] = handle.stats.total_asym / st.repeats
+            prologue = handle.stats.prologue
+            m["prologue_calls"] = prologue.total_fused / st.repeats
+            m["reduced_calls"] = sum(prologue.reduced.values()) / st.repeats
             m["fallbacks"] = handle.stats.total_fallbacks
     if capture is not None:
         capture.args = capture.kwargs = None

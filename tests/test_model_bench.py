@@ -418,3 +418,5 @@ def test_bench_model_fused_prologue_option_reaches_accelerate(tmp_path, capsys, 
     # DA3-Small: 4 layers; a CPU model is fused only where the kernel can run on CPU (the interpreter)
     fused = 4 if interpreting() else 0
     assert installed and all(option is True and count == fused for option, count in installed)
+    # The CSV says how many fused prologue calls a forward made (2 frames: factors 1, nothing reduced)
+    assert float(rows[1]["prologue_calls"]) == fused and float(rows[1]["reduced_calls"]) == 0
