@@ -483,7 +483,7 @@ def test_fused_forward_under_cuda_autocast():
 def test_source_digest_is_the_same_on_every_python_version():
     # The mirrored digests are pinned constants, so the tree they hash must not depend on the interpreter:
     # Python 3.12 adds FunctionDef.type_params and 3.13's ast.dump leaves out empty fields. This string is what
-    # 3.11, 3.12 and 3.13 all give.
+    # 3.10, 3.11, 3.12 and 3.13 all give.
     import ast
 
     tree = ast.parse("def f(x, *, y=1):\n    return x[y] + f'{x!r}'\n")
