@@ -41,7 +41,8 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
         agg,
         patch_size=patch_size,
         num_special=num_special,
-        # Opt-in: the same kernel as DA3's (on by default there) but not yet timed inside a whole VGGT on a GPU.
+        # Opt-in: the same kernel as DA3's (on by default there), faster in a whole VGGT too, but the whole-model
+        # parity test of the fused path (tests/test_vggt_low_memory.py) has not yet run on a GPU.
         fused_prologue=False,
         frame_blocks=frames,
     )
