@@ -260,12 +260,16 @@ class _AttentionTimer(Spans):
     Where a module has ``qkv`` and ``proj`` children (DA3, VGGT, pi3 attention), the span from the end of
     ``qkv`` to the start of ``proj`` is timed too (span ``core``): the attention core (q/k norm, RoPE, SDPA or
     asym_sdpa), what token reduction shortens; the projections around it scale with the tokens like the rest of
-    the model.
+    the model. Not while a fused prologue runs the modules (:meth:`without_core`): it projects only the rows
+    the reduction reads, and does so only for a ``qkv``/``proj`` without hooks, so timing the core there would
+    time a slower path than the user runs.
     """
 
     def __init__(self, modules: list[nn.Module], device: torch.device) -> None:
         super().__init__(device)
-        self._hooks = []
+        self._modules = modules
+        self._hooks: list = []
+        self._core_hooks: list = []
         self.has_core = bool(modules) and all(
             isinstance(getattr(m, "qkv", None), nn.Module) and isinstance(getattr(m, "proj", None), nn.Module)
             for m in modules
@@ -273,16 +277,39 @@ class _AttentionTimer(Spans):
         for module in modules:
             self._hooks.append(module.register_forward_pre_hook(lambda *a: self.start("module")))
             self._hooks.append(module.register_forward_hook(lambda *a: self.stop("module"), always_call=True))
-            if self.has_core:
-                self._hooks.append(module.qkv.register_forward_hook(lambda *a: self.start("core")))
-                self._hooks.append(module.proj.register_forward_pre_hook(lambda *a: self.stop("core")))
+        self._add_core_hooks()
+
+    def _add_core_hooks(self) -> None:
+        if self.has_core and not self._core_hooks:
+            for module in self._modules:
+                self._core_hooks.append(module.qkv.register_forward_hook(lambda *a: self.start("core")))
+                self._core_hooks.append(module.proj.register_forward_pre_hook(lambda *a: self.stop("core")))
+
+    @property
+    def timing_core(self) -> bool:
+        return bool(self._core_hooks)
+
+    @contextlib.contextmanager
+    def without_core(self, handle) -> Iterator[None]:
+        """No ``core`` span while ``handle``'s fused prologue has modules to run (see the class docstring)."""
+        prologue = getattr(handle, "prologue", None)
+        if prologue is None or not prologue.fused_modules:
+            yield
+            return
+        while self._core_hooks:
+            self._core_hooks.pop().remove()
+        try:
+            yield
+        finally:
+            self._add_core_hooks()
 
     def seconds(self, kind: str = "module") -> float:
         return (self.ms(kind) or 0.0) / 1e3
 
     def remove(self) -> None:
-        while self._hooks:
-            self._hooks.pop().remove()
+        for hooks in (self._hooks, self._core_hooks):
+            while hooks:
+                hooks.pop().remove()
 
 
 class _PhasePeaks:
@@ -962,6 +989,7 @@ def _timed_calls(model, images, st: _Settings, timer: _AttentionTimer, phases: _
     """``repeats`` timed forwards: medians of the total and global-attention time, peak memory, finiteness,
     and the last call's one-time costs (none, once warm)."""
     calls = []
+    timing_core = timer.timing_core
     for i in range(st.repeats):
         timer.clear()
         phases.start()
@@ -978,8 +1006,8 @@ def _timed_calls(model, images, st: _Settings, timer: _AttentionTimer, phases: _
         "global_attn_s": attn,
         "rest_s": max(total - attn, 0.0),
         "global_share": attn / total if total > 0 else None,
-        "attn_core_s": core if timer.has_core else None,
-        "core_share": core / total if timer.has_core and total > 0 else None,
+        "attn_core_s": core if timing_core else None,
+        "core_share": core / total if timing_core and total > 0 else None,
         "peak_gib": peak / GIB if peak else None,
         "peak_backbone_gib": backbone / GIB if on_gpu and backbone else None,
         "peak_heads_gib": head / GIB if on_gpu and head else None,
@@ -1065,7 +1093,9 @@ def _accelerated_row(row: Row, st: _Settings) -> Row:
     return row
 
 
-def _run_reserve(model: nn.Module, st: _Settings, phases: _PhasePeaks, longest: int) -> list[Row]:
+def _run_reserve(
+    model: nn.Module, st: _Settings, timer: _AttentionTimer, phases: _PhasePeaks, longest: int
+) -> list[Row]:
     """Pay once, before the timed rows, what a first call at up to ``frames`` frames would grow (``--reserve``):
     the offload host pool sized from the model's config (``HostPool.reserve_for``) and, with ``forward``, one
     accelerated forward there per ``--memory`` option (the CUDA caching allocator's segments, that length's
@@ -1140,8 +1170,14 @@ def _run_reserve(model: nn.Module, st: _Settings, phases: _PhasePeaks, longest: 
         for memory in st.memory:
             oom, first, cold = [], None, not st.first_accelerated_done
             phases.start()
-            with _oom_into(oom), _memory_option(model, memory, st), _accelerated(model, st):
-                first = _call(model, images, st, f"reserve: one accelerated forward at {frames} frames ({memory})")
+            label = f"reserve: one accelerated forward at {frames} frames ({memory})"
+            with (
+                _oom_into(oom),
+                _memory_option(model, memory, st),
+                _accelerated(model, st) as handle,
+                timer.without_core(handle),  # the path the timed rows run
+            ):
+                first = _call(model, images, st, label)
             peak = phases.stop()[0]
             note = f"one accelerated forward at {frames} frames ({memory} memory)"
             if first is not None:
@@ -1225,7 +1261,7 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
     done_before = st.progress.done
 
     with _oom_into(oom), _memory_option(model, memory, st):
-        with _accelerated(model, st):
+        with _accelerated(model, st) as handle, timer.without_core(handle):
             capture = _Capture(st.layout.attention[min(st.layout.attention)]) if want_estimate else None
             try:
                 first = _call(model, images, st, f"{label}: first call")
@@ -1239,7 +1275,7 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
                 layer_s = _time_dense_layer(capture, st)
             capture.args = capture.kwargs = None
             _free_memory(st.device, st.keep_cache)
-        with _accelerated(model, st) as handle:
+        with _accelerated(model, st) as handle, timer.without_core(handle):
             m = _with_first(_timed_calls(model, images, st, timer, phases, label), first)
             m["asym_calls"] = handle.stats.total_asym / st.repeats
             prologue = handle.stats.prologue
@@ -1299,7 +1335,7 @@ def run(
     st.probe = _CostProbe(st.device, st.host_pool)
     try:
         if st.reserve != "none":
-            rows.extend(_run_reserve(model, st, phases, max(frame_counts)))
+            rows.extend(_run_reserve(model, st, timer, phases, max(frame_counts)))
             if on_rows is not None:
                 on_rows(rows)
         for n, frames in enumerate(frame_counts):

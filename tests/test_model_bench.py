@@ -409,7 +409,7 @@ def test_bench_model_fused_prologue_option_reaches_accelerate(tmp_path, capsys, 
     monkeypatch.setattr("spark3r_kernels.integrations.dispatcher.install_prologue", spy)
     out = tmp_path / "bm"
     assert (
-        main(["bench-model", *TINY, "--device", "cpu", "--frames", "2", "--fused-prologue", "on", "--out", str(out)])
+        main(["bench-model", *TINY, "--device", "cpu", "--frames", "4", "--fused-prologue", "on", "--out", str(out)])
         == 0
     )
     assert "fused q/k prologue: True" in capsys.readouterr().out
@@ -418,5 +418,7 @@ def test_bench_model_fused_prologue_option_reaches_accelerate(tmp_path, capsys, 
     # DA3-Small: 4 layers; a CPU model is fused only where the kernel can run on CPU (the interpreter)
     fused = 4 if interpreting() else 0
     assert installed and all(option is True and count == fused for option, count in installed)
-    # The CSV says how many fused prologue calls a forward made (2 frames: factors 1, nothing reduced)
-    assert float(rows[1]["prologue_calls"]) == fused and float(rows[1]["reduced_calls"]) == 0
+    # The CSV says how many fused prologue calls a forward made, and how many ran reduced (r_kv = 2: all four).
+    # The benchmark's own timing hooks must not turn the reduced projections off: no core span there.
+    assert float(rows[1]["prologue_calls"]) == fused and float(rows[1]["reduced_calls"]) == fused
+    assert (rows[1]["attn_core_s"] == "") == bool(fused) and rows[0]["attn_core_s"] != ""

@@ -586,17 +586,22 @@ def test_real_vggt_fused_prologue_equals_the_models_own(hub_stub, monkeypatch):
     images = _video(1, 3, 140, 154).to(device)
     outs, stats = {}, {}
     with torch.no_grad():
-        for mode in (False, True):
+        for mode in (False, True, "all"):
             with sk.accelerate(model, preset="vggt", r_q=2, r_kv=2, fused_prologue=mode) as handle:
                 outs[mode] = model(images)
                 stats[mode] = handle.stats
-    assert stats[False].prologue.total_fused == 0 and stats[True].total_asym == stats[False].total_asym == 24
-    assert dict(stats[True].prologue.fused) == dict.fromkeys(range(24), 1) and not stats[True].prologue.fallbacks
-    assert sum(stats[True].prologue.reduced.values()) > 0  # the reduced layers ran reduced in the module
-    for key in ("depth", "depth_conf", "world_points", "pose_enc"):
-        torch.testing.assert_close(
-            outs[True][key], outs[False][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
-        )
+    assert stats[False].prologue.total_fused == 0
+    for mode in (True, "all"):
+        fused = stats[mode].prologue
+        assert stats[mode].total_asym == stats[False].total_asym == 24
+        assert dict(fused.fused) == dict.fromkeys(range(24), 1) and not fused.fallbacks
+        assert sum(fused.reduced.values()) > 0  # the reduced layers ran reduced in the module
+        # "all": the 24 frame-attention layers too (VGGT's frame blocks carry the same q/k norm and RoPE)
+        assert dict(fused.frame_fused) == (dict.fromkeys(range(24), 1) if mode == "all" else {})
+        for key in ("depth", "depth_conf", "world_points", "pose_enc"):
+            torch.testing.assert_close(
+                outs[mode][key], outs[False][key], **MODEL_FP32_TOL, msg=lambda m, k=key, f=mode: f"{f} {k}: {m}"
+            )
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
