@@ -693,7 +693,7 @@ def test_layouts_name_the_frame_attention_modules(da3_model):
 
     layout = find_layout(da3_model)
     blocks = da3_model.backbone.pretrained.blocks
-    assert layout.fused_prologue is True  # on by default for DA3 (CUDA tensors only)
+    assert layout.fused_prologue == "all"  # global and frame attention by default for DA3 (CUDA tensors only)
     assert layout.frame_attention == {i: blocks[i].attn for i in (0, 1, 2, 3, 4, 6, 8, 10)}
 
     class Blocks(nn.Module):  # VGGT's aggregator shape: frame_blocks and global_blocks of blocks with .attn
@@ -707,7 +707,7 @@ def test_layouts_name_the_frame_attention_modules(da3_model):
     vggt = nn.Module()
     vggt.aggregator = Blocks()
     layout = find_layout(vggt, "vggt")
-    assert layout.fused_prologue is False  # opt-in for VGGT
+    assert layout.fused_prologue == "all"  # and for VGGT
     assert layout.frame_attention == {i: vggt.aggregator.frame_blocks[i].attn for i in range(2)}
 
 

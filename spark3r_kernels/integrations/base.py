@@ -48,9 +48,10 @@ class ModelLayout:
         active. ``torch.nn.functional`` is always one; a module that imported the function by name is another.
     skipped : tuple of int
         Cross-frame blocks the adapter leaves alone (e.g. VGGT-Omega's register-attention layers).
-    fused_prologue : bool
-        Default of the ``fused_prologue`` option (:mod:`.prologue`): ``True`` where the attention modules are
-        the DINOv2-style ``Attention`` with LayerNorm q/k norms and 2-D RoPE that the fused kernel mirrors.
+    fused_prologue : bool or "all"
+        Default of the ``fused_prologue`` option (:mod:`.prologue`): ``"all"`` (global and frame attention) or
+        ``True`` (global attention) where the attention modules are the DINOv2-style ``Attention`` with
+        LayerNorm q/k norms and 2-D RoPE that the fused kernel mirrors, ``False`` elsewhere.
     frame_attention : dict[int, nn.Module]
         The frame (per-frame, local) attention modules, by the index of their block in the model's list of
         blocks that holds them (DA3 ``blocks[i]``, VGGT ``frame_blocks[i]``); the ``fused_prologue="all"`` option
@@ -66,7 +67,7 @@ class ModelLayout:
     protect_first_frame: bool = True
     sdpa_sites: tuple[tuple[object, str], ...] = field(default=())
     skipped: tuple[int, ...] = ()
-    fused_prologue: bool = False
+    fused_prologue: bool | str = False
     frame_attention: dict[int, nn.Module] = field(default_factory=dict)
 
     @classmethod
@@ -82,7 +83,7 @@ class ModelLayout:
         protect_first_frame: bool = True,
         num_layers: int | None = None,
         skipped: tuple[int, ...] = (),
-        fused_prologue: bool = False,
+        fused_prologue: bool | str = False,
         frame_blocks: nn.ModuleList | None = None,
     ) -> ModelLayout | None:
         """The layout whose global attention modules are ``blocks[layers[i]].attn`` for layer ``i``, or ``None``

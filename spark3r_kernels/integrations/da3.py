@@ -45,10 +45,11 @@ def find_layout(model: nn.Module) -> ModelLayout | None:
             num_special=1 + int_attr(vit, "num_register_tokens", 0),
             protect_first_frame=True,
             sdpa_sites=by_name_sdpa_sites(attention.values()),
-            # On: at 1,000 frames the fused, reduced global layer takes half the time of DA3's own prologue and
-            # projections (bench/gpu_prologue.py) and the whole model's first call costs no more than its steady
-            # one; CPU models keep their own forward (the kernel runs CUDA).
-            fused_prologue=True,
+            # Global and frame attention: the fused, reduced global layer takes half the time of DA3's own
+            # prologue and projections at 1,000 frames, and the frame layers from alt_start carry the same q/k
+            # norm and RoPE, whose eager fp32 passes cost as much there (bench/RESULTS.md, whole model); the first
+            # call costs no more than the steady one. CPU models keep their own forward (the kernel runs CUDA).
+            fused_prologue="all",
             frame_attention={i: blocks[i].attn for i in frame_blocks},
         )
     return None

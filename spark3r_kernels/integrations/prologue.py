@@ -511,7 +511,7 @@ def install(handle, option: bool | str | None = True, *, stats: PrologueStats | 
     option : True, False, "all" or None
         ``True``: the global-attention modules the handle hooks; ``"all"``: also the model's frame-attention
         modules (they call torch's own SDPA on the fused q/k); ``False``: nothing; ``None``: the adapter's
-        default (``handle.layout.fused_prologue``: on for DA3, off for VGGT and every other model), on CUDA
+        default (``handle.layout.fused_prologue``: ``"all"`` for DA3 and VGGT, off for every other model), on CUDA
         tensors only (an explicit ``True``/``"all"`` also runs CPU tensors under ``TRITON_INTERPRET=1``, for
         tests).
     stats : PrologueStats, optional
@@ -525,7 +525,7 @@ def install(handle, option: bool | str | None = True, *, stats: PrologueStats | 
     option = check_option(option)
     explicit = option is not None
     if option is None:
-        option = bool(handle.layout.fused_prologue)
+        option = handle.layout.fused_prologue
     if not option:
         return None
     prologue = FusedPrologue(handle, frame_attention=option == "all", stats=stats, cpu=explicit)

@@ -41,9 +41,9 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
         agg,
         patch_size=patch_size,
         num_special=num_special,
-        # Opt-in: the same kernel as DA3's (on by default there), faster in a whole VGGT too, but the whole-model
-        # parity test of the fused path (tests/test_vggt_low_memory.py) has not yet run on a GPU.
-        fused_prologue=False,
+        # Global and frame attention, as for DA3: every VGGT block (frame and global) has the q/k LayerNorm and
+        # 2-D RoPE the kernel mirrors, so fusing both saves the eager fp32 passes in all 48 attention modules.
+        fused_prologue="all",
         frame_blocks=frames,
     )
 
