@@ -131,17 +131,25 @@ def _da3_builder(config: str) -> Callable[[torch.device], nn.Module]:
     return build
 
 
-def _import_builder(module: str, cls: str, install: str) -> Callable[[torch.device], nn.Module]:
+def _import_builder(
+    module: str, cls: str, install: str, init: tuple[str, str] | None = None
+) -> Callable[[torch.device], nn.Module]:
+    """``init``: ``(module, function)`` applied to every submodule after construction (``model.apply``), for
+    models whose constructor leaves parameters uninitialised and expects a checkpoint over them."""
+
     def build(device: torch.device) -> nn.Module:
         try:
             mod = __import__(module, fromlist=[cls])
             model_cls = getattr(mod, cls)
+            init_fn = getattr(__import__(init[0], fromlist=[init[1]]), init[1]) if init else None
         except (ImportError, AttributeError) as exc:
             raise ModelUnavailableError(f"cannot import {module}.{cls} ({exc}). {install}") from exc
         # Building under the device context skips a host copy of the weights; the final .to() moves what
         # the context cannot place (buffers made by legacy constructors such as torch.FloatTensor(list)).
         with torch.device(device):
             model = model_cls()
+            if init_fn is not None:
+                model.apply(init_fn)
         return model.to(device)
 
     return build
@@ -161,9 +169,12 @@ _PI3_INSTALL = (
 )
 _OMEGA_INSTALL = (
     "VGGT-Omega is not on PyPI: install its `vggt_omega` package from the authors' source release (a clone on "
-    "PYTHONPATH or `pip install -e .` in it). With random weights it outputs NaN until its ViT initialisation "
-    "is applied; timings are still valid."
+    "PYTHONPATH or `pip install -e .` in it)."
 )
+# VGGT-Omega's constructor leaves the qkv bias masks uninitialised (torch.empty; a checkpoint fills them):
+# without its own ViT initialisation every token is NaN from the first block on, so no two tokens match, the
+# query merge reduces nothing, and the accelerated timings would not be those of the real path.
+_OMEGA_INIT = ("vggt_omega.models.layers.vision_transformer", "init_weights_vit")
 
 MODELS: dict[str, ModelSpec] = {
     **{
@@ -181,7 +192,7 @@ MODELS: dict[str, ModelSpec] = {
         "vggt_omega",
         (512, 384),
         16,
-        _import_builder("vggt_omega.models.vggt_omega", "VGGTOmega", _OMEGA_INSTALL),
+        _import_builder("vggt_omega.models.vggt_omega", "VGGTOmega", _OMEGA_INSTALL, init=_OMEGA_INIT),
         _OMEGA_INSTALL,
     ),
 }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import functools
 
 import pytest
 import torch
@@ -169,6 +170,19 @@ def test_models_from_source_say_how_to_install(name, capsys):
         model_bench.build_model(name, "cpu")
     assert main(["bench-model", "--model", name, "--frames", "2", "--no-progress"]) == 2
     assert "not on PyPI" in capsys.readouterr().err
+
+
+def test_vggt_omega_is_built_with_its_own_initialisation(monkeypatch):
+    """Its constructor leaves the qkv bias masks as torch.empty: the benchmark's model must be finite, or
+    nothing merges and the accelerated row times another path than a checkpoint's."""
+    omega = pytest.importorskip("vggt_omega.models.vggt_omega", reason="VGGT-Omega is not installed")
+    monkeypatch.setattr(omega, "VGGTOmega", functools.partial(omega.VGGTOmega, embed_dim=64))
+    model = model_bench.build_model("vggt-omega", "cpu")
+    tensors = dict(model.named_parameters()) | dict(model.named_buffers())
+    assert any(name.endswith("bias_mask") for name in tensors)
+    assert all(torch.isfinite(t).all() for t in tensors.values()), [
+        n for n, t in tensors.items() if not t.isfinite().all()
+    ]
 
 
 def test_bad_arguments_are_reported(capsys):
