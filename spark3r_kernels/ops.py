@@ -419,12 +419,18 @@ def qk_prologue(
     rope_base: float | None,
     out_dtype: torch.dtype,
     backend: str,
+    rope_in_out_dtype: bool = False,
 ) -> tuple[Tensor, Tensor]:
-    """``(q, k)``, each (B, H, N, D) of ``out_dtype``, contiguous; ``backend`` is ``"torch"`` or ``"triton"``."""
-    return _qk_prologue(qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype, "torch")
+    """``(q, k)``, each (B, H, N, D) of ``out_dtype``, contiguous; ``backend`` is ``"torch"`` or ``"triton"``;
+    ``rope_in_out_dtype``: the norm's result cast, then the RoPE in ``out_dtype`` (pi3's order)."""
+    return _qk_prologue(
+        qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype, "torch", rope_in_out_dtype
+    )
 
 
-def _qk_prologue(qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype, backend):
+def _qk_prologue(
+    qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype, backend, rope_in_out_dtype=False
+):
     fn = backends.function(backend, "qk_prologue")
     q, k = fn(
         qkv,
@@ -437,12 +443,15 @@ def _qk_prologue(qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rop
         pos=pos,
         rope_base=rope_base,
         out_dtype=out_dtype,
+        rope_in_out_dtype=rope_in_out_dtype,
     )
     return q.contiguous(), k.contiguous()
 
 
 @qk_prologue.register_fake
-def _(qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype, backend):
+def _(
+    qkv, q_weight, q_bias, q_eps, k_weight, k_bias, k_eps, pos, rope_base, out_dtype, backend, rope_in_out_dtype=False
+):
     B, N, _, H, D = qkv.shape
     return qkv.new_empty((B, H, N, D), dtype=out_dtype), qkv.new_empty((B, H, N, D), dtype=out_dtype)
 
@@ -465,20 +474,22 @@ def norm_rope(
     rope_base: float | None,
     out_dtype: torch.dtype,
     backend: str,
+    rope_in_out_dtype: bool = False,
 ) -> Tensor:
     """LayerNorm over the head dim (``eps=None``: none) and 2-D RoPE (``pos=None``: none) of ``x`` (B, N, H, D),
-    any strides, in fp32: (B, H, N, D) of ``out_dtype``, contiguous; ``backend`` is ``"torch"`` or ``"triton"``."""
-    return _norm_rope(x, weight, bias, eps, pos, rope_base, out_dtype, "torch")
+    any strides, in fp32 (``rope_in_out_dtype``: the RoPE in ``out_dtype``, as in :func:`qk_prologue`):
+    (B, H, N, D) of ``out_dtype``, contiguous; ``backend`` is ``"torch"`` or ``"triton"``."""
+    return _norm_rope(x, weight, bias, eps, pos, rope_base, out_dtype, "torch", rope_in_out_dtype)
 
 
-def _norm_rope(x, weight, bias, eps, pos, rope_base, out_dtype, backend):
+def _norm_rope(x, weight, bias, eps, pos, rope_base, out_dtype, backend, rope_in_out_dtype=False):
     # x in both slots of the q/k prologue (slot stride 0), with the same norm in both: the two rows it computes of
     # each token are the same values, so the fused kernel writes them into one output (the second store rewrites
     # identical bits), and the read of the second slot hits the cache lines of the first. No second buffer.
     B, N, H, D = x.shape
     packed = x.unsqueeze(2).expand(B, N, 3, H, D)
     norm = dict(q_weight=weight, q_bias=bias, q_eps=eps, k_weight=weight, k_bias=bias, k_eps=eps)
-    kw = dict(norm, pos=pos, rope_base=rope_base, out_dtype=out_dtype)
+    kw = dict(norm, pos=pos, rope_base=rope_base, out_dtype=out_dtype, rope_in_out_dtype=rope_in_out_dtype)
     if backend == "triton":
         out = torch.empty((B, H, N, D), dtype=out_dtype, device=x.device)
         return backends.function(backend, "qk_prologue")(packed, **kw, out=(out, out))[0]
@@ -486,7 +497,7 @@ def _norm_rope(x, weight, bias, eps, pos, rope_base, out_dtype, backend):
 
 
 @norm_rope.register_fake
-def _(x, weight, bias, eps, pos, rope_base, out_dtype, backend):
+def _(x, weight, bias, eps, pos, rope_base, out_dtype, backend, rope_in_out_dtype=False):
     B, N, H, D = x.shape
     return x.new_empty((B, H, N, D), dtype=out_dtype)
 

@@ -514,7 +514,7 @@ def test_only_mirrored_modules_are_fused():
     fp = pro.install(_fake_handle(frame_modules=[edited, other_rope, rms, instance]), "all")
     assert set(fp.not_fused) == {"frame 0", "frame 1", "frame 2", "frame 3"} and not fp.fused_modules
     assert "is not a mirrored attention forward" in fp.not_fused["frame 0"]
-    assert "is not the mirrored RotaryPositionEmbedding2D" in fp.not_fused["frame 1"]
+    assert "is not a mirrored 2-D RoPE" in fp.not_fused["frame 1"]
     assert "RMSNorm" in fp.not_fused["frame 2"]
     assert fp.not_fused["frame 3"] == "forward already replaced on the instance"
     torch_backend = pro.install(_fake_handle(frame_modules=[_da3_attention()], backend="torch"), "all")
@@ -568,7 +568,154 @@ def test_mirrored_vggt_sources_match_when_installed():
     vggt_attention = pytest.importorskip("vggt.layers.attention", reason="VGGT is not installed")
     vggt_rope = pytest.importorskip("vggt.layers.rope")
     assert pro.MIRRORED_FORWARDS[pro.source_digest(vggt_attention.Attention.forward)][0] == "vggt"
-    assert pro._rope_recognised(vggt_rope.RotaryPositionEmbedding2D(100.0))
+    assert pro._rope_base_attr(vggt_rope.RotaryPositionEmbedding2D(100.0)) == "base_frequency"
+
+
+# ----------------------------------------------------------------------------- pi3: the RoPE in v's dtype
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32])
+def test_kernel_rope_in_out_dtype_rounds_where_the_reference_does(dtype):
+    """``rope_in_out_dtype`` (pi3's order): the norm's result, the angles, cos/sin and every product and sum of
+    the RoPE rounded to the output dtype. Against the reference doing the same with torch ops, the only
+    difference left is the LayerNorm's fp32 summation order before the first rounding: at most one unit in the
+    last place there, so nearly every element equal and the rest within a few units of the output dtype."""
+    if dtype == torch.bfloat16 and DEV.type == "cpu":
+        pytest.skip("the interpreter's bfloat16 conversion does not round to nearest even")
+    B, S, hw, special, D = 2, 3, (3, 4), 5, 64
+    N = S * (special + hw[0] * hw[1])
+    qkv = _packed_qkv(B, N, 3, D, dtype, seed=7)
+    kw = _args(D, pos=_positions(B, S, hw, special))
+    out = tuple(poison_like(torch.empty(B, 3, N, D, dtype=dtype, device=DEV)) for _ in range(2))
+    got = norm_rope.qk_prologue(
+        qkv, **kw, out_dtype=dtype, out=out, config={"BLOCK_N": 16, "num_warps": 4}, rope_in_out_dtype=True
+    )
+    want = reference.qk_prologue(qkv, **kw, out_dtype=dtype, rope_in_out_dtype=True)
+    fp32_math = reference.qk_prologue(qkv, **kw, out_dtype=dtype)
+    eps = torch.finfo(dtype).eps
+    for g, w, f in zip(got, want, fp32_math, strict=True):
+        assert torch.isfinite(g).all(), "an output element was not written"
+        if dtype == torch.float32:  # rounding to fp32 is no rounding: the fp32 path, to its summation order
+            torch.testing.assert_close(g, f, atol=1e-5, rtol=1e-5)
+            continue
+        assert (g == w).float().mean() > 0.99
+        torch.testing.assert_close(g, w, atol=8 * eps, rtol=8 * eps)
+        assert not torch.equal(w, f)  # the option changes the result: it is not the fp32-math path
+
+
+@pytest.fixture
+def pi3_modules(monkeypatch):
+    """pi3's attention and RoPE modules (pi3 from its source on PYTHONPATH; huggingface_hub stubbed if absent:
+    pi3 imports it only for its weight download)."""
+    try:
+        import huggingface_hub  # noqa: F401
+    except ImportError:
+        stub = types.ModuleType("huggingface_hub")
+        stub.PyTorchModelHubMixin = type("PyTorchModelHubMixin", (), {})
+        monkeypatch.setitem(sys.modules, "huggingface_hub", stub)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        attention = pytest.importorskip("pi3.models.layers.attention", reason="pi3 is not installed")
+        pos_embed = pytest.importorskip("pi3.models.layers.pos_embed")
+    if not hasattr(pos_embed.RoPE2D, "get_cos_sin"):
+        pytest.skip("pi3's compiled RoPE2D (cuRoPE2D) is installed: a different module, not fused")
+    return attention, pos_embed
+
+
+def _pi3_attention(pi3_modules, C=128, H=2, *, dtype=torch.float32, seed=0):
+    attention, pos_embed = pi3_modules
+    torch.manual_seed(seed)
+    m = attention.FlashAttentionRope(C, num_heads=H, qkv_bias=True, qk_norm=True, rope=pos_embed.RoPE2D(freq=100.0))
+    with torch.no_grad():
+        for norm in (m.q_norm, m.k_norm):
+            norm.weight.uniform_(0.5, 1.5)
+            norm.bias.normal_(0, 0.3)
+    return m.eval().to(DEV, dtype)
+
+
+def _pi3_positions(B, N, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 24, (B, N, 2), generator=gen).to(DEV)
+
+
+def test_mirrored_pi3_sources_match_when_installed(pi3_modules):
+    attention, pos_embed = pi3_modules
+    assert pro.MIRRORED_FORWARDS[pro.source_digest(attention.FlashAttentionRope.forward)][0] == "pi3"
+    assert pro._rope_base_attr(pos_embed.RoPE2D(freq=100.0)) == "base"
+    spec = pro.module_spec(_pi3_attention(pi3_modules))
+    assert spec.rope_in_out_dtype and spec.pos_param == "xpos" and spec.mask_param == "attn_bias"
+    # its other attention classes compute the scores themselves: not mirrored
+    assert isinstance(pro.module_spec(attention.AttentionRope(64, num_heads=2, rope=pos_embed.RoPE2D())), str)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_reference_is_pi3s_own_prologue(pi3_modules, monkeypatch, dtype):
+    """The q and k pi3's FlashAttentionRope hands to SDPA (torch ops, so bfloat16 runs on the CPU too) are the
+    reference's with ``rope_in_out_dtype``: the same ops in the same dtype, up to the LayerNorm's summation
+    order in the bfloat16 model."""
+    attention, _ = pi3_modules
+    m = _pi3_attention(pi3_modules, dtype=dtype, seed=3)
+    B, N = 2, 29
+    x = torch.randn(B, N, 128, device=DEV, dtype=dtype)
+    xpos = _pi3_positions(B, N)
+    seen = []
+
+    def recording(q, k, v, **kw):
+        seen.append((q, k))
+        return torch.zeros_like(q)
+
+    monkeypatch.setattr(attention, "scaled_dot_product_attention", recording)
+    with torch.no_grad():
+        m(x, xpos=xpos)
+        qkv = m.qkv(x).reshape(B, N, 3, 2, 64)
+    args = dict(q_weight=m.q_norm.weight, q_bias=m.q_norm.bias, q_eps=m.q_norm.eps)
+    args.update(k_weight=m.k_norm.weight, k_bias=m.k_norm.bias, k_eps=m.k_norm.eps, pos=xpos, rope_base=100.0)
+    want = reference.qk_prologue(qkv, **args, out_dtype=dtype, rope_in_out_dtype=True)
+    for got, w in zip(seen[0], want, strict=True):
+        assert got.dtype == dtype
+        if dtype == torch.float32:
+            torch.testing.assert_close(got, w, atol=1e-5, rtol=1e-5)
+        else:
+            assert (got == w).float().mean() > 0.98
+            torch.testing.assert_close(got, w, atol=0.05, rtol=0.02)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_fused_pi3_forward_equals_the_modules_forward(pi3_modules, dtype):
+    """pi3's module fused (as frame attention: torch's SDPA on the fused q/k), in fp32 and in a half-precision
+    model, where pi3 rounds q/k before its RoPE and the kernel rounds there too (fused, no fallback)."""
+    m = _pi3_attention(pi3_modules, dtype=dtype, seed=5)
+    B, N = 2, 37
+    x = torch.randn(B, N, 128, device=DEV, dtype=dtype)
+    xpos = _pi3_positions(B, N, seed=1)
+    with torch.no_grad():
+        want = m(x, xpos=xpos)
+        fp = pro.install(_fake_handle(frame_modules=[m]), "all")
+        got = m(x, xpos=xpos)
+        got_kw = m(x=x, attn_bias=None, xpos=xpos)
+        fp.remove()
+    assert dict(fp.stats.frame_fused) == {0: 2} and not fp.stats.fallbacks
+    tol = dict(atol=2e-5, rtol=1e-5) if dtype == torch.float32 else dict(atol=4e-3, rtol=4e-3)
+    torch.testing.assert_close(got, want, **tol)
+    torch.testing.assert_close(got_kw, want, **tol)
+    assert "forward" not in vars(m)
+
+
+def test_pi3_layout_lists_its_frame_attention():
+    from spark3r_kernels.integrations import find_layout
+
+    class Pi3Like(nn.Module):  # pi3's shape: a decoder whose odd blocks attend across frames
+        def __init__(self):
+            super().__init__()
+            self.decoder = nn.ModuleList(nn.Module() for _ in range(4))
+            for b in self.decoder:
+                b.attn = nn.Identity()
+            self.register_token = nn.Parameter(torch.zeros(1))
+            self.encoder = nn.Identity()
+
+    model = Pi3Like()
+    layout = find_layout(model, "pi3")
+    assert layout.attention == {0: model.decoder[1].attn, 1: model.decoder[3].attn}
+    assert layout.frame_attention == {0: model.decoder[0].attn, 2: model.decoder[2].attn}
+    assert layout.fused_prologue is False  # opt-in for pi3
 
 
 # ----------------------------------------------------------------------------- accelerated DA3-Small

@@ -4,10 +4,16 @@ The register tokens are shared by all frames and there is no reference frame, so
 any other (``protect_first_frame=False`` by default). pi3 imports ``scaled_dot_product_attention`` by name
 into ``pi3.models.layers.attention``: that module attribute is patched (found from the attention class's
 module), as well as ``torch.nn.functional``'s. pi3 casts q and k to v's dtype itself. Pi3X's
-cross-attention modules are not hooked and keep the original SDPA.
+cross-attention modules are not hooked and keep the original SDPA. The even blocks attend within each frame
+(``frame_attention``, for ``fused_prologue="all"``). The fused q/k prologue is opt-in here
+(``fused_prologue=True`` or ``"all"``): it mirrors pi3's ``FlashAttentionRope`` and ``RoPE2D`` (the RoPE in
+v's dtype, rounded where pi3 rounds), checked against pi3's own modules on the CPU, not yet timed in the
+whole model on a GPU.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from torch import nn
 
@@ -31,6 +37,10 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
         return None
     patch_size, num_special = int_attr(root, "patch_size", PATCH_SIZE), int_attr(root, "patch_start_idx", NUM_SPECIAL)
     layers = {i // 2: i for i in range(1, len(decoder), 2)}  # the odd blocks attend across frames
-    return ModelLayout.of_blocks(
+    layout = ModelLayout.of_blocks(
         NAME, decoder, layers, root, patch_size=patch_size, num_special=num_special, protect_first_frame=False
     )
+    if layout is None:
+        return None
+    frames = {i: decoder[i].attn for i in range(0, len(decoder), 2)}  # the even blocks, within each frame
+    return dataclasses.replace(layout, frame_attention=frames)

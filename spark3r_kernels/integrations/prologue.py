@@ -62,19 +62,34 @@ __all__ = ["MIRRORED_FORWARDS", "FusedPrologue", "PrologueStats", "check_option"
 # Syntax-tree digests (see :func:`source_digest`) of the attention forwards this module mirrors, with their
 # arguments. DA3: depth-anything-3 0.1.1 ``depth_anything_3.model.dinov2.layers.attention.Attention``; VGGT:
 # ``vggt.layers.attention.Attention`` (which applies its RoPE whenever it has one: a call without positions
-# runs the original, which fails as it would).
+# runs the original, which fails as it would); pi3: ``pi3.models.layers.attention.FlashAttentionRope`` (its
+# positions are ``xpos``, its unused mask ``attn_bias``; like VGGT it calls its RoPE whenever it has one).
 MIRRORED_FORWARDS: dict[str, tuple[str, tuple[str, ...], bool]] = {
     # digest: (family, parameters after self, RoPE needs positions to apply)
     "da69e745957b04b5": ("da3", ("x", "pos", "attn_mask"), True),
     "afb7cedd5a527fb3": ("vggt", ("x", "pos"), False),
+    "c7299a6d51a2ca85": ("pi3", ("x", "attn_bias", "xpos"), False),
 }
-# ``RotaryPositionEmbedding2D`` of DA3 and VGGT (identical syntax trees): the math of reference.rope2d.
-_MIRRORED_ROPE = {
-    "forward": "b908dc3699aada51",
-    "_apply_1d_rope": "821af2d1d024a9df",
-    "_rotate_features": "79a6323f8bb312cd",
-    "_compute_frequency_components": "98425490ac9f1d38",
+# The 2-D RoPE modules mirrored, by the attribute holding their frequency base: ``RotaryPositionEmbedding2D`` of
+# DA3 and VGGT (identical syntax trees; the math of reference.rope2d in fp32), and pi3's ``RoPE2D`` (the same
+# formula and table, run in the dtype of the tokens it gets: pi3 casts q/k to v's dtype first).
+_MIRRORED_ROPES = {
+    "base_frequency": {
+        "forward": "b908dc3699aada51",
+        "_apply_1d_rope": "821af2d1d024a9df",
+        "_rotate_features": "79a6323f8bb312cd",
+        "_compute_frequency_components": "98425490ac9f1d38",
+    },
+    "base": {
+        "forward": "5b5c1ccbaee6b40f",
+        "apply_rope1d": "23e6c5e6b23f9503",
+        "get_cos_sin": "88a187bd9befd760",
+        "rotate_half": "78ca6eb7aa85229e",
+    },
 }
+# Families whose forward casts the normalised q/k to v's dtype before the RoPE (``q_norm(q).to(v.dtype)``):
+# the kernel rounds where they round (``rope_in_out_dtype``), so half-precision calls fuse too.
+_ROPE_IN_OUT_DTYPE = frozenset({"pi3"})
 _DIGESTS: dict[object, str | None] = {}
 
 
@@ -174,6 +189,16 @@ class _Spec:
     rope_needs_pos: bool  # DA3 skips its RoPE without positions; VGGT calls it anyway
     q_norm: bool  # LayerNorm (True) or Identity (False)
     k_norm: bool
+    rope_base_attr: str | None = None  # the RoPE's frequency-base attribute (None: no RoPE)
+    rope_in_out_dtype: bool = False  # q/k cast to the attention's dtype after the norm, RoPE in it (pi3)
+
+    @property
+    def pos_param(self) -> str:
+        return "xpos" if "xpos" in self.params else "pos"
+
+    @property
+    def mask_param(self) -> str:
+        return "attn_bias" if "attn_bias" in self.params else "attn_mask"
 
 
 def _norm_kind(norm: nn.Module, head_dim: int) -> bool | str:
@@ -185,13 +210,15 @@ def _norm_kind(norm: nn.Module, head_dim: int) -> bool | str:
     return f"q/k norm {type(norm).__name__} (only nn.LayerNorm over the head dim or nn.Identity)"
 
 
-def _rope_recognised(rope: nn.Module | None) -> bool:
-    if rope is None:
-        return True
-    base = getattr(rope, "base_frequency", None)
-    if isinstance(base, bool) or not isinstance(base, (int, float)):
-        return False
-    return all(source_digest(getattr(type(rope), name, None)) == d for name, d in _MIRRORED_ROPE.items())
+def _rope_base_attr(rope: nn.Module) -> str | None:
+    """The frequency-base attribute of a mirrored RoPE module (see ``_MIRRORED_ROPES``), else ``None``."""
+    for attr, digests in _MIRRORED_ROPES.items():
+        base = getattr(rope, attr, None)
+        if isinstance(base, bool) or not isinstance(base, (int, float)):
+            continue
+        if all(source_digest(getattr(type(rope), name, None)) == d for name, d in digests.items()):
+            return attr
+    return None
 
 
 def module_spec(module: nn.Module) -> _Spec | str:
@@ -202,7 +229,7 @@ def module_spec(module: nn.Module) -> _Spec | str:
     mirrored = MIRRORED_FORWARDS.get(source_digest(cls.forward))
     if mirrored is None:
         return f"{cls.__module__}.{cls.__qualname__}.forward is not a mirrored attention forward"
-    _, params, rope_needs_pos = mirrored
+    family, params, rope_needs_pos = mirrored
     num_heads = getattr(module, "num_heads", None)
     qkv, proj = getattr(module, "qkv", None), getattr(module, "proj", None)
     if not isinstance(num_heads, int) or not isinstance(qkv, nn.Linear) or not isinstance(proj, nn.Module):
@@ -215,15 +242,16 @@ def module_spec(module: nn.Module) -> _Spec | str:
         if isinstance(kind, str):
             return kind
     rope = getattr(module, "rope", None)
-    if not _rope_recognised(rope):
-        return f"RoPE {type(rope).__name__} is not the mirrored RotaryPositionEmbedding2D"
+    base_attr = None if rope is None else _rope_base_attr(rope)
+    if rope is not None and base_attr is None:
+        return f"RoPE {type(rope).__name__} is not a mirrored 2-D RoPE (DA3/VGGT RotaryPositionEmbedding2D, pi3 RoPE2D)"
     if not any(kinds) and rope is None:
         return "no q/k norm and no RoPE: nothing to fuse"
     if head_dim % 4:
         return f"head dim {head_dim} is not a multiple of 4"
     if not isinstance(getattr(module, "attn_drop", None), nn.Dropout):
         return "attn_drop is not an nn.Dropout"
-    return _Spec(params, rope_needs_pos, kinds[0], kinds[1])
+    return _Spec(params, rope_needs_pos, kinds[0], kinds[1], base_attr, family in _ROPE_IN_OUT_DTYPE)
 
 
 def _plain_linear(module: nn.Module) -> bool:
@@ -286,8 +314,8 @@ class _Override:
         m, x = self.module, bound["x"]
         if not isinstance(x, torch.Tensor) or x.dim() != 3:
             return "x is not a (B, N, C) tensor"
-        if bound.get("attn_mask") is not None:
-            return "attn_mask"
+        if bound.get(self.spec.mask_param) is not None:
+            return self.spec.mask_param
         if not getattr(m, "fused_attn", True):
             return "fused_attn=False"
         if m.training and m.attn_drop.p > 0:
@@ -299,7 +327,7 @@ class _Override:
             return f"device {device.type} (the kernel runs CUDA; CPU under TRITON_INTERPRET=1 when asked for)"
         if m.rope is None:
             return None
-        pos = bound.get("pos")
+        pos = bound.get(self.spec.pos_param)
         if pos is None:
             # DA3 skips its RoPE without positions (fused: no rotation); VGGT calls it anyway: the original decides.
             return "RoPE without positions" if not self.spec.rope_needs_pos else None
@@ -309,9 +337,10 @@ class _Override:
         if pos.dtype not in (torch.int32, torch.int64) or pos.device != device:
             return "positions not int32/int64 on the input's device"
         # The model computes its RoPE in q/k's dtype after the norm: fp32 for an fp32 model, or a LayerNorm under
-        # CUDA autocast (which runs layer_norm in fp32). In half precision it rounds at every step: not fused.
+        # CUDA autocast (which runs layer_norm in fp32). In half precision it rounds at every step: not fused,
+        # unless the kernel rounds there too (pi3 casts q/k to v's dtype before its RoPE, always).
         qkv_dtype = autocast_dtype(device.type, x.dtype)
-        if qkv_dtype != torch.float32:
+        if qkv_dtype != torch.float32 and not self.spec.rope_in_out_dtype:
             ln_fp32 = device.type == "cuda" and autocast_enabled("cuda")
             if not (ln_fp32 and self.spec.q_norm and self.spec.k_norm):
                 return "the model's RoPE runs in half precision"
@@ -325,7 +354,7 @@ class _Override:
             owner.stats.fallbacks[reason] += 1
             return self.original(*args, **kwargs)
         (owner.stats.fused if kind == "global" else owner.stats.frame_fused)[key] += 1
-        x, pos = bound["x"], bound.get("pos")
+        x, pos = bound["x"], bound.get(self.spec.pos_param)
         if kind == "global" and owner.reduced_projections:
             reduced = self._reduced_call(owner, x)
             if reduced is not None:
@@ -344,7 +373,7 @@ class _Override:
         rope = self.module.rope
         if rope is None or pos is None:
             return None, None
-        return pos, float(rope.base_frequency)
+        return pos, float(getattr(rope, self.spec.rope_base_attr))
 
     def _fused(self, x: torch.Tensor, pos: torch.Tensor | None) -> torch.Tensor:
         m, spec = self.module, self.spec
@@ -358,6 +387,7 @@ class _Override:
             *self._rope_args(pos),
             autocast_dtype(x.device.type, qkv.dtype),
             "triton",
+            spec.rope_in_out_dtype,
         )
         v = qkv[:, :, 2].transpose(1, 2)
         dropout_p = m.attn_drop.p if m.training else 0.0
@@ -402,7 +432,13 @@ class _Override:
             qkv = m.qkv(x).reshape(B, N, 3, H, D)
             out_dtype = autocast_dtype(x.device.type, qkv.dtype)
             q, k = ops.qk_prologue(
-                qkv, *self._norm_args("q"), *self._norm_args("k"), *self._rope_args(pos), out_dtype, "triton"
+                qkv,
+                *self._norm_args("q"),
+                *self._norm_args("k"),
+                *self._rope_args(pos),
+                out_dtype,
+                "triton",
+                self.spec.rope_in_out_dtype,
             )
             v = qkv[:, :, 2].transpose(1, 2)
         else:
@@ -413,8 +449,9 @@ class _Override:
             out_dtype = autocast_dtype(x.device.type, q_lin.dtype)
             pos_q, base = self._rope_args(pos)
             pos_k = None if pos_q is None else pos_q.unflatten(1, (S, P))[:, ::r_kv].flatten(1, 2)
-            q = ops.norm_rope(q_lin, *self._norm_args("q"), pos_q, base, out_dtype, "triton")
-            k = ops.norm_rope(kv[:, :, 0], *self._norm_args("k"), pos_k, base, out_dtype, "triton")
+            half = self.spec.rope_in_out_dtype
+            q = ops.norm_rope(q_lin, *self._norm_args("q"), pos_q, base, out_dtype, "triton", half)
+            k = ops.norm_rope(kv[:, :, 0], *self._norm_args("k"), pos_k, base, out_dtype, "triton", half)
             v = kv[:, :, 1].transpose(1, 2)
         out = ctx.handle.compute_projected(ctx, q, k, v, m.proj, r_q=r_q, r_kv=r_kv)
         return m.proj_drop(out)

@@ -102,8 +102,10 @@ def qk_prologue(
     pos: Tensor | None = None,
     rope_base: float | None = None,
     out_dtype: torch.dtype | None = None,
+    rope_in_out_dtype: bool = False,
 ) -> tuple[Tensor, Tensor]:
-    """q and k of a packed qkv projection after LayerNorm over the head dim and 2-D RoPE, in float32, then cast.
+    """q and k of a packed qkv projection after LayerNorm over the head dim and 2-D RoPE, in float32, then cast
+    (or, with ``rope_in_out_dtype``, cast after the norm and rotated in ``out_dtype``).
 
     Parameters
     ----------
@@ -120,6 +122,10 @@ def qk_prologue(
         RoPE frequency base; ``None`` (or ``pos=None``) means no rotation.
     out_dtype : torch.dtype, optional
         Dtype of the results (default ``qkv.dtype``).
+    rope_in_out_dtype : bool
+        pi3's order: the norm's result is cast to ``out_dtype`` and :func:`rope2d` runs in ``out_dtype`` (its
+        frequency table too), each elementwise op rounding to it, as pi3's ``q_norm(q).to(v.dtype)`` then
+        ``RoPE2D`` compute under autocast. ``False``: every step in float32, one cast at the end (DA3, VGGT).
 
     Returns
     -------
@@ -134,6 +140,8 @@ def qk_prologue(
         for i, (w, b, eps) in enumerate(((q_weight, q_bias, q_eps), (k_weight, k_bias, k_eps))):
             x = qkv[:, :, i].permute(0, 2, 1, 3).float()
             x = _norm(x, w, b, eps)
+            if rope_in_out_dtype:
+                x = x.to(out_dtype)
             if rope:
                 x = rope2d(x, pos, rope_base)
             outs.append(x.to(out_dtype).contiguous())

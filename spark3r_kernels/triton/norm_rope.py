@@ -89,18 +89,30 @@ def _layer_norm(x0, x1, x2, x3, w_ptr, b_ptr, eps, j_ok, D: tl.constexpr, Q: tl.
 
 
 @triton.jit
-def _transform(x0, x1, x2, x3, w_ptr, b_ptr, eps, j_ok, cos_y, sin_y, cos_x, sin_x,
+def _rounded(x, ty, ROUND: tl.constexpr):
+    """``x`` rounded to ``ty`` and back to fp32 when ``ROUND`` (a torch op on ``ty`` tensors rounds its result)."""
+    if ROUND:
+        x = x.to(ty).to(tl.float32)
+    return x
+
+
+@triton.jit
+def _transform(x0, x1, x2, x3, w_ptr, b_ptr, eps, j_ok, cos_y, sin_y, cos_x, sin_x, ty,
                D: tl.constexpr, Q: tl.constexpr, BLOCK_Q: tl.constexpr, EVEN: tl.constexpr, NORM: tl.constexpr,
-               AFFINE_W: tl.constexpr, AFFINE_B: tl.constexpr, ROPE: tl.constexpr):  # fmt: skip
-    """LayerNorm then RoPE of one head row tile (``BLOCK_N`` tokens, four quarters) of q or k, in fp32."""
+               AFFINE_W: tl.constexpr, AFFINE_B: tl.constexpr, ROPE: tl.constexpr, R: tl.constexpr):  # fmt: skip
+    """LayerNorm then RoPE of one head row tile (``BLOCK_N`` tokens, four quarters) of q or k, in fp32; with ``R``
+    (``rope_in_out_dtype``) the norm's result and every product and sum of the RoPE are rounded to ``ty``."""
     if NORM:
         x0, x1, x2, x3 = _layer_norm(x0, x1, x2, x3, w_ptr, b_ptr, eps, j_ok, D, Q, BLOCK_Q, EVEN, AFFINE_W, AFFINE_B)
+    x0, x1, x2, x3 = _rounded(x0, ty, R), _rounded(x1, ty, R), _rounded(x2, ty, R), _rounded(x3, ty, R)
     if ROPE:
-        # The models' ``t * cos + rotate_half(t) * sin`` per direction, rotate_half(a, b) = (-b, a).
-        y0 = x0 * cos_y - x1 * sin_y
-        y1 = x1 * cos_y + x0 * sin_y
-        y2 = x2 * cos_x - x3 * sin_x
-        y3 = x3 * cos_x + x2 * sin_x
+        # The models' ``t * cos + rotate_half(t) * sin`` per direction, rotate_half(a, b) = (-b, a). With R each
+        # product rounds before the sum, as two torch ops do (the rounding also keeps them from contracting into
+        # an FMA); -(b * sin) rounds like (-b) * sin.
+        y0 = _rounded(_rounded(x0 * cos_y, ty, R) - _rounded(x1 * sin_y, ty, R), ty, R)
+        y1 = _rounded(_rounded(x1 * cos_y, ty, R) + _rounded(x0 * sin_y, ty, R), ty, R)
+        y2 = _rounded(_rounded(x2 * cos_x, ty, R) - _rounded(x3 * sin_x, ty, R), ty, R)
+        y3 = _rounded(_rounded(x3 * cos_x, ty, R) + _rounded(x2 * sin_x, ty, R), ty, R)
         x0, x1, x2, x3 = y0, y1, y2, y3
     return x0, x1, x2, x3
 
@@ -151,6 +163,7 @@ def _qk_prologue_kernel(
     K_W: tl.constexpr,
     K_B: tl.constexpr,
     ROPE: tl.constexpr,
+    ROPE_IN_OUT_DTYPE: tl.constexpr,
     ACCURATE_TRIG: tl.constexpr,
 ):
     Q: tl.constexpr = D // 4
@@ -162,6 +175,8 @@ def _qk_prologue_kernel(
     offs_j = tl.arange(0, BLOCK_Q)
     j_ok = offs_j < Q
     mask = n_ok[:, None] & j_ok[None, :]
+    ty = q_ptr.dtype.element_ty
+    R: tl.constexpr = ROPE_IN_OUT_DTYPE
 
     cos_y = tl.zeros([BLOCK_N, BLOCK_Q], dtype=tl.float32)
     sin_y = cos_y
@@ -172,8 +187,9 @@ def _qk_prologue_kernel(
         py = tl.load(p, mask=n_ok, other=0).to(tl.float32)
         px = tl.load(p + p_c, mask=n_ok, other=0).to(tl.float32)
         inv = tl.load(inv_freq_ptr + offs_j, mask=j_ok, other=0.0)
-        ay = py[:, None] * inv[None, :]
-        ax = px[:, None] * inv[None, :]
+        # With R, pi3's table: angles cast to the output dtype, then cos/sin of those in it.
+        ay = _rounded(py[:, None] * inv[None, :], ty, R)
+        ax = _rounded(px[:, None] * inv[None, :], ty, R)
         if ACCURATE_TRIG:
             cos_y = libdevice.cos(ay)
             sin_y = libdevice.sin(ay)
@@ -184,6 +200,8 @@ def _qk_prologue_kernel(
             sin_y = tl.sin(ay)
             cos_x = tl.cos(ax)
             sin_x = tl.sin(ax)
+        cos_y, sin_y = _rounded(cos_y, ty, R), _rounded(sin_y, ty, R)
+        cos_x, sin_x = _rounded(cos_x, ty, R), _rounded(sin_x, ty, R)
 
     src = qkv_ptr + b * s_b + tok[:, None] * s_n
     dst = b * o_b + tok[:, None] * o_n
@@ -194,11 +212,11 @@ def _qk_prologue_kernel(
         # knows, so this order is what keeps two head rows of reads in flight.
         q0, q1, q2, q3 = _load_quarters(src_h, s_d, mask, Q, BLOCK_Q)
         k0, k1, k2, k3 = _load_quarters(src_h + s_3, s_d, mask, Q, BLOCK_Q)
-        q0, q1, q2, q3 = _transform(q0, q1, q2, q3, qw_ptr, qb_ptr, q_eps, j_ok, cos_y, sin_y, cos_x, sin_x,
-                                    D, Q, BLOCK_Q, EVEN, Q_NORM, Q_W, Q_B, ROPE)  # fmt: skip
+        q0, q1, q2, q3 = _transform(q0, q1, q2, q3, qw_ptr, qb_ptr, q_eps, j_ok, cos_y, sin_y, cos_x, sin_x, ty,
+                                    D, Q, BLOCK_Q, EVEN, Q_NORM, Q_W, Q_B, ROPE, R)  # fmt: skip
         _store_quarters(q_ptr + dst_h, q0, q1, q2, q3, mask, Q, BLOCK_Q)
-        k0, k1, k2, k3 = _transform(k0, k1, k2, k3, kw_ptr, kb_ptr, k_eps, j_ok, cos_y, sin_y, cos_x, sin_x,
-                                    D, Q, BLOCK_Q, EVEN, K_NORM, K_W, K_B, ROPE)  # fmt: skip
+        k0, k1, k2, k3 = _transform(k0, k1, k2, k3, kw_ptr, kb_ptr, k_eps, j_ok, cos_y, sin_y, cos_x, sin_x, ty,
+                                    D, Q, BLOCK_Q, EVEN, K_NORM, K_W, K_B, ROPE, R)  # fmt: skip
         _store_quarters(k_ptr + dst_h, k0, k1, k2, k3, mask, Q, BLOCK_Q)
 
 
@@ -233,7 +251,9 @@ def _check_param(t: torch.Tensor | None, name: str, D: int, device: torch.device
         )
 
 
-def _launch_args(qkv, q_out, k_out, norms: tuple, pos, rope_base, config: dict | None) -> tuple[tuple, tuple, dict]:
+def _launch_args(
+    qkv, q_out, k_out, norms: tuple, pos, rope_base, config: dict | None, rope_in_out_dtype: bool = False
+) -> tuple[tuple, tuple, dict]:
     """``(grid, positional args, keyword args)`` of one launch on checked inputs (also what the cold-start test binds);
     ``pos=None``: no rotation."""
     B, N, _, H, D = qkv.shape
@@ -278,6 +298,8 @@ def _launch_args(qkv, q_out, k_out, norms: tuple, pos, rope_base, config: dict |
         K_W=k_eps is not None and k_weight is not None,
         K_B=k_eps is not None and k_bias is not None,
         ROPE=rope,
+        # Rounding to fp32 is the identity: an fp32 output compiles the same kernel with or without it.
+        ROPE_IN_OUT_DTYPE=rope_in_out_dtype and q_out.dtype != torch.float32,
         # libdevice's cosf/sinf (torch's own on CUDA); the interpreter's NumPy has no libdevice
         ACCURATE_TRIG=not _interpreter.interpreting(),
         num_warps=cfg["num_warps"],
@@ -300,6 +322,7 @@ def qk_prologue(
     out_dtype: torch.dtype | None = None,
     out: tuple[torch.Tensor, torch.Tensor] | None = None,
     config: dict | None = None,
+    rope_in_out_dtype: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """q and k of a packed qkv projection after LayerNorm over the head dim and 2-D RoPE (fp32), cast; fused.
 
@@ -325,6 +348,9 @@ def qk_prologue(
         every element is written.
     config : dict, optional
         Benchmarks only: ``{"BLOCK_N": ..., "num_warps": ...}`` instead of :func:`default_config`.
+    rope_in_out_dtype : bool
+        pi3's order: the norm's result rounded to ``out_dtype`` and the RoPE (its angles, cos/sin, every
+        product and sum) rounded to it at each step, as torch ops on tensors of that dtype compute.
 
     Returns
     -------
@@ -371,7 +397,9 @@ def qk_prologue(
     if q_out.numel() == 0:
         return q_out, k_out
     norms = (q_weight, q_bias, q_eps, k_weight, k_bias, k_eps)
-    grid, args, kwargs = _launch_args(qkv, q_out, k_out, norms, pos if rope else None, rope_base, config)
+    grid, args, kwargs = _launch_args(
+        qkv, q_out, k_out, norms, pos if rope else None, rope_base, config, rope_in_out_dtype
+    )
     with _on_device(qkv):
         _qk_prologue_kernel[grid](*args, **kwargs)
     return q_out, k_out
