@@ -699,6 +699,35 @@ def test_fused_pi3_forward_equals_the_modules_forward(pi3_modules, dtype):
     assert "forward" not in vars(m)
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_real_pi3_fused_prologue_equals_the_models_own(pi3_modules):
+    """The whole pi3 (its real 36-block decoder; random weights) accelerated with the fused prologue in every
+    global and frame layer, the reduced layers projecting only what the reduction reads: the outputs of the
+    model's own prologue, to fp32 rounding (the interpreter on the CPU, the kernels on a GPU)."""
+    from spark3r_kernels.model_bench import build_model
+    from spark3r_kernels.triton._interpreter import interpreting
+
+    if DEV.type == "cpu" and not interpreting():
+        pytest.skip("the fused prologue runs CUDA tensors, or CPU ones under TRITON_INTERPRET=1")
+    model = build_model("pi3", DEV)
+    images = gradient_frames(4, (28, 42)).to(DEV)
+    outs, stats = {}, {}
+    with torch.no_grad():
+        for mode in (False, "all"):
+            with sk.accelerate(model, preset="pi3", r_q=2, r_kv=2, fused_prologue=mode) as handle:
+                outs[mode] = model(images)
+                stats[mode] = handle.stats
+    fused = stats["all"].prologue
+    assert stats[False].prologue.total_fused == 0 and stats["all"].total_asym == stats[False].total_asym == 18
+    assert dict(fused.fused) == dict.fromkeys(range(18), 1) and not fused.fallbacks
+    assert dict(fused.frame_fused) == dict.fromkeys(range(0, 36, 2), 1)
+    assert sum(fused.reduced.values()) > 0
+    for key in ("points", "local_points", "conf", "camera_poses"):
+        torch.testing.assert_close(
+            outs["all"][key], outs[False][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
+        )
+
+
 def test_pi3_layout_lists_its_frame_attention():
     from spark3r_kernels.integrations import find_layout
 
