@@ -34,9 +34,12 @@ tests: the interpreter is slow). A module whose parameters are on another device
 keeps its own forward (move the model to the GPU before ``accelerate``).
 
 Which models: DA3 and VGGT (their ``Attention`` classes; VGGT's ``RotaryPositionEmbedding2D`` is DA3's, same
-syntax tree). pi3's ``AttentionRope`` casts q and k to v's dtype between the norm and its own ``RoPE2D`` (a
-bf16 RoPE under autocast, or its CUDA extension), and VGGT-Omega's ``SelfAttention`` applies DINOv3 RoPE from
-precomputed sin/cos to the patch tokens only: neither is this computation, so neither is fused.
+syntax tree), and pi3 (``FlashAttentionRope`` with its pure-PyTorch ``RoPE2D``): pi3 casts q and k to v's dtype
+between the norm and its RoPE, which then runs in that dtype (bf16 under autocast), so for pi3 the kernel rounds
+where pi3 rounds (``rope_in_out_dtype``: the norm's result, the angles, cos/sin, every product and sum) and
+half-precision calls fuse as well. pi3 built with its compiled ``cuRoPE2D`` has another RoPE class and keeps
+its own forward. VGGT-Omega's ``SelfAttention`` applies DINOv3 RoPE from precomputed sin/cos to the patch
+tokens only: not this computation, so not fused.
 """
 
 from __future__ import annotations
