@@ -728,6 +728,97 @@ def test_real_pi3_fused_prologue_equals_the_models_own(pi3_modules):
         )
 
 
+# ----------------------------------------------------------------------------- VGGT-Omega: q/k norm, no RoPE
+def _omega_attention(C=128, H=2, *, dtype=torch.float32, seed=0):
+    attention = pytest.importorskip("vggt_omega.models.layers.attention", reason="VGGT-Omega is not installed")
+    torch.manual_seed(seed)
+    m = attention.SelfAttention(C, num_heads=H, qkv_bias=True, mask_k_bias=True, use_qk_norm=True)
+    with torch.no_grad():
+        m.qkv.bias.normal_(0, 0.5)
+        o = m.qkv.out_features
+        m.qkv.bias_mask.fill_(1)
+        m.qkv.bias_mask[o // 3 : 2 * o // 3] = 0  # what its initialisation (and a checkpoint) holds
+        for norm in (m.q_norm, m.k_norm):
+            norm.weight.uniform_(0.5, 1.5)
+            norm.bias.normal_(0, 0.3)
+    return m.eval().to(DEV, dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_fused_vggt_omega_global_attention_equals_its_own(dtype):
+    """VGGT-Omega's SelfAttention as its global layers call it (``rope=None``: q/k LayerNorm only), fused, in
+    fp32 and in a half-precision model; its frame layers' call (RoPE from sin/cos tables) keeps the original."""
+    m = _omega_attention(dtype=dtype, seed=4)
+    spec = pro.module_spec(m)
+    assert not isinstance(spec, str), spec
+    assert pro._linear_parts(m.qkv) is not None and pro._linear_parts(m.qkv)[1].isfinite().all()
+    B, N = 2, 41
+    x = torch.randn(B, N, 128, device=DEV, dtype=dtype)
+    tables = (torch.rand(N - 1, 64, device=DEV), torch.rand(N - 1, 64, device=DEV))
+    with torch.no_grad():
+        want = m(x)
+        want_rope = m(x, rope=tables)
+        fp = pro.install(_fake_handle(frame_modules=[m]), "all")
+        got = m(x)
+        got_kw = m(x=x, attn_bias=None, rope=None)
+        got_rope = m(x, rope=tables)
+        fp.remove()
+    assert dict(fp.stats.frame_fused) == {0: 2}
+    assert dict(fp.stats.fallbacks) == {"RoPE from sin/cos tables (VGGT-Omega's frame attention)": 1}
+    tol = dict(atol=2e-5, rtol=1e-5) if dtype == torch.float32 else dict(atol=4e-3, rtol=4e-3)
+    torch.testing.assert_close(got, want, **tol)
+    torch.testing.assert_close(got_kw, want, **tol)
+    assert torch.equal(got_rope, want_rope) and "forward" not in vars(m)
+
+
+def test_vggt_omega_needs_its_own_compute_attention():
+    m = _omega_attention()
+
+    class Edited(type(m)):  # the same forward, another helper it calls
+        def compute_attention(self, qkv, attn_bias=None, rope=None):
+            return super().compute_attention(qkv, attn_bias, rope) * 2
+
+    m.__class__ = Edited
+    assert "compute_attention is not the mirrored one" in pro.module_spec(m)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_real_vggt_omega_fused_prologue_equals_the_models_own(monkeypatch):
+    """The whole VGGT-Omega (its real aggregator at width 64, its own initialisation) accelerated with the
+    fused prologue in its 19 global layers, the reduced ones projecting K/V for the kept frames only (through
+    its masked-bias qkv Linear): the model's own outputs, to fp32 rounding."""
+    omega = pytest.importorskip("vggt_omega.models.vggt_omega", reason="VGGT-Omega is not installed")
+    from vggt_omega.models.layers.vision_transformer import init_weights_vit
+
+    from spark3r_kernels.triton._interpreter import interpreting
+
+    if DEV.type == "cpu" and not interpreting():
+        pytest.skip("the fused prologue runs CUDA tensors, or CPU ones under TRITON_INTERPRET=1")
+    torch.manual_seed(0)
+    model = omega.VGGTOmega(embed_dim=64).eval()
+    model.apply(init_weights_vit)
+    with torch.no_grad():  # biases away from their zero initialisation: the K part's mask then matters
+        for module in model.modules():
+            if getattr(module, "bias_mask", None) is not None:
+                module.bias.normal_(0, 0.2)
+    model = model.to(DEV)
+    images = gradient_frames(4, (32, 48)).to(DEV)
+    outs, stats = {}, {}
+    with torch.no_grad():
+        for mode in (False, True):
+            with sk.accelerate(model, preset="vggt_omega", r_q=2, r_kv=2, fused_prologue=mode) as handle:
+                outs[mode] = model(images)
+                stats[mode] = handle.stats
+    fused = stats[True].prologue
+    assert stats[False].prologue.total_fused == 0 and stats[True].total_asym == stats[False].total_asym == 19
+    assert sum(fused.fused.values()) == 19 and not fused.fallbacks and sum(fused.reduced.values()) > 0
+    for key in ("depth", "depth_conf", "pose_enc"):
+        assert torch.isfinite(outs[True][key]).all()
+        torch.testing.assert_close(
+            outs[True][key], outs[False][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
+        )
+
+
 def test_pi3_layout_lists_its_frame_attention():
     from spark3r_kernels.integrations import find_layout
 

@@ -66,13 +66,21 @@ __all__ = ["MIRRORED_FORWARDS", "FusedPrologue", "PrologueStats", "check_option"
 # arguments. DA3: depth-anything-3 0.1.1 ``depth_anything_3.model.dinov2.layers.attention.Attention``; VGGT:
 # ``vggt.layers.attention.Attention`` (which applies its RoPE whenever it has one: a call without positions
 # runs the original, which fails as it would); pi3: ``pi3.models.layers.attention.FlashAttentionRope`` (its
-# positions are ``xpos``, its unused mask ``attn_bias``; like VGGT it calls its RoPE whenever it has one).
+# positions are ``xpos``, its unused mask ``attn_bias``; like VGGT it calls its RoPE whenever it has one);
+# VGGT-Omega: ``vggt_omega.models.layers.attention.SelfAttention`` with its ``compute_attention`` (q/k
+# LayerNorm; RoPE only from sin/cos tables passed as ``rope``, which its global layers do not get).
 MIRRORED_FORWARDS: dict[str, tuple[str, tuple[str, ...], bool]] = {
     # digest: (family, parameters after self, RoPE needs positions to apply)
     "da69e745957b04b5": ("da3", ("x", "pos", "attn_mask"), True),
     "afb7cedd5a527fb3": ("vggt", ("x", "pos"), False),
     "c7299a6d51a2ca85": ("pi3", ("x", "attn_bias", "xpos"), False),
+    "abb049c5000de79a": ("vggt_omega", ("x", "attn_bias", "rope"), False),
 }
+# Other methods a mirrored forward calls, by family: their syntax trees must match too.
+_MIRRORED_HELPERS = {"vggt_omega": {"compute_attention": "65a85011f229fcc3"}}
+# ``forward`` of Linear subclasses mirrored as a weight and an effective bias: VGGT-Omega's ``LinearKMaskedBias``
+# (``F.linear(x, weight, bias * bias_mask)``).
+_MASKED_BIAS_LINEAR = "eeef21de498ef0bd"
 # The 2-D RoPE modules mirrored, by the attribute holding their frequency base: ``RotaryPositionEmbedding2D`` of
 # DA3 and VGGT (identical syntax trees; the math of reference.rope2d in fp32), and pi3's ``RoPE2D`` (the same
 # formula and table, run in the dtype of the tokens it gets: pi3 casts q/k to v's dtype first).
@@ -233,6 +241,9 @@ def module_spec(module: nn.Module) -> _Spec | str:
     if mirrored is None:
         return f"{cls.__module__}.{cls.__qualname__}.forward is not a mirrored attention forward"
     family, params, rope_needs_pos = mirrored
+    for name, digest in _MIRRORED_HELPERS.get(family, {}).items():
+        if source_digest(getattr(cls, name, None)) != digest:
+            return f"{cls.__module__}.{cls.__qualname__}.{name} is not the mirrored one"
     num_heads = getattr(module, "num_heads", None)
     qkv, proj = getattr(module, "qkv", None), getattr(module, "proj", None)
     if not isinstance(num_heads, int) or not isinstance(qkv, nn.Linear) or not isinstance(proj, nn.Module):
@@ -267,6 +278,24 @@ def _plain_linear(module: nn.Module) -> bool:
         and not module._forward_pre_hooks
         and "forward" not in vars(module)
     )
+
+
+def _linear_parts(module: nn.Module) -> tuple[torch.Tensor, torch.Tensor | None] | None:
+    """``(weight, bias)`` such that the module computes ``F.linear(x, weight, bias)`` of each row alone: a plain
+    ``nn.Linear`` (:func:`_plain_linear`), or VGGT-Omega's ``LinearKMaskedBias`` (bias times its mask), without
+    hooks; ``None`` for anything else."""
+    if _plain_linear(module):
+        return module.weight, module.bias
+    if (
+        isinstance(module, nn.Linear)
+        and source_digest(type(module).forward) == _MASKED_BIAS_LINEAR
+        and not module._forward_hooks
+        and not module._forward_pre_hooks
+        and "forward" not in vars(module)
+    ):
+        bias = None if module.bias is None else module.bias * module.bias_mask.to(module.bias.dtype)
+        return module.weight, bias
+    return None
 
 
 def _kernel_unavailable() -> str | None:
@@ -323,12 +352,14 @@ class _Override:
             return "fused_attn=False"
         if m.training and m.attn_drop.p > 0:
             return "attention dropout in training"
+        if "rope" in self.spec.params and bound.get("rope") is not None:
+            return "RoPE from sin/cos tables (VGGT-Omega's frame attention)"
         if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.params)):
             return "requires grad"
         device = x.device
         if device.type != "cuda" and not (device.type == "cpu" and owner.cpu_ok):
             return f"device {device.type} (the kernel runs CUDA; CPU under TRITON_INTERPRET=1 when asked for)"
-        if m.rope is None:
+        if getattr(m, "rope", None) is None:
             return None
         pos = bound.get(self.spec.pos_param)
         if pos is None:
@@ -373,7 +404,7 @@ class _Override:
         return norm.weight, norm.bias, norm.eps
 
     def _rope_args(self, pos: torch.Tensor | None) -> tuple:
-        rope = self.module.rope
+        rope = getattr(self.module, "rope", None)
         if rope is None or pos is None:
             return None, None
         return pos, float(getattr(rope, self.spec.rope_base_attr))
@@ -408,7 +439,7 @@ class _Override:
         """``(ctx, r_q, r_kv)`` when this call can run :meth:`_reduced`, else ``None`` (today's fused forward)."""
         find = getattr(owner.handle, "reduced_call", None)
         m = self.module
-        if find is None or not (_plain_linear(m.qkv) and _plain_linear(m.proj)):
+        if find is None or _linear_parts(m.qkv) is None or not _plain_linear(m.proj):
             return None
         if m.proj.in_features != x.shape[-1] or x.numel() == 0:  # no tokens: SDPA's own behaviour, as dispatched
             return None
@@ -445,7 +476,7 @@ class _Override:
             )
             v = qkv[:, :, 2].transpose(1, 2)
         else:
-            w, b = m.qkv.weight, m.qkv.bias
+            w, b = _linear_parts(m.qkv)
             q_lin = F.linear(x, w[:C], None if b is None else b[:C]).view(B, N, H, D)
             x_kept = x.unflatten(1, (S, P))[:, ::r_kv].flatten(1, 2)
             kv = F.linear(x_kept, w[C:], None if b is None else b[C:]).unflatten(-1, (2, H, D))
