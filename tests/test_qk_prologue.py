@@ -797,10 +797,12 @@ def test_real_vggt_omega_fused_prologue_equals_the_models_own(monkeypatch):
     torch.manual_seed(0)
     model = omega.VGGTOmega(embed_dim=64).eval()
     model.apply(init_weights_vit)
-    with torch.no_grad():  # biases away from their zero initialisation: the K part's mask then matters
+    with torch.no_grad():
         for module in model.modules():
-            if getattr(module, "bias_mask", None) is not None:
+            if getattr(module, "bias_mask", None) is not None:  # off zero: the K part's mask then matters
                 module.bias.normal_(0, 0.2)
+            if hasattr(module, "gamma"):  # LayerScale: 1e-5 at init would hide the attention branches
+                module.gamma.fill_(0.3)
     model = model.to(DEV)
     images = gradient_frames(4, (32, 48)).to(DEV)
     outs, stats = {}, {}
