@@ -38,8 +38,10 @@ syntax tree), and pi3 (``FlashAttentionRope`` with its pure-PyTorch ``RoPE2D``):
 between the norm and its RoPE, which then runs in that dtype (bf16 under autocast), so for pi3 the kernel rounds
 where pi3 rounds (``rope_in_out_dtype``: the norm's result, the angles, cos/sin, every product and sum) and
 half-precision calls fuse as well. pi3 built with its compiled ``cuRoPE2D`` has another RoPE class and keeps
-its own forward. VGGT-Omega's ``SelfAttention`` applies DINOv3 RoPE from precomputed sin/cos to the patch
-tokens only: not this computation, so not fused.
+its own forward. VGGT-Omega's ``SelfAttention``: its global layers (``rope=None``) run only the q/k LayerNorm,
+which is fused (its masked-bias qkv Linear projects the reduced layers' kept frames through its effective bias);
+its frame layers apply DINOv3 RoPE from sin/cos tables to the patch tokens only, not this computation, so
+those calls keep the original forward.
 """
 
 from __future__ import annotations

@@ -6,7 +6,9 @@ indices are positions in the 24-block list (the ``"vggt_omega"`` preset skips th
 (1 camera + 16 register), patch 16; frame 0 is the reference frame. Early releases named the list
 ``global_blocks`` with modes ``"all"`` / ``"specials"`` in ``global_attn_modes``: both are recognised.
 
-Note: with random weights the model outputs NaN until its ViT initialisation is applied.
+Note: with random weights the model outputs NaN until its ViT initialisation is applied (its qkv bias masks
+are ``torch.empty``). The fused q/k prologue is opt-in (``fused_prologue=True``): the global layers' q/k
+LayerNorm, checked against the model's own on the CPU, not yet timed in the whole model on a GPU.
 """
 
 from __future__ import annotations
