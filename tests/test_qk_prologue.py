@@ -225,6 +225,7 @@ import torch
 from aot import compile_sm90, launch_key, report
 from spark3r_kernels.triton import norm_rope as NR
 
+ROUND = False  # rope_in_out_dtype (the test sets it)
 
 def launch(S, P=973, H=24, D=64, B=1, batch_pos=True):
     N = S * P
@@ -232,7 +233,7 @@ def launch(S, P=973, H=24, D=64, B=1, batch_pos=True):
     q = torch.empty(B, H, N, D, dtype=torch.bfloat16, device="meta")
     w = torch.empty(D, device="meta")
     pos = torch.empty(B if batch_pos else 1, N, 2, dtype=torch.int64, device="meta")
-    return NR._launch_args(qkv, q, torch.empty_like(q), (w, w, 1e-5, w, w, 1e-5), pos, 100.0, None)
+    return NR._launch_args(qkv, q, torch.empty_like(q), (w, w, 1e-5, w, w, 1e-5), pos, 100.0, None, ROUND)
 
 
 keys = [launch_key(NR._qk_prologue_kernel, *launch(S)[1:]) for S in (200, 333, 999, 1000, 1001)]
@@ -252,21 +253,27 @@ for name, value in zip(names, args):  # strides of 1 are specialized as constant
         sig[name], const[name] = "constexpr", 1
 aligned = [n for n, v in zip(names, args) if sig[n] != "constexpr" and (isinstance(v, torch.Tensor) or
            (isinstance(v, int) and v % 16 == 0 and n not in ("N", "p_b")))]
-k = compile_sm90(NR._qk_prologue_kernel, sig, const, aligned, num_warps=kwargs["num_warps"])
+options = {k: v for k, v in kwargs.items() if k in ("num_warps", "enable_fp_fusion")}
+k = compile_sm90(NR._qk_prologue_kernel, sig, const, aligned, **options)
 ptx = k.asm["ptx"]
 print(json.dumps({"keys": keys, "grid": grid, "int64_tokens": 1000 * 973 * 3 * 24 * 64 > 2**31, **report(k),
                   "ld_v4": ptx.count("ld.global.v4"), "st_v4": ptx.count("st.global.v4"),
-                  "approx_trig": "sin.approx" in ptx or "cos.approx" in ptx}))
+                  "approx_trig": "sin.approx" in ptx or "cos.approx" in ptx,
+                  "bf16_mul": ptx.count("mul.rn.bf16"), "bf16_fma": ptx.count("fma.rn.bf16")}))
 """
 
 
-def test_kernel_compiles_for_sm90_vectorized_and_cold_start_free():
+@pytest.mark.parametrize("rope_in_out_dtype", [False, True])
+def test_kernel_compiles_for_sm90_vectorized_and_cold_start_free(rope_in_out_dtype):
     """The compiled path, which the interpreter never runs: sm_90 code without register spills, 16-byte loads
     and stores, libdevice (not approximate) cos/sin; and one compiled kernel for every frame count (nothing
-    that changes with N is specialized on)."""
+    that changes with N is specialized on). pi3's mode (``rope_in_out_dtype``) rounds to bf16 at every step."""
     import aot
 
-    res = aot.run(_AOT_SCRIPT)
+    res = aot.run(_AOT_SCRIPT.replace("ROUND = False", f"ROUND = {rope_in_out_dtype}"))
+    # pi3's mode: each rounded fp32 product and sum becomes an exact bf16 op (LLVM narrows them), and none
+    # contracts into an FMA (torch rounds the products before the sum); the plain mode has no bf16 arithmetic
+    assert (res["bf16_mul"] > 0) == rope_in_out_dtype and res["bf16_fma"] == 0, res
     assert len(set(res["keys"])) == 1, res["keys"]
     assert res["local"] == 0 and res["regs"] <= 255, res
     assert res["ld_v4"] > 0 and res["st_v4"] > 0 and not res["approx_trig"], res

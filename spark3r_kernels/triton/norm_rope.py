@@ -304,6 +304,10 @@ def _launch_args(
         ACCURATE_TRIG=not _interpreter.interpreting(),
         num_warps=cfg["num_warps"],
     )
+    if kwargs["ROPE_IN_OUT_DTYPE"]:
+        # torch rounds each product before the sum; an FMA would round once (and LLVM narrows the rounded fp32
+        # products and sums into exact bf16/fp16 ones, which it would then contract).
+        kwargs["enable_fp_fusion"] = False
     return (triton.cdiv(N, cfg["BLOCK_N"]), B), args, kwargs
 
 
