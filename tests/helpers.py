@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+import types
+
 import torch
 
 # Absolute slack added to the 2x rule, per dtype: covers rounding of the final cast.
@@ -91,3 +94,14 @@ def import_da3_attention():
     except ImportError:
         return None, None
     return attention, rope
+
+
+def stub_huggingface_hub(monkeypatch) -> None:
+    """VGGT and pi3 import huggingface_hub only for its PyTorchModelHubMixin (weight download): an empty
+    stand-in when it is not installed, so that their modules import."""
+    try:
+        import huggingface_hub  # noqa: F401
+    except ImportError:
+        stub = types.ModuleType("huggingface_hub")
+        stub.PyTorchModelHubMixin = type("PyTorchModelHubMixin", (), {})
+        monkeypatch.setitem(sys.modules, "huggingface_hub", stub)

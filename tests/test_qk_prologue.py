@@ -26,6 +26,7 @@ from helpers import (
     gradient_frames,
     import_da3_attention,
     poison_like,
+    stub_huggingface_hub,
 )
 from torch import nn
 
@@ -285,16 +286,21 @@ da3_attention, da3_rope = import_da3_attention()
 needs_da3 = pytest.mark.skipif(da3_attention is None, reason="install depth-anything-3 with .ci/install_models.sh")
 
 
+@torch.no_grad()
+def _spread_norms(module: nn.Module) -> None:
+    """The q/k LayerNorms' weights and biases away from their (1, 0) initialisation, so that they matter."""
+    for norm in (module.q_norm, module.k_norm):
+        if isinstance(norm, nn.LayerNorm):
+            norm.weight.uniform_(0.5, 1.5)
+            norm.bias.normal_(0, 0.3)
+
+
 def _da3_attention(C=96, H=3, *, qk_norm=True, rope=True, seed=0, device=DEV):
     torch.manual_seed(seed)
     m = da3_attention.Attention(
         C, num_heads=H, qkv_bias=True, qk_norm=qk_norm, rope=da3_rope.RotaryPositionEmbedding2D(100.0) if rope else None
     ).eval()
-    with torch.no_grad():  # LayerNorm weights away from their (1, 0) initialisation
-        for norm in (m.q_norm, m.k_norm):
-            if isinstance(norm, nn.LayerNorm):
-                norm.weight.uniform_(0.5, 1.5)
-                norm.bias.normal_(0, 0.3)
+    _spread_norms(m)
     return m.to(device)
 
 
@@ -612,12 +618,7 @@ def test_kernel_rope_in_out_dtype_rounds_where_the_reference_does(dtype):
 def pi3_modules(monkeypatch):
     """pi3's attention and RoPE modules (pi3 from its source on PYTHONPATH; huggingface_hub stubbed if absent:
     pi3 imports it only for its weight download)."""
-    try:
-        import huggingface_hub  # noqa: F401
-    except ImportError:
-        stub = types.ModuleType("huggingface_hub")
-        stub.PyTorchModelHubMixin = type("PyTorchModelHubMixin", (), {})
-        monkeypatch.setitem(sys.modules, "huggingface_hub", stub)
+    stub_huggingface_hub(monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         attention = pytest.importorskip("pi3.models.layers.attention", reason="pi3 is not installed")
@@ -631,10 +632,7 @@ def _pi3_attention(pi3_modules, C=128, H=2, *, dtype=torch.float32, seed=0):
     attention, pos_embed = pi3_modules
     torch.manual_seed(seed)
     m = attention.FlashAttentionRope(C, num_heads=H, qkv_bias=True, qk_norm=True, rope=pos_embed.RoPE2D(freq=100.0))
-    with torch.no_grad():
-        for norm in (m.q_norm, m.k_norm):
-            norm.weight.uniform_(0.5, 1.5)
-            norm.bias.normal_(0, 0.3)
+    _spread_norms(m)
     return m.eval().to(DEV, dtype)
 
 
@@ -745,9 +743,7 @@ def _omega_attention(C=128, H=2, *, dtype=torch.float32, seed=0):
         o = m.qkv.out_features
         m.qkv.bias_mask.fill_(1)
         m.qkv.bias_mask[o // 3 : 2 * o // 3] = 0  # what its initialisation (and a checkpoint) holds
-        for norm in (m.q_norm, m.k_norm):
-            norm.weight.uniform_(0.5, 1.5)
-            norm.bias.normal_(0, 0.3)
+    _spread_norms(m)
     return m.eval().to(DEV, dtype)
 
 

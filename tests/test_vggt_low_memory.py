@@ -525,12 +525,9 @@ def test_import_builder_moves_legacy_constructor_buffers_to_the_device(monkeypat
 @pytest.fixture
 def hub_stub(monkeypatch):
     """VGGT imports huggingface_hub only for its PyTorchModelHubMixin (weight download); stub it when absent."""
-    try:
-        import huggingface_hub  # noqa: F401
-    except ImportError:
-        stub = types.ModuleType("huggingface_hub")
-        stub.PyTorchModelHubMixin = type("PyTorchModelHubMixin", (), {})
-        monkeypatch.setitem(sys.modules, "huggingface_hub", stub)
+    from helpers import stub_huggingface_hub
+
+    stub_huggingface_hub(monkeypatch)
 
 
 def _real_vggt(monkeypatch, embed_dim=64, **agg_kw):
