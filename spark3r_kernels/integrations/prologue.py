@@ -270,31 +270,27 @@ def module_spec(module: nn.Module) -> _Spec | str:
     return _Spec(params, rope_needs_pos, kinds[0], kinds[1], base_attr, family in _ROPE_IN_OUT_DTYPE)
 
 
+def _unhooked(module: nn.Module) -> bool:
+    """Neither hooks nor a forward of its own on the instance: calling it runs its class's forward alone."""
+    return not module._forward_hooks and not module._forward_pre_hooks and "forward" not in vars(module)
+
+
 def _plain_linear(module: nn.Module) -> bool:
-    """An ``nn.Linear`` itself (not a subclass, e.g. a parametrized or quantized one), with neither hooks nor a
-    forward of its own on the instance: its forward is ``F.linear(x, weight, bias)`` of each row alone, so the
-    reduced forward may call it on fewer rows (``proj``) or apply its weight's slices itself (``qkv``)."""
-    return (
-        type(module) is nn.Linear
-        and not module._forward_hooks
-        and not module._forward_pre_hooks
-        and "forward" not in vars(module)
-    )
+    """An ``nn.Linear`` itself (not a subclass, e.g. a parametrized or quantized one), :func:`_unhooked`: its
+    forward is ``F.linear(x, weight, bias)`` of each row alone, so the reduced forward may call it on fewer rows
+    (``proj``) or apply its weight's slices itself (``qkv``)."""
+    return type(module) is nn.Linear and _unhooked(module)
 
 
 def _linear_parts(module: nn.Module) -> tuple[torch.Tensor, torch.Tensor | None] | None:
     """``(weight, bias)`` such that the module computes ``F.linear(x, weight, bias)`` of each row alone: a plain
-    ``nn.Linear`` (:func:`_plain_linear`), or VGGT-Omega's ``LinearKMaskedBias`` (bias times its mask), without
-    hooks; ``None`` for anything else."""
-    if _plain_linear(module):
+    ``nn.Linear`` (:func:`_plain_linear`), or VGGT-Omega's ``LinearKMaskedBias`` (bias times its mask), unhooked;
+    ``None`` for anything else."""
+    if not (isinstance(module, nn.Linear) and _unhooked(module)):
+        return None
+    if type(module) is nn.Linear:
         return module.weight, module.bias
-    if (
-        isinstance(module, nn.Linear)
-        and source_digest(type(module).forward) == _MASKED_BIAS_LINEAR
-        and not module._forward_hooks
-        and not module._forward_pre_hooks
-        and "forward" not in vars(module)
-    ):
+    if source_digest(type(module).forward) == _MASKED_BIAS_LINEAR:
         bias = None if module.bias is None else module.bias * module.bias_mask.to(module.bias.dtype)
         return module.weight, bias
     return None
