@@ -840,7 +840,7 @@ def test_pi3_layout_lists_its_frame_attention():
     layout = find_layout(model, "pi3")
     assert layout.attention == {0: model.decoder[1].attn, 1: model.decoder[3].attn}
     assert layout.frame_attention == {0: model.decoder[0].attn, 2: model.decoder[2].attn}
-    assert layout.fused_prologue is False  # opt-in for pi3
+    assert layout.fused_prologue == "all"  # pi3 fuses its frame layers too by default
 
 
 # ----------------------------------------------------------------------------- accelerated DA3-Small

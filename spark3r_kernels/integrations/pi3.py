@@ -5,10 +5,10 @@ any other (``protect_first_frame=False`` by default). pi3 imports ``scaled_dot_p
 into ``pi3.models.layers.attention``: that module attribute is patched (found from the attention class's
 module), as well as ``torch.nn.functional``'s. pi3 casts q and k to v's dtype itself. Pi3X's
 cross-attention modules are not hooked and keep the original SDPA. The even blocks attend within each frame
-(``frame_attention``, for ``fused_prologue="all"``). The fused q/k prologue is opt-in here
-(``fused_prologue=True`` or ``"all"``): it mirrors pi3's ``FlashAttentionRope`` and ``RoPE2D`` (the RoPE in
-v's dtype, rounded where pi3 rounds), checked against pi3's own modules on the CPU, not yet timed in the
-whole model on a GPU.
+(``frame_attention``). The fused q/k prologue is on by default in both (``fused_prologue="all"``): it
+mirrors pi3's ``FlashAttentionRope`` and ``RoPE2D`` (the RoPE in v's dtype, rounded where pi3 rounds, so the
+fused q/k equal pi3's own), and pi3's eager LayerNorm + RoPE passes cost more than its attention at 1,000
+frames (bench/RESULTS.md, whole model).
 """
 
 from __future__ import annotations
@@ -38,7 +38,14 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
     patch_size, num_special = int_attr(root, "patch_size", PATCH_SIZE), int_attr(root, "patch_start_idx", NUM_SPECIAL)
     layers = {i // 2: i for i in range(1, len(decoder), 2)}  # the odd blocks attend across frames
     layout = ModelLayout.of_blocks(
-        NAME, decoder, layers, root, patch_size=patch_size, num_special=num_special, protect_first_frame=False
+        NAME,
+        decoder,
+        layers,
+        root,
+        patch_size=patch_size,
+        num_special=num_special,
+        protect_first_frame=False,
+        fused_prologue="all",
     )
     if layout is None:
         return None

@@ -580,7 +580,7 @@ def install(handle, option: bool | str | None = True, *, stats: PrologueStats | 
     option : True, False, "all" or None
         ``True``: the global-attention modules the handle hooks; ``"all"``: also the model's frame-attention
         modules (they call torch's own SDPA on the fused q/k); ``False``: nothing; ``None``: the adapter's
-        default (``handle.layout.fused_prologue``: ``"all"`` for DA3 and VGGT, off for every other model), on CUDA
+        default (``handle.layout.fused_prologue``: ``"all"`` for DA3, VGGT and pi3, ``True`` for VGGT-Omega), on CUDA
         tensors only (an explicit ``True``/``"all"`` also runs CPU tensors under ``TRITON_INTERPRET=1``, for
         tests).
     stats : PrologueStats, optional

@@ -7,8 +7,9 @@ indices are positions in the 24-block list (the ``"vggt_omega"`` preset skips th
 ``global_blocks`` with modes ``"all"`` / ``"specials"`` in ``global_attn_modes``: both are recognised.
 
 Note: with random weights the model outputs NaN until its ViT initialisation is applied (its qkv bias masks
-are ``torch.empty``). The fused q/k prologue is opt-in (``fused_prologue=True``): the global layers' q/k
-LayerNorm, checked against the model's own on the CPU, not yet timed in the whole model on a GPU.
+are ``torch.empty``). The fused q/k prologue is on by default in the global layers (``fused_prologue=True``):
+their q/k LayerNorm runs in the kernel and the reduced layers project only the rows they use. The frame
+layers take their DINOv3 RoPE from tables, which the kernel does not mirror, so ``"all"`` adds nothing there.
 """
 
 from __future__ import annotations
@@ -54,7 +55,15 @@ def _layout_of(root: nn.Module) -> ModelLayout | None:
     special = int_attr(agg, "patch_token_start", int_attr(agg, "patch_start_idx", NUM_SPECIAL))
     patch_size = int_attr(agg, "patch_size", PATCH_SIZE)
     return ModelLayout.of_blocks(
-        NAME, blocks, layers, agg, patch_size=patch_size, num_special=special, num_layers=len(blocks), skipped=skipped
+        NAME,
+        blocks,
+        layers,
+        agg,
+        patch_size=patch_size,
+        num_special=special,
+        num_layers=len(blocks),
+        skipped=skipped,
+        fused_prologue=True,
     )
 
 
