@@ -10,8 +10,8 @@ On a CPU-only machine (or under pip's default build isolation, where torch is no
 compiled and ``pip install .`` installs the pure-Python package; the cuda backend then compiles itself on
 first use on a GPU machine (see spark3r_kernels/cuda/_build.py; ``python -m spark3r_kernels build`` does
 that ahead of time). To build into the install: ``SPARK3R_BUILD_CUDA=1 pip install --no-build-isolation .``.
-``TORCH_CUDA_ARCH_LIST`` picks the archs (default here: 8.0 and 9.0a; 9.0a carries the Hopper wgmma kernels,
-which H100 / H200 run; a build without it runs the mma.sync kernels there).
+``TORCH_CUDA_ARCH_LIST`` picks the archs (default here: 8.0 and 9.0a; 9.0a carries the Hopper wgmma matching
+GEMM, which H100 / H200 run; a build without it runs the mma.sync GEMM there).
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def _cuda_extension() -> tuple[list, dict]:
         return [], {}
     if CUDA_HOME is None:
         raise RuntimeError("SPARK3R_BUILD_CUDA=1 but the CUDA toolkit (nvcc) was not found: set CUDA_HOME")
-    # 9.0a (not 9.0): the wgmma kernels need the arch-specific target (which runs on 9.0 only).
+    # 9.0a (not 9.0): the wgmma GEMM needs the arch-specific target (which runs on 9.0 only).
     archs = os.environ.setdefault("TORCH_CUDA_ARCH_LIST", "8.0;9.0a")
     sm90a = ["-DSPARK3R_SM90A=1"] if "9.0a" in archs.replace(" ", ";").split(";") else []
     sources = sorted(str(p.relative_to(ROOT)) for p in CSRC.iterdir() if p.suffix in (".cu", ".cpp"))

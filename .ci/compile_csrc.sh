@@ -41,7 +41,7 @@ common=(
   -D__CUDA_NO_HALF_OPERATORS__ -D__CUDA_NO_HALF_CONVERSIONS__ -D__CUDA_NO_BFLOAT16_CONVERSIONS__
   -D__CUDA_NO_HALF2_OPERATORS__ --expt-relaxed-constexpr
   -DTORCH_EXTENSION_NAME=spark3r_cuda_ci -D_GLIBCXX_USE_CXX11_ABI=1
-  -DSPARK3R_SM90A=1  # the gencode list has sm_90a: the wgmma kernels are compiled in
+  -DSPARK3R_SM90A=1  # the gencode list has sm_90a: the wgmma GEMM is compiled in
   "${includes[@]}"
 )
 

@@ -1,4 +1,4 @@
-"""One-call GPU build + parity + timing of the C++/CUDA backend (csrc/, spark3r_kernels.cuda).
+"""One-call GPU build + parity + timing of the C++/CUDA backend's kernels (csrc/: matching, merge / unmerge).
 
 Usage (device machine): ``PYTHONPATH=$PWD PYTHONUNBUFFERED=1 python bench/gpu_cuda.py --out $OUT``
 (about 2-3 minutes on an H100 including the one-time build; ``--quick`` skips the ceilings and the slow
@@ -6,11 +6,10 @@ reference timings at S=1000).
 
 1. Build: ``spark3r_kernels.cuda.build()`` (timed; a no-op when this source version is cached).
 2. Parity: ``python -m pytest tests/test_cuda_backend.py`` in a subprocess (log in ``$OUT/pytest_cuda.log``).
-3. Timing (median of CUDA-event runs, ``triton.testing.do_bench``), H=16, D=64, P=1374, bf16, B=1:
-   attention at S=200 r_q=2 r_kv=5, S=1000 r_q=4 r_kv=25 and r_kv=75 (Lq = N / r_q): the default kernel (wgmma
-   on compute capability 9.0 with an sm_90a build) and the mma.sync fallback, vs cuDNN and flash SDPA on a
-   pre-gathered K/V copy (TF/s = 4 B H Lq Lkv D / t); matching (default, fallback, Triton, the reference);
-   merge / unmerge GB/s (bytes of tensors read + written, indices included).
+3. Timing (median of CUDA-event runs, ``triton.testing.do_bench``), H=16, D=64, P=1374, bf16, B=1, at
+   S=200 r_q=2 and S=1000 r_q=4: matching (the default kernel, wgmma on compute capability 9.0 with an sm_90a
+   build; the mma.sync fallback; Triton; the reference); merge / unmerge GB/s (bytes of tensors read +
+   written, indices included). The backend's attention is the Triton kernel: bench/gpu_attention.py times it.
 Writes ``$OUT/cuda_bench.json`` and prints a short table last.
 """
 
@@ -31,9 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 import spark3r_kernels.cuda as cu  # noqa: E402
 from spark3r_kernels import reference as ref  # noqa: E402
-from spark3r_kernels.benchmark import sdpa_with  # noqa: E402
 from spark3r_kernels.plan import merge_layout, plan_from_matches  # noqa: E402
-from spark3r_kernels.reference.attention import kept_frames  # noqa: E402
 from spark3r_kernels.synthetic import video_like_qkv  # noqa: E402
 
 H, D, P = 16, 64, 1374
@@ -70,42 +67,6 @@ def ceilings() -> None:
     m = torch.randn(8192, 8192, device="cuda", dtype=torch.bfloat16)
     ms = bench_ms(lambda: m @ m, 20, 300)
     row("ceiling: bf16 matmul", "8192^3", ms, tflops=2 * 8192**3 / ms / 1e9)
-
-
-def cuda_attention(kernel: str, q, k, v, S: int, r_kv: int, out: torch.Tensor) -> torch.Tensor:
-    """The default kernel through the backend, or the mma.sync fallback through its test hook."""
-    if kernel == "default":
-        return cu.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, scale=D**-0.5, out=out)
-    torch.ops.spark3r_cuda._frame_stride_attention_fallback(q, k, v, S, r_kv, D**-0.5, out)
-    return out
-
-
-def attention(S: int, r_q: int, r_kv_list: list[int], q_full, k, v) -> None:
-    N = S * P
-    Lq = N // r_q
-    q = q_full[:, :, :Lq]
-    for r_kv in r_kv_list:
-        kk, vv = kept_frames(k, S, r_kv).contiguous(), kept_frames(v, S, r_kv).contiguous()
-        Lkv = kk.shape[2]
-        flops = 4 * H * Lq * Lkv * D
-        shape = f"S={S} r_q={r_q} r_kv={r_kv} Lq={Lq} Lkv={Lkv}"
-        ref_out = sdpa_with("cudnn")(q, kk, vv)
-        for name, label in (("cudnn", "cuDNN"), ("flash", "flash")):
-            fn = sdpa_with(name)
-            ms = bench_ms(lambda kk=kk, vv=vv, fn=fn: fn(q, kk, vv))
-            row(f"attn {label} SDPA (gathered K/V)", shape, ms, flops / ms / 1e9)
-        ms = bench_ms(lambda r_kv=r_kv: kept_frames(k, S, r_kv).contiguous(), 20, 200)
-        row("K gather copy (one of k, v)", shape, ms, gbs=2 * kk.numel() * 2 / ms / 1e6)
-        del kk, vv
-        out = torch.empty_like(q)
-        for kernel in ("default", "fallback"):
-            out.fill_(float("nan"))
-            cuda_attention(kernel, q, k, v, S, r_kv, out)
-            torch.cuda.synchronize()
-            err = (out.float() - ref_out.float()).abs().max().item()
-            ms = bench_ms(lambda kernel=kernel, r_kv=r_kv, out=out: cuda_attention(kernel, q, k, v, S, r_kv, out))
-            row(f"attn CUDA {kernel}", shape, ms, flops / ms / 1e9, note=f"max|diff| vs cuDNN {err:.2e}")
-        del ref_out, out
 
 
 def matching(S: int, r_q: int, q) -> object:
@@ -191,11 +152,9 @@ def main() -> None:
     ap.add_argument("--skip-tests", action="store_true")
     ap.add_argument("--test-timeout", type=float, default=150.0)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--only", default="attention,matching,merge")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    only = set(args.only.split(","))
     global QUICK
     QUICK = args.quick
     name = torch.cuda.get_device_name()
@@ -228,17 +187,9 @@ def main() -> None:
 
     if not QUICK:
         ceilings()
-    for S, r_q, r_kv_list in ((200, 2, [5]), (1000, 4, [25, 75])):
-        q, k, v = video_like_qkv(1, H, S, P, D, dtype=torch.bfloat16, device="cuda", seed=S)
-        torch.cuda.empty_cache()
-        if "attention" in only:
-            attention(S, r_q, r_kv_list, q, k, v)
-        del k, v
-        torch.cuda.empty_cache()
-        if "matching" in only or "merge" in only:
-            plan = matching(S, r_q, q)
-            if "merge" in only:
-                merge_unmerge(S, r_q, q, plan)
+    for S, r_q in ((200, 2), (1000, 4)):
+        q = video_like_qkv(1, H, S, P, D, dtype=torch.bfloat16, device="cuda", seed=S)[0]
+        merge_unmerge(S, r_q, q, matching(S, r_q, q))
         del q
         torch.cuda.empty_cache()
 

@@ -185,6 +185,7 @@ def op_section(args, rep: Report, device, backends_: list[str]) -> None:
     del q, k
     autocast = torch.autocast(device.type, dtype=dtype)
     for layer, r_q, r_kv in layer_kinds(S, args.smoke):
+        attention_ms: dict = {}  # kernel -> (GPU ms, host ms): "cuda" runs the Triton attention, timed once
         opts = dict(num_frames=S, patch_hw=grid, num_special=special, r_q=r_q, r_kv=r_kv, protect_first_frame=True)
         with autocast:
             cast_ms, cast_host, (q, k, vv) = timed(partial(autocast_qkv, q32, k32, v), device, args.reps)
@@ -208,9 +209,15 @@ def op_section(args, rep: Report, device, backends_: list[str]) -> None:
             keys = len(range(0, S, r_kv)) * P
             flops = 4 * H * qm.shape[2] * keys * D
             att = p.backends["attention"]
-            a_ms, a_host, y = timed(partial(ops.attention, qm, k, vv, S, r_kv, p.scale, att), device, args.reps)
+            run = partial(ops.attention, qm, k, vv, S, r_kv, p.scale, att)
+            kernel = backends.function(att, "frame_stride_attention")
+            if kernel in attention_ms:  # an earlier backend's kernel: its time, not a second measurement
+                (a_ms, a_host), y, again = attention_ms[kernel], run(), ", timed above (same kernel)"
+            else:
+                a_ms, a_host, y = timed(run, device, args.reps)
+                attention_ms[kernel], again = (a_ms, a_host), ""
             rep.row("asym", "attention", a_ms, host_ms=a_host, tflops=flops / a_ms / 1e9, **bkw,
-                    note=f"{qm.shape[2]} x {keys} keys")  # fmt: skip
+                    note=f"{qm.shape[2]} x {keys} keys{again}")  # fmt: skip
             u_ms, u_host, _ = timed(partial(ops.unmerge, y, t2r, p.backends["unmerge"]), device, args.reps)
             rep.row("asym", "unmerge", u_ms, host_ms=u_host, **bkw)
             r_ms, r_host, _ = timed(partial(api.run_asym, p, q, k, vv), device, args.reps)

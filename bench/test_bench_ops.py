@@ -36,7 +36,8 @@ def _run(benchmark, fn):
     return benchmark(call)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+# "cuda" runs attention with the Triton kernel: timed once, as "triton".
+@pytest.mark.parametrize("backend", [b for b in BACKENDS if b != "cuda"])
 def test_bench_frame_stride_attention(benchmark, problem, backend):
     q, k, v, plan = problem
     q_m = sk.merge(q, plan, backend="torch")

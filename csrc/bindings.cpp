@@ -8,11 +8,6 @@
 namespace spark3r {
 namespace {
 
-at::Tensor frame_stride_attention_meta(const at::Tensor& q, const at::Tensor& /*k*/, const at::Tensor& /*v*/,
-                                       int64_t /*num_frames*/, int64_t /*r_kv*/, double /*scale*/) {
-  return at::empty_symint(q.sym_sizes(), q.options());
-}
-
 std::tuple<at::Tensor, at::Tensor, at::Tensor> cosine_matches_meta(const at::Tensor& metric,
                                                                    const at::Tensor& src_index,
                                                                    const at::Tensor& /*dst_index*/,
@@ -38,15 +33,10 @@ at::Tensor unmerge_meta(const at::Tensor& y, const at::Tensor& token_to_row) {
 }  // namespace spark3r
 
 TORCH_LIBRARY(spark3r_cuda, m) {
-  m.def("frame_stride_attention(Tensor q, Tensor k, Tensor v, int num_frames, int r_kv, float scale) -> Tensor");
-  m.def("frame_stride_attention.out(Tensor q, Tensor k, Tensor v, int num_frames, int r_kv, float scale, *, "
-        "Tensor(a!) out) -> Tensor(a!)");
   m.def("cosine_matches(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles) -> (Tensor, Tensor, Tensor)");
   m.def("cosine_matches.out(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles, *, Tensor(a!) scores, "
         "Tensor(b!) best, Tensor(c!) finite) -> (Tensor(a!), Tensor(b!), Tensor(c!))");
-  // Test hooks (leading underscore: not part of the backend's interface): the mma.sync fallback on any device.
-  m.def("_frame_stride_attention_fallback(Tensor q, Tensor k, Tensor v, int num_frames, int r_kv, float scale, "
-        "Tensor(a!) out) -> ()");
+  // Test hook (leading underscore: not part of the backend's interface): the mma.sync fallback on any device.
   m.def("_cosine_matches_fallback(Tensor metric, Tensor src_index, Tensor dst_index, Tensor tiles, "
         "Tensor(a!) scores, Tensor(b!) best, Tensor(c!) finite) -> ()");
   m.def("merge(Tensor x, Tensor members, Tensor offsets, int num_rows) -> Tensor");
@@ -56,11 +46,8 @@ TORCH_LIBRARY(spark3r_cuda, m) {
 }
 
 TORCH_LIBRARY_IMPL(spark3r_cuda, CUDA, m) {
-  m.impl("frame_stride_attention", &spark3r::frame_stride_attention);
-  m.impl("frame_stride_attention.out", &spark3r::frame_stride_attention_out);
   m.impl("cosine_matches", &spark3r::cosine_matches);
   m.impl("cosine_matches.out", &spark3r::cosine_matches_out);
-  m.impl("_frame_stride_attention_fallback", &spark3r::frame_stride_attention_fallback);
   m.impl("_cosine_matches_fallback", &spark3r::cosine_matches_fallback);
   m.impl("merge", &spark3r::merge);
   m.impl("merge.out", &spark3r::merge_out);
@@ -69,7 +56,6 @@ TORCH_LIBRARY_IMPL(spark3r_cuda, CUDA, m) {
 }
 
 TORCH_LIBRARY_IMPL(spark3r_cuda, Meta, m) {
-  m.impl("frame_stride_attention", &spark3r::frame_stride_attention_meta);
   m.impl("cosine_matches", &spark3r::cosine_matches_meta);
   m.impl("merge", &spark3r::merge_meta);
   m.impl("unmerge", &spark3r::unmerge_meta);

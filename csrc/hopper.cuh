@@ -1,5 +1,5 @@
-// Hopper (sm_90a) helpers shared by the wgmma kernels: warpgroup MMA fences and waits, the async-proxy
-// fence, shared-memory matrix descriptors and the 128-byte swizzle they describe.
+// Hopper (sm_90a) helpers of the wgmma matching GEMM: warpgroup MMA fences and waits, the async-proxy fence,
+// shared-memory matrix descriptors and the 128-byte swizzle they describe.
 #pragma once
 
 #include <cstdint>
@@ -10,7 +10,7 @@
 namespace spark3r {
 
 // True when this translation unit carries sm_90a code (the JIT build and setup.py add -DSPARK3R_SM90A=1 with
-// the compute_90a target): the wgmma kernels are compiled in and run on compute capability 9.0 devices only.
+// the compute_90a target): the wgmma GEMM is compiled in and runs on compute capability 9.0 devices only.
 inline bool sm90a_built() {
 #if defined(SPARK3R_SM90A)
   return true;

@@ -1,4 +1,4 @@
-// Declarations of the torch-facing adapters (one per op, in attention.cu, matching.cu, merge.cu) that
+// Declarations of the torch-facing adapters (one per op, in matching.cu and merge.cu) that
 // bindings.cpp registers under torch.ops.spark3r_cuda. Each checks what keeps its kernels inside their
 // tensors, picks the kernel for the device, and launches it on the current stream.
 #pragma once
@@ -9,11 +9,6 @@
 
 namespace spark3r {
 
-at::Tensor& frame_stride_attention_out(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
-                                       int64_t num_frames, int64_t r_kv, double scale, at::Tensor& out);
-at::Tensor frame_stride_attention(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t num_frames,
-                                  int64_t r_kv, double scale);
-
 std::tuple<at::Tensor&, at::Tensor&, at::Tensor&> cosine_matches_out(const at::Tensor& metric,
                                                                      const at::Tensor& src_index,
                                                                      const at::Tensor& dst_index,
@@ -22,10 +17,8 @@ std::tuple<at::Tensor&, at::Tensor&, at::Tensor&> cosine_matches_out(const at::T
 std::tuple<at::Tensor, at::Tensor, at::Tensor> cosine_matches(const at::Tensor& metric, const at::Tensor& src_index,
                                                               const at::Tensor& dst_index, const at::Tensor& tiles);
 
-// Test hooks: the mma.sync kernels (the fallback of builds without sm_90a) on any device, written into the given
-// outputs, so that the GPU suite checks the fallback on the H100 / H200 where the wgmma kernels are the default.
-void frame_stride_attention_fallback(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t num_frames,
-                                     int64_t r_kv, double scale, at::Tensor& out);
+// Test hook: the mma.sync matching GEMM (the fallback of builds without sm_90a) on any device, written into the
+// given outputs, so that the GPU suite checks the fallback on the H100 / H200 where the wgmma GEMM is the default.
 void cosine_matches_fallback(const at::Tensor& metric, const at::Tensor& src_index, const at::Tensor& dst_index,
                              const at::Tensor& tiles, at::Tensor& scores, at::Tensor& best, at::Tensor& finite);
 
@@ -38,7 +31,7 @@ at::Tensor unmerge(const at::Tensor& y, const at::Tensor& token_to_row);
 
 // Shared helpers (defined in merge.cu).
 void check_cuda_tensor(const at::Tensor& t, const char* op, const char* name);
-// Compute capability 9.0 (H100 / H200), where sm_90a code (the wgmma kernels) runs; cached per device.
+// Compute capability 9.0 (H100 / H200), where sm_90a code (the wgmma matching GEMM) runs; cached per device.
 bool is_sm90(int device);
 int multiprocessor_count(int device);
 

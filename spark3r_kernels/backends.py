@@ -14,11 +14,13 @@ fastest, or the next backend that can run the inputs. ``SPARK3R_BACKEND`` overri
 Dtypes: the fused kernels run float32, float16 and bfloat16 (:data:`KERNEL_DTYPES`); the reference also takes
 float64 (``gradcheck``), which ``"auto"`` routes to it and an explicit fused backend refuses with a ``TypeError``.
 
+``"cuda"`` runs attention with the Triton kernel, which was faster than the csrc attention kernels on every
+card measured and runs on every arch; so for attention ``"cuda"`` accepts what ``"triton"`` accepts on a GPU.
+
 Inputs that require grad need a backend with a backward for the op (:data:`BACKWARD`, filled by
 :mod:`spark3r_kernels.ops`): the reference has one for every op, and ``"triton"`` and ``"cuda"`` have the fused
-Triton backward kernels (csrc has no backward: ``"cuda"`` trains with its matching, merge and unmerge kernels,
-and the Triton attention forward, which returns the row LSE, and backward). So ``"auto"`` picks the same fused
-backend with or without grad.
+Triton backward kernels (csrc has no backward: ``"cuda"`` trains with its merge and unmerge kernels and the
+Triton attention). So ``"auto"`` picks the same fused backend with or without grad.
 """
 
 from __future__ import annotations
@@ -101,7 +103,7 @@ def _dtype_unsupported(backend: str, op: str, dtype: torch.dtype) -> str | None:
             f"backend={backend!r} runs {op} in float32, float16 or bfloat16, got {dtype}; use backend='torch' "
             "(any floating dtype, float64 included) or backend='auto' (which picks it)"
         )
-    if backend == "cuda" and op in ("attention", "plan") and dtype not in _HALF:
+    if backend == "cuda" and op == "plan" and dtype not in _HALF:
         return (
             f"backend='cuda' runs {op} in float16 or bfloat16 on tensor cores, got {dtype}; cast (e.g. under "
             "torch.autocast) or use backend='triton' / 'torch'"
@@ -142,10 +144,9 @@ def unsupported(
             f"backend={backend!r} runs attention for head dims {FUSED_HEAD_DIMS}, got D={head_dim}; "
             "use backend='torch' (any head dim)"
         )
-    # The Triton attention, which "cuda" also trains with, puts b*H on grid axis 1.
-    if op == "attention" and batch_heads > _MAX_GRID_Y and (backend == "triton" or needs_grad):
-        what = "attention" if backend == "triton" else "the attention's training kernels (Triton)"
-        return f"backend={backend!r} runs {what} for B * H <= {_MAX_GRID_Y}, got {batch_heads}; split the batch"
+    # The Triton attention, which "cuda" runs too, puts b*H on grid axis 1.
+    if op == "attention" and batch_heads > _MAX_GRID_Y:
+        return f"backend={backend!r} runs attention for B * H <= {_MAX_GRID_Y}, got {batch_heads}; split the batch"
     return None
 
 

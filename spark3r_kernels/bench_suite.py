@@ -107,16 +107,17 @@ def run_case(
     mem_base = out_bytes + q.numel() * elt  # plus the output itself: what may exist beyond q, k, v
     y = api.frame_stride_attention(q_m, k, v, num_frames=S, r_kv=r_kv, backend="torch")
     moved = (N + R) * heads * head_dim * elt  # merge/unmerge read one side and write the other
+    if device.type == "cuda" and any(b != "torch" for b in backends):
+        # One row: every fused backend runs attention with the Triton kernel ("cuda" included).
+        add(
+            "attention",
+            "triton frame-stride (full K/V)",
+            lambda: api.frame_stride_attention(q_m, k, v, num_frames=S, r_kv=r_kv, backend="triton"),
+            fl_attn,
+        )
     for b in dict.fromkeys(["torch", *backends]):
         if device.type == "cpu" and b != "torch":
             continue
-        if b != "torch":
-            add(
-                "attention",
-                f"{b} frame-stride (full K/V)",
-                lambda b=b: api.frame_stride_attention(q_m, k, v, num_frames=S, r_kv=r_kv, backend=b),
-                fl_attn,
-            )
         add(
             "match+plan",
             b,

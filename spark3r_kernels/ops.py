@@ -27,12 +27,13 @@ the end of this module with ``register_autograd``. Each backward looks up
   member gets its row's gradient over the row's size), unmerge backward a segment sum in CSR order (fp32,
   deterministic), the attention backward FlashAttention-2 style kernels that write dQ of the merged rows and
   dK/dV into the kept frames' rows of the full-size gradients, zeros into the pruned frames' rows (no
-  gathered copy of K/V or of their gradients). csrc has no backward of its own: ``"cuda"`` trains with it.
+  gathered copy of K/V or of their gradients). csrc has no backward of its own: ``"cuda"`` trains with it
+  (and its attention forward is the Triton kernel itself).
 
 The fused attention backward reads the row log-sum-exp of the forward. :func:`attention` (what the API calls)
 therefore runs ``frame_stride_attention_lse`` when an input requires grad on a fused backend, whose LSE
 ((B, H, Lq) fp32, 1/D of the output's size) is saved with ``(q, k, v, out)``: the Triton forward stores it in
-the same pass, for ``"cuda"`` too (csrc's forward has no LSE output). The plain ``frame_stride_attention``
+the same pass (``"cuda"``'s attention is that kernel too). The plain ``frame_stride_attention``
 saves ``(q, k, v, out)`` only, and its fused backward reruns the Triton forward for the LSE.
 
 The plan is not differentiable (integer outputs; the API passes a detached metric): it is a constant of the
@@ -204,8 +205,7 @@ def frame_stride_attention_lse(
 def _attention_lse(q, k, v, num_frames, r_kv, scale, backend):
     kw = {"num_frames": num_frames, "r_kv": r_kv, "scale": scale}
     if backend in _SAVES_LSE:
-        # One pass: the Triton kernel stores each row's LSE beside its output. csrc's forward has no LSE output,
-        # so "cuda" trains on the Triton forward too (it trains on the Triton backward already).
+        # One pass: the Triton kernel ("cuda"'s attention too) stores each row's LSE beside its output.
         out, lse = _triton_lse(q, k, v, **kw)
     else:
         out = reference.frame_stride_attention(q, k, v, **kw)

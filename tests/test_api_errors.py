@@ -172,18 +172,21 @@ def test_float64_runs_the_reference_and_fused_backends_refuse_it(device):
     cuda = torch.device("cuda", 0)  # resolve reads only the device, dtype and limits: no GPU needed
     with pytest.raises(TypeError, match=r"backend='cuda' runs attention in float32, float16 or bfloat16"):
         backends.resolve("cuda", "attention", cuda, torch.float64, head_dim=64)
-    with pytest.raises(TypeError, match=r"backend='cuda' runs attention in float16 or bfloat16 on tensor cores"):
-        backends.resolve("cuda", "attention", cuda, torch.float32, head_dim=64)
+    with pytest.raises(TypeError, match=r"backend='cuda' runs plan in float16 or bfloat16 on tensor cores"):
+        backends.resolve("cuda", "plan", cuda, torch.float32)
+    # "cuda" runs attention with the Triton kernel, float32 included
+    assert backends.resolve("cuda", "attention", cuda, torch.float32, head_dim=64) == "cuda"
 
 
-def test_cuda_backend_training_has_the_triton_backward_limits():
+@pytest.mark.parametrize("needs_grad", [False, True])
+def test_cuda_backend_attention_has_the_triton_limits(needs_grad):
     from spark3r_kernels import backends
 
     cuda = torch.device("cuda", 0)
-    kw = {"head_dim": 64, "batch_heads": 70_000}
-    assert backends.resolve("cuda", "attention", cuda, torch.float16, **kw) == "cuda"
-    with pytest.raises(ValueError, match=r"attention's training kernels \(Triton\) for B \* H <= 65535, got 70000"):
-        backends.resolve("cuda", "attention", cuda, torch.float16, needs_grad=True, **kw)
+    kw = {"head_dim": 64, "needs_grad": needs_grad}
+    assert backends.resolve("cuda", "attention", cuda, torch.float16, batch_heads=65_535, **kw) == "cuda"
+    with pytest.raises(ValueError, match=r"backend='cuda' runs attention for B \* H <= 65535, got 70000"):
+        backends.resolve("cuda", "attention", cuda, torch.float16, batch_heads=70_000, **kw)
 
 
 @pytest.mark.parametrize(

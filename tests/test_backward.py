@@ -337,8 +337,8 @@ def test_asym_sdpa_gradients_backend_triton(device, dtype, r_kv):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 def test_asym_sdpa_gradients_backend_cuda(dtype):
-    """csrc has no backward: with grad, backend="cuda" runs its matching, merge and unmerge kernels and trains
-    the attention on the Triton kernels (the forward that returns the LSE, the backward)."""
+    """csrc has no backward: with grad, backend="cuda" runs its matching, merge and unmerge kernels and its
+    attention, the Triton kernels (the forward that returns the LSE, the backward)."""
     from spark3r_kernels.cuda import _build
 
     if not _build.loadable():

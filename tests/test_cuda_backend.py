@@ -1,11 +1,11 @@
 """The C++/CUDA backend (csrc/, spark3r_kernels.cuda).
 
-On a GPU: parity of every op with the PyTorch reference (flash-attention's 2x rule for attention, exact for
-unmerge, optimality within tolerance for matching) for the kernel the device runs by default (wgmma on
-H100 / H200 at head dim 64 and for matching) and for the mma.sync fallback of builds without sm_90a;
-NaN-poisoned outputs, odd shapes, strided inputs, every r_kv; pruned frames holding NaN / Inf never reach the
-output; non-finite metric rows are never matched; merge writes 0 for rows without members;
-``torch.library.opcheck`` of the registered ops.
+On a GPU: parity of matching, merge and unmerge with the PyTorch reference (exact for unmerge, optimality
+within tolerance for matching) for the matching kernel the device runs by default (wgmma on H100 / H200) and
+for the mma.sync fallback of builds without sm_90a; NaN-poisoned outputs, odd shapes, strided inputs;
+non-finite metric rows are never matched; merge writes 0 for rows without members; ``asym_sdpa`` end to end;
+``torch.library.opcheck`` of the registered ops. The backend's attention is the Triton kernel
+(tests/test_triton_attention.py); here only its routing is checked.
 On a CPU: importing never compiles nor queries a device; calling the backend or missing a toolchain gives an
 error that says how to build; a JIT build announces what it compiles, for which arch, why and where; the cache
 key follows the sources and the arch; setup.py builds nothing; ``.ci/compile_csrc.sh`` compiles every csrc/
@@ -14,7 +14,6 @@ file when nvcc is present (skip it with ``SPARK3R_SKIP_CSRC_COMPILE=1``).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import re
@@ -25,8 +24,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import assert_within_2x, layout_of, poison_like, poison_pruned
-from torch.nn.attention import SDPBackend, sdpa_kernel
+from helpers import assert_within_2x, layout_of, poison_like
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
@@ -39,7 +37,7 @@ gpu = pytest.mark.skipif(
     not HAS_CUDA, reason="needs a CUDA GPU: the cuda backend's kernels run only there (CPU runs check imports/builds)"
 )
 LOWP = [torch.float16, torch.bfloat16]
-# "default": the kernel the device runs (wgmma on compute capability 9.0 where it applies);
+# "default": the matching kernel the device runs (wgmma on compute capability 9.0 with an sm_90a build);
 # "fallback": the mma.sync kernel that builds without sm_90a and other GPUs run.
 KERNELS = ["default", "fallback"]
 
@@ -74,8 +72,9 @@ def test_cpu_call_says_how_to_build():
     import spark3r_kernels.cuda as cu
 
     q, k, v = video_like_qkv(1, 1, 2, 9, 32, dtype=torch.bfloat16)
+    layout = merge_layout(num_frames=2, tokens_per_frame=9, patch_hw=(2, 2), num_special=5, r_q=2)
     with pytest.raises(cu.BuildError, match="SPARK3R_BUILD_CUDA=1") as info:
-        cu.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.2)
+        cu.cosine_matches(q, layout)
     assert "SPARK3R_BACKEND=triton" in str(info.value) and "python -m spark3r_kernels build" in str(info.value)
     with pytest.raises(cu.BuildError, match=r"torch.cuda.is_available\(\) is False.*nvcc"):
         cu.build()
@@ -108,17 +107,25 @@ def test_missing_toolchain_says_how_to_build(monkeypatch):
 
 
 def test_float32_is_refused_by_the_validator():
-    # Attention and matching run on tensor cores only: the validator refuses float32 for backend='cuda' before
-    # the extension is reached (whose TORCH_CHECK guards memory); merge and unmerge take float32.
+    # Matching runs on tensor cores only: the validator refuses float32 for backend='cuda' before the extension
+    # is reached (whose TORCH_CHECK guards memory); merge, unmerge and the (Triton) attention take float32.
     from spark3r_kernels import backends
 
     gpu_device = torch.device("cuda", 0)
-    for op in ("attention", "plan"):
-        reason = backends.unsupported("cuda", op, gpu_device, torch.float32, head_dim=64)
-        assert reason is not None and "float16 or bfloat16" in reason and "backend='triton'" in reason, reason
-        assert backends.unsupported("cuda", op, gpu_device, torch.bfloat16, head_dim=64) is None
-    for op in ("merge", "unmerge"):
-        assert backends.unsupported("cuda", op, gpu_device, torch.float32) is None
+    reason = backends.unsupported("cuda", "plan", gpu_device, torch.float32)
+    assert reason is not None and "float16 or bfloat16" in reason and "backend='triton'" in reason, reason
+    assert backends.unsupported("cuda", "plan", gpu_device, torch.bfloat16) is None
+    for op in ("attention", "merge", "unmerge"):
+        assert backends.unsupported("cuda", op, gpu_device, torch.float32, head_dim=64) is None
+
+
+def test_attention_is_the_triton_kernel():
+    # csrc holds no attention: backend='cuda' runs the Triton kernel (the default on every arch), so it needs
+    # neither the extension nor nvcc for attention.
+    from spark3r_kernels import backends
+    from spark3r_kernels.triton.attention import frame_stride_attention
+
+    assert backends.function("cuda", "frame_stride_attention") is frame_stride_attention
 
 
 @gpu
@@ -126,9 +133,7 @@ def test_extension_refuses_float32_itself():
     # The memory guard behind the validator: a direct call with float32 is an error, never a misread buffer.
     import spark3r_kernels.cuda as cu
 
-    q, k, v = video_like_qkv(1, 1, 2, 9, 32, device="cuda")
-    with pytest.raises(RuntimeError, match="float16 or bfloat16"):
-        cu.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.2)
+    q = video_like_qkv(1, 1, 2, 9, 32, device="cuda")[0]
     layout = merge_layout(num_frames=2, tokens_per_frame=9, patch_hw=(2, 2), num_special=5, r_q=2, device="cuda")
     with pytest.raises(RuntimeError, match="float16 or bfloat16"):
         cu.cosine_matches(q, layout)
@@ -253,162 +258,11 @@ def test_csrc_compiles_for_sm90a_sm90_sm80():
     assert not spills, "register spills:\n" + "\n".join(spills)
 
 
-# =============================================================================== GPU: attention
+# =============================================================================== GPU: matching
 def _qkv(B, H, S, P, D, dtype, *, packed=False, seed=0):
     return video_like_qkv(B, H, S, P, D, dtype=dtype, packed=packed, seed=seed, device="cuda")
 
 
-def _attention(q, k, v, *, num_frames, r_kv, scale, kernel="default"):
-    """The backend's output written into a NaN-poisoned buffer, by the default kernel or the fallback."""
-    import spark3r_kernels.cuda as cu
-
-    out = poison_like(torch.empty(q.shape, dtype=q.dtype, device=q.device))
-    if kernel == "default":
-        got = cu.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=scale, out=out)
-        assert got.data_ptr() == out.data_ptr()
-    else:
-        cu.load(q.device)
-        q, k, v = cu._tile_ready(q), cu._tile_ready(k), cu._tile_ready(v)
-        torch.ops.spark3r_cuda._frame_stride_attention_fallback(q, k, v, num_frames, r_kv, scale, out)
-    return out
-
-
-def _check_attention(q, k, v, *, num_frames, r_kv, scale=None, what="output", kernel="default"):
-    s = q.shape[-1] ** -0.5 if scale is None else scale
-    out = _attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, kernel=kernel)
-    hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=num_frames, r_kv=r_kv, scale=s)
-    # Seen on an H100 (torch 2.11): the fused fp16 SDPA kernels return NaN for scale <= 0, so the low-precision
-    # yardstick uses the math backend there.
-    with sdpa_kernel(SDPBackend.MATH) if s <= 0 else contextlib.nullcontext():
-        lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
-    assert_within_2x(out, hi, lo, f"{what} ({kernel})")
-    return out
-
-
-@gpu
-@pytest.mark.parametrize("kernel", KERNELS)
-@pytest.mark.parametrize("dtype", LOWP)
-@pytest.mark.parametrize("r_kv", [1, 2, 3, 9])  # 9 > num_frames: frame 0 only
-def test_attention_every_r_kv_odd_shapes(kernel, dtype, r_kv):
-    # P = 45 is not a multiple of the K/V tile; Lq = 50 is neither N nor a multiple of the query tile.
-    q, k, v = _qkv(2, 3, 7, 45, 64, dtype)
-    _check_attention(q[:, :, 3:53], k, v, num_frames=7, r_kv=r_kv, what=f"r_kv={r_kv}", kernel=kernel)
-
-
-@gpu
-@pytest.mark.parametrize("kernel", KERNELS)
-@pytest.mark.parametrize("P", [20, 64, 128, 137, 200])  # shorter than a tile, exact multiples, tails
-def test_attention_frame_length_vs_tile(kernel, P):
-    q, k, v = _qkv(1, 2, 5, P, 64, torch.bfloat16, seed=P)
-    # Lq = 595 is not a multiple of the 128 (mma.sync) or 192 (wgmma) query rows of a CTA.
-    _check_attention(q[:, :, 5:600], k, v, num_frames=5, r_kv=2, what=f"P={P}", kernel=kernel)
-
-
-@gpu
-@pytest.mark.parametrize("dtype", LOWP)
-@pytest.mark.parametrize("D", [32, 64, 128])
-def test_attention_head_dims(dtype, D):
-    q, k, v = _qkv(2, 2, 6, 77, D, dtype, seed=D)
-    _check_attention(q[:, :, :301], k, v, num_frames=6, r_kv=2, what=f"D={D}")
-
-
-@gpu
-@pytest.mark.parametrize("kernel", KERNELS)
-@pytest.mark.parametrize("dtype", LOWP)
-def test_attention_packed_strided_kv_and_noncontiguous_q(kernel, dtype):
-    q, k, v = _qkv(2, 2, 4, 37, 64, dtype, packed=True, seed=1)
-    assert k.stride(2) == 3 * 2 * 64
-    _check_attention(q[:, :, ::3], k, v, num_frames=4, r_kv=3, kernel=kernel)
-
-
-@gpu
-def test_attention_unit_stride_copy():
-    q, k, v = _qkv(1, 2, 3, 40, 64, torch.float16, seed=2)
-    kt = k.transpose(-1, -2).contiguous().transpose(-1, -2)
-    assert kt.stride(-1) != 1
-    _check_attention(q, kt, v, num_frames=3, r_kv=2)
-
-
-@gpu
-@pytest.mark.parametrize("kernel", KERNELS)
-@pytest.mark.parametrize("scale", [0.31, -0.2, 0.0])
-def test_attention_scale_given_and_one_short_frame(kernel, scale):
-    q, k, v = _qkv(1, 2, 4, 45, 64, torch.bfloat16, packed=True, seed=3)
-    _check_attention(q[:, :, ::3], k, v, num_frames=4, r_kv=2, scale=scale, what=f"scale={scale}", kernel=kernel)
-    q1, k1, v1 = _qkv(1, 2, 1, 20, 64, torch.float16, seed=4)  # one frame shorter than a K/V tile
-    _check_attention(q1, k1, v1, num_frames=1, r_kv=1, scale=scale, what="one frame", kernel=kernel)
-
-
-@gpu
-@pytest.mark.parametrize("kernel", KERNELS)
-@pytest.mark.parametrize("dtype", LOWP)
-def test_attention_scale_applied_to_fp32_scores(kernel, dtype):
-    # Logits up to ~|700|: a q pre-scaled in half precision (q * scale * log2(e) rounded to fp16/bf16) misses
-    # the fp32 reference by far more than the 2x rule allows; scaling the fp32 scores does not.
-    gen = torch.Generator(device="cuda").manual_seed(5)
-    q = (14 * torch.randn(1, 2, 4 * 45, 64, device="cuda", generator=gen)).to(dtype)
-    k = (14 * torch.randn(1, 2, 4 * 45, 64, device="cuda", generator=gen)).to(dtype)
-    v = torch.randn(1, 2, 4 * 45, 64, device="cuda", generator=gen).to(dtype)
-    s = 0.125 * 1.0001  # not a power of two: its product with q is not exact in half precision
-    logits = (q.float() @ k.float().transpose(-1, -2)) * s
-    assert logits.abs().max() > 500
-    _check_attention(q, k, v, num_frames=4, r_kv=1, scale=s, what=f"large logits {dtype}", kernel=kernel)
-
-
-@gpu
-@pytest.mark.parametrize("kernel", KERNELS)
-@pytest.mark.parametrize("dtype", LOWP)
-def test_pruned_frame_nan_never_reaches_output_repro(kernel, dtype):
-    # q, k, v of shape (1, 1, 42, 32), k[0, 0, 21] = NaN, num_frames = 2, r_kv = 2: token 21 is the first row
-    # of frame 1 (pruned), which the K/V tile that holds frame 0 (P = 21 rows) reaches past its end.
-    gen = torch.Generator(device="cuda").manual_seed(0)
-    q, k, v = (torch.randn(1, 1, 42, 32, device="cuda", generator=gen).to(dtype) for _ in range(3))
-    clean = _attention(q, k, v, num_frames=2, r_kv=2, scale=32**-0.5, kernel=kernel)
-    k_bad = k.clone()
-    k_bad[0, 0, 21] = float("nan")
-    v_bad = v.clone()
-    v_bad[0, 0, 21:] = float("nan")
-    got = _attention(q, k_bad, v_bad, num_frames=2, r_kv=2, scale=32**-0.5, kernel=kernel)
-    assert torch.isfinite(got).all()
-    assert torch.equal(got, clean)
-    hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=2, r_kv=2, scale=32**-0.5)
-    lo = ref.frame_stride_attention(q, k, v, num_frames=2, r_kv=2, scale=32**-0.5)
-    assert_within_2x(got, hi, lo, "repro")
-
-
-@gpu
-@pytest.mark.parametrize("kernel", KERNELS)
-@pytest.mark.parametrize("D", [32, 64, 128])
-@pytest.mark.parametrize("P", [21, 45, 137])  # every kept frame ends inside a K/V tile
-def test_pruned_frames_full_of_nan_inf_change_nothing(kernel, D, P):
-    S, r_kv = 7, 3
-    q, k, v = _qkv(1, 2, S, P, D, torch.bfloat16, seed=P + D)
-    clean = _attention(q, k, v, num_frames=S, r_kv=r_kv, scale=D**-0.5, kernel=kernel)
-    k_bad, v_bad = poison_pruned(k, S, r_kv), poison_pruned(v, S, r_kv)
-    got = _attention(q, k_bad, v_bad, num_frames=S, r_kv=r_kv, scale=D**-0.5, kernel=kernel)
-    assert torch.isfinite(got).all(), "a pruned frame's NaN / Inf reached the output"
-    assert torch.equal(got, clean)
-
-
-@gpu
-def test_attention_offsets_past_2_pow_31():
-    # Packed qkv at S=1000, P=1374, H=16, D=64: token stride 3072 elements, element offsets up to ~4.2e9.
-    S, P = 1000, 1374
-    q, k, v = _qkv(1, 16, S, P, 64, torch.bfloat16, packed=True, seed=3)
-    assert (S * P - 1) * k.stride(2) > 2**31
-    _check_attention(q[:, :, -300:], k, v, num_frames=S, r_kv=75)
-
-
-@gpu
-def test_attention_through_public_api():
-    q, k, v = _qkv(1, 2, 6, 45, 64, torch.bfloat16, seed=9)
-    got = sk.frame_stride_attention(q, k, v, num_frames=6, r_kv=2, backend="cuda")
-    hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=6, r_kv=2)
-    lo = ref.frame_stride_attention(q, k, v, num_frames=6, r_kv=2)
-    assert_within_2x(got, hi, lo)
-
-
-# =============================================================================== GPU: matching
 def _layout(S, P, r_q, **kw):
     return layout_of(S, P, r_q, device="cuda", **kw)
 
@@ -697,8 +551,6 @@ def test_opcheck_registered_ops():
 
     cu.load()
     ops = torch.ops.spark3r_cuda
-    q, k, v = _qkv(1, 2, 4, 45, 64, torch.bfloat16, seed=2)
-    torch.library.opcheck(ops.frame_stride_attention.default, (q, k, v, 4, 2, 0.125))
     layout = _layout(6, 5 + 64, 4, group_size=3)
     x = video_like_tokens(1, 6, 69, 64, device="cuda", dtype=torch.bfloat16)
     torch.library.opcheck(ops.cosine_matches.default, cu._match_args(x, layout))

@@ -7,13 +7,15 @@ Inputs are validated once by the public API (:mod:`spark3r_kernels.problem`, whi
 kernels do not run: :func:`spark3r_kernels.backends.unsupported`); these functions take the validated tensors.
 The extension's own checks (``TORCH_CHECK``) guard memory only: shapes, dtypes, strides and alignment.
 
-Each op runs one kernel per architecture, chosen inside the extension: on compute capability 9.0 (H100 / H200)
-with an sm_90a build, Hopper warpgroup-MMA (wgmma) kernels for attention at head dim 64 and for matching;
-elsewhere (other archs, other head dims, builds without sm_90a) the mma.sync kernels (sm_80+).
+The frame-stride attention of this backend is the Triton kernel (:mod:`spark3r_kernels.triton.attention`):
+it was faster than the csrc attention kernels on every card measured (``bench/RESULTS.md``) and runs on every
+arch, so csrc holds matching, merge and unmerge only. Matching runs one kernel per architecture, chosen inside
+the extension: on compute capability 9.0 (H100 / H200) with an sm_90a build, a Hopper warpgroup-MMA (wgmma)
+GEMM; elsewhere (other archs, builds without sm_90a) an mma.sync GEMM (sm_80+).
 
-Dtypes: attention and matching run float16 / bfloat16 on tensor cores with fp32 accumulation (the API sends
-float32 to ``backend="triton"`` or ``"torch"``, or refuses it for ``backend="cuda"``). Merge and unmerge
-take float32 too. Forward kernels only: training runs them with the Triton backward kernels (see
+Dtypes: matching runs float16 / bfloat16 on tensor cores with fp32 accumulation (the API sends float32 to
+``backend="triton"`` or ``"torch"``, or refuses it for ``backend="cuda"``); merge, unmerge and the (Triton)
+attention take float32 too. Forward kernels only: training runs them with the Triton backward kernels (see
 spark3r_kernels.ops).
 """
 
@@ -44,6 +46,15 @@ MATCH_BLOCK_M = 128
 _tiles_cache: weakref.WeakKeyDictionary[MergeLayout, torch.Tensor] = weakref.WeakKeyDictionary()
 
 
+def __getattr__(name: str):
+    # Imported on first use: building or loading the extension needs no Triton.
+    if name == "frame_stride_attention":
+        from ..triton.attention import frame_stride_attention
+
+        return frame_stride_attention
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def _ops(t: torch.Tensor):
     load(t.device)
     return torch.ops.spark3r_cuda
@@ -53,41 +64,6 @@ def _tile_ready(t: torch.Tensor) -> torch.Tensor:
     """``t`` itself when the kernels can read it in place (stride(-1) == 1, 16-byte aligned rows), else a copy."""
     aligned = t.stride(-1) == 1 and t.data_ptr() % 16 == 0 and all(s % 8 == 0 for s in t.stride()[:-1])
     return t if aligned else t.contiguous()
-
-
-def frame_stride_attention(
-    q: torch.Tensor,
-    k: torch.Tensor,
-    v: torch.Tensor,
-    *,
-    num_frames: int,
-    r_kv: int,
-    scale: float,
-    out: torch.Tensor | None = None,
-) -> torch.Tensor:
-    """``softmax(q k_kept^T * scale) v_kept`` over frames ``f % r_kv == 0``, read in place from the full k, v.
-
-    Rows of pruned frames are never read (the kernels zero-fill them by in-frame index and select their scores
-    out), so NaN / Inf there cannot reach the output. ``scale`` multiplies the fp32 scores.
-
-    Parameters
-    ----------
-    q : (B, H, Lq, D) float16 / bfloat16, any Lq; D in ``backends.FUSED_HEAD_DIMS``
-    k, v : (B, H, N, D), ``N = num_frames * P``; any strides (copied only when stride(-1) != 1 or misaligned)
-    num_frames, r_kv : int
-    scale : float
-        Finite logit scale.
-    out : (B, H, Lq, D) tensor to write into, optional (stride(-1) == 1, 16-byte aligned rows)
-
-    Returns
-    -------
-    (B, H, Lq, D) in q's dtype.
-    """
-    ops = _ops(q)
-    q, k, v = _tile_ready(q), _tile_ready(k), _tile_ready(v)
-    if out is None:
-        return ops.frame_stride_attention(q, k, v, num_frames, r_kv, float(scale))
-    return ops.frame_stride_attention.out(q, k, v, num_frames, r_kv, float(scale), out=out)
 
 
 def match_tiles(layout: MergeLayout) -> torch.Tensor:

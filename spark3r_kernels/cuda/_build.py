@@ -93,7 +93,7 @@ def cache_dir(arch: str, digest: str) -> Path:
 
 
 def arch_for(capability: tuple[int, int]) -> str:
-    """The nvcc target of a compute capability: ``"90a"`` on 9.0 (the wgmma kernels need the arch-specific
+    """The nvcc target of a compute capability: ``"90a"`` on 9.0 (the wgmma GEMM needs the arch-specific
     target, which runs on 9.0 only), else ``"<major><minor>"``."""
     major, minor = capability
     return f"{major}{minor}" + ("a" if (major, minor) == (9, 0) else "")
