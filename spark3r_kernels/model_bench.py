@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import functools
 import gc
 import os
 import re
@@ -1306,6 +1307,27 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
     return row, layer_s
 
 
+def _again_if_fragmented(st: _Settings, run_row: Callable[..., tuple[Row, float | None]], *args) -> tuple:
+    """``run_row(*args)``, and once more when it ran out of memory while the CUDA cache was kept between frame
+    counts: ``(row, seconds of the dense layer or None)``.
+
+    A kept cache holds the segments of earlier, differently sized forwards; a large block can then fail to
+    fit between them although the same forward fits in the same memory from an empty cache. The failed row
+    has emptied the cache (:func:`_finish`), so the second run measures what fits; its note says it ran again
+    and why, and its first call pays the allocator's growth again.
+    """
+    done_before = st.progress.done
+    row, layer_s = run_row(*args)
+    if row.status != "OOM" or not st.keep_cache:
+        return row, layer_s
+    first_failure = row.note
+    st.progress.done = done_before
+    row, layer_s = run_row(*args)
+    again = f"ran again from an emptied CUDA cache (with the earlier rows' cache kept: {first_failure})"
+    row.note = _notes(again, row.note)
+    return row, layer_s
+
+
 def _estimate_row(st: _Settings, frames: int, fast: Row, layer_s: float, memory: str, why: str) -> Row:
     row = _new_row(st, frames, "dense", memory)
     layers = len(st.layout.attention)
@@ -1360,7 +1382,8 @@ def run(
             layer_s = None
             for what in order:
                 if what == "dense" and want_real_dense:
-                    dense_row = _run_dense(model, images, st, timer, phases, frames, dense_memory)
+                    dense = functools.partial(_run_dense, model, images, st, timer, phases, frames, dense_memory)
+                    dense_row = _again_if_fragmented(st, lambda dense=dense: (dense(), None))[0]
                     rows.append(dense_row)
                 elif what == "spark3r":
                     for memory in st.memory:
@@ -1369,9 +1392,10 @@ def run(
                         need_estimate = st.dense and (
                             not want_real_dense or (dense_row is not None and dense_row.status == "OOM")
                         )
-                        fast, ls = _run_accelerated(
-                            model, images, st, timer, phases, frames, memory, need_estimate and layer_s is None
+                        accelerated = functools.partial(
+                            _run_accelerated, model, images, st, timer, phases, frames, memory
                         )
+                        fast, ls = _again_if_fragmented(st, accelerated, need_estimate and layer_s is None)
                         layer_s = layer_s if ls is None else ls
                         fast_rows.append(fast)
                         rows.append(fast)

@@ -436,3 +436,27 @@ def test_bench_model_fused_prologue_option_reaches_accelerate(tmp_path, capsys, 
     # The benchmark's own timing hooks must not turn the reduced projections off: no core span there.
     assert float(rows[1]["prologue_calls"]) == fused and float(rows[1]["reduced_calls"]) == fused
     assert (rows[1]["attn_core_s"] == "") == bool(fused) and rows[0]["attn_core_s"] != ""
+
+
+def test_row_that_fails_with_a_kept_cache_runs_again_from_an_empty_one(tmp_path, monkeypatch):
+    # With a reserve the CUDA cache is kept between frame counts, and its segments can leave no block large
+    # enough for a longer forward that fits from an empty cache: that row runs once more, and says so.
+    real_forward = model_bench._forward
+    accelerated_calls = []
+
+    def forward(model, images, st):
+        if torch.nn.functional.scaled_dot_product_attention is not torch._C._nn.scaled_dot_product_attention:
+            accelerated_calls.append(images.shape)
+            if len(accelerated_calls) == 2:  # the row's first call, after the reserve's forward
+                raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 7.42 GiB.")
+        return real_forward(model, images, st)
+
+    monkeypatch.setattr(model_bench, "_forward", forward)
+    out = tmp_path / "again"
+    argv = ["bench-model", *TINY, "--device", "cpu", "--frames", "3", "--reserve", "forward", "--no-dense"]
+    assert main([*argv, "--out", str(out)]) == 0
+    reserve, fast = _rows(out)
+    assert (reserve["mode"], fast["mode"], fast["status"], fast["finite"]) == ("reserve", "spark3r", "ok", "True")
+    assert fast["note"].startswith("ran again from an emptied CUDA cache")
+    assert "tried to allocate 7.42 GiB" in fast["note"]
+    assert len(accelerated_calls) == 1 + 1 + 1 + 1  # reserve, the failed first call, the first call again, 1 repeat
