@@ -19,12 +19,17 @@ import traceback
 
 import pytest
 import torch
+import torch.distributed as dist
 import torch.multiprocessing as mp
 import torch.nn.functional as F
+from helpers import build_da3_small, gradient_frames
 from torch import nn
 
 import spark3r_kernels as sk
 from spark3r_kernels.distributed import FrameChunks, kept_frame_count
+from spark3r_kernels.integrations import accelerate, find_layout
+from spark3r_kernels.integrations.dispatcher import make_settings
+from spark3r_kernels.integrations.frame_parallel import POLICIES, FrameParallelHandle, accelerate_frame_parallel
 from spark3r_kernels.plan import merge_layout
 from spark3r_kernels.reference import kept_frames
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
@@ -43,26 +48,12 @@ _DEADLINE_S = 150  # per spawn; a hang fails the tests instead of blocking CI
 def test_layout_with_frame_offset_is_global_layout_restricted(r_q, protect):
     S, G, h, w, special = 14, 4, 6, 6, 2
     P = special + h * w
-    full = merge_layout(
-        num_frames=S,
-        tokens_per_frame=P,
-        patch_hw=(h, w),
-        num_special=special,
-        r_q=r_q,
-        group_size=G,
-        protect_first_frame=protect,
+    kw = dict(
+        tokens_per_frame=P, patch_hw=(h, w), num_special=special, r_q=r_q, group_size=G, protect_first_frame=protect
     )
+    full = merge_layout(num_frames=S, **kw)
     for f0, f1 in [(0, 4), (4, 12), (8, 14), (12, 14), (0, 14)]:
-        part = merge_layout(
-            num_frames=f1 - f0,
-            tokens_per_frame=P,
-            patch_hw=(h, w),
-            num_special=special,
-            r_q=r_q,
-            group_size=G,
-            protect_first_frame=protect,
-            frame_offset=f0,
-        )
+        part = merge_layout(num_frames=f1 - f0, frame_offset=f0, **kw)
         lo, hi = f0 * P, f1 * P
         src, dst = full.src_index, full.dst_index
         assert torch.equal(part.src_index, src[(src >= lo) & (src < hi)] - lo)
@@ -108,12 +99,10 @@ def test_needs_a_process_group():
 
 
 def test_frame_parallel_refusals_before_any_collective():
-    from spark3r_kernels.integrations.frame_parallel import accelerate_frame_parallel
-
     model = TinyVGGT(camera_head=True).eval()
     handle = accelerate_frame_parallel(model, sk.Preset(3, high=(0,)), adapter="vggt", frame_offset=4)
     with handle, pytest.raises(ValueError, match="camera_head rank-locally.*all_gather_frames"):
-        model(_video(1, 4, 28, 28))
+        model(gradient_frames(4, (28, 28)))
     assert model.aggregator.camera_token.shape == (1, 2, 1, DIM)
     with pytest.raises(ValueError, match="skipped layers|leaves layers"):
         accelerate_frame_parallel(model, sk.Preset(3, skip=(1,)), adapter="vggt", frame_offset=0)
@@ -126,8 +115,6 @@ def test_frame_parallel_refusals_before_any_collective():
 
 
 def test_frame_parallel_refuses_vggt_omega():
-    from spark3r_kernels.integrations.frame_parallel import accelerate_frame_parallel
-
     agg = nn.Module()
     agg.inter_frame_blocks = nn.ModuleList(_Block() for _ in range(24))
     agg.inter_frame_attention_types = ["register" if i in (2, 6, 9, 14, 20) else "global" for i in range(24)]
@@ -138,15 +125,20 @@ def test_frame_parallel_refuses_vggt_omega():
 
 
 # ----------------------------------------------------------------------------- the spawned cases
-def _case(name, S, chunks, *, B=1, H=2, D=8, hw=(4, 4), special=1, dtype="float32", expect="equal", **kw):
-    return dict(name=name, S=S, chunks=chunks, B=B, H=H, D=D, hw=hw, special=special, dtype=dtype, expect=expect, **kw)
+_OPTS = dict(r_q=2, r_kv=3, group_size=4)
 
 
-_GRAD_OPTS = dict(r_q=2, r_kv=3, group_size=4)
+def _case(name, S, chunks, opts=_OPTS, *, B=1, H=2, D=8, hw=(4, 4), special=1, dtype="float32", expect="equal", **kw):
+    shape = dict(B=B, H=H, D=D, hw=hw, special=special, dtype=dtype)
+    return dict(kw, name=name, S=S, chunks=chunks, opts=opts, expect=expect, **shape)
 
 
-def _grad_case(name, S, chunks, opts=_GRAD_OPTS, **kw):
-    return _case(name, S, chunks, kind="grad", opts=opts, **kw)
+_grad_case = functools.partial(_case, kind="grad")
+
+
+def _model_case(name, model, kind="model", expect="equal", **kw):
+    """A frame-parallel model case (spark3r_kernels.integrations.frame_parallel) on chunks [0, 4) and [4, 8)."""
+    return dict(kw, name=name, kind=kind, model=model, expect=expect)
 
 
 # Gradients of q, k, v on every rank vs autograd through the single-process reference (one line a case).
@@ -160,7 +152,7 @@ GRAD_CASES_2 = [
     _grad_case("grad_metric_without_gradient", 16, [(0, 8), (8, 8)],
                dict(r_q=5, r_kv=4, group_size=4, protect_first_frame=False), metric=True, special=5),
     _grad_case("grad_identity_rq1", 12, [(0, 4), (4, 8)], dict(r_q=1, r_kv=4, group_size=4)),
-    _grad_case("grad_split_group", 16, [(0, 6), (6, 10)], dict(_GRAD_OPTS, allow_split_groups=True),
+    _grad_case("grad_split_group", 16, [(0, 6), (6, 10)], dict(_OPTS, allow_split_groups=True),
                expect="equal_split"),
     _grad_case("grad_precomputed_chunks_k_only", 16, [(0, 8), (8, 8)], frame_chunks=True, requires_grad="k"),
     # the fused Triton forward and backward (interpreter on CPU) on the gathered, token-major strided K/V
@@ -178,196 +170,88 @@ GRAD_CASES_3 = [
                dict(r_q=3, r_kv=6, group_size=8, allow_split_groups=True), dtype="float64", expect="equal_split",
                special=0),
 ]
-# fmt: on
-
 
 CASES: dict[int, list[dict]] = {
     2: [
-        _case("even_rkv_not_dividing_chunk_B2", 16, [(0, 8), (8, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
-        _case("uneven_kept_counts", 16, [(0, 4), (4, 12)], opts=dict(r_q=2, r_kv=5, group_size=4)),
-        _case("ranks_not_in_frame_order", 16, [(8, 8), (0, 8)], B=2, opts=dict(r_q=3, r_kv=3, group_size=4)),
-        _case(
-            "cell3_cyclic_offsets_global",
-            12,
-            [(0, 4), (4, 8)],
-            hw=(6, 6),
-            special=2,
-            opts=dict(r_q=5, r_kv=2, group_size=4),
-        ),
-        _case(
-            "cell3_no_frame0_protection",
-            12,
-            [(0, 4), (4, 8)],
-            hw=(6, 6),
-            special=2,
-            opts=dict(r_q=6, r_kv=4, group_size=4, protect_first_frame=False),
-        ),
+        _case("even_rkv_not_dividing_chunk_B2", 16, [(0, 8), (8, 8)], B=2),
+        _case("uneven_kept_counts", 16, [(0, 4), (4, 12)], dict(r_q=2, r_kv=5, group_size=4)),
+        _case("ranks_not_in_frame_order", 16, [(8, 8), (0, 8)], dict(r_q=3, r_kv=3, group_size=4), B=2),
+        _case("cell3_cyclic_offsets_global", 12, [(0, 4), (4, 8)], dict(r_q=5, r_kv=2, group_size=4), hw=(6, 6),
+              special=2),
+        _case("cell3_no_frame0_protection", 12, [(0, 4), (4, 8)],
+              dict(r_q=6, r_kv=4, group_size=4, protect_first_frame=False), hw=(6, 6), special=2),
         # S = 120 > 100: the defaults (r_q, r_kv) = (2, 3) come from the global count; each rank's 60 frames
         # alone would give (1, 1), a different result (checked: differs_from_local).
-        _case("defaults_from_global_count", 120, [(0, 60), (60, 60)], H=1, opts={}, differs_from_local=True),
-        _case(
-            "preset_layer_rule", 16, [(0, 8), (8, 8)], opts=dict(r_q=2, r_kv=2, group_size=4, preset="vggt", layer=0)
-        ),
-        _case(
-            "skipped_layer_is_full_attention",
-            8,
-            [(0, 4), (4, 4)],
-            opts=dict(r_q=2, r_kv=2, group_size=4, preset="vggt_omega", layer=2),
-        ),
-        _case("identity_rq1", 12, [(0, 4), (4, 8)], opts=dict(r_q=1, r_kv=4, group_size=4)),
+        _case("defaults_from_global_count", 120, [(0, 60), (60, 60)], {}, H=1, differs_from_local=True),
+        _case("preset_layer_rule", 16, [(0, 8), (8, 8)], dict(r_q=2, r_kv=2, group_size=4, preset="vggt", layer=0)),
+        _case("skipped_layer_is_full_attention", 8, [(0, 4), (4, 4)],
+              dict(r_q=2, r_kv=2, group_size=4, preset="vggt_omega", layer=2)),
+        _case("identity_rq1", 12, [(0, 4), (4, 8)], dict(r_q=1, r_kv=4, group_size=4)),
         # the fused kernels (Triton interpreter on CPU) on the gathered, token-major strided K/V
-        _case(
-            "triton_backend",
-            8,
-            [(0, 4), (4, 4)],
-            H=1,
-            D=32,
-            opts=dict(r_q=2, r_kv=3, group_size=4),
-            backend="triton",
-            tol=1e-4,
-        ),
-        _case(
-            "float16_with_metric",
-            16,
-            [(0, 8), (8, 8)],
-            dtype="float16",
-            metric=True,
-            opts=dict(r_q=2, r_kv=3, group_size=4),
-        ),
-        _case(
-            "precomputed_chunks", 16, [(0, 4), (4, 12)], B=2, frame_chunks=True, opts=dict(r_q=2, r_kv=3, group_size=4)
-        ),
+        _case("triton_backend", 8, [(0, 4), (4, 4)], H=1, D=32, backend="triton", tol=1e-4),
+        _case("float16_with_metric", 16, [(0, 8), (8, 8)], dtype="float16", metric=True),
+        _case("precomputed_chunks", 16, [(0, 4), (4, 12)], B=2, frame_chunks=True),
         *GRAD_CASES_2,
-        _case(
-            "split_group_is_an_error",
-            16,
-            [(0, 6), (6, 10)],
-            opts=dict(r_q=2, r_kv=3, group_size=4),
-            expect="error",
-            error={0: "split merge groups.*allow_split_groups", 1: "split merge groups"},
-        ),
-        _case(
-            "split_group_accepted",
-            16,
-            [(0, 6), (6, 10)],
-            opts=dict(r_q=2, r_kv=3, group_size=4, allow_split_groups=True),
-            expect="equal_split",
-        ),
-        _case(
-            "ranks_disagree_on_r_kv",
-            16,
-            [(0, 8), (8, 8)],
-            opts=dict(r_q=2, r_kv=3, group_size=4),
-            rank_opts={1: dict(r_kv=4)},
-            expect="error",
-            error={0: "disagree on r_kv", 1: "rank 1: 4"},
-        ),
-        _case(
-            # P = 1 + 3*3 = 10, so with num_frames = S = 16 the local tokens read as P = 5 = 1 + 2*2 per
-            # frame, a valid square grid: only the exchange can tell
-            "global_num_frames_by_mistake",
-            16,
-            [(0, 8), (8, 8)],
-            hw=(3, 3),
-            pass_patch_hw=False,
-            opts=dict(r_q=2, r_kv=3, group_size=4),
-            pass_global_num_frames=True,
-            expect="error",
-            error={0: "tile.*LOCAL", 1: "tile.*LOCAL"},
-        ),
-        _case(
-            "bad_input_on_one_rank",
-            16,
-            [(0, 8), (8, 8)],
-            opts=dict(r_q=2, r_kv=3, group_size=4),
-            rank_opts={1: dict(dropout_p=0.1)},
-            expect="error",
-            error={0: r"rank\(s\) \[1\] failed", 1: "dropout_p"},
-        ),
-        _case(
-            "global_num_frames_not_dividing_local_tokens",
-            16,
-            [(0, 8), (8, 8)],
-            opts=dict(r_q=2, r_kv=3, group_size=4),
-            pass_global_num_frames=True,
-            expect="error",
-            error={0: "LOCAL frame count", 1: "LOCAL frame count"},
-        ),
-        # frame-parallel model mode (spark3r_kernels.integrations.frame_parallel), chunks [0, 4) and [4, 8)
-        dict(name="vggt_tree_frame_parallel", kind="model", model="vggt", expect="equal"),
-        dict(
-            name="vggt_tree_causal_global_refused",
-            kind="model",
-            model="vggt_causal",
-            expect="error",
-            error={0: "cannot run frame-parallel.*is_causal", 1: "cannot run frame-parallel"},
-        ),
-        dict(name="da3_small_frame_parallel", kind="model", model="da3", expect="equal"),
-        dict(name="vggt_tree_frame_parallel_training", kind="model_train", model="vggt", expect="equal"),
-        dict(
-            name="vggt_tree_frame_parallel_training_checkpointed",
-            kind="model_train",
-            model="vggt",
-            checkpoint=True,
-            expect="equal",
-        ),
-        dict(name="da3_small_frame_parallel_training", kind="model_train", model="da3", expect="equal"),
-        dict(
-            name="da3_reference_choice_refused",
-            kind="model",
-            model="da3",
-            strategy="saddle_balanced",
-            expect="error",
-            error={0: "ref_view_strategy='first'", 1: "reference view from all frames"},
-        ),
+        _case("split_group_is_an_error", 16, [(0, 6), (6, 10)], expect="error",
+              error={0: "split merge groups.*allow_split_groups", 1: "split merge groups"}),
+        _case("split_group_accepted", 16, [(0, 6), (6, 10)], dict(_OPTS, allow_split_groups=True),
+              expect="equal_split"),
+        _case("ranks_disagree_on_r_kv", 16, [(0, 8), (8, 8)], rank_opts={1: dict(r_kv=4)}, expect="error",
+              error={0: "disagree on r_kv", 1: "rank 1: 4"}),
+        # P = 1 + 3*3 = 10, so with num_frames = S = 16 the local tokens read as P = 5 = 1 + 2*2 per frame, a valid
+        # square grid: only the exchange can tell
+        _case("global_num_frames_by_mistake", 16, [(0, 8), (8, 8)], hw=(3, 3), pass_patch_hw=False,
+              pass_global_num_frames=True, expect="error", error={0: "tile.*LOCAL", 1: "tile.*LOCAL"}),
+        _case("bad_input_on_one_rank", 16, [(0, 8), (8, 8)], rank_opts={1: dict(dropout_p=0.1)}, expect="error",
+              error={0: r"rank\(s\) \[1\] failed", 1: "dropout_p"}),
+        _case("global_num_frames_not_dividing_local_tokens", 16, [(0, 8), (8, 8)], pass_global_num_frames=True,
+              expect="error", error={0: "LOCAL frame count", 1: "LOCAL frame count"}),
+        _model_case("vggt_tree_frame_parallel", "vggt"),
+        _model_case("vggt_tree_causal_global_refused", "vggt_causal", expect="error",
+                    error={0: "cannot run frame-parallel.*is_causal", 1: "cannot run frame-parallel"}),
+        _model_case("da3_small_frame_parallel", "da3"),
+        _model_case("vggt_tree_frame_parallel_training", "vggt", "model_train"),
+        _model_case("vggt_tree_frame_parallel_training_checkpointed", "vggt", "model_train", checkpoint=True),
+        _model_case("da3_small_frame_parallel_training", "da3", "model_train"),
+        _model_case("da3_reference_choice_refused", "da3", strategy="saddle_balanced", expect="error",
+                    error={0: "ref_view_strategy='first'", 1: "reference view from all frames"}),
     ],
     3: [
-        _case("three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2, opts=dict(r_q=2, r_kv=3, group_size=4)),
+        _case("three_uneven_chunks_B2", 20, [(0, 4), (4, 8), (12, 8)], B=2),
         dict(name="all_gather_frames_uneven", kind="gather", chunks=[(5, 3), (0, 5), (8, 1)], expect="gathered"),
         *GRAD_CASES_3,
-        dict(
-            name="gather_kept_kv_backward",
-            kind="gather_grad",
-            chunks=[(5, 3), (0, 5), (8, 4)],
-            r_kv=3,
-            expect="gathered",
-        ),
+        dict(name="gather_kept_kv_backward", kind="gather_grad", chunks=[(5, 3), (0, 5), (8, 4)], r_kv=3,
+             expect="gathered"),
     ],
-    4: [
-        _case(
-            "four_chunks_short_last_group",
-            18,
-            [(0, 4), (4, 4), (8, 8), (16, 2)],
-            opts=dict(r_q=3, r_kv=4, group_size=4),
-        ),
-    ],
+    4: [_case("four_chunks_short_last_group", 18, [(0, 4), (4, 4), (8, 8), (16, 2)],
+              dict(r_q=3, r_kv=4, group_size=4))],
 }
+# fmt: on
 
 
-def _inputs(case):
+def _inputs(case, rank):
+    """The whole video's q, k, v, metric (None unless the case has one) and P; this rank's frames ``offset``,
+    ``count``, the slice of their tokens, and the keywords of its sk.distributed.asym_sdpa call."""
     dtype = _DTYPES[case["dtype"]]
-    h, w = case["hw"]
-    P = case["special"] + h * w
+    P = case["special"] + case["hw"][0] * case["hw"][1]
     q, k, v = video_like_qkv(case["B"], case["H"], case["S"], P, case["D"], dtype=dtype, seed=7)
     metric = video_like_tokens(case["B"], case["S"], P, 6, seed=11, dtype=dtype) if case.get("metric") else None
-    return q, k, v, metric, P
+    offset, count = case["chunks"][rank]
+    kw = dict(
+        num_frames=case["S"] if case.get("pass_global_num_frames") else count,
+        frame_offset=offset,
+        chunks=sk.distributed.frame_chunks(count, offset) if case.get("frame_chunks") else None,
+        patch_hw=case["hw"] if case.get("pass_patch_hw", True) else None,
+        num_special=case["special"],
+        backend=case.get("backend", "torch"),
+    )
+    return q, k, v, metric, P, offset, count, slice(offset * P, (offset + count) * P), kw
 
 
 def _single_process(case, q, k, v, metric):
-    opts = dict(case["opts"])
-    opts.pop("allow_split_groups", None)
-    h, w = case["hw"]
-    return sk.asym_sdpa(
-        q,
-        k,
-        v,
-        num_frames=case["S"],
-        patch_hw=(h, w),
-        num_special=case["special"],
-        metric=metric,
-        backend="torch",
-        **opts,
-    )
+    opts = {key: val for key, val in case["opts"].items() if key != "allow_split_groups"}
+    kw = dict(patch_hw=case["hw"], num_special=case["special"], metric=metric, backend="torch")
+    return sk.asym_sdpa(q, k, v, num_frames=case["S"], **kw, **opts)
 
 
 def _split_reference(case, q, k, v, P, offset, count):
@@ -390,27 +274,11 @@ def _split_reference(case, q, k, v, P, offset, count):
 
 
 def _run_case(case, rank):
-    import torch.distributed as dist
-
-    q, k, v, metric, P = _inputs(case)
-    offset, count = case["chunks"][rank]
-    sl = slice(offset * P, (offset + count) * P)
+    q, k, v, metric, P, offset, count, sl, kw = _inputs(case, rank)
     opts = dict(case["opts"], **case.get("rank_opts", {}).get(rank, {}))
-    chunks = sk.distributed.frame_chunks(count, offset) if case.get("frame_chunks") else None
-    num_frames = case["S"] if case.get("pass_global_num_frames") else count
     try:
         out = sk.distributed.asym_sdpa(
-            q[:, :, sl],
-            k[:, :, sl],
-            v[:, :, sl],
-            num_frames=num_frames,
-            frame_offset=offset,
-            chunks=chunks,
-            patch_hw=case["hw"] if case.get("pass_patch_hw", True) else None,
-            num_special=case["special"],
-            metric=None if metric is None else metric[:, sl],
-            backend=case.get("backend", "torch"),
-            **opts,
+            q[:, :, sl], k[:, :, sl], v[:, :, sl], metric=None if metric is None else metric[:, sl], **kw, **opts
         )
     except (ValueError, TypeError) as exc:
         return {"status": "raised", "type": type(exc).__name__, "message": str(exc)}
@@ -427,15 +295,8 @@ def _run_case(case, rank):
         "max_err": (out.float() - ref.float()).abs().max().item(),
     }
     if case.get("differs_from_local"):
-        alone = sk.asym_sdpa(
-            q[:, :, sl],
-            k[:, :, sl],
-            v[:, :, sl],
-            num_frames=count,
-            patch_hw=case["hw"],
-            num_special=case["special"],
-            backend="torch",
-        )
+        kw = dict(patch_hw=case["hw"], num_special=case["special"], backend="torch")
+        alone = sk.asym_sdpa(q[:, :, sl], k[:, :, sl], v[:, :, sl], num_frames=count, **kw)
         result["local_defaults_err"] = (alone.float() - ref.float()).abs().max().item()
     return result
 
@@ -450,29 +311,14 @@ def _leaf(x: torch.Tensor, grad: bool, strided: bool) -> torch.Tensor:
 def _run_grad_case(case, rank):
     """Local q, k, v leaves -> distributed asym_sdpa -> (out * w).sum() backward, vs autograd through the
     single-process reference on all frames of the same loss summed over the ranks."""
-    import torch.distributed as dist
-
-    q, k, v, metric, P = _inputs(case)
-    offset, count = case["chunks"][rank]
-    sl = slice(offset * P, (offset + count) * P)
+    q, k, v, metric, P, offset, count, sl, kw = _inputs(case, rank)
     wanted = case.get("rank_requires_grad", {}).get(rank, case.get("requires_grad", "qkv"))
     strided = case.get("strided", False)
     local = [_leaf(t[:, :, sl], name in wanted, strided) for name, t in zip("qkv", (q, k, v), strict=True)]
     local_metric = None if metric is None else metric[:, sl].clone().requires_grad_()
     weight = torch.randn(q.shape, generator=torch.Generator().manual_seed(5), dtype=torch.float64).to(q.dtype)
-    chunks = sk.distributed.frame_chunks(count, offset) if case.get("frame_chunks") else None
     try:
-        out = sk.distributed.asym_sdpa(
-            *local,
-            num_frames=count,
-            frame_offset=offset,
-            chunks=chunks,
-            patch_hw=case["hw"],
-            num_special=case["special"],
-            metric=local_metric,
-            backend=case.get("backend", "torch"),
-            **case["opts"],
-        )
+        out = sk.distributed.asym_sdpa(*local, metric=local_metric, **kw, **case["opts"])
         loss = (out * weight[:, :, sl]).sum()
         if case.get("double_backward"):
             grads = torch.autograd.grad(loss, local, create_graph=True)
@@ -584,28 +430,6 @@ class TinyVGGT(nn.Module):
         return tokens if self.camera_head is None else self.camera_head(tokens[:, :, 0])
 
 
-def _video(B, S, H, W, seed=1):
-    gen = torch.Generator().manual_seed(seed)
-    base = torch.rand(B, 1, 3, H, W, generator=gen)
-    return (base + torch.linspace(0, 0.3, S).view(1, S, 1, 1, 1) * torch.linspace(0, 1, W)).clamp(0, 1)
-
-
-def _build(name):
-    torch.manual_seed(0)
-    if name.startswith("vggt"):
-        model = TinyVGGT(causal_global=name == "vggt_causal").eval()
-        return model, _video(1, 8, 56, 56), sk.Preset(3, high=(0, 1)), [(0, 4), (4, 4)], dict(group_size=4), {}
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from depth_anything_3.cfg import create_object, load_config
-        from depth_anything_3.registry import MODEL_REGISTRY
-
-        model = create_object(load_config(MODEL_REGISTRY["da3-small"])).eval()
-    return model, _video(1, 4, 56, 70), sk.Preset(4, high=(1, 2)), [(0, 2), (2, 2)], dict(group_size=2), {}
-
-
 def _outputs(out) -> list[torch.Tensor]:
     if isinstance(out, torch.Tensor):
         return [out]
@@ -616,42 +440,27 @@ def _rel(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
     return max(((x - y).abs().max() / y.abs().max()).item() for x, y in zip(a, b, strict=True))
 
 
-_NO_DA3 = {"status": "skipped", "reason": "depth_anything_3 not installed (.ci/install_models.sh)"}
-
-
 def _model_setup(case):
-    """``(family, model, images, preset, chunks, opts, call kwargs)`` of a model case; None without DA3."""
+    """``(family, model, images, preset, chunks, opts, call kwargs)`` of a model case: each rank holds half the
+    frames (VGGT tree: 8, DA3-Small: 4), one merge group."""
+    torch.manual_seed(0)
     if case["model"] == "da3":
-        try:
-            import depth_anything_3  # noqa: F401
-        except ImportError:
-            return None
-    family = "da3" if case["model"] == "da3" else "vggt"
-    model, images, preset, chunks, opts, _ = _build(case["model"])
-    opts = dict(opts, r_q=2, r_kv=2, backend="torch")
-    call = {} if family == "vggt" else {"ref_view_strategy": case.get("strategy", "first")}
-    return family, model, images, preset, chunks, opts, call
+        family, model, S, hw, preset = "da3", build_da3_small(), 4, (56, 70), sk.Preset(4, high=(1, 2))
+    else:
+        model = TinyVGGT(causal_global=case["model"] == "vggt_causal").eval()
+        family, S, hw, preset = "vggt", 8, (56, 56), sk.Preset(3, high=(0, 1))
+    call = {"ref_view_strategy": case.get("strategy", "first")} if family == "da3" else {}
+    opts = dict(group_size=S // 2, r_q=2, r_kv=2, backend="torch")
+    return family, model, gradient_frames(S, hw), preset, [(0, S // 2), (S // 2, S // 2)], opts, call
 
 
 def _run_model_case(case, rank):
-    from spark3r_kernels.integrations import accelerate, find_layout
-    from spark3r_kernels.integrations.dispatcher import make_settings
-    from spark3r_kernels.integrations.frame_parallel import (
-        POLICIES,
-        FrameParallelHandle,
-        accelerate_frame_parallel,
-    )
-
-    setup = _model_setup(case)
-    if setup is None:
-        return _NO_DA3
-    family, model, images, preset, chunks, opts, call = setup
+    family, model, images, preset, chunks, opts, call = _model_setup(case)
     offset, count = chunks[rank]
     local = images[:, offset : offset + count]
     with torch.no_grad():
         try:
-            with accelerate_frame_parallel(model, preset, adapter=family, frame_offset=offset,
-                                           **opts) as handle:  # fmt: skip
+            with accelerate_frame_parallel(model, preset, adapter=family, frame_offset=offset, **opts) as handle:
                 out = _outputs(model(local, **call))
                 layers = handle.stats.total_asym
         except ValueError as exc:
@@ -676,15 +485,7 @@ def _run_model_case(case, rank):
 def _run_model_train_case(case, rank):
     """Frame-parallel training step: each rank's loss covers its frames, the parameters' gradients summed over
     the ranks (what DDP does) must equal the single-process accelerated model's on the whole video."""
-    import torch.distributed as dist
-
-    from spark3r_kernels.integrations import accelerate
-    from spark3r_kernels.integrations.frame_parallel import accelerate_frame_parallel
-
-    setup = _model_setup(case)
-    if setup is None:
-        return _NO_DA3
-    family, model, images, preset, chunks, opts, call = setup
+    family, model, images, preset, chunks, opts, call = _model_setup(case)
     model.train()
     offset, count = chunks[rank]
     S = images.shape[1]
@@ -765,9 +566,25 @@ def _run_gather_grad_case(case, rank):
     return {"status": "ok", "equal": close}
 
 
-def _worker(rank, world, port, cases, outdir):
-    import torch.distributed as dist
+_RUNNERS = {"model": _run_model_case, "model_train": _run_model_train_case, "grad": _run_grad_case}
+_RUNNERS.update(gather=_run_gather_case, gather_grad=_run_gather_grad_case)
 
+
+def _skip_reason(case) -> str | None:
+    """Why this machine cannot run ``case`` (its test is then skipped), or None."""
+    if case.get("backend") == "triton" and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
+        # gloo ranks hold CPU tensors: the Triton kernels run on them only under the interpreter (CPU machines);
+        # on a GPU machine bench/gpu_distributed.py runs them on CUDA tensors.
+        return "Triton on CPU needs TRITON_INTERPRET=1"
+    if case.get("model") == "da3":
+        try:
+            import depth_anything_3  # noqa: F401
+        except ImportError:
+            return "depth_anything_3 not installed (.ci/install_models.sh)"
+    return None
+
+
+def _worker(rank, world, port, cases, outdir):
     torch.set_num_threads(1)
     os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")
     dist.init_process_group(
@@ -781,15 +598,9 @@ def _worker(rank, world, port, cases, outdir):
     try:
         for case in cases:
             try:
-                kinds = {"model": _run_model_case, "gather": _run_gather_case, "grad": _run_grad_case}
-                kinds.update(model_train=_run_model_train_case, gather_grad=_run_gather_grad_case)
-                run = kinds.get(case.get("kind"), _run_case)
-                if case.get("backend") == "triton" and os.environ.get("TRITON_INTERPRET", "0") in ("", "0"):
-                    # gloo ranks hold CPU tensors: the Triton kernels run on them only under the interpreter
-                    # (CPU machines); on a GPU machine bench/gpu_distributed.py runs them on CUDA tensors.
-                    results[case["name"]] = {"status": "skipped", "reason": "Triton on CPU needs TRITON_INTERPRET=1"}
-                    continue
-                results[case["name"]] = run(case, rank)
+                reason = _skip_reason(case)
+                run = _RUNNERS.get(case.get("kind"), _run_case)
+                results[case["name"]] = {"status": "skipped", "reason": reason} if reason else run(case, rank)
             except Exception:  # recorded, so that one broken case does not hide the others
                 results[case["name"]] = {"status": "crashed", "traceback": traceback.format_exc()}
     finally:
