@@ -6,6 +6,7 @@ import sys
 import types
 
 import torch
+import torch.nn.functional as F
 
 # Absolute slack added to the 2x rule, per dtype: covers rounding of the final cast.
 ATOL = {torch.float32: 2e-5, torch.float16: 2e-3, torch.bfloat16: 1.6e-2}
@@ -40,9 +41,9 @@ def rel_error(out: torch.Tensor, ref: torch.Tensor) -> float:
     return ((out.double() - ref.double()).norm() / ref.double().norm().clamp_min(1e-30)).item()
 
 
-def build_da3_small() -> torch.nn.Module:
-    """Depth-Anything-3 Small with random weights (seed 0), built offline from its config (needs the
-    package from .ci/install_models.sh; callers skip with ``pytest.importorskip`` first)."""
+def load_da3_config(name: str):
+    """Depth-Anything-3's config of ``name`` ("da3-small", ...) and its ``create_object`` (its import warns
+    about optional extras, which says nothing about the tests)."""
     import warnings
 
     with warnings.catch_warnings():
@@ -50,7 +51,13 @@ def build_da3_small() -> torch.nn.Module:
         from depth_anything_3.cfg import create_object, load_config
         from depth_anything_3.registry import MODEL_REGISTRY
 
-        cfg = load_config(MODEL_REGISTRY["da3-small"])
+        return load_config(MODEL_REGISTRY[name]), create_object
+
+
+def build_da3_small() -> torch.nn.Module:
+    """Depth-Anything-3 Small with random weights (seed 0), built offline from its config (needs the
+    package from .ci/install_models.sh; callers skip with ``pytest.importorskip`` first)."""
+    cfg, create_object = load_da3_config("da3-small")
     torch.manual_seed(0)
     return create_object(cfg).eval()
 
@@ -105,3 +112,70 @@ def stub_huggingface_hub(monkeypatch) -> None:
         stub = types.ModuleType("huggingface_hub")
         stub.PyTorchModelHubMixin = type("PyTorchModelHubMixin", (), {})
         monkeypatch.setitem(sys.modules, "huggingface_hub", stub)
+
+
+def assert_identical(got, want, what: str) -> None:
+    """``got`` equals ``want`` bit for bit: tensors (dtype, shape, values), dicts (same keys), lists and tuples
+    (same length), anything else by ``==``."""
+    if isinstance(want, torch.Tensor):
+        assert isinstance(got, torch.Tensor) and got.dtype == want.dtype and got.shape == want.shape, what
+        assert torch.equal(got, want), f"{what} differs"
+    elif isinstance(want, dict):
+        assert sorted(got) == sorted(want), what
+        for key in want:
+            assert_identical(got[key], want[key], f"{what}: {key}")
+    elif isinstance(want, (list, tuple)):
+        assert len(got) == len(want), what
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            assert_identical(g, w, f"{what}[{i}]")
+    else:
+        assert got == want, what
+
+
+def tensor_peaks(model: torch.nn.Module, images: torch.Tensor, low_memory) -> dict:
+    """The ``model_bench.TensorBytes`` of one no-grad forward on ``images``: "default" as the model is, "low"
+    under ``low_memory(model)`` (removed after it)."""
+    from spark3r_kernels.model_bench import TensorBytes
+
+    trackers = {}
+    with torch.no_grad():
+        for option in ("default", "low"):
+            handle = low_memory(model) if option == "low" else None
+            with TensorBytes(model, exclude=(images,)) as trackers[option]:
+                model(images)
+            if handle is not None:
+                handle.remove()
+    return trackers
+
+
+# The miniature VGGT / pi3 / VGGT-Omega trees of the integration tests are this wide.
+DIM, HEADS = 16, 2
+
+
+class Attention(torch.nn.Module):
+    """q, k, v of shape (B, H, N, D) from one packed linear, then ``F.scaled_dot_product_attention`` (looked up
+    at call time, as VGGT and VGGT-Omega do, so that a patched one is seen)."""
+
+    def __init__(self, causal: bool = False, dropout: float = 0.0) -> None:
+        super().__init__()
+        self.qkv = torch.nn.Linear(DIM, 3 * DIM)
+        self.proj = torch.nn.Linear(DIM, DIM)
+        self.causal, self.dropout = causal, dropout
+
+    def sdpa(self, q, k, v):
+        return F.scaled_dot_product_attention(q, k, v, is_causal=self.causal, dropout_p=self.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, N, C = x.shape
+        q, k, v = self.qkv(x).view(B, N, 3, HEADS, C // HEADS).permute(2, 0, 3, 1, 4).unbind(0)
+        return self.proj(self.sdpa(q, k, v).transpose(1, 2).reshape(B, N, C))
+
+
+class Block(torch.nn.Module):
+    def __init__(self, attn_cls=Attention, **kw) -> None:
+        super().__init__()
+        self.norm = torch.nn.LayerNorm(DIM)
+        self.attn = attn_cls(**kw)
+
+    def forward(self, x):
+        return x + self.attn(self.norm(x))

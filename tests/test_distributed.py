@@ -21,8 +21,7 @@ import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
-import torch.nn.functional as F
-from helpers import build_da3_small, gradient_frames
+from helpers import DIM, Block, build_da3_small, gradient_frames
 from torch import nn
 
 import spark3r_kernels as sk
@@ -116,7 +115,7 @@ def test_frame_parallel_refusals_before_any_collective():
 
 def test_frame_parallel_refuses_vggt_omega():
     agg = nn.Module()
-    agg.inter_frame_blocks = nn.ModuleList(_Block() for _ in range(24))
+    agg.inter_frame_blocks = nn.ModuleList(Block() for _ in range(24))
     agg.inter_frame_attention_types = ["register" if i in (2, 6, 9, 14, 20) else "global" for i in range(24)]
     model = nn.Module()
     model.aggregator = agg
@@ -248,27 +247,24 @@ def _inputs(case, rank):
     return q, k, v, metric, P, offset, count, slice(offset * P, (offset + count) * P), kw
 
 
+def _reference_kw(case):
+    """The single-process ops' keywords of a case: its patch grid, on the reference backend."""
+    return dict(patch_hw=case["hw"], num_special=case["special"], backend="torch")
+
+
 def _single_process(case, q, k, v, metric):
     opts = {key: val for key, val in case["opts"].items() if key != "allow_split_groups"}
-    kw = dict(patch_hw=case["hw"], num_special=case["special"], metric=metric, backend="torch")
-    return sk.asym_sdpa(q, k, v, num_frames=case["S"], **kw, **opts)
+    return sk.asym_sdpa(q, k, v, num_frames=case["S"], metric=metric, **_reference_kw(case), **opts)
 
 
 def _split_reference(case, q, k, v, P, offset, count):
     """Per-chunk plan (groups clipped at the chunk's ends), attention to the globally kept frames."""
-    opts = case["opts"]
+    r_q, r_kv, G = (case["opts"][key] for key in ("r_q", "r_kv", "group_size"))
     sl = slice(offset * P, (offset + count) * P)
     plan = sk.plan_merge(
-        q[:, :, sl],
-        num_frames=count,
-        r_q=opts["r_q"],
-        patch_hw=case["hw"],
-        num_special=case["special"],
-        group_size=opts["group_size"],
-        frame_offset=offset,
-        backend="torch",
+        q[:, :, sl], num_frames=count, r_q=r_q, group_size=G, frame_offset=offset, **_reference_kw(case)
     )
-    kk, vv = kept_frames(k, case["S"], opts["r_kv"]), kept_frames(v, case["S"], opts["r_kv"])
+    kk, vv = kept_frames(k, case["S"], r_kv), kept_frames(v, case["S"], r_kv)
     y = sk.frame_stride_attention(sk.merge(q[:, :, sl], plan), kk, vv, num_frames=kk.shape[2] // P, r_kv=1)
     return sk.unmerge(y, plan)
 
@@ -295,8 +291,7 @@ def _run_case(case, rank):
         "max_err": (out.float() - ref.float()).abs().max().item(),
     }
     if case.get("differs_from_local"):
-        kw = dict(patch_hw=case["hw"], num_special=case["special"], backend="torch")
-        alone = sk.asym_sdpa(q[:, :, sl], k[:, :, sl], v[:, :, sl], num_frames=count, **kw)
+        alone = sk.asym_sdpa(q[:, :, sl], k[:, :, sl], v[:, :, sl], num_frames=count, **_reference_kw(case))
         result["local_defaults_err"] = (alone.float() - ref.float()).abs().max().item()
     return result
 
@@ -366,30 +361,6 @@ def _run_grad_case(case, rank):
 
 
 # ----------------------------------------------------------------------------- model trees
-DIM, HEADS = 16, 2
-
-
-class _Attention(nn.Module):
-    def __init__(self, causal: bool = False) -> None:
-        super().__init__()
-        self.qkv, self.proj, self.causal = nn.Linear(DIM, 3 * DIM), nn.Linear(DIM, DIM), causal
-
-    def forward(self, x):
-        B, N, C = x.shape
-        q, k, v = self.qkv(x).view(B, N, 3, HEADS, C // HEADS).permute(2, 0, 3, 1, 4).unbind(0)
-        y = F.scaled_dot_product_attention(q, k, v, is_causal=self.causal)
-        return self.proj(y.transpose(1, 2).reshape(B, N, C))
-
-
-class _Block(nn.Module):
-    def __init__(self, causal: bool = False) -> None:
-        super().__init__()
-        self.norm, self.attn = nn.LayerNorm(DIM), _Attention(causal)
-
-    def forward(self, x):
-        return x + self.attn(self.norm(x))
-
-
 class TinyVGGTAggregator(nn.Module):
     """VGGT's aggregator in miniature: frame 0 takes camera/register tokens [:, 0], other frames [:, 1]."""
 
@@ -399,8 +370,8 @@ class TinyVGGTAggregator(nn.Module):
         self.patch_embed = nn.Conv2d(3, DIM, 14, 14)
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, DIM))
         self.register_token = nn.Parameter(torch.randn(1, 2, 4, DIM))
-        self.frame_blocks = nn.ModuleList(_Block() for _ in range(depth))
-        self.global_blocks = nn.ModuleList(_Block(causal_global) for _ in range(depth))
+        self.frame_blocks = nn.ModuleList(Block() for _ in range(depth))
+        self.global_blocks = nn.ModuleList(Block(causal=causal_global) for _ in range(depth))
 
     @staticmethod
     def _first_and_rest(tok, B, S):
@@ -631,6 +602,7 @@ _PRELOAD = [
 ]
 
 
+@functools.cache
 def _spawn(world: int) -> list[dict]:
     cases = CASES[world]
     # forkserver, with torch and the package preloaded: the server imports them once per test process and forks
@@ -659,27 +631,14 @@ def _spawn(world: int) -> list[dict]:
         return results
 
 
-_RESULTS: dict[int, list[dict]] = {}
-
-
-@pytest.fixture(scope="module")
-def spawned():
-    def get(world: int) -> list[dict]:
-        if world not in _RESULTS:
-            _RESULTS[world] = _spawn(world)
-        return _RESULTS[world]
-
-    return get
-
-
 # One spawn serves every case of its world size, and one forkserver every world: under pytest-xdist all cases run
 # in one worker (--dist loadgroup), where a worker handed some of them would start its own server and worlds.
 @pytest.mark.parametrize(
     "world, case",
     [pytest.param(w, c, id=c["name"], marks=pytest.mark.xdist_group("gloo")) for w, cs in CASES.items() for c in cs],
 )
-def test_distributed_case(spawned, world, case):
-    results = spawned(world)
+def test_distributed_case(world, case):
+    results = _spawn(world)
     for rank in range(world):
         res = results[rank][case["name"]]
         assert res["status"] != "crashed", f"rank {rank}:\n{res.get('traceback')}"

@@ -14,6 +14,7 @@ from collections import Counter
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import DIM, Attention, Block, build_da3_small
 from torch import nn
 from torch.nn.functional import scaled_dot_product_attention  # pi3 style: a by-name import
 
@@ -24,40 +25,11 @@ from spark3r_kernels.integrations.dispatcher import REFERENCE_GRAD
 
 TORCH_SDPA = torch._C._nn.scaled_dot_product_attention
 THIS_MODULE = sys.modules[__name__]
-DIM, HEADS = 16, 2
-
-
-class Attention(nn.Module):
-    """q, k, v of shape (B, H, N, D) from one packed linear, then ``F.scaled_dot_product_attention``."""
-
-    def __init__(self, causal: bool = False, dropout: float = 0.0) -> None:
-        super().__init__()
-        self.qkv = nn.Linear(DIM, 3 * DIM)
-        self.proj = nn.Linear(DIM, DIM)
-        self.causal, self.dropout = causal, dropout
-
-    def sdpa(self, q, k, v):
-        return F.scaled_dot_product_attention(q, k, v, is_causal=self.causal, dropout_p=self.dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, N, C = x.shape
-        q, k, v = self.qkv(x).view(B, N, 3, HEADS, C // HEADS).permute(2, 0, 3, 1, 4).unbind(0)
-        return self.proj(self.sdpa(q, k, v).transpose(1, 2).reshape(B, N, C))
 
 
 class ByNameAttention(Attention):
     def sdpa(self, q, k, v):
         return scaled_dot_product_attention(q, k, v)
-
-
-class Block(nn.Module):
-    def __init__(self, attn_cls=Attention, **kw) -> None:
-        super().__init__()
-        self.norm = nn.LayerNorm(DIM)
-        self.attn = attn_cls(**kw)
-
-    def forward(self, x):
-        return x + self.attn(self.norm(x))
 
 
 def _tokens(images, patch_embed, special):
@@ -249,6 +221,14 @@ def test_training_computes_what_inference_computes_and_dropout_still_falls_back(
     assert model.aggregator.global_blocks[0].attn.qkv.weight.grad is not None
 
 
+def _grads(model, fn, images) -> list[torch.Tensor]:
+    """The gradients of ``model``'s parameters from ``fn(images).square().mean()``, ``fn``: the model or a
+    compiled or checkpointed form of it."""
+    model.zero_grad(set_to_none=True)
+    fn(images).square().mean().backward()
+    return [p.grad.clone() for p in model.parameters()]
+
+
 @pytest.mark.parametrize("use_reentrant", [False, True])
 def test_activation_checkpointing_recomputes_the_asym_path(monkeypatch, use_reentrant):
     """Blocks under torch.utils.checkpoint are recomputed during the backward, outside the model's forward: the
@@ -257,14 +237,8 @@ def test_activation_checkpointing_recomputes_the_asym_path(monkeypatch, use_reen
     model = VGGTLike(depth=3).train()
     images = _video(1, 4, 28, 28)
     opts = {"preset": sk.Preset(3, high=(1,)), "adapter": "vggt", "r_q": 2, "r_kv": 2}
-
-    def grads():
-        model.zero_grad(set_to_none=True)
-        model(images).square().mean().backward()
-        return [p.grad.clone() for p in model.parameters()]
-
     with sk.accelerate(model, **opts):
-        want = grads()
+        want = _grads(model, model, images)
     for block in model.aggregator.global_blocks:
 
         def forward(x, _orig=block.forward):
@@ -272,10 +246,9 @@ def test_activation_checkpointing_recomputes_the_asym_path(monkeypatch, use_reen
 
         monkeypatch.setattr(block, "forward", forward)
     with sk.accelerate(model, **opts) as handle:
-        got = grads()
+        got = _grads(model, model, images)
     assert handle.stats.recomputed == 3 and handle.stats.total_asym == 6
-    for a, b in zip(got, want, strict=True):
-        torch.testing.assert_close(a, b)
+    torch.testing.assert_close(got, want)
 
 
 def test_accelerated_training_step_compiles_with_no_graph_break():
@@ -283,18 +256,11 @@ def test_accelerated_training_step_compiles_with_no_graph_break():
     model = VGGTLike(depth=3).train()
     images = _video(1, 4, 28, 42)
     torch._dynamo.reset()
-
-    def grads(fn):
-        model.zero_grad(set_to_none=True)
-        fn(images).square().mean().backward()
-        return [p.grad.clone() for p in model.parameters()]
-
     with sk.accelerate(model, preset=sk.Preset(3, high=(1,)), adapter="vggt", r_q=2, r_kv=2, backend="torch") as h:
-        want = grads(model)
-        got = grads(torch.compile(model, fullgraph=True, backend="aot_eager"))
+        want = _grads(model, model, images)
+        got = _grads(model, torch.compile(model, fullgraph=True, backend="aot_eager"), images)
         assert h.stats.total_asym == 6
-    for a, b in zip(got, want, strict=True):
-        torch.testing.assert_close(a, b)
+    torch.testing.assert_close(got, want)
     torch._dynamo.reset()
 
 
@@ -460,8 +426,6 @@ def test_accelerated_da3_adds_no_graph_break():
     capture operators whose output size depends on data (our plan: ``capture_dynamic_output_shape_ops``, which
     fullgraph=True turns on by itself)."""
     pytest.importorskip("depth_anything_3")
-    from helpers import build_da3_small
-
     model = build_da3_small()
     images = _video(1, 4, 28, 42)
 
