@@ -18,29 +18,15 @@ import types
 
 import pytest
 import torch
-import torch.nn.functional as F
+from helpers import DIM, MODEL_FP32_TOL, Attention, assert_identical, stub_huggingface_hub, tensor_peaks
 from torch import nn
 
 import spark3r_kernels as sk
 from spark3r_kernels import model_bench
 from spark3r_kernels.__main__ import main
 from spark3r_kernels.integrations import keep_layers, vggt, vggt_omega
-from spark3r_kernels.model_bench import TensorBytes
 
-DIM, HEADS = 16, 2
 HEIGHT, WIDTH = 28, 42  # a 2 x 3 patch grid: P = 5 + 6 = 11 tokens per frame
-
-
-class Attention(nn.Module):
-    def __init__(self) -> None:
-        super().__init__()
-        self.qkv = nn.Linear(DIM, 3 * DIM)
-        self.proj = nn.Linear(DIM, DIM)
-
-    def forward(self, x):
-        B, N, C = x.shape
-        q, k, v = self.qkv(x).view(B, N, 3, HEADS, C // HEADS).permute(2, 0, 3, 1, 4).unbind(0)
-        return self.proj(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, N, C))
 
 
 class Block(nn.Module):
@@ -86,21 +72,18 @@ class Aggregator(nn.Module):
         return output_list, self.patch_start_idx
 
     def _process_frame_attention(self, tokens, B, S, P, C, idx, pos=None):
-        tokens = tokens.reshape(B * S, P, C)
-        out = []
-        for _ in range(self.aa_block_size):
-            tokens = self.frame_blocks[idx](tokens, pos=pos)
-            idx += 1
-            out.append(tokens.view(B, S, P, C))
-        return tokens, idx, out
+        return self._run_blocks(self.frame_blocks, tokens.reshape(B * S, P, C), (B, S, P, C), idx, pos)
 
     def _process_global_attention(self, tokens, B, S, P, C, idx, pos=None):
-        tokens = tokens.reshape(B, S * P, C)
+        return self._run_blocks(self.global_blocks, tokens.reshape(B, S * P, C), (B, S, P, C), idx, pos)
+
+    def _run_blocks(self, blocks, tokens, shape, idx, pos):
+        """One step: ``aa_block_size`` blocks from ``idx``, each one's output an intermediate of ``shape``."""
         out = []
         for _ in range(self.aa_block_size):
-            tokens = self.global_blocks[idx](tokens, pos=pos)
+            tokens = blocks[idx](tokens, pos=pos)
             idx += 1
-            out.append(tokens.view(B, S, P, C))
+            out.append(tokens.view(shape))
         return tokens, idx, out
 
 
@@ -211,22 +194,6 @@ def _video(B, S, H=HEIGHT, W=WIDTH, seed=0):
     return torch.rand(B, S, 3, H, W, generator=gen)
 
 
-def _assert_identical(got, want, what: str) -> None:
-    if isinstance(want, torch.Tensor):
-        assert isinstance(got, torch.Tensor) and got.dtype == want.dtype and got.shape == want.shape, what
-        assert torch.equal(got, want), f"{what} differs"
-    elif isinstance(want, dict):
-        assert sorted(got) == sorted(want), what
-        for key in want:
-            _assert_identical(got[key], want[key], f"{what}: {key}")
-    elif isinstance(want, (list, tuple)):
-        assert len(got) == len(want), what
-        for i, (g, w) in enumerate(zip(got, want, strict=True)):
-            _assert_identical(g, w, f"{what}[{i}]")
-    else:
-        assert got == want, what
-
-
 def _overrides(agg: nn.Module) -> list[str]:
     return [
         n for n in ("_process_frame_attention", "_process_global_attention", "_spark3r_kept_layers") if n in vars(agg)
@@ -267,7 +234,7 @@ def test_outputs_are_bit_identical(B, S, kw, kept):
         want = model(images, query_points=query)
         with vggt.low_memory(model) as handle:
             got = model(images, query_points=query)
-    _assert_identical(got, want, f"B={B} S={S} {kw}")
+    assert_identical(got, want, f"B={B} S={S} {kw}")
     assert handle.kept_layers == kept
     assert handle.dropped_layers == tuple(i for i in range(24) if i not in kept)
     assert handle.calls == 1 and not handle.active and _overrides(model.aggregator) == []
@@ -282,11 +249,8 @@ def test_unbatched_input_training_mode_and_gradients_are_identical():
     with vggt.low_memory(model):
         got = model(images)
         got_grads = torch.autograd.grad(sum(v.sum() for v in got.values()), list(model.parameters()), allow_unused=True)
-    _assert_identical(got, want, "train mode")
-    for i, (g, w) in enumerate(zip(got_grads, want_grads, strict=True)):
-        assert (g is None) == (w is None), i
-        if w is not None:
-            assert torch.equal(g, w), f"gradient {i} differs"
+    assert_identical(got, want, "train mode")
+    assert_identical(got_grads, want_grads, "gradients")
 
 
 def test_composes_with_accelerate_either_order():
@@ -303,8 +267,8 @@ def test_composes_with_accelerate_either_order():
             again = model(images)
         assert second.stats.total_asym == 24
         dense = model(images)
-    _assert_identical(got, want, "accelerated + low_memory")
-    _assert_identical(again, want, "low_memory then accelerate")
+    assert_identical(got, want, "accelerated + low_memory")
+    assert_identical(again, want, "low_memory then accelerate")
     assert low.calls == 1 and not torch.equal(dense["depth"], want["depth"])  # the reduction did run
 
 
@@ -331,15 +295,9 @@ def test_peak_tensor_memory_drops_by_the_dropped_layers():
     images = _video(1, frames)
     P = 5 + (HEIGHT // 14) * (WIDTH // 14)
     layer = frames * P * 2 * DIM * 4
-    peaks, agg_peaks = {}, {}
-    with torch.no_grad():
-        for option in ("default", "low"):
-            handle = vggt.low_memory(model) if option == "low" else None
-            with TensorBytes(model, exclude=(images,)) as tracker:
-                model(images)
-            if handle is not None:
-                handle.remove()
-            peaks[option], agg_peaks[option] = tracker.peak, tracker.by_module["aggregator"]
+    trackers = tensor_peaks(model, images, vggt.low_memory)
+    peaks = {option: tracker.peak for option, tracker in trackers.items()}
+    agg_peaks = {option: tracker.by_module["aggregator"] for option, tracker in trackers.items()}
     # At the end of the aggregator the default stores 24 layers, the opt-in 4: 20 layers fewer at its peak.
     assert agg_peaks["default"] - agg_peaks["low"] >= 19 * layer, (agg_peaks, layer)
     assert peaks["default"] - peaks["low"] >= 19 * layer, (peaks, layer)
@@ -425,7 +383,7 @@ def test_found_inside_a_wrapper():
         with vggt.low_memory(model) as handle:
             got = model(images)
     assert handle.network is model.net and handle.kept_layers == (1, 2, 3, 4, 23)
-    _assert_identical(got, want, "wrapper")
+    assert_identical(got, want, "wrapper")
 
 
 # ----------------------------------------------------------------------------- VGGT-Omega
@@ -442,7 +400,7 @@ def test_omega_narrows_its_cache_to_the_read_layers(cached, kept):
             low, widths = _stored_bytes(model, lambda: model(images))
             with pytest.raises(ValueError, match="applied twice"):
                 vggt_omega.low_memory(model)
-    _assert_identical(got, want, f"omega cached={cached}")
+    assert_identical(got, want, f"omega cached={cached}")
     assert handle.kept_layers == kept and handle.calls == 2
     assert widths == [2 * DIM if i in kept else -1 for i in range(24)]
     assert low == full * len(kept) // len(cached)
@@ -524,9 +482,6 @@ def test_import_builder_moves_legacy_constructor_buffers_to_the_device(monkeypat
 # ----------------------------------------------------------------------------- the real models, where installed
 @pytest.fixture
 def hub_stub(monkeypatch):
-    """VGGT imports huggingface_hub only for its PyTorchModelHubMixin (weight download); stub it when absent."""
-    from helpers import stub_huggingface_hub
-
     stub_huggingface_hub(monkeypatch)
 
 
@@ -554,7 +509,7 @@ def test_real_vggt_outputs_are_bit_identical(hub_stub, monkeypatch, agg_kw):
         with vggt.low_memory(model) as handle:
             got = model(images, query_points=query)
             low, _ = _stored_bytes(model, lambda: model(images))
-    _assert_identical(got, want, f"real VGGT {agg_kw}")
+    assert_identical(got, want, f"real VGGT {agg_kw}")
     assert torch.isfinite(got["depth"]).all() and torch.isfinite(got["track"]).all()
     assert handle.kept_layers == (4, 11, 17, 23) and low * 6 == full
     # bf16 autocast, accelerated: the opt-in composes and changes nothing either.
@@ -564,19 +519,16 @@ def test_real_vggt_outputs_are_bit_identical(hub_stub, monkeypatch, agg_kw):
         with vggt.low_memory(model):
             got = model(images)
     assert acc.stats.total_asym == 2 * 24
-    _assert_identical(got, want, "real VGGT, bf16 autocast, accelerated")
+    assert_identical(got, want, "real VGGT, bf16 autocast, accelerated")
 
 
 @pytest.mark.filterwarnings("ignore::FutureWarning")
-def test_real_vggt_fused_prologue_equals_the_models_own(hub_stub, monkeypatch):
+def test_real_vggt_fused_prologue_equals_the_models_own(hub_stub, monkeypatch, device):
     """The fused q/k prologue (opt-in for VGGT) in every global layer of a real VGGT, with the reduced layers'
     K/V projected for the kept frames only and proj on the merged rows: the outputs of the model's own
     prologue, to fp32 rounding (under the interpreter on the CPU, the kernels on a GPU)."""
-    from helpers import MODEL_FP32_TOL
-
     from spark3r_kernels.triton._interpreter import interpreting
 
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.type == "cpu" and not interpreting():
         pytest.skip("the fused prologue runs CUDA tensors, or CPU ones under TRITON_INTERPRET=1")
     model = _real_vggt(monkeypatch, embed_dim=128).to(device)  # 4 heads of 32 channels
@@ -620,7 +572,7 @@ def test_real_vggt_omega_outputs_are_bit_identical(monkeypatch):
             _, widths = _stored_bytes(model, lambda: model(images))
     assert handle.kept_layers == (4, 11, 17, 23)
     assert [i for i, w in enumerate(widths) if w != -1] == [4, 11, 17, 23]
-    _assert_identical(got, want, "real VGGT-Omega (every layer cached by its config)")
+    assert_identical(got, want, "real VGGT-Omega (every layer cached by its config)")
     assert torch.isfinite(got["depth"]).all()
 
 
@@ -645,6 +597,6 @@ def test_real_vggt_on_cuda_bit_identical_and_lower_peak(hub_stub):
             peaks[option] = torch.cuda.max_memory_allocated() - base
             if handle is not None:
                 handle.remove()
-    _assert_identical(outs["low"], outs["default"], "cuda")
+    assert_identical(outs["low"], outs["default"], "cuda")
     layer = frames * (5 + 37 * 28) * 2 * 1024 * 4
     assert peaks["default"] - peaks["low"] >= 18 * layer, (peaks, layer)
