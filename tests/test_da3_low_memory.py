@@ -8,9 +8,11 @@ that do and do not divide S, and a chunk longer than S.
 
 from __future__ import annotations
 
+import time
+
 import pytest
 import torch
-from helpers import build_da3_small
+from helpers import assert_identical, build_da3_small, tensor_peaks
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import da3
@@ -19,7 +21,9 @@ from spark3r_kernels.model_bench import TensorBytes, synthetic_video
 pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.sh")
 
 HEIGHT, WIDTH = 42, 56  # a 3 x 4 patch grid: P = 13 tokens per frame
+SIZE = (WIDTH, HEIGHT)  # (width, height), as low_memory and HostPool take it
 PRESET = sk.Preset(4, high=(1, 2))
+OFFLOAD = dict(frames_per_chunk=8, offload=True)
 
 
 @pytest.fixture(scope="module")
@@ -29,17 +33,6 @@ def model() -> torch.nn.Module:
 
 def _video(frames: int) -> torch.Tensor:
     return synthetic_video(frames, HEIGHT, WIDTH, seed=frames)
-
-
-def _assert_identical(got, want, what: str) -> None:
-    assert sorted(got.keys()) == sorted(want.keys()), what
-    for key in want:
-        a, b = got[key], want[key]
-        if isinstance(b, torch.Tensor):
-            assert a.dtype == b.dtype and a.shape == b.shape, f"{what}: {key}"
-            assert torch.equal(a, b), f"{what}: {key} differs"
-        elif isinstance(b, dict):
-            _assert_identical(a, b, f"{what}: {key}")
 
 
 def _overrides(model) -> list:
@@ -58,7 +51,7 @@ def test_outputs_are_bit_identical(model, frames, frames_per_chunk):
         want = model(images)
         with da3.low_memory(model, frames_per_chunk=frames_per_chunk) as handle:
             got = model(images)
-    _assert_identical(got, want, f"S={frames}, frames_per_chunk={frames_per_chunk}")
+    assert_identical(got, want, f"S={frames}, frames_per_chunk={frames_per_chunk}")
     chunks = 0 if frames <= 8 else -(-frames // frames_per_chunk)
     assert handle.chunks_run == chunks
     assert not handle.active and _overrides(model) == []
@@ -74,7 +67,7 @@ def test_bf16_autocast_ray_pose_and_exported_layers_are_bit_identical(model):
         with da3.low_memory(model, frames_per_chunk=8):
             torch.manual_seed(0)
             got = model(images, **kwargs)
-    _assert_identical(got, want, "bf16 autocast, use_ray_pose, export_feat_layers")
+    assert_identical(got, want, "bf16 autocast, use_ray_pose, export_feat_layers")
     assert set(got["aux"]) == {"feat_layer_3", "feat_layer_6"}
 
 
@@ -85,21 +78,14 @@ def test_composes_with_accelerate(model):
         with da3.low_memory(model, frames_per_chunk=8):
             got = model(images)
     assert handle.stats.total_asym == 8
-    _assert_identical(got, want, "accelerated")
+    assert_identical(got, want, "accelerated")
 
 
 def test_peak_memory_drops_by_at_least_half_a_copy_of_the_kept_layers(model):
     frames = 16
     images = _video(frames)
-    peaks = {}
-    with torch.no_grad():
-        for option in ("default", "low"):
-            handle = da3.low_memory(model, frames_per_chunk=8) if option == "low" else None
-            with TensorBytes(model, exclude=(images,)) as tracker:
-                model(images)
-            if handle is not None:
-                handle.remove()
-            peaks[option] = tracker.peak
+    trackers = tensor_peaks(model, images, lambda m: da3.low_memory(m, frames_per_chunk=8))
+    peaks = {option: tracker.peak for option, tracker in trackers.items()}
     vit = model.backbone.pretrained
     tokens = 1 + (HEIGHT // 14) * (WIDTH // 14)
     one_copy = len(model.backbone.out_layers) * frames * tokens * 2 * vit.embed_dim * 4  # fp32 (1, S, P, 2C)
@@ -170,7 +156,7 @@ def test_bit_identical_and_lower_peak_on_cuda(offload):
                 got = out
             else:
                 want = out
-    _assert_identical(got, want, f"cuda, offload={offload}")
+    assert_identical(got, want, f"cuda, offload={offload}")
     one_copy = len(model.backbone.out_layers) * 24 * (1 + 27 * 36) * 2 * model.backbone.pretrained.embed_dim * 4
     assert peaks["default"] - peaks["low"] >= 0.5 * one_copy, (peaks, one_copy)
 
@@ -189,14 +175,14 @@ def test_reserve_for_sizes_the_pool_as_offload_fills_it(model, monkeypatch, fram
     # 3 offloaded layers (out_layers 5, 7, 9 of [5, 7, 9, 11]) x S x 13 tokens x 2 x 384 channels x fp32.
     monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
     layer_bytes = frames * 13 * 2 * 384 * 4
-    assert da3.HostPool.offloaded_layers(model, frames, (WIDTH, HEIGHT)) == [[layer_bytes] * 3]
+    assert da3.HostPool.offloaded_layers(model, frames, SIZE) == [[layer_bytes] * 3]
     reserved = da3.HostPool(block_bytes)
-    need = reserved.reserve_for(model, frames, (WIDTH, HEIGHT))
+    need = reserved.reserve_for(model, frames, SIZE)
     assert need == 3 * -(-layer_bytes // block_bytes) == reserved.blocks and reserved.reserve_s > 0
     assert reserved.pinned_bytes == need * block_bytes and reserved.blocking_s == reserved.hidden_s == 0
     grown = da3.HostPool(block_bytes)
     autocast_on = torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast)
-    with torch.no_grad(), autocast_on, da3.low_memory(model, frames_per_chunk=8, offload=True, host_pool=grown):
+    with torch.no_grad(), autocast_on, da3.low_memory(model, **OFFLOAD, host_pool=grown):
         model(_video(frames))
     assert grown.blocks == need and grown.pinned_bytes == reserved.pinned_bytes  # fp32 tokens under autocast too
     assert da3.HostPool(block_bytes).reserve_for(model, frames, (HEIGHT, WIDTH)) == need  # order cannot matter
@@ -209,27 +195,22 @@ def test_after_a_reserve_no_call_up_to_that_length_grows_and_outputs_stay_identi
         for frames in (12, 5, 9):
             wants[frames] = model(_video(frames))
     pool = da3.HostPool(4096)
-    with (
-        torch.no_grad(),
-        da3.low_memory(
-            model, frames_per_chunk=8, offload=True, host_pool=pool, reserve_frames=12, size=(WIDTH, HEIGHT)
-        ) as handle,
-    ):
-        assert handle.host_pool is pool and pool.blocks == pool.blocks_needed(model, 12, (WIDTH, HEIGHT)) > 0
+    with torch.no_grad(), da3.low_memory(model, **OFFLOAD, host_pool=pool, reserve_frames=12, size=SIZE) as handle:
+        assert handle.host_pool is pool and pool.blocks == pool.blocks_needed(model, 12, SIZE) > 0
         reserved = _pool_state(pool)
         for frames in (12, 5, 9, 12):  # the longest first, shorter ones, the longest again
             got = model(_video(frames))
-            _assert_identical(got, wants[frames], f"S={frames} after a reserve for 12 frames")
+            assert_identical(got, wants[frames], f"S={frames} after a reserve for 12 frames")
             assert _pool_state(pool) == reserved, frames  # no block pinned, none lost, no time spent
         model(_video(13))  # one frame more than reserved grows the pool: the check above can fail
         assert pool.blocks > reserved[0] and pool.blocking_s > 0
 
 
 def test_a_reserve_made_by_low_memory_is_released_with_it_and_skipped_on_cpu(model, monkeypatch):
-    with da3.low_memory(model, offload=True, reserve_frames=8, size=(WIDTH, HEIGHT)) as handle:
+    with da3.low_memory(model, offload=True, reserve_frames=8, size=SIZE) as handle:
         assert handle.host_pool.blocks == 0  # offload is off for a model on the CPU: nothing to pin
     monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
-    with da3.low_memory(model, offload=True, reserve_frames=8, size=(WIDTH, HEIGHT)) as handle:
+    with da3.low_memory(model, offload=True, reserve_frames=8, size=SIZE) as handle:
         assert handle.host_pool.blocks == 3  # 3 layers of 8 x 13 x 768 x 4 bytes, under one 128 MiB block each
     assert handle.host_pool.blocks == 0 and handle.host_pool._free == []
 
@@ -240,8 +221,6 @@ class _SlowPool(da3.HostPool):
     delay = 0.02
 
     def _pin_one(self, generation: int) -> bool:
-        import time
-
         time.sleep(self.delay)
         return super()._pin_one(generation)
 
@@ -252,22 +231,14 @@ def test_background_reservation_hands_blocks_over_as_they_come(model, monkeypatc
     with torch.no_grad():
         want = model(images)
     pool = _SlowPool(10_000)
-    need = pool.blocks_needed(model, 10, (WIDTH, HEIGHT))  # 3 layers x 40 blocks: ~2.4 s at 0.02 s a block
+    need = pool.blocks_needed(model, 10, SIZE)  # 3 layers x 40 blocks: ~2.4 s at 0.02 s a block
     with (
         torch.no_grad(),
-        da3.low_memory(
-            model,
-            frames_per_chunk=8,
-            offload=True,
-            host_pool=pool,
-            reserve_frames=10,
-            size=(WIDTH, HEIGHT),
-            reserve_in_background=True,
-        ),
+        da3.low_memory(model, **OFFLOAD, host_pool=pool, reserve_frames=10, size=SIZE, reserve_in_background=True),
     ):
         assert pool.reserving and pool.blocks < need  # returned at once, still pinning
         got = model(images)  # the offloaded layers wait for the blocks they need, and take them
-    _assert_identical(got, want, "background reservation")
+    assert_identical(got, want, "background reservation")
     pool.wait()
     assert not pool.reserving and pool.blocks == need and len(pool._free) == need  # pinned exactly the target
     assert pool.reserve_s > 0 and pool.hidden_s == 0
@@ -297,20 +268,19 @@ def test_clear_stops_a_background_reservation_and_errors_reach_wait(model):
 
 
 def test_reserve_arguments_are_checked_before_anything_is_installed(model):
-    size = (WIDTH, HEIGHT)
     bad = [
-        (dict(offload=True, reserve_frames=-1, size=size), ValueError, "frames must be >= 1, got -1"),
-        (dict(offload=True, reserve_frames=0, size=size), ValueError, "frames must be >= 1, got 0"),
-        (dict(offload=True, reserve_frames="10", size=size), TypeError, "frames must be an int"),
-        (dict(offload=True, reserve_frames=2.5, size=size), TypeError, "frames must be an int"),
-        (dict(offload=True, reserve_frames=True, size=size), TypeError, "frames must be an int"),
-        (dict(reserve_frames=10, size=size), ValueError, "pass offload=True with it"),
+        (dict(offload=True, reserve_frames=-1, size=SIZE), ValueError, "frames must be >= 1, got -1"),
+        (dict(offload=True, reserve_frames=0, size=SIZE), ValueError, "frames must be >= 1, got 0"),
+        (dict(offload=True, reserve_frames="10", size=SIZE), TypeError, "frames must be an int"),
+        (dict(offload=True, reserve_frames=2.5, size=SIZE), TypeError, "frames must be an int"),
+        (dict(offload=True, reserve_frames=True, size=SIZE), TypeError, "frames must be an int"),
+        (dict(reserve_frames=10, size=SIZE), ValueError, "pass offload=True with it"),
         (dict(offload=True, reserve_frames=10), ValueError, r"needs size=\(width, height\)"),
-        (dict(offload=True, size=size), ValueError, "pass reserve_frames with it"),
+        (dict(offload=True, size=SIZE), ValueError, "pass reserve_frames with it"),
         (dict(offload=True, reserve_frames=10, size=(50, 42)), ValueError, "multiples of the patch 14, got"),
         (dict(offload=True, reserve_frames=10, size=(56,)), TypeError, r"size must be \(width, height\)"),
         (dict(offload=True, reserve_frames=10, size=(56.0, 42)), TypeError, "two ints"),
-        (dict(offload=True, reserve_frames=10, size=size, reserve_in_background=1), TypeError, "must be a bool"),
+        (dict(offload=True, reserve_frames=10, size=SIZE, reserve_in_background=1), TypeError, "must be a bool"),
     ]
     for kwargs, kind, match in bad:
         with pytest.raises(kind, match=match):
@@ -318,16 +288,16 @@ def test_reserve_arguments_are_checked_before_anything_is_installed(model):
         assert _overrides(model) == [], kwargs
     pool = da3.HostPool()
     with pytest.raises(ValueError, match="holds no Depth-Anything-3 network"):
-        pool.reserve_for(torch.nn.Linear(2, 2), 10, size)
+        pool.reserve_for(torch.nn.Linear(2, 2), 10, SIZE)
     with pytest.raises(TypeError, match="model must be a torch.nn.Module"):
-        pool.reserve_for("model", 10, size)
+        pool.reserve_for("model", 10, SIZE)
     with pytest.raises(TypeError, match="dtype must be a torch.dtype"):
-        pool.reserve_for(model, 10, size, dtype="float32")
+        pool.reserve_for(model, 10, SIZE, dtype="float32")
     with pytest.raises(TypeError, match="background must be a bool"):
-        pool.reserve_for(model, 10, size, background="yes")
+        pool.reserve_for(model, 10, SIZE, background="yes")
     assert pool.blocks == 0
-    assert pool.blocks_needed(model, 10, size, dtype=torch.bfloat16) == 3  # 2-byte tokens: half the bytes
-    assert da3.HostPool(1000).blocks_needed(model, 10, size, dtype=torch.bfloat16) == 3 * 200
+    assert pool.blocks_needed(model, 10, SIZE, dtype=torch.bfloat16) == 3  # 2-byte tokens: half the bytes
+    assert da3.HostPool(1000).blocks_needed(model, 10, SIZE, dtype=torch.bfloat16) == 3 * 200
 
 
 @pytest.mark.gpu
@@ -341,18 +311,12 @@ def test_reserve_on_cuda_pins_what_offload_takes(background):
     with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
         wants = {f: model(synthetic_video(f, 378, 504, device="cuda", seed=f)) for f in (24, 16)}
         with da3.low_memory(
-            model,
-            frames_per_chunk=8,
-            offload=True,
-            host_pool=pool,
-            reserve_frames=24,
-            size=(504, 378),
-            reserve_in_background=background,
+            model, **OFFLOAD, host_pool=pool, reserve_frames=24, size=(504, 378), reserve_in_background=background
         ):
             for frames in (24, 16, 24):
                 got = model(synthetic_video(frames, 378, 504, device="cuda", seed=frames))
                 torch.cuda.synchronize()
-                _assert_identical(got, wants[frames], f"cuda, reserved, S={frames}")
+                assert_identical(got, wants[frames], f"cuda, reserved, S={frames}")
         pool.wait()
     layer_bytes = 24 * (1 + 27 * 36) * 2 * model.backbone.pretrained.embed_dim * 4
     assert pool.blocks == 3 * -(-layer_bytes // (1 << 20)) and pool.hidden_s == 0
