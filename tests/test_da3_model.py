@@ -7,15 +7,16 @@ frame attention; 4 frames of 56 x 70 pixels give a 4 x 5 patch grid, P = 1 + 20 
 from __future__ import annotations
 
 import os
-import warnings
 
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import build_da3_small, gradient_frames
+from helpers import assert_identical, build_da3_small, gradient_frames, load_da3_config
 
 import spark3r_kernels as sk
-from spark3r_kernels.integrations import find_layout, passthrough_calls
+from spark3r_kernels.integrations import da3, find_layout, passthrough_calls
+from spark3r_kernels.integrations.dispatcher import make_settings
+from spark3r_kernels.model_bench import synthetic_video
 
 pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.sh")
 
@@ -72,8 +73,7 @@ def test_unit_factors_equal_the_original(model, images, reference):
     with sk.accelerate(model, preset=PRESET, adapter="da3", r_q=1, r_kv=1, multiplier=1) as handle:
         out = _run(model, images)
     assert dict(handle.stats.asym_calls) == {0: 1, 1: 1, 2: 1, 3: 1}
-    for key in OUTPUT_KEYS:
-        torch.testing.assert_close(out[key], reference[key], msg=key)
+    torch.testing.assert_close(out, reference)
 
 
 def test_reductions_take_the_asym_path_on_global_layers_only(model, images, reference):
@@ -102,9 +102,7 @@ def test_remove_restores_the_model_exactly(model, images, reference):
     assert F.scaled_dot_product_attention is original
     assert _hook_counts(model) == hooks_before
     assert all(torch.equal(v, state_before[k]) for k, v in model.state_dict().items())
-    out = _run(model, images)
-    for key in OUTPUT_KEYS:
-        assert torch.equal(out[key], reference[key]), key
+    assert_identical(_run(model, images), reference, "after remove()")
 
 
 def test_bf16_autocast_mixed_dtypes(model, images, reference):
@@ -114,8 +112,6 @@ def test_bf16_autocast_mixed_dtypes(model, images, reference):
         def compute(self, ctx, q, k, v, **kw):
             seen.append((q.dtype, k.dtype, v.dtype))
             return super().compute(ctx, q, k, v, **kw)
-
-    from spark3r_kernels.integrations.dispatcher import make_settings
 
     layout = find_layout(model, "da3")
     handle = Recording(model, layout, make_settings(PRESET, {"r_q": 2, "r_kv": 2}, True))
@@ -176,8 +172,7 @@ def test_nested_handles_newest_wins_and_any_removal_order(model, images, referen
     inner = sk.accelerate(model, preset=PRESET, adapter="da3", r_q=1, r_kv=1, multiplier=1)
     out = _run(model, images)
     assert inner.stats.total_asym == 4 and outer.stats.total_asym == 0
-    for key in OUTPUT_KEYS:
-        torch.testing.assert_close(out[key], reference[key])
+    torch.testing.assert_close(out, reference)
     inner.remove()
     assert F.scaled_dot_product_attention is not original  # outer still active
     _run(model, images)
@@ -191,12 +186,7 @@ def test_nested_handles_newest_wins_and_any_removal_order(model, images, referen
 def test_da3_giant_structure_fits_the_da3_preset(monkeypatch):
     # The Giant's module tree on the meta device (no weights allocated); its init calls .item() on a
     # linspace, which must stay on the CPU. The 3DGS branch is dropped: it imports evo.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from depth_anything_3.cfg import create_object, load_config
-        from depth_anything_3.registry import MODEL_REGISTRY
-
-        cfg = load_config(MODEL_REGISTRY["da3-giant"])
+    cfg, create_object = load_da3_config("da3-giant")
     for key in ("gs_head", "gs_adapter"):
         cfg.pop(key, None)
     linspace = torch.linspace
@@ -213,17 +203,10 @@ def test_da3_giant_structure_fits_the_da3_preset(monkeypatch):
 
 
 # ----------------------------------------------------------------------------- low_memory's host pool
-def _equal_outputs(got: dict, want: dict) -> None:
-    for key in OUTPUT_KEYS:
-        assert got[key].dtype == want[key].dtype and torch.equal(got[key], want[key]), key
-
-
 @pytest.mark.parametrize("block_bytes", [1000, 1 << 20])
 def test_offload_through_the_host_pool_is_bit_identical(model, monkeypatch, block_bytes):
     # The CPU runs the same byte copies into pool blocks that offload runs on CUDA (rows straddle 1,000-byte
     # blocks; one 1 MiB block holds a whole layer), so what the heads read back must be the same bits.
-    from spark3r_kernels.integrations import da3
-
     monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
     video = torch.rand(1, 10, 3, *IMAGE_HW, generator=torch.Generator().manual_seed(3))
     want = _run(model, video)
@@ -231,7 +214,7 @@ def test_offload_through_the_host_pool_is_bit_identical(model, monkeypatch, bloc
     with da3.low_memory(model, frames_per_chunk=8, offload=True, host_pool=pool) as handle:
         got = _run(model, video)
         assert handle.chunks_run == 2
-    _equal_outputs(got, want)
+    assert_identical(got, want, f"host pool of {block_bytes}-byte blocks")
     vit = model.backbone.pretrained
     layer_bytes = 10 * (1 + 20) * 2 * vit.embed_dim * 4
     offloaded = len(model.backbone.out_layers) - 1
@@ -240,8 +223,6 @@ def test_offload_through_the_host_pool_is_bit_identical(model, monkeypatch, bloc
 
 
 def test_host_pool_grows_only_for_a_larger_frame_count(model, monkeypatch):
-    from spark3r_kernels.integrations import da3
-
     monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
     pool = da3.HostPool(4096)
     sizes = []
@@ -268,9 +249,6 @@ def test_host_pool_grows_only_for_a_larger_frame_count(model, monkeypatch):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_offload_pool_on_cuda_is_bit_identical_pinned_and_reused():
     # bf16 autocast at DA3's resolution; 1 MiB pinned blocks (rows straddle them), copies on the side stream.
-    from spark3r_kernels.integrations import da3
-    from spark3r_kernels.model_bench import synthetic_video
-
     net = build_da3_small().cuda()
     pool = da3.HostPool(1 << 20)
     blocks = []
@@ -281,7 +259,7 @@ def test_offload_pool_on_cuda_is_bit_identical_pinned_and_reused():
             with da3.low_memory(net, frames_per_chunk=8, offload=True, host_pool=pool):
                 got = {k: v.clone() for k, v in net(video).items() if k in OUTPUT_KEYS}
             torch.cuda.synchronize()
-            _equal_outputs(got, want)
+            assert_identical(got, want, f"cuda, S={frames}")
             blocks.append(pool.blocks)
     assert blocks[0] > 0 and blocks[0] == blocks[1] == blocks[2]  # pinned once, reused at 16 and 24 frames
     assert all(b.is_pinned() for b in pool._free) and len(pool._free) == pool.blocks
