@@ -148,6 +148,24 @@ def tensor_peaks(model: torch.nn.Module, images: torch.Tensor, low_memory) -> di
     return trackers
 
 
+def cuda_peaks(model: torch.nn.Module, images: torch.Tensor, low_memory) -> tuple[dict, dict]:
+    """The outputs of one forward on CUDA ``images`` ("default": the model as it is; "low": under
+    ``low_memory(model)``, removed after it) and the CUDA memory each allocated at its peak over what was
+    allocated before it. The caller's no_grad, autocast or accelerate context applies."""
+    outs, peaks = {}, {}
+    for option in ("default", "low"):
+        handle = low_memory(model) if option == "low" else None
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
+        outs[option] = model(images)
+        torch.cuda.synchronize()
+        peaks[option] = torch.cuda.max_memory_allocated() - base
+        if handle is not None:
+            handle.remove()
+    return outs, peaks
+
+
 # The miniature VGGT / pi3 / VGGT-Omega trees of the integration tests are this wide.
 DIM, HEADS = 16, 2
 
@@ -169,6 +187,14 @@ class Attention(torch.nn.Module):
         B, N, C = x.shape
         q, k, v = self.qkv(x).view(B, N, 3, HEADS, C // HEADS).permute(2, 0, 3, 1, 4).unbind(0)
         return self.proj(self.sdpa(q, k, v).transpose(1, 2).reshape(B, N, C))
+
+
+def embed_tokens(images: torch.Tensor, patch_embed, special: torch.Tensor):
+    """``(tokens, B, S)`` of a miniature tree: each frame of ``images`` (B, S, 3, H, W) is its ``special`` tokens
+    (1, n, C), then its ``patch_embed`` patches."""
+    B, S = images.shape[:2]
+    x = patch_embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
+    return torch.cat([special.expand(B * S, -1, -1), x], dim=1), B, S
 
 
 class Block(torch.nn.Module):

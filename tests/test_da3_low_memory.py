@@ -12,7 +12,7 @@ import time
 
 import pytest
 import torch
-from helpers import assert_identical, build_da3_small, tensor_peaks
+from helpers import assert_identical, build_da3_small, cuda_peaks, tensor_peaks
 
 import spark3r_kernels as sk
 from spark3r_kernels.integrations import da3
@@ -141,22 +141,9 @@ def test_bit_identical_and_lower_peak_on_cuda(offload):
     # On the GPU: bf16 autocast at DA3's own resolution, outputs equal and the peak lower.
     model = build_da3_small().cuda()
     images = synthetic_video(24, 378, 504, device="cuda")
-    peaks = {}
     with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16):
-        for option in ("default", "low"):
-            handle = da3.low_memory(model, frames_per_chunk=8, offload=offload) if option == "low" else None
-            torch.cuda.synchronize()
-            torch.cuda.reset_peak_memory_stats()
-            base = torch.cuda.memory_allocated()
-            out = model(images)
-            torch.cuda.synchronize()
-            peaks[option] = torch.cuda.max_memory_allocated() - base
-            if handle is not None:
-                handle.remove()
-                got = out
-            else:
-                want = out
-    assert_identical(got, want, f"cuda, offload={offload}")
+        outs, peaks = cuda_peaks(model, images, lambda m: da3.low_memory(m, frames_per_chunk=8, offload=offload))
+    assert_identical(outs["low"], outs["default"], f"cuda, offload={offload}")
     one_copy = len(model.backbone.out_layers) * 24 * (1 + 27 * 36) * 2 * model.backbone.pretrained.embed_dim * 4
     assert peaks["default"] - peaks["low"] >= 0.5 * one_copy, (peaks, one_copy)
 

@@ -14,7 +14,7 @@ from collections import Counter
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import DIM, Attention, Block, build_da3_small
+from helpers import DIM, Attention, Block, build_da3_small, embed_tokens
 from torch import nn
 from torch.nn.functional import scaled_dot_product_attention  # pi3 style: a by-name import
 
@@ -32,12 +32,6 @@ class ByNameAttention(Attention):
         return scaled_dot_product_attention(q, k, v)
 
 
-def _tokens(images, patch_embed, special):
-    B, S, _, H, W = images.shape
-    x = patch_embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
-    return torch.cat([special.expand(B * S, -1, -1), x], dim=1), B, S
-
-
 class VGGTAggregator(nn.Module):
     def __init__(self, depth=24, patch=14, special=5, global_kw=None) -> None:
         super().__init__()
@@ -48,7 +42,7 @@ class VGGTAggregator(nn.Module):
         self.global_blocks = nn.ModuleList(Block(**(global_kw or {})) for _ in range(depth))
 
     def forward(self, images):
-        x, B, S = _tokens(images, self.patch_embed, self.special)
+        x, B, S = embed_tokens(images, self.patch_embed, self.special)
         P = x.shape[1]
         for frame, glob in zip(self.frame_blocks, self.global_blocks, strict=True):
             x = glob(frame(x).reshape(B, S * P, DIM)).reshape(B * S, P, DIM)
@@ -73,7 +67,7 @@ class Pi3Like(nn.Module):
         self.decoder = nn.ModuleList(Block(ByNameAttention) for _ in range(2 * global_layers))
 
     def forward(self, imgs):
-        x, B, S = _tokens(imgs, self.encoder, self.register_token)
+        x, B, S = embed_tokens(imgs, self.encoder, self.register_token)
         P = x.shape[1]
         for i, blk in enumerate(self.decoder):
             x = blk(x.reshape(B * S, P, DIM) if i % 2 == 0 else x.reshape(B, S * P, DIM))
@@ -100,7 +94,7 @@ class OmegaAggregator(nn.Module):
         self._blocks, self._modes = blocks, modes
 
     def forward(self, images):
-        x, B, S = _tokens(images, self.patch_embed, self.special)
+        x, B, S = embed_tokens(images, self.patch_embed, self.special)
         P = x.shape[1]
         for frame, blk, mode in zip(self.frame_blocks, self._blocks, self._modes, strict=True):
             x = frame(x).reshape(B, S, P, DIM)

@@ -101,15 +101,8 @@ GRIDS = [
 def test_plan_exact_on_clear_winners(S, h, w, num_special, r_q, protect):
     P = num_special + h * w
     metric = torch.stack([clear_winner_metric(S, P, h, w, num_special, r_q, protect, seed=b) for b in range(2)])
-    plan = sk.plan_merge(
-        metric,
-        num_frames=S,
-        r_q=r_q,
-        patch_hw=(h, w),
-        num_special=num_special,
-        protect_first_frame=protect,
-        backend="torch",
-    )
+    grid = dict(patch_hw=(h, w), num_special=num_special, protect_first_frame=protect)
+    plan = sk.plan_merge(metric, num_frames=S, r_q=r_q, backend="torch", **grid)
     for b in range(2):
         t2r, rows = spec_plan(metric[b], S, P, h, w, num_special, r_q, 20, protect)
         assert plan.num_rows == rows

@@ -18,7 +18,7 @@ import types
 
 import pytest
 import torch
-from helpers import DIM, MODEL_FP32_TOL, Attention, assert_identical, stub_huggingface_hub, tensor_peaks
+from helpers import DIM, Attention, assert_identical, cuda_peaks, embed_tokens, tensor_peaks
 from torch import nn
 
 import spark3r_kernels as sk
@@ -55,9 +55,7 @@ class Aggregator(nn.Module):
         self.global_blocks = nn.ModuleList(Block() for _ in range(depth))
 
     def forward(self, images):
-        B, S, _, H, W = images.shape
-        x = self.patch_embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
-        tokens = torch.cat([self.special.expand(B * S, -1, -1), x], dim=1)
+        tokens, B, S = embed_tokens(images, self.patch_embed, self.special)
         _, P, C = tokens.shape
         frame_idx = global_idx = 0
         output_list = []
@@ -164,9 +162,7 @@ class OmegaAggregator(nn.Module):
         self.cached_layer_indices = set(cached)
 
     def forward(self, images):
-        B, S, _, H, W = images.shape
-        x = self.patch_embed(images.flatten(0, 1)).flatten(2).transpose(1, 2)
-        tokens = torch.cat([self.special.expand(B * S, -1, -1), x], dim=1)
+        tokens, B, S = embed_tokens(images, self.patch_embed, self.special)
         _, P, C = tokens.shape
         outputs = []
         for i in range(self.depth):
@@ -482,6 +478,8 @@ def test_import_builder_moves_legacy_constructor_buffers_to_the_device(monkeypat
 # ----------------------------------------------------------------------------- the real models, where installed
 @pytest.fixture
 def hub_stub(monkeypatch):
+    from helpers import stub_huggingface_hub
+
     stub_huggingface_hub(monkeypatch)
 
 
@@ -527,6 +525,8 @@ def test_real_vggt_fused_prologue_equals_the_models_own(hub_stub, monkeypatch, d
     """The fused q/k prologue (opt-in for VGGT) in every global layer of a real VGGT, with the reduced layers'
     K/V projected for the kept frames only and proj on the merged rows: the outputs of the model's own
     prologue, to fp32 rounding (under the interpreter on the CPU, the kernels on a GPU)."""
+    from helpers import MODEL_FP32_TOL
+
     from spark3r_kernels.triton._interpreter import interpreting
 
     if device.type == "cpu" and not interpreting():
@@ -585,18 +585,8 @@ def test_real_vggt_on_cuda_bit_identical_and_lower_peak(hub_stub):
     model = model_bench.build_model("vggt", "cuda")
     frames = 16
     images = model_bench.synthetic_video(frames, 392, 518, device="cuda")
-    outs, peaks = {}, {}
     with torch.no_grad(), torch.autocast("cuda", dtype=torch.bfloat16), sk.accelerate(model, preset="vggt"):
-        for option in ("default", "low"):
-            handle = vggt.low_memory(model) if option == "low" else None
-            torch.cuda.synchronize()
-            torch.cuda.reset_peak_memory_stats()
-            base = torch.cuda.memory_allocated()
-            outs[option] = model(images)
-            torch.cuda.synchronize()
-            peaks[option] = torch.cuda.max_memory_allocated() - base
-            if handle is not None:
-                handle.remove()
+        outs, peaks = cuda_peaks(model, images, vggt.low_memory)
     assert_identical(outs["low"], outs["default"], "cuda")
     layer = frames * (5 + 37 * 28) * 2 * 1024 * 4
     assert peaks["default"] - peaks["low"] >= 18 * layer, (peaks, layer)
