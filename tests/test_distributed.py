@@ -136,7 +136,7 @@ _grad_case = functools.partial(_case, kind="grad")
 
 
 def _model_case(name, model, kind="model", expect="equal", **kw):
-    """A frame-parallel model case (spark3r_kernels.integrations.frame_parallel) on chunks [0, 4) and [4, 8)."""
+    """A frame-parallel model case (spark3r_kernels.integrations.frame_parallel): see _model_setup."""
     return dict(kw, name=name, kind=kind, model=model, expect=expect)
 
 
