@@ -12,7 +12,7 @@
 #   cudatests  tests/test_cuda_backend.py (after the build; the nvcc compile test is left to CI)
 #   table      python -m spark3r_kernels bench --backends triton cuda (op table, cuDNN/flash anchors)
 #   model      python -m spark3r_kernels bench-model $MODEL_ARGS (opt-in: minutes per frame count)
-#   kernels    bench/gpu_attention.py, gpu_matching.py, gpu_cuda.py (opt-in: per-kernel scripts)
+#   kernels    bench/gpu_attention.py, gpu_matching.py --cuda (opt-in: per-kernel scripts)
 #   backward   bench/gpu_backward.py (opt-in: training parity, timing against cuDNN's backward, memory)
 #   profile    bench/gpu_layer_profile.py (opt-in: one DA3-Giant global layer at 1,000 frames, stage by stage)
 #   prologue   bench/gpu_prologue.py (opt-in: the fused q/k LayerNorm + RoPE kernel vs DA3's own ops)
@@ -150,8 +150,7 @@ fi
 
 if want kernels; then
   run_stage kernels "${KERNELS_TIMEOUT:-240}" "$OUT/kernels.log" bash -c "
-    python bench/gpu_attention.py --out $WORK/kernels; python bench/gpu_matching.py --out $WORK/kernels
-    python bench/gpu_cuda.py --skip-tests --out $WORK/kernels"
+    python bench/gpu_attention.py --out $WORK/kernels; python bench/gpu_matching.py --cuda --out $WORK/kernels"
 fi
 
 if want backward; then

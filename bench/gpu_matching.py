@@ -2,8 +2,10 @@
 reference.
 
 Usage (device machine): ``PYTHONPATH=$PWD PYTHONUNBUFFERED=1 python bench/gpu_matching.py --out $OUT``
-(about 1-2 minutes on an H100; ``--quick``: S=200 only; ``--ref``: also time the reference pipeline). Check the
-script on a CPU first: ``TRITON_INTERPRET=1 python bench/gpu_matching.py --cpu-dry-run``.
+(about 1-2 minutes on an H100; ``--quick``: S=200 only; ``--ref``: also time the reference pipeline; ``--cuda``:
+also the C++/CUDA backend's matching (its default kernel and the mma.sync fallback for builds without sm_90a),
+merge and unmerge, building the extension first). Check the script on a CPU first:
+``TRITON_INTERPRET=1 python bench/gpu_matching.py --cpu-dry-run``.
 
 VGGT shapes: B=1, H=16, D=64, P=1374 (5 special + 37x37), bf16; S=1000 r_q=4 and S=200 r_q=2.
 Prints the parity checks (optimality within tolerance under the reference similarities, plan agreement,
@@ -246,7 +248,9 @@ def launch_parity(q, layout, name: str, log: list) -> bool:
     return ok
 
 
-def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slow_reps: int, with_ref: bool) -> None:
+def timing(
+    q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slow_reps: int, with_ref: bool, with_cuda: bool
+) -> None:
     N = S * P
     so, do = layout.src_offsets_host, layout.dst_offsets_host
     flops = 2 * B * C * sum((so[g + 1] - so[g]) * (do[g + 1] - do[g]) for g in range(layout.num_groups))
@@ -332,6 +336,25 @@ def timing(q: torch.Tensor, layout, S: int, r_q: int, ceil: dict, log: list, slo
     row(f"unmerge ({t_u / floor_ms:.2f}x floor)", t_u, gbs=unmerge_bytes / t_u * 1e-6, key=True)
 
     pipeline_row("match+plan+merge", match, tmerge.merge, reps)
+    if with_cuda:
+        import spark3r_kernels.cuda as cu
+
+        c_scores, c_best, _ = cu.cosine_matches(q, layout)
+        agree = f"argmax = Triton's on {(c_best == bd).float().mean().item():.4%}"
+        t_c = ms_bench(lambda: cu.cosine_matches(q, layout), reps)
+        row(f"cuda match ({agree})", t_c, flops / t_c * 1e-9, key=True)
+        args, outs = cu._match_args(q, layout), tuple(torch.empty_like(t) for t in (c_scores, c_best, fin))
+        fallback = torch.ops.spark3r_cuda._cosine_matches_fallback
+        t_f = ms_bench(lambda: fallback(*args, *outs), reps)
+        same_best = torch.equal(outs[1], c_best)
+        row(f"cuda match, mma.sync fallback (argmax = default: {same_best})", t_f, flops / t_f * 1e-9)
+        same = torch.equal(cu.unmerge(cu.merge(q, plan), plan), tmerge.unmerge(tmerge.merge(q, plan), plan))
+        t_cm = ms_bench(lambda: cu.merge(q, plan))
+        row("cuda merge", t_cm, gbs=merge_bytes / t_cm * 1e-6, key=True)
+        t_cu = ms_bench(lambda: cu.unmerge(y, plan))
+        row(f"cuda unmerge (merge+unmerge = Triton's: {same})", t_cu, gbs=unmerge_bytes / t_cu * 1e-6, key=True)
+        del c_scores, c_best, outs
+        _empty_cache()
     print(
         f"SUMMARY S={S}: matching {t_match:.2f} ms = {flops / t_match * 1e-9:.0f} TF/s = "
         f"{flops / t_match * 1e-9 / ceil['matmul_tflops']:.2f}x the matmul ceiling "
@@ -345,8 +368,16 @@ def main() -> None:
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--quick", action="store_true", help="S=200 only")
     ap.add_argument("--ref", action="store_true", help="also time the reference pipeline (slow)")
+    ap.add_argument("--cuda", action="store_true", help="also the CUDA backend's kernels (builds the extension)")
     ap.add_argument("--cpu-dry-run", action="store_true", help="tiny shapes on CPU (TRITON_INTERPRET=1)")
     args = ap.parse_args()
+    if args.cuda and args.cpu_dry_run:
+        ap.error("--cuda runs the CUDA backend: it needs a GPU, not --cpu-dry-run")
+    if args.cuda:
+        import spark3r_kernels.cuda as cu
+
+        t_build = time.time()
+        print(f"CUDA extension: {cu.build()} ({time.time() - t_build:.1f} s)", flush=True)
     global CPU_DRY_RUN, DEV, DTYPE, B, H, D, P, NS, HW, C
     if args.cpu_dry_run:
         # float16: the interpreter's bf16 tl.dot returns garbage
@@ -396,7 +427,8 @@ def main() -> None:
                 traceback.print_exc()
                 all_ok = False
         try:
-            timing(q, layout, S, r_q, ceil, log, slow_reps=5 if S >= 1000 else 7, with_ref=args.ref)
+            reps = 5 if S >= 1000 else 7
+            timing(q, layout, S, r_q, ceil, log, slow_reps=reps, with_ref=args.ref, with_cuda=args.cuda)
         except Exception:
             traceback.print_exc()
             all_ok = False
