@@ -105,3 +105,10 @@ def stub_huggingface_hub(monkeypatch) -> None:
         stub = types.ModuleType("huggingface_hub")
         stub.PyTorchModelHubMixin = type("PyTorchModelHubMixin", (), {})
         monkeypatch.setitem(sys.modules, "huggingface_hub", stub)
+
+
+def assert_outputs_close(got: dict, want: dict, keys, tol: dict = MODEL_FP32_TOL) -> None:
+    """``torch.testing.assert_close`` of the model outputs ``got[key]`` and ``want[key]`` for each of ``keys``, the
+    key named in the message."""
+    for key in keys:
+        torch.testing.assert_close(got[key], want[key], **tol, msg=lambda m, k=key: f"{k}: {m}")

@@ -58,25 +58,17 @@ def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, 
     scale = D**-0.5 if scale is None else scale
     gen = torch.Generator(device=q.device).manual_seed(seed)
     dout = torch.randn(q.shape, generator=gen, device=q.device).to(q.dtype)
-    out_hi, (dq_hi, dk_hi, dv_hi) = _reference_grads(
-        q, k, v, dout, num_frames=num_frames, r_kv=r_kv, scale=scale, dtype=torch.float32
-    )
-    out_lo, (dq_lo, dk_lo, dv_lo) = _reference_grads(
-        q, k, v, dout, num_frames=num_frames, r_kv=r_kv, scale=scale, dtype=q.dtype
-    )
+    kw = dict(num_frames=num_frames, r_kv=r_kv, scale=scale)
+    _, grads_hi = _reference_grads(q, k, v, dout, dtype=torch.float32, **kw)
+    out_lo, grads_lo = _reference_grads(q, k, v, dout, dtype=q.dtype, **kw)
     kp, vp = poison_pruned(k, num_frames, r_kv), poison_pruned(v, num_frames, r_kv)
-    lse = _lse(q, k, num_frames=num_frames, r_kv=r_kv, scale=scale)
     dq, dk, dv = (poison_like(torch.empty(t.shape, dtype=q.dtype, device=q.device)) for t in (q, k, v))
-    got = ab.frame_stride_attention_backward(
-        q, kp, vp, out_lo, dout, lse, num_frames=num_frames, r_kv=r_kv, scale=scale, dq=dq, dk=dk, dv=dv
-    )
+    got = ab.frame_stride_attention_backward(q, kp, vp, out_lo, dout, _lse(q, k, **kw), **kw, dq=dq, dk=dk, dv=dv)
     assert got[0] is dq and got[1] is dk and got[2] is dv
     pruned = _pruned_rows(k.shape[2], num_frames, r_kv).to(q.device)
     assert (dk[:, :, pruned] == 0).all() and (dv[:, :, pruned] == 0).all(), f"{what}: pruned rows not zero"
-    assert_within_2x(dq, dq_hi, dq_lo, f"{what} dq")
-    assert_within_2x(dk, dk_hi, dk_lo, f"{what} dk")
-    assert_within_2x(dv, dv_hi, dv_lo, f"{what} dv")
-    return dq, dk, dv
+    for name, g, hi, lo in zip("qkv", got, grads_hi, grads_lo, strict=True):
+        assert_within_2x(g, hi, lo, f"{what} d{name}")
 
 
 # ----------------------------------------------------------------------------- attention backward
@@ -99,29 +91,25 @@ def test_attention_backward_packed_qkv_views(device, dtype):
     _check_attention_backward(q[:, :, ::3], k, v, num_frames=S, r_kv=3, what="packed")
 
 
-def test_attention_backward_last_frame_kept_with_no_pruned_after(device):
-    # S = 7, r_kv = 3: kept frames 0, 3, 6; frame 6 is the last frame of the sequence.
-    q, k, v = _qkv(1, 1, 7, 32, torch.float32, device, seed=6)
-    _check_attention_backward(q[:, :, :23], k, v, num_frames=7, r_kv=3)
+# B = 1: (H, S, P, D, dtype, seed, the first Lq query rows (None: all), r_kv, scale (None: D ** -0.5))
+SHAPES = {
+    "last_frame_kept_no_pruned_after": (1, 7, P, 32, torch.float32, 6, 23, 3, None),  # kept frames 0, 3, 6
+    "P16_tile_multiple_no_tail": (2, 4, 16, 32, torch.float16, 7, None, 2, None),
+    "P9_shorter_than_a_tile": (2, 4, 9, 32, torch.float16, 7, None, 2, None),
+    "single_frame": (1, 1, P, 32, torch.float32, 8, None, 1, None),
+    "r_kv_past_the_end_frame0_only": (1, 3, P, 32, torch.float32, 8, 30, 5, None),
+    "D64": (1, 3, P, 64, torch.float32, 64, 20, 2, None),
+    "D128": (1, 3, P, 128, torch.float32, 128, 20, 2, None),
+    "scale0.3": (2, 4, P, 32, torch.float32, 9, 30, 2, 0.3),
+    "scale-0.2": (2, 4, P, 32, torch.float32, 9, 30, 2, -0.2),
+}
 
 
-@pytest.mark.parametrize("P_", [16, 9])  # an exact multiple of the tile (no tail branch); shorter than a tile
-def test_attention_backward_frame_length_vs_tile(device, P_):
-    q, k, v = _qkv(1, 2, 4, 32, torch.float16, device, seed=7, P=P_)
-    _check_attention_backward(q, k, v, num_frames=4, r_kv=2, what=f"P={P_}")
-
-
-def test_attention_backward_single_frame_and_r_kv_past_the_end(device):
-    q, k, v = _qkv(1, 1, 1, 32, torch.float32, device, seed=8)
-    _check_attention_backward(q, k, v, num_frames=1, r_kv=1)
-    q, k, v = _qkv(1, 1, 3, 32, torch.float32, device, seed=8)
-    _check_attention_backward(q[:, :, :30], k, v, num_frames=3, r_kv=5, what="frame 0 only")
-
-
-@pytest.mark.parametrize("D", [64, 128])
-def test_attention_backward_head_dims(device, D):
-    q, k, v = _qkv(1, 1, 3, D, torch.float32, device, seed=D)
-    _check_attention_backward(q[:, :, :20], k, v, num_frames=3, r_kv=2, what=f"D={D}")
+@pytest.mark.parametrize("what, shape", SHAPES.items(), ids=list(SHAPES))
+def test_attention_backward_shapes(device, what, shape):
+    H, S, P_, D, dtype, seed, rows, r_kv, scale = shape
+    q, k, v = _qkv(1, H, S, D, dtype, device, seed=seed, P=P_)
+    _check_attention_backward(q[:, :, :rows], k, v, num_frames=S, r_kv=r_kv, scale=scale, what=what)
 
 
 def test_attention_backward_every_score_very_negative(device):
@@ -143,12 +131,6 @@ def test_attention_backward_every_score_very_negative(device):
         # relative to the largest element, not ATOL. An unselected column would give inf or NaN.
         assert torch.isfinite(g).all(), name
         torch.testing.assert_close(g, e, rtol=0, atol=1e-3 * e.abs().max().item(), msg=name)
-
-
-@pytest.mark.parametrize("scale", [0.3, -0.2])
-def test_attention_backward_given_scale(device, scale):
-    q, k, v = _qkv(1, 2, 4, 32, torch.float32, device, seed=9)
-    _check_attention_backward(q[:, :, :30], k, v, num_frames=4, r_kv=2, scale=scale, what=f"scale={scale}")
 
 
 def test_attention_backward_is_deterministic_and_skips_unneeded_kernels(device):
@@ -315,16 +297,9 @@ def _check_asym_public(backend: str, dtype, device, *, D: int, r_kv: int, seed: 
     q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=seed)
     plan = sk.plan_merge(q, num_frames=S, r_q=2, backend=backend, **KW)  # what asym_sdpa plans inside
     assert plan.num_rows < plan.num_tokens
-    _check_public(
-        lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend=backend, **KW),
-        lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=r_kv, scale=D**-0.5),
-        q,
-        k,
-        v,
-        num_frames=S,
-        r_kv=r_kv,
-        seed=seed,
-    )
+    fused = lambda a, b, c: sk.asym_sdpa(a, b, c, num_frames=S, r_q=2, r_kv=r_kv, backend=backend, **KW)
+    reference = lambda a, b, c: _asym_reference(a, b, c, plan, num_frames=S, r_kv=r_kv, scale=D**-0.5)
+    _check_public(fused, reference, q, k, v, num_frames=S, r_kv=r_kv, seed=seed)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -351,16 +326,9 @@ def test_frame_stride_attention_gradients_backend_triton(device, dtype):
     # Lq = 37 rows of a strided q view (not a multiple of the query tile); the other rows of q get no gradient.
     B, H, S, D = 2, 2, 5, 32
     q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=20)
-    _check_public(
-        lambda a, b, c: sk.frame_stride_attention(a[:, :, 4:41], b, c, num_frames=S, r_kv=3, backend="triton"),
-        lambda a, b, c: ref.frame_stride_attention(a[:, :, 4:41], b, c, num_frames=S, r_kv=3, scale=D**-0.5),
-        q,
-        k,
-        v,
-        num_frames=S,
-        r_kv=3,
-        seed=21,
-    )
+    fused = lambda a, b, c: sk.frame_stride_attention(a[:, :, 4:41], b, c, num_frames=S, r_kv=3, backend="triton")
+    reference = lambda a, b, c: ref.frame_stride_attention(a[:, :, 4:41], b, c, num_frames=S, r_kv=3, scale=D**-0.5)
+    _check_public(fused, reference, q, k, v, num_frames=S, r_kv=3, seed=21)
 
 
 def test_merge_and_unmerge_gradients_with_empty_rows_backend_triton(device):

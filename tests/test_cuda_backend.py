@@ -25,9 +25,13 @@ from pathlib import Path
 import pytest
 import torch
 from helpers import assert_within_2x, layout_of, poison_like
+from torch.utils import cpp_extension
 
 import spark3r_kernels as sk
+import spark3r_kernels.cuda as cu
+from spark3r_kernels import backends
 from spark3r_kernels import reference as ref
+from spark3r_kernels.cuda import _build
 from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
@@ -69,8 +73,6 @@ print("ok")
 
 @pytest.mark.skipif(HAS_CUDA, reason="checks the error a CPU-only machine gives")
 def test_cpu_call_says_how_to_build():
-    import spark3r_kernels.cuda as cu
-
     q, k, v = video_like_qkv(1, 1, 2, 9, 32, dtype=torch.bfloat16)
     layout = merge_layout(num_frames=2, tokens_per_frame=9, patch_hw=(2, 2), num_special=5, r_q=2)
     with pytest.raises(cu.BuildError, match="SPARK3R_BUILD_CUDA=1") as info:
@@ -85,10 +87,6 @@ def test_cpu_call_says_how_to_build():
 
 
 def test_missing_toolchain_says_how_to_build(monkeypatch):
-    from torch.utils import cpp_extension
-
-    from spark3r_kernels.cuda import _build
-
     monkeypatch.setattr(cpp_extension, "CUDA_HOME", None)
     with pytest.raises(_build.BuildError) as info:
         _build._jit_build("90a")
@@ -109,8 +107,6 @@ def test_missing_toolchain_says_how_to_build(monkeypatch):
 def test_float32_is_refused_by_the_validator():
     # Matching runs on tensor cores only: the validator refuses float32 for backend='cuda' before the extension
     # is reached (whose TORCH_CHECK guards memory); merge, unmerge and the (Triton) attention take float32.
-    from spark3r_kernels import backends
-
     gpu_device = torch.device("cuda", 0)
     reason = backends.unsupported("cuda", "plan", gpu_device, torch.float32)
     assert reason is not None and "float16 or bfloat16" in reason and "backend='triton'" in reason, reason
@@ -122,7 +118,6 @@ def test_float32_is_refused_by_the_validator():
 def test_attention_is_the_triton_kernel():
     # csrc holds no attention: backend='cuda' runs the Triton kernel (the default on every arch), so it needs
     # neither the extension nor nvcc for attention.
-    from spark3r_kernels import backends
     from spark3r_kernels.triton.attention import frame_stride_attention
 
     assert backends.function("cuda", "frame_stride_attention") is frame_stride_attention
@@ -131,8 +126,6 @@ def test_attention_is_the_triton_kernel():
 @gpu
 def test_extension_refuses_float32_itself():
     # The memory guard behind the validator: a direct call with float32 is an error, never a misread buffer.
-    import spark3r_kernels.cuda as cu
-
     q = video_like_qkv(1, 1, 2, 9, 32, device="cuda")[0]
     layout = merge_layout(num_frames=2, tokens_per_frame=9, patch_hw=(2, 2), num_special=5, r_q=2, device="cuda")
     with pytest.raises(RuntimeError, match="float16 or bfloat16"):
@@ -140,8 +133,6 @@ def test_extension_refuses_float32_itself():
 
 
 def test_cache_key_follows_sources_torch_and_arch(tmp_path, monkeypatch):
-    from spark3r_kernels.cuda import _build
-
     root = _build.csrc_dir()
     assert (root / "bindings.cpp").is_file()
     digest = _build.source_hash(root)
@@ -163,10 +154,6 @@ def test_cache_key_follows_sources_torch_and_arch(tmp_path, monkeypatch):
 
 def _fake_toolchain(monkeypatch, tmp_path):
     """cpp_extension.load replaced by a stub that writes the library file: the build logic runs, nvcc does not."""
-    from torch.utils import cpp_extension
-
-    from spark3r_kernels.cuda import _build
-
     calls = []
 
     def fake_load(**kwargs):
@@ -182,8 +169,6 @@ def _fake_toolchain(monkeypatch, tmp_path):
 
 
 def test_jit_build_announces_what_why_where_once(tmp_path, monkeypatch, capsys, caplog):
-    from spark3r_kernels.cuda import _build
-
     caplog.set_level(logging.WARNING, logger="spark3r_kernels.cuda")  # logging not set up to show INFO: stderr
     calls = _fake_toolchain(monkeypatch, tmp_path)
     path = _build._jit_build("90a")
@@ -205,8 +190,6 @@ def test_jit_build_announces_what_why_where_once(tmp_path, monkeypatch, capsys, 
 
 
 def test_jit_build_logs_when_logging_shows_info(tmp_path, monkeypatch, capsys, caplog):
-    from spark3r_kernels.cuda import _build
-
     _fake_toolchain(monkeypatch, tmp_path)
     with caplog.at_level(logging.INFO, logger="spark3r_kernels.cuda"):
         _build._jit_build("86")
@@ -243,14 +226,8 @@ def test_generated_wgmma_header_is_current():
 @pytest.mark.skipif(shutil.which("nvcc") is None, reason="nvcc not on PATH: cannot compile csrc/")
 @pytest.mark.skipif(os.environ.get("SPARK3R_SKIP_CSRC_COMPILE") == "1", reason="SPARK3R_SKIP_CSRC_COMPILE=1")
 def test_csrc_compiles_for_sm90a_sm90_sm80():
-    res = subprocess.run(
-        ["bash", str(ROOT / ".ci" / "compile_csrc.sh")],
-        cwd=ROOT,
-        env={**os.environ, "PYTHON": sys.executable},
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+    script, env = str(ROOT / ".ci" / "compile_csrc.sh"), {**os.environ, "PYTHON": sys.executable}
+    res = subprocess.run(["bash", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-4000:]
     assert "all csrc/ files compiled" in res.stdout
     assert "registers" in res.stdout  # the ptxas resource report is printed
@@ -269,8 +246,6 @@ def _layout(S, P, r_q, **kw):
 
 def _matches(metric, layout, kernel="default"):
     """(scores, best, finite) written into poisoned buffers, by the default kernel or the fallback."""
-    import spark3r_kernels.cuda as cu
-
     B, n_src, N = metric.shape[0], layout.num_sources, metric.shape[-2]
     scores = poison_like(torch.empty(B, n_src, device="cuda"))
     best = torch.full((B, n_src), -7, dtype=torch.int64, device="cuda")
@@ -305,15 +280,12 @@ def _check_optimal(metric, layout, scores, best, tol=2e-3):
     B = n.shape[0]
     src = layout.src_index.expand(B, -1)
     safe = best.clamp_min(0)
-    chosen = (
-        torch.gather(n, 1, src[..., None].expand(-1, -1, n.shape[-1]))
-        * torch.gather(n, 1, safe[..., None].expand(-1, -1, n.shape[-1]))
-    ).sum(-1)
+    rows = lambda index: torch.gather(n, 1, index[..., None].expand(-1, -1, n.shape[-1]))
+    chosen = (rows(src) * rows(safe)).sum(-1)
     assert (chosen[has] >= r_scores[has] - tol).all(), "a chosen destination is not (near-)optimal"
     assert (scores[has] - chosen[has]).abs().max() <= tol, "reported score is not the chosen similarity"
     # Same group: destination token's frame in the source's group.
-    P = layout.tokens_per_frame
-    G = layout.group_size
+    P, G = layout.tokens_per_frame, layout.group_size
     assert torch.equal((safe[has] // P) // G, (src[has] // P) // G)
 
 
@@ -398,12 +370,7 @@ def test_matching_non_finite_rows_are_never_matched(kernel, dtype):
     x[0, 2, 3] = float("nan")  # a special token of frame 0: flagged, matched by no one
     x = x.to(dtype)
     scores, best, finite = _matches(x, layout, kernel)
-    assert (
-        not finite[0, bad_dst]
-        and not finite[0, bad_src]
-        and not finite[0, 2]
-        and not finite[1, dst[do[1] : do[2]]].any()
-    )
+    assert not (finite[0, bad_dst] or finite[0, bad_src] or finite[0, 2] or finite[1, dst[do[1] : do[2]]].any())
     assert finite.sum() == finite.numel() - 3 - (do[2] - do[1])
     i_bad = so[1] + 3
     assert best[0, i_bad] == -1 and scores[0, i_bad] == float("-inf")
@@ -481,8 +448,6 @@ def _plan(S=6, P=5 + 8 * 8, r_q=4, B=2, seed=0):
 @pytest.mark.parametrize("dtype", [torch.float32, *LOWP])
 @pytest.mark.parametrize("D", [64, 7])  # 7: element-wise path
 def test_merge_unmerge_parity(dtype, D):
-    import spark3r_kernels.cuda as cu
-
     plan = _plan()
     B, N, R = plan.batch_size, plan.num_tokens, plan.num_rows
     x = torch.randn(B, 3, N, D, device="cuda").to(dtype)
@@ -501,8 +466,6 @@ def test_merge_unmerge_parity(dtype, D):
 @gpu
 @pytest.mark.parametrize("D", [64, 7])
 def test_merge_writes_zero_for_rows_without_members(D):
-    import spark3r_kernels.cuda as cu
-
     # Batch element 0 uses rows 0..R-1, element 1 only rows 0..R-3 (as when element 0 has two non-finite
     # tokens that keep rows of their own): element 1's last two rows are empty and must be 0, not 0/0.
     N, R = 40, 30
@@ -518,8 +481,6 @@ def test_merge_writes_zero_for_rows_without_members(D):
 
 @gpu
 def test_merge_is_deterministic_and_takes_strided_3d_inputs():
-    import spark3r_kernels.cuda as cu
-
     plan = _plan(seed=1)
     q, _, _ = _qkv(plan.batch_size, 4, 6, 5 + 64, 64, torch.bfloat16, packed=True, seed=1)
     a, b = cu.merge(q, plan), cu.merge(q, plan)
@@ -547,8 +508,6 @@ def test_asym_sdpa_cuda_end_to_end():
 # =============================================================================== GPU: op registration
 @gpu
 def test_opcheck_registered_ops():
-    import spark3r_kernels.cuda as cu
-
     cu.load()
     ops = torch.ops.spark3r_cuda
     layout = _layout(6, 5 + 64, 4, group_size=3)

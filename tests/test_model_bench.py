@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import csv
 import functools
+import importlib.util
+import os
+import runpy
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -16,20 +21,24 @@ pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.
 TINY = ["--model", "da3-small", "--size", "56x42", "--repeats", "1", "--r-q", "2", "--r-kv", "2", "--no-progress"]
 
 
+ROOT = Path(__file__).resolve().parents[1]
+# model_bench.Row's leading fields (model, card, torch version, dtype, width, height, frames, tokens per frame)
+ROW = ("da3-small", "CPU", "2", "float32", 56, 42, 2, 13)
+
+
 def _rows(out) -> list[dict]:
     return list(csv.DictReader((out / "model_da3-small.csv").open()))
+
+
+def _frames_and_modes(rows) -> list[tuple[str, str]]:
+    return [(r["frames"], r["mode"]) for r in rows]
 
 
 def test_bench_model_writes_csv_and_png_with_sane_numbers(tmp_path, capsys):
     out = tmp_path / "bm"
     assert main(["bench-model", *TINY, "--device", "cpu", "--frames", "2", "4", "--out", str(out)]) == 0
     rows = _rows(out)
-    assert [(r["frames"], r["mode"]) for r in rows] == [
-        ("2", "dense"),
-        ("2", "spark3r"),
-        ("4", "dense"),
-        ("4", "spark3r"),
-    ]
+    assert _frames_and_modes(rows) == [("2", "dense"), ("2", "spark3r"), ("4", "dense"), ("4", "spark3r")]
     for r in rows:
         assert r["status"] == "ok" and r["finite"] == "True", r
         assert float(r["total_s"]) > 0 and float(r["first_call_s"]) > 0
@@ -159,7 +168,6 @@ def test_sizes_presets_and_video():
 
 @pytest.mark.parametrize("name", ["vggt", "pi3", "vggt-omega"])
 def test_models_from_source_say_how_to_install(name, capsys):
-    pytest.importorskip("torch")
     module = {"vggt": "vggt", "pi3": "pi3", "vggt-omega": "vggt_omega"}[name]
     try:
         __import__(module)
@@ -206,11 +214,7 @@ def test_bad_arguments_are_reported(capsys):
 
 
 def test_accelerate_model_example_reduces_by_default(monkeypatch, capsys):
-    import runpy
-    import sys
-    from pathlib import Path
-
-    example = Path(__file__).resolve().parents[1] / "python" / "examples" / "accelerate_model.py"
+    example = ROOT / "python" / "examples" / "accelerate_model.py"
     monkeypatch.setattr(sys, "argv", [str(example), "--device", "cpu", "--size", "42", "--reps", "1", "--warmup", "0"])
     runpy.run_path(str(example), run_name="__main__")
     text = capsys.readouterr().out
@@ -245,9 +249,7 @@ def test_bench_model_on_cuda_reports_memory_and_phases(tmp_path):
 
 
 def test_without_matplotlib_the_csv_is_written_and_the_plot_explained(tmp_path, monkeypatch):
-    import sys
-
-    row = model_bench.Row("da3-small", "CPU", "2", "float32", 56, 42, 2, 13, "spark3r", total_s=1.0, speedup=2.0)
+    row = model_bench.Row(*ROW, "spark3r", total_s=1.0, speedup=2.0)
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib raises ImportError
     assert model_bench.plot([row], tmp_path / "x.png", "t") is False
     assert not (tmp_path / "x.png").exists()
@@ -262,27 +264,8 @@ def test_plot_again_from_the_csv(tmp_path, monkeypatch):
         raise AssertionError("the plot must not switch the caller's matplotlib backend")
 
     monkeypatch.setattr(matplotlib, "use", no_backend_switch)
-    rows = [
-        model_bench.Row("da3-small", "CPU", "2", "float32", 56, 42, 2, 13, "dense", total_s=2.0, global_attn_s=1.0),
-        model_bench.Row(
-            "da3-small",
-            "CPU",
-            "2",
-            "float32",
-            56,
-            42,
-            2,
-            13,
-            "spark3r",
-            total_s=1.0,
-            global_attn_s=0.2,
-            rest_s=0.8,
-            speedup=2.0,
-            cold=True,
-            finite=True,
-            asym_calls=4.0,
-        ),
-    ]
+    fast = dict(total_s=1.0, global_attn_s=0.2, rest_s=0.8, speedup=2.0, cold=True, finite=True, asym_calls=4.0)
+    rows = [model_bench.Row(*ROW, "dense", total_s=2.0, global_attn_s=1.0), model_bench.Row(*ROW, "spark3r", **fast)]
     model_bench.write_csv(rows, tmp_path / "m.csv")
     back = model_bench.read_csv(tmp_path / "m.csv")
     assert back[1].speedup == 2.0 and back[1].cold is True and back[1].frames == 2 and back[0].peak_gib is None
@@ -295,13 +278,8 @@ def test_gpu_layer_profile_smoke(tmp_path, capsys, monkeypatch):
     # take most of a minute): every stage, the anchor and the real DA3-Small block get a row, two files written.
     # The script sets TRITON_INTERPRET for a CPU run; monkeypatch restores it, so that on a GPU machine the
     # worker's later tests do not take their CUDA kernels for interpreted ones.
-    import importlib.util
-    import os
-
     monkeypatch.setenv("TRITON_INTERPRET", os.environ.get("TRITON_INTERPRET", "0"))
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "bench" / "gpu_layer_profile.py"
+    path = ROOT / "bench" / "gpu_layer_profile.py"
     spec = importlib.util.spec_from_file_location("gpu_layer_profile", path)
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)  # nothing runs at import
@@ -336,7 +314,7 @@ def test_reserve_is_paid_once_before_the_rows_and_recorded(tmp_path, monkeypatch
     argv = ["bench-model", *TINY, "--device", "cpu", "--frames", "2", "4", "--memory", "offload", "--out", str(out)]
     assert main(argv) == 0
     rows = _rows(out)
-    assert [(r["frames"], r["mode"]) for r in rows] == [
+    assert _frames_and_modes(rows) == [
         ("4", "reserve"),
         ("2", "dense"),
         ("2", "spark3r"),
@@ -394,7 +372,7 @@ def test_reserve_on_cuda_removes_the_first_calls_growth(tmp_path, reserve):
     argv += ["--repeats", "1", "--r-q", "2", "--r-kv", "2", "--memory", "offload", "--reserve", reserve]
     assert main([*argv, "--no-progress", "--out", str(out)]) == 0
     rows = _rows(out)
-    assert [(r["frames"], r["mode"]) for r in rows][0] == ("24", "reserve")
+    assert _frames_and_modes(rows)[0] == ("24", "reserve")
     pool = rows[0]["pool_gib"]
     assert float(pool) > 0 and float(rows[0]["reserve_pin_s"]) > 0
     for r in rows[1:]:
@@ -422,10 +400,8 @@ def test_bench_model_fused_prologue_option_reaches_accelerate(tmp_path, capsys, 
 
     monkeypatch.setattr("spark3r_kernels.integrations.dispatcher.install_prologue", spy)
     out = tmp_path / "bm"
-    assert (
-        main(["bench-model", *TINY, "--device", "cpu", "--frames", "4", "--fused-prologue", "on", "--out", str(out)])
-        == 0
-    )
+    argv = ["bench-model", *TINY, "--device", "cpu", "--frames", "4", "--fused-prologue", "on", "--out", str(out)]
+    assert main(argv) == 0
     assert "fused q/k prologue: True" in capsys.readouterr().out
     rows = _rows(out)
     assert [r["mode"] for r in rows] == ["dense", "spark3r"] and all(r["status"] == "ok" for r in rows)

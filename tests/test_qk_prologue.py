@@ -6,6 +6,7 @@ CPU runs the Triton kernel under the interpreter (float32/float16; conftest sets
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -15,12 +16,13 @@ import warnings
 from collections import Counter
 from pathlib import Path
 
+import aot
 import pytest
 import torch
 import torch.nn.functional as F
 from helpers import (
     ATOL,
-    MODEL_FP32_TOL,
+    assert_outputs_close,
     assert_within_2x,
     build_da3_small,
     gradient_frames,
@@ -35,6 +37,7 @@ from spark3r_kernels import ops, reference
 from spark3r_kernels.integrations import prologue as pro
 from spark3r_kernels.reference.norm_rope import rope_frequency_table
 from spark3r_kernels.synthetic import rope_positions
+from spark3r_kernels.triton._interpreter import interpreting
 
 norm_rope = pytest.importorskip("spark3r_kernels.triton.norm_rope")
 
@@ -81,28 +84,39 @@ def _args(D, *, q_norm="affine", k_norm="affine", pos=None, base=100.0):
         w, b = _norm_params(D, seed, weight=kind != "plain", bias=kind == "affine")
         return w, b, 1e-5 if seed else 1e-6
 
-    qw, qb, qe = norm(q_norm, 1)
-    kw, kb, ke = norm(k_norm, 2)
-    return dict(
-        q_weight=qw,
-        q_bias=qb,
-        q_eps=qe,
-        k_weight=kw,
-        k_bias=kb,
-        k_eps=ke,
-        pos=pos,
-        rope_base=None if pos is None else base,
-    )
+    (qw, qb, qe), (kw, kb, ke) = norm(q_norm, 1), norm(k_norm, 2)
+    rope_base = None if pos is None else base
+    return dict(q_weight=qw, q_bias=qb, q_eps=qe, k_weight=kw, k_bias=kb, k_eps=ke, pos=pos, rope_base=rope_base)
 
 
-def _run_fused(qkv, kw, out_dtype):
+def _run_fused(qkv, kw, out_dtype, **options):
     B, N, _, H, D = qkv.shape
     out = tuple(poison_like(torch.empty(B, H, N, D, dtype=out_dtype, device=DEV)) for _ in range(2))
     # 16 tokens per program: every test crosses several programs and ends in a partial one
-    q, k = norm_rope.qk_prologue(qkv, **kw, out_dtype=out_dtype, out=out, config={"BLOCK_N": 16, "num_warps": 4})
+    config = {"BLOCK_N": 16, "num_warps": 4}
+    q, k = norm_rope.qk_prologue(qkv, **kw, out_dtype=out_dtype, out=out, config=config, **options)
     assert q is out[0] and k is out[1]
     assert torch.isfinite(q).all() and torch.isfinite(k).all(), "an output element was not written"
     return q, k
+
+
+def _check_fp32(qkv, kw, *, ref_kw=None, atol=1e-5, rtol=1e-5):
+    """The kernel's fp32 q and k vs the reference's (``ref_kw``: the reference's arguments, if not ``kw``)."""
+    q, k = _run_fused(qkv, kw, torch.float32)
+    q_ref, k_ref = reference.qk_prologue(qkv, **(kw if ref_kw is None else ref_kw))
+    torch.testing.assert_close(q, q_ref, atol=atol, rtol=rtol)
+    torch.testing.assert_close(k, k_ref, atol=atol, rtol=rtol)
+    return q, k
+
+
+def _check_2x(got, qkv, kw, out_dtype, what="output"):
+    """Each of ``got`` (q, k) in ``out_dtype`` within the 2x rule of the reference's own cast."""
+    hi = reference.qk_prologue(qkv, **kw, out_dtype=torch.float32)
+    lo = reference.qk_prologue(qkv, **kw, out_dtype=out_dtype)
+    for g, h, lo_ in zip(got, hi, lo, strict=True):
+        assert g.dtype == out_dtype
+        assert_within_2x(g, h, lo_, what=what)
+    return hi
 
 
 # ----------------------------------------------------------------------------- kernel vs reference
@@ -111,12 +125,7 @@ def _run_fused(qkv, kw, out_dtype):
 def test_kernel_matches_reference_fp32(D, layout):
     B, S, hw, special = 2, 3, (3, 4), 1
     N = S * (special + hw[0] * hw[1])  # 39 tokens: odd, several programs and a partial last one
-    qkv = _packed_qkv(B, N, 3, D, layout=layout)
-    kw = _args(D, pos=_positions(B, S, hw, special))
-    q, k = _run_fused(qkv, kw, torch.float32)
-    q_ref, k_ref = reference.qk_prologue(qkv, **kw)
-    torch.testing.assert_close(q, q_ref, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(k, k_ref, atol=1e-5, rtol=1e-5)
+    q, _ = _check_fp32(_packed_qkv(B, N, 3, D, layout=layout), _args(D, pos=_positions(B, S, hw, special)))
     assert q.is_contiguous() and q.shape == (B, 3, N, D)
 
 
@@ -127,11 +136,7 @@ def test_kernel_norm_and_rope_variants(q_norm, k_norm, rope):
     B, S, hw, special, D = 1, 2, (2, 3), 5, 64  # 5 special tokens (VGGT's count)
     N = S * (special + hw[0] * hw[1])
     qkv = _packed_qkv(B, N, 2, D, layout="strided", seed=3)
-    kw = _args(D, q_norm=q_norm, k_norm=k_norm, pos=_positions(B, S, hw, special) if rope else None)
-    q, k = _run_fused(qkv, kw, torch.float32)
-    q_ref, k_ref = reference.qk_prologue(qkv, **kw)
-    torch.testing.assert_close(q, q_ref, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(k, k_ref, atol=1e-5, rtol=1e-5)
+    q, _ = _check_fp32(qkv, _args(D, q_norm=q_norm, k_norm=k_norm, pos=_positions(B, S, hw, special) if rope else None))
     if q_norm is None and not rope:
         assert torch.equal(q, qkv[:, :, 0].transpose(1, 2)), "a pure split must copy q exactly"
 
@@ -145,12 +150,7 @@ def test_kernel_half_precision_two_x_rule(dtype, out_dtype):
     N = S * (special + hw[0] * hw[1])
     qkv = _packed_qkv(B, N, 2, D, dtype, seed=4)
     kw = _args(D, pos=_positions(B, S, hw, special))
-    q, k = _run_fused(qkv, kw, out_dtype)
-    hi = reference.qk_prologue(qkv, **kw, out_dtype=torch.float32)
-    lo = reference.qk_prologue(qkv, **kw, out_dtype=out_dtype)
-    for got, h, lo_ in zip((q, k), hi, lo, strict=True):
-        assert got.dtype == out_dtype
-        assert_within_2x(got, h, lo_, what=f"{dtype} -> {out_dtype}")
+    _check_2x(_run_fused(qkv, kw, out_dtype), qkv, kw, out_dtype, what=f"{dtype} -> {out_dtype}")
 
 
 def test_kernel_positions_broadcast_int32_strided_and_large():
@@ -162,23 +162,15 @@ def test_kernel_positions_broadcast_int32_strided_and_large():
     wide = torch.randint(0, 5000, (1, N, 3), generator=gen, dtype=torch.int32).to(DEV)
     pos = wide[..., 1:]  # (1, N, 2), strides (3N, 3, 1)
     kw = _args(D, pos=pos)
-    q, k = _run_fused(qkv, kw, torch.float32)
-    ref_kw = dict(kw, pos=pos.expand(B, N, 2).long())
-    q_ref, k_ref = reference.qk_prologue(qkv, **ref_kw)
     # cos/sin of angles up to ~5000 rad: fp32 argument reduction differs between libraries by a few ulp of 5000
-    torch.testing.assert_close(q, q_ref, atol=2e-4, rtol=1e-4)
-    torch.testing.assert_close(k, k_ref, atol=2e-4, rtol=1e-4)
+    _check_fp32(qkv, kw, ref_kw=dict(kw, pos=pos.expand(B, N, 2).long()), atol=2e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("D", [12, 20])
 def test_kernel_head_dims_whose_quarter_is_not_a_power_of_two(D):
     B, N, H = 1, 17, 2
     qkv = _packed_qkv(B, N, H, D, seed=7)
-    kw = _args(D, pos=torch.randint(0, 9, (B, N, 2), generator=torch.Generator().manual_seed(8)).to(DEV))
-    q, k = _run_fused(qkv, kw, torch.float32)
-    q_ref, k_ref = reference.qk_prologue(qkv, **kw)
-    torch.testing.assert_close(q, q_ref, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(k, k_ref, atol=1e-5, rtol=1e-5)
+    _check_fp32(qkv, _args(D, pos=torch.randint(0, 9, (B, N, 2), generator=torch.Generator().manual_seed(8)).to(DEV)))
 
 
 def test_kernel_no_tokens_and_bad_input():
@@ -205,8 +197,7 @@ def test_kernel_no_tokens_and_bad_input():
 def test_operator_schema_fake_and_kernels():
     qkv = _packed_qkv(1, 9, 2, 32, layout="strided")
     kw = _args(32, pos=torch.randint(0, 4, (1, 9, 2), generator=torch.Generator().manual_seed(1)).to(DEV))
-    args = (qkv, kw["q_weight"], kw["q_bias"], kw["q_eps"], kw["k_weight"], kw["k_bias"], kw["k_eps"], kw["pos"])
-    args += (kw["rope_base"], torch.float16)
+    args = (qkv, *kw.values(), torch.float16)  # _args lists them in the operator's order
     for backend in ("torch", "triton"):
         torch.library.opcheck(ops.qk_prologue, (*args, backend), test_utils=("test_schema", "test_faketensor"))
     q_t, k_t = ops.qk_prologue(*args, "triton")
@@ -269,8 +260,6 @@ def test_kernel_compiles_for_sm90_vectorized_and_cold_start_free(rope_in_out_dty
     """The compiled path, which the interpreter never runs: sm_90 code without register spills, 16-byte loads
     and stores, libdevice (not approximate) cos/sin; and one compiled kernel for every frame count (nothing
     that changes with N is specialized on). pi3's mode (``rope_in_out_dtype``) rounds to bf16 at every step."""
-    import aot
-
     res = aot.run(_AOT_SCRIPT.replace("ROUND = False", f"ROUND = {rope_in_out_dtype}"))
     # pi3's mode: each rounded fp32 product and sum becomes an exact bf16 op (LLVM narrows them), and none
     # contracts into an FMA (torch rounds the products before the sum); the plain mode has no bf16 arithmetic
@@ -304,41 +293,45 @@ def _da3_attention(C=96, H=3, *, qk_norm=True, rope=True, seed=0, device=DEV):
     return m.to(device)
 
 
-def _captured_sdpa(module, x, pos, monkeypatch):
+def _reference_kw(m, **kw):
+    """The reference's arguments for the q/k LayerNorms of module ``m``, and ``kw``."""
+    q, k = m.q_norm, m.k_norm
+    return dict(q_weight=q.weight, q_bias=q.bias, q_eps=q.eps, k_weight=k.weight, k_bias=k.bias, k_eps=k.eps, **kw)
+
+
+def _sdpa_inputs(owner, call):
+    """The q and k of the first call ``call()`` makes to ``owner.scaled_dot_product_attention`` (zeros stand in
+    for its result: only the inputs are checked)."""
     seen = []
-    original = F.scaled_dot_product_attention
 
     def recording(q, k, v, **kw):
-        seen.append((q, k, v))
-        return original(q, k, v, **kw)
+        seen.append((q, k))
+        return torch.zeros_like(q)
 
-    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", recording)
-    out = module(x, pos=pos)
-    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", original)
-    return out, seen[0]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(owner, "scaled_dot_product_attention", recording)
+        call()
+    return seen[0]
 
 
 @needs_da3
 @pytest.mark.parametrize("nodiff", [False, True])
-def test_reference_is_da3s_own_math_in_fp32(nodiff, monkeypatch):
+def test_reference_is_da3s_own_math_in_fp32(nodiff):
     """fp32: the q, k DA3's attention hands to SDPA are exactly the reference's (local and global positions)."""
     m = _da3_attention()
     B, S, hw = 2, 2, (3, 4)
     pos = _positions(B, S, hw, 1, nodiff=nodiff)
     x = torch.randn(B, pos.shape[1], 96, device=DEV)
     with torch.no_grad():
-        _, (q_e, k_e, _) = _captured_sdpa(m, x, pos, monkeypatch)
+        q_e, k_e = _sdpa_inputs(F, lambda: m(x, pos=pos))
         qkv = m.qkv(x).reshape(B, -1, 3, 3, 32)
-        q_r, k_r = reference.qk_prologue(
-            qkv, q_weight=m.q_norm.weight, q_bias=m.q_norm.bias, q_eps=m.q_norm.eps, k_weight=m.k_norm.weight,
-            k_bias=m.k_norm.bias, k_eps=m.k_norm.eps, pos=pos, rope_base=m.rope.base_frequency,
-        )  # fmt: skip
+        q_r, k_r = reference.qk_prologue(qkv, **_reference_kw(m, pos=pos, rope_base=m.rope.base_frequency))
     torch.testing.assert_close(q_r, q_e, atol=0, rtol=0)
     torch.testing.assert_close(k_r, k_e, atol=0, rtol=0)
 
 
 @needs_da3
-def test_reference_beats_da3_under_cpu_bf16_autocast(monkeypatch):
+def test_reference_beats_da3_under_cpu_bf16_autocast():
     """CPU autocast runs DA3's LayerNorm and RoPE in bf16 (rounding at every step); the reference rounds once,
     so its error vs the fp32 math on the same bf16 projection is within the 2x rule of DA3's own."""
     m = _da3_attention(seed=1, device="cpu")
@@ -346,13 +339,10 @@ def test_reference_beats_da3_under_cpu_bf16_autocast(monkeypatch):
     pos = _positions(B, S, hw, 1).cpu()
     x = torch.randn(B, pos.shape[1], 96)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        _, (q_e, k_e, _) = _captured_sdpa(m, x, pos, monkeypatch)
+        q_e, k_e = _sdpa_inputs(F, lambda: m(x, pos=pos))
         qkv = m.qkv(x).reshape(B, -1, 3, 3, 32)
     assert qkv.dtype == torch.bfloat16 and q_e.dtype == torch.bfloat16
-    kw = dict(
-        q_weight=m.q_norm.weight, q_bias=m.q_norm.bias, q_eps=m.q_norm.eps, k_weight=m.k_norm.weight,
-        k_bias=m.k_norm.bias, k_eps=m.k_norm.eps, pos=pos, rope_base=100.0,
-    )  # fmt: skip
+    kw = _reference_kw(m, pos=pos, rope_base=100.0)
     hi = reference.qk_prologue(qkv, **kw, out_dtype=torch.float32)
     once = reference.qk_prologue(qkv, **kw, out_dtype=torch.bfloat16)
     for got, h, eager in zip(once, hi, (q_e, k_e), strict=True):
@@ -379,6 +369,20 @@ def _fake_handle(global_modules=(), frame_modules=(), backend="auto"):
     return types.SimpleNamespace(layout=layout, settings=types.SimpleNamespace(backend=backend), _hooks=[])
 
 
+@contextlib.contextmanager
+def _fused(*frame_modules):
+    """The fused prologue installed on ``frame_modules`` (a layout's frame attention), removed on exit."""
+    fp = pro.install(_fake_handle(frame_modules=frame_modules), "all")
+    try:
+        yield fp
+    finally:
+        fp.remove()
+
+
+# A module's own forward vs its fused one, by the module's dtype (half: the kernel's one rounding vs the model's)
+MODULE_TOL = {torch.float32: dict(atol=2e-5, rtol=1e-5), torch.float16: dict(atol=4e-3, rtol=4e-3)}
+
+
 @needs_da3
 @pytest.mark.parametrize("nodiff", [False, True])
 def test_fused_forward_equals_the_modules_forward(nodiff):
@@ -388,14 +392,12 @@ def test_fused_forward_equals_the_modules_forward(nodiff):
     x = torch.randn(B, pos.shape[1], 96, device=DEV)
     with torch.no_grad():
         want = m(x, pos=pos)
-        fp = pro.install(_fake_handle(frame_modules=[m]), "all")
-        got = m(x, pos=pos)
-        got_kw = m(x=x, pos=pos, attn_mask=None)
-        fp.remove()
+        with _fused(m) as fp:
+            got, got_kw = m(x, pos=pos), m(x=x, pos=pos, attn_mask=None)
         again = m(x, pos=pos)
     assert dict(fp.stats.frame_fused) == {0: 2} and not fp.stats.fallbacks
-    torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
-    torch.testing.assert_close(got_kw, want, atol=2e-5, rtol=1e-5)
+    torch.testing.assert_close(got, want, **MODULE_TOL[torch.float32])
+    torch.testing.assert_close(got_kw, want, **MODULE_TOL[torch.float32])
     assert torch.equal(again, want) and "forward" not in vars(m)
 
 
@@ -410,13 +412,12 @@ def test_fused_forward_without_positions_and_with_identity_norms():
     pos = torch.randint(0, 5, (1, 13, 2), generator=torch.Generator().manual_seed(5)).to(DEV)
     with torch.no_grad():
         want = (with_rope(x, pos=pos), normed(x))
-        fp = pro.install(_fake_handle(frame_modules=[with_rope, bare, normed]), "all")
-        got = (with_rope(x, pos=pos), normed(x))
-        fp.remove()
+        with _fused(with_rope, bare, normed) as fp:
+            got = (with_rope(x, pos=pos), normed(x))
     assert fp.not_fused == {"frame 1": "no q/k norm and no RoPE: nothing to fuse"}
     assert dict(fp.stats.frame_fused) == {0: 1, 2: 1}
     for g, w in zip(got, want, strict=True):
-        torch.testing.assert_close(g, w, atol=2e-5, rtol=1e-5)
+        torch.testing.assert_close(g, w, **MODULE_TOL[torch.float32])
 
 
 @needs_da3
@@ -425,8 +426,7 @@ def test_fallbacks_run_the_original_forward():
     m = _da3_attention(seed=6)
     x = torch.randn(1, 10, 96)
     pos = torch.randint(0, 4, (1, 10, 2), generator=torch.Generator().manual_seed(6))
-    fp = pro.install(_fake_handle(frame_modules=[m]), "all")
-    try:
+    with _fused(m) as fp:
         want = m.__class__.forward(m, x, pos=pos)  # the module's own forward, with grad
         out = m(x, pos=pos)  # parameters require grad
         assert torch.equal(out, want) and out.requires_grad
@@ -454,8 +454,6 @@ def test_fallbacks_run_the_original_forward():
             fp.cpu_ok = True
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 m(x)  # no positions: no RoPE in DA3 either; LayerNorm alone rounds once in both
-    finally:
-        fp.remove()
     assert dict(fp.stats.fallbacks) == {
         "requires grad": 1,
         "attn_mask": 1,
@@ -483,10 +481,9 @@ def test_fused_forward_under_cuda_autocast():
         hi = normed(x, pos=pos)
         with torch.autocast("cuda", dtype=torch.bfloat16):
             lo = normed(x, pos=pos)
-            fp = pro.install(_fake_handle(frame_modules=[normed, bare]), "all")
-            got = normed(x, pos=pos)
-            bare(x, pos=pos)
-            fp.remove()
+            with _fused(normed, bare) as fp:
+                got = normed(x, pos=pos)
+                bare(x, pos=pos)
     assert dict(fp.stats.frame_fused) == {0: 1}
     assert dict(fp.stats.fallbacks) == {"the model's RoPE runs in half precision": 1}
     assert got.dtype == lo.dtype == torch.bfloat16
@@ -564,15 +561,14 @@ def test_fused_frame_module_traces_in_one_graph():
     m = _da3_attention(seed=8)
     x = torch.randn(1, 12, 96, device=DEV)
     pos = _positions(1, 2, (2, 3), 0)
-    fp = pro.install(_fake_handle(frame_modules=[m]), "all")
-    try:
-        with torch.no_grad():
-            want = m(x, pos=pos)
+    with _fused(m) as fp:
+        try:
+            with torch.no_grad():
+                want = m(x, pos=pos)
+                torch._dynamo.reset()
+                got = torch.compile(m, fullgraph=True, backend="eager")(x, pos=pos)
+        finally:
             torch._dynamo.reset()
-            got = torch.compile(m, fullgraph=True, backend="eager")(x, pos=pos)
-    finally:
-        torch._dynamo.reset()
-        fp.remove()
     torch.testing.assert_close(got, want, atol=1e-6, rtol=1e-6)
     assert fp.stats.frame_fused[0] >= 2
 
@@ -597,15 +593,11 @@ def test_kernel_rope_in_out_dtype_rounds_where_the_reference_does(dtype):
     N = S * (special + hw[0] * hw[1])
     qkv = _packed_qkv(B, N, 3, D, dtype, seed=7)
     kw = _args(D, pos=_positions(B, S, hw, special))
-    out = tuple(poison_like(torch.empty(B, 3, N, D, dtype=dtype, device=DEV)) for _ in range(2))
-    got = norm_rope.qk_prologue(
-        qkv, **kw, out_dtype=dtype, out=out, config={"BLOCK_N": 16, "num_warps": 4}, rope_in_out_dtype=True
-    )
+    got = _run_fused(qkv, kw, dtype, rope_in_out_dtype=True)
     want = reference.qk_prologue(qkv, **kw, out_dtype=dtype, rope_in_out_dtype=True)
     fp32_math = reference.qk_prologue(qkv, **kw, out_dtype=dtype)
     eps = torch.finfo(dtype).eps
     for g, w, f in zip(got, want, fp32_math, strict=True):
-        assert torch.isfinite(g).all(), "an output element was not written"
         if dtype == torch.float32:  # rounding to fp32 is no rounding: the fp32 path, to its summation order
             torch.testing.assert_close(g, f, atol=1e-5, rtol=1e-5)
             continue
@@ -652,7 +644,7 @@ def test_mirrored_pi3_sources_match_when_installed(pi3_modules):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_reference_is_pi3s_own_prologue(pi3_modules, monkeypatch, dtype):
+def test_reference_is_pi3s_own_prologue(pi3_modules, dtype):
     """The q and k pi3's FlashAttentionRope hands to SDPA (torch ops, so bfloat16 runs on the CPU too) are the
     reference's with ``rope_in_out_dtype``: the same ops in the same dtype, up to the LayerNorm's summation
     order in the bfloat16 model."""
@@ -661,20 +653,11 @@ def test_reference_is_pi3s_own_prologue(pi3_modules, monkeypatch, dtype):
     B, N = 2, 29
     x = torch.randn(B, N, 128, device=DEV, dtype=dtype)
     xpos = _pi3_positions(B, N)
-    seen = []
-
-    def recording(q, k, v, **kw):
-        seen.append((q, k))
-        return torch.zeros_like(q)
-
-    monkeypatch.setattr(attention, "scaled_dot_product_attention", recording)
     with torch.no_grad():
-        m(x, xpos=xpos)
+        seen = _sdpa_inputs(attention, lambda: m(x, xpos=xpos))
         qkv = m.qkv(x).reshape(B, N, 3, 2, 64)
-    args = dict(q_weight=m.q_norm.weight, q_bias=m.q_norm.bias, q_eps=m.q_norm.eps)
-    args.update(k_weight=m.k_norm.weight, k_bias=m.k_norm.bias, k_eps=m.k_norm.eps, pos=xpos, rope_base=100.0)
-    want = reference.qk_prologue(qkv, **args, out_dtype=dtype, rope_in_out_dtype=True)
-    for got, w in zip(seen[0], want, strict=True):
+    kw = _reference_kw(m, pos=xpos, rope_base=100.0)
+    for got, w in zip(seen, reference.qk_prologue(qkv, **kw, out_dtype=dtype, rope_in_out_dtype=True), strict=True):
         assert got.dtype == dtype
         if dtype == torch.float32:
             torch.testing.assert_close(got, w, atol=1e-5, rtol=1e-5)
@@ -693,15 +676,27 @@ def test_fused_pi3_forward_equals_the_modules_forward(pi3_modules, dtype):
     xpos = _pi3_positions(B, N, seed=1)
     with torch.no_grad():
         want = m(x, xpos=xpos)
-        fp = pro.install(_fake_handle(frame_modules=[m]), "all")
-        got = m(x, xpos=xpos)
-        got_kw = m(x=x, attn_bias=None, xpos=xpos)
-        fp.remove()
+        with _fused(m) as fp:
+            got, got_kw = m(x, xpos=xpos), m(x=x, attn_bias=None, xpos=xpos)
     assert dict(fp.stats.frame_fused) == {0: 2} and not fp.stats.fallbacks
-    tol = dict(atol=2e-5, rtol=1e-5) if dtype == torch.float32 else dict(atol=4e-3, rtol=4e-3)
-    torch.testing.assert_close(got, want, **tol)
-    torch.testing.assert_close(got_kw, want, **tol)
+    torch.testing.assert_close(got, want, **MODULE_TOL[dtype])
+    torch.testing.assert_close(got_kw, want, **MODULE_TOL[dtype])
     assert "forward" not in vars(m)
+
+
+def _skip_unless_the_fused_prologue_runs():
+    if DEV.type == "cpu" and not interpreting():
+        pytest.skip("the fused prologue runs CUDA tensors, or CPU ones under TRITON_INTERPRET=1")
+
+
+def _accelerated_runs(model, images, preset, modes):
+    """Outputs and stats of ``model(images)`` accelerated (r_q = r_kv = 2) with each ``fused_prologue`` of ``modes``."""
+    outs, stats = {}, {}
+    with torch.no_grad():
+        for mode in modes:
+            with sk.accelerate(model, preset=preset, r_q=2, r_kv=2, fused_prologue=mode) as handle:
+                outs[mode], stats[mode] = model(images), handle.stats
+    return outs, stats
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
@@ -710,27 +705,17 @@ def test_real_pi3_fused_prologue_equals_the_models_own(pi3_modules):
     global and frame layer, the reduced layers projecting only what the reduction reads: the outputs of the
     model's own prologue, to fp32 rounding (the interpreter on the CPU, the kernels on a GPU)."""
     from spark3r_kernels.model_bench import build_model
-    from spark3r_kernels.triton._interpreter import interpreting
 
-    if DEV.type == "cpu" and not interpreting():
-        pytest.skip("the fused prologue runs CUDA tensors, or CPU ones under TRITON_INTERPRET=1")
-    model = build_model("pi3", DEV)
-    images = gradient_frames(4, (28, 42)).to(DEV)
-    outs, stats = {}, {}
-    with torch.no_grad():
-        for mode in (False, "all"):
-            with sk.accelerate(model, preset="pi3", r_q=2, r_kv=2, fused_prologue=mode) as handle:
-                outs[mode] = model(images)
-                stats[mode] = handle.stats
+    _skip_unless_the_fused_prologue_runs()
+    outs, stats = _accelerated_runs(
+        build_model("pi3", DEV), gradient_frames(4, (28, 42)).to(DEV), "pi3", (False, "all")
+    )
     fused = stats["all"].prologue
     assert stats[False].prologue.total_fused == 0 and stats["all"].total_asym == stats[False].total_asym == 18
     assert dict(fused.fused) == dict.fromkeys(range(18), 1) and not fused.fallbacks
     assert dict(fused.frame_fused) == dict.fromkeys(range(0, 36, 2), 1)
     assert sum(fused.reduced.values()) > 0
-    for key in ("points", "local_points", "conf", "camera_poses"):
-        torch.testing.assert_close(
-            outs["all"][key], outs[False][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
-        )
+    assert_outputs_close(outs["all"], outs[False], ("points", "local_points", "conf", "camera_poses"))
 
 
 # ----------------------------------------------------------------------------- VGGT-Omega: q/k norm, no RoPE
@@ -761,16 +746,12 @@ def test_fused_vggt_omega_global_attention_equals_its_own(dtype):
     with torch.no_grad():
         want = m(x)
         want_rope = m(x, rope=tables)
-        fp = pro.install(_fake_handle(frame_modules=[m]), "all")
-        got = m(x)
-        got_kw = m(x=x, attn_bias=None, rope=None)
-        got_rope = m(x, rope=tables)
-        fp.remove()
+        with _fused(m) as fp:
+            got, got_kw, got_rope = m(x), m(x=x, attn_bias=None, rope=None), m(x, rope=tables)
     assert dict(fp.stats.frame_fused) == {0: 2}
     assert dict(fp.stats.fallbacks) == {"RoPE from sin/cos tables (VGGT-Omega's frame attention)": 1}
-    tol = dict(atol=2e-5, rtol=1e-5) if dtype == torch.float32 else dict(atol=4e-3, rtol=4e-3)
-    torch.testing.assert_close(got, want, **tol)
-    torch.testing.assert_close(got_kw, want, **tol)
+    torch.testing.assert_close(got, want, **MODULE_TOL[dtype])
+    torch.testing.assert_close(got_kw, want, **MODULE_TOL[dtype])
     assert torch.equal(got_rope, want_rope) and "forward" not in vars(m)
 
 
@@ -793,10 +774,7 @@ def test_real_vggt_omega_fused_prologue_equals_the_models_own(monkeypatch):
     omega = pytest.importorskip("vggt_omega.models.vggt_omega", reason="VGGT-Omega is not installed")
     from vggt_omega.models.layers.vision_transformer import init_weights_vit
 
-    from spark3r_kernels.triton._interpreter import interpreting
-
-    if DEV.type == "cpu" and not interpreting():
-        pytest.skip("the fused prologue runs CUDA tensors, or CPU ones under TRITON_INTERPRET=1")
+    _skip_unless_the_fused_prologue_runs()
     torch.manual_seed(0)
     model = omega.VGGTOmega(embed_dim=64).eval()
     model.apply(init_weights_vit)
@@ -806,22 +784,13 @@ def test_real_vggt_omega_fused_prologue_equals_the_models_own(monkeypatch):
                 module.bias.normal_(0, 0.2)
             if hasattr(module, "gamma"):  # LayerScale: 1e-5 at init would hide the attention branches
                 module.gamma.fill_(0.3)
-    model = model.to(DEV)
-    images = gradient_frames(4, (32, 48)).to(DEV)
-    outs, stats = {}, {}
-    with torch.no_grad():
-        for mode in (False, True):
-            with sk.accelerate(model, preset="vggt_omega", r_q=2, r_kv=2, fused_prologue=mode) as handle:
-                outs[mode] = model(images)
-                stats[mode] = handle.stats
+    outs, stats = _accelerated_runs(model.to(DEV), gradient_frames(4, (32, 48)).to(DEV), "vggt_omega", (False, True))
     fused = stats[True].prologue
     assert stats[False].prologue.total_fused == 0 and stats[True].total_asym == stats[False].total_asym == 19
     assert sum(fused.fused.values()) == 19 and not fused.fallbacks and sum(fused.reduced.values()) > 0
-    for key in ("depth", "depth_conf", "pose_enc"):
-        assert torch.isfinite(outs[True][key]).all()
-        torch.testing.assert_close(
-            outs[True][key], outs[False][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
-        )
+    keys = ("depth", "depth_conf", "pose_enc")
+    assert all(torch.isfinite(outs[True][key]).all() for key in keys)
+    assert_outputs_close(outs[True], outs[False], keys)
 
 
 def test_pi3_layout_lists_its_frame_attention():
@@ -853,19 +822,19 @@ def da3_model():
     return build_da3_small().to(DEV)
 
 
-# Accelerate without the fused prologue, whatever the adapter's default.
-OFF = {"fused_prologue": False}
+def _accelerate_da3(model, **kw):
+    """``sk.accelerate`` of DA3-Small by its adapter, two of its four global layers highly sensitive."""
+    return sk.accelerate(model, preset=sk.Preset(4, high=(1, 2)), adapter="da3", **kw)
 
 
 @needs_da3
 def test_accelerated_da3_fused_equals_unfused(da3_model):
     images = gradient_frames(4, (56, 70)).to(DEV)
-    preset = sk.Preset(4, high=(1, 2))
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_q=2, r_kv=2, **OFF) as handle:
+        with _accelerate_da3(da3_model, r_q=2, r_kv=2, fused_prologue=False) as handle:
             want = {k: da3_model(images)[k].clone() for k in OUTPUT_KEYS}
-        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_q=2, r_kv=2, **OFF) as handle:
+        with _accelerate_da3(da3_model, r_q=2, r_kv=2, fused_prologue=False) as handle:
             fp = pro.install(handle, "all")
             got = da3_model(images)
         assert handle.stats.total_asym == 4 and not handle.stats.fallbacks
@@ -874,22 +843,20 @@ def test_accelerated_da3_fused_equals_unfused(da3_model):
     assert dict(fp.stats.frame_fused) == {4: 1, 6: 1, 8: 1, 10: 1} and not fp.stats.fallbacks
     assert set(fp.not_fused) == {"frame 0", "frame 1", "frame 2", "frame 3"}
     assert not any("forward" in vars(m) for m in da3_model.modules()), "remove() left a fused forward"
-    for key in OUTPUT_KEYS:
-        torch.testing.assert_close(got[key], want[key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}")
+    assert_outputs_close(got, want, OUTPUT_KEYS)
 
 
 @needs_da3
 def test_accelerate_fused_prologue_option(da3_model):
     images = gradient_frames(4, (56, 70)).to(DEV)
-    preset = sk.Preset(4, high=(1, 2))
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_kv=2, fused_prologue="all") as handle:
+        with _accelerate_da3(da3_model, r_kv=2, fused_prologue="all") as handle:
             da3_model(images)
             assert handle.prologue is not None and handle.stats.prologue is handle.prologue.stats
-        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_kv=2, fused_prologue=False) as off:
+        with _accelerate_da3(da3_model, r_kv=2, fused_prologue=False) as off:
             assert off.prologue is None
-        with sk.accelerate(da3_model, preset=preset, adapter="da3", r_kv=2) as default:
+        with _accelerate_da3(da3_model, r_kv=2) as default:
             # DA3's default is on, for CUDA tensors only: a CPU model keeps every module's own forward
             assert default.prologue is not None
             assert bool(default.prologue.fused_modules) == (DEV.type == "cuda")
@@ -899,7 +866,7 @@ def test_accelerate_fused_prologue_option(da3_model):
     handle.stats.reset()
     assert not handle.stats.prologue.fused
     with pytest.raises(ValueError, match="fused_prologue must be"):
-        sk.accelerate(da3_model, preset=preset, adapter="da3", fused_prologue="frames")
+        _accelerate_da3(da3_model, fused_prologue="frames")
 
 
 @needs_da3
@@ -918,6 +885,15 @@ def test_accelerated_da3_training_falls_back(da3_model):
         da3_model.zero_grad(set_to_none=True)
     assert fp.stats.total_fused == 0 and dict(fp.stats.fallbacks) == {"requires grad": 4}
     assert handle.stats.total_asym == 4
+
+
+def _run_interpreted(*args, timeout=None):
+    """``python *args`` in a fresh process under the interpreter (the package and tests/ importable); it must pass."""
+    env = dict(os.environ, TRITON_INTERPRET="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests"), env.get("PYTHONPATH", "")])
+    res = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, timeout=timeout)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return res
 
 
 _GRAPH_BREAKS_SCRIPT = r"""
@@ -947,11 +923,7 @@ def test_accelerated_da3_fused_adds_no_graph_break():
     accelerated model's graph breaks are DA3's own, fewer of them (the fused layers no longer run RoPE's
     ``int(positions.max())``), and none in spark3r_kernels. In a fresh process: the dynamo state of this one
     depends on which tests ran before."""
-    env = dict(os.environ, TRITON_INTERPRET="1")
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "tests"), env.get("PYTHONPATH", "")])
-    res = subprocess.run([sys.executable, "-c", _GRAPH_BREAKS_SCRIPT], capture_output=True, text=True, env=env)
-    assert res.returncode == 0, res.stderr[-3000:]
-    out = json.loads(res.stdout.strip().splitlines()[-1])
+    out = json.loads(_run_interpreted("-c", _GRAPH_BREAKS_SCRIPT).stdout.strip().splitlines()[-1])
     assert out["fused"] == 4 and out["asym"] == 4 and out["reduced"] == 4  # every global layer runs reduced
     assert not any("spark3r_kernels" in f for _, stack in out["breaks"] for f in stack), out["breaks"]
     # DA3-Small's 8 RoPE layers break at int(positions.max()) unfused; the 4 fused global layers do not.
@@ -985,15 +957,7 @@ def test_layouts_name_the_frame_attention_modules(da3_model):
 
 # ----------------------------------------------------------------------------- the GPU script and the GPU
 def test_gpu_script_smoke_mode_runs_on_cpu():
-    env = dict(os.environ, TRITON_INTERPRET="1", PYTHONPATH=f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
-    res = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "gpu_prologue.py"), "--smoke"],
-        capture_output=True,
-        text=True,
-        env=env,
-        timeout=600,
-    )
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    res = _run_interpreted(str(ROOT / "bench" / "gpu_prologue.py"), "--smoke", timeout=600)
     assert "parity" in res.stdout and "FAIL" not in res.stdout and "fused prologue" in res.stdout
 
 
@@ -1002,15 +966,10 @@ def test_gpu_script_smoke_mode_runs_on_cpu():
 def test_kernel_on_the_gpu(out_dtype):
     B, S, hw, special, H, D = 2, 5, (7, 9), 1, 4, 64
     N = S * (special + hw[0] * hw[1])
-    qkv = _packed_qkv(B, N, H, D, torch.bfloat16).cuda()
-    kw = {
-        k: v.cuda() if isinstance(v, torch.Tensor) else v
-        for k, v in _args(D, pos=_positions(B, S, hw, special)).items()
-    }
-    q, k = norm_rope.qk_prologue(qkv, **kw, out_dtype=out_dtype)
-    hi = reference.qk_prologue(qkv, **kw, out_dtype=torch.float32)
-    lo = reference.qk_prologue(qkv, **kw, out_dtype=out_dtype)
-    for got, h, lo_ in zip((q, k), hi, lo, strict=True):
-        assert_within_2x(got, h, lo_)
-        if out_dtype == torch.float32:  # libdevice cos/sin are torch's: fp32 rounding only
-            torch.testing.assert_close(got, h, atol=ATOL[torch.float32], rtol=1e-5)
+    qkv = _packed_qkv(B, N, H, D, torch.bfloat16)  # DEV is the GPU here
+    kw = _args(D, pos=_positions(B, S, hw, special))
+    got = norm_rope.qk_prologue(qkv, **kw, out_dtype=out_dtype)
+    hi = _check_2x(got, qkv, kw, out_dtype)
+    if out_dtype == torch.float32:  # libdevice cos/sin are torch's: fp32 rounding only
+        for g, h in zip(got, hi, strict=True):
+            torch.testing.assert_close(g, h, atol=ATOL[torch.float32], rtol=1e-5)

@@ -13,7 +13,7 @@ import warnings
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import MODEL_FP32_TOL, build_da3_small, gradient_frames, import_da3_attention, rel_error
+from helpers import assert_outputs_close, build_da3_small, gradient_frames, import_da3_attention, rel_error
 from torch import Tensor, nn
 
 import spark3r_kernels as sk
@@ -350,13 +350,11 @@ def test_calls_that_keep_the_full_forward():
     assert empty.shape == (0, *x.shape[1:]) and dict(st.prologue.fused) == {0: 1} and not st.prologue.reduced
 
     # DA3 without positions: no RoPE, fused and reduced
+    tree, options = _tree(family, attn, special), dict(preset=sk.Preset(1, high=(0,)), adapter=family, r_q=2, r_kv=2)
     with torch.no_grad():
-        tree = _tree(family, attn, special)
-        with sk.accelerate(tree, preset=sk.Preset(1, high=(0,)), adapter=family, r_q=2, r_kv=2,
-                           fused_prologue=False):  # fmt: skip
+        with sk.accelerate(tree, **options, fused_prologue=False):
             want = tree.backbone(images, x, None)
-        with sk.accelerate(tree, preset=sk.Preset(1, high=(0,)), adapter=family, r_q=2, r_kv=2,
-                           fused_prologue=True) as handle:  # fmt: skip
+        with sk.accelerate(tree, **options, fused_prologue=True) as handle:
             got = tree.backbone(images, x, None)
     assert dict(handle.stats.prologue.reduced) == {0: 1}
     torch.testing.assert_close(got, want, **TOL)
@@ -473,13 +471,8 @@ def test_accelerated_da3_small_reduced_equals_full(da3_small, r_q, r_kv, reuse):
     outs, stats = {}, {}
     for mode in ("unfused", "full", "reduced"):
         outs[mode], stats[mode] = _da3_forward(da3_small, images, mode, **kw)
-    for key in KEYS:
-        torch.testing.assert_close(
-            outs["reduced"][key], outs["full"][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
-        )
-        torch.testing.assert_close(
-            outs["reduced"][key], outs["unfused"][key], **MODEL_FP32_TOL, msg=lambda m, k=key: f"{k}: {m}"
-        )
+    assert_outputs_close(outs["reduced"], outs["full"], KEYS)
+    assert_outputs_close(outs["reduced"], outs["unfused"], KEYS)
     # low-sensitivity layers 0 and 3 run 3 * r_kv: every layer is reduced
     assert dict(stats["reduced"].prologue.reduced) == {0: 1, 1: 1, 2: 1, 3: 1}
     for mode in ("full", "unfused"):

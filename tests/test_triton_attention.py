@@ -312,9 +312,8 @@ def test_interpreter_runs_the_gpu_table_with_smaller_tiles():
             gpu = tfa.tile_config(D, dtype, 90)
             small = tfa._interpreter_tiles(gpu)
             assert small["BLOCK_M"] <= gpu["BLOCK_M"] and small["BLOCK_N"] <= gpu["BLOCK_N"]
-            assert {k: v for k, v in small.items() if not k.startswith("BLOCK_") and k != "num_stages"} == {
-                k: v for k, v in gpu.items() if not k.startswith("BLOCK_") and k != "num_stages"
-            }
+            rest = lambda c: {k: v for k, v in c.items() if not k.startswith("BLOCK_") and k != "num_stages"}
+            assert rest(small) == rest(gpu)
 
 
 _COLD_START_SCRIPT = r"""

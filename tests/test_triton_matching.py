@@ -116,11 +116,10 @@ def _clear_winner_metric(layout, batch: int, channels: int, seed: int) -> torch.
 
 def _check_optimal(metric, layout, scores, best, tol):
     """Each choice is optimal within tol under float64 similarities; the top-m cut holds within tol."""
-    B = scores.shape[0]
-    nm = _normalized64(metric)
-    n_src = layout.num_sources
-    has_dst = best >= 0
+    B, nm, src = scores.shape[0], _normalized64(metric), layout.src_index
     so, do = layout.src_offsets_host, layout.dst_offsets_host
+    sim_all = torch.full((B, layout.num_sources), float("-inf"), dtype=torch.float64)
+    best_ref = sim_all.clone()
     for g in range(layout.num_groups):
         a, e = so[g], so[g + 1]
         if a == e:
@@ -130,14 +129,6 @@ def _check_optimal(metric, layout, scores, best, tol):
             continue
         dst = layout.dst_index[do[g] : do[g + 1]]
         assert torch.isin(best[:, a:e], dst).all(), "a chosen destination is not in the source's group"
-    src = layout.src_index
-    sim_all = torch.full((B, n_src), float("-inf"), dtype=torch.float64)
-    best_ref = torch.full((B, n_src), float("-inf"), dtype=torch.float64)
-    for g in range(layout.num_groups):
-        a, e = so[g], so[g + 1]
-        if a == e or do[g] == do[g + 1]:
-            continue
-        dst = layout.dst_index[do[g] : do[g + 1]]
         sim = nm[:, src[a:e]] @ nm[:, dst].transpose(1, 2)
         best_ref[:, a:e] = sim.max(-1).values
         chosen = torch.searchsorted(dst, best[:, a:e])
@@ -147,8 +138,7 @@ def _check_optimal(metric, layout, scores, best, tol):
     assert (scores.double()[valid] - sim_all[valid]).abs().max().item() <= tol if valid.any() else True
     plan = plan_from_matches(scores, best, torch.ones(B, layout.num_tokens, dtype=torch.bool), layout)
     t2r = plan.token_to_row
-    merged = t2r[:, src] == torch.gather(t2r, 1, best.clamp_min(0))
-    merged &= has_dst
+    merged = (t2r[:, src] == torch.gather(t2r, 1, best.clamp_min(0))) & (best >= 0)
     for b in range(B):
         for g in range(layout.num_groups):
             a, e = so[g], so[g + 1]
@@ -341,8 +331,7 @@ def _masked_reference(metric: torch.Tensor, layout):
 def test_non_finite_rows_never_match(dtype, value, path, device):
     """A destination whose metric row holds a NaN/Inf is never chosen; such a source gets (-inf, -1); a source
     whose group has no finite destination left gets (-inf, -1) too; finite[b, n] flags exactly those rows."""
-    case = CASES[0]
-    layout = _layout(case)
+    layout = _layout(CASES[0])
     metric = _clear_winner_metric(layout, 2, 64, seed=21)
     do, so = layout.dst_offsets_host, layout.src_offsets_host
     x = metric.clone()
@@ -360,7 +349,7 @@ def test_non_finite_rows_never_match(dtype, value, path, device):
     assert (b[0, so[1] + 2] == -1) and (b[1, so[0] : so[1]] == -1).all()
     assert not torch.isin(b[0], layout.dst_index[do[1] : do[1] + 3]).any()
     # Rows that are finite keep the plan the reference gives them (clear winners elsewhere)
-    clean_s, clean_b = ref_matches(metric, layout)
+    _, clean_b = ref_matches(metric, layout)
     same = torch.ones_like(ok)
     same[0, so[1] : so[2]] = False
     same[1, so[0] : so[1]] = False
