@@ -628,11 +628,6 @@ def _pi3_attention(pi3_modules, C=128, H=2, *, dtype=torch.float32, seed=0):
     return m.eval().to(DEV, dtype)
 
 
-def _pi3_positions(B, N, seed=0):
-    gen = torch.Generator().manual_seed(seed)
-    return torch.randint(0, 24, (B, N, 2), generator=gen).to(DEV)
-
-
 def test_mirrored_pi3_sources_match_when_installed(pi3_modules):
     attention, pos_embed = pi3_modules
     assert pro.MIRRORED_FORWARDS[pro.source_digest(attention.FlashAttentionRope.forward)][0] == "pi3"
@@ -652,7 +647,7 @@ def test_reference_is_pi3s_own_prologue(pi3_modules, dtype):
     m = _pi3_attention(pi3_modules, dtype=dtype, seed=3)
     B, N = 2, 29
     x = torch.randn(B, N, 128, device=DEV, dtype=dtype)
-    xpos = _pi3_positions(B, N)
+    xpos = torch.randint(0, 24, (B, N, 2), generator=torch.Generator().manual_seed(0)).to(DEV)
     with torch.no_grad():
         seen = _sdpa_inputs(attention, lambda: m(x, xpos=xpos))
         qkv = m.qkv(x).reshape(B, N, 3, 2, 64)
@@ -673,7 +668,7 @@ def test_fused_pi3_forward_equals_the_modules_forward(pi3_modules, dtype):
     m = _pi3_attention(pi3_modules, dtype=dtype, seed=5)
     B, N = 2, 37
     x = torch.randn(B, N, 128, device=DEV, dtype=dtype)
-    xpos = _pi3_positions(B, N, seed=1)
+    xpos = torch.randint(0, 24, (B, N, 2), generator=torch.Generator().manual_seed(1)).to(DEV)
     with torch.no_grad():
         want = m(x, xpos=xpos)
         with _fused(m) as fp:

@@ -124,15 +124,6 @@ class _DA3Backbone(nn.Module):
         return self.pretrained.blocks[1].attn(x, pos=pos)
 
 
-class _DA3Tree(nn.Module):
-    def __init__(self, attn: nn.Module, num_special: int) -> None:
-        super().__init__()
-        self.backbone = _DA3Backbone(attn, num_special)
-
-    def forward(self, images, x, pos):
-        return self.backbone(images, x, pos)
-
-
 class _Aggregator(nn.Module):
     """VGGT's shape: ``aggregator.frame_blocks`` / ``aggregator.global_blocks[i].attn``, ``patch_start_idx``."""
 
@@ -148,17 +139,16 @@ class _Aggregator(nn.Module):
         return self.global_blocks[0].attn(x, pos=pos)
 
 
-class _VGGTTree(nn.Module):
-    def __init__(self, attn: nn.Module, num_special: int) -> None:
+class _Tree(nn.Module):
+    """The model around the module the adapter finds: DA3's ``backbone``, VGGT's ``aggregator``."""
+
+    def __init__(self, family: str, attn: nn.Module, num_special: int) -> None:
         super().__init__()
-        self.aggregator = _Aggregator(attn, num_special)
+        self.inner = "backbone" if family == "da3" else "aggregator"
+        self.add_module(self.inner, (_DA3Backbone if family == "da3" else _Aggregator)(attn, num_special))
 
     def forward(self, images, x, pos):
-        return self.aggregator(images, x, pos)
-
-
-def _tree(family: str, attn: nn.Module, num_special: int) -> nn.Module:
-    return (_DA3Tree if family == "da3" else _VGGTTree)(attn, num_special)
+        return getattr(self, self.inner)(images, x, pos)
 
 
 def _inputs(B: int, C: int, num_special: int, *, pos_batch: int | None = None, seed: int = 3):
@@ -205,7 +195,7 @@ CASES = [("da3", 1, 1), ("da3", 2, 5), ("vggt", 1, 5), ("vggt", 2, 1)]  # (famil
 def test_reduced_module_equals_full_and_unfused(family, B, special, r_q, r_kv):
     C = 64
     attn = _attention(family, C, seed=10 * r_kv + r_q)
-    tree = _tree(family, attn, special)
+    tree = _Tree(family, attn, special)
     # VGGT with B = 2: one set of positions for the whole batch (batch stride 0 in the kernel)
     images, x, pos = _inputs(B, C, special, pos_batch=1 if family == "vggt" and B == 2 else None)
     kw = dict(r_q=r_q, r_kv=r_kv, group_size=2)  # groups of 2 frames: the last group (frame 4) is short
@@ -232,9 +222,9 @@ def test_reduced_module_on_the_fused_backend(family):
     attn = _attention(family, C, seed=11)
     images, x, pos = _inputs(B, C, special)
     kw = dict(r_q=r_q, r_kv=r_kv, backend="triton")
-    got, st = _run(_tree(family, attn, special), family, images, x, pos, "reduced", **kw)
-    want, _ = _run(_tree(family, attn, special), family, images, x, pos, "full", **kw)
-    ref, _ = _run(_tree(family, attn, special), family, images, x, pos, "unfused", r_q=r_q, r_kv=r_kv)
+    got, st = _run(_Tree(family, attn, special), family, images, x, pos, "reduced", **kw)
+    want, _ = _run(_Tree(family, attn, special), family, images, x, pos, "full", **kw)
+    ref, _ = _run(_Tree(family, attn, special), family, images, x, pos, "unfused", r_q=r_q, r_kv=r_kv)
     assert dict(st.prologue.reduced) == {0: 1} and dict(st.asym_calls) == {0: 1}
     torch.testing.assert_close(got, want, **TOL)
     torch.testing.assert_close(got, ref, **TOL)
@@ -251,9 +241,9 @@ def test_reduced_module_under_cuda_autocast(family, r_q, r_kv):
     attn = _attention(family, C, seed=12)
     images, x, pos = _inputs(B, C, special)
     kw = dict(r_q=r_q, r_kv=r_kv, autocast=True)
-    got, st = _run(_tree(family, attn, special), family, images, x, pos, "reduced", **kw)
-    want, _ = _run(_tree(family, attn, special), family, images, x, pos, "full", **kw)
-    ref, _ = _run(_tree(family, attn, special), family, images, x, pos, "unfused", **kw)
+    got, st = _run(_Tree(family, attn, special), family, images, x, pos, "reduced", **kw)
+    want, _ = _run(_Tree(family, attn, special), family, images, x, pos, "full", **kw)
+    ref, _ = _run(_Tree(family, attn, special), family, images, x, pos, "unfused", **kw)
     assert dict(st.prologue.reduced) == {0: 1} and got.dtype == torch.bfloat16
     assert rel_error(got, want) < 1e-2 and rel_error(got, ref) < 2e-2, (rel_error(got, want), rel_error(got, ref))
 
@@ -280,14 +270,14 @@ def test_reduced_module_projects_only_the_kept_frames_and_merged_rows(family, mo
     P = special + HW[0] * HW[1]
     N, kept = S * P, -(-S // r_kv) * P
     calls = _linear_rows(monkeypatch)
-    out, st = _run(_tree(family, attn, special), family, images, x, pos, "reduced", r_q=r_q, r_kv=r_kv)
+    out, st = _run(_Tree(family, attn, special), family, images, x, pos, "reduced", r_q=r_q, r_kv=r_kv)
     assert dict(st.prologue.reduced) == {0: 1}
     # q for every token, K/V for the kept frames' tokens, proj for the merged rows (r_q = 2: about half)
     (q_rows, q_in, q_out), (kv_rows, _, kv_out), (proj_rows, _, proj_out) = calls
     assert (q_rows, q_in, q_out) == (B * N, C, C) and (kv_rows, kv_out) == (B * kept, 2 * C)
     assert proj_out == C and B * N // 2 <= proj_rows < B * N
     calls.clear()
-    _run(_tree(family, attn, special), family, images, x, pos, "full", r_q=r_q, r_kv=r_kv)
+    _run(_Tree(family, attn, special), family, images, x, pos, "full", r_q=r_q, r_kv=r_kv)
     assert calls == [(B * N, C, 3 * C), (B * N, C, C)]
 
 
@@ -309,9 +299,9 @@ def test_pruned_frames_inputs_reach_only_their_own_queries(family, r_q):
     poisoned[:, 3] = -float("inf")
     poisoned = poisoned.flatten(1, 2)
     kw = dict(r_q=r_q, r_kv=r_kv)
-    clean, _ = _run(_tree(family, attn, special), family, images, x, pos, "reduced", **kw)
-    got, st = _run(_tree(family, attn, special), family, images, poisoned, pos, "reduced", **kw)
-    want, _ = _run(_tree(family, attn, special), family, images, poisoned, pos, "full", **kw)
+    clean, _ = _run(_Tree(family, attn, special), family, images, x, pos, "reduced", **kw)
+    got, st = _run(_Tree(family, attn, special), family, images, poisoned, pos, "reduced", **kw)
+    want, _ = _run(_Tree(family, attn, special), family, images, poisoned, pos, "full", **kw)
     assert dict(st.prologue.reduced) == {0: 1}
     torch.testing.assert_close(got, want, equal_nan=True, **TOL)
     kept_rows = torch.zeros(S, P, dtype=torch.bool)
@@ -334,23 +324,23 @@ def test_calls_that_keep_the_full_forward():
     # a skipped layer: the dispatch's plain SDPA, counted as skipped; nothing reduced
     attn = _attention(family, C, seed=4)
     skip = sk.Preset(1, high=(), skip=(0,))
-    out, st = _run(_tree(family, attn, special), family, images, x, pos, "reduced", r_q=2, r_kv=2, preset=skip)
+    out, st = _run(_Tree(family, attn, special), family, images, x, pos, "reduced", r_q=2, r_kv=2, preset=skip)
     assert dict(st.skipped_calls) == {0: 1} and not st.asym_calls and not st.prologue.reduced
     assert dict(st.prologue.fused) == {0: 1}
 
     # the multiplier of a low-sensitivity layer (3 * r_kv) is the factor the reduced forward uses
     low = sk.Preset(1, high=())
-    got, st = _run(_tree(family, attn, special), family, images, x, pos, "reduced", r_q=1, r_kv=1, preset=low)
-    want, _ = _run(_tree(family, attn, special), family, images, x, pos, "unfused", r_q=1, r_kv=3)
+    got, st = _run(_Tree(family, attn, special), family, images, x, pos, "reduced", r_q=1, r_kv=1, preset=low)
+    want, _ = _run(_Tree(family, attn, special), family, images, x, pos, "unfused", r_q=1, r_kv=3)
     assert dict(st.prologue.reduced) == {0: 1}
     torch.testing.assert_close(got, want, **TOL)
 
     # no batch elements: the full fused forward (SDPA's behaviour on empty inputs, as the dispatch gives it)
-    empty, st = _run(_tree(family, attn, special), family, images[:0], x[:0], pos[:0], "reduced", r_q=2, r_kv=2)
+    empty, st = _run(_Tree(family, attn, special), family, images[:0], x[:0], pos[:0], "reduced", r_q=2, r_kv=2)
     assert empty.shape == (0, *x.shape[1:]) and dict(st.prologue.fused) == {0: 1} and not st.prologue.reduced
 
     # DA3 without positions: no RoPE, fused and reduced
-    tree, options = _tree(family, attn, special), dict(preset=sk.Preset(1, high=(0,)), adapter=family, r_q=2, r_kv=2)
+    tree, options = _Tree(family, attn, special), dict(preset=sk.Preset(1, high=(0,)), adapter=family, r_q=2, r_kv=2)
     with torch.no_grad():
         with sk.accelerate(tree, **options, fused_prologue=False):
             want = tree.backbone(images, x, None)
@@ -371,8 +361,8 @@ def test_calls_that_keep_the_full_forward():
     lin.load_state_dict(subclassed.qkv.state_dict())
     subclassed.qkv = lin
     for m in (hooked, subclassed):
-        want, _ = _run(_tree(family, m, special), family, images, x, pos, "unfused", r_q=2, r_kv=2)
-        got, st = _run(_tree(family, m, special), family, images, x, pos, "reduced", r_q=2, r_kv=2)
+        want, _ = _run(_Tree(family, m, special), family, images, x, pos, "unfused", r_q=2, r_kv=2)
+        got, st = _run(_Tree(family, m, special), family, images, x, pos, "reduced", r_q=2, r_kv=2)
         assert dict(st.prologue.fused) == {0: 1} and not st.prologue.reduced
         torch.testing.assert_close(got, want, **TOL)
 
@@ -384,7 +374,7 @@ def test_calls_that_keep_the_full_forward():
     outs = []
     for mode in ("unfused", "reduced"):
         torch.manual_seed(0)
-        outs.append(_run(_tree(family, drop, special), family, images, x, pos, mode, r_q=2, r_kv=2)[0])
+        outs.append(_run(_Tree(family, drop, special), family, images, x, pos, mode, r_q=2, r_kv=2)[0])
     torch.testing.assert_close(outs[1], outs[0], **TOL)
     assert (outs[0] == 0).float().mean() > 0.3
 
@@ -394,7 +384,7 @@ def test_a_handle_with_its_own_compute_keeps_the_full_forward():
     """An extension that overrides ``AccelerationHandle.compute`` (frame-parallel mode does) sees every call."""
     family, C, special = "da3", 64, 1
     images, x, pos = _inputs(1, C, special)
-    tree = _tree(family, _attention(family, C, seed=8), special)
+    tree = _Tree(family, _attention(family, C, seed=8), special)
     seen = []
 
     class Recording(AccelerationHandle):

@@ -226,10 +226,9 @@ def test_matches_gathered_sdpa_exactly_enough_in_fp32(device):
 # ----------------------------------------------------------------------------- errors
 def test_bad_out_is_refused(device):
     q, k, v = _qkv(1, 1, 2, 10, 32, torch.float32, device)
-    with pytest.raises(ValueError, match=r"out must be"):
-        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, out=torch.empty(1, 1, 3, 32))
-    with pytest.raises(ValueError, match=r"out must be"):
-        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, out=torch.empty_like(q).half())
+    for out in (torch.empty(1, 1, 3, 32), torch.empty_like(q).half()):  # the wrong shape, the wrong dtype
+        with pytest.raises(ValueError, match=r"out must be"):
+            tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, out=out)
 
 
 def test_empty_query_set(device):

@@ -82,12 +82,6 @@ def _skip_bf16_on_cpu(dtype, device) -> None:
 DTYPES = [torch.float32, torch.float16, torch.bfloat16]
 
 
-def _normalized64(metric: torch.Tensor) -> torch.Tensor:
-    m = ref.metric_from_q(metric) if metric.dim() == 4 else metric
-    m = m.double()
-    return m / m.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-
-
 def _clear_winner_metric(layout, batch: int, channels: int, seed: int) -> torch.Tensor:
     """(B, N, C) float32: each source = its destination + eps * noise; merged sources (by construction)
     have eps in [0.05, 0.3], the others eps in [0.7, 1.0], so both the argmax and the top-m cut are clear."""
@@ -116,7 +110,9 @@ def _clear_winner_metric(layout, batch: int, channels: int, seed: int) -> torch.
 
 def _check_optimal(metric, layout, scores, best, tol):
     """Each choice is optimal within tol under float64 similarities; the top-m cut holds within tol."""
-    B, nm, src = scores.shape[0], _normalized64(metric), layout.src_index
+    B, src = scores.shape[0], layout.src_index
+    nm = (ref.metric_from_q(metric) if metric.dim() == 4 else metric).double()
+    nm = nm / nm.norm(dim=-1, keepdim=True).clamp_min(1e-6)
     so, do = layout.src_offsets_host, layout.dst_offsets_host
     sim_all = torch.full((B, layout.num_sources), float("-inf"), dtype=torch.float64)
     best_ref = sim_all.clone()
