@@ -762,7 +762,7 @@ def test_vggt_omega_needs_its_own_compute_attention():
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
-def test_real_vggt_omega_fused_prologue_equals_the_models_own(monkeypatch):
+def test_real_vggt_omega_fused_prologue_equals_the_models_own():
     """The whole VGGT-Omega (its real aggregator at width 64, its own initialisation) accelerated with the
     fused prologue in its 19 global layers, the reduced ones projecting K/V for the kept frames only (through
     its masked-bias qkv Linear): the model's own outputs, to fp32 rounding."""
