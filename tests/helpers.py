@@ -205,3 +205,10 @@ class Block(torch.nn.Module):
 
     def forward(self, x):
         return x + self.attn(self.norm(x))
+
+
+def assert_outputs_close(got: dict, want: dict, keys, tol: dict = MODEL_FP32_TOL) -> None:
+    """``torch.testing.assert_close`` of the model outputs ``got[key]`` and ``want[key]`` for each of ``keys``, the
+    key named in the message."""
+    for key in keys:
+        torch.testing.assert_close(got[key], want[key], **tol, msg=lambda m, k=key: f"{k}: {m}")

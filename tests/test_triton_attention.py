@@ -226,10 +226,9 @@ def test_matches_gathered_sdpa_exactly_enough_in_fp32(device):
 # ----------------------------------------------------------------------------- errors
 def test_bad_out_is_refused(device):
     q, k, v = _qkv(1, 1, 2, 10, 32, torch.float32, device)
-    with pytest.raises(ValueError, match=r"out must be"):
-        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, out=torch.empty(1, 1, 3, 32))
-    with pytest.raises(ValueError, match=r"out must be"):
-        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, out=torch.empty_like(q).half())
+    for out in (torch.empty(1, 1, 3, 32), torch.empty_like(q).half()):  # the wrong shape, the wrong dtype
+        with pytest.raises(ValueError, match=r"out must be"):
+            tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, out=out)
 
 
 def test_empty_query_set(device):
@@ -312,9 +311,8 @@ def test_interpreter_runs_the_gpu_table_with_smaller_tiles():
             gpu = tfa.tile_config(D, dtype, 90)
             small = tfa._interpreter_tiles(gpu)
             assert small["BLOCK_M"] <= gpu["BLOCK_M"] and small["BLOCK_N"] <= gpu["BLOCK_N"]
-            assert {k: v for k, v in small.items() if not k.startswith("BLOCK_") and k != "num_stages"} == {
-                k: v for k, v in gpu.items() if not k.startswith("BLOCK_") and k != "num_stages"
-            }
+            rest = lambda c: {k: v for k, v in c.items() if not k.startswith("BLOCK_") and k != "num_stages"}
+            assert rest(small) == rest(gpu)
 
 
 _COLD_START_SCRIPT = r"""
