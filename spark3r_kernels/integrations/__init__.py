@@ -104,10 +104,10 @@ def accelerate(
         ``group_size``, ``backend``, ``protect_first_frame`` (default: the adapter's), ``reuse_plan``
         (one merge plan for that many adjacent layers; a speed option, 1 = off), ``fused_prologue`` (the q/k
         LayerNorm and RoPE of the attention modules as one kernel: ``True`` global attention, ``"all"`` also
-        frame attention, ``False`` off; default: the adapter's, ``"all"`` for DA3 and VGGT (CUDA tensors), off
-        otherwise; on reduced global layers it also projects K/V for the kept frames only and applies ``proj``
-        to the merged rows, the same output up to GEMM rounding; ``handle.prologue`` and
-        ``handle.stats.prologue`` say what ran).
+        frame attention, ``False`` off; default: the adapter's, ``"all"`` for DA3, VGGT and pi3, ``True`` for
+        VGGT-Omega (CUDA tensors); on reduced global layers it also projects K/V for the kept frames only
+        and applies ``proj`` to the merged rows, the same output up to GEMM rounding; ``handle.prologue``
+        and ``handle.stats.prologue`` say what ran).
 
     Returns
     -------

@@ -227,7 +227,7 @@ class AccelerationSettings:
     fused_prologue : bool, "all" or None
         Run the attention modules' q/k LayerNorm and RoPE as one fused kernel (:mod:`.prologue`): ``True`` on
         the global-attention modules, ``"all"`` also on frame attention, ``False`` off; ``None`` takes the
-        adapter's default (``"all"`` for DA3 and VGGT, off for other models; CUDA tensors only).
+        adapter's default (``"all"`` for DA3, VGGT and pi3, ``True`` for VGGT-Omega; CUDA tensors only).
     """
 
     preset: Preset
