@@ -309,3 +309,43 @@ def test_reserve_on_cuda_pins_what_offload_takes(background):
     assert pool.blocks == 3 * -(-layer_bytes // (1 << 20)) and pool.hidden_s == 0
     assert background or pool.blocking_s == 0  # a background reservation may still have been pinning at 24
     assert all(b.is_pinned() for b in pool._free) and len(pool._free) == pool.blocks
+
+
+def _saved_bytes_and_grads(model, images, **low_memory):
+    """Bytes autograd saves for the backward of one training forward, and the parameters' gradients."""
+    saved = []
+
+    def pack(t):
+        saved.append(t.numel() * t.element_size())
+        return t
+
+    model.zero_grad(set_to_none=True)
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        handle = da3.low_memory(model, **low_memory) if low_memory else None
+        out = model(images)
+    loss = out["depth"].mean() + out["depth_conf"].mean()
+    loss.backward()
+    if handle is not None:
+        handle.remove()
+    return sum(saved), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+def test_training_through_the_chunked_head_recomputes_it(model, monkeypatch):
+    # With grad, each head chunk is recomputed in the backward: the same gradients, and the head's
+    # activations are no longer saved for every frame at once.
+    images = _video(24)
+    model.train()
+    try:
+        own_bytes, want = _saved_bytes_and_grads(model, images)
+        low_bytes, got = _saved_bytes_and_grads(model, images, frames_per_chunk=8)
+    finally:
+        model.eval()
+    assert sorted(got) == sorted(want) and any(n.startswith("head.") for n in got)
+    for name in want:
+        torch.testing.assert_close(got[name], want[name], atol=1e-6, rtol=1e-4, msg=lambda m, n=name: f"{n}: {m}")
+    assert low_bytes < 0.6 * own_bytes, (low_bytes, own_bytes)
+    # offload keeps bytes in host memory, which no gradient can flow through: refused with grad
+    monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
+    with pytest.raises(ValueError, match=r"low_memory\(offload=True\) keeps the head's layers as bytes"):
+        with da3.low_memory(model, **OFFLOAD):
+            model(images[:, :2])

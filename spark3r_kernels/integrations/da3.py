@@ -14,6 +14,7 @@ import sys
 import time
 
 import torch
+import torch.utils.checkpoint
 from torch import nn
 
 from .base import ModelLayout, by_name_sdpa_sites, int_attr, iter_candidates
@@ -665,6 +666,12 @@ class LowMemoryHandle:
         if not offload:
             # The camera tokens stay a view of the kept tokens, exactly as DA3 returns them.
             return _KeptLayer(vit, out_x, device), out_x[:, :, 0]
+        if out_x.requires_grad:
+            raise ValueError(
+                "low_memory(offload=True) keeps the head's layers as bytes in host memory, through which no "
+                "gradient flows: train with low_memory(model) (offload=False), or run the forward under "
+                "torch.no_grad()"
+            )
         layer = _KeptLayer.offload(vit, out_x, device, self.host_pool, copy_stream)
         # Only the last kept layer's camera tokens feed the camera decoder, and that layer is never offloaded.
         return layer, out_x[:, :, 0].clone()
@@ -689,12 +696,25 @@ class LowMemoryHandle:
         if getattr(net, "cam_dec", None) is not None and not (self._ray_pose and self._ray_pose[-1]):
             drop = {"ray", "ray_conf"}  # the camera-decoder path deletes them right after the head
         rows = B * S
+
+        def head_rows(r0: int, r1: int):
+            return original([(layer.rows(r0, r1), cam) for layer, cam in feats], H, W)
+
+        # In training the head's activations of every chunk would stay for the backward, as many as without
+        # chunks: each chunk is recomputed in the backward instead (its normalised rows included), so the head
+        # holds one chunk's activations at a time. The forward's arithmetic is the same either way.
+        recompute = torch.is_grad_enabled() and (
+            any(p.requires_grad for p in net.head.parameters())
+            or any(layer.tokens is not None and layer.tokens.requires_grad for layer, _ in feats)
+        )
         merged: dict[str, torch.Tensor] = {}
         kind = dict
         for r0 in range(0, rows, step):
             r1 = min(r0 + step, rows)
-            chunk = [(layer.rows(r0, r1), cam) for layer, cam in feats]
-            out = original(chunk, H, W)
+            if recompute:
+                out = torch.utils.checkpoint.checkpoint(head_rows, r0, r1, use_reentrant=False)
+            else:
+                out = head_rows(r0, r1)
             kind = type(out)
             for key, value in out.items():
                 if key in drop:
@@ -702,7 +722,7 @@ class LowMemoryHandle:
                 if key not in merged:
                     merged[key] = torch.empty((rows, *value.shape[2:]), dtype=value.dtype, device=value.device)
                 merged[key][r0:r1] = value[0]
-            del chunk, out
+            del out
             self.chunks_run += 1
         return kind({key: value.view(B, S, *value.shape[1:]) for key, value in merged.items()})
 
