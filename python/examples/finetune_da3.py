@@ -3,9 +3,9 @@
     python python/examples/finetune_da3.py                     # offline, CPU: DA3-Small, random weights
     python python/examples/finetune_da3.py --device cuda --dtype bf16                  # fused kernels both ways
     python python/examples/finetune_da3.py --device cuda --dtype bf16 --config da3-giant --frames 200 --size 518 \
-        --checkpoint --train-from-block 30 --steps 3               # DA3-Giant: top 10 blocks + heads trainable
+        --checkpoint --train-from-block 30 --low-memory --steps 3  # DA3-Giant: top 10 blocks + heads trainable
     python python/examples/finetune_da3.py --device cuda --dtype bf16 --config da3-giant --frames 200 --size 518 \
-        --checkpoint --train-from-block 30 --steps 3 --off         # the same without the reduction (baseline)
+        --checkpoint --train-from-block 30 --low-memory --steps 3 --off   # the same without the reduction
 
 The model code is not edited: ``sk.accelerate`` hooks its global-attention layers, and every forward in
 ``model.train()`` runs their attention through ``asym_sdpa`` (queries merged inside groups of frames, keys and
@@ -21,7 +21,10 @@ that ran the reference (every call on a CPU).
 the backward, which the switch follows (the recomputation reuses the layer's context and merge plan of the
 forward). ``--train-from-block K`` freezes the patch embedding and the first K blocks: autograd then keeps
 nothing for them. Together they bound the activation memory of a long sequence (a 200-frame DA3-Giant step
-stores the residual stream of every trainable block: 1.7 GB each in fp32).
+stores the residual stream of every trainable block: 1.7 GB each in fp32). ``--low-memory`` runs the step under
+``sk.integrations.da3.low_memory(model)``: the layers the head reads are kept once, and the head runs over
+chunks of 32 frames, each recomputed in the backward, so its activations are one chunk's, not every frame's
+(the same gradients).
 
 The loss is the L1 distance of the predicted depth to a synthetic target (a smooth ramp): with random weights
 it only shows that training runs and the loss goes down, not that the model learns anything useful.
@@ -83,6 +86,9 @@ def main() -> None:
     parser.add_argument("--backend", default="auto", choices=["auto", "torch", "triton", "cuda"])
     parser.add_argument("--checkpoint", action="store_true", help="activation checkpointing of every ViT block")
     parser.add_argument("--train-from-block", type=int, default=0, help="freeze the first K backbone blocks")
+    parser.add_argument(
+        "--low-memory", action="store_true", help="da3.low_memory: the layers the head reads kept once, head by chunks"
+    )
     args = parser.parse_args()
 
     hw = (args.size[0], args.size[-1])
@@ -116,7 +122,9 @@ def main() -> None:
     amp_dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[args.dtype]
     scaler = torch.amp.GradScaler(device.type, enabled=amp_dtype is torch.float16)
 
-    handle = None
+    handle = low = None
+    if args.low_memory:
+        low = sk.integrations.da3.low_memory(model)
     if not args.off:
         handle = sk.accelerate(model, preset=preset, adapter="da3", r_q=args.r_q, r_kv=args.r_kv, backend=args.backend)
         print(handle)
@@ -148,13 +156,16 @@ def main() -> None:
                 f"recomputed {stats.recomputed}, fallbacks {dict(stats.fallbacks) or 'none'}"
             )
             handle.remove()
+        if low is not None:
+            low.remove()
     print(f"loss {losses[0]:.4f} -> {losses[-1]:.4f}: {'decreasing' if losses[-1] < losses[0] else 'NOT decreasing'}")
     if device.type == "cuda":
         print(f"peak GPU memory {torch.cuda.max_memory_allocated(device) / 2**30:.2f} GiB")
     else:
         print(
             "On a GPU: python python/examples/finetune_da3.py --device cuda --dtype bf16 --config da3-giant "
-            "--frames 200 --size 518 --checkpoint --train-from-block 30 (add --off for the baseline without reduction)"
+            "--frames 200 --size 518 --checkpoint --train-from-block 30 --low-memory (add --off for the baseline "
+            "without reduction)"
         )
 
 
