@@ -346,6 +346,6 @@ def test_training_through_the_chunked_head_recomputes_it(model, monkeypatch):
     assert low_bytes < 0.6 * own_bytes, (low_bytes, own_bytes)
     # offload keeps bytes in host memory, which no gradient can flow through: refused with grad
     monkeypatch.setattr(da3.LowMemoryHandle, "offload_devices", ("cuda", "cpu"))
-    with pytest.raises(ValueError, match=r"low_memory\(offload=True\) keeps the head's layers as bytes"):
-        with da3.low_memory(model, **OFFLOAD):
-            model(images[:, :2])
+    refused = r"low_memory\(offload=True\) keeps the head's layers as bytes"
+    with pytest.raises(ValueError, match=refused), da3.low_memory(model, **OFFLOAD):
+        model(images[:, :2])
