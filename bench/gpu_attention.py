@@ -267,6 +267,7 @@ def main() -> None:
     ap.add_argument("--cpu-dry-run", action="store_true")
     ap.add_argument("--skip-parity", action="store_true")
     ap.add_argument("--budget-s", type=float, default=150.0)
+    ap.add_argument("--candidates", action="store_true", help="also time the D=64 tile/schedule candidates")
     args = ap.parse_args()
     CPU, BUDGET_S = args.cpu_dry_run, args.budget_s
     os.makedirs(args.out, exist_ok=True)
@@ -284,9 +285,18 @@ def main() -> None:
         parity_vggt()
         parity_small()
         print(f"[parity] done at {time.time() - T_START:.0f}s")
+    # Candidates beside the default: "rotate" issues the next tile's scores before this tile's softmax (two score
+    # tiles live: ~236 registers at 64 scores per thread, so one 8-warp or two 4-warp programs per SM).
+    d64 = [
+        ("rotate 64x128 w4 s2", {"config": {**tfa._cfg(64, 128, 4, 2), "rotate": True}}),
+        ("rotate 128x128 w8 s2", {"config": {**tfa._cfg(128, 128, 8, 2), "rotate": True}}),
+        ("rotate 64x64 w4 s2", {"config": {**tfa._cfg(64, 64, 4, 2), "rotate": True}}),
+        ("rotate 128x64 w8 s2", {"config": {**tfa._cfg(128, 64, 8, 2), "rotate": True}}),
+        ("plain 64x128 w4 s2", {"config": tfa._cfg(64, 128, 4, 2)}),
+    ]
     for S, r_q, r_kv in ((200, 2, 5), (1000, 4, 25), (1000, 4, 75)):
         if not out_of_time(f"S={S} r_kv={r_kv}"):
-            time_shape(S, r_q, r_kv)
+            time_shape(S, r_q, r_kv, candidates=d64 if args.candidates and not CPU else ())
     d128 = [
         ("tile candidate 128x128 w8 s2", {"config": tfa._cfg(128, 128, 8, 2)}),
         ("tile candidate 128x64 w8 s3", {"config": tfa._cfg(128, 64, 8, 3)}),

@@ -125,6 +125,20 @@ def test_tile_sizes(device, tiles, use_tma):
 
 
 @pytest.mark.parametrize("use_tma", [True, False], ids=["tma", "pointers"])
+@pytest.mark.parametrize(
+    ("S", "P", "r_kv", "block_n"),
+    [(5, 45, 2, 16), (7, 45, 9, 32), (1, 20, 1, 32), (4, 64, 3, 32)],
+    ids=["tails", "frame0-only", "one-partial-tile", "no-tail"],
+)
+def test_rotated_schedule(device, use_tma, S, P, r_kv, block_n):
+    # The next tile's scores are computed before this tile's softmax; the last tile's are recomputed (clamped
+    # index). Frame tails, a single tile in all and packed K/V views must give what the plain loop gives.
+    q, k, v = _qkv(2, 1, S, P, 32, torch.float16, device, packed=True, seed=S + P)
+    _check(q[:, :, 1 : 1 + 3 * P // 2], k, v, num_frames=S, r_kv=r_kv, use_tma=use_tma,
+           config={**_tiles(16, block_n), "rotate": True})  # fmt: skip
+
+
+@pytest.mark.parametrize("use_tma", [True, False], ids=["tma", "pointers"])
 def test_both_load_paths_packed(device, use_tma):
     # Tensor descriptors (TMA) are the default on Hopper, pointer loads the fallback; the interpreter runs both.
     q, k, v = _qkv(2, 1, 5, 45, 32, torch.float16, device, packed=True, seed=13)
@@ -410,7 +424,7 @@ for case in json.loads(sys.argv[1]):
     sig.update(H="i32", LQ="i32", S="i32", NUM_KEPT="i32", R_KV="i32", QK_SCALE="fp32")
     const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=case["USE_TMA"],
                  DOT_PRECISION=A.dot_precision(A.torch.float32 if dt == "fp32" else A.torch.float16),
-                 RETURN_LSE=case["lse"])
+                 RETURN_LSE=case["lse"], ROTATE=case.get("rotate", False))
     if not case["lse"]:
         const["Lse"] = None
     sig.update({k: "constexpr" for k in const})

@@ -63,10 +63,34 @@ def _load_kv_tile(desc, base, stride_n, frame, j0, offs_n, offs_d, P: tl.constex
         x = desc.load([frame, j0, 0])
         x = x.reshape(x.shape[1], x.shape[2])
     else:
-        row = frame.to(tl.int64) * P + j0
+        row = tl.cast(frame, tl.int64) * P + j0
         ptrs = base + row * stride_n + (offs_n[:, None] * stride_n + offs_d[None, :])
         x = tl.load(ptrs, mask=(j0 + offs_n < P)[:, None], other=0.0)
     return x
+
+
+@triton.jit
+def _tile_position(t, TILES: tl.constexpr, R_KV, BLOCK_N: tl.constexpr):
+    """``(frame, j0)`` of flat tile ``t``: kept frame ``t // TILES`` (physical frame ``f * R_KV``), rows ``j0 ..``."""
+    f = t // TILES
+    return f * R_KV, (t - f * TILES) * BLOCK_N
+
+
+@triton.jit
+def _online_softmax_step(
+    qk, v, m_i, l_i, acc, j0, offs_n, qk_scale, P: tl.constexpr, BLOCK_N: tl.constexpr, DOT_PRECISION: tl.constexpr
+):
+    """One key tile of the online softmax: ``(m_i, l_i, acc)`` updated with scores ``qk`` and values ``v``."""
+    if j0 + BLOCK_N > P:  # uniform: only a frame's last tile, when P is not a multiple of BLOCK_N
+        qk = tl.where((j0 + offs_n < P)[None, :], qk, float("-inf"))
+    # Every tile has an in-frame column (j0 < P), so m_ij is finite and exp2(m_i - m_ij) never sees inf - inf.
+    m_ij = tl.maximum(m_i, tl.max(qk, 1) * qk_scale)
+    p = tl.math.exp2(qk * qk_scale - m_ij[:, None])
+    alpha = tl.math.exp2(m_i - m_ij)
+    l_i = l_i * alpha + tl.sum(p, 1)
+    acc = acc * alpha[:, None]
+    acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
+    return m_ij, l_i, acc
 
 
 # Nothing that changes with the frame count is specialized on: not the run-time scalars (their divisibility by
@@ -103,6 +127,7 @@ def _frame_stride_fwd(
     USE_TMA: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
     RETURN_LSE: tl.constexpr,
+    ROTATE: tl.constexpr,
 ):
     pid_m = tl.program_id(0)
     bh, b, h = _batch_head(H)
@@ -143,23 +168,29 @@ def _frame_stride_fwd(
     acc = tl.zeros([BLOCK_M, HEAD_DIM], dtype=tl.float32)
 
     TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
-    for t in tl.range(0, NUM_KEPT * TILES):
-        f = t // TILES
-        j0 = (t - f * TILES) * BLOCK_N
-        frame = f * R_KV
-        k = _load_kv_tile(k_desc, k_base, stride_kn, frame, j0, offs_n, offs_d, P, USE_TMA)
-        v = _load_kv_tile(v_desc, v_base, stride_vn, frame, j0, offs_n, offs_d, P, USE_TMA)
+    num_tiles = NUM_KEPT * TILES
+    if ROTATE:
+        # The scores of tile t + 1 are issued (an async wgmma) before tile t's softmax, so that the tensor cores
+        # work while the exp2 unit does (FlashAttention-3's intra-warpgroup overlap). Two score tiles are live:
+        # twice the score registers. The last iteration recomputes the last tile's scores (index clamped) rather
+        # than branch, one tile of waste per program.
+        k = _load_kv_tile(k_desc, k_base, stride_kn, 0, 0, offs_n, offs_d, P, USE_TMA)
         qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-        if j0 + BLOCK_N > P:  # uniform: only a frame's last tile, when P is not a multiple of BLOCK_N
-            qk = tl.where((j0 + offs_n < P)[None, :], qk, float("-inf"))
-        # Every tile has an in-frame column (j0 < P), so m_ij is finite and exp2(m_i - m_ij) never sees inf - inf.
-        m_ij = tl.maximum(m_i, tl.max(qk, 1) * qk_scale)
-        p = tl.math.exp2(qk * qk_scale - m_ij[:, None])
-        alpha = tl.math.exp2(m_i - m_ij)
-        l_i = l_i * alpha + tl.sum(p, 1)
-        acc = acc * alpha[:, None]
-        acc = tl.dot(p.to(v.dtype), v, acc, input_precision=DOT_PRECISION)
-        m_i = m_ij
+        for t in tl.range(0, num_tiles):
+            frame, j0 = _tile_position(t, TILES, R_KV, BLOCK_N)
+            next_frame, next_j0 = _tile_position(tl.minimum(t + 1, num_tiles - 1), TILES, R_KV, BLOCK_N)
+            k = _load_kv_tile(k_desc, k_base, stride_kn, next_frame, next_j0, offs_n, offs_d, P, USE_TMA)
+            v = _load_kv_tile(v_desc, v_base, stride_vn, frame, j0, offs_n, offs_d, P, USE_TMA)
+            qk_next = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
+            m_i, l_i, acc = _online_softmax_step(qk, v, m_i, l_i, acc, j0, offs_n, qk_scale, P, BLOCK_N, DOT_PRECISION)
+            qk = qk_next
+    else:
+        for t in tl.range(0, num_tiles):
+            frame, j0 = _tile_position(t, TILES, R_KV, BLOCK_N)
+            k = _load_kv_tile(k_desc, k_base, stride_kn, frame, j0, offs_n, offs_d, P, USE_TMA)
+            v = _load_kv_tile(v_desc, v_base, stride_vn, frame, j0, offs_n, offs_d, P, USE_TMA)
+            qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
+            m_i, l_i, acc = _online_softmax_step(qk, v, m_i, l_i, acc, j0, offs_n, qk_scale, P, BLOCK_N, DOT_PRECISION)
 
     # One reciprocal per row instead of a full-precision division per element.
     out = (acc * (1.0 / l_i)[:, None]).to(Out.dtype.element_ty)
@@ -342,6 +373,7 @@ def _launch_args(
         "USE_TMA": bool(use_tma),
         "DOT_PRECISION": dot_precision(q.dtype),
         "RETURN_LSE": lse is not None,
+        "ROTATE": bool(config.get("rotate", False)),
         "num_warps": config["num_warps"],
         "num_stages": config["num_stages"],
     }
@@ -389,7 +421,8 @@ def frame_stride_attention(
     out : (B, H, Lq, D) tensor, optional
         Written in place (q's dtype, ``stride(-1) == 1``) and returned.
     config, use_tma : optional
-        Tests and benchmarks only: a tile config (:func:`tile_config`'s keys) and the K/V load path (tensor
+        Tests and benchmarks only: a tile config (:func:`tile_config`'s keys, plus ``"rotate": True`` for the
+        schedule that issues the next tile's scores before this tile's softmax) and the K/V load path (tensor
         descriptors or pointers) instead of the defaults for the inputs.
 
     Returns
