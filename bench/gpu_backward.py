@@ -274,7 +274,10 @@ def sweep(reps: int) -> list[tuple]:
     dout = torch.randn_like(out)
     defaults = ab.backward_tiles(D, torch.bfloat16, interpreter=False)
     rows = []
-    for kind, candidates in ab.backward_candidates(D).items():
+    by_kind = ab.backward_candidates(D)
+    # dO V^T issued before the exponentials (its wgmma under them), at the two leading dK/dV tiles
+    by_kind["dkdv"] += [dict(c, DP_FIRST=True) for c in by_kind["dkdv"][:2]]
+    for kind, candidates in by_kind.items():
         for cfg in candidates:
             kw = {"compute_dq": kind == "dq", "compute_dkdv": kind == "dkdv", "_config": dict(defaults, **{kind: cfg})}
             t = _time(

@@ -52,8 +52,9 @@ def _lse(q, k, *, num_frames, r_kv, scale):
     return torch.logsumexp(scale * q.float() @ kk.transpose(-1, -2), dim=-1)
 
 
-def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, what=""):
-    """Kernel gradients (poisoned outputs, NaN in pruned frames) vs the reference by the 2x rule."""
+def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, what="", config=None):
+    """Kernel gradients (poisoned outputs, NaN in pruned frames) vs the reference by the 2x rule; ``config``:
+    a tile override of the kernels (see ``backward_tiles``)."""
     D = q.shape[-1]
     scale = D**-0.5 if scale is None else scale
     gen = torch.Generator(device=q.device).manual_seed(seed)
@@ -63,7 +64,9 @@ def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, 
     out_lo, grads_lo = _reference_grads(q, k, v, dout, dtype=q.dtype, **kw)
     kp, vp = poison_pruned(k, num_frames, r_kv), poison_pruned(v, num_frames, r_kv)
     dq, dk, dv = (poison_like(torch.empty(t.shape, dtype=q.dtype, device=q.device)) for t in (q, k, v))
-    got = ab.frame_stride_attention_backward(q, kp, vp, out_lo, dout, _lse(q, k, **kw), **kw, dq=dq, dk=dk, dv=dv)
+    got = ab.frame_stride_attention_backward(
+        q, kp, vp, out_lo, dout, _lse(q, k, **kw), **kw, dq=dq, dk=dk, dv=dv, _config=config
+    )
     assert got[0] is dq and got[1] is dk and got[2] is dv
     pruned = _pruned_rows(k.shape[2], num_frames, r_kv).to(q.device)
     assert (dk[:, :, pruned] == 0).all() and (dv[:, :, pruned] == 0).all(), f"{what}: pruned rows not zero"
@@ -80,6 +83,16 @@ def test_attention_backward_every_r_kv(device, dtype, r_kv):
     B, H, S, D = 2, 2, 5, 32
     q, k, v = _qkv(B, H, S, D, dtype, device, seed=r_kv)
     _check_attention_backward(q[:, :, 4:41], k, v, num_frames=S, r_kv=r_kv, what=f"r_kv={r_kv}")
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_attention_backward_dp_first(device, dtype):
+    # dO V^T issued before the exponentials in the dK/dV program: the same gradients (tails, packed views).
+    B, H, S, D = 2, 1, 5, 32
+    q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=21)
+    tiles = ab.backward_tiles(D, dtype)
+    config = {**tiles, "dkdv": {**tiles["dkdv"], "DP_FIRST": True}}
+    _check_attention_backward(q[:, :, 2:39], k, v, num_frames=S, r_kv=2, what="dp first", config=config)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

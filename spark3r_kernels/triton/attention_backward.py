@@ -136,9 +136,12 @@ def _bwd(
     BLOCK_N: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
     DKDV: tl.constexpr,
+    DP_FIRST: tl.constexpr = False,
 ):
     """``DKDV``: the dK/dV program of one (kept K/V tile, b*H + h); else the dQ program of one (query tile,
-    b*H + h). One kernel with a compile-time switch: each launch compiles only its side."""
+    b*H + h). One kernel with a compile-time switch: each launch compiles only its side. ``DP_FIRST`` (dK/dV
+    side): issue ``dO V^T`` right after the scores, so that it runs under the exponentials (one more fp32 tile
+    live)."""
     TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
     pid = tl.program_id(0)
     bh, b, h = _batch_head(H)
@@ -166,12 +169,16 @@ def _bwd(
             )
             # Transposed scores (BLOCK_N, BLOCK_M): the K/V tile is the dot's M side, the query tile its N side.
             qk_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
+            if DP_FIRST:
+                # Issued before the exponentials need the tensor cores' result: its async wgmma runs under them.
+                dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
             # No select is needed here: a K/V row past the frame's end was loaded as zeros and only ever reaches
             # its own row of dK/dV (every dot keeps rows apart), which is never stored; a query row past Lq has
             # q = dO = 0 and lse = delta = 0, so it adds exactly 0 to every row.
             p_t = tl.math.exp2(qk_t * SCALE_LOG2E - lse2[None, :])
             dv = tl.dot(p_t.to(do.dtype), do, dv, input_precision=DOT_PRECISION)
-            dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
+            if not DP_FIRST:
+                dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
             ds_t = p_t * (dp_t - delta[None, :])
             dk = tl.dot(ds_t.to(q.dtype), q, dk, input_precision=DOT_PRECISION)
         dk = dk * SCALE
