@@ -275,8 +275,10 @@ def sweep(reps: int) -> list[tuple]:
     defaults = ab.backward_tiles(D, torch.bfloat16, interpreter=False)
     rows = []
     by_kind = ab.backward_candidates(D)
-    # dO V^T issued before the exponentials (its wgmma under them), at the two leading dK/dV tiles
-    by_kind["dkdv"] += [dict(c, DP_FIRST=True) for c in by_kind["dkdv"][:2]]
+    # dK/dV schedules at the two leading tiles: dO V^T issued before the exponentials (its wgmma under them),
+    # q/dO through tensor descriptors, both
+    for options in ({"DP_FIRST": True}, {"TMA_Q": True}, {"DP_FIRST": True, "TMA_Q": True}):
+        by_kind["dkdv"] += [dict(c, **options) for c in by_kind["dkdv"][:2]]
     for kind, candidates in by_kind.items():
         for cfg in candidates:
             kw = {"compute_dq": kind == "dq", "compute_dkdv": kind == "dkdv", "_config": dict(defaults, **{kind: cfg})}

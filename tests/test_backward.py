@@ -86,13 +86,15 @@ def test_attention_backward_every_r_kv(device, dtype, r_kv):
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_attention_backward_dp_first(device, dtype):
-    # dO V^T issued before the exponentials in the dK/dV program: the same gradients (tails, packed views).
+@pytest.mark.parametrize("options", [{"DP_FIRST": True}, {"TMA_Q": True}, {"DP_FIRST": True, "TMA_Q": True}])
+def test_attention_backward_dkdv_schedules(device, dtype, options):
+    # dO V^T issued before the exponentials, q/dO tiles through tensor descriptors (rows past Lq zero-filled):
+    # the same gradients, with frame tails, a ragged last query tile and packed K/V views.
     B, H, S, D = 2, 1, 5, 32
     q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=21)
     tiles = ab.backward_tiles(D, dtype)
-    config = {**tiles, "dkdv": {**tiles["dkdv"], "DP_FIRST": True}}
-    _check_attention_backward(q[:, :, 2:39], k, v, num_frames=S, r_kv=2, what="dp first", config=config)
+    config = {**tiles, "dkdv": {**tiles["dkdv"], **options}}
+    _check_attention_backward(q[:, :, 2:39], k, v, num_frames=S, r_kv=2, what=str(options), config=config)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

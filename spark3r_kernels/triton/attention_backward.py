@@ -42,9 +42,12 @@ from .attention import (
     MAX_BATCH_HEADS,
     SUPPORTED_HEAD_DIMS,
     _batch_head,
+    _ensure_allocator,
     _last_dim_contiguous,
     _load_kv_tile,
     _on_device,
+    _tma_available,
+    _tma_ok,
 )
 from .attention import dot_precision as _dot_precision
 
@@ -137,11 +140,13 @@ def _bwd(
     DOT_PRECISION: tl.constexpr,
     DKDV: tl.constexpr,
     DP_FIRST: tl.constexpr = False,
+    TMA_Q: tl.constexpr = False,
 ):
     """``DKDV``: the dK/dV program of one (kept K/V tile, b*H + h); else the dQ program of one (query tile,
     b*H + h). One kernel with a compile-time switch: each launch compiles only its side. ``DP_FIRST`` (dK/dV
     side): issue ``dO V^T`` right after the scores, so that it runs under the exponentials (one more fp32 tile
-    live)."""
+    live). ``TMA_Q`` (dK/dV side): the streamed q/dO tiles through tensor descriptors (the launcher sets it only
+    for 16-byte aligned strides)."""
     TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
     pid = tl.program_id(0)
     bh, b, h = _batch_head(H)
@@ -162,11 +167,22 @@ def _bwd(
         v = _load_kv_tile(None, v_base, stride_vn, frame, j0, offs_n, offs_d, P, False)
         dk = tl.zeros([BLOCK_N, HEAD_DIM], dtype=tl.float32)
         dv = tl.zeros([BLOCK_N, HEAD_DIM], dtype=tl.float32)
+        if TMA_Q:
+            # Tensor descriptors for the streamed q/dO tiles: TMA zero-fills rows past Lq, no address registers.
+            q_desc = tl.make_tensor_descriptor(q_base, [LQ, HEAD_DIM], [stride_qm, 1], [BLOCK_M, HEAD_DIM])
+            do_desc = tl.make_tensor_descriptor(do_base, [LQ, HEAD_DIM], [stride_dom, 1], [BLOCK_M, HEAD_DIM])
         for mt in tl.range(0, tl.cdiv(LQ, BLOCK_M)):
             offs_m = mt * BLOCK_M + tl.arange(0, BLOCK_M)
-            q, do, lse2, delta = _query_tile(
-                q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ
-            )
+            if TMA_Q:
+                m_ok = offs_m < LQ
+                q = q_desc.load([mt * BLOCK_M, 0])
+                do = do_desc.load([mt * BLOCK_M, 0])
+                lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
+                delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
+            else:
+                q, do, lse2, delta = _query_tile(
+                    q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ
+                )
             # Transposed scores (BLOCK_N, BLOCK_M): the K/V tile is the dot's M side, the query tile its N side.
             qk_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
             if DP_FIRST:
@@ -403,6 +419,8 @@ def frame_stride_attention_backward(
         and os.environ.get("SPARK3R_TRITON_AUTOTUNE") != "0"
     )
 
+    if q.is_cuda:
+        _ensure_allocator()  # the tensor-descriptor loads' scratch
     with _on_device(q):
         delta = torch.empty((B, H, Lq), dtype=torch.float32, device=q.device)
         cfg, launch = _launch_opts(tiles["pre"])
@@ -425,5 +443,7 @@ def frame_stride_attention_backward(
                 _tuned(kind, D)[grid](*args, **common)
             else:
                 cfg, launch = _launch_opts(tiles[kind])
+                if cfg.get("TMA_Q") and not (_tma_available(q.device) and _tma_ok(q, dout)):
+                    cfg["TMA_Q"] = False  # unaligned q/dO strides: pointer loads
                 _bwd[grid(cfg)](*args, **common, **cfg, **launch)
     return dq, dk, dv
