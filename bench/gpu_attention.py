@@ -285,25 +285,30 @@ def main() -> None:
         parity_vggt()
         parity_small()
         print(f"[parity] done at {time.time() - T_START:.0f}s")
-    # Candidates beside the default: "rotate" issues the next tile's scores before this tile's softmax (two score
-    # tiles live: ~236 registers at 64 scores per thread, so one 8-warp or two 4-warp programs per SM).
+
+    # Candidates beside the default: q left in shared memory for the scores' dot (no elementwise op on it), which
+    # frees the registers ptxas needs to pipeline the wgmma k-steps instead of waiting after each one.
+    def smem_q(*tile, **kw):
+        return {"config": tfa._cfg(*tile, q_in_registers=False, **kw)}
+
     d64 = [
-        ("rotate 64x128 w4 s2", {"config": {**tfa._cfg(64, 128, 4, 2), "rotate": True}}),
-        ("rotate 128x128 w8 s2", {"config": {**tfa._cfg(128, 128, 8, 2), "rotate": True}}),
-        ("rotate 64x64 w4 s2", {"config": {**tfa._cfg(64, 64, 4, 2), "rotate": True}}),
-        ("rotate 128x64 w8 s2", {"config": {**tfa._cfg(128, 64, 8, 2), "rotate": True}}),
-        ("plain 64x128 w4 s2", {"config": tfa._cfg(64, 128, 4, 2)}),
+        ("q smem 128x128 w8 s2 r128", smem_q(128, 128, 8, 2, maxnreg=128)),
+        ("q smem 64x128 w4 s2", smem_q(64, 128, 4, 2)),
+        ("q smem 128x64 w8 s2", smem_q(128, 64, 8, 2)),
+        ("q smem 128x64 w8 s3 r128", smem_q(128, 64, 8, 3, maxnreg=128)),
+        ("q smem 64x64 w4 s2", smem_q(64, 64, 4, 2)),
+        ("q smem 128x128 w8 s2", smem_q(128, 128, 8, 2)),
     ]
     for S, r_q, r_kv in ((200, 2, 5), (1000, 4, 25), (1000, 4, 75)):
         if not out_of_time(f"S={S} r_kv={r_kv}"):
-            time_shape(S, r_q, r_kv, candidates=d64 if args.candidates and not CPU else ())
+            time_shape(S, r_q, r_kv, candidates=d64 if args.candidates else ())
     d128 = [
-        ("tile candidate 128x128 w8 s2", {"config": tfa._cfg(128, 128, 8, 2)}),
-        ("tile candidate 128x64 w8 s3", {"config": tfa._cfg(128, 64, 8, 3)}),
-        ("tile candidate 64x64 w4 s3", {"config": tfa._cfg(64, 64, 4, 3)}),
+        ("q smem 128x64 w8 s2", smem_q(128, 64, 8, 2)),
+        ("q smem 64x64 w4 s2", smem_q(64, 64, 4, 2)),
+        ("q smem 128x32 w8 s2", smem_q(128, 32, 8, 2)),
     ]
     if not out_of_time("D=128"):
-        time_shape(200, 2, 5, heads=8, head_dim=128, candidates=[] if CPU else d128)
+        time_shape(200, 2, 5, heads=8, head_dim=128, candidates=d128 if args.candidates else [])
     with open(os.path.join(args.out, "gpu_attention.json"), "w") as f:
         json.dump({"device": name, "rows": ROWS, "checks": CHECKS}, f, indent=1)
     fails = [c for c in CHECKS if not c[1]]

@@ -127,7 +127,8 @@ def _frame_stride_fwd(
     USE_TMA: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
     RETURN_LSE: tl.constexpr,
-    ROTATE: tl.constexpr,
+    NEGATIVE_SCALE: tl.constexpr,
+    Q_IN_REGISTERS: tl.constexpr,
 ):
     pid_m = tl.program_id(0)
     bh, b, h = _batch_head(H)
@@ -160,7 +161,12 @@ def _frame_stride_fwd(
         q_ptrs = q_base + offs_m[:, None].to(tl.int64) * stride_qm + offs_d[None, :]
         q = tl.load(q_ptrs, mask=offs_m[:, None] < LQ, other=0.0)
     # exp2(qk * c - m) needs c > 0 for max(qk) * c to be the max of the scaled scores: flip q instead (exact).
-    q = tl.where(QK_SCALE < 0, -q, q)
+    # A compile-time branch: any elementwise op on q moves it from shared memory into registers, and those
+    # 16 registers per thread are what the wgmma pipeline needs.
+    if Q_IN_REGISTERS:
+        q = tl.where(QK_SCALE < 0, -q, q)
+    elif NEGATIVE_SCALE:
+        q = -q
     qk_scale = tl.abs(QK_SCALE)
 
     m_i = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
@@ -169,28 +175,12 @@ def _frame_stride_fwd(
 
     TILES: tl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
     num_tiles = NUM_KEPT * TILES
-    if ROTATE:
-        # The scores of tile t + 1 are issued (an async wgmma) before tile t's softmax, so that the tensor cores
-        # work while the exp2 unit does (FlashAttention-3's intra-warpgroup overlap). Two score tiles are live:
-        # twice the score registers. The last iteration recomputes the last tile's scores (index clamped) rather
-        # than branch, one tile of waste per program.
-        k = _load_kv_tile(k_desc, k_base, stride_kn, 0, 0, offs_n, offs_d, P, USE_TMA)
+    for t in tl.range(0, num_tiles):
+        frame, j0 = _tile_position(t, TILES, R_KV, BLOCK_N)
+        k = _load_kv_tile(k_desc, k_base, stride_kn, frame, j0, offs_n, offs_d, P, USE_TMA)
+        v = _load_kv_tile(v_desc, v_base, stride_vn, frame, j0, offs_n, offs_d, P, USE_TMA)
         qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-        for t in tl.range(0, num_tiles):
-            frame, j0 = _tile_position(t, TILES, R_KV, BLOCK_N)
-            next_frame, next_j0 = _tile_position(tl.minimum(t + 1, num_tiles - 1), TILES, R_KV, BLOCK_N)
-            k = _load_kv_tile(k_desc, k_base, stride_kn, next_frame, next_j0, offs_n, offs_d, P, USE_TMA)
-            v = _load_kv_tile(v_desc, v_base, stride_vn, frame, j0, offs_n, offs_d, P, USE_TMA)
-            qk_next = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-            m_i, l_i, acc = _online_softmax_step(qk, v, m_i, l_i, acc, j0, offs_n, qk_scale, P, BLOCK_N, DOT_PRECISION)
-            qk = qk_next
-    else:
-        for t in tl.range(0, num_tiles):
-            frame, j0 = _tile_position(t, TILES, R_KV, BLOCK_N)
-            k = _load_kv_tile(k_desc, k_base, stride_kn, frame, j0, offs_n, offs_d, P, USE_TMA)
-            v = _load_kv_tile(v_desc, v_base, stride_vn, frame, j0, offs_n, offs_d, P, USE_TMA)
-            qk = tl.dot(q, tl.trans(k), input_precision=DOT_PRECISION)
-            m_i, l_i, acc = _online_softmax_step(qk, v, m_i, l_i, acc, j0, offs_n, qk_scale, P, BLOCK_N, DOT_PRECISION)
+        m_i, l_i, acc = _online_softmax_step(qk, v, m_i, l_i, acc, j0, offs_n, qk_scale, P, BLOCK_N, DOT_PRECISION)
 
     # One reciprocal per row instead of a full-precision division per element.
     out = (acc * (1.0 / l_i)[:, None]).to(Out.dtype.element_ty)
@@ -246,8 +236,17 @@ def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = Tru
     return _cfg(16, 32, 4, 2)  # D = 128: 512-byte fp32 rows always take pointer loads (see _tma_ok)
 
 
-def _cfg(block_m: int, block_n: int, warps: int, stages: int, maxnreg: int | None = None) -> dict:
-    return {"BLOCK_M": block_m, "BLOCK_N": block_n, "num_warps": warps, "num_stages": stages, "maxnreg": maxnreg}
+def _cfg(
+    block_m: int, block_n: int, warps: int, stages: int, maxnreg: int | None = None, q_in_registers: bool = True
+) -> dict:
+    return {
+        "BLOCK_M": block_m,
+        "BLOCK_N": block_n,
+        "num_warps": warps,
+        "num_stages": stages,
+        "maxnreg": maxnreg,
+        "q_in_registers": q_in_registers,
+    }
 
 
 def _interpreter_tiles(config: dict) -> dict:
@@ -373,7 +372,8 @@ def _launch_args(
         "USE_TMA": bool(use_tma),
         "DOT_PRECISION": dot_precision(q.dtype),
         "RETURN_LSE": lse is not None,
-        "ROTATE": bool(config.get("rotate", False)),
+        "NEGATIVE_SCALE": c < 0,
+        "Q_IN_REGISTERS": bool(config.get("q_in_registers", True)),
         "num_warps": config["num_warps"],
         "num_stages": config["num_stages"],
     }
@@ -421,8 +421,7 @@ def frame_stride_attention(
     out : (B, H, Lq, D) tensor, optional
         Written in place (q's dtype, ``stride(-1) == 1``) and returned.
     config, use_tma : optional
-        Tests and benchmarks only: a tile config (:func:`tile_config`'s keys, plus ``"rotate": True`` for the
-        schedule that issues the next tile's scores before this tile's softmax) and the K/V load path (tensor
+        Tests and benchmarks only: a tile config (:func:`tile_config`'s keys) and the K/V load path (tensor
         descriptors or pointers) instead of the defaults for the inputs.
 
     Returns
