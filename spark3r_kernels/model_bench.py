@@ -1555,6 +1555,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="bench/out", help="directory for model_<name>.csv and .png")
     p.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True, help="also run the dense model")
     p.add_argument(
+        "--expandable-segments",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help=f"set {_ALLOC_CONF}=expandable_segments:True for this process unless the variable is already set",
+    )
+    p.add_argument(
         "--dense-estimate",
         action="store_true",
         help="never run the dense model whole: estimate it (one dense global layer x layers + measured rest)",
@@ -1754,8 +1760,33 @@ def _use_host_register(threads: int) -> str:
     return setting
 
 
+_ALLOC_CONF = "PYTORCH_CUDA_ALLOC_CONF"
+
+
+def _prefer_expandable_segments(enabled: bool) -> str | None:
+    """Ask PyTorch's CUDA caching allocator for expandable segments, unless the user configured it: the
+    allocator setting this process runs with (``None``: PyTorch's default).
+
+    At 1,000 frames a forward asks for blocks of several GiB; with fixed-size segments the memory freed by
+    earlier, differently sized forwards can be split so that such a block does not fit although enough is free
+    (DA3-Giant on an 80 GB card: 7.4 GiB asked with 16 GiB held but unallocated). Expandable segments grow one
+    mapping instead. The variable is read when CUDA first allocates; if that already happened, the setting is
+    applied to the segments made from now on.
+    """
+    if not enabled or _ALLOC_CONF in os.environ:
+        return os.environ.get(_ALLOC_CONF)
+    os.environ[_ALLOC_CONF] = "expandable_segments:True"
+    if torch.cuda.is_initialized():
+        set_settings = getattr(torch.cuda.memory, "_set_allocator_settings", None)
+        if callable(set_settings):
+            set_settings("expandable_segments:True")
+    return os.environ[_ALLOC_CONF]
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if not args.plot:
+        print(f"CUDA allocator: {_ALLOC_CONF}={_prefer_expandable_segments(args.expandable_segments) or '(default)'}")
     if args.plot:
         rows = read_csv(Path(args.plot))
         png = Path(args.plot).with_suffix(".png")

@@ -115,3 +115,13 @@ def no_matplotlib(monkeypatch) -> None:
     for name in [m for m in sys.modules if m == "matplotlib" or m.startswith("matplotlib.")]:
         monkeypatch.setitem(sys.modules, name, None)
     monkeypatch.setitem(sys.modules, "matplotlib", None)
+
+
+@pytest.fixture(autouse=True)
+def _keep_cuda_allocator_variable(monkeypatch):
+    """In-process ``bench-model`` runs set PYTORCH_CUDA_ALLOC_CONF when it is unset: undo it after each test."""
+    name = "PYTORCH_CUDA_ALLOC_CONF"
+    # setenv records the value to restore (or its absence); delenv alone records nothing for an absent name
+    monkeypatch.setenv(name, os.environ.get(name, ""))
+    if not os.environ[name]:
+        monkeypatch.delenv(name)

@@ -18,7 +18,9 @@ from spark3r_kernels.__main__ import main
 
 pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.sh")
 
-TINY = ["--model", "da3-small", "--size", "56x42", "--repeats", "1", "--r-q", "2", "--r-kv", "2", "--no-progress"]
+# --no-expandable-segments: the in-process runs leave this process's CUDA allocator settings alone
+TINY = ["--model", "da3-small", "--size", "56x42", "--repeats", "1", "--r-q", "2", "--r-kv", "2", "--no-progress",
+        "--no-expandable-segments"]  # fmt: skip
 
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,6 +62,26 @@ def test_bench_model_writes_csv_and_png_with_sane_numbers(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "CPU timings are noisy" in text and "paper (Spark3R" in text
     assert text.count("first call ") >= 4 and "Triton compiles 0 (0.00 s), merge layouts" in text
+
+
+@pytest.mark.parametrize(
+    ("user_setting", "flag", "expected"),
+    [
+        (None, True, "expandable_segments:True"),  # unset: long videos get expandable segments
+        ("garbage_collection_threshold:0.8", True, "garbage_collection_threshold:0.8"),  # the user's setting stands
+        (None, False, None),  # --no-expandable-segments: PyTorch's default
+    ],
+    ids=["unset", "user-set", "switched-off"],
+)
+def test_bench_model_asks_for_expandable_segments_unless_configured(monkeypatch, user_setting, flag, expected):
+    if user_setting is None:
+        monkeypatch.delenv(model_bench._ALLOC_CONF, raising=False)
+    else:
+        monkeypatch.setenv(model_bench._ALLOC_CONF, user_setting)
+    # On a process whose CUDA is not initialized only the variable changes (read at the first allocation).
+    monkeypatch.setattr(torch.cuda, "is_initialized", lambda: False)
+    assert model_bench._prefer_expandable_segments(flag) == expected
+    assert os.environ.get(model_bench._ALLOC_CONF) == expected
 
 
 def test_cost_probe_counts_compiles_and_layouts_and_restores_the_hooks():
