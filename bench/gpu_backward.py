@@ -275,20 +275,30 @@ def sweep(reps: int) -> list[tuple]:
     defaults = ab.backward_tiles(D, torch.bfloat16, interpreter=False)
     rows = []
     by_kind = ab.backward_candidates(D)
-    # dK/dV schedules at the two leading tiles: dO V^T issued before the exponentials (its wgmma under them),
-    # q/dO through tensor descriptors, both
+    # dK/dV schedules at every tile: dO V^T issued before the exponentials (its wgmma under them), q/dO through
+    # tensor descriptors, both
+    base = list(by_kind["dkdv"])
     for options in ({"DP_FIRST": True}, {"TMA_Q": True}, {"DP_FIRST": True, "TMA_Q": True}):
-        by_kind["dkdv"] += [dict(c, **options) for c in by_kind["dkdv"][:2]]
+        by_kind["dkdv"] += [dict(c, **options) for c in base]
+
+    def run(kind: str, cfg: dict):
+        kw = {"compute_dq": kind == "dq", "compute_dkdv": kind == "dkdv", "_config": dict(defaults, **{kind: cfg})}
+        return lambda: ab.frame_stride_attention_backward(
+            q_m, k, v, out, dout, lse, num_frames=S, r_kv=r_kv, scale=scale, **kw
+        )
+
+    # Every candidate computes the same gradients up to summation order: each is checked against the default
+    # tiles' (relative max difference; bf16 rounding of a differently ordered fp32 sum stays near 1e-2).
+    expected = {kind: [g.clone() for g in run(kind, defaults[kind])() if g is not None] for kind in by_kind}
     for kind, candidates in by_kind.items():
         for cfg in candidates:
-            kw = {"compute_dq": kind == "dq", "compute_dkdv": kind == "dkdv", "_config": dict(defaults, **{kind: cfg})}
-            t = _time(
-                lambda kw=kw: ab.frame_stride_attention_backward(
-                    q_m, k, v, out, dout, lse, num_frames=S, r_kv=r_kv, scale=scale, **kw
-                ),
-                reps,
+            got = [g for g in run(kind, cfg)() if g is not None]
+            diff = max(
+                ((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-30)).item()
+                for a, b in zip(got, expected[kind], strict=True)
             )
-            rows.append(("S=200", f"{kind} {cfg}", t, None, ""))
+            note = f"rel diff to default {diff:.1e}" + ("" if diff < 5e-2 else " MISMATCH")
+            rows.append(("S=200", f"{kind} {cfg}", _time(run(kind, cfg), reps), None, note))
     return rows
 
 

@@ -306,12 +306,10 @@ def _tuned(kind: str, head_dim: int):
     """The autotuned kernel of ``kind`` ("dkdv" or "dq") over the fp16/bf16 candidates of ``head_dim``."""
     key = (kind, head_dim)
     if key not in _TUNED:
-        configs = [
-            triton.Config(
-                {"BLOCK_M": c["BLOCK_M"], "BLOCK_N": c["BLOCK_N"]}, num_warps=c["num_warps"], num_stages=c["num_stages"]
-            )
-            for c in _HALF_CANDIDATES[kind][head_dim]
-        ]
+        configs = []
+        for candidate in _HALF_CANDIDATES[kind][head_dim]:
+            meta, launch = _launch_opts(candidate)  # every constexpr a candidate names, not only the tile
+            configs.append(triton.Config(meta, **launch))
         # Both sides overwrite every element they own on each run: repeated timed runs are harmless.
         key_names = ["P", "HEAD_DIM", "DOT_PRECISION", "DKDV"]
         _TUNED[key] = triton.autotune(configs=configs, key=key_names, cache_results=True)(_bwd)
