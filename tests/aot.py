@@ -87,8 +87,8 @@ def compile_sm90(fn, signature: dict, constexprs: dict, aligned, **options):
 
 
 def report(kernel) -> dict:
-    """Registers, stack and local bytes (spills) from ptxas, shared memory, and the count of every SASS opcode
-    (``ops``) of a compiled kernel."""
+    """Registers, stack and local bytes (spills) from ptxas, shared memory, the count of every SASS opcode
+    (``ops``) and the wgmma issue/wait order (``wgmma``) of a compiled kernel."""
     import triton
 
     tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
@@ -100,6 +100,10 @@ def report(kernel) -> dict:
     finally:
         os.unlink(f.name)
     usage = dict(w.split(":") for w in usage.split() if w.startswith(("REG:", "STACK:", "LOCAL:")))
+    # The wgmma issue order: "H" per HGMMA, "w" per wait on the wgmma group (a wait after every H: serialized).
+    wgmma = "".join(
+        "H" if "HGMMA" in line else "w" for line in sass.splitlines() if "HGMMA" in line or "WARPGROUP.DEPBAR" in line
+    )
     ops: dict[str, int] = {}
     for op in re.findall(r"/\*[0-9a-f]{4}\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_]*)", sass):
         ops[op] = ops.get(op, 0) + 1
@@ -109,6 +113,7 @@ def report(kernel) -> dict:
         "local": int(usage.get("LOCAL", 0)),
         "smem": kernel.metadata.shared,
         "ops": ops,
+        "wgmma": wgmma,
     }
 
 

@@ -418,6 +418,8 @@ for case in json.loads(sys.argv[1]):
     dt = case["dtype"]
     cfg = A.tile_config(case["D"], {"bf16": A.torch.bfloat16, "fp16": A.torch.float16, "fp32": A.torch.float32}[dt],
                         90, tma=case["USE_TMA"])
+    if "tile" in case:  # a candidate instead of the default
+        cfg = A._cfg(*case["tile"], maxnreg=case.get("maxnreg"), q_in_registers=case["q_in_registers"])
     sig = {n: "*" + dt for n in ("Q", "K", "V", "Out")}
     sig["Lse"] = "*fp32" if case["lse"] else "constexpr"
     for n in ("qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "ob", "oh", "om"):
@@ -463,3 +465,21 @@ def test_default_configs_compile_for_sm90_on_tensor_cores_without_spills():
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
         if r["maxnreg"]:
             assert r["regs"] <= r["maxnreg"] and r["smem"] <= 227 * 1024 // 2, r
+
+
+# Candidates with q left in shared memory (bench/gpu_attention.py --candidates): (BLOCK_M, BLOCK_N, warps, stages).
+_SMEM_Q_TILES = [(128, 64, 8, 2), (64, 64, 4, 2), (64, 128, 4, 2)]
+
+
+def test_q_in_shared_memory_lets_ptxas_pipeline_the_wgmma_steps():
+    """bf16, D = 64, sm_90: with q in registers under the 128-register cap (the default) ptxas waits after every
+    wgmma step; q left in shared memory frees the registers it needs to issue a dot's steps back to back, with
+    no spill, at tiles that keep two or more programs per SM."""
+    base = {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": False}
+    cases = [{**base, "tile": list(t), "q_in_registers": False} for t in _SMEM_Q_TILES]
+    default, *candidates = aot.run(_COMPILE_SCRIPT, json.dumps([base, *cases]))
+    assert "HH" not in default["wgmma"] and default["wgmma"].count("H") > 0, default["wgmma"]
+    for r in candidates:
+        assert "HHHH" in r["wgmma"] and r["stack"] == 0 and r["local"] == 0, r
+        programs_per_sm = min(65536 // (r["regs"] * 32 * r["num_warps"]), 227 * 1024 // r["smem"])
+        assert programs_per_sm >= 2, r
