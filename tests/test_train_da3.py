@@ -113,3 +113,20 @@ def test_activation_checkpointing_recomputes_the_reduced_attention(model, images
     assert set(got) == set(expected)
     for name, g in expected.items():
         torch.testing.assert_close(got[name], g, rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_finetune_example_runs_steps_under_low_memory(monkeypatch, capsys):
+    # The example's CPU run: DA3-Small, the reduction on (the reference backend's differentiable path),
+    # checkpointed blocks, the head by chunks of 8 frames recomputed in the backward; the loss goes down and
+    # every global layer runs reduced in each of the 3 steps' forward and its checkpoint recomputation.
+    import runpy
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "python" / "examples" / "finetune_da3.py"
+    argv = ["--frames", "16", "--steps", "3", "--checkpoint", "--low-memory", "--frames-per-chunk", "8"]
+    monkeypatch.setattr(sys, "argv", [str(example), *argv])
+    runpy.run_path(str(example), run_name="__main__")
+    text = capsys.readouterr().out
+    assert "decreasing" in text and "NOT decreasing" not in text, text
+    assert "asym calls per layer {0: 6, 1: 6, 2: 6, 3: 6}, skipped {}, recomputed 12" in text, text

@@ -23,8 +23,10 @@ forward). ``--train-from-block K`` freezes the patch embedding and the first K b
 nothing for them. Together they bound the activation memory of a long sequence (a 200-frame DA3-Giant step
 stores the residual stream of every trainable block: 1.7 GB each in fp32). ``--low-memory`` runs the step under
 ``sk.integrations.da3.low_memory(model)``: the layers the head reads are kept once, and the head runs over
-chunks of 32 frames, each recomputed in the backward, so its activations are one chunk's, not every frame's
-(the same gradients).
+chunks of ``--frames-per-chunk`` frames (32), each recomputed in the backward, so its activations are one
+chunk's, not every frame's (the same gradients). The head's activations at full resolution dominate the peak
+of such a step (DA3-Giant, 200 frames at 518x518: 118 GiB on an H200 with chunks of 32 frames); smaller chunks
+lower it (a multiple of the head's own chunk, 8).
 
 The loss is the L1 distance of the predicted depth to a synthetic target (a smooth ramp): with random weights
 it only shows that training runs and the loss goes down, not that the model learns anything useful.
@@ -89,6 +91,9 @@ def main() -> None:
     parser.add_argument(
         "--low-memory", action="store_true", help="da3.low_memory: the layers the head reads kept once, head by chunks"
     )
+    parser.add_argument(
+        "--frames-per-chunk", type=int, default=32, help="with --low-memory: frames per head chunk (a multiple of 8)"
+    )
     args = parser.parse_args()
 
     hw = (args.size[0], args.size[-1])
@@ -124,7 +129,7 @@ def main() -> None:
 
     handle = low = None
     if args.low_memory:
-        low = sk.integrations.da3.low_memory(model)
+        low = sk.integrations.da3.low_memory(model, frames_per_chunk=args.frames_per_chunk)
     if not args.off:
         handle = sk.accelerate(model, preset=preset, adapter="da3", r_q=args.r_q, r_kv=args.r_kv, backend=args.backend)
         print(handle)
