@@ -11,8 +11,9 @@ the final table always prints). Check the script on a CPU first:
    it covers) must leave the output bit-identical; the LSE output against ``logsumexp`` on a query subset;
    small odd cases (B>1, ragged Lq, D=32/128, fp16/fp32, pointer path, r_kv > S, one frame).
 2. Timing (median of CUDA-event timed runs, ``do_bench``), side by side in one process: S=200 r_q=2 r_kv=5;
-   S=1000 r_q=4 r_kv=25; S=1000 r_q=4 r_kv=75 at D=64, and S=200 at H=8, D=128 (same C), where two other
-   tile candidates are timed beside the table's choice. Ours reads the full K/V (packed qkv: VGGT's layout);
+   S=1000 r_q=4 r_kv=25; S=1000 r_q=4 r_kv=75 at D=64, and S=200 at H=8, D=128 (same C); ``--candidates``
+   also times other tiles and schedules beside the table's choice. Ours reads the full K/V (packed qkv:
+   VGGT's layout);
    cuDNN and flash read a pre-gathered copy. FLOPs = 4 * B * H * Lq * Lkv * D.
 3. Cold start: after the first call at S=200 (which compiles), the first call at a new frame count (S=201,
    same P, D, dtype) must cost about one steady call: it compiles nothing.
