@@ -212,7 +212,8 @@ def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = Tru
 
     Returns
     -------
-    dict with ``BLOCK_M``, ``BLOCK_N``, ``num_warps``, ``num_stages`` and ``maxnreg`` (None: no cap).
+    dict with ``BLOCK_M``, ``BLOCK_N``, ``num_warps``, ``num_stages``, ``maxnreg`` (None: no cap) and
+    ``q_in_registers`` (whether q is moved into registers for the scores' dot, see below).
 
     Every entry compiles for its arch without register spills (the tests check the sm_90 ones from their
     compile reports). bf16/fp16 on Hopper, D <= 64: 128x128, 8 warps, 2 stages, 128 registers per thread,
@@ -224,6 +225,11 @@ def tile_config(head_dim: int, dtype: torch.dtype, arch: int, *, tma: bool = Tru
     (mma.sync, cp.async): 128x64 with 8 warps fits every head dim. fp32 splits each operand into a high and
     a low TF32 part (three dots): about three times the operand registers, so small tiles; at D = 128 (512-byte
     rows, which take pointer loads) only 16-query tiles (mma.sync) avoid spills.
+
+    Every entry keeps q in registers (``q_in_registers=True``), the layout these tiles were timed with. At
+    about 126 registers, ptxas then issues the bf16 wgmma steps one at a time (a wait after each). With q
+    left in shared memory it pipelines them (tests check both orders); those tiles are benchmark candidates
+    until timed against these.
     """
     if dtype in (torch.float16, torch.bfloat16):
         if arch < 90:
