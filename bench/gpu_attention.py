@@ -297,6 +297,7 @@ def main() -> None:
         ("q smem 64x128 w4 s2", smem_q(64, 128, 4, 2)),
         ("q smem 128x64 w8 s2", smem_q(128, 64, 8, 2)),
         ("q smem 64x64 w4 s2", smem_q(64, 64, 4, 2)),
+        ("q smem 128x128 w8 s1 r128", smem_q(128, 128, 8, 1, maxnreg=128)),
     ]
     for S, r_q, r_kv in ((200, 2, 5), (1000, 4, 25), (1000, 4, 75)):
         if not out_of_time(f"S={S} r_kv={r_kv}"):

@@ -467,8 +467,9 @@ def test_default_configs_compile_for_sm90_on_tensor_cores_without_spills():
             assert r["regs"] <= r["maxnreg"] and r["smem"] <= 227 * 1024 // 2, r
 
 
-# Candidates with q left in shared memory (bench/gpu_attention.py --candidates): (BLOCK_M, BLOCK_N, warps, stages).
-_SMEM_Q_TILES = [(128, 64, 8, 2), (64, 64, 4, 2), (64, 128, 4, 2)]
+# Candidates with q left in shared memory (bench/gpu_attention.py --candidates):
+# (BLOCK_M, BLOCK_N, warps, stages, register cap or None).
+_SMEM_Q_TILES = [(128, 64, 8, 2, None), (64, 64, 4, 2, None), (64, 128, 4, 2, None), (128, 128, 8, 1, 128)]
 
 
 def test_q_in_shared_memory_lets_ptxas_pipeline_the_wgmma_steps():
@@ -476,7 +477,7 @@ def test_q_in_shared_memory_lets_ptxas_pipeline_the_wgmma_steps():
     wgmma step; q left in shared memory frees the registers it needs to issue a dot's steps back to back, with
     no spill, at tiles that keep two or more programs per SM."""
     base = {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": False}
-    cases = [{**base, "tile": list(t), "q_in_registers": False} for t in _SMEM_Q_TILES]
+    cases = [{**base, "tile": list(t[:4]), "maxnreg": t[4], "q_in_registers": False} for t in _SMEM_Q_TILES]
     default, *candidates = aot.run(_COMPILE_SCRIPT, json.dumps([base, *cases]))
     assert "HH" not in default["wgmma"] and default["wgmma"].count("H") > 0, default["wgmma"]
     for r in candidates:
