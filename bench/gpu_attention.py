@@ -306,6 +306,7 @@ def main() -> None:
         ("q smem 128x64 w8 s2", smem_q(128, 64, 8, 2)),
         ("q smem 64x64 w4 s2", smem_q(64, 64, 4, 2)),
         ("q smem 128x32 w8 s2", smem_q(128, 32, 8, 2)),
+        ("q smem 128x64 w8 s1 r128", smem_q(128, 64, 8, 1, maxnreg=128)),
     ]
     if not out_of_time("D=128"):
         time_shape(200, 2, 5, heads=8, head_dim=128, candidates=d128 if args.candidates else [])
