@@ -63,13 +63,20 @@ def _rows(base, offs_m, stride_m, offs_d, LQ):
 
 
 @triton.jit
-def _query_tile(q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ):
-    """``q``, ``dO``, ``lse * log2(e)`` and ``delta`` of the query rows ``offs_m`` (zeros past ``LQ``)."""
+def _row_stats(lse_base, delta_base, offs_m, LQ):
+    """``lse * log2(e)`` and ``delta`` of the query rows ``offs_m`` (zeros past ``LQ``)."""
     m_ok = offs_m < LQ
-    q = _rows(q_base, offs_m, stride_qm, offs_d, LQ)
-    do = _rows(do_base, offs_m, stride_dom, offs_d, LQ)
     lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
     delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
+    return lse2, delta
+
+
+@triton.jit
+def _query_tile(q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ):
+    """``q``, ``dO``, ``lse * log2(e)`` and ``delta`` of the query rows ``offs_m`` (zeros past ``LQ``)."""
+    q = _rows(q_base, offs_m, stride_qm, offs_d, LQ)
+    do = _rows(do_base, offs_m, stride_dom, offs_d, LQ)
+    lse2, delta = _row_stats(lse_base, delta_base, offs_m, LQ)
     return q, do, lse2, delta
 
 
@@ -174,11 +181,9 @@ def _bwd(
         for mt in tl.range(0, tl.cdiv(LQ, BLOCK_M)):
             offs_m = mt * BLOCK_M + tl.arange(0, BLOCK_M)
             if TMA_Q:
-                m_ok = offs_m < LQ
                 q = q_desc.load([mt * BLOCK_M, 0])
                 do = do_desc.load([mt * BLOCK_M, 0])
-                lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
-                delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
+                lse2, delta = _row_stats(lse_base, delta_base, offs_m, LQ)
             else:
                 q, do, lse2, delta = _query_tile(
                     q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ
