@@ -132,8 +132,8 @@ def test_tile_sizes(device, tiles, use_tma):
     ids=["tails", "frame0-only", "one-partial-tile", "no-tail"],
 )
 def test_q_left_in_shared_memory(device, use_tma, scale, S, P, r_kv, block_n):
-    # q_in_registers=False: no elementwise op on q unless the scale is negative (then a compile-time negation),
-    # so that the scores' dot reads q from shared memory. Frame tails, a single tile and packed views.
+    # q_in_registers=False: no elementwise op on q, so that the scores' dot reads q from shared memory; a
+    # negative scale takes the select on q all the same. Frame tails, a single tile and packed views.
     q, k, v = _qkv(2, 1, S, P, 32, torch.float16, device, packed=True, seed=S + P)
     _check(q[:, :, 1 : 1 + 3 * P // 2], k, v, num_frames=S, r_kv=r_kv, scale=scale, use_tma=use_tma,
            config={**_tiles(16, block_n), "q_in_registers": False})  # fmt: skip
@@ -427,8 +427,7 @@ for case in json.loads(sys.argv[1]):
     sig.update(H="i32", LQ="i32", S="i32", NUM_KEPT="i32", R_KV="i32", QK_SCALE="fp32")
     const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], USE_TMA=case["USE_TMA"],
                  DOT_PRECISION=A.dot_precision(A.torch.float32 if dt == "fp32" else A.torch.float16),
-                 RETURN_LSE=case["lse"], NEGATIVE_SCALE=False,
-                 Q_IN_REGISTERS=cfg["q_in_registers"])
+                 RETURN_LSE=case["lse"], Q_IN_REGISTERS=cfg["q_in_registers"])
     if not case["lse"]:
         const["Lse"] = None
     sig.update({k: "constexpr" for k in const})

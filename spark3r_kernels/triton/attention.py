@@ -127,7 +127,6 @@ def _frame_stride_fwd(
     USE_TMA: tl.constexpr,
     DOT_PRECISION: tl.constexpr,
     RETURN_LSE: tl.constexpr,
-    NEGATIVE_SCALE: tl.constexpr,
     Q_IN_REGISTERS: tl.constexpr,
 ):
     pid_m = tl.program_id(0)
@@ -161,12 +160,11 @@ def _frame_stride_fwd(
         q_ptrs = q_base + offs_m[:, None].to(tl.int64) * stride_qm + offs_d[None, :]
         q = tl.load(q_ptrs, mask=offs_m[:, None] < LQ, other=0.0)
     # exp2(qk * c - m) needs c > 0 for max(qk) * c to be the max of the scaled scores: flip q instead (exact).
-    # A compile-time branch: any elementwise op on q moves it from shared memory into registers, and those
-    # 16 registers per thread are what the wgmma pipeline needs.
+    # Any elementwise op on q moves it from shared memory into registers (the compiler even redoes the select
+    # in the loop), and those registers are what the wgmma pipeline needs: without Q_IN_REGISTERS the launcher
+    # guarantees a non-negative scale and q is left alone.
     if Q_IN_REGISTERS:
         q = tl.where(QK_SCALE < 0, -q, q)
-    elif NEGATIVE_SCALE:
-        q = -q
     qk_scale = tl.abs(QK_SCALE)
 
     m_i = tl.full([BLOCK_M], float("-inf"), dtype=tl.float32)
@@ -378,8 +376,8 @@ def _launch_args(
         "USE_TMA": bool(use_tma),
         "DOT_PRECISION": dot_precision(q.dtype),
         "RETURN_LSE": lse is not None,
-        "NEGATIVE_SCALE": c < 0,
-        "Q_IN_REGISTERS": bool(config.get("q_in_registers", True)),
+        # A negative scale flips q (a select), which puts q in registers anyway.
+        "Q_IN_REGISTERS": bool(config.get("q_in_registers", True)) or c < 0,
         "num_warps": config["num_warps"],
         "num_stages": config["num_stages"],
     }
