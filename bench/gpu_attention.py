@@ -13,8 +13,7 @@ the final table always prints). Check the script on a CPU first:
 2. Timing (median of CUDA-event timed runs, ``do_bench``), side by side in one process: S=200 r_q=2 r_kv=5;
    S=1000 r_q=4 r_kv=25; S=1000 r_q=4 r_kv=75 at D=64, and S=200 at H=8, D=128 (same C); ``--candidates``
    also times other tiles and schedules beside the table's choice. Ours reads the full K/V (packed qkv:
-   VGGT's layout);
-   cuDNN and flash read a pre-gathered copy. FLOPs = 4 * B * H * Lq * Lkv * D.
+   VGGT's layout); cuDNN and flash read a pre-gathered copy. FLOPs = 4 * B * H * Lq * Lkv * D.
 3. Cold start: after the first call at S=200 (which compiles), the first call at a new frame count (S=201,
    same P, D, dtype) must cost about one steady call: it compiles nothing.
 """
@@ -268,7 +267,7 @@ def main() -> None:
     ap.add_argument("--cpu-dry-run", action="store_true")
     ap.add_argument("--skip-parity", action="store_true")
     ap.add_argument("--budget-s", type=float, default=150.0)
-    ap.add_argument("--candidates", action="store_true", help="also time the D=64 tile/schedule candidates")
+    ap.add_argument("--candidates", action="store_true", help="also time the tile/schedule candidates (D=64 and D=128)")
     args = ap.parse_args()
     CPU, BUDGET_S = args.cpu_dry_run, args.budget_s
     os.makedirs(args.out, exist_ok=True)

@@ -1785,8 +1785,6 @@ def _prefer_expandable_segments(enabled: bool) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    if not args.plot:
-        print(f"CUDA allocator: {_ALLOC_CONF}={_prefer_expandable_segments(args.expandable_segments) or '(default)'}")
     if args.plot:
         rows = read_csv(Path(args.plot))
         png = Path(args.plot).with_suffix(".png")
@@ -1795,6 +1793,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(f"wrote {png}")
         return 0
+    print(f"CUDA allocator: {_ALLOC_CONF}={_prefer_expandable_segments(args.expandable_segments) or '(default)'}")
     try:
         st, model, frame_counts = _setup(args)
     except (ValueError, ModelUnavailableError) as exc:
