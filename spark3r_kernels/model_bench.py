@@ -1627,6 +1627,14 @@ def _parser() -> argparse.ArgumentParser:
         "of two; torch's pinned_use_cuda_host_register / pinned_num_register_threads allocator settings); "
         "0 = torch's default (cudaHostAlloc)",
     )
+    p.add_argument(
+        "--memory-limit-gib",
+        type=float,
+        default=None,
+        help="cap what this process's CUDA allocator may hold, in GiB (torch.cuda.set_per_process_memory_fraction): "
+        "whether a run fits a smaller card, measured on a larger one. An 80 GB H100 leaves about 78.5 GiB to "
+        "tensors after its CUDA context",
+    )
     p.add_argument("--cpu-memory", action="store_true", help="on CPU, measure peak tensor memory (slower)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--r-q", type=int, default=None, help="base query factor (default: the length rule)")
@@ -1683,6 +1691,9 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     low = {*args.memory, args.dense_memory} & {"low", "offload"}
     _check_memory_options(spec, low)
     reserve = _resolve_reserve(args, device)
+    card = device_name(device)
+    if args.memory_limit_gib is not None:
+        card += f" (capped at {_cap_memory(device, args.memory_limit_gib):g} GiB)"
     from .integrations import find_layout
 
     print(f"building {spec.name} (random weights) on {device} ...", file=sys.stderr, flush=True)
@@ -1705,7 +1716,7 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
         width=width,
         height=height,
         overrides=overrides,
-        card=device_name(device),
+        card=card,
         preset=preset,
         preset_note=preset_note,
         layout=layout,
@@ -1720,6 +1731,19 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     if args.pin_threads:
         _use_host_register(args.pin_threads)
     return st, model, frame_counts
+
+
+def _cap_memory(device: torch.device, gib: float) -> float:
+    """Limit the CUDA caching allocator of ``device`` to ``gib`` GiB (it empties its cache and retries before it
+    raises out-of-memory, as on a card of that size); returns ``gib``. ``ValueError`` off CUDA, or when ``gib`` is
+    not in (0, the card's memory]."""
+    if device.type != "cuda":
+        raise ValueError(f"--memory-limit-gib caps CUDA memory: it needs a CUDA device, got --device {device}")
+    total = torch.cuda.get_device_properties(device).total_memory
+    if not 0 < gib * 2**30 <= total:
+        raise ValueError(f"--memory-limit-gib must be > 0 and at most the card's {total / 2**30:.1f} GiB, got {gib:g}")
+    torch.cuda.set_per_process_memory_fraction(gib * 2**30 / total, device)
+    return gib
 
 
 def _resolve_reserve(args, device: torch.device) -> str:

@@ -230,9 +230,25 @@ def test_bad_arguments_are_reported(capsys):
         (["--reserve-background"], "need a --reserve"),
         (["--pin-threads", "3"], "power of two up to 128, got 3"),
         (["--pin-threads", "8"], "needs a CUDA device"),
+        (["--memory-limit-gib", "70"], "needs a CUDA device, got --device cpu"),
     ):
         assert main(["bench-model", "--model", "da3-small", "--device", "cpu", *argv]) == 2, argv
         assert message in capsys.readouterr().err, argv
+
+
+def test_memory_limit_caps_the_allocator_at_that_share_of_the_card(monkeypatch):
+    # An H200 standing in for an 80 GB card: the fraction is the cap over the card's memory, checked first.
+    calls = []
+    props = type("Props", (), {"total_memory": 140 * 2**30})()
+    monkeypatch.setattr(torch.cuda, "get_device_properties", lambda device: props)
+    monkeypatch.setattr(torch.cuda, "set_per_process_memory_fraction", lambda f, d: calls.append((f, d)))
+    cuda = torch.device("cuda", 0)
+    assert model_bench._cap_memory(cuda, 78.5) == 78.5
+    assert calls == [(78.5 / 140, cuda)]
+    for bad in (0.0, -1.0, 140.5):
+        with pytest.raises(ValueError, match=rf"at most the card's 140.0 GiB, got {bad:g}"):
+            model_bench._cap_memory(cuda, bad)
+    assert len(calls) == 1
 
 
 def test_accelerate_model_example_reduces_by_default(monkeypatch, capsys):
