@@ -88,7 +88,8 @@ def compile_sm90(fn, signature: dict, constexprs: dict, aligned, **options):
 
 def report(kernel) -> dict:
     """Registers, stack and local bytes (spills) from ptxas, shared memory, the count of every SASS opcode
-    (``ops``) and the wgmma issue/wait order (``wgmma``) of a compiled kernel."""
+    (``ops``), the wgmma issue/wait order (``wgmma``) and the instruction count of every loop, longest first
+    (``loops``; a loop that spins on a barrier counts too) of a compiled kernel."""
     import triton
 
     tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
@@ -107,6 +108,12 @@ def report(kernel) -> dict:
     ops: dict[str, int] = {}
     for op in re.findall(r"/\*[0-9a-f]{4}\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_]*)", sass):
         ops[op] = ops.get(op, 0) + 1
+    # Loops: a branch back to an earlier address closes one; its length in instructions (16 bytes each).
+    loops = sorted(
+        (int(at, 16) - int(to, 16)) // 16 + 1
+        for at, to in re.findall(r"/\*([0-9a-f]{4,})\*/\s+(?:@!?U?P\w+\s+)?BRA\S*\s+(?:`\()?0x([0-9a-f]+)", sass)
+        if int(to, 16) < int(at, 16)
+    )[::-1]
     return {
         "regs": int(usage["REG"]),
         "stack": int(usage["STACK"]),
@@ -114,6 +121,7 @@ def report(kernel) -> dict:
         "smem": kernel.metadata.shared,
         "ops": ops,
         "wgmma": wgmma,
+        "loops": loops,
     }
 
 

@@ -127,6 +127,22 @@ def test_attention_backward_shapes(device, what, shape):
     _check_attention_backward(q[:, :, :rows], k, v, num_frames=S, r_kv=r_kv, scale=scale, what=what)
 
 
+@pytest.mark.parametrize("Lq", [1, 16, 37, 129])  # under one tile, a tile multiple, a tail, past STATS_ALIGN
+def test_row_statistics_fill_the_padded_rows_with_zeros(device, Lq):
+    # The backward reads them without masks: every padded row must hold 0 (a NaN there would reach dK/dV).
+    B, H, D = 2, 3, 32
+    gen = torch.Generator(device=device).manual_seed(Lq)
+    out, dout = (torch.randn(B, H, Lq, D, generator=gen, device=device) for _ in range(2))
+    lse = torch.randn(B, H, Lq, generator=gen, device=device) * 4
+    pad = -(-Lq // ab.STATS_ALIGN) * ab.STATS_ALIGN
+    delta, lse2 = (poison_like(torch.empty(B * H, pad, device=device)) for _ in range(2))
+    got = ab._row_statistics(out, dout, lse, ab.backward_tiles(D, torch.float32)["pre"], delta=delta, lse2=lse2)
+    assert got[0] is delta and got[1] is lse2
+    torch.testing.assert_close(delta[:, :Lq], (out * dout).sum(-1).reshape(B * H, Lq), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(lse2[:, :Lq], lse.reshape(B * H, Lq) * 1.4426950408889634, rtol=1e-6, atol=0.0)
+    assert (delta[:, Lq:] == 0).all() and (lse2[:, Lq:] == 0).all()
+
+
 def test_attention_backward_every_score_very_negative(device):
     # Every score of every row is about -96, so exp(-lse) overflows fp32: a column past a frame's end (its K row
     # loaded as zeros, score 0) would carry an infinite probability unless it is selected out.
@@ -412,20 +428,20 @@ from spark3r_kernels.triton import attention_backward as A
 
 D = int(sys.argv[1])
 tiles = A.backward_tiles(D, torch.bfloat16, interpreter=False)
-ptrs = ["Q", "K", "V", "DOut", "LSE", "Delta", "DQ", "DK", "DV"]
+ptrs = ["Q", "K", "V", "DOut", "LSE2", "Delta", "DQ", "DK", "DV"]
 strides = ["stride_" + n for n in ("qb", "qh", "qm", "kb", "kh", "kn", "vb", "vh", "vn", "dob", "doh", "dom", "dqb",
                                    "dqh", "dqm", "dkb", "dkh", "dkn")]
-sig = {p: ("*fp32" if p in ("LSE", "Delta") else "*bf16") for p in ptrs}
+sig = {p: ("*fp32" if p in ("LSE2", "Delta") else "*bf16") for p in ptrs}
 sig.update({n: "i64" if n.endswith("b") else "i32" for n in strides})
-sig.update(H="i32", LQ="i32", NUM_FRAMES="i32", R_KV="i32", SCALE="fp32", SCALE_LOG2E="fp32")
+sig.update(H="i32", LQ="i32", STATS_STRIDE="i32", NUM_FRAMES="i32", R_KV="i32", SCALE="fp32", SCALE_LOG2E="fp32")
 reports = {}
 for kind in ("dkdv", "dq"):
     cfg = tiles[kind]
     const = dict(P=1374, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], DOT_PRECISION="tf32",
                  DKDV=kind == "dkdv")
-    k = compile_sm90(A._bwd, {**sig, **{c: "constexpr" for c in const}}, const, ptrs + strides,
+    k = compile_sm90(A._bwd, {**sig, **{c: "constexpr" for c in const}}, const, ptrs + strides + ["STATS_STRIDE"],
                      num_warps=cfg["num_warps"], num_stages=cfg["num_stages"])
-    reports[kind] = report(k)
+    reports[kind] = {**report(k), "tile": cfg}
 print(json.dumps(reports))
 """
 
@@ -449,3 +465,11 @@ def test_default_half_tiles_compile_for_sm90_on_tensor_cores_without_spills(D):
         assert r["ops"].get("HGMMA", 0) > 0 and r["stack"] == 0 and r["smem"] <= 227 * 1024, (kind, r)
     if D <= 64:  # the dQ tile is chosen to fit 128 registers: two 8-warp programs per SM
         assert reports["dq"]["regs"] <= 128 and 2 * reports["dq"]["smem"] <= 227 * 1024, reports["dq"]
+    # Issue slots: each side's query-by-key loop spends at most 12 instructions per score a thread holds at
+    # D = 64 (16 at D = 128, whose tiles carry twice the loads per row); the exponential, scale, subtraction and
+    # the roundings of P and dS take 5-6. The dK/dV side loads full query tiles without row masks and its row
+    # statistics from padded rows, unmasked: with masks it took 16 and 21.
+    for kind, r in reports.items():
+        t = r["tile"]
+        scores_per_thread = t["BLOCK_M"] * t["BLOCK_N"] / (32 * t["num_warps"])
+        assert r["loops"] and r["loops"][0] <= (12 if D <= 64 else 16) * scores_per_thread, (kind, t, r["loops"])

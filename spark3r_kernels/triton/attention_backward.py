@@ -9,7 +9,9 @@ the forward) and ``delta_i = rowsum(dO_i * O_i)``::
 
 Two kernels, none with atomics (bitwise reproducible):
 
-- ``_bwd_preprocess``: ``delta = rowsum(dO * O)`` in fp32, one program per (query tile, b*H + h).
+- ``_bwd_preprocess``: ``delta = rowsum(dO * O)`` and ``lse * log2(e)`` in fp32, one program per (query tile,
+  b*H + h), into rows padded to a multiple of 128 with zeros past ``Lq``: the dK/dV loop reads them for every
+  query tile, and unmasked, aligned loads there take a third fewer instructions per tile than masked ones.
 - ``_bwd``, launched once per gradient with a compile-time switch: the dK/dV side runs one program per (kept
   K/V tile, b*H + h); the K/V tile stays in registers while the program walks every query tile, recomputing
   ``P`` from ``lse``. It writes the kept frames' rows of the full-size ``dK``/``dV`` and zeros into the same
@@ -56,35 +58,91 @@ __all__ = ["backward_candidates", "backward_tiles", "frame_stride_attention_back
 
 # ----------------------------------------------------------------------------- kernels
 @triton.jit
-def _rows(base, offs_m, stride_m, offs_d, LQ):
-    """The (BLOCK_M, D) tile of rows ``offs_m`` of one head's (Lq, D) matrix; rows at or past ``LQ`` read as 0."""
+def _rows(base, offs_m, stride_m, offs_d, LQ, MASKED: tl.constexpr = True):
+    """The (BLOCK_M, D) tile of rows ``offs_m`` of one head's (Lq, D) matrix; with ``MASKED`` rows at or past
+    ``LQ`` read as 0 (without, every row must be below ``LQ``)."""
     ptrs = base + offs_m.to(tl.int64)[:, None] * stride_m + offs_d[None, :]
-    return tl.load(ptrs, mask=(offs_m < LQ)[:, None], other=0.0)
+    if MASKED:
+        return tl.load(ptrs, mask=(offs_m < LQ)[:, None], other=0.0)
+    return tl.load(ptrs)
 
 
 @triton.jit
-def _row_stats(lse_base, delta_base, offs_m, LQ):
-    """``lse * log2(e)`` and ``delta`` of the query rows ``offs_m`` (zeros past ``LQ``)."""
-    m_ok = offs_m < LQ
-    lse2 = tl.load(lse_base + offs_m, mask=m_ok, other=0.0) * 1.4426950408889634
-    delta = tl.load(delta_base + offs_m, mask=m_ok, other=0.0)
-    return lse2, delta
+def _row_stats(lse2_base, delta_base, offs_m):
+    """``lse * log2(e)`` and ``delta`` of the query rows ``offs_m``, unmasked: the preprocess wrote both for every
+    row of the padded stride, zeros past ``Lq``."""
+    return tl.load(lse2_base + offs_m), tl.load(delta_base + offs_m)
 
 
 @triton.jit
-def _query_tile(q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ):
+def _query_tile(
+    q_base, do_base, lse2_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ, MASKED: tl.constexpr
+):
     """``q``, ``dO``, ``lse * log2(e)`` and ``delta`` of the query rows ``offs_m`` (zeros past ``LQ``)."""
-    q = _rows(q_base, offs_m, stride_qm, offs_d, LQ)
-    do = _rows(do_base, offs_m, stride_dom, offs_d, LQ)
-    lse2, delta = _row_stats(lse_base, delta_base, offs_m, LQ)
+    q = _rows(q_base, offs_m, stride_qm, offs_d, LQ, MASKED)
+    do = _rows(do_base, offs_m, stride_dom, offs_d, LQ, MASKED)
+    lse2, delta = _row_stats(lse2_base, delta_base, offs_m)
     return q, do, lse2, delta
+
+
+@triton.jit
+def _dkdv_step(
+    k,
+    v,
+    dk,
+    dv,
+    q_base,
+    do_base,
+    q_desc,
+    do_desc,
+    lse2_base,
+    delta_base,
+    stride_qm,
+    stride_dom,
+    m0,
+    offs_d,
+    LQ,
+    SCALE_LOG2E,
+    BLOCK_M: tl.constexpr,
+    DOT_PRECISION: tl.constexpr,
+    DP_FIRST: tl.constexpr,
+    TMA_Q: tl.constexpr,
+    MASKED: tl.constexpr,
+):
+    """``dk``, ``dv`` after the query rows ``[m0, m0 + BLOCK_M)``: without ``MASKED`` they all lie below ``LQ``."""
+    offs_m = m0 + tl.arange(0, BLOCK_M)
+    if TMA_Q:
+        q = q_desc.load([m0, 0])
+        do = do_desc.load([m0, 0])
+        lse2, delta = _row_stats(lse2_base, delta_base, offs_m)
+    else:
+        q, do, lse2, delta = _query_tile(
+            q_base, do_base, lse2_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ, MASKED
+        )
+    # Transposed scores (BLOCK_N, BLOCK_M): the K/V tile is the dot's M side, the query tile its N side.
+    qk_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
+    if DP_FIRST:
+        # Issued before the exponentials need the tensor cores' result: its async wgmma runs under them.
+        dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
+    # No select is needed here: a K/V row past the frame's end was loaded as zeros and only ever reaches its own
+    # row of dK/dV (every dot keeps rows apart), which is never stored; a query row past Lq has q = dO = 0 and
+    # lse = delta = 0, so it adds exactly 0 to every row.
+    p_t = tl.math.exp2(qk_t * SCALE_LOG2E - lse2[None, :])
+    dv = tl.dot(p_t.to(do.dtype), do, dv, input_precision=DOT_PRECISION)
+    if not DP_FIRST:
+        dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
+    ds_t = p_t * (dp_t - delta[None, :])
+    dk = tl.dot(ds_t.to(q.dtype), q, dk, input_precision=DOT_PRECISION)
+    return dk, dv
 
 
 @triton.jit
 def _bwd_preprocess(
     Out,
     DOut,
+    LSE,
     Delta,
+    LSE2,
     stride_ob,
     stride_oh,
     stride_om,
@@ -93,16 +151,21 @@ def _bwd_preprocess(
     stride_dom,
     H,
     LQ,
+    STATS_STRIDE,
     HEAD_DIM: tl.constexpr,
     BLOCK_M: tl.constexpr,
 ):
+    """``delta = rowsum(dO * O)`` and ``lse * log2(e)`` of every row of the padded stride (zeros past ``LQ``)."""
     bh, b, h = _batch_head(H)
     offs_m = tl.program_id(0) * BLOCK_M + tl.arange(0, BLOCK_M)
     offs_d = tl.arange(0, HEAD_DIM)
     o = _rows(Out + b * stride_ob + h * stride_oh, offs_m, stride_om, offs_d, LQ)
     do = _rows(DOut + b * stride_dob + h * stride_doh, offs_m, stride_dom, offs_d, LQ)
     delta = tl.sum(o.to(tl.float32) * do.to(tl.float32), axis=1)
-    tl.store(Delta + bh.to(tl.int64) * LQ + offs_m, delta, mask=offs_m < LQ)
+    lse2 = tl.load(LSE + bh.to(tl.int64) * LQ + offs_m, mask=offs_m < LQ, other=0.0) * 1.4426950408889634
+    stats = bh.to(tl.int64) * STATS_STRIDE + offs_m
+    tl.store(Delta + stats, delta, mask=offs_m < STATS_STRIDE)
+    tl.store(LSE2 + stats, lse2, mask=offs_m < STATS_STRIDE)
 
 
 @triton.jit
@@ -111,7 +174,7 @@ def _bwd(
     K,
     V,
     DOut,
-    LSE,
+    LSE2,
     Delta,
     DQ,
     DK,
@@ -136,6 +199,7 @@ def _bwd(
     stride_dkn,
     H,
     LQ,
+    STATS_STRIDE,
     NUM_FRAMES,
     R_KV,
     SCALE,
@@ -163,8 +227,9 @@ def _bwd(
     k_base = K + b * stride_kb + h * stride_kh
     v_base = V + b * stride_vb + h * stride_vh
     do_base = DOut + b * stride_dob + h * stride_doh
-    lse_base = LSE + bh.to(tl.int64) * LQ
-    delta_base = Delta + bh.to(tl.int64) * LQ
+    # Padded rows (a multiple of every BLOCK_M): the row statistics load unmasked, and 16-byte aligned.
+    lse2_base = LSE2 + bh.to(tl.int64) * STATS_STRIDE
+    delta_base = Delta + bh.to(tl.int64) * STATS_STRIDE
     if DKDV:
         f = pid // TILES  # index among the kept frames
         j0 = (pid - f * TILES) * BLOCK_N  # first in-frame row of the tile
@@ -174,34 +239,25 @@ def _bwd(
         v = _load_kv_tile(None, v_base, stride_vn, frame, j0, offs_n, offs_d, P, False)
         dk = tl.zeros([BLOCK_N, HEAD_DIM], dtype=tl.float32)
         dv = tl.zeros([BLOCK_N, HEAD_DIM], dtype=tl.float32)
+        q_desc = None
+        do_desc = None
         if TMA_Q:
             # Tensor descriptors for the streamed q/dO tiles: TMA zero-fills rows past Lq, no address registers.
             q_desc = tl.make_tensor_descriptor(q_base, [LQ, HEAD_DIM], [stride_qm, 1], [BLOCK_M, HEAD_DIM])
             do_desc = tl.make_tensor_descriptor(do_base, [LQ, HEAD_DIM], [stride_dom, 1], [BLOCK_M, HEAD_DIM])
-        for mt in tl.range(0, tl.cdiv(LQ, BLOCK_M)):
-            offs_m = mt * BLOCK_M + tl.arange(0, BLOCK_M)
-            if TMA_Q:
-                q = q_desc.load([mt * BLOCK_M, 0])
-                do = do_desc.load([mt * BLOCK_M, 0])
-                lse2, delta = _row_stats(lse_base, delta_base, offs_m, LQ)
-            else:
-                q, do, lse2, delta = _query_tile(
-                    q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ
-                )
-            # Transposed scores (BLOCK_N, BLOCK_M): the K/V tile is the dot's M side, the query tile its N side.
-            qk_t = tl.dot(k, tl.trans(q), input_precision=DOT_PRECISION)
-            if DP_FIRST:
-                # Issued before the exponentials need the tensor cores' result: its async wgmma runs under them.
-                dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
-            # No select is needed here: a K/V row past the frame's end was loaded as zeros and only ever reaches
-            # its own row of dK/dV (every dot keeps rows apart), which is never stored; a query row past Lq has
-            # q = dO = 0 and lse = delta = 0, so it adds exactly 0 to every row.
-            p_t = tl.math.exp2(qk_t * SCALE_LOG2E - lse2[None, :])
-            dv = tl.dot(p_t.to(do.dtype), do, dv, input_precision=DOT_PRECISION)
-            if not DP_FIRST:
-                dp_t = tl.dot(v, tl.trans(do), input_precision=DOT_PRECISION)
-            ds_t = p_t * (dp_t - delta[None, :])
-            dk = tl.dot(ds_t.to(q.dtype), q, dk, input_precision=DOT_PRECISION)
+        # The full query tiles without masks (a row mask costs a compare and a predicate per load and thread), the
+        # partial last one after them with its mask: a third fewer instructions per tile on sm_90.
+        full = LQ // BLOCK_M
+        for mt in tl.range(0, full):
+            dk, dv = _dkdv_step(
+                k, v, dk, dv, q_base, do_base, q_desc, do_desc, lse2_base, delta_base, stride_qm, stride_dom,
+                mt * BLOCK_M, offs_d, LQ, SCALE_LOG2E, BLOCK_M, DOT_PRECISION, DP_FIRST, TMA_Q, False,
+            )  # fmt: skip
+        if full * BLOCK_M < LQ:
+            dk, dv = _dkdv_step(
+                k, v, dk, dv, q_base, do_base, q_desc, do_desc, lse2_base, delta_base, stride_qm, stride_dom,
+                full * BLOCK_M, offs_d, LQ, SCALE_LOG2E, BLOCK_M, DOT_PRECISION, DP_FIRST, TMA_Q, True,
+            )  # fmt: skip
         dk = dk * SCALE
         dk_base = DK + b * stride_dkb + h * stride_dkh
         dv_base = DV + b * stride_dkb + h * stride_dkh
@@ -219,7 +275,7 @@ def _bwd(
     else:
         offs_m = pid * BLOCK_M + tl.arange(0, BLOCK_M)
         q, do, lse2, delta = _query_tile(
-            q_base, do_base, lse_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ
+            q_base, do_base, lse2_base, delta_base, stride_qm, stride_dom, offs_m, offs_d, LQ, True
         )
         dq = tl.zeros([BLOCK_M, HEAD_DIM], dtype=tl.float32)
         for t in tl.range(0, tl.cdiv(NUM_FRAMES, R_KV) * TILES):
@@ -244,6 +300,10 @@ def _bwd(
 
 
 # ----------------------------------------------------------------------------- tiles
+# The row statistics' padded length is a multiple of this, which every tile's BLOCK_M divides.
+STATS_ALIGN = 128
+
+
 def _t(block_m: int, block_n: int, warps: int, stages: int) -> dict[str, int]:
     return {"BLOCK_M": block_m, "BLOCK_N": block_n, "num_warps": warps, "num_stages": stages}
 
@@ -328,6 +388,31 @@ def _launch_opts(cfg: dict) -> tuple[dict, dict]:
     cfg = dict(cfg)
     launch = {"num_warps": cfg.pop("num_warps", 4), "num_stages": cfg.pop("num_stages", 2)}
     return cfg, launch
+
+
+def _row_statistics(
+    out: torch.Tensor,
+    dout: torch.Tensor,
+    lse: torch.Tensor,
+    tile: dict,
+    delta: torch.Tensor | None = None,
+    lse2: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``delta = rowsum(dO * O)`` and ``lse * log2(e)`` as (B*H, Lq_pad) float32, ``Lq_pad`` = Lq rounded up to
+    :data:`STATS_ALIGN`, zeros in the padding: the backward reads them without row masks. ``out``, ``dout``:
+    (B, H, Lq, D) with ``stride(-1) == 1``; ``lse``: (B, H, Lq) contiguous; ``delta``/``lse2``: buffers to fill
+    (every element is written)."""
+    B, H, Lq, D = out.shape
+    shape = (B * H, triton.cdiv(Lq, STATS_ALIGN) * STATS_ALIGN)
+    delta = torch.empty(shape, dtype=torch.float32, device=out.device) if delta is None else delta
+    lse2 = torch.empty_like(delta) if lse2 is None else lse2
+    assert delta.shape == lse2.shape == shape and delta.is_contiguous() and lse2.is_contiguous()
+    cfg, launch = _launch_opts(tile)
+    _bwd_preprocess[(triton.cdiv(shape[1], cfg["BLOCK_M"]), B * H)](
+        out, dout, lse, delta, lse2, *out.stride()[:3], *dout.stride()[:3], H, Lq, shape[1], HEAD_DIM=D,
+        **cfg, **launch,
+    )  # fmt: skip
+    return delta, lse2
 
 
 def frame_stride_attention_backward(
@@ -427,16 +512,13 @@ def frame_stride_attention_backward(
     if q.is_cuda:
         _ensure_allocator()  # the tensor-descriptor loads' scratch
     with _on_device(q):
-        delta = torch.empty((B, H, Lq), dtype=torch.float32, device=q.device)
-        cfg, launch = _launch_opts(tiles["pre"])
-        _bwd_preprocess[(triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)](
-            out, dout, delta, *out.stride()[:3], *dout.stride()[:3], H, Lq, HEAD_DIM=D, **cfg, **launch
-        )
+        delta, lse2 = _row_statistics(out, dout, lse, tiles["pre"])
+        stats_stride = delta.shape[1]
         # A gradient not computed gets a stand-in pointer (its side of the kernel never touches it).
-        args = (q, k, v, dout, lse, delta, q if dq is None else dq, k if dk is None else dk, v if dv is None else dv)
+        args = (q, k, v, dout, lse2, delta, q if dq is None else dq, k if dk is None else dk, v if dv is None else dv)
         args += (*q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3])
         args += (*(q if dq is None else dq).stride()[:3], *(k if dk is None else dk).stride()[:3])
-        args += (H, Lq, num_frames, r_kv, scale, scale * _LOG2E)
+        args += (H, Lq, stats_stride, num_frames, r_kv, scale, scale * _LOG2E)
         for kind in ("dkdv",) * compute_dkdv + ("dq",) * compute_dq:
             common = {"P": P, "HEAD_DIM": D, "DOT_PRECISION": _dot_precision(q.dtype), "DKDV": kind == "dkdv"}
 
