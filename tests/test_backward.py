@@ -86,10 +86,13 @@ def test_attention_backward_every_r_kv(device, dtype, r_kv):
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("options", [{"DP_FIRST": True}, {"TMA_Q": True}, {"DP_FIRST": True, "TMA_Q": True}])
+@pytest.mark.parametrize(
+    "options", [{"DP_FIRST": True}, {"TMA_Q": True}, {"DP_FIRST": True, "TMA_Q": True}, {"maxnreg": 168}]
+)
 def test_attention_backward_dkdv_schedules(device, dtype, options):
-    # dO V^T issued before the exponentials, q/dO tiles through tensor descriptors (rows past Lq zero-filled):
-    # the same gradients, with frame tails, a ragged last query tile and packed K/V views.
+    # dO V^T issued before the exponentials, q/dO tiles through tensor descriptors (rows past Lq zero-filled), a
+    # register cap (a launch option, not a constexpr): the same gradients, with frame tails, a ragged last query
+    # tile and packed K/V views.
     B, H, S, D = 2, 1, 5, 32
     q, k, v = _qkv(B, H, S, D, dtype, device, packed=True, seed=21)
     tiles = ab.backward_tiles(D, dtype)

@@ -304,21 +304,24 @@ def _bwd(
 STATS_ALIGN = 128
 
 
-def _t(block_m: int, block_n: int, warps: int, stages: int) -> dict[str, int]:
-    return {"BLOCK_M": block_m, "BLOCK_N": block_n, "num_warps": warps, "num_stages": stages}
+def _t(block_m: int, block_n: int, warps: int, stages: int, maxnreg: int | None = None) -> dict[str, int]:
+    tile = {"BLOCK_M": block_m, "BLOCK_N": block_n, "num_warps": warps, "num_stages": stages}
+    return tile if maxnreg is None else {**tile, "maxnreg": maxnreg}
 
 
-# Candidates per (kernel, head dim) for fp16/bf16, each compiled for sm_90 (P = 1374) without register spills
-# and with wgmma dots; the first is the default (what runs below the autotuning threshold). The dK/dV program
-# keeps two fp32 (BLOCK_N, D) accumulators and its K/V tile for the whole query loop: BLOCK_N = 128 K/V rows
-# (twice the FLOPs per byte of q/dO streamed from L2 of a 64-row tile) over 64 query rows needs 8 warps (~225
-# registers, one program per SM); 64 K/V rows with 4 warps (~190 registers) run two programs per SM, which at
-# D = 64 measured fastest (H100, S = 200: 156 ms against 176-227 ms for the 128-row tiles). The dQ program
-# keeps one accumulator and q/dO: 128 query rows over 64-row K/V tiles fits 128 registers with 8 warps.
+# Candidates per (kernel, head dim) for fp16/bf16, each compiled for sm_90 (P = 1374) with wgmma dots and,
+# unless its comment says otherwise, without register spills; the first is the default (what runs below the
+# autotuning threshold). The dK/dV program keeps two fp32 (BLOCK_N, D) accumulators and its K/V tile for the
+# whole query loop: BLOCK_N = 128 K/V rows (twice the FLOPs per byte of q/dO streamed from L2 of a 64-row tile)
+# over 64 query rows needs 8 warps (~210 registers, one program per SM); 64 K/V rows with 4 warps (~190
+# registers) run two programs per SM, which at D = 64 measured fastest (H100, S = 200: 156 ms against 176-227
+# ms for the 128-row tiles). The dQ program keeps one accumulator and q/dO: 128 query rows over 64-row K/V
+# tiles fits 128 registers with 8 warps.
 _HALF_CANDIDATES = {
     "dkdv": {
         32: [_t(64, 128, 8, 2), _t(128, 128, 8, 2), _t(64, 64, 4, 3)],
-        64: [_t(64, 64, 4, 3), _t(32, 64, 4, 3), _t(64, 128, 8, 3), _t(64, 128, 8, 2)],
+        # 64x64 within 168 registers: three programs per SM (12 warps) for 48 bytes of spills a thread.
+        64: [_t(64, 64, 4, 3), _t(32, 64, 4, 3), _t(64, 128, 8, 3), _t(64, 128, 8, 2), _t(64, 64, 4, 3, maxnreg=168)],
         128: [_t(32, 128, 8, 2), _t(64, 64, 8, 2)],
     },
     "dq": {
@@ -387,6 +390,9 @@ def _tuned(kind: str, head_dim: int):
 def _launch_opts(cfg: dict) -> tuple[dict, dict]:
     cfg = dict(cfg)
     launch = {"num_warps": cfg.pop("num_warps", 4), "num_stages": cfg.pop("num_stages", 2)}
+    if cfg.get("maxnreg") is not None:
+        launch["maxnreg"] = cfg.pop("maxnreg")
+    cfg.pop("maxnreg", None)
     return cfg, launch
 
 
