@@ -262,8 +262,9 @@ def timing(name: str, reps: int) -> list[tuple]:
     return rows
 
 
-def sweep(reps: int) -> list[tuple]:
-    """Every fp16/bf16 tile candidate of both backward kernels at S=200 (bf16)."""
+def sweep(reps: int, schedules: bool = True) -> list[tuple]:
+    """Every fp16/bf16 tile candidate of both backward kernels at S=200 (bf16); with ``schedules`` each dK/dV
+    tile also with DP_FIRST, TMA_Q and both."""
     from spark3r_kernels.triton import attention_backward as ab
 
     S, r_q, r_kv = CASES["S=200"]
@@ -278,7 +279,7 @@ def sweep(reps: int) -> list[tuple]:
     # dK/dV schedules at every tile: dO V^T issued before the exponentials (its wgmma under them), q/dO through
     # tensor descriptors, both
     base = list(by_kind["dkdv"])
-    for options in ({"DP_FIRST": True}, {"TMA_Q": True}, {"DP_FIRST": True, "TMA_Q": True}):
+    for options in ({"DP_FIRST": True}, {"TMA_Q": True}, {"DP_FIRST": True, "TMA_Q": True}) if schedules else ():
         by_kind["dkdv"] += [dict(c, **options) for c in base]
 
     def run(kind: str, cfg: dict):
@@ -315,6 +316,12 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--parity-heads", type=int, default=4, help="heads of the S=1000 parity run")
     parser.add_argument("--sweep", action="store_true", help="time every backward tile candidate at S=200")
+    parser.add_argument(
+        "--sweep-schedules",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="with --sweep, also each dK/dV tile with DP_FIRST, TMA_Q and both",
+    )
     parser.add_argument("--no-tune", action="store_true", help="default tiles, no autotuning (forward and backward)")
     parser.add_argument("--cpu-smoke", action="store_true", help=argparse.SUPPRESS)  # script check, interpreter
     args = parser.parse_args()
@@ -361,7 +368,8 @@ def main() -> None:
 
     if args.sweep:
         try:
-            _print("backward tile sweep (bf16, S=200)", ("case", "kernel tiles", "ms", "-", ""), sweep(args.reps))
+            rows = sweep(args.reps, args.sweep_schedules)
+            _print("backward tile sweep (bf16, S=200)", ("case", "kernel tiles", "ms", "-", ""), rows)
         except Exception:
             traceback.print_exc()
     print(f"\ntotal {time.perf_counter() - t_start:.0f} s")
