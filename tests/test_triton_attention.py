@@ -468,15 +468,19 @@ def test_default_configs_compile_for_sm90_on_tensor_cores_without_spills():
 
 # Candidates with q left in shared memory (bench/gpu_attention.py --candidates):
 # (BLOCK_M, BLOCK_N, warps, stages, register cap or None).
-_SMEM_Q_TILES = [(128, 64, 8, 2, None), (64, 64, 4, 2, None), (64, 128, 4, 2, None), (128, 128, 8, 1, 128)]
+_SMEM_Q_TILES = {
+    64: [(128, 64, 8, 2, None), (64, 64, 4, 2, None), (64, 128, 4, 2, None), (128, 128, 8, 1, 128)],
+    128: [(128, 64, 8, 1, 128), (128, 32, 8, 2, None), (64, 64, 4, 2, None)],
+}
 
 
-def test_q_in_shared_memory_lets_ptxas_pipeline_the_wgmma_steps():
-    """bf16, D = 64, sm_90: with q in registers under the 128-register cap (the default) ptxas waits after every
-    wgmma step; q left in shared memory frees the registers it needs to issue a dot's steps back to back, with
-    no spill, at tiles that keep two or more programs per SM."""
-    base = {"dtype": "bf16", "D": 64, "USE_TMA": True, "lse": False}
-    cases = [{**base, "tile": list(t[:4]), "maxnreg": t[4], "q_in_registers": False} for t in _SMEM_Q_TILES]
+@pytest.mark.parametrize("D", sorted(_SMEM_Q_TILES))
+def test_q_in_shared_memory_lets_ptxas_pipeline_the_wgmma_steps(D):
+    """bf16, sm_90: with q in registers (the default; D = 64 under the 128-register cap, D = 128 at 126
+    registers uncapped) ptxas waits after every wgmma step; q left in shared memory frees the registers it needs
+    to issue a dot's steps back to back, with no spill, at tiles that keep two or more programs per SM."""
+    base = {"dtype": "bf16", "D": D, "USE_TMA": True, "lse": False}
+    cases = [{**base, "tile": list(t[:4]), "maxnreg": t[4], "q_in_registers": False} for t in _SMEM_Q_TILES[D]]
     default, *candidates = aot.run(_COMPILE_SCRIPT, json.dumps([base, *cases]))
     assert "HH" not in default["wgmma"] and default["wgmma"].count("H") > 0, default["wgmma"]
     for r in candidates:
