@@ -390,9 +390,9 @@ def _tuned(kind: str, head_dim: int):
 def _launch_opts(cfg: dict) -> tuple[dict, dict]:
     cfg = dict(cfg)
     launch = {"num_warps": cfg.pop("num_warps", 4), "num_stages": cfg.pop("num_stages", 2)}
-    if cfg.get("maxnreg") is not None:
-        launch["maxnreg"] = cfg.pop("maxnreg")
-    cfg.pop("maxnreg", None)
+    maxnreg = cfg.pop("maxnreg", None)
+    if maxnreg is not None:
+        launch["maxnreg"] = maxnreg
     return cfg, launch
 
 
