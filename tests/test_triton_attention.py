@@ -487,3 +487,135 @@ def test_q_in_shared_memory_lets_ptxas_pipeline_the_wgmma_steps(D):
         assert "HHHH" in r["wgmma"] and r["stack"] == 0 and r["local"] == 0, r
         programs_per_sm = min(65536 // (r["regs"] * 32 * r["num_warps"]), 227 * 1024 // r["smem"])
         assert programs_per_sm >= 2, r
+
+
+# ----------------------------------------------------------------------------- the warp-specialized kernel (Gluon)
+def _on_hopper() -> bool:
+    return torch.cuda.is_available() and torch.cuda.get_device_capability() == (9, 0)
+
+
+def test_kernel_argument_is_checked(device):
+    q, k, v = _qkv(1, 1, 2, 10, 32, torch.float32, device)
+    with pytest.raises(ValueError, match=r"kernel must be one of \('auto', 'triton', 'warp_specialized'\), got 'x'"):
+        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, kernel="x")
+    # fp32 at D = 32 never runs warp-specialized: the error names the first condition that fails
+    with pytest.raises(ValueError, match=r"kernel='warp_specialized' cannot run these inputs: it (runs|needs|is)"):
+        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, kernel="warp_specialized")
+    # "triton" and "auto" run this module's kernel here
+    a = tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, kernel="triton")
+    assert torch.equal(a, tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1))
+
+
+_WS_SCRIPT = r"""
+import json, sys
+from aot import report
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.experimental.gluon._runtime import GluonASTSource
+from spark3r_kernels.triton import attention_ws as W
+
+results = []
+for case in json.loads(sys.argv[1]):
+    cfg = W.ws_config(case["D"])
+    fn = W._frame_stride_fwd_ws
+    sig = {n: "i32" for n in fn.arg_names}
+    sig.update({n: "*" + case["dtype"] for n in ("Q", "K", "V", "Out")}, Lse="*fp32", QK_SCALE="fp32")
+    sig.update({n: "i64" for n in ("stride_qb", "stride_kb", "stride_vb", "stride_ob")})
+    const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
+                 NEG_SCALE=case["neg"], RETURN_LSE=case["lse"])
+    sig.update({k: "constexpr" for k in const})
+    aligned = [n for n in fn.arg_names if n in ("Q", "K", "V", "Out") or (n.startswith("stride_") and n[-1] != "b")]
+    attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in aligned}
+    src = GluonASTSource(fn=fn, signature=sig, attrs=attrs,
+                         constexprs={(fn.arg_names.index(k),): v for k, v in const.items()})
+    opts = dict(num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"])
+    k = triton.compile(src, target=GPUTarget("cuda", 90, 32), options=opts)
+    sass = report(k)
+    # the instructions of each loop that computes exp2 (the consumers' main loops)
+    import os, re, subprocess, tempfile
+    tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
+    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
+        f.write(k.asm["cubin"])
+    text = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
+    os.unlink(f.name)
+    ins = [(int(a, 16), t) for a, t in re.findall(r"/\*([0-9a-f]{4,})\*/\s+(.*?);", text)]
+    spans = []  # (start, end) of every backward branch's loop that computes exp2 and issues wgmma
+    for at, t in ins:
+        m = re.match(r"(?:@!?U?P\w+\s+)?BRA\S*\s+(?:`\()?0x([0-9a-f]+)", t)
+        if m and int(m.group(1), 16) < at:
+            body = [x for a, x in ins if int(m.group(1), 16) <= a <= at]
+            # (the partitions' dispatch also branches back, over everything: it resizes registers)
+            if any("MUFU.EX2" in x for x in body) and any("HGMMA" in x for x in body) and not any(
+                "USETMAXREG" in x for x in body
+            ):
+                spans.append((int(m.group(1), 16), at))
+    loops = []
+    for lo, hi in spans:  # innermost only: a branch inside a loop (the frame-tail mask) closes a longer span
+        if not any((a, b) != (lo, hi) and lo <= a and b <= hi for a, b in spans):
+            ops = [x.split()[1] if x.startswith("@") else x.split()[0] for a, x in ins if lo <= a <= hi]
+            loops.append({o: ops.count(o) for o in set(ops)})
+    setmaxnreg = sorted(set(re.findall(r"USETMAXREG\.(\w+)\.CTAPOOL (?:UP0, )?(0x[0-9a-f]+)", text)))
+    results.append({**case, **cfg, **sass, "ex2_loops": loops, "setmaxnreg": setmaxnreg})
+print(json.dumps(results))
+"""
+
+
+def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
+    """The Gluon kernel, compiled for sm_90 here (no GPU, no interpreter for Gluon): no spills; TMA loads; the
+    producer warp gives registers back and the consumers take 240; each consumer's loop issues the scores GEMM of
+    tile t and the P.V GEMM of tile t-1 back to back before its first wait, computes one exp2 per score (plus
+    one per row for the rescale) and touches no shared memory (P goes from the scores' accumulator to the
+    P.V operand in registers)."""
+    cases = [{"dtype": dt, "D": D, "neg": neg, "lse": lse} for dt in ("bf16", "fp16") for D in (64, 128)
+             for neg, lse in ((False, True), (True, False))]  # fmt: skip
+    for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
+        assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
+        assert r["smem"] <= 227 * 1024 and r["ops"].get("UTMALDG", 0) > 0, r
+        assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
+        issue_both = "H" * (r["D"] // 16 + r["BLOCK_N"] // 16) + "ww"
+        assert r["wgmma"].count(issue_both) == 2, r["wgmma"]  # once per consumer warpgroup
+        assert len(r["ex2_loops"]) == 2, r["ex2_loops"]
+        rows_per_thread = 2  # a warpgroup's 64 rows over 4 warps of 8 row-pairs
+        for ops in r["ex2_loops"]:
+            assert ops["MUFU.EX2"] == 64 * r["BLOCK_N"] // 128 + rows_per_thread, ops
+            assert not any(o.startswith(("LDS", "STS", "LDL", "STL", "LDSM", "STSM")) for o in ops), ops
+
+
+needs_hopper = pytest.mark.skipif(not _on_hopper(), reason="the warp-specialized kernel runs on Hopper GPUs")
+
+
+@needs_hopper
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("D", [64, 128])
+@pytest.mark.parametrize(
+    ("B", "H", "S", "P", "r_kv", "q_rows"),
+    [(1, 2, 7, 45, 3, slice(3, 200, 2)), (2, 3, 5, 200, 2, slice(0, 777)), (1, 2, 1, 136, 1, slice(None)),
+     (1, 1, 5, 129, 9, slice(0, 13)), (1, 2, 40, 1374 // 8, 5, slice(None))],
+)  # fmt: skip
+def test_warp_specialized_matches_the_reference(B, H, S, P, r_kv, q_rows, D, dtype):
+    q, k, v = _qkv(B, H, S, P, D, dtype, "cuda", packed=True, seed=S + P)
+    _check(q[:, :, q_rows], k, v, num_frames=S, r_kv=r_kv, kernel="warp_specialized", what=f"ws S={S} P={P}")
+
+
+@needs_hopper
+@pytest.mark.parametrize("scale", [0.17, -0.3, 0.0])
+def test_warp_specialized_scale_and_lse(scale):
+    q, k, v = _qkv(2, 2, 5, 45, 64, torch.bfloat16, "cuda", seed=7)
+    _check(q, k, v, num_frames=5, r_kv=2, scale=scale, kernel="warp_specialized", what=f"ws scale={scale}")
+    out, lse = tfa.frame_stride_attention(q, k, v, num_frames=5, r_kv=2, scale=scale, return_lse=True,
+                                          kernel="warp_specialized")  # fmt: skip
+    kk = ref.kept_frames(k.float(), 5, 2)
+    expected = torch.logsumexp(scale * q.float() @ kk.transpose(-1, -2), dim=-1)
+    torch.testing.assert_close(lse, expected, atol=2e-3, rtol=1e-5)
+
+
+@needs_hopper
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_warp_specialized_never_reads_pruned_frames(value):
+    q, k, v = _qkv(1, 2, 4, 45, 64, torch.bfloat16, "cuda", seed=3)
+    clean = tfa.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, scale=0.125, kernel="warp_specialized")
+    k, v = k.clone(), v.clone()
+    k[:, :, 45:90] = value  # frame 1, where frame 0's last 128-row tile reaches
+    v[:, :, 45:90] = value
+    got = tfa.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, scale=0.125, kernel="warp_specialized")
+    assert torch.equal(got, clean)

@@ -36,8 +36,13 @@ import triton.language as tl
 
 from ..backends import FUSED_HEAD_DIMS as SUPPORTED_HEAD_DIMS
 from . import _interpreter
+from . import attention_ws as _ws
 
-__all__ = ["MAX_BATCH_HEADS", "SUPPORTED_HEAD_DIMS", "frame_stride_attention", "tile_config"]
+__all__ = ["KERNELS", "MAX_BATCH_HEADS", "SUPPORTED_HEAD_DIMS", "frame_stride_attention", "tile_config"]
+
+KERNELS = ("auto", "triton", "warp_specialized")
+# Head dims whose ``kernel="auto"`` runs the warp-specialized Gluon kernel on Hopper (bf16/fp16, TMA-aligned).
+WARP_SPECIALIZED_BY_DEFAULT: tuple[int, ...] = ()
 
 _interpreter.install()
 
@@ -272,6 +277,39 @@ def _default_config(q: torch.Tensor, use_tma: bool) -> dict:
 
 
 # ----------------------------------------------------------------------------- launcher
+def _warp_specialized_unsupported(q: torch.Tensor, use_tma: bool, config: dict | None) -> str | None:
+    """Why the warp-specialized kernel cannot run these inputs (None: it can)."""
+    if not _ws.GLUON_AVAILABLE:
+        return f"it needs Gluon's warp specialization (Triton >= 3.5), this is Triton {triton.__version__}"
+    if not q.is_cuda or _interpreter.interpreting():
+        return "it runs on a CUDA device only (Gluon has no CPU interpreter)"
+    if _arch(q.device) != 90:
+        return f"it is written for Hopper (sm_90), this device is sm_{_arch(q.device)}"
+    if q.dtype not in (torch.float16, torch.bfloat16):
+        return f"it runs float16/bfloat16, got {q.dtype}"
+    if q.shape[-1] not in _ws.SUPPORTED_HEAD_DIMS:
+        return f"it runs head dims {_ws.SUPPORTED_HEAD_DIMS}, got D={q.shape[-1]}"
+    if not use_tma:
+        return "its loads are TMA boxes: q, k, v and out need 16-byte aligned bases and strides"
+    if config is not None:
+        return "config= names a tile of the Triton kernel"
+    return None
+
+
+def _runs_warp_specialized(kernel: str, q: torch.Tensor, use_tma: bool, config: dict | None) -> bool:
+    if kernel == "triton":
+        return False
+    why_not = _warp_specialized_unsupported(q, use_tma, config)
+    if kernel == "warp_specialized" and why_not is not None:
+        raise ValueError(f"kernel='warp_specialized' cannot run these inputs: {why_not}")
+    return why_not is None and (kernel == "warp_specialized" or q.shape[-1] in WARP_SPECIALIZED_BY_DEFAULT)
+
+
+def _log2_scale(scale: float) -> float:
+    c = float(scale) * _LOG2E
+    return _TINY_SCALE if c == 0.0 else c
+
+
 def _tma_allocator(size: int, alignment: int, stream: int | None) -> torch.Tensor:
     # Called inside the launch, under the launcher's torch.cuda.device(q.device): "cuda" is q's device.
     return torch.empty(size, dtype=torch.int8, device="cuda")
@@ -340,9 +378,7 @@ def _launch_args(
     B, H, Lq, D = q.shape
     P = k.shape[2] // num_frames
     num_kept = (num_frames + r_kv - 1) // r_kv
-    c = float(scale) * _LOG2E
-    if c == 0.0:
-        c = _TINY_SCALE
+    c = _log2_scale(scale)
     args = (
         q,
         k,
@@ -400,6 +436,7 @@ def frame_stride_attention(
     out: torch.Tensor | None = None,
     config: dict | None = None,
     use_tma: bool | None = None,
+    kernel: str = "auto",
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Attention of ``q`` over the kept frames (``f % r_kv == 0``) of the full ``k``, ``v``, fused.
 
@@ -427,6 +464,11 @@ def frame_stride_attention(
     config, use_tma : optional
         Tests and benchmarks only: a tile config (:func:`tile_config`'s keys) and the K/V load path (tensor
         descriptors or pointers) instead of the defaults for the inputs.
+    kernel : {"auto", "triton", "warp_specialized"}
+        ``"warp_specialized"``: the Gluon kernel of :mod:`.attention_ws` (Hopper, bf16/fp16, D = 64 or 128,
+        TMA-aligned inputs; ``ValueError`` saying which condition fails otherwise). ``"triton"``: this module's
+        kernel. ``"auto"``: the warp-specialized kernel for the head dims in ``WARP_SPECIALIZED_BY_DEFAULT``
+        where it can run, this module's kernel everywhere else.
 
     Returns
     -------
@@ -443,6 +485,8 @@ def frame_stride_attention(
     tuning); ``P`` is a compile-time constant, so the first call at a new resolution compiles once and a new
     frame count compiles nothing. No autograd here: spark3r_kernels.ops registers the backward.
     """
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     B, H, Lq, D = q.shape
     assert D in SUPPORTED_HEAD_DIMS and B * H <= MAX_BATCH_HEADS, (D, B * H)
     assert num_frames >= 1 and r_kv >= 1 and k.shape[2] % num_frames == 0 and k.shape[2] > 0, (k.shape, num_frames)
@@ -458,10 +502,16 @@ def frame_stride_attention(
         q, k, v = _last_dim_contiguous(q), _last_dim_contiguous(k), _last_dim_contiguous(v)
         if use_tma is None:
             use_tma = _tma_available(q.device) and _tma_ok(q, k, v, out)
-        if config is None:
-            config = _default_config(q, use_tma)
         if q.is_cuda:
             _ensure_allocator()
+        if _runs_warp_specialized(kernel, q, use_tma, config):
+            with _on_device(q):
+                _ws.frame_stride_attention_ws(
+                    q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, qk_scale_log2=_log2_scale(scale)
+                )
+            return (out, lse) if return_lse else out
+        if config is None:
+            config = _default_config(q, use_tma)
         grid, args, kwargs = _launch_args(
             q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, scale=scale, config=config, use_tma=use_tma
         )

@@ -1,0 +1,342 @@
+"""Warp-specialized frame-stride attention for Hopper (sm_90), written in Gluon.
+
+Same contract and numerics as :func:`spark3r_kernels.triton.attention.frame_stride_attention`, which calls it
+(``kernel="auto"`` or ``"warp_specialized"``); see there for the arguments. Gluon is Triton's dialect with
+explicit layouts, shared-memory buffers, barriers and partitions: it compiles with Triton's compiler but has
+no CPU interpreter, so on the CPU this kernel is checked by compiling it for sm_90 (``tests/aot.py``) and its
+parity runs in the GPU suite.
+
+Why a second kernel (the schedule FlashAttention-3 uses, which Triton's automatic pipelining does not reach):
+
+- At D = 64 the softmax's exp2 (one MUFU op per score, 16 per clock per SM) and its instruction slots cost as
+  much as the tensor work. They only hide under MMAs that are already in flight.
+- One producer warp issues the TMA loads of the kept frames' K/V tiles into a ring of ``STAGES`` buffers
+  (an mbarrier "ready" and "empty" per buffer). The consumers never compute an address or wait on a load they
+  issued themselves; the producer keeps ``STAGES - 2`` tiles ahead.
+- Two consumer warpgroups each own 64 query rows of the 128-row tile and run without any barrier between
+  them, so the warp schedulers interleave one's softmax with the other's MMAs.
+- Inside a warpgroup, the scores GEMM of tile ``t`` and the P·V GEMM of tile ``t - 1`` are issued back to
+  back; the softmax of tile ``t`` runs while P·V of tile ``t - 1`` is on the tensor cores. P stays in registers
+  as the A operand of the P·V wgmma.
+- The producer gives its registers back (``setmaxnreg``): with one CTA of 12 warps per SM at 168 registers,
+  each consumer thread gets 240, so neither GEMM's accumulator spills.
+- K/V tiles come through ``(S, P, D)`` tensor descriptors (one per (batch, head)): a box never crosses a
+  frame's end and TMA zero-fills the rows past it, so no value of a pruned frame reaches an output; the
+  scores of those rows are selected to ``-inf`` on each frame's last tile only.
+- Numerics as in the Triton kernel: fp32 scores, ``exp2(s * c - m)`` with ``c = scale * log2(e)`` (one FMA
+  per score), fp32 running max and sum, P rounded to the input dtype for the P·V dot. A negative ``c`` takes
+  the row max of ``s * c`` as ``min(s) * c`` (exact), so q is never touched.
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+
+try:  # Gluon and its Hopper ops: Triton >= 3.5
+    from triton.experimental import gluon
+    from triton.experimental.gluon import language as gl
+    from triton.experimental.gluon.language.nvidia.hopper import (
+        fence_async_shared,
+        mbarrier,
+        tma,
+        warpgroup_mma,
+        warpgroup_mma_wait,
+    )
+
+    GLUON_AVAILABLE = hasattr(gl, "warp_specialize")
+except ImportError:  # an older Triton: the Triton kernel runs everywhere
+    GLUON_AVAILABLE = False
+
+__all__ = ["GLUON_AVAILABLE", "SUPPORTED_HEAD_DIMS", "frame_stride_attention_ws", "ws_config"]
+
+SUPPORTED_HEAD_DIMS = (64, 128)
+ROWS_PER_WARPGROUP = 64  # wgmma's M per warpgroup
+
+
+def ws_config(head_dim: int) -> dict:
+    """Tiles of the warp-specialized kernel: ``BLOCK_N`` keys per tile, ``STAGES`` K/V buffers, 128 query rows.
+
+    D = 64: 128-key tiles, four buffers (32 KiB each, 160 KiB of shared memory with q and the output staging).
+    D = 128: 64-key tiles keep the two GEMMs' accumulators (64 + 32 registers per thread per warpgroup) and
+    three 32 KiB buffers within one CTA per SM.
+    """
+    if head_dim not in SUPPORTED_HEAD_DIMS:
+        raise ValueError(f"the warp-specialized kernel runs head dims {SUPPORTED_HEAD_DIMS}, got D={head_dim}")
+    if head_dim <= 64:
+        return {"BLOCK_M": 128, "BLOCK_N": 128, "STAGES": 4, "num_warps": 4, "maxnreg": 168}
+    return {"BLOCK_M": 128, "BLOCK_N": 64, "STAGES": 3, "num_warps": 4, "maxnreg": 168}
+
+
+if GLUON_AVAILABLE:
+
+    @gluon.jit
+    def _load_partition(
+        args,
+        WG: gl.constexpr,
+        P: gl.constexpr,
+        TILES: gl.constexpr,
+        BLOCK_M: gl.constexpr,
+        BLOCK_N: gl.constexpr,
+        HEAD_DIM: gl.constexpr,
+        NEG_SCALE: gl.constexpr,
+        RETURN_LSE: gl.constexpr,
+    ):
+        """The producer warp: q's row blocks once, then every (kept frame, key tile) pair into the ring."""
+        (q_desc, k_desc, v_desc, o_desc, q_smem, k_bufs, v_bufs, o_smem, q_bar, ready, empty) = args[:11]
+        (start_m, num_tiles, r_kv) = args[11:14]
+        mbarrier.expect(q_bar, (BLOCK_M // 64) * q_desc.block_type.nbytes)
+        for i in gl.static_range(BLOCK_M // 64):
+            tma.async_copy_global_to_shared(q_desc, [start_m + i * 64, 0], q_bar, q_smem.index(i))
+        STAGES: gl.constexpr = k_bufs.type.shape[0]
+        for t in range(num_tiles):
+            stage = t % STAGES
+            # A buffer's "empty" barrier starts in the completed phase: the first pass waits on nothing.
+            mbarrier.wait(empty.index(stage), ((t // STAGES) & 1) ^ 1)
+            f = t // TILES
+            j0 = (t - f * TILES) * BLOCK_N
+            bar = ready.index(stage)
+            mbarrier.expect(bar, k_desc.block_type.nbytes + v_desc.block_type.nbytes)
+            tma.async_copy_global_to_shared(k_desc, [f * r_kv, j0, 0], bar, k_bufs.index(stage))
+            tma.async_copy_global_to_shared(v_desc, [f * r_kv, j0, 0], bar, v_bufs.index(stage))
+
+    @gluon.jit
+    def _frame_tail_masked(s, t, TILES: gl.constexpr, P: gl.constexpr, BLOCK_N: gl.constexpr, cols: gl.constexpr):
+        j0 = (t % TILES) * BLOCK_N
+        if j0 + BLOCK_N > P:  # uniform: only a frame's last tile, when P is not a multiple of BLOCK_N
+            offs_n = gl.arange(0, BLOCK_N, layout=cols)
+            s = gl.where((j0 + offs_n < P)[None, :], s, float("-inf"))
+        return s
+
+    @gluon.jit
+    def _scaled_row_max(s, c, NEG_SCALE: gl.constexpr):
+        if NEG_SCALE:
+            return gl.min(s, 1) * c
+        else:
+            return gl.max(s, 1) * c
+
+    @gluon.jit
+    def _consumer_partition(
+        args,
+        WG: gl.constexpr,
+        P: gl.constexpr,
+        TILES: gl.constexpr,
+        BLOCK_M: gl.constexpr,
+        BLOCK_N: gl.constexpr,
+        HEAD_DIM: gl.constexpr,
+        NEG_SCALE: gl.constexpr,
+        RETURN_LSE: gl.constexpr,
+    ):
+        """Warpgroup ``WG``: online softmax of its 64 query rows over every key tile, then its output rows."""
+        (q_desc, k_desc, v_desc, o_desc, q_smem, k_bufs, v_bufs, o_smem, q_bar, ready, empty) = args[:11]
+        (start_m, num_tiles, r_kv, c, lse_ptr, bh, lq) = args[11:]
+        ROWS: gl.constexpr = 64
+        s_layout: gl.constexpr = gl.NVMMADistributedLayout(
+            version=[3, 0], warps_per_cta=[4, 1], instr_shape=[16, BLOCK_N, 16]
+        )
+        o_layout: gl.constexpr = gl.NVMMADistributedLayout(
+            version=[3, 0], warps_per_cta=[4, 1], instr_shape=[16, HEAD_DIM, 16]
+        )
+        # P as the register A operand of the P·V wgmma: the scores' accumulator layout, so the conversion moves
+        # no data (the tests check the compiled loop has no shared-memory traffic).
+        p_layout: gl.constexpr = gl.DotOperandLayout(operand_index=0, parent=o_layout, k_width=2)
+        cols: gl.constexpr = gl.SliceLayout(0, s_layout)
+        o_rows: gl.constexpr = gl.SliceLayout(1, o_layout)
+        STAGES: gl.constexpr = k_bufs.type.shape[0]
+        dtype: gl.constexpr = q_smem.dtype
+        q = q_smem.index(WG)
+
+        mbarrier.wait(q_bar, 0)
+        mbarrier.wait(ready.index(0), 0)
+        s = gl.zeros([ROWS, BLOCK_N], gl.float32, s_layout)
+        s = warpgroup_mma(q, k_bufs.index(0).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0)), s, use_acc=False)
+        s = _frame_tail_masked(s, 0, TILES, P, BLOCK_N, cols)
+        m_i = _scaled_row_max(s, c, NEG_SCALE)
+        p = gl.exp2(s * c - m_i[:, None])
+        l_i = gl.sum(p, 1)
+        acc = gl.zeros([ROWS, HEAD_DIM], gl.float32, o_layout)
+        for t in range(1, num_tiles):
+            stage = t % STAGES
+            prev = (t - 1) % STAGES
+            mbarrier.wait(ready.index(stage), (t // STAGES) & 1)
+            k_t = k_bufs.index(stage).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0))
+            s = warpgroup_mma(q, k_t, s, use_acc=False, is_async=True)
+            v_prev = v_bufs.index(prev).reshape([BLOCK_N, HEAD_DIM])
+            acc = warpgroup_mma(gl.convert_layout(p.to(dtype), p_layout), v_prev, acc, is_async=True)
+            s = warpgroup_mma_wait(1, deps=(s,))  # the scores are in; P·V of the previous tile still runs
+            s = _frame_tail_masked(s, t, TILES, P, BLOCK_N, cols)
+            m_new = gl.maximum(m_i, _scaled_row_max(s, c, NEG_SCALE))
+            # Every tile has an in-frame column, so m_new is finite and exp2(m_i - m_new) never sees inf - inf.
+            p = gl.exp2(s * c - m_new[:, None])
+            alpha = gl.exp2(m_i - m_new)
+            l_i = l_i * alpha + gl.sum(p, 1)
+            acc = warpgroup_mma_wait(0, deps=(acc,))
+            mbarrier.arrive(empty.index(prev), count=1)  # K and V of tile t - 1 are read: the producer may refill
+            acc = acc * gl.convert_layout(alpha, o_rows)[:, None]
+            m_i = m_new
+        last = (num_tiles - 1) % STAGES
+        v_last = v_bufs.index(last).reshape([BLOCK_N, HEAD_DIM])
+        acc = warpgroup_mma(gl.convert_layout(p.to(dtype), p_layout), v_last, acc)
+
+        l_o = gl.convert_layout(l_i, o_rows)
+        o_smem.index(WG).store((acc * (1.0 / l_o)[:, None]).to(dtype))
+        fence_async_shared()
+        # The descriptor's row count is Lq: TMA drops the rows of a partial last tile past it.
+        tma.async_copy_shared_to_global(o_desc, [start_m + WG * ROWS, 0], o_smem.index(WG))
+        if RETURN_LSE:
+            # m_i + log2(l_i) is log2-sum-exp2 of s * c: times ln(2), the natural-log LSE.
+            lse = (gl.convert_layout(m_i, o_rows) + gl.log2(l_o)) * 0.6931471805599453
+            offs_m = start_m + WG * ROWS + gl.arange(0, ROWS, layout=o_rows)
+            gl.store(lse_ptr + bh.to(gl.int64) * lq + offs_m, lse, mask=offs_m < lq)
+        tma.store_wait(0)
+
+    # Nothing that changes with the frame count is specialized on (as in the Triton kernel).
+    @gluon.jit(do_not_specialize=["LQ", "S", "NUM_KEPT", "R_KV"])
+    def _frame_stride_fwd_ws(
+        Q,
+        K,
+        V,
+        Out,
+        Lse,
+        stride_qb: gl.int64,
+        stride_qh,
+        stride_qm,
+        stride_kb: gl.int64,
+        stride_kh,
+        stride_kn,
+        stride_vb: gl.int64,
+        stride_vh,
+        stride_vn,
+        stride_ob: gl.int64,
+        stride_oh,
+        stride_om,
+        H,
+        LQ,
+        S,
+        NUM_KEPT,
+        R_KV,
+        QK_SCALE,
+        P: gl.constexpr,
+        HEAD_DIM: gl.constexpr,
+        BLOCK_M: gl.constexpr,
+        BLOCK_N: gl.constexpr,
+        STAGES: gl.constexpr,
+        NEG_SCALE: gl.constexpr,
+        RETURN_LSE: gl.constexpr,
+    ):
+        gl.static_assert(BLOCK_M == 128, "two consumer warpgroups of 64 rows")
+        pid_m = gl.program_id(0)
+        bh = gl.program_id(1)
+        b = (bh // H).to(gl.int64)
+        h = (bh % H).to(gl.int64)
+        dtype: gl.constexpr = Q.dtype.element_ty
+        start_m = pid_m * BLOCK_M
+        rows_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([64, HEAD_DIM], dtype)
+        kv_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([1, BLOCK_N, HEAD_DIM], dtype)
+        q_desc = tma.make_tensor_descriptor(
+            Q + b * stride_qb + h * stride_qh, [LQ, HEAD_DIM], [stride_qm, 1], [64, HEAD_DIM], rows_layout
+        )
+        o_desc = tma.make_tensor_descriptor(
+            Out + b * stride_ob + h * stride_oh, [LQ, HEAD_DIM], [stride_om, 1], [64, HEAD_DIM], rows_layout
+        )
+        # (S, P, D) views: a box never crosses a frame's end, TMA zero-fills the rows past it.
+        k_desc = tma.make_tensor_descriptor(
+            K + b * stride_kb + h * stride_kh,
+            [S, P, HEAD_DIM],
+            [P * stride_kn, stride_kn, 1],
+            [1, BLOCK_N, HEAD_DIM],
+            kv_layout,
+        )
+        v_desc = tma.make_tensor_descriptor(
+            V + b * stride_vb + h * stride_vh,
+            [S, P, HEAD_DIM],
+            [P * stride_vn, stride_vn, 1],
+            [1, BLOCK_N, HEAD_DIM],
+            kv_layout,
+        )
+        q_smem = gl.allocate_shared_memory(dtype, [BLOCK_M // 64, 64, HEAD_DIM], rows_layout)
+        o_smem = gl.allocate_shared_memory(dtype, [BLOCK_M // 64, 64, HEAD_DIM], rows_layout)
+        k_bufs = gl.allocate_shared_memory(dtype, [STAGES, 1, BLOCK_N, HEAD_DIM], kv_layout)
+        v_bufs = gl.allocate_shared_memory(dtype, [STAGES, 1, BLOCK_N, HEAD_DIM], kv_layout)
+        q_bar = gl.allocate_shared_memory(gl.int64, [1], mbarrier.MBarrierLayout())
+        ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+        empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+        mbarrier.init(q_bar, count=1)
+        for i in gl.static_range(STAGES):
+            mbarrier.init(ready.index(i), count=1)
+            mbarrier.init(empty.index(i), count=BLOCK_M // 64)  # one arrival per consumer warpgroup
+        TILES: gl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
+        num_tiles = NUM_KEPT * TILES
+        args = (q_desc, k_desc, v_desc, o_desc, q_smem, k_bufs, v_bufs, o_smem, q_bar, ready, empty)
+        args = args + (start_m, num_tiles, R_KV, QK_SCALE, Lse, bh, LQ)
+        # Worker partitions share one signature; constexprs travel as separate arguments to stay constexpr.
+        gl.warp_specialize(
+            [
+                (_consumer_partition, (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE)),
+                (_consumer_partition, (args, 1, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE)),
+                (_load_partition, (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE)),
+            ],
+            [4, 1],
+            [240, 24],
+        )
+
+
+def frame_stride_attention_ws(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    out: torch.Tensor,
+    lse: torch.Tensor | None,
+    *,
+    num_frames: int,
+    r_kv: int,
+    qk_scale_log2: float,
+    config: dict | None = None,
+) -> None:
+    """Launch the kernel into ``out`` (and ``lse``): inputs already checked by the caller.
+
+    q: (B, H, Lq, D), k, v: (B, H, N, D), out: (B, H, Lq, D), all 16-byte aligned with unit last stride;
+    ``qk_scale_log2`` is ``scale * log2(e)`` (nonzero).
+    """
+    if not GLUON_AVAILABLE:
+        raise RuntimeError(
+            f"the warp-specialized kernel needs Gluon (Triton >= 3.5), this is Triton {triton.__version__}"
+        )
+    B, H, Lq, D = q.shape
+    cfg = ws_config(D) if config is None else config
+    P = k.shape[2] // num_frames
+    grid = (triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)
+    _frame_stride_fwd_ws[grid](
+        q,
+        k,
+        v,
+        out,
+        out if lse is None else lse,  # not written without RETURN_LSE
+        q.stride(0),
+        q.stride(1),
+        q.stride(2),
+        k.stride(0),
+        k.stride(1),
+        k.stride(2),
+        v.stride(0),
+        v.stride(1),
+        v.stride(2),
+        out.stride(0),
+        out.stride(1),
+        out.stride(2),
+        H,
+        Lq,
+        num_frames,
+        (num_frames + r_kv - 1) // r_kv,
+        r_kv,
+        qk_scale_log2,
+        P=P,
+        HEAD_DIM=D,
+        BLOCK_M=cfg["BLOCK_M"],
+        BLOCK_N=cfg["BLOCK_N"],
+        STAGES=cfg["STAGES"],
+        NEG_SCALE=qk_scale_log2 < 0,
+        RETURN_LSE=lse is not None,
+        num_warps=cfg["num_warps"],
+        maxnreg=cfg["maxnreg"],
+    )
