@@ -151,6 +151,9 @@ def parity_vggt() -> None:
         if out is not None:
             check_pruned_frame_poison(f"VGGT bf16 S={Sv}", qm, k, v, Sv, r_kv, out)
         check_lse(f"VGGT bf16 S={Sv}", qm, k, v, Sv, r_kv)
+        if not CPU and tfa._warp_specialized_unsupported(qm, True, None) is None:
+            ws = {"kernel": "warp_specialized"}
+            check(f"VGGT bf16 S={Sv} r_kv={r_kv} Lq=N/{step} packed, warp-specialized", qm, k, v, Sv, r_kv, **ws)
         q = k = v = qm = out = None
         if not CPU:
             torch.cuda.empty_cache()
@@ -214,9 +217,15 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
     def ours(**launch):
         return lambda: tfa.frame_stride_attention(qm, k, v, num_frames=S_eff, r_kv=r_kv, scale=scale, out=out, **launch)
 
-    cfg = tfa._default_config(qm, tfa._tma_available(qm.device) and tfa._tma_ok(qm, k, v, out))
+    use_tma = tfa._tma_available(qm.device) and tfa._tma_ok(qm, k, v, out)
+    cfg = tfa._default_config(qm, use_tma)
     label = f"{cfg['BLOCK_M']}x{cfg['BLOCK_N']} w{cfg['num_warps']} s{cfg['num_stages']} r{cfg['maxnreg']}"
-    for name, launch in [(f"ours default {label}", {})] + list(candidates):
+    if not CPU and tfa._runs_warp_specialized("auto", qm, use_tma, None):
+        label = "warp-specialized (Gluon)"
+    runs = [(f"ours default {label}", {})]
+    if not CPU and tfa._warp_specialized_unsupported(qm, True, None) is None:
+        runs.append(("ours warp-specialized (Gluon)", {"kernel": "warp_specialized"}))
+    for name, launch in runs + list(candidates):
         if out_of_time(f"{shape} {name}"):
             break
         out.fill_(float("nan"))
