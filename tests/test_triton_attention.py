@@ -619,3 +619,17 @@ def test_warp_specialized_never_reads_pruned_frames(value):
     v[:, :, 45:90] = value
     got = tfa.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, scale=0.125, kernel="warp_specialized")
     assert torch.equal(got, clean)
+
+
+def test_kernel_environment_variable_replaces_auto(device, monkeypatch):
+    q, k, v = _qkv(1, 1, 2, 10, 32, torch.float32, device)
+    monkeypatch.setenv("SPARK3R_ATTENTION_KERNEL", "triton")
+    a = tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1)
+    monkeypatch.setenv("SPARK3R_ATTENTION_KERNEL", "warp_specialized")
+    with pytest.raises(ValueError, match=r"kernel='warp_specialized' cannot run these inputs"):
+        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1)
+    # an explicit kernel= wins over the variable
+    assert torch.equal(tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, kernel="triton"), a)
+    monkeypatch.setenv("SPARK3R_ATTENTION_KERNEL", "fastest")
+    with pytest.raises(ValueError, match=r"SPARK3R_ATTENTION_KERNEL must be one of .*got 'fastest'"):
+        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1)

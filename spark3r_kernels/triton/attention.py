@@ -29,6 +29,7 @@ Design choices (why, not what):
 from __future__ import annotations
 
 import contextlib
+import os
 
 import torch
 import triton
@@ -41,6 +42,9 @@ from . import attention_ws as _ws
 __all__ = ["KERNELS", "MAX_BATCH_HEADS", "SUPPORTED_HEAD_DIMS", "frame_stride_attention", "tile_config"]
 
 KERNELS = ("auto", "triton", "warp_specialized")
+# Overrides ``kernel="auto"`` for every call (read per call): a switch for comparing the kernels inside a whole
+# model, or for stepping around one of them, without code changes.
+KERNEL_VARIABLE = "SPARK3R_ATTENTION_KERNEL"
 # Head dims whose ``kernel="auto"`` runs the warp-specialized Gluon kernel on Hopper (bf16/fp16, TMA-aligned).
 WARP_SPECIALIZED_BY_DEFAULT: tuple[int, ...] = ()
 
@@ -468,7 +472,8 @@ def frame_stride_attention(
         ``"warp_specialized"``: the Gluon kernel of :mod:`.attention_ws` (Hopper, bf16/fp16, D = 64 or 128,
         TMA-aligned inputs; ``ValueError`` saying which condition fails otherwise). ``"triton"``: this module's
         kernel. ``"auto"``: the warp-specialized kernel for the head dims in ``WARP_SPECIALIZED_BY_DEFAULT``
-        where it can run, this module's kernel everywhere else.
+        where it can run, this module's kernel everywhere else; the environment variable
+        ``SPARK3R_ATTENTION_KERNEL`` (one of these three names) replaces ``"auto"`` when set.
 
     Returns
     -------
@@ -487,6 +492,10 @@ def frame_stride_attention(
     """
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    if kernel == "auto":
+        kernel = os.environ.get(KERNEL_VARIABLE, "auto") or "auto"
+        if kernel not in KERNELS:
+            raise ValueError(f"the environment variable {KERNEL_VARIABLE} must be one of {KERNELS}, got {kernel!r}")
     B, H, Lq, D = q.shape
     assert D in SUPPORTED_HEAD_DIMS and B * H <= MAX_BATCH_HEADS, (D, B * H)
     assert num_frames >= 1 and r_kv >= 1 and k.shape[2] % num_frames == 0 and k.shape[2] > 0, (k.shape, num_frames)
