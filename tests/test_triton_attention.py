@@ -562,10 +562,10 @@ print(json.dumps(results))
 
 def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
     """The Gluon kernel, compiled for sm_90 here (no GPU, no interpreter for Gluon): no spills; TMA loads; the
-    producer warp gives registers back and the consumers take 240; each consumer's loop issues the scores GEMM of
-    tile t and the P.V GEMM of tile t-1 back to back before its first wait, computes one exp2 per score (plus
-    one per row for the rescale) and touches no shared memory (P goes from the scores' accumulator to the
-    P.V operand in registers)."""
+    producer warp gives registers back and the consumers take 240; each consumer issues the scores GEMM of tile t
+    and the P.V GEMM of tile t-1 back to back before its first wait; its loop over a frame's full tiles has no
+    mask, computes one exp2 per score (plus one per row for the rescale) and touches no shared memory (P goes
+    from the scores' accumulator to the P.V operand in registers)."""
     cases = [{"dtype": dt, "D": D, "neg": neg, "lse": lse} for dt in ("bf16", "fp16") for D in (64, 128)
              for neg, lse in ((False, True), (True, False))]  # fmt: skip
     for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
@@ -573,7 +573,8 @@ def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
         assert r["smem"] <= 227 * 1024 and r["ops"].get("UTMALDG", 0) > 0, r
         assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
         issue_both = "H" * (r["D"] // 16 + r["BLOCK_N"] // 16) + "ww"
-        assert r["wgmma"].count(issue_both) == 2, r["wgmma"]  # once per consumer warpgroup
+        # per consumer warpgroup: the full tiles' step and the frame's masked last tile (1374 % BLOCK_N != 0)
+        assert r["wgmma"].count(issue_both) == 4, r["wgmma"]
         assert len(r["ex2_loops"]) == 2, r["ex2_loops"]
         rows_per_thread = 2  # a warpgroup's 64 rows over 4 warps of 8 row-pairs
         for ops in r["ex2_loops"]:

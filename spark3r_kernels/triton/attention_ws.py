@@ -101,19 +101,68 @@ if GLUON_AVAILABLE:
             tma.async_copy_global_to_shared(v_desc, [f * r_kv, j0, 0], bar, v_bufs.index(stage))
 
     @gluon.jit
-    def _frame_tail_masked(s, t, TILES: gl.constexpr, P: gl.constexpr, BLOCK_N: gl.constexpr, cols: gl.constexpr):
-        j0 = (t % TILES) * BLOCK_N
-        if j0 + BLOCK_N > P:  # uniform: only a frame's last tile, when P is not a multiple of BLOCK_N
-            offs_n = gl.arange(0, BLOCK_N, layout=cols)
-            s = gl.where((j0 + offs_n < P)[None, :], s, float("-inf"))
-        return s
-
-    @gluon.jit
     def _scaled_row_max(s, c, NEG_SCALE: gl.constexpr):
         if NEG_SCALE:
             return gl.min(s, 1) * c
         else:
             return gl.max(s, 1) * c
+
+    @gluon.jit
+    def _tail_masked(s, P: gl.constexpr, BLOCK_N: gl.constexpr, cols: gl.constexpr):
+        """A frame's last tile: the columns past the frame's end (TMA's zero rows) get score -inf."""
+        j0: gl.constexpr = (P // BLOCK_N) * BLOCK_N
+        offs_n = gl.arange(0, BLOCK_N, layout=cols)
+        return gl.where((j0 + offs_n < P)[None, :], s, float("-inf"))
+
+    @gluon.jit
+    def _softmax_step(
+        t,
+        q,
+        s,
+        p,
+        m_i,
+        l_i,
+        acc,
+        k_bufs,
+        v_bufs,
+        ready,
+        empty,
+        c,
+        MASKED: gl.constexpr,
+        P: gl.constexpr,
+        BLOCK_N: gl.constexpr,
+        HEAD_DIM: gl.constexpr,
+        NEG_SCALE: gl.constexpr,
+        p_layout: gl.constexpr,
+        cols: gl.constexpr,
+        o_rows: gl.constexpr,
+    ):
+        """Key tile ``t``: its scores GEMM and the P·V GEMM of tile ``t - 1`` in flight together, then the softmax
+        of tile ``t`` while P·V runs. No branch between the issue and the last wait: ptxas drains the wgmma
+        groups at a control-flow join, which is why a frame's masked last tile is a separate (constexpr) step."""
+        STAGES: gl.constexpr = k_bufs.type.shape[0]
+        stage = t % STAGES
+        prev = (t - 1) % STAGES
+        mbarrier.wait(ready.index(stage), (t // STAGES) & 1)
+        k_t = k_bufs.index(stage).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0))
+        s = warpgroup_mma(q, k_t, s, use_acc=False, is_async=True)
+        v_prev = v_bufs.index(prev).reshape([BLOCK_N, HEAD_DIM])
+        p_op = gl.convert_layout(p.to(q.dtype), p_layout)
+        acc = warpgroup_mma(p_op, v_prev, acc, is_async=True)
+        s = warpgroup_mma_wait(1, deps=(s,))  # the scores are in; P·V of the previous tile still runs
+        if MASKED:
+            s = _tail_masked(s, P, BLOCK_N, cols)
+        m_new = gl.maximum(m_i, _scaled_row_max(s, c, NEG_SCALE))
+        # Every tile has an in-frame column, so m_new is finite and exp2(m_i - m_new) never sees inf - inf.
+        p = gl.exp2(s * c - m_new[:, None])
+        alpha = gl.exp2(m_i - m_new)
+        l_i = l_i * alpha + gl.sum(p, 1)
+        # The softmax's results pass through the wait: the compiler otherwise sinks that arithmetic (pure, to it)
+        # below the wait and the barrier arrive, and no softmax runs under the P·V GEMM.
+        acc, p, l_i, alpha = warpgroup_mma_wait(0, deps=(acc, p, l_i, alpha))
+        mbarrier.arrive(empty.index(prev), count=1)  # K and V of tile t - 1 are read: the producer may refill
+        acc = acc * gl.convert_layout(alpha, o_rows)[:, None]
+        return s, p, m_new, l_i, acc
 
     @gluon.jit
     def _consumer_partition(
@@ -146,34 +195,32 @@ if GLUON_AVAILABLE:
         dtype: gl.constexpr = q_smem.dtype
         q = q_smem.index(WG)
 
+        # Full tiles per frame; a last, partial tile (P not a multiple of BLOCK_N) runs as the masked step.
+        FULL: gl.constexpr = P // BLOCK_N
+        HAS_TAIL: gl.constexpr = FULL < TILES
         mbarrier.wait(q_bar, 0)
         mbarrier.wait(ready.index(0), 0)
         s = gl.zeros([ROWS, BLOCK_N], gl.float32, s_layout)
         s = warpgroup_mma(q, k_bufs.index(0).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0)), s, use_acc=False)
-        s = _frame_tail_masked(s, 0, TILES, P, BLOCK_N, cols)
+        if FULL == 0:  # frame 0's first tile is its last
+            s = _tail_masked(s, P, BLOCK_N, cols)
         m_i = _scaled_row_max(s, c, NEG_SCALE)
         p = gl.exp2(s * c - m_i[:, None])
         l_i = gl.sum(p, 1)
         acc = gl.zeros([ROWS, HEAD_DIM], gl.float32, o_layout)
-        for t in range(1, num_tiles):
-            stage = t % STAGES
-            prev = (t - 1) % STAGES
-            mbarrier.wait(ready.index(stage), (t // STAGES) & 1)
-            k_t = k_bufs.index(stage).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0))
-            s = warpgroup_mma(q, k_t, s, use_acc=False, is_async=True)
-            v_prev = v_bufs.index(prev).reshape([BLOCK_N, HEAD_DIM])
-            acc = warpgroup_mma(gl.convert_layout(p.to(dtype), p_layout), v_prev, acc, is_async=True)
-            s = warpgroup_mma_wait(1, deps=(s,))  # the scores are in; P·V of the previous tile still runs
-            s = _frame_tail_masked(s, t, TILES, P, BLOCK_N, cols)
-            m_new = gl.maximum(m_i, _scaled_row_max(s, c, NEG_SCALE))
-            # Every tile has an in-frame column, so m_new is finite and exp2(m_i - m_new) never sees inf - inf.
-            p = gl.exp2(s * c - m_new[:, None])
-            alpha = gl.exp2(m_i - m_new)
-            l_i = l_i * alpha + gl.sum(p, 1)
-            acc = warpgroup_mma_wait(0, deps=(acc,))
-            mbarrier.arrive(empty.index(prev), count=1)  # K and V of tile t - 1 are read: the producer may refill
-            acc = acc * gl.convert_layout(alpha, o_rows)[:, None]
-            m_i = m_new
+        num_frames_kept = num_tiles // TILES
+        for f in range(num_frames_kept):
+            for j in range((f == 0).to(gl.int32), FULL):  # tile 0 of frame 0 was the prologue
+                s, p, m_i, l_i, acc = _softmax_step(
+                    f * TILES + j, q, s, p, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                    False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+                )  # fmt: skip
+            if HAS_TAIL:  # noqa: SIM102 (a compile-time branch around a run-time one)
+                if (f > 0) or (FULL > 0):
+                    s, p, m_i, l_i, acc = _softmax_step(
+                        f * TILES + FULL, q, s, p, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                        True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+                    )  # fmt: skip
         last = (num_tiles - 1) % STAGES
         v_last = v_bufs.index(last).reshape([BLOCK_N, HEAD_DIM])
         acc = warpgroup_mma(gl.convert_layout(p.to(dtype), p_layout), v_last, acc)
