@@ -580,6 +580,7 @@ def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
         for ops in r["ex2_loops"]:
             assert ops["MUFU.EX2"] == 64 * r["BLOCK_N"] // 128 + rows_per_thread, ops
             assert not any(o.startswith(("LDS", "STS", "LDL", "STL", "LDSM", "STSM")) for o in ops), ops
+            assert ops.get("FSEL", 0) < 16, ops  # unmasked: the frame-tail select is 64 per thread
 
 
 needs_hopper = pytest.mark.skipif(not _on_hopper(), reason="the warp-specialized kernel runs on Hopper GPUs")
