@@ -16,9 +16,11 @@ Why a second kernel (the schedule FlashAttention-3 uses, which Triton's automati
 - Two consumer warpgroups each own 64 query rows of the 128-row tile and run without any barrier between
   them, so the warp schedulers interleave one's softmax with the other's MMAs.
 - Inside a warpgroup, the scores GEMM of tile ``t`` and the P·V GEMM of tile ``t - 1`` are issued back to
-  back, with the wait for P·V written after the softmax of tile ``t``. The ptxas of CUDA 13 still places that
-  wait before the softmax (checked in the SASS, with or without a register cap), so a warpgroup's softmax
-  overlaps the other warpgroup's GEMMs, not its own. P stays in registers as the A operand of the P·V wgmma.
+  back, with the wait for P·V written after the softmax of tile ``t``. ptxas (Triton's bundled 12.8 and CUDA
+  13.0's alike) still moves that wait up to the first exp2 of the softmax, after the scaling multiplies: the
+  SASS shows it with or without a register cap, with P read from shared memory instead, and in a two-GEMM
+  kernel of a few lines. So a warpgroup's exponentials overlap the other warpgroup's GEMMs, not its own.
+  P stays in registers as the A operand of the P·V wgmma.
 - The producer gives its registers back (``setmaxnreg``): with one CTA of 12 warps per SM at 168 registers,
   each consumer thread gets 240, so neither GEMM's accumulator spills.
 - K/V tiles come through ``(S, P, D)`` tensor descriptors (one per (batch, head)): a box never crosses a
