@@ -349,3 +349,51 @@ def test_training_through_the_chunked_head_recomputes_it(model, monkeypatch):
     refused = r"low_memory\(offload=True\) keeps the head's layers as bytes"
     with pytest.raises(ValueError, match=refused), da3.low_memory(model, **OFFLOAD):
         model(images[:, :2])
+
+
+# ----------------------------------------------------------------------------- the token MLPs' transients
+def _mlps():
+    from depth_anything_3.model.dinov2.layers.mlp import Mlp
+    from depth_anything_3.model.dinov2.layers.swiglu_ffn import SwiGLUFFNFused
+
+    torch.manual_seed(0)
+    return {"gelu": Mlp(48, 192), "swiglu": SwiGLUFFNFused(48, 192)}
+
+
+@pytest.mark.parametrize("kind", ["gelu", "swiglu"])
+@pytest.mark.parametrize("autocast", [False, True])
+def test_lean_mlp_is_bit_identical_and_frees_the_activation_copy(kind, autocast):
+    mlp = _mlps()[kind].eval()
+    x = torch.randn(3, 333, 48)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        with TensorBytes(exclude=(x, *mlp.parameters())) as own:
+            expected = mlp(x)
+        with TensorBytes(exclude=(x, *mlp.parameters())) as lean:
+            got = da3._lean_mlp_forward(mlp, kind, x)
+    assert torch.equal(got, expected)
+    hidden = mlp.fc1.out_features if kind == "gelu" else mlp.w3.in_features
+    one_copy = x.shape[0] * x.shape[1] * hidden * got.element_size()
+    # GELU's own peak is fc1's output and its activated copy; the lean one's is fc1's output beside fc2's
+    # (and autocast's casts of x and the weights)
+    assert own.peak - lean.peak >= 0.6 * one_copy, (own.peak, lean.peak, one_copy)
+    if kind == "swiglu":  # 4 hidden-sized buffers at once down to 3
+        assert own.peak - lean.peak >= one_copy, (own.peak, lean.peak, one_copy)
+
+
+@pytest.mark.parametrize("kind", ["gelu", "swiglu"])
+def test_lean_mlp_runs_the_module_own_forward_when_gradients_flow(kind):
+    mlp = _mlps()[kind]
+    x = torch.randn(2, 5, 48, requires_grad=True)
+    da3._lean_mlp_forward(mlp, kind, x).sum().backward()  # in place on a saved input would raise here
+    own = x.grad.clone()
+    x.grad = None
+    mlp(x).sum().backward()
+    assert torch.equal(x.grad, own)
+
+
+def test_low_memory_runs_every_block_mlp_lean_and_restores_them(model):
+    vit = model.backbone.pretrained
+    with da3.low_memory(model, frames_per_chunk=8) as handle:
+        assert handle.lean_mlps == len(vit.blocks) > 0
+        assert all("forward" in block.mlp.__dict__ for block in vit.blocks)
+    assert not any("forward" in block.mlp.__dict__ for block in vit.blocks)
