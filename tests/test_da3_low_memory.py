@@ -15,7 +15,7 @@ import torch
 from helpers import assert_identical, build_da3_small, cuda_peaks, tensor_peaks
 
 import spark3r_kernels as sk
-from spark3r_kernels.integrations import da3
+from spark3r_kernels.integrations import da3, lean_mlp
 from spark3r_kernels.model_bench import TensorBytes, synthetic_video
 
 pytest.importorskip("depth_anything_3", reason="install with .ci/install_models.sh")
@@ -369,7 +369,7 @@ def test_lean_mlp_is_bit_identical_and_frees_the_activation_copy(kind, autocast)
         with TensorBytes(exclude=(x, *mlp.parameters())) as own:
             expected = mlp(x)
         with TensorBytes(exclude=(x, *mlp.parameters())) as lean:
-            got = da3._lean_mlp_forward(mlp, kind, x)
+            got = lean_mlp.lean_mlp_forward(mlp, kind, x)
     assert torch.equal(got, expected)
     hidden = mlp.fc1.out_features if kind == "gelu" else mlp.w3.in_features
     one_copy = x.shape[0] * x.shape[1] * hidden * got.element_size()
@@ -384,7 +384,7 @@ def test_lean_mlp_is_bit_identical_and_frees_the_activation_copy(kind, autocast)
 def test_lean_mlp_runs_the_module_own_forward_when_gradients_flow(kind):
     mlp = _mlps()[kind]
     x = torch.randn(2, 5, 48, requires_grad=True)
-    da3._lean_mlp_forward(mlp, kind, x).sum().backward()  # in place on a saved input would raise here
+    lean_mlp.lean_mlp_forward(mlp, kind, x).sum().backward()  # in place on a saved input would raise here
     own = x.grad.clone()
     x.grad = None
     mlp(x).sum().backward()

@@ -507,9 +507,11 @@ def test_real_vggt_outputs_are_bit_identical(hub_stub, monkeypatch, agg_kw):
         with vggt.low_memory(model) as handle:
             got = model(images, query_points=query)
             low, _ = _stored_bytes(model, lambda: model(images))
+            lean = handle.lean_mlps
     assert_identical(got, want, f"real VGGT {agg_kw}")
     assert torch.isfinite(got["depth"]).all() and torch.isfinite(got["track"]).all()
     assert handle.kept_layers == (4, 11, 17, 23) and low * 6 == full
+    assert lean == 2 * 24  # every frame and global block's DINOv2 Mlp
     # bf16 autocast, accelerated: the opt-in composes and changes nothing either.
     bf16 = torch.autocast("cpu", dtype=torch.bfloat16)
     with torch.no_grad(), bf16, sk.accelerate(model, preset="vggt", r_q=2, r_kv=2) as acc:
@@ -590,3 +592,22 @@ def test_real_vggt_on_cuda_bit_identical_and_lower_peak(hub_stub):
     assert_identical(outs["low"], outs["default"], "cuda")
     layer = frames * (5 + 37 * 28) * 2 * 1024 * 4
     assert peaks["default"] - peaks["low"] >= 18 * layer, (peaks, layer)
+
+
+@pytest.mark.parametrize("autocast", [False, True])
+def test_block_mlps_of_dinov2s_code_run_lean_and_stay_bit_identical(autocast):
+    """VGGT's blocks hold DINOv2's Mlp (the same forward as DA3's copy, used here): low_memory runs it with
+    GELU in place while no gradient flows, and takes that off again with the handle."""
+    mlp_cls = pytest.importorskip("depth_anything_3.model.dinov2.layers.mlp").Mlp
+    torch.manual_seed(0)
+    model = VGGTLike().eval()
+    for block in [*model.aggregator.frame_blocks, *model.aggregator.global_blocks]:
+        block.mlp = mlp_cls(DIM, 4 * DIM)
+    images = _video(2, 3)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        want = model(images)
+        with vggt.low_memory(model) as handle:
+            got = model(images)
+            assert handle.lean_mlps == 48
+    assert_identical(got, want, f"lean MLPs, autocast={autocast}")
+    assert not any("forward" in vars(b.mlp) for b in model.aggregator.frame_blocks)

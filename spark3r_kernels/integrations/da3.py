@@ -18,6 +18,7 @@ import torch.utils.checkpoint
 from torch import nn
 
 from .base import ModelLayout, by_name_sdpa_sites, int_attr, iter_candidates
+from .lean_mlp import lean_mlp_forward, lean_mlp_modules
 
 NAME = "da3"
 DESCRIPTION = "a module with .backbone.pretrained.blocks and .backbone.pretrained.alt_start != -1 (DA3's DinoV2)"
@@ -75,41 +76,6 @@ _MIRRORED_SOURCES = {
     "_get_intermediate_layers_not_chunked": "5e2e21b5dff28dcb",
     "get_intermediate_layers": "bd836f70760b73cd",
 }
-
-
-# The token MLPs whose forward low_memory replaces with one that frees its transients (digests of
-# depth-anything-3 0.1.1's Mlp.forward and SwiGLUFFN.forward, SwiGLUFFNFused's without xformers); a module
-# with other code keeps its own forward.
-_MIRRORED_MLPS = {"5b4f91546b38f7ad": "gelu", "62d771469d627c5b": "swiglu"}
-
-
-def _lean_mlp_forward(mlp: nn.Module, kind: str, x: torch.Tensor) -> torch.Tensor:
-    """The MLP's own ops on the same tensors, without the activation's out-of-place copy.
-
-    GELU (``fc1 -> act -> drop -> fc2 -> drop``): the activation runs in place on fc1's output, so one
-    ``tokens x hidden`` buffer instead of two is live while it runs. SwiGLU (``w12 -> silu(x1) * x2 -> w3``):
-    silu runs in place on the first half of w12's output and w12's output is freed before w3, so the peak is
-    ``3 x tokens x hidden`` instead of 4 (the silu temporary) and w3 runs beside ``hidden`` alone. The
-    elementwise kernels are the same ones, in place or not, and the GEMMs see the same contiguous inputs: the
-    outputs are bit-identical. Autograd needs the activations' inputs, so with gradients the module's own
-    forward runs.
-    """
-    needs_grad = torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in mlp.parameters()))
-    if needs_grad:
-        return type(mlp).forward(mlp, x)
-    if kind == "gelu":
-        h = mlp.fc1(x)
-        act = mlp.act
-        if type(act) is nn.GELU and act.approximate in ("none", "tanh"):
-            h = torch.ops.aten.gelu_(h, approximate=act.approximate)
-        else:  # another activation: the module's own call
-            h = act(h)
-        return mlp.drop(mlp.fc2(mlp.drop(h)))
-    x12 = mlp.w12(x)
-    x1, x2 = x12.chunk(2, dim=-1)
-    hidden = torch.nn.functional.silu(x1, inplace=True) * x2
-    del x12, x1, x2
-    return mlp.w3(hidden)
 
 
 def _source_digest(fn) -> str | None:
@@ -571,7 +537,7 @@ class LowMemoryHandle:
         self._restore: list[tuple[object, str]] = []
         self._hooks: list = []
         self._ray_pose: list[bool] = []
-        self.lean_mlps = 0  # token MLPs running without their activation's copy (see _lean_mlp_forward)
+        self.lean_mlps = 0  # token MLPs running without their activation's copy (see lean_mlp_forward)
         try:
             for net in nets:
                 self._install(net)
@@ -619,15 +585,9 @@ class LowMemoryHandle:
 
         vit = net.backbone.pretrained
         self._set(vit, "get_intermediate_layers", functools.partial(self._intermediate_layers, vit))
-        digests: dict[type, str | None] = {}
-        for module in vit.modules():
-            cls = type(module)
-            if cls not in digests:
-                digests[cls] = _source_digest(cls.forward)
-            kind = _MIRRORED_MLPS.get(digests[cls] or "")
-            if kind is not None:
-                self._set(module, "forward", functools.partial(_lean_mlp_forward, module, kind))
-                self.lean_mlps += 1
+        for module, kind in lean_mlp_modules(vit):
+            self._set(module, "forward", functools.partial(lean_mlp_forward, module, kind))
+            self.lean_mlps += 1
         self._set(net, "_process_depth_head", functools.partial(self._depth_head, net))
         if hasattr(net, "_process_gs_head"):
             self._set(net, "_process_gs_head", functools.partial(self._gs_head, net))

@@ -19,12 +19,14 @@ changes for it). pi3 keeps no per-layer list (only its last two decoder layers):
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable
 
 import torch
 from torch import nn
 
 from .base import int_attr, iter_candidates
+from .lean_mlp import lean_mlp_forward, lean_mlp_modules
 
 __all__ = ["KeptLayersHandle", "find_read_layers", "keep_read_layers"]
 
@@ -115,6 +117,9 @@ class KeptLayersHandle:
         Layers stored as an empty tensor (VGGT) or ``None`` (VGGT-Omega) while active.
     calls : int
         Aggregator forwards run while active.
+    lean_mlps : int
+        The aggregator's block MLPs that run without their activation's copy while no gradient flows
+        (:mod:`~spark3r_kernels.integrations.lean_mlp`; bit-identical).
     """
 
     def __init__(self, family: str, network: nn.Module, aggregator: nn.Module, kept: tuple[int, ...]) -> None:
@@ -126,6 +131,7 @@ class KeptLayersHandle:
         self.dropped_layers = tuple(i for i in range(self.num_layers) if i not in kept)
         self.calls = 0
         self._methods: list[str] = []
+        self._lean: list[nn.Module] = []
         self._hooks: list = []
         self._saved_cache: object = None
         self._active = False
@@ -158,6 +164,8 @@ class KeptLayersHandle:
             self._hooks.pop().remove()
         while self._methods:
             self.aggregator.__dict__.pop(self._methods.pop(), None)
+        while self._lean:
+            self._lean.pop().__dict__.pop("forward", None)
         if self._saved_cache is not None:
             self.aggregator.cached_layer_indices = self._saved_cache
             self._saved_cache = None
@@ -182,7 +190,16 @@ class KeptLayersHandle:
             # A marker, so that a second handle on the same aggregator is refused (removed with the handle).
             agg.__dict__["_spark3r_kept_layers"] = self.kept_layers
             self._methods.append("_spark3r_kept_layers")
+        for module, kind in lean_mlp_modules(agg):
+            if "forward" in module.__dict__:
+                raise ValueError(f"{type(module).__name__}.forward is already overridden (low_memory applied twice?)")
+            module.__dict__["forward"] = functools.partial(lean_mlp_forward, module, kind)
+            self._lean.append(module)
         self._hooks.append(agg.register_forward_hook(self._check_output))
+
+    @property
+    def lean_mlps(self) -> int:
+        return len(self._lean)
 
     def _wrap_step(self, original):
         kept = set(self.kept_layers)

@@ -63,8 +63,10 @@ def low_memory(model: nn.Module, *, keep: Iterable[int] = ()) -> KeptLayersHandl
     so every output is bit-identical. At 518 x 392 under bf16 autocast the tensor shapes put the peak
     (reached in the last global block) at about 228 MiB per frame without it (23 stored layers) and 66 MiB
     with it (3 stored layers; the rest is that block's working set, the patch tokens and the images), i.e.
-    about 69 GiB at 1,000 frames with the 4.7 GiB of fp32 weights. VGGT's heads already run over chunks of
-    8 frames, so they are left alone.
+    about 69 GiB at 1,000 frames with the 4.7 GiB of fp32 weights. Without gradients the blocks' MLPs also
+    run their GELU in place (:mod:`~spark3r_kernels.integrations.lean_mlp`): one ``tokens x 4C`` buffer
+    less at an MLP's peak, 7.9 GiB at 1,000 frames in bf16 (computed). VGGT's heads already run over chunks
+    of 8 frames, so they are left alone.
 
     Parameters
     ----------
