@@ -553,7 +553,7 @@ for case in json.loads(sys.argv[1]):
     for lo, hi in spans:  # innermost only: a branch inside a loop (the frame-tail mask) closes a longer span
         if not any((a, b) != (lo, hi) and lo <= a and b <= hi for a, b in spans):
             ops = [x.split()[1] if x.startswith("@") else x.split()[0] for a, x in ins if lo <= a <= hi]
-            loops.append({o: ops.count(o) for o in set(ops)})
+            loops.append({"counts": {o: ops.count(o) for o in set(ops)}, "seq": ops})
     setmaxnreg = sorted(set(re.findall(r"USETMAXREG\.(\w+)\.CTAPOOL (?:UP0, )?(0x[0-9a-f]+)", text)))
     results.append({**case, **cfg, **sass, "ex2_loops": loops, "setmaxnreg": setmaxnreg})
 print(json.dumps(results))
@@ -562,25 +562,35 @@ print(json.dumps(results))
 
 def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
     """The Gluon kernel, compiled for sm_90 here (no GPU, no interpreter for Gluon): no spills; TMA loads; the
-    producer warp gives registers back and the consumers take 240; each consumer issues the scores GEMM of tile t
-    and the P.V GEMM of tile t-1 back to back before its first wait; its loop over a frame's full tiles has no
-    mask, computes one exp2 per score (plus one per row for the rescale) and touches no shared memory (P goes
-    from the scores' accumulator to the P.V operand in registers)."""
+    producer warp gives registers back and the consumers take 240; no wgmma serialized (ptxas waits after each
+    one when it cannot pipeline them); in each consumer's loop over full tiles, the exponentials of tile t are
+    issued among the steps of tile t+1's scores GEMM, one exp2 per score (plus one per row for the rescale), one
+    wait per tile, no mask and no shared-memory traffic (P goes from the scores' accumulator to the P.V
+    operand in registers)."""
     cases = [{"dtype": dt, "D": D, "neg": neg, "lse": lse} for dt in ("bf16", "fp16") for D in (64, 128)
              for neg, lse in ((False, True), (True, False))]  # fmt: skip
     for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
         assert r["smem"] <= 227 * 1024 and r["ops"].get("UTMALDG", 0) > 0, r
         assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
-        issue_both = "H" * (r["D"] // 16 + r["BLOCK_N"] // 16) + "ww"
-        # per consumer warpgroup: the full tiles' step and the frame's masked last tile (1374 % BLOCK_N != 0)
-        assert r["wgmma"].count(issue_both) == 4, r["wgmma"]
-        assert len(r["ex2_loops"]) == 2, r["ex2_loops"]
+        # Per consumer warpgroup: the scores GEMM of the next tile and this tile's P.V, then one wait, in the
+        # steps of full tiles, of a frame's masked last tile and of the last frame; the very last tile: P.V only.
+        both = "H" * (r["D"] // 16 + r["BLOCK_N"] // 16) + "w"
+        assert r["wgmma"].count(both) == 6 and "HwHw" not in r["wgmma"], r["wgmma"]
+        # the loops over full tiles: the non-last frames' and the last frame's, in each consumer
+        assert len(r["ex2_loops"]) == 4, [loop["counts"] for loop in r["ex2_loops"]]
         rows_per_thread = 2  # a warpgroup's 64 rows over 4 warps of 8 row-pairs
-        for ops in r["ex2_loops"]:
+        scores_gemm = f"HGMMA.64x{r['BLOCK_N']}x16."  # fp16 and bf16 name their input type differently
+        for loop in r["ex2_loops"]:
+            ops, seq = loop["counts"], loop["seq"]
             assert ops["MUFU.EX2"] == 64 * r["BLOCK_N"] // 128 + rows_per_thread, ops
             assert not any(o.startswith(("LDS", "STS", "LDL", "STL", "LDSM", "STSM")) for o in ops), ops
             assert ops.get("FSEL", 0) < 16, ops  # unmasked: the frame-tail select is 64 per thread
+            assert ops.get("WARPGROUP.DEPBAR.LE", 0) == 1, ops
+            # the exponentials of this tile are issued between the next tile's scores GEMM steps
+            gemm = [i for i, o in enumerate(seq) if o.startswith(scores_gemm)]
+            assert len(gemm) == r["D"] // 16, (scores_gemm, ops)
+            assert any(gemm[0] < i < gemm[-1] for i, o in enumerate(seq) if o == "MUFU.EX2"), seq
 
 
 needs_hopper = pytest.mark.skipif(not _on_hopper(), reason="the warp-specialized kernel runs on Hopper GPUs")

@@ -15,14 +15,16 @@ Why a second kernel (the schedule FlashAttention-3 uses, which Triton's automati
   issued themselves; the producer keeps ``STAGES - 2`` tiles ahead.
 - Two consumer warpgroups each own 64 query rows of the 128-row tile and run without any barrier between
   them, so the warp schedulers interleave one's softmax with the other's MMAs.
-- Inside a warpgroup, the scores GEMM of tile ``t`` and the P·V GEMM of tile ``t - 1`` are issued back to
-  back, with the wait for P·V written after the softmax of tile ``t``. ptxas (Triton's bundled 12.8 and CUDA
-  13.0's alike) still moves that wait up to the first exp2 of the softmax, after the scaling multiplies: the
-  SASS shows it with or without a register cap, with P read from shared memory instead, and in a two-GEMM
-  kernel of a few lines. So a warpgroup's exponentials overlap the other warpgroup's GEMMs, not its own.
-  P stays in registers as the A operand of the P·V wgmma.
-- The producer gives its registers back (``setmaxnreg``): with one CTA of 12 warps per SM at 168 registers,
-  each consumer thread gets 240, so neither GEMM's accumulator spills.
+- Inside a warpgroup, the scores GEMM of tile ``t + 1`` is issued before the softmax of tile ``t`` and runs
+  under it; then the P·V GEMM of tile ``t``; one wait for both ends the step. That order is the one ptxas
+  keeps pipelined: it drains every wgmma group before the first exp2 of scores that a wait has just released
+  (so issuing P·V of ``t - 1`` before the softmax of ``t`` overlaps nothing), and it serializes every wgmma of
+  the kernel when one is in flight at a loop's back edge or when a loop body branches between steps. So a
+  frame's full tiles form a loop of their own and its masked last tile a separate step. P stays in registers
+  as the A operand of the P·V wgmma.
+- One CTA of 12 warps per SM at 168 registers per thread: ptxas compiles the whole kernel, consumers
+  included, under that launch cap (the consumers' ``setmaxnreg`` to 240 only moves the producer's unused
+  registers), and the consumers' code fits it without spills.
 - K/V tiles come through ``(S, P, D)`` tensor descriptors (one per (batch, head)): a box never crosses a
   frame's end and TMA zero-fills the rows past it, so no value of a pruned frame reaches an output; the
   scores of those rows are selected to ``-inf`` on each frame's last tile only.
@@ -60,7 +62,8 @@ ROWS_PER_WARPGROUP = 64  # wgmma's M per warpgroup
 def ws_config(head_dim: int) -> dict:
     """Tiles of the warp-specialized kernel: ``BLOCK_N`` keys per tile, ``STAGES`` K/V buffers, 128 query rows.
 
-    D = 64: 128-key tiles, four buffers (32 KiB each, 160 KiB of shared memory with q and the output staging).
+    D = 64: 128-key tiles, four buffers (32 KiB each, 160 KiB of shared memory with q and the output staging);
+    a step holds its tile and the next one, so the producer runs up to two tiles ahead.
     D = 128: 64-key tiles keep the two GEMMs' accumulators (64 + 32 registers per thread per warpgroup) and
     three 32 KiB buffers within one CTA per SM.
     """
@@ -122,7 +125,6 @@ if GLUON_AVAILABLE:
         t,
         q,
         s,
-        p,
         m_i,
         l_i,
         acc,
@@ -132,6 +134,7 @@ if GLUON_AVAILABLE:
         empty,
         c,
         MASKED: gl.constexpr,
+        HAS_NEXT: gl.constexpr,
         P: gl.constexpr,
         BLOCK_N: gl.constexpr,
         HEAD_DIM: gl.constexpr,
@@ -140,19 +143,19 @@ if GLUON_AVAILABLE:
         cols: gl.constexpr,
         o_rows: gl.constexpr,
     ):
-        """Key tile ``t``: its scores GEMM and the P·V GEMM of tile ``t - 1`` in flight together, then the softmax
-        of tile ``t`` while P·V runs. No branch between the issue and the last wait: ptxas drains the wgmma
-        groups at a control-flow join, which is why a frame's masked last tile is a separate (constexpr) step."""
+        """Key tile ``t``, whose scores ``s`` are in: the scores GEMM of tile ``t + 1`` is issued first and runs
+        under this tile's softmax, then this tile's P·V GEMM; both are waited for before the step ends.
+
+        Why this order: ptxas keeps a wgmma in flight under arithmetic that does not read its group's results
+        (the exponentials of tile t under the scores GEMM of tile t + 1), but it drains every group before the
+        first exp2 of scores that a wait just released, and it serializes all wgmmas when one is still in
+        flight at a loop's back edge or a branch's join. So nothing is left in flight past the step."""
         STAGES: gl.constexpr = k_bufs.type.shape[0]
-        stage = t % STAGES
-        prev = (t - 1) % STAGES
-        mbarrier.wait(ready.index(stage), (t // STAGES) & 1)
-        k_t = k_bufs.index(stage).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0))
-        s = warpgroup_mma(q, k_t, s, use_acc=False, is_async=True)
-        v_prev = v_bufs.index(prev).reshape([BLOCK_N, HEAD_DIM])
-        p_op = gl.convert_layout(p.to(q.dtype), p_layout)
-        acc = warpgroup_mma(p_op, v_prev, acc, is_async=True)
-        s = warpgroup_mma_wait(1, deps=(s,))  # the scores are in; P·V of the previous tile still runs
+        if HAS_NEXT:
+            nxt = (t + 1) % STAGES
+            mbarrier.wait(ready.index(nxt), ((t + 1) // STAGES) & 1)
+            k_next = k_bufs.index(nxt).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0))
+            s_next = warpgroup_mma(q, k_next, gl.zeros_like(s), use_acc=False, is_async=True)
         if MASKED:
             s = _tail_masked(s, P, BLOCK_N, cols)
         m_new = gl.maximum(m_i, _scaled_row_max(s, c, NEG_SCALE))
@@ -160,12 +163,16 @@ if GLUON_AVAILABLE:
         p = gl.exp2(s * c - m_new[:, None])
         alpha = gl.exp2(m_i - m_new)
         l_i = l_i * alpha + gl.sum(p, 1)
-        # The softmax's results pass through the wait: the compiler otherwise sinks that arithmetic (pure, to it)
-        # below the wait and the barrier arrive, and no softmax runs under the P·V GEMM.
-        acc, p, l_i, alpha = warpgroup_mma_wait(0, deps=(acc, p, l_i, alpha))
-        mbarrier.arrive(empty.index(prev), count=1)  # K and V of tile t - 1 are read: the producer may refill
         acc = acc * gl.convert_layout(alpha, o_rows)[:, None]
-        return s, p, m_new, l_i, acc
+        stage = t % STAGES
+        v_t = v_bufs.index(stage).reshape([BLOCK_N, HEAD_DIM])
+        acc = warpgroup_mma(gl.convert_layout(p.to(q.dtype), p_layout), v_t, acc, is_async=True)
+        if HAS_NEXT:
+            acc, s = warpgroup_mma_wait(0, deps=(acc, s_next))
+        else:
+            acc = warpgroup_mma_wait(0, deps=(acc,))
+        mbarrier.arrive(empty.index(stage), count=1)  # K and V of tile t are read: the producer may refill
+        return s, m_new, l_i, acc
 
     @gluon.jit
     def _consumer_partition(
@@ -194,39 +201,44 @@ if GLUON_AVAILABLE:
         p_layout: gl.constexpr = gl.DotOperandLayout(operand_index=0, parent=o_layout, k_width=2)
         cols: gl.constexpr = gl.SliceLayout(0, s_layout)
         o_rows: gl.constexpr = gl.SliceLayout(1, o_layout)
-        STAGES: gl.constexpr = k_bufs.type.shape[0]
         dtype: gl.constexpr = q_smem.dtype
         q = q_smem.index(WG)
 
-        # Full tiles per frame; a last, partial tile (P not a multiple of BLOCK_N) runs as the masked step.
-        FULL: gl.constexpr = P // BLOCK_N
-        HAS_TAIL: gl.constexpr = FULL < TILES
+        # A frame's last tile is partial (masked) when P is not a multiple of BLOCK_N.
+        HAS_TAIL: gl.constexpr = (P % BLOCK_N) != 0
         mbarrier.wait(q_bar, 0)
         mbarrier.wait(ready.index(0), 0)
         s = gl.zeros([ROWS, BLOCK_N], gl.float32, s_layout)
         s = warpgroup_mma(q, k_bufs.index(0).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0)), s, use_acc=False)
-        if FULL == 0:  # frame 0's first tile is its last
-            s = _tail_masked(s, P, BLOCK_N, cols)
-        m_i = _scaled_row_max(s, c, NEG_SCALE)
-        p = gl.exp2(s * c - m_i[:, None])
-        l_i = gl.sum(p, 1)
+        m_i = gl.full([ROWS], float("-inf"), gl.float32, gl.SliceLayout(1, s_layout))
+        l_i = gl.zeros([ROWS], gl.float32, gl.SliceLayout(1, s_layout))
         acc = gl.zeros([ROWS, HEAD_DIM], gl.float32, o_layout)
-        num_frames_kept = num_tiles // TILES
-        for f in range(num_frames_kept):
-            for j in range((f == 0).to(gl.int32), FULL):  # tile 0 of frame 0 was the prologue
-                s, p, m_i, l_i, acc = _softmax_step(
-                    f * TILES + j, q, s, p, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                    False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+        # Frames, then their tiles: a branch between steps inside one loop body makes ptxas serialize every
+        # wgmma, while a loop of full tiles and a separate (constexpr-masked) last tile keep them pipelined.
+        FULL: gl.constexpr = P // BLOCK_N
+        last_frame = num_tiles // TILES - 1
+        for f in range(last_frame):  # every tile of these frames has a next one
+            for j in range(FULL):
+                s, m_i, l_i, acc = _softmax_step(
+                    f * TILES + j, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                    False, True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
                 )  # fmt: skip
-            if HAS_TAIL:  # noqa: SIM102 (a compile-time branch around a run-time one)
-                if (f > 0) or (FULL > 0):
-                    s, p, m_i, l_i, acc = _softmax_step(
-                        f * TILES + FULL, q, s, p, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                        True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
-                    )  # fmt: skip
-        last = (num_tiles - 1) % STAGES
-        v_last = v_bufs.index(last).reshape([BLOCK_N, HEAD_DIM])
-        acc = warpgroup_mma(gl.convert_layout(p.to(dtype), p_layout), v_last, acc)
+            if HAS_TAIL:
+                s, m_i, l_i, acc = _softmax_step(
+                    f * TILES + FULL, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                    True, True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+                )  # fmt: skip
+        # The last kept frame: its last tile has no next one.
+        t0 = last_frame * TILES
+        for j in range(TILES - 1):
+            s, m_i, l_i, acc = _softmax_step(
+                t0 + j, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                False, True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+            )  # fmt: skip
+        s, m_i, l_i, acc = _softmax_step(
+            t0 + TILES - 1, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+            HAS_TAIL, False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+        )  # fmt: skip
 
         l_o = gl.convert_layout(l_i, o_rows)
         o_smem.index(WG).store((acc * (1.0 / l_o)[:, None]).to(dtype))
