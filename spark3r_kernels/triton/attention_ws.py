@@ -53,7 +53,7 @@ try:  # Gluon and its Hopper ops: Triton >= 3.5
 except ImportError:  # an older Triton: the Triton kernel runs everywhere
     GLUON_AVAILABLE = False
 
-__all__ = ["GLUON_AVAILABLE", "SUPPORTED_HEAD_DIMS", "frame_stride_attention_ws", "ws_config"]
+__all__ = ["GLUON_AVAILABLE", "SUPPORTED_HEAD_DIMS", "frame_stride_attention_ws", "row_strides", "ws_config"]
 
 SUPPORTED_HEAD_DIMS = (64, 128)
 ROWS_PER_WARPGROUP = 64  # wgmma's M per warpgroup
@@ -343,6 +343,11 @@ if GLUON_AVAILABLE:
         )
 
 
+def row_strides(*tensors: torch.Tensor) -> tuple[int, ...]:
+    """The batch, head and row strides of each (B, H, N, D) tensor, in order: both kernels' stride arguments."""
+    return tuple(st for t in tensors for st in t.stride()[:3])
+
+
 def frame_stride_attention_ws(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -374,18 +379,7 @@ def frame_stride_attention_ws(
         v,
         out,
         out if lse is None else lse,  # not written without RETURN_LSE
-        q.stride(0),
-        q.stride(1),
-        q.stride(2),
-        k.stride(0),
-        k.stride(1),
-        k.stride(2),
-        v.stride(0),
-        v.stride(1),
-        v.stride(2),
-        out.stride(0),
-        out.stride(1),
-        out.stride(2),
+        *row_strides(q, k, v, out),
         H,
         Lq,
         num_frames,
