@@ -64,8 +64,8 @@ def ws_config(head_dim: int) -> dict:
 
     D = 64: 128-key tiles, four buffers (32 KiB each, 160 KiB of shared memory with q and the output staging);
     a step holds its tile and the next one, so the producer runs up to two tiles ahead.
-    D = 128: 64-key tiles keep the two GEMMs' accumulators (64 + 32 registers per thread per warpgroup) and
-    three 32 KiB buffers within one CTA per SM.
+    D = 128: 64-key tiles keep a step's accumulators (this and the next tile's scores, 32 registers each, and
+    the 64-register output) and three 32 KiB buffers within one CTA per SM.
     """
     if head_dim not in SUPPORTED_HEAD_DIMS:
         raise ValueError(f"the warp-specialized kernel runs head dims {SUPPORTED_HEAD_DIMS}, got D={head_dim}")
