@@ -162,13 +162,13 @@ def parity(q: torch.Tensor, layout, name: str, log: list, match_fn, ref_out=None
     return res
 
 
-def packed_parity(S: int, r_q: int, log: list, match_fn) -> bool:
+def packed_parity(S: int, r_q: int, log: list, match_fn, label: str = "") -> bool:
     q, k, v = video_like_qkv(B, H, S, P, D, device=DEV, dtype=DTYPE, packed=True)
     del k, v
     layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, device=DEV)
     s1, b1, _ = match_fn(q, layout)
     s2, b2, _ = match_fn(q.contiguous(), layout)
-    res = {"case": f"packed qkv S={S}", "same_as_contiguous": bool(torch.equal(b1, b2) and torch.equal(s1, s2))}
+    res = {"case": f"packed qkv S={S}{label}", "same_as_contiguous": bool(torch.equal(b1, b2) and torch.equal(s1, s2))}
     m3 = ref.metric_from_q(q)
     s3, b3, _ = match_fn(m3, layout)
     res["bnc_metric_same_dst_frac"] = (b3 == b1).float().mean().item()
@@ -204,26 +204,42 @@ def match(metric, layout, out=None):
     return tmatch.cosine_matches(metric, layout, out=out)
 
 
-def variants() -> list:
+def ws_runs(metric: torch.Tensor) -> bool:
+    """Whether the warp-specialized (Gluon) match kernel can run this metric here (Hopper, 16-bit, 64-ch slices)."""
+    return tmatch._warp_specialized_unsupported(metric, None, None) is None
+
+
+def match_ws(metric, layout, out=None):
+    return tmatch._matches(metric, layout, out=out, kernel="warp_specialized")
+
+
+def variants(metric: torch.Tensor) -> list:
     """(name, match function): launch choices the default makes for some shapes, forced on these: one group per
     chunk with 4 destination ranges per group (4 programs per source tile, their atomic key combine), every group
-    in one chunk, pointer loads instead of TMA. Same tiles: each must equal the default bit for bit."""
+    in one chunk, pointer loads instead of TMA; and the warp-specialized kernel where it runs (the same MMAs in the
+    same order, the same epilogue rounding). Each must equal the Triton default bit for bit."""
 
     def with_(**kw):
         return lambda metric, layout, out=None: tmatch._matches(metric, layout, out=out, **kw)
 
-    return [
+    choices = [
         ("one group per chunk, 4 ranges/group", with_(budget=0.0, parts=4)),
         ("every group in one chunk", with_(budget=1.0)),
-        ("pointer loads", with_(use_tma=False)),
+        ("pointer loads", with_(use_tma=False, kernel="triton")),
     ]
+    if ws_runs(metric):
+        choices += [
+            ("warp-specialized kernel", with_(kernel="warp_specialized")),
+            ("warp-specialized, one chunk per group, 4 ranges", with_(kernel="warp_specialized", budget=0.0, parts=4)),
+        ]  # fmt: skip
+    return choices
 
 
 def launch_parity(q, layout, name: str, log: list) -> bool:
     """Each launch choice against the default: the same products in the same order, so equal bit for bit."""
-    base = match(q, layout)
+    base = tmatch._matches(q, layout, kernel="triton")
     ok = True
-    for vname, fn in variants():
+    for vname, fn in variants(q):
         try:
             got = fn(q, layout)
         except Exception:
@@ -298,6 +314,12 @@ def timing(
     mem = peak_extra_gib(lambda: match(q, layout), DEV)
     row("match", t_match, flops / t_match * 1e-9, mem=mem, key=True)
     _empty_cache()
+    if ws_runs(q):
+        match_ws(q, layout)
+        t_ws = ms_bench(lambda: match_ws(q, layout), reps)
+        mem_ws = peak_extra_gib(lambda: match_ws(q, layout), DEV)
+        row("match, warp-specialized kernel", t_ws, flops / t_ws * 1e-9, mem=mem_ws, key=True)
+        _empty_cache()
     out = tmatch._out_tensors(q, layout, None)
     launches = [x for x in tmatch._packed_launches(q, layout, out) if x[0] is tmatch._prep_kernel]
 
@@ -410,6 +432,8 @@ def main() -> None:
         try:
             ref_out = ref_matches(q, layout)
             all_ok &= parity(q, layout, f"S={S} r_q={r_q}", log, match, ref_out)["ok"]
+            if ws_runs(q):
+                all_ok &= parity(q, layout, f"S={S} r_q={r_q} warp-specialized", log, match_ws, ref_out)["ok"]
             del ref_out
             _empty_cache()
         except Exception:
@@ -423,6 +447,8 @@ def main() -> None:
         if cases[0][0] == S:
             try:
                 all_ok &= packed_parity(S, r_q, log, match)
+                if ws_runs(torch.empty(1, 1, 1, D, dtype=DTYPE, device=DEV)):
+                    all_ok &= packed_parity(S, r_q, log, match_ws, " warp-specialized")
             except Exception:
                 traceback.print_exc()
                 all_ok = False

@@ -37,6 +37,7 @@ larger, and the keys order equal scores by position.
 from __future__ import annotations
 
 import contextlib
+import os
 import weakref
 
 import torch
@@ -45,9 +46,16 @@ import triton.language as tl
 
 from ..plan import MergeLayout
 from . import _interpreter
+from . import matching_ws as _ws
 from .attention import _arch, _ensure_allocator, _tma_available
 
-__all__ = ["cosine_matches", "inverse_norms", "packed_match_config"]
+__all__ = ["KERNELS", "cosine_matches", "inverse_norms", "packed_match_config"]
+
+KERNELS = ("auto", "triton", "warp_specialized")
+# Overrides ``kernel="auto"`` for every call (read per call), as SPARK3R_ATTENTION_KERNEL does for the attention.
+KERNEL_VARIABLE = "SPARK3R_MATCHING_KERNEL"
+# Whether ``kernel="auto"`` runs the warp-specialized Gluon kernel (matching_ws.py) where it can run.
+WARP_SPECIALIZED_BY_DEFAULT = False
 
 _interpreter.install()
 
@@ -487,9 +495,11 @@ def _packed_launches(
     budget: float = _PACK_BUDGET,
     parts: int | None = None,
     use_tma: bool | None = None,
+    kernel: str = "auto",
 ) -> list[tuple]:
     """The launches of :func:`_matches` as ``[(kernel, grid, args, kwargs), ...]``, in order; the packed
-    buffers they use are allocated here. Needs ``B > 0``, ``N > 0``, ``n_src > 0``."""
+    buffers they use are allocated here. Needs ``B > 0``, ``N > 0``, ``n_src > 0``. A warp-specialized match
+    launch is ``(launch_match_ws, None, args, kwargs)``: a function to call, not a kernel to index by a grid."""
     scores, best, finite = out
     B = metric.shape[0]
     N = finite.shape[1]
@@ -501,6 +511,7 @@ def _packed_launches(
         # tiles the sm_90 compile spills 5 KB per thread, with pointer loads it does not.
         use_tma = metric.is_cuda and metric.dtype != torch.float32 and _tma_available(metric.device)
     H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
+    ws = _runs_warp_specialized(_resolve_kernel(kernel), metric, config, use_tma)
     tables = _pack_tables(layout)
     chunks, pk, pk_inv = _packed_buffers(metric, layout, budget)
     inv = torch.empty(B, N, dtype=torch.float32, device=metric.device)
@@ -520,6 +531,11 @@ def _packed_launches(
         launches.append((_prep_kernel, (triton.cdiv(max_tokens, block_t), B), prep_args, prep_kw))
         units = _units(layout, g0, g1, cfg["block_m"], cfg["block_n"], parts, num_sms)
         if units.shape[0] == 0:
+            continue
+        if ws:
+            ws_args = (metric, inv, pk, pk_inv, layout.src_index, units, best)
+            ws_kw = dict(dst_row0=dst_row0, strides=(sb, sh, sn), num_slices=H)
+            launches.append((_ws.launch_match_ws, None, ws_args, ws_kw))
             continue
         match_args = (metric, inv, pk, pk_inv, layout.src_index, units, best)
         match_args += (N, n_src, rows, dst_row0, H, D, C, sb, sh, sn, sd)
@@ -544,12 +560,14 @@ def _matches(
     budget: float = _PACK_BUDGET,
     parts: int | None = None,
     use_tma: bool | None = None,
+    kernel: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`cosine_matches` with the launch choices given explicitly (tests, benches).
 
     ``config``: tiles (default: :func:`packed_match_config`). ``budget``: packed bytes at once as a fraction of
     the metric's bytes. ``parts``: destination ranges per group (default: chosen per launch for the SM count).
     ``use_tma``: tensor descriptors for the packed tiles (default: 16-bit metrics on Hopper and newer).
+    ``kernel``: as in :func:`cosine_matches`.
     ``budget``, ``parts`` and ``use_tma`` change no bit of the result (each similarity sums the same products
     in the same order); other tiles may sum an MMA's K step in another order on a GPU.
 
@@ -560,6 +578,7 @@ def _matches(
     cosine error of about 1e-4 (one standard deviation) on rows of 1024 channels, as large as the tolerance
     that separates near-ties in the parity checks and some hundred times the fp32 error of scaling after the dot.
     """
+    kernel = _resolve_kernel(kernel)
     scores, best, finite = out = _out_tensors(metric, layout, out)
     B = metric.shape[0]
     N = finite.shape[1]
@@ -568,14 +587,19 @@ def _matches(
     if layout.num_sources == 0:
         finite.copy_(inverse_norms(metric)[1])
         return scores, best, finite
-    launches = _packed_launches(metric, layout, out, config=config, budget=budget, parts=parts, use_tma=use_tma)
+    launches = _packed_launches(
+        metric, layout, out, config=config, budget=budget, parts=parts, use_tma=use_tma, kernel=kernel
+    )
     best.fill_(-(2**63))  # "no destination" until a unit writes a key
-    if metric.is_cuda and any(kw.get("USE_TMA") for _, _, _, kw in launches):
+    if metric.is_cuda and any(kw.get("USE_TMA") or grid is None for _, grid, _, kw in launches):
         _ensure_allocator()
     # Triton launches on the current device and the TMA scratch is allocated there: make it the metric's device.
     with torch.cuda.device(metric.device) if metric.is_cuda else contextlib.nullcontext():
-        for kernel, grid, args, kwargs in launches:
-            kernel[grid](*args, **kwargs)
+        for fn, grid, args, kwargs in launches:
+            if grid is None:
+                fn(*args, **kwargs)
+            else:
+                fn[grid](*args, **kwargs)
     return scores, best, finite
 
 
@@ -585,6 +609,7 @@ def cosine_matches(
     layout: MergeLayout,
     *,
     out: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    kernel: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Each source's best destination inside its group, computed tile by tile on chip.
 
@@ -597,6 +622,11 @@ def cosine_matches(
     out : (scores, best_dst, finite), optional
         Preallocated contiguous (B, n_src) float32, (B, n_src) int64 and (B, N) bool outputs; every element
         is written.
+    kernel : {"auto", "triton", "warp_specialized"}
+        ``"warp_specialized"``: the Gluon kernel of :mod:`.matching_ws` (Hopper, 16-bit metric in 64-channel
+        slices with 16-byte aligned rows; a ``ValueError`` says why not otherwise); it gives the Triton kernel's
+        choices. ``"auto"``: the Triton kernel, or the Gluon one where ``WARP_SPECIALIZED_BY_DEFAULT`` is set;
+        the environment variable ``SPARK3R_MATCHING_KERNEL`` replaces ``"auto"``.
 
     Returns
     -------
@@ -608,4 +638,45 @@ def cosine_matches(
     finite : (B, N) bool
         True iff token ``n``'s metric row holds only finite values.
     """
-    return _matches(metric, layout, out=out)
+    return _matches(metric, layout, out=out, kernel=kernel)
+
+
+def _resolve_kernel(kernel: str) -> str:
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    if kernel == "auto":
+        kernel = os.environ.get(KERNEL_VARIABLE, "auto") or "auto"
+        if kernel not in KERNELS:
+            raise ValueError(f"the environment variable {KERNEL_VARIABLE} must be one of {KERNELS}, got {kernel!r}")
+    return kernel
+
+
+def _warp_specialized_unsupported(metric: torch.Tensor, config: dict | None, use_tma: bool | None) -> str | None:
+    """Why the warp-specialized match kernel cannot run this metric (None: it can)."""
+    if not _ws.GLUON_AVAILABLE:
+        return f"it needs Gluon's warp specialization (Triton >= 3.5), this is Triton {triton.__version__}"
+    if not metric.is_cuda or _interpreter.interpreting():
+        return "it runs on a CUDA device only (Gluon has no CPU interpreter)"
+    if _arch(metric.device) != 90:
+        return f"it is written for Hopper (sm_90), this device is sm_{_arch(metric.device)}"
+    if metric.dtype not in (torch.float16, torch.bfloat16):
+        return f"it runs float16/bfloat16 metrics, got {metric.dtype}"
+    H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
+    if not (even_d and D == _ws.SLICE):
+        return f"it reads 64-channel slices: heads of D = 64 or C a multiple of 64, got {H} x {D} (C = {C})"
+    if sd != 1 or any(st % 8 for st in (sb, sh, sn)) or metric.data_ptr() % 16:
+        return "it gathers 16-byte vectors: the channel stride must be 1, the others multiples of 8, the base aligned"
+    if config is not None and (config["block_m"], config["block_n"]) != (128, 256):
+        return "config= names tiles of the Triton kernel"
+    if use_tma is False:
+        return "its destination tiles come by TMA (use_tma=False asks for pointer loads)"
+    return None
+
+
+def _runs_warp_specialized(kernel: str, metric: torch.Tensor, config: dict | None, use_tma: bool | None) -> bool:
+    if kernel == "triton":
+        return False
+    why_not = _warp_specialized_unsupported(metric, config, use_tma)
+    if kernel == "warp_specialized" and why_not is not None:
+        raise ValueError(f"kernel='warp_specialized' cannot run this metric: {why_not}")
+    return why_not is None and (kernel == "warp_specialized" or WARP_SPECIALIZED_BY_DEFAULT)
