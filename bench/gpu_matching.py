@@ -389,6 +389,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--quick", action="store_true", help="S=200 only")
+    ap.add_argument("--cases", default=None, help="frame counts and r_q to run, e.g. 1000:4,200:2 (default: both)")
     ap.add_argument("--ref", action="store_true", help="also time the reference pipeline (slow)")
     ap.add_argument("--cuda", action="store_true", help="also the CUDA backend's kernels (builds the extension)")
     ap.add_argument("--cpu-dry-run", action="store_true", help="tiny shapes on CPU (TRITON_INTERPRET=1)")
@@ -417,6 +418,8 @@ def main() -> None:
     all_ok = True
     # S=1000 first: its targets matter most if the time limit cuts the run short
     cases = [(200, 2)] if args.quick else [(1000, 4), (200, 2)]
+    if args.cases:
+        cases = [tuple(int(v) for v in c.split(":")) for c in args.cases.split(",")]
     if CPU_DRY_RUN:
         cases = [(25, 4), (6, 2)]
     for S, r_q in cases:
