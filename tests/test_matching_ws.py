@@ -122,8 +122,9 @@ for case in json.loads(sys.argv[1]):
     const = {k: cfg[k] for k in ("BLOCK_M", "BLOCK_N", "STAGES", "STAGGER", "CONSUMER_REGS", "PRODUCER_REGS")}
     const["H"] = case["H"]
     sig.update({k: "constexpr" for k in const})
-    # The launcher runs it only on 16-byte aligned rows and strides (what these attributes declare).
-    aligned = list(ptrs) + ["stride_b", "stride_h", "stride_n"]
+    # The launcher runs it only on 16-byte aligned bases; strides that are multiples of 8 but not of 16 get no
+    # divisibility attribute at launch, and the kernel's own hints must still give 16-byte cp.async.
+    aligned = list(ptrs) + (["stride_b", "stride_h", "stride_n"] if case["aligned"] else [])
     attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in aligned}
     src = GluonASTSource(fn=fn, signature=sig, attrs=attrs,
                          constexprs={(fn.arg_names.index(k),): v for k, v in const.items()})
@@ -156,12 +157,14 @@ print(json.dumps(results))
 
 
 def test_warp_specialized_match_kernel_compiles_for_sm90():
-    """The Gluon kernel compiled for sm_90 (VGGT's C = 1024: 16 slices; DA3-Giant's 1536: 24): no spills; the
+    """The Gluon kernel compiled for sm_90 (VGGT's C = 1024: 16 slices; DA3-Giant's 1536: 24; strides known only
+    to be multiples of 8): no spills; the
     producer gathers the sources by cp.async (its arrivals counted by the ready barriers) and loads the
     destinations by TMA; registers moved from the producer to the consumers; no wgmma serialized; in each
     consumer's loop over destination tiles, the K steps of a tile keep one MMA group in flight (one wait per step)
     and the epilogue costs one max and one compare per similarity, without local-memory traffic."""
-    cases = [{"dtype": dt, "H": h} for dt, h in (("bf16", 16), ("fp16", 16), ("bf16", 24))]
+    cases = [{"dtype": dt, "H": h, "aligned": al} for dt, h, al in
+             (("bf16", 16, True), ("fp16", 16, True), ("bf16", 24, True), ("bf16", 16, False))]  # fmt: skip
     cfg = matching_ws.match_ws_config()
     for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"

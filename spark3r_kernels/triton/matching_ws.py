@@ -93,7 +93,7 @@ if GLUON_AVAILABLE:
             # A buffer's "empty" barrier starts in the completed phase: the first pass waits on nothing.
             mbarrier.wait(empty.index(stage), ((t // STAGES) & 1) ^ 1)
             bar = ready.index(stage)
-            ptrs = x_ptr + (row_off + h * stride_h)[:, None] + offs_d[None, :]
+            ptrs = x_ptr + gl.multiple_of(row_off + h * stride_h, 8)[:, None] + offs_d[None, :]
             async_copy.async_copy_global_to_shared(a_bufs.index(stage), ptrs)
             # One arrival per producer thread once its copies land (counted in the barrier's 129).
             async_copy.mbarrier_arrive(bar, increment_count=False)
