@@ -24,6 +24,9 @@ metric's bytes. Two launches per chunk of groups, then one decode:
    scores, the smaller destination position, whatever order the programs run in.
 3. ``_decode_kernel``: those keys back into ``(score, best token)``.
 
+On Hopper, step 2 can run the warp-specialized Gluon kernel of :mod:`.matching_ws` instead (``kernel=``,
+``SPARK3R_MATCHING_KERNEL``): the same units, keys and products, its epilogue under the other warpgroup's MMAs.
+
 A layout without sources has nothing to match, only finite flags to give: ``_prep_kernel`` without packing
 (behind :func:`inverse_norms`) reads the metric once for them.
 
