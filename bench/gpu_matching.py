@@ -319,6 +319,15 @@ def timing(
         t_ws = ms_bench(lambda: match_ws(q, layout), reps)
         mem_ws = peak_extra_gib(lambda: match_ws(q, layout), DEV)
         row("match, warp-specialized kernel", t_ws, flops / t_ws * 1e-9, mem=mem_ws, key=True)
+        # How far the second consumer starts behind the first (its lead covers the other's epilogue)
+        default_cfg = tmatch._ws.match_ws_config
+        for stagger in (1, 3):
+            tmatch._ws.match_ws_config = lambda s=stagger: {**default_cfg(), "STAGGER": s}
+            try:
+                t_s = ms_bench(lambda: match_ws(q, layout), reps)
+                row(f"  warp-specialized, consumers {stagger} K steps apart", t_s, flops / t_s * 1e-9)
+            finally:
+                tmatch._ws.match_ws_config = default_cfg
         _empty_cache()
     out = tmatch._out_tensors(q, layout, None)
     launches = [x for x in tmatch._packed_launches(q, layout, out) if x[0] is tmatch._prep_kernel]
