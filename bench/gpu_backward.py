@@ -30,6 +30,7 @@ Prints a short table per section; every section runs even if an earlier one fail
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import time
@@ -121,6 +122,34 @@ def _beyond(fn):
 
 
 # ----------------------------------------------------------------------------- 0. what "auto" picks
+def _ws_dkdv_runs() -> bool:
+    """Whether the warp-specialized (Gluon) dK/dV kernel runs this script's problems here (Hopper, D = 64)."""
+    from spark3r_kernels.triton import attention_backward as ab
+
+    if DEVICE != "cuda":
+        return False
+    x = torch.empty(1, 1, 64, D, dtype=TIMING_DTYPE, device=DEVICE)
+    return ab._warp_specialized_unsupported(x, x, x, x, x, x, config=None) is None
+
+
+@contextlib.contextmanager
+def _backward_kernel(kernel: str | None):
+    """SPARK3R_BACKWARD_KERNEL set to ``kernel`` inside (None: left as it is)."""
+    from spark3r_kernels.triton import attention_backward as ab
+
+    old = os.environ.get(ab.KERNEL_VARIABLE)
+    if kernel is not None:
+        os.environ[ab.KERNEL_VARIABLE] = kernel
+    try:
+        yield
+    finally:
+        if kernel is not None:
+            if old is None:
+                os.environ.pop(ab.KERNEL_VARIABLE, None)
+            else:
+                os.environ[ab.KERNEL_VARIABLE] = old
+
+
 def chosen_backends(name: str) -> str:
     S, r_q, r_kv = CASES[name]
     leaf = _packed_leaf(S, H, TIMING_DTYPE, seed=0)
@@ -215,6 +244,33 @@ def timing(name: str, reps: int) -> list[tuple]:
         rows.append((name, "  ratio ours / cuDNN bwd (target <= 1.1)", t_attn / t_cudnn, None, ""))
     except Exception as exc:  # cuDNN attention missing in this build or for this shape
         rows.append((name, "cuDNN attention", None, None, f"unavailable: {exc!s:.80}"))
+
+    if _ws_dkdv_runs():
+        # The dK/dV pass alone on both kernels (4 of the backward's GEMMs), then the operator with the Gluon one.
+        from spark3r_kernels.triton import attention_backward as ab
+
+        def dkdv(kernel: str):
+            return lambda: ab.frame_stride_attention_backward(
+                q_m, k.detach(), v.detach(), out_m, dout_m, lse, num_frames=S, r_kv=r_kv, scale=scale,
+                compute_dq=False, kernel=kernel,
+            )  # fmt: skip
+
+        flops_dkdv = 0.8 * flops_bwd
+        got, want = dkdv("warp_specialized")(), dkdv("triton")()
+        diff = max(
+            ((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-30)).item()
+            for a, b in zip(got[1:], want[1:], strict=True)
+        )
+        del got, want
+        for kernel in ("triton", "warp_specialized"):
+            t = _time(dkdv(kernel), reps)
+            note = f"rel diff to Triton {diff:.1e}" if kernel != "triton" else ""
+            rows.append((name, f"dK/dV pass: {kernel}", t, flops_dkdv / t / 1e9, note))
+        with _backward_kernel("warp_specialized"):
+            t_ws = _time(attn_bwd, reps)
+        rows.append((name, "attention bwd, dK/dV warp-specialized", t_ws, flops_bwd / t_ws / 1e9, ""))
+        if t_cudnn is not None:
+            rows.append((name, "  ratio (dK/dV warp-specialized) / cuDNN bwd", t_ws / t_cudnn, None, ""))
 
     # The public path: asym_sdpa forward (with matching) and backward through autograd.
     def asym_fwd():
@@ -346,12 +402,15 @@ def main() -> None:
     for name in names:
         for dtype in PARITY_DTYPES:
             heads = H if name == "S=200" else args.parity_heads
-            try:
-                rows += parity(name, dtype, heads)
-            except Exception:
-                traceback.print_exc()
-                rows.append((name, str(dtype), heads, "FAILED (see traceback)", None, None, False))
-            _empty_cache()
+            for ws in (False, True) if _ws_dkdv_runs() else (False,):
+                label = f"{name} dK/dV warp-specialized" if ws else name
+                try:
+                    with _backward_kernel("warp_specialized" if ws else None):
+                        rows += [(label, *r[1:]) for r in parity(name, dtype, heads)]
+                except Exception:
+                    traceback.print_exc()
+                    rows.append((label, str(dtype), heads, "FAILED (see traceback)", None, None, False))
+                _empty_cache()
     _print("parity vs reference autograd (2x rule)", ("case", "dtype", "heads", "tensor", "max err", "tol", "ok"), rows)
     print(f"parity: {'ALL PASS' if all(r[-1] for r in rows) else 'FAILURES'} ({time.perf_counter() - t_start:.0f} s)")
 

@@ -10,6 +10,7 @@ a gradient fails the test, and their dK/dV rows must be exactly zero.
 from __future__ import annotations
 
 import functools
+import json
 
 import aot
 import pytest
@@ -52,9 +53,9 @@ def _lse(q, k, *, num_frames, r_kv, scale):
     return torch.logsumexp(scale * q.float() @ kk.transpose(-1, -2), dim=-1)
 
 
-def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, what="", config=None):
+def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, what="", config=None, kernel="auto"):
     """Kernel gradients (poisoned outputs, NaN in pruned frames) vs the reference by the 2x rule; ``config``:
-    a tile override of the kernels (see ``backward_tiles``)."""
+    a tile override of the kernels (see ``backward_tiles``); ``kernel``: the dK/dV side's kernel."""
     D = q.shape[-1]
     scale = D**-0.5 if scale is None else scale
     gen = torch.Generator(device=q.device).manual_seed(seed)
@@ -65,7 +66,7 @@ def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, 
     kp, vp = poison_pruned(k, num_frames, r_kv), poison_pruned(v, num_frames, r_kv)
     dq, dk, dv = (poison_like(torch.empty(t.shape, dtype=q.dtype, device=q.device)) for t in (q, k, v))
     got = ab.frame_stride_attention_backward(
-        q, kp, vp, out_lo, dout, _lse(q, k, **kw), **kw, dq=dq, dk=dk, dv=dv, _config=config
+        q, kp, vp, out_lo, dout, _lse(q, k, **kw), **kw, dq=dq, dk=dk, dv=dv, _config=config, kernel=kernel
     )
     assert got[0] is dq and got[1] is dk and got[2] is dv
     pruned = _pruned_rows(k.shape[2], num_frames, r_kv).to(q.device)
@@ -476,3 +477,170 @@ def test_default_half_tiles_compile_for_sm90_on_tensor_cores_without_spills(D):
         t = r["tile"]
         scores_per_thread = t["BLOCK_M"] * t["BLOCK_N"] / (32 * t["num_warps"])
         assert r["loops"] and r["loops"][0] <= (12 if D <= 64 else 16) * scores_per_thread, (kind, t, r["loops"])
+
+
+# ----------------------------------------------------------------------------- warp-specialized dK/dV (Gluon)
+def _on_hopper_with_gluon() -> bool:
+    from spark3r_kernels.triton import attention_backward_ws
+
+    return (
+        torch.cuda.is_available()
+        and torch.cuda.get_device_capability() == (9, 0)
+        and attention_backward_ws.GLUON_AVAILABLE
+    )
+
+
+def test_backward_kernel_argument_and_variable_are_checked(device, monkeypatch):
+    q, k, v = _qkv(1, 1, 2, 32, torch.float32, device)
+    kw = dict(num_frames=2, r_kv=1, scale=0.1)
+    lse = _lse(q, k, **kw)
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw, kernel="gluon")
+    monkeypatch.setenv(ab.KERNEL_VARIABLE, "fast")
+    with pytest.raises(ValueError, match=ab.KERNEL_VARIABLE):
+        ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw)
+    monkeypatch.setenv(ab.KERNEL_VARIABLE, "triton")
+    want = ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw, kernel="triton")
+    got = ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw)
+    assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
+    if not _on_hopper_with_gluon():  # D = 32 in float32: never runnable, and the error says why
+        with pytest.raises(ValueError, match="kernel='warp_specialized' cannot run"):
+            ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw, kernel="warp_specialized")
+
+
+_WS_BWD_SCRIPT = r"""
+import json, os, re, subprocess, sys, tempfile
+from aot import report
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.experimental.gluon._runtime import GluonASTSource
+from spark3r_kernels.triton import attention_backward_ws as W
+
+results = []
+for dt in json.loads(sys.argv[1]):
+    cfg = W.dkdv_ws_config()
+    fn = W._dkdv_ws_kernel
+    sig = {n: "i32" for n in fn.arg_names}
+    sig.update({n: "*" + dt for n in ("Q", "K", "V", "DOut", "DK", "DV")}, LSE2="*fp32", Delta="*fp32",
+               SCALE="fp32", SCALE_LOG2E="fp32")
+    sig.update({n: "i64" for n in fn.arg_names if n.startswith("stride_") and n.endswith("b")})
+    const = dict(P=1374, HEAD_DIM=64, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"])
+    sig.update({c: "constexpr" for c in const})
+    aligned = [n for n in fn.arg_names if n in ("Q", "K", "V", "DOut", "DK", "DV", "LSE2", "Delta")
+               or (n.startswith("stride_") and not n.endswith("b"))] + ["STATS_STRIDE"]
+    attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in aligned}
+    src = GluonASTSource(fn=fn, signature=sig, attrs=attrs,
+                         constexprs={(fn.arg_names.index(c),): v for c, v in const.items()})
+    k = triton.compile(src, target=GPUTarget("cuda", 90, 32),
+                       options=dict(num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"]))
+    rep = report(k)
+    tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
+    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
+        f.write(k.asm["cubin"])
+    text = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
+    os.unlink(f.name)
+    ins = [(int(a, 16), t) for a, t in re.findall(r"/\*([0-9a-f]{4,})\*/\s+(.*?);", text)]
+    loops = []  # the consumers' loops over query tiles: a backward branch whose body issues wgmma
+    for at, t in ins:
+        m = re.match(r"(?:@!?U?P\w+\s+)?BRA\S*\s+(?:`\()?0x([0-9a-f]+)", t)
+        if m and int(m.group(1), 16) < at:
+            body = [x for a, x in ins if int(m.group(1), 16) <= a <= at]
+            if any("HGMMA" in x for x in body) and not any("USETMAXREG" in x for x in body):
+                ops = {}
+                for x in body:
+                    op = re.sub(r"^@!?U?P\w+\s+", "", x).split()[0].split(".")[0]
+                    ops[op] = ops.get(op, 0) + 1
+                loops.append(ops)
+    setmaxnreg = [re.findall(r"USETMAXREG\.(\w+)\.CTAPOOL (?:UP\d, )?(0x[0-9a-f]+)", t)[0] for _, t in ins
+                  if "USETMAXREG" in t]
+    results.append({"dtype": dt, **rep, "tile_loops": loops, "setmaxnreg": setmaxnreg})
+print(json.dumps(results))
+"""
+
+
+@pytest.mark.xdist_group("aot_backward_ws")
+def test_warp_specialized_dkdv_compiles_for_sm90():
+    """The Gluon dK/dV kernel compiled for sm_90 (bf16, fp16; P = 1374, D = 64): no spills; TMA loads and
+    stores; the producer warp's registers go to the consumers; per consumer and query tile, the scores and dP
+    GEMMs then one wait, the dV and dK GEMMs then one wait, never a wait per wgmma; and in the loop one exp2
+    per score, P and dS packed to 16 bits once each, the row statistics read from shared memory, no
+    local-memory traffic and no accumulator zeroing."""
+    for r in aot.run(_WS_BWD_SCRIPT, json.dumps(["bf16", "fp16"])):
+        assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
+        assert r["smem"] <= 227 * 1024 and r["ops"].get("UTMALDG", 0) > 0 and r["ops"].get("UTMASTG", 0) > 0, r
+        assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
+        assert r["wgmma"].count("H" * 8 + "w") == 4 and "HwHw" not in r["wgmma"], r["wgmma"]
+        assert len(r["tile_loops"]) == 2, r["tile_loops"]
+        scores = 64 * 64 // 128  # a 64 x 64 tile over a warpgroup's 128 threads
+        for loop in r["tile_loops"]:
+            assert loop["HGMMA"] == 16 and loop["WARPGROUP"] >= 2, loop
+            assert loop["MUFU"] == scores and loop["F2FP"] == scores, loop  # P and dS: 2 values per pack
+            assert loop["LDS"] == 2 * 64 // 8, loop  # lse2 and delta of the thread's 16 columns, in pairs
+            assert not any(op in loop for op in ("LDL", "STL", "STS")), loop
+            assert loop.get("MOV", 0) + loop.get("IMAD", 0) < 8, loop
+            assert sum(loop.values()) <= 8 * scores, loop
+
+
+needs_hopper_gluon = pytest.mark.skipif(
+    not _on_hopper_with_gluon(), reason="the warp-specialized dK/dV kernel runs on Hopper GPUs"
+)
+
+# (B, H, S, P, rows, r_kv, scale): P = 1374 (VGGT: every frame's last 128-row block is partial), P = 21 (one
+# block, the second warpgroup's rows all past the frame), P = 100; ragged Lq; r_kv = 1 and past the end.
+WS_SHAPES = {
+    "vggt_P1374": (1, 2, 5, 1374, 700, 2, None),
+    "P21_b2_tail_queries": (2, 3, 7, 21, 37, 3, None),
+    "P100_every_frame_kept": (1, 2, 3, 100, 129, 1, None),
+    "r_kv_past_the_end": (1, 2, 3, 100, 64, 5, None),
+    "negative_scale": (2, 2, 4, 77, 200, 2, -0.2),
+}
+
+
+@needs_hopper_gluon
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("what, shape", WS_SHAPES.items(), ids=list(WS_SHAPES))
+def test_warp_specialized_dkdv_matches_the_reference(what, shape, dtype):
+    B, H, S, P_, rows, r_kv, scale = shape
+    q, k, v = _qkv(B, H, S, 64, dtype, "cuda", seed=S + P_, P=P_)
+    _check_attention_backward(
+        q[:, :, :rows], k, v, num_frames=S, r_kv=r_kv, scale=scale, what=what, kernel="warp_specialized"
+    )
+
+
+@needs_hopper_gluon
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_warp_specialized_dkdv_packed_qkv_deterministic_and_close_to_triton(dtype):
+    B, H, S = 1, 4, 6
+    q, k, v = video_like_qkv(B, H, S, 1374, 64, dtype=dtype, packed=True, seed=3, device="cuda")
+    q = q[:, :, ::5]
+    kw = dict(num_frames=S, r_kv=2, scale=0.125)
+    out = ref.frame_stride_attention(q, k, v, **kw)
+    dout = torch.randn_like(out)
+    lse = _lse(q, k, **kw)
+    a = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw, kernel="warp_specialized")
+    b = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw, kernel="warp_specialized")
+    t = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw, kernel="triton")
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True)), "not deterministic"
+    assert torch.equal(a[0], t[0])  # dQ is the Triton kernel's either way
+    for x, y, name in zip(a[1:], t[1:], ("dk", "dv"), strict=True):
+        torch.testing.assert_close(x.float(), y.float(), rtol=2e-2, atol=2e-2 * y.abs().max().item(), msg=name)
+
+
+@needs_hopper_gluon
+def test_warp_specialized_dkdv_every_score_very_negative():
+    """exp2(-lse2) overflows for the zero K rows past a frame's end: they reach only their own rows of dK/dV,
+    which are never stored."""
+    gen = torch.Generator(device="cuda").manual_seed(15)
+    S, D, P_ = 3, 64, 100
+    k = (1 + 0.1 * torch.rand(1, 1, S * P_, D, generator=gen, device="cuda")).half()
+    v = torch.randn(1, 1, S * P_, D, generator=gen, device="cuda").half()
+    q = (3 + 0.1 * torch.rand(1, 1, 70, D, generator=gen, device="cuda")).half()
+    kw = dict(num_frames=S, r_kv=2, scale=-0.5)
+    lse = _lse(q, k, **kw)
+    assert lse.max() < -89
+    dout = torch.randn(q.shape, generator=gen, device="cuda").half()
+    out, expected = _reference_grads(q, k, v, dout, dtype=torch.float32, **kw)
+    got = ab.frame_stride_attention_backward(q, k, v, out.half(), dout, lse, **kw, kernel="warp_specialized")
+    for name, g, e in zip(("dk", "dv"), got[1:], expected[1:], strict=True):
+        assert torch.isfinite(g).all(), name
+        torch.testing.assert_close(g.float(), e, rtol=0, atol=2e-2 * e.abs().max().item(), msg=name)

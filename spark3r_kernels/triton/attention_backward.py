@@ -39,10 +39,12 @@ import triton
 import triton.language as tl
 
 from . import _interpreter
+from . import attention_backward_ws as _ws
 from .attention import (
     _LOG2E,
     MAX_BATCH_HEADS,
     SUPPORTED_HEAD_DIMS,
+    _arch,
     _batch_head,
     _ensure_allocator,
     _last_dim_contiguous,
@@ -53,7 +55,13 @@ from .attention import (
 )
 from .attention import dot_precision as _dot_precision
 
-__all__ = ["backward_candidates", "backward_tiles", "frame_stride_attention_backward"]
+__all__ = ["KERNELS", "backward_candidates", "backward_tiles", "frame_stride_attention_backward"]
+
+KERNELS = ("auto", "triton", "warp_specialized")
+# Overrides ``kernel="auto"`` for every call (read per call), as SPARK3R_ATTENTION_KERNEL does for the forward.
+KERNEL_VARIABLE = "SPARK3R_BACKWARD_KERNEL"
+# Whether ``kernel="auto"`` runs the dK/dV side on the warp-specialized Gluon kernel where it can run.
+WARP_SPECIALIZED_BY_DEFAULT = False
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -437,6 +445,7 @@ def frame_stride_attention_backward(
     dv: torch.Tensor | None = None,
     compute_dq: bool = True,
     compute_dkdv: bool = True,
+    kernel: str = "auto",
     _config: dict | None = None,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
     """Gradients of ``out = softmax(scale * q k_kept^T) v_kept`` with respect to ``q`` and the full ``k``, ``v``.
@@ -463,6 +472,11 @@ def frame_stride_attention_backward(
         strides); every element is written (pruned frames' rows get zeros).
     compute_dq, compute_dkdv : bool
         Skip a kernel whose gradients are not needed (its outputs are then returned as ``None``).
+    kernel : {"auto", "triton", "warp_specialized"}
+        The dK/dV side's kernel. ``"warp_specialized"``: the Gluon kernel of :mod:`.attention_backward_ws`
+        (Hopper, bf16/fp16, D = 64, 16-byte aligned rows; a ``ValueError`` says why not otherwise). ``"auto"``:
+        the Triton kernel, or the Gluon one where ``WARP_SPECIALIZED_BY_DEFAULT`` is set; the environment
+        variable ``SPARK3R_BACKWARD_KERNEL`` replaces ``"auto"``. dQ always runs the Triton kernel.
     _config : dict, optional
         Tile override ``{"dkdv": {...}, "dq": {...}, "pre": {...}}`` (benchmarks), see :func:`backward_tiles`.
 
@@ -470,6 +484,12 @@ def frame_stride_attention_backward(
     -------
     (dq, dk, dv) in q's dtype; ``dk``/``dv`` are zero on the rows of pruned frames. Deterministic (no atomics).
     """
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    if kernel == "auto":
+        kernel = os.environ.get(KERNEL_VARIABLE, "auto") or "auto"
+        if kernel not in KERNELS:
+            raise ValueError(f"the environment variable {KERNEL_VARIABLE} must be one of {KERNELS}, got {kernel!r}")
     B, H, Lq, D = q.shape
     N = k.shape[2]
     P = N // num_frames
@@ -515,17 +535,23 @@ def frame_stride_attention_backward(
         and os.environ.get("SPARK3R_TRITON_AUTOTUNE") != "0"
     )
 
+    dkdv_ws = compute_dkdv and _runs_warp_specialized(kernel, q, k, v, dout, dk, dv, config=_config)
     if q.is_cuda:
         _ensure_allocator()  # the tensor-descriptor loads' scratch
     with _on_device(q):
         delta, lse2 = _row_statistics(out, dout, lse, tiles["pre"])
         stats_stride = delta.shape[1]
+        if dkdv_ws:
+            _ws.dkdv_ws(
+                q, k, v, dout, lse2, delta, dk, dv, num_frames=num_frames, r_kv=r_kv, scale=scale,
+                scale_log2e=scale * _LOG2E,
+            )  # fmt: skip
         # A gradient not computed gets a stand-in pointer (its side of the kernel never touches it).
         args = (q, k, v, dout, lse2, delta, q if dq is None else dq, k if dk is None else dk, v if dv is None else dv)
         args += (*q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3])
         args += (*(q if dq is None else dq).stride()[:3], *(k if dk is None else dk).stride()[:3])
         args += (H, Lq, stats_stride, num_frames, r_kv, scale, scale * _LOG2E)
-        for kind in ("dkdv",) * compute_dkdv + ("dq",) * compute_dq:
+        for kind in ("dkdv",) * (compute_dkdv and not dkdv_ws) + ("dq",) * compute_dq:
             common = {"P": P, "HEAD_DIM": D, "DOT_PRECISION": _dot_precision(q.dtype), "DKDV": kind == "dkdv"}
 
             def grid(meta: dict, dkdv: bool = kind == "dkdv") -> tuple[int, int]:
@@ -540,3 +566,32 @@ def frame_stride_attention_backward(
                     cfg["TMA_Q"] = False  # unaligned q/dO strides: pointer loads
                 _bwd[grid(cfg)](*args, **common, **cfg, **launch)
     return dq, dk, dv
+
+
+def _warp_specialized_unsupported(q: torch.Tensor, *tensors: torch.Tensor, config: dict | None) -> str | None:
+    """Why the warp-specialized dK/dV kernel cannot run these inputs (None: it can); ``tensors``: k, v, dout,
+    dk, dv."""
+    if not _ws.GLUON_AVAILABLE:
+        return f"it needs Gluon's warp specialization (Triton >= 3.5), this is Triton {triton.__version__}"
+    if not q.is_cuda or _interpreter.interpreting():
+        return "it runs on a CUDA device only (Gluon has no CPU interpreter)"
+    if _arch(q.device) != 90:
+        return f"it is written for Hopper (sm_90), this device is sm_{_arch(q.device)}"
+    if q.dtype not in (torch.float16, torch.bfloat16):
+        return f"it runs float16/bfloat16, got {q.dtype}"
+    if q.shape[-1] not in _ws.SUPPORTED_HEAD_DIMS:
+        return f"it runs head dims {_ws.SUPPORTED_HEAD_DIMS}, got D={q.shape[-1]}"
+    if not _tma_ok(q, *tensors):
+        return "its loads and stores are TMA boxes: q, k, v, dout, dk, dv need 16-byte aligned bases and strides"
+    if config is not None:
+        return "_config= names tiles of the Triton kernels"
+    return None
+
+
+def _runs_warp_specialized(kernel: str, q: torch.Tensor, *tensors: torch.Tensor | None, config: dict | None) -> bool:
+    if kernel == "triton":
+        return False
+    why_not = _warp_specialized_unsupported(q, *tensors, config=config)
+    if kernel == "warp_specialized" and why_not is not None:
+        raise ValueError(f"kernel='warp_specialized' cannot run these inputs: {why_not}")
+    return why_not is None and (kernel == "warp_specialized" or WARP_SPECIALIZED_BY_DEFAULT)

@@ -1,0 +1,287 @@
+"""Warp-specialized dK/dV of frame-stride attention for Hopper (sm_90), written in Gluon.
+
+The dK/dV side of :mod:`.attention_backward` (same contract: the kept frames' rows of the full-size ``dK``,
+``dV``, zeros on the pruned frames' rows, ``lse * log2(e)`` and ``delta`` from its preprocess kernel, rows
+padded to a multiple of 128 with zeros), with FlashAttention-3's division of labour:
+
+- One CTA per (kept frame, 128-row key block, batch x head): its K and V rows stay in shared memory; a producer
+  warp streams every 64-row query tile (``q``, ``dO`` and the two row statistics) by TMA into a ring of
+  ``STAGES`` buffers; two consumer warpgroups of 64 keys each share every buffer.
+- Per query tile a consumer issues ``S^T = K Q^T`` and ``dP^T = V dO^T``, computes ``P^T = exp2(S^T c - lse2)``
+  and ``dS^T = P^T (dP^T - delta)`` in registers, and issues ``dV += P^T dO`` and ``dK += dS^T Q`` with ``P^T``
+  and ``dS^T`` as register A operands (their accumulator layout is the operand layout: no data moves).
+- The second consumer starts when the first has its first scores: from then on one's exponentials run under
+  the other's GEMMs instead of both waiting on the tensor cores at once.
+- No masks anywhere: TMA zero-fills the query rows past ``Lq`` (whose statistics are zero: they add exactly 0)
+  and the key rows past a frame's end (their rows of dK/dV are never stored: the (S, P, D) store box clips them).
+- The results go out through shared memory by TMA, then a zero tile to the same rows of the ``r_kv - 1`` pruned
+  frames that follow, so every row of the gradients is written exactly once, as in the Triton kernel.
+
+D = 64 only: at D = 128 the four 64-row accumulators and the two operand tiles do not fit a consumer's registers.
+"""
+
+from __future__ import annotations
+
+import torch
+import triton
+
+try:  # Gluon and its Hopper ops: Triton >= 3.5
+    from triton.experimental import gluon
+    from triton.experimental.gluon import language as gl
+    from triton.experimental.gluon.language.nvidia.hopper import (
+        fence_async_shared,
+        mbarrier,
+        tma,
+        warpgroup_mma,
+        warpgroup_mma_wait,
+    )
+
+    GLUON_AVAILABLE = hasattr(gl, "warp_specialize")
+except ImportError:  # an older Triton: the Triton kernel runs everywhere
+    GLUON_AVAILABLE = False
+
+__all__ = ["GLUON_AVAILABLE", "SUPPORTED_HEAD_DIMS", "dkdv_ws", "dkdv_ws_config"]
+
+SUPPORTED_HEAD_DIMS = (64,)
+
+
+def dkdv_ws_config() -> dict:
+    """128 keys per CTA (two consumer warpgroups of 64), 64-row query tiles, four buffers of 16.5 KiB."""
+    return {"BLOCK_M": 64, "BLOCK_N": 128, "STAGES": 4, "num_warps": 4, "maxnreg": 168}
+
+
+if GLUON_AVAILABLE:
+
+    @gluon.jit
+    def _dkdv_load_partition(
+        args, WG: gl.constexpr, BLOCK_M: gl.constexpr, BLOCK_N: gl.constexpr, HEAD_DIM: gl.constexpr
+    ):
+        """The producer warp: this CTA's K and V rows once, then every query tile's q, dO and statistics."""
+        (q_desc, do_desc, k_desc, v_desc, lse_desc, delta_desc, dk_desc, dv_desc) = args[:8]
+        (q_bufs, do_bufs, lse_bufs, delta_bufs, k_smem, v_smem, kv_bar, ready, empty, go) = args[8:18]
+        (frame, j0, bh, num_m, num_frames, r_kv, scale, c) = args[18:]
+        mbarrier.expect(kv_bar, 2 * (k_desc.block_type.nbytes + v_desc.block_type.nbytes))
+        for i in gl.static_range(2):
+            tma.async_copy_global_to_shared(k_desc, [frame, j0 + i * 64, 0], kv_bar, k_smem.index(i))
+            tma.async_copy_global_to_shared(v_desc, [frame, j0 + i * 64, 0], kv_bar, v_smem.index(i))
+        STAGES: gl.constexpr = q_bufs.type.shape[0]
+        nbytes: gl.constexpr = q_desc.block_type.nbytes + do_desc.block_type.nbytes + 2 * lse_desc.block_type.nbytes
+        for mt in range(num_m):
+            stage = mt % STAGES
+            # A buffer's "empty" barrier starts in the completed phase: the first pass waits on nothing.
+            mbarrier.wait(empty.index(stage), ((mt // STAGES) & 1) ^ 1)
+            bar = ready.index(stage)
+            mbarrier.expect(bar, nbytes)
+            m0 = mt * BLOCK_M
+            tma.async_copy_global_to_shared(q_desc, [m0, 0], bar, q_bufs.index(stage))
+            tma.async_copy_global_to_shared(do_desc, [m0, 0], bar, do_bufs.index(stage))
+            tma.async_copy_global_to_shared(lse_desc, [m0], bar, lse_bufs.index(stage))
+            tma.async_copy_global_to_shared(delta_desc, [m0], bar, delta_bufs.index(stage))
+
+    @gluon.jit
+    def _dkdv_consumer_partition(
+        args, WG: gl.constexpr, BLOCK_M: gl.constexpr, BLOCK_N: gl.constexpr, HEAD_DIM: gl.constexpr
+    ):
+        """Warpgroup ``WG``: the 64 keys ``j0 + 64 WG + [0, 64)`` of the CTA against every query tile."""
+        (q_desc, do_desc, k_desc, v_desc, lse_desc, delta_desc, dk_desc, dv_desc) = args[:8]
+        (q_bufs, do_bufs, lse_bufs, delta_bufs, k_smem, v_smem, kv_bar, ready, empty, go) = args[8:18]
+        (frame, j0, bh, num_m, num_frames, r_kv, scale, c) = args[18:]
+        STAGES: gl.constexpr = q_bufs.type.shape[0]
+        # Scores (64 keys, BLOCK_M queries) and the (64 keys, D) accumulators: with BLOCK_M == D one layout, so
+        # P^T and dS^T become the A operands of the dV and dK GEMMs without moving data.
+        s_layout: gl.constexpr = gl.NVMMADistributedLayout(
+            version=[3, 0], warps_per_cta=[4, 1], instr_shape=[16, BLOCK_M, 16]
+        )
+        o_layout: gl.constexpr = gl.NVMMADistributedLayout(
+            version=[3, 0], warps_per_cta=[4, 1], instr_shape=[16, HEAD_DIM, 16]
+        )
+        a_layout: gl.constexpr = gl.DotOperandLayout(operand_index=0, parent=o_layout, k_width=2)
+        cols: gl.constexpr = gl.SliceLayout(0, s_layout)
+        dtype: gl.constexpr = q_bufs.dtype
+        mbarrier.wait(kv_bar, 0)
+        k = k_smem.index(WG).reshape([64, HEAD_DIM])
+        v = v_smem.index(WG).reshape([64, HEAD_DIM])
+        dk = gl.zeros([64, HEAD_DIM], gl.float32, o_layout)
+        dv = gl.zeros([64, HEAD_DIM], gl.float32, o_layout)
+        # Loop-carried so that each tile's scores GEMM writes the last tile's dead registers (use_acc=False):
+        # no zeroing moves.
+        s = gl.zeros([64, BLOCK_M], gl.float32, s_layout)
+        dp = gl.zeros([64, BLOCK_M], gl.float32, s_layout)
+        if WG == 1:
+            mbarrier.wait(go, 0)
+        for mt in range(num_m):
+            stage = mt % STAGES
+            mbarrier.wait(ready.index(stage), (mt // STAGES) & 1)
+            q_t = q_bufs.index(stage)
+            do_t = do_bufs.index(stage)
+            s = warpgroup_mma(k, q_t.permute((1, 0)), s, use_acc=False, is_async=True)
+            dp = warpgroup_mma(v, do_t.permute((1, 0)), dp, use_acc=False, is_async=True)
+            lse2 = lse_bufs.index(stage).load(cols)
+            delta = delta_bufs.index(stage).load(cols)
+            s, dp = warpgroup_mma_wait(0, deps=(s, dp))
+            if WG == 0:
+                # The other consumer's first GEMMs now run under this one's exponentials (a no-op after that).
+                mbarrier.arrive(go, count=1, pred=mt == 0)
+            p = gl.exp2(s * c - lse2[None, :])
+            ds = p * (dp - delta[None, :])
+            dv = warpgroup_mma(gl.convert_layout(p.to(dtype), a_layout), do_t, dv, is_async=True)
+            dk = warpgroup_mma(gl.convert_layout(ds.to(dtype), a_layout), q_t, dk, is_async=True)
+            dv, dk = warpgroup_mma_wait(0, deps=(dv, dk))
+            mbarrier.arrive(empty.index(stage), count=1)  # q, dO and statistics of the tile are read
+
+        # Out through this warpgroup's own K/V buffers (read for the last time above).
+        k_out = k_smem.index(WG)
+        v_out = v_smem.index(WG)
+        k_out.reshape([64, HEAD_DIM]).store((dk * scale).to(dtype))
+        v_out.reshape([64, HEAD_DIM]).store(dv.to(dtype))
+        fence_async_shared()
+        row = j0 + WG * 64
+        tma.async_copy_shared_to_global(dk_desc, [frame, row, 0], k_out)
+        tma.async_copy_shared_to_global(dv_desc, [frame, row, 0], v_out)
+        tma.store_wait(0)
+        # The pruned frames frame + 1 .. frame + r_kv - 1 (those < S): zeros at the same in-frame rows.
+        k_out.reshape([64, HEAD_DIM]).store(gl.zeros([64, HEAD_DIM], dtype, o_layout))
+        fence_async_shared()
+        for g in range(1, r_kv):
+            if frame + g < num_frames:
+                tma.async_copy_shared_to_global(dk_desc, [frame + g, row, 0], k_out)
+                tma.async_copy_shared_to_global(dv_desc, [frame + g, row, 0], k_out)
+        tma.store_wait(0)
+
+    @gluon.jit
+    def _frames_desc(base, stride_n, num_frames, P: gl.constexpr, HEAD_DIM: gl.constexpr, layout: gl.constexpr):
+        """One head's (S, P, D) view of a (N, D) matrix in 64-row boxes."""
+        return tma.make_tensor_descriptor(
+            base, [num_frames, P, HEAD_DIM], [P * stride_n, stride_n, 1], [1, 64, HEAD_DIM], layout
+        )
+
+    @gluon.jit(do_not_specialize=["LQ", "NUM_FRAMES", "R_KV", "STATS_STRIDE"])
+    def _dkdv_ws_kernel(
+        Q,
+        K,
+        V,
+        DOut,
+        LSE2,
+        Delta,
+        DK,
+        DV,
+        stride_qb: gl.int64,
+        stride_qh,
+        stride_qm,
+        stride_kb: gl.int64,
+        stride_kh,
+        stride_kn,
+        stride_vb: gl.int64,
+        stride_vh,
+        stride_vn,
+        stride_dob: gl.int64,
+        stride_doh,
+        stride_dom,
+        stride_dkb: gl.int64,  # dK and dV share their strides
+        stride_dkh,
+        stride_dkn,
+        H,
+        LQ,
+        STATS_STRIDE,
+        NUM_FRAMES,
+        R_KV,
+        SCALE,
+        SCALE_LOG2E,
+        P: gl.constexpr,
+        HEAD_DIM: gl.constexpr,
+        BLOCK_M: gl.constexpr,
+        BLOCK_N: gl.constexpr,
+        STAGES: gl.constexpr,
+    ):
+        gl.static_assert(BLOCK_N == 128, "two consumer warpgroups of 64 keys")
+        gl.static_assert(BLOCK_M == HEAD_DIM, "the scores' layout is the dV/dK A operand's")
+        TILES: gl.constexpr = (P + BLOCK_N - 1) // BLOCK_N
+        pid = gl.program_id(0)
+        bh = gl.program_id(1)
+        b = (bh // H).to(gl.int64)
+        h = (bh % H).to(gl.int64)
+        f = pid // TILES
+        j0 = (pid - f * TILES) * BLOCK_N
+        frame = f * R_KV
+        dtype: gl.constexpr = Q.dtype.element_ty
+        rows_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([BLOCK_M, HEAD_DIM], dtype)
+        kv_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([1, 64, HEAD_DIM], dtype)
+        stats_layout: gl.constexpr = gl.NVMMASharedLayout(swizzle_byte_width=0, element_bitwidth=32, rank=1)
+        q_desc = tma.make_tensor_descriptor(
+            Q + b * stride_qb + h * stride_qh, [LQ, HEAD_DIM], [stride_qm, 1], [BLOCK_M, HEAD_DIM], rows_layout
+        )
+        do_desc = tma.make_tensor_descriptor(
+            DOut + b * stride_dob + h * stride_doh, [LQ, HEAD_DIM], [stride_dom, 1], [BLOCK_M, HEAD_DIM], rows_layout
+        )
+        # (S, P, D) views: a box never crosses a frame's end; loads zero-fill past it, stores clip there.
+        k_desc = _frames_desc(K + b * stride_kb + h * stride_kh, stride_kn, NUM_FRAMES, P, HEAD_DIM, kv_layout)
+        v_desc = _frames_desc(V + b * stride_vb + h * stride_vh, stride_vn, NUM_FRAMES, P, HEAD_DIM, kv_layout)
+        dk_desc = _frames_desc(DK + b * stride_dkb + h * stride_dkh, stride_dkn, NUM_FRAMES, P, HEAD_DIM, kv_layout)
+        dv_desc = _frames_desc(DV + b * stride_dkb + h * stride_dkh, stride_dkn, NUM_FRAMES, P, HEAD_DIM, kv_layout)
+        # This head's row statistics (padded Lq): one BLOCK_M box per query tile
+        stats = bh.to(gl.int64) * STATS_STRIDE
+        lse_desc = tma.make_tensor_descriptor(LSE2 + stats, [STATS_STRIDE], [1], [BLOCK_M], stats_layout)
+        delta_desc = tma.make_tensor_descriptor(Delta + stats, [STATS_STRIDE], [1], [BLOCK_M], stats_layout)
+        q_bufs = gl.allocate_shared_memory(dtype, [STAGES, BLOCK_M, HEAD_DIM], rows_layout)
+        do_bufs = gl.allocate_shared_memory(dtype, [STAGES, BLOCK_M, HEAD_DIM], rows_layout)
+        lse_bufs = gl.allocate_shared_memory(gl.float32, [STAGES, BLOCK_M], stats_layout)
+        delta_bufs = gl.allocate_shared_memory(gl.float32, [STAGES, BLOCK_M], stats_layout)
+        k_smem = gl.allocate_shared_memory(dtype, [2, 1, 64, HEAD_DIM], kv_layout)
+        v_smem = gl.allocate_shared_memory(dtype, [2, 1, 64, HEAD_DIM], kv_layout)
+        kv_bar = gl.allocate_shared_memory(gl.int64, [1], mbarrier.MBarrierLayout())
+        go = gl.allocate_shared_memory(gl.int64, [1], mbarrier.MBarrierLayout())
+        ready = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+        empty = gl.allocate_shared_memory(gl.int64, [STAGES, 1], mbarrier.MBarrierLayout())
+        mbarrier.init(kv_bar, count=1)
+        mbarrier.init(go, count=1)
+        for i in gl.static_range(STAGES):
+            mbarrier.init(ready.index(i), count=1)
+            mbarrier.init(empty.index(i), count=2)  # one arrival per consumer warpgroup
+        num_m = gl.cdiv(LQ, BLOCK_M)
+        args = (q_desc, do_desc, k_desc, v_desc, lse_desc, delta_desc, dk_desc, dv_desc)
+        args = args + (q_bufs, do_bufs, lse_bufs, delta_bufs, k_smem, v_smem, kv_bar, ready, empty, go)
+        args = args + (frame, j0, bh, num_m, NUM_FRAMES, R_KV, SCALE, SCALE_LOG2E)
+        gl.warp_specialize(
+            [
+                (_dkdv_consumer_partition, (args, 0, BLOCK_M, BLOCK_N, HEAD_DIM)),
+                (_dkdv_consumer_partition, (args, 1, BLOCK_M, BLOCK_N, HEAD_DIM)),
+                (_dkdv_load_partition, (args, 0, BLOCK_M, BLOCK_N, HEAD_DIM)),
+            ],
+            [4, 1],
+            [240, 24],
+        )
+
+
+def dkdv_ws(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    dout: torch.Tensor,
+    lse2: torch.Tensor,
+    delta: torch.Tensor,
+    dk: torch.Tensor,
+    dv: torch.Tensor,
+    *,
+    num_frames: int,
+    r_kv: int,
+    scale: float,
+    scale_log2e: float,
+) -> None:
+    """Launch the kernel into ``dk``, ``dv`` (inputs checked by the caller: 16-bit, D = 64, TMA-aligned).
+
+    q, dout: (B, H, Lq, 64); k, v, dk, dv: (B, H, N, 64), dv with dk's strides; lse2, delta: (B*H, Lq_pad) fp32.
+    """
+    if not GLUON_AVAILABLE:
+        raise RuntimeError(f"the warp-specialized dK/dV kernel needs Gluon (Triton >= 3.5), not {triton.__version__}")
+    B, H, Lq, D = q.shape
+    cfg = dkdv_ws_config()
+    P = k.shape[2] // num_frames
+    num_kept = (num_frames + r_kv - 1) // r_kv
+    grid = (num_kept * triton.cdiv(P, cfg["BLOCK_N"]), B * H)
+    _dkdv_ws_kernel[grid](
+        q, k, v, dout, lse2, delta, dk, dv,
+        *q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3], *dk.stride()[:3],
+        H, Lq, lse2.shape[1], num_frames, r_kv, float(scale), float(scale_log2e),
+        P=P, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
+        num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"],
+    )  # fmt: skip
