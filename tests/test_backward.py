@@ -503,9 +503,13 @@ def test_backward_kernel_argument_and_variable_are_checked(device, monkeypatch):
     want = ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw, kernel="triton")
     got = ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw)
     assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
-    if not _on_hopper_with_gluon():  # D = 32 in float32: never runnable, and the error says why
-        with pytest.raises(ValueError, match="kernel='warp_specialized' cannot run"):
-            ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw, kernel="warp_specialized")
+    # The variable's "warp_specialized" is a preference (D = 32 in float32: the Triton kernel runs) ...
+    monkeypatch.setenv(ab.KERNEL_VARIABLE, "warp_specialized")
+    got = ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw)
+    assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
+    # ... an explicit kernel= is not: it says why it cannot run
+    with pytest.raises(ValueError, match="kernel='warp_specialized' cannot run these inputs: it"):
+        ab.frame_stride_attention_backward(q, k, v, q, q, lse, **kw, kernel="warp_specialized")
 
 
 _WS_BWD_SCRIPT = r"""

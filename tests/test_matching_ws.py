@@ -46,7 +46,7 @@ def test_kernel_argument_is_checked():
 @pytest.mark.skipif(_on_hopper(), reason="on Hopper the kernel runs")
 def test_warp_specialized_says_why_it_cannot_run():
     layout = _layout(CASES[0])
-    with pytest.raises(ValueError, match="kernel='warp_specialized' cannot run this metric"):
+    with pytest.raises(ValueError, match="kernel='warp_specialized' cannot run these inputs"):
         tmatch.cosine_matches(torch.randn(2, layout.num_tokens, 64), layout, kernel="warp_specialized")
 
 
@@ -61,6 +61,11 @@ def test_environment_variable_replaces_auto(monkeypatch):
     monkeypatch.setenv(tmatch.KERNEL_VARIABLE, "triton")
     s2, b2, _ = tmatch.cosine_matches(x, layout)
     assert torch.equal(b, b2) and torch.equal(s, s2)
+    # The variable's "warp_specialized" is a preference: a metric the Gluon kernel cannot run (here fp32 on the
+    # CPU) runs the Triton kernel.
+    monkeypatch.setenv(tmatch.KERNEL_VARIABLE, "warp_specialized")
+    s3, b3, _ = tmatch.cosine_matches(x, layout)
+    assert torch.equal(b, b3) and torch.equal(s, s3)
 
 
 @pytest.mark.parametrize(

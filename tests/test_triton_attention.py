@@ -637,9 +637,10 @@ def test_kernel_environment_variable_replaces_auto(device, monkeypatch):
     q, k, v = _qkv(1, 1, 2, 10, 32, torch.float32, device)
     monkeypatch.setenv("SPARK3R_ATTENTION_KERNEL", "triton")
     a = tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1)
+    # The variable's "warp_specialized" is a preference: inputs the Gluon kernel cannot run (here fp32 at D = 32)
+    # run the Triton kernel, so one variable can switch a whole model.
     monkeypatch.setenv("SPARK3R_ATTENTION_KERNEL", "warp_specialized")
-    with pytest.raises(ValueError, match=r"kernel='warp_specialized' cannot run these inputs"):
-        tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1)
+    assert torch.equal(tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1), a)
     # an explicit kernel= wins over the variable
     assert torch.equal(tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1, kernel="triton"), a)
     monkeypatch.setenv("SPARK3R_ATTENTION_KERNEL", "fastest")

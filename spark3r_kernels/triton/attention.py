@@ -301,12 +301,35 @@ def _warp_specialized_unsupported(q: torch.Tensor, use_tma: bool, config: dict |
 
 
 def _runs_warp_specialized(kernel: str, q: torch.Tensor, use_tma: bool, config: dict | None) -> bool:
+    why_not = None if kernel == "triton" else _warp_specialized_unsupported(q, use_tma, config)
+    return choose_warp_specialized(kernel, why_not, q.shape[-1] in WARP_SPECIALIZED_BY_DEFAULT)
+
+
+# The environment's "warp_specialized": the Gluon kernel wherever it can run, the Triton one elsewhere (a whole
+# model switched by one variable must not fail on a layer the Gluon kernel does not cover).
+PREFER_WARP_SPECIALIZED = "prefer_warp_specialized"
+
+
+def resolve_kernel(kernel: str, variable: str) -> str:
+    """``kernel`` as given (checked), or for ``"auto"`` the choice of the environment variable ``variable``."""
+    if kernel not in KERNELS and kernel != PREFER_WARP_SPECIALIZED:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    if kernel != "auto":
+        return kernel
+    chosen = os.environ.get(variable, "auto") or "auto"
+    if chosen not in KERNELS:
+        raise ValueError(f"the environment variable {variable} must be one of {KERNELS}, got {chosen!r}")
+    return PREFER_WARP_SPECIALIZED if chosen == "warp_specialized" else chosen
+
+
+def choose_warp_specialized(kernel: str, why_not: str | None, by_default: bool) -> bool:
+    """Whether a resolved ``kernel`` runs the Gluon kernel, given why it cannot run (None: it can): an explicit
+    ``kernel="warp_specialized"`` that cannot run raises a ``ValueError`` saying why."""
     if kernel == "triton":
         return False
-    why_not = _warp_specialized_unsupported(q, use_tma, config)
     if kernel == "warp_specialized" and why_not is not None:
         raise ValueError(f"kernel='warp_specialized' cannot run these inputs: {why_not}")
-    return why_not is None and (kernel == "warp_specialized" or q.shape[-1] in WARP_SPECIALIZED_BY_DEFAULT)
+    return why_not is None and (kernel != "auto" or by_default)
 
 
 def _log2_scale(scale: float) -> float:
@@ -479,12 +502,7 @@ def frame_stride_attention(
     tuning); ``P`` is a compile-time constant, so the first call at a new resolution compiles once and a new
     frame count compiles nothing. No autograd here: spark3r_kernels.ops registers the backward.
     """
-    if kernel not in KERNELS:
-        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    if kernel == "auto":
-        kernel = os.environ.get(KERNEL_VARIABLE, "auto") or "auto"
-        if kernel not in KERNELS:
-            raise ValueError(f"the environment variable {KERNEL_VARIABLE} must be one of {KERNELS}, got {kernel!r}")
+    kernel = resolve_kernel(kernel, KERNEL_VARIABLE)
     B, H, Lq, D = q.shape
     assert D in SUPPORTED_HEAD_DIMS and B * H <= MAX_BATCH_HEADS, (D, B * H)
     assert num_frames >= 1 and r_kv >= 1 and k.shape[2] % num_frames == 0 and k.shape[2] > 0, (k.shape, num_frames)

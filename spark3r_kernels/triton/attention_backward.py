@@ -42,6 +42,7 @@ from . import _interpreter
 from . import attention_backward_ws as _ws
 from .attention import (
     _LOG2E,
+    KERNELS,
     MAX_BATCH_HEADS,
     SUPPORTED_HEAD_DIMS,
     _arch,
@@ -52,12 +53,13 @@ from .attention import (
     _on_device,
     _tma_available,
     _tma_ok,
+    choose_warp_specialized,
+    resolve_kernel,
 )
 from .attention import dot_precision as _dot_precision
 
 __all__ = ["KERNELS", "backward_candidates", "backward_tiles", "frame_stride_attention_backward"]
 
-KERNELS = ("auto", "triton", "warp_specialized")
 # Overrides ``kernel="auto"`` for every call (read per call), as SPARK3R_ATTENTION_KERNEL does for the forward.
 KERNEL_VARIABLE = "SPARK3R_BACKWARD_KERNEL"
 # Whether ``kernel="auto"`` runs the dK/dV side on the warp-specialized Gluon kernel where it can run.
@@ -484,12 +486,7 @@ def frame_stride_attention_backward(
     -------
     (dq, dk, dv) in q's dtype; ``dk``/``dv`` are zero on the rows of pruned frames. Deterministic (no atomics).
     """
-    if kernel not in KERNELS:
-        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    if kernel == "auto":
-        kernel = os.environ.get(KERNEL_VARIABLE, "auto") or "auto"
-        if kernel not in KERNELS:
-            raise ValueError(f"the environment variable {KERNEL_VARIABLE} must be one of {KERNELS}, got {kernel!r}")
+    kernel = resolve_kernel(kernel, KERNEL_VARIABLE)
     B, H, Lq, D = q.shape
     N = k.shape[2]
     P = N // num_frames
@@ -589,9 +586,5 @@ def _warp_specialized_unsupported(q: torch.Tensor, *tensors: torch.Tensor, confi
 
 
 def _runs_warp_specialized(kernel: str, q: torch.Tensor, *tensors: torch.Tensor | None, config: dict | None) -> bool:
-    if kernel == "triton":
-        return False
-    why_not = _warp_specialized_unsupported(q, *tensors, config=config)
-    if kernel == "warp_specialized" and why_not is not None:
-        raise ValueError(f"kernel='warp_specialized' cannot run these inputs: {why_not}")
-    return why_not is None and (kernel == "warp_specialized" or WARP_SPECIALIZED_BY_DEFAULT)
+    why_not = None if kernel == "triton" else _warp_specialized_unsupported(q, *tensors, config=config)
+    return choose_warp_specialized(kernel, why_not, WARP_SPECIALIZED_BY_DEFAULT)

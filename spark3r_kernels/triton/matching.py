@@ -40,7 +40,6 @@ larger, and the keys order equal scores by position.
 from __future__ import annotations
 
 import contextlib
-import os
 import weakref
 
 import torch
@@ -50,11 +49,10 @@ import triton.language as tl
 from ..plan import MergeLayout
 from . import _interpreter
 from . import matching_ws as _ws
-from .attention import _arch, _ensure_allocator, _tma_available
+from .attention import KERNELS, _arch, _ensure_allocator, _tma_available, choose_warp_specialized, resolve_kernel
 
 __all__ = ["KERNELS", "cosine_matches", "inverse_norms", "packed_match_config"]
 
-KERNELS = ("auto", "triton", "warp_specialized")
 # Overrides ``kernel="auto"`` for every call (read per call), as SPARK3R_ATTENTION_KERNEL does for the attention.
 KERNEL_VARIABLE = "SPARK3R_MATCHING_KERNEL"
 # Whether ``kernel="auto"`` runs the warp-specialized Gluon kernel (matching_ws.py) where it can run.
@@ -645,13 +643,7 @@ def cosine_matches(
 
 
 def _resolve_kernel(kernel: str) -> str:
-    if kernel not in KERNELS:
-        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
-    if kernel == "auto":
-        kernel = os.environ.get(KERNEL_VARIABLE, "auto") or "auto"
-        if kernel not in KERNELS:
-            raise ValueError(f"the environment variable {KERNEL_VARIABLE} must be one of {KERNELS}, got {kernel!r}")
-    return kernel
+    return resolve_kernel(kernel, KERNEL_VARIABLE)
 
 
 def _warp_specialized_unsupported(metric: torch.Tensor, config: dict | None, use_tma: bool | None) -> str | None:
@@ -677,9 +669,5 @@ def _warp_specialized_unsupported(metric: torch.Tensor, config: dict | None, use
 
 
 def _runs_warp_specialized(kernel: str, metric: torch.Tensor, config: dict | None, use_tma: bool | None) -> bool:
-    if kernel == "triton":
-        return False
-    why_not = _warp_specialized_unsupported(metric, config, use_tma)
-    if kernel == "warp_specialized" and why_not is not None:
-        raise ValueError(f"kernel='warp_specialized' cannot run this metric: {why_not}")
-    return why_not is None and (kernel == "warp_specialized" or WARP_SPECIALIZED_BY_DEFAULT)
+    why_not = None if kernel == "triton" else _warp_specialized_unsupported(metric, config, use_tma)
+    return choose_warp_specialized(kernel, why_not, WARP_SPECIALIZED_BY_DEFAULT)
