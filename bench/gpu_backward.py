@@ -122,8 +122,8 @@ def _beyond(fn):
 
 
 # ----------------------------------------------------------------------------- 0. what "auto" picks
-def _ws_dkdv_runs() -> bool:
-    """Whether the warp-specialized (Gluon) dK/dV kernel runs this script's problems here (Hopper, D = 64)."""
+def _ws_runs() -> bool:
+    """Whether the warp-specialized (Gluon) backward kernels run this script's problems here (Hopper, D = 64)."""
     from spark3r_kernels.triton import attention_backward as ab
 
     if DEVICE != "cuda":
@@ -245,32 +245,35 @@ def timing(name: str, reps: int) -> list[tuple]:
     except Exception as exc:  # cuDNN attention missing in this build or for this shape
         rows.append((name, "cuDNN attention", None, None, f"unavailable: {exc!s:.80}"))
 
-    if _ws_dkdv_runs():
-        # The dK/dV pass alone on both kernels (4 of the backward's GEMMs), then the operator with the Gluon one.
+    if _ws_runs():
+        # Each pass alone on both kernels (dK/dV: 4 of the backward's 7 GEMMs, dQ: 3), then the operator with
+        # the Gluon kernels; the gradients' largest relative difference to the Triton kernels' beside them.
         from spark3r_kernels.triton import attention_backward as ab
 
-        def dkdv(kernel: str):
+        def one_pass(kernel: str, side: str):
             return lambda: ab.frame_stride_attention_backward(
                 q_m, k.detach(), v.detach(), out_m, dout_m, lse, num_frames=S, r_kv=r_kv, scale=scale,
-                compute_dq=False, kernel=kernel,
+                compute_dq=side == "dq", compute_dkdv=side == "dkdv", kernel=kernel,
             )  # fmt: skip
 
-        flops_dkdv = 0.8 * flops_bwd
-        got, want = dkdv("warp_specialized")(), dkdv("triton")()
-        diff = max(
-            ((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-30)).item()
-            for a, b in zip(got[1:], want[1:], strict=True)
-        )
-        del got, want
-        for kernel in ("triton", "warp_specialized"):
-            t = _time(dkdv(kernel), reps)
-            note = f"rel diff to Triton {diff:.1e}" if kernel != "triton" else ""
-            rows.append((name, f"dK/dV pass: {kernel}", t, flops_dkdv / t / 1e9, note))
+        for side, share in (("dkdv", 4 / 7), ("dq", 3 / 7)):
+            got, want = one_pass("warp_specialized", side)(), one_pass("triton", side)()
+            diff = max(
+                ((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-30)).item()
+                for a, b in zip(got, want, strict=True)
+                if a is not None
+            )
+            del got, want
+            flops = share * 1.4 * flops_bwd  # two passes: 7 GEMMs where FlashAttention's count has 5
+            for kernel in ("triton", "warp_specialized"):
+                t = _time(one_pass(kernel, side), reps)
+                note = f"rel diff to Triton {diff:.1e}" if kernel != "triton" else ""
+                rows.append((name, f"{side} pass: {kernel}", t, flops / t / 1e9, note))
         with _backward_kernel("warp_specialized"):
             t_ws = _time(attn_bwd, reps)
-        rows.append((name, "attention bwd, dK/dV warp-specialized", t_ws, flops_bwd / t_ws / 1e9, ""))
+        rows.append((name, "attention bwd: warp-specialized (Gluon)", t_ws, flops_bwd / t_ws / 1e9, ""))
         if t_cudnn is not None:
-            rows.append((name, "  ratio (dK/dV warp-specialized) / cuDNN bwd", t_ws / t_cudnn, None, ""))
+            rows.append((name, "  ratio warp-specialized / cuDNN bwd (target <= 1.1)", t_ws / t_cudnn, None, ""))
 
     # The public path: asym_sdpa forward (with matching) and backward through autograd.
     def asym_fwd():
@@ -402,8 +405,8 @@ def main() -> None:
     for name in names:
         for dtype in PARITY_DTYPES:
             heads = H if name == "S=200" else args.parity_heads
-            for ws in (False, True) if _ws_dkdv_runs() else (False,):
-                label = f"{name} dK/dV warp-specialized" if ws else name
+            for ws in (False, True) if _ws_runs() else (False,):
+                label = f"{name} warp-specialized" if ws else name
                 try:
                     with _backward_kernel("warp_specialized" if ws else None):
                         rows += [(label, *r[1:]) for r in parity(name, dtype, heads)]

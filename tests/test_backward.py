@@ -521,16 +521,16 @@ from triton.experimental.gluon._runtime import GluonASTSource
 from spark3r_kernels.triton import attention_backward_ws as W
 
 results = []
-for dt in json.loads(sys.argv[1]):
-    cfg = W.dkdv_ws_config()
-    fn = W._dkdv_ws_kernel
+for which, dt in json.loads(sys.argv[1]):
+    cfg = W.dkdv_ws_config() if which == "dkdv" else W.dq_ws_config()
+    fn = W._dkdv_ws_kernel if which == "dkdv" else W._dq_ws_kernel
     sig = {n: "i32" for n in fn.arg_names}
-    sig.update({n: "*" + dt for n in ("Q", "K", "V", "DOut", "DK", "DV")}, LSE2="*fp32", Delta="*fp32",
-               SCALE="fp32", SCALE_LOG2E="fp32")
+    sig.update({n: "*" + dt for n in ("Q", "K", "V", "DOut", "DK", "DV", "DQ") if n in fn.arg_names},
+               LSE2="*fp32", Delta="*fp32", SCALE="fp32", SCALE_LOG2E="fp32")
     sig.update({n: "i64" for n in fn.arg_names if n.startswith("stride_") and n.endswith("b")})
     const = dict(P=1374, HEAD_DIM=64, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"])
     sig.update({c: "constexpr" for c in const})
-    aligned = [n for n in fn.arg_names if n in ("Q", "K", "V", "DOut", "DK", "DV", "LSE2", "Delta")
+    aligned = [n for n in fn.arg_names if n in ("Q", "K", "V", "DOut", "DK", "DV", "DQ", "LSE2", "Delta")
                or (n.startswith("stride_") and not n.endswith("b"))] + ["STATS_STRIDE"]
     attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in aligned}
     src = GluonASTSource(fn=fn, signature=sig, attrs=attrs,
@@ -557,32 +557,43 @@ for dt in json.loads(sys.argv[1]):
                 loops.append(ops)
     setmaxnreg = [re.findall(r"USETMAXREG\.(\w+)\.CTAPOOL (?:UP\d, )?(0x[0-9a-f]+)", t)[0] for _, t in ins
                   if "USETMAXREG" in t]
-    results.append({"dtype": dt, **rep, "tile_loops": loops, "setmaxnreg": setmaxnreg})
+    results.append({"kernel": which, "dtype": dt, **rep, "tile_loops": loops, "setmaxnreg": setmaxnreg,
+                    "BLOCK_N": cfg["BLOCK_N"]})
 print(json.dumps(results))
 """
 
 
 @pytest.mark.xdist_group("aot_backward_ws")
-def test_warp_specialized_dkdv_compiles_for_sm90():
-    """The Gluon dK/dV kernel compiled for sm_90 (bf16, fp16; P = 1374, D = 64): no spills; TMA loads and
-    stores; the producer warp's registers go to the consumers; per consumer and query tile, the scores and dP
-    GEMMs then one wait, the dV and dK GEMMs then one wait, never a wait per wgmma; and in the loop one exp2
-    per score, P and dS packed to 16 bits once each, the row statistics read from shared memory, no
-    local-memory traffic and no accumulator zeroing."""
-    for r in aot.run(_WS_BWD_SCRIPT, json.dumps(["bf16", "fp16"])):
-        assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
-        assert r["smem"] <= 227 * 1024 and r["ops"].get("UTMALDG", 0) > 0 and r["ops"].get("UTMASTG", 0) > 0, r
+def test_warp_specialized_backward_compiles_for_sm90():
+    """The Gluon dK/dV and dQ kernels compiled for sm_90 (bf16, fp16; P = 1374, D = 64): no spills; TMA loads
+    and stores; the producer warp's registers go to the consumers; never a wait per wgmma. dK/dV, per consumer
+    and query tile: the scores and dP GEMMs then one wait, the dV and dK GEMMs then one wait; one exp2 per
+    score, P and dS packed to 16 bits once each, the row statistics read from shared memory, no local-memory
+    traffic, no accumulator zeroing. dQ, per key tile of a frame's full tiles: the same, with dQ's GEMM, no
+    select (the frame-tail mask is a step of its own) and the row statistics in registers."""
+    cases = [[which, dt] for which in ("dkdv", "dq") for dt in ("bf16", "fp16")]
+    for r in aot.run(_WS_BWD_SCRIPT, json.dumps(cases)):
+        what = f"{r['kernel']} {r['dtype']}"
+        assert r["stack"] == 0 and r["local"] == 0, f"{what} spills: {r}"
+        ops = r["ops"]
+        assert r["smem"] <= 227 * 1024 and ops.get("UTMALDG", 0) > 0 and ops.get("UTMASTG", 0) > 0, (what, r)
         assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
-        assert r["wgmma"].count("H" * 8 + "w") == 4 and "HwHw" not in r["wgmma"], r["wgmma"]
-        assert len(r["tile_loops"]) == 2, r["tile_loops"]
-        scores = 64 * 64 // 128  # a 64 x 64 tile over a warpgroup's 128 threads
-        for loop in r["tile_loops"]:
-            assert loop["HGMMA"] == 16 and loop["WARPGROUP"] >= 2, loop
-            assert loop["MUFU"] == scores and loop["F2FP"] == scores, loop  # P and dS: 2 values per pack
-            assert loop["LDS"] == 2 * 64 // 8, loop  # lse2 and delta of the thread's 16 columns, in pairs
-            assert not any(op in loop for op in ("LDL", "STL", "STS")), loop
-            assert loop.get("MOV", 0) + loop.get("IMAD", 0) < 8, loop
-            assert sum(loop.values()) <= 8 * scores, loop
+        assert "HwHw" not in r["wgmma"] and r["wgmma"].count("H" * 8 + "w") >= 4, (what, r["wgmma"])
+        block_n = 64 if r["kernel"] == "dkdv" else r["BLOCK_N"]  # the scores tile's width: queries or keys
+        scores = 64 * block_n // 128  # a 64-row tile over a warpgroup's 128 threads
+        # dK/dV: one loop per consumer; dQ: the full-tile loop nested in the frames' loop, per consumer
+        inner = [loop for loop in r["tile_loops"] if loop["MUFU"] == scores]
+        assert len(inner) == 2, (what, r["tile_loops"])
+        for loop in inner:
+            assert loop["HGMMA"] == 16 and loop["F2FP"] == scores // 2 * (2 if r["kernel"] == "dkdv" else 1), loop
+            assert not any(op in loop for op in ("LDL", "STL", "STS", "FSEL")), (what, loop)
+            assert loop.get("MOV", 0) + loop.get("IMAD", 0) < 8, (what, loop)
+            if r["kernel"] == "dkdv":
+                assert loop["LDS"] == 2 * 64 // 8, loop  # lse2 and delta of the thread's 16 columns, in pairs
+            else:
+                assert "LDS" not in loop, loop
+            # instructions per score a thread holds: dK/dV's four GEMMs per score tile take 241 for 32 scores
+            assert sum(loop.values()) <= (8 if r["kernel"] == "dkdv" else 6) * scores, (what, sum(loop.values()))
 
 
 needs_hopper_gluon = pytest.mark.skipif(
@@ -603,7 +614,7 @@ WS_SHAPES = {
 @needs_hopper_gluon
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 @pytest.mark.parametrize("what, shape", WS_SHAPES.items(), ids=list(WS_SHAPES))
-def test_warp_specialized_dkdv_matches_the_reference(what, shape, dtype):
+def test_warp_specialized_backward_matches_the_reference(what, shape, dtype):
     B, H, S, P_, rows, r_kv, scale = shape
     q, k, v = _qkv(B, H, S, 64, dtype, "cuda", seed=S + P_, P=P_)
     _check_attention_backward(
@@ -613,7 +624,7 @@ def test_warp_specialized_dkdv_matches_the_reference(what, shape, dtype):
 
 @needs_hopper_gluon
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
-def test_warp_specialized_dkdv_packed_qkv_deterministic_and_close_to_triton(dtype):
+def test_warp_specialized_backward_packed_qkv_deterministic_and_close_to_triton(dtype):
     B, H, S = 1, 4, 6
     q, k, v = video_like_qkv(B, H, S, 1374, 64, dtype=dtype, packed=True, seed=3, device="cuda")
     q = q[:, :, ::5]
@@ -625,15 +636,14 @@ def test_warp_specialized_dkdv_packed_qkv_deterministic_and_close_to_triton(dtyp
     b = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw, kernel="warp_specialized")
     t = ab.frame_stride_attention_backward(q, k, v, out, dout, lse, **kw, kernel="triton")
     assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True)), "not deterministic"
-    assert torch.equal(a[0], t[0])  # dQ is the Triton kernel's either way
-    for x, y, name in zip(a[1:], t[1:], ("dk", "dv"), strict=True):
+    for x, y, name in zip(a, t, ("dq", "dk", "dv"), strict=True):
         torch.testing.assert_close(x.float(), y.float(), rtol=2e-2, atol=2e-2 * y.abs().max().item(), msg=name)
 
 
 @needs_hopper_gluon
-def test_warp_specialized_dkdv_every_score_very_negative():
-    """exp2(-lse2) overflows for the zero K rows past a frame's end: they reach only their own rows of dK/dV,
-    which are never stored."""
+def test_warp_specialized_backward_every_score_very_negative():
+    """exp2(-lse2) overflows for the zero K rows past a frame's end: in dK/dV they reach only their own rows,
+    which are never stored; in dQ their columns are selected to P = 0 (inf * 0 would be NaN)."""
     gen = torch.Generator(device="cuda").manual_seed(15)
     S, D, P_ = 3, 64, 100
     k = (1 + 0.1 * torch.rand(1, 1, S * P_, D, generator=gen, device="cuda")).half()
@@ -645,6 +655,6 @@ def test_warp_specialized_dkdv_every_score_very_negative():
     dout = torch.randn(q.shape, generator=gen, device="cuda").half()
     out, expected = _reference_grads(q, k, v, dout, dtype=torch.float32, **kw)
     got = ab.frame_stride_attention_backward(q, k, v, out.half(), dout, lse, **kw, kernel="warp_specialized")
-    for name, g, e in zip(("dk", "dv"), got[1:], expected[1:], strict=True):
+    for name, g, e in zip(("dq", "dk", "dv"), got, expected, strict=True):
         assert torch.isfinite(g).all(), name
         torch.testing.assert_close(g.float(), e, rtol=0, atol=2e-2 * e.abs().max().item(), msg=name)

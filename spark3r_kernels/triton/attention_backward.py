@@ -62,7 +62,7 @@ __all__ = ["KERNELS", "backward_candidates", "backward_tiles", "frame_stride_att
 
 # Overrides ``kernel="auto"`` for every call (read per call), as SPARK3R_ATTENTION_KERNEL does for the forward.
 KERNEL_VARIABLE = "SPARK3R_BACKWARD_KERNEL"
-# Whether ``kernel="auto"`` runs the dK/dV side on the warp-specialized Gluon kernel where it can run.
+# Whether ``kernel="auto"`` runs the warp-specialized Gluon kernels (dK/dV and dQ) where they can run.
 WARP_SPECIALIZED_BY_DEFAULT = False
 
 
@@ -475,10 +475,11 @@ def frame_stride_attention_backward(
     compute_dq, compute_dkdv : bool
         Skip a kernel whose gradients are not needed (its outputs are then returned as ``None``).
     kernel : {"auto", "triton", "warp_specialized"}
-        The dK/dV side's kernel. ``"warp_specialized"``: the Gluon kernel of :mod:`.attention_backward_ws`
-        (Hopper, bf16/fp16, D = 64, 16-byte aligned rows; a ``ValueError`` says why not otherwise). ``"auto"``:
-        the Triton kernel, or the Gluon one where ``WARP_SPECIALIZED_BY_DEFAULT`` is set; the environment
-        variable ``SPARK3R_BACKWARD_KERNEL`` replaces ``"auto"``. dQ always runs the Triton kernel.
+        ``"warp_specialized"``: the Gluon dK/dV and dQ kernels of :mod:`.attention_backward_ws` (Hopper,
+        bf16/fp16, D = 64, 16-byte aligned rows; a ``ValueError`` says why not otherwise). ``"auto"``: the
+        Triton kernels, or the Gluon ones where ``WARP_SPECIALIZED_BY_DEFAULT`` is set; the environment
+        variable ``SPARK3R_BACKWARD_KERNEL`` replaces ``"auto"`` (inputs the Gluon kernels cannot run take the
+        Triton ones).
     _config : dict, optional
         Tile override ``{"dkdv": {...}, "dq": {...}, "pre": {...}}`` (benchmarks), see :func:`backward_tiles`.
 
@@ -532,23 +533,24 @@ def frame_stride_attention_backward(
         and os.environ.get("SPARK3R_TRITON_AUTOTUNE") != "0"
     )
 
-    dkdv_ws = compute_dkdv and _runs_warp_specialized(kernel, q, k, v, dout, dk, dv, config=_config)
+    grads = [t for t in (dq, dk, dv) if t is not None]
+    ws = _runs_warp_specialized(kernel, q, k, v, dout, *grads, config=_config)
     if q.is_cuda:
         _ensure_allocator()  # the tensor-descriptor loads' scratch
     with _on_device(q):
         delta, lse2 = _row_statistics(out, dout, lse, tiles["pre"])
         stats_stride = delta.shape[1]
-        if dkdv_ws:
-            _ws.dkdv_ws(
-                q, k, v, dout, lse2, delta, dk, dv, num_frames=num_frames, r_kv=r_kv, scale=scale,
-                scale_log2e=scale * _LOG2E,
-            )  # fmt: skip
+        ws_kw = dict(num_frames=num_frames, r_kv=r_kv, scale=scale, scale_log2e=scale * _LOG2E)
+        if ws and compute_dkdv:
+            _ws.dkdv_ws(q, k, v, dout, lse2, delta, dk, dv, **ws_kw)
+        if ws and compute_dq:
+            _ws.dq_ws(q, k, v, dout, lse2, delta, dq, **ws_kw)
         # A gradient not computed gets a stand-in pointer (its side of the kernel never touches it).
         args = (q, k, v, dout, lse2, delta, q if dq is None else dq, k if dk is None else dk, v if dv is None else dv)
         args += (*q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3])
         args += (*(q if dq is None else dq).stride()[:3], *(k if dk is None else dk).stride()[:3])
         args += (H, Lq, stats_stride, num_frames, r_kv, scale, scale * _LOG2E)
-        for kind in ("dkdv",) * (compute_dkdv and not dkdv_ws) + ("dq",) * compute_dq:
+        for kind in ("dkdv",) * (compute_dkdv and not ws) + ("dq",) * (compute_dq and not ws):
             common = {"P": P, "HEAD_DIM": D, "DOT_PRECISION": _dot_precision(q.dtype), "DKDV": kind == "dkdv"}
 
             def grid(meta: dict, dkdv: bool = kind == "dkdv") -> tuple[int, int]:
@@ -566,8 +568,8 @@ def frame_stride_attention_backward(
 
 
 def _warp_specialized_unsupported(q: torch.Tensor, *tensors: torch.Tensor, config: dict | None) -> str | None:
-    """Why the warp-specialized dK/dV kernel cannot run these inputs (None: it can); ``tensors``: k, v, dout,
-    dk, dv."""
+    """Why the warp-specialized kernels cannot run these inputs (None: they can); ``tensors``: k, v, dout and
+    the gradients to write."""
     if not _ws.GLUON_AVAILABLE:
         return f"it needs Gluon's warp specialization (Triton >= 3.5), this is Triton {triton.__version__}"
     if not q.is_cuda or _interpreter.interpreting():
