@@ -107,6 +107,29 @@ def test_unsupported_reasons_on_a_device_that_would_run(monkeypatch):
         assert why is not None and reason in why, (reason, why)
 
 
+def test_launcher_signals_the_second_consumer_at_a_step_that_exists(monkeypatch):
+    """The leading consumer starts the other at its K step STAGGER - 1 of the first tile: with fewer slices than
+    STAGGER (C = 64: one step per tile) that step must still exist, or the second consumer waits forever."""
+    if not matching_ws.GLUON_AVAILABLE:
+        pytest.skip("this Triton has no Gluon")
+    launched = []
+
+    class _Kernel:
+        def __getitem__(self, grid):
+            return lambda *args, **kw: launched.append(kw)
+
+    monkeypatch.setattr(matching_ws, "_match_ws_kernel", _Kernel())
+    x = torch.empty(1, 8, 64)
+    units = torch.zeros(1, 4, dtype=torch.int64)
+    for slices in (1, 2, 16):
+        matching_ws.launch_match_ws(
+            x, torch.empty(1, 8), torch.empty(1, 4, 64 * slices), torch.empty(1, 4), torch.empty(4, dtype=torch.int64),
+            units, torch.empty(1, 4, dtype=torch.int64), dst_row0=0, strides=(512, 64, 64), num_slices=slices,
+        )  # fmt: skip
+        kw = launched[-1]
+        assert kw["H"] == slices and 1 <= kw["STAGGER"] <= slices, kw
+
+
 # ----------------------------------------------------------------------------- compiled for sm_90 (no GPU)
 _WS_SCRIPT = r"""
 import json, os, re, subprocess, sys, tempfile
@@ -126,6 +149,7 @@ for case in json.loads(sys.argv[1]):
     sig["stride_b"] = "i64"
     const = {k: cfg[k] for k in ("BLOCK_M", "BLOCK_N", "STAGES", "STAGGER", "CONSUMER_REGS", "PRODUCER_REGS")}
     const["H"] = case["H"]
+    const["STAGGER"] = min(cfg["STAGGER"], case["H"])  # as the launcher passes it
     sig.update({k: "constexpr" for k in const})
     # The launcher runs it only on 16-byte aligned bases; strides that are multiples of 8 but not of 16 get no
     # divisibility attribute at launch, and the kernel's own hints must still give 16-byte cp.async.
@@ -169,7 +193,8 @@ def test_warp_specialized_match_kernel_compiles_for_sm90():
     consumer's loop over destination tiles, the K steps of a tile keep one MMA group in flight (one wait per step)
     and the epilogue costs one max and one compare per similarity, without local-memory traffic."""
     cases = [{"dtype": dt, "H": h, "aligned": al} for dt, h, al in
-             (("bf16", 16, True), ("fp16", 16, True), ("bf16", 24, True), ("bf16", 16, False))]  # fmt: skip
+             (("bf16", 16, True), ("fp16", 16, True), ("bf16", 24, True), ("bf16", 16, False),
+              ("bf16", 1, True))]  # fmt: skip
     cfg = matching_ws.match_ws_config()
     for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
@@ -228,7 +253,7 @@ def _long_groups():
 
 
 @needs_hopper
-@pytest.mark.parametrize("heads", [2, 16, 24])
+@pytest.mark.parametrize("heads", [1, 2, 16, 24])  # 1: a single K step per tile (the stagger's edge)
 @pytest.mark.parametrize("batch", [1, 2])
 def test_warp_specialized_equals_the_triton_kernel(heads, batch):
     """The same MMAs over the same slices in the same order, the same epilogue rounding: bit for bit the Triton

@@ -286,7 +286,9 @@ def launch_match_ws(
     _match_ws_kernel[(units.shape[0], B)](
         metric, inv, pk, pk_inv, src_index, units, keys,
         N, keys.shape[1], pk.shape[1], dst_row0, sb, sh, sn,
-        H=num_slices, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"], STAGGER=cfg["STAGGER"],
+        # The leading consumer signals the other at its step STAGGER - 1 of the first tile: a step that exists.
+        H=num_slices, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
+        STAGGER=min(cfg["STAGGER"], num_slices),
         CONSUMER_REGS=cfg["CONSUMER_REGS"], PRODUCER_REGS=cfg["PRODUCER_REGS"],
         num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"],
     )  # fmt: skip
