@@ -155,6 +155,9 @@ if GLUON_AVAILABLE:
             nxt = (t + 1) % STAGES
             mbarrier.wait(ready.index(nxt), ((t + 1) // STAGES) & 1)
             k_next = k_bufs.index(nxt).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0))
+            # Fresh (zeroed) registers, 64 moves: handing it the last tile's dead scores instead (loop-carried)
+            # keeps a third score tile live across the loop's back edge, and ptxas then spills at D = 64 and
+            # serializes every wgmma (C7511).
             s_next = warpgroup_mma(q, k_next, gl.zeros_like(s), use_acc=False, is_async=True)
         if MASKED:
             s = _tail_masked(s, P, BLOCK_N, cols)
