@@ -134,3 +134,41 @@ def launch_key(fn, args: tuple, kwargs: dict) -> str:
     binder = create_function_from_signature(fn.signature, fn.params, make_backend(GPUTarget("cuda", 90, 32)))
     _, specialization, options = binder(*args, **kwargs)
     return str(compute_cache_key({}, specialization, options))
+
+
+def sass(kernel) -> str:
+    """The SASS text of a compiled kernel (cuobjdump)."""
+    import triton
+
+    tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
+    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
+        f.write(kernel.asm["cubin"])
+    try:
+        return subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
+    finally:
+        os.unlink(f.name)
+
+
+def wgmma_loops(kernel, by_opcode: bool = False) -> list[dict]:
+    """The opcode counts of every loop that issues wgmma and does not resize registers (the consumers' loops of a
+    warp-specialized kernel; the partitions' dispatch loop resizes them), in address order. ``by_opcode``: count
+    ``HGMMA.64x256x16.F32.BF16`` as ``HGMMA`` (modifiers dropped)."""
+    ins = [(int(a, 16), t) for a, t in re.findall(r"/\*([0-9a-f]{4,})\*/\s+(.*?);", sass(kernel))]
+    loops = []
+    for at, t in ins:
+        m = re.match(r"(?:@!?U?P\w+\s+)?BRA\S*\s+(?:`\()?0x([0-9a-f]+)", t)
+        if m and int(m.group(1), 16) < at:
+            body = [x for a, x in ins if int(m.group(1), 16) <= a <= at]
+            if any("HGMMA" in x for x in body) and not any("USETMAXREG" in x for x in body):
+                ops: dict[str, int] = {}
+                for x in body:
+                    op = re.sub(r"^@!?U?P\w+\s+", "", x).split()[0]
+                    op = op.split(".")[0] if by_opcode else op
+                    ops[op] = ops.get(op, 0) + 1
+                loops.append(ops)
+    return loops
+
+
+def setmaxnreg(kernel) -> list[list[str]]:
+    """Each register resize of a warp-specialized kernel, in order: ``[kind, count]``, e.g. ``["DEALLOC", "0x18"]``."""
+    return [list(m) for m in re.findall(r"USETMAXREG\.(\w+)\.CTAPOOL (?:UP\d, )?(0x[0-9a-f]+)", sass(kernel))]

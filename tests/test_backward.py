@@ -513,8 +513,8 @@ def test_backward_kernel_argument_and_variable_are_checked(device, monkeypatch):
 
 
 _WS_BWD_SCRIPT = r"""
-import json, os, re, subprocess, sys, tempfile
-from aot import report
+import json, sys
+from aot import report, wgmma_loops, setmaxnreg as aot_setmaxnreg
 import triton
 from triton.backends.compiler import GPUTarget
 from triton.experimental.gluon._runtime import GluonASTSource
@@ -538,25 +538,7 @@ for which, dt in json.loads(sys.argv[1]):
     k = triton.compile(src, target=GPUTarget("cuda", 90, 32),
                        options=dict(num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"]))
     rep = report(k)
-    tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
-    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-        f.write(k.asm["cubin"])
-    text = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
-    os.unlink(f.name)
-    ins = [(int(a, 16), t) for a, t in re.findall(r"/\*([0-9a-f]{4,})\*/\s+(.*?);", text)]
-    loops = []  # the consumers' loops over query tiles: a backward branch whose body issues wgmma
-    for at, t in ins:
-        m = re.match(r"(?:@!?U?P\w+\s+)?BRA\S*\s+(?:`\()?0x([0-9a-f]+)", t)
-        if m and int(m.group(1), 16) < at:
-            body = [x for a, x in ins if int(m.group(1), 16) <= a <= at]
-            if any("HGMMA" in x for x in body) and not any("USETMAXREG" in x for x in body):
-                ops = {}
-                for x in body:
-                    op = re.sub(r"^@!?U?P\w+\s+", "", x).split()[0].split(".")[0]
-                    ops[op] = ops.get(op, 0) + 1
-                loops.append(ops)
-    setmaxnreg = [re.findall(r"USETMAXREG\.(\w+)\.CTAPOOL (?:UP\d, )?(0x[0-9a-f]+)", t)[0] for _, t in ins
-                  if "USETMAXREG" in t]
+    loops, setmaxnreg = wgmma_loops(k, by_opcode=True), aot_setmaxnreg(k)
     results.append({"kernel": which, "dtype": dt, **rep, "tile_loops": loops, "setmaxnreg": setmaxnreg,
                     "BLOCK_N": cfg["BLOCK_N"]})
 print(json.dumps(results))

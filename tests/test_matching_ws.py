@@ -83,8 +83,10 @@ def test_unsupported_reasons_name_the_limit(make, reason):
 
 def test_unsupported_reasons_on_a_device_that_would_run(monkeypatch):
     """The shape/dtype/stride checks, on CPU tensors made to pass the device checks."""
-    monkeypatch.setattr(tmatch, "_arch", lambda device: 90)
-    monkeypatch.setattr(tmatch._interpreter, "interpreting", lambda: False)
+    from spark3r_kernels.triton import attention as tattention
+
+    monkeypatch.setattr(tattention, "_arch", lambda device: 90)
+    monkeypatch.setattr(tattention._interpreter, "interpreting", lambda: False)
     monkeypatch.setattr(torch.Tensor, "is_cuda", property(lambda self: True))
     if not matching_ws.GLUON_AVAILABLE:
         pytest.skip("this Triton has no Gluon")
@@ -132,8 +134,8 @@ def test_launcher_signals_the_second_consumer_at_a_step_that_exists(monkeypatch)
 
 # ----------------------------------------------------------------------------- compiled for sm_90 (no GPU)
 _WS_SCRIPT = r"""
-import json, os, re, subprocess, sys, tempfile
-from aot import report
+import json, sys
+from aot import report, wgmma_loops, setmaxnreg as aot_setmaxnreg
 import triton
 from triton.backends.compiler import GPUTarget
 from triton.experimental.gluon._runtime import GluonASTSource
@@ -160,25 +162,7 @@ for case in json.loads(sys.argv[1]):
     k = triton.compile(src, target=GPUTarget("cuda", 90, 32),
                        options=dict(num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"]))
     rep = report(k)
-    tool = os.path.join(os.path.dirname(triton.backends.nvidia.__file__), "bin", "cuobjdump")
-    with tempfile.NamedTemporaryFile(suffix=".cubin", delete=False) as f:
-        f.write(k.asm["cubin"])
-    text = subprocess.run([tool, "--dump-sass", f.name], capture_output=True, text=True).stdout
-    os.unlink(f.name)
-    ins = [(int(a, 16), t) for a, t in re.findall(r"/\*([0-9a-f]{4,})\*/\s+(.*?);", text)]
-    loops = []  # each loop over destination tiles: a backward branch whose body issues wgmma, no register resize
-    for at, t in ins:
-        m = re.match(r"(?:@!?U?P\w+\s+)?BRA\S*\s+(?:`\()?0x([0-9a-f]+)", t)
-        if m and int(m.group(1), 16) < at:
-            body = [x for a, x in ins if int(m.group(1), 16) <= a <= at]
-            if any("HGMMA" in x for x in body) and not any("USETMAXREG" in x for x in body):
-                ops = {}
-                for x in body:
-                    op = re.sub(r"^@!?U?P\w+\s+", "", x).split()[0]
-                    ops[op] = ops.get(op, 0) + 1
-                loops.append(ops)
-    setmaxnreg = [re.findall(r"USETMAXREG\.(\w+)\.CTAPOOL (?:UP\d, )?(0x[0-9a-f]+)", t)[0] for _, t in ins
-                  if "USETMAXREG" in t]
+    loops, setmaxnreg = wgmma_loops(k), aot_setmaxnreg(k)
     results.append({**case, **rep, "tile_loops": loops, "setmaxnreg": setmaxnreg, "ptx_noinc":
                     "cp.async.mbarrier.arrive.noinc" in k.asm["ptx"], "BLOCK_N": cfg["BLOCK_N"]})
 print(json.dumps(results))

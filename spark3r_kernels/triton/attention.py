@@ -36,7 +36,7 @@ import triton
 import triton.language as tl
 
 from ..backends import FUSED_HEAD_DIMS as SUPPORTED_HEAD_DIMS
-from . import _interpreter
+from . import _gluon, _interpreter
 from . import attention_ws as _ws
 
 __all__ = ["KERNELS", "MAX_BATCH_HEADS", "SUPPORTED_HEAD_DIMS", "frame_stride_attention", "tile_config"]
@@ -281,16 +281,24 @@ def _default_config(q: torch.Tensor, use_tma: bool) -> dict:
 
 
 # ----------------------------------------------------------------------------- launcher
+def hopper_gluon_unsupported(x: torch.Tensor) -> str | None:
+    """Why no warp-specialized (Gluon) kernel can run on ``x`` here, or None: each kernel adds its own limits."""
+    if not _gluon.GLUON_AVAILABLE:
+        return f"it needs Gluon's warp specialization (Triton >= 3.5), this is Triton {triton.__version__}"
+    if not x.is_cuda or _interpreter.interpreting():
+        return "it runs on a CUDA device only (Gluon has no CPU interpreter)"
+    if _arch(x.device) != 90:
+        return f"it is written for Hopper (sm_90), this device is sm_{_arch(x.device)}"
+    if x.dtype not in (torch.float16, torch.bfloat16):
+        return f"it runs float16/bfloat16, got {x.dtype}"
+    return None
+
+
 def _warp_specialized_unsupported(q: torch.Tensor, use_tma: bool, config: dict | None) -> str | None:
     """Why the warp-specialized kernel cannot run these inputs (None: it can)."""
-    if not _ws.GLUON_AVAILABLE:
-        return f"it needs Gluon's warp specialization (Triton >= 3.5), this is Triton {triton.__version__}"
-    if not q.is_cuda or _interpreter.interpreting():
-        return "it runs on a CUDA device only (Gluon has no CPU interpreter)"
-    if _arch(q.device) != 90:
-        return f"it is written for Hopper (sm_90), this device is sm_{_arch(q.device)}"
-    if q.dtype not in (torch.float16, torch.bfloat16):
-        return f"it runs float16/bfloat16, got {q.dtype}"
+    why_not = hopper_gluon_unsupported(q)
+    if why_not is not None:
+        return why_not
     if q.shape[-1] not in _ws.SUPPORTED_HEAD_DIMS:
         return f"it runs head dims {_ws.SUPPORTED_HEAD_DIMS}, got D={q.shape[-1]}"
     if not use_tma:

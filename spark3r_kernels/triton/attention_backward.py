@@ -45,7 +45,6 @@ from .attention import (
     KERNELS,
     MAX_BATCH_HEADS,
     SUPPORTED_HEAD_DIMS,
-    _arch,
     _batch_head,
     _ensure_allocator,
     _last_dim_contiguous,
@@ -54,6 +53,7 @@ from .attention import (
     _tma_available,
     _tma_ok,
     choose_warp_specialized,
+    hopper_gluon_unsupported,
     resolve_kernel,
 )
 from .attention import dot_precision as _dot_precision
@@ -570,14 +570,9 @@ def frame_stride_attention_backward(
 def _warp_specialized_unsupported(q: torch.Tensor, *tensors: torch.Tensor, config: dict | None) -> str | None:
     """Why the warp-specialized kernels cannot run these inputs (None: they can); ``tensors``: k, v, dout and
     the gradients to write."""
-    if not _ws.GLUON_AVAILABLE:
-        return f"it needs Gluon's warp specialization (Triton >= 3.5), this is Triton {triton.__version__}"
-    if not q.is_cuda or _interpreter.interpreting():
-        return "it runs on a CUDA device only (Gluon has no CPU interpreter)"
-    if _arch(q.device) != 90:
-        return f"it is written for Hopper (sm_90), this device is sm_{_arch(q.device)}"
-    if q.dtype not in (torch.float16, torch.bfloat16):
-        return f"it runs float16/bfloat16, got {q.dtype}"
+    why_not = hopper_gluon_unsupported(q)
+    if why_not is not None:
+        return why_not
     if q.shape[-1] not in _ws.SUPPORTED_HEAD_DIMS:
         return f"it runs head dims {_ws.SUPPORTED_HEAD_DIMS}, got D={q.shape[-1]}"
     if not _tma_ok(q, *tensors):

@@ -31,20 +31,7 @@ from __future__ import annotations
 import torch
 import triton
 
-try:  # Gluon and its Hopper ops: Triton >= 3.5
-    from triton.experimental import gluon
-    from triton.experimental.gluon import language as gl
-    from triton.experimental.gluon.language.nvidia.hopper import (
-        fence_async_shared,
-        mbarrier,
-        tma,
-        warpgroup_mma,
-        warpgroup_mma_wait,
-    )
-
-    GLUON_AVAILABLE = hasattr(gl, "warp_specialize")
-except ImportError:  # an older Triton: the Triton kernel runs everywhere
-    GLUON_AVAILABLE = False
+from ._gluon import GLUON_AVAILABLE, fence_async_shared, gl, gluon, mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
 
 __all__ = ["GLUON_AVAILABLE", "SUPPORTED_HEAD_DIMS", "dkdv_ws", "dkdv_ws_config", "dq_ws", "dq_ws_config"]
 

@@ -49,7 +49,15 @@ import triton.language as tl
 from ..plan import MergeLayout
 from . import _interpreter
 from . import matching_ws as _ws
-from .attention import KERNELS, _arch, _ensure_allocator, _tma_available, choose_warp_specialized, resolve_kernel
+from .attention import (
+    KERNELS,
+    _arch,
+    _ensure_allocator,
+    _tma_available,
+    choose_warp_specialized,
+    hopper_gluon_unsupported,
+    resolve_kernel,
+)
 
 __all__ = ["KERNELS", "cosine_matches", "inverse_norms", "packed_match_config"]
 
@@ -648,14 +656,9 @@ def _resolve_kernel(kernel: str) -> str:
 
 def _warp_specialized_unsupported(metric: torch.Tensor, config: dict | None, use_tma: bool | None) -> str | None:
     """Why the warp-specialized match kernel cannot run this metric (None: it can)."""
-    if not _ws.GLUON_AVAILABLE:
-        return f"it needs Gluon's warp specialization (Triton >= 3.5), this is Triton {triton.__version__}"
-    if not metric.is_cuda or _interpreter.interpreting():
-        return "it runs on a CUDA device only (Gluon has no CPU interpreter)"
-    if _arch(metric.device) != 90:
-        return f"it is written for Hopper (sm_90), this device is sm_{_arch(metric.device)}"
-    if metric.dtype not in (torch.float16, torch.bfloat16):
-        return f"it runs float16/bfloat16 metrics, got {metric.dtype}"
+    why_not = hopper_gluon_unsupported(metric)
+    if why_not is not None:
+        return why_not
     H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
     if not (even_d and D == _ws.SLICE):
         return f"it reads 64-channel slices: heads of D = 64 or C a multiple of 64, got {H} x {D} (C = {C})"

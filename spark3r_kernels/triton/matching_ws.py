@@ -27,21 +27,17 @@ from __future__ import annotations
 import torch
 import triton
 
-try:  # Gluon and its Hopper ops: Triton >= 3.5
-    from triton.experimental import gluon
-    from triton.experimental.gluon import language as gl
-    from triton.experimental.gluon.language.nvidia.ampere import async_copy
-    from triton.experimental.gluon.language.nvidia.hopper import (
-        fence_async_shared,
-        mbarrier,
-        tma,
-        warpgroup_mma,
-        warpgroup_mma_wait,
-    )
-
-    GLUON_AVAILABLE = hasattr(gl, "warp_specialize")
-except ImportError:  # an older Triton: the Triton kernel runs everywhere
-    GLUON_AVAILABLE = False
+from ._gluon import (
+    GLUON_AVAILABLE,
+    async_copy,
+    fence_async_shared,
+    gl,
+    gluon,
+    mbarrier,
+    tma,
+    warpgroup_mma,
+    warpgroup_mma_wait,
+)
 
 __all__ = ["GLUON_AVAILABLE", "launch_match_ws", "match_ws_config"]
 
