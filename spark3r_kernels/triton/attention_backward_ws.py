@@ -33,6 +33,9 @@ import triton
 
 from ._gluon import GLUON_AVAILABLE, fence_async_shared, gl, gluon, mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
 
+if GLUON_AVAILABLE:
+    from .attention_ws import load_kept_tiles
+
 __all__ = ["GLUON_AVAILABLE", "SUPPORTED_HEAD_DIMS", "dkdv_ws", "dkdv_ws_config", "dq_ws", "dq_ws_config"]
 
 SUPPORTED_HEAD_DIMS = (64,)
@@ -262,16 +265,7 @@ if GLUON_AVAILABLE:
         for i in gl.static_range(2):
             tma.async_copy_global_to_shared(q_desc, [start_m + i * 64, 0], rows_bar, q_smem.index(i))
             tma.async_copy_global_to_shared(do_desc, [start_m + i * 64, 0], rows_bar, do_smem.index(i))
-        STAGES: gl.constexpr = k_bufs.type.shape[0]
-        for t in range(num_tiles):
-            stage = t % STAGES
-            mbarrier.wait(empty.index(stage), ((t // STAGES) & 1) ^ 1)
-            f = t // TILES
-            j0 = (t - f * TILES) * BLOCK_N
-            bar = ready.index(stage)
-            mbarrier.expect(bar, k_desc.block_type.nbytes + v_desc.block_type.nbytes)
-            tma.async_copy_global_to_shared(k_desc, [f * r_kv, j0, 0], bar, k_bufs.index(stage))
-            tma.async_copy_global_to_shared(v_desc, [f * r_kv, j0, 0], bar, v_bufs.index(stage))
+        load_kept_tiles(k_desc, v_desc, k_bufs, v_bufs, ready, empty, num_tiles, r_kv, TILES, BLOCK_N)
 
     @gluon.jit
     def _dq_step(

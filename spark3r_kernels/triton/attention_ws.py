@@ -81,6 +81,14 @@ if GLUON_AVAILABLE:
         mbarrier.expect(q_bar, (BLOCK_M // 64) * q_desc.block_type.nbytes)
         for i in gl.static_range(BLOCK_M // 64):
             tma.async_copy_global_to_shared(q_desc, [start_m + i * 64, 0], q_bar, q_smem.index(i))
+        load_kept_tiles(k_desc, v_desc, k_bufs, v_bufs, ready, empty, num_tiles, r_kv, TILES, BLOCK_N)
+
+    @gluon.jit
+    def load_kept_tiles(
+        k_desc, v_desc, k_bufs, v_bufs, ready, empty, num_tiles, r_kv, TILES: gl.constexpr, BLOCK_N: gl.constexpr
+    ):
+        """Every (kept frame, key tile) pair's K and V into the ring of ``STAGES`` buffers, in order: the
+        producer's loop of this kernel and of the backward's dQ kernel."""
         STAGES: gl.constexpr = k_bufs.type.shape[0]
         for t in range(num_tiles):
             stage = t % STAGES
