@@ -521,6 +521,9 @@ def _packed_launches(
         use_tma = metric.is_cuda and metric.dtype != torch.float32 and _tma_available(metric.device)
     H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
     ws = _runs_warp_specialized(_resolve_kernel(kernel), metric, config, use_tma)
+    if ws:  # its units are of its own tiles
+        ws_cfg = _ws.match_ws_config()
+        cfg = {**cfg, "block_m": ws_cfg["BLOCK_M"], "block_n": ws_cfg["BLOCK_N"]}
     tables = _pack_tables(layout)
     chunks, pk, pk_inv = _packed_buffers(metric, layout, budget)
     inv = torch.empty(B, N, dtype=torch.float32, device=metric.device)
