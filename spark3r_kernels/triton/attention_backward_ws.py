@@ -34,7 +34,7 @@ import triton
 from ._gluon import GLUON_AVAILABLE, fence_async_shared, gl, gluon, mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
 
 if GLUON_AVAILABLE:
-    from .attention_ws import load_kept_tiles
+    from .attention_ws import frames_desc, load_kept_tiles, rows_desc
 
 __all__ = ["GLUON_AVAILABLE", "SUPPORTED_HEAD_DIMS", "dkdv_ws", "dkdv_ws_config", "dq_ws", "dq_ws_config"]
 
@@ -144,13 +144,6 @@ if GLUON_AVAILABLE:
                 tma.async_copy_shared_to_global(dv_desc, [frame + g, row, 0], k_out)
         tma.store_wait(0)
 
-    @gluon.jit
-    def _frames_desc(base, stride_n, num_frames, P: gl.constexpr, HEAD_DIM: gl.constexpr, layout: gl.constexpr):
-        """One head's (S, P, D) view of a (N, D) matrix in 64-row boxes."""
-        return tma.make_tensor_descriptor(
-            base, [num_frames, P, HEAD_DIM], [P * stride_n, stride_n, 1], [1, 64, HEAD_DIM], layout
-        )
-
     @gluon.jit(do_not_specialize=["LQ", "NUM_FRAMES", "R_KV", "STATS_STRIDE"])
     def _dkdv_ws_kernel(
         Q,
@@ -203,17 +196,14 @@ if GLUON_AVAILABLE:
         rows_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([BLOCK_M, HEAD_DIM], dtype)
         kv_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([1, 64, HEAD_DIM], dtype)
         stats_layout: gl.constexpr = gl.NVMMASharedLayout(swizzle_byte_width=0, element_bitwidth=32, rank=1)
-        q_desc = tma.make_tensor_descriptor(
-            Q + b * stride_qb + h * stride_qh, [LQ, HEAD_DIM], [stride_qm, 1], [BLOCK_M, HEAD_DIM], rows_layout
-        )
-        do_desc = tma.make_tensor_descriptor(
-            DOut + b * stride_dob + h * stride_doh, [LQ, HEAD_DIM], [stride_dom, 1], [BLOCK_M, HEAD_DIM], rows_layout
-        )
+        # 64-row query tiles (BLOCK_M == HEAD_DIM == 64)
+        q_desc = rows_desc(Q + b * stride_qb + h * stride_qh, stride_qm, LQ, HEAD_DIM, rows_layout)
+        do_desc = rows_desc(DOut + b * stride_dob + h * stride_doh, stride_dom, LQ, HEAD_DIM, rows_layout)
         # (S, P, D) views: a box never crosses a frame's end; loads zero-fill past it, stores clip there.
-        k_desc = _frames_desc(K + b * stride_kb + h * stride_kh, stride_kn, NUM_FRAMES, P, HEAD_DIM, kv_layout)
-        v_desc = _frames_desc(V + b * stride_vb + h * stride_vh, stride_vn, NUM_FRAMES, P, HEAD_DIM, kv_layout)
-        dk_desc = _frames_desc(DK + b * stride_dkb + h * stride_dkh, stride_dkn, NUM_FRAMES, P, HEAD_DIM, kv_layout)
-        dv_desc = _frames_desc(DV + b * stride_dkb + h * stride_dkh, stride_dkn, NUM_FRAMES, P, HEAD_DIM, kv_layout)
+        k_desc = frames_desc(K + b * stride_kb + h * stride_kh, stride_kn, NUM_FRAMES, P, HEAD_DIM, 64, kv_layout)
+        v_desc = frames_desc(V + b * stride_vb + h * stride_vh, stride_vn, NUM_FRAMES, P, HEAD_DIM, 64, kv_layout)
+        dk_desc = frames_desc(DK + b * stride_dkb + h * stride_dkh, stride_dkn, NUM_FRAMES, P, HEAD_DIM, 64, kv_layout)
+        dv_desc = frames_desc(DV + b * stride_dkb + h * stride_dkh, stride_dkn, NUM_FRAMES, P, HEAD_DIM, 64, kv_layout)
         # This head's row statistics (padded Lq): one BLOCK_M box per query tile
         stats = bh.to(gl.int64) * STATS_STRIDE
         lse_desc = tma.make_tensor_descriptor(LSE2 + stats, [STATS_STRIDE], [1], [BLOCK_M], stats_layout)
@@ -398,17 +388,11 @@ if GLUON_AVAILABLE:
         dtype: gl.constexpr = Q.dtype.element_ty
         rows_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([64, HEAD_DIM], dtype)
         kv_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([1, BLOCK_N, HEAD_DIM], dtype)
-        q_desc = _rows_desc(Q + b * stride_qb + h * stride_qh, stride_qm, LQ, HEAD_DIM, rows_layout)
-        do_desc = _rows_desc(DOut + b * stride_dob + h * stride_doh, stride_dom, LQ, HEAD_DIM, rows_layout)
-        dq_desc = _rows_desc(DQ + b * stride_dqb + h * stride_dqh, stride_dqm, LQ, HEAD_DIM, rows_layout)
-        k_desc = tma.make_tensor_descriptor(
-            K + b * stride_kb + h * stride_kh, [NUM_FRAMES, P, HEAD_DIM], [P * stride_kn, stride_kn, 1],
-            [1, BLOCK_N, HEAD_DIM], kv_layout,
-        )  # fmt: skip
-        v_desc = tma.make_tensor_descriptor(
-            V + b * stride_vb + h * stride_vh, [NUM_FRAMES, P, HEAD_DIM], [P * stride_vn, stride_vn, 1],
-            [1, BLOCK_N, HEAD_DIM], kv_layout,
-        )  # fmt: skip
+        q_desc = rows_desc(Q + b * stride_qb + h * stride_qh, stride_qm, LQ, HEAD_DIM, rows_layout)
+        do_desc = rows_desc(DOut + b * stride_dob + h * stride_doh, stride_dom, LQ, HEAD_DIM, rows_layout)
+        dq_desc = rows_desc(DQ + b * stride_dqb + h * stride_dqh, stride_dqm, LQ, HEAD_DIM, rows_layout)
+        k_desc = frames_desc(K + b * stride_kb + h * stride_kh, stride_kn, NUM_FRAMES, P, HEAD_DIM, BLOCK_N, kv_layout)
+        v_desc = frames_desc(V + b * stride_vb + h * stride_vh, stride_vn, NUM_FRAMES, P, HEAD_DIM, BLOCK_N, kv_layout)
         q_smem = gl.allocate_shared_memory(dtype, [2, 64, HEAD_DIM], rows_layout)
         do_smem = gl.allocate_shared_memory(dtype, [2, 64, HEAD_DIM], rows_layout)
         k_bufs = gl.allocate_shared_memory(dtype, [STAGES, 1, BLOCK_N, HEAD_DIM], kv_layout)
@@ -436,11 +420,6 @@ if GLUON_AVAILABLE:
             [4, 1],
             [240, 24],
         )
-
-    @gluon.jit
-    def _rows_desc(base, stride_m, rows, HEAD_DIM: gl.constexpr, layout: gl.constexpr):
-        """One head's (Lq, D) matrix in 64-row boxes."""
-        return tma.make_tensor_descriptor(base, [rows, HEAD_DIM], [stride_m, 1], [64, HEAD_DIM], layout)
 
 
 def dkdv_ws(

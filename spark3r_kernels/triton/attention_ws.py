@@ -102,6 +102,21 @@ if GLUON_AVAILABLE:
             tma.async_copy_global_to_shared(v_desc, [f * r_kv, j0, 0], bar, v_bufs.index(stage))
 
     @gluon.jit
+    def rows_desc(base, stride_m, rows, HEAD_DIM: gl.constexpr, layout: gl.constexpr):
+        """One head's (rows, D) matrix in 64-row boxes (a consumer warpgroup's rows)."""
+        return tma.make_tensor_descriptor(base, [rows, HEAD_DIM], [stride_m, 1], [64, HEAD_DIM], layout)
+
+    @gluon.jit
+    def frames_desc(
+        base, stride_n, num_frames, P: gl.constexpr, HEAD_DIM: gl.constexpr, BOX: gl.constexpr, layout: gl.constexpr
+    ):
+        """One head's (S, P, D) view of an (N, D) matrix in (1, BOX, D) boxes: a box never crosses a frame's end;
+        loads zero-fill past it, stores clip there."""
+        return tma.make_tensor_descriptor(
+            base, [num_frames, P, HEAD_DIM], [P * stride_n, stride_n, 1], [1, BOX, HEAD_DIM], layout
+        )
+
+    @gluon.jit
     def _scaled_row_max(s, c, NEG_SCALE: gl.constexpr):
         if NEG_SCALE:
             return gl.min(s, 1) * c
@@ -293,27 +308,11 @@ if GLUON_AVAILABLE:
         start_m = pid_m * BLOCK_M
         rows_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([64, HEAD_DIM], dtype)
         kv_layout: gl.constexpr = gl.NVMMASharedLayout.get_default_for([1, BLOCK_N, HEAD_DIM], dtype)
-        q_desc = tma.make_tensor_descriptor(
-            Q + b * stride_qb + h * stride_qh, [LQ, HEAD_DIM], [stride_qm, 1], [64, HEAD_DIM], rows_layout
-        )
-        o_desc = tma.make_tensor_descriptor(
-            Out + b * stride_ob + h * stride_oh, [LQ, HEAD_DIM], [stride_om, 1], [64, HEAD_DIM], rows_layout
-        )
+        q_desc = rows_desc(Q + b * stride_qb + h * stride_qh, stride_qm, LQ, HEAD_DIM, rows_layout)
+        o_desc = rows_desc(Out + b * stride_ob + h * stride_oh, stride_om, LQ, HEAD_DIM, rows_layout)
         # (S, P, D) views: a box never crosses a frame's end, TMA zero-fills the rows past it.
-        k_desc = tma.make_tensor_descriptor(
-            K + b * stride_kb + h * stride_kh,
-            [S, P, HEAD_DIM],
-            [P * stride_kn, stride_kn, 1],
-            [1, BLOCK_N, HEAD_DIM],
-            kv_layout,
-        )
-        v_desc = tma.make_tensor_descriptor(
-            V + b * stride_vb + h * stride_vh,
-            [S, P, HEAD_DIM],
-            [P * stride_vn, stride_vn, 1],
-            [1, BLOCK_N, HEAD_DIM],
-            kv_layout,
-        )
+        k_desc = frames_desc(K + b * stride_kb + h * stride_kh, stride_kn, S, P, HEAD_DIM, BLOCK_N, kv_layout)
+        v_desc = frames_desc(V + b * stride_vb + h * stride_vh, stride_vn, S, P, HEAD_DIM, BLOCK_N, kv_layout)
         q_smem = gl.allocate_shared_memory(dtype, [BLOCK_M // 64, 64, HEAD_DIM], rows_layout)
         o_smem = gl.allocate_shared_memory(dtype, [BLOCK_M // 64, 64, HEAD_DIM], rows_layout)
         k_bufs = gl.allocate_shared_memory(dtype, [STAGES, 1, BLOCK_N, HEAD_DIM], kv_layout)
