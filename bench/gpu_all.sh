@@ -16,9 +16,11 @@
 #   backward   bench/gpu_backward.py (opt-in: training parity, timing against cuDNN's backward, memory)
 #   profile    bench/gpu_layer_profile.py (opt-in: one DA3-Giant global layer at 1,000 frames, stage by stage)
 #   prologue   bench/gpu_prologue.py (opt-in: the fused q/k LayerNorm + RoPE kernel vs DA3's own ops)
+#   gluon      the warp-specialized (Gluon, sm_90) kernels: their GPU parity tests, then the attention, matching
+#              and backward scripts, which time them beside cuDNN and the Triton defaults (opt-in)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
-# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150). Each stage gets the smaller of its own limit and what is left
+# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), GLUON_TESTS_TIMEOUT (180), GLUON_TIMEOUT (260). Each stage gets the smaller of its own limit and what is left
 # of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
 # run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
 # Files in $OUT (at most 8 come back from the device machine): summary.txt, build.log, pytest_tests.log,
@@ -164,6 +166,16 @@ fi
 
 if want prologue; then
   run_stage prologue "${PROLOGUE_TIMEOUT:-150}" "$OUT/prologue.log" python bench/gpu_prologue.py ${PROLOGUE_ARGS:-}
+fi
+
+if want gluon; then
+  # Parity first: a kernel that fails it is not worth timing, and its test log says where it differs.
+  run_stage gluontests "${GLUON_TESTS_TIMEOUT:-180}" "$OUT/pytest_gluon.log" "${PYTEST[@]}" \
+    tests/test_triton_attention.py tests/test_matching_ws.py tests/test_backward.py -k "warp_specialized or matching_ws"
+  run_stage gluon "${GLUON_TIMEOUT:-260}" "$OUT/gluon.log" bash -c "
+    python bench/gpu_attention.py --skip-parity --budget-s 100 --out $WORK/gluon
+    python bench/gpu_matching.py --cases 1000:4 --out $WORK/gluon
+    python bench/gpu_backward.py --quick --no-tune"
 fi
 
 # ---------------------------------------------------------------- summary
