@@ -16,12 +16,13 @@
 #   backward   bench/gpu_backward.py (opt-in: training parity, timing against cuDNN's backward, memory)
 #   profile    bench/gpu_layer_profile.py (opt-in: one DA3-Giant global layer at 1,000 frames, stage by stage)
 #   prologue   bench/gpu_prologue.py (opt-in: the fused q/k LayerNorm + RoPE kernel vs DA3's own ops)
-#   gluon      the warp-specialized (Gluon, sm_90) kernels: their GPU parity tests, then the attention, matching
-#              and backward scripts, which time them beside cuDNN and the Triton defaults (opt-in)
+#   gluon      the warp-specialized (Gluon, sm_90) kernels, family by family (attention, matching, backward): its
+#              GPU parity tests, then, if they pass, its timing script beside cuDNN and the Triton default (opt-in)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
-# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), GLUON_TESTS_TIMEOUT (180), GLUON_TIMEOUT (260). Each stage gets the smaller of its own limit and what is left
-# of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
+# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), GLUON_TESTS_TIMEOUT (90) and GLUON_TIMEOUT (120) per kernel
+# family. Each stage gets the smaller of its own limit and what is left of BUDGET. TEST_PATHS (default tests)
+# narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
 # run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
 # Files in $OUT (at most 8 come back from the device machine): summary.txt, build.log, pytest_tests.log,
 # pytest_cuda.log, table.log, results.csv, plus model.log + the bench-model CSV, or kernels.log.
@@ -43,7 +44,7 @@ stamp() { echo "[gpu_all +$(elapsed)s] $*"; }
 want() { [[ " $STAGES " == *" $1 "* ]]; }
 # limit STAGE_LIMIT -> seconds this stage may use (0: none left)
 limit() { local left=$((BUDGET - $(elapsed) - 5)); ((left < 0)) && left=0; echo $(($1 < left ? $1 : left)); }
-record() { SUMMARY+=("$(printf '%-10s %-22s %-44s %5ss' "$1" "$2" "$3" "$4")"); }
+record() { SUMMARY+=("$(printf '%-20s %-22s %-44s %5ss' "$1" "$2" "$3" "$4")"); }
 
 # pytest_counts LOG -> "N passed, N failed, N skipped, N errors" from the per-test lines of `pytest -v`, so
 # that a run cut short by its time limit still reports what it reached.
@@ -62,6 +63,7 @@ run_stage() {
   lim=$(limit "$2")
   shift 3
   if ((lim < 10)); then
+    LAST_RC=skipped
     record "$name" "skipped (no time left)" "" 0
     return
   fi
@@ -70,6 +72,7 @@ run_stage() {
   # SIGINT first: pytest then still prints its failures (with tracebacks) and summary before it stops.
   timeout --signal=INT --kill-after=20 "$lim" "$@" >"$log" 2>&1
   rc=$?
+  LAST_RC=$rc
   tail -n 15 "$log"
   case $rc in
     0) status=ok ;;
@@ -169,20 +172,29 @@ if want prologue; then
 fi
 
 if want gluon; then
-  # Parity first: a kernel that fails it is not worth timing, and its test log says where it differs.
-  run_stage gluontests "${GLUON_TESTS_TIMEOUT:-180}" "$OUT/pytest_gluon.log" "${PYTEST[@]}" \
-    tests/test_triton_attention.py tests/test_matching_ws.py tests/test_backward.py -k "warp_specialized or matching_ws"
-  run_stage gluon "${GLUON_TIMEOUT:-260}" "$OUT/gluon.log" bash -c "
-    python bench/gpu_attention.py --skip-parity --budget-s 100 --out $WORK/gluon
-    python bench/gpu_matching.py --cases 1000:4 --out $WORK/gluon
-    python bench/gpu_backward.py --quick --no-tune"
+  # One box per kernel family, parity first: a family that fails (or hangs in) its tests is not timed, and
+  # costs the others nothing but its own box. Each family's test log says where it differs.
+  gluon_family() {  # gluon_family NAME TEST_FILE -K EXPR  TIMING COMMAND
+    local name=$1 file=$2 expr=$3 cmd=$4
+    run_stage "gluon${name}tests" "${GLUON_TESTS_TIMEOUT:-90}" "$OUT/pytest_gluon_$name.log" "${PYTEST[@]}" "$file" -k "$expr"
+    if [[ $LAST_RC == 0 ]]; then
+      run_stage "gluon$name" "${GLUON_TIMEOUT:-120}" "$OUT/gluon_$name.log" bash -c "$cmd"
+    else
+      record "gluon$name" "not timed (parity)" "" 0
+    fi
+  }
+  gluon_family attention tests/test_triton_attention.py warp_specialized \
+    "python bench/gpu_attention.py --skip-parity --budget-s 100 --out $WORK/gluon"
+  gluon_family matching tests/test_matching_ws.py "not compiles" \
+    "python bench/gpu_matching.py --cases 1000:4 --out $WORK/gluon"
+  gluon_family backward tests/test_backward.py warp_specialized "python bench/gpu_backward.py --quick --no-tune"
 fi
 
 # ---------------------------------------------------------------- summary
 {
   echo "== gpu_all summary ($(elapsed) s) =="
   cat "$WORK/env.txt"
-  printf '%-10s %-22s %-44s %6s\n' stage result counts time
+  printf '%-20s %-22s %-44s %6s\n' stage result counts time
   printf '%s\n' "${SUMMARY[@]}"
   for log in "$OUT"/pytest_*.log; do
     [[ -f $log ]] || continue

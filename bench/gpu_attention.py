@@ -279,6 +279,8 @@ def main() -> None:
     ap.add_argument("--candidates", action="store_true", help="also time the tile/schedule candidates (D=64 and D=128)")
     args = ap.parse_args()
     CPU, BUDGET_S = args.cpu_dry_run, args.budget_s
+    if not CPU and not torch.cuda.is_available():
+        raise SystemExit("needs a CUDA GPU (or --cpu-dry-run on a CPU)")
     os.makedirs(args.out, exist_ok=True)
     if CPU:
         name = "cpu (dry run)"

@@ -405,6 +405,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.cuda and args.cpu_dry_run:
         ap.error("--cuda runs the CUDA backend: it needs a GPU, not --cpu-dry-run")
+    if not args.cpu_dry_run and not torch.cuda.is_available():
+        raise SystemExit("needs a CUDA GPU (or --cpu-dry-run on a CPU)")
     if args.cuda:
         import spark3r_kernels.cuda as cu
 
