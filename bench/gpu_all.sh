@@ -20,9 +20,9 @@
 #              GPU parity tests, then, if they pass, its timing script beside cuDNN and the Triton default (opt-in)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
-# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), GLUON_TESTS_TIMEOUT (90) and GLUON_TIMEOUT (120) per kernel
-# family. Each stage gets the smaller of its own limit and what is left of BUDGET. TEST_PATHS (default tests)
-# narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
+# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), GLUON_TESTS_TIMEOUT (90) and GLUON_TIMEOUT (attention 180,
+# matching and backward 120) per kernel family. Each stage gets the smaller of its own limit and what is left
+# of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
 # run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
 # Files in $OUT (at most 8 come back from the device machine): summary.txt, build.log, pytest_tests.log,
 # pytest_cuda.log, table.log, results.csv, plus model.log + the bench-model CSV, or kernels.log.
@@ -174,20 +174,23 @@ fi
 if want gluon; then
   # One box per kernel family, parity first: a family that fails (or hangs in) its tests is not timed, and
   # costs the others nothing but its own box. Each family's test log says where it differs.
-  gluon_family() {  # gluon_family NAME TEST_FILE -K EXPR  TIMING COMMAND
-    local name=$1 file=$2 expr=$3 cmd=$4
+  gluon_family() {  # gluon_family NAME TEST_FILE K_EXPR TIMING_LIMIT TIMING_COMMAND
+    local name=$1 file=$2 expr=$3 lim=$4 cmd=$5
     run_stage "gluon${name}tests" "${GLUON_TESTS_TIMEOUT:-90}" "$OUT/pytest_gluon_$name.log" "${PYTEST[@]}" "$file" -k "$expr"
     if [[ $LAST_RC == 0 ]]; then
-      run_stage "gluon$name" "${GLUON_TIMEOUT:-120}" "$OUT/gluon_$name.log" bash -c "$cmd"
+      run_stage "gluon$name" "$lim" "$OUT/gluon_$name.log" bash -c "$cmd"
     else
       record "gluon$name" "not timed (parity)" "" 0
     fi
   }
-  gluon_family attention tests/test_triton_attention.py warp_specialized \
-    "python bench/gpu_attention.py --skip-parity --budget-s 100 --out $WORK/gluon"
-  gluon_family matching tests/test_matching_ws.py "not compiles" \
+  # The attention script keeps its own parity checks: the warp-specialized kernel at VGGT shapes with packed qkv
+  # (element offsets past 2^31), which the unit tests' small shapes do not reach.
+  gluon_family attention tests/test_triton_attention.py warp_specialized "${GLUON_TIMEOUT:-180}" \
+    "python bench/gpu_attention.py --budget-s $((${GLUON_TIMEOUT:-180} - 30)) --out $WORK/gluon"
+  gluon_family matching tests/test_matching_ws.py "not compiles" "${GLUON_TIMEOUT:-120}" \
     "python bench/gpu_matching.py --cases 1000:4 --out $WORK/gluon"
-  gluon_family backward tests/test_backward.py warp_specialized "python bench/gpu_backward.py --quick --no-tune"
+  gluon_family backward tests/test_backward.py warp_specialized "${GLUON_TIMEOUT:-120}" \
+    "python bench/gpu_backward.py --quick --no-tune"
 fi
 
 # ---------------------------------------------------------------- summary
