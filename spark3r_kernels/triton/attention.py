@@ -310,7 +310,7 @@ def _warp_specialized_unsupported(q: torch.Tensor, use_tma: bool, config: dict |
 
 def _runs_warp_specialized(kernel: str, q: torch.Tensor, use_tma: bool, config: dict | None) -> bool:
     why_not = None if kernel == "triton" else _warp_specialized_unsupported(q, use_tma, config)
-    return choose_warp_specialized(kernel, why_not, q.shape[-1] in WARP_SPECIALIZED_BY_DEFAULT)
+    return choose_warp_specialized(kernel, why_not, q.shape[-1] in WARP_SPECIALIZED_BY_DEFAULT, family="attention")
 
 
 # The environment's "warp_specialized": the Gluon kernel wherever it can run, the Triton one elsewhere (a whole
@@ -330,13 +330,16 @@ def resolve_kernel(kernel: str, variable: str) -> str:
     return PREFER_WARP_SPECIALIZED if chosen == "warp_specialized" else chosen
 
 
-def choose_warp_specialized(kernel: str, why_not: str | None, by_default: bool) -> bool:
-    """Whether a resolved ``kernel`` runs the Gluon kernel, given why it cannot run (None: it can): an explicit
-    ``kernel="warp_specialized"`` that cannot run raises a ``ValueError`` saying why."""
+def choose_warp_specialized(kernel: str, why_not: str | None, by_default: bool, *, family: str) -> bool:
+    """Whether a resolved ``kernel`` runs the Gluon kernel of ``family``, given why it cannot run (None: it can):
+    an explicit ``kernel="warp_specialized"`` that cannot run raises a ``ValueError`` saying why. A preferred or
+    default Gluon kernel that failed to compile earlier in the process is not tried again (``_gluon.fall_back``)."""
     if kernel == "triton":
         return False
     if kernel == "warp_specialized" and why_not is not None:
         raise ValueError(f"kernel='warp_specialized' cannot run these inputs: {why_not}")
+    if kernel != "warp_specialized" and _gluon.failed(family):
+        return False
     return why_not is None and (kernel != "auto" or by_default)
 
 
@@ -529,11 +532,15 @@ def frame_stride_attention(
         if q.is_cuda:
             _ensure_allocator()
         if _runs_warp_specialized(kernel, q, use_tma, config):
-            with _on_device(q):
-                _ws.frame_stride_attention_ws(
-                    q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, qk_scale_log2=_log2_scale(scale)
-                )
-            return (out, lse) if return_lse else out
+            try:
+                with _on_device(q):
+                    _ws.frame_stride_attention_ws(
+                        q, k, v, out, lse, num_frames=num_frames, r_kv=r_kv, qk_scale_log2=_log2_scale(scale)
+                    )
+                return (out, lse) if return_lse else out
+            except Exception as exc:  # a compile failure of a preferred/default Gluon kernel: Triton's below
+                if kernel == "warp_specialized" or not _gluon.fall_back("attention", exc):
+                    raise
         if config is None:
             config = _default_config(q, use_tma)
         grid, args, kwargs = _launch_args(

@@ -38,7 +38,7 @@ import torch
 import triton
 import triton.language as tl
 
-from . import _interpreter
+from . import _gluon, _interpreter
 from . import attention_backward_ws as _ws
 from .attention import (
     _LOG2E,
@@ -541,16 +541,24 @@ def frame_stride_attention_backward(
         delta, lse2 = _row_statistics(out, dout, lse, tiles["pre"])
         stats_stride = delta.shape[1]
         ws_kw = dict(num_frames=num_frames, r_kv=r_kv, scale=scale, scale_log2e=scale * _LOG2E)
-        if ws and compute_dkdv:
-            _ws.dkdv_ws(q, k, v, dout, lse2, delta, dk, dv, **ws_kw)
-        if ws and compute_dq:
-            _ws.dq_ws(q, k, v, dout, lse2, delta, dq, **ws_kw)
+        ran_ws = set()  # the passes the Gluon kernels computed; a compile failure leaves the rest to Triton's
+        for kind in ("dkdv",) * (ws and compute_dkdv) + ("dq",) * (ws and compute_dq):
+            try:
+                if kind == "dkdv":
+                    _ws.dkdv_ws(q, k, v, dout, lse2, delta, dk, dv, **ws_kw)
+                else:
+                    _ws.dq_ws(q, k, v, dout, lse2, delta, dq, **ws_kw)
+            except Exception as exc:
+                if kernel == "warp_specialized" or not _gluon.fall_back("backward", exc):
+                    raise
+                break
+            ran_ws.add(kind)
         # A gradient not computed gets a stand-in pointer (its side of the kernel never touches it).
         args = (q, k, v, dout, lse2, delta, q if dq is None else dq, k if dk is None else dk, v if dv is None else dv)
         args += (*q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3])
         args += (*(q if dq is None else dq).stride()[:3], *(k if dk is None else dk).stride()[:3])
         args += (H, Lq, stats_stride, num_frames, r_kv, scale, scale * _LOG2E)
-        for kind in ("dkdv",) * (compute_dkdv and not ws) + ("dq",) * (compute_dq and not ws):
+        for kind in ("dkdv",) * (compute_dkdv and "dkdv" not in ran_ws) + ("dq",) * (compute_dq and "dq" not in ran_ws):
             common = {"P": P, "HEAD_DIM": D, "DOT_PRECISION": _dot_precision(q.dtype), "DKDV": kind == "dkdv"}
 
             def grid(meta: dict, dkdv: bool = kind == "dkdv") -> tuple[int, int]:
@@ -584,4 +592,4 @@ def _warp_specialized_unsupported(q: torch.Tensor, *tensors: torch.Tensor, confi
 
 def _runs_warp_specialized(kernel: str, q: torch.Tensor, *tensors: torch.Tensor | None, config: dict | None) -> bool:
     why_not = None if kernel == "triton" else _warp_specialized_unsupported(q, *tensors, config=config)
-    return choose_warp_specialized(kernel, why_not, WARP_SPECIALIZED_BY_DEFAULT)
+    return choose_warp_specialized(kernel, why_not, WARP_SPECIALIZED_BY_DEFAULT, family="backward")

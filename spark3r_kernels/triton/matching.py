@@ -47,7 +47,7 @@ import triton
 import triton.language as tl
 
 from ..plan import MergeLayout
-from . import _interpreter
+from . import _gluon, _interpreter
 from . import matching_ws as _ws
 from .attention import (
     KERNELS,
@@ -602,6 +602,20 @@ def _matches(
     launches = _packed_launches(
         metric, layout, out, config=config, budget=budget, parts=parts, use_tma=use_tma, kernel=kernel
     )
+    try:
+        _run_launches(metric, best, launches)
+    except Exception as exc:  # a compile failure of a preferred/default Gluon kernel: all again with Triton's
+        gluon_ran = any(grid is None for _, grid, _, _ in launches)
+        if not gluon_ran or kernel == "warp_specialized" or not _gluon.fall_back("matching", exc):
+            raise
+        launches = _packed_launches(
+            metric, layout, out, config=config, budget=budget, parts=parts, use_tma=use_tma, kernel="triton"
+        )
+        _run_launches(metric, best, launches)
+    return scores, best, finite
+
+
+def _run_launches(metric: torch.Tensor, best: torch.Tensor, launches: list[tuple]) -> None:
     best.fill_(-(2**63))  # "no destination" until a unit writes a key
     if metric.is_cuda and any(kw.get("USE_TMA") or grid is None for _, grid, _, kw in launches):
         _ensure_allocator()
@@ -612,7 +626,6 @@ def _matches(
                 fn(*args, **kwargs)
             else:
                 fn[grid](*args, **kwargs)
-    return scores, best, finite
 
 
 @torch.no_grad()
@@ -676,4 +689,4 @@ def _warp_specialized_unsupported(metric: torch.Tensor, config: dict | None, use
 
 def _runs_warp_specialized(kernel: str, metric: torch.Tensor, config: dict | None, use_tma: bool | None) -> bool:
     why_not = None if kernel == "triton" else _warp_specialized_unsupported(metric, config, use_tma)
-    return choose_warp_specialized(kernel, why_not, WARP_SPECIALIZED_BY_DEFAULT)
+    return choose_warp_specialized(kernel, why_not, WARP_SPECIALIZED_BY_DEFAULT, family="matching")
