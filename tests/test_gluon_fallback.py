@@ -165,3 +165,23 @@ def test_matching_falls_back_to_the_triton_kernel(monkeypatch):
     assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True)) and len(calls) == 1
     with pytest.raises(PTXASError):
         tmatch.cosine_matches(metric, layout, kernel="warp_specialized")
+
+
+# ----------------------------------------------------------------------------- defaults only on tested releases
+def test_a_gluon_default_holds_only_on_the_tested_triton_releases(monkeypatch):
+    choose = tfa.choose_warp_specialized
+    assert (
+        _gluon.tested_triton("3.6.0") and _gluon.tested_triton("3.6.1+git4ab3c") and not _gluon.tested_triton("3.7.0")
+    )
+    monkeypatch.setattr(_gluon.triton, "__version__", "3.6.0")
+    assert choose("auto", None, True, family="attention")
+    assert not choose("auto", None, False, family="attention")
+    monkeypatch.setattr(_gluon.triton, "__version__", "3.7.1")
+    assert not choose("auto", None, True, family="attention")  # a default: not on an untested release
+    assert choose(tfa.PREFER_WARP_SPECIALIZED, None, True, family="attention")  # asked for: tried (falls back)
+    assert choose("warp_specialized", None, False, family="attention")
+    # a family that failed to compile is not tried again unless asked for explicitly
+    _gluon._FAILED["attention"] = "PTXASError: ..."
+    assert not choose(tfa.PREFER_WARP_SPECIALIZED, None, True, family="attention")
+    assert choose("warp_specialized", None, True, family="attention")
+    assert choose(tfa.PREFER_WARP_SPECIALIZED, None, True, family="matching")

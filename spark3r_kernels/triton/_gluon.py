@@ -50,6 +50,17 @@ def compile_failure(exc: BaseException) -> bool:
     return any("/triton/compiler/" in f or ("/triton/backends/" in f and f.endswith("/compiler.py")) for f in frames)
 
 
+# Releases whose Gluon API the kernels are written for and were tested on: a Gluon kernel is a default only on
+# these (a compile that succeeds on another release is no proof that its layouts and barriers mean the same).
+TESTED_TRITON_RELEASES = ("3.6",)
+
+
+def tested_triton(version: str | None = None) -> bool:
+    """Whether ``version`` (default: the installed Triton's) is one of :data:`TESTED_TRITON_RELEASES`."""
+    parts = (version or triton.__version__).split(".")
+    return ".".join(parts[:2]) in TESTED_TRITON_RELEASES
+
+
 # family ("attention", "matching", "backward") -> why its Gluon kernel is not tried again in this process
 _FAILED: dict[str, str] = {}
 
@@ -79,6 +90,7 @@ def fall_back(family: str, exc: BaseException) -> bool:
 
 __all__ = [
     "GLUON_AVAILABLE",
+    "TESTED_TRITON_RELEASES",
     "compile_failure",
     "fall_back",
     "failed",
@@ -87,6 +99,7 @@ __all__ = [
     "gl",
     "gluon",
     "mbarrier",
+    "tested_triton",
     "tma",
     "warpgroup_mma",
     "warpgroup_mma_wait",

@@ -333,14 +333,15 @@ def resolve_kernel(kernel: str, variable: str) -> str:
 def choose_warp_specialized(kernel: str, why_not: str | None, by_default: bool, *, family: str) -> bool:
     """Whether a resolved ``kernel`` runs the Gluon kernel of ``family``, given why it cannot run (None: it can):
     an explicit ``kernel="warp_specialized"`` that cannot run raises a ``ValueError`` saying why. A preferred or
-    default Gluon kernel that failed to compile earlier in the process is not tried again (``_gluon.fall_back``)."""
+    default Gluon kernel that failed to compile earlier in the process is not tried again (``_gluon.fall_back``),
+    and a default is one only on the Triton releases the Gluon kernels were written and tested against."""
     if kernel == "triton":
         return False
     if kernel == "warp_specialized" and why_not is not None:
         raise ValueError(f"kernel='warp_specialized' cannot run these inputs: {why_not}")
     if kernel != "warp_specialized" and _gluon.failed(family):
         return False
-    return why_not is None and (kernel != "auto" or by_default)
+    return why_not is None and (kernel != "auto" or (by_default and _gluon.tested_triton()))
 
 
 def _log2_scale(scale: float) -> float:
