@@ -18,6 +18,8 @@
 #   prologue   bench/gpu_prologue.py (opt-in: the fused q/k LayerNorm + RoPE kernel vs DA3's own ops)
 #   gluon      the warp-specialized (Gluon, sm_90) kernels, family by family (attention, matching, backward): its
 #              GPU parity tests, then, if they pass, its timing script beside cuDNN and the Triton default (opt-in)
+#   gluonmodel bench-model with the forward's Gluon kernels preferred (those that passed parity in this run);
+#              GLUON_MODEL_ARGS (default: DA3-Giant, 1,000 frames, accelerated only, --memory offload) (opt-in)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
 # PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), GLUON_TESTS_TIMEOUT (90) and GLUON_TIMEOUT (attention 180,
@@ -107,6 +109,7 @@ python -c "import pytest_timeout" 2>/dev/null && PYTEST+=(--timeout "${PYTEST_TE
 
 # ---------------------------------------------------------------- stages
 build_pid="" build_ok=""
+GLUON_PASSED=()
 if want build; then
   stamp "build: CUDA extension in the background (log: $OUT/build.log)"
   build_start=$(date +%s)
@@ -178,6 +181,7 @@ if want gluon; then
     local name=$1 file=$2 expr=$3 lim=$4 cmd=$5
     run_stage "gluon${name}tests" "${GLUON_TESTS_TIMEOUT:-90}" "$OUT/pytest_gluon_$name.log" "${PYTEST[@]}" "$file" -k "$expr"
     if [[ $LAST_RC == 0 ]]; then
+      GLUON_PASSED+=("$name")
       run_stage "gluon$name" "$lim" "$OUT/gluon_$name.log" bash -c "$cmd"
     else
       record "gluon$name" "not timed (parity)" "" 0
@@ -191,6 +195,24 @@ if want gluon; then
     "python bench/gpu_matching.py --cases 1000:4 --out $WORK/gluon"
   gluon_family backward tests/test_backward.py warp_specialized "${GLUON_TIMEOUT:-120}" \
     "python bench/gpu_backward.py --quick --no-tune"
+fi
+
+if want gluonmodel; then
+  # bench-model with the forward's Gluon kernels preferred: those whose parity passed in the gluon stage of this
+  # run (all of them when that stage did not run).
+  want gluon || GLUON_PASSED=(attention matching)
+  env_vars=()
+  [[ " ${GLUON_PASSED[*]} " == *" attention "* ]] && env_vars+=(SPARK3R_ATTENTION_KERNEL=warp_specialized)
+  [[ " ${GLUON_PASSED[*]} " == *" matching "* ]] && env_vars+=(SPARK3R_MATCHING_KERNEL=warp_specialized)
+  if ((${#env_vars[@]})); then
+    stamp "gluonmodel: ${env_vars[*]}"
+    run_stage gluonmodel "${MODEL_TIMEOUT:-500}" "$OUT/gluon_model.log" env "${env_vars[@]}" \
+      python -m spark3r_kernels bench-model --no-progress --out "$WORK/gluon_model" \
+      ${GLUON_MODEL_ARGS:---model da3-giant --frames 1000 --no-dense --memory offload --repeats 2}
+    for f in "$WORK"/gluon_model/*.csv; do [[ -f $f ]] && cp "$f" "$OUT/gluon_$(basename "$f")"; done
+  else
+    record gluonmodel "not run (no parity)" "" 0
+  fi
 fi
 
 # ---------------------------------------------------------------- summary
