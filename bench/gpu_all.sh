@@ -26,10 +26,11 @@
 # matching and backward 120) per kernel family. Each stage gets the smaller of its own limit and what is left
 # of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
 # run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
-# Files in $OUT (at most 8 come back from the device machine): summary.txt, build.log, pytest_tests.log,
+# Files in $OUT: summary.txt, build.log, pytest_tests.log,
 # pytest_cuda.log, table.log, results.csv, plus model.log + the bench-model CSV, or kernels.log.
-# Python wheels in .whl/ (e.g. depth-anything-3 and its four dependencies for the model stage and the model
-# tests) are installed into /tmp/site first; model sources in .models/src (VGGT, π3, VGGT-Ω) go on PYTHONPATH.
+# Python wheels in .whl/ (depth-anything-3 and the packages it builds with, for the model stages and the model
+# tests: `bash bench/fetch_model_wheels.sh` downloads them) are installed into /tmp/site first; model sources in
+# .models/src (VGGT, π3, VGGT-Ω) go on PYTHONPATH.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
