@@ -26,8 +26,8 @@
 # matching and backward 120) per kernel family. Each stage gets the smaller of its own limit and what is left
 # of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
 # run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
-# Files in $OUT: summary.txt, build.log, pytest_tests.log,
-# pytest_cuda.log, table.log, results.csv, plus model.log + the bench-model CSV, or kernels.log.
+# Files in $OUT: summary.txt, build.log, pytest_tests.log, pytest_cuda.log, table.log, results.csv, plus each
+# opt-in stage's log (model.log + the bench-model CSV, kernels.log, pytest_gluon_<family>.log, gluon_<family>.log).
 # Python wheels in .whl/ (depth-anything-3 and the packages it builds with, for the model stages and the model
 # tests: `bash bench/fetch_model_wheels.sh` downloads them) are installed into /tmp/site first; model sources in
 # .models/src (VGGT, π3, VGGT-Ω) go on PYTHONPATH.
