@@ -185,3 +185,21 @@ def test_a_gluon_default_holds_only_on_the_tested_triton_releases(monkeypatch):
     assert not choose(tfa.PREFER_WARP_SPECIALIZED, None, True, family="attention")
     assert choose("warp_specialized", None, True, family="attention")
     assert choose(tfa.PREFER_WARP_SPECIALIZED, None, True, family="matching")
+
+
+def test_matching_does_not_blame_gluon_for_a_triton_launch(monkeypatch):
+    """A compile failure in one of the Triton launches around the Gluon one propagates, and nothing is recorded."""
+    layout = _layout(CASES[0])
+    metric = torch.randn(2, layout.num_tokens, 64, generator=torch.Generator().manual_seed(5))
+
+    class FailingKernel:
+        def __getitem__(self, grid):
+            return _raising(PTXASError("ptxas: the decode kernel"), [])
+
+    monkeypatch.setattr(tmatch, "_warp_specialized_unsupported", lambda *a: None)
+    monkeypatch.setattr(tmatch._ws, "launch_match_ws", lambda *a, **k: None)
+    monkeypatch.setattr(tmatch, "_decode_kernel", FailingKernel())
+    monkeypatch.setenv(tmatch.KERNEL_VARIABLE, "warp_specialized")
+    with pytest.raises(PTXASError, match="decode kernel"):
+        tmatch.cosine_matches(metric, layout)
+    assert not _gluon.failed("matching")

@@ -604,15 +604,19 @@ def _matches(
     )
     try:
         _run_launches(metric, best, launches)
-    except Exception as exc:  # a compile failure of a preferred/default Gluon kernel: all again with Triton's
-        gluon_ran = any(grid is None for _, grid, _, _ in launches)
-        if not gluon_ran or kernel == "warp_specialized" or not _gluon.fall_back("matching", exc):
-            raise
+    except _GluonLaunchError as failure:  # a compile failure of a preferred/default Gluon kernel: Triton's
+        exc = failure.__cause__
+        if kernel == "warp_specialized" or not _gluon.fall_back("matching", exc):
+            raise exc from exc.__cause__
         launches = _packed_launches(
             metric, layout, out, config=config, budget=budget, parts=parts, use_tma=use_tma, kernel="triton"
         )
         _run_launches(metric, best, launches)
     return scores, best, finite
+
+
+class _GluonLaunchError(Exception):
+    """Carries (as ``__cause__``) what the warp-specialized launch raised, told apart from the Triton launches'."""
 
 
 def _run_launches(metric: torch.Tensor, best: torch.Tensor, launches: list[tuple]) -> None:
@@ -623,7 +627,10 @@ def _run_launches(metric: torch.Tensor, best: torch.Tensor, launches: list[tuple
     with torch.cuda.device(metric.device) if metric.is_cuda else contextlib.nullcontext():
         for fn, grid, args, kwargs in launches:
             if grid is None:
-                fn(*args, **kwargs)
+                try:
+                    fn(*args, **kwargs)
+                except Exception as exc:
+                    raise _GluonLaunchError() from exc
             else:
                 fn[grid](*args, **kwargs)
 
