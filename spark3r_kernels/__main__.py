@@ -8,6 +8,8 @@ Commands (``<command> --help`` for each one's options):
   bench-model  a whole model (Depth-Anything-3, VGGT, pi3, VGGT-Omega; random weights) dense vs accelerated
                per frame count: time, global attention share, first call, peak memory; CSV and a plot
   build        compile the CUDA extension now (otherwise the first cuda-backend call compiles it)
+  info         what would run here and why: versions, device, backend='auto' per op, each fused op's
+               kernel (Triton or warp-specialized Gluon), the CUDA extension's state (--json for bug reports)
   help         this list (``help <command>``: that command's options)
 """
 
@@ -136,6 +138,7 @@ COMMANDS = {
     "study": _main_of("study"),
     "bench-model": _main_of("model_bench"),
     "build": lambda argv: build(argv),
+    "info": _main_of("info"),
 }
 _HELP = ("help", "-h", "--help")
 

@@ -56,7 +56,7 @@ def test_demo_flags_are_known(flag):
     assert flag in _demo_parser().format_help()
 
 
-COMMANDS = ("demo", "bench", "study", "bench-model", "build")
+COMMANDS = ("demo", "bench", "study", "bench-model", "build", "info")
 
 
 @pytest.mark.parametrize("flag", ["--help", "-h", "help"])
