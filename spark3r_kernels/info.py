@@ -105,7 +105,22 @@ def _cuda_extension_state() -> dict:
 
 
 def report(device: torch.device | str | None = None, dtype: torch.dtype = torch.bfloat16) -> dict:
-    """The environment report as a dict (what :func:`main` prints)."""
+    """The environment report (what :func:`main` prints).
+
+    Parameters
+    ----------
+    device : torch.device or str, optional
+        The device to report on; default: the current CUDA device, else the CPU.
+    dtype : torch.dtype
+        The input dtype the backend and kernel choices are stated for (they depend on it).
+
+    Returns
+    -------
+    dict
+        JSON-serialisable: versions, ``device``, ``backend_auto`` (op -> backend), ``gluon``, ``kernels``
+        (family -> what ``kernel="auto"`` runs, per head dim for attention and backward, and why Gluon does not
+        run where it does not), ``cuda_extension`` and the set ``environment`` variables.
+    """
     from . import __version__, backends
 
     out: dict = {
