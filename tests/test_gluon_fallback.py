@@ -150,9 +150,14 @@ def test_backward_falls_back_pass_by_pass(device, monkeypatch, failing_pass):
 
 
 # ----------------------------------------------------------------------------- matching
-def test_matching_falls_back_to_the_triton_kernel(monkeypatch):
-    layout = _layout(CASES[0])
-    metric = torch.randn(2, layout.num_tokens, 64, generator=torch.Generator().manual_seed(5))
+def _matching_inputs(device):
+    layout = _layout(CASES[0], device=str(device))
+    metric = torch.randn(2, layout.num_tokens, 64, generator=torch.Generator().manual_seed(5)).to(device)
+    return metric, layout
+
+
+def test_matching_falls_back_to_the_triton_kernel(device, monkeypatch):
+    metric, layout = _matching_inputs(device)
     want = tmatch.cosine_matches(metric, layout, kernel="triton")
     calls: list = []
     monkeypatch.setattr(tmatch, "_warp_specialized_unsupported", lambda *a: None)
@@ -187,10 +192,9 @@ def test_a_gluon_default_holds_only_on_the_tested_triton_releases(monkeypatch):
     assert choose(tfa.PREFER_WARP_SPECIALIZED, None, True, family="matching")
 
 
-def test_matching_does_not_blame_gluon_for_a_triton_launch(monkeypatch):
+def test_matching_does_not_blame_gluon_for_a_triton_launch(device, monkeypatch):
     """A compile failure in one of the Triton launches around the Gluon one propagates, and nothing is recorded."""
-    layout = _layout(CASES[0])
-    metric = torch.randn(2, layout.num_tokens, 64, generator=torch.Generator().manual_seed(5))
+    metric, layout = _matching_inputs(device)
 
     class FailingKernel:
         def __getitem__(self, grid):
