@@ -25,7 +25,7 @@ def clean_environment(monkeypatch):
 
 
 def test_text_report_on_the_cpu(capsys):
-    assert main(["info"]) == 0
+    assert main(["info", "--device", "cpu"]) == 0
     out = capsys.readouterr().out
     assert f"torch {torch.__version__}" in out
     assert "device: cpu" in out
@@ -38,7 +38,7 @@ def test_text_report_on_the_cpu(capsys):
 def test_json_report_reflects_the_environment(monkeypatch, capsys):
     monkeypatch.setenv("SPARK3R_ATTENTION_KERNEL", "warp_specialized")
     monkeypatch.setenv("SPARK3R_MATCHING_KERNEL", "bogus")
-    assert main(["info", "--json", "--dtype", "float16"]) == 0
+    assert main(["info", "--json", "--dtype", "float16", "--device", "cpu"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["dtype"] == "float16" and report["torch"] == torch.__version__
     assert report["backend_auto"] == {"plan": "torch", "merge": "torch", "unmerge": "torch", "attention": "torch"}
