@@ -145,8 +145,14 @@ def _check_optimal(metric, layout, scores, best, tol):
 
 
 def _tied_destinations(layout) -> torch.Tensor:
-    """(2, N, 32) random tokens in which every destination of a group equals the group's first one."""
-    x = torch.randn(2, layout.num_tokens, 32)
+    """(2, N, 32) random tokens in which every destination of a group equals the group's first one.
+
+    Their values are quarters in [-1, 1], so that every dot product is exact in fp32 in any summation order:
+    the ties are exact on every backend. With Gaussian values a BLAS may round the same dot differently in
+    different output columns (the interpreter's matmul edge tiles do on some CPUs), which breaks the tie
+    before any tie rule is reached."""
+    gen = torch.Generator().manual_seed(11)
+    x = torch.randint(-4, 5, (2, layout.num_tokens, 32), generator=gen).float() / 4
     do = layout.dst_offsets_host
     for g in range(layout.num_groups):
         dst = layout.dst_index[do[g] : do[g + 1]]
