@@ -84,6 +84,15 @@ def _kernel_choice(family: str, module_name: str, device: torch.device, dtype: t
     return entry
 
 
+def auto_backends(requested: str, device: torch.device, dtype: torch.dtype, head_dim: int = 64) -> dict[str, str]:
+    """The backend each op resolves to for ``requested`` (after ``SPARK3R_BACKEND``), as the ops resolve it for
+    a one-head batch of ``head_dim`` (the attention's choice depends on the head dim)."""
+    from . import backends
+
+    limits = {"attention": {"head_dim": head_dim, "batch_heads": 1}}
+    return {op: backends.resolve(requested, op, device, dtype, **limits.get(op, {})) for op in backends.OPS}
+
+
 def _cuda_extension_state() -> dict:
     from .cuda import _build
 
@@ -149,7 +158,7 @@ def report(device: torch.device | str | None = None, dtype: torch.dtype = torch.
     out["dtype"] = str(dtype).replace("torch.", "")
     try:
         requested = backends.requested("auto")
-        out["backend_auto"] = {op: backends.resolve(requested, op, device, dtype) for op in backends.OPS}
+        out["backend_auto"] = auto_backends(requested, device, dtype)
     except (TypeError, ValueError) as exc:
         out["backend_auto"] = {"error": str(exc)}
     if no_triton is not None:
@@ -182,7 +191,10 @@ def _print_text(info: dict) -> None:
     if "error" in auto:
         print(f"backend='auto': {auto['error']}")
     else:
-        print(f"backend='auto' for {info['dtype']} inputs: " + ", ".join(f"{op} -> {b}" for op, b in auto.items()))
+        print(
+            f"backend='auto' for {info['dtype']} inputs (attention: D=64): "
+            + ", ".join(f"{op} -> {b}" for op, b in auto.items())
+        )
     kernels = info["kernels"]
     if "error" in kernels:
         print(f"fused kernels: {kernels['error']}")

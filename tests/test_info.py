@@ -77,3 +77,16 @@ def test_bad_arguments_are_usage_errors(monkeypatch, capsys):
     assert "torch.cuda.is_available() is False" in capsys.readouterr().err
     assert main(["info", "--device", "gpu7"]) == 2
     assert main(["info", "--dtype", "int8"]) == 2
+
+
+def test_auto_backends_on_a_gpu_follow_the_ops_resolution(monkeypatch):
+    """On a (faked) Hopper GPU the report's backend per op is what the ops resolve: the fused backend for every
+    op at the models' head dims, the reference for a head dim the kernels do not cover."""
+    from spark3r_kernels import backends
+
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: (9, 0))
+    cuda = torch.device("cuda", 0)
+    want = {op: backends.AUTO_CUDA_BACKEND[9][op] for op in backends.OPS}
+    assert info.auto_backends("auto", cuda, torch.bfloat16) == want
+    assert info.auto_backends("auto", cuda, torch.bfloat16, head_dim=80)["attention"] == "torch"
+    assert info.auto_backends("auto", torch.device("cpu"), torch.bfloat16) == dict.fromkeys(backends.OPS, "torch")
