@@ -91,10 +91,10 @@ def fall_back(family: str, exc: BaseException) -> bool:
 __all__ = [
     "GLUON_AVAILABLE",
     "TESTED_TRITON_RELEASES",
-    "compile_failure",
-    "fall_back",
-    "failed",
     "async_copy",
+    "compile_failure",
+    "failed",
+    "fall_back",
     "fence_async_shared",
     "gl",
     "gluon",
