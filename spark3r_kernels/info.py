@@ -8,6 +8,8 @@ missing) and the environment variables that change any of it. Nothing is compile
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import json
 import os
 import platform
@@ -47,8 +49,6 @@ def _triton_state() -> tuple[str | None, str | None]:
 def _kernel_choice(family: str, module_name: str, device: torch.device, dtype: torch.dtype) -> dict:
     """What ``kernel="auto"`` of ``family`` runs for ``dtype`` on ``device`` (per head dim where that decides),
     under the same rule the op applies (:func:`spark3r_kernels.triton.attention.choose_warp_specialized`)."""
-    import importlib
-
     from .triton import _gluon
     from .triton import attention as tfa
 
@@ -97,12 +97,7 @@ def _cuda_extension_state() -> dict:
     from .cuda import _build
 
     state: dict = {"loaded": _build.is_loaded()}
-    try:
-        import importlib.util
-
-        state["ahead_of_time_module"] = importlib.util.find_spec(_build.AOT_MODULE) is not None
-    except (ImportError, ValueError):
-        state["ahead_of_time_module"] = False
+    state["ahead_of_time_module"] = importlib.util.find_spec(_build.AOT_MODULE) is not None
     from torch.utils import cpp_extension
 
     state["nvcc"] = None if cpp_extension.CUDA_HOME is None else os.path.join(cpp_extension.CUDA_HOME, "bin", "nvcc")
