@@ -16,18 +16,21 @@
 #   backward   bench/gpu_backward.py (opt-in: training parity, timing against cuDNN's backward, memory)
 #   profile    bench/gpu_layer_profile.py (opt-in: one DA3-Giant global layer at 1,000 frames, stage by stage)
 #   prologue   bench/gpu_prologue.py (opt-in: the fused q/k LayerNorm + RoPE kernel vs DA3's own ops)
+#   finetune   python/examples/finetune_da3.py $FINETUNE_ARGS (opt-in; default: a DA3-Giant training step at 200
+#              frames, 518x518, without the reduction, for the switch-on step's baseline; ~118 GiB: an H200)
 #   gluon      the warp-specialized (Gluon, sm_90) kernels, family by family (attention, matching, backward): its
 #              GPU parity tests, then, if they pass, its timing script beside cuDNN and the Triton default (opt-in)
 #   gluonmodel bench-model with the forward's Gluon kernels preferred (those that passed parity in this run);
 #              GLUON_MODEL_ARGS (default: DA3-Giant, 1,000 frames, accelerated only, --memory offload) (opt-in)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
-# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), GLUON_TESTS_TIMEOUT (90) and GLUON_TIMEOUT (attention 180,
-# matching and backward 120) per kernel family. Each stage gets the smaller of its own limit and what is left
-# of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
+# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), FINETUNE_TIMEOUT (300), GLUON_TESTS_TIMEOUT (90) and
+# GLUON_TIMEOUT (attention 180, matching and backward 120) per kernel family. Each stage gets the smaller of its
+# own limit and what is left of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
 # run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
 # Files in $OUT: summary.txt, build.log, pytest_tests.log, pytest_cuda.log, table.log, results.csv, plus each
-# opt-in stage's log (model.log + the bench-model CSV, kernels.log, pytest_gluon_<family>.log, gluon_<family>.log).
+# opt-in stage's log (model.log + the bench-model CSV, kernels.log, finetune.log, pytest_gluon_<family>.log,
+# gluon_<family>.log).
 # Python wheels in .whl/ (depth-anything-3 and the packages it builds with, for the model stages and the model
 # tests: `bash bench/fetch_model_wheels.sh` downloads them) are installed into /tmp/site first; model sources in
 # .models/src (VGGT, π3, VGGT-Ω) go on PYTHONPATH.
@@ -173,6 +176,11 @@ fi
 
 if want prologue; then
   run_stage prologue "${PROLOGUE_TIMEOUT:-150}" "$OUT/prologue.log" python bench/gpu_prologue.py ${PROLOGUE_ARGS:-}
+fi
+
+if want finetune; then
+  run_stage finetune "${FINETUNE_TIMEOUT:-300}" "$OUT/finetune.log" python python/examples/finetune_da3.py --device cuda \
+    ${FINETUNE_ARGS:---dtype bf16 --config da3-giant --frames 200 --size 518 --checkpoint --train-from-block 30 --low-memory --steps 2 --off}
 fi
 
 if want gluon; then
