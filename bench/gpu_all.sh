@@ -26,8 +26,9 @@
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
 # PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), FINETUNE_TIMEOUT (300), GLUON_TESTS_TIMEOUT (90) and
 # GLUON_TIMEOUT (attention 180, matching and backward 120) per kernel family. Each stage gets the smaller of its
-# own limit and what is left of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist, PYTEST_WORKERS processes
-# run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each test (default 180).
+# own limit and what is left of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist,
+# PYTEST_WORKERS processes run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each
+# test (default 180).
 # Files in $OUT: summary.txt, build.log, pytest_tests.log, pytest_cuda.log, table.log, results.csv, plus each
 # opt-in stage's log (model.log + the bench-model CSV, kernels.log, finetune.log, pytest_gluon_<family>.log,
 # gluon_<family>.log).
