@@ -214,7 +214,12 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
             print(f"[time] {shape} {name}: unavailable ({type(e).__name__}: {str(e)[:200]})")
     ref = F.scaled_dot_product_attention(qm, kg, vg, scale=scale) if ref is None else ref
 
-    def ours(**launch):
+    def ours(ws_config=None, **launch):
+        if ws_config is not None:  # a schedule variant of the warp-specialized kernel, launched directly
+            c = tfa._log2_scale(scale)
+            return lambda: tfa._ws.frame_stride_attention_ws(
+                qm, k, v, out, None, num_frames=S_eff, r_kv=r_kv, qk_scale_log2=c, config=ws_config
+            )
         return lambda: tfa.frame_stride_attention(qm, k, v, num_frames=S_eff, r_kv=r_kv, scale=scale, out=out, **launch)
 
     use_tma = tfa._tma_available(qm.device) and tfa._tma_ok(qm, k, v, out)
@@ -225,6 +230,10 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
     runs = [(f"ours default {label}", {})]
     if not CPU and tfa._warp_specialized_unsupported(qm, True, None) is None:
         runs.append(("ours warp-specialized (Gluon)", {"kernel": "warp_specialized"}))
+        for unroll in (1, 2):  # steps per loop iteration: 2 leaves no register moves at the back edge
+            variant = {**tfa._ws.ws_config(head_dim), "UNROLL": unroll}
+            if variant != tfa._ws.ws_config(head_dim):
+                runs.append((f"ours warp-specialized unroll {unroll}", {"ws_config": variant}))
     for name, launch in runs + list(candidates):
         if out_of_time(f"{shape} {name}"):
             break

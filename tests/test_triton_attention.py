@@ -522,7 +522,7 @@ for case in json.loads(sys.argv[1]):
     sig.update({n: "*" + case["dtype"] for n in ("Q", "K", "V", "Out")}, Lse="*fp32", QK_SCALE="fp32")
     sig.update({n: "i64" for n in ("stride_qb", "stride_kb", "stride_vb", "stride_ob")})
     const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
-                 NEG_SCALE=case["neg"], RETURN_LSE=case["lse"])
+                 NEG_SCALE=case["neg"], RETURN_LSE=case["lse"], UNROLL=case.get("unroll", cfg["UNROLL"]))
     sig.update({k: "constexpr" for k in const})
     aligned = [n for n in fn.arg_names if n in ("Q", "K", "V", "Out") or (n.startswith("stride_") and n[-1] != "b")]
     attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in aligned}
@@ -560,37 +560,53 @@ print(json.dumps(results))
 """
 
 
+# Per consumer warpgroup, the steps that issue the next tile's scores GEMM and this tile's P.V before their one
+# wait, at P = 1374, by (D, steps per loop iteration): one step per iteration: the full tiles' loop, a frame's
+# masked last tile, the last frame's loop (3). Two at D = 64 (10 full tiles and a tail per frame): the loop's
+# 2, the tail, the last frame's loop's 2 (5). Two at D = 128 (21 full tiles and a tail): the loop's 2 and its
+# odd step out, the tail, the last frame's 2 and odd step (7).
+_WS_OVERLAPPED_STEPS = {(64, 1): 3, (128, 1): 3, (64, 2): 5, (128, 2): 7}
+
+
 def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
     """The Gluon kernel, compiled for sm_90 here (no GPU, no interpreter for Gluon): no spills; TMA loads; the
     producer warp gives registers back and the consumers take 240; no wgmma serialized (ptxas waits after each
     one when it cannot pipeline them); in each consumer's loop over full tiles, the exponentials of tile t are
     issued among the steps of tile t+1's scores GEMM, one exp2 per score (plus one per row for the rescale), one
     wait per tile, no mask and no shared-memory traffic (P goes from the scores' accumulator to the P.V
-    operand in registers)."""
+    operand in registers). With two steps per loop iteration, the loops move no score registers."""
     cases = [{"dtype": dt, "D": D, "neg": neg, "lse": lse} for dt in ("bf16", "fp16") for D in (64, 128)
              for neg, lse in ((False, True), (True, False))]  # fmt: skip
+    cases += [{"dtype": "bf16", "D": D, "neg": False, "lse": True, "unroll": 3 - tfa._ws.ws_config(D)["UNROLL"]}
+              for D in (64, 128)]  # fmt: skip
     for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
+        unroll = r.get("unroll", r["UNROLL"])
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
         assert r["smem"] <= 227 * 1024 and r["ops"].get("UTMALDG", 0) > 0, r
         assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
         # Per consumer warpgroup: the scores GEMM of the next tile and this tile's P.V, then one wait, in the
         # steps of full tiles, of a frame's masked last tile and of the last frame; the very last tile: P.V only.
         both = "H" * (r["D"] // 16 + r["BLOCK_N"] // 16) + "w"
-        assert r["wgmma"].count(both) == 6 and "HwHw" not in r["wgmma"], r["wgmma"]
+        expected = 2 * _WS_OVERLAPPED_STEPS[r["D"], unroll]
+        assert r["wgmma"].count(both) == expected and "HwHw" not in r["wgmma"], r["wgmma"]
         # the loops over full tiles: the non-last frames' and the last frame's, in each consumer
         assert len(r["ex2_loops"]) == 4, [loop["counts"] for loop in r["ex2_loops"]]
         rows_per_thread = 2  # a warpgroup's 64 rows over 4 warps of 8 row-pairs
         scores_gemm = f"HGMMA.64x{r['BLOCK_N']}x16."  # fp16 and bf16 name their input type differently
         for loop in r["ex2_loops"]:
             ops, seq = loop["counts"], loop["seq"]
-            assert ops["MUFU.EX2"] == 64 * r["BLOCK_N"] // 128 + rows_per_thread, ops
+            assert ops["MUFU.EX2"] == unroll * (64 * r["BLOCK_N"] // 128 + rows_per_thread), ops
             assert not any(o.startswith(("LDS", "STS", "LDL", "STL", "LDSM", "STSM")) for o in ops), ops
             assert ops.get("FSEL", 0) < 16, ops  # unmasked: the frame-tail select is 64 per thread
-            assert ops.get("WARPGROUP.DEPBAR.LE", 0) == 1, ops
-            # the exponentials of this tile are issued between the next tile's scores GEMM steps
+            assert ops.get("WARPGROUP.DEPBAR.LE", 0) == unroll, ops
+            if unroll == 2:  # the scores of a tile stay in the registers their GEMM wrote
+                assert ops.get("MOV", 0) <= 4, ops
+            # the exponentials of each tile are issued between the next tile's scores GEMM steps
             gemm = [i for i, o in enumerate(seq) if o.startswith(scores_gemm)]
-            assert len(gemm) == r["D"] // 16, (scores_gemm, ops)
-            assert any(gemm[0] < i < gemm[-1] for i, o in enumerate(seq) if o == "MUFU.EX2"), seq
+            assert len(gemm) == unroll * r["D"] // 16, (scores_gemm, ops)
+            for step in range(unroll):
+                first, last = gemm[step * r["D"] // 16], gemm[(step + 1) * r["D"] // 16 - 1]
+                assert any(first < i < last for i, o in enumerate(seq) if o == "MUFU.EX2"), (step, seq)
 
 
 needs_hopper = pytest.mark.skipif(not _on_hopper(), reason="the warp-specialized kernel runs on Hopper GPUs")

@@ -57,8 +57,8 @@ def ws_config(head_dim: int) -> dict:
     if head_dim not in SUPPORTED_HEAD_DIMS:
         raise ValueError(f"the warp-specialized kernel runs head dims {SUPPORTED_HEAD_DIMS}, got D={head_dim}")
     if head_dim <= 64:
-        return {"BLOCK_M": 128, "BLOCK_N": 128, "STAGES": 4, "num_warps": 4, "maxnreg": 168}
-    return {"BLOCK_M": 128, "BLOCK_N": 64, "STAGES": 3, "num_warps": 4, "maxnreg": 168}
+        return {"BLOCK_M": 128, "BLOCK_N": 128, "STAGES": 4, "num_warps": 4, "maxnreg": 168, "UNROLL": 1}
+    return {"BLOCK_M": 128, "BLOCK_N": 64, "STAGES": 3, "num_warps": 4, "maxnreg": 168, "UNROLL": 1}
 
 
 if GLUON_AVAILABLE:
@@ -74,6 +74,7 @@ if GLUON_AVAILABLE:
         HEAD_DIM: gl.constexpr,
         NEG_SCALE: gl.constexpr,
         RETURN_LSE: gl.constexpr,
+        UNROLL: gl.constexpr,
     ):
         """The producer warp: q's row blocks once, then every (kept frame, key tile) pair into the ring."""
         (q_desc, k_desc, v_desc, o_desc, q_smem, k_bufs, v_bufs, o_smem, q_bar, ready, empty) = args[:11]
@@ -131,6 +132,18 @@ if GLUON_AVAILABLE:
         return gl.where((j0 + offs_n < P)[None, :], s, float("-inf"))
 
     @gluon.jit
+    def _next_scores(t, q, s, k_bufs, ready, BLOCK_N: gl.constexpr, HEAD_DIM: gl.constexpr):
+        """The scores GEMM of tile ``t + 1``, issued asynchronously once its K is in."""
+        STAGES: gl.constexpr = k_bufs.type.shape[0]
+        nxt = (t + 1) % STAGES
+        mbarrier.wait(ready.index(nxt), ((t + 1) // STAGES) & 1)
+        k_next = k_bufs.index(nxt).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0))
+        # Fresh (zeroed) registers: handing it the last tile's dead scores instead (loop-carried) keeps a third
+        # score tile live across the loop's back edge, and ptxas then spills at D = 64 and serializes every
+        # wgmma (C7511).
+        return warpgroup_mma(q, k_next, gl.zeros_like(s), use_acc=False, is_async=True)
+
+    @gluon.jit
     def _softmax_step(
         t,
         q,
@@ -145,6 +158,7 @@ if GLUON_AVAILABLE:
         c,
         MASKED: gl.constexpr,
         HAS_NEXT: gl.constexpr,
+        LATE: gl.constexpr,
         P: gl.constexpr,
         BLOCK_N: gl.constexpr,
         HEAD_DIM: gl.constexpr,
@@ -161,14 +175,8 @@ if GLUON_AVAILABLE:
         first exp2 of scores that a wait just released, and it serializes all wgmmas when one is still in
         flight at a loop's back edge or a branch's join. So nothing is left in flight past the step."""
         STAGES: gl.constexpr = k_bufs.type.shape[0]
-        if HAS_NEXT:
-            nxt = (t + 1) % STAGES
-            mbarrier.wait(ready.index(nxt), ((t + 1) // STAGES) & 1)
-            k_next = k_bufs.index(nxt).reshape([BLOCK_N, HEAD_DIM]).permute((1, 0))
-            # Fresh (zeroed) registers, 64 moves: handing it the last tile's dead scores instead (loop-carried)
-            # keeps a third score tile live across the loop's back edge, and ptxas then spills at D = 64 and
-            # serializes every wgmma (C7511).
-            s_next = warpgroup_mma(q, k_next, gl.zeros_like(s), use_acc=False, is_async=True)
+        if HAS_NEXT and not LATE:
+            s_next = _next_scores(t, q, s, k_bufs, ready, BLOCK_N, HEAD_DIM)
         if MASKED:
             s = _tail_masked(s, P, BLOCK_N, cols)
         m_new = gl.maximum(m_i, _scaled_row_max(s, c, NEG_SCALE))
@@ -177,6 +185,8 @@ if GLUON_AVAILABLE:
         alpha = gl.exp2(m_i - m_new)
         l_i = l_i * alpha + gl.sum(p, 1)
         acc = acc * gl.convert_layout(alpha, o_rows)[:, None]
+        if HAS_NEXT and LATE:  # into the registers these scores leave, under this tile's P·V GEMM only
+            s_next = _next_scores(t, q, s, k_bufs, ready, BLOCK_N, HEAD_DIM)
         stage = t % STAGES
         v_t = v_bufs.index(stage).reshape([BLOCK_N, HEAD_DIM])
         acc = warpgroup_mma(gl.convert_layout(p.to(q.dtype), p_layout), v_t, acc, is_async=True)
@@ -186,6 +196,96 @@ if GLUON_AVAILABLE:
             acc = warpgroup_mma_wait(0, deps=(acc,))
         mbarrier.arrive(empty.index(stage), count=1)  # K and V of tile t are read: the producer may refill
         return s, m_new, l_i, acc
+
+    @gluon.jit
+    def _full_steps(
+        t0,
+        n: gl.constexpr,
+        q,
+        s,
+        m_i,
+        l_i,
+        acc,
+        k_bufs,
+        v_bufs,
+        ready,
+        empty,
+        c,
+        UNROLL: gl.constexpr,
+        P: gl.constexpr,
+        BLOCK_N: gl.constexpr,
+        HEAD_DIM: gl.constexpr,
+        NEG_SCALE: gl.constexpr,
+        p_layout: gl.constexpr,
+        cols: gl.constexpr,
+        o_rows: gl.constexpr,
+    ):
+        """The steps of the full tiles ``t0 .. t0 + n - 1`` (each with a next tile): ``UNROLL`` per loop iteration.
+
+        Why two: a step's next scores come out of the wgmma in other registers than the scores it consumes, so a
+        loop of one step ends with a register move per score (64 of a consumer's ~470 instructions per tile at
+        D = 64) to put the next scores where the loop carries them. Two steps per iteration alternate between the
+        two score tiles and end where they began. The ``n % UNROLL`` last steps follow the loop."""
+        for j in range(n // UNROLL):
+            for u in gl.static_range(UNROLL):
+                s, m_i, l_i, acc = _softmax_step(
+                    t0 + j * UNROLL + u, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                    False, True, False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+                )  # fmt: skip
+        for u in gl.static_range(n % UNROLL):
+            s, m_i, l_i, acc = _softmax_step(
+                t0 + (n // UNROLL) * UNROLL + u, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                False, True, False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+            )  # fmt: skip
+        return s, m_i, l_i, acc
+
+    @gluon.jit
+    def _frame_steps(
+        t0,
+        q,
+        s,
+        m_i,
+        l_i,
+        acc,
+        k_bufs,
+        v_bufs,
+        ready,
+        empty,
+        c,
+        UNROLL: gl.constexpr,
+        P: gl.constexpr,
+        BLOCK_N: gl.constexpr,
+        HEAD_DIM: gl.constexpr,
+        NEG_SCALE: gl.constexpr,
+        p_layout: gl.constexpr,
+        cols: gl.constexpr,
+        o_rows: gl.constexpr,
+    ):
+        """Every tile of a frame that is not the last kept one (its tiles ``t0 ..``, each with a next tile).
+
+        With two steps per loop iteration (see :func:`_full_steps`), a frame of an odd number of tiles would swap
+        the roles of the two score tiles at every frame, and ptxas then moves them back inside the tile loop. So
+        the frame's last step issues the next scores GEMM late (after its exponentials, into the registers they
+        free): one step in ``TILES`` overlaps its softmax with the other warpgroup's work only."""
+        FULL: gl.constexpr = P // BLOCK_N
+        HAS_TAIL: gl.constexpr = P % BLOCK_N != 0
+        LATE: gl.constexpr = UNROLL == 2 and (FULL + HAS_TAIL) % 2 == 1
+        LOOPED: gl.constexpr = FULL - 1 if LATE and not HAS_TAIL else FULL
+        s, m_i, l_i, acc = _full_steps(
+            t0, LOOPED, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+            UNROLL, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+        )  # fmt: skip
+        if LOOPED < FULL:  # the frame's last full tile, late
+            s, m_i, l_i, acc = _softmax_step(
+                t0 + LOOPED, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                False, True, True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+            )  # fmt: skip
+        if HAS_TAIL:  # the frame's partial last tile
+            s, m_i, l_i, acc = _softmax_step(
+                t0 + FULL, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                True, True, LATE, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+            )  # fmt: skip
+        return s, m_i, l_i, acc
 
     @gluon.jit
     def _consumer_partition(
@@ -198,6 +298,7 @@ if GLUON_AVAILABLE:
         HEAD_DIM: gl.constexpr,
         NEG_SCALE: gl.constexpr,
         RETURN_LSE: gl.constexpr,
+        UNROLL: gl.constexpr,
     ):
         """Warpgroup ``WG``: online softmax of its 64 query rows over every key tile, then its output rows."""
         (q_desc, k_desc, v_desc, o_desc, q_smem, k_bufs, v_bufs, o_smem, q_bar, ready, empty) = args[:11]
@@ -228,29 +329,21 @@ if GLUON_AVAILABLE:
         acc = gl.zeros([ROWS, HEAD_DIM], gl.float32, o_layout)
         # Frames, then their tiles: a branch between steps inside one loop body makes ptxas serialize every
         # wgmma, while a loop of full tiles and a separate (constexpr-masked) last tile keep them pipelined.
-        FULL: gl.constexpr = P // BLOCK_N
         last_frame = num_tiles // TILES - 1
         for f in range(last_frame):  # every tile of these frames has a next one
-            for j in range(FULL):
-                s, m_i, l_i, acc = _softmax_step(
-                    f * TILES + j, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                    False, True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
-                )  # fmt: skip
-            if HAS_TAIL:
-                s, m_i, l_i, acc = _softmax_step(
-                    f * TILES + FULL, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                    True, True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
-                )  # fmt: skip
+            s, m_i, l_i, acc = _frame_steps(
+                f * TILES, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+                UNROLL, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+            )  # fmt: skip
         # The last kept frame: its last tile has no next one.
         t0 = last_frame * TILES
-        for j in range(TILES - 1):
-            s, m_i, l_i, acc = _softmax_step(
-                t0 + j, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                False, True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
-            )  # fmt: skip
+        s, m_i, l_i, acc = _full_steps(
+            t0, TILES - 1, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
+            UNROLL, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+        )  # fmt: skip
         s, m_i, l_i, acc = _softmax_step(
             t0 + TILES - 1, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-            HAS_TAIL, False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+            HAS_TAIL, False, False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
         )  # fmt: skip
 
         l_o = gl.convert_layout(l_i, o_rows)
@@ -298,6 +391,7 @@ if GLUON_AVAILABLE:
         STAGES: gl.constexpr,
         NEG_SCALE: gl.constexpr,
         RETURN_LSE: gl.constexpr,
+        UNROLL: gl.constexpr,
     ):
         gl.static_assert(BLOCK_M == 128, "two consumer warpgroups of 64 rows")
         pid_m = gl.program_id(0)
@@ -331,9 +425,9 @@ if GLUON_AVAILABLE:
         # Worker partitions share one signature; constexprs travel as separate arguments to stay constexpr.
         gl.warp_specialize(
             [
-                (_consumer_partition, (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE)),
-                (_consumer_partition, (args, 1, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE)),
-                (_load_partition, (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE)),
+                (_consumer_partition, (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE, UNROLL)),
+                (_consumer_partition, (args, 1, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE, UNROLL)),
+                (_load_partition, (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE, UNROLL)),
             ],
             [4, 1],
             [240, 24],
@@ -390,6 +484,7 @@ def frame_stride_attention_ws(
         STAGES=cfg["STAGES"],
         NEG_SCALE=qk_scale_log2 < 0,
         RETURN_LSE=lse is not None,
+        UNROLL=cfg.get("UNROLL", 2),
         num_warps=cfg["num_warps"],
         maxnreg=cfg["maxnreg"],
     )
