@@ -230,10 +230,12 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
     runs = [(f"ours default {label}", {})]
     if not CPU and tfa._warp_specialized_unsupported(qm, True, None) is None:
         runs.append(("ours warp-specialized (Gluon)", {"kernel": "warp_specialized"}))
-        for unroll in (1, 2):  # steps per loop iteration: 2 leaves no register moves at the back edge
-            variant = {**tfa._ws.ws_config(head_dim), "UNROLL": unroll}
+        # Schedule variants: steps per loop iteration (2 leaves no register moves at the back edge) and one exp2
+        # in FMA_EVERY on the FMA pipe instead of the MUFU unit (0: none).
+        for unroll, fma_every in ((1, 0), (2, 0), (2, 8), (2, 16)):
+            variant = {**tfa._ws.ws_config(head_dim), "UNROLL": unroll, "FMA_EVERY": fma_every}
             if variant != tfa._ws.ws_config(head_dim):
-                runs.append((f"ours warp-specialized unroll {unroll}", {"ws_config": variant}))
+                runs.append((f"ours ws unroll {unroll} exp2-on-FMA 1/{fma_every}", {"ws_config": variant}))
     for name, launch in runs + list(candidates):
         if out_of_time(f"{shape} {name}"):
             break

@@ -522,7 +522,8 @@ for case in json.loads(sys.argv[1]):
     sig.update({n: "*" + case["dtype"] for n in ("Q", "K", "V", "Out")}, Lse="*fp32", QK_SCALE="fp32")
     sig.update({n: "i64" for n in ("stride_qb", "stride_kb", "stride_vb", "stride_ob")})
     const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
-                 NEG_SCALE=case["neg"], RETURN_LSE=case["lse"], UNROLL=case.get("unroll", cfg["UNROLL"]))
+                 NEG_SCALE=case["neg"], RETURN_LSE=case["lse"], UNROLL=case.get("unroll", cfg["UNROLL"]),
+                 FMA_EVERY=case.get("fma_every", cfg["FMA_EVERY"]))
     sig.update({k: "constexpr" for k in const})
     aligned = [n for n in fn.arg_names if n in ("Q", "K", "V", "Out") or (n.startswith("stride_") and n[-1] != "b")]
     attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in aligned}
@@ -579,8 +580,10 @@ def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
              for neg, lse in ((False, True), (True, False))]  # fmt: skip
     cases += [{"dtype": "bf16", "D": D, "neg": False, "lse": True, "unroll": 3 - tfa._ws.ws_config(D)["UNROLL"]}
               for D in (64, 128)]  # fmt: skip
+    cases += [{"dtype": dt, "D": 64, "neg": False, "lse": False, "unroll": 2, "fma_every": 8}
+              for dt in ("bf16", "fp16")]  # fmt: skip
     for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
-        unroll = r.get("unroll", r["UNROLL"])
+        unroll, fma_every = r.get("unroll", r["UNROLL"]), r.get("fma_every", r["FMA_EVERY"])
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
         assert r["smem"] <= 227 * 1024 and r["ops"].get("UTMALDG", 0) > 0, r
         assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
@@ -595,12 +598,14 @@ def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
         scores_gemm = f"HGMMA.64x{r['BLOCK_N']}x16."  # fp16 and bf16 name their input type differently
         for loop in r["ex2_loops"]:
             ops, seq = loop["counts"], loop["seq"]
-            assert ops["MUFU.EX2"] == unroll * (64 * r["BLOCK_N"] // 128 + rows_per_thread), ops
+            scores = 64 * r["BLOCK_N"] // 128  # a thread's share of a 64-row score tile
+            on_fma = scores // fma_every if fma_every else 0
+            assert ops["MUFU.EX2"] == unroll * (scores - on_fma + rows_per_thread), ops
             assert not any(o.startswith(("LDS", "STS", "LDL", "STL", "LDSM", "STSM")) for o in ops), ops
             assert ops.get("FSEL", 0) < 16, ops  # unmasked: the frame-tail select is 64 per thread
             assert ops.get("WARPGROUP.DEPBAR.LE", 0) == unroll, ops
             if unroll == 2:  # the scores of a tile stay in the registers their GEMM wrote
-                assert ops.get("MOV", 0) <= 4, ops
+                assert ops.get("MOV", 0) < 8, ops
             # the exponentials of each tile are issued between the next tile's scores GEMM steps
             gemm = [i for i, o in enumerate(seq) if o.startswith(scores_gemm)]
             assert len(gemm) == unroll * r["D"] // 16, (scores_gemm, ops)

@@ -53,15 +53,53 @@ def ws_config(head_dim: int) -> dict:
     a step holds its tile and the next one, so the producer runs up to two tiles ahead.
     D = 128: 64-key tiles keep a step's accumulators (this and the next tile's scores, 32 registers each, and
     the 64-register output) and three 32 KiB buffers within one CTA per SM.
+
+    Schedule options, off until timed on a GPU: ``UNROLL`` (1 or 2) steps per loop iteration; with 2 the loops
+    move no score registers (see :func:`_full_steps`). ``FMA_EVERY`` (0, 8 or 16): one score exponential in that
+    many on the FMA pipe (:data:`EXP2_ON_FMA_PTX`), which balances the MUFU unit against the instruction slots
+    once the moves are gone (per consumer thread and tile at D = 64: 58 MUFU ops and ~460 instructions).
     """
     if head_dim not in SUPPORTED_HEAD_DIMS:
         raise ValueError(f"the warp-specialized kernel runs head dims {SUPPORTED_HEAD_DIMS}, got D={head_dim}")
     if head_dim <= 64:
-        return {"BLOCK_M": 128, "BLOCK_N": 128, "STAGES": 4, "num_warps": 4, "maxnreg": 168, "UNROLL": 1}
-    return {"BLOCK_M": 128, "BLOCK_N": 64, "STAGES": 3, "num_warps": 4, "maxnreg": 168, "UNROLL": 1}
+        tiles = {"BLOCK_M": 128, "BLOCK_N": 128, "STAGES": 4}
+    else:
+        tiles = {"BLOCK_M": 128, "BLOCK_N": 64, "STAGES": 3}
+    return {**tiles, "num_warps": 4, "maxnreg": 168, "UNROLL": 1, "FMA_EVERY": 0}
+
+
+# 2**x on the FMA pipe for x <= 0 (FlashAttention-4's way to unload the MUFU unit, whose 16 exp2 per clock per SM
+# are the softmax's bottleneck at D = 64 once the loops issue nothing else): x = j + f with j = round(x) (adding
+# 1.5 * 2**23 rounds in one add and leaves j in the sum's low mantissa bits), a degree-3 polynomial for 2**f on
+# [-0.5, 0.5] (relative error 7.5e-5, below the fp16/bf16 rounding P gets for the P.V dot), and j added to the
+# exponent bits. Clamping x at -125 keeps the exponent from wrapping: -inf (a masked score) gives 2**-125, which
+# no fp32 row sum (its maximum contributes 1) can see, and which multiplies the zero rows TMA fills past a frame.
+EXP2_ON_FMA_PTX = """{
+.reg .b32 x, t, j, f;
+max.f32 x, %s, 0fC2FA0000;
+add.rn.f32 t, x, 0f4B400000;
+sub.rn.f32 j, t, 0f4B400000;
+sub.rn.f32 f, x, j;
+fma.rn.f32 j, f, 0f3D61FBB0, 0f3E786F0F;
+fma.rn.f32 j, j, f, 0f3F31798D;
+fma.rn.f32 j, j, f, 0f3F7FFB49;
+shl.b32 t, t, 23;
+add.s32 %s, j, t;
+}"""
+
+
+def exp2_group_ptx(group: int) -> tuple[str, str]:
+    """``(asm, constraints)`` of ``inline_asm_elementwise`` over ``group`` fp32 values of a thread: the first
+    ``group - 1`` through ``ex2.approx.ftz`` (what ``gl.exp2`` compiles to), the last through
+    :data:`EXP2_ON_FMA_PTX`. Operands ``$0 .. $(group-1)`` are the results, the next ``group`` the inputs."""
+    lines = [f"ex2.approx.ftz.f32 ${i}, ${group + i};" for i in range(group - 1)]
+    lines.append(EXP2_ON_FMA_PTX % (f"${2 * group - 1}", f"${group - 1}"))
+    return "\n".join(lines), ",".join(["=r"] * group + ["r"] * group)
 
 
 if GLUON_AVAILABLE:
+    _EXP2_PTX_8, _EXP2_CONSTRAINTS_8 = (gl.constexpr(x) for x in exp2_group_ptx(8))
+    _EXP2_PTX_16, _EXP2_CONSTRAINTS_16 = (gl.constexpr(x) for x in exp2_group_ptx(16))
 
     @gluon.jit
     def _load_partition(
@@ -75,6 +113,7 @@ if GLUON_AVAILABLE:
         NEG_SCALE: gl.constexpr,
         RETURN_LSE: gl.constexpr,
         UNROLL: gl.constexpr,
+        FMA_EVERY: gl.constexpr,
     ):
         """The producer warp: q's row blocks once, then every (kept frame, key tile) pair into the ring."""
         (q_desc, k_desc, v_desc, o_desc, q_smem, k_bufs, v_bufs, o_smem, q_bar, ready, empty) = args[:11]
@@ -132,6 +171,18 @@ if GLUON_AVAILABLE:
         return gl.where((j0 + offs_n < P)[None, :], s, float("-inf"))
 
     @gluon.jit
+    def _exp2_scores(x, FMA_EVERY: gl.constexpr):
+        """``exp2`` of a score tile (``x <= 0`` or -inf): with ``FMA_EVERY = g``, one value in ``g`` on the FMA pipe
+        (:data:`EXP2_ON_FMA_PTX`), the others on the MUFU unit as ``gl.exp2`` does."""
+        if FMA_EVERY == 0:
+            return gl.exp2(x)
+        elif FMA_EVERY == 8:
+            return gl.inline_asm_elementwise(_EXP2_PTX_8, _EXP2_CONSTRAINTS_8, [x], gl.float32, True, 8)
+        else:
+            gl.static_assert(FMA_EVERY == 16, "FMA_EVERY is 0, 8 or 16")
+            return gl.inline_asm_elementwise(_EXP2_PTX_16, _EXP2_CONSTRAINTS_16, [x], gl.float32, True, 16)
+
+    @gluon.jit
     def _next_scores(t, q, s, k_bufs, ready, BLOCK_N: gl.constexpr, HEAD_DIM: gl.constexpr):
         """The scores GEMM of tile ``t + 1``, issued asynchronously once its K is in."""
         STAGES: gl.constexpr = k_bufs.type.shape[0]
@@ -159,6 +210,7 @@ if GLUON_AVAILABLE:
         MASKED: gl.constexpr,
         HAS_NEXT: gl.constexpr,
         LATE: gl.constexpr,
+        FMA_EVERY: gl.constexpr,
         P: gl.constexpr,
         BLOCK_N: gl.constexpr,
         HEAD_DIM: gl.constexpr,
@@ -181,7 +233,7 @@ if GLUON_AVAILABLE:
             s = _tail_masked(s, P, BLOCK_N, cols)
         m_new = gl.maximum(m_i, _scaled_row_max(s, c, NEG_SCALE))
         # Every tile has an in-frame column, so m_new is finite and exp2(m_i - m_new) never sees inf - inf.
-        p = gl.exp2(s * c - m_new[:, None])
+        p = _exp2_scores(s * c - m_new[:, None], FMA_EVERY)
         alpha = gl.exp2(m_i - m_new)
         l_i = l_i * alpha + gl.sum(p, 1)
         acc = acc * gl.convert_layout(alpha, o_rows)[:, None]
@@ -212,6 +264,7 @@ if GLUON_AVAILABLE:
         empty,
         c,
         UNROLL: gl.constexpr,
+        FMA_EVERY: gl.constexpr,
         P: gl.constexpr,
         BLOCK_N: gl.constexpr,
         HEAD_DIM: gl.constexpr,
@@ -230,12 +283,12 @@ if GLUON_AVAILABLE:
             for u in gl.static_range(UNROLL):
                 s, m_i, l_i, acc = _softmax_step(
                     t0 + j * UNROLL + u, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                    False, True, False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+                    False, True, False, FMA_EVERY, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
                 )  # fmt: skip
         for u in gl.static_range(n % UNROLL):
             s, m_i, l_i, acc = _softmax_step(
                 t0 + (n // UNROLL) * UNROLL + u, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                False, True, False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+                False, True, False, FMA_EVERY, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
             )  # fmt: skip
         return s, m_i, l_i, acc
 
@@ -253,6 +306,7 @@ if GLUON_AVAILABLE:
         empty,
         c,
         UNROLL: gl.constexpr,
+        FMA_EVERY: gl.constexpr,
         P: gl.constexpr,
         BLOCK_N: gl.constexpr,
         HEAD_DIM: gl.constexpr,
@@ -273,17 +327,17 @@ if GLUON_AVAILABLE:
         LOOPED: gl.constexpr = FULL - 1 if LATE and not HAS_TAIL else FULL
         s, m_i, l_i, acc = _full_steps(
             t0, LOOPED, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-            UNROLL, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+            UNROLL, FMA_EVERY, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
         )  # fmt: skip
         if LOOPED < FULL:  # the frame's last full tile, late
             s, m_i, l_i, acc = _softmax_step(
                 t0 + LOOPED, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                False, True, True, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+                False, True, True, FMA_EVERY, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
             )  # fmt: skip
         if HAS_TAIL:  # the frame's partial last tile
             s, m_i, l_i, acc = _softmax_step(
                 t0 + FULL, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                True, True, LATE, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+                True, True, LATE, FMA_EVERY, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
             )  # fmt: skip
         return s, m_i, l_i, acc
 
@@ -299,6 +353,7 @@ if GLUON_AVAILABLE:
         NEG_SCALE: gl.constexpr,
         RETURN_LSE: gl.constexpr,
         UNROLL: gl.constexpr,
+        FMA_EVERY: gl.constexpr,
     ):
         """Warpgroup ``WG``: online softmax of its 64 query rows over every key tile, then its output rows."""
         (q_desc, k_desc, v_desc, o_desc, q_smem, k_bufs, v_bufs, o_smem, q_bar, ready, empty) = args[:11]
@@ -333,17 +388,17 @@ if GLUON_AVAILABLE:
         for f in range(last_frame):  # every tile of these frames has a next one
             s, m_i, l_i, acc = _frame_steps(
                 f * TILES, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-                UNROLL, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+                UNROLL, FMA_EVERY, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
             )  # fmt: skip
         # The last kept frame: its last tile has no next one.
         t0 = last_frame * TILES
         s, m_i, l_i, acc = _full_steps(
             t0, TILES - 1, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-            UNROLL, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+            UNROLL, FMA_EVERY, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
         )  # fmt: skip
         s, m_i, l_i, acc = _softmax_step(
             t0 + TILES - 1, q, s, m_i, l_i, acc, k_bufs, v_bufs, ready, empty, c,
-            HAS_TAIL, False, False, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
+            HAS_TAIL, False, False, FMA_EVERY, P, BLOCK_N, HEAD_DIM, NEG_SCALE, p_layout, cols, o_rows,
         )  # fmt: skip
 
         l_o = gl.convert_layout(l_i, o_rows)
@@ -392,6 +447,7 @@ if GLUON_AVAILABLE:
         NEG_SCALE: gl.constexpr,
         RETURN_LSE: gl.constexpr,
         UNROLL: gl.constexpr,
+        FMA_EVERY: gl.constexpr,
     ):
         gl.static_assert(BLOCK_M == 128, "two consumer warpgroups of 64 rows")
         pid_m = gl.program_id(0)
@@ -425,9 +481,18 @@ if GLUON_AVAILABLE:
         # Worker partitions share one signature; constexprs travel as separate arguments to stay constexpr.
         gl.warp_specialize(
             [
-                (_consumer_partition, (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE, UNROLL)),
-                (_consumer_partition, (args, 1, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE, UNROLL)),
-                (_load_partition, (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE, UNROLL)),
+                (
+                    _consumer_partition,
+                    (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE, UNROLL, FMA_EVERY),
+                ),
+                (
+                    _consumer_partition,
+                    (args, 1, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE, UNROLL, FMA_EVERY),
+                ),
+                (
+                    _load_partition,
+                    (args, 0, P, TILES, BLOCK_M, BLOCK_N, HEAD_DIM, NEG_SCALE, RETURN_LSE, UNROLL, FMA_EVERY),
+                ),
             ],
             [4, 1],
             [240, 24],
@@ -484,7 +549,8 @@ def frame_stride_attention_ws(
         STAGES=cfg["STAGES"],
         NEG_SCALE=qk_scale_log2 < 0,
         RETURN_LSE=lse is not None,
-        UNROLL=cfg.get("UNROLL", 2),
+        UNROLL=cfg.get("UNROLL", 1),
+        FMA_EVERY=cfg.get("FMA_EVERY", 0),
         num_warps=cfg["num_warps"],
         maxnreg=cfg["maxnreg"],
     )
