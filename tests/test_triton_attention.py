@@ -10,8 +10,10 @@ when it runs in the kernel's dtype, plus a small per-dtype ATOL.
 from __future__ import annotations
 
 import json
+import struct
 
 import aot
+import numpy as np
 import pytest
 import torch
 import torch.nn.attention
@@ -667,3 +669,55 @@ def test_kernel_environment_variable_replaces_auto(device, monkeypatch):
     monkeypatch.setenv("SPARK3R_ATTENTION_KERNEL", "fastest")
     with pytest.raises(ValueError, match=r"SPARK3R_ATTENTION_KERNEL must be one of .*got 'fastest'"):
         tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1)
+
+
+# ----------------------------------------------------------------------------- exp2 on the FMA pipe (PTX text)
+def _run_exp2_ptx(text: str, x: np.ndarray) -> np.ndarray:
+    """The instructions of ``EXP2_ON_FMA_PTX`` executed in NumPy on fp32/uint32 registers (the input ``$in``,
+    the result ``$out``): every opcode it uses, each with PTX's semantics (fma rounded once, from float64)."""
+    regs: dict[str, np.ndarray] = {"$in": x.astype(np.float32).view(np.uint32)}
+
+    def f(r):
+        return regs[r].view(np.float32) if r in regs else np.float32(struct.unpack(">f", bytes.fromhex(r[2:]))[0])
+
+    for line in text.splitlines():
+        line = line.strip().rstrip(";")
+        if not line or line in "{}" or line.startswith(".reg"):
+            continue
+        op, rest = line.split(None, 1)
+        d, *a = [t.strip() for t in rest.split(",")]
+        if op == "max.f32":
+            out = np.maximum(f(a[0]), f(a[1]))
+        elif op == "add.rn.f32":
+            out = (f(a[0]) + f(a[1])).astype(np.float32)
+        elif op == "sub.rn.f32":
+            out = (f(a[0]) - f(a[1])).astype(np.float32)
+        elif op == "fma.rn.f32":
+            out = (f(a[0]).astype(np.float64) * f(a[1]) + f(a[2])).astype(np.float32)
+        elif op == "shl.b32":
+            out = regs[a[0]] << np.uint32(int(a[1]))
+        elif op == "add.s32":
+            out = regs[a[0]] + regs[a[1]]
+        else:
+            raise AssertionError(f"unexpected PTX instruction {line!r}")
+        regs[d] = np.asarray(out).view(np.uint32) if np.asarray(out).dtype != np.uint32 else np.asarray(out)
+    return regs["$out"].view(np.float32)
+
+
+def test_exp2_on_the_fma_pipe_is_exp2_within_fp16_rounding():
+    """The PTX the warp-specialized kernel can run instead of MUFU's exp2 (one value in FMA_EVERY), executed
+    instruction by instruction: relative error under 1e-4 on [-125, 0] (fp16's rounding of P is 4.9e-4), 1 at
+    0, never negative or NaN, and a masked score (-inf) or an underflowing one gives a value no fp32 row sum
+    sees; the group's operands: all but the last value through ex2, the last through this code."""
+    ws = tfa._ws
+    x = np.concatenate([-np.linspace(0, 125, 200_001), -np.geomspace(1e-7, 1, 1001), [0.0, -1e-30]])
+    got = _run_exp2_ptx(ws.EXP2_ON_FMA_PTX % ("$in", "$out"), x)
+    want = np.exp2(x.astype(np.float32).astype(np.float64))
+    assert np.max(np.abs(got / want - 1)) < 1e-4
+    assert got[x == 0.0][0] == pytest.approx(1.0, abs=1e-4)
+    tiny = _run_exp2_ptx(ws.EXP2_ON_FMA_PTX % ("$in", "$out"), np.array([-np.inf, -126.0, -1e30, -200.0]))
+    assert np.all(tiny >= 0) and np.all(tiny < 2.0**-120)
+    asm, constraints = ws.exp2_group_ptx(8)
+    assert constraints == ",".join(["=r"] * 8 + ["r"] * 8)
+    assert [f"ex2.approx.ftz.f32 ${i}, ${8 + i};" for i in range(7)] == asm.splitlines()[:7]
+    assert "max.f32 x, $15," in asm and "add.s32 $7, j, t;" in asm and asm.count("ex2") == 7
