@@ -18,8 +18,9 @@
 #   prologue   bench/gpu_prologue.py (opt-in: the fused q/k LayerNorm + RoPE kernel vs DA3's own ops)
 #   finetune   python/examples/finetune_da3.py $FINETUNE_ARGS (opt-in; default: a DA3-Giant training step at 200
 #              frames, 518x518, without the reduction, for the switch-on step's baseline; ~118 GiB: an H200)
-#   gluon      the warp-specialized (Gluon, sm_90) kernels, family by family (attention, matching, backward): its
-#              GPU parity tests, then, if they pass, its timing script beside cuDNN and the Triton default (opt-in)
+#   gluon      the warp-specialized (Gluon, sm_90) kernels, family by family (GLUON_FAMILIES, default: attention
+#              matching backward): its GPU parity tests, then, if they pass, its timing script beside cuDNN and
+#              the Triton default; for attention, then the schedule options' parity tests (opt-in)
 #   gluonmodel bench-model with the forward's Gluon kernels preferred (those that passed parity in this run);
 #              GLUON_MODEL_ARGS (default: DA3-Giant, 1,000 frames, accelerated only, --memory offload) (opt-in)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
@@ -197,14 +198,20 @@ if want gluon; then
       record "gluon$name" "not timed (parity)" "" 0
     fi
   }
+  families=" ${GLUON_FAMILIES:-attention matching backward} "
   # The attention script keeps its own parity checks: the warp-specialized kernel at VGGT shapes with packed qkv
-  # (element offsets past 2^31), which the unit tests' small shapes do not reach.
-  gluon_family attention tests/test_triton_attention.py warp_specialized "${GLUON_TIMEOUT:-180}" \
-    "python bench/gpu_attention.py --budget-s $((${GLUON_TIMEOUT:-180} - 30)) --out $WORK/gluon"
-  gluon_family matching tests/test_matching_ws.py "not compiles" "${GLUON_TIMEOUT:-120}" \
-    "python bench/gpu_matching.py --cases 1000:4 --out $WORK/gluon"
-  gluon_family backward tests/test_backward.py warp_specialized "${GLUON_TIMEOUT:-120}" \
-    "python bench/gpu_backward.py --quick --no-tune"
+  # (element offsets past 2^31), which the unit tests' small shapes do not reach. The forward's schedule options
+  # (off by default) are timed there too; their parity tests run after the timing and gate nothing.
+  if [[ $families == *" attention "* ]]; then
+    gluon_family attention tests/test_triton_attention.py "warp_specialized and not schedule_options" \
+      "${GLUON_TIMEOUT:-180}" "python bench/gpu_attention.py --budget-s $((${GLUON_TIMEOUT:-180} - 30)) --out $WORK/gluon"
+    run_stage gluonschedules "${GLUON_TESTS_TIMEOUT:-90}" "$OUT/pytest_gluon_schedules.log" "${PYTEST[@]}" \
+      tests/test_triton_attention.py -k schedule_options
+  fi
+  [[ $families == *" matching "* ]] && gluon_family matching tests/test_matching_ws.py "not compiles" \
+    "${GLUON_TIMEOUT:-120}" "python bench/gpu_matching.py --cases 1000:4 --out $WORK/gluon"
+  [[ $families == *" backward "* ]] && gluon_family backward tests/test_backward.py warp_specialized \
+    "${GLUON_TIMEOUT:-120}" "python bench/gpu_backward.py --quick --no-tune"
 fi
 
 if want gluonmodel; then

@@ -632,6 +632,45 @@ def test_warp_specialized_matches_the_reference(B, H, S, P, r_kv, q_rows, D, dty
     _check(q[:, :, q_rows], k, v, num_frames=S, r_kv=r_kv, kernel="warp_specialized", what=f"ws S={S} P={P}")
 
 
+# The schedule options beside the default, (UNROLL, FMA_EVERY), on the ways a frame's steps split (BLOCK_N = 128 at
+# D = 64, 64 at D = 128): one partial tile (P = 45); full tiles only, an odd number (384 at D = 64, 192 at
+# D = 128: the last one late); 10 full tiles and a tail (1374 at D = 64: the tail late); 21 and a tail (1374 at
+# D = 128). Each case is one compile (P is a compile-time constant), so the list stays short.
+_WS_SCHEDULE_CASES = [
+    # (D, P, dtype, S, r_kv, scale)
+    (64, 45, torch.float16, 4, 1, -0.3),
+    (64, 384, torch.bfloat16, 5, 2, None),
+    (64, 1374, torch.bfloat16, 3, 2, None),
+    (128, 192, torch.float16, 4, 1, -0.3),
+    (128, 1374, torch.bfloat16, 3, 2, None),
+]
+
+
+@needs_hopper
+@pytest.mark.parametrize(("unroll", "fma_every"), [(2, 0), (2, 8)])
+@pytest.mark.parametrize(("D", "P", "dtype", "S", "r_kv", "scale"), _WS_SCHEDULE_CASES)
+def test_warp_specialized_schedule_options_match_the_reference(D, P, dtype, S, r_kv, scale, unroll, fma_every):
+    ws = tfa._ws
+    scale = D**-0.5 if scale is None else scale
+    config = {**ws.ws_config(D), "UNROLL": unroll, "FMA_EVERY": fma_every}
+    q, k, v = _qkv(2, 2, S, P, D, dtype, "cuda", packed=True, seed=P + S)
+    q = q[:, :, 1 : S * P : 3]
+    out = poison_like(torch.empty(q.shape, dtype=q.dtype, device=q.device))
+    lse = torch.full(q.shape[:3], float("nan"), device=q.device)
+    c = tfa._log2_scale(scale)
+    ws.frame_stride_attention_ws(q, k, v, out, lse, num_frames=S, r_kv=r_kv, qk_scale_log2=c, config=config)
+    kw = {"num_frames": S, "r_kv": r_kv, "scale": scale}
+    hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), **kw)
+    lo = ref.frame_stride_attention(q, k, v, **kw)
+    if not torch.isfinite(lo).all():  # PyTorch's fused fp16 SDPA kernels give NaN for some negative scales
+        with torch.nn.attention.sdpa_kernel(torch.nn.attention.SDPBackend.MATH):
+            lo = ref.frame_stride_attention(q, k, v, **kw)
+    assert_within_2x(out, hi, lo, f"ws UNROLL={unroll} FMA_EVERY={fma_every} P={P} {dtype}")
+    kk = ref.kept_frames(k.float(), S, r_kv)
+    expected = torch.logsumexp(scale * q.float() @ kk.transpose(-1, -2), dim=-1)
+    torch.testing.assert_close(lse, expected, atol=2e-3, rtol=1e-5)
+
+
 @needs_hopper
 @pytest.mark.parametrize("scale", [0.17, -0.3, 0.0])
 def test_warp_specialized_scale_and_lse(scale):
