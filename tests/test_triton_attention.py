@@ -518,14 +518,15 @@ from spark3r_kernels.triton import attention_ws as W
 
 results = []
 for case in json.loads(sys.argv[1]):
-    cfg = W.ws_config(case["D"])
+    options = {k.upper(): case[k] for k in ("unroll", "fma_every") if k in case}
+    P = case.get("P", 1374)
+    cfg = W.for_frame_size({**W.ws_config(case["D"]), **options}, P, case["D"])  # as the launcher compiles it
     fn = W._frame_stride_fwd_ws
     sig = {n: "i32" for n in fn.arg_names}
     sig.update({n: "*" + case["dtype"] for n in ("Q", "K", "V", "Out")}, Lse="*fp32", QK_SCALE="fp32")
     sig.update({n: "i64" for n in ("stride_qb", "stride_kb", "stride_vb", "stride_ob")})
-    const = dict(P=1374, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
-                 NEG_SCALE=case["neg"], RETURN_LSE=case["lse"], UNROLL=case.get("unroll", cfg["UNROLL"]),
-                 FMA_EVERY=case.get("fma_every", cfg["FMA_EVERY"]))
+    const = dict(P=P, HEAD_DIM=case["D"], BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
+                 NEG_SCALE=case["neg"], RETURN_LSE=case["lse"], UNROLL=cfg["UNROLL"], FMA_EVERY=cfg["FMA_EVERY"])
     sig.update({k: "constexpr" for k in const})
     aligned = [n for n in fn.arg_names if n in ("Q", "K", "V", "Out") or (n.startswith("stride_") and n[-1] != "b")]
     attrs = {(fn.arg_names.index(n),): [["tt.divisibility", 16]] for n in aligned}
@@ -585,7 +586,7 @@ def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
     cases += [{"dtype": dt, "D": 64, "neg": False, "lse": False, "unroll": 2, "fma_every": 8}
               for dt in ("bf16", "fp16")]  # fmt: skip
     for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
-        unroll, fma_every = r.get("unroll", r["UNROLL"]), r.get("fma_every", r["FMA_EVERY"])
+        unroll, fma_every = r["UNROLL"], r["FMA_EVERY"]
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
         assert r["smem"] <= 227 * 1024 and r["ops"].get("UTMALDG", 0) > 0, r
         assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
@@ -632,15 +633,35 @@ def test_warp_specialized_matches_the_reference(B, H, S, P, r_kv, q_rows, D, dty
     _check(q[:, :, q_rows], k, v, num_frames=S, r_kv=r_kv, kernel="warp_specialized", what=f"ws S={S} P={P}")
 
 
+def test_warp_specialized_schedule_options_compile_without_spills_at_model_frame_sizes():
+    """Both schedule options on, at the frame sizes of the supported models (DA3 at 504x378 and 518x518, VGGT
+    at 518x392 and 518x518), as the launcher compiles them: no spills, no local-memory traffic in the tile
+    loops, and where two steps per iteration remain (an even number of full tiles per frame at D = 64), no score
+    register moves; D = 64 with an odd number (P = 973) runs one step per iteration."""
+    sizes = {64: (973, 1041, 1370), 128: (973, 1041)}
+    cases = [{"dtype": "bf16", "D": D, "neg": False, "lse": True, "unroll": 2, "fma_every": 8, "P": P}
+             for D, ps in sizes.items() for P in ps]  # fmt: skip
+    for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
+        assert r["UNROLL"] == (1 if r["D"] == 64 and (r["P"] // r["BLOCK_N"]) % 2 else 2), r["UNROLL"]
+        assert r["stack"] == 0 and r["local"] == 0, f"spills: D={r['D']} P={r['P']}"
+        assert "HwHw" not in r["wgmma"] and len(r["ex2_loops"]) == 4, (r["P"], r["wgmma"])
+        for loop in r["ex2_loops"]:
+            ops = loop["counts"]
+            assert not any(o.startswith(("LDL", "STL", "LDS", "STS")) for o in ops), (r["P"], ops)
+            assert r["UNROLL"] == 1 or ops.get("MOV", 0) < 8, (r["P"], ops)
+
+
 # The schedule options beside the default, (UNROLL, FMA_EVERY), on the ways a frame's steps split (BLOCK_N = 128 at
-# D = 64, 64 at D = 128): one partial tile (P = 45); full tiles only, an odd number (384 at D = 64, 192 at
-# D = 128: the last one late); 10 full tiles and a tail (1374 at D = 64: the tail late); 21 and a tail (1374 at
-# D = 128). Each case is one compile (P is a compile-time constant), so the list stays short.
+# D = 64, 64 at D = 128): one partial tile (P = 45: the tail late); two full tiles (256); 10 full tiles and a
+# tail (1374 at D = 64: the tail late); 7 and a tail (973 at D = 64: one step per iteration, see
+# for_frame_size); 3 full tiles (192 at D = 128: the last one late); 21 and a tail (1374 at D = 128: the odd
+# step out, then the tail). Each case is one compile (P is a compile-time constant), so the list stays short.
 _WS_SCHEDULE_CASES = [
     # (D, P, dtype, S, r_kv, scale)
     (64, 45, torch.float16, 4, 1, -0.3),
-    (64, 384, torch.bfloat16, 5, 2, None),
+    (64, 256, torch.bfloat16, 5, 2, None),
     (64, 1374, torch.bfloat16, 3, 2, None),
+    (64, 973, torch.bfloat16, 3, 3, None),
     (128, 192, torch.float16, 4, 1, -0.3),
     (128, 1374, torch.bfloat16, 3, 2, None),
 ]

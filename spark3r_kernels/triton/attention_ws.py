@@ -40,7 +40,14 @@ import triton
 
 from ._gluon import GLUON_AVAILABLE, fence_async_shared, gl, gluon, mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
 
-__all__ = ["GLUON_AVAILABLE", "SUPPORTED_HEAD_DIMS", "frame_stride_attention_ws", "row_strides", "ws_config"]
+__all__ = [
+    "GLUON_AVAILABLE",
+    "SUPPORTED_HEAD_DIMS",
+    "for_frame_size",
+    "frame_stride_attention_ws",
+    "row_strides",
+    "ws_config",
+]
 
 SUPPORTED_HEAD_DIMS = (64, 128)
 ROWS_PER_WARPGROUP = 64  # wgmma's M per warpgroup
@@ -499,6 +506,17 @@ if GLUON_AVAILABLE:
         )
 
 
+def for_frame_size(config: dict, P: int, head_dim: int) -> dict:
+    """``config`` as it compiles for frames of ``P`` tokens: at D = 64, two steps per loop iteration leave ptxas
+    too few registers when a frame has an odd number of full tiles (the loop's odd step out beside the tail, or
+    a late last full tile): it spills, inside the tile loop at some sizes. Those sizes keep one step per
+    iteration (DA3 at 504x378, P = 973, is one; VGGT's 1,041 and 1,374 and DA3's 1,370 are not)."""
+    config = {"UNROLL": 1, "FMA_EVERY": 0, **config}
+    if head_dim <= 64 and (P // config["BLOCK_N"]) % 2 == 1:
+        config["UNROLL"] = 1
+    return config
+
+
 def row_strides(*tensors: torch.Tensor) -> tuple[int, ...]:
     """The batch, head and row strides of each (B, H, N, D) tensor, in order: both kernels' stride arguments."""
     return tuple(st for t in tensors for st in t.stride()[:3])
@@ -526,8 +544,8 @@ def frame_stride_attention_ws(
             f"the warp-specialized kernel needs Gluon (Triton >= 3.5), this is Triton {triton.__version__}"
         )
     B, H, Lq, D = q.shape
-    cfg = ws_config(D) if config is None else config
     P = k.shape[2] // num_frames
+    cfg = for_frame_size(ws_config(D) if config is None else config, P, D)
     grid = (triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)
     _frame_stride_fwd_ws[grid](
         q,
@@ -549,8 +567,8 @@ def frame_stride_attention_ws(
         STAGES=cfg["STAGES"],
         NEG_SCALE=qk_scale_log2 < 0,
         RETURN_LSE=lse is not None,
-        UNROLL=cfg.get("UNROLL", 1),
-        FMA_EVERY=cfg.get("FMA_EVERY", 0),
+        UNROLL=cfg["UNROLL"],
+        FMA_EVERY=cfg["FMA_EVERY"],
         num_warps=cfg["num_warps"],
         maxnreg=cfg["maxnreg"],
     )
