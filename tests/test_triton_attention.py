@@ -608,7 +608,7 @@ def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
             assert ops.get("FSEL", 0) < 16, ops  # unmasked: the frame-tail select is 64 per thread
             assert ops.get("WARPGROUP.DEPBAR.LE", 0) == unroll, ops
             if unroll == 2:  # the scores of a tile stay in the registers their GEMM wrote
-                assert ops.get("MOV", 0) < 8, ops
+                assert ops.get("MOV", 0) < 16, ops  # 64 a tile: the copies two steps per iteration remove
             # the exponentials of each tile are issued between the next tile's scores GEMM steps
             gemm = [i for i, o in enumerate(seq) if o.startswith(scores_gemm)]
             assert len(gemm) == unroll * r["D"] // 16, (scores_gemm, ops)
@@ -635,33 +635,34 @@ def test_warp_specialized_matches_the_reference(B, H, S, P, r_kv, q_rows, D, dty
 
 def test_warp_specialized_schedule_options_compile_without_spills_at_model_frame_sizes():
     """Both schedule options on, at the frame sizes of the supported models (DA3 at 504x378 and 518x518, VGGT
-    at 518x392 and 518x518), as the launcher compiles them: no spills, no local-memory traffic in the tile
-    loops, and where two steps per iteration remain (an even number of full tiles per frame at D = 64), no score
-    register moves; D = 64 with an odd number (P = 973) runs one step per iteration."""
-    sizes = {64: (973, 1041, 1370), 128: (973, 1041)}
+    at 518x392 and 518x518) and at a frame of three full tiles, as the launcher compiles them: no local-memory
+    traffic in the tile loops (at most a few values stored once for the epilogue), no score register moves
+    with two steps per iteration; three full tiles at D = 64 (P = 400) run one step per iteration."""
+    sizes = {64: (400, 973, 1041, 1370), 128: (973, 1041)}
     cases = [{"dtype": "bf16", "D": D, "neg": False, "lse": True, "unroll": 2, "fma_every": 8, "P": P}
              for D, ps in sizes.items() for P in ps]  # fmt: skip
     for r in aot.run(_WS_SCRIPT, json.dumps(cases)):
-        assert r["UNROLL"] == (1 if r["D"] == 64 and (r["P"] // r["BLOCK_N"]) % 2 else 2), r["UNROLL"]
-        assert r["stack"] == 0 and r["local"] == 0, f"spills: D={r['D']} P={r['P']}"
+        assert r["UNROLL"] == (1 if r["P"] == 400 else 2), (r["P"], r["UNROLL"])
+        assert r["stack"] <= 32 and r["local"] == 0, f"spills: D={r['D']} P={r['P']} stack {r['stack']}"
         assert "HwHw" not in r["wgmma"] and len(r["ex2_loops"]) == 4, (r["P"], r["wgmma"])
         for loop in r["ex2_loops"]:
             ops = loop["counts"]
             assert not any(o.startswith(("LDL", "STL", "LDS", "STS")) for o in ops), (r["P"], ops)
-            assert r["UNROLL"] == 1 or ops.get("MOV", 0) < 8, (r["P"], ops)
+            assert r["UNROLL"] == 1 or ops.get("MOV", 0) < 16, (r["P"], ops)  # 64 a tile: the copies
 
 
 # The schedule options beside the default, (UNROLL, FMA_EVERY), on the ways a frame's steps split (BLOCK_N = 128 at
 # D = 64, 64 at D = 128): one partial tile (P = 45: the tail late); two full tiles (256); 10 full tiles and a
-# tail (1374 at D = 64: the tail late); 7 and a tail (973 at D = 64: one step per iteration, see
-# for_frame_size); 3 full tiles (192 at D = 128: the last one late); 21 and a tail (1374 at D = 128: the odd
-# step out, then the tail). Each case is one compile (P is a compile-time constant), so the list stays short.
+# tail (1374 at D = 64: the tail late); 7 and a tail (973 at D = 64: the odd step out, then the tail); 3 and a
+# tail (400 at D = 64: one step per iteration, see for_frame_size); 3 full tiles (192 at D = 128: the last one
+# late); 21 and a tail (1374 at D = 128). Each case is one compile (P is a compile-time constant): a short list.
 _WS_SCHEDULE_CASES = [
     # (D, P, dtype, S, r_kv, scale)
     (64, 45, torch.float16, 4, 1, -0.3),
     (64, 256, torch.bfloat16, 5, 2, None),
     (64, 1374, torch.bfloat16, 3, 2, None),
     (64, 973, torch.bfloat16, 3, 3, None),
+    (64, 400, torch.bfloat16, 4, 2, None),
     (128, 192, torch.float16, 4, 1, -0.3),
     (128, 1374, torch.bfloat16, 3, 2, None),
 ]

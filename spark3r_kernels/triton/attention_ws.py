@@ -507,12 +507,12 @@ if GLUON_AVAILABLE:
 
 
 def for_frame_size(config: dict, P: int, head_dim: int) -> dict:
-    """``config`` as it compiles for frames of ``P`` tokens: at D = 64, two steps per loop iteration leave ptxas
-    too few registers when a frame has an odd number of full tiles (the loop's odd step out beside the tail, or
-    a late last full tile): it spills, inside the tile loop at some sizes. Those sizes keep one step per
-    iteration (DA3 at 504x378, P = 973, is one; VGGT's 1,041 and 1,374 and DA3's 1,370 are not)."""
+    """``config`` as it compiles for frames of ``P`` tokens. At D = 64 a frame of three full tiles (P from 384
+    to 511) runs its tile loop once: the compiler flattens it, the frame loop's body holds four steps in a row,
+    and with two steps per iteration ptxas spills inside it. Those sizes keep one step per iteration; the
+    models' sizes (DA3's 973 and 1,370, VGGT's 1,041 and 1,374) do not need to."""
     config = {"UNROLL": 1, "FMA_EVERY": 0, **config}
-    if head_dim <= 64 and (P // config["BLOCK_N"]) % 2 == 1:
+    if head_dim <= 64 and P // config["BLOCK_N"] == 3:
         config["UNROLL"] = 1
     return config
 
