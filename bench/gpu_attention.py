@@ -235,7 +235,8 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
         for unroll, fma_every in ((1, 0), (2, 0), (2, 8), (2, 16)):
             variant = {**tfa._ws.ws_config(head_dim), "UNROLL": unroll, "FMA_EVERY": fma_every}
             if variant != tfa._ws.ws_config(head_dim):
-                runs.append((f"ours ws unroll {unroll} exp2-on-FMA 1/{fma_every}", {"ws_config": variant}))
+                on_fma = f"1/{fma_every}" if fma_every else "none"
+                runs.append((f"ours ws unroll {unroll}, exp2 on FMA {on_fma}", {"ws_config": variant}))
     for name, launch in runs + list(candidates):
         if out_of_time(f"{shape} {name}"):
             break
