@@ -42,13 +42,19 @@ def _check(q, k, v, *, num_frames, r_kv, scale=None, what="output", **launch):
     out = poison_like(torch.empty(q.shape, dtype=q.dtype, device=q.device))
     got = tfa.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, out=out, **launch)
     assert got is out
-    hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), num_frames=num_frames, r_kv=r_kv, scale=s)
-    lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
+    _assert_matches_reference(out, q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s, what=what)
+    return out
+
+
+def _assert_matches_reference(out, q, k, v, *, num_frames, r_kv, scale, what):
+    """``out`` against the reference by the 2x rule: fp32 yardstick, PyTorch's own error in q's dtype."""
+    kw = {"num_frames": num_frames, "r_kv": r_kv, "scale": scale}
+    hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), **kw)
+    lo = ref.frame_stride_attention(q, k, v, **kw)
     if not torch.isfinite(lo).all():  # PyTorch's fused fp16 SDPA kernels give NaN for some negative scales
         with torch.nn.attention.sdpa_kernel(torch.nn.attention.SDPBackend.MATH):
-            lo = ref.frame_stride_attention(q, k, v, num_frames=num_frames, r_kv=r_kv, scale=s)
+            lo = ref.frame_stride_attention(q, k, v, **kw)
     assert_within_2x(out, hi, lo, what)
-    return out
 
 
 # ----------------------------------------------------------------------------- parity
@@ -681,13 +687,8 @@ def test_warp_specialized_schedule_options_match_the_reference(D, P, dtype, S, r
     lse = torch.full(q.shape[:3], float("nan"), device=q.device)
     c = tfa._log2_scale(scale)
     ws.frame_stride_attention_ws(q, k, v, out, lse, num_frames=S, r_kv=r_kv, qk_scale_log2=c, config=config)
-    kw = {"num_frames": S, "r_kv": r_kv, "scale": scale}
-    hi = ref.frame_stride_attention(q.float(), k.float(), v.float(), **kw)
-    lo = ref.frame_stride_attention(q, k, v, **kw)
-    if not torch.isfinite(lo).all():  # PyTorch's fused fp16 SDPA kernels give NaN for some negative scales
-        with torch.nn.attention.sdpa_kernel(torch.nn.attention.SDPBackend.MATH):
-            lo = ref.frame_stride_attention(q, k, v, **kw)
-    assert_within_2x(out, hi, lo, f"ws UNROLL={unroll} FMA_EVERY={fma_every} P={P} {dtype}")
+    what = f"ws UNROLL={unroll} FMA_EVERY={fma_every} P={P} {dtype}"
+    _assert_matches_reference(out, q, k, v, num_frames=S, r_kv=r_kv, scale=scale, what=what)
     kk = ref.kept_frames(k.float(), S, r_kv)
     expected = torch.logsumexp(scale * q.float() @ kk.transpose(-1, -2), dim=-1)
     torch.testing.assert_close(lse, expected, atol=2e-3, rtol=1e-5)
