@@ -30,11 +30,38 @@ def assert_within_2x(out: torch.Tensor, ref_hi: torch.Tensor, ref_lo: torch.Tens
     """flash-attention's rule: the kernel's error vs the fp32 reference is at most twice PyTorch's own
     low-precision error (``ref_lo``: the reference run in the kernel's dtype) plus a small ``ATOL``."""
     assert out.shape == ref_hi.shape, f"{what}: shape {tuple(out.shape)} != {tuple(ref_hi.shape)}"
-    assert torch.isfinite(out).all(), f"{what}: non-finite values (unwritten output?)"
-    err = (out.float() - ref_hi.float()).abs().max().item()
+    finite = torch.isfinite(out)
+    assert finite.all(), f"{what}: non-finite values (unwritten output?); {where_wrong(~finite)}"
+    diff = (out.float() - ref_hi.float()).abs()
+    err = diff.max().item()
     base = (ref_lo.float() - ref_hi.float()).abs().max().item()
     tol = 2 * base + ATOL[out.dtype]
-    assert err <= tol, f"{what}: max error {err:.3e} > 2 * {base:.3e} + {ATOL[out.dtype]:.1e}"
+    where = where_wrong(diff > tol) if err > tol else ""
+    assert err <= tol, f"{what}: max error {err:.3e} > 2 * {base:.3e} + {ATOL[out.dtype]:.1e}; {where}"
+
+
+def where_wrong(bad: torch.Tensor, max_runs: int = 6) -> str:
+    """Where the ``True`` elements of ``bad`` (..., rows, cols) lie: how many, the first one's index and the
+    row ranges that hold them, so that one failed GPU run says which tiles or frames a kernel got wrong."""
+    count = int(bad.sum())
+    if count == 0:
+        return "no element out of bounds"
+    first = tuple(int(i) for i in bad.nonzero()[0])
+    if bad.dim() < 2:
+        return f"{count} of {bad.numel()} elements, first at {first}"
+    rows = bad.reshape(-1, bad.shape[-2], bad.shape[-1]).any(dim=(0, 2)).nonzero().flatten().tolist()
+    runs: list[list[int]] = []
+    for r in rows:
+        if runs and r == runs[-1][1] + 1:
+            runs[-1][1] = r
+        else:
+            runs.append([r, r])
+    shown = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:max_runs])
+    more = f" and {len(runs) - max_runs} more ranges" if len(runs) > max_runs else ""
+    return (
+        f"{count} of {bad.numel()} elements, first at {first}; rows (of {bad.shape[-2]}) {shown}{more}; "
+        f"columns {int(bad.any(dim=-2).reshape(-1, bad.shape[-1]).any(dim=0).sum())} of {bad.shape[-1]}"
+    )
 
 
 def rel_error(out: torch.Tensor, ref: torch.Tensor) -> float:
