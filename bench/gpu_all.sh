@@ -17,7 +17,9 @@
 #   profile    bench/gpu_layer_profile.py (opt-in: one DA3-Giant global layer at 1,000 frames, stage by stage)
 #   prologue   bench/gpu_prologue.py (opt-in: the fused q/k LayerNorm + RoPE kernel vs DA3's own ops)
 #   finetune   python/examples/finetune_da3.py $FINETUNE_ARGS (opt-in; default: a DA3-Giant training step at 200
-#              frames, 518x518, without the reduction, for the switch-on step's baseline; ~118 GiB: an H200)
+#              frames, 518x518, without the reduction, for the switch-on step's baseline, with head chunks of 8
+#              frames: the head saves about 1.5 GiB per frame at 518x518, so about 36 GiB under the 118 GiB peak of
+#              chunks of 32: near an 80 GB card's size, well within an H200's)
 #   gluon      the warp-specialized (Gluon, sm_90) kernels, family by family (GLUON_FAMILIES, default: attention
 #              matching backward): its GPU parity tests, then, if they pass, its timing script beside cuDNN and
 #              the Triton default; for attention, then the schedule options' parity tests (opt-in)
@@ -25,7 +27,7 @@
 #              GLUON_MODEL_ARGS (default: DA3-Giant, 1,000 frames, accelerated only, --memory offload) (opt-in)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
-# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), FINETUNE_TIMEOUT (300), GLUON_TESTS_TIMEOUT (90) and
+# PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), FINETUNE_TIMEOUT (450), GLUON_TESTS_TIMEOUT (90) and
 # GLUON_TIMEOUT (attention 180, matching and backward 120) per kernel family. Each stage gets the smaller of its
 # own limit and what is left of BUDGET. TEST_PATHS (default tests) narrows the tests stage. With pytest-xdist,
 # PYTEST_WORKERS processes run the tests (default 8); with pytest-timeout, PYTEST_TEST_TIMEOUT seconds bound each
@@ -181,8 +183,8 @@ if want prologue; then
 fi
 
 if want finetune; then
-  run_stage finetune "${FINETUNE_TIMEOUT:-300}" "$OUT/finetune.log" python python/examples/finetune_da3.py --device cuda \
-    ${FINETUNE_ARGS:---dtype bf16 --config da3-giant --frames 200 --size 518 --checkpoint --train-from-block 30 --low-memory --steps 2 --off}
+  run_stage finetune "${FINETUNE_TIMEOUT:-450}" "$OUT/finetune.log" python python/examples/finetune_da3.py --device cuda \
+    ${FINETUNE_ARGS:---dtype bf16 --config da3-giant --frames 200 --size 518 --checkpoint --train-from-block 30 --low-memory --frames-per-chunk 8 --steps 2 --off}
 fi
 
 if want gluon; then

@@ -25,8 +25,9 @@ stores the residual stream of every trainable block: 1.7 GB each in fp32). ``--l
 ``sk.integrations.da3.low_memory(model)``: the layers the head reads are kept once, and the head runs over
 chunks of ``--frames-per-chunk`` frames (32), each recomputed in the backward, so its activations are one
 chunk's, not every frame's (the same gradients). The head's activations at full resolution dominate the peak
-of such a step (DA3-Giant, 200 frames at 518x518: 118 GiB on an H200 with chunks of 32 frames); smaller chunks
-lower it (a multiple of the head's own chunk, 8).
+of such a step (DA3-Giant, 200 frames at 518x518: 118 GiB on an H200 with chunks of 32 frames): its DualDPT head
+saves about 1.5 GiB per frame at 518x518 in bf16, so chunks of 8 (a multiple of the head's own chunk, 8) hold
+about 36 GiB less.
 
 The loss is the L1 distance of the predicted depth to a synthetic target (a smooth ramp): with random weights
 it only shows that training runs and the loss goes down, not that the model learns anything useful.
