@@ -13,7 +13,9 @@ merge/unmerge exactness, NaN rows never chosen / never choosing / flagged), the 
 the default makes per shape (chunks, destination ranges, TMA or pointer loads: each meant to equal the default
 bit for bit), then per case the matching (ms, TF/s, % of a measured 8192^3 bf16 matmul of the same run, peak
 extra memory incl. outputs as % of q), the packing pass alone, plan / merge / unmerge, and the whole
-match+plan+merge; ends with a short table and writes every row as JSON under --out.
+match+plan+merge; ends with a short table and writes every row as JSON under --out. Each case's summary also
+gives the rate at which the matching's tiles read from L2 against a measured L2 read ceiling (a 16 MiB buffer
+read past L1 in the tiles' shape), the bound on its TF/s at 85 FLOP per byte brought on chip.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import traceback
 
 import torch
 import triton
+import triton.language as tl
 import triton.testing
 
 from spark3r_kernels import reference as ref
@@ -60,17 +63,64 @@ def ms_bench(fn, reps: int | None = None) -> float:
     return median_ms(fn, reps=reps, device="cuda")
 
 
+# The matching's tiles (128 sources x 256 destinations, 64 channels per step, in the Triton and the Gluon kernel)
+# bring 48 KiB on chip per 2 * 128 * 256 * 64 FLOP: at that ratio the L2's read rate bounds the matching's TF/s.
+MATCH_FLOP_PER_L2_BYTE = 2 * 128 * 256 * 64 / ((128 + 256) * 64 * 2)
+
+
+@triton.jit
+def _l2_read_kernel(X, Out, NUM_TILES, ITERS: tl.constexpr, BLOCK: tl.constexpr, WIDTH: tl.constexpr):
+    """Each program sums ``ITERS`` consecutive (BLOCK, WIDTH) tiles of X (wrapping around), read past L1."""
+    pid = tl.program_id(0)
+    offs = tl.arange(0, BLOCK)[:, None] * WIDTH + tl.arange(0, WIDTH)[None, :]
+    acc = tl.zeros([BLOCK, WIDTH], dtype=tl.float32)
+    for i in range(ITERS):
+        tile = (pid * ITERS + i) % NUM_TILES
+        acc += tl.load(X + tile.to(tl.int64) * (BLOCK * WIDTH) + offs, cache_modifier=".cg").to(tl.float32)
+    tl.store(Out + pid, tl.sum(acc))
+
+
+def l2_read(x: torch.Tensor, programs: int, iters: int = 64, block: int = 128) -> tuple[torch.Tensor, int]:
+    """Launch :func:`_l2_read_kernel` over ``x`` (rows of 64 16-bit channels, a multiple of ``block`` rows):
+    the per-program sums and the bytes read."""
+    width = x.shape[-1]
+    num_tiles = x.numel() // (block * width)
+    out = torch.empty(programs, device=x.device, dtype=torch.float32)
+    _l2_read_kernel[(programs,)](x, out, num_tiles, ITERS=iters, BLOCK=block, WIDTH=width, num_warps=4, num_stages=4)
+    return out, programs * iters * block * width * x.element_size()
+
+
+def check_l2_read() -> None:
+    """The read kernel sums what it should (so the bandwidth it reports is of real reads)."""
+    x = torch.randn(4 * 16, 64, device=DEV, dtype=DTYPE)
+    out, _ = l2_read(x, programs=3, iters=5, block=16)
+    tiles = x.float().view(4, 16, 64).sum(dim=(1, 2))
+    want = torch.stack([tiles[[(p * 5 + i) % 4 for i in range(5)]].sum() for p in range(3)])
+    torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-3)
+
+
 def ceilings() -> dict:
+    check_l2_read()
     if CPU_DRY_RUN:
-        return {"matmul_tflops": 1.0, "copy_gbs": 1.0}
+        return {"matmul_tflops": 1.0, "copy_gbs": 1.0, "l2_read_gbs": 1.0}
     a = torch.randn(8192, 8192, device=DEV, dtype=DTYPE)
     b = torch.randn(8192, 8192, device=DEV, dtype=DTYPE)
     t_mm = ms_bench(lambda: a @ b)
     src = torch.randn(GIB // 2, device=DEV, dtype=torch.float32)  # 2 GiB
     dst = torch.empty_like(src)
     t_cp = ms_bench(lambda: dst.copy_(src))
+    src = dst = None  # 4 GiB freed before the L2 buffer
+    # 16 MiB stays in the L2 (50 MiB on the H100 and the H200) across calls; 8 programs per SM keep loads in flight.
+    rows = torch.randn(128 * 1024, 64, device=DEV, dtype=DTYPE)
+    programs = 8 * torch.cuda.get_device_properties(DEV).multi_processor_count
+    _, l2_bytes = l2_read(rows, programs)
+    t_l2 = ms_bench(lambda: l2_read(rows, programs))
     _empty_cache()
-    return {"matmul_tflops": 2 * 8192**3 / t_mm * 1e-9, "copy_gbs": 2 * 2 * GIB / t_cp * 1e-6}
+    return {
+        "matmul_tflops": 2 * 8192**3 / t_mm * 1e-9,
+        "copy_gbs": 2 * 2 * GIB / t_cp * 1e-6,
+        "l2_read_gbs": l2_bytes / t_l2 * 1e-6,
+    }
 
 
 def _empty_cache() -> None:
@@ -389,7 +439,10 @@ def timing(
     print(
         f"SUMMARY S={S}: matching {t_match:.2f} ms = {flops / t_match * 1e-9:.0f} TF/s = "
         f"{flops / t_match * 1e-9 / ceil['matmul_tflops']:.2f}x the matmul ceiling "
-        f"(target 0.8x = {flops / (0.8 * ceil['matmul_tflops'] * 1e9):.1f} ms)",
+        f"(target 0.8x = {flops / (0.8 * ceil['matmul_tflops'] * 1e9):.1f} ms); its tiles read "
+        f"{flops / t_match * 1e-6 / MATCH_FLOP_PER_L2_BYTE:.0f} GB/s from L2 = "
+        f"{flops / t_match * 1e-4 / MATCH_FLOP_PER_L2_BYTE / ceil['l2_read_gbs']:.0f}% of the L2 read ceiling "
+        f"(which caps them at {ceil['l2_read_gbs'] * MATCH_FLOP_PER_L2_BYTE * 1e-3:.0f} TF/s)",
         flush=True,
     )
 
@@ -506,7 +559,10 @@ def main() -> None:
                     f"{r.get('% matmul', float('nan')):>4.0f} {r.get('GB/s', float('nan')):>6.0f} "
                     f"{r.get('extra GiB', float('nan')):>5.2f} {r.get('% of q', float('nan')):>5.2f}"
                 )
-    print(f"ceilings ({name}): matmul {ceil['matmul_tflops']:.0f} TF/s, copy {ceil['copy_gbs']:.0f} GB/s")
+    print(
+        f"ceilings ({name}): matmul {ceil['matmul_tflops']:.0f} TF/s, copy {ceil['copy_gbs']:.0f} GB/s, "
+        f"L2 read {ceil['l2_read_gbs']:.0f} GB/s (16 MiB, 128x64 tiles)"
+    )
     sys.exit(0 if all_ok else 1)
 
 
