@@ -40,6 +40,21 @@ def assert_within_2x(out: torch.Tensor, ref_hi: torch.Tensor, ref_lo: torch.Tens
     assert err <= tol, f"{what}: max error {err:.3e} > 2 * {base:.3e} + {ATOL[out.dtype]:.1e}; {where}"
 
 
+def assert_equal(got: torch.Tensor, want: torch.Tensor, what: str = "output", max_shown: int = 6) -> None:
+    """``torch.equal`` (NaN equal to NaN), and on failure the count and the first differing elements with both
+    values: where an exact output (argmax, plan, zeros of pruned frames) went wrong."""
+    assert got.shape == want.shape, f"{what}: shape {tuple(got.shape)} != {tuple(want.shape)}"
+    got, want = got.cpu(), want.cpu()
+    differ = got != want
+    if got.is_floating_point():
+        differ &= ~(got.isnan() & want.isnan())
+    if not differ.any():
+        return
+    idx = differ.nonzero()[:max_shown]
+    shown = ", ".join(f"{tuple(i.tolist())}: {got[tuple(i)].item()} vs {want[tuple(i)].item()}" for i in idx)
+    raise AssertionError(f"{what}: {int(differ.sum())} of {differ.numel()} elements differ (got vs want) {shown}")
+
+
 def where_wrong(bad: torch.Tensor, max_runs: int = 6) -> str:
     """Where the ``True`` elements of ``bad`` (..., rows, cols) lie: how many, the first one's index and the
     row ranges that hold them, so that one failed GPU run says which tiles or frames a kernel got wrong."""

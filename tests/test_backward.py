@@ -15,7 +15,7 @@ import json
 import aot
 import pytest
 import torch
-from helpers import assert_within_2x, poison_like, poison_pruned
+from helpers import assert_equal, assert_within_2x, poison_like, poison_pruned
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
@@ -70,7 +70,8 @@ def _check_attention_backward(q, k, v, *, num_frames, r_kv, scale=None, seed=0, 
     )
     assert got[0] is dq and got[1] is dk and got[2] is dv
     pruned = _pruned_rows(k.shape[2], num_frames, r_kv).to(q.device)
-    assert (dk[:, :, pruned] == 0).all() and (dv[:, :, pruned] == 0).all(), f"{what}: pruned rows not zero"
+    for name, g in (("dK", dk), ("dV", dv)):
+        assert_equal(g[:, :, pruned], torch.zeros_like(g[:, :, pruned]), f"{what}: {name} of the pruned frames")
     for name, g, hi, lo in zip("qkv", got, grads_hi, grads_lo, strict=True):
         assert_within_2x(g, hi, lo, f"{what} d{name}")
 
@@ -321,7 +322,8 @@ def _check_public(fused, reference, q, k, v, *, num_frames, r_kv, seed):
     out.backward(dout)
     grads = qkv.grad.permute(2, 0, 3, 1, 4).unbind(0)
     pruned = _pruned_rows(k.shape[2], num_frames, r_kv).to(q.device)
-    assert (grads[1][:, :, pruned] == 0).all() and (grads[2][:, :, pruned] == 0).all(), "pruned dK/dV not zero"
+    for name, g in (("dK", grads[1]), ("dV", grads[2])):
+        assert_equal(g[:, :, pruned], torch.zeros_like(g[:, :, pruned]), f"{name} of the pruned frames")
     for name, got, hi, lo in zip("qkv", grads, leaves_hi, leaves_lo, strict=True):
         assert_within_2x(got, hi.grad, lo.grad, f"d{name}")
 

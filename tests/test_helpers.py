@@ -3,7 +3,7 @@ often the only one a change gets."""
 
 import pytest
 import torch
-from helpers import assert_within_2x, where_wrong
+from helpers import assert_equal, assert_within_2x, where_wrong
 
 
 def test_where_wrong_names_rows_and_columns():
@@ -33,3 +33,20 @@ def test_the_2x_rule_reports_where_the_output_is_wrong():
     with pytest.raises(AssertionError, match=r"non-finite.*1 of 6400 elements, first at \(0, 0, 199, 3\)"):
         assert_within_2x(out, hi, lo, "tail")
     assert_within_2x(lo.clone(), hi, lo, "clean")
+
+
+def test_assert_equal_lists_the_first_differences():
+    want = torch.arange(12).view(3, 4)
+    got = want.clone()
+    got[1, 2] = -1
+    got[2, 0] = 99
+    with pytest.raises(
+        AssertionError, match=r"plan: 2 of 12 elements differ \(got vs want\) \(1, 2\): -1 vs 6, \(2, 0\): 99 vs 8"
+    ):
+        assert_equal(got, want, "plan")
+    nan = torch.tensor([1.0, float("nan")])
+    assert_equal(nan, nan.clone())  # NaN where NaN is expected is equal
+    with pytest.raises(AssertionError, match="1 of 2 elements differ"):
+        assert_equal(torch.tensor([1.0, 2.0]), nan)
+    with pytest.raises(AssertionError, match="shape"):
+        assert_equal(want, want.flatten())

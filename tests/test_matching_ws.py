@@ -11,6 +11,7 @@ import json
 import aot
 import pytest
 import torch
+from helpers import assert_equal
 from test_triton_matching import (
     CASES,
     _check_optimal,
@@ -221,12 +222,13 @@ def test_warp_specialized_clear_winners_exact_plan(case, dtype):
     rs, rb = ref_matches(metric, layout)
     for x in (_to_q(metric, heads=2), metric):
         s, b, f = (t.cpu() for t in _ws(x, layout))
-        assert f.all() and torch.equal(b, rb)
+        assert f.all()
+        assert_equal(b, rb, "destination chosen")
         finite = torch.isfinite(rs)
-        assert torch.equal(torch.isneginf(s), ~finite)
+        assert_equal(torch.isneginf(s), ~finite, "-inf score")
         assert (s[finite] - rs[finite]).abs().max().item() <= 1e-5 if finite.any() else True
         plan, rplan = plan_from_matches(s, b, f, layout), plan_from_matches(rs, rb, f, layout)
-        assert torch.equal(plan.token_to_row, rplan.token_to_row)
+        assert_equal(plan.token_to_row, rplan.token_to_row, "plan")
 
 
 def _long_groups():
@@ -249,7 +251,8 @@ def test_warp_specialized_equals_the_triton_kernel(heads, batch):
     want = tmatch._matches(q, lay, kernel="triton")
     for kw in ({}, {"budget": 0.0, "parts": 3}, {"budget": 1.0}):
         got = tmatch._matches(q, lay, kernel="warp_specialized", **kw)
-        assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True)), kw
+        for name, a, b in zip(("score", "destination", "finite"), got, want, strict=True):
+            assert_equal(a, b, f"{name} {kw}")
     s, b, _ = (t.cpu() for t in want)
     _check_optimal(q.cpu(), layout, s, b, tol=1e-4)
 
@@ -272,7 +275,8 @@ def test_warp_specialized_poisoned_outputs_and_ties():
     for kw in ({}, {"parts": 4}):
         s, b, f = tmatch._matches(x, lay, out=out, kernel="warp_specialized", **kw)
         first = layout.dst_index[layout.dst_offsets[layout.src_group]].cuda()
-        assert torch.equal(b, first.expand_as(b)) and not torch.isnan(s).any() and f.all(), kw
+        assert_equal(b, first.expand_as(b), f"destination of tied sources {kw}")
+        assert not torch.isnan(s).any() and f.all(), kw
 
 
 @needs_hopper
@@ -288,7 +292,8 @@ def test_warp_specialized_non_finite_rows_never_match(value):
     x = x.to(torch.float16)
     s, b, f = (t.cpu() for t in _ws(_to_q(x, heads=2), layout))
     rs, rb, rf = _masked_reference(x, layout)
-    assert torch.equal(f, rf) and torch.equal(b, rb)
-    assert torch.equal(torch.isneginf(s), torch.isneginf(rs))
+    assert_equal(f, rf, "finite")
+    assert_equal(b, rb, "destination chosen")
+    assert_equal(torch.isneginf(s), torch.isneginf(rs), "-inf score")
     ok = torch.isfinite(rs)
     assert (s[ok].double() - rs[ok]).abs().max().item() < 1e-5

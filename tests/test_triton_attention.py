@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.attention
-from helpers import assert_within_2x, poison_like
+from helpers import assert_equal, assert_within_2x, poison_like
 
 import spark3r_kernels as sk
 from spark3r_kernels import reference as ref
@@ -715,7 +715,7 @@ def test_warp_specialized_never_reads_pruned_frames(value):
     k[:, :, 45:90] = value  # frame 1, where frame 0's last 128-row tile reaches
     v[:, :, 45:90] = value
     got = tfa.frame_stride_attention(q, k, v, num_frames=4, r_kv=2, scale=0.125, kernel="warp_specialized")
-    assert torch.equal(got, clean)
+    assert_equal(got, clean, f"output with {value} in a pruned frame")
 
 
 def test_kernel_environment_variable_replaces_auto(device, monkeypatch):
