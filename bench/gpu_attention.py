@@ -16,6 +16,9 @@ the final table always prints). Check the script on a CPU first:
    VGGT's layout); cuDNN and flash read a pre-gathered copy. FLOPs = 4 * B * H * Lq * Lkv * D.
 3. Cold start: after the first call at S=200 (which compiles), the first call at a new frame count (S=201,
    same P, D, dtype) must cost about one steady call: it compiles nothing.
+4. On Hopper, the warp-specialized (Gluon) kernel and its schedule options are timed beside the default, each
+   checked against SDPA first; the closing ``[decision]`` lines name the fastest schedule that matched per shape
+   (against cuDNN and the Triton kernel) and, of those that matched on every D=64 shape, the fastest in all.
 """
 
 from __future__ import annotations
@@ -185,9 +188,9 @@ def parity_small() -> None:
 
 
 # ----------------------------------------------------------------------------- timing
-def add_row(shape: str, impl: str, ms: float, flops: float, note: str = "") -> None:
+def add_row(shape: str, impl: str, ms: float, flops: float, note: str = "", **extra) -> None:
     tf = flops / (ms * 1e-3) / 1e12
-    ROWS.append({"shape": shape, "impl": impl, "ms": ms, "tflops": tf, "note": note})
+    ROWS.append({"shape": shape, "impl": impl, "ms": ms, "tflops": tf, "note": note, **extra})
     print(f"[time] {shape:30s} {impl:40s} {ms:9.3f} ms {tf:7.1f} TF/s {note}")
 
 
@@ -228,8 +231,11 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
     if not CPU and tfa._runs_warp_specialized("auto", qm, use_tma, None):
         label = "warp-specialized (Gluon)"
     runs = [(f"ours default {label}", {})]
+    schedule = {}  # run name -> the warp-specialized kernel's (UNROLL, FMA_EVERY)
     if not CPU and tfa._warp_specialized_unsupported(qm, True, None) is None:
+        current = tfa._ws.ws_config(head_dim)
         runs.append(("ours warp-specialized (Gluon)", {"kernel": "warp_specialized"}))
+        schedule["ours warp-specialized (Gluon)"] = (current["UNROLL"], current["FMA_EVERY"])
         # Schedule variants: steps per loop iteration (2 leaves no register moves at the back edge) and one exp2
         # in FMA_EVERY on the FMA pipe instead of the MUFU unit (0: none).
         for unroll, fma_every in ((1, 0), (2, 0), (2, 8), (2, 16)):
@@ -237,6 +243,7 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
             if variant != tfa._ws.ws_config(head_dim):
                 on_fma = f"1/{fma_every}" if fma_every else "none"
                 runs.append((f"ours ws unroll {unroll}, exp2 on FMA {on_fma}", {"ws_config": variant}))
+                schedule[runs[-1][0]] = (unroll, fma_every)
     for name, launch in runs + list(candidates):
         if out_of_time(f"{shape} {name}"):
             break
@@ -251,7 +258,47 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
         ok = bool(torch.isfinite(out).all()) and err < 2e-2
         if not ok:
             record(f"{shape} {name} vs SDPA", False, f"max |ours - SDPA bf16| = {err:.3e}")
-        add_row(shape, name, ms_bench(ours(**launch)), flops, f"|ours - SDPA| {err:.1e}")
+        ws = {"ws_schedule": schedule[name]} if name in schedule else {}
+        add_row(shape, name, ms_bench(ours(**launch)), flops, f"|ours - SDPA| {err:.1e}", ok=ok, **ws)
+
+
+def decision(rows: list[dict]) -> list[str]:
+    """Per shape: the fastest warp-specialized schedule that matched SDPA, against cuDNN and the Triton kernel;
+    then, of the schedules that matched on every timed D = 64 shape, the fastest in all, and whether it beat the
+    Triton kernel on each of them (what decides the Gluon forward's default and its ``ws_config``)."""
+    if not any("ws_schedule" in r for r in rows):
+        return ["[decision] the warp-specialized kernel ran on no shape here"]
+    lines, d64 = [], {}  # d64: shape -> ({schedule: ms}, the Triton kernel's ms or None)
+    # The timed shapes (those with an SDPA anchor): one where every schedule raised has no schedule row at all.
+    for shape in dict.fromkeys(r["shape"] for r in rows if r["impl"].startswith(("cudnn", "flash"))):
+        these = [r for r in rows if r["shape"] == shape]
+        cudnn = next((r["ms"] for r in these if r["impl"].startswith("cudnn")), None)
+        triton_ms = next((r["ms"] for r in these if r["impl"].startswith("ours default") and "Gluon" not in r["impl"]),
+                         None)  # fmt: skip
+        ws = {tuple(r["ws_schedule"]): r for r in these if "ws_schedule" in r and r["ok"]}
+        if shape.endswith("D=64"):  # a schedule that failed (or was not timed) on one shape is out
+            d64[shape] = ({key: r["ms"] for key, r in ws.items()}, triton_ms)
+        if not ws:
+            lines.append(f"[decision] {shape}: no warp-specialized schedule matched SDPA")
+            continue
+        (unroll, fma_every), best = min(ws.items(), key=lambda kv: kv[1]["ms"])
+        vs = [f"{cudnn / best['ms']:.2f}x cuDNN's throughput"] if cudnn else []
+        vs += [f"{triton_ms / best['ms']:.2f}x the Triton kernel's"] if triton_ms else []
+        lines.append(
+            f"[decision] {shape}: fastest passing schedule UNROLL={unroll} FMA_EVERY={fma_every}: {best['ms']:.2f} ms, "
+            f"{best['tflops']:.0f} TF/s = {', '.join(vs)} (targets: 1.15x cuDNN at D=64, 1.0x at D=128)"
+        )
+    common = set.intersection(*(set(times) for times, _ in d64.values())) if d64 else set()
+    if d64 and not common:
+        lines.append(f"[decision] D=64, {len(d64)} shapes: no schedule matched SDPA on all of them")
+    if common:
+        (unroll, fma_every) = key = min(common, key=lambda k: sum(times[k] for times, _ in d64.values()))
+        beats = all(t is not None and times[key] < t for times, t in d64.values())
+        lines.append(
+            f"[decision] D=64, {len(d64)} shapes: UNROLL={unroll} FMA_EVERY={fma_every} is fastest in all "
+            f"({sum(times[key] for times, _ in d64.values()):.1f} ms); faster than the Triton kernel on each: {beats}"
+        )
+    return lines
 
 
 def cold_start() -> None:
@@ -341,6 +388,7 @@ def main() -> None:
     print(f"{'shape':30s} {'impl':40s} {'ms':>9s} {'TF/s':>7s}")
     for r in ROWS:
         print(f"{r['shape']:30s} {r['impl']:40s} {r['ms']:9.3f} {r['tflops']:7.1f}")
+    print("\n".join(decision(ROWS)))
     if fails:
         raise SystemExit(1)
 
