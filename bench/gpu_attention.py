@@ -231,6 +231,8 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
     if not CPU and tfa._runs_warp_specialized("auto", qm, use_tma, None):
         label = "warp-specialized (Gluon)"
     runs = [(f"ours default {label}", {})]
+    if "Gluon" in label:  # the Triton kernel stays the yardstick of the warp-specialized one
+        runs.append(("ours Triton kernel", {"kernel": "triton"}))
     schedule = {}  # run name -> the warp-specialized kernel's (UNROLL, FMA_EVERY)
     if not CPU and tfa._warp_specialized_unsupported(qm, True, None) is None:
         current = tfa._ws.ws_config(head_dim)
@@ -273,8 +275,8 @@ def decision(rows: list[dict]) -> list[str]:
     for shape in dict.fromkeys(r["shape"] for r in rows if r["impl"].startswith(("cudnn", "flash"))):
         these = [r for r in rows if r["shape"] == shape]
         cudnn = next((r["ms"] for r in these if r["impl"].startswith("cudnn")), None)
-        triton_ms = next((r["ms"] for r in these if r["impl"].startswith("ours default") and "Gluon" not in r["impl"]),
-                         None)  # fmt: skip
+        triton_ms = next((r["ms"] for r in these if r["impl"] == "ours Triton kernel"
+                          or (r["impl"].startswith("ours default") and "Gluon" not in r["impl"])), None)  # fmt: skip
         ws = {tuple(r["ws_schedule"]): r for r in these if "ws_schedule" in r and r["ok"]}
         if shape.endswith("D=64"):  # a schedule that failed (or was not timed) on one shape is out
             d64[shape] = ({key: r["ms"] for key, r in ws.items()}, triton_ms)

@@ -57,5 +57,10 @@ def test_no_passing_schedule_and_slower_than_triton(decision):
     lines = decision(rows[:3])  # the first shape alone: it passed there, but is slower than the Triton kernel
     assert lines[1].endswith("faster than the Triton kernel on each: False")
     assert decision(rows[:2]) == ["[decision] the warp-specialized kernel ran on no shape here"]
+    # With the Gluon kernel as the default, the Triton kernel is timed as "ours Triton kernel".
+    gluon_default = [dict(r, impl="ours default warp-specialized (Gluon)") if r["impl"].startswith("ours default")
+                     else r for r in rows[:3]]  # fmt: skip
+    gluon_default.append({"shape": rows[0]["shape"], "impl": "ours Triton kernel", "ms": 80.0, "tflops": 1.0})
+    assert decision(gluon_default)[1].endswith("faster than the Triton kernel on each: True")
     crashed = rows[:3] + rows[3:5]  # the second shape's schedule raised: no row of it
     assert "S=1000 r_q=4 r_kv=75 D=64: no warp-specialized schedule matched SDPA" in decision(crashed)[1]
