@@ -36,8 +36,9 @@ def assert_within_2x(out: torch.Tensor, ref_hi: torch.Tensor, ref_lo: torch.Tens
     err = diff.max().item()
     base = (ref_lo.float() - ref_hi.float()).abs().max().item()
     tol = 2 * base + ATOL[out.dtype]
-    where = where_wrong(diff > tol) if err > tol else ""
-    assert err <= tol, f"{what}: max error {err:.3e} > 2 * {base:.3e} + {ATOL[out.dtype]:.1e}; {where}"
+    assert err <= tol, (
+        f"{what}: max error {err:.3e} > 2 * {base:.3e} + {ATOL[out.dtype]:.1e}; {where_wrong(diff > tol)}"
+    )
 
 
 def assert_equal(got: torch.Tensor, want: torch.Tensor, what: str = "output", max_shown: int = 6) -> None:
