@@ -5,7 +5,7 @@ layer: queries are merged inside groups of frames, keys/values are pruned to eve
 """
 
 from . import distributed
-from .api import asym_sdpa, frame_stride_attention, merge, plan_merge, unmerge
+from .api import asym_sdpa, frame_stride_attention, merge, plan_merge, quantize_metric, unmerge
 from .integrations import AccelerationHandle, accelerate
 from .plan import MergeLayout, MergePlan
 from .schedule import PRESETS, Preset, get_preset, layer_r_kv, reduction_factors
@@ -27,6 +27,7 @@ __all__ = [
     "layer_r_kv",
     "merge",
     "plan_merge",
+    "quantize_metric",
     "reduction_factors",
     "unmerge",
 ]

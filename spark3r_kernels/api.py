@@ -18,9 +18,17 @@ import torch
 
 from . import ops, reference
 from .plan import MergePlan, identity_plan, layout_on_device
-from .problem import Problem, asym_problem, attention_problem, autocast_enabled, merge_backend, plan_problem
+from .problem import (
+    Problem,
+    asym_problem,
+    attention_problem,
+    autocast_enabled,
+    merge_backend,
+    plan_problem,
+    quantize_backend,
+)
 
-__all__ = ["asym_sdpa", "frame_stride_attention", "merge", "plan_merge", "unmerge"]
+__all__ = ["asym_sdpa", "frame_stride_attention", "merge", "plan_merge", "quantize_metric", "unmerge"]
 
 
 def _no_autocast(device: torch.device):
@@ -99,7 +107,8 @@ def plan_merge(
 
     Parameters
     ----------
-    metric_or_q : (B, H, N, D) query (heads concatenated as the metric) or (B, N, C) metric
+    metric_or_q : (B, H, N, D) query (heads concatenated as the metric) or (B, N, C) metric; also the 8-bit
+        metric of :func:`quantize_metric`
     num_frames : int
         ``S``; ``N = S * P`` tokens, frame-major.
     r_q : int or None
@@ -139,6 +148,32 @@ def plan_merge(
         frame_offset=frame_offset,
     )
     return _plan(p, x)
+
+
+def quantize_metric(metric_or_q: torch.Tensor, *, backend: str = "auto") -> torch.Tensor:
+    """The 8-bit matching metric (docs/spec.md, section 1b): a speed option for the matching.
+
+    Each token's row (heads concatenated) is scaled to norm ``sqrt(C)`` and rounded to float8 e4m3. Passed as
+    ``metric`` to :func:`asym_sdpa` or to :func:`plan_merge`, the matching reads 1 byte per value instead of 2 and
+    runs on the 8-bit tensor cores (Ada, Hopper and newer; earlier GPUs run it in float16, exactly) with fp32
+    accumulation, as any metric. Cosine similarities then carry about 1e-3 of rounding (1.4e-4 with the 16-bit
+    q), so near-ties resolve differently than from ``q``; docs/spec.md, section 1b, gives what that does to the
+    attention output.
+
+    Parameters
+    ----------
+    metric_or_q : (B, H, N, D) query (heads concatenated) or (B, N, C) metric; float32/16, bf16, float64
+    backend : {"auto", "torch", "triton", "cuda"}
+        ``"cuda"`` runs the Triton kernel (one pass: 2 reads of the metric, 1 byte written per value).
+
+    Returns
+    -------
+    (B, N, C) float8_e4m3fn, contiguous: half the bytes of a 16-bit q, live until the plan is built. A row
+    holding a NaN or an Inf is all NaN, so that token stays unmerged as it would from ``q``.
+    """
+    name, x = quantize_backend(metric_or_q, backend)
+    with _no_autocast(x.device):
+        return ops.quantize_metric(x.detach(), name)
 
 
 def merge(x: torch.Tensor, plan: MergePlan, *, backend: str = "auto") -> torch.Tensor:
@@ -252,7 +287,8 @@ def asym_sdpa(
     multiplier : int, optional
         ``l`` of the layer rule; ``None`` uses the preset's (3).
     metric : (B, N, C), optional
-        Matching metric; default: ``q`` with heads concatenated.
+        Matching metric; default: ``q`` with heads concatenated. :func:`quantize_metric` of ``q`` matches in
+        8 bits (a speed option, see there).
     scale : float, optional
         ``1/sqrt(D)`` when ``None``.
     backend : {"auto", "torch", "triton", "cuda"}

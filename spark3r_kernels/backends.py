@@ -63,6 +63,8 @@ FUSED_HEAD_DIMS = (32, 64, 128)
 # Dtypes the fused kernels run; the reference takes any floating dtype (float64 for gradcheck).
 KERNEL_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 _HALF = (torch.float16, torch.bfloat16)
+# The 8-bit matching metric (``quantize_metric``): the plan of the reference and of Triton take it too.
+FP8_METRIC = torch.float8_e4m3fn
 # Triton attention puts b*H on grid axis 1, which CUDA caps at 65,535 programs.
 _MAX_GRID_Y = 65535
 
@@ -97,6 +99,13 @@ def _cuda_loadable() -> bool:
 def _dtype_unsupported(backend: str, op: str, dtype: torch.dtype) -> str | None:
     """Why ``backend`` cannot run ``op`` in ``dtype`` (a ``TypeError`` at the API), or ``None``."""
     if backend == "torch":
+        return None
+    if op == "plan" and dtype == FP8_METRIC:
+        if backend == "cuda":
+            return (
+                f"backend='cuda' runs {op} in float16 or bfloat16 on tensor cores, got the 8-bit metric ({dtype}); "
+                "use backend='triton' (8-bit tensor-core matching) or 'torch'"
+            )
         return None
     if dtype not in KERNEL_DTYPES:
         return (

@@ -2,6 +2,7 @@
 
 - ``spark3r::plan(metric, num_frames, tokens_per_frame, patch_h, patch_w, num_special, r_q, group_size,
   protect_first_frame, frame_offset, backend) -> (token_to_row (B, N) int64, row_counts (B, R) int64)``
+- ``spark3r::quantize_metric(metric, backend) -> (B, N, C) float8_e4m3fn``, the 8-bit matching metric
 - ``spark3r::merge(x, token_to_row, row_counts, backend) -> (B, H, R, D) or (B, R, C)``
 - ``spark3r::unmerge(y, token_to_row, backend) -> (B, H, N, D) or (B, N, C)``
 - ``spark3r::frame_stride_attention(q, k, v, num_frames, r_kv, scale, backend) -> (B, H, Lq, D)``
@@ -58,6 +59,7 @@ __all__ = [
     "merge",
     "merge_backward",
     "plan",
+    "quantize_metric",
     "register_backward",
     "unmerge",
     "unmerge_backward",
@@ -128,6 +130,26 @@ def _(metric: Tensor, *args) -> tuple[Tensor, Tensor]:
 
 
 _register_kernels(plan, _plan)
+
+
+@torch.library.custom_op("spark3r::quantize_metric", mutates_args=())
+def quantize_metric(metric: Tensor, backend: str) -> Tensor:
+    """The 8-bit matching metric of ``metric`` ((B, N, C) or (B, H, N, D)): (B, N, C) float8_e4m3fn."""
+    return reference.quantize_metric(metric)
+
+
+def _quantize_metric(metric: Tensor, backend: str) -> Tensor:
+    return backends.function(backend, "quantize_metric")(metric)
+
+
+@quantize_metric.register_fake
+def _(metric, backend):
+    B, N = metric.shape[0], metric.shape[-2]
+    C = metric.shape[1] * metric.shape[3] if metric.dim() == 4 else metric.shape[2]
+    return metric.new_empty((B, N, C), dtype=torch.float8_e4m3fn)
+
+
+_register_kernels(quantize_metric, _quantize_metric)
 
 
 # ----------------------------------------------------------------------------- merge / unmerge

@@ -37,17 +37,21 @@ __all__ = [
 
 # The API takes these; float64 runs only on the reference (``"auto"`` picks it; fused backends refuse it).
 FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16, torch.float64)
+# A matching metric may also be 8-bit: the output of ``quantize_metric`` (docs/spec.md, section 1b).
+METRIC_DTYPES = (*FLOAT_DTYPES, torch.float8_e4m3fn)
 
 
 # ----------------------------------------------------------------------------- single arguments
-def check_tensor(x: object, name: str, ranks: tuple[int, ...]) -> torch.Tensor:
+def check_tensor(x: object, name: str, ranks: tuple[int, ...], *, metric: bool = False) -> torch.Tensor:
+    """``x`` when it is a tensor of one of ``ranks`` in a dtype the API takes (``metric``: also float8 e4m3)."""
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
     if x.dim() not in ranks:
         shapes = " or ".join({3: "(B, N, C)", 4: "(B, H, N, D)"}[r] for r in ranks)
         raise ValueError(f"{name} must be {shapes}, got a {x.dim()}-D tensor of shape {tuple(x.shape)}")
-    if x.dtype not in FLOAT_DTYPES:
-        raise TypeError(f"{name}.dtype must be float32, float16, bfloat16 or float64, got {x.dtype}")
+    if x.dtype not in (METRIC_DTYPES if metric else FLOAT_DTYPES):
+        extra = " (or float8_e4m3fn, the 8-bit metric of quantize_metric)" if metric else ""
+        raise TypeError(f"{name}.dtype must be float32, float16, bfloat16 or float64{extra}, got {x.dtype}")
     return x
 
 
@@ -234,7 +238,7 @@ def _layout(N, S, num_special, patch_hw, r_q, group_size, protect_first_frame, f
 
 
 def _check_metric(metric: object, B: int, N: int, q: torch.Tensor) -> torch.Tensor:
-    metric = check_tensor(metric, "metric", (3,))
+    metric = check_tensor(metric, "metric", (3,), metric=True)
     if metric.shape[:2] != (B, N):
         raise ValueError(f"metric must be (B, N, C) = ({B}, {N}, C), got {tuple(metric.shape)}")
     same_device({"q": q, "metric": metric})
@@ -331,7 +335,7 @@ def plan_problem(
     frame_offset: object,
 ) -> tuple[Problem, torch.Tensor]:
     """Validate ``plan_merge``'s arguments; ``r_q=None`` takes the length rule of ``num_frames``."""
-    x = check_tensor(metric_or_q, "metric_or_q", (3, 4))
+    x = check_tensor(metric_or_q, "metric_or_q", (3, 4), metric=True)
     N = x.shape[-2]
     r_q, _, _ = resolve_factors(check_int(num_frames, "num_frames", 1), r_q, None)
     args = (num_special, patch_hw, r_q, group_size, protect_first_frame, frame_offset, "metric_or_q")
@@ -342,6 +346,18 @@ def plan_problem(
     if layout is not None and r_q > 1:
         chosen["plan"] = "torch" if x.shape[0] == 0 else backends.resolve(backend, "plan", x.device, x.dtype)
     return Problem(num_frames, 1, layout, None, x.dtype, chosen, empty=layout is None), x
+
+
+def quantize_backend(metric_or_q: object, backend: object) -> tuple[str, torch.Tensor]:
+    """Validate ``quantize_metric``'s arguments: ``(concrete backend, metric_or_q)``. ``"cuda"`` runs the Triton
+    kernel (csrc has no quantizer), as it runs Triton's attention."""
+    x = check_tensor(metric_or_q, "metric_or_q", (3, 4))
+    _check_channels(x, "metric_or_q")
+    backend = backends.requested(backends.check_name(backend))
+    if is_empty(x):
+        return "torch", x
+    name = backends.resolve(backend, "merge", x.device, x.dtype)
+    return ("triton" if name == "cuda" else name), x
 
 
 def merge_backend(x: object, plan: object, backend: object, name: str) -> str:

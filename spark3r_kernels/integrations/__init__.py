@@ -107,7 +107,8 @@ def accelerate(
         frame attention, ``False`` off; default: the adapter's, ``"all"`` for DA3, VGGT and pi3, ``True`` for
         VGGT-Omega (CUDA tensors); on reduced global layers it also projects K/V for the kept frames only
         and applies ``proj`` to the merged rows, the same output up to GEMM rounding; ``handle.prologue``
-        and ``handle.stats.prologue`` say what ran).
+        and ``handle.stats.prologue`` say what ran), ``fp8_matching`` (a speed option: match each layer on the
+        8-bit metric of its q, :func:`spark3r_kernels.quantize_metric`; default ``False``).
 
     Returns
     -------

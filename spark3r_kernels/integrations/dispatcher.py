@@ -228,6 +228,9 @@ class AccelerationSettings:
         Run the attention modules' q/k LayerNorm and RoPE as one fused kernel (:mod:`.prologue`): ``True`` on
         the global-attention modules, ``"all"`` also on frame attention, ``False`` off; ``None`` takes the
         adapter's default (``"all"`` for DA3, VGGT and pi3, ``True`` for VGGT-Omega; CUDA tensors only).
+    fp8_matching : bool
+        Speed option: match on the 8-bit metric of each layer's q (:func:`spark3r_kernels.quantize_metric`)
+        instead of q itself (docs/spec.md, section 1b); off by default.
     """
 
     preset: Preset
@@ -239,6 +242,7 @@ class AccelerationSettings:
     protect_first_frame: bool = True
     reuse_plan: int = 1
     fused_prologue: bool | str | None = None
+    fp8_matching: bool = False
 
 
 @dataclass
@@ -515,9 +519,21 @@ class AccelerationHandle:
         if p.backends.get("attention") == "torch" and needs_grad(q, k, v) and backends.requested(s.backend) != "torch":
             self.stats.fallbacks[REFERENCE_GRAD] += 1
         plan = None
-        if s.reuse_plan > 1 and p.r_q > 1 and not p.empty:
-            plan = self._shared_plan(ctx, q, p.r_q, lambda: api._plan(p, q))
+        if (s.reuse_plan > 1 or s.fp8_matching) and p.r_q > 1 and p.accelerated and not p.empty:
+
+            def build() -> MergePlan:
+                return self.build_plan(ctx, q, p.r_q) if s.fp8_matching else api._plan(p, q)
+
+            plan = self._shared_plan(ctx, q, p.r_q, build) if s.reuse_plan > 1 else build()
         return api.run_asym(p, q, k, v, plan=plan)
+
+    def build_plan(self, ctx: GlobalAttentionContext, q: torch.Tensor, r_q: int) -> MergePlan:
+        """The merge plan of layer ``ctx``'s (B, H, N, D) ``q``: from q itself, or from its 8-bit metric with
+        ``fp8_matching``."""
+        s = self.settings
+        opts = self.layer_options(ctx)
+        metric = api.quantize_metric(q, backend=s.backend) if s.fp8_matching else q
+        return api.plan_merge(metric, r_q=r_q, **opts)
 
     def _shared_plan(self, ctx: GlobalAttentionContext, q: torch.Tensor, r_q: int, build: Callable) -> MergePlan:
         """The merge plan of ``q`` that layers ``k*n .. k*n + n - 1`` share (``reuse_plan = n > 1``): ``build()``
@@ -602,12 +618,9 @@ class AccelerationHandle:
                 f"compute_projected: k and v must hold the {kept} kept frames of {P} tokens, (B, H, {kept * P}, D) = "
                 f"{(B, H, kept * P, D)}; got k: {tuple(k.shape)}"
             )
-        opts = self.layer_options(ctx)
-        plan_opts = {name: opts[name] for name in ("num_frames", "patch_hw", "num_special", "group_size")}
-        plan_opts.update(protect_first_frame=opts["protect_first_frame"], backend=s.backend)
 
         def build() -> MergePlan:
-            return api.plan_merge(q, r_q=r_q, **plan_opts)
+            return self.build_plan(ctx, q, r_q)
 
         _STATE.busy = True
         try:
@@ -641,4 +654,9 @@ def make_settings(preset: str | Preset, overrides: dict, default_protect: bool) 
     backends.check_name(values.get("backend", "auto"))
     values["fused_prologue"] = check_option(values.get("fused_prologue"))
     check_bool(values["protect_first_frame"], "protect_first_frame")
+    if check_bool(values.get("fp8_matching", False), "fp8_matching") and values.get("backend") == "cuda":
+        raise ValueError(
+            "fp8_matching runs the Triton (or reference) matching, and backend='cuda' asks for the csrc one, "
+            "which takes 16-bit metrics only; use backend='auto' or 'triton' with fp8_matching=True"
+        )
     return AccelerationSettings(preset=get_preset(preset), **values)

@@ -47,6 +47,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from .. import api
 from .. import distributed as skd
 from ..schedule import Preset, resolve_factors
 from . import _checked_preset, find_layout
@@ -143,6 +144,8 @@ class FrameParallelHandle(AccelerationHandle):
             chunks.num_frames, s.r_q, s.r_kv, preset=s.preset, layer=ctx.layer, multiplier=s.multiplier
         )
         options = dict(self.layer_options(ctx), frame_offset=chunks.frame_offset, group=self.group, chunks=chunks)
+        if s.fp8_matching and r_q > 1:
+            options["metric"] = api.quantize_metric(q, backend=s.backend)
         return skd.asym_sdpa(q, k, v, r_q=r_q, r_kv=r_kv, scale=scale, **options)
 
     def __repr__(self) -> str:

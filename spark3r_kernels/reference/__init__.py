@@ -8,7 +8,7 @@ from .attention import (
     original_sdpa,
     sdpa_fp32,
 )
-from .matching import cosine_matches, metric_from_q
+from .matching import cosine_matches, metric_from_q, quantize_metric
 from .merge_unmerge import merge, merge_backward, unmerge, unmerge_backward
 from .norm_rope import qk_prologue, rope2d, rope_inv_freq
 
@@ -24,6 +24,7 @@ __all__ = [
     "metric_from_q",
     "original_sdpa",
     "qk_prologue",
+    "quantize_metric",
     "rope2d",
     "rope_inv_freq",
     "sdpa_fp32",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..plan import MergeLayout
@@ -11,6 +13,29 @@ def metric_from_q(q: torch.Tensor) -> torch.Tensor:
     """(B, H, N, D) -> (B, N, H*D): heads concatenated, the default matching metric."""
     B, H, N, D = q.shape
     return q.permute(0, 2, 1, 3).reshape(B, N, H * D)
+
+
+# The 8-bit matching metric (docs/spec.md, section 1b): float8 e4m3 ("fn": no infinities, NaN kept), whose largest
+# finite value is 448. Rows are scaled to norm sqrt(C), so a value is about 1 in size: within e4m3's normal range
+# (down to 2^-6), where its 3 mantissa bits give 2^-4 relative rounding at most.
+FP8_METRIC_DTYPE = torch.float8_e4m3fn
+FP8_METRIC_MAX = 448.0
+
+
+@torch.no_grad()
+def quantize_metric(metric: torch.Tensor) -> torch.Tensor:
+    """The 8-bit matching metric of ``metric``: each row scaled to norm ``sqrt(C)``, rounded to float8 e4m3.
+
+    metric: (B, N, C) or (B, H, N, D) (heads concatenated), any float dtype. Returns (B, N, C) float8_e4m3fn,
+    contiguous. A row holding a NaN or an Inf becomes all NaN (a non-finite row, as it was); a zero row stays zero.
+    """
+    if metric.dim() == 4:
+        metric = metric_from_q(metric)
+    x = metric.float()
+    finite = torch.isfinite(x).all(dim=-1, keepdim=True)
+    scale = math.sqrt(max(x.shape[-1], 1)) / x.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    y = torch.where(finite, (x * scale).clamp(-FP8_METRIC_MAX, FP8_METRIC_MAX), float("nan"))
+    return y.to(FP8_METRIC_DTYPE).contiguous()
 
 
 @torch.no_grad()

@@ -11,6 +11,7 @@ import importlib
 _OWNERS = {
     "frame_stride_attention": ".attention",
     "cosine_matches": ".matching",
+    "quantize_metric": ".matching",
     "merge": ".merge_unmerge",
     "unmerge": ".merge_unmerge",
     "qk_prologue": ".norm_rope",

@@ -59,7 +59,7 @@ from .attention import (
     resolve_kernel,
 )
 
-__all__ = ["KERNELS", "cosine_matches", "inverse_norms", "packed_match_config"]
+__all__ = ["KERNELS", "cosine_matches", "inverse_norms", "packed_match_config", "quantize_metric"]
 
 # Overrides ``kernel="auto"`` for every call (read per call), as SPARK3R_ATTENTION_KERNEL does for the attention.
 KERNEL_VARIABLE = "SPARK3R_MATCHING_KERNEL"
@@ -67,6 +67,17 @@ KERNEL_VARIABLE = "SPARK3R_MATCHING_KERNEL"
 WARP_SPECIALIZED_BY_DEFAULT = False
 
 _interpreter.install()
+
+
+@triton.jit
+def _nonfinite_count(x, xf):
+    """Per row of a tile: 0 exactly when every value is finite (``sum(x * 0)``: one FMA per value on data already in
+    registers). A float8 e4m3 value has no infinity and is NaN exactly when its low 7 bits are all set: tested on the
+    bits, since converting that NaN to fp32 is only defined on the GPU (Triton's CPU interpreter gives a number)."""
+    if x.dtype == tl.float8e4nv:
+        return tl.sum(((x.to(tl.uint8, bitcast=True) & 0x7F) == 0x7F).to(tl.float32), axis=1)
+    else:
+        return tl.sum(xf * 0.0, axis=1)
 
 
 @triton.jit
@@ -81,13 +92,17 @@ def _store_inverse_norms(ssq, zero, inv_ptr, finite_ptr, b, N, tok, tok_ok):
     return inv
 
 
-def _as_heads(metric: torch.Tensor, chunk: int = 64) -> tuple[int, int, int, tuple[int, int, int, int]]:
+def _as_heads(metric: torch.Tensor, chunk: int | None = None) -> tuple[int, int, int, tuple[int, int, int, int]]:
     """View a (B, H, N, D) or (B, N, C) metric as H' slices of width D' over the channel axis.
 
     Returns ``(H', D', C, strides (b, h, n, d))``. A (B, N, C) metric is cut into ``chunk``-wide slices
-    (the last one masked when ``chunk`` does not divide C), so the GEMM's K step stays a tensor-core size.
-    A metric without channels (C = 0) is one fully masked slice: every similarity is 0, as for zero vectors.
+    (the last one masked when ``chunk`` does not divide C), so the GEMM's K step stays a tensor-core size:
+    128 bytes of a row per slice by default (64 channels of a 16-bit metric, 128 of an 8-bit one), the width of
+    a 128-byte swizzled TMA box. A metric without channels (C = 0) is one fully masked slice: every similarity
+    is 0, as for zero vectors.
     """
+    if chunk is None:
+        chunk = 128 if metric.element_size() == 1 else 64
     if metric.dim() == 4:
         _, H, _, D = metric.shape
         sb, sh, sn, sd = metric.stride()
@@ -136,6 +151,98 @@ def _inv_norm_launch(metric: torch.Tensor, inv: torch.Tensor, finite: torch.Tens
     # The packing operands are not read without PACK: inv stands in for their pointers, 0 for their scalars.
     args = (metric, inv, finite, inv, inv, inv, inv, N, 0, 0, 0, 0, H, D, C, sb, sh, sn, sd)
     return (triton.cdiv(N, block_t), B), args, kwargs
+
+
+@triton.jit
+def _round_to_e4m3(y):
+    """``y`` (fp32, ``|y| <= 448``) rounded to the nearest float8 e4m3 value, ties to even, as an fp32 value.
+
+    The cast to e4m3 that follows is then exact. Rounding here rather than in the cast gives the same bits on the
+    GPU and in Triton's CPU interpreter, whose cast drops the carry when rounding up crosses a power of two (it
+    turns 1.94 into 1.0). Normal values (``|y| >= 2^-6``) keep 3 mantissa bits: add half a step (less one ulp,
+    plus the kept lowest bit: ties to even) and clear the 20 dropped bits; the carry moves into the exponent by
+    itself. Subnormals are multiples of 2^-9: adding and subtracting 1.5 * 2^14 (whose fp32 ulp is 2^-9) rounds
+    to them."""
+    bits = y.to(tl.int32, bitcast=True)
+    normal = ((bits + 0x7FFFF + ((bits >> 20) & 1)) & -1048576).to(tl.float32, bitcast=True)
+    subnormal = (y + 24576.0) - 24576.0
+    subnormal = tl.where(subnormal == 0.0, y * 0.0, subnormal)  # a negative value rounded to zero is -0
+    return tl.where(tl.abs(y) < 0.015625, subnormal, normal)
+
+
+@triton.jit(do_not_specialize=["N"])
+def _quantize_kernel(
+    x_ptr,
+    out_ptr,
+    N,
+    H: tl.constexpr,
+    D,
+    C,
+    stride_b: tl.int64,
+    stride_h,
+    stride_n,
+    stride_d,
+    SQRT_C: tl.constexpr,
+    BLOCK_T: tl.constexpr,
+    BLOCK_D: tl.constexpr,
+    EVEN_D: tl.constexpr,
+):
+    """The 8-bit metric of ``BLOCK_T`` tokens: each row times ``sqrt(C) / max(|x|, 1e-6)`` (fp32), clamped to
+    e4m3's +-448 and rounded to float8 e4m3; a row that is not finite is written as NaN. Two reads of the row (its
+    norm, then its values: the second read of ``BLOCK_T`` rows comes from L1/L2), one 8-bit write."""
+    pid = tl.program_id(0)
+    b = tl.program_id(1)
+    tok = pid * BLOCK_T + tl.arange(0, BLOCK_T)
+    tok_ok = tok < N
+    offs_d = tl.arange(0, BLOCK_D)
+    base = x_ptr + b.to(tl.int64) * stride_b + tok.to(tl.int64)[:, None] * stride_n + offs_d[None, :] * stride_d
+    ssq = tl.zeros([BLOCK_T], dtype=tl.float32)
+    zero = tl.zeros([BLOCK_T], dtype=tl.float32)
+    ptrs = base
+    for h in range(H):
+        d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
+        x = tl.load(ptrs, mask=tok_ok[:, None] & d_ok[None, :], other=0.0).to(tl.float32)
+        ssq += tl.sum(x * x, axis=1)
+        zero += tl.sum(x * 0.0, axis=1)
+        ptrs += stride_h
+    finite = zero == 0.0
+    scale = SQRT_C / tl.maximum(tl.sqrt(ssq), 1e-6)
+    out = out_ptr + (b.to(tl.int64) * N + tok.to(tl.int64))[:, None] * C + offs_d[None, :]
+    ptrs = base
+    for h in range(H):
+        d_ok = ((offs_d < D) & (h * D + offs_d < C)) | EVEN_D
+        ok = tok_ok[:, None] & d_ok[None, :]
+        x = tl.load(ptrs, mask=ok, other=0.0).to(tl.float32)
+        y = _round_to_e4m3(tl.minimum(tl.maximum(x * scale[:, None], -448.0), 448.0))
+        # NaN as its bits (0x7F), not by a cast: the interpreter's cast of a NaN gives a number.
+        y = tl.where(finite[:, None], y.to(tl.float8e4nv).to(tl.uint8, bitcast=True), 0x7F)
+        tl.store(out + h * D, y, mask=ok)
+        ptrs += stride_h
+
+
+@torch.no_grad()
+def quantize_metric(metric: torch.Tensor) -> torch.Tensor:
+    """The 8-bit matching metric, as :func:`spark3r_kernels.reference.quantize_metric` computes it (rows scaled to
+    norm ``sqrt(C)``, float8 e4m3; non-finite rows NaN), in one kernel: reads the metric twice, writes 1 byte per
+    value.
+
+    metric: (B, N, C) or (B, H, N, D) (heads concatenated), float32/16, bf16, any strides. Returns (B, N, C)
+    float8_e4m3fn, contiguous. Values may differ from the reference's in the last bit where the fp32 norms do
+    (another summation order), i.e. by one e4m3 step at a rounding boundary.
+    """
+    B = metric.shape[0]
+    N = metric.shape[2] if metric.dim() == 4 else metric.shape[1]
+    H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
+    out = torch.empty(B, N, C, dtype=torch.float8_e4m3fn, device=metric.device)
+    if B == 0 or N == 0 or C == 0:
+        return out
+    block_t = max(16, min(128, 8192 // block_d))
+    with torch.cuda.device(metric.device) if metric.is_cuda else contextlib.nullcontext():
+        _quantize_kernel[(triton.cdiv(N, block_t), B)](
+            metric, out.view(torch.uint8), N, H, D, C, sb, sh, sn, sd,
+            SQRT_C=float(C) ** 0.5, BLOCK_T=block_t, BLOCK_D=block_d, EVEN_D=even_d, num_warps=4,
+        )  # fmt: skip
+    return out
 
 
 # Bytes of packed rows allowed at once, as a fraction of the metric's own bytes: groups are packed and matched a
@@ -206,7 +313,7 @@ def _prep_kernel(
             pk_ptrs += BLOCK_D
         xf = x.to(tl.float32)
         ssq += tl.sum(xf * xf, axis=1)
-        zero += tl.sum(xf * 0.0, axis=1)
+        zero += _nonfinite_count(x, xf)
         ptrs += stride_h
     inv = _store_inverse_norms(ssq, zero, inv_ptr, finite_ptr, b, N, tok, tok_ok)
     if PACK:
@@ -357,8 +464,10 @@ def packed_match_config(dtype: torch.dtype, arch: int) -> dict:
 
     16-bit metrics: 128 sources x 256 destinations (85 FLOP per byte read, the most a 128x256 fp32 accumulator
     in 8 warps allows), 64-channel K steps; destination tiles come by TMA (no address registers), so four
-    48 KB stages fit (192 KB shared memory). float32 metrics run full-precision (``ieee``) FMA dots, whose
-    operands live in registers: 64x64 tiles.
+    48 KB stages fit (192 KB shared memory). 8-bit (float8 e4m3) metrics: the same tiles with 128-channel K
+    steps, the same 48 KB a stage, so each byte read feeds twice the FLOPs (170 per byte) and the tensor cores
+    run them at twice the 16-bit rate. float32 metrics run full-precision (``ieee``) FMA dots, whose operands
+    live in registers: 64x64 tiles.
     """
     if dtype == torch.float32:
         return {"block_m": 64, "block_n": 64, "num_warps": 4, "num_stages": 2}
@@ -464,7 +573,8 @@ def _programs_per_sm(cfg: dict, block_d: int, elem_bytes: int) -> int:
 def _packed_layout(metric: torch.Tensor) -> tuple[int, int, int, tuple, int, bool]:
     """``(H', D', C, strides, BLOCK_D, EVEN_D)`` of the metric's channel slices (see :func:`_as_heads`)."""
     H, D, C, strides = _as_heads(metric)
-    block_d = max(16, triton.next_power_of_2(D))
+    # An 8-bit tensor-core MMA's K step is 32 channels.
+    block_d = max(32 if metric.element_size() == 1 else 16, triton.next_power_of_2(D))
     return H, D, C, strides, block_d, block_d == D and C == H * D
 
 
@@ -591,6 +701,10 @@ def _matches(
     that separates near-ties in the parity checks and some hundred times the fp32 error of scaling after the dot.
     """
     kernel = _resolve_kernel(kernel)
+    if metric.dtype == torch.float8_e4m3fn and metric.is_cuda and _arch(metric.device) < 89:
+        # No 8-bit tensor-core MMA before Ada/Hopper: every e4m3 value is exact in float16, so the 16-bit kernel
+        # computes the same products.
+        metric = metric.to(torch.float16)
     scores, best, finite = out = _out_tensors(metric, layout, out)
     B = metric.shape[0]
     N = finite.shape[1]
@@ -647,8 +761,9 @@ def cosine_matches(
 
     Parameters
     ----------
-    metric : (B, H, N, D) query (heads concatenated) or (B, N, C) metric; any strides, float32/16, bf16.
-        Products run on tensor cores with fp32 accumulation (float32 inputs: full-precision ``ieee`` dot).
+    metric : (B, H, N, D) query (heads concatenated) or (B, N, C) metric; any strides, float32/16, bf16, or
+        float8_e4m3fn (the 8-bit metric of :func:`quantize_metric`). Products run on tensor cores with fp32
+        accumulation (float32 inputs: full-precision ``ieee`` dot).
     layout : MergeLayout
         Shapes-only roles; ``layout.src_offsets_host`` sizes the grid without a device sync.
     out : (scores, best_dst, finite), optional
