@@ -379,6 +379,7 @@ def timing(
             finally:
                 tmatch._ws.match_ws_config = default_cfg
         _empty_cache()
+    t_8bit = fp8_timing(q, layout, reps, flops, row)
     out = tmatch._out_tensors(q, layout, None)
     launches = [x for x in tmatch._packed_launches(q, layout, out) if x[0] is tmatch._prep_kernel]
 
@@ -445,6 +446,48 @@ def timing(
         f"(which caps them at {ceil['l2_read_gbs'] * MATCH_FLOP_PER_L2_BYTE * 1e-3:.0f} TF/s)",
         flush=True,
     )
+    if t_8bit is not None:
+        t_q8, t_m8 = t_8bit
+        print(
+            f"SUMMARY S={S} 8-bit metric: quantize {t_q8:.2f} ms + matching {t_m8:.2f} ms = {t_q8 + t_m8:.2f} ms "
+            f"({t_match / (t_q8 + t_m8):.2f}x faster than matching q; the matching alone "
+            f"{flops / t_m8 * 1e-9 / ceil['matmul_tflops']:.2f}x the bf16 matmul ceiling)",
+            flush=True,
+        )
+
+
+def fp8_timing(q: torch.Tensor, layout, reps, flops: float, row) -> tuple[float, float] | None:
+    """The 8-bit metric (``quantize_metric``, an opt-in): the quantizing pass, the matching on it, and how its
+    choices compare with the matching of q: the share of sources with the same destination, and on one group
+    the worst gap between the best cosine of q and the cosine of the 8-bit choice (the method's tolerance for the
+    option is that gap, about 1e-3). ``(quantize ms, match ms)``, or None where it failed."""
+    try:
+        m8 = tmatch.quantize_metric(q)
+        t_q8 = ms_bench(lambda: tmatch.quantize_metric(q), reps)
+        q_bytes, m8_bytes = q.numel() * q.element_size(), m8.numel()
+        row("quantize_metric (8-bit metric, 1 pass)", t_q8, gbs=(q_bytes + m8_bytes) / t_q8 * 1e-6, key=True)
+        match(m8, layout)
+        t_m8 = ms_bench(lambda: match(m8, layout), reps)
+        row("match, 8-bit metric", t_m8, flops / t_m8 * 1e-9, key=True)
+        _, b8, _ = match(m8, layout)
+        _, b16, _ = match(q, layout)
+        same = (b8 == b16).float().mean().item()
+        so, do = layout.src_offsets_host, layout.dst_offsets_host
+        g = max(range(layout.num_groups), key=lambda i: (so[i + 1] - so[i]) * (do[i + 1] - do[i]))
+        src, dst = layout.src_index[so[g] : so[g + 1]], layout.dst_index[do[g] : do[g + 1]]
+        unit = ref.metric_from_q(q)[0].float()
+        unit = unit / unit.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        sim = unit[src] @ unit[dst].T
+        chosen = sim.gather(1, torch.searchsorted(dst, b8[0, so[g] : so[g + 1]].clamp_min(0))[:, None])[:, 0]
+        gap = (sim.max(dim=1).values - chosen).max().item()
+        print(f"  8-bit metric: same destination as q's matching on {same:.3%} of sources; worst cosine gap to the "
+              f"best (group {g}, {len(src)} sources) {gap:.1e}", flush=True)  # fmt: skip
+        m8 = b8 = b16 = unit = sim = None  # freed before the next measurement
+        _empty_cache()
+        return t_q8, t_m8
+    except Exception:
+        traceback.print_exc()
+        return None
 
 
 def main() -> None:
