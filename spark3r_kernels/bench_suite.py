@@ -135,6 +135,25 @@ def run_case(
             mem_base=mem_base,
             note=f"factor {plan.factor:.2f}",
         )
+        if b == "triton" and device.type == "cuda":  # the 8-bit metric (an opt-in): quantize pass included
+            add(
+                "match+plan",
+                "triton, 8-bit metric",
+                lambda: api.plan_merge(
+                    api.quantize_metric(q, backend="triton"), num_frames=S, r_q=r_q, backend="triton"
+                ),
+                matching_flops(plan.layout, 1, heads * head_dim) if plan.layout else float("nan"),
+            )
+            add(
+                "end-to-end",
+                "ours (triton, 8-bit metric)",
+                lambda: api.asym_sdpa(
+                    q, k, v, num_frames=S, r_q=r_q, r_kv=r_kv, metric=api.quantize_metric(q), backend="triton"
+                ),
+                fl_attn,
+                mem_base=mem_base,
+                note=f"factor {plan.factor:.2f}",
+            )
     return rows
 
 
