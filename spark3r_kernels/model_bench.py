@@ -1494,7 +1494,7 @@ def _print_summary(rows: list[Row], st: _Settings) -> None:
     print(
         f"\n{st.spec.name} on {st.card}: {st.width}x{st.height}, {str(st.dtype).replace('torch.', '')}"
         f"{' autocast' if st.dtype != torch.float32 else ''}, preset {getattr(st.preset, 'name', st.preset)}"
-        f", fused q/k prologue: {fused}"
+        f", fused q/k prologue: {fused}{', 8-bit matching' if st.overrides.get('fp8_matching') else ''}"
     )
     print(" ".join(format(name, f"{'<' if name in _LEFT else '>'}{width}") for name, width, _, _ in _COLUMNS))
     for r in rows:
@@ -1643,6 +1643,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="auto", choices=BACKENDS)
     p.add_argument("--reuse-plan", type=int, default=1, help="one merge plan for this many adjacent layers")
     p.add_argument(
+        "--fp8-matching",
+        action="store_true",
+        help="sk.accelerate's fp8_matching: each layer matched on the 8-bit metric of its q (a speed option)",
+    )
+    p.add_argument(
         "--fused-prologue",
         choices=("default", "off", "on", "all"),
         default="default",
@@ -1702,7 +1707,7 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     if low:
         _low_memory(model, spec.family, "low", args.frames_per_chunk).remove()  # validates the options here
     preset, preset_note = preset_for(spec.family, layout)
-    overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan}
+    overrides = {"backend": args.backend, "reuse_plan": args.reuse_plan, "fp8_matching": args.fp8_matching}
     overrides["fused_prologue"] = {"default": None, "off": False, "on": True, "all": "all"}[args.fused_prologue]
     overrides.update({n: getattr(args, n) for n in ("r_q", "r_kv", "multiplier") if getattr(args, n) is not None})
     frame_counts = list(dict.fromkeys(args.frames))

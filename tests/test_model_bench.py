@@ -474,3 +474,21 @@ def test_row_that_fails_with_a_kept_cache_runs_again_from_an_empty_one(tmp_path,
     assert fast["note"].startswith("ran again from an emptied CUDA cache")
     assert "tried to allocate 7.42 GiB" in fast["note"]
     assert len(accelerated_calls) == 1 + 1 + 1 + 1  # reserve, the failed first call, the first call again, 1 repeat
+
+
+def test_bench_model_fp8_matching_option_reaches_accelerate(tmp_path, capsys, monkeypatch):
+    """``--fp8-matching``: the accelerated rows plan every reduced layer on the 8-bit metric (DA3-Small: 4 global
+    layers a forward), and the summary says so."""
+    from spark3r_kernels import api
+
+    quantized = []
+    real = api.quantize_metric
+    monkeypatch.setattr(api, "quantize_metric", lambda x, **kw: quantized.append(x.shape) or real(x, **kw))
+    out = tmp_path / "bm"
+    argv = ["bench-model", *TINY, "--device", "cpu", "--frames", "4", "--no-dense", "--fp8-matching", "--out", str(out)]
+    assert main(argv) == 0
+    assert "8-bit matching" in capsys.readouterr().out
+    rows = _rows(out)
+    assert [r["mode"] for r in rows] == ["spark3r"] and rows[0]["status"] == "ok"
+    forwards = 2  # the first call and one repeat
+    assert len(quantized) == 4 * forwards
