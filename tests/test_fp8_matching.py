@@ -10,7 +10,7 @@ import aot
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import assert_equal
+from helpers import assert_equal, assert_within_2x
 from test_triton_matching import CASES, _check_optimal, _clear_winner_metric, _dev, _layout
 
 import spark3r_kernels as sk
@@ -25,6 +25,25 @@ FP8 = torch.float8_e4m3fn
 
 def _bits(x: torch.Tensor) -> torch.Tensor:
     return x.view(torch.uint8)
+
+
+def assert_same_e4m3(got: torch.Tensor, want: torch.Tensor) -> None:
+    """The kernel's e4m3 values against the reference's: the same NaNs and, elsewhere, the same code, or the
+    adjacent one for at most 1 value in 10,000. A row's fp32 norm may differ in its last bit between the two (another
+    summation order), which moves a value across a rounding boundary about once in 2^20 values; the interpreter
+    sums as the reference does (exact there, in practice)."""
+    g, w = got.cpu().view(torch.uint8).int(), want.view(torch.uint8).int()
+    nan_g, nan_w = (g & 0x7F) == 0x7F, (w & 0x7F) == 0x7F
+    assert_equal(nan_g, nan_w, "NaN positions")
+    live = ~nan_w
+
+    # Sign-magnitude codes, one step apart when adjacent (zero's two signs are one value).
+    def signed(c):
+        return torch.where(c >= 128, -(c - 128), c)
+
+    step = (signed(g) - signed(w)).abs()[live]
+    assert step.max().item() <= 1 if step.numel() else True, f"a value is more than one e4m3 step off: {step.max()}"
+    assert (step == 1).sum().item() <= max(1, step.numel() // 10000), f"{(step == 1).sum().item()} values one step off"
 
 
 def _with_bad_rows(x: torch.Tensor) -> torch.Tensor:
@@ -99,7 +118,7 @@ def test_triton_quantizer_gives_the_reference_bits(shape, dtype, device):
     x = x.to(dtype)
     got = tmatch.quantize_metric(_dev(x, device)).cpu()
     assert got.dtype == FP8 and got.shape == shape
-    assert_equal(_bits(got), _bits(ref.quantize_metric(x)), "e4m3 bits")
+    assert_same_e4m3(got, ref.quantize_metric(x))
 
 
 def test_triton_quantizer_reads_strided_q_and_packed_qkv(device):
@@ -108,7 +127,7 @@ def test_triton_quantizer_reads_strided_q_and_packed_qkv(device):
     for x in (q, q.transpose(1, 2).contiguous().transpose(1, 2)):
         got = tmatch.quantize_metric(_dev(x, device)).cpu()
         assert got.shape == (2, 39, 128)
-        assert_equal(_bits(got), _bits(ref.quantize_metric(x)), "e4m3 bits")
+        assert_same_e4m3(got, ref.quantize_metric(x))
 
 
 def test_public_quantizer_validates_and_picks_a_backend():
@@ -204,22 +223,28 @@ def test_the_8bit_metric_leaves_the_attention_error_where_the_reduction_puts_it(
 
 
 def test_asym_sdpa_and_plan_merge_take_the_8bit_metric_on_both_backends(device):
-    S, hw = 6, (6, 6)
-    q, k, v = video_like_qkv(2, 4, S, 5 + hw[0] * hw[1], 32, dtype=torch.float16, seed=4)
+    """q built with clear winners (so both backends' plans are exact), B = 2, heads as a strided view: the plan of
+    the 8-bit metric is the same on both backends, and asym_sdpa with it is the reduced attention of that plan
+    (the Triton output within the 2x rule of the reference's)."""
+    case = ("two_groups_b2", 6, (6, 6), 5, 2, 3, True, 2)
+    layout = _layout(case)
+    S, hw = case[1], case[2]
+    H, D = 4, 32
+    q = _clear_winner_metric(layout, 2, H * D, seed=8).view(2, -1, H, D).transpose(1, 2)
+    gen = torch.Generator().manual_seed(9)
+    k, v = (torch.randn(q.shape, generator=gen) for _ in range(2))
     m8 = sk.quantize_metric(q)
     opts = dict(num_frames=S, r_q=2, patch_hw=hw, group_size=3)
     plan = sk.plan_merge(m8, backend="torch", **opts)
     assert plan.num_rows < q.shape[2]
-    expected = sk.asym_sdpa(q.float(), k.float(), v.float(), r_kv=2, metric=m8, backend="torch", **opts)
-    # the same plan as the reference's from the same metric: the output is the reduced attention of that plan
-    manual = sk.unmerge(
-        sk.frame_stride_attention(sk.merge(q.float(), plan), k.float(), v.float(), num_frames=S, r_kv=2), plan
-    )
-    torch.testing.assert_close(expected, manual)
-    # the Triton backend (CPU: the interpreter) plans the same from the same metric
-    assert_equal(sk.plan_merge(m8.to(device), backend="triton", **opts).token_to_row.cpu(), plan.token_to_row)
-    got = sk.asym_sdpa(*(t.to(device) for t in (q, k, v)), r_kv=2, metric=m8.to(device), backend="triton", **opts)
-    torch.testing.assert_close(got.float().cpu(), expected, atol=2e-3, rtol=2e-3)
+    expected = sk.asym_sdpa(q, k, v, r_kv=2, metric=m8, backend="torch", **opts)
+    manual = sk.unmerge(sk.frame_stride_attention(sk.merge(q, plan), k, v, num_frames=S, r_kv=2), plan)
+    torch.testing.assert_close(expected, manual, atol=0, rtol=0)
+    m8_dev = sk.quantize_metric(q.to(device).half(), backend="triton")
+    assert_equal(sk.plan_merge(m8_dev, backend="triton", **opts).token_to_row, plan.token_to_row, "token_to_row")
+    lo = sk.asym_sdpa(q.half(), k.half(), v.half(), r_kv=2, metric=m8, backend="torch", **opts)
+    got = sk.asym_sdpa(*(t.to(device).half() for t in (q, k, v)), r_kv=2, metric=m8_dev, backend="triton", **opts)
+    assert_within_2x(got, expected, lo, "asym_sdpa with the 8-bit metric")
     with pytest.raises(TypeError, match="8-bit metric of quantize_metric"):
         sk.asym_sdpa(q, k, v, r_kv=2, metric=m8.view(torch.uint8), **opts)
 
