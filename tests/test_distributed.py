@@ -209,6 +209,7 @@ CASES: dict[int, list[dict]] = {
         _model_case("vggt_tree_causal_global_refused", "vggt_causal", expect="error",
                     error={0: "cannot run frame-parallel.*is_causal", 1: "cannot run frame-parallel"}),
         _model_case("da3_small_frame_parallel", "da3"),
+        _model_case("vggt_tree_frame_parallel_fp8_matching", "vggt", fp8_matching=True),
         _model_case("vggt_tree_frame_parallel_training", "vggt", "model_train"),
         _model_case("vggt_tree_frame_parallel_training_checkpointed", "vggt", "model_train", checkpoint=True),
         _model_case("da3_small_frame_parallel_training", "da3", "model_train"),
@@ -421,7 +422,7 @@ def _model_setup(case):
         model = TinyVGGT(causal_global=case["model"] == "vggt_causal").eval()
         family, S, hw, preset = "vggt", 8, (56, 56), sk.Preset(3, high=(0, 1))
     call = {"ref_view_strategy": case.get("strategy", "first")} if family == "da3" else {}
-    opts = dict(group_size=S // 2, r_q=2, r_kv=2, backend="torch")
+    opts = dict(group_size=S // 2, r_q=2, r_kv=2, backend="torch", fp8_matching=case.get("fp8_matching", False))
     return family, model, gradient_frames(S, hw), preset, [(0, S // 2), (S // 2, S // 2)], opts, call
 
 
