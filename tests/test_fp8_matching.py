@@ -21,6 +21,9 @@ from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 
 tmatch = pytest.importorskip("spark3r_kernels.triton.matching")
 FP8 = torch.float8_e4m3fn
+# Hopper's 8-bit MMAs add into the fp32 accumulator with about 14 mantissa bits kept (Triton's sm_90 default
+# promotes none of them to a full fp32 add): over C = 160 channels that is up to about 1e-3 of a cosine.
+HOPPER_FP8_TOL = 4e-3
 
 
 def _bits(x: torch.Tensor) -> torch.Tensor:
@@ -177,7 +180,8 @@ def test_clear_winners_survive_quantization_exactly(case, device):
 @pytest.mark.parametrize("case", [CASES[0], CASES[3], CASES[4]], ids=[CASES[i][0] for i in (0, 3, 4)])
 def test_triton_matches_an_8bit_metric_as_the_reference(case, device):
     """Video-like tokens (near-ties): each Triton choice optimal within tolerance under the 8-bit metric's own
-    similarities (its products are exact in fp32; only the summation order differs). With a NaN source and an
+    similarities (its products are exact in fp32; the interpreter only sums them in another order, a GPU's 8-bit
+    MMAs also add with fewer bits). With a NaN source and an
     Inf destination: the same finite flags, and those tokens never merge."""
     layout = _layout(case)
     lay = layout_on_device(layout.key, device)
@@ -185,7 +189,7 @@ def test_triton_matches_an_8bit_metric_as_the_reference(case, device):
     m8 = ref.quantize_metric(x)
     scores, best, finite = (t.cpu() for t in tmatch.cosine_matches(_dev(m8, device), lay))
     assert finite.all()
-    _check_optimal(m8.float(), layout, scores, best, tol=1e-5)
+    _check_optimal(m8.float(), layout, scores, best, tol=HOPPER_FP8_TOL if device.type == "cuda" else 1e-5)
     x[0, layout.src_index[0]] = float("nan")
     x[0, layout.dst_index[-1]] = float("inf")
     m8 = ref.quantize_metric(x)

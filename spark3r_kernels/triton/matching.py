@@ -466,8 +466,10 @@ def packed_match_config(dtype: torch.dtype, arch: int) -> dict:
     in 8 warps allows), 64-channel K steps; destination tiles come by TMA (no address registers), so four
     48 KB stages fit (192 KB shared memory). 8-bit (float8 e4m3) metrics: the same tiles with 128-channel K
     steps, the same 48 KB a stage, so each byte read feeds twice the FLOPs (170 per byte) and the tensor cores
-    run them at twice the 16-bit rate. float32 metrics run full-precision (``ieee``) FMA dots, whose operands
-    live in registers: 64x64 tiles.
+    run them at twice the 16-bit rate. On sm_90 they keep Triton's default of adding every MMA into the fp32
+    accumulator at the tensor cores' reduced precision (about 14 mantissa bits): promoting each K step to a full
+    fp32 add needs a second 128x256 accumulator, past the 255 registers a thread has here. float32 metrics run
+    full-precision (``ieee``) FMA dots, whose operands live in registers: 64x64 tiles.
     """
     if dtype == torch.float32:
         return {"block_m": 64, "block_n": 64, "num_warps": 4, "num_stages": 2}
