@@ -457,34 +457,39 @@ def timing(
 
 
 def fp8_timing(q: torch.Tensor, layout, reps, flops: float, row) -> tuple[float, float] | None:
-    """The 8-bit metric (``quantize_metric``, an opt-in): the quantizing pass, the matching on it, and how its
-    choices compare with the matching of q: the share of sources with the same destination, and on one group
-    the worst gap between the best cosine of q and the cosine of the 8-bit choice (the method's tolerance for the
-    option is that gap, about 1e-3). ``(quantize ms, match ms)``, or None where it failed."""
+    """The 8-bit metric (``quantize_metric``, an opt-in): the quantizing pass, the matching on it (the default, whose
+    MMAs add at the tensor cores' reduced precision, and the variant that adds each K step in full fp32 at 128 x
+    128 tiles), and how their choices compare with the matching of q: the share of sources with the same
+    destination and, on the largest group, the worst gap between the best cosine of q and the cosine of the 8-bit
+    choice (rounding the metric alone gives about 1e-3). ``(quantize ms, match ms)``, or None where it failed."""
     try:
         m8 = tmatch.quantize_metric(q)
         t_q8 = ms_bench(lambda: tmatch.quantize_metric(q), reps)
         q_bytes, m8_bytes = q.numel() * q.element_size(), m8.numel()
         row("quantize_metric (8-bit metric, 1 pass)", t_q8, gbs=(q_bytes + m8_bytes) / t_q8 * 1e-6, key=True)
-        match(m8, layout)
-        t_m8 = ms_bench(lambda: match(m8, layout), reps)
-        row("match, 8-bit metric", t_m8, flops / t_m8 * 1e-9, key=True)
-        _, b8, _ = match(m8, layout)
         _, b16, _ = match(q, layout)
-        same = (b8 == b16).float().mean().item()
         so, do = layout.src_offsets_host, layout.dst_offsets_host
         g = max(range(layout.num_groups), key=lambda i: (so[i + 1] - so[i]) * (do[i + 1] - do[i]))
         src, dst = layout.src_index[so[g] : so[g + 1]], layout.dst_index[do[g] : do[g + 1]]
-        unit = ref.metric_from_q(q)[0].float()
+        unit = ref.metric_from_q(q)[0, torch.cat([src, dst])].float()
         unit = unit / unit.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        sim = unit[src] @ unit[dst].T
-        chosen = sim.gather(1, torch.searchsorted(dst, b8[0, so[g] : so[g + 1]].clamp_min(0))[:, None])[:, 0]
-        gap = (sim.max(dim=1).values - chosen).max().item()
-        print(f"  8-bit metric: same destination as q's matching on {same:.3%} of sources; worst cosine gap to the "
-              f"best (group {g}, {len(src)} sources) {gap:.1e}", flush=True)  # fmt: skip
+        sim = unit[: len(src)] @ unit[len(src) :].T
+        best_sim = sim.max(dim=1).values
+        times = {}
+        for label, config in (("match, 8-bit metric", None), ("  8-bit, fp32-promoted sums, 128x128", "promoted")):
+            cfg = tmatch.FP8_PROMOTED_CONFIG if config else None
+            tmatch._matches(m8, layout, config=cfg)
+            t = times[label] = ms_bench(lambda cfg=cfg: tmatch._matches(m8, layout, config=cfg), reps)
+            row(label, t, flops / t * 1e-9, key=config is None)
+            _, b8, _ = tmatch._matches(m8, layout, config=cfg)
+            same = (b8 == b16).float().mean().item()
+            chosen = sim.gather(1, torch.searchsorted(dst, b8[0, so[g] : so[g + 1]].clamp_min(0))[:, None])[:, 0]
+            gap = (best_sim - chosen).max().item()
+            print(f"  {label.strip()}: same destination as q's matching on {same:.3%} of sources; worst cosine gap "
+                  f"to q's best (group {g}, {len(src)} sources) {gap:.1e}", flush=True)  # fmt: skip
         m8 = b8 = b16 = unit = sim = None  # freed before the next measurement
         _empty_cache()
-        return t_q8, t_m8
+        return t_q8, times["match, 8-bit metric"]
     except Exception:
         traceback.print_exc()
         return None

@@ -299,13 +299,13 @@ from aot import compile_sm90, report
 from spark3r_kernels.triton import matching as M
 
 which = sys.argv[1]
-if which == "match":
-    cfg = M.packed_match_config(M.torch.float8_e4m3fn, 90)
+if which in ("match", "promoted"):
+    cfg = M.packed_match_config(M.torch.float8_e4m3fn, 90) if which == "match" else M.FP8_PROMOTED_CONFIG
     sig = dict(x_ptr="*fp8e4nv", inv_ptr="*fp32", pk_ptr="*fp8e4nv", pk_inv_ptr="*fp32", src_idx_ptr="*i64",
                unit_ptr="*i64", key_ptr="*i64", N="i32", n_src="i32", rows="i32", dst_row0="i32", H="constexpr",
                D="i32", C="i32", stride_b="i64", stride_h="i32", stride_n="i32", stride_d="constexpr")
     const = dict(H=8, stride_d=1, BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], BLOCK_D=128, PRECISION="tf32",
-                 EVEN_D=True, USE_TMA=True)
+                 EVEN_D=True, USE_TMA=True, IMPRECISE_ACC=cfg.get("imprecise_acc"))
     warps, stages, kernel = cfg["num_warps"], cfg["num_stages"], M._match_packed_kernel
 else:
     sig = dict(x_ptr="*bf16", out_ptr="*u8", N="i32", H="constexpr", D="i32", C="i32", stride_b="i64",
@@ -327,6 +327,24 @@ def test_8bit_match_kernel_compiles_for_sm90_to_fp8_tensor_core_mmas():
     assert rep["stack"] == 0 and rep["local"] == 0, rep
     assert ops.get("QGMMA", 0) > 0 and ops.get("HGMMA", 0) == 0, rep
     assert rep["wait1"] and ops.get("UTMALDG", 0) > 0, rep
+
+
+def test_fp32_promoted_8bit_match_kernel_compiles_for_sm90_without_spills():
+    """The variant that adds each K step's MMA result in full fp32 (FADDs beside the QGMMAs) fits its 128 x 128
+    tile's two accumulators in the registers."""
+    rep = aot.run(_COMPILE, "promoted")
+    ops = rep["ops"]
+    assert rep["stack"] == 0 and rep["local"] == 0, rep
+    assert ops.get("QGMMA", 0) > 0 and ops.get("FADD", 0) > 0 and rep["wait1"], rep
+
+
+def test_fp32_promoted_variant_makes_the_default_choices_on_clear_winners(device):
+    layout = _layout(CASES[0])
+    m8 = ref.quantize_metric(_clear_winner_metric(layout, CASES[0][-1], 256, seed=12))
+    lay = layout_on_device(layout.key, device)
+    small = {} if device.type == "cuda" else {"block_m": 32, "block_n": 32, "num_stages": 1}
+    got = tmatch._matches(_dev(m8, device), lay, config={**tmatch.FP8_PROMOTED_CONFIG, **small})
+    assert_equal(got[1].cpu(), ref.cosine_matches(m8, layout)[1], "chosen destinations")
 
 
 def test_quantize_kernel_compiles_for_sm90_without_spills():

@@ -353,6 +353,7 @@ def _match_packed_kernel(
     PRECISION: tl.constexpr,
     EVEN_D: tl.constexpr,
     USE_TMA: tl.constexpr,
+    IMPRECISE_ACC: tl.constexpr = None,
 ):
     """One program per (unit, batch element); a unit is ``(s0, s_end, d0, d1)``: the sources ``[s0, s0 +
     BLOCK_M)`` (clipped to their group's end ``s_end``) against the destination positions ``[d0, d1)``.
@@ -402,7 +403,7 @@ def _match_packed_kernel(
         else:
             b_ptrs = pk_b + (j0 - dst_row0 + offs_n).to(tl.int64)[:, None] * C_PAD + (k0 + offs_d)[None, :]
             bt = tl.load(b_ptrs, mask=(j0 + offs_n < d1)[:, None], other=0.0)
-        acc = tl.dot(a, tl.trans(bt), acc, input_precision=PRECISION)
+        acc = tl.dot(a, tl.trans(bt), acc, input_precision=PRECISION, max_num_imprecise_acc=IMPRECISE_ACC)
         if h == H - 1:  # uniform: the tile's last channel slice, its epilogue
             inv_dst = tl.load(pk_inv_b + (j0 - dst_row0 + offs_n), mask=j0 + offs_n < d1, other=-1.0)
             # Columns past the range and non-finite destinations (inverse norm -1) never win: their products are
@@ -474,6 +475,13 @@ def packed_match_config(dtype: torch.dtype, arch: int) -> dict:
     if dtype == torch.float32:
         return {"block_m": 64, "block_n": 64, "num_warps": 4, "num_stages": 2}
     return {"block_m": 128, "block_n": 256, "num_warps": 8, "num_stages": 4}
+
+
+# The 8-bit matching with every K step's MMA result added to the accumulator in full fp32 (Triton's
+# ``max_num_imprecise_acc`` at one K step): the added accumulator fits the registers at 128 x 128 tiles (210 per
+# thread on sm_90, no spills), 128 FLOP per byte read. A config for ``config=`` of :func:`_matches`, which
+# ``bench/gpu_matching.py`` times against the default to price the precision.
+FP8_PROMOTED_CONFIG = {"block_m": 128, "block_n": 128, "num_warps": 8, "num_stages": 4, "imprecise_acc": 128}
 
 
 def _default_config(metric: torch.Tensor) -> dict:
@@ -644,6 +652,7 @@ def _packed_launches(
     # "SMs" for the split: program slots running at once
     num_sms = _num_sms(metric.device) * _programs_per_sm(cfg, block_d, metric.element_size())
     precision = "ieee" if metric.dtype == torch.float32 else "tf32"
+    fp8 = metric.dtype == torch.float8_e4m3fn
     rows = pk.shape[1]
     launches = []
     for g0, g1 in chunks:
@@ -666,6 +675,7 @@ def _packed_launches(
         match_kw = dict(
             BLOCK_M=cfg["block_m"], BLOCK_N=cfg["block_n"], BLOCK_D=block_d, PRECISION=precision, EVEN_D=even_d,
             USE_TMA=bool(use_tma), num_warps=cfg["num_warps"], num_stages=cfg["num_stages"],
+            IMPRECISE_ACC=min(cfg["imprecise_acc"], block_d) if fp8 and cfg.get("imprecise_acc") else None,
         )  # fmt: skip
         launches.append((_match_packed_kernel, (units.shape[0], B), match_args, match_kw))
     total = B * n_src
