@@ -108,6 +108,18 @@ def _cuda_extension_state() -> dict:
     return state
 
 
+def _fp8_matching_state(device: torch.device, no_triton: str | None) -> str:
+    """How the 8-bit matching metric (``quantize_metric``, ``accelerate(fp8_matching=True)``) would run here."""
+    if device.type != "cuda":
+        return "the reference (torch) on this device"
+    if no_triton is not None:
+        return "the reference (torch): no Triton"
+    major, minor = torch.cuda.get_device_capability(device)
+    if 10 * major + minor >= 89:
+        return f"Triton on 8-bit tensor cores (sm_{major}{minor})"
+    return f"Triton in float16 (sm_{major}{minor} has no 8-bit tensor-core MMA; e4m3 values are exact in float16)"
+
+
 def report(device: torch.device | str | None = None, dtype: torch.dtype = torch.bfloat16) -> dict:
     """The environment report (what :func:`main` prints).
 
@@ -123,7 +135,8 @@ def report(device: torch.device | str | None = None, dtype: torch.dtype = torch.
     dict
         JSON-serialisable: versions, ``device``, ``backend_auto`` (op -> backend), ``gluon``, ``kernels``
         (family -> what ``kernel="auto"`` runs, per head dim for attention and backward, and why Gluon does not
-        run where it does not), ``cuda_extension`` and the set ``environment`` variables.
+        run where it does not), ``fp8_matching`` (how the 8-bit matching would run), ``cuda_extension`` and the set
+        ``environment`` variables.
     """
     from . import __version__, backends
 
@@ -167,6 +180,7 @@ def report(device: torch.device | str | None = None, dtype: torch.dtype = torch.
             "this_release_tested": _gluon.tested_triton(),
         }
         out["kernels"] = {family: _kernel_choice(family, mod, device, dtype) for family, mod, _ in _FAMILIES}
+    out["fp8_matching"] = _fp8_matching_state(device, no_triton)
     out["cuda_extension"] = _cuda_extension_state()
     out["environment"] = {name: os.environ[name] for name in ENVIRONMENT_VARIABLES if name in os.environ}
     return out
@@ -208,6 +222,7 @@ def _print_text(info: dict) -> None:
             if entry.get("gluon_unavailable_because"):
                 line += f"; Gluon not here: {entry['gluon_unavailable_because']}"
             print(line)
+    print(f"8-bit matching (opt-in: quantize_metric, accelerate(fp8_matching=True)): {info['fp8_matching']}")
     ext = info["cuda_extension"]
     if ext["loaded"]:
         state = "loaded"

@@ -32,6 +32,7 @@ def test_text_report_on_the_cpu(capsys):
     assert "attention -> torch" in out  # backend="auto" on CPU tensors: the reference
     assert "frame-stride attention forward: D=64: triton, D=128: triton" in out
     assert "Gluon not here: it runs on a CUDA device only" in out
+    assert "8-bit matching (opt-in: quantize_metric, accelerate(fp8_matching=True)): the reference (torch)" in out
     assert "issue" not in out.lower()
 
 
@@ -90,3 +91,10 @@ def test_auto_backends_on_a_gpu_follow_the_ops_resolution(monkeypatch):
     assert info.auto_backends("auto", cuda, torch.bfloat16) == want
     assert info.auto_backends("auto", cuda, torch.bfloat16, head_dim=80)["attention"] == "torch"
     assert info.auto_backends("auto", torch.device("cpu"), torch.bfloat16) == dict.fromkeys(backends.OPS, "torch")
+
+
+@pytest.mark.parametrize("capability, says", [((9, 0), "8-bit tensor cores (sm_90)"), ((8, 0), "float16 (sm_80")])
+def test_fp8_matching_line_follows_the_architecture(monkeypatch, capability, says):
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
+    assert says in info._fp8_matching_state(torch.device("cuda", 0), None)
+    assert "no Triton" in info._fp8_matching_state(torch.device("cuda", 0), "not installed")
