@@ -400,13 +400,16 @@ def test_frames_and_size_reads_every_input_form():
 
 
 # ----------------------------------------------------------------------------- torch.compile
-def test_accelerated_model_compiles_with_no_graph_break():
-    """Hooks, the patched SDPA, the context stack, the counters and the operators all trace into one graph."""
+@pytest.mark.parametrize("fp8_matching", [False, True], ids=["q_metric", "fp8_metric"])
+def test_accelerated_model_compiles_with_no_graph_break(fp8_matching):
+    """Hooks, the patched SDPA, the context stack, the counters and the operators (the 8-bit metric's quantizer
+    too) all trace into one graph."""
     torch.manual_seed(0)
     model = VGGTLike(depth=3).eval()
     images = _video(1, 4, 28, 42)
     torch._dynamo.reset()
-    with torch.no_grad(), sk.accelerate(model, preset=sk.Preset(3, high=(1,)), adapter="vggt", r_q=2, r_kv=2) as h:
+    opts = dict(preset=sk.Preset(3, high=(1,)), adapter="vggt", r_q=2, r_kv=2, fp8_matching=fp8_matching)
+    with torch.no_grad(), sk.accelerate(model, **opts) as h:
         want = model(images)
         got = torch.compile(model, fullgraph=True, backend="aot_eager")(images)
         assert dict(h.stats.asym_calls) == dict.fromkeys(range(3), 2)  # counted in the compiled run too
