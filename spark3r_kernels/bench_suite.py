@@ -148,7 +148,14 @@ def run_case(
                 "end-to-end",
                 "ours (triton, 8-bit metric)",
                 lambda: api.asym_sdpa(
-                    q, k, v, num_frames=S, r_q=r_q, r_kv=r_kv, metric=api.quantize_metric(q), backend="triton"
+                    q,
+                    k,
+                    v,
+                    num_frames=S,
+                    r_q=r_q,
+                    r_kv=r_kv,
+                    metric=api.quantize_metric(q, backend="triton"),
+                    backend="triton",
                 ),
                 fl_attn,
                 mem_base=mem_base,
