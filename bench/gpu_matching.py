@@ -476,12 +476,13 @@ def fp8_timing(q: torch.Tensor, layout, reps, flops: float, row) -> tuple[float,
         sim = unit[: len(src)] @ unit[len(src) :].T
         best_sim = sim.max(dim=1).values
         times = {}
-        for label, config in (("match, 8-bit metric", None), ("  8-bit, fp32-promoted sums, 128x128", "promoted")):
-            cfg = tmatch.FP8_PROMOTED_CONFIG if config else None
-            tmatch._matches(m8, layout, config=cfg)
+        for label, cfg in (
+            ("match, 8-bit metric", None),
+            ("  8-bit, fp32-promoted sums, 128x128", tmatch.FP8_PROMOTED_CONFIG),
+        ):
+            _, b8, _ = tmatch._matches(m8, layout, config=cfg)  # also the compile, before the timing
             t = times[label] = ms_bench(lambda cfg=cfg: tmatch._matches(m8, layout, config=cfg), reps)
-            row(label, t, flops / t * 1e-9, key=config is None)
-            _, b8, _ = tmatch._matches(m8, layout, config=cfg)
+            row(label, t, flops / t * 1e-9, key=cfg is None)
             same = (b8 == b16).float().mean().item()
             chosen = sim.gather(1, torch.searchsorted(dst, b8[0, so[g] : so[g + 1]].clamp_min(0))[:, None])[:, 0]
             gap = (best_sim - chosen).max().item()
