@@ -206,6 +206,31 @@ def test_attention_backward_bad_outputs_name_the_argument(device):
         ab.frame_stride_attention_backward(q, k, v, q, q, lse, num_frames=2, r_kv=1, scale=0.1, dv=dv)
 
 
+def test_attention_backward_mixed_dtypes_are_refused(device):
+    # Every operand in q's dtype: the kernels stage all of them in q's (a wider dO would overrun its buffers).
+    q, k, v = _qkv(1, 1, 2, 32, torch.float16, device)
+    lse = torch.zeros(1, 1, q.shape[2])
+    kw = dict(num_frames=2, r_kv=1, scale=0.1)
+    with pytest.raises(ValueError, match=r"dout must have q's dtype torch.float16, got torch.float32"):
+        ab.frame_stride_attention_backward(q, k, v, q, q.float(), lse, **kw)
+    with pytest.raises(ValueError, match=r"k must have q's dtype"):
+        ab.frame_stride_attention_backward(q, k.float(), v, q, q, lse, **kw)
+
+
+def test_warp_specialized_backward_refuses_no_query_rows():
+    ws = ab._ws
+    if not ws.GLUON_AVAILABLE:
+        pytest.skip("this Triton has no Gluon")
+    q = torch.empty(1, 1, 0, 64, dtype=torch.bfloat16)
+    k = torch.empty(1, 1, 42, 64, dtype=torch.bfloat16)
+    stats = torch.zeros(1, 128)
+    kw = dict(num_frames=2, r_kv=1, scale=0.1, scale_log2e=0.14)
+    with pytest.raises(ValueError, match=r"at least one query row"):
+        ws.dkdv_ws(q, k, k, q, stats, stats, k, k, **kw)
+    with pytest.raises(ValueError, match=r"at least one query row"):
+        ws.dq_ws(q, k, k, q, stats, stats, q, **kw)
+
+
 # ----------------------------------------------------------------------------- merge / unmerge backward
 def _plan(B: int, S: int, *, G: int = 2, r_q: int = 2, seed: int = 0) -> MergePlan:
     layout = merge_layout(num_frames=S, tokens_per_frame=P, patch_hw=HW, num_special=NS, r_q=r_q, group_size=G)

@@ -97,12 +97,16 @@ def test_unsupported_reasons_on_a_device_that_would_run(monkeypatch):
     assert tmatch._warp_specialized_unsupported(torch.randn(1, n, 128, dtype=torch.float16), None, None) is None
     cases = {
         "float16/bfloat16": ok.float(),
+        "runs float16/bfloat16": ok.to(torch.float8_e4m3fn),  # the 8-bit metric runs the Triton kernel
         "64-channel slices": torch.randn(1, 2, n, 32, dtype=torch.bfloat16),
         "multiple of 64": torch.randn(1, n, 96, dtype=torch.bfloat16),
         "16-byte vectors": torch.randn(1, n, 130, dtype=torch.bfloat16)[..., :128],
         "tiles of the Triton kernel": ok,
         "TMA": ok,
     }
+    # (H - 1) * stride_h past 2**31: a (1, 24, N, 64) q of 1.5M tokens, as strides only (nothing allocated).
+    shape, strides = (1, 24, 1_500_000, 64), (0, 1_500_000 * 64, 64, 1)
+    cases["32-bit"] = torch.empty_strided(shape, strides, device="meta", dtype=torch.bfloat16)
     for reason, x in cases.items():
         config = {"block_m": 64, "block_n": 64} if reason.startswith("tiles") else None
         use_tma = False if reason == "TMA" else None

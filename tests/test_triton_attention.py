@@ -113,9 +113,10 @@ def test_head_dim_128_once(device):
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-@pytest.mark.parametrize("scale", [0.3, -0.2, 0.0])
+@pytest.mark.parametrize("scale", [0.3, -0.2, 0.0, 1e-50, -1e-50])
 def test_scale_given(device, dtype, scale):
-    # Negative: the max of the scaled scores is the scaled min (the kernel flips q). Zero: uniform weights.
+    # Negative: the max of the scaled scores is the scaled min (the kernel flips q). Zero: uniform weights, and
+    # so for +-1e-50, which fp32 cannot hold (the kernel would see 0, and 0 * -inf in the masked columns).
     q, k, v = _qkv(1, 2, 4, 45, 32, dtype, device, seed=7)
     _check(q, k, v, num_frames=4, r_kv=2, scale=scale)
 
@@ -733,6 +734,45 @@ def test_kernel_environment_variable_replaces_auto(device, monkeypatch):
         tfa.frame_stride_attention(q, k, v, num_frames=2, r_kv=1, scale=0.1)
 
 
+def test_log2_scale_keeps_the_sign_and_fp32_normal_range():
+    assert tfa._log2_scale(0.125) == 0.125 * 1.4426950408889634
+    for tiny in (0.0, -0.0, 1e-50, 2.0**-140):
+        assert tfa._log2_scale(tiny) == 2.0**-126, tiny
+    assert tfa._log2_scale(-1e-50) == -(2.0**-126)
+    assert tfa._log2_scale(-(2.0**-100)) == -(2.0**-100) * 1.4426950408889634  # an fp32 normal: unchanged
+
+
+def test_tma_path_refuses_a_zero_row_stride():
+    # The gradient of a sum over rows is an expanded tensor: row stride 0, not a valid descriptor stride.
+    x = torch.empty(1, 2, 1, 64, dtype=torch.float16).expand(1, 2, 40, 64)
+    assert x.stride(-2) == 0 and not tfa._tma_ok(x)
+    assert tfa._tma_ok(torch.empty(1, 2, 40, 64, dtype=torch.float16))
+
+
+def test_warp_specialized_launchers_install_the_descriptor_allocator(monkeypatch):
+    """Each Gluon launcher can be called on its own (the GPU tests do): it installs the scratch allocator that
+    device-side tensor descriptors need, which otherwise only the Triton launchers would have set."""
+    ws = tfa._ws
+    if not ws.GLUON_AVAILABLE:
+        pytest.skip("this Triton has no Gluon")
+    from triton.runtime._allocation import NullAllocator, _allocator
+
+    class _Kernel:
+        def __getitem__(self, grid):
+            return lambda *args, **kw: seen.append(isinstance(_allocator.get(), NullAllocator))
+
+    seen: list[bool] = []
+    monkeypatch.setattr(ws, "_frame_stride_fwd_ws", _Kernel())
+    q = torch.randn(1, 1, 8, 64, dtype=torch.float16)
+    k = torch.randn(1, 1, 16, 64, dtype=torch.float16)
+    token = _allocator.set(NullAllocator())
+    try:
+        ws.frame_stride_attention_ws(q, k, k, torch.empty_like(q), None, num_frames=2, r_kv=1, qk_scale_log2=0.2)
+    finally:
+        _allocator.reset(token)
+    assert seen == [False]
+
+
 # ----------------------------------------------------------------------------- exp2 on the FMA pipe (PTX text)
 def _run_exp2_ptx(text: str, x: np.ndarray) -> np.ndarray:
     """The instructions of ``EXP2_ON_FMA_PTX`` executed in NumPy on fp32/uint32 registers (the input ``$in``,
@@ -748,8 +788,13 @@ def _run_exp2_ptx(text: str, x: np.ndarray) -> np.ndarray:
             continue
         op, rest = line.split(None, 1)
         d, *a = [t.strip() for t in rest.split(",")]
-        if op == "max.f32":
-            out = np.maximum(f(a[0]), f(a[1]))
+        if op == "max.f32":  # PTX's max returns the other operand when one is NaN
+            out = np.fmax(f(a[0]), f(a[1]))
+        elif op == "setp.nan.f32":
+            regs[d] = np.isnan(f(a[0])) | np.isnan(f(a[1]))
+            continue
+        elif op == "selp.b32":
+            out = np.where(regs[a[2]], regs[a[0]], regs[a[1]]).astype(np.uint32)
         elif op == "add.rn.f32":
             out = (f(a[0]) + f(a[1])).astype(np.float32)
         elif op == "sub.rn.f32":
@@ -770,16 +815,19 @@ def test_exp2_on_the_fma_pipe_is_exp2_within_fp16_rounding():
     """The PTX the warp-specialized kernel can run instead of MUFU's exp2 (one value in FMA_EVERY), executed
     instruction by instruction: relative error under 1e-4 on [-125, 0] (fp16's rounding of P is 4.9e-4), 1 at
     0, never negative or NaN, and a masked score (-inf) or an underflowing one gives a value no fp32 row sum
-    sees; the group's operands: all but the last value through ex2, the last through this code."""
+    sees, a NaN stays NaN (as through ex2: a NaN in a kept K row must reach the output); the group's operands: all
+    but the last value through ex2, the last through this code."""
     ws = tfa._ws
     x = np.concatenate([-np.linspace(0, 125, 200_001), -np.geomspace(1e-7, 1, 1001), [0.0, -1e-30]])
-    got = _run_exp2_ptx(ws.EXP2_ON_FMA_PTX % ("$in", "$out"), x)
+    got = _run_exp2_ptx(ws.EXP2_ON_FMA_PTX % {"x": "$in", "y": "$out"}, x)
     want = np.exp2(x.astype(np.float32).astype(np.float64))
     assert np.max(np.abs(got / want - 1)) < 1e-4
     assert got[x == 0.0][0] == pytest.approx(1.0, abs=1e-4)
-    tiny = _run_exp2_ptx(ws.EXP2_ON_FMA_PTX % ("$in", "$out"), np.array([-np.inf, -126.0, -1e30, -200.0]))
+    tiny = _run_exp2_ptx(ws.EXP2_ON_FMA_PTX % {"x": "$in", "y": "$out"}, np.array([-np.inf, -126.0, -1e30, -200.0]))
     assert np.all(tiny >= 0) and np.all(tiny < 2.0**-120)
+    nan = _run_exp2_ptx(ws.EXP2_ON_FMA_PTX % {"x": "$in", "y": "$out"}, np.array([np.nan, -np.nan, -3.0]))
+    assert np.isnan(nan[:2]).all() and np.isfinite(nan[2])
     asm, constraints = ws.exp2_group_ptx(8)
     assert constraints == ",".join(["=r"] * 8 + ["r"] * 8)
     assert [f"ex2.approx.ftz.f32 ${i}, ${8 + i};" for i in range(7)] == asm.splitlines()[:7]
-    assert "max.f32 x, $15," in asm and "add.s32 $7, j, t;" in asm and asm.count("ex2") == 7
+    assert "max.f32 x, $15," in asm and "selp.b32 $7, $15, j, n;" in asm and asm.count("ex2") == 7

@@ -28,7 +28,6 @@ Design choices (why, not what):
 
 from __future__ import annotations
 
-import contextlib
 import os
 
 import torch
@@ -38,6 +37,8 @@ import triton.language as tl
 from ..backends import FUSED_HEAD_DIMS as SUPPORTED_HEAD_DIMS
 from . import _gluon, _interpreter
 from . import attention_ws as _ws
+from ._launch import ensure_tma_allocator as _ensure_allocator
+from ._launch import on_device as _on_device
 
 __all__ = ["KERNELS", "MAX_BATCH_HEADS", "SUPPORTED_HEAD_DIMS", "frame_stride_attention", "tile_config"]
 
@@ -54,6 +55,7 @@ MAX_BATCH_HEADS = 65535  # programs on grid axis 1 (B * H)
 _LOG2E = 1.4426950408889634
 # A zero scale gives every kept key the same weight. ``qk * 0`` would turn the masked ``-inf`` scores into NaN;
 # the smallest normal fp32 scale instead rounds every ``qk * c - m`` to 0 (exp2 -> exactly 1) and keeps -inf.
+# Scales that fp32 cannot hold as normals (|c| < 2**-126) take it too: they differ from zero by nothing fp32 sees.
 _TINY_SCALE = 2.0**-126
 
 
@@ -345,35 +347,24 @@ def choose_warp_specialized(kernel: str, why_not: str | None, by_default: bool, 
 
 
 def _log2_scale(scale: float) -> float:
+    """``scale * log2(e)`` as the kernels take it (fp32): a value below fp32's smallest normal would reach them as
+    0 (or flush to 0 in their multiplies), so it becomes that normal, its sign kept."""
     c = float(scale) * _LOG2E
-    return _TINY_SCALE if c == 0.0 else c
-
-
-def _tma_allocator(size: int, alignment: int, stream: int | None) -> torch.Tensor:
-    # Called inside the launch, under the launcher's torch.cuda.device(q.device): "cuda" is q's device.
-    return torch.empty(size, dtype=torch.int8, device="cuda")
-
-
-def _ensure_allocator() -> None:
-    """Device-side tensor descriptors need a scratch allocator; install one unless the user set their own."""
-    try:
-        from triton.runtime._allocation import NullAllocator, _allocator
-    except ImportError:  # layout of a future Triton: set ours unconditionally
-        triton.set_allocator(_tma_allocator)
-        return
-    if isinstance(_allocator.get(), NullAllocator):
-        triton.set_allocator(_tma_allocator)
+    if abs(c) < _TINY_SCALE:
+        return -_TINY_SCALE if c < 0 else _TINY_SCALE
+    return c
 
 
 def _tma_ok(*tensors: torch.Tensor) -> bool:
     """TMA needs 16-byte aligned bases and 16-byte multiples for every stride but the last (which is 1). Rows
     of more than 256 bytes (fp32 at D = 128) take the pointer path: their tensor-descriptor loads fault on
-    sm_90 with this Triton, while 256-byte rows (bf16 at D = 128, fp32 at D = 64) run correctly."""
+    sm_90 with this Triton, while 256-byte rows (bf16 at D = 128, fp32 at D = 64) run correctly. A row stride of 0
+    (an expanded tensor, e.g. the gradient of a sum over the rows) is not a valid descriptor stride: pointers."""
     if tensors and tensors[0].shape[-1] * tensors[0].element_size() > 256:
         return False
     for t in tensors:
         es = t.element_size()
-        if t.data_ptr() % 16 or any((s * es) % 16 for s in t.stride()[:-1]):
+        if t.data_ptr() % 16 or any((s * es) % 16 for s in t.stride()[:-1]) or t.stride(-2) == 0:
             return False
     return True
 
@@ -387,11 +378,6 @@ def _tma_available(device: torch.device) -> bool:
 def _last_dim_contiguous(x: torch.Tensor) -> torch.Tensor:
     # Copy only when the head dimension itself is strided: any other stride is handled in the kernel.
     return x if x.stride(-1) == 1 or x.shape[-1] == 1 else x.contiguous()
-
-
-def _on_device(x: torch.Tensor):
-    # Triton launches on the current device (and the TMA scratch is allocated there): make it x's device.
-    return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
 
 
 def dot_precision(dtype: torch.dtype) -> str:

@@ -507,6 +507,10 @@ def frame_stride_attention_backward(
             )
         return t
 
+    for name, t in (("k", k), ("v", v), ("out", out), ("dout", dout)):
+        if t.dtype != q.dtype:
+            # One dtype for every operand: the kernels' tiles and shared buffers are all in q's.
+            raise ValueError(f"{name} must have q's dtype {q.dtype}, got {t.dtype}")
     dq = _out(dq, (B, H, Lq, D), "dq") if compute_dq else None
     dk = _out(dk, (B, H, N, D), "dk") if compute_dkdv else None
     dv = _out(dv, (B, H, N, D), "dv", like=dk) if compute_dkdv else None

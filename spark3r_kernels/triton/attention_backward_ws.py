@@ -32,6 +32,7 @@ import torch
 import triton
 
 from ._gluon import GLUON_AVAILABLE, fence_async_shared, gl, gluon, mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
+from ._launch import ensure_tma_allocator, on_device
 
 if GLUON_AVAILABLE:
     from .attention_ws import frames_desc, load_kept_tiles, rows_desc
@@ -444,17 +445,22 @@ def dkdv_ws(
     if not GLUON_AVAILABLE:
         raise RuntimeError(f"the warp-specialized dK/dV kernel needs Gluon (Triton >= 3.5), not {triton.__version__}")
     B, H, Lq, D = q.shape
+    if Lq == 0:
+        # No query tile: a consumer would wait forever for the other's first one (and TMA takes no empty box).
+        raise ValueError("the warp-specialized backward needs at least one query row (Lq = 0: dk, dv are zeros)")
     cfg = dkdv_ws_config()
     P = k.shape[2] // num_frames
     num_kept = (num_frames + r_kv - 1) // r_kv
     grid = (num_kept * triton.cdiv(P, cfg["BLOCK_N"]), B * H)
-    _dkdv_ws_kernel[grid](
-        q, k, v, dout, lse2, delta, dk, dv,
-        *q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3], *dk.stride()[:3],
-        H, Lq, lse2.shape[1], num_frames, r_kv, float(scale), float(scale_log2e),
-        P=P, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
-        num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"],
-    )  # fmt: skip
+    ensure_tma_allocator()  # the descriptors are built on the device
+    with on_device(q):
+        _dkdv_ws_kernel[grid](
+            q, k, v, dout, lse2, delta, dk, dv,
+            *q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3], *dk.stride()[:3],
+            H, Lq, lse2.shape[1], num_frames, r_kv, float(scale), float(scale_log2e),
+            P=P, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
+            num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"],
+        )  # fmt: skip
 
 
 def dq_ws_config() -> dict:
@@ -480,12 +486,17 @@ def dq_ws(
     if not GLUON_AVAILABLE:
         raise RuntimeError(f"the warp-specialized dQ kernel needs Gluon (Triton >= 3.5), not {triton.__version__}")
     B, H, Lq, D = q.shape
+    if Lq == 0:
+        # No query tile: a consumer would wait forever for the other's first one (and TMA takes no empty box).
+        raise ValueError("the warp-specialized backward needs at least one query row (Lq = 0: dk, dv are zeros)")
     cfg = dq_ws_config()
     P = k.shape[2] // num_frames
-    _dq_ws_kernel[(triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)](
-        q, k, v, dout, lse2, delta, dq,
-        *q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3], *dq.stride()[:3],
-        H, Lq, lse2.shape[1], num_frames, r_kv, float(scale), float(scale_log2e),
-        P=P, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
-        num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"],
-    )  # fmt: skip
+    ensure_tma_allocator()  # the descriptors are built on the device
+    with on_device(q):
+        _dq_ws_kernel[(triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)](
+            q, k, v, dout, lse2, delta, dq,
+            *q.stride()[:3], *k.stride()[:3], *v.stride()[:3], *dout.stride()[:3], *dq.stride()[:3],
+            H, Lq, lse2.shape[1], num_frames, r_kv, float(scale), float(scale_log2e),
+            P=P, HEAD_DIM=D, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
+            num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"],
+        )  # fmt: skip

@@ -39,6 +39,7 @@ import torch
 import triton
 
 from ._gluon import GLUON_AVAILABLE, fence_async_shared, gl, gluon, mbarrier, tma, warpgroup_mma, warpgroup_mma_wait
+from ._launch import ensure_tma_allocator, on_device
 
 __all__ = [
     "GLUON_AVAILABLE",
@@ -81,9 +82,14 @@ def ws_config(head_dim: int) -> dict:
 # [-0.5, 0.5] (relative error 7.5e-5, below the fp16/bf16 rounding P gets for the P.V dot), and j added to the
 # exponent bits. Clamping x at -125 keeps the exponent from wrapping: -inf (a masked score) gives 2**-125, which
 # no fp32 row sum (its maximum contributes 1) can see, and which multiplies the zero rows TMA fills past a frame.
+# A NaN (a NaN in a kept K row) is passed through as the input itself, as ex2 does: the clamp (max.f32 drops a
+# NaN operand) and the exponent arithmetic would turn it into a finite value and hide it from the output.
+# Operands: ``%(x)s`` the input, ``%(y)s`` the result.
 EXP2_ON_FMA_PTX = """{
 .reg .b32 x, t, j, f;
-max.f32 x, %s, 0fC2FA0000;
+.reg .pred n;
+setp.nan.f32 n, %(x)s, %(x)s;
+max.f32 x, %(x)s, 0fC2FA0000;
 add.rn.f32 t, x, 0f4B400000;
 sub.rn.f32 j, t, 0f4B400000;
 sub.rn.f32 f, x, j;
@@ -91,7 +97,8 @@ fma.rn.f32 j, f, 0f3D61FBB0, 0f3E786F0F;
 fma.rn.f32 j, j, f, 0f3F31798D;
 fma.rn.f32 j, j, f, 0f3F7FFB49;
 shl.b32 t, t, 23;
-add.s32 %s, j, t;
+add.s32 j, j, t;
+selp.b32 %(y)s, %(x)s, j, n;
 }"""
 
 
@@ -100,7 +107,7 @@ def exp2_group_ptx(group: int) -> tuple[str, str]:
     ``group - 1`` through ``ex2.approx.ftz`` (what ``gl.exp2`` compiles to), the last through
     :data:`EXP2_ON_FMA_PTX`. Operands ``$0 .. $(group-1)`` are the results, the next ``group`` the inputs."""
     lines = [f"ex2.approx.ftz.f32 ${i}, ${group + i};" for i in range(group - 1)]
-    lines.append(EXP2_ON_FMA_PTX % (f"${2 * group - 1}", f"${group - 1}"))
+    lines.append(EXP2_ON_FMA_PTX % {"x": f"${2 * group - 1}", "y": f"${group - 1}"})
     return "\n".join(lines), ",".join(["=r"] * group + ["r"] * group)
 
 
@@ -171,11 +178,16 @@ if GLUON_AVAILABLE:
             return gl.max(s, 1) * c
 
     @gluon.jit
-    def _tail_masked(s, P: gl.constexpr, BLOCK_N: gl.constexpr, cols: gl.constexpr):
-        """A frame's last tile: the columns past the frame's end (TMA's zero rows) get score -inf."""
+    def _tail_masked(s, P: gl.constexpr, BLOCK_N: gl.constexpr, cols: gl.constexpr, NEG_SCALE: gl.constexpr):
+        """A frame's last tile: the columns past the frame's end (TMA's zero rows) get the score whose scaled
+        value ``s * c`` is -inf: -inf, or +inf when ``c < 0`` (whose row max is ``min(s) * c``, which a -inf
+        score would make +inf, and every probability of the row NaN)."""
         j0: gl.constexpr = (P // BLOCK_N) * BLOCK_N
-        offs_n = gl.arange(0, BLOCK_N, layout=cols)
-        return gl.where((j0 + offs_n < P)[None, :], s, float("-inf"))
+        in_frame = (j0 + gl.arange(0, BLOCK_N, layout=cols) < P)[None, :]
+        if NEG_SCALE:
+            return gl.where(in_frame, s, float("inf"))
+        else:
+            return gl.where(in_frame, s, float("-inf"))
 
     @gluon.jit
     def _exp2_scores(x, FMA_EVERY: gl.constexpr):
@@ -237,7 +249,7 @@ if GLUON_AVAILABLE:
         if HAS_NEXT and not LATE:
             s_next = _next_scores(t, q, s, k_bufs, ready, BLOCK_N, HEAD_DIM)
         if MASKED:
-            s = _tail_masked(s, P, BLOCK_N, cols)
+            s = _tail_masked(s, P, BLOCK_N, cols, NEG_SCALE)
         m_new = gl.maximum(m_i, _scaled_row_max(s, c, NEG_SCALE))
         # Every tile has an in-frame column, so m_new is finite and exp2(m_i - m_new) never sees inf - inf.
         p = _exp2_scores(s * c - m_new[:, None], FMA_EVERY)
@@ -547,28 +559,30 @@ def frame_stride_attention_ws(
     P = k.shape[2] // num_frames
     cfg = for_frame_size(ws_config(D) if config is None else config, P, D)
     grid = (triton.cdiv(Lq, cfg["BLOCK_M"]), B * H)
-    _frame_stride_fwd_ws[grid](
-        q,
-        k,
-        v,
-        out,
-        out if lse is None else lse,  # not written without RETURN_LSE
-        *row_strides(q, k, v, out),
-        H,
-        Lq,
-        num_frames,
-        (num_frames + r_kv - 1) // r_kv,
-        r_kv,
-        qk_scale_log2,
-        P=P,
-        HEAD_DIM=D,
-        BLOCK_M=cfg["BLOCK_M"],
-        BLOCK_N=cfg["BLOCK_N"],
-        STAGES=cfg["STAGES"],
-        NEG_SCALE=qk_scale_log2 < 0,
-        RETURN_LSE=lse is not None,
-        UNROLL=cfg["UNROLL"],
-        FMA_EVERY=cfg["FMA_EVERY"],
-        num_warps=cfg["num_warps"],
-        maxnreg=cfg["maxnreg"],
-    )
+    ensure_tma_allocator()  # the descriptors are built on the device
+    with on_device(q):
+        _frame_stride_fwd_ws[grid](
+            q,
+            k,
+            v,
+            out,
+            out if lse is None else lse,  # not written without RETURN_LSE
+            *row_strides(q, k, v, out),
+            H,
+            Lq,
+            num_frames,
+            (num_frames + r_kv - 1) // r_kv,
+            r_kv,
+            qk_scale_log2,
+            P=P,
+            HEAD_DIM=D,
+            BLOCK_M=cfg["BLOCK_M"],
+            BLOCK_N=cfg["BLOCK_N"],
+            STAGES=cfg["STAGES"],
+            NEG_SCALE=qk_scale_log2 < 0,
+            RETURN_LSE=lse is not None,
+            UNROLL=cfg["UNROLL"],
+            FMA_EVERY=cfg["FMA_EVERY"],
+            num_warps=cfg["num_warps"],
+            maxnreg=cfg["maxnreg"],
+        )

@@ -809,11 +809,15 @@ def _warp_specialized_unsupported(metric: torch.Tensor, config: dict | None, use
     why_not = hopper_gluon_unsupported(metric)
     if why_not is not None:
         return why_not
+    if metric.dtype not in (torch.float16, torch.bfloat16):  # its rows, vectors and MMAs are 16-bit throughout
+        return f"it runs float16/bfloat16 metrics, got {metric.dtype}"
     H, D, C, (sb, sh, sn, sd), block_d, even_d = _packed_layout(metric)
     if not (even_d and D == _ws.SLICE):
         return f"it reads 64-channel slices: heads of D = 64 or C a multiple of 64, got {H} x {D} (C = {C})"
     if sd != 1 or any(st % 8 for st in (sb, sh, sn)) or metric.data_ptr() % 16:
         return "it gathers 16-byte vectors: the channel stride must be 1, the others multiples of 8, the base aligned"
+    if (H - 1) * sh >= 2**31:
+        return f"its channel-slice offsets are 32-bit: {H} slices {sh} elements apart pass 2**31"
     if config is not None and (config["block_m"], config["block_n"]) != (128, 256):
         return "config= names tiles of the Triton kernel"
     if use_tma is False:

@@ -38,6 +38,7 @@ from ._gluon import (
     warpgroup_mma,
     warpgroup_mma_wait,
 )
+from ._launch import ensure_tma_allocator, on_device
 
 __all__ = ["GLUON_AVAILABLE", "launch_match_ws", "match_ws_config"]
 
@@ -89,6 +90,7 @@ if GLUON_AVAILABLE:
             # A buffer's "empty" barrier starts in the completed phase: the first pass waits on nothing.
             mbarrier.wait(empty.index(stage), ((t // STAGES) & 1) ^ 1)
             bar = ready.index(stage)
+            # h * stride_h in 32 bits (the launcher checks it fits): in 64 bits, ptxas spills in the consumers.
             ptrs = x_ptr + gl.multiple_of(row_off + h * stride_h, 8)[:, None] + offs_d[None, :]
             async_copy.async_copy_global_to_shared(a_bufs.index(stage), ptrs)
             # One arrival per producer thread once its copies land (counted in the barrier's 129).
@@ -179,6 +181,8 @@ if GLUON_AVAILABLE:
         if WG == 1:
             mbarrier.wait(go, 0)
         scale = _ws_column_scale(pk_inv_b, d0, d1, dst_row0, offs_c)
+        # The signal must come at a step that exists, before the leader needs a buffer only the other can free.
+        gl.static_assert(STAGGER >= 1 and STAGGER <= H and STAGGER <= STAGES, "STAGGER must be in [1, min(H, STAGES)]")
         GO_AT: gl.constexpr = (STAGGER - 1) * (1 - WG) - WG  # WG 0: its step STAGGER - 1; WG 1: never
         acc = _ws_k_steps(0, acc, a_bufs, b_bufs, ready, empty, go, WG, H, GO_AT)
         best_val, best_pos = _ws_epilogue(acc, inv_src, scale, best_val, best_pos, d0, BLOCK_N)
@@ -279,12 +283,14 @@ def launch_match_ws(
     cfg = match_ws_config()
     B, N = inv.shape
     sb, sh, sn = strides
-    _match_ws_kernel[(units.shape[0], B)](
-        metric, inv, pk, pk_inv, src_index, units, keys,
-        N, keys.shape[1], pk.shape[1], dst_row0, sb, sh, sn,
-        # The leading consumer signals the other at its step STAGGER - 1 of the first tile: a step that exists.
-        H=num_slices, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
-        STAGGER=min(cfg["STAGGER"], num_slices),
-        CONSUMER_REGS=cfg["CONSUMER_REGS"], PRODUCER_REGS=cfg["PRODUCER_REGS"],
-        num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"],
-    )  # fmt: skip
+    ensure_tma_allocator()  # the descriptors are built on the device
+    with on_device(metric):
+        _match_ws_kernel[(units.shape[0], B)](
+            metric, inv, pk, pk_inv, src_index, units, keys,
+            N, keys.shape[1], pk.shape[1], dst_row0, sb, sh, sn,
+            # The leading consumer signals the other at its step STAGGER - 1 of the first tile: a step that exists.
+            H=num_slices, BLOCK_M=cfg["BLOCK_M"], BLOCK_N=cfg["BLOCK_N"], STAGES=cfg["STAGES"],
+            STAGGER=min(cfg["STAGGER"], num_slices),
+            CONSUMER_REGS=cfg["CONSUMER_REGS"], PRODUCER_REGS=cfg["PRODUCER_REGS"],
+            num_warps=cfg["num_warps"], maxnreg=cfg["maxnreg"],
+        )  # fmt: skip
