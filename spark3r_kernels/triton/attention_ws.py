@@ -65,7 +65,7 @@ def ws_config(head_dim: int) -> dict:
     Schedule options, off until timed on a GPU: ``UNROLL`` (1 or 2) steps per loop iteration; with 2 the loops
     move no score registers (see :func:`_full_steps`). ``FMA_EVERY`` (0, 8 or 16): one score exponential in that
     many on the FMA pipe (:data:`EXP2_ON_FMA_PTX`), which balances the MUFU unit against the instruction slots
-    once the moves are gone (per consumer thread and tile at D = 64: 58 MUFU ops and ~460 instructions).
+    once the moves are gone (per consumer thread and tile at D = 64: 58 MUFU ops and ~470 instructions).
     """
     if head_dim not in SUPPORTED_HEAD_DIMS:
         raise ValueError(f"the warp-specialized kernel runs head dims {SUPPORTED_HEAD_DIMS}, got D={head_dim}")
