@@ -22,7 +22,7 @@
 #              chunks of 32: near an 80 GB card's size, well within an H200's)
 #   gluon      the warp-specialized (Gluon, sm_90) kernels, family by family (GLUON_FAMILIES, default: attention
 #              matching backward): its GPU parity tests, then, if they pass, its timing script beside cuDNN and
-#              the Triton default; for attention, then the schedule options' parity tests (opt-in)
+#              the Triton default; at the end of the run, the attention schedule options' parity tests (opt-in)
 #   gluonmodel bench-model with the forward's Gluon kernels preferred (those that passed parity in this run);
 #              GLUON_MODEL_ARGS (default: DA3-Giant, 1,000 frames, accelerated only, --memory offload) (opt-in)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
@@ -43,6 +43,8 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 OUT=${OUT:-bench/out}
 WORK=/tmp/spark3r_gpu_all
+# A fresh work folder: a file left by an earlier run on the same machine must not be copied into $OUT.
+rm -rf "$WORK"
 mkdir -p "$OUT" "$WORK"
 STAGES=${STAGES:-"build tests cudatests table"}
 BUDGET=${BUDGET:-570}
@@ -202,17 +204,16 @@ if want gluon; then
   }
   families=" ${GLUON_FAMILIES:-attention matching backward} "
   # The attention script keeps its own parity checks: the warp-specialized kernel at VGGT shapes with packed qkv
-  # (element offsets past 2^31), which the unit tests' small shapes do not reach. The forward's schedule options
-  # (off by default) are timed there too; their parity tests run after the timing and gate nothing.
+  # (element offsets past 2^31), which the unit tests' small shapes do not reach; --gluon skips its Triton-only
+  # parts. The forward's schedule options (off by default) are timed there too; their parity tests run at the
+  # very end (after gluonmodel). The sm_90 compile tests (CPU work, run by CI) stay out of the time boxes.
   if [[ $families == *" attention "* ]]; then
-    gluon_family attention tests/test_triton_attention.py "warp_specialized and not schedule_options" \
-      "${GLUON_TIMEOUT:-180}" "python bench/gpu_attention.py --budget-s $((${GLUON_TIMEOUT:-180} - 30)) --out $WORK/gluon"
-    run_stage gluonschedules "${GLUON_TESTS_TIMEOUT:-90}" "$OUT/pytest_gluon_schedules.log" "${PYTEST[@]}" \
-      tests/test_triton_attention.py -k schedule_options
+    gluon_family attention tests/test_triton_attention.py "warp_specialized and not schedule_options and not compile" \
+      "${GLUON_TIMEOUT:-180}" "python bench/gpu_attention.py --gluon --budget-s $((${GLUON_TIMEOUT:-180} - 30)) --out $WORK/gluon"
   fi
   [[ $families == *" matching "* ]] && gluon_family matching tests/test_matching_ws.py "not compiles" \
     "${GLUON_TIMEOUT:-120}" "python bench/gpu_matching.py --cases 1000:4 --out $WORK/gluon"
-  [[ $families == *" backward "* ]] && gluon_family backward tests/test_backward.py warp_specialized \
+  [[ $families == *" backward "* ]] && gluon_family backward tests/test_backward.py "warp_specialized and not compile" \
     "${GLUON_TIMEOUT:-120}" "python bench/gpu_backward.py --quick --no-tune"
 fi
 
@@ -234,6 +235,13 @@ if want gluonmodel; then
   fi
 fi
 
+# The forward's schedule options' parity tests (they gate nothing): after everything else of the gluon stages, and
+# only once the kernel's own parity passed in this run.
+if want gluon && [[ " ${GLUON_PASSED[*]} " == *" attention "* ]]; then
+  run_stage gluonschedules "${GLUON_TESTS_TIMEOUT:-90}" "$OUT/pytest_gluon_schedules.log" "${PYTEST[@]}" \
+    tests/test_triton_attention.py -k "schedule_options and not compile"
+fi
+
 # ---------------------------------------------------------------- summary
 {
   echo "== gpu_all summary ($(elapsed) s) =="
@@ -242,6 +250,6 @@ fi
   printf '%s\n' "${SUMMARY[@]}"
   for log in "$OUT"/pytest_*.log; do
     [[ -f $log ]] || continue
-    grep -E '^(FAILED|ERROR) ' "$log" | head -n 20 | sed "s|^|$(basename "$log"): |"
+    { grep -E '^(FAILED|ERROR) ' "$log" || true; } | head -n 20 | sed "s|^|$(basename "$log"): |"
   done
 } | tee "$OUT/summary.txt"

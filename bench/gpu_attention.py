@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import time
+import traceback
 
 import torch
 import torch.nn.functional as F
@@ -43,6 +44,9 @@ ROWS: list[dict] = []
 CHECKS: list[tuple[str, bool, str]] = []
 T_START = time.time()
 BUDGET_S = 150.0
+
+
+SKIPPED: list[tuple[str, str]] = []  # (shape, run) not timed: past the budget, or raised while timed
 
 
 def out_of_time(what: str) -> bool:
@@ -246,39 +250,51 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
                 on_fma = f"1/{fma_every}" if fma_every else "none"
                 runs.append((f"ours ws unroll {unroll}, exp2 on FMA {on_fma}", {"ws_config": variant}))
                 schedule[runs[-1][0]] = (unroll, fma_every)
-    for name, launch in runs + list(candidates):
+    for i, (name, launch) in enumerate(runs + list(candidates)):
         if out_of_time(f"{shape} {name}"):
+            SKIPPED.extend((shape, n) for n, _ in (runs + list(candidates))[i:])
             break
-        out.fill_(float("nan"))
+        # A variant that faults (an illegal address) poisons the context: what was timed is still reported.
         try:
+            out.fill_(float("nan"))
             ours(**launch)()
             sync()
+            err = (out.float() - ref.float()).abs().max().item()
+            ok = bool(torch.isfinite(out).all()) and err < 2e-2
+            if not ok:
+                record(f"{shape} {name} vs SDPA", False, f"max |ours - SDPA bf16| = {err:.3e}")
+            ws = {"ws_schedule": schedule[name]} if name in schedule else {}
+            add_row(shape, name, ms_bench(ours(**launch)), flops, f"|ours - SDPA| {err:.1e}", ok=ok, **ws)
         except Exception as e:
+            SKIPPED.append((shape, name))
             record(f"{shape} {name}", False, f"{type(e).__name__}: {str(e)[:200]}")
-            continue
-        err = (out.float() - ref.float()).abs().max().item()
-        ok = bool(torch.isfinite(out).all()) and err < 2e-2
-        if not ok:
-            record(f"{shape} {name} vs SDPA", False, f"max |ours - SDPA bf16| = {err:.3e}")
-        ws = {"ws_schedule": schedule[name]} if name in schedule else {}
-        add_row(shape, name, ms_bench(ours(**launch)), flops, f"|ours - SDPA| {err:.1e}", ok=ok, **ws)
 
 
-def decision(rows: list[dict]) -> list[str]:
+def decision(rows: list[dict], skipped: list[tuple[str, str]] = ()) -> list[str]:
     """Per shape: the fastest warp-specialized schedule that matched SDPA, against cuDNN and the Triton kernel;
     then, of the schedules that matched on every timed D = 64 shape, the fastest in all, and whether it beat the
-    Triton kernel on each of them (what decides the Gluon forward's default and its ``ws_config``)."""
+    Triton kernel on each of them (what decides the Gluon forward's default and its ``ws_config``). ``skipped``:
+    the (shape, run) pairs not timed (out of time, or raised); a D = 64 shape missing any run is left out of
+    the choice across shapes, and a shape none of whose schedules was timed says so."""
     if not any("ws_schedule" in r for r in rows):
         return ["[decision] the warp-specialized kernel ran on no shape here"]
     lines, d64 = [], {}  # d64: shape -> ({schedule: ms}, the Triton kernel's ms or None)
+    incomplete = {shape for shape, _ in skipped}
     # The timed shapes (those with an SDPA anchor): one where every schedule raised has no schedule row at all.
     for shape in dict.fromkeys(r["shape"] for r in rows if r["impl"].startswith(("cudnn", "flash"))):
         these = [r for r in rows if r["shape"] == shape]
+        if not any("ws_schedule" in r for r in these) and shape in incomplete:
+            lines.append(f"[decision] {shape}: no warp-specialized schedule was timed (budget or errors)")
+            continue
+        if shape in incomplete:
+            lines.append(
+                f"[decision] {shape}: not every run was timed ({', '.join(n for sh, n in skipped if sh == shape)})"
+            )
         cudnn = next((r["ms"] for r in these if r["impl"].startswith("cudnn")), None)
         triton_ms = next((r["ms"] for r in these if r["impl"] == "ours Triton kernel"
                           or (r["impl"].startswith("ours default") and "Gluon" not in r["impl"])), None)  # fmt: skip
         ws = {tuple(r["ws_schedule"]): r for r in these if "ws_schedule" in r and r["ok"]}
-        if shape.endswith("D=64"):  # a schedule that failed (or was not timed) on one shape is out
+        if shape.endswith("D=64") and shape not in incomplete:  # a schedule that failed on one shape is out
             d64[shape] = ({key: r["ms"] for key, r in ws.items()}, triton_ms)
         if not ws:
             lines.append(f"[decision] {shape}: no warp-specialized schedule matched SDPA")
@@ -338,6 +354,11 @@ def main() -> None:
     ap.add_argument("--skip-parity", action="store_true")
     ap.add_argument("--budget-s", type=float, default=150.0)
     ap.add_argument("--candidates", action="store_true", help="also time the tile/schedule candidates (D=64 and D=128)")
+    ap.add_argument(
+        "--gluon",
+        action="store_true",
+        help="the warp-specialized kernel's run: skip the cold start and the small parity cases (Triton kernel only)",
+    )
     args = ap.parse_args()
     CPU, BUDGET_S = args.cpu_dry_run, args.budget_s
     if not CPU and not torch.cuda.is_available():
@@ -352,10 +373,22 @@ def main() -> None:
         print(f"device: {name}; torch {torch.__version__}; triton {triton.__version__}; "
               f"capability {torch.cuda.get_device_capability()}")  # fmt: skip
     torch.manual_seed(0)
-    cold_start()  # first: it needs a process that has not compiled the kernel yet
+    try:
+        run_all(args)
+    except BaseException:
+        traceback.print_exc()
+        raise
+    finally:  # a faulting kernel or a kill by the time box (SIGINT) still leaves the table and the decision
+        report(args, name)
+
+
+def run_all(args) -> None:
+    if not args.gluon:
+        cold_start()  # first: it needs a process that has not compiled the kernel yet
     if not args.skip_parity:
         parity_vggt()
-        parity_small()
+        if not args.gluon:
+            parity_small()
         print(f"[parity] done at {time.time() - T_START:.0f}s")
 
     # Candidates beside the default: q left in shared memory for the scores' dot (no elementwise op on it), which
@@ -381,6 +414,9 @@ def main() -> None:
     ]
     if not out_of_time("D=128"):
         time_shape(200, 2, 5, heads=8, head_dim=128, candidates=d128 if args.candidates else [])
+
+
+def report(args, name: str) -> None:
     with open(os.path.join(args.out, "gpu_attention.json"), "w") as f:
         json.dump({"device": name, "rows": ROWS, "checks": CHECKS}, f, indent=1)
     fails = [c for c in CHECKS if not c[1]]
@@ -390,7 +426,7 @@ def main() -> None:
     print(f"{'shape':30s} {'impl':40s} {'ms':>9s} {'TF/s':>7s}")
     for r in ROWS:
         print(f"{r['shape']:30s} {r['impl']:40s} {r['ms']:9.3f} {r['tflops']:7.1f}")
-    print("\n".join(decision(ROWS)))
+    print("\n".join(decision(ROWS, SKIPPED)))
     if fails:
         raise SystemExit(1)
 

@@ -365,10 +365,14 @@ def timing(
     row("match", t_match, flops / t_match * 1e-9, mem=mem, key=True)
     _empty_cache()
     if ws_runs(q):
-        match_ws(q, layout)
-        t_ws = ms_bench(lambda: match_ws(q, layout), reps)
-        mem_ws = peak_extra_gib(lambda: match_ws(q, layout), DEV)
-        row("match, warp-specialized kernel", t_ws, flops / t_ws * 1e-9, mem=mem_ws, key=True)
+        # Each variant on its own: one that raises loses its row, not the rest of the case.
+        try:
+            match_ws(q, layout)
+            t_ws = ms_bench(lambda: match_ws(q, layout), reps)
+            mem_ws = peak_extra_gib(lambda: match_ws(q, layout), DEV)
+            row("match, warp-specialized kernel", t_ws, flops / t_ws * 1e-9, mem=mem_ws, key=True)
+        except Exception:
+            traceback.print_exc()
         # How far the second consumer starts behind the first (its lead covers the other's epilogue)
         default_cfg = tmatch._ws.match_ws_config
         for stagger in (1, 3):
@@ -376,6 +380,8 @@ def timing(
             try:
                 t_s = ms_bench(lambda: match_ws(q, layout), reps)
                 row(f"  warp-specialized, consumers {stagger} K steps apart", t_s, flops / t_s * 1e-9)
+            except Exception:
+                traceback.print_exc()
             finally:
                 tmatch._ws.match_ws_config = default_cfg
         _empty_cache()
@@ -480,16 +486,21 @@ def fp8_timing(q: torch.Tensor, layout, reps, flops: float, row) -> tuple[float,
             ("match, 8-bit metric", None),
             ("  8-bit, fp32-promoted sums, 128x128", tmatch.FP8_PROMOTED_CONFIG),
         ):
-            _, b8, _ = tmatch._matches(m8, layout, config=cfg)  # also the compile, before the timing
-            t = times[label] = ms_bench(lambda cfg=cfg: tmatch._matches(m8, layout, config=cfg), reps)
-            row(label, t, flops / t * 1e-9, key=cfg is None)
-            same = (b8 == b16).float().mean().item()
-            chosen = sim.gather(1, torch.searchsorted(dst, b8[0, so[g] : so[g + 1]].clamp_min(0))[:, None])[:, 0]
-            gap = (best_sim - chosen).max().item()
-            print(f"  {label.strip()}: same destination as q's matching on {same:.3%} of sources; worst cosine gap "
-                  f"to q's best (group {g}, {len(src)} sources) {gap:.1e}", flush=True)  # fmt: skip
+            try:  # each variant on its own: the promoted one failing keeps the default's numbers
+                _, b8, _ = tmatch._matches(m8, layout, config=cfg)  # also the compile, before the timing
+                t = times[label] = ms_bench(lambda cfg=cfg: tmatch._matches(m8, layout, config=cfg), reps)
+                row(label, t, flops / t * 1e-9, key=cfg is None)
+                same = (b8 == b16).float().mean().item()
+                chosen = sim.gather(1, torch.searchsorted(dst, b8[0, so[g] : so[g + 1]].clamp_min(0))[:, None])[:, 0]
+                gap = (best_sim - chosen).max().item()
+                print(f"  {label.strip()}: same destination as q's matching on {same:.3%} of sources; worst cosine "
+                      f"gap to q's best (group {g}, {len(src)} sources) {gap:.1e}", flush=True)  # fmt: skip
+            except Exception:
+                traceback.print_exc()
         m8 = b8 = b16 = unit = sim = None  # freed before the next measurement
         _empty_cache()
+        if "match, 8-bit metric" not in times:
+            return None
         return t_q8, times["match, 8-bit metric"]
     except Exception:
         traceback.print_exc()

@@ -1085,6 +1085,17 @@ def _notes(*parts: str) -> str:
     return "; ".join(p for p in parts if p)
 
 
+def gluon_fallbacks() -> str:
+    """The Gluon kernel families that failed to compile in this process, whose Triton kernels ran instead: a row
+    timed with ``SPARK3R_*_KERNEL=warp_specialized`` must say when it holds Triton numbers."""
+    try:
+        from .triton import _gluon
+    except ImportError:  # no Triton here: no Gluon kernel either
+        return ""
+    failed = dict(_gluon._FAILED)
+    return ("Gluon fell back to Triton: " + ", ".join(f"{k} ({v})" for k, v in failed.items())) if failed else ""
+
+
 def _accelerated(model: nn.Module, st: _Settings):
     """``sk.accelerate`` of the benchmark's settings (a fresh handle: its stats count this block's calls)."""
     from .integrations import accelerate
@@ -1303,7 +1314,7 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
     notes.append(
         "no dense estimate: " + describe_oom(layer_oom[0])[5:] + " in one dense global layer" if layer_oom else ""
     )
-    row.note = _notes(*notes, st.preset_note)
+    row.note = _notes(*notes, st.preset_note, gluon_fallbacks())
     return row, layer_s
 
 

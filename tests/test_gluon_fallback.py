@@ -207,3 +207,13 @@ def test_matching_does_not_blame_gluon_for_a_triton_launch(device, monkeypatch):
     with pytest.raises(PTXASError, match="decode kernel"):
         tmatch.cosine_matches(metric, layout)
     assert not _gluon.failed("matching")
+
+
+def test_bench_model_rows_say_when_a_gluon_kernel_fell_back():
+    from spark3r_kernels import model_bench
+
+    assert model_bench.gluon_fallbacks() == ""
+    with pytest.warns(RuntimeWarning):
+        assert _gluon.fall_back("attention", PTXASError("ptxas: bad mbarrier"))
+    note = model_bench.gluon_fallbacks()
+    assert note.startswith("Gluon fell back to Triton: attention (PTXASError") and "bad mbarrier" in note

@@ -64,3 +64,20 @@ def test_no_passing_schedule_and_slower_than_triton(decision):
     assert decision(gluon_default)[1].endswith("faster than the Triton kernel on each: True")
     crashed = rows[:3] + rows[3:5]  # the second shape's schedule raised: no row of it
     assert "S=1000 r_q=4 r_kv=75 D=64: no warp-specialized schedule matched SDPA" in decision(crashed)[1]
+
+
+def test_a_shape_cut_by_the_budget_is_said_so_and_left_out_of_the_choice(decision):
+    first, second = "S=200 r_q=2 r_kv=5 D=64", "S=1000 r_q=4 r_kv=25 D=64"
+    rows = _rows(first, 73.0, 68.0, {(1, 0): (60.0, True), (2, 0): (55.0, True)})
+    # The second shape's time ran out after its default schedule: the others were never timed.
+    rows += _rows(second, 186.0, 175.0, {(1, 0): (150.0, True)})
+    skipped = [(second, "ours ws unroll 2, exp2 on FMA none")]
+    lines = decision(rows, skipped)
+    assert lines[1] == f"[decision] {second}: not every run was timed (ours ws unroll 2, exp2 on FMA none)"
+    # Only the complete shape decides; without the skipped list, (1, 0) would have "won" as the one in common.
+    assert lines[-1].startswith("[decision] D=64, 1 shapes: UNROLL=2 FMA_EVERY=0 is fastest in all (55.0 ms)")
+    assert decision(rows)[-1].startswith("[decision] D=64, 2 shapes: UNROLL=1 FMA_EVERY=0")
+    # Cut before any schedule: not timed, which is not "no schedule matched SDPA".
+    cut = rows[:4] + rows[4:6]
+    skipped = [(second, "ours warp-specialized (Gluon)")]
+    assert f"[decision] {second}: no warp-specialized schedule was timed (budget or errors)" in decision(cut, skipped)
