@@ -447,7 +447,7 @@ def dkdv_ws(
     B, H, Lq, D = q.shape
     if Lq == 0:
         # No query tile: a consumer would wait forever for the other's first one (and TMA takes no empty box).
-        raise ValueError("the warp-specialized backward needs at least one query row (Lq = 0: dk, dv are zeros)")
+        raise ValueError("the warp-specialized backward needs at least one query row, got Lq = 0")
     cfg = dkdv_ws_config()
     P = k.shape[2] // num_frames
     num_kept = (num_frames + r_kv - 1) // r_kv
@@ -488,7 +488,7 @@ def dq_ws(
     B, H, Lq, D = q.shape
     if Lq == 0:
         # No query tile: a consumer would wait forever for the other's first one (and TMA takes no empty box).
-        raise ValueError("the warp-specialized backward needs at least one query row (Lq = 0: dk, dv are zeros)")
+        raise ValueError("the warp-specialized backward needs at least one query row, got Lq = 0")
     cfg = dq_ws_config()
     P = k.shape[2] // num_frames
     ensure_tma_allocator()  # the descriptors are built on the device
