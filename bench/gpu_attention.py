@@ -250,9 +250,10 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
                 on_fma = f"1/{fma_every}" if fma_every else "none"
                 runs.append((f"ours ws unroll {unroll}, exp2 on FMA {on_fma}", {"ws_config": variant}))
                 schedule[runs[-1][0]] = (unroll, fma_every)
-    for i, (name, launch) in enumerate(runs + list(candidates)):
+    all_runs = runs + list(candidates)
+    for i, (name, launch) in enumerate(all_runs):
         if out_of_time(f"{shape} {name}"):
-            SKIPPED.extend((shape, n) for n, _ in (runs + list(candidates))[i:])
+            SKIPPED.extend((shape, n) for n, _ in all_runs[i:])
             break
         # A variant that faults (an illegal address) poisons the context: what was timed is still reported.
         try:

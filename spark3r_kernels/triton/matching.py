@@ -39,7 +39,6 @@ larger, and the keys order equal scores by position.
 
 from __future__ import annotations
 
-import contextlib
 import weakref
 
 import torch
@@ -49,6 +48,7 @@ import triton.language as tl
 from ..plan import MergeLayout
 from . import _gluon, _interpreter
 from . import matching_ws as _ws
+from ._launch import on_device
 from .attention import (
     KERNELS,
     _arch,
@@ -237,7 +237,7 @@ def quantize_metric(metric: torch.Tensor) -> torch.Tensor:
     if B == 0 or N == 0 or C == 0:
         return out
     block_t = max(16, min(128, 8192 // block_d))
-    with torch.cuda.device(metric.device) if metric.is_cuda else contextlib.nullcontext():
+    with on_device(metric):
         _quantize_kernel[(triton.cdiv(N, block_t), B)](
             metric, out.view(torch.uint8), N, H, D, C, sb, sh, sn, sd,
             SQRT_C=float(C) ** 0.5, BLOCK_T=block_t, BLOCK_D=block_d, EVEN_D=even_d, num_warps=4,
@@ -749,8 +749,7 @@ def _run_launches(metric: torch.Tensor, best: torch.Tensor, launches: list[tuple
     best.fill_(-(2**63))  # "no destination" until a unit writes a key
     if metric.is_cuda and any(kw.get("USE_TMA") or grid is None for _, grid, _, kw in launches):
         _ensure_allocator()
-    # Triton launches on the current device and the TMA scratch is allocated there: make it the metric's device.
-    with torch.cuda.device(metric.device) if metric.is_cuda else contextlib.nullcontext():
+    with on_device(metric):
         for fn, grid, args, kwargs in launches:
             if grid is None:
                 try:

@@ -27,8 +27,6 @@ Design choices (why, not what):
 
 from __future__ import annotations
 
-import contextlib
-
 import torch
 import triton
 import triton.language as tl
@@ -36,6 +34,7 @@ from triton.language.extra import libdevice
 
 from ..reference.norm_rope import rope_inv_freq
 from . import _interpreter
+from ._launch import on_device
 
 __all__ = ["qk_prologue"]
 
@@ -240,10 +239,6 @@ def default_config(head_dim: int) -> dict:
     return {"BLOCK_N": max(8, min(128, 4096 // triton.next_power_of_2(head_dim))), "num_warps": 4}
 
 
-def _on_device(x: torch.Tensor):
-    return torch.cuda.device(x.device) if x.is_cuda else contextlib.nullcontext()
-
-
 def _check_param(t: torch.Tensor | None, name: str, D: int, device: torch.device) -> None:
     if t is not None and (t.shape != (D,) or t.device != device or not t.is_floating_point()):
         raise ValueError(
@@ -404,6 +399,6 @@ def qk_prologue(
     grid, args, kwargs = _launch_args(
         qkv, q_out, k_out, norms, pos if rope else None, rope_base, config, rope_in_out_dtype
     )
-    with _on_device(qkv):
+    with on_device(qkv):
         _qk_prologue_kernel[grid](*args, **kwargs)
     return q_out, k_out
