@@ -91,6 +91,8 @@ run_stage() {
     124 | 137) status="TIMED OUT (${lim}s)" ;;
     *) status="FAILED (rc $rc)" ;;
   esac
+  # The bench scripts' hang guard ends its process with 3 (for pytest, 3 is an internal error).
+  [[ $rc == 3 && $name != *tests ]] && status="HUNG (a kernel; the rows so far are in the log)"
   counts=""
   [[ $name == *tests ]] && counts=$(pytest_counts "$log")
   record "$name" "$status" "$counts" $(($(date +%s) - start))

@@ -32,7 +32,7 @@ import traceback
 import torch
 import torch.nn.functional as F
 
-from spark3r_kernels.benchmark import sdpa_with
+from spark3r_kernels.benchmark import hang_guard, sdpa_with
 from spark3r_kernels.reference.attention import kept_frames
 from spark3r_kernels.synthetic import video_like_qkv
 from spark3r_kernels.triton import attention as tfa
@@ -44,6 +44,11 @@ ROWS: list[dict] = []
 CHECKS: list[tuple[str, bool, str]] = []
 T_START = time.time()
 BUDGET_S = 150.0
+# Seconds a synchronize or a timing may wait for kernels already compiled and launched (milliseconds of work):
+# past it the kernel is taken as hung, and the table and the decision are printed before the process ends.
+HANG_S = 60.0
+REPORT = None  # main's final report, for a hang
+RUNNING: tuple[str, str] | None = None  # (shape, run) being timed, which a hang leaves untimed
 
 
 SKIPPED: list[tuple[str, str]] = []  # (shape, run) not timed: past the budget, or raised while timed
@@ -65,19 +70,33 @@ def lowp(dt: torch.dtype) -> torch.dtype:
     return torch.float16 if CPU and dt == torch.bfloat16 else dt
 
 
-def sync() -> None:
+def on_hang(what: str):
+    def report_hang() -> None:
+        record(what, False, f"hung: the GPU work had not finished after {HANG_S:.0f} s")
+        if RUNNING is not None:
+            SKIPPED.append(RUNNING)
+        if REPORT is not None:
+            REPORT()
+
+    return report_hang
+
+
+def sync(what: str = "a kernel") -> None:
     if not CPU:
-        torch.cuda.synchronize()
+        with hang_guard(HANG_S, what, on_hang(what)):
+            torch.cuda.synchronize()
 
 
-def ms_bench(fn) -> float:
+def ms_bench(fn, what: str = "a timing") -> float:
+    """Median ms of ``fn`` (called once before, so nothing compiles here)."""
     if CPU:
         t = time.perf_counter()
         fn()
         return (time.perf_counter() - t) * 1e3
     import triton.testing
 
-    return triton.testing.do_bench(fn, warmup=100, rep=600, return_mode="median")
+    with hang_guard(HANG_S, what, on_hang(what)):
+        return triton.testing.do_bench(fn, warmup=100, rep=600, return_mode="median")
 
 
 def record(name: str, ok: bool, detail: str) -> None:
@@ -92,7 +111,7 @@ def check(tag: str, q, k, v, S: int, r_kv: int, *, hi64: bool = False, **launch)
     out = torch.full(q.shape, float("nan"), dtype=q.dtype, device=q.device)
     try:
         tfa.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, scale=s, out=out, **launch)
-        sync()
+        sync(tag)
     except Exception as e:  # reported, not fatal: the rest of the run still produces its table
         record(tag, False, f"{type(e).__name__}: {str(e)[:300]}")
         return None
@@ -122,7 +141,7 @@ def check_pruned_frame_poison(tag: str, q, k, v, S: int, r_kv: int, clean: torch
             k[:, :, last * Pp : last * Pp + n_tail] = value
         out = torch.full_like(clean, float("nan"))
         tfa.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, scale=q.shape[-1] ** -0.5, out=out)
-        sync()
+        sync(f"{tag} {value} in pruned frames")
         same = bool(torch.equal(out, clean))
         record(f"{tag} {value} in pruned frames", same, "output bit-identical to the clean run" if same else "differs")
     k[:, :, Pp : Pp + n_tail], v[:, :, Pp : Pp + n_tail] = saved_k, saved_v
@@ -131,7 +150,7 @@ def check_pruned_frame_poison(tag: str, q, k, v, S: int, r_kv: int, clean: torch
 def check_lse(tag: str, q, k, v, S: int, r_kv: int) -> None:
     s = q.shape[-1] ** -0.5
     out, lse = tfa.frame_stride_attention(q, k, v, num_frames=S, r_kv=r_kv, scale=s, return_lse=True)
-    sync()
+    sync(f"{tag} LSE")
     rows = torch.arange(0, q.shape[2], max(1, q.shape[2] // 512), device=q.device)
     kk = kept_frames(k, S, r_kv).float()
     expected = torch.logsumexp(s * q[:, :, rows].float() @ kk.transpose(-1, -2), dim=-1)
@@ -199,6 +218,7 @@ def add_row(shape: str, impl: str, ms: float, flops: float, note: str = "", **ex
 
 
 def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D, candidates=()) -> None:
+    global RUNNING
     Pp, S_eff = (40, 6) if CPU else (P, S)
     dt = lowp(torch.bfloat16)
     q, k, v = video_like_qkv(1, heads, S_eff, Pp, head_dim, dtype=dt, device=dev(), packed=True, seed=S + r_kv)
@@ -214,9 +234,10 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
         fn = F.scaled_dot_product_attention if CPU else sdpa_with(name)
         try:
             y = fn(qm, kg, vg, scale=scale)
-            sync()
+            sync(f"{shape} {name}")
             ref = y if ref is None else ref
-            add_row(shape, f"{name} SDPA (gathered K/V)", ms_bench(lambda fn=fn: fn(qm, kg, vg, scale=scale)), flops)
+            row = f"{name} SDPA (gathered K/V)"
+            add_row(shape, row, ms_bench(lambda fn=fn: fn(qm, kg, vg, scale=scale), f"{shape} {row}"), flops)
         except Exception as e:
             print(f"[time] {shape} {name}: unavailable ({type(e).__name__}: {str(e)[:200]})")
     ref = F.scaled_dot_product_attention(qm, kg, vg, scale=scale) if ref is None else ref
@@ -256,19 +277,23 @@ def time_shape(S: int, r_q: int, r_kv: int, *, heads: int = H, head_dim: int = D
             SKIPPED.extend((shape, n) for n, _ in all_runs[i:])
             break
         # A variant that faults (an illegal address) poisons the context: what was timed is still reported.
+        RUNNING = (shape, name)
         try:
             out.fill_(float("nan"))
             ours(**launch)()
-            sync()
+            sync(f"{shape} {name}")
             err = (out.float() - ref.float()).abs().max().item()
             ok = bool(torch.isfinite(out).all()) and err < 2e-2
             if not ok:
                 record(f"{shape} {name} vs SDPA", False, f"max |ours - SDPA bf16| = {err:.3e}")
             ws = {"ws_schedule": schedule[name]} if name in schedule else {}
-            add_row(shape, name, ms_bench(ours(**launch)), flops, f"|ours - SDPA| {err:.1e}", ok=ok, **ws)
+            ms = ms_bench(ours(**launch), f"{shape} {name}")
+            add_row(shape, name, ms, flops, f"|ours - SDPA| {err:.1e}", ok=ok, **ws)
         except Exception as e:
             SKIPPED.append((shape, name))
             record(f"{shape} {name}", False, f"{type(e).__name__}: {str(e)[:200]}")
+        finally:
+            RUNNING = None
 
 
 def decision(rows: list[dict], skipped: list[tuple[str, str]] = ()) -> list[str]:
@@ -348,7 +373,7 @@ def cold_start() -> None:
 
 
 def main() -> None:
-    global CPU, BUDGET_S
+    global CPU, BUDGET_S, REPORT
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=os.environ.get("OUT", "bench/out"))
     ap.add_argument("--cpu-dry-run", action="store_true")
@@ -374,6 +399,7 @@ def main() -> None:
         print(f"device: {name}; torch {torch.__version__}; triton {triton.__version__}; "
               f"capability {torch.cuda.get_device_capability()}")  # fmt: skip
     torch.manual_seed(0)
+    REPORT = lambda: report(args, name)  # noqa: E731
     try:
         run_all(args)
     except BaseException:

@@ -21,6 +21,7 @@ read past L1 in the tiles' shape), the bound on its TF/s at 85 FLOP per byte bro
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -34,7 +35,7 @@ import triton.language as tl
 import triton.testing
 
 from spark3r_kernels import reference as ref
-from spark3r_kernels.benchmark import median_ms, peak_extra_gib
+from spark3r_kernels.benchmark import hang_guard, median_ms, peak_extra_gib
 from spark3r_kernels.plan import MergePlan, merge_layout, plan_from_matches
 from spark3r_kernels.synthetic import video_like_qkv, video_like_tokens
 from spark3r_kernels.triton import matching as tmatch
@@ -46,6 +47,27 @@ GIB = 1024**3
 DEV = "cuda"
 DTYPE = torch.bfloat16
 CPU_DRY_RUN = False  # --cpu-dry-run: tiny shapes under TRITON_INTERPRET, to check this script before a GPU call
+LOG: list = []  # every row of the run, written as JSON under OUT_DIR after each case (and when a kernel hangs)
+OUT_DIR = "bench/out"
+# Seconds a block that runs the warp-specialized kernel may take (its compile included: ~4 s at C = 1024; the
+# S = 1000 parity ~10 s): past it the kernel is taken as hung, the rows so far are written, and the process ends.
+HANG_S = 90.0
+
+
+def write_log() -> None:
+    with open(os.path.join(OUT_DIR, "gpu_matching.json"), "w") as f:
+        json.dump(LOG, f, indent=1)
+
+
+def guard(what: str):
+    """A hang guard for a block that runs a Gluon kernel (none on the CPU dry run: nothing there can hang)."""
+
+    def on_hang() -> None:
+        LOG.append({"case": what, "hung": True, "ok": False})
+        write_log()
+        print(f"parity ok: False ({what} hung); the rows so far: {OUT_DIR}/gpu_matching.json", flush=True)
+
+    return contextlib.nullcontext() if CPU_DRY_RUN else hang_guard(HANG_S, what, on_hang)
 
 
 def ref_matches(metric, layout):
@@ -290,19 +312,20 @@ def launch_parity(q, layout, name: str, log: list) -> bool:
     base = tmatch._matches(q, layout, kernel="triton")
     ok = True
     for vname, fn in variants(q):
-        try:
-            got = fn(q, layout)
-        except Exception:
-            traceback.print_exc()
-            ok = False
-            continue
-        res = {
-            "case": name,
-            "variant": vname,
-            "same_dst_frac_vs_default": (got[1] == base[1]).float().mean().item(),
-            "max_score_diff_vs_default": (got[0] - base[0]).abs().max().item(),
-            "bitwise_equal": all(bool(torch.equal(a, b)) for a, b in zip(got, base, strict=True)),
-        }
+        with guard(f"{name} {vname}"):
+            try:
+                got = fn(q, layout)
+            except Exception:
+                traceback.print_exc()
+                ok = False
+                continue
+            res = {
+                "case": name,
+                "variant": vname,
+                "same_dst_frac_vs_default": (got[1] == base[1]).float().mean().item(),
+                "max_score_diff_vs_default": (got[0] - base[0]).abs().max().item(),
+                "bitwise_equal": all(bool(torch.equal(a, b)) for a, b in zip(got, base, strict=True)),
+            }
         # Same tiles, identical products: anything but bitwise equality is a bug (a near-tie cannot explain it).
         res["ok"] = res["bitwise_equal"]
         ok &= res["ok"]
@@ -367,9 +390,10 @@ def timing(
     if ws_runs(q):
         # Each variant on its own: one that raises loses its row, not the rest of the case.
         try:
-            match_ws(q, layout)
-            t_ws = ms_bench(lambda: match_ws(q, layout), reps)
-            mem_ws = peak_extra_gib(lambda: match_ws(q, layout), DEV)
+            with guard(f"S={S} r_q={r_q} timing the warp-specialized kernel"):
+                match_ws(q, layout)
+                t_ws = ms_bench(lambda: match_ws(q, layout), reps)
+                mem_ws = peak_extra_gib(lambda: match_ws(q, layout), DEV)
             row("match, warp-specialized kernel", t_ws, flops / t_ws * 1e-9, mem=mem_ws, key=True)
         except Exception:
             traceback.print_exc()
@@ -378,7 +402,8 @@ def timing(
         for stagger in (1, 3):
             tmatch._ws.match_ws_config = lambda s=stagger: {**default_cfg(), "STAGGER": s}
             try:
-                t_s = ms_bench(lambda: match_ws(q, layout), reps)
+                with guard(f"S={S} r_q={r_q} timing the warp-specialized kernel, STAGGER={stagger}"):
+                    t_s = ms_bench(lambda: match_ws(q, layout), reps)
                 row(f"  warp-specialized, consumers {stagger} K steps apart", t_s, flops / t_s * 1e-9)
             except Exception:
                 traceback.print_exc()
@@ -525,16 +550,18 @@ def main() -> None:
 
         t_build = time.time()
         print(f"CUDA extension: {cu.build()} ({time.time() - t_build:.1f} s)", flush=True)
-    global CPU_DRY_RUN, DEV, DTYPE, B, H, D, P, NS, HW, C
+    global CPU_DRY_RUN, DEV, DTYPE, B, H, D, P, NS, HW, C, LOG, OUT_DIR
     if args.cpu_dry_run:
         # float16: the interpreter's bf16 tl.dot returns garbage
         CPU_DRY_RUN, DEV, DTYPE = True, "cpu", torch.float16
         B, H, D, P, NS, HW = 1, 2, 16, 5 + 6 * 6, 5, (6, 6)
         C = H * D
-    os.makedirs(args.out, exist_ok=True)
+    OUT_DIR = args.out
+    os.makedirs(OUT_DIR, exist_ok=True)
     name = "cpu dry run" if CPU_DRY_RUN else torch.cuda.get_device_name()
     print(f"device: {name}; torch {torch.__version__}; triton {triton.__version__}", flush=True)
-    log: list = [{"device": name}]
+    log = LOG
+    log.append({"device": name})
     t0 = time.time()
     ceil = ceilings()
     log.append(ceil)
@@ -560,7 +587,8 @@ def main() -> None:
             ref_out = ref_matches(q, layout)
             all_ok &= parity(q, layout, f"S={S} r_q={r_q}", log, match, ref_out)["ok"]
             if ws_runs(q):
-                all_ok &= parity(q, layout, f"S={S} r_q={r_q} warp-specialized", log, match_ws, ref_out)["ok"]
+                with guard(f"S={S} r_q={r_q} parity of the warp-specialized kernel"):
+                    all_ok &= parity(q, layout, f"S={S} r_q={r_q} warp-specialized", log, match_ws, ref_out)["ok"]
             del ref_out
             _empty_cache()
         except Exception:
@@ -575,7 +603,8 @@ def main() -> None:
             try:
                 all_ok &= packed_parity(S, r_q, log, match)
                 if ws_runs(torch.empty(1, 1, 1, D, dtype=DTYPE, device=DEV)):
-                    all_ok &= packed_parity(S, r_q, log, match_ws, " warp-specialized")
+                    with guard(f"S={S} r_q={r_q} packed-qkv parity of the warp-specialized kernel"):
+                        all_ok &= packed_parity(S, r_q, log, match_ws, " warp-specialized")
             except Exception:
                 traceback.print_exc()
                 all_ok = False
@@ -588,8 +617,7 @@ def main() -> None:
         print(f"  [{time.time() - t0:.0f}s]", flush=True)
         del q
         _empty_cache()
-        with open(os.path.join(args.out, "gpu_matching.json"), "w") as f:
-            json.dump(log, f, indent=1)
+        write_log()
     print(f"\n=== {name} === ({time.time() - t0:.0f}s) parity ok: {all_ok}; all rows: {args.out}/gpu_matching.json")
     for r in log:
         if "non_finite_rows_ok" in r:

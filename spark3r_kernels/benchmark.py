@@ -15,8 +15,11 @@ import math
 import os
 import platform
 import statistics
+import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -32,6 +35,7 @@ __all__ = [
     "attention_flops",
     "device_name",
     "environment",
+    "hang_guard",
     "matching_flops",
     "matplotlib_available",
     "measure_ceilings",
@@ -165,6 +169,45 @@ def _event_bench(fn: Callable[[], object], *, first_ms: float, rep_ms: float = 1
         ends[i].record()
     torch.cuda.synchronize()
     return statistics.median(s.elapsed_time(e) for s, e in zip(starts, ends, strict=True))
+
+
+HANG_EXIT_CODE = 3
+
+
+@contextmanager
+def hang_guard(seconds: float, what: str, on_hang: Callable[[], object] = lambda: None) -> Iterator[None]:
+    """Ends the process if the block has not finished after ``seconds``, after reporting what was measured.
+
+    A GPU kernel that never finishes (a deadlocked barrier) blocks the main thread inside a CUDA synchronize,
+    where neither an exception nor a SIGINT from a time box reaches it: the box then kills the process and the
+    results gathered so far are lost. The guard's watchdog thread still runs, since CUDA waits release the
+    GIL: it prints a ``[hang]`` line, calls ``on_hang`` (write the table and the JSON) and exits with code
+    :data:`HANG_EXIT_CODE`. The next process gets a fresh CUDA context. Keep compiles out of the block (time
+    the call after its first launch) so that ``seconds`` bounds the GPU work alone.
+    """
+    if seconds <= 0:
+        raise ValueError(f"hang_guard: seconds must be positive, got {seconds!r}")
+    finished = threading.Event()
+
+    def watch() -> None:
+        if finished.wait(seconds):
+            return
+        print(f"[hang] {what}: not finished after {seconds:.0f} s; reporting and ending the process", flush=True)
+        try:
+            on_hang()
+        except BaseException as e:  # SystemExit from a report that found failures included
+            print(f"[hang] report: {type(e).__name__}: {e}", flush=True)
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(HANG_EXIT_CODE)
+
+    watchdog = threading.Thread(target=watch, name=f"hang_guard({what})", daemon=True)
+    watchdog.start()
+    try:
+        yield
+    finally:
+        finished.set()
 
 
 class Spans:
