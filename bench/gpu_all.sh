@@ -23,8 +23,10 @@
 #   gluon      the warp-specialized (Gluon, sm_90) kernels, family by family (GLUON_FAMILIES, default: attention
 #              matching backward): its GPU parity tests, then, if they pass, its timing script beside cuDNN and
 #              the Triton default; at the end of the run, the attention schedule options' parity tests (opt-in)
-#   gluonmodel bench-model with the forward's Gluon kernels preferred (those that passed parity in this run);
-#              GLUON_MODEL_ARGS (default: DA3-Giant, 1,000 frames, accelerated only, --memory offload) (opt-in)
+#   gluonmodel bench-model with the forward's Gluon kernels preferred (those that passed parity in this run),
+#              then the same rows with the Triton kernels (GLUON_MODEL_KERNELS, default "env triton": bench-model
+#              --kernels); GLUON_MODEL_ARGS (default: DA3-Giant, 1,000 frames, accelerated only, --memory offload)
+#              (opt-in)
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
 # PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), FINETUNE_TIMEOUT (450), GLUON_TESTS_TIMEOUT (90) and
@@ -228,9 +230,12 @@ if want gluonmodel; then
   [[ " ${GLUON_PASSED[*]} " == *" matching "* ]] && env_vars+=(SPARK3R_MATCHING_KERNEL=warp_specialized)
   if ((${#env_vars[@]})); then
     stamp "gluonmodel: ${env_vars[*]}"
+    # --kernels env triton: the Gluon rows and their Triton baseline from one process on the same card (the CSV is
+    # rewritten after each row, so a box that ends during the baseline keeps the Gluon row).
     run_stage gluonmodel "${MODEL_TIMEOUT:-500}" "$OUT/gluon_model.log" env "${env_vars[@]}" \
       python -m spark3r_kernels bench-model --no-progress --out "$WORK/gluon_model" \
-      ${GLUON_MODEL_ARGS:---model da3-giant --frames 1000 --no-dense --memory offload --repeats 2}
+      ${GLUON_MODEL_ARGS:---model da3-giant --frames 1000 --no-dense --memory offload --repeats 2} \
+      --kernels ${GLUON_MODEL_KERNELS:-env triton}
     for f in "$WORK"/gluon_model/*.csv; do [[ -f $f ]] && cp "$f" "$OUT/gluon_$(basename "$f")"; done
   else
     record gluonmodel "not run (no parity)" "" 0

@@ -29,6 +29,7 @@ import contextlib
 import csv
 import functools
 import gc
+import itertools
 import os
 import re
 import statistics
@@ -671,6 +672,7 @@ class Row:
     tokens_per_frame: int
     mode: str
     memory: str = "default"
+    kernels: str = "env"  # the SPARK3R_*_KERNEL choice of a spark3r row (--kernels); "env": the process's own
     status: str = "ok"
     total_s: float | None = None
     global_attn_s: float | None = None
@@ -771,11 +773,16 @@ def plot(rows: list[Row], path: Path, title: str) -> bool:
     fast = [r for r in rows if r.mode == "spark3r" and r.status == "ok"]
     fig = agg_figure((11, 4.2))
     ax1, ax2 = fig.subplots(1, 2)
-    for memory in sorted({r.memory for r in fast}):
-        pts = sorted((r.frames, r.speedup, r.note.startswith("vs dense estimate")) for r in fast if r.memory == memory)
+    for memory, kernels in sorted({(r.memory, r.kernels) for r in fast}):
+        pts = sorted(
+            (r.frames, r.speedup, r.note.startswith("vs dense estimate"))
+            for r in fast
+            if (r.memory, r.kernels) == (memory, kernels)
+        )
         pts = [p for p in pts if p[1] is not None]
         if pts:
-            ax1.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=f"spark3r ({memory} memory)")
+            label = f"spark3r ({memory} memory{'' if kernels == 'env' else f', {kernels} kernels'})"
+            ax1.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=label)
             est = [p for p in pts if p[2]]
             if est:
                 ax1.plot([p[0] for p in est], [p[1] for p in est], "o", mfc="none", ms=11, color="gray")
@@ -792,8 +799,8 @@ def plot(rows: list[Row], path: Path, title: str) -> bool:
     ax1.legend(fontsize=8)
     ax1.grid(alpha=0.3)
     bars = sorted({r.frames for r in fast})
-    memory0 = sorted({r.memory for r in fast})[0] if fast else "default"
-    by_frames = {r.frames: r for r in fast if r.memory == memory0}
+    memory0, kernels0 = (fast[0].memory, fast[0].kernels) if fast else ("default", "env")
+    by_frames = {r.frames: r for r in fast if (r.memory, r.kernels) == (memory0, kernels0)}
     xs = list(range(len(bars)))
     attn = [by_frames[f].global_attn_s or 0.0 for f in bars if f in by_frames]
     rest = [by_frames[f].rest_s or 0.0 for f in bars if f in by_frames]
@@ -813,7 +820,8 @@ def plot(rows: list[Row], path: Path, title: str) -> bool:
         ax2.set_xticks(xs[: len(attn)], [str(f) for f in bars if f in by_frames])
     ax2.set_xlabel("frames")
     ax2.set_ylabel("seconds per forward (spark3r)")
-    ax2.set_title(f"where the accelerated time goes ({memory0} memory)")
+    kernels_note = "" if kernels0 == "env" else f", {kernels0} kernels"
+    ax2.set_title(f"where the accelerated time goes ({memory0} memory{kernels_note})")
     ax2.legend(fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -881,6 +889,7 @@ class _Settings:
     dense_memory: str | None
     cold: bool
     cpu_memory: bool
+    kernels: list[str] = field(default_factory=lambda: ["env"])
     card: str = ""
     preset: object = None
     preset_note: str = ""
@@ -1096,6 +1105,32 @@ def gluon_fallbacks() -> str:
     return ("Gluon fell back to Triton: " + ", ".join(f"{k} ({v})" for k, v in failed.items())) if failed else ""
 
 
+# --kernels: "env" leaves the process's variables; the others set every family's variable for a row.
+KERNEL_CHOICES = ("env", "auto", "triton", "warp_specialized")
+KERNEL_VARIABLES = ("SPARK3R_ATTENTION_KERNEL", "SPARK3R_MATCHING_KERNEL", "SPARK3R_BACKWARD_KERNEL")
+
+
+@contextlib.contextmanager
+def kernel_choice(choice: str) -> Iterator[None]:
+    """Every Triton kernel family's ``SPARK3R_*_KERNEL`` variable set to ``choice`` inside the block (they are read
+    per call), restored after; ``"env"`` changes nothing."""
+    if choice not in KERNEL_CHOICES:
+        raise ValueError(f"kernel choice must be one of {KERNEL_CHOICES}, got {choice!r}")
+    if choice == "env":
+        yield
+        return
+    saved = {name: os.environ.get(name) for name in KERNEL_VARIABLES}
+    os.environ.update(dict.fromkeys(KERNEL_VARIABLES, choice))
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 def _accelerated(model: nn.Module, st: _Settings):
     """``sk.accelerate`` of the benchmark's settings (a fresh handle: its stats count this block's calls)."""
     from .integrations import accelerate
@@ -1275,15 +1310,17 @@ def _time_dense_layer(capture: _Capture, st: _Settings) -> float:
     return statistics.median(times[1:]) if len(times) > 1 else times[0]
 
 
-def _run_accelerated(model, images, st, timer, phases, frames, memory, want_estimate):
-    """The spark3r row at ``frames`` (and, if asked, one dense global layer timed on the inputs the first
-    accelerated call gave that layer). Returns (row, seconds of the dense layer or None)."""
+def _run_accelerated(model, images, st, timer, phases, frames, memory, want_estimate, kernels="env"):
+    """The spark3r row at ``frames`` under the kernel choice ``kernels`` (and, if asked, one dense global layer
+    timed on the inputs the first accelerated call gave that layer). Returns (row, seconds of the dense layer or
+    None)."""
     row = _accelerated_row(_new_row(st, frames, "spark3r", memory), st)
-    label = f"S={frames} spark3r ({memory})"
+    row.kernels = kernels
+    label = f"S={frames} spark3r ({memory}{'' if kernels == 'env' else ', ' + kernels + ' kernels'})"
     oom, layer_oom, m, layer_s, capture = [], [], None, None, None
     done_before = st.progress.done
 
-    with _oom_into(oom), _memory_option(model, memory, st):
+    with _oom_into(oom), _memory_option(model, memory, st), kernel_choice(kernels):
         with _accelerated(model, st) as handle, timer.without_core(handle):
             capture = _Capture(st.layout.attention[min(st.layout.attention)]) if want_estimate else None
             try:
@@ -1314,7 +1351,8 @@ def _run_accelerated(model, images, st, timer, phases, frames, memory, want_esti
     notes.append(
         "no dense estimate: " + describe_oom(layer_oom[0])[5:] + " in one dense global layer" if layer_oom else ""
     )
-    row.note = _notes(*notes, st.preset_note, gluon_fallbacks())
+    # A Triton-only row ran no Gluon kernel: an earlier row's fallback says nothing of it.
+    row.note = _notes(*notes, st.preset_note, "" if kernels == "triton" else gluon_fallbacks())
     return row, layer_s
 
 
@@ -1397,7 +1435,7 @@ def run(
                     dense_row = _again_if_fragmented(st, lambda dense=dense: (dense(), None))[0]
                     rows.append(dense_row)
                 elif what == "spark3r":
-                    for memory in st.memory:
+                    for memory, kernels in itertools.product(st.memory, st.kernels):
                         # The estimate needs the dense row's fate: with --cold the dense row runs after, so an
                         # OOM there is not estimated at the first frame count.
                         need_estimate = st.dense and (
@@ -1406,10 +1444,13 @@ def run(
                         accelerated = functools.partial(
                             _run_accelerated, model, images, st, timer, phases, frames, memory
                         )
-                        fast, ls = _again_if_fragmented(st, accelerated, need_estimate and layer_s is None)
+                        want_layer = need_estimate and layer_s is None
+                        fast, ls = _again_if_fragmented(st, accelerated, want_layer, kernels)
                         layer_s = layer_s if ls is None else ls
                         fast_rows.append(fast)
                         rows.append(fast)
+                        if on_rows is not None:  # a run cut short between rows keeps each one it finished
+                            on_rows(rows)
             if st.dense and (dense_row is None or dense_row.status == "OOM") and layer_s is not None:
                 why = (
                     "dense ran out of memory"
@@ -1496,7 +1537,7 @@ _COLUMNS = (
     ("asym/fwd", 9, ".1f", lambda r: r.asym_calls),
     ("finite", 6, "", lambda r: "" if r.finite is None else str(r.finite)),
 )
-_LEFT = ("mode", "memory", "status")
+_LEFT = ("mode", "memory", "kernels", "status")
 
 
 def _print_summary(rows: list[Row], st: _Settings) -> None:
@@ -1507,10 +1548,14 @@ def _print_summary(rows: list[Row], st: _Settings) -> None:
         f"{' autocast' if st.dtype != torch.float32 else ''}, preset {getattr(st.preset, 'name', st.preset)}"
         f", fused q/k prologue: {fused}{', 8-bit matching' if st.overrides.get('fp8_matching') else ''}"
     )
-    print(" ".join(format(name, f"{'<' if name in _LEFT else '>'}{width}") for name, width, _, _ in _COLUMNS))
+    columns = _COLUMNS
+    if any(r.kernels != "env" for r in rows):  # --kernels: which kernel choice each spark3r row ran
+        kernels_column = ("kernels", 16, "", lambda r: r.kernels if r.mode == "spark3r" else "")
+        columns = (*_COLUMNS[:3], kernels_column, *_COLUMNS[3:])
+    print(" ".join(format(name, f"{'<' if name in _LEFT else '>'}{width}") for name, width, _, _ in columns))
     for r in rows:
         cells = []
-        for name, width, spec, get in _COLUMNS:
+        for name, width, spec, get in columns:
             value = get(r)
             text = "-" if value is None else format(value, spec)
             cells.append(format(text, f"{'<' if name in _LEFT else '>'}{width}"))
@@ -1666,6 +1711,17 @@ def _parser() -> argparse.ArgumentParser:
         "modules (on) or in every attention module (all); DA3 and VGGT. default: the model's (on for DA3 on "
         "CUDA, off for VGGT)",
     )
+    p.add_argument(
+        "--kernels",
+        nargs="+",
+        default=["env"],
+        choices=KERNEL_CHOICES,
+        help="kernel choice(s) for the spark3r rows, each run in turn at every frame count and --memory option: "
+        "env (the SPARK3R_ATTENTION_KERNEL / _MATCHING_ / _BACKWARD_KERNEL variables as this process has them), "
+        "or auto, triton, warp_specialized (all three variables set to it for the row; inputs a Gluon kernel "
+        "cannot run take the Triton kernel). E.g. --kernels triton warp_specialized: the Gluon kernels and their "
+        "Triton baseline on the same card, in one process",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plot", metavar="CSV", default=None, help="only draw the PNG of an earlier run's CSV")
     return p
@@ -1674,7 +1730,7 @@ def _parser() -> argparse.ArgumentParser:
 # The _Settings fields that are the command line's own options.
 _ARG_SETTINGS = (
     "repeats", "dense", "dense_estimate", "dense_max_frames", "memory", "frames_per_chunk", "dense_memory", "cold",
-    "cpu_memory",
+    "cpu_memory", "kernels",
 )  # fmt: skip
 
 
@@ -1723,7 +1779,8 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
     overrides.update({n: getattr(args, n) for n in ("r_q", "r_kv", "multiplier") if getattr(args, n) is not None})
     frame_counts = list(dict.fromkeys(args.frames))
     real_dense = sum(_real_dense(args, f) for f in frame_counts)
-    total = (1 + args.repeats) * (len(frame_counts) * len(args.memory) + real_dense)
+    kernels = list(dict.fromkeys(args.kernels))
+    total = (1 + args.repeats) * (len(frame_counts) * len(args.memory) * len(kernels) + real_dense)
     total += len(args.memory) if reserve == "forward" else 0
     st = _Settings(
         spec=spec,
@@ -1742,7 +1799,8 @@ def _setup(args) -> tuple[_Settings, nn.Module, list[int]]:
         reserve_gib=args.reserve_gib,
         reserve_background=args.reserve_background,
         pin_threads=args.pin_threads,
-        **{name: getattr(args, name) for name in _ARG_SETTINGS},
+        **{name: getattr(args, name) for name in _ARG_SETTINGS if name != "kernels"},
+        kernels=kernels,
     )
     if args.pin_threads:
         _use_host_register(args.pin_threads)

@@ -492,3 +492,44 @@ def test_bench_model_fp8_matching_option_reaches_accelerate(tmp_path, capsys, mo
     assert [r["mode"] for r in rows] == ["spark3r"] and rows[0]["status"] == "ok"
     forwards = 2  # the first call and one repeat
     assert len(quantized) == 4 * forwards
+
+
+def test_bench_model_kernels_option_runs_each_choice_under_its_variables(tmp_path, capsys, monkeypatch):
+    """``--kernels env triton``: per frame count one spark3r row per choice, the SPARK3R_*_KERNEL variables set
+    for the row's forwards only (the process's own for ``env``), each row compared with the same dense run."""
+    seen = []
+    real_forward = model_bench._forward
+
+    def forward(model, images, st):
+        if torch.nn.functional.scaled_dot_product_attention is not torch._C._nn.scaled_dot_product_attention:
+            seen.append(tuple(os.environ.get(name) for name in model_bench.KERNEL_VARIABLES))
+        return real_forward(model, images, st)
+
+    monkeypatch.setattr(model_bench, "_forward", forward)
+    monkeypatch.setenv("SPARK3R_MATCHING_KERNEL", "auto")
+    monkeypatch.delenv("SPARK3R_ATTENTION_KERNEL", raising=False)
+    out = tmp_path / "bm"
+    argv = ["bench-model", *TINY, "--device", "cpu", "--frames", "3", "--kernels", "env", "triton", "--out", str(out)]
+    assert main(argv) == 0
+    rows = _rows(out)
+    assert [(r["mode"], r["kernels"]) for r in rows] == [("dense", "env"), ("spark3r", "env"), ("spark3r", "triton")]
+    assert all(r["status"] == "ok" and r["finite"] == "True" and float(r["speedup"]) > 0 for r in rows[1:])
+    backward = os.environ.get("SPARK3R_BACKWARD_KERNEL")
+    env, triton = (None, "auto", backward), ("triton",) * 3
+    assert seen == [env, env, triton, triton]  # first call + 1 repeat per row
+    # Restored after the rows: the process's own settings
+    assert os.environ.get("SPARK3R_ATTENTION_KERNEL") is None and os.environ["SPARK3R_MATCHING_KERNEL"] == "auto"
+    text = capsys.readouterr().out
+    assert " kernels " in text.splitlines()[next(i for i, t in enumerate(text.splitlines()) if "frames" in t)]
+    assert (out / "model_da3-small.png").exists() or "matplotlib" in text
+
+
+def test_kernel_choice_refuses_an_unknown_name_and_restores_on_error(monkeypatch):
+    monkeypatch.setenv("SPARK3R_ATTENTION_KERNEL", "auto")
+    unknown = r"kernel choice must be one of .*got 'gluon'"
+    with pytest.raises(ValueError, match=unknown), model_bench.kernel_choice("gluon"):
+        pass
+    with pytest.raises(RuntimeError), model_bench.kernel_choice("warp_specialized"):
+        assert os.environ["SPARK3R_BACKWARD_KERNEL"] == "warp_specialized"
+        raise RuntimeError
+    assert os.environ["SPARK3R_ATTENTION_KERNEL"] == "auto"
