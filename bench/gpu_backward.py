@@ -42,7 +42,7 @@ import torch.nn.functional as F
 import spark3r_kernels as sk
 from spark3r_kernels import ops
 from spark3r_kernels import reference as ref
-from spark3r_kernels.benchmark import median_ms
+from spark3r_kernels.benchmark import hang_guard, median_ms
 from spark3r_kernels.problem import asym_problem
 from spark3r_kernels.synthetic import video_like_qkv
 
@@ -53,6 +53,18 @@ BACKEND = "auto"
 TIMING_DTYPE = torch.bfloat16
 PARITY_DTYPES = (torch.bfloat16, torch.float16)
 ATOL = {torch.float16: 2e-3, torch.bfloat16: 1.6e-2}
+# Seconds one timed measurement (its warm-up call's compiles included) or one parity case may take before its
+# kernels are taken as hung: the rows so far are printed and the process ends (benchmark.hang_guard).
+HANG_S = 90.0
+SECTION: tuple[str, tuple, list] | None = None  # (title, header, rows) of the section being measured
+
+
+def _guard(what: str):
+    def on_hang() -> None:
+        if SECTION is not None:
+            _print(f"{SECTION[0]} (cut short: {what} hung)", SECTION[1], SECTION[2])
+
+    return contextlib.nullcontext() if DEVICE != "cuda" else hang_guard(HANG_S, what, on_hang)
 
 
 def _sync() -> None:
@@ -67,7 +79,8 @@ def _empty_cache() -> None:
 
 def _time(fn, reps: int) -> float:
     """Median milliseconds of ``fn()`` over ``reps`` runs after one warm-up run (wall clock on --cpu-smoke)."""
-    return median_ms(fn, reps=reps, device=DEVICE)
+    with _guard("a timed measurement"):
+        return median_ms(fn, reps=reps, device=DEVICE)
 
 
 def _packed_leaf(S: int, heads: int, dtype: torch.dtype, seed: int, r_kv: int | None = None) -> torch.Tensor:
@@ -192,7 +205,8 @@ def parity(name: str, dtype: torch.dtype, heads: int) -> list[tuple]:
 
 
 # ----------------------------------------------------------------------------- 2./3. timing and memory
-def timing(name: str, reps: int) -> list[tuple]:
+def timing(name: str, reps: int, rows: list[tuple] | None = None) -> list[tuple]:
+    """The timing rows of case ``name``, appended to ``rows`` as they are measured (a new list when None)."""
     S, r_q, r_kv = CASES[name]
     dtype, scale = TIMING_DTYPE, D**-0.5
     leaf = _packed_leaf(S, H, dtype, seed=3)
@@ -204,7 +218,7 @@ def timing(name: str, reps: int) -> list[tuple]:
     gen = torch.Generator(device=DEVICE).manual_seed(4)
     dout = torch.randn(q.shape, generator=gen, device=DEVICE).to(dtype)
     dout_m = torch.randn((B, H, Lq, D), generator=gen, device=DEVICE).to(dtype)
-    rows = []
+    rows = [] if rows is None else rows
 
     # The attention backward operator on the forward's saved tensors (merged q, full k/v, out, lse).
     attn = asym_problem(q, k, v, num_frames=S, r_q=r_q, r_kv=r_kv, num_special=NUM_SPECIAL, backend=BACKEND)[0]
@@ -257,12 +271,13 @@ def timing(name: str, reps: int) -> list[tuple]:
             )  # fmt: skip
 
         for side, share in (("dkdv", 4 / 7), ("dq", 3 / 7)):
-            got, want = one_pass("warp_specialized", side)(), one_pass("triton", side)()
-            diff = max(
-                ((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-30)).item()
-                for a, b in zip(got, want, strict=True)
-                if a is not None
-            )
+            with _guard(f"{name} {side} pass, both kernels"):
+                got, want = one_pass("warp_specialized", side)(), one_pass("triton", side)()
+                diff = max(
+                    ((a.float() - b.float()).abs().max() / b.float().abs().max().clamp_min(1e-30)).item()
+                    for a, b in zip(got, want, strict=True)
+                    if a is not None
+                )
             del got, want
             flops = share * 1.4 * flops_bwd  # two passes: 7 GEMMs where FlashAttention's count has 5
             for kernel in ("triton", "warp_specialized"):
@@ -401,32 +416,37 @@ def main() -> None:
     for name in names:
         print(chosen_backends(name))
 
+    global SECTION
     rows = []
+    parity_header = ("case", "dtype", "heads", "tensor", "max err", "tol", "ok")
+    SECTION = ("parity vs reference autograd (2x rule)", parity_header, rows)
     for name in names:
         for dtype in PARITY_DTYPES:
             heads = H if name == "S=200" else args.parity_heads
             for ws in (False, True) if _ws_runs() else (False,):
                 label = f"{name} warp-specialized" if ws else name
                 try:
-                    with _backward_kernel("warp_specialized" if ws else None):
+                    with _backward_kernel("warp_specialized" if ws else None), _guard(f"parity {label} {dtype}"):
                         rows += [(label, *r[1:]) for r in parity(name, dtype, heads)]
                 except Exception:
                     traceback.print_exc()
                     rows.append((label, str(dtype), heads, "FAILED (see traceback)", None, None, False))
                 _empty_cache()
-    _print("parity vs reference autograd (2x rule)", ("case", "dtype", "heads", "tensor", "max err", "tol", "ok"), rows)
+    _print(SECTION[0], parity_header, rows)
     print(f"parity: {'ALL PASS' if all(r[-1] for r in rows) else 'FAILURES'} ({time.perf_counter() - t_start:.0f} s)")
 
     rows = []
+    title = f"timing {str(TIMING_DTYPE).removeprefix('torch.')}, H={H}, D={D}, P={P} (ms or ratio; TF/s)"
+    SECTION = (title, ("case", "what", "ms", "TF/s", "note"), rows)
     for name in names:
         try:
-            rows += timing(name, args.reps)
+            timing(name, args.reps, rows)
         except Exception:
             traceback.print_exc()
             rows.append((name, "FAILED (see traceback)", None, None, ""))
         _empty_cache()
-    title = f"timing {str(TIMING_DTYPE).removeprefix('torch.')}, H={H}, D={D}, P={P} (ms or ratio; TF/s)"
-    _print(title, ("case", "what", "ms", "TF/s", "note"), rows)
+    _print(*SECTION)
+    SECTION = None
 
     if args.sweep:
         try:
