@@ -145,22 +145,12 @@ def _ws_runs() -> bool:
     return ab._warp_specialized_unsupported(x, x, x, x, x, x, config=None) is None
 
 
-@contextlib.contextmanager
 def _backward_kernel(kernel: str | None):
     """SPARK3R_BACKWARD_KERNEL set to ``kernel`` inside (None: left as it is)."""
+    from spark3r_kernels.model_bench import kernel_choice
     from spark3r_kernels.triton import attention_backward as ab
 
-    old = os.environ.get(ab.KERNEL_VARIABLE)
-    if kernel is not None:
-        os.environ[ab.KERNEL_VARIABLE] = kernel
-    try:
-        yield
-    finally:
-        if kernel is not None:
-            if old is None:
-                os.environ.pop(ab.KERNEL_VARIABLE, None)
-            else:
-                os.environ[ab.KERNEL_VARIABLE] = old
+    return kernel_choice(kernel or "env", variables=(ab.KERNEL_VARIABLE,))
 
 
 def chosen_backends(name: str) -> str:

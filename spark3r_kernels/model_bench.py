@@ -1111,16 +1111,16 @@ KERNEL_VARIABLES = ("SPARK3R_ATTENTION_KERNEL", "SPARK3R_MATCHING_KERNEL", "SPAR
 
 
 @contextlib.contextmanager
-def kernel_choice(choice: str) -> Iterator[None]:
-    """Every Triton kernel family's ``SPARK3R_*_KERNEL`` variable set to ``choice`` inside the block (they are read
-    per call), restored after; ``"env"`` changes nothing."""
+def kernel_choice(choice: str, variables: tuple[str, ...] = KERNEL_VARIABLES) -> Iterator[None]:
+    """The ``SPARK3R_*_KERNEL`` ``variables`` (default: every Triton kernel family's) set to ``choice`` inside the
+    block (they are read per call), restored after; ``"env"`` changes nothing."""
     if choice not in KERNEL_CHOICES:
         raise ValueError(f"kernel choice must be one of {KERNEL_CHOICES}, got {choice!r}")
     if choice == "env":
         yield
         return
-    saved = {name: os.environ.get(name) for name in KERNEL_VARIABLES}
-    os.environ.update(dict.fromkeys(KERNEL_VARIABLES, choice))
+    saved = {name: os.environ.get(name) for name in variables}
+    os.environ.update(dict.fromkeys(variables, choice))
     try:
         yield
     finally:
