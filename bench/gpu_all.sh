@@ -26,7 +26,9 @@
 #   gluonmodel bench-model with the forward's Gluon kernels preferred (those that passed parity in this run),
 #              then the same rows with the Triton kernels (GLUON_MODEL_KERNELS, default "env triton": bench-model
 #              --kernels); GLUON_MODEL_ARGS (default: DA3-Giant, 1,000 frames, accelerated only, --memory offload)
-#              (opt-in)
+#              (opt-in); GLUON_PASSED_EARLIER="attention" (say) carries an earlier call's parity result into a
+#              run split over calls, e.g. STAGES=gluon GLUON_FAMILIES=attention, then STAGES="gluon gluonmodel"
+#              GLUON_FAMILIES=matching GLUON_PASSED_EARLIER=attention on the same warm machine
 # Limits (seconds): BUDGET (whole script, default 570: one device command may run 600), TESTS_TIMEOUT (390),
 # CUDA_TESTS_TIMEOUT (80), TABLE_TIMEOUT (90), MODEL_TIMEOUT (500), KERNELS_TIMEOUT (240), BACKWARD_TIMEOUT (200),
 # PROFILE_TIMEOUT (240), PROLOGUE_TIMEOUT (150), FINETUNE_TIMEOUT (450), GLUON_TESTS_TIMEOUT (90) and
@@ -123,7 +125,9 @@ python -c "import pytest_timeout" 2>/dev/null && PYTEST+=(--timeout "${PYTEST_TE
 
 # ---------------------------------------------------------------- stages
 build_pid="" build_ok=""
-GLUON_PASSED=()
+# GLUON_PASSED_EARLIER: the Gluon families whose parity passed in an earlier call on this machine, for a run split
+# over calls (a short first call is likelier to finish on a machine that may be taken back).
+read -ra GLUON_PASSED <<<"${GLUON_PASSED_EARLIER:-}"
 if want build; then
   stamp "build: CUDA extension in the background (log: $OUT/build.log)"
   build_start=$(date +%s)
@@ -223,8 +227,8 @@ fi
 
 if want gluonmodel; then
   # bench-model with the forward's Gluon kernels preferred: those whose parity passed in the gluon stage of this
-  # run (all of them when that stage did not run).
-  want gluon || GLUON_PASSED=(attention matching)
+  # run or in an earlier call (GLUON_PASSED_EARLIER); all of them when neither says.
+  want gluon || [[ -n ${GLUON_PASSED_EARLIER:-} ]] || GLUON_PASSED=(attention matching)
   env_vars=()
   [[ " ${GLUON_PASSED[*]} " == *" attention "* ]] && env_vars+=(SPARK3R_ATTENTION_KERNEL=warp_specialized)
   [[ " ${GLUON_PASSED[*]} " == *" matching "* ]] && env_vars+=(SPARK3R_MATCHING_KERNEL=warp_specialized)

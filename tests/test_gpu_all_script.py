@@ -51,3 +51,28 @@ def test_a_run_without_stages_still_writes_its_summary(tmp_path):
     assert proc.returncode == 0, proc.stderr
     summary = (out / "summary.txt").read_text()
     assert "== gpu_all summary" in summary and "stage" in summary
+
+
+@pytest.mark.parametrize(
+    ("earlier", "expected", "absent"),
+    [
+        ("attention", "SPARK3R_ATTENTION_KERNEL=warp_specialized", "SPARK3R_MATCHING_KERNEL"),
+        ("matching", "SPARK3R_MATCHING_KERNEL=warp_specialized", "SPARK3R_ATTENTION_KERNEL"),
+    ],
+)
+def test_a_split_run_carries_the_earlier_calls_parity_into_the_model_stage(tmp_path, earlier, expected, absent):
+    """A run split over calls: the model stage prefers only the Gluon families an earlier call passed (an unknown
+    model makes the stage itself fail at once: what matters is the variables it was started with)."""
+    out = tmp_path / "out"
+    env = {
+        **os.environ,
+        "OUT": str(out),
+        "STAGES": "gluonmodel",
+        "BUDGET": "60",
+        "GLUON_PASSED_EARLIER": earlier,
+        "GLUON_MODEL_ARGS": "--model no-such-model",
+    }
+    proc = subprocess.run(["bash", str(SCRIPT)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    started = [line for line in proc.stdout.splitlines() if "gluonmodel:" in line]
+    assert started and expected in started[0] and absent not in started[0], proc.stdout[-2000:]
