@@ -172,3 +172,80 @@ def wgmma_loops(kernel, by_opcode: bool = False) -> list[dict]:
 def setmaxnreg(kernel) -> list[list[str]]:
     """Each register resize of a warp-specialized kernel, in order: ``[kind, count]``, e.g. ``["DEALLOC", "0x18"]``."""
     return [list(m) for m in re.findall(r"USETMAXREG\.(\w+)\.CTAPOOL (?:UP\d, )?(0x[0-9a-f]+)", sass(kernel))]
+
+
+def barrier_protocol(kernel) -> dict:
+    """The mbarrier protocol of a compiled kernel, from its PTX: ``init`` counts each arrival count the barriers
+    are created with (``{"2": 4}``: four barriers expect two arrivals), ``arrive`` counts each kind of arrival
+    by which threads execute it: ``"arrive: one per warpgroup"`` (predicated on ``tid % 128 == 0``), ``"...:
+    one per warp"`` (``tid % 32 == 0``), ``"...: never"`` (a predicate folded to false), ``"...: all"`` (no
+    predicate), ``"...: unknown ..."`` (a predicate this parser cannot trace). Kinds: ``arrive``,
+    ``expect_tx`` (the TMA producer's) and ``cp.async`` (``cp.async.mbarrier.arrive.noinc``: one per thread).
+
+    A warp-specialized kernel hangs or races when a barrier's arrival count is not the number of arrivals each
+    phase gets; Gluon's ``mbarrier.arrive`` counts once per warpgroup only because its lowering predicates the
+    arrive to one thread, which these counts pin down where no GPU runs."""
+    lines = kernel.asm["ptx"].splitlines()
+    init: dict[str, int] = {}
+    for count in re.findall(r"mbarrier\.init\.shared(?:::cta)?\.b64\s+\[[^\]]*\],\s*(\d+)", kernel.asm["ptx"]):
+        init[count] = init.get(count, 0) + 1
+    arrive: dict[str, int] = {}
+    for i, line in enumerate(lines):
+        m = re.match(r"\s*(@!?%p\d+\s+)?(cp\.async\.)?mbarrier\.arrive(\.expect_tx)?", line)
+        if not m:
+            continue
+        kind = "cp.async" if m.group(2) else "expect_tx" if m.group(3) else "arrive"
+        key = f"{kind}: {_arriving_threads(lines, i, (m.group(1) or '').strip())}"
+        arrive[key] = arrive.get(key, 0) + 1
+    return {"init": init, "arrive": arrive}
+
+
+def _definition(lines: list[str], before: int, reg: str) -> tuple[int, str, list[str]] | None:
+    """The last instruction before line ``before`` that writes ``reg``: (line, opcode, source operands)."""
+    pattern = re.compile(r"\s*([a-z][\w.:]*)\s+" + re.escape(reg) + r",\s*(.*);")
+    for j in range(before - 1, -1, -1):
+        m = pattern.match(lines[j])
+        if m:
+            return j, m.group(1), [a.strip() for a in m.group(2).split(",")]
+    return None
+
+
+def _arriving_threads(lines: list[str], at: int, predicate: str) -> str:
+    if not predicate:
+        return "all"
+    if predicate.startswith("@!"):
+        return f"unknown (negated {predicate})"
+    d = _definition(lines, at, predicate[1:])
+    if d is None:
+        return f"unknown ({predicate} has no definition)"
+    j, op, args = d
+    if op == "mov.pred" and args == ["0"]:
+        return "never"
+    if not (op.startswith("setp.eq.") and len(args) == 2 and args[1] == "0"):
+        return f"unknown ({op} {', '.join(args)})"
+    return _thread_mask(lines, j, args[0])
+
+
+def _thread_mask(lines: list[str], at: int, reg: str) -> str:
+    """Which threads have ``reg == 0``: ``reg`` is ``tid % 128`` or ``tid % 32``, or ORs one with a condition."""
+    tid = _tid_register(lines)
+    d = _definition(lines, at, reg)
+    if d is None:
+        return f"unknown ({reg} has no definition)"
+    j, op, args = d
+    if op == "and.b32" and args[0] == tid and args[1] in ("127", "31"):
+        return "one per warpgroup" if args[1] == "127" else "one per warp"
+    if op == "or.b32":
+        for arg in args:
+            scope = _thread_mask(lines, j, arg)
+            if scope.startswith("one per"):
+                return scope
+    return f"unknown ({op} {', '.join(args)})"
+
+
+def _tid_register(lines: list[str]) -> str:
+    for line in lines:
+        m = re.match(r"\s*mov\.u32\s+(%r\d+),\s*%tid\.x;", line)
+        if m:
+            return m.group(1)
+    return "%tid.x"

@@ -541,7 +541,7 @@ def test_backward_kernel_argument_and_variable_are_checked(device, monkeypatch):
 
 _WS_BWD_SCRIPT = r"""
 import json, sys
-from aot import report, wgmma_loops, setmaxnreg as aot_setmaxnreg
+from aot import barrier_protocol, report, wgmma_loops, setmaxnreg as aot_setmaxnreg
 import triton
 from triton.backends.compiler import GPUTarget
 from triton.experimental.gluon._runtime import GluonASTSource
@@ -567,19 +567,20 @@ for which, dt in json.loads(sys.argv[1]):
     rep = report(k)
     loops, setmaxnreg = wgmma_loops(k, by_opcode=True), aot_setmaxnreg(k)
     results.append({"kernel": which, "dtype": dt, **rep, "tile_loops": loops, "setmaxnreg": setmaxnreg,
-                    "BLOCK_N": cfg["BLOCK_N"]})
+                    "BLOCK_N": cfg["BLOCK_N"], "STAGES": cfg["STAGES"], "barriers": barrier_protocol(k)})
 print(json.dumps(results))
 """
 
 
 @pytest.mark.xdist_group("aot_backward_ws")
 def test_warp_specialized_backward_compiles_for_sm90():
-    """The Gluon dK/dV and dQ kernels compiled for sm_90 (bf16, fp16; P = 1374, D = 64): no spills; TMA loads
-    and stores; the producer warp's registers go to the consumers; never a wait per wgmma. dK/dV, per consumer
-    and query tile: the scores and dP GEMMs then one wait, the dV and dK GEMMs then one wait; one exp2 per
-    score, P and dS packed to 16 bits once each, the row statistics read from shared memory, no local-memory
-    traffic, no accumulator zeroing. dQ, per key tile of a frame's full tiles: the same, with dQ's GEMM, no
-    select (the frame-tail mask is a step of its own) and the row statistics in registers."""
+    """The Gluon dK/dV and dQ kernels compiled for sm_90 (bf16, fp16; P = 1374, D = 64): no spills; TMA loads and
+    stores; each barrier's arrival count met by one thread of each arriving warp or warpgroup; the producer warp's
+    registers go to the consumers; never a wait per wgmma. dK/dV, per consumer and query tile: the scores and dP GEMMs
+    then one wait, the dV and dK GEMMs then one wait; one exp2 per score, P and dS packed to 16 bits once each, the row
+    statistics read from shared memory, no local-memory traffic, no accumulator zeroing. dQ, per key tile of a frame's
+    full tiles: the same, with dQ's GEMM, no select (the frame-tail mask is a step of its own) and the row statistics in
+    registers."""
     cases = [[which, dt] for which in ("dkdv", "dq") for dt in ("bf16", "fp16")]
     for r in aot.run(_WS_BWD_SCRIPT, json.dumps(cases)):
         what = f"{r['kernel']} {r['dtype']}"
@@ -588,6 +589,16 @@ def test_warp_specialized_backward_compiles_for_sm90():
         assert r["smem"] <= 227 * 1024 and ops.get("UTMALDG", 0) > 0 and ops.get("UTMASTG", 0) > 0, (what, r)
         assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
         assert "HwHw" not in r["wgmma"] and r["wgmma"].count("H" * 8 + "w") >= 4, (what, r["wgmma"])
+        # The ready ring and the K/V (dK/dV) or q/dO (dQ) barrier wait for the producer's TMA (one thread of its
+        # warp), the empty ring for one thread per consumer warpgroup, the go barrier for the first consumer's
+        # first tile (an arrival the compiler drops where that tile cannot come: "never").
+        barriers = r["barriers"]
+        assert barriers["init"] == {"1": r["STAGES"] + 2, "2": r["STAGES"]}, (what, barriers)
+        assert (
+            {"arrive: one per warpgroup", "expect_tx: one per warp"}
+            <= set(barriers["arrive"])
+            <= {"arrive: one per warpgroup", "arrive: never", "expect_tx: one per warp"}
+        ), (what, barriers)
         block_n = 64 if r["kernel"] == "dkdv" else r["BLOCK_N"]  # the scores tile's width: queries or keys
         scores = 64 * block_n // 128  # a 64-row tile over a warpgroup's 128 threads
         # dK/dV: one loop per consumer; dQ: the full-tile loop nested in the frames' loop, per consumer

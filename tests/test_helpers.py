@@ -50,3 +50,46 @@ def test_assert_equal_lists_the_first_differences():
         assert_equal(torch.tensor([1.0, 2.0]), nan)
     with pytest.raises(AssertionError, match="shape"):
         assert_equal(want, want.flatten())
+
+
+def test_barrier_protocol_tells_which_threads_arrive():
+    """The PTX reading behind the compiled kernels' barrier checks: an arrive predicated on tid % 128 == 0 (also
+    ORed with a loop condition) is one per warpgroup, on tid % 32 == 0 one per warp, an unpredicated one is every
+    thread's, a folded predicate never arrives, and a predicate it cannot trace is reported, not guessed."""
+    from aot import barrier_protocol
+
+    ptx = """
+	mov.u32 	%r1, %tid.x;
+	@%p1 mbarrier.init.shared::cta.b64 [%r9], 2;
+	@%p1 mbarrier.init.shared::cta.b64 [%r10], 1;
+	@%p1 mbarrier.init.shared::cta.b64 [%r11], 2;
+	and.b32 	%r5, %r1, 127;
+	setp.eq.b32 	%p2, %r5, 0;
+	@%p2 mbarrier.arrive.shared::cta.b64 _, [%r9];
+	or.b32 	%r6, %r7, %r5;
+	setp.eq.b32 	%p3, %r6, 0;
+	@%p3 mbarrier.arrive.shared::cta.b64 _, [%r10];
+	and.b32 	%r8, %r1, 31;
+	setp.eq.b32 	%p4, %r8, 0;
+	@%p4 mbarrier.arrive.expect_tx.shared.b64 _, [%r11], 32768;
+	cp.async.mbarrier.arrive.noinc.shared::cta.b64 [%r11];
+	mbarrier.arrive.shared::cta.b64 _, [%r11];
+	mov.pred 	%p5, 0;
+	@%p5 mbarrier.arrive.shared::cta.b64 _, [%r9];
+	setp.lt.u32 	%p6, %r5, 64;
+	@%p6 mbarrier.arrive.shared::cta.b64 _, [%r9];
+"""
+
+    class Compiled:
+        asm = {"ptx": ptx}
+
+    protocol = barrier_protocol(Compiled())
+    assert protocol["init"] == {"2": 2, "1": 1}
+    assert protocol["arrive"] == {
+        "arrive: one per warpgroup": 2,
+        "expect_tx: one per warp": 1,
+        "cp.async: all": 1,
+        "arrive: all": 1,
+        "arrive: never": 1,
+        "arrive: unknown (setp.lt.u32 %r5, 64)": 1,
+    }

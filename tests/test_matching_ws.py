@@ -140,7 +140,7 @@ def test_launcher_signals_the_second_consumer_at_a_step_that_exists(monkeypatch)
 # ----------------------------------------------------------------------------- compiled for sm_90 (no GPU)
 _WS_SCRIPT = r"""
 import json, sys
-from aot import report, wgmma_loops, setmaxnreg as aot_setmaxnreg
+from aot import barrier_protocol, report, wgmma_loops, setmaxnreg as aot_setmaxnreg
 import triton
 from triton.backends.compiler import GPUTarget
 from triton.experimental.gluon._runtime import GluonASTSource
@@ -169,14 +169,15 @@ for case in json.loads(sys.argv[1]):
     rep = report(k)
     loops, setmaxnreg = wgmma_loops(k), aot_setmaxnreg(k)
     results.append({**case, **rep, "tile_loops": loops, "setmaxnreg": setmaxnreg, "ptx_noinc":
-                    "cp.async.mbarrier.arrive.noinc" in k.asm["ptx"], "BLOCK_N": cfg["BLOCK_N"]})
+                    "cp.async.mbarrier.arrive.noinc" in k.asm["ptx"], "BLOCK_N": cfg["BLOCK_N"],
+                    "barriers": barrier_protocol(k)})
 print(json.dumps(results))
 """
 
 
 def test_warp_specialized_match_kernel_compiles_for_sm90():
     """The Gluon kernel compiled for sm_90 (VGGT's C = 1024: 16 slices; DA3-Giant's 1536: 24; strides known only
-    to be multiples of 8): no spills; the
+    to be multiples of 8): no spills; each barrier's arrival count met by the threads that arrive on it; the
     producer gathers the sources by cp.async (its arrivals counted by the ready barriers) and loads the
     destinations by TMA; registers moved from the producer to the consumers; no wgmma serialized; in each
     consumer's loop over destination tiles, the K steps of a tile keep one MMA group in flight (one wait per step)
@@ -190,6 +191,12 @@ def test_warp_specialized_match_kernel_compiles_for_sm90():
         assert r["smem"] <= 227 * 1024, r["smem"]
         ops = r["ops"]
         assert ops.get("UTMALDG", 0) > 0 and ops.get("LDGSTS", 0) > 0 and r["ptx_noinc"], ops
+        # The ready ring: each of the producer warpgroup's 128 threads arrives when its cp.async gathers land, one
+        # of them also expects the TMA's bytes (129); the empty ring: one thread per consumer warpgroup (2).
+        barriers = r["barriers"]
+        assert barriers["init"] == {"129": cfg["STAGES"], "2": cfg["STAGES"], "1": 1}, barriers
+        arrivals = {"arrive: one per warpgroup", "expect_tx: one per warpgroup", "cp.async: all"}
+        assert set(barriers["arrive"]) == arrivals, barriers
         regs = {int(v, 16) for kind, v in r["setmaxnreg"] if kind == "TRY_ALLOC"}
         assert cfg["CONSUMER_REGS"] in regs, r["setmaxnreg"]
         assert ["DEALLOC", hex(cfg["PRODUCER_REGS"])] in r["setmaxnreg"], r["setmaxnreg"]

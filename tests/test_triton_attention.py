@@ -517,7 +517,7 @@ def test_kernel_argument_is_checked(device):
 
 _WS_SCRIPT = r"""
 import json, sys
-from aot import report
+from aot import barrier_protocol, report
 import triton
 from triton.backends.compiler import GPUTarget
 from triton.experimental.gluon._runtime import GluonASTSource
@@ -566,7 +566,8 @@ for case in json.loads(sys.argv[1]):
             ops = [x.split()[1] if x.startswith("@") else x.split()[0] for a, x in ins if lo <= a <= hi]
             loops.append({"counts": {o: ops.count(o) for o in set(ops)}, "seq": ops})
     setmaxnreg = sorted(set(re.findall(r"USETMAXREG\.(\w+)\.CTAPOOL (?:UP0, )?(0x[0-9a-f]+)", text)))
-    results.append({**case, **cfg, **sass, "ex2_loops": loops, "setmaxnreg": setmaxnreg})
+    results.append({**case, **cfg, **sass, "ex2_loops": loops, "setmaxnreg": setmaxnreg,
+                    "barriers": barrier_protocol(k)})
 print(json.dumps(results))
 """
 
@@ -580,12 +581,13 @@ _WS_OVERLAPPED_STEPS = {(64, 1): 3, (128, 1): 3, (64, 2): 5, (128, 2): 7}
 
 
 def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
-    """The Gluon kernel, compiled for sm_90 here (no GPU, no interpreter for Gluon): no spills; TMA loads; the
-    producer warp gives registers back and the consumers take 240; no wgmma serialized (ptxas waits after each
-    one when it cannot pipeline them); in each consumer's loop over full tiles, the exponentials of tile t are
-    issued among the steps of tile t+1's scores GEMM, one exp2 per score (plus one per row for the rescale), one
-    wait per tile, no mask and no shared-memory traffic (P goes from the scores' accumulator to the P.V
-    operand in registers). With two steps per loop iteration, the loops move no score registers."""
+    """The Gluon kernel, compiled for sm_90 here (no GPU, no interpreter for Gluon): no spills; TMA loads; each
+    barrier's arrival count met by one thread of each arriving warp or warpgroup; the producer warp gives registers back
+    and the consumers take 240; no wgmma serialized (ptxas waits after each one when it cannot pipeline them); in each
+    consumer's loop over full tiles, the exponentials of tile t are issued among the steps of tile t+1's scores GEMM,
+    one exp2 per score (plus one per row for the rescale), one wait per tile, no mask and no shared-memory traffic (P
+    goes from the scores' accumulator to the P.V operand in registers). With two steps per loop iteration, the loops
+    move no score registers."""
     cases = [{"dtype": dt, "D": D, "neg": neg, "lse": lse} for dt in ("bf16", "fp16") for D in (64, 128)
              for neg, lse in ((False, True), (True, False))]  # fmt: skip
     cases += [{"dtype": "bf16", "D": D, "neg": False, "lse": True, "unroll": 3 - tfa._ws.ws_config(D)["UNROLL"]}
@@ -597,6 +599,11 @@ def test_warp_specialized_kernel_compiles_for_sm90_with_the_fa3_schedule():
         assert r["stack"] == 0 and r["local"] == 0, f"spills: {r}"
         assert r["smem"] <= 227 * 1024 and r["ops"].get("UTMALDG", 0) > 0, r
         assert ["DEALLOC", "0x18"] in r["setmaxnreg"] and ["TRY_ALLOC", "0xf0"] in r["setmaxnreg"], r["setmaxnreg"]
+        # q's barrier and the ready ring wait for the producer's TMA (one expect, from one thread of its warp);
+        # the empty ring for one arrival per consumer warpgroup (one thread of each)
+        barriers = r["barriers"]
+        assert barriers["init"] == {"1": r["STAGES"] + 1, "2": r["STAGES"]}, barriers
+        assert set(barriers["arrive"]) == {"arrive: one per warpgroup", "expect_tx: one per warp"}, barriers
         # Per consumer warpgroup: the scores GEMM of the next tile and this tile's P.V, then one wait, in the
         # steps of full tiles, of a frame's masked last tile and of the last frame; the very last tile: P.V only.
         both = "H" * (r["D"] // 16 + r["BLOCK_N"] // 16) + "w"
